@@ -1,0 +1,68 @@
+"""Coordinate reference systems: parsing the ways city models name them, and local UTM zones."""
+
+from __future__ import annotations
+
+import re
+
+from pyproj import CRS, Transformer
+from pyproj.exceptions import CRSError as _PyprojCRSError
+
+from citygeo.errors import CRSError
+
+_EPSG_CODE = re.compile(r"EPSG[:/]+(?:[0-9.]*[:/]+)?(\d{4,6})", re.IGNORECASE)
+
+CRS_HINT = "pass the model's CRS with --crs (e.g. --crs EPSG:25833)"
+
+
+def parse_crs(name: str | int | CRS | None) -> CRS | None:
+    """Parse a CRS as written in CityGML ``srsName``, CityJSON ``referenceSystem`` or by a user.
+
+    Handles plain ``EPSG:25833``, ``urn:ogc:def:crs:EPSG::25833``, the OGC http URIs and compound URNs
+    such as ``urn:ogc:def:crs,crs:EPSG:6.12:25833,crs:EPSG:6.12:5783``. For compound systems only the
+    horizontal part is kept: citygeo works in a metric plane and handles heights itself.
+    Returns ``None`` for ``None`` or an empty string; raises :class:`CRSError` when unknown.
+    """
+    if name is None or name == "":
+        return None
+    if isinstance(name, CRS):
+        return _horizontal(name)
+    if isinstance(name, int):
+        name = f"EPSG:{name}"
+    text = str(name).strip()
+    codes = _EPSG_CODE.findall(text)
+    try:
+        if codes:
+            return _horizontal(CRS.from_epsg(int(codes[0])))
+        return _horizontal(CRS.from_user_input(text))
+    except _PyprojCRSError as exc:
+        raise CRSError(f"unknown coordinate reference system {text!r}; {CRS_HINT}") from exc
+
+
+def _horizontal(crs: CRS) -> CRS:
+    if crs.is_compound:
+        for sub in crs.sub_crs_list:
+            if not sub.is_vertical:
+                return sub
+    return crs
+
+
+def crs_label(crs: CRS | None) -> str | None:
+    """Short name of a CRS, ``EPSG:25833`` where it has an EPSG code."""
+    if crs is None:
+        return None
+    epsg = crs.to_epsg()
+    return f"EPSG:{epsg}" if epsg else crs.to_string()
+
+
+def utm_crs(lon: float, lat: float) -> CRS:
+    """The WGS84 / UTM zone CRS of a point (EPSG 326xx north, 327xx south)."""
+    zone = int((lon + 180.0) // 6.0) % 60 + 1
+    return CRS.from_epsg((32600 if lat >= 0 else 32700) + zone)
+
+
+def to_wgs84(crs: CRS) -> Transformer:
+    return Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
+
+
+def from_wgs84(crs: CRS) -> Transformer:
+    return Transformer.from_crs("EPSG:4326", crs, always_xy=True)
