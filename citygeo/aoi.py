@@ -1,0 +1,351 @@
+"""``citygeo aoi``: carve an area of interest out of city models and lay its pose grid.
+
+Steps: load the sources into one CRS; place the AOI from a WGS84 or model-CRS centre; keep every building
+whose footprint reaches within ``margin`` metres of the AOI (they are seen from inside it); bring the
+terrain to a common ground; add a ground plane; lay the training grid and the mid-point test grid; mark
+camera positions inside buildings invalid; write the bundle (:mod:`citygeo.bundle`) atomically.
+
+**Terrain.** ``terrain="flat"`` (default) moves every building down by its own ground height (the lowest
+z of its geometry), so all buildings stand on one plane z = 0 and cameras sit ``camera_height`` above it.
+Absolute heights are lost (a building on a hill and one in a valley stand on the same plane), relative
+heights within each building are kept; on sloping streets the downhill side of a building may float up
+to the slope's drop. ``terrain="keep"`` keeps absolute heights instead: a ground surface is interpolated
+from the buildings' ground heights (linear between footprints, nearest outside), and each camera sits
+``camera_height`` above that surface at its position.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import shapely
+from pyproj import CRS
+
+from citygeo.bundle import AOI_JSON, BUILDINGS, MESH_NPZ, MESH_PLY, POSES, Mesh, atomic_dir, write_json
+from citygeo.city import City, SurfaceClass
+from citygeo.crs import CRS_HINT, crs_label, from_wgs84, parse_crs, to_wgs84
+from citygeo.errors import CityGeoError, CRSError
+from citygeo.grid import pose_grid
+from citygeo.settings import DEFAULT_MARGIN_M, GridSpec, get_preset
+from citygeo.sources import is_footprint_source, load_city
+
+SAMPLING_MAP = "sampling_map.png"
+GROUND_EXTENT_M = 5000.0
+"""The ground plane reaches this far beyond the AOI and margin, so level rays meet it below the horizon."""
+
+
+def load_sources(sources: list[Path], crs: str | CRS | None = None) -> City:
+    """Load and merge source files into one city in one CRS (footprint sources extruded into it)."""
+    if not sources:
+        raise CityGeoError("no source files given")
+    target = parse_crs(crs) if crs is not None else None
+    models = [p for p in sources if not is_footprint_source(p)]
+    footprints = [p for p in sources if is_footprint_source(p)]
+    cities = [load_city(p, crs=target) for p in models]
+    for c in cities:
+        if target is None and c.crs is not None:
+            target = c.crs
+    cities += [load_city(p, crs=target) for p in footprints]
+    for p, c in zip(models + footprints, cities, strict=True):
+        for b in c.buildings:
+            b.attributes.setdefault("source_file", p.name)
+        if c.crs is None:
+            raise CRSError(f"{p}: the file declares no coordinate reference system; {CRS_HINT}")
+        if target is not None and not c.crs.equals(target):
+            raise CRSError(f"{p}: its CRS {crs_label(c.crs)} differs from {crs_label(target)}; load sources "
+                           "of one CRS together, or pass --crs to read them all as one")
+    return City.merge(cities)
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def parse_size(text: str) -> tuple[float, float]:
+    """``W`` or ``WxH`` in metres."""
+    try:
+        parts = [float(p) for p in text.lower().split("x")]
+        if len(parts) == 1:
+            parts = parts * 2
+        if len(parts) != 2 or min(parts) <= 0:
+            raise ValueError
+    except ValueError:
+        raise CityGeoError(f"bad size {text!r}: use W or WxH in metres, e.g. 400 or 400x300") from None
+    return parts[0], parts[1]
+
+
+def parse_pair(text: str, what: str) -> tuple[float, float]:
+    try:
+        a, b = (float(p) for p in text.split(","))
+    except ValueError:
+        raise CityGeoError(f"bad {what} {text!r}: use two numbers separated by a comma") from None
+    return a, b
+
+
+def build_aoi(
+    sources: list[str | Path],
+    out: str | Path,
+    *,
+    center: tuple[float, float] | None = None,
+    center_xy: tuple[float, float] | None = None,
+    size: tuple[float, float] | None = None,
+    preset: str = "paper",
+    step: float | None = None,
+    yaw_step: float | None = None,
+    pitch: tuple[float, ...] | None = None,
+    margin: float = DEFAULT_MARGIN_M,
+    crs: str | CRS | None = None,
+    terrain: str = "flat",
+    camera_height: float | None = None,
+    plot: bool = False,
+) -> dict[str, Any]:
+    """Build the AOI bundle in ``out``; returns the ``aoi.json`` content.
+
+    ``center`` is (lat, lon) in WGS84, ``center_xy`` (x, y) in the model CRS; ``size`` (W, H) metres.
+    Grid parameters default to the preset's.
+    """
+    t0 = time.perf_counter()
+    if (center is None) == (center_xy is None):
+        raise CityGeoError("give the AOI centre either as --center LAT,LON or as --center-xy X,Y")
+    if terrain not in ("flat", "keep"):
+        raise CityGeoError(f"unknown terrain mode {terrain!r}: use flat or keep")
+    pre = get_preset(preset)
+    size = size or pre.size
+    try:
+        grid = GridSpec(step=step or pre.grid.step, yaw_step=yaw_step or pre.grid.yaw_step,
+                        pitch=tuple(pitch) if pitch else pre.grid.pitch,
+                        camera_height=camera_height if camera_height is not None else pre.grid.camera_height)
+    except ValueError as exc:
+        raise CityGeoError(f"bad grid: {exc}") from None
+    paths = [Path(p) for p in sources]
+    city = load_sources(paths, crs)
+    if not city.buildings:
+        raise CityGeoError(f"no buildings in {', '.join(map(str, paths))}")
+
+    if center is not None:
+        lat, lon = center
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+            raise CityGeoError(f"--center {lat},{lon} is not a WGS84 latitude,longitude")
+        cx, cy = from_wgs84(city.crs).transform(lon, lat)
+    else:
+        cx, cy = center_xy  # type: ignore[misc]
+    origin = (cx - size[0] / 2, cy - size[1] / 2)
+    box = shapely.box(origin[0], origin[1], origin[0] + size[0], origin[1] + size[1])
+    extent = city.extent()
+    if not box.intersects(shapely.box(*extent)):
+        raise CityGeoError(
+            f"the AOI {_fmt_box(box.bounds)} does not overlap the data {_fmt_box(extent)} "
+            f"({crs_label(city.crs)}); check --center / --center-xy and the CRS")
+    footprints = np.array([b.footprint for b in city.buildings], dtype=object)
+    keep = shapely.intersects(footprints, box.buffer(margin, join_style="mitre"))
+    in_aoi = shapely.intersects(footprints, box)
+    if not keep.any():
+        raise CityGeoError(f"no buildings within {margin:g} m of the AOI {_fmt_box(box.bounds)}")
+    crop = city.select(keep)
+    in_aoi = in_aoi[keep]
+
+    mesh, z_ref, ground_fn = _local_mesh(crop, origin, size, margin, terrain)
+    poses = pose_grid(origin, size, grid)
+    inside = _inside_buildings(crop, poses["x"].to_numpy(), poses["y"].to_numpy())
+    poses["valid"] = ~inside
+    poses["reason"] = np.where(inside, "inside_building", "")
+    if ground_fn is not None:
+        poses["z"] = ground_fn(poses["x"].to_numpy() - origin[0], poses["y"].to_numpy() - origin[1]) + grid.camera_height
+
+    n_pos = poses.drop_duplicates(["split", "ix", "iy"])
+    counts = {
+        "buildings": len(crop.buildings),
+        "buildings_in_aoi": int(in_aoi.sum()),
+        "facets": int(mesh.n_facets),
+        "triangles": len(mesh.triangles),
+        "positions": len(n_pos),
+        "positions_valid": int(n_pos["valid"].sum()),
+        "train_poses": int((poses["split"] == "train").sum()),
+        "test_poses": int((poses["split"] == "test").sum()),
+        "train_poses_valid": int((poses["valid"] & (poses["split"] == "train")).sum()),
+        "test_poses_valid": int((poses["valid"] & (poses["split"] == "test")).sum()),
+    }
+    lon, lat = to_wgs84(city.crs).transform(cx, cy)
+    meta: dict[str, Any] = {
+        "format": "citygeo-aoi",
+        "version": 1,
+        "crs": crs_label(city.crs),
+        "crs_wkt": city.crs.to_wkt(),
+        "origin": [float(origin[0]), float(origin[1])],
+        "size": [float(size[0]), float(size[1])],
+        "center": [float(cx), float(cy)],
+        "center_wgs84": [float(lat), float(lon)],
+        "margin": float(margin),
+        "terrain": terrain,
+        "z_offset": float(z_ref),
+        "preset": preset,
+        "grid": grid.as_dict(),
+        "mesh": {"file": MESH_NPZ, "ground_facet": int(mesh.ground_facet), "coordinates": "local",
+                 "local_origin": [float(origin[0]), float(origin[1]), float(z_ref)]},
+        "sources": [_source_entry(p, s) for p, s in zip(paths, city.sources, strict=False)],
+        "counts": counts,
+        "seconds": None,
+    }
+    with atomic_dir(out) as tmp:
+        mesh.save(tmp / MESH_NPZ)
+        _write_ply(mesh, tmp / MESH_PLY)
+        buildings = _buildings_frame(crop, in_aoi)
+        buildings.to_parquet(tmp / BUILDINGS)
+        _poses_frame(poses, city.crs).to_parquet(tmp / POSES)
+        if plot:
+            from citygeo.plots import sampling_map
+
+            sampling_map(buildings, poses, meta, tmp / SAMPLING_MAP)
+        meta["seconds"] = round(time.perf_counter() - t0, 3)
+        write_json(tmp / AOI_JSON, meta)
+    return meta
+
+
+def _fmt_box(b: tuple[float, ...]) -> str:
+    return f"[{b[0]:.0f}, {b[1]:.0f}, {b[2]:.0f}, {b[3]:.0f}]"
+
+
+def _source_entry(path: Path, info: Any) -> dict[str, Any]:
+    return {"path": str(path), "sha256": sha256(path), "format": info.format, "version": info.version,
+            "counts": info.counts, "skipped": info.skipped, "repaired": info.repaired}
+
+
+def _inside_buildings(city: City, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Positions on or inside any footprint (vectorized; each distinct position tested once)."""
+    xy = np.column_stack([x, y])
+    uniq, inverse = np.unique(xy, axis=0, return_inverse=True)
+    union = shapely.union_all([b.footprint for b in city.buildings])
+    shapely.prepare(union)
+    return shapely.intersects_xy(union, uniq[:, 0], uniq[:, 1])[inverse.ravel()]
+
+
+def _local_mesh(city: City, origin: tuple[float, float], size: tuple[float, float], margin: float,
+                terrain: str) -> tuple[Mesh, float, Any]:
+    """Building triangles in local coordinates, ground surfaces replaced by one ground mesh.
+
+    Returns the mesh, the z offset subtracted, and (for ``keep``) the ground height function.
+    """
+    tri_keep = city.facet_class[city.tri_facet] != SurfaceClass.GROUND  # they z-fight with the ground plane
+    tris = city.triangles[tri_keep]
+    tri_facet = city.tri_facet[tri_keep]
+    # Drop the ground facets and renumber the rest densely.
+    facet_used = np.zeros(city.n_facets, bool)
+    facet_used[tri_facet] = True
+    new_fid = np.cumsum(facet_used) - 1
+    facet_building = city.facet_building[facet_used]
+    facet_class = city.facet_class[facet_used]
+    tri_facet = new_fid[tri_facet]
+    tri_building = facet_building[tri_facet]
+    # One vertex per (vertex, building): buildings sharing a wall may move by different amounts.
+    pairs = np.column_stack([tris.ravel(), np.repeat(tri_building, 3)])
+    uniq, inverse = np.unique(pairs, axis=0, return_inverse=True)
+    verts = city.vertices[uniq[:, 0]].copy()
+    ground_z = np.array([b.ground_z for b in city.buildings])
+    half = max(size) / 2 + margin + GROUND_EXTENT_M
+    cx, cy = origin[0] + size[0] / 2, origin[1] + size[1] / 2
+    ground_fn = None
+    if terrain == "flat":
+        verts[:, 2] -= ground_z[uniq[:, 1]]
+        z_ref = 0.0
+        g_verts = np.array([[cx - half, cy - half, 0], [cx + half, cy - half, 0], [cx + half, cy + half, 0],
+                            [cx - half, cy + half, 0]], float)
+        g_tris = np.array([[0, 1, 2], [0, 2, 3]])
+    else:
+        z_ref = float(ground_z.min())
+        g_verts, g_tris, ground_fn = _terrain_mesh(city, (cx, cy), half, z_ref, origin)
+    verts[:, 2] -= z_ref
+    verts[:, 0] -= origin[0]
+    verts[:, 1] -= origin[1]
+    g_verts = g_verts - np.array([origin[0], origin[1], 0.0])
+    ground_facet = len(facet_building)
+    mesh = Mesh(
+        vertices=np.concatenate([verts, g_verts]).astype(np.float32),
+        triangles=np.concatenate([inverse.reshape(-1, 3), g_tris + len(verts)]).astype(np.int32),
+        tri_facet=np.concatenate([tri_facet, np.full(len(g_tris), ground_facet)]).astype(np.int32),
+        facet_building=np.concatenate([facet_building, [-1]]).astype(np.int32),
+        facet_class=np.concatenate([facet_class, [SurfaceClass.GROUND]]).astype(np.uint8),
+        ground_facet=ground_facet,
+    )
+    return mesh, z_ref, ground_fn
+
+
+def _terrain_mesh(city: City, centre: tuple[float, float], half: float, z_ref: float,
+                  origin: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, Any]:
+    """A ground TIN on a 10 m lattice, interpolated from the buildings' ground heights."""
+    from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
+
+    pts = np.array([b.footprint.representative_point().coords[0] for b in city.buildings])
+    z = np.array([b.ground_z for b in city.buildings])
+    if len(pts) >= 3 and np.linalg.matrix_rank(pts - pts.mean(0)) == 2:
+        lin = LinearNDInterpolator(pts, z)
+    else:
+        lin = None
+    near = NearestNDInterpolator(pts, z)
+
+    def height(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        q = np.column_stack([x, y])
+        h = lin(q) if lin is not None else np.full(len(q), np.nan)
+        bad = ~np.isfinite(h)
+        h[bad] = near(q[bad])
+        return h
+
+    cx, cy = centre
+    inner = np.arange(-half, half + 1e-6, 10.0) if half < 2000 else np.linspace(-half, half, 401)
+    xs = cx + inner
+    ys = cy + inner
+    gx, gy = np.meshgrid(xs, ys)
+    gz = height(gx.ravel(), gy.ravel()) - z_ref
+    verts = np.column_stack([gx.ravel(), gy.ravel(), gz])
+    n = len(xs)
+    i, j = np.meshgrid(np.arange(n - 1), np.arange(n - 1))
+    a = (j * n + i).ravel()
+    tris = np.concatenate([np.column_stack([a, a + 1, a + n + 1]), np.column_stack([a, a + n + 1, a + n])])
+
+    def local_height(lx: np.ndarray, ly: np.ndarray) -> np.ndarray:
+        return height(lx + origin[0], ly + origin[1]) - z_ref
+
+    return verts, tris, local_height
+
+
+def _write_ply(mesh: Mesh, path: Path) -> None:
+    import trimesh
+
+    colors = np.array([[200, 200, 200, 255], [214, 180, 140, 255], [180, 60, 60, 255], [90, 140, 90, 255]],
+                      np.uint8)
+    tm = trimesh.Trimesh(mesh.vertices, mesh.triangles, process=False,
+                         face_colors=colors[mesh.facet_class[mesh.tri_facet]])
+    tm.export(path)
+
+
+def _buildings_frame(city: City, in_aoi: np.ndarray):  # -> GeoDataFrame
+    import geopandas as gpd
+
+    return gpd.GeoDataFrame(
+        {
+            "building_id": np.array([b.id for b in city.buildings], np.int32),
+            "source_id": [b.source_id for b in city.buildings],
+            "source": [b.attributes.get("source_file", "") for b in city.buildings],
+            "height": np.array([b.height for b in city.buildings]),
+            "ground_z": np.array([b.ground_z for b in city.buildings]),
+            "parts": np.array([b.parts for b in city.buildings], np.int32),
+            "in_aoi": np.asarray(in_aoi, bool),
+        },
+        geometry=[b.footprint for b in city.buildings],
+        crs=city.crs,
+    )
+
+
+def _poses_frame(poses: pd.DataFrame, crs: CRS):  # -> GeoDataFrame
+    import geopandas as gpd
+
+    return gpd.GeoDataFrame(poses, geometry=shapely.points(poses["x"].to_numpy(), poses["y"].to_numpy()),
+                            crs=crs)

@@ -1,0 +1,175 @@
+"""The AOI bundle: the folder ``citygeo aoi`` writes and ``citygeo render`` reads.
+
+Layout::
+
+    DIR/aoi.json          CRS, origin, size, grid spec, sources (path, sha256, format, counts, skipped), counts
+    DIR/mesh.npz          canonical mesh in local AOI coordinates (x - origin_x, y - origin_y, z above ground):
+                          vertices (N, 3) float32, triangles (M, 3) int32, tri_facet (M,) int32,
+                          facet_building (F,) int32 (-1 for the ground), facet_class (F,) uint8
+                          (citygeo.city.SurfaceClass), ground_facet () int32
+    DIR/mesh.ply          the same mesh for viewers (MeshLab, Blender, QGIS 3D)
+    DIR/buildings.parquet GeoParquet footprints: building_id, source_id, source, height, ground_z, parts, in_aoi
+    DIR/poses.parquet     GeoParquet points: pose, split, ix, iy, iyaw, ipitch, x, y, z, yaw_deg, pitch_deg,
+                          valid, reason
+
+``aoi.json`` is written last: a folder without it is not a bundle. The whole folder is built in a
+temporary sibling and moved into place, so an interrupted run never leaves a bundle that looks complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from citygeo.errors import CityGeoError
+
+AOI_JSON = "aoi.json"
+MESH_NPZ = "mesh.npz"
+MESH_PLY = "mesh.ply"
+BUILDINGS = "buildings.parquet"
+POSES = "poses.parquet"
+BUNDLE_FILES = (AOI_JSON, MESH_NPZ, BUILDINGS, POSES)
+
+
+@dataclass
+class Mesh:
+    """A triangle mesh in local AOI coordinates with a facet per triangle."""
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    tri_facet: np.ndarray
+    facet_building: np.ndarray
+    facet_class: np.ndarray
+    ground_facet: int
+
+    @property
+    def n_facets(self) -> int:
+        return len(self.facet_building)
+
+    def save(self, path: Path) -> None:
+        with open(path, "wb") as f:
+            np.savez_compressed(
+                f,
+                vertices=self.vertices.astype(np.float32),
+                triangles=self.triangles.astype(np.int32),
+                tri_facet=self.tri_facet.astype(np.int32),
+                facet_building=self.facet_building.astype(np.int32),
+                facet_class=self.facet_class.astype(np.uint8),
+                ground_facet=np.int32(self.ground_facet),
+            )
+
+    @staticmethod
+    def load(path: Path) -> Mesh:
+        with np.load(path) as z:
+            return Mesh(z["vertices"], z["triangles"], z["tri_facet"], z["facet_building"], z["facet_class"],
+                        int(z["ground_facet"]))
+
+
+@dataclass
+class Bundle:
+    """An AOI bundle opened for reading."""
+
+    root: Path
+    meta: dict[str, Any]
+
+    @property
+    def origin(self) -> tuple[float, float]:
+        return tuple(self.meta["origin"])  # type: ignore[return-value]
+
+    @property
+    def size(self) -> tuple[float, float]:
+        return tuple(self.meta["size"])  # type: ignore[return-value]
+
+    def mesh(self) -> Mesh:
+        return Mesh.load(self.root / MESH_NPZ)
+
+    def poses(self):  # -> geopandas.GeoDataFrame
+        import geopandas as gpd
+
+        return gpd.read_parquet(self.root / POSES)
+
+    def buildings(self):  # -> geopandas.GeoDataFrame
+        import geopandas as gpd
+
+        return gpd.read_parquet(self.root / BUILDINGS)
+
+
+def read_bundle(path: str | Path) -> Bundle:
+    """Open an AOI bundle; a clear error if the folder is missing, incomplete or not a bundle."""
+    root = Path(path)
+    if not root.is_dir():
+        raise CityGeoError(f"{root}: no such AOI bundle (build one with `citygeo aoi`)")
+    missing = [f for f in BUNDLE_FILES if not (root / f).is_file()]
+    if missing:
+        raise CityGeoError(f"{root}: incomplete AOI bundle, missing {', '.join(missing)} "
+                           "(rebuild it with `citygeo aoi`)")
+    try:
+        meta = json.loads((root / AOI_JSON).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise CityGeoError(f"{root / AOI_JSON}: unreadable ({exc})") from exc
+    if meta.get("format") != "citygeo-aoi":
+        raise CityGeoError(f"{root / AOI_JSON}: not a citygeo AOI bundle")
+    return Bundle(root, meta)
+
+
+def write_json(path: Path, obj: Any) -> None:
+    """Write JSON atomically (temporary file in the same folder, then rename)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=2, default=_json_default)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serializable: {type(o).__name__}")
+
+
+@contextmanager
+def atomic_dir(target: str | Path) -> Iterator[Path]:
+    """Build a folder in a temporary sibling and move it to ``target`` only if the block succeeds.
+
+    An existing ``target`` is replaced only at the very end; on any error (or Ctrl-C) the temporary
+    folder is removed and ``target`` is left as it was.
+    """
+    target = Path(target)
+    parent = target.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.partial-", dir=parent))
+    except OSError as exc:
+        raise CityGeoError(f"{target}: cannot write there ({exc.strerror or exc})") from exc
+    try:
+        yield tmp
+        old = None
+        if target.exists():
+            old = parent / f".{target.name}.old-{os.getpid()}"
+            os.replace(target, old)
+        os.replace(tmp, target)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

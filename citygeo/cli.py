@@ -1,0 +1,76 @@
+"""The ``citygeo`` command line: a thin layer over the stage functions.
+
+Every stage's arguments are defined in an import-light module; the stage's heavy dependencies (Mitsuba,
+torch, zarr) are imported only when that stage runs, so ``citygeo --help`` and ``citygeo aoi`` start fast.
+A user's mistake ends in one ``citygeo: error: ...`` line and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from citygeo.errors import CityGeoError
+
+# name: (module, add-arguments function, run function, help)
+COMMANDS: dict[str, tuple[str, str, str, str]] = {
+    "info": ("citygeo.commands", "add_info_arguments", "run_info", "what a city model file holds"),
+    "extrude": ("citygeo.commands", "add_extrude_arguments", "run_extrude",
+                "extrude OSM or footprint files to a LoD1 CityJSON city"),
+    "aoi": ("citygeo.commands", "add_aoi_arguments", "run_aoi",
+            "build an AOI bundle (crop, pose grid, in-building mask) from city models"),
+    "render": ("render.cli", "add_render_arguments", "run_render", "render the lean images of an AOI"),
+    "render-merge": ("render.cli", "add_merge_arguments", "run_merge", "merge rendered shards into one dataset"),
+    "sheet": ("render.cli", "add_sheet_arguments", "run_sheet", "contact sheet of rendered views"),
+    "train": ("learn.cli", "add_train_arguments", "run_train", "train the pose-regression network"),
+    "eval": ("learn.cli", "add_eval_arguments", "run_eval", "evaluate a run: the paper's metrics"),
+    "map": ("learn.cli", "add_map_arguments", "run_map", "distinctiveness map of a run"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="citygeo", description="Camera geo-localization from city geometry "
+                                     "alone: city models -> AOI -> lean images -> pose network -> study.")
+    parser.add_argument("--version", action="version", version=f"citygeo {_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, add, run, help_) in COMMANDS.items():
+        try:
+            mod = importlib.import_module(module)
+        except ImportError:  # a stage whose package is not installed: leave it out of the menu
+            continue
+        p = sub.add_parser(name, help=help_, description=help_)
+        getattr(mod, add)(p)
+        p.set_defaults(_run=getattr(mod, run))
+    return parser
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("citygeo")
+    except Exception:  # noqa: BLE001 - running from a source tree
+        return "dev"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except CityGeoError as exc:
+        print(f"citygeo: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("citygeo: interrupted; finished outputs are kept, unfinished ones were not written "
+              "as complete (rerun to resume)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,90 @@
+"""Named presets and documented defaults (one place for every number a user may want to change).
+
+``paper``: Kadosh et al. (2019): grid step 20 m (the paper also uses 10 and 40), yaw 0-355 step 5,
+pitch 0-15 step 3, camera 1.7 m above ground, 160x120 images, 400x400 m AOIs.
+``demo``: the paper's dense angular grid on a small area with a 10 m step, so that the whole study
+(AOI, render, two trainings, evaluation) fits in about 10 minutes on a 2-core CPU.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+CAMERA_HEIGHT_M = 1.7
+DEFAULT_MARGIN_M = 300.0
+"""Buildings this far outside the AOI are kept: they are seen from inside it."""
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """The 4D pose grid: positions every ``step`` metres, yaw every ``yaw_step`` degrees, pitch values."""
+
+    step: float = 20.0
+    yaw_step: float = 5.0
+    pitch: tuple[float, ...] = (0.0, 3.0, 6.0, 9.0, 12.0, 15.0)
+    camera_height: float = CAMERA_HEIGHT_M
+
+    def __post_init__(self) -> None:
+        if self.step <= 0:
+            raise ValueError("grid step must be positive")
+        if not 0 < self.yaw_step <= 360 or abs(360 / self.yaw_step - round(360 / self.yaw_step)) > 1e-9:
+            raise ValueError("yaw step must divide 360")
+        if len(self.pitch) == 0:
+            raise ValueError("at least one pitch value is needed")
+
+    @property
+    def yaws(self) -> list[float]:
+        return [i * self.yaw_step for i in range(round(360 / self.yaw_step))]
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["pitch"] = list(self.pitch)
+        d["yaw"] = self.yaws
+        return d
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    grid: GridSpec
+    size: tuple[float, float] = (400.0, 400.0)
+    image_size: tuple[int, int] = (160, 120)
+    fov_deg: float = 60.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def with_grid(self, **changes: Any) -> Preset:
+        return replace(self, grid=replace(self.grid, **changes))
+
+
+PRESETS: dict[str, Preset] = {
+    "paper": Preset("paper", GridSpec(step=20.0), size=(400.0, 400.0)),
+    "demo": Preset("demo", GridSpec(step=10.0), size=(60.0, 60.0), image_size=(80, 60)),
+}
+
+
+def get_preset(name: str) -> Preset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        from citygeo.errors import CityGeoError
+
+        raise CityGeoError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}") from None
+
+
+def parse_range(text: str) -> tuple[float, ...]:
+    """``START:STOP:STEP`` (stop included) or a comma list ``0,6,12``."""
+    from citygeo.errors import CityGeoError
+
+    try:
+        if ":" in text:
+            parts = [float(p) for p in text.split(":")]
+            if len(parts) != 3 or parts[2] <= 0 or parts[1] < parts[0]:
+                raise ValueError
+            start, stop, step = parts
+            n = int(round((stop - start) / step)) + 1
+            vals = [start + i * step for i in range(n) if start + i * step <= stop + 1e-9]
+            return tuple(round(v, 9) for v in vals)
+        return tuple(float(p) for p in text.split(","))
+    except ValueError:
+        raise CityGeoError(f"bad range {text!r}: use START:STOP:STEP (e.g. 0:15:3) or a list (0,6,12)") from None
