@@ -40,7 +40,11 @@ def surface_class_from_name(name: str | None) -> SurfaceClass:
     if not name:
         return SurfaceClass.OTHER
     n = name.lower()
-    if "wall" in n or "facade" in n or "closure" in n:
+    if "outerfloor" in n:  # an upward-facing outdoor floor (balcony, terrace): seen like a roof
+        return SurfaceClass.ROOF
+    if "closure" in n or "outerceiling" in n:  # virtual closures and overhang undersides
+        return SurfaceClass.OTHER
+    if "wall" in n or "facade" in n:
         return SurfaceClass.WALL
     if "roof" in n:
         return SurfaceClass.ROOF

@@ -1,0 +1,404 @@
+"""Write a :class:`~citygeo.city.City` as CityJSON 2.0 (and, optionally, as a GLB mesh).
+
+CityJSON
+--------
+* ``transform``: scale 0.001 (millimetres), translate = the minimum of the vertices; vertices that fall
+  on the same millimetre are written once.
+* ``metadata.referenceSystem``: ``https://www.opengis.net/def/crs/EPSG/0/<code>`` (left out when the
+  CRS has no EPSG code), ``metadata.geographicalExtent``.
+* One ``Building`` per city building, keyed by its ``source_id`` (``way/123``; made unique with ``#n``
+  where needed), attributes ``measuredHeight``, ``source_id``, ``parts`` (when it has parts) and the
+  building's own attributes (the OSM tags used, the height rule).
+* Geometry: one surface per facet: the union of the facet's triangles in the facet plane (a polygon,
+  with holes where the facet has them: courtyards in flat roofs), its rings mapped back to the mesh
+  vertices so neighbouring surfaces share vertices exactly. Exterior rings are counter-clockwise seen
+  from outside (the triangles' orientation), holes clockwise. A facet whose triangles face both ways
+  (two coincident surfaces back to back) gives one surface per side.
+  ``Solid`` when the building's mesh is one closed shell (every edge used once in each direction),
+  ``MultiSolid`` when it is several closed shells, else ``MultiSurface``.
+* ``semantics``: ``WallSurface`` / ``RoofSurface`` / ``GroundSurface`` from the facet class (``null``
+  for unclassified facets).
+* The file is written to a temporary file next to the target and moved into place (``os.replace``), so
+  a reader never sees half a file. A ``.gz`` suffix writes gzip.
+
+GLB
+---
+:func:`write_glb`: the triangle mesh with per-face colours by surface class, in glTF's Y-up frame
+(x, z, -y) and shifted by ``offset`` (the centre of the model's x/y extent, stored in the mesh's
+``extras``) so float32 positions keep millimetres.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import shapely
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from shapely.geometry import Polygon
+
+from citygeo.city import City, SurfaceClass
+
+SCALE = 0.001
+
+SEMANTIC_TYPES = {
+    SurfaceClass.WALL: "WallSurface",
+    SurfaceClass.ROOF: "RoofSurface",
+    SurfaceClass.GROUND: "GroundSurface",
+}
+
+FACE_COLOURS = {  # RGBA per surface class in GLB output
+    SurfaceClass.OTHER: (160, 160, 160, 255),
+    SurfaceClass.WALL: (225, 220, 210, 255),
+    SurfaceClass.ROOF: (170, 80, 60, 255),
+    SurfaceClass.GROUND: (90, 90, 90, 255),
+}
+
+
+def _json_value(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {str(k): _json_value(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_json_value(x) for x in v]
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.floating | float):
+        f = float(v)
+        return f if math.isfinite(f) else None
+    if isinstance(v, np.bool_):
+        return bool(v)
+    if v is None or isinstance(v, str | int | bool):
+        return v
+    return str(v)
+
+
+def _closed_shells(tris: np.ndarray) -> list[np.ndarray] | None:
+    """Triangle indices per shell if every edge is used exactly once in each direction, else None."""
+    a = np.concatenate([tris[:, 0], tris[:, 1], tris[:, 2]])
+    b = np.concatenate([tris[:, 1], tris[:, 2], tris[:, 0]])
+    owner = np.tile(np.arange(len(tris)), 3)
+    n = int(max(a.max(), b.max())) + 1
+    fwd = a * n + b
+    rev = b * n + a
+    order = np.argsort(fwd)
+    sf = fwd[order]
+    if len(sf) > 1 and (sf[1:] == sf[:-1]).any():
+        return None
+    pos = np.searchsorted(sf, rev)
+    pos = np.minimum(pos, len(sf) - 1)
+    if not (sf[pos] == rev).all():
+        return None
+    mate = owner[order[pos]]
+    graph = coo_matrix((np.ones(len(owner)), (owner, mate)), shape=(len(tris), len(tris)))
+    k, labels = connected_components(graph, directed=False)
+    return [np.flatnonzero(labels == c) for c in range(k)]
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product (np.cross is slow for small arrays)."""
+    return np.column_stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]])
+
+
+def _basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors spanning the plane of unit normal ``n``, (u, v, n) right-handed."""
+    a = np.array([0.0, 0.0, 1.0]) if abs(n[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    u = _cross(a[None], n[None])[0]
+    u /= np.linalg.norm(u)
+    return u, _cross(n[None], u[None])[0]
+
+
+def _boundary_rings(tris: np.ndarray) -> list[list[int]] | None:
+    """Boundary loops of an oriented triangle patch (edges without their reverse), chained in order.
+
+    None where the patch is not a simple surface (an edge used twice the same way, or a vertex where
+    the boundary touches itself).
+    """
+    a = tris.ravel()
+    b = tris[:, [1, 2, 0]].ravel()
+    n = int(tris.max()) + 1
+    fwd = a * n + b
+    if len(np.unique(fwd)) != len(fwd):
+        return None
+    keep = ~np.isin(fwd, b * n + a)
+    ba, bb = a[keep].tolist(), b[keep].tolist()
+    if len(set(ba)) != len(ba):
+        return None
+    nxt = dict(zip(ba, bb, strict=True))
+    rings = []
+    while nxt:
+        start = next(iter(nxt))
+        ring = [start]
+        cur = nxt.pop(start)
+        while cur != start:
+            ring.append(cur)
+            if cur not in nxt:
+                return None
+            cur = nxt.pop(cur)
+        rings.append(ring)
+    return rings
+
+
+def facet_surfaces(verts: np.ndarray, tris: np.ndarray) -> list[list[np.ndarray]]:
+    """Polygons (vertex-index rings: exterior, then holes) covering one planar facet's triangles.
+
+    The rings are the facet's boundary edges, so they use the mesh's own vertices; the exterior keeps the
+    triangles' orientation (counter-clockwise seen from the side the normal points to), holes run the
+    other way. Triangles facing against the facet's mean normal (back-to-back coincident surfaces) form
+    surfaces of their own.
+    """
+    p = verts[tris]
+    cross = _cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    total = cross.sum(axis=0)
+    if np.linalg.norm(total) < 1e-12:
+        total = cross[np.argmax(np.linalg.norm(cross, axis=1))]
+    if np.linalg.norm(total) < 1e-300:
+        return []
+    n = total / np.linalg.norm(total)
+    side = cross @ n >= 0
+    surfaces: list[list[np.ndarray]] = []
+    for sign, sel in ((1.0, side), (-1.0, ~side)):
+        if sel.any():
+            surfaces.extend(_side_surfaces(verts, tris[sel], n * sign))
+    return surfaces
+
+
+def _side_surfaces(verts: np.ndarray, tris: np.ndarray, n: np.ndarray) -> list[list[np.ndarray]]:
+    u, v = _basis(n)
+    rings = _boundary_rings(tris)
+    if rings is not None:
+        centre = verts[tris[0, 0]]
+        outers: list[tuple[np.ndarray, np.ndarray]] = []
+        holes: list[tuple[np.ndarray, np.ndarray]] = []
+        for r in rings:
+            ids = np.asarray(r, np.int64)
+            d = verts[ids] - centre
+            xy = np.column_stack([d @ u, d @ v])
+            x, y = xy[:, 0], xy[:, 1]
+            area = 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+            if len(ids) < 3 or abs(area) < 1e-12:
+                continue
+            (outers if area > 0 else holes).append((ids, xy))
+        if len(outers) == 1:
+            return [[outers[0][0], *(h[0] for h in holes)]]
+        if outers:
+            polys = [Polygon(xy) for _, xy in outers]
+            out: list[list[np.ndarray]] = [[ids] for ids, _ in outers]
+            placed = True
+            for ids, xy in holes:
+                hp = Polygon(xy)
+                k = next((i for i, op in enumerate(polys) if op.buffer(1e-9).covers(hp)), None)
+                if k is None:
+                    placed = False
+                    break
+                out[k].append(ids)
+            if placed:
+                return out
+    return _union_surfaces(verts, tris, u, v)
+
+
+def _union_surfaces(verts: np.ndarray, tris: np.ndarray, u: np.ndarray, v: np.ndarray
+                    ) -> list[list[np.ndarray]]:
+    """Fallback for patches that touch themselves: union of the triangles in the plane."""
+    ids = np.unique(tris)
+    centre = verts[ids].mean(axis=0)
+    uv = np.column_stack([(verts[ids] - centre) @ u, (verts[ids] - centre) @ v])
+    lookup = {(float(x), float(y)): int(i) for (x, y), i in zip(uv, ids, strict=True)}
+    polys = shapely.polygons(uv[np.searchsorted(ids, tris)])
+    polys = polys[shapely.area(polys) > 1e-12]
+    surfaces: list[list[np.ndarray]] = []
+    if not len(polys):
+        return surfaces
+    for poly in shapely.get_parts(shapely.union_all(polys)):
+        if not isinstance(poly, Polygon) or poly.area <= 1e-12:
+            continue
+        poly = shapely.orient_polygons(poly)  # exterior counter-clockwise in (u, v): along the normal
+        rings = []
+        for ring in [poly.exterior, *poly.interiors]:
+            idx = _ring_ids(np.asarray(ring.coords)[:-1], lookup, uv, ids)
+            if idx is not None:
+                rings.append(idx)
+            elif not rings:
+                break
+        if rings:
+            surfaces.append(rings)
+    return surfaces
+
+
+def _ring_ids(coords: np.ndarray, lookup: dict[tuple[float, float], int], uv: np.ndarray,
+              ids: np.ndarray) -> np.ndarray | None:
+    """Mesh vertex ids of a ring from the overlay (by exact coordinates, else the nearest vertex)."""
+    out: list[int] = []
+    for x, y in coords:
+        i = lookup.get((float(x), float(y)))
+        if i is None:
+            d = np.hypot(uv[:, 0] - x, uv[:, 1] - y)
+            j = int(np.argmin(d))
+            if d[j] > 1e-4:
+                continue  # a node the overlay added on an edge: the ring is the same without it
+            i = int(ids[j])
+        if not out or out[-1] != i:
+            out.append(i)
+    while len(out) > 1 and out[0] == out[-1]:
+        out.pop()
+    return np.asarray(out, np.int64) if len(set(out)) >= 3 else None
+
+
+def cityjson_dict(city: City, lod: str = "1") -> dict[str, Any]:
+    """The CityJSON 2.0 document of a city (see the module docstring)."""
+    verts = np.asarray(city.vertices, np.float64)
+    translate = verts.min(axis=0) if len(verts) else np.zeros(3)
+    q = np.round((verts - translate) / SCALE).astype(np.int64)
+    uq, vmap = np.unique(q, axis=0, return_inverse=True) if len(q) else (np.zeros((0, 3), np.int64),
+                                                                        np.zeros(0, np.int64))
+    vmap = np.asarray(vmap).ravel()
+    sem_index = {c: i for i, c in enumerate(SEMANTIC_TYPES)}
+    surfaces_decl = [{"type": t} for t in SEMANTIC_TYPES.values()]
+
+    tri_facet = city.tri_facet
+    tri_b = city.tri_building if len(tri_facet) else np.zeros(0, np.int64)
+    tri_order = np.argsort(tri_b, kind="stable")
+    bounds = np.searchsorted(tri_b[tri_order], np.arange(len(city.buildings) + 1))
+    objects: dict[str, Any] = {}
+    used_ids: set[str] = set()
+    for b in city.buildings:
+        tri_idx = tri_order[bounds[b.id]:bounds[b.id + 1]]
+        tris = city.triangles[tri_idx]
+        facets = tri_facet[tri_idx]
+        # surfaces per facet, remembering each surface's facet (for shells and semantics)
+        surf_rings: list[list[list[int]]] = []
+        surf_value: list[int | None] = []
+        surf_tri: list[int] = []  # one triangle of the surface's facet side, to place it in a shell
+        for f in np.unique(facets):
+            sel = np.flatnonzero(facets == f)
+            cls = SurfaceClass(int(city.facet_class[f]))
+            for rings in facet_surfaces(verts, tris[sel]):
+                wr = []
+                for r in rings:
+                    w = vmap[r]
+                    w = w[np.concatenate([[True], w[1:] != w[:-1]])]
+                    if len(w) > 1 and w[0] == w[-1]:
+                        w = w[:-1]
+                    if len(np.unique(w)) >= 3:
+                        wr.append(w.tolist())
+                if not wr or len(wr[0]) < 3:
+                    continue
+                surf_rings.append(wr)
+                surf_value.append(sem_index.get(cls))
+                surf_tri.append(int(sel[_first_tri_with(tris[sel], rings[0])]))
+        if not surf_rings:
+            continue
+        shells = _closed_shells(vmap[tris]) if len(tris) else None
+        if shells is not None and len(shells) >= 1:
+            tri_shell = np.empty(len(tris), np.int64)
+            for k, s in enumerate(shells):
+                tri_shell[s] = k
+            per_shell: list[list[int]] = [[] for _ in shells]
+            for s_i, t in enumerate(surf_tri):
+                per_shell[int(tri_shell[t])].append(s_i)
+            if len(shells) == 1:
+                gtype = "Solid"
+                boundaries: Any = [[surf_rings[s] for s in per_shell[0]]]
+                values: Any = [[surf_value[s] for s in per_shell[0]]]
+            else:
+                gtype = "MultiSolid"
+                boundaries = [[[surf_rings[s] for s in sh]] for sh in per_shell if sh]
+                values = [[[surf_value[s] for s in sh]] for sh in per_shell if sh]
+        else:
+            gtype = "MultiSurface"
+            boundaries = surf_rings
+            values = surf_value
+        oid = b.source_id or f"building/{b.id}"
+        if oid in used_ids:
+            k = 2
+            while f"{oid}#{k}" in used_ids:
+                k += 1
+            oid = f"{oid}#{k}"
+        used_ids.add(oid)
+        attributes = {"measuredHeight": round(float(b.height), 3), "source_id": b.source_id}
+        if b.parts:
+            attributes["parts"] = int(b.parts)
+        for k, v in b.attributes.items():
+            attributes.setdefault(str(k), _json_value(v))
+        objects[oid] = {
+            "type": "Building",
+            "attributes": attributes,
+            "geometry": [{
+                "type": gtype,
+                "lod": str(lod),
+                "boundaries": boundaries,
+                "semantics": {"surfaces": surfaces_decl, "values": values},
+            }],
+        }
+
+    metadata: dict[str, Any] = {}
+    epsg = city.crs.to_epsg() if city.crs is not None else None
+    if epsg:
+        metadata["referenceSystem"] = f"https://www.opengis.net/def/crs/EPSG/0/{epsg}"
+    if len(verts):
+        metadata["geographicalExtent"] = [*np.round(verts.min(axis=0), 3).tolist(),
+                                          *np.round(verts.max(axis=0), 3).tolist()]
+    return {
+        "type": "CityJSON",
+        "version": "2.0",
+        "transform": {"scale": [SCALE, SCALE, SCALE], "translate": [float(x) for x in translate]},
+        "metadata": metadata,
+        "CityObjects": objects,
+        "vertices": uq.tolist(),
+    }
+
+
+def _first_tri_with(tris: np.ndarray, ring: np.ndarray) -> int:
+    """Index of a triangle that uses a vertex of ``ring`` (places a surface in its shell)."""
+    hit = np.flatnonzero(np.isin(tris, ring).any(axis=1))
+    return int(hit[0]) if len(hit) else 0
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_cityjson(city: City, path: Path, lod: str = "1") -> None:
+    """Write ``city`` as CityJSON 2.0 to ``path`` atomically (gzip when it ends in ``.gz``)."""
+    data = json.dumps(cityjson_dict(city, lod), separators=(",", ":"), allow_nan=False).encode()
+    if str(path).endswith(".gz"):
+        data = gzip.compress(data, mtime=0)
+    _atomic_write(Path(path), data)
+
+
+def write_glb(city: City, path: Path) -> None:
+    """Write the city mesh as binary glTF with per-face colours by surface class (Y-up, offset)."""
+    import trimesh
+
+    verts = np.asarray(city.vertices, np.float64)
+    if len(verts):
+        lo, hi = verts.min(axis=0), verts.max(axis=0)
+        offset = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, 0.0])
+    else:
+        offset = np.zeros(3)
+    local = verts - offset
+    yup = np.column_stack([local[:, 0], local[:, 2], -local[:, 1]])
+    cls = city.facet_class[city.tri_facet] if len(city.tri_facet) else np.zeros(0, np.uint8)
+    colours = np.array([FACE_COLOURS[SurfaceClass(int(c))] for c in range(4)], np.uint8)[cls.astype(int)]
+    mesh = trimesh.Trimesh(vertices=yup, faces=city.triangles, face_colors=colours, process=False)
+    mesh.metadata = {"crs": city.crs.to_string() if city.crs is not None else None,
+                     "offset": offset.tolist(), "up": "y", "frame": "x=east, y=up, z=-north"}
+    _atomic_write(Path(path), mesh.export(file_type="glb"))

@@ -1,0 +1,234 @@
+"""The evaluation stage: the paper's measures for one trained run (see :mod:`learn.metrics`).
+
+``split="train"`` evaluates every valid training-grid view (tasks A and B: geo-matching, 1nn / 3nn;
+for B against the shuffled labels the network was trained on); ``split="test"`` the valid mid-point
+views (task C: geo-interpolation, D < 1 / D < 3). One run trained with true poses (``--task A`` or
+``C``) can be evaluated both ways: ``--split train`` gives its task-A figures, ``--split test`` its
+task-C figures. The default split is the run's own task's (A, B: train; C: test).
+
+Writes into the run folder:
+
+``metrics_<split>.json``  the figures (below), and ``metrics.json`` too when the split is the run's own
+    task's. Keys: task, split, n, 1nn, 3nn, D<1_2d, D<3_2d, D<1_4d, D<3_4d, xy_err_mean_m,
+    xy_err_median_m, yaw_err_mean_deg, yaw_err_median_deg, pitch_err_mean_deg, pitch_err_median_deg,
+    inference_ms_per_image (the model alone, batches of ``batch_size``), images_per_s (reading included),
+    ``by_role`` (the same figures for the ``fit`` and ``val`` training views), ``baseline`` (the figures of
+    a constant prediction, the mean training label: what a network that learned nothing would answer).
+    1nn / 3nn are null on mid-point views.
+``predictions.parquet``  one row per evaluated view and split (a new evaluation of a split replaces that
+    split's rows): view, pose, split, role, ix, iy, iyaw, ipitch (the view's grid cell), the true
+    ``x, y, yaw_deg, pitch_deg`` (for task B the shuffled label), ``pred_x, pred_y, pred_yaw_deg,
+    pred_pitch_deg``, and the per-view outcomes nn1, nn3, d2, d4 (cube distances).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from citygeo.errors import CityGeoError
+
+POSE_COLS = ("x", "y", "yaw_deg", "pitch_deg")
+
+
+def read_config(run_dir: Path) -> dict[str, Any]:
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise CityGeoError(f"{run_dir}: not a training run (no config.json); train one with `citygeo train`")
+    return json.loads(path.read_text())
+
+
+def _dataset_path(cfg: dict[str, Any], dataset: str | Path | None) -> Path:
+    if dataset is not None:
+        return Path(dataset)
+    for cand in (cfg.get("dataset"), cfg.get("dataset_abs")):
+        if cand and Path(cand).is_dir():
+            return Path(cand)
+    raise CityGeoError(f"the run's dataset {cfg.get('dataset')} is gone; pass --dataset")
+
+
+def default_split(task: str) -> str:
+    return "test" if task == "C" else "train"
+
+
+def load_model(run_dir: Path, checkpoint: str | None, device: Any) -> tuple[Any, dict[str, Any]]:
+    """The run's model (``checkpoint``: best, last, a path, or None for the run's selection)."""
+    import torch
+
+    from learn.models import build_model
+    from learn.train import load_checkpoint
+
+    cfg = read_config(run_dir)
+    sel = checkpoint or cfg.get("select_resolved", "last")
+    path = Path(run_dir) / f"{sel}.pt" if sel in ("best", "last") else Path(sel)
+    if sel == "best" and not path.is_file():
+        path = Path(run_dir) / "last.pt"
+    ckpt = load_checkpoint(path)
+    model = build_model(ckpt["arch"], len(ckpt["channels"]))
+    model.load_state_dict(ckpt["model"])
+    model.to(device)
+    if cfg.get("channels_last") and device.type == "cuda":
+        model.to(memory_format=torch.channels_last)
+    model.eval()
+    return model, ckpt
+
+
+def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | None = None,
+         checkpoint: str | None = None, device: str = "auto", batch_size: int = 256, write: bool = True,
+         progress: bool = False) -> dict[str, Any]:
+    """Evaluate a run (see the module doc); returns the metrics dict."""
+    from learn import data as D
+    from learn.labels import LabelCodec
+    from learn.metrics import Grid, NearestGridPose, per_view, summarize
+    from learn.train import amp_dtype, predict, resolve_device, set_threads
+    from render.store import open_dataset
+
+    run_dir = Path(run_dir)
+    cfg = read_config(run_dir)
+    run_task = cfg["task"]
+    split = split or default_split(run_task)
+    if split not in ("train", "test"):
+        raise CityGeoError(f"unknown split {split!r}; use train or test")
+    dev = resolve_device(device)
+    if dev.type == "cpu":
+        set_threads(cfg.get("threads"))
+    ds = open_dataset(_dataset_path(cfg, dataset))
+    channels = tuple(cfg["channels"])
+    D.check_channels(ds, "+".join(channels))
+    factor = D.reduction_factor(D.store_size(ds), (cfg["image_hw"][1], cfg["image_hw"][0]))
+    model, ckpt = load_model(run_dir, checkpoint, dev)
+    if tuple(ckpt["channels"]) != channels:
+        raise CityGeoError(f"{ckpt['path']}: its input {'+'.join(ckpt['channels'])} is not the run's")
+    codec = LabelCodec(ckpt["aoi"]["origin"], ckpt["aoi"]["size"], ckpt["orientation"])
+    aoi = ds.meta["aoi"]
+    grid = Grid.from_aoi(aoi)
+
+    train = D.select_views(ds, "train")
+    if len(train) == 0:
+        raise CityGeoError(f"{ds.root}: no valid training views")
+    run_views = pd.read_parquet(run_dir / "views.parquet")
+    same_views = np.array_equal(run_views["view"].to_numpy(), train["view"].to_numpy())
+    if run_task == "B" and split == "train" and not same_views:
+        raise CityGeoError(f"{ds.root}: not the dataset this task-B run was trained on (its shuffled labels "
+                           "belong to other views)")
+    by_pose = ds.poses.set_index("pose")
+    if split == "train":
+        views = train
+        role = (run_views.set_index("view")["role"].reindex(views["view"]).fillna("other").to_numpy()
+                if same_views else np.full(len(views), "other"))
+        label_pose = (run_views["label_pose"].to_numpy() if same_views else views["pose"].to_numpy())
+        src = by_pose.loc[label_pose]
+        true = {k: src[k].to_numpy() for k in POSE_COLS}
+    else:
+        views = D.select_views(ds, "test")
+        if len(views) == 0:
+            raise CityGeoError(f"{ds.root}: no valid mid-point (test) views to evaluate; render the test split")
+        role = np.full(len(views), "test")
+        label_pose = None
+        true = {k: views[k].to_numpy() for k in POSE_COLS}
+
+    images = D.LeanViews(ds, views["view"].to_numpy(), None, channels, factor,
+                         cache=D.should_cache("auto", D.LeanViews.estimate_bytes(len(views), channels,
+                                                                                  tuple(cfg["image_hw"]))),
+                         progress=progress)
+    amp = amp_dtype(cfg.get("amp", "auto"), dev)
+    t0 = time.perf_counter()
+    out, model_s = predict(model, images, dev, batch_size=batch_size, amp=amp,
+                           channels_last=bool(cfg.get("channels_last")) and dev.type == "cuda")
+    wall = time.perf_counter() - t0
+    pred = codec.decode(out)
+
+    ref_units = grid.units(*(train[k].to_numpy() for k in POSE_COLS))
+    matcher = NearestGridPose(grid, ref_units, train["pose"].to_numpy())
+    outcomes = per_view(grid, true, pred, matcher if split == "train" else None, label_pose)
+    task = (run_task if run_task == "B" else "A") if split == "train" else ("C" if run_task != "B" else "B")
+    metrics: dict[str, Any] = {"task": task, "split": split, **summarize(outcomes)}
+    metrics.update(inference_ms_per_image=1e3 * model_s / max(1, len(views)),
+                   images_per_s=len(views) / wall if wall > 0 else None, inference_batch_size=batch_size,
+                   device=str(dev), amp=str(amp).replace("torch.", "") if amp else "off",
+                   run_task=run_task, checkpoint=Path(ckpt["path"]).name, checkpoint_epoch=int(ckpt["epoch"]),
+                   dataset=str(ds.root), arch=ckpt["arch"], input="+".join(channels),
+                   orientation=ckpt["orientation"])
+    if split == "train":
+        metrics["by_role"] = {r: summarize({k: v[role == r] for k, v in outcomes.items()})
+                              for r in ("fit", "val") if (role == r).any()}
+    metrics["baseline"] = _baseline(codec, grid, run_views, by_pose, true, matcher if split == "train" else None,
+                                    label_pose)
+
+    rows = pd.DataFrame({"view": views["view"].to_numpy(), "pose": views["pose"].to_numpy(), "split": split,
+                         "role": role, **{k: views[k].to_numpy() for k in ("ix", "iy", "iyaw", "ipitch")},
+                         **{k: true[k] for k in POSE_COLS}, **{f"pred_{k}": pred[k] for k in POSE_COLS},
+                         "nn1": outcomes.get("nn1"), "nn3": outcomes.get("nn3"),
+                         "d2": outcomes["d2"], "d4": outcomes["d4"]})
+    if split == "test":
+        rows["nn1"] = rows["nn1"].astype("boolean")
+        rows["nn3"] = rows["nn3"].astype("boolean")
+    if label_pose is not None:
+        rows.insert(2, "label_pose", label_pose)
+    if write:
+        from learn.train import write_json
+
+        write_json(run_dir / f"metrics_{split}.json", metrics)
+        if task == run_task:
+            write_json(run_dir / "metrics.json", metrics)
+        _merge_predictions(run_dir / "predictions.parquet", rows, split)
+    return metrics
+
+
+def _baseline(codec: Any, grid: Any, run_views: pd.DataFrame, by_pose: pd.DataFrame, true: dict[str, np.ndarray],
+              matcher: Any, true_ids: np.ndarray | None) -> dict[str, Any]:
+    """The figures of answering the mean training label for every view."""
+    from learn.metrics import per_view, summarize
+
+    fit = run_views[run_views["role"] == "fit"]
+    src = by_pose.loc[fit["label_pose"].to_numpy()]
+    mean = codec.encode(*(src[k].to_numpy() for k in POSE_COLS)).mean(0, keepdims=True)
+    const = codec.decode(mean)
+    n = len(true["x"])
+    pred = {k: np.repeat(v, n) for k, v in const.items()}
+    out = summarize(per_view(grid, true, pred, matcher, true_ids))
+    out["pose"] = {k: float(v[0]) for k, v in const.items()}
+    return out
+
+
+def _merge_predictions(path: Path, rows: pd.DataFrame, split: str) -> None:
+    import os
+    import tempfile
+
+    if path.is_file():
+        old = pd.read_parquet(path)
+        old = old[old["split"] != split]
+        rows = pd.concat([old, rows], ignore_index=True) if len(old) else rows
+    fd, tmp = tempfile.mkstemp(prefix=".predictions.", suffix=".parquet", dir=path.parent)
+    os.close(fd)
+    try:
+        rows.to_parquet(tmp, index=False)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def make_map(run_dir: str | Path, out: str | Path, split: str | None = None, measure: str | None = None,
+             aoi_dir: str | Path | None = None, dataset: str | Path | None = None, device: str = "auto") -> Path:
+    """The distinctiveness map of a run (evaluating the split first when it has no predictions yet)."""
+    from learn.plots import distinctiveness_map, load_footprints
+
+    run_dir = Path(run_dir)
+    cfg = read_config(run_dir)
+    split = split or default_split(cfg["task"])
+    path = run_dir / "predictions.parquet"
+    pred = pd.read_parquet(path) if path.is_file() else None
+    if pred is None or not (pred["split"] == split).any():
+        main(run_dir, dataset=dataset, split=split, device=device)
+        pred = pd.read_parquet(path)
+    pred = pred[pred["split"] == split]
+    measure = measure or ("1nn" if split == "train" else "D<1_2d")
+    footprints, note = load_footprints(aoi_dir or cfg.get("aoi_dir"))
+    title = f"run {run_dir.name}: task {cfg['task']}, {cfg['arch']}, {'+'.join(cfg['channels'])}"
+    return distinctiveness_map(pred, cfg["aoi"], Path(out), measure, split, footprints, note, title)
