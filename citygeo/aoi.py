@@ -200,7 +200,7 @@ def build_aoi(
         _write_ply(mesh, tmp / MESH_PLY)
         buildings = _buildings_frame(crop, in_aoi)
         buildings.to_parquet(tmp / BUILDINGS)
-        _poses_frame(poses, city.crs).to_parquet(tmp / POSES)
+        _poses_frame(poses, city.crs).to_parquet(tmp / POSES, geometry_encoding="geoarrow")
         if plot:
             from citygeo.plots import sampling_map
 
@@ -221,11 +221,10 @@ def _source_entry(path: Path, info: Any) -> dict[str, Any]:
 
 def _inside_buildings(city: City, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Positions on or inside any footprint (vectorized; each distinct position tested once)."""
-    xy = np.column_stack([x, y])
-    uniq, inverse = np.unique(xy, axis=0, return_inverse=True)
+    codes, uniq = pd.factorize(np.asarray(x, float) + 1j * np.asarray(y, float))  # hashing, not sorting
     union = shapely.union_all([b.footprint for b in city.buildings])
     shapely.prepare(union)
-    return shapely.intersects_xy(union, uniq[:, 0], uniq[:, 1])[inverse.ravel()]
+    return shapely.intersects_xy(union, uniq.real, uniq.imag)[codes]
 
 
 def _local_mesh(city: City, origin: tuple[float, float], size: tuple[float, float], margin: float,

@@ -26,9 +26,12 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import geopandas as gpd
 
 from citygeo.errors import CityGeoError
 
@@ -92,12 +95,12 @@ class Bundle:
     def mesh(self) -> Mesh:
         return Mesh.load(self.root / MESH_NPZ)
 
-    def poses(self):  # -> geopandas.GeoDataFrame
+    def poses(self) -> gpd.GeoDataFrame:
         import geopandas as gpd
 
         return gpd.read_parquet(self.root / POSES)
 
-    def buildings(self):  # -> geopandas.GeoDataFrame
+    def buildings(self) -> gpd.GeoDataFrame:
         import geopandas as gpd
 
         return gpd.read_parquet(self.root / BUILDINGS)
@@ -129,10 +132,17 @@ def write_json(path: Path, obj: Any) -> None:
         with os.fdopen(fd, "w") as f:
             json.dump(obj, f, indent=2, default=_json_default)
             f.write("\n")
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def _json_default(o: Any) -> Any:
@@ -159,6 +169,7 @@ def atomic_dir(target: str | Path) -> Iterator[Path]:
     try:
         parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.partial-", dir=parent))
+        os.chmod(tmp, 0o777 & ~_umask())
     except OSError as exc:
         raise CityGeoError(f"{target}: cannot write there ({exc.strerror or exc})") from exc
     try:

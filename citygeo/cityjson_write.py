@@ -120,19 +120,20 @@ def _boundary_rings(tris: np.ndarray) -> list[list[int]] | None:
     """Boundary loops of an oriented triangle patch (edges without their reverse), chained in order.
 
     None where the patch is not a simple surface (an edge used twice the same way, or a vertex where
-    the boundary touches itself).
+    the boundary touches itself). Plain Python: patches are small (a wall is two triangles).
     """
-    a = tris.ravel()
-    b = tris[:, [1, 2, 0]].ravel()
-    n = int(tris.max()) + 1
-    fwd = a * n + b
-    if len(np.unique(fwd)) != len(fwd):
-        return None
-    keep = ~np.isin(fwd, b * n + a)
-    ba, bb = a[keep].tolist(), b[keep].tolist()
-    if len(set(ba)) != len(ba):
-        return None
-    nxt = dict(zip(ba, bb, strict=True))
+    fwd: dict[tuple[int, int], None] = {}
+    for a, b, c in tris.tolist():
+        for e in ((a, b), (b, c), (c, a)):
+            if e in fwd:
+                return None
+            fwd[e] = None
+    nxt: dict[int, int] = {}
+    for a, b in fwd:
+        if (b, a) not in fwd:
+            if a in nxt:
+                return None
+            nxt[a] = b
     rings = []
     while nxt:
         start = next(iter(nxt))
@@ -155,6 +156,8 @@ def facet_surfaces(verts: np.ndarray, tris: np.ndarray) -> list[list[np.ndarray]
     other way. Triangles facing against the facet's mean normal (back-to-back coincident surfaces) form
     surfaces of their own.
     """
+    if len(tris) == 1:
+        return [[np.asarray(tris[0], np.int64)]]
     p = verts[tris]
     cross = _cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     total = cross.sum(axis=0)
@@ -172,8 +175,11 @@ def facet_surfaces(verts: np.ndarray, tris: np.ndarray) -> list[list[np.ndarray]
 
 
 def _side_surfaces(verts: np.ndarray, tris: np.ndarray, n: np.ndarray) -> list[list[np.ndarray]]:
-    u, v = _basis(n)
     rings = _boundary_rings(tris)
+    if rings is not None and len(rings) == 1:
+        # One boundary loop: the patch is a disc and the loop runs the triangles' way round.
+        return [[np.asarray(rings[0], np.int64)]]
+    u, v = _basis(n)
     if rings is not None:
         centre = verts[tris[0, 0]]
         outers: list[tuple[np.ndarray, np.ndarray]] = []
@@ -181,12 +187,11 @@ def _side_surfaces(verts: np.ndarray, tris: np.ndarray, n: np.ndarray) -> list[l
         for r in rings:
             ids = np.asarray(r, np.int64)
             d = verts[ids] - centre
-            xy = np.column_stack([d @ u, d @ v])
-            x, y = xy[:, 0], xy[:, 1]
-            area = 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+            x, y = d @ u, d @ v
+            area = 0.5 * float(x @ np.concatenate([y[1:], y[:1]]) - y @ np.concatenate([x[1:], x[:1]]))
             if len(ids) < 3 or abs(area) < 1e-12:
                 continue
-            (outers if area > 0 else holes).append((ids, xy))
+            (outers if area > 0 else holes).append((ids, np.column_stack([x, y])))
         if len(outers) == 1:
             return [[outers[0][0], *(h[0] for h in holes)]]
         if outers:
@@ -276,9 +281,11 @@ def cityjson_dict(city: City, lod: str = "1") -> dict[str, Any]:
         # surfaces per facet, remembering each surface's facet (for shells and semantics)
         surf_rings: list[list[list[int]]] = []
         surf_value: list[int | None] = []
-        surf_tri: list[int] = []  # one triangle of the surface's facet side, to place it in a shell
-        for f in np.unique(facets):
-            sel = np.flatnonzero(facets == f)
+        surf_tri: list[int] = []  # a triangle of the surface's facet, to place it in its shell
+        f_order = np.argsort(facets, kind="stable")
+        f_cuts = np.flatnonzero(np.diff(facets[f_order])) + 1
+        for sel in np.split(f_order, f_cuts):
+            f = int(facets[sel[0]])
             cls = SurfaceClass(int(city.facet_class[f]))
             for rings in facet_surfaces(verts, tris[sel]):
                 wr = []
@@ -293,7 +300,7 @@ def cityjson_dict(city: City, lod: str = "1") -> dict[str, Any]:
                     continue
                 surf_rings.append(wr)
                 surf_value.append(sem_index.get(cls))
-                surf_tri.append(int(sel[_first_tri_with(tris[sel], rings[0])]))
+                surf_tri.append(int(sel[0]))  # a facet lies in one shell
         if not surf_rings:
             continue
         shells = _closed_shells(vmap[tris]) if len(tris) else None
@@ -354,12 +361,6 @@ def cityjson_dict(city: City, lod: str = "1") -> dict[str, Any]:
         "CityObjects": objects,
         "vertices": uq.tolist(),
     }
-
-
-def _first_tri_with(tris: np.ndarray, ring: np.ndarray) -> int:
-    """Index of a triangle that uses a vertex of ``ring`` (places a surface in its shell)."""
-    hit = np.flatnonzero(np.isin(tris, ring).any(axis=1))
-    return int(hit[0]) if len(hit) else 0
 
 
 def _atomic_write(path: Path, data: bytes) -> None:

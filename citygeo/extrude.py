@@ -121,6 +121,7 @@ DEFAULT_LEVELS: dict[str, float] = {
 }
 
 MIN_FOOTPRINT_AREA = 0.01  # m²: smaller footprints (after make_valid) are degenerate
+PLANAR_TOL = 1e-3  # m: a merged polygon handed to the builder must be this flat
 WALL_NZ = 1e-3  # |normal z| below this: a wall (extruded walls are exactly vertical)
 
 HEIGHT_KEYS = ("height", "building:height", "min_height", "building:levels", "building:min_level",
@@ -403,9 +404,28 @@ def _mesh_to_builder(builder: CityBuilder, b: int, solid: manifold3d.Manifold, o
     kept = 0
     for sel in np.split(order, cuts):
         c = int(np.bincount(cls[sel]).argmax())
+        if len(sel) > 1 and not _planar(verts, tris[sel]):
+            # A gently curved wall: the angle rule chains its planes; hand the builder the triangles
+            # (it merges them into the same facet) since one polygon must be planar.
+            for t in sel:
+                kept += builder.add_polygon(b, verts[tris[t]], surface=int(cls[t]))
+            continue
         for rings in facet_surfaces(verts, tris[sel]):
             kept += builder.add_polygon(b, verts[rings[0]], [verts[h] for h in rings[1:]], surface=c)
     return kept
+
+
+def _planar(verts: np.ndarray, tris: np.ndarray, tol: float = PLANAR_TOL) -> bool:
+    p = verts[tris]
+    cr = _cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    n = cr.sum(axis=0)
+    norm = np.linalg.norm(n)
+    if norm < 1e-12:
+        return False
+    n /= norm
+    pts = verts[np.unique(tris)]
+    d = (pts - pts.mean(axis=0)) @ n
+    return float(d.max() - d.min()) <= tol
 
 
 def extrude(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, rules: HeightRules | None = None,
@@ -591,27 +611,21 @@ def _jsonable(v: Any) -> Any:
 
 
 def watertight(city: City) -> np.ndarray:
-    """Per building: every mesh edge is shared by exactly two triangles, in opposite directions."""
+    """Per building: every mesh edge is used exactly once in each direction (a closed 2-manifold)."""
     nb = len(city.buildings)
     ok = np.ones(nb, bool)
     if not len(city.triangles):
         return ok
-    tb = city.tri_building
-    t = city.triangles
-    a = np.concatenate([t[:, 0], t[:, 1], t[:, 2]])
-    b = np.concatenate([t[:, 1], t[:, 2], t[:, 0]])
-    bb = np.concatenate([tb, tb, tb]).astype(np.int64)
-    # directed edges must each appear once and have their reverse in the same building
-    fwd = np.column_stack([bb, a, b])
-    rev = np.column_stack([bb, b, a])
-    uf, cf = np.unique(fwd, axis=0, return_counts=True)
-    bad = set(uf[cf != 1, 0].tolist())
-    fset = {tuple(x) for x in uf.tolist()}
-    for e in np.unique(rev, axis=0).tolist():
-        if tuple(e) not in fset:
-            bad.add(e[0])
-    for x in bad:
-        ok[x] = False
+    t = city.triangles.astype(np.int64)
+    nv = int(t.max()) + 1
+    a = t.ravel()
+    b = t[:, [1, 2, 0]].ravel()
+    bld = np.repeat(city.tri_building.astype(np.int64), 3)
+    fwd = (bld * nv + a) * nv + b
+    rev = (bld * nv + b) * nv + a
+    uf, counts = np.unique(fwd, return_counts=True)
+    ok[np.unique(bld[np.isin(fwd, uf[counts > 1])])] = False
+    ok[np.unique(bld[~np.isin(rev, uf)])] = False
     return ok
 
 

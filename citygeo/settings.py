@@ -40,7 +40,7 @@ class GridSpec:
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["pitch"] = list(self.pitch)
-        d["yaw"] = self.yaws
+        d["n_yaw"] = len(self.yaws)
         return d
 
 

@@ -168,8 +168,8 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
     if split == "test":
         rows["nn1"] = rows["nn1"].astype("boolean")
         rows["nn3"] = rows["nn3"].astype("boolean")
-    if label_pose is not None:
-        rows.insert(2, "label_pose", label_pose)
+    rows.insert(2, "label_pose", pd.array(label_pose if label_pose is not None else [None] * len(rows),
+                                          dtype="Int64"))
     if write:
         from learn.train import write_json
 

@@ -54,7 +54,7 @@ def learning_curves(history: list[dict[str, Any]], out: Path, title: str = "") -
     a2.set_ylim(-0.02, 1.02)
     a2.set_xlabel("epoch")
     a2.set_ylabel("share of views")
-    a2.legend(fontsize=7, loc="lower right")
+    a2.legend(fontsize=7, loc="best", framealpha=0.8)
     a2.grid(alpha=0.3)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()

@@ -14,7 +14,7 @@ import shapely
 from lxml import etree
 
 import citygeo.sources.citygml as cg
-from citygeo.city import City, SurfaceClass
+from citygeo.city import City, CityBuilder, SurfaceClass
 from citygeo.errors import SourceError
 from citygeo.facets import newell_normal
 from citygeo.sources.citygml import load_citygml, sniff_citygml
@@ -402,8 +402,9 @@ def test_tree_is_released_while_streaming(berlin_sample: Path, monkeypatch: pyte
         original(self, b)
 
     monkeypatch.setattr(cg._Reader, "_building", spy)
-    city = load_citygml(berlin_sample)
-    assert len(before) == 166 and len(city.buildings) == 166
+    builder = CityBuilder(berlin_sample, "citygml", "2.0")
+    cg._Reader(berlin_sample, builder, None, None).read()
+    assert len(before) == 166 == builder.counts["buildings_read"]
     assert max(before) <= 1  # the previous member, cleared, until this building is released
     assert max(ahead) < 1000  # the sample has 25,000 elements
 
@@ -413,12 +414,20 @@ RSS_SCRIPT = textwrap.dedent("""
     from pathlib import Path
     from citygeo.city import CityBuilder
     from citygeo.sources.citygml import _Reader
-    path = Path(sys.argv[1])
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    builder = CityBuilder(path, "citygml", "2.0")
-    _Reader(path, builder, None, None).read()
-    after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(builder.counts["buildings_read"], (after - before) / 1024)
+
+    def read(path):
+        builder = CityBuilder(path, "citygml", "2.0")
+        _Reader(path, builder, None, None).read()
+        return builder.counts["buildings_read"]
+
+    def peak_mib():
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+    start = peak_mib()
+    n1 = read(Path(sys.argv[1]))
+    once = peak_mib()
+    n10 = read(Path(sys.argv[2]))
+    print(n1, n10, once - start, peak_mib() - once)
 """)
 
 
@@ -427,19 +436,36 @@ def test_peak_memory_bounded(berlin_sample: Path, tmp_path: Path) -> None:
     text = gzip.decompress(berlin_sample.read_bytes())
     i = text.index(b"<cityObjectMember>")
     j = text.rindex(b"</cityObjectMember>") + len(b"</cityObjectMember>")
-    big = tmp_path / "ten_times.gml"
+    once, big = tmp_path / "once.gml", tmp_path / "ten_times.gml"
+    once.write_bytes(text)
     big.write_bytes(text[:i] + text[i:j] * 10 + text[j:])
-    one = tmp_path / "once.gml"
-    one.write_bytes(text)
-
-    def peak(path: Path) -> tuple[int, float]:
-        out = subprocess.run([sys.executable, "-c", RSS_SCRIPT, str(path)], capture_output=True, text=True,
-                             check=True, cwd=Path(__file__).resolve().parents[1]).stdout.split()
-        return int(out[0]), float(out[1])
-
-    (n1, mib1), (n10, mib10) = peak(one), peak(big)
+    out = subprocess.run([sys.executable, "-c", RSS_SCRIPT, str(once), str(big)], capture_output=True,
+                         text=True, check=True, cwd=Path(__file__).resolve().parents[1]).stdout.split()
+    n1, n10, first_mib, more_mib = int(out[0]), int(out[1]), float(out[2]), float(out[3])
     assert (n1, n10) == (166, 1660)
-    size_growth = (big.stat().st_size - one.stat().st_size) / 2**20  # about 26 MiB more XML
-    # Kept whole, the ten-fold tree would take about 140 MiB; streamed, it adds about 2 MiB (the builder's
-    # polygons).
-    assert mib10 - mib1 < 0.25 * size_growth
+    big_mib = big.stat().st_size / 2**20  # 28 MiB of XML
+    # Kept whole, the ten-fold tree would take about 140 MiB; streamed, the peak rises by a few MiB (the
+    # builder's polygons), over what reading the sample once took.
+    assert more_mib < 0.25 * big_mib, (first_mib, more_mib)
+
+
+def test_lod1_solid_by_normals_beside_lod2(tmp_path: Path) -> None:
+    """An outward LoD1 box is classed from its normals; with LoD2 beside it the highest LoD is used."""
+    box = [  # outward rings of a 10 x 10 x 10 box
+        "0 0 0 0 10 0 10 10 0 10 0 0 0 0 0", "0 0 10 10 0 10 10 10 10 0 10 10 0 0 10",
+        "0 0 0 10 0 0 10 0 10 0 0 10 0 0 0", "10 0 0 10 10 0 10 10 10 10 0 10 10 0 0",
+        "10 10 0 0 10 0 0 10 10 10 10 10 10 10 0", "0 10 0 0 0 0 0 0 10 0 10 10 0 10 0",
+    ]
+    members = "".join(f"<gml:surfaceMember>{_poly(r)}</gml:surfaceMember>" for r in box)
+    lod1 = (f"<bldg:lod1Solid><gml:Solid><gml:exterior><gml:CompositeSurface>{members}"
+            "</gml:CompositeSurface></gml:exterior></gml:Solid></bldg:lod1Solid>")
+    lod2 = _surface("RoofSurface", _poly(ROOF)) + _surface("GroundSurface", _poly(GROUND))
+    path = _write(tmp_path, "lods.gml", _doc(_building("<!-- a comment -->" + lod1 + lod2)))
+    only1 = load_citygml(_write(tmp_path, "lod1.gml", _doc(_building(lod1))))
+    assert sorted(only1.facet_class.tolist()) == [1, 1, 1, 1, 2, 3]  # 4 walls, roof, ground
+    assert only1.sources[0].counts["polygons_classified_by_normal"] == 6
+    assert only1.buildings[0].attributes["lod"] == 1 and only1.buildings[0].height == 10
+    both = load_citygml(path)
+    assert both.sources[0].counts["polygons"] == 2 and both.sources[0].skipped["other_lod_polygon"] == 6
+    forced = load_citygml(path, lod=1)
+    assert forced.sources[0].counts["polygons"] == 6 and forced.sources[0].skipped["other_lod_polygon"] == 2

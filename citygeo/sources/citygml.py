@@ -5,8 +5,9 @@
 the top-level members (``cityObjectMember``, ``appearanceMember``, ``gml:featureMember``) and
 ``gml:Envelope``. Each top-level ``Building`` is processed when it ends, with its whole subtree
 (BuildingParts included) in memory; then it is cleared and every previous sibling on its ancestor path
-is deleted, so memory is bounded by the largest building, not the file. The parser resolves no entities, loads no DTD
-and uses no network (no XXE, no entity expansion; libxml2 rejects amplification bombs).
+is deleted, so memory is bounded by the largest building, not the file. The parser resolves no
+entities, loads no DTD and uses no network (no XXE, no entity expansion; libxml2 rejects amplification
+bombs).
 
 **Geometry.** Every ``gml:Polygon`` (also ``PolygonPatch``, ``Triangle``, ``Rectangle``) under a building's
 LoD geometry properties is read: ``boundedBy`` (3.0: ``boundary``) Wall/Roof/Ground/Closure/... surfaces
@@ -27,8 +28,9 @@ polygon is added once: the loader keys polygons by ``gml:id`` (the builder dedup
 makes its target count for the referencing LoD and lends it its surface semantics when the target has
 none. References that do not resolve inside the building are counted (``skipped['unresolved_xlink']``).
 
-**Semantics.** The nearest boundary surface ancestor names the class: Wall/Closure -> WALL, Roof ->
-ROOF, Ground -> GROUND, anything else (OuterCeiling, OuterFloor, Window, Door, ...) -> OTHER. A polygon
+**Semantics.** The nearest boundary surface (or opening) ancestor names the class, through
+:func:`~citygeo.city.surface_class_from_name` as in the other loaders (Wall -> WALL, Roof and
+OuterFloor -> ROOF, Ground -> GROUND; Closure, OuterCeiling, Window, Door -> OTHER). A polygon
 with no boundary surface (a Solid or MultiSurface without ``boundedBy``) is classed by its normal,
 assuming GML's outward orientation: within 15 degrees of vertical -> WALL, facing up -> ROOF, facing
 down -> GROUND (``counts['polygons_classified_by_normal']``; ``gml:OrientableSurface orientation="-"``
@@ -71,7 +73,7 @@ from lxml import etree
 from pyproj import CRS
 
 from citygeo.city import City, CityBuilder, SurfaceClass, surface_class_from_name
-from citygeo.crs import parse_crs
+from citygeo.crs import crs_label, parse_crs
 from citygeo.errors import CRSError, SourceError
 from citygeo.facets import newell_normal
 
@@ -100,19 +102,12 @@ _HREFS = etree.XPath(".//*[@xlink:href]", namespaces={"xlink": "http://www.w3.or
 _WITH_IDS = etree.XPath(".//*[@g:id or @g32:id]", namespaces={"g": GML_NS[0], "g32": GML_NS[1]})
 _PARSER_OPTIONS = {"resolve_entities": False, "no_network": True, "load_dtd": False, "huge_tree": True}
 
-#: Boundary surfaces (1.0/2.0 ``bldg:``, 3.0 ``con:``) and openings, by local name.
-_SURFACE_CLASS = {
-    "WallSurface": SurfaceClass.WALL,
-    "ClosureSurface": SurfaceClass.WALL,
-    "RoofSurface": SurfaceClass.ROOF,
-    "GroundSurface": SurfaceClass.GROUND,
-    "OuterCeilingSurface": SurfaceClass.OTHER,
-    "OuterFloorSurface": SurfaceClass.OTHER,  # a terrace or balcony floor, facing up, not the ground
-    "Window": SurfaceClass.OTHER,
-    "Door": SurfaceClass.OTHER,
-    "WindowSurface": SurfaceClass.OTHER,
-    "DoorSurface": SurfaceClass.OTHER,
-}
+#: Boundary surfaces (1.0/2.0 ``bldg:``, 3.0 ``con:``) and openings, by local name; their class is
+#: :func:`~citygeo.city.surface_class_from_name`'s, shared with the other loaders.
+_SURFACES = frozenset({
+    "WallSurface", "ClosureSurface", "RoofSurface", "GroundSurface", "OuterCeilingSurface",
+    "OuterFloorSurface", "Window", "Door", "WindowSurface", "DoorSurface",
+})
 #: Interior features whose geometry is not part of the building's outer shell.
 _INTERIOR = frozenset({
     "Room", "BuildingRoom", "IntBuildingInstallation", "BuildingFurniture", "interiorRoom",
@@ -275,7 +270,7 @@ class _Reader:
             except _READ_ERRORS as exc:
                 raise _read_errors(self.path, exc) from None
         if self.builder.crs_name is None and self.override is not None:
-            self.builder.crs_name = str(self.override.to_string())
+            self.builder.crs_name = crs_label(self.override)
 
     # -- CRS ---------------------------------------------------------------------------------------------
     def _srs_ok(self, names: list[str]) -> bool:
@@ -467,7 +462,7 @@ def _context(el: etree._Element, stop: etree._Element, include_self: bool = Fals
                 lod = int(name[3])
         elif name in _INTERIOR:
             excluded = True
-        elif surface is None and (name in _SURFACE_CLASS or _is_ade_surface(name, tag)):
+        elif surface is None and (name in _SURFACES or _is_ade_surface(name, tag)):
             surface = anc
         elif name == _PART and part is stop:
             part = anc
@@ -480,9 +475,7 @@ def _is_ade_surface(name: str, tag: str) -> bool:
 
 
 def _surface_class(surface: etree._Element) -> SurfaceClass:
-    name = _local(surface.tag)
-    cls = _SURFACE_CLASS.get(name)
-    return cls if cls is not None else surface_class_from_name(name)
+    return surface_class_from_name(_local(surface.tag))
 
 
 def _attributes(b: etree._Element) -> tuple[float | None, dict[str, object]]:
