@@ -290,7 +290,7 @@ class CityBuilder:
         self.counts["building_parts"] = int(sum(self._parts))
         self.counts["facets"] = merged.n_facets
         self.counts["triangles"] = len(tri_result.triangles)
-        self.counts["polygons_merged_into_facets"] = int(merged.merged_pairs)
+        self.counts["coplanar_pairs_merged"] = int(merged.merged_pairs)
         info = SourceInfo(self.path, self.format, self.version, dict(self.counts), dict(self.skipped),
                           dict(self.repaired), self.crs_name)
         city = City(

@@ -105,7 +105,7 @@ from citygeo.city import City, CityBuilder, SurfaceClass
 from citygeo.cityjson_write import _cross, facet_surfaces, write_cityjson, write_glb
 from citygeo.crs import CRS_HINT, crs_label, parse_crs, utm_crs
 from citygeo.errors import CityGeoError, CRSError
-from citygeo.facets import ANGLE_TOL_DEG
+from citygeo.facets import ANGLE_TOL_DEG, WELD
 from citygeo.sources.osm import TAG_KEYS, repair
 
 #: Levels by ``building`` / ``building:part`` type when nothing is tagged (see the module docstring).
@@ -393,6 +393,15 @@ def _mesh_to_builder(builder: CityBuilder, b: int, solid: manifold3d.Manifold, o
     verts = np.asarray(mesh.vert_properties, np.float64)[:, :3].copy()
     tris = np.asarray(mesh.tri_verts, np.int64)
     verts[:, :2] += origin
+    # Weld as the builder will (manifold may keep vertices a hair apart) and drop the zero-width
+    # triangles that welding collapses, so they do not turn up as degenerate polygons.
+    _, first, inverse = np.unique(np.round(verts / WELD).astype(np.int64), axis=0, return_index=True,
+                                  return_inverse=True)
+    verts = verts[first]
+    tris = inverse.ravel()[tris]
+    tris = tris[(tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])]
+    if not len(tris):
+        return 0
     p = verts[tris]
     n = _cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     nz = n[:, 2] / np.maximum(np.linalg.norm(n, axis=1), 1e-300)

@@ -123,8 +123,8 @@ def test_berlin_sample_facets(sample_city: City) -> None:
     # Coplanar edge-sharing polygons are merged: 557 pairs (DESIGN quotes 276, counted another way:
     # see the loader report). Each of the 180 GroundSurfaces is one flat facet.
     assert c["facets"] == sample_city.n_facets < c["polygons"]
-    assert 276 <= c["polygons_merged_into_facets"] <= 700
-    assert c["polygons"] - sample_city.n_facets <= c["polygons_merged_into_facets"]
+    assert 276 <= c["coplanar_pairs_merged"] <= 700
+    assert c["polygons"] - sample_city.n_facets <= c["coplanar_pairs_merged"]
     assert np.sum(sample_city.facet_class == SurfaceClass.GROUND) == 180
     assert set(np.unique(sample_city.facet_class)) == {SurfaceClass.WALL, SurfaceClass.ROOF,
                                                        SurfaceClass.GROUND}

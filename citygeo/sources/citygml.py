@@ -300,7 +300,7 @@ class _Reader:
         builder = self.builder
         self._n_buildings += 1
         builder.counts["buildings_read"] += 1
-        if not self._srs_ok(sorted({n for n in _SRS_NAMES(b) if n})):
+        if not self._srs_ok(list(dict.fromkeys(n for n in _SRS_NAMES(b) if n))):
             builder.skip("conflicting_srs")
             return
         source_id = _gml_id(b) or f"building_{self._n_buildings - 1}"
