@@ -175,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
         set_threads(args.threads)
     else:
         torch.backends.cudnn.benchmark = True
-    info = {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu x{torch.get_num_threads()}",
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu x{torch.get_num_threads()}"
+    info = {"device": name,
             "torch": torch.__version__, "amp": args.amp, "input": args.input}
     print(json.dumps(info))
     rows = []

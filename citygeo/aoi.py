@@ -139,6 +139,24 @@ def build_aoi(
     else:
         cx, cy = center_xy  # type: ignore[misc]
     origin = (cx - size[0] / 2, cy - size[1] / 2)
+    return aoi_from_city(city, out, origin=origin, size=size, grid=grid, preset=preset, margin=margin,
+                         terrain=terrain, sources=[_source_entry(p, s) for p, s in
+                                                   zip(paths, city.sources, strict=False)],
+                         plot=plot, t0=t0, center=(cx, cy))
+
+
+def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], size: tuple[float, float],
+                  grid: GridSpec, preset: str = "paper", margin: float = DEFAULT_MARGIN_M, terrain: str = "flat",
+                  sources: list[dict[str, Any]] | None = None, plot: bool = False, t0: float | None = None,
+                  extra: dict[str, Any] | None = None, center: tuple[float, float] | None = None
+                  ) -> dict[str, Any]:
+    """Build the AOI bundle of the box at ``origin`` (model CRS) with ``size`` from a loaded city.
+
+    The second half of :func:`build_aoi`, for callers that have the city already (``citygeo tiles``).
+    ``sources`` are the ``aoi.json`` source entries; ``extra`` keys are added to ``aoi.json``.
+    """
+    t0 = time.perf_counter() if t0 is None else t0
+    cx, cy = center if center is not None else (origin[0] + size[0] / 2, origin[1] + size[1] / 2)
     box = shapely.box(origin[0], origin[1], origin[0] + size[0], origin[1] + size[1])
     extent = city.extent()
     if not box.intersects(shapely.box(*extent)):
@@ -159,7 +177,8 @@ def build_aoi(
     poses["valid"] = ~inside
     poses["reason"] = np.where(inside, "inside_building", "")
     if ground_fn is not None:
-        poses["z"] = ground_fn(poses["x"].to_numpy() - origin[0], poses["y"].to_numpy() - origin[1]) + grid.camera_height
+        local_x, local_y = poses["x"].to_numpy() - origin[0], poses["y"].to_numpy() - origin[1]
+        poses["z"] = ground_fn(local_x, local_y) + grid.camera_height
 
     n_pos = poses.drop_duplicates(["split", "ix", "iy"])
     counts = {
@@ -191,9 +210,10 @@ def build_aoi(
         "grid": grid.as_dict(),
         "mesh": {"file": MESH_NPZ, "ground_facet": int(mesh.ground_facet), "coordinates": "local",
                  "local_origin": [float(origin[0]), float(origin[1]), float(z_ref)]},
-        "sources": [_source_entry(p, s) for p, s in zip(paths, city.sources, strict=False)],
+        "sources": list(sources or []),
         "counts": counts,
         "seconds": None,
+        **(extra or {}),
     }
     with atomic_dir(out) as tmp:
         mesh.save(tmp / MESH_NPZ)
@@ -284,10 +304,8 @@ def _terrain_mesh(city: City, centre: tuple[float, float], half: float, z_ref: f
 
     pts = np.array([b.footprint.representative_point().coords[0] for b in city.buildings])
     z = np.array([b.ground_z for b in city.buildings])
-    if len(pts) >= 3 and np.linalg.matrix_rank(pts - pts.mean(0)) == 2:
-        lin = LinearNDInterpolator(pts, z)
-    else:
-        lin = None
+    planar = len(pts) >= 3 and np.linalg.matrix_rank(pts - pts.mean(0)) == 2
+    lin = LinearNDInterpolator(pts, z) if planar else None
     near = NearestNDInterpolator(pts, z)
 
     def height(x: np.ndarray, y: np.ndarray) -> np.ndarray:

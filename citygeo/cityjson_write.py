@@ -2,20 +2,24 @@
 
 CityJSON
 --------
-* ``transform``: scale 0.001 (millimetres), translate = the minimum of the vertices; vertices that fall
-  on the same millimetre are written once.
+* ``transform``: scale 0.001 (millimetres), translate = the minimum of the vertices rounded down to the
+  millimetre (so written vertices fall in the same millimetre bins as the builder's weld and a city read
+  back gets the same facets); vertices that fall on the same millimetre are written once.
 * ``metadata.referenceSystem``: ``https://www.opengis.net/def/crs/EPSG/0/<code>`` (left out when the
   CRS has no EPSG code), ``metadata.geographicalExtent``.
 * One ``Building`` per city building, keyed by its ``source_id`` (``way/123``; made unique with ``#n``
   where needed), attributes ``measuredHeight``, ``source_id``, ``parts`` (when it has parts) and the
   building's own attributes (the OSM tags used, the height rule).
-* Geometry: one surface per facet: the union of the facet's triangles in the facet plane (a polygon,
-  with holes where the facet has them: courtyards in flat roofs), its rings mapped back to the mesh
-  vertices so neighbouring surfaces share vertices exactly. Exterior rings are counter-clockwise seen
+* Geometry: one surface per facet: the outline of the facet's triangles (their boundary edges chained
+  into rings; a polygon with holes where the facet has them: courtyards in flat roofs), made of the
+  mesh's own vertices so neighbouring surfaces share vertices exactly. Exterior rings are counter-clockwise seen
   from outside (the triangles' orientation), holes clockwise. A facet whose triangles face both ways
   (two coincident surfaces back to back) gives one surface per side.
-  ``Solid`` when the building's mesh is one closed shell (every edge used once in each direction),
-  ``MultiSolid`` when it is several closed shells, else ``MultiSurface``.
+  Facets that are not flat within ``PLANAR_TOL`` (a gently curved wall is one facet by the angle rule)
+  are written as several flat surfaces; a reader's builder merges them back into one facet.
+  ``Solid`` when the building's mesh is one closed shell (triangles joined across edges used once in
+  each direction, every directed edge once), ``MultiSolid`` when it is several (also shells touching
+  along an edge), else ``MultiSurface``.
 * ``semantics``: ``WallSurface`` / ``RoofSurface`` / ``GroundSurface`` from the facet class (``null``
   for unclassified facets).
 * The file is written to a temporary file next to the target and moved into place (``os.replace``), so
@@ -47,6 +51,7 @@ from shapely.geometry import Polygon
 from citygeo.city import City, SurfaceClass
 
 SCALE = 0.001
+PLANAR_TOL = 0.01  # m: surfaces written are flat within this (readers check 0.1 m)
 
 SEMANTIC_TYPES = {
     SurfaceClass.WALL: "WallSurface",
@@ -80,28 +85,35 @@ def _json_value(v: Any) -> Any:
 
 
 def _closed_shells(tris: np.ndarray) -> list[np.ndarray] | None:
-    """Triangle indices per shell if every edge is used exactly once in each direction, else None."""
-    a = np.concatenate([tris[:, 0], tris[:, 1], tris[:, 2]])
-    b = np.concatenate([tris[:, 1], tris[:, 2], tris[:, 0]])
+    """Triangle indices per closed shell, or None where the mesh is not a set of closed shells.
+
+    Triangles connect across edges used by exactly two triangles in opposite directions; a shell is
+    closed when each of its directed edges occurs once and its reverse occurs too. Shells that touch
+    along an edge (an edge of four triangles) are separate shells.
+    """
+    a = np.concatenate([tris[:, 0], tris[:, 1], tris[:, 2]]).astype(np.int64)
+    b = np.concatenate([tris[:, 1], tris[:, 2], tris[:, 0]]).astype(np.int64)
     owner = np.tile(np.arange(len(tris)), 3)
     n = int(max(a.max(), b.max())) + 1
-    fwd = a * n + b
-    rev = b * n + a
-    order = np.argsort(fwd)
-    sf = fwd[order]
-    if len(sf) > 1 and (sf[1:] == sf[:-1]).any():
-        return None
-    pos = np.searchsorted(sf, rev)
-    pos = np.minimum(pos, len(sf) - 1)
-    if not (sf[pos] == rev).all():
-        return None
-    mate = owner[order[pos]]
-    graph = coo_matrix((np.ones(len(owner)), (owner, mate)), shape=(len(tris), len(tris)))
+    und = np.minimum(a, b) * n + np.maximum(a, b)
+    order = np.argsort(und, kind="stable")
+    su = und[order]
+    starts = np.flatnonzero(np.concatenate([[True], su[1:] != su[:-1]]))
+    sizes = np.diff(np.concatenate([starts, [len(su)]]))
+    two = starts[sizes == 2]
+    e1, e2 = order[two], order[two + 1]
+    ok = a[e1] == b[e2]  # opposite directions
+    graph = coo_matrix((np.ones(int(ok.sum())), (owner[e1[ok]], owner[e2[ok]])), shape=(len(tris), len(tris)))
     k, labels = connected_components(graph, directed=False)
+    fwd = (labels[owner] * n + a) * n + b
+    rev = (labels[owner] * n + b) * n + a
+    uf, counts = np.unique(fwd, return_counts=True)
+    if (counts > 1).any() or not np.isin(rev, uf).all():
+        return None
     return [np.flatnonzero(labels == c) for c in range(k)]
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross product (np.cross is slow for small arrays)."""
     return np.column_stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
                             a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
@@ -111,16 +123,20 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors spanning the plane of unit normal ``n``, (u, v, n) right-handed."""
     a = np.array([0.0, 0.0, 1.0]) if abs(n[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    u = _cross(a[None], n[None])[0]
+    u = cross_rows(a[None], n[None])[0]
     u /= np.linalg.norm(u)
-    return u, _cross(n[None], u[None])[0]
+    return u, cross_rows(n[None], u[None])[0]
 
 
-def _boundary_rings(tris: np.ndarray) -> list[list[int]] | None:
+def _boundary_rings(tris: np.ndarray, xy: dict[int, tuple[float, float]] | None = None
+                    ) -> list[list[int]] | None:
     """Boundary loops of an oriented triangle patch (edges without their reverse), chained in order.
 
-    None where the patch is not a simple surface (an edge used twice the same way, or a vertex where
-    the boundary touches itself). Plain Python: patches are small (a wall is two triangles).
+    Where the boundary passes a vertex twice (a pinch: a courtyard touching the outer wall at a corner,
+    two lobes meeting at a point) the loops are split there into simple ones by taking, at the pinch,
+    the outgoing edge reached first turning clockwise from the way back (needs ``xy``, the vertices in the
+    facet plane; without it such patches give None). None also where an edge is used twice the same way.
+    Plain Python: patches are small (a wall is two triangles).
     """
     fwd: dict[tuple[int, int], None] = {}
     for a, b, c in tris.tolist():
@@ -128,24 +144,105 @@ def _boundary_rings(tris: np.ndarray) -> list[list[int]] | None:
             if e in fwd:
                 return None
             fwd[e] = None
-    nxt: dict[int, int] = {}
+    out: dict[int, list[int]] = {}
     for a, b in fwd:
         if (b, a) not in fwd:
-            if a in nxt:
-                return None
-            nxt[a] = b
+            out.setdefault(a, []).append(b)
+    pinched = any(len(v) > 1 for v in out.values())
+    if pinched and xy is None:
+        return None
     rings = []
-    while nxt:
-        start = next(iter(nxt))
+    while out:
+        start = next(iter(out))
+        prev, cur = start, _take(out, start, None, xy)
         ring = [start]
-        cur = nxt.pop(start)
         while cur != start:
             ring.append(cur)
-            if cur not in nxt:
+            if cur not in out:
                 return None
-            cur = nxt.pop(cur)
+            prev, cur = cur, _take(out, cur, prev, xy)
         rings.append(ring)
+    if pinched:  # a loop may still pass a pinch twice when it started there: split it at repeats
+        rings = [r for ring in rings for r in _split_at_repeats(ring)]
     return rings
+
+
+def _take(out: dict[int, list[int]], v: int, prev: int | None, xy: dict[int, tuple[float, float]] | None
+          ) -> int:
+    """Remove and return the outgoing boundary edge of ``v`` to follow (see :func:`_boundary_rings`)."""
+    nxt = out[v]
+    k = 0
+    if len(nxt) > 1 and prev is not None and xy is not None:
+        vx, vy = xy[v]
+        back = math.atan2(xy[prev][1] - vy, xy[prev][0] - vx)
+        k = min(range(len(nxt)), key=lambda i: (back - math.atan2(xy[nxt[i]][1] - vy, xy[nxt[i]][0] - vx))
+                % (2 * math.pi) or 2 * math.pi)
+    w = nxt.pop(k)
+    if not nxt:
+        del out[v]
+    return w
+
+
+def _split_at_repeats(ring: list[int]) -> list[list[int]]:
+    seen: dict[int, int] = {}
+    stack: list[int] = []
+    loops: list[list[int]] = []
+    for v in ring:
+        if v in seen:
+            i = seen[v]
+            loops.append(stack[i:])
+            for u in stack[i + 1:]:
+                seen.pop(u, None)
+            stack = stack[:i + 1]
+        else:
+            seen[v] = len(stack)
+            stack.append(v)
+    if len(stack) >= 3:
+        loops.append(stack)
+    return [lp for lp in loops if len(lp) >= 3]
+
+
+def planar_pieces(verts: np.ndarray, tris: np.ndarray, tol: float = PLANAR_TOL) -> list[np.ndarray]:
+    """Split a facet's triangles into edge-connected pieces that are each flat within ``tol``.
+
+    Facets follow an angle rule (:mod:`citygeo.facets`), so a gently curved wall is one facet; a polygon
+    must be planar. Region growing from the largest triangle keeps the pieces as large as possible;
+    a planar facet comes back whole.
+    """
+    p = verts[tris]
+    cr = cross_rows(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    n = cr.sum(axis=0)
+    if np.linalg.norm(n) > 1e-12:
+        ids = np.unique(tris)
+        d = (verts[ids] - verts[ids].mean(axis=0)) @ (n / np.linalg.norm(n))
+        if float(d.max() - d.min()) <= tol:
+            return [np.arange(len(tris))]
+    area = np.linalg.norm(cr, axis=1)
+    edge_tris: dict[tuple[int, int], list[int]] = {}
+    for t, (a, b, c) in enumerate(tris.tolist()):
+        for e in ((a, b), (b, c), (c, a)):
+            edge_tris.setdefault((min(e), max(e)), []).append(t)
+    left = np.ones(len(tris), bool)
+    pieces = []
+    for seed in np.argsort(-area):
+        if not left[seed]:
+            continue
+        nrm = cr[seed] / max(area[seed], 1e-300)
+        origin = verts[tris[seed, 0]]
+        piece = [int(seed)]
+        left[seed] = False
+        stack = [int(seed)]
+        while stack:
+            t = stack.pop()
+            a, b, c = tris[t].tolist()
+            for e in ((a, b), (b, c), (c, a)):
+                for nb in edge_tris[(min(e), max(e))]:
+                    if left[nb] and np.abs((verts[tris[nb]] - origin) @ nrm).max() <= tol:
+                        left[nb] = False
+                        piece.append(nb)
+                        stack.append(nb)
+        pieces.append(np.asarray(piece, np.int64))
+    return pieces
 
 
 def facet_surfaces(verts: np.ndarray, tris: np.ndarray) -> list[list[np.ndarray]]:
@@ -159,7 +256,7 @@ def facet_surfaces(verts: np.ndarray, tris: np.ndarray) -> list[list[np.ndarray]
     if len(tris) == 1:
         return [[np.asarray(tris[0], np.int64)]]
     p = verts[tris]
-    cross = _cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    cross = cross_rows(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     total = cross.sum(axis=0)
     if np.linalg.norm(total) < 1e-12:
         total = cross[np.argmax(np.linalg.norm(cross, axis=1))]
@@ -180,6 +277,11 @@ def _side_surfaces(verts: np.ndarray, tris: np.ndarray, n: np.ndarray) -> list[l
         # One boundary loop: the patch is a disc and the loop runs the triangles' way round.
         return [[np.asarray(rings[0], np.int64)]]
     u, v = _basis(n)
+    if rings is None:
+        ids = np.unique(tris)
+        d = verts[ids] - verts[ids[0]]
+        xy = dict(zip(ids.tolist(), zip((d @ u).tolist(), (d @ v).tolist(), strict=True), strict=True))
+        rings = _boundary_rings(tris, xy)
     if rings is not None:
         centre = verts[tris[0, 0]]
         outers: list[tuple[np.ndarray, np.ndarray]] = []
@@ -257,11 +359,21 @@ def _ring_ids(coords: np.ndarray, lookup: dict[tuple[float, float], int], uv: np
     return np.asarray(out, np.int64) if len(set(out)) >= 3 else None
 
 
+def _written_ring(w: np.ndarray) -> list[int] | None:
+    """A ring in written (millimetre-welded) vertex ids without repeats; None if under 3 vertices."""
+    w = w[np.concatenate([[True], w[1:] != w[:-1]])]
+    if len(w) > 1 and w[0] == w[-1]:
+        w = w[:-1]
+    return w.tolist() if len(np.unique(w)) >= 3 else None
+
+
 def cityjson_dict(city: City, lod: str = "1") -> dict[str, Any]:
     """The CityJSON 2.0 document of a city (see the module docstring)."""
     verts = np.asarray(city.vertices, np.float64)
-    translate = verts.min(axis=0) if len(verts) else np.zeros(3)
-    q = np.round((verts - translate) / SCALE).astype(np.int64)
+    # translate on the millimetre grid, so written vertices fall in the same bins as the builder's weld
+    t_mm = np.floor(verts.min(axis=0) / SCALE).astype(np.int64) if len(verts) else np.zeros(3, np.int64)
+    translate = t_mm * SCALE
+    q = np.round(verts / SCALE).astype(np.int64) - t_mm
     uq, vmap = np.unique(q, axis=0, return_inverse=True) if len(q) else (np.zeros((0, 3), np.int64),
                                                                         np.zeros(0, np.int64))
     vmap = np.asarray(vmap).ravel()
@@ -287,20 +399,14 @@ def cityjson_dict(city: City, lod: str = "1") -> dict[str, Any]:
         for sel in np.split(f_order, f_cuts):
             f = int(facets[sel[0]])
             cls = SurfaceClass(int(city.facet_class[f]))
-            for rings in facet_surfaces(verts, tris[sel]):
-                wr = []
-                for r in rings:
-                    w = vmap[r]
-                    w = w[np.concatenate([[True], w[1:] != w[:-1]])]
-                    if len(w) > 1 and w[0] == w[-1]:
-                        w = w[:-1]
-                    if len(np.unique(w)) >= 3:
-                        wr.append(w.tolist())
-                if not wr or len(wr[0]) < 3:
-                    continue
-                surf_rings.append(wr)
-                surf_value.append(sem_index.get(cls))
-                surf_tri.append(int(sel[0]))  # a facet lies in one shell
+            for piece in planar_pieces(verts, tris[sel]):
+                for rings in facet_surfaces(verts, tris[sel[piece]]):
+                    wr = [w for w in (_written_ring(vmap[r]) for r in rings) if w is not None]
+                    if not wr or len(wr[0]) < 3:
+                        continue
+                    surf_rings.append(wr)
+                    surf_value.append(sem_index.get(cls))
+                    surf_tri.append(int(sel[0]))  # a facet lies in one shell
         if not surf_rings:
             continue
         shells = _closed_shells(vmap[tris]) if len(tris) else None

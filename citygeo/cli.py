@@ -21,6 +21,8 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
                 "extrude OSM or footprint files to a LoD1 CityJSON city"),
     "aoi": ("citygeo.commands", "add_aoi_arguments", "run_aoi",
             "build an AOI bundle (crop, pose grid, in-building mask) from city models"),
+    "tiles": ("citygeo.tiles_cli", "add_tiles_arguments", "run_tiles",
+              "split a large city model into AOI bundles on a regular grid"),
     "render": ("render.cli", "add_render_arguments", "run_render", "render the lean images of an AOI"),
     "render-merge": ("render.cli", "add_merge_arguments", "run_merge", "merge rendered shards into one dataset"),
     "sheet": ("render.cli", "add_sheet_arguments", "run_sheet", "contact sheet of rendered views"),

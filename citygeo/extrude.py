@@ -46,16 +46,17 @@ rule is used and the key is counted in ``unparsable:<key>``. A row whose top is 
 
 Defaults and where they come from
 ---------------------------------
-* ``level_height = 3.0`` m: OSM Buildings (osmbuildings.org) uses 3 m per level; OSM2World uses 2.5 m
+* ``level_height = 3.0`` m: OSM Buildings (osmbuildings.org) counts 3 m per level; OSM2World uses 2.5 m
   and OpenMapTiles' ``render_height`` 3.66 m, so 3 m is the middle of common OSM-3D practice.
 * ``roof_level_height``: the same as ``level_height`` unless set.
 * ``fallback_levels = 3``: OSM2World's default for a building type it does not know.
 * :data:`DEFAULT_LEVELS` by ``building`` type: one level for the small single-storey types
   (garage, garages, carport, shed, hut, cabin, greenhouse, roof: OSM2World's one-level types; kiosk,
-  toilets, service, guardhouse, pavilion, bungalow, static_caravan, transformer_tower... as the OSM wiki
-  Key:building describes them); two for houses (house, detached, semidetached_house, terrace, farm:
-  single-family houses); ``apartments`` 5 (the median of tagged ``building:levels`` of apartment
-  buildings is 6 in the Berlin-Mitte extract (84 tagged) and 5 in the Helsinki extract (24 tagged)).
+  toilets, service, guardhouse, pavilion, bungalow, static_caravan, container, bunker, shelter: small
+  single-storey structures as the OSM wiki's Key:building describes them); two for single-family
+  houses (house, detached, semidetached_house, terrace, farm); ``apartments`` 5 (the median of tagged
+  ``building:levels`` of apartment buildings is 6 in the Berlin-Mitte extract (84 tagged) and 5 in the
+  Helsinki extract (24 tagged)).
   Everything else falls back to 3 levels.
 
 Simple 3D Buildings
@@ -66,19 +67,36 @@ The outline itself is then only extruded where its parts leave a substantial rem
 the union of its parts, opened by ``sliver_width`` (0.5 m, which removes the slivers that digitising
 differences leave along shared walls), keeping the pieces of at least ``remainder_min_area`` (10 m²)
 and, all together, at least ``remainder_min_fraction`` (10 %) of the outline's area. Parts that lie in
-no outline become buildings of their own. All solids of one building (its parts, its remainder) are
-united with manifold3d, so overlapping or stacked parts give one watertight mesh without inner walls.
+no outline become buildings of their own.
+
+Under parts that start above the outline's base (``building:min_level`` / ``min_height`` parts) and
+that no other part fills, the outline stands in from its base up to the part (``fill_under_parts``,
+on by default; counted in ``outlines_filled_under_parts``). Strict Simple 3D Buildings would leave
+that space empty, but OSM mappers often map only the upper floors as parts and mean the outline as the
+lower ones (in the Helsinki extract e.g. way 17430812: outline 4 levels, its only part levels 4-6 on
+the same footprint; without the fill it floats 12 m above the ground). The price is that real
+passages and overhangs under parts are filled, which a LoD1 block model does anyway.
+
+All solids of one building (parts, remainder, fill) are united into one closed mesh without inner
+walls: their footprints are noded on the millimetre grid and polygonized into cells, each cell gets the
+union of the height intervals over it, and manifold3d unites the cells' prisms (which share their walls
+exactly, so nearly coincident walls of overlapping parts leave no slivers). Where two solids touch only
+along an edge the mesh is closed but not 2-manifold there (an edge of four triangles).
 
 Geometry
 --------
 Footprints are projected to a metric CRS: ``crs=`` if given (any projected CRS in metres), else the
-input's own CRS when it is projected, else the local UTM zone of the centre of the data (WGS84 input).
-Invalid rings are repaired with :func:`shapely.make_valid` (counted), footprints under
-``MIN_FOOTPRINT_AREA`` after repair are skipped (``degenerate_polygon``). Each solid is
-``manifold3d.CrossSection`` (oriented rings) -> ``extrude`` -> translated to its base; the triangles of
-the united manifold go to the :class:`~citygeo.city.CityBuilder` with their class from the normal
-(vertical: WALL, up: ROOF, down: GROUND) and the builder merges them into facets (one per wall plane,
-one per flat roof).
+input's own CRS when it is projected, else the local UTM zone of the centre of the data's bounds (WGS84
+input). Invalid rings are repaired with :func:`shapely.make_valid` (counted); footprints are then put
+on the millimetre grid (:func:`shapely.set_precision`, which keeps them valid) and those under
+``MIN_FOOTPRINT_AREA`` are skipped (``degenerate_polygon``). Each prism is ``manifold3d.CrossSection``
+(oriented rings) -> ``extrude`` -> translated to its base. The triangles of the building's manifold are
+welded and snapped to the millimetre grid (the builder's weld and CityJSON's resolution, so a written
+city reads back with the same facets), classed by their normal (vertical: WALL, up: ROOF, down:
+GROUND), and the edge-connected coplanar triangles of one class (the builder's facet rule) are handed
+to the :class:`~citygeo.city.CityBuilder` as one polygon each, split into flat pieces where the angle
+rule chains a gently curved wall; the builder merges them into facets (one per wall plane, one per
+flat roof). Handing it triangles one by one gives the same facets, four times slower.
 """
 
 from __future__ import annotations
@@ -102,18 +120,18 @@ from scipy.sparse.csgraph import connected_components
 from shapely.geometry import MultiPolygon, Polygon
 
 from citygeo.city import City, CityBuilder, SurfaceClass
-from citygeo.cityjson_write import _cross, facet_surfaces, write_cityjson, write_glb
+from citygeo.cityjson_write import cross_rows, facet_surfaces, planar_pieces, write_cityjson, write_glb
 from citygeo.crs import CRS_HINT, crs_label, parse_crs, utm_crs
 from citygeo.errors import CityGeoError, CRSError
-from citygeo.facets import ANGLE_TOL_DEG, WELD
-from citygeo.sources.osm import TAG_KEYS, repair
+from citygeo.facets import ANGLE_TOL_DEG, MIN_AREA, WELD
+from citygeo.sources.osm import TAG_KEYS, polygonal, repair
 
 #: Levels by ``building`` / ``building:part`` type when nothing is tagged (see the module docstring).
 DEFAULT_LEVELS: dict[str, float] = {
     # single storey (OSM2World one-level types, then OSM wiki Key:building small structures)
     "garage": 1, "garages": 1, "carport": 1, "shed": 1, "hut": 1, "cabin": 1, "greenhouse": 1, "roof": 1,
     "kiosk": 1, "toilets": 1, "service": 1, "guardhouse": 1, "pavilion": 1, "bungalow": 1,
-    "static_caravan": 1, "container": 1, "bunker": 1, "shelter": 1, "hangar": 1,
+    "static_caravan": 1, "container": 1, "bunker": 1, "shelter": 1,
     # single-family houses
     "house": 2, "detached": 2, "semidetached_house": 2, "terrace": 2, "farm": 2,
     # apartment blocks (median of the tagged ones in the shipped Berlin-Mitte and Helsinki extracts)
@@ -123,9 +141,6 @@ DEFAULT_LEVELS: dict[str, float] = {
 MIN_FOOTPRINT_AREA = 0.01  # m²: smaller footprints (after make_valid) are degenerate
 PLANAR_TOL = 1e-3  # m: a merged polygon handed to the builder must be this flat
 WALL_NZ = 1e-3  # |normal z| below this: a wall (extruded walls are exactly vertical)
-
-HEIGHT_KEYS = ("height", "building:height", "min_height", "building:levels", "building:min_level",
-               "roof:levels", "roof:height")
 
 OSM_SUFFIXES = (".osm", ".pbf", ".o5m", ".opl", ".osc")
 
@@ -139,6 +154,7 @@ class HeightRules:
     default_levels: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_LEVELS))
     fallback_levels: float = 3.0
     inherit_from_outline: bool = True
+    fill_under_parts: bool = True
     part_min_overlap: float = 0.5
     remainder_min_fraction: float = 0.1
     remainder_min_area: float = 10.0
@@ -151,8 +167,8 @@ class HeightRules:
 
 # -- parsing -------------------------------------------------------------------------------------------
 _METRIC = re.compile(r"^([+-]?\d+(?:[.,]\d+)?|[+-]?[.,]\d+)\s*(m|meters?|metres?)?$", re.IGNORECASE)
-_FEET = re.compile(r"^(\d+(?:\.\d+)?)\s*(?:'|ft|feet|foot)\s*(?:(\d+(?:\.\d+)?)\s*(?:\"|''|in|inch|inches))?$",
-                   re.IGNORECASE)
+_FEET = re.compile(
+    r"^(\d+(?:\.\d+)?)\s*(?:'|ft|feet|foot)\s*(?:(\d+(?:\.\d+)?)\s*(?:\"|''|in|inch|inches))?$", re.IGNORECASE)
 _INCHES = re.compile(r"^(\d+(?:\.\d+)?)\s*(?:\"|in|inch|inches)$", re.IGNORECASE)
 
 
@@ -244,7 +260,8 @@ def _row_height(tags: dict[str, Any], rules: HeightRules, outline_type: str | No
         base, min_source = 0.0, "ground"
     roof_h = get("roof:height", parse_length)
     roof_levels = get("roof:levels", parse_levels)
-    roof = roof_h if roof_h is not None else (roof_levels * rules.roof_level if roof_levels is not None else 0.0)
+    roof_from_levels = roof_levels * rules.roof_level if roof_levels is not None else 0.0
+    roof = roof_h if roof_h is not None else roof_from_levels
     btype = _building_type(tags, outline_type)
     if top is None:
         levels = get("building:levels", parse_levels)
@@ -291,6 +308,8 @@ def choose_crs(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None) -> CRS:
         target = gdf.crs
     else:
         minx, miny, maxx, maxy = gdf.to_crs("EPSG:4326").total_bounds
+        if not np.isfinite([minx, miny, maxx, maxy]).all():
+            raise CityGeoError("no geometry to choose a UTM zone from")
         target = utm_crs((minx + maxx) / 2, (miny + maxy) / 2)
     check_metric(target)
     return target  # type: ignore[return-value]
@@ -325,8 +344,80 @@ def _open(geom: shapely.Geometry, width: float) -> shapely.Geometry:
     """Morphological opening: removes parts narrower than ``width``."""
     if width <= 0:
         return geom
-    opened = shapely.buffer(shapely.buffer(geom, -width / 2, join_style="mitre"), width / 2, join_style="mitre")
-    return shapely.intersection(opened, geom)
+    inner = shapely.buffer(geom, -width / 2, join_style="mitre")
+    return shapely.intersection(shapely.buffer(inner, width / 2, join_style="mitre"), geom, grid_size=WELD)
+
+
+def _remainder(outline: shapely.Geometry, parts: list[shapely.Geometry], rules: HeightRules
+               ) -> Polygon | MultiPolygon | None:
+    """The substantial part of ``outline`` its ``parts`` leave uncovered, or None (module docstring).
+
+    The substance test uses the opened remainder; what is extruded is the raw remainder within
+    ``sliver_width`` of the substantial pieces, so no thin gap opens between the remainder and the parts.
+    """
+    raw = shapely.difference(outline, shapely.union_all(parts, grid_size=WELD), grid_size=WELD)
+    if raw.is_empty:
+        return None
+    big = [q for q in _polygons(_open(raw, rules.sliver_width)) if q.area >= rules.remainder_min_area]
+    if not big or sum(q.area for q in big) < rules.remainder_min_fraction * outline.area:
+        return None
+    near = shapely.buffer(MultiPolygon(big), rules.sliver_width, join_style="mitre")
+    kept = [q for q in _polygons(shapely.intersection(raw, near, grid_size=WELD))
+            if q.area >= MIN_FOOTPRINT_AREA]
+    if not kept:
+        return None
+    return kept[0] if len(kept) == 1 else MultiPolygon(kept)
+
+
+def _cells_solid(pieces: list[_Piece], fill: _Piece | None, origin: np.ndarray
+                 ) -> tuple[manifold3d.Manifold, bool]:
+    """One solid from several prisms (a building's parts and remainder), built on their arrangement.
+
+    The footprints' boundaries are noded on the millimetre grid and polygonized into cells; each cell
+    gets the union of the height intervals of the pieces covering it, plus, with ``fill`` (the outline),
+    the outline's interval up to the lowest part above the cell where that part starts above the
+    outline's base. The cells' prisms share their walls exactly, so manifold unites them without the
+    sub-millimetre slivers that nearly coincident walls of overlapping parts would leave. Returns the
+    solid and whether the fill added anything.
+    """
+    geoms = [pc.geom for pc in pieces] + ([fill.geom] if fill is not None else [])
+    lines = shapely.union_all([shapely.boundary(g) for g in geoms], grid_size=WELD)
+    cells = [c for c in shapely.get_parts(shapely.polygonize(shapely.get_parts(lines)))
+             if isinstance(c, Polygon) and c.area > MIN_AREA]
+    if not cells:
+        return manifold3d.Manifold(), False
+    points = shapely.point_on_surface(np.asarray(cells, dtype=object))
+    inside = np.array([shapely.contains(pc.geom, points) for pc in pieces])  # (pieces, cells)
+    in_outline = shapely.contains(fill.geom, points) if fill is not None else np.zeros(len(cells), bool)
+    prisms = []
+    filled = False
+    for k, cell in enumerate(cells):
+        spans = [(pc.base, pc.top) for pc, hit in zip(pieces, inside[:, k], strict=True) if hit]
+        if fill is not None and in_outline[k] and spans:
+            lowest = min(b for b, _ in spans)
+            if lowest > fill.base + 1e-6:
+                spans.append((fill.base, min(fill.top, lowest)))
+                filled = True
+        for b, t in _merge_spans(spans):
+            prisms.append(_solid(cell, b, t, origin))
+    prisms = [p for p in prisms if not p.is_empty()]
+    if not prisms:
+        return manifold3d.Manifold(), False
+    if len(prisms) == 1:
+        return prisms[0], filled
+    return manifold3d.Manifold.batch_boolean(prisms, manifold3d.OpType.Add), filled
+
+
+def _merge_spans(spans: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    out: list[list[float]] = []
+    for b, t in sorted(spans):
+        if t <= b:
+            continue
+        if out and b <= out[-1][1] + 1e-6:
+            out[-1][1] = max(out[-1][1], t)
+        else:
+            out.append([b, t])
+    return [(b, t) for b, t in out]
 
 
 def _polygons(g: shapely.Geometry) -> list[Polygon]:
@@ -349,7 +440,7 @@ def planar_groups(verts: np.ndarray, tris: np.ndarray, cls: np.ndarray,
     """
     nt = len(tris)
     p = verts[tris]
-    cr = _cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    cr = cross_rows(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     area2 = np.linalg.norm(cr, axis=1)
     deg = area2 < 1e-8
     nrm = cr / np.where(deg, 1.0, area2)[:, None]
@@ -397,13 +488,13 @@ def _mesh_to_builder(builder: CityBuilder, b: int, solid: manifold3d.Manifold, o
     # triangles that welding collapses, so they do not turn up as degenerate polygons.
     _, first, inverse = np.unique(np.round(verts / WELD).astype(np.int64), axis=0, return_index=True,
                                   return_inverse=True)
-    verts = verts[first]
+    verts = np.round(verts[first] / WELD) * WELD  # on the millimetre grid CityJSON writes
     tris = inverse.ravel()[tris]
     tris = tris[(tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])]
     if not len(tris):
         return 0
     p = verts[tris]
-    n = _cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    n = cross_rows(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     nz = n[:, 2] / np.maximum(np.linalg.norm(n, axis=1), 1e-300)
     cls = np.where(np.abs(nz) < WALL_NZ, SurfaceClass.WALL,
                    np.where(nz > 0, SurfaceClass.ROOF, SurfaceClass.GROUND)).astype(np.int64)
@@ -413,28 +504,12 @@ def _mesh_to_builder(builder: CityBuilder, b: int, solid: manifold3d.Manifold, o
     kept = 0
     for sel in np.split(order, cuts):
         c = int(np.bincount(cls[sel]).argmax())
-        if len(sel) > 1 and not _planar(verts, tris[sel]):
-            # A gently curved wall: the angle rule chains its planes; hand the builder the triangles
-            # (it merges them into the same facet) since one polygon must be planar.
-            for t in sel:
-                kept += builder.add_polygon(b, verts[tris[t]], surface=int(cls[t]))
-            continue
-        for rings in facet_surfaces(verts, tris[sel]):
-            kept += builder.add_polygon(b, verts[rings[0]], [verts[h] for h in rings[1:]], surface=c)
+        # A gently curved wall is one group by the angle rule but not one plane: split it into flat
+        # pieces (the builder merges them back into one facet by the same rule).
+        for piece in planar_pieces(verts, tris[sel], PLANAR_TOL):
+            for rings in facet_surfaces(verts, tris[sel[piece]]):
+                kept += builder.add_polygon(b, verts[rings[0]], [verts[h] for h in rings[1:]], surface=c)
     return kept
-
-
-def _planar(verts: np.ndarray, tris: np.ndarray, tol: float = PLANAR_TOL) -> bool:
-    p = verts[tris]
-    cr = _cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    n = cr.sum(axis=0)
-    norm = np.linalg.norm(n)
-    if norm < 1e-12:
-        return False
-    n /= norm
-    pts = verts[np.unique(tris)]
-    d = (pts - pts.mean(axis=0)) @ n
-    return float(d.max() - d.min()) <= tol
 
 
 def extrude(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, rules: HeightRules | None = None,
@@ -443,6 +518,8 @@ def extrude(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, rules: HeightRu
     rules = rules or HeightRules()
     attrs = dict(gdf.attrs)
     source_path = source_path or str(attrs.get("source", ""))
+    if not len(gdf) or gdf.geometry.is_empty.all():
+        raise CityGeoError(f"no buildings in {source_path or 'the input'}")
     target = choose_crs(gdf, crs)
     builder = CityBuilder(source_path, str(attrs.get("format", "footprints")), None)
     builder.crs = target
@@ -456,15 +533,14 @@ def extrude(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, rules: HeightRu
 
     data = gdf.to_crs(target).reset_index(drop=True)
     if "kind" not in data.columns:
-        part_col = data["building:part"] if "building:part" in data.columns else pd.Series(None, index=data.index)
+        part_col = data["building:part"] if "building:part" in data.columns else [None] * len(data)
         data["kind"] = ["building:part" if isinstance(v, str) and v != "no" else "building" for v in part_col]
 
     # Clean geometries, drop non-buildings.
     rows: list[int] = []
     geoms: list[Polygon | MultiPolygon] = []
-    for i, (g, kind, btag) in enumerate(zip(data.geometry.values, data["kind"],
-                                            data["building"] if "building" in data.columns else [None] * len(data),
-                                            strict=True)):
+    btags = data["building"] if "building" in data.columns else [None] * len(data)
+    for i, (g, kind, btag) in enumerate(zip(data.geometry.values, data["kind"], btags, strict=True)):
         if kind != "building:part" and btag == "no":
             builder.skip("not_a_building")
             continue
@@ -472,6 +548,10 @@ def extrude(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, rules: HeightRu
             builder.skip("not_polygonal" if g is not None and not g.is_empty else "no_geometry")
             continue
         fixed, was_repaired = repair(g)
+        if fixed is not None:
+            # On the millimetre grid (GEOS snap-rounding keeps it valid), so parts, remainders and the
+            # meshes built from them meet exactly.
+            fixed = polygonal(shapely.set_precision(fixed, WELD))
         if fixed is not None:
             fixed = MultiPolygon([p for p in _polygons(fixed) if p.area >= MIN_FOOTPRINT_AREA]) \
                 if isinstance(fixed, MultiPolygon) else fixed
@@ -530,7 +610,8 @@ def extrude(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, rules: HeightRu
             tags = _tags(records[p])
             if rules.inherit_from_outline and oh.source not in ("type_default", "fallback_default") \
                     and oh.height > h.min_height:
-                heights[p] = _RowHeight(h.min_height, oh.height, "inherited", h.min_source, h.unparsable, h.type)
+                heights[p] = _RowHeight(h.min_height, oh.height, "inherited", h.min_source, h.unparsable,
+                                        h.type)
             elif _building_type(tags) is None:
                 heights[p] = _row_height(tags, rules, outline_type=oh.type)
     for h in heights:
@@ -561,11 +642,8 @@ def extrude(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, rules: HeightRu
             pieces.append(_Piece(geo[p], hp.min_height, hp.height))
             used.append(p)
         if kids:
-            covered = shapely.union_all([geo[p] for p in kids])
-            remainder = _open(shapely.difference(geo[i], covered), rules.sliver_width)
-            big = [q for q in _polygons(remainder) if q.area >= rules.remainder_min_area]
-            if big and sum(q.area for q in big) >= rules.remainder_min_fraction * geo[i].area:
-                rem = big[0] if len(big) == 1 else MultiPolygon(big)
+            rem = _remainder(geo[i], [geo[p] for p in kids], rules)
+            if rem is not None:
                 if h.height > h.min_height:
                     pieces.append(_Piece(rem, h.min_height, h.height))
                     used.append(i)
@@ -581,15 +659,28 @@ def extrude(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, rules: HeightRu
             continue
         minx, miny, maxx, maxy = shapely.total_bounds([pc.geom for pc in pieces])
         origin = np.round([(minx + maxx) / 2, (miny + maxy) / 2])
-        solids = [_solid(pc.geom, pc.base, pc.top, origin) for pc in pieces]
-        solids = [s for s in solids if not s.is_empty()]
-        if not solids:
+        part_pieces = [pc for pc, u in zip(pieces, used, strict=True) if u != i]
+        fill = None
+        if rules.fill_under_parts and part_pieces and h.height > h.min_height and any(
+                pc.base > h.min_height + 1e-6 for pc in part_pieces):
+            fill = _Piece(geo[i], h.min_height, h.height)
+        filled = False
+        if len(pieces) == 1 and fill is None:
+            solid = _solid(pieces[0].geom, pieces[0].base, pieces[0].top, origin)
+        else:
+            solid, filled = _cells_solid(pieces, fill, origin)
+        if solid.is_empty():
             builder.skip("degenerate_polygon")
             continue
-        solid = solids[0] if len(solids) == 1 else manifold3d.Manifold.batch_boolean(solids, manifold3d.OpType.Add)
+        if filled:
+            builder.counts["outlines_filled_under_parts"] += 1
+        # Collapse what is thinner than the weld, keeping the mesh manifold, before the builder welds.
+        solid = solid.simplify(WELD)
         if solid.status() != manifold3d.Error.NoError or solid.is_empty():
             builder.skip("extrusion_failed")
             continue
+        if filled and i not in used:
+            used.append(i)
         rule = h.source if i in used else "parts"
         attrs_i = attributes(i, rule)
         if kids:
@@ -640,11 +731,9 @@ def watertight(city: City) -> np.ndarray:
 
 # -- command -------------------------------------------------------------------------------------------
 def is_osm_file(path: Path) -> bool:
+    """Whether libosmium reads the file (``.osm``, ``.osm.pbf``, ``.osm.bz2`` ...)."""
     name = path.name.lower()
-    for comp in ("", ".bz2", ".gz"):
-        if any(name.endswith(s + comp) for s in OSM_SUFFIXES):
-            return True
-    return False
+    return any(name.endswith(s + comp) for s in OSM_SUFFIXES for comp in ("", ".bz2", ".gz"))
 
 
 def read_buildings(path: Path, crs: str | None = None) -> gpd.GeoDataFrame:
@@ -679,7 +768,7 @@ def _combine(frames: list[gpd.GeoDataFrame], crs: str | None) -> gpd.GeoDataFram
         for k in merged:
             merged[k].update(f.attrs.get(k) or {})
     if dup.any():
-        merged["counts"]["duplicates_across_sources"] += int(dup.sum())
+        merged["skipped"]["duplicate_across_sources"] += int(dup.sum())
     out.attrs.update({k: dict(v) for k, v in merged.items()})
     out.attrs["format"] = "+".join(sorted({str(f.attrs.get("format", "footprints")) for f in frames}))
     return out
@@ -716,7 +805,8 @@ def main(sources: list[Path], output: Path, crs: str | None = None, glb: Path | 
         "counts": {k: v for k, v in info.counts.items() if not k.startswith("height_rule:")},
         "skipped": dict(info.skipped),
         "repaired": dict(info.repaired),
-        "height_rules": {k.split(":", 1)[1]: v for k, v in info.counts.items() if k.startswith("height_rule:")},
+        "height_rules": {k.split(":", 1)[1]: v for k, v in info.counts.items()
+                         if k.startswith("height_rule:")},
         "watertight": {"yes": int(tight.sum()), "no": int((~tight).sum())},
         "seconds": round(time.perf_counter() - t0, 2),
     }

@@ -35,6 +35,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     p.add_argument("--schedule", choices=("onecycle", "cosine", "constant"), default="onecycle")
     p.add_argument("--loss", choices=("l2", "mse"), default="l2",
                    help="l2: |Δposition| + |Δorientation| (the paper); mse: squared errors")
+    p.add_argument("--orientation-weight", type=float, default=1.0,
+                   help="weight of the orientation loss (default 1: the paper's unweighted sum)")
     p.add_argument("--orientation", choices=ORIENTATIONS, default="quaternion",
                    help="quaternion: the paper's w>=0 quaternion (jumps at yaw 180); circle: continuous "
                         "(cos, sin) of yaw and pitch")
@@ -65,7 +67,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
 
 def train_config(args: argparse.Namespace) -> dict:
     keys = ("dataset", "run_dir", "task", "input", "arch", "epochs", "batch_size", "lr", "weight_decay",
-            "optimizer", "schedule", "loss", "orientation", "image_size", "val_fraction", "seed", "split_seed",
+            "optimizer", "schedule", "loss", "orientation_weight", "orientation", "image_size", "val_fraction", "seed",
+            "split_seed",
             "label_seed", "select", "device", "amp", "compile", "cache", "workers", "threads", "init", "resume",
             "monitor_views", "progress", "stop_after")
     cfg = {k: getattr(args, k) for k in keys if hasattr(args, k)}

@@ -62,6 +62,7 @@ class TrainConfig:
     schedule: str = "onecycle"  # onecycle | cosine | constant
     warmup: float = 0.15  # share of the steps spent warming up (onecycle, cosine)
     loss: str = "l2"  # l2 (norms, the paper) | mse
+    orientation_weight: float = 1.0  # weight of the orientation term; 1: the paper's unweighted loss
     orientation: str = "quaternion"  # quaternion (the paper) | circle (continuous)
     image_size: str | None = None  # e.g. "80x60"; None: the store's size
     val_fraction: float = 0.1
@@ -151,15 +152,15 @@ def amp_dtype(setting: str, device: Any) -> Any:
     return {"bf16": torch.bfloat16, "fp16": torch.float16}[setting]
 
 
-def pose_loss(pred: Any, target: Any, kind: str = "l2") -> tuple[Any, Any, Any]:
-    """(total, position, orientation) losses, batch means."""
+def pose_loss(pred: Any, target: Any, kind: str = "l2", orientation_weight: float = 1.0) -> tuple[Any, Any, Any]:
+    """(total, position, orientation) losses, batch means; total = position + weight * orientation."""
     dp, do = pred[:, :2] - target[:, :2], pred[:, 2:] - target[:, 2:]
     if kind == "mse":
         lp, lo = (dp * dp).sum(1), (do * do).sum(1)
     else:
         lp, lo = dp.norm(dim=1), do.norm(dim=1)
     lp, lo = lp.mean(), lo.mean()
-    return lp + lo, lp, lo
+    return lp + orientation_weight * lo, lp, lo
 
 
 def atomic_save(obj: Any, path: Path) -> None:
@@ -285,6 +286,8 @@ def resolve(cfg: TrainConfig, device: Any) -> TrainConfig:
         raise CityGeoError(f"unknown optimizer {cfg.optimizer!r}; use adamw or adam")
     if cfg.schedule not in ("onecycle", "cosine", "constant"):
         raise CityGeoError(f"unknown schedule {cfg.schedule!r}; use onecycle, cosine or constant")
+    if not cfg.orientation_weight > 0:
+        raise CityGeoError(f"orientation weight {cfg.orientation_weight}: must be positive")
     if cfg.loss not in ("l2", "mse"):
         raise CityGeoError(f"unknown loss {cfg.loss!r}; use l2 or mse")
     if cfg.amp not in ("auto", "bf16", "fp16", "off"):
@@ -308,25 +311,22 @@ def build_optimizer(cfg: TrainConfig, model: Any, steps_per_epoch: int) -> tuple
         (no_decay if p.ndim <= 1 or name.endswith(".bias") else decay).append(p)
     groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
     opt_cls = torch.optim.AdamW if cfg.optimizer == "adamw" else torch.optim.Adam
-    if cfg.optimizer == "adam":
-        groups[0]["weight_decay"] = cfg.weight_decay
     opt = opt_cls(groups, lr=cfg.lr)
     total = max(1, cfg.epochs * steps_per_epoch)
-    warm = max(1, int(cfg.warmup * total)) if cfg.warmup > 0 else 0
-    if cfg.schedule == "onecycle":
-        sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=total,
-                                                    pct_start=max(cfg.warmup, 1.0 / total), div_factor=25.0,
-                                                    final_div_factor=1e3, cycle_momentum=False)
-    elif cfg.schedule == "cosine":
-        def f(step: int) -> float:
-            if step < warm:
-                return (step + 1) / warm
-            t = (step - warm) / max(1, total - warm)
-            return 0.5 * (1 + math.cos(math.pi * min(1.0, t)))
+    warm = min(total - 1, int(round(cfg.warmup * total))) if cfg.warmup > 0 else 0
+    # onecycle: from lr/25 up to lr, cosine down to lr/25000 (as torch's OneCycleLR, robust to few steps);
+    # cosine: from 0 up to lr, cosine down to 0; constant: lr throughout
+    lo, end = (1 / 25, 1 / 25e3) if cfg.schedule == "onecycle" else (0.0, 0.0)
 
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, f)
-    else:
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: 1.0)
+    def factor(step: int) -> float:
+        if cfg.schedule == "constant":
+            return 1.0
+        if step < warm:
+            return lo + (1 - lo) * (step + (lo == 0)) / warm
+        t = min(1.0, (step - warm) / max(1, total - warm))
+        return end + (1 - end) * 0.5 * (1 + math.cos(math.pi * t))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
     return opt, sched
 
 
@@ -409,7 +409,7 @@ class _Monitor:
             out, _ = predict(model, sub, device, amp=amp, channels_last=cfg.channels_last)
             if name == "val":
                 t = torch.from_numpy(prep.labels[idx])
-                total, lp, lo = pose_loss(torch.from_numpy(out), t, cfg.loss)
+                total, lp, lo = pose_loss(torch.from_numpy(out), t, cfg.loss, cfg.orientation_weight)
                 row.update(val_loss=float(total), val_pos_loss=float(lp), val_ori_loss=float(lo))
             pred = prep.codec.decode(out)
             true = prep.codec.decode(prep.labels[idx])
@@ -463,7 +463,8 @@ def _versions() -> dict[str, str]:
 
 
 COMPARED = ("dataset", "task", "input", "arch", "epochs", "batch_size", "lr", "weight_decay", "optimizer",
-            "schedule", "warmup", "loss", "orientation", "image_size", "val_fraction", "seed", "split_seed",
+            "schedule", "warmup", "loss", "orientation_weight", "orientation", "image_size", "val_fraction", "seed",
+            "split_seed",
             "label_seed", "init")
 
 
@@ -568,11 +569,9 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
         f"{prep.hw[1]}x{prep.hw[0]}, {len(fit_idx)} fit / {len(prep.views) - len(fit_idx)} val views"
         f"{' (cached)' if cache else ''}, {steps} steps/epoch"
         + (f", resuming after epoch {start_epoch}" if start_epoch else ""))
-    ran = 0
     ips_all: list[float] = []
-    for epoch in range(start_epoch, cfg.epochs):
-        if cfg.stop_after is not None and ran >= cfg.stop_after:
-            break
+    end_epoch = cfg.epochs if cfg.stop_after is None else min(cfg.epochs, start_epoch + cfg.stop_after)
+    for epoch in range(start_epoch, end_epoch):
         model.train()
         plan = D.batch_plan(len(fit_idx), cfg.batch_size, cfg.seed, epoch, chunk_of=chunk_of)
         bar = _bar(cfg.progress, len(plan), f"epoch {epoch + 1}/{cfg.epochs}")
@@ -586,7 +585,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
                 x = x.contiguous(memory_format=torch.channels_last)
             with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
                 out = fwd(x)
-            total, lp, lo = pose_loss(out.float(), y, cfg.loss)
+            total, lp, lo = pose_loss(out.float(), y, cfg.loss, cfg.orientation_weight)
             opt.zero_grad(set_to_none=True)
             scaler.scale(total).backward()
             scaler.step(opt)
@@ -623,7 +622,6 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
                      "scaler": scaler.state_dict() if scaler.is_enabled() else None}, last_path)
         _write_history(run_dir, history)
         ips_all.append(row["images_per_s"])
-        ran += 1
         log(_epoch_line(row, cfg.epochs))
     epochs_done = history[-1]["epoch"] if history else 0
     if history:

@@ -4,18 +4,25 @@ Layout::
 
     DATASET/images.zarr/   zarr group with arrays ``edges``, ``faces`` (uint8 0/1) and ``depth``
                            (uint16; range = value / 65535 * depth_far), shape (views, h, w),
-                           chunked along views, Blosc-zstd with bit-shuffle
+                           chunked along views, Blosc-LZ4 (byte-shuffled for depth)
     DATASET/poses.parquet  the bundle's poses plus ``view`` (row in the arrays, -1 if not rendered),
                            ``edge_count``, ``sky_top_fraction``, and the updated ``valid`` / ``reason``
     DATASET/render.json    settings, variant, depth_far, views, seconds, views_per_s, peak memory, and a
                            copy of the bundle's aoi.json under ``aoi``
 
 ``render.json`` is written last; a folder without it is an unfinished render (resumable), not a dataset.
+
+Codec: Blosc-LZ4 compresses the three images of a 160x120 view in about 40 us on one core; Blosc-zstd-3
+with bit-shuffle took about 250 us, half of what the trace of the view costs on two cores, for 20% smaller
+files. The renderer writes whole chunks itself (:class:`ChunkWriter`: the array's own codec, a temporary
+file renamed into place), so a chunk file is either complete or absent.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,14 +40,16 @@ DEPTH_MAX = int(np.iinfo(DEPTH_DTYPE).max)
 CHUNK_VIEWS = 256
 
 
-def compressors() -> list:
+def compressors(name: str | None = None) -> list:
+    """The codec of an image array (``depth`` byte-shuffled, the binary images plain LZ4)."""
     import zarr
 
-    return [zarr.codecs.BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")]
+    shuffle = "shuffle" if name in (None, "depth") else "noshuffle"
+    return [zarr.codecs.BloscCodec(cname="lz4", clevel=1 if name in (None, "depth") else 5, shuffle=shuffle)]
 
 
 def create_arrays(root: Path, n_views: int, width: int, height: int, chunk_views: int = CHUNK_VIEWS,
-                  overwrite: bool = False):  # -> zarr.Group
+                  overwrite: bool = False) -> Any:  # zarr.Group
     """Create (or open, when resuming) the three image arrays."""
     import zarr
 
@@ -55,7 +64,7 @@ def create_arrays(root: Path, n_views: int, width: int, height: int, chunk_views
                                    "render into a new folder or remove the old one")
             continue
         group.create_array(name, shape=(n_views, height, width), chunks=(chunk_views, height, width),
-                           dtype=dtype, compressors=compressors(), fill_value=0)
+                           dtype=dtype, compressors=compressors(name), fill_value=0)
     return group
 
 
@@ -67,7 +76,7 @@ class LeanDataset:
     meta: dict[str, Any]
     poses: Any  # pandas.DataFrame (geometry dropped)
 
-    def array(self, name: str):  # -> zarr.Array
+    def array(self, name: str) -> Any:  # zarr.Array
         import zarr
 
         if name not in CHANNELS:
@@ -120,3 +129,90 @@ def open_dataset(path: str | Path) -> LeanDataset:
     if "geometry" in poses.columns:
         poses = poses.drop(columns="geometry")
     return LeanDataset(root, meta, poses)
+
+
+class ChunkWriter:
+    """Writes whole chunks of the image arrays of ``root/images.zarr``.
+
+    Each chunk is encoded with the array's own codecs (read from its zarr metadata), padded to the full
+    chunk shape at the end of the array as zarr does, written to a temporary file and renamed into place:
+    a killed writer leaves either the old chunk or the new one, never half of one. Arrays whose metadata
+    is not the plain ``bytes`` + ``blosc`` layout are written through zarr instead.
+    """
+
+    def __init__(self, root: Path) -> None:
+        import zarr
+
+        self.root = Path(root)
+        self.group = zarr.open_group(self.root / IMAGES, mode="r+")
+        self._direct: dict[str, tuple[Any, Any, Path]] = {}
+        for name in CHANNELS:
+            if name in self.group:
+                arr = self.group[name]
+                enc = _direct_encoder(arr)
+                if enc is not None:
+                    self._direct[name] = (arr, enc, self.root / IMAGES / name)
+
+    def chunk_views(self, name: str = "edges") -> int:
+        return int(self.group[name].chunks[0])
+
+    def write(self, name: str, chunk: int, data: np.ndarray) -> None:
+        """Write chunk ``chunk`` of array ``name``: ``data`` holds its views (all of them)."""
+        arr = self.group[name]
+        cv, n = arr.chunks[0], arr.shape[0]
+        lo = chunk * cv
+        rows = min(cv, n - lo)
+        data = np.ascontiguousarray(data, dtype=arr.dtype)
+        if data.shape != (rows, *arr.shape[1:]):
+            raise ValueError(f"{name} chunk {chunk}: got {data.shape}, expected {(rows, *arr.shape[1:])}")
+        if name not in self._direct:
+            arr[lo:lo + rows] = data
+            return
+        _, (key_of, encode), folder = self._direct[name]
+        if rows < cv:
+            full = np.zeros((cv, *arr.shape[1:]), arr.dtype)
+            full[:rows] = data
+            data = full
+        path = folder / key_of(chunk)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(encode(data))
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+
+def _direct_encoder(arr: Any) -> tuple[Any, Any] | None:
+    """(chunk index -> relative key, encode(ndarray) -> bytes) for a bytes+blosc array, else None."""
+    try:
+        from numcodecs import Blosc
+        from zarr.codecs import BloscCodec, BytesCodec
+        from zarr.core.chunk_key_encodings import DefaultChunkKeyEncoding
+
+        meta = arr.metadata
+        codecs = tuple(meta.codecs)
+        if (arr.metadata.zarr_format != 3 or len(codecs) != 2 or not isinstance(codecs[0], BytesCodec)
+                or not isinstance(codecs[1], BloscCodec) or not isinstance(meta.chunk_key_encoding,
+                                                                               DefaultChunkKeyEncoding)
+                or meta.chunk_key_encoding.separator != "/" or arr.dtype.itemsize > 1
+                and str(codecs[0].endian.value) != "little"):
+            return None
+        b = codecs[1]
+        shuffle = {"noshuffle": Blosc.NOSHUFFLE, "shuffle": Blosc.SHUFFLE, "bitshuffle": Blosc.BITSHUFFLE}
+        blosc = Blosc(cname=b.cname.value, clevel=b.clevel, shuffle=shuffle[b.shuffle.value],
+                      blocksize=b.blocksize, typesize=b.typesize)
+        ndim = len(arr.shape)
+        enc = meta.chunk_key_encoding
+
+        def key_of(chunk: int) -> str:
+            return enc.encode_chunk_key((chunk,) + (0,) * (ndim - 1))
+
+        def encode(data: np.ndarray) -> bytes:
+            return bytes(blosc.encode(data))
+
+        return key_of, encode
+    except Exception:  # noqa: BLE001 - any surprise in zarr's internals: use zarr's own writes
+        return None

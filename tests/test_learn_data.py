@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from datasets import make_dataset  # tests/datasets.py
 
 from citygeo.errors import CityGeoError
 from learn import data as D
 from render.store import open_dataset
-from datasets import make_dataset  # tests/datasets.py
 
 
 @pytest.fixture(scope="module")

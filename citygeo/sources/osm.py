@@ -33,6 +33,7 @@ A row is a ``building:part`` when it has a ``building:part`` tag other than ``no
 
 from __future__ import annotations
 
+import contextlib
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -102,7 +103,7 @@ def _way_coords(w: osmium.osm.Way) -> list[tuple[float, float]] | None:
     return out
 
 
-def _polygonal(g: shapely.Geometry) -> Polygon | MultiPolygon | None:
+def polygonal(g: shapely.Geometry) -> Polygon | MultiPolygon | None:
     """The polygonal part of a geometry (``make_valid`` may add lines or points), None if empty."""
     if isinstance(g, Polygon):
         return g if g.area > 0 else None
@@ -121,11 +122,11 @@ def repair(g: shapely.Geometry | None) -> tuple[Polygon | MultiPolygon | None, b
     if g is None or g.is_empty:
         return None, False
     if g.is_valid:
-        p = _polygonal(g)
+        p = polygonal(g)
         if isinstance(p, MultiPolygon) and len(p.geoms) == 1:
             p = p.geoms[0]
         return p, False
-    fixed = _polygonal(shapely.make_valid(g))
+    fixed = polygonal(shapely.make_valid(g))
     return fixed, fixed is not None
 
 
@@ -138,17 +139,22 @@ def _ring_polygon(coords: list[tuple[float, float]]) -> shapely.Geometry | None:
 
 def _assemble_relation(ways: list[tuple[int, str]], lines: dict[int, list[tuple[float, float]]]
                        ) -> shapely.Geometry | None:
-    """Fallback multipolygon assembly: polygonize outer and inner member ways, outer minus inner."""
-    outer = [shapely.LineString(lines[ref]) for ref, role in ways if role != "inner" and len(lines[ref]) > 1]
-    inner = [shapely.LineString(lines[ref]) for ref, role in ways if role == "inner" and len(lines[ref]) > 1]
-    if not outer:
+    """Fallback multipolygon assembly where libosmium gave up (self-crossing rings): node the member
+    ways (a union of lines splits them where they cross), polygonize, outer minus inner."""
+
+    def area(role_inner: bool) -> shapely.Geometry:
+        ls = [shapely.LineString(lines[ref]) for ref, role in ways
+              if (role == "inner") == role_inner and len(lines[ref]) > 1]
+        if not ls:
+            return shapely.Polygon()
+        noded = shapely.union_all(ls)
+        return shapely.union_all(list(shapely.get_parts(shapely.polygonize(list(shapely.get_parts(noded))))))
+
+    outer = area(False)
+    if outer.is_empty:
         return None
-    outer_area = shapely.union_all(list(shapely.polygonize(outer).geoms))
-    if outer_area.is_empty:
-        return None
-    if inner:
-        outer_area = outer_area.difference(shapely.union_all(list(shapely.polygonize(inner).geoms)))
-    return outer_area
+    inner = area(True)
+    return outer if inner.is_empty else outer.difference(inner)
 
 
 def read_osm_buildings(path: str | Path) -> gpd.GeoDataFrame:
@@ -164,19 +170,18 @@ def read_osm_buildings(path: str | Path) -> gpd.GeoDataFrame:
     ways: dict[int, dict[str, Any]] = {}
     member_lines: dict[int, list[tuple[float, float]] | None] = {}
     areas: dict[tuple[str, int], str] = {}
+    entities = osmium.osm.WAY | osmium.osm.RELATION | osmium.osm.AREA
     processor = (osmium.FileProcessor(str(path))
                  .with_areas(osmium.filter.KeyFilter(*_BUILDING_KEYS), collector)
-                 .with_filter(osmium.filter.EntityFilter(osmium.osm.WAY | osmium.osm.RELATION | osmium.osm.AREA)))
+                 .with_filter(osmium.filter.EntityFilter(entities)))
     try:
         for obj in processor:
             if obj.is_area():
                 tags = obj.tags
                 if "building" in tags or "building:part" in tags:
                     key = ("way" if obj.from_way() else "relation", obj.orig_id())
-                    try:
+                    with contextlib.suppress(RuntimeError):  # left to the fallback below
                         areas[key] = wkb.create_multipolygon(obj)
-                    except RuntimeError:
-                        pass  # left to the fallback below
             elif obj.is_way():
                 if "building" in obj.tags or "building:part" in obj.tags:
                     tags = dict(obj.tags)

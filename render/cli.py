@@ -1,0 +1,90 @@
+"""Arguments and entry points of ``citygeo render``, ``citygeo render-merge`` and ``citygeo sheet``.
+
+Import-light: Mitsuba, Dr.Jit and zarr are imported only when a command runs.
+
+* ``citygeo render AOI_DIR -o DATASET_DIR [--variant V] [--size WxH] [--fov DEG] [--depth-far M]
+  [--batch N] [--split train|test|all] [--limit N] [--shard K/N] [--resume/--no-resume]``
+* ``citygeo render-merge SHARD_DIR... -o DATASET_DIR``: the finished shards of one AOI (``--shard 1/N``
+  ... ``N/N``, same settings) into the dataset one unsharded run would have written.
+* ``citygeo sheet DATASET_DIR -o sheet.png [--n 16] [--invalid] [--seed S]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from citygeo.errors import CityGeoError
+
+
+def add_render_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("aoi_dir", metavar="AOI_DIR", help="AOI bundle folder (from `citygeo aoi`)")
+    parser.add_argument("-o", "--out", required=True, metavar="DATASET_DIR", help="dataset folder to write")
+    parser.add_argument("--variant", default=None,
+                        help="Mitsuba variant (default: cuda_ad_rgb with a GPU, else llvm_ad_rgb, else scalar_rgb)")
+    parser.add_argument("--size", default=None, metavar="WxH",
+                        help="image size in pixels (default: the AOI preset's, 160x120 for paper)")
+    parser.add_argument("--fov", type=float, default=None, metavar="DEG",
+                        help="horizontal field of view in degrees (default: the preset's, 60)")
+    parser.add_argument("--depth-far", type=float, default=500.0, metavar="M",
+                        help="depth normalization range in metres; sky and beyond = far (default 500)")
+    parser.add_argument("--batch", type=int, default=None, metavar="N",
+                        help="views per launch (default: one store chunk, 256 views at 160x120)")
+    parser.add_argument("--split", choices=("train", "test", "all"), default="all", help="poses to render")
+    parser.add_argument("--limit", type=int, default=None, metavar="N",
+                        help="render only N poses spread over the selection (quick looks)")
+    parser.add_argument("--shard", default=None, metavar="K/N",
+                        help="render the K-th of N disjoint parts (join them with `citygeo render-merge`)")
+    parser.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
+                        help="continue an interrupted render in DATASET_DIR (default); --no-resume starts over")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run_render(args: argparse.Namespace) -> int:
+    from render.camera import parse_size
+    from render.run import main, parse_shard
+
+    meta = main(args.aoi_dir, args.out, variant=args.variant,
+                size=parse_size(args.size) if args.size else None, fov_deg=args.fov,
+                depth_far=args.depth_far, batch=args.batch, split=args.split, limit=args.limit,
+                shard=parse_shard(args.shard), resume=args.resume, progress=not args.quiet)
+    _summary(meta, args.out)
+    return 0
+
+
+def add_merge_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("shards", nargs="+", metavar="SHARD_DIR", help="finished shard datasets")
+    parser.add_argument("-o", "--out", required=True, metavar="DATASET_DIR", help="merged dataset folder")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run_merge(args: argparse.Namespace) -> int:
+    from render.merge import merge
+
+    meta = merge(args.shards, args.out, progress=not args.quiet)
+    _summary(meta, args.out)
+    return 0
+
+
+def add_sheet_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("dataset_dir", metavar="DATASET_DIR", help="dataset folder (from `citygeo render`)")
+    parser.add_argument("-o", "--out", required=True, metavar="PNG", help="image file to write")
+    parser.add_argument("--n", type=int, default=16, help="number of views (default 16)")
+    parser.add_argument("--invalid", action="store_true", help="show invalid views (with their reasons)")
+    parser.add_argument("--seed", type=int, default=0, help="which views are drawn (default 0)")
+
+
+def run_sheet(args: argparse.Namespace) -> int:
+    from render.sheet import contact_sheet
+
+    if args.n < 1:
+        raise CityGeoError(f"--n {args.n}: must be at least 1")
+    path = contact_sheet(args.dataset_dir, args.out, n=args.n, invalid=args.invalid, seed=args.seed)
+    print(f"sheet: wrote {path}", file=sys.stderr)
+    return 0
+
+
+def _summary(meta: dict, out: str) -> None:
+    keys = ("variant", "views", "valid_views", "invalid", "seconds", "views_per_s", "peak_memory_mb")
+    print(json.dumps({"dataset": str(out), **{k: meta.get(k) for k in keys}}))

@@ -1,0 +1,516 @@
+"""``citygeo render --dask local:N`` / ``--scheduler tcp://HOST:8786``: rendering spread over Dask workers.
+
+**Units.** The input is an AOI bundle or a tiles folder (``citygeo tiles``). Each tile (or the one bundle)
+is cut into ``shards`` parts with :mod:`render.run`'s shard mechanism; a *unit* is one (tile, shard) and
+renders into its own part folder ``OUT/.parts/<tile>/<k>of<n>``. A unit renders into
+``<part>.partial`` with the stage's chunk-level resume and renames it to ``<part>`` when finished, so a
+unit is idempotent: run again after it finished, it returns at once; run again after its worker died, it
+continues from the chunks recorded (a chunk being written is rendered again; chunks are written whole).
+Views are deterministic, so a retried unit neither loses nor duplicates views.
+
+**Scheduling.** Units are submitted to ``dask.distributed`` with ``retries`` (a unit that raises is run
+again) and the scheduler's ``allowed-failures`` (a unit whose worker dies, e.g. killed or out of memory,
+is given to another worker). ``dask="local:N"`` starts a ``LocalCluster`` of N single-threaded worker
+processes on this machine (the renderer of each uses ``cores / N`` threads); ``scheduler`` connects to a
+running scheduler, whose workers must see the same paths (a shared file system). With neither, the same
+units run one after another in this process.
+
+**Merge.** The shards of each tile are merged with :func:`render.merge.merge`. A single bundle's merged
+dataset is ``OUT``. The tiles of a tiles folder are joined into one dataset ``OUT`` in tile order
+(:func:`mosaic`): poses get global ids and global grid indices, ``aoi`` in ``render.json`` becomes the
+frame of the whole tile grid (origin, size), and the training positions that neighbouring tiles share on
+their borders are kept once (from the first tile that has them). The final dataset is written aside and
+moved into place, which also removes ``OUT/.parts``; the result does not depend on the number of
+workers or shards (rerun with other numbers: the plan saved in ``.parts`` is kept).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+import signal
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from citygeo.bundle import AOI_JSON, atomic_dir, read_bundle, write_json
+from citygeo.errors import CityGeoError
+from render.store import CHANNELS, POSES, RENDER_JSON, ChunkWriter, create_arrays
+
+PARTS = ".parts"
+PLAN_JSON = "plan.json"
+DEFAULT_RETRIES = 3
+CONNECT_TIMEOUT_S = 10.0
+SINGLE = "aoi"
+"""The part folder name of a plain AOI bundle (tiles use their own names)."""
+
+
+# -- plan -------------------------------------------------------------------------------------------------
+def parse_local(text: str) -> int:
+    """``local:N`` (or ``N``) -> N workers."""
+    t = str(text).strip().lower()
+    t = t[len("local:"):] if t.startswith("local:") else t
+    try:
+        n = int(t)
+        if n < 1:
+            raise ValueError
+    except ValueError:
+        raise CityGeoError(f"bad --dask {text!r}: use local:N with N >= 1 workers, e.g. local:2") from None
+    return n
+
+
+def _tiles(source: Path) -> tuple[dict[str, Any] | None, list[tuple[str, Path]]]:
+    """(tiles index or None, [(name, bundle folder)]) of an AOI bundle or a tiles folder."""
+    from citygeo.tiles import is_tiles_dir, read_tiles
+
+    if is_tiles_dir(source):
+        index = read_tiles(source)
+        tiles = [(t["name"], source / t["path"]) for t in index["tiles"]]
+        if not tiles:
+            raise CityGeoError(f"{source}: the tiles index lists no tiles")
+        return index, tiles
+    read_bundle(source)  # a clear error when it is neither
+    return None, [(SINGLE, source)]
+
+
+def _fingerprint(source: Path, index: dict[str, Any] | None, options: dict[str, Any]) -> str:
+    if index is not None:
+        ident: Any = index["params"]
+    else:
+        ident = hashlib.sha256((source / AOI_JSON).read_bytes()).hexdigest()
+    blob = json.dumps({"source": str(source.resolve()), "ident": ident, "options": options}, sort_keys=True,
+                      default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _n_views(bundle: Path, split: str) -> int:
+    import pandas as pd
+
+    t = pd.read_parquet(bundle / "poses.parquet", columns=["split", "valid"])
+    if split != "all":
+        t = t[t["split"].astype(str) == split]
+    return int(t["valid"].sum())
+
+
+def plan_units(source: Path, out: Path, options: dict[str, Any], shards: int | None, workers: int
+               ) -> tuple[dict[str, Any] | None, list[dict[str, Any]], str]:
+    """The units of the job (kept from an earlier run of the same job); also the tiles index and fingerprint."""
+    index, tiles = _tiles(source)
+    fp = _fingerprint(source, index, options)
+    plan_path = out / PARTS / PLAN_JSON
+    old = _read_json(plan_path)
+    if old is not None and old.get("fingerprint") == fp and (shards is None or old.get("shards") == shards):
+        return index, old["units"], fp
+    if shards is None:  # enough units to keep every worker busy, whole tiles when there are many
+        shards = max(1, math.ceil(2 * workers / len(tiles))) if workers > 1 else 1
+    if shards < 1:
+        raise CityGeoError(f"--shards {shards}: at least one part per tile")
+    units = []
+    for name, bundle in tiles:
+        n = max(1, min(shards, _n_views(bundle, options.get("split", "all"))))
+        for k in range(n):
+            units.append({"tile": name, "bundle": str(bundle.resolve()), "shard": [k, n],
+                          "part": str((out / PARTS / name / (f"{k + 1}of{n}" if n > 1 else "full")).resolve()),
+                          "options": options})
+    (out / PARTS).mkdir(parents=True, exist_ok=True)
+    if old is not None and old.get("fingerprint") != fp:
+        import shutil
+
+        for d in (out / PARTS).iterdir():  # parts of another job
+            if d.is_dir():
+                shutil.rmtree(d, ignore_errors=True)
+    write_json(plan_path, {"fingerprint": fp, "shards": shards, "units": units})
+    return index, units, fp
+
+
+# -- one unit (runs on a worker) ------------------------------------------------------------------------
+def render_unit(unit: dict[str, Any]) -> dict[str, Any]:
+    """Render one (tile, shard) into its part folder; idempotent (see the module docstring)."""
+    from render.run import main as render_main
+
+    final = Path(unit["part"])
+    done = _read_json(final / RENDER_JSON)
+    if done is not None:
+        return _unit_result(unit, done, cached=True)
+    threads = unit.get("threads")
+    if threads:
+        import drjit as dr
+
+        dr.set_thread_count(int(threads))
+    partial = final.with_name(final.name + ".partial")
+    partial.parent.mkdir(parents=True, exist_ok=True)
+    on_chunk = _killer(Path(unit["kill_marker"])) if unit.get("kill_marker") else None
+    opts = dict(unit["options"])
+    if opts.get("size") is not None:
+        opts["size"] = tuple(opts["size"])
+    meta = render_main(unit["bundle"], partial, shard=tuple(unit["shard"]), resume=True, progress=False,
+                       on_chunk=on_chunk, **opts)
+    if final.exists():  # left by an interrupted finish: its render.json is gone, so it is not a part
+        import shutil
+
+        shutil.rmtree(final)
+    try:
+        os.replace(partial, final)
+    except OSError:
+        if _read_json(final / RENDER_JSON) is None:  # not a twin attempt that finished first
+            raise
+    return _unit_result(unit, meta, cached=False)
+
+
+def _unit_result(unit: dict[str, Any], meta: dict[str, Any], cached: bool) -> dict[str, Any]:
+    return {"tile": unit["tile"], "shard": unit["shard"], "views": int(meta["views"]),
+            "seconds": float(meta.get("seconds") or 0.0), "cached": cached, "pid": os.getpid()}
+
+
+def _killer(marker: Path) -> Any:
+    """Test aid: after the first chunk, kill this process once (the marker file records that it happened)."""
+
+    def on_chunk(_chunk: int) -> None:
+        try:
+            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            return
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    return on_chunk
+
+
+# -- running the units --------------------------------------------------------------------------------------
+@contextmanager
+def connect(scheduler: str | None = None, local: int | None = None) -> Iterator[Any]:
+    """A ``distributed.Client``: to ``scheduler`` or to a new ``LocalCluster`` of ``local`` workers."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        raise CityGeoError("Dask is not installed: pip install 'citygeo[scale]' (dask and distributed)") from None
+    cluster = None
+    try:
+        if local is not None:
+            cluster = LocalCluster(n_workers=local, threads_per_worker=1, processes=True, dashboard_address=None,
+                                   silence_logs=logging.ERROR)
+            client = Client(cluster)
+        else:
+            try:
+                client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise CityGeoError(f"cannot reach the Dask scheduler at {scheduler} ({exc}); start one with "
+                                   "`dask scheduler` and workers with `dask worker ADDRESS`, or use --dask "
+                                   "local:N") from None
+    except BaseException:
+        if cluster is not None:
+            cluster.close()
+        raise
+    try:
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _check_paths(client: Any, paths: list[str]) -> None:
+    """Every worker must see the bundles and the output folder."""
+    def visible(ps: list[str]) -> list[str]:
+        return [p for p in ps if not os.path.exists(p)]
+
+    missing = client.run(visible, paths)
+    for worker, lost in missing.items():
+        if lost:
+            raise CityGeoError(f"Dask worker {worker} cannot see {lost[0]}: the workers need the same paths as "
+                               "this machine (a shared file system)")
+
+
+def _run_units(units: list[dict[str, Any]], client: Any | None, retries: int, progress: bool) -> list[dict]:
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=sum(_unit_views(u) for u in units), unit=" views", desc="render", dynamic_ncols=True)
+    results: list[dict[str, Any]] = []
+    try:
+        if client is None:
+            for u in units:
+                results.append(render_unit(u))
+                if bar is not None:
+                    bar.update(results[-1]["views"])
+            return results
+        from distributed import as_completed
+
+        futures = {client.submit(render_unit, u, key=f"citygeo-render-{u['fp']}-{u['tile']}-{u['shard'][0]}",
+                                 retries=retries, pure=False): u for u in units}
+        for fut in as_completed(futures):
+            u = futures[fut]
+            try:
+                res = fut.result()
+            except CityGeoError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - KilledWorker, errors after the retries
+                raise CityGeoError(f"rendering {u['tile']} part {u['shard'][0] + 1}/{u['shard'][1]} failed "
+                                   f"after {retries} retries: {type(exc).__name__}: {exc}") from exc
+            results.append(res)
+            if bar is not None:
+                bar.update(res["views"])
+    finally:
+        if bar is not None:
+            bar.close()
+    return results
+
+
+def _unit_views(u: dict[str, Any]) -> int:
+    return int(u.get("views", 0))
+
+
+# -- the stage ----------------------------------------------------------------------------------------------
+def main(source: str | Path, out_dir: str | Path, *, scheduler: str | None = None, dask: str | None = None,
+         shards: int | None = None, retries: int = DEFAULT_RETRIES, progress: bool = True,
+         variant: str | None = None, size: tuple[int, int] | None = None, fov_deg: float | None = None,
+         depth_far: float | None = None, batch: int | None = None, split: str = "all",
+         limit: int | None = None, chunk_views: int | None = None, kill_marker: str | Path | None = None
+         ) -> dict[str, Any]:
+    """Render an AOI bundle or a tiles folder on Dask (or in this process); returns ``render.json``.
+
+    ``kill_marker`` is a test aid: the first unit to finish a chunk kills its worker once.
+    """
+    t0 = time.perf_counter()
+    if scheduler and dask:
+        raise CityGeoError("give either --scheduler ADDRESS or --dask local:N, not both")
+    if retries < 0:
+        raise CityGeoError(f"--retries {retries}: zero or more")
+    local = parse_local(dask) if dask else None
+    source, out = Path(source), Path(out_dir)
+    options: dict[str, Any] = {"variant": variant, "size": list(size) if size else None, "fov_deg": fov_deg,
+                               "batch": batch, "split": split, "limit": limit, "chunk_views": chunk_views}
+    if depth_far is not None:
+        options["depth_far"] = depth_far
+    with _maybe_client(scheduler, local) as client:
+        workers = local or (_workers(client) if client is not None else 1)
+        index, units, fp = plan_units(source, out, options, shards, workers)
+        done = _read_json(out / RENDER_JSON)
+        if done is not None and (done.get("distributed") or {}).get("fingerprint") == fp:
+            if progress:
+                print(f"render: {out} is already rendered by this job ({done.get('views')} views)")
+            return done
+        threads = max(1, (os.cpu_count() or 1) // local) if local else None
+        for u in units:
+            u["fp"], u["threads"] = fp, threads
+            u["kill_marker"] = str(kill_marker) if kill_marker and client is not None else None
+            u["views"] = _shard_views(u)
+        if client is not None:
+            _check_paths(client, [str(out.resolve())] + sorted({u["bundle"] for u in units}))
+        t_render = time.perf_counter()
+        results = _run_units(units, client, retries, progress)
+        render_wall = time.perf_counter() - t_render
+        n_workers = workers if client is not None else 0
+        address = scheduler or (client.scheduler.address if client is not None else None)
+    info = {"fingerprint": fp, "scheduler": address, "workers": n_workers, "units": len(units),
+            "retries": retries, "render_wall_seconds": round(render_wall, 3),
+            "unit_pids": sorted({r["pid"] for r in results}),
+            "units_cached": sum(r["cached"] for r in results)}
+    by_tile: dict[str, list[dict[str, Any]]] = {}
+    for u in units:
+        by_tile.setdefault(u["tile"], []).append(u)
+    tile_dirs = [_merge_tile(out, name, us, progress) for name, us in by_tile.items()]
+    if index is None:
+        meta = _finish_single(tile_dirs[0], out, info, t0)
+    else:
+        meta = mosaic(index, list(by_tile), tile_dirs, out, info, progress, t0)
+    return meta
+
+
+def _workers(client: Any) -> int:
+    try:
+        client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
+    except TimeoutError:
+        raise CityGeoError(f"the Dask scheduler at {client.scheduler.address} has no workers; start some with "
+                           "`dask worker ADDRESS --nthreads 1`") from None
+    return len(client.scheduler_info()["workers"])
+
+
+@contextmanager
+def _maybe_client(scheduler: str | None, local: int | None) -> Iterator[Any]:
+    if scheduler is None and local is None:
+        yield None
+        return
+    with connect(scheduler, local) as client:
+        yield client
+
+
+def _shard_views(u: dict[str, Any]) -> int:
+    n_total = _n_views(Path(u["bundle"]), u["options"].get("split", "all"))
+    k, n = u["shard"]
+    return (n_total * (k + 1)) // n - (n_total * k) // n
+
+
+def _merge_tile(out: Path, name: str, units: list[dict[str, Any]], progress: bool) -> Path:
+    """The tile's dataset: its one part, or its shards merged (once) into ``.parts/<tile>/merged``."""
+    parts = [Path(u["part"]) for u in sorted(units, key=lambda u: u["shard"][0])]
+    if len(parts) == 1:
+        return parts[0]
+    merged = out / PARTS / name / "merged"
+    if _read_json(merged / RENDER_JSON) is None:
+        from render.merge import merge
+
+        merge(parts, merged, progress=False)
+    return merged
+
+
+def _finish_single(dataset: Path, out: Path, info: dict[str, Any], t0: float) -> dict[str, Any]:
+    """Move the one dataset to ``OUT`` (replacing ``OUT`` and its parts) with the job's record."""
+    meta = json.loads((dataset / RENDER_JSON).read_text())
+    meta["distributed"] = {**info, "wall_seconds": round(time.perf_counter() - t0, 3),
+                           "views_per_s_wall": _rate(meta["views"], info["render_wall_seconds"])}
+    with atomic_dir(out) as tmp:  # a crash here loses this part only (its render.json moves first)
+        os.replace(dataset / RENDER_JSON, tmp / RENDER_JSON)
+        for item in dataset.iterdir():
+            os.replace(item, tmp / item.name)
+        write_json(tmp / RENDER_JSON, meta)
+    return meta
+
+
+def _rate(views: int, seconds: float) -> float | None:
+    return round(views / seconds, 1) if seconds > 0 else None
+
+
+# -- mosaic of tiles --------------------------------------------------------------------------------------
+def mosaic(index: dict[str, Any], names: list[str], datasets: list[Path], out: Path, info: dict[str, Any],
+           progress: bool = False, t0: float | None = None) -> dict[str, Any]:
+    """Join the tile datasets (in tile order) into one dataset in ``out``; see the module docstring."""
+    import geopandas as gpd
+    import pandas as pd
+    import zarr
+    from pyproj import CRS
+
+    t0 = time.perf_counter() if t0 is None else t0
+    metas = [json.loads((d / RENDER_JSON).read_text()) for d in datasets]
+    first = metas[0]
+    for n, m in zip(names, metas, strict=True):
+        for key in ("size", "fov_deg", "depth_far", "channels"):
+            if m.get(key) != first.get(key):
+                raise CityGeoError(f"tile {n}: rendered with another {key} than {names[0]}; render them together")
+    grid = first["aoi"]["grid"]
+    step = float(grid["step"])
+    x0, y0 = (float(v) for v in index["origin"])
+    if not index.get("grid_joins", True):
+        raise CityGeoError(f"the tiles' pose grids do not join (step {step:g} m does not divide the tile "
+                           f"{index['tile']:g} m), so they cannot form one dataset; render each tile on its own")
+    w, h = first["size"]
+    cv = int(first["settings"]["chunk_views"])
+
+    tables, keeps, tile_info = [], [], []
+    taken: set[tuple[int, int]] = set()
+    pose_offset = 0
+    for name, d, m in zip(names, datasets, metas, strict=True):
+        t = pd.read_parquet(d / POSES)
+        t = t.drop(columns=[c for c in ("geometry",) if c in t.columns])
+        gx = np.floor((t["x"].to_numpy() - x0) / step + 1e-6).astype(np.int64)
+        gy = np.floor((t["y"].to_numpy() - y0) / step + 1e-6).astype(np.int64)
+        train = t["split"].astype(str).to_numpy() == "train"
+        pos = set(zip(gx[train].tolist(), gy[train].tolist(), strict=True))
+        dup_pos = pos & taken
+        dup = train & np.fromiter(((a, b) in dup_pos for a, b in zip(gx, gy, strict=True)), bool, len(t))
+        taken |= pos
+        keep = ~dup
+        t = t.assign(tile=name, tile_pose=t["pose"].to_numpy(), tile_view=t["view"].to_numpy(),
+                     tile_ix=t["ix"].to_numpy(), tile_iy=t["iy"].to_numpy())
+        t["pose"] = t["pose"].to_numpy() + pose_offset
+        t["ix"], t["iy"] = gx.astype(np.int32), gy.astype(np.int32)
+        c = m["aoi"]["counts"]
+        pose_offset += int(c["train_poses"]) + int(c["test_poses"])
+        t = t[keep].reset_index(drop=True)
+        views = t["tile_view"].to_numpy()
+        keeps.append(np.sort(views[views >= 0]))
+        tables.append(t)
+        tile_info.append({"name": name, "views": int((views >= 0).sum()), "poses": len(t),
+                          "shared_border_poses_dropped": int(dup.sum()), "seconds": m.get("seconds")})
+    offsets = np.concatenate([[0], np.cumsum([len(k) for k in keeps])]).astype(np.int64)
+    total = int(offsets[-1])
+    for t, k, off in zip(tables, keeps, offsets[:-1], strict=True):
+        v = t["tile_view"].to_numpy()
+        t["view"] = np.where(v >= 0, np.searchsorted(k, v) + off, -1).astype(np.int64)
+
+    table = pd.concat(tables, ignore_index=True)
+    crs = CRS.from_wkt(index["crs_wkt"])
+    table = gpd.GeoDataFrame(table, geometry=gpd.points_from_xy(table["x"], table["y"]), crs=crs)
+    aoi = _mosaic_aoi(first["aoi"], index, [m["aoi"] for m in metas])
+    seconds = float(sum(m.get("seconds") or 0 for m in metas))
+    invalid: dict[str, int] = {}
+    for r in table.loc[~table["valid"].astype(bool), "reason"].astype(str):
+        for part in r.split("+"):
+            invalid[part] = invalid.get(part, 0) + 1
+    with atomic_dir(out) as tmp:
+        create_arrays(tmp, total, w, h, chunk_views=cv)
+        writer = ChunkWriter(tmp)
+        srcs = [zarr.open_group(d / "images.zarr", mode="r") for d in datasets]
+        for name in CHANNELS:
+            buf: list[np.ndarray] = []
+            n_buf, chunk = 0, 0
+            for g, k in zip(srcs, keeps, strict=True):
+                arr = g[name]
+                for s in range(0, len(k), cv):
+                    sel = k[s:s + cv]
+                    block = arr[int(sel[0]):int(sel[-1]) + 1][sel - sel[0]]
+                    buf.append(block)
+                    n_buf += len(block)
+                    while n_buf >= cv:
+                        data = np.concatenate(buf)
+                        writer.write(name, chunk, data[:cv])
+                        chunk += 1
+                        buf, n_buf = [data[cv:]], n_buf - cv
+            if n_buf:
+                writer.write(name, chunk, np.concatenate(buf))
+        table.to_parquet(tmp / POSES)
+        meta = {
+            **first,
+            "aoi_dir": str(Path(index["root"]).resolve()), "aoi": aoi,
+            "views": total, "poses": int(len(table)), "valid_views": int(table["valid"].sum()),
+            "invalid": invalid, "seconds": round(seconds, 3), "views_per_s": _rate(total, seconds),
+            "total_seconds": round(float(sum(m.get("total_seconds") or 0 for m in metas)), 3),
+            "peak_memory_mb": max(m.get("peak_memory_mb") or 0 for m in metas),
+            "scene": {k: int(sum(m["scene"][k] for m in metas)) for k in first.get("scene", {})},
+            "shard": None, "table_rows": [0, int(len(table))], "table_size": int(len(table)),
+            "tiles": tile_info,
+            "distributed": {**info, "wall_seconds": round(time.perf_counter() - t0, 3),
+                            "views_per_s_wall": _rate(total, info["render_wall_seconds"])},
+        }
+        meta.pop("merged_from", None)
+        meta["fingerprint"] = {"distributed": info["fingerprint"]}
+        write_json(tmp / RENDER_JSON, meta)
+    return meta
+
+
+def _mosaic_aoi(first: dict[str, Any], index: dict[str, Any], tiles: list[dict[str, Any]]) -> dict[str, Any]:
+    """The frame of the whole tile grid, in the form of a bundle's ``aoi.json``."""
+    from pyproj import CRS
+
+    from citygeo.crs import to_wgs84
+
+    x0, y0 = (float(v) for v in index["origin"])
+    size = [float(index["nx"] * index["tile"]), float(index["ny"] * index["tile"])]
+    cx, cy = x0 + size[0] / 2, y0 + size[1] / 2
+    lon, lat = to_wgs84(CRS.from_wkt(index["crs_wkt"])).transform(cx, cy)
+    counts: dict[str, int] = {}
+    for t in tiles:
+        for k, v in t.get("counts", {}).items():
+            counts[k] = counts.get(k, 0) + int(v)
+    aoi = {k: v for k, v in first.items() if k not in ("tile", "mesh", "sources", "z_offset", "seconds")}
+    aoi.update(origin=[x0, y0], size=size, center=[cx, cy], center_wgs84=[float(lat), float(lon)], counts=counts,
+               mesh=None, sources=index.get("sources", []),
+               tiles={"index": str(Path(index["root"]).resolve()), "tile": index["tile"], "nx": index["nx"],
+                      "ny": index["ny"], "names": [t["tile"]["name"] for t in tiles if "tile" in t]})
+    return aoi
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None

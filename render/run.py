@@ -1,0 +1,549 @@
+"""``citygeo render``: the lean images of an AOI bundle's poses, streamed into a dataset folder.
+
+Stage function :func:`main` (``aoi_dir`` in, ``out_dir`` out; see :mod:`render.store` for the layout):
+
+* **Selection**: the bundle's poses of ``split`` (``train``, ``test`` or ``all``), in bundle order. Poses
+  the bundle already marks invalid (camera inside a building) are kept in ``poses.parquet`` with
+  ``view = -1`` and are not rendered. ``limit`` keeps only that many renderable poses, evenly spread over
+  the selection (for quick looks; the other rows are left out of the table).
+* **Shards**: ``shard=(k, n)`` renders the ``k``-th of ``n`` contiguous, disjoint parts of the selection
+  (equal numbers of views; the table rows between them go with the part that follows). :func:`merge`
+  joins the ``n`` finished shard datasets into the dataset one unsharded run would have written.
+* **Resume**: work is done in chunks of the image store. Each finished chunk leaves a small record in
+  ``OUT/.render/`` *after* its images are written (chunk files are renamed into place whole); a rerun
+  with the same settings skips the recorded chunks, so a killed render continues where it stopped and
+  a chunk that was being written is simply rendered again. ``render.json`` is written last, so
+  :func:`render.store.open_dataset` never accepts an unfinished folder.
+* **Pipeline**: the tracer and the lean-image kernels run in Dr.Jit (all cores, the GIL released);
+  a writer thread compresses and writes the previous launch's chunk meanwhile, behind a queue of two
+  items, so memory stays flat however many views there are.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import queue
+import resource
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from citygeo.bundle import MESH_NPZ, POSES, Bundle, read_bundle, write_json
+from citygeo.errors import CityGeoError
+from render import lean as L
+from render.camera import DEFAULT_FOV_DEG, DEFAULT_SIZE, Camera, rotations
+from render.store import CHANNELS, CHUNK_VIEWS, IMAGES, RENDER_JSON, ChunkWriter, create_arrays
+from render.store import POSES as DS_POSES
+
+STATE_DIR = ".render"
+STATE_JSON = "state.json"
+SPLITS = ("train", "test", "all")
+DEFAULT_DEPTH_FAR = 500.0
+SCALAR_BATCH = 16
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Everything that decides the rendered images (the resume fingerprint holds all of it)."""
+
+    size: tuple[int, int] = DEFAULT_SIZE
+    fov_deg: float = DEFAULT_FOV_DEG
+    depth_far: float = DEFAULT_DEPTH_FAR
+    split: str = "all"
+    limit: int | None = None
+    shard: tuple[int, int] = (0, 1)
+    chunk_views: int = CHUNK_VIEWS
+    min_pixels: int = L.MIN_PIXELS
+    min_edges: int = L.MIN_EDGES
+    min_sky_top: float = L.MIN_SKY_TOP
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["size"], d["shard"] = list(self.size), list(self.shard)
+        return d
+
+
+@dataclass
+class Selection:
+    """The rows of the dataset's pose table and which of them are rendered, in view order."""
+
+    table: Any  # GeoDataFrame, index reset
+    render_rows: np.ndarray  # positions in ``table`` of the rendered views
+    table_rows: tuple[int, int]  # this shard's rows within the unsharded table
+    table_size: int
+
+
+@dataclass
+class _Chunk:
+    index: int
+    views: np.ndarray  # view numbers
+    parts: list[L.LeanBatch] = field(default_factory=list)
+
+
+def default_camera(bundle: Bundle) -> tuple[tuple[int, int], float]:
+    """Image size and field of view of the bundle's preset (160x120 and 60 deg if it names none)."""
+    try:
+        from citygeo.settings import get_preset
+
+        pre = get_preset(str(bundle.meta.get("preset")))
+        return tuple(pre.image_size), float(pre.fov_deg)  # type: ignore[return-value]
+    except Exception:  # noqa: BLE001 - an unknown or missing preset: the defaults
+        return DEFAULT_SIZE, DEFAULT_FOV_DEG
+
+
+def select(poses: Any, settings: Settings) -> Selection:
+    """Apply split, validity, limit and shard to the bundle's pose table."""
+    need = {"pose", "split", "x", "y", "z", "yaw_deg", "pitch_deg", "valid"}
+    missing = sorted(need - set(poses.columns))
+    if missing:
+        raise CityGeoError(f"the bundle's poses table lacks {', '.join(missing)} (rebuild it with `citygeo aoi`)")
+    if settings.split not in SPLITS:
+        raise CityGeoError(f"unknown split {settings.split!r}; use train, test or all")
+    table = poses
+    if settings.split != "all":
+        table = table[(table["split"] == settings.split).to_numpy(bool)]
+    table = table.reset_index(drop=True)
+    ok = np.flatnonzero(table["valid"].to_numpy(bool))
+    if len(ok) == 0:
+        what = "" if settings.split == "all" else f" in split {settings.split!r}"
+        raise CityGeoError(f"no valid poses to render{what}: all {len(table)} are marked invalid in the bundle "
+                           "(cameras inside buildings?); check the AOI and its grid")
+    if settings.limit is not None:
+        if settings.limit < 1:
+            raise CityGeoError(f"--limit {settings.limit}: must be at least 1")
+        if settings.limit < len(ok):
+            ok = ok[np.unique(np.linspace(0, len(ok) - 1, settings.limit).round().astype(np.int64))]
+        table = table.iloc[ok].reset_index(drop=True)
+        ok = np.arange(len(table))
+    k, n = settings.shard
+    if len(ok) < n:
+        raise CityGeoError(f"--shard {k + 1}/{n}: only {len(ok)} poses to render, fewer than {n} shards")
+    bounds = np.linspace(0, len(ok), n + 1).round().astype(np.int64)
+    start_row = 0 if k == 0 else int(ok[bounds[k]])
+    stop_row = len(table) if k == n - 1 else int(ok[bounds[k + 1]])
+    part = table.iloc[start_row:stop_row].reset_index(drop=True)
+    rows = ok[bounds[k]:bounds[k + 1]] - start_row
+    return Selection(part, rows.astype(np.int64), (start_row, stop_row), len(table))
+
+
+def read_poses(bundle: Bundle) -> Any:
+    """The bundle's pose table as a DataFrame, without building point geometries (rebuilt when written)."""
+    import pyarrow.parquet as pq
+
+    path = bundle.root / POSES
+    try:
+        schema = pq.read_schema(path)
+        geo = json.loads((schema.metadata or {}).get(b"geo", b"{}")).get("primary_column")
+        cols = [c for c in schema.names if c != geo and not c.startswith("__index")]
+        return pq.read_table(path, columns=cols).to_pandas()
+    except Exception as exc:  # noqa: BLE001 - a damaged parquet file
+        raise CityGeoError(f"{path}: unreadable ({exc}); rebuild the bundle with `citygeo aoi`") from exc
+
+
+def parse_shard(text: str | None) -> tuple[int, int]:
+    """``K/N`` (1-based K) to a 0-based (k, n)."""
+    if text is None:
+        return (0, 1)
+    try:
+        k, n = (int(p) for p in str(text).split("/"))
+        if not 1 <= k <= n:
+            raise ValueError
+    except ValueError:
+        raise CityGeoError(f"bad shard {text!r}: use K/N with 1 <= K <= N, e.g. 2/4") from None
+    return (k - 1, n)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _fingerprint(bundle: Bundle, settings: Settings, n_views: int) -> dict[str, Any]:
+    return {"mesh_sha256": _sha256(bundle.root / MESH_NPZ), "poses_sha256": _sha256(bundle.root / POSES),
+            "views": int(n_views), **settings.as_dict()}
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _prepare_out(out: Path, fingerprint: dict[str, Any], resume: bool) -> dict[str, Any] | None:
+    """Make ``out`` ready; returns the finished dataset's render.json when there is nothing to do."""
+    ours = (RENDER_JSON, DS_POSES, IMAGES, STATE_DIR)
+    if out.exists() and not out.is_dir():
+        raise CityGeoError(f"{out}: exists and is not a folder")
+    if out.is_dir():
+        entries = {p.name for p in out.iterdir()}
+        if entries and not entries & set(ours):
+            raise CityGeoError(f"{out}: folder exists and is not a citygeo dataset; choose a new output folder")
+        done = _read_json(out / RENDER_JSON)
+        state = _read_json(out / STATE_DIR / STATE_JSON)
+        if resume and done is not None:
+            if done.get("fingerprint") == fingerprint:
+                return done
+            raise CityGeoError(f"{out}: holds a finished dataset rendered from other inputs or settings; "
+                               "use --no-resume to replace it, or choose another output folder")
+        if resume and state is not None and state.get("fingerprint") != fingerprint:
+            raise CityGeoError(f"{out}: holds an unfinished render with other inputs or settings; use "
+                               "--no-resume to start over, or choose another output folder")
+        if not resume or (state is None and done is None):
+            for name in ours:
+                p = out / name
+                if p.is_dir():
+                    shutil.rmtree(p)
+                elif p.exists():
+                    p.unlink()
+    try:
+        (out / STATE_DIR).mkdir(parents=True, exist_ok=True)
+        write_json(out / STATE_DIR / STATE_JSON, {"fingerprint": fingerprint})
+    except OSError as exc:
+        raise CityGeoError(f"{out}: cannot write there ({exc.strerror or exc})") from exc
+    return None
+
+
+def _part_path(out: Path, chunk: int) -> Path:
+    return out / STATE_DIR / f"chunk_{chunk:06d}.npz"
+
+
+def _load_part(out: Path, chunk: int) -> dict[str, np.ndarray] | None:
+    try:
+        with np.load(_part_path(out, chunk)) as z:
+            return {k: z[k] for k in ("edge_count", "sky_top_fraction", "seconds")}
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def _save_part(out: Path, chunk: int, lb: L.LeanBatch, seconds: float) -> None:
+    path = _part_path(out, chunk)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, edge_count=lb.edge_count, sky_top_fraction=lb.sky_top_fraction, seconds=seconds)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+class _Writer(threading.Thread):
+    """Writes finished chunks (images, then the chunk record) off the tracing thread."""
+
+    def __init__(self, out: Path, writer: ChunkWriter) -> None:
+        super().__init__(name="citygeo-render-writer", daemon=True)
+        self.out, self.writer = out, writer
+        self.queue: queue.Queue = queue.Queue(maxsize=2)
+        self.error: BaseException | None = None
+        self.written = 0
+        self._last = time.perf_counter()
+
+    def run(self) -> None:
+        while True:
+            item = self.queue.get()
+            if item is None:
+                return
+            if self.error is not None:
+                continue
+            chunk, lb = item
+            try:
+                self.writer.write("edges", chunk, lb.edges)
+                self.writer.write("faces", chunk, lb.faces)
+                self.writer.write("depth", chunk, lb.depth.astype(np.uint16, copy=False))
+                now = time.perf_counter()
+                _save_part(self.out, chunk, lb, now - self._last)
+                self._last = now
+                self.written += len(lb)
+            except BaseException as exc:  # noqa: BLE001 - handed to the main thread
+                self.error = exc
+
+    def put(self, item: tuple[int, L.LeanBatch]) -> None:
+        self.check()
+        self.queue.put(item)
+
+    def check(self) -> None:
+        if self.error is not None:
+            raise self.error
+
+    def close(self) -> None:
+        self.queue.put(None)
+        self.join()
+
+
+def _concat(parts: list[L.LeanBatch]) -> L.LeanBatch:
+    if len(parts) == 1:
+        return parts[0]
+    return L.LeanBatch(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                         ("edges", "faces", "depth", "edge_count", "sky_top_fraction")))
+
+
+def _slice(lb: L.LeanBatch, lo: int, hi: int) -> L.LeanBatch:
+    return L.LeanBatch(lb.edges[lo:hi], lb.faces[lo:hi], lb.depth[lo:hi], lb.edge_count[lo:hi],
+                       lb.sky_top_fraction[lo:hi])
+
+
+class Renderer:
+    """Scene, tracer and lean-image computation for one AOI and camera; ``render(o, R) -> LeanBatch``."""
+
+    def __init__(self, mesh: Any, camera: Camera, depth_far: float, min_pixels: int = L.MIN_PIXELS,
+                 variant: str | None = None) -> None:
+        from render.scene import AovTracer, CityScene, WavefrontTracer
+        from render.variant import setup_variant
+
+        self.variant = setup_variant(variant)
+        self.camera, self.depth_far, self.min_pixels = camera, float(depth_far), int(min_pixels)
+        self.scene = CityScene(mesh)
+        if self.variant.jit:
+            self.tracer_name = "wavefront"
+            self._wave = WavefrontTracer(self.scene, camera, depth_far)
+            self._lean = L.JitLean(camera, self.scene.sky_id, min_pixels)
+        else:
+            self.tracer_name = "aov"
+            self._aov = AovTracer(self.scene, camera, batch=SCALAR_BATCH)
+
+    def render(self, origins: np.ndarray, rot: np.ndarray) -> L.LeanBatch:
+        if self.variant.jit:
+            code, q = self._wave.trace(origins, rot)
+            return self._lean(code, q, len(origins))
+        parts = []
+        for lo in range(0, len(origins), SCALAR_BATCH):
+            ids, rng = self._aov.trace_numpy(origins[lo:lo + SCALAR_BATCH], rot[lo:lo + SCALAR_BATCH])
+            parts.append(L.lean_numpy(ids, rng, self.scene.face_of_id, self.scene.sky_id, self.depth_far,
+                                      self.min_pixels))
+        return _concat(parts)
+
+
+def camera_inputs(table: Any, origin: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """Local camera origins (n, 3) and rotations (n, 3, 3) of the pose rows."""
+    o = np.stack([table["x"].to_numpy(np.float64) - origin[0], table["y"].to_numpy(np.float64) - origin[1],
+                  table["z"].to_numpy(np.float64)], axis=1)
+    return o, rotations(table["yaw_deg"].to_numpy(), table["pitch_deg"].to_numpy())
+
+
+def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None,
+         size: tuple[int, int] | None = None, fov_deg: float | None = None,
+         depth_far: float = DEFAULT_DEPTH_FAR, batch: int | None = None, split: str = "all",
+         limit: int | None = None, shard: tuple[int, int] = (0, 1), resume: bool = True,
+         progress: bool = True, chunk_views: int | None = None,
+         on_chunk: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Render an AOI bundle into a dataset folder; returns the ``render.json`` content.
+
+    ``size`` (w, h) and ``fov_deg`` default to the bundle's preset (160x120, 60 deg for ``paper``).
+    ``batch`` is the number of views per launch (default: one chunk, 256 views at 160x120).
+    ``on_chunk`` is called after each chunk is handed to the writer (tests use it to interrupt a run).
+    """
+    t_start = time.perf_counter()
+    bundle = read_bundle(aoi_dir)
+    out = Path(out_dir)
+    d_size, d_fov = default_camera(bundle)
+    w, h = size or d_size
+    try:
+        camera = Camera(int(w), int(h), float(fov_deg if fov_deg is not None else d_fov))
+    except ValueError as exc:
+        raise CityGeoError(str(exc)) from None
+    if not depth_far > 0:
+        raise CityGeoError(f"--depth-far {depth_far}: must be positive")
+    if batch is not None and batch < 1:
+        raise CityGeoError(f"--batch {batch}: must be at least 1")
+    k, n = shard
+    if not (0 <= k < n):
+        raise CityGeoError(f"bad shard {k + 1}/{n}")
+    cv = int(chunk_views or max(8, min(CHUNK_VIEWS, CHUNK_VIEWS * 160 * 120 // camera.pixels)))
+    settings = Settings((camera.width, camera.height), camera.fov_deg, float(depth_far), split, limit,
+                        (k, n), cv)
+    sel = select(read_poses(bundle), settings)
+    n_views = len(sel.render_rows)
+    fingerprint = _fingerprint(bundle, settings, n_views)
+    finished = _prepare_out(out, fingerprint, resume)
+    if finished is not None:
+        if progress:
+            print(f"render: {out} is already rendered with these settings ({finished.get('views')} views)",
+                  file=sys.stderr)
+        return finished
+
+    create_arrays(out, n_views, camera.width, camera.height, chunk_views=cv)
+    n_chunks = -(-n_views // cv)
+    parts = {c: _load_part(out, c) for c in range(n_chunks)}
+    todo = [c for c in range(n_chunks) if parts[c] is None]
+    origins, rots = camera_inputs(sel.table.iloc[sel.render_rows], bundle.origin)
+
+    info: dict[str, Any] = {"variant": None, "tracer": None, "setup_seconds": 0.0}
+    session_seconds = 0.0
+    if todo:
+        t0 = time.perf_counter()
+        renderer = Renderer(bundle.mesh(), camera, depth_far, settings.min_pixels, variant)
+        info = {"variant": renderer.variant.name, "variant_info": renderer.variant.as_dict(),
+                "tracer": renderer.tracer_name, "setup_seconds": round(time.perf_counter() - t0, 3)}
+        write_json(out / STATE_DIR / STATE_JSON, {"fingerprint": fingerprint, "info": info})
+        session_seconds = _render_chunks(renderer, out, todo, cv, n_views, origins, rots, batch, progress,
+                                         on_chunk)
+        parts = {c: _load_part(out, c) for c in range(n_chunks)}
+        lost = [c for c, p in parts.items() if p is None]
+        if lost:
+            raise CityGeoError(f"{out}: chunks {lost[:5]} were not recorded; rerun to finish the render")
+    else:
+        prev = _read_json(out / STATE_DIR / STATE_JSON) or {}
+        info = prev.get("info", info)
+
+    return _finish(out, bundle, sel, settings, fingerprint, parts, n_views, info, session_seconds,
+                   time.perf_counter() - t_start)
+
+
+def _render_chunks(renderer: Renderer, out: Path, todo: list[int], cv: int, n_views: int,
+                   origins: np.ndarray, rots: np.ndarray, batch: int | None, progress: bool,
+                   on_chunk: Callable[[int], None] | None) -> float:
+    """Trace, compute and write the chunks in ``todo``; returns the wall time."""
+    from tqdm import tqdm
+
+    batch = int(batch or cv)
+    per_launch = max(1, batch // cv)  # whole chunks per launch
+    sub = min(batch, cv)  # views per launch within a chunk
+    writer = _Writer(out, ChunkWriter(out))
+    done = n_views - sum(min(cv, n_views - c * cv) for c in todo)
+    bar = tqdm(total=n_views, initial=done, unit=" views", desc="render", disable=not progress,
+               dynamic_ncols=True, file=sys.stderr, smoothing=0.05)
+    t0 = time.perf_counter()
+    writer.start()
+    try:
+        for g in range(0, len(todo), per_launch):
+            chunks = [_Chunk(c, np.arange(c * cv, min((c + 1) * cv, n_views))) for c in todo[g:g + per_launch]]
+            if per_launch > 1 or len(chunks[0].views) <= sub:
+                views = np.concatenate([c.views for c in chunks])
+                lb = renderer.render(origins[views], rots[views])
+                lo = 0
+                for c in chunks:
+                    writer.put((c.index, _slice(lb, lo, lo + len(c.views))))
+                    lo += len(c.views)
+                bar.update(len(views))
+            else:
+                c = chunks[0]
+                for lo in range(0, len(c.views), sub):
+                    v = c.views[lo:lo + sub]
+                    c.parts.append(renderer.render(origins[v], rots[v]))
+                    bar.update(len(v))
+                writer.put((c.index, _concat(c.parts)))
+            if on_chunk is not None:
+                for c in chunks:
+                    on_chunk(c.index)
+        writer.close()
+        writer.check()
+    except BaseException:
+        if writer.is_alive():
+            writer.close()
+        raise
+    finally:
+        bar.close()
+    return time.perf_counter() - t0
+
+
+def _finish(out: Path, bundle: Bundle, sel: Selection, settings: Settings, fingerprint: dict[str, Any],
+            parts: dict[int, dict[str, np.ndarray] | None], n_views: int, info: dict[str, Any],
+            session_seconds: float, total_seconds: float) -> dict[str, Any]:
+    table = sel.table.copy()
+    ec = np.concatenate([parts[c]["edge_count"] for c in sorted(parts)]).astype(np.int32)  # type: ignore[index]
+    sky = np.concatenate([parts[c]["sky_top_fraction"] for c in sorted(parts)]).astype(np.float32)  # type: ignore[index]
+    render_seconds = float(sum(float(parts[c]["seconds"]) for c in parts))  # type: ignore[index]
+    ok, why = L.validity(ec, sky, settings.min_edges, settings.min_sky_top)
+    view = np.full(len(table), -1, np.int64)
+    view[sel.render_rows] = np.arange(n_views)
+    edge_count = np.full(len(table), -1, np.int32)
+    edge_count[sel.render_rows] = ec
+    sky_top = np.full(len(table), np.nan, np.float32)
+    sky_top[sel.render_rows] = sky
+    valid = np.zeros(len(table), bool)
+    valid[sel.render_rows] = ok
+    reason = table["reason"].astype(object).to_numpy().copy() if "reason" in table else \
+        np.full(len(table), "", object)
+    reason[sel.render_rows] = why
+    reason[view < 0] = np.where(reason[view < 0] == "", "invalid_in_bundle", reason[view < 0])
+    table["view"], table["edge_count"], table["sky_top_fraction"] = view, edge_count, sky_top
+    table["valid"], table["reason"] = valid, reason.astype(str)
+    _atomic_parquet(_with_geometry(table, bundle), out / DS_POSES)
+
+    counts: dict[str, int] = {}
+    for r in reason[~valid]:
+        for part in str(r).split("+"):
+            counts[part] = counts.get(part, 0) + 1
+    seconds = render_seconds if render_seconds > 0 else session_seconds
+    meta: dict[str, Any] = {
+        "format": "citygeo-dataset", "version": 1,
+        "aoi_dir": str(bundle.root.resolve()), "aoi": bundle.meta,
+        **info,
+        "size": list(settings.size), "width": settings.size[0], "height": settings.size[1],
+        "fov_deg": settings.fov_deg, "depth_far": settings.depth_far, "depth_dtype": "uint16",
+        "depth_max": L.DEPTH_MAX, "depth": "range along the ray = value / depth_max * depth_far; sky = depth_max",
+        "channels": list(CHANNELS),
+        "rules": {"edge": L.EDGE_RULE, "min_pixels": settings.min_pixels, "min_edges": settings.min_edges,
+                  "min_sky_top_fraction": settings.min_sky_top},
+        "settings": settings.as_dict(),
+        "views": int(n_views), "poses": int(len(table)), "valid_views": int(valid.sum()),
+        "invalid": counts,
+        "seconds": round(seconds, 3), "views_per_s": round(n_views / seconds, 1) if seconds > 0 else None,
+        "total_seconds": round(total_seconds, 3),
+        "peak_memory_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "scene": _scene_counts(bundle),
+        "shard": list(settings.shard),
+        "table_rows": list(sel.table_rows), "table_size": sel.table_size,
+        "fingerprint": fingerprint,
+        "versions": _versions(),
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+    }
+    write_json(out / RENDER_JSON, meta)
+    shutil.rmtree(out / STATE_DIR, ignore_errors=True)
+    return meta
+
+
+def _with_geometry(table: Any, bundle: Bundle) -> Any:
+    """GeoParquet-ready: camera positions as points in the bundle's CRS."""
+    import geopandas as gpd
+    import shapely
+
+    crs = bundle.meta.get("crs_wkt") or bundle.meta.get("crs")
+    points = shapely.points(table["x"].to_numpy(), table["y"].to_numpy())
+    return gpd.GeoDataFrame(table, geometry=points, crs=crs)
+
+
+def _scene_counts(bundle: Bundle) -> dict[str, int]:
+    counts = bundle.meta.get("counts", {})
+    if "triangles" in counts and "facets" in counts:
+        return {"triangles": int(counts["triangles"]), "facets": int(counts["facets"])}
+    mesh = bundle.mesh()
+    return {"triangles": len(mesh.triangles), "facets": mesh.n_facets}
+
+
+def _versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for pkg in ("mitsuba", "drjit", "zarr", "citygeo"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "unknown"
+    return out
+
+
+def _atomic_parquet(table: Any, path: Path) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    os.close(fd)
+    try:
+        table.to_parquet(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

@@ -1,0 +1,286 @@
+"""The render stage: dataset contract, resume after a kill, shards and merge, bad input, CLI, sheet."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from bundles import ROOT, berlin_bundle, make_bundle, poses_frame, street_mesh
+
+from citygeo.cli import main as cli
+from citygeo.errors import CityGeoError
+from render import lean as L
+from render.run import STATE_DIR, main
+from render.store import CHANNELS, ChunkWriter, create_arrays, open_dataset
+
+OPTS = {"size": (64, 48), "split": "test", "chunk_views": 32, "progress": False}
+
+
+@pytest.fixture(scope="module")
+def aoi(tmp_path_factory):
+    return berlin_bundle(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def ref(aoi, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "ds"
+    main(aoi, out, **OPTS)
+    return open_dataset(out)
+
+
+def assert_same_dataset(a, b):
+    assert a.meta["views"] == b.meta["views"]
+    for name in CHANNELS:
+        assert np.array_equal(a.array(name)[:], b.array(name)[:]), name
+    pa, pb = a.poses.reset_index(drop=True), b.poses.reset_index(drop=True)
+    pd.testing.assert_frame_equal(pa, pb)
+    assert a.meta["fingerprint"] == b.meta["fingerprint"]
+
+
+def test_dataset_contract(ref, aoi):
+    m = ref.meta
+    for key in ("variant", "size", "fov_deg", "depth_far", "views", "seconds", "views_per_s", "peak_memory_mb",
+                "aoi", "channels", "width", "height"):
+        assert m.get(key) is not None, key
+    assert m["size"] == [64, 48] and m["fov_deg"] == 60.0 and m["depth_far"] == 500.0
+    assert m["rules"]["min_edges"] == 8 and m["rules"]["min_pixels"] == 3 and "edge" in m["rules"]
+    n = m["views"]
+    for name in CHANNELS:
+        arr = ref.array(name)
+        assert arr.shape == (n, 48, 64) and arr.chunks[0] == 32
+        assert arr.dtype == (np.uint16 if name == "depth" else np.uint8)
+    p = ref.poses
+    for col in ("pose", "split", "x", "y", "yaw_deg", "pitch_deg", "view", "edge_count", "sky_top_fraction",
+                "valid", "reason"):
+        assert col in p, col
+    bundle = pd.read_parquet(Path(aoi) / "poses.parquet")
+    test = bundle[bundle["split"].astype(str) == "test"]
+    assert len(p) == len(test) and (p["pose"].to_numpy() == test["pose"].to_numpy()).all()
+    inside = ~test["valid"].to_numpy()
+    assert inside.any() and (p["view"].to_numpy()[inside] == -1).all()
+    assert (p["reason"].to_numpy()[inside] == "inside_building").all()
+    rendered = p[p["view"] >= 0]
+    assert (rendered["view"].to_numpy() == np.arange(n)).all()
+    ok, why = L.validity(rendered["edge_count"], rendered["sky_top_fraction"])
+    assert (rendered["valid"].to_numpy() == ok).all() and (rendered["reason"].to_numpy() == why).all()
+    assert 0 < ok.sum() < n
+    e, f, d = (ref.read(c, np.arange(n)) for c in CHANNELS)
+    assert set(np.unique(e)) <= {0, 1} and set(np.unique(f)) <= {0, 1}
+    assert (d[f == 1] < 65535).all()  # building surfaces within the far range here
+    assert np.allclose((d[:, 0] == 65535).mean(axis=1)[rendered["sky_top_fraction"] == 1], 1)
+    assert not (Path(ref.root) / STATE_DIR).exists()
+
+
+def test_rerun_skips_and_changed_settings_need_no_resume(ref, aoi, tmp_path):
+    out = tmp_path / "ds"
+    shutil.copytree(ref.root, out)
+    assert main(aoi, out, **OPTS)["created"] == ref.meta["created"]  # nothing to do
+    with pytest.raises(CityGeoError, match="--no-resume"):
+        main(aoi, out, **{**OPTS, "fov_deg": 70.0})
+    m = main(aoi, out, **{**OPTS, "fov_deg": 70.0}, resume=False)
+    assert m["fov_deg"] == 70.0 and open_dataset(out).meta["fov_deg"] == 70.0
+
+
+def test_killed_render_resumes_to_the_same_dataset(ref, aoi, tmp_path):
+    out = tmp_path / "killed"
+    code = textwrap.dedent(f"""
+        import os, signal, sys
+        sys.path.insert(0, {str(ROOT)!r})
+        from render.run import main
+        def kill(chunk):
+            if chunk == 4:
+                os.kill(os.getpid(), signal.SIGKILL)
+        main({str(aoi)!r}, {str(out)!r}, size=(64, 48), split="test", chunk_views=32, progress=False,
+             on_chunk=kill)
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == -9, proc.stderr
+    parts = sorted((out / STATE_DIR).glob("chunk_*.npz"))
+    assert 0 < len(parts) < 12
+    with pytest.raises(CityGeoError, match="unfinished"):
+        open_dataset(out)
+    # a chunk caught half-written (not recorded) is garbage on disk: it must be rendered again
+    todo = next(c for c in range(12) if not (out / STATE_DIR / f"chunk_{c:06d}.npz").exists())
+    bad = out / "images.zarr" / "edges" / "c" / str(todo) / "0" / "0"
+    bad.parent.mkdir(parents=True, exist_ok=True)
+    bad.write_bytes(b"half a chunk")
+    main(aoi, out, **OPTS)
+    assert_same_dataset(open_dataset(out), ref)
+
+
+def test_interrupted_render_resumes(ref, aoi, tmp_path):
+    out = tmp_path / "ctrl_c"
+
+    def stop(chunk):
+        if chunk == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        main(aoi, out, **OPTS, on_chunk=stop)
+    assert not (out / "render.json").exists()
+    main(aoi, out, **OPTS, batch=8)  # another batch size changes nothing
+    assert_same_dataset(open_dataset(out), ref)
+
+
+def test_shards_merged_equal_one_run(ref, aoi, tmp_path):
+    from render.merge import merge
+
+    shards = []
+    for k in range(3):
+        out = tmp_path / f"shard{k}"
+        m = main(aoi, out, **OPTS, shard=(k, 3), batch=64)
+        assert m["shard"] == [k, 3]
+        shards.append(out)
+    assert ref.meta["shard"] == [0, 1]
+    sizes = [open_dataset(s).meta["views"] for s in shards]
+    assert sum(sizes) == ref.meta["views"] and max(sizes) - min(sizes) <= 1
+    merged = merge(list(reversed(shards)), tmp_path / "merged", progress=False)
+    assert merged["views"] == ref.meta["views"]
+    assert_same_dataset(open_dataset(tmp_path / "merged"), ref)
+    with pytest.raises(CityGeoError, match="missing 2/3"):
+        merge([shards[0], shards[2]], tmp_path / "bad", progress=False)
+    with pytest.raises(CityGeoError, match="given twice"):
+        merge([shards[0], shards[1], shards[1], shards[2]], tmp_path / "bad", progress=False)
+    assert not (tmp_path / "bad").exists()
+    merge([ref.root], tmp_path / "one", progress=False)  # an unsharded run is the one shard of 1
+    assert_same_dataset(open_dataset(tmp_path / "one"), ref)
+    assert cli(["render-merge", *map(str, shards), "-o", str(tmp_path / "m2"), "--quiet"]) == 0
+    assert_same_dataset(open_dataset(tmp_path / "m2"), ref)
+
+
+# -- bad input ----------------------------------------------------------------------------------------------
+
+def test_missing_or_incomplete_bundle(tmp_path, aoi):
+    with pytest.raises(CityGeoError, match="no such AOI bundle"):
+        main(tmp_path / "nowhere", tmp_path / "ds", **OPTS)
+    broken = tmp_path / "broken"
+    shutil.copytree(aoi, broken)
+    (broken / "poses.parquet").unlink()
+    with pytest.raises(CityGeoError, match="incomplete AOI bundle, missing poses.parquet"):
+        main(broken, tmp_path / "ds", **OPTS)
+    assert not (tmp_path / "ds").exists()
+
+
+def test_no_valid_poses(tmp_path):
+    poses = poses_frame([{"x": 0.0, "y": 0.0, "yaw_deg": 0.0, "pitch_deg": 0.0, "valid": False}] * 3)
+    b = make_bundle(tmp_path / "aoi", street_mesh(), poses)
+    with pytest.raises(CityGeoError, match="no valid poses to render"):
+        main(b, tmp_path / "ds", **{**OPTS, "split": "all"})
+    assert not (tmp_path / "ds").exists()
+
+
+def test_unwritable_output_and_foreign_folder(aoi, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(CityGeoError, match="cannot write there|not a folder"):
+        main(aoi, blocker / "ds", **OPTS)
+    with pytest.raises(CityGeoError, match="not a folder"):
+        main(aoi, blocker, **OPTS)
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    with pytest.raises(CityGeoError, match="not a citygeo dataset"):
+        main(aoi, foreign, **OPTS)
+    assert (foreign / "notes.txt").read_text() == "keep me"
+
+
+def test_variant_that_cannot_load(aoi, tmp_path):
+    with pytest.raises(CityGeoError, match="no_such_variant"):
+        main(aoi, tmp_path / "ds", **OPTS, variant="no_such_variant")
+    assert not (tmp_path / "ds" / "render.json").exists()
+    with pytest.raises(CityGeoError, match="unfinished"):
+        open_dataset(tmp_path / "ds")
+
+
+def test_bad_settings(aoi, tmp_path):
+    from render.run import parse_shard
+
+    with pytest.raises(CityGeoError, match="shard"):
+        parse_shard("3/2")
+    assert parse_shard("2/4") == (1, 4)
+    with pytest.raises(CityGeoError, match="at least 2 pixels"):
+        main(aoi, tmp_path / "ds", **{**OPTS, "size": (1, 48)})
+    with pytest.raises(CityGeoError, match="fewer than 500 shards"):
+        main(aoi, tmp_path / "ds", **OPTS, shard=(0, 500))
+
+
+# -- store, scalar path, CLI, sheet -------------------------------------------------------------------------
+
+def test_chunk_writer_roundtrip(tmp_path):
+    import zarr
+
+    create_arrays(tmp_path, 10, 6, 4, chunk_views=4)
+    w = ChunkWriter(tmp_path)
+    data = np.random.default_rng(0).integers(0, 65535, (10, 4, 6)).astype(np.uint16)
+    for c in range(3):
+        w.write("depth", c, data[4 * c:4 * c + 4])
+    assert np.array_equal(zarr.open_group(tmp_path / "images.zarr")["depth"][:], data)
+    with pytest.raises(ValueError, match="expected"):
+        w.write("depth", 2, data[:4])
+    g = zarr.open_group(tmp_path / "images.zarr", mode="r+")
+    del g["edges"]
+    g.create_array("edges", shape=(10, 4, 6), chunks=(4, 4, 6), dtype=np.uint8, compressors=None, fill_value=0)
+    w = ChunkWriter(tmp_path)
+    assert "edges" not in w._direct  # not bytes + blosc: written through zarr
+    w.write("edges", 2, np.ones((2, 4, 6), np.uint8))
+    assert g["edges"][8:].all() and not g["edges"][:8].any()
+
+
+def test_scalar_variant_renders_the_same(aoi, tmp_path):
+    opts = {**OPTS, "limit": 12, "split": "train"}
+    main(aoi, tmp_path / "llvm", **opts)
+    code = textwrap.dedent(f"""
+        import sys
+        sys.path.insert(0, {str(ROOT)!r})
+        from render.run import main
+        m = main({str(aoi)!r}, {str(tmp_path / "scalar")!r}, variant="scalar_rgb", size=(64, 48),
+                 split="train", limit=12, chunk_views=32, progress=False)
+        print(m["variant"], m["tracer"])
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["scalar_rgb", "aov"]
+    a, b = open_dataset(tmp_path / "llvm"), open_dataset(tmp_path / "scalar")
+    assert (a.array("faces")[:] == b.array("faces")[:]).mean() > 0.999
+    assert (a.array("edges")[:] == b.array("edges")[:]).mean() > 0.999
+    assert np.abs(a.array("depth")[:].astype(int) - b.array("depth")[:]).max() <= 8  # float rounding
+    assert (a.poses["valid"] == b.poses["valid"]).mean() > 0.9
+
+
+def test_cli_render_and_sheet(aoi, tmp_path, capsys):
+    out = tmp_path / "cli"
+    assert cli(["render", str(aoi), "-o", str(out), "--size", "48x36", "--limit", "40", "--split", "train",
+                "--quiet"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["views"] == 40 and summary["variant"]
+    png = tmp_path / "sheet.png"
+    assert cli(["sheet", str(out), "-o", str(png), "--n", "6"]) == 0
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(png)
+    assert img.shape[0] > 200 and img.shape[1] > 600
+    if (~open_dataset(out).poses["valid"] & (open_dataset(out).poses["view"] >= 0)).any():
+        assert cli(["sheet", str(out), "-o", str(tmp_path / "inv.png"), "--invalid"]) == 0
+    capsys.readouterr()
+    assert cli(["render", str(tmp_path / "nope"), "-o", str(out)]) == 2
+    assert "no such AOI bundle" in capsys.readouterr().err
+    assert cli(["render", str(aoi), "-o", str(out), "--size", "big"]) == 2
+    assert "bad image size" in capsys.readouterr().err
+    assert cli(["sheet", str(tmp_path / "nope"), "-o", str(png)]) == 2
+    assert "no such dataset" in capsys.readouterr().err
+
+
+def test_cli_module_is_import_light():
+    code = ("import sys, render.cli; heavy = [m for m in ('mitsuba', 'drjit', 'zarr', 'torch') if m in sys.modules];"
+            " print(heavy)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert out.stdout.strip() == "[]", out.stderr
