@@ -9,9 +9,12 @@ Measures, in one run and on the same views (training poses of the whole tile, ev
 (c) a second ray caster as the baseline: Embree through trimesh (``intersects_first``) on the same rays.
 
 (a) and (b) alternate over ``--rounds`` rounds and the medians are reported, since other processes may
-share the CPU; the load average before and after is reported too. Peak memory: (b) is also run in fresh
-processes for ``--views`` and 4x as many views; their peak RSS should be about the same (streamed, not
-held). Run: ``.venv/bin/python bench/render_throughput.py [--views N] [--rounds R]``; results are printed
+share the CPU; the load average before and after is reported too. Under contention wall-clock rates say
+more about the scheduler than about the code, so the process CPU time per view (all threads) of (a) and of
+(b)'s render loop is reported too, and ``b_over_a_cpu`` is their ratio. Memory: (b) is also run in fresh
+processes for ``--views / 4`` and ``--views`` views; their peak RSS and their RSS after the first and the
+last chunk should be about the same (streamed, not held; the peak is mostly the pose table read at the
+start). Run: ``.venv/bin/python bench/render_throughput.py [--views N] [--rounds R]``; results are printed
 as JSON and written to ``bench/out/render_throughput.json``.
 """
 
@@ -66,15 +69,24 @@ def run_full(aoi: Path, views: int, batch: int) -> tuple[float, float, dict]:
     return meta["views"] / meta["seconds"], meta["views"] / wall, meta
 
 
-def peak_rss_subprocess(aoi: Path, views: int, batch: int) -> float:
+def peak_rss_subprocess(aoi: Path, views: int, batch: int) -> dict:
+    """A fresh process renders ``views`` views: its peak RSS, and its current RSS after the first and the
+    last chunk (the growth while rendering is what must stay flat; the peak includes the pose table)."""
     code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); import tempfile, json\n"
             "from render.run import main\n"
+            "rss = []\n"
+            "def sample(chunk):\n"
+            "    for line in open('/proc/self/status'):\n"
+            "        if line.startswith('VmRSS:'):\n"
+            "            rss.append(int(line.split()[1]) / 1024)\n"
             f"with tempfile.TemporaryDirectory(dir={str(OUT)!r}) as t:\n"
             f"    m = main({str(aoi)!r}, t + '/ds', size=(160, 120), split='train', limit={views}, "
-            f"batch={batch}, progress=False)\n"
-            "print(json.dumps([m['peak_memory_mb'], m['views_per_s']]))\n")
+            f"batch={batch}, progress=False, on_chunk=sample)\n"
+            "print(json.dumps([m['peak_memory_mb'], m['views_per_s'], rss[0], rss[-1]]))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    peak, vps, first, last = json.loads(out.stdout.strip().splitlines()[-1])
+    return {"peak_rss_mb": peak, "views_per_s": vps, "rss_after_first_chunk_mb": round(first, 1),
+            "rss_after_last_chunk_mb": round(last, 1)}
 
 
 def main() -> None:
@@ -106,11 +118,14 @@ def main() -> None:
     wave = r._wave
     b = args.batch
 
+    a_cpu: list[float] = []
+
     def raw_wavefront() -> float:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for lo in range(0, n, b):
             t, prim = wave.trace_raw(origins[lo:lo + b], rots[lo:lo + b])
             prim.numpy()  # wait for the launch
+        a_cpu.append((time.process_time() - c0) / n * 1e3)
         return n / (time.perf_counter() - t0)
 
     def raw_aov(tracer: AovTracer, k: int) -> float:
@@ -131,6 +146,7 @@ def main() -> None:
         return m / (time.perf_counter() - t0)
 
     raw_wavefront()  # compile
+    a_cpu.clear()
     aov = AovTracer(r.scene, camera, batch=64)
     raw_aov(aov, 64)
     run_full(aoi, min(n, 512), b)  # warm the page cache and kernel cache
@@ -168,8 +184,7 @@ def main() -> None:
     if not args.no_memory:
         small = peak_rss_subprocess(aoi, n // 4, b)
         large = peak_rss_subprocess(aoi, n, b)
-        memory = {"views": [n // 4, n], "peak_rss_mb": [small[0], large[0]],
-                  "views_per_s": [small[1], large[1]]}
+        memory = {"views": [n // 4, n], **{k: [small[k], large[k]] for k in small}}
 
     a_best = max(median(a_wave), median(a_aov))
     result = {
@@ -184,6 +199,9 @@ def main() -> None:
         "b_render_rounds": [round(x, 1) for x in b_loop],
         "b_end_to_end_views_per_s": round(median(b_e2e), 1),
         "b_over_a": round(median(b_loop) / a_best, 3),
+        "cpu_ms_per_view": {"a_wavefront": round(median(a_cpu), 4),
+                            "b_render": round(median([m["cpu_seconds"] / m["cpu_views"] * 1e3 for m in metas]), 4)},
+        "b_over_a_cpu": round(median(a_cpu) / median([m["cpu_seconds"] / m["cpu_views"] * 1e3 for m in metas]), 3),
         "c_embree_trimesh_views_per_s": round(c_embree, 1) if c_embree else None,
         "peak_memory_mb": max(m["peak_memory_mb"] for m in metas),
         "memory_flatness": memory,

@@ -7,14 +7,16 @@ For each architecture: training images/s on tensors already in memory ("model"),
 reading batches from a dataset store through :class:`learn.data.LeanViews` ("loader": the in-memory
 cache, and "stream": chunk reads with block shuffling), and inference ms/image (model only, batches of
 ``--infer-batch``). The loader must not be the bottleneck: loader/model should be at least 0.9.
-Each measurement runs for about ``--seconds`` after a warm-up. The store is random images in the
-real format (throughput does not depend on what the pixels show).
+Each measurement runs for about ``--seconds`` after a warm-up, in ``--rounds`` turns that alternate
+with the other measurements (each keeps its best turn, so others' load on a shared machine biases none).
+The store is random images in the real format (throughput does not depend on what the pixels show).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -103,7 +105,7 @@ def bench_arch(arch: str, args: argparse.Namespace, store: Path, device) -> dict
     xs = torch.rand(b, c, h, w).round()
     ys = torch.rand(b, 6)
     res = {"arch": arch, "params_M": count_parameters(model) / 1e6, "batch": b, "size": f"{w}x{h}"}
-    res["model_img_s"] = timed_steps(lambda: train_on(xs, ys), b, args.seconds, sync)
+    steps = {"model": lambda: train_on(xs, ys)}
 
     ds = open_dataset(store)
     channels = tuple(args.input.split("+"))
@@ -130,8 +132,16 @@ def bench_arch(arch: str, args: argparse.Namespace, store: Path, device) -> dict
             x, y, _ = next_batch()
             train_on(x, y)
 
-        res[f"{mode}_img_s"] = timed_steps(step, b, args.seconds, sync)
-        res[f"{mode}_ratio"] = res[f"{mode}_img_s"] / res["model_img_s"]
+        steps[mode] = step
+    # the measurements take turns, round after round, and each keeps its best round: on a shared machine
+    # the others' load then hits all of them alike instead of whichever happened to run at a busy moment
+    for _ in range(args.rounds):
+        for mode, step in steps.items():
+            r = timed_steps(step, b, args.seconds / args.rounds, sync)
+            res[f"{mode}_img_s"] = max(res.get(f"{mode}_img_s", 0.0), r)
+    for mode in steps:
+        if mode != "model":
+            res[f"{mode}_ratio"] = res[f"{mode}_img_s"] / res["model_img_s"]
 
     model.eval()
     xi = torch.rand(args.infer_batch, c, h, w).round().to(device)
@@ -142,7 +152,8 @@ def bench_arch(arch: str, args: argparse.Namespace, store: Path, device) -> dict
         with torch.inference_mode(), torch.autocast(device.type, dtype=amp, enabled=amp is not None):
             fwd(xi)
 
-    res["infer_ms_per_image"] = 1e3 / timed_steps(infer, args.infer_batch, args.seconds, sync)
+    res["infer_ms_per_image"] = 1e3 / max(timed_steps(infer, args.infer_batch, args.seconds / args.rounds, sync)
+                                          for _ in range(args.rounds))
     return res
 
 
@@ -154,7 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--infer-batch", type=int, default=64)
     p.add_argument("--views", type=int, default=2048, help="views in the benchmark store")
-    p.add_argument("--seconds", type=float, default=6.0, help="per measurement")
+    p.add_argument("--seconds", type=float, default=6.0, help="per measurement, all rounds together")
+    p.add_argument("--rounds", type=int, default=3, help="turns of the measurements (each keeps its best)")
     p.add_argument("--device", default="auto")
     p.add_argument("--amp", default="auto", choices=("auto", "bf16", "fp16", "off"))
     p.add_argument("--channels-last", type=lambda s: s.lower() in ("1", "true", "yes"), default=None)
@@ -168,16 +180,16 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from learn.train import resolve_device, set_threads
+    from learn.train import auto_threads, resolve_device, set_threads
 
     device = resolve_device(args.device)
     if device.type == "cpu":
-        set_threads(args.threads)
+        set_threads(args.threads or auto_threads())
     else:
         torch.backends.cudnn.benchmark = True
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu x{torch.get_num_threads()}"
-    info = {"device": name,
-            "torch": torch.__version__, "amp": args.amp, "input": args.input}
+    info = {"device": name, "torch": torch.__version__, "amp": args.amp, "input": args.input,
+            "load_avg_1min": round(os.getloadavg()[0], 2), "cores": os.cpu_count()}
     print(json.dumps(info))
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

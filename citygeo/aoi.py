@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -27,8 +28,8 @@ import shapely
 from pyproj import CRS
 
 from citygeo.bundle import AOI_JSON, BUILDINGS, MESH_NPZ, MESH_PLY, POSES, Mesh, atomic_dir, write_json
-from citygeo.city import City, SurfaceClass
-from citygeo.crs import CRS_HINT, crs_label, from_wgs84, parse_crs, to_wgs84
+from citygeo.city import City, SurfaceClass, skipped_note
+from citygeo.crs import CRS_HINT, check_metric, crs_label, from_wgs84, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError, CRSError
 from citygeo.grid import pose_grid
 from citygeo.settings import DEFAULT_MARGIN_M, GridSpec, get_preset
@@ -56,6 +57,7 @@ def load_sources(sources: list[Path], crs: str | CRS | None = None) -> City:
             b.attributes.setdefault("source_file", p.name)
         if c.crs is None:
             raise CRSError(f"{p}: the file declares no coordinate reference system; {CRS_HINT}")
+        check_metric(c.crs, str(p))
         if target is not None and not c.crs.equals(target):
             raise CRSError(f"{p}: its CRS {crs_label(c.crs)} differs from {crs_label(target)}; load sources "
                            "of one CRS together, or pass --crs to read them all as one")
@@ -91,6 +93,16 @@ def parse_pair(text: str, what: str) -> tuple[float, float]:
     return a, b
 
 
+def check_output(out: str | Path) -> None:
+    """Refuse an output path that holds something other than an AOI bundle (it would be replaced whole)."""
+    out = Path(out)
+    if out.is_dir() and any(out.iterdir()) and not (out / AOI_JSON).is_file():
+        raise CityGeoError(f"{out}: a non-empty folder that is not an AOI bundle; the bundle replaces the whole "
+                           "folder, so choose a new one (or remove it)")
+    if out.exists() and not out.is_dir():
+        raise CityGeoError(f"{out}: exists and is not a folder; choose another output path")
+
+
 def build_aoi(
     sources: list[str | Path],
     out: str | Path,
@@ -114,6 +126,7 @@ def build_aoi(
     Grid parameters default to the preset's.
     """
     t0 = time.perf_counter()
+    check_output(out)
     if (center is None) == (center_xy is None):
         raise CityGeoError("give the AOI centre either as --center LAT,LON or as --center-xy X,Y")
     if terrain not in ("flat", "keep"):
@@ -129,7 +142,10 @@ def build_aoi(
     paths = [Path(p) for p in sources]
     city = load_sources(paths, crs)
     if not city.buildings:
-        raise CityGeoError(f"no buildings in {', '.join(map(str, paths))}")
+        skipped: Counter[str] = Counter()
+        for src in city.sources:
+            skipped.update(src.skipped)
+        raise CityGeoError(f"no buildings in {', '.join(map(str, paths))}{skipped_note(skipped)}")
 
     if center is not None:
         lat, lon = center
@@ -156,6 +172,7 @@ def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], s
     ``sources`` are the ``aoi.json`` source entries; ``extra`` keys are added to ``aoi.json``.
     """
     t0 = time.perf_counter() if t0 is None else t0
+    check_output(out)
     cx, cy = center if center is not None else (origin[0] + size[0] / 2, origin[1] + size[1] / 2)
     box = shapely.box(origin[0], origin[1], origin[0] + size[0], origin[1] + size[1])
     extent = city.extent()
@@ -299,7 +316,8 @@ def _local_mesh(city: City, origin: tuple[float, float], size: tuple[float, floa
 
 def _terrain_mesh(city: City, centre: tuple[float, float], half: float, z_ref: float,
                   origin: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, Any]:
-    """A ground TIN on a 10 m lattice, interpolated from the buildings' ground heights."""
+    """A ground TIN (10 m lattice, or 401 x 401 points when wider than 4 km: the usual case with the 5 km
+    ground extent), interpolated from the buildings' ground heights."""
     from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
 
     pts = np.array([b.footprint.representative_point().coords[0] for b in city.buildings])

@@ -181,6 +181,12 @@ class City:
         }
 
 
+def skipped_note(skipped: dict[str, int] | Counter[str]) -> str:
+    """`` (skipped: reason n, ...)`` for error messages; empty when nothing was skipped."""
+    items = [f"{k} {v}" for k, v in sorted(skipped.items()) if v]
+    return f" (skipped: {', '.join(items)})" if items else ""
+
+
 class CityBuilder:
     """Collects a loader's buildings and polygons and turns them into a :class:`City`.
 

@@ -49,6 +49,7 @@ from scipy.sparse.csgraph import connected_components
 from shapely.geometry import Polygon
 
 from citygeo.city import City, SurfaceClass
+from citygeo.errors import CityGeoError
 
 SCALE = 0.001
 PLANAR_TOL = 0.01  # m: surfaces written are flat within this (readers check 0.1 m)
@@ -470,12 +471,19 @@ def cityjson_dict(city: City, lod: str = "1") -> dict[str, Any]:
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
+    """Write to a temporary sibling, then rename (mode as ``open`` would give it, not mkstemp's 0600)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise CityGeoError(f"{path}: cannot write there ({exc.strerror or exc})") from exc
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

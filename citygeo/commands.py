@@ -53,7 +53,8 @@ def add_aoi_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pitch", metavar="START:STOP:STEP", help="pitch values in degrees, e.g. 0:15:3 or 0,6,12")
     p.add_argument("--margin", type=float, default=DEFAULT_MARGIN_M,
                    help=f"keep buildings this far outside the AOI (default {DEFAULT_MARGIN_M:g} m)")
-    p.add_argument("--crs", help="CRS of the sources where they declare none; also the CRS for OSM extrusion")
+    p.add_argument("--crs", help="CRS of the sources (where they declare none; overrides a declared one); "
+                   "also the metric CRS OSM and footprints are extruded to")
     p.add_argument("--terrain", choices=("flat", "keep"), default="flat",
                    help="flat: every building on one ground plane (default); keep: absolute heights")
     p.add_argument("--camera-height", type=float, help="camera height above ground (default 1.7 m)")

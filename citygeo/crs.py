@@ -46,6 +46,20 @@ def _horizontal(crs: CRS) -> CRS:
     return crs
 
 
+def check_metric(crs: CRS | None, what: str = "") -> None:
+    """Raise :class:`CRSError` unless ``crs`` is a projected CRS in metres (``what`` prefixes the message)."""
+    pre = f"{what}: " if what else ""
+    if crs is None:
+        raise CRSError(f"{pre}no coordinate reference system; {CRS_HINT}")
+    if crs.is_geographic or not crs.is_projected:
+        raise CRSError(f"{pre}{crs_label(crs)} is a geographic CRS (degrees); citygeo needs a projected CRS in "
+                       "metres: pass one with --crs (e.g. the local UTM zone, --crs EPSG:25833)")
+    units = {a.unit_name for a in crs.axis_info[:2]}
+    if not units <= {"metre", "meter", "m"}:
+        raise CRSError(f"{pre}{crs_label(crs)} is not in metres ({', '.join(sorted(units))}); "
+                       "pass a metric CRS with --crs")
+
+
 def crs_label(crs: CRS | None) -> str | None:
     """Short name of a CRS, ``EPSG:25833`` where it has an EPSG code."""
     if crs is None:

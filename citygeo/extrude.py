@@ -119,10 +119,10 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from shapely.geometry import MultiPolygon, Polygon
 
-from citygeo.city import City, CityBuilder, SurfaceClass
+from citygeo.city import City, CityBuilder, SurfaceClass, skipped_note
 from citygeo.cityjson_write import cross_rows, facet_surfaces, planar_pieces, write_cityjson, write_glb
-from citygeo.crs import CRS_HINT, crs_label, parse_crs, utm_crs
-from citygeo.errors import CityGeoError, CRSError
+from citygeo.crs import CRS_HINT, check_metric, crs_label, parse_crs, utm_crs
+from citygeo.errors import CityGeoError, CRSError, SourceError
 from citygeo.facets import ANGLE_TOL_DEG, MIN_AREA, WELD
 from citygeo.sources.osm import TAG_KEYS, polygonal, repair
 
@@ -143,6 +143,7 @@ PLANAR_TOL = 1e-3  # m: a merged polygon handed to the builder must be this flat
 WALL_NZ = 1e-3  # |normal z| below this: a wall (extruded walls are exactly vertical)
 
 OSM_SUFFIXES = (".osm", ".pbf", ".o5m", ".opl", ".osc")
+MODEL_SUFFIXES = (".gml", ".xml", ".citygml", ".obj", ".city.json", ".cityjson", ".jsonl")  # not extruded
 
 
 @dataclass
@@ -159,6 +160,19 @@ class HeightRules:
     remainder_min_fraction: float = 0.1
     remainder_min_area: float = 10.0
     sliver_width: float = 0.5
+
+    def __post_init__(self) -> None:
+        checks = {"level_height": (self.level_height > 0, "> 0 m"),
+                  "fallback_levels": (self.fallback_levels > 0, "> 0"),
+                  "roof_level_height": (self.roof_level >= 0, ">= 0 m"),
+                  "remainder_min_area": (self.remainder_min_area >= 0, ">= 0 m²"),
+                  "sliver_width": (self.sliver_width >= 0, ">= 0 m"),
+                  "part_min_overlap": (0 <= self.part_min_overlap <= 1, "within 0..1"),
+                  "remainder_min_fraction": (0 <= self.remainder_min_fraction <= 1, "within 0..1")}
+        for name, (ok, rule) in checks.items():
+            value = getattr(self, name)
+            if not ok or not math.isfinite(value if value is not None else 0.0):
+                raise CityGeoError(f"bad {name.replace('_', ' ')} {value!r}: must be {rule}")
 
     @property
     def roof_level(self) -> float:
@@ -298,10 +312,13 @@ def building_heights(gdf: pd.DataFrame, rules: HeightRules | None = None) -> pd.
 
 
 # -- CRS -----------------------------------------------------------------------------------------------
-def choose_crs(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None) -> CRS:
-    """The metric CRS to extrude in: ``crs`` if given, the data's own if projected, else local UTM."""
+def choose_crs(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, what: str = "") -> CRS:
+    """The metric CRS to extrude in: ``crs`` if given, the data's own if projected, else local UTM.
+
+    ``what`` (the source) prefixes error messages.
+    """
     if gdf.crs is None:
-        raise CRSError(f"the footprints have no coordinate reference system; {CRS_HINT}")
+        raise CRSError(f"{what or 'the footprints'}: no coordinate reference system; {CRS_HINT}")
     if crs is not None:
         target = parse_crs(crs)
     elif gdf.crs.is_projected:
@@ -309,21 +326,10 @@ def choose_crs(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None) -> CRS:
     else:
         minx, miny, maxx, maxy = gdf.to_crs("EPSG:4326").total_bounds
         if not np.isfinite([minx, miny, maxx, maxy]).all():
-            raise CityGeoError("no geometry to choose a UTM zone from")
+            raise CityGeoError(f"{what or 'the footprints'}: no geometry to choose a UTM zone from")
         target = utm_crs((minx + maxx) / 2, (miny + maxy) / 2)
-    check_metric(target)
+    check_metric(target, what)
     return target  # type: ignore[return-value]
-
-
-def check_metric(crs: CRS | None) -> None:
-    if crs is None:
-        raise CRSError(f"no coordinate reference system; {CRS_HINT}")
-    if crs.is_geographic or not crs.is_projected:
-        raise CRSError(f"{crs_label(crs)} is a geographic CRS (degrees); extrusion needs a projected CRS "
-                       "in metres, e.g. the local UTM zone (the default) or --crs EPSG:25833")
-    units = {a.unit_name for a in crs.axis_info[:2]}
-    if not units <= {"metre", "meter", "m"}:
-        raise CRSError(f"{crs_label(crs)} is not in metres ({', '.join(sorted(units))}); pass a metric CRS")
 
 
 # -- geometry ------------------------------------------------------------------------------------------
@@ -519,9 +525,9 @@ def extrude(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, rules: HeightRu
     attrs = dict(gdf.attrs)
     source_path = source_path or str(attrs.get("source", ""))
     if not len(gdf) or gdf.geometry.is_empty.all():
-        raise CityGeoError(f"no buildings in {source_path or 'the input'}")
-    target = choose_crs(gdf, crs)
-    builder = CityBuilder(source_path, str(attrs.get("format", "footprints")), None)
+        raise CityGeoError(f"no buildings in {source_path or 'the input'}{skipped_note(attrs.get('skipped') or {})}")
+    target = choose_crs(gdf, crs, source_path)
+    builder = CityBuilder(source_path, str(attrs.get("format", "footprints")), attrs.get("version"))
     builder.crs = target
     builder.crs_name = crs_label(target)
     for reason, n in (attrs.get("skipped") or {}).items():
@@ -698,7 +704,7 @@ def extrude(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, rules: HeightRu
         builder.counts[f"height_rule:{rule}"] = n
     city = builder.build()
     if not city.buildings:
-        raise CityGeoError(f"no buildings in {source_path or 'the input'}")
+        raise CityGeoError(f"no buildings in {source_path or 'the input'}{skipped_note(city.sources[0].skipped)}")
     return city
 
 
@@ -737,11 +743,15 @@ def is_osm_file(path: Path) -> bool:
 
 
 def read_buildings(path: Path, crs: str | None = None) -> gpd.GeoDataFrame:
-    """OSM buildings or footprints, by file name."""
+    """OSM buildings or footprints, by file name (3D city models are refused: they need no extrusion)."""
     if is_osm_file(Path(path)):
         from citygeo.sources.osm import read_osm_buildings
 
         return read_osm_buildings(path)
+    if Path(path).name.lower().removesuffix(".gz").endswith(MODEL_SUFFIXES):
+        raise SourceError(path, "a 3D city model, not footprints: citygeo extrude reads OSM and footprint "
+                                "files (.osm, .osm.pbf, .geojson, .gpkg, .parquet); give this file to citygeo aoi "
+                                "directly")
     from citygeo.sources.footprints import read_footprints
 
     return read_footprints(path, crs=crs)

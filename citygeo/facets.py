@@ -72,6 +72,16 @@ def plane_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return u, v
 
 
+def _fitted_normal(ring: np.ndarray) -> np.ndarray | None:
+    """Unit normal of the least-squares plane of a ring's points; None when they are (nearly) collinear."""
+    if len(ring) < 3:
+        return None
+    _, sv, vt = np.linalg.svd(ring - ring.mean(axis=0), full_matrices=False)
+    if len(sv) < 3 or sv[1] / np.sqrt(len(ring)) < WELD:
+        return None
+    return vt[2] / np.linalg.norm(vt[2])
+
+
 def triangulate_polygons(polygons: list[list[np.ndarray]], planarity_tol: float = 0.1) -> Triangulation:
     """Validate, repair and triangulate planar 3D polygons (each: exterior ring, then holes)."""
     skipped: Counter = Counter()
@@ -89,10 +99,15 @@ def triangulate_polygons(polygons: list[list[np.ndarray]], planarity_tol: float 
         ext = rings[0]
         nvec = newell_normal(ext)
         nlen = np.linalg.norm(nvec)
-        if nlen < 2 * MIN_AREA:
-            skipped["degenerate_polygon"] += 1
-            continue
-        n = nvec / nlen
+        if nlen >= 2 * MIN_AREA:
+            n = nvec / nlen
+        else:
+            # No net area: collinear points, or a ring that crosses itself symmetrically (a bow tie from
+            # swapped vertices). The latter still spans a plane: take the least-squares one and repair below.
+            n = _fitted_normal(ext)
+            if n is None:
+                skipped["degenerate_polygon"] += 1
+                continue
         centre = ext.mean(axis=0)
         pts = np.concatenate(rings)
         if np.abs((pts - centre) @ n).max() > planarity_tol:

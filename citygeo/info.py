@@ -9,16 +9,23 @@ from typing import Any
 
 from pyproj import CRS
 
+from citygeo.city import skipped_note
 from citygeo.crs import crs_label, to_wgs84
+from citygeo.errors import SourceError
 
 
 def file_info(path: str | Path, crs: str | CRS | None = None) -> dict[str, Any]:
-    """Format, version, CRS, counts, extent (model CRS and WGS84) and what was skipped and why."""
+    """Format, version, CRS, counts, extent (model CRS and WGS84) and what was skipped and why.
+
+    A file that yields no building is an error (:class:`SourceError`) that says what was skipped.
+    """
     from citygeo.sources import load_city
 
     t0 = time.perf_counter()
     city = load_city(path, crs=crs)
     src = city.sources[0]
+    if not city.buildings:
+        raise SourceError(path, f"no buildings found{skipped_note(src.skipped)}")
     extent = [round(v, 3) for v in city.extent()] if city.buildings else None
     extent_wgs84 = None
     if extent and city.crs is not None:

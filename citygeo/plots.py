@@ -57,10 +57,11 @@ def sampling_map(buildings: Any, poses: pd.DataFrame, meta: dict[str, Any], out:
                    marker=marker, lw=0, zorder=3, label=f"{split} valid ({int(ok.sum())})")
         ax.scatter(s.loc[~ok, "x"], s.loc[~ok, "y"], s=base * 0.6, c=bad_c, marker="x" if split == "train" else "+",
                    lw=1, zorder=3, label=f"{split} invalid ({int((~ok).sum())})")
-    ax.legend(loc="upper right", fontsize=7, framealpha=0.9)
+    # below the axes, so it never hides positions
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=4, fontsize=7, frameon=False)
     fig.tight_layout()
     out = Path(out)
-    fig.savefig(out)
+    fig.savefig(out, bbox_inches="tight")
     import matplotlib.pyplot as plt
 
     plt.close(fig)
@@ -71,4 +72,4 @@ def _title(meta: dict[str, Any], poses: pd.DataFrame) -> str:
     g = meta["grid"]
     w, h = meta["size"]
     return (f"Sampling positions: {w:g}x{h:g} m AOI, step {g['step']:g} m, yaw step {g['yaw_step']:g}°, "
-            f"{len(g['pitch'])} pitches - {int(poses['valid'].sum())} of {len(poses)} poses valid")
+            f"{len(g['pitch'])} pitches\n{int(poses['valid'].sum())} of {len(poses)} poses valid")

@@ -54,7 +54,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     p.add_argument("--cache", choices=("auto", "on", "off"), default="auto",
                    help="keep the images in memory (auto: when they take at most a third of free memory)")
     p.add_argument("--workers", type=int, default=None, help="data loader worker processes")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: all cores)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: the cores other processes leave free)")
     p.add_argument("--init", default=None, help="checkpoint or run folder to start from (transfer learning)")
     p.add_argument("--resume", action="store_true", help="continue the run in the folder from its last epoch")
     p.add_argument("--monitor-views", type=int, default=512, help="views scored each epoch for the curves")
@@ -62,6 +63,10 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     p.add_argument("--stop-after", type=int, default=None, help="stop after N epochs (resume later)")
     p.add_argument("--eval", dest="evaluate", action="store_true",
                    help="evaluate after training (the run's own split)")
+    p.add_argument("--ddp", type=int, default=None, metavar="N",
+                   help="train with DistributedDataParallel on N processes of this machine (runs torchrun; "
+                        "--batch-size stays the global batch). Across machines start `torchrun ... -m "
+                        "learn.train` on each (see docs/scale-out.md)")
     return p
 
 
@@ -77,9 +82,21 @@ def train_config(args: argparse.Namespace) -> dict:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from learn import train
+    from learn import ddp, train
 
-    result = train.main(train.TrainConfig.from_dict(train_config(args)))
+    cfg = train_config(args)
+    if getattr(args, "ddp", None) is not None and not ddp.launched_by_torchrun():
+        status = ddp.relaunch(args.ddp, ddp.train_argv(cfg))
+        if status != 0:
+            return status
+        if getattr(args, "evaluate", False) and cfg.get("stop_after") is None:
+            from learn import evaluate
+
+            _print_metrics(evaluate.main(cfg["run_dir"], device=args.device))
+        return 0
+    result = train.main(train.TrainConfig.from_dict(cfg))
+    if not ddp.is_rank_zero():
+        return 0
     last = result.history[-1] if result.history else {}
     print(f"{result.run_dir}: {result.epochs_done}/{result.epochs} epochs in {result.seconds:.0f} s"
           + (f", {result.images_per_s:.0f} images/s" if result.images_per_s else "")

@@ -218,6 +218,29 @@ def torchrun_command(nproc: int, module_args: list[str]) -> list[str]:
     return [*launcher, "--standalone", f"--nproc-per-node={nproc}", "-m", "learn.train", *module_args]
 
 
+def is_rank_zero() -> bool:
+    """Whether this process is rank 0 of its job (or not in a launched job at all)."""
+    return os.environ.get("RANK", "0") == "0"
+
+
+FLAGS_TRUE = {"compile": "--compile", "resume": "--resume"}
+
+
+def train_argv(cfg: dict[str, Any]) -> list[str]:
+    """``python -m learn.train`` arguments that parse back to the training settings ``cfg``."""
+    argv = [str(cfg["dataset"]), "-o", str(cfg["run_dir"])]
+    for key, value in cfg.items():
+        if key in ("dataset", "run_dir") or value is None:
+            continue
+        if key in FLAGS_TRUE:
+            argv += [FLAGS_TRUE[key]] if value else []
+        elif key == "progress":
+            argv += [] if value else ["--no-progress"]
+        else:
+            argv += [f"--{key.replace('_', '-')}", str(value)]
+    return argv
+
+
 def relaunch(nproc: int, module_args: list[str]) -> int:
     """Run ``python -m learn.train ARGS`` under torchrun with ``nproc`` processes here; its exit status."""
     if nproc < 1:

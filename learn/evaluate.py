@@ -8,8 +8,8 @@ task-C figures. The default split is the run's own task's (A, B: train; C: test)
 
 Writes into the run folder:
 
-``metrics_<split>.json``  the figures (below), and ``metrics.json`` too when the split is the run's own
-    task's. Keys: task, split, n, 1nn, 3nn, D<1_2d, D<3_2d, D<1_4d, D<3_4d, xy_err_mean_m,
+``metrics.json``  the evaluation just done (whatever its split), and ``metrics_<split>.json`` the
+    latest of each split. Keys: task, split, n, 1nn, 3nn, D<1_2d, D<3_2d, D<1_4d, D<3_4d, xy_err_mean_m,
     xy_err_median_m, yaw_err_mean_deg, yaw_err_median_deg, pitch_err_mean_deg, pitch_err_median_deg,
     inference_ms_per_image (the model alone, batches of ``batch_size``), images_per_s (reading included),
     ``by_role`` (the same figures for the ``fit`` and ``val`` training views), ``baseline`` (the figures of
@@ -85,7 +85,7 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
     from learn import data as D
     from learn.labels import LabelCodec
     from learn.metrics import Grid, NearestGridPose, per_view, summarize
-    from learn.train import amp_dtype, predict, resolve_device, set_threads
+    from learn.train import amp_dtype, auto_threads, predict, resolve_device, set_threads
     from render.store import open_dataset
 
     run_dir = Path(run_dir)
@@ -96,7 +96,7 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
         raise CityGeoError(f"unknown split {split!r}; use train or test")
     dev = resolve_device(device)
     if dev.type == "cpu":
-        set_threads(cfg.get("threads"))
+        set_threads(auto_threads())
     ds = open_dataset(_dataset_path(cfg, dataset))
     channels = tuple(cfg["channels"])
     D.check_channels(ds, "+".join(channels))
@@ -174,8 +174,7 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
         from learn.train import write_json
 
         write_json(run_dir / f"metrics_{split}.json", metrics)
-        if task == run_task:
-            write_json(run_dir / "metrics.json", metrics)
+        write_json(run_dir / "metrics.json", metrics)
         _merge_predictions(run_dir / "predictions.parquet", rows, split)
     return metrics
 
@@ -200,6 +199,8 @@ def _merge_predictions(path: Path, rows: pd.DataFrame, split: str) -> None:
     import os
     import tempfile
 
+    from learn.train import publish
+
     if path.is_file():
         old = pd.read_parquet(path)
         old = old[old["split"] != split]
@@ -208,7 +209,7 @@ def _merge_predictions(path: Path, rows: pd.DataFrame, split: str) -> None:
     os.close(fd)
     try:
         rows.to_parquet(tmp, index=False)
-        os.replace(tmp, path)
+        publish(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

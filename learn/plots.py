@@ -120,6 +120,12 @@ def distinctiveness_map(pred: pd.DataFrame, aoi: dict[str, Any], out: Path, meas
                    interpolation="nearest", zorder=1)
     if footprints is not None and len(footprints):
         footprints.plot(ax=ax, facecolor="white", edgecolor="0.35", linewidth=0.4, zorder=2)
+    if nx * ny <= 400:  # small grids: each position's share and view count written in its cell
+        for r in shares.itertuples():
+            cx, cy = x0 + off + r.ix * step, y0 + off + r.iy * step
+            ax.text(cx, cy, f"{r.share:.2f}\n{r.n}", ha="center", va="center", zorder=4,
+                    fontsize=max(5.0, min(9.0, 90.0 / max(nx, ny))), color="k",
+                    bbox={"boxstyle": "round,pad=0.15", "facecolor": "w", "alpha": 0.6, "lw": 0})
     ax.plot([x0, x0 + w, x0 + w, x0, x0], [y0, y0, y0 + h, y0 + h, y0], color="k", lw=0.8, ls="--", zorder=3)
     pad = 0.6 * step
     ax.set_xlim(min(extent[0], x0) - pad, max(extent[1], x0 + w) + pad)
@@ -132,7 +138,8 @@ def distinctiveness_map(pred: pd.DataFrame, aoi: dict[str, Any], out: Path, meas
     cb.set_label(f"share of a position's views localized correctly ({measure})")
     overall = float(np.mean(correct(pred, measure)))
     ax.set_title((title + "\n" if title else "") + f"{measure} over {len(pred)} {split} views: {overall:.3f}; "
-                 f"grey: no valid view", fontsize=9)
+                 "cells: share, number of views; grey: no valid view;\nwhite: buildings; dashed: the AOI "
+                 "(training positions on and inside it)", fontsize=9)
     if note:
         ax.text(0.01, 0.01, note, transform=ax.transAxes, fontsize=7, color="w", va="bottom",
                 bbox={"facecolor": "0.1", "alpha": 0.7, "lw": 0})

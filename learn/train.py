@@ -21,6 +21,9 @@ Run folder::
 
 ``resume=True`` continues from ``last.pt``; the epoch order of the data is fixed by (seed, epoch), so a
 resumed run ends with the same weights as an uninterrupted one on the CPU.
+
+Under ``torchrun`` (or ``citygeo train --ddp N``) the same function trains with DistributedDataParallel:
+each process takes its share of every global batch, rank 0 alone writes the run folder; see :mod:`learn.ddp`.
 """
 
 from __future__ import annotations
@@ -76,7 +79,7 @@ class TrainConfig:
     compile: bool = False  # torch.compile the model (CUDA)
     cache: str = "auto"  # keep the images in memory: auto | on | off
     workers: int | None = None  # loader worker processes; None: 0 on the CPU, up to 8 on CUDA
-    threads: int | None = None  # torch CPU threads; None: all cores
+    threads: int | None = None  # torch CPU threads; None: the free cores (auto_threads), kept on --resume
     init: str | None = None  # checkpoint or run folder to start from (transfer to another AOI)
     resume: bool = False
     monitor_views: int = 512  # views of the fit set (and of the test set) scored each epoch
@@ -134,10 +137,38 @@ def resolve_device(name: str) -> Any:
     raise CityGeoError(f"unknown device {name!r}; use auto, cpu or cuda")
 
 
+def cpu_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def auto_threads(samples: int = 5) -> int:
+    """Torch CPU threads for a run: the cores not kept busy by other processes right now (at least 1).
+
+    On a shared machine torch's OpenMP threads thrash when there are more runnable threads than cores
+    (measured on 2 cores with other jobs running: 1 thread 190-420 images/s, 2 threads 7-105). The
+    count of runnable tasks is sampled from ``/proc/loadavg`` (instantaneous, unlike the load average);
+    where that is not readable, all cores.
+    """
+    cores = cpu_cores()
+    seen = []
+    for i in range(samples):
+        try:
+            with open("/proc/loadavg") as f:
+                seen.append(int(f.read().split()[3].split("/")[0]) - 1)  # minus this process
+        except (OSError, ValueError, IndexError):
+            return cores
+        if i + 1 < samples:
+            time.sleep(0.01)
+    return max(1, min(cores, cores - int(np.median(seen))))
+
+
 def set_threads(threads: int | None) -> None:
     import torch
 
-    n = threads or os.cpu_count() or 1
+    n = threads or cpu_cores()
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
 
@@ -171,10 +202,18 @@ def atomic_save(obj: Any, path: Path) -> None:
     os.close(fd)
     try:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
+        publish(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def publish(tmp: str | Path, path: Path) -> None:
+    """Rename a finished temporary file onto ``path`` with the usual permissions (mkstemp's are 0600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(tmp, 0o666 & ~mask)
+    os.replace(tmp, path)
 
 
 def write_json(path: Path, obj: Any) -> None:
@@ -473,12 +512,14 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     import torch
 
     from learn import data as D
+    from learn import ddp
     from learn.models import build_model, count_parameters
 
     t_start = time.perf_counter()
     cfg = config if isinstance(config, TrainConfig) else TrainConfig.from_dict(dict(config))
     cfg = TrainConfig(**asdict(cfg))  # never change the caller's object
-    device = resolve_device(cfg.device)
+    dist = ddp.init(cfg.device)  # one process unless launched by torchrun
+    device = resolve_device(ddp.device_for(dist, cfg.device))
     cfg = resolve(cfg, device)
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -494,15 +535,19 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
         if changed:
             raise CityGeoError(f"--resume {run_dir}: settings differ from the saved run ("
                                + ", ".join(f"{k}: {old.get(k)} → {getattr(cfg, k)}" for k in changed) + ")")
-    set_threads(cfg.threads if device.type == "cpu" else None)
+    if device.type == "cpu":  # the thread count changes float sums: a resumed run keeps its count
+        old_threads = resume_ckpt.get("config", {}).get("threads") if resume_ckpt is not None else None
+        cfg.threads = ddp.cpu_threads(dist, cfg.threads or old_threads) or auto_threads()
+        set_threads(cfg.threads)
     prep = prepare(cfg, run_dir)
+    dist.barrier()  # every rank has read the run folder before rank 0 writes to it
     amp = amp_dtype(cfg.amp, device)
 
     n_bytes = D.LeanViews.estimate_bytes(len(prep.views), prep.channels, prep.hw)
     cache = D.should_cache(cfg.cache, n_bytes)
     labels = prep.labels
     train_all = D.LeanViews(prep.ds, prep.views["view"].to_numpy(), labels, prep.channels, prep.factor,
-                            cache=cache, progress=cfg.progress)
+                            cache=cache, progress=cfg.progress and dist.is_main)
     fit_idx = np.flatnonzero(prep.views["role"].to_numpy() == "fit")
     fit_ds = _Indexed(train_all, fit_idx)
     test_ds = test_true = None
@@ -527,7 +572,8 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     model.to(device)
     if cfg.channels_last:
         model.to(memory_format=torch.channels_last)
-    fwd = torch.compile(model) if cfg.compile else model
+    fwd = dist.wrap(model, device)  # DistributedDataParallel in a DDP job; ``model`` holds the weights
+    fwd = torch.compile(fwd) if cfg.compile else fwd
     chunk_of = None if cache else train_all.chunk_of[fit_idx]
     steps = len(D.batch_plan(len(fit_idx), cfg.batch_size, cfg.seed, 0, chunk_of=chunk_of))
     opt, sched = build_optimizer(cfg, model, steps)
@@ -556,15 +602,19 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
                   "steps_per_epoch": steps, "aoi": prep.ds.meta["aoi"], "aoi_dir": prep.ds.meta.get("aoi_dir"),
                   "dataset_abs": str(Path(cfg.dataset).resolve()), "init_from": init_from,
                   "versions": _versions(), "command": " ".join(sys.argv)}
-    write_json(run_dir / "config.json", config_doc)
-    if not (run_dir / "views.parquet").is_file() or resume_ckpt is None:
-        prep.views.to_parquet(run_dir / "views.parquet")
-    _write_history(run_dir, history)
+    if dist.enabled:
+        config_doc["ddp"] = {"world_size": dist.world, "backend": dist.backend,
+                             "batch_per_rank": cfg.batch_size / dist.world}
+    if dist.is_main:
+        write_json(run_dir / "config.json", config_doc)
+        if not (run_dir / "views.parquet").is_file() or resume_ckpt is None:
+            prep.views.to_parquet(run_dir / "views.parquet")
+        _write_history(run_dir, history)
 
     ckpt_common = {"arch": cfg.arch, "channels": list(prep.channels), "orientation": cfg.orientation,
                    "image_hw": list(prep.hw), "aoi": {k: prep.ds.meta["aoi"][k] for k in ("origin", "size")},
                    "task": cfg.task, "config": asdict(cfg), "init_from": init_from}
-    log = _Log(True)
+    log = _Log(dist.is_main)
     log(f"{cfg.task}: {cfg.arch} ({n_params / 1e6:.2f} M params) on {device}, input {'+'.join(prep.channels)} "
         f"{prep.hw[1]}x{prep.hw[0]}, {len(fit_idx)} fit / {len(prep.views) - len(fit_idx)} val views"
         f"{' (cached)' if cache else ''}, {steps} steps/epoch"
@@ -574,11 +624,14 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     for epoch in range(start_epoch, end_epoch):
         model.train()
         plan = D.batch_plan(len(fit_idx), cfg.batch_size, cfg.seed, epoch, chunk_of=chunk_of)
-        bar = _bar(cfg.progress, len(plan), f"epoch {epoch + 1}/{cfg.epochs}")
+        weights = None
+        if dist.enabled:  # this rank's share of each global batch, and its loss weight
+            plan, weights = dist.shard_plan(plan)
+        bar = _bar(cfg.progress and dist.is_main, len(plan), f"epoch {epoch + 1}/{cfg.epochs}")
         sums = np.zeros(3)
         seen = 0
         t0 = time.perf_counter()
-        for x, y, _ in batches(fit_ds, plan, cfg.workers, device.type == "cuda"):
+        for step, (x, y, _) in enumerate(batches(fit_ds, plan, cfg.workers, device.type == "cuda")):
             x = x.to(device, non_blocking=True)
             y = y.to(device, non_blocking=True)
             if cfg.channels_last:
@@ -587,7 +640,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
                 out = fwd(x)
             total, lp, lo = pose_loss(out.float(), y, cfg.loss, cfg.orientation_weight)
             opt.zero_grad(set_to_none=True)
-            scaler.scale(total).backward()
+            scaler.scale(total if weights is None else total * weights[step]).backward()
             scaler.step(opt)
             scaler.update()
             sched.step()
@@ -597,34 +650,42 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
             if bar is not None:
                 bar.update()
                 bar.set_postfix(loss=f"{sums[0] / seen:.4f}", img_s=f"{seen / (time.perf_counter() - t0):.0f}")
+        train_s = time.perf_counter() - t0
+        if dist.enabled:  # the whole job's losses and images/s
+            red = dist.all_reduce_sum([*sums, seen])
+            sums, seen, train_s = red[:3], int(red[3]), dist.all_reduce_max(train_s)
         if not math.isfinite(sums[0]):
             raise CityGeoError(f"training diverged in epoch {epoch + 1} (loss {sums[0]}); lower --lr")
-        train_s = time.perf_counter() - t0
         if bar is not None:
             bar.close()
         row = {"epoch": epoch + 1, "train_loss": sums[0] / seen, "train_pos_loss": sums[1] / seen,
                "train_ori_loss": sums[2] / seen, "lr": float(sched.get_last_lr()[0]),
                "images_per_s": seen / train_s, "train_s": train_s}
         t1 = time.perf_counter()
-        row.update(monitor(model, device, amp))
-        row["monitor_s"] = time.perf_counter() - t1
+        if dist.is_main:
+            row.update(monitor(model, device, amp))
+            row["monitor_s"] = time.perf_counter() - t1
+        row = dist.broadcast(row)
         val = row.get("val_loss", row["train_loss"])
         improved = val < best_val
         if improved:
             best_val, best_epoch = val, epoch + 1
         row["best_epoch"] = best_epoch
         history.append(row)
-        state = {**ckpt_common, "model": model.state_dict(), "epoch": epoch + 1, "history": history,
-                 "best_val": best_val, "best_epoch": best_epoch}
-        if improved:
-            atomic_save(state, best_path)
-        atomic_save({**state, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                     "scaler": scaler.state_dict() if scaler.is_enabled() else None}, last_path)
-        _write_history(run_dir, history)
+        if dist.is_main:
+            state = {**ckpt_common, "model": model.state_dict(), "epoch": epoch + 1, "history": history,
+                     "best_val": best_val, "best_epoch": best_epoch}
+            if improved:
+                atomic_save(state, best_path)
+            atomic_save({**state, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                         "scaler": scaler.state_dict() if scaler.is_enabled() else None}, last_path)
+            _write_history(run_dir, history)
+        dist.barrier()  # the epoch's checkpoint is on disk for every rank
         ips_all.append(row["images_per_s"])
         log(_epoch_line(row, cfg.epochs))
     epochs_done = history[-1]["epoch"] if history else 0
-    if history:
+    dist.close()
+    if history and dist.is_main:
         try:
             from learn.plots import learning_curves
 
@@ -642,7 +703,7 @@ def _write_history(run_dir: Path, history: list[dict[str, Any]]) -> None:
     with os.fdopen(fd, "w") as f:
         for row in history:
             f.write(json.dumps(row) + "\n")
-    os.replace(tmp, run_dir / "metrics.jsonl")
+    publish(tmp, run_dir / "metrics.jsonl")
 
 
 def _epoch_line(row: dict[str, Any], epochs: int) -> str:

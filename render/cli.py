@@ -4,6 +4,10 @@ Import-light: Mitsuba, Dr.Jit and zarr are imported only when a command runs.
 
 * ``citygeo render AOI_DIR -o DATASET_DIR [--variant V] [--size WxH] [--fov DEG] [--depth-far M]
   [--batch N] [--split train|test|all] [--limit N] [--shard K/N] [--resume/--no-resume]``
+* ``citygeo render AOI_DIR|TILES_DIR -o DATASET_DIR (--dask local:N | --scheduler ADDRESS) [--shards N]
+  [--retries N]``: the same on ``dask.distributed`` workers (see :mod:`render.distributed`); a tiles folder
+  (``citygeo tiles``) is rendered tile by tile (in this process without a scheduler) into one dataset;
+  several AOI folders into one dataset each, ``DATASET_DIR/<folder name>``.
 * ``citygeo render-merge SHARD_DIR... -o DATASET_DIR``: the finished shards of one AOI (``--shard 1/N``
   ... ``N/N``, same settings) into the dataset one unsharded run would have written.
 * ``citygeo sheet DATASET_DIR -o sheet.png [--n 16] [--invalid] [--seed S]``
@@ -19,7 +23,9 @@ from citygeo.errors import CityGeoError
 
 
 def add_render_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("aoi_dir", metavar="AOI_DIR", help="AOI bundle folder (from `citygeo aoi`)")
+    parser.add_argument("aoi_dir", metavar="AOI_DIR", nargs="+",
+                        help="AOI bundle folder (from `citygeo aoi`) or tiles folder (from `citygeo tiles`); "
+                             "several AOI folders are rendered in one job into DATASET_DIR/<folder name>")
     parser.add_argument("-o", "--out", required=True, metavar="DATASET_DIR", help="dataset folder to write")
     parser.add_argument("--variant", default=None,
                         help="Mitsuba variant (default: cuda_ad_rgb with a GPU, else llvm_ad_rgb, else scalar_rgb)")
@@ -39,17 +45,55 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
                         help="continue an interrupted render in DATASET_DIR (default); --no-resume starts over")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    dist = parser.add_argument_group("distributed rendering (dask.distributed)")
+    dist.add_argument("--dask", default=None, metavar="local:N",
+                      help="render on a LocalCluster of N single-threaded worker processes on this machine")
+    dist.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                      help="render on the workers of a running Dask scheduler, e.g. tcp://head:8786 (the "
+                           "workers must see the same paths)")
+    dist.add_argument("--shards", type=int, default=None, metavar="N",
+                      help="parts per tile (default: enough to keep every worker busy)")
+    dist.add_argument("--retries", type=int, default=3, metavar="N",
+                      help="times a part that fails is run again (default 3); a part whose worker dies "
+                           "goes to another worker (up to distributed.scheduler.allowed-failures)")
 
 
 def run_render(args: argparse.Namespace) -> int:
     from render.camera import parse_size
     from render.run import main, parse_shard
 
-    meta = main(args.aoi_dir, args.out, variant=args.variant,
+    if args.dask or args.scheduler or args.shards is not None or len(args.aoi_dir) > 1 or \
+            _is_tiles(args.aoi_dir[0]):
+        return _run_distributed(args)
+    meta = main(args.aoi_dir[0], args.out, variant=args.variant,
                 size=parse_size(args.size) if args.size else None, fov_deg=args.fov,
                 depth_far=args.depth_far, batch=args.batch, split=args.split, limit=args.limit,
                 shard=parse_shard(args.shard), resume=args.resume, progress=not args.quiet)
     _summary(meta, args.out)
+    return 0
+
+
+def _is_tiles(path: str) -> bool:
+    from pathlib import Path
+
+    return (Path(path) / "tiles.json").is_file()
+
+
+def _run_distributed(args: argparse.Namespace) -> int:
+    from render.camera import parse_size
+    from render.distributed import main
+
+    if args.shard:
+        raise CityGeoError("--shard K/N renders one part by hand; with --dask, --scheduler or a tiles folder "
+                           "use --shards N (parts per tile) instead")
+    meta = main(args.aoi_dir, args.out, scheduler=args.scheduler, dask=args.dask, shards=args.shards,
+                retries=args.retries, progress=not args.quiet, variant=args.variant,
+                size=parse_size(args.size) if args.size else None, fov_deg=args.fov, depth_far=args.depth_far,
+                batch=args.batch, split=args.split, limit=args.limit, resume=args.resume)
+    _summary(meta, args.out)
+    d = meta.get("distributed") or {}
+    print(json.dumps({k: d.get(k) for k in ("scheduler", "workers", "units", "render_wall_seconds",
+                                           "views_per_s_wall")}), file=sys.stderr)
     return 0
 
 

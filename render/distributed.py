@@ -1,8 +1,8 @@
 """``citygeo render --dask local:N`` / ``--scheduler tcp://HOST:8786``: rendering spread over Dask workers.
 
-**Units.** The input is an AOI bundle or a tiles folder (``citygeo tiles``). Each tile (or the one bundle)
-is cut into ``shards`` parts with :mod:`render.run`'s shard mechanism; a *unit* is one (tile, shard) and
-renders into its own part folder ``OUT/.parts/<tile>/<k>of<n>``. A unit renders into
+**Units.** The input is an AOI bundle, a tiles folder (``citygeo tiles``) or several AOI bundles. Each
+tile (or bundle) is cut into ``shards`` parts with :mod:`render.run`'s shard mechanism; a *unit* is one
+(tile, shard) and renders into its own part folder ``OUT/.parts/<tile>/<k>of<n>``. A unit renders into
 ``<part>.partial`` with the stage's chunk-level resume and renames it to ``<part>`` when finished, so a
 unit is idempotent: run again after it finished, it returns at once; run again after its worker died, it
 continues from the chunks recorded (a chunk being written is rendered again; chunks are written whole).
@@ -12,8 +12,9 @@ Views are deterministic, so a retried unit neither loses nor duplicates views.
 again) and the scheduler's ``allowed-failures`` (a unit whose worker dies, e.g. killed or out of memory,
 is given to another worker). ``dask="local:N"`` starts a ``LocalCluster`` of N single-threaded worker
 processes on this machine (the renderer of each uses ``cores / N`` threads); ``scheduler`` connects to a
-running scheduler, whose workers must see the same paths (a shared file system). With neither, the same
-units run one after another in this process.
+running scheduler, whose workers must see the same paths (a shared file system); their renderers use all
+the cores of their machine, or ``CITYGEO_RENDER_THREADS`` (set in the workers' environment). With
+neither, the same units run one after another in this process.
 
 **Merge.** The shards of each tile are merged with :func:`render.merge.merge`. A single bundle's merged
 dataset is ``OUT``. The tiles of a tiles folder are joined into one dataset ``OUT`` in tile order
@@ -21,7 +22,8 @@ dataset is ``OUT``. The tiles of a tiles folder are joined into one dataset ``OU
 frame of the whole tile grid (origin, size), and the training positions that neighbouring tiles share on
 their borders are kept once (from the first tile that has them). The final dataset is written aside and
 moved into place, which also removes ``OUT/.parts``; the result does not depend on the number of
-workers or shards (rerun with other numbers: the plan saved in ``.parts`` is kept).
+workers or shards (rerun with other numbers: the plan saved in ``.parts`` is kept). Several AOI bundles
+give one dataset each, ``OUT/<folder name>``, indexed by ``OUT/datasets.json`` (written last).
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ PARTS = ".parts"
 PLAN_JSON = "plan.json"
 DEFAULT_RETRIES = 3
 CONNECT_TIMEOUT_S = 10.0
+DATASETS_JSON = "datasets.json"
 SINGLE = "aoi"
 """The part folder name of a plain AOI bundle (tiles use their own names)."""
 
@@ -66,10 +69,21 @@ def parse_local(text: str) -> int:
     return n
 
 
-def _tiles(source: Path) -> tuple[dict[str, Any] | None, list[tuple[str, Path]]]:
-    """(tiles index or None, [(name, bundle folder)]) of an AOI bundle or a tiles folder."""
+def _tiles(source: Path | list[Path]) -> tuple[dict[str, Any] | None, list[tuple[str, Path]]]:
+    """(tiles index or None, [(name, bundle folder)]) of an AOI bundle, a tiles folder or several bundles."""
     from citygeo.tiles import is_tiles_dir, read_tiles
 
+    if isinstance(source, list):
+        named: list[tuple[str, Path]] = []
+        for p in source:
+            if is_tiles_dir(p):
+                raise CityGeoError(f"{p}: a tiles folder; render it on its own, not with other folders")
+            read_bundle(p)
+            name, k = p.resolve().name, 2
+            while name in {n for n, _ in named} or name.startswith("."):
+                name, k = f"{p.resolve().name}_{k}", k + 1
+            named.append((name, p))
+        return None, named
     if is_tiles_dir(source):
         index = read_tiles(source)
         tiles = [(t["name"], source / t["path"]) for t in index["tiles"]]
@@ -80,26 +94,30 @@ def _tiles(source: Path) -> tuple[dict[str, Any] | None, list[tuple[str, Path]]]
     return None, [(SINGLE, source)]
 
 
-def _fingerprint(source: Path, index: dict[str, Any] | None, options: dict[str, Any]) -> str:
+def _fingerprint(source: Path | list[Path], index: dict[str, Any] | None, options: dict[str, Any]) -> str:
+    paths = source if isinstance(source, list) else [source]
     if index is not None:
         ident: Any = index["params"]
     else:
-        ident = hashlib.sha256((source / AOI_JSON).read_bytes()).hexdigest()
-    blob = json.dumps({"source": str(source.resolve()), "ident": ident, "options": options}, sort_keys=True,
-                      default=str)
+        ident = [hashlib.sha256((p / AOI_JSON).read_bytes()).hexdigest() for p in paths]
+    blob = json.dumps({"source": [str(p.resolve()) for p in paths], "ident": ident, "options": options},
+                      sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _n_views(bundle: Path, split: str) -> int:
+def _n_views(bundle: Path, options: dict[str, Any]) -> int:
+    """Views a unit of ``bundle`` renders in all (its renderable poses, at most ``limit``)."""
     import pandas as pd
 
+    split, limit = options.get("split", "all"), options.get("limit")
     t = pd.read_parquet(bundle / "poses.parquet", columns=["split", "valid"])
     if split != "all":
         t = t[t["split"].astype(str) == split]
-    return int(t["valid"].sum())
+    n = int(t["valid"].sum())
+    return min(n, int(limit)) if limit else n
 
 
-def plan_units(source: Path, out: Path, options: dict[str, Any], shards: int | None, workers: int
+def plan_units(source: Path | list[Path], out: Path, options: dict[str, Any], shards: int | None, workers: int
                ) -> tuple[dict[str, Any] | None, list[dict[str, Any]], str]:
     """The units of the job (kept from an earlier run of the same job); also the tiles index and fingerprint."""
     index, tiles = _tiles(source)
@@ -114,7 +132,7 @@ def plan_units(source: Path, out: Path, options: dict[str, Any], shards: int | N
         raise CityGeoError(f"--shards {shards}: at least one part per tile")
     units = []
     for name, bundle in tiles:
-        n = max(1, min(shards, _n_views(bundle, options.get("split", "all"))))
+        n = max(1, min(shards, _n_views(bundle, options)))
         for k in range(n):
             units.append({"tile": name, "bundle": str(bundle.resolve()), "shard": [k, n],
                           "part": str((out / PARTS / name / (f"{k + 1}of{n}" if n > 1 else "full")).resolve()),
@@ -139,7 +157,7 @@ def render_unit(unit: dict[str, Any]) -> dict[str, Any]:
     done = _read_json(final / RENDER_JSON)
     if done is not None:
         return _unit_result(unit, done, cached=True)
-    threads = unit.get("threads")
+    threads = unit.get("threads") or os.environ.get("CITYGEO_RENDER_THREADS")
     if threads:
         import drjit as dr
 
@@ -270,15 +288,19 @@ def _unit_views(u: dict[str, Any]) -> int:
 
 
 # -- the stage ----------------------------------------------------------------------------------------------
-def main(source: str | Path, out_dir: str | Path, *, scheduler: str | None = None, dask: str | None = None,
-         shards: int | None = None, retries: int = DEFAULT_RETRIES, progress: bool = True,
+def main(source: str | Path | list[str | Path], out_dir: str | Path, *, scheduler: str | None = None,
+         dask: str | None = None, shards: int | None = None, retries: int = DEFAULT_RETRIES, progress: bool = True,
          variant: str | None = None, size: tuple[int, int] | None = None, fov_deg: float | None = None,
          depth_far: float | None = None, batch: int | None = None, split: str = "all",
-         limit: int | None = None, chunk_views: int | None = None, kill_marker: str | Path | None = None
-         ) -> dict[str, Any]:
+         limit: int | None = None, chunk_views: int | None = None, resume: bool = True,
+         kill_marker: str | Path | None = None) -> dict[str, Any]:
     """Render an AOI bundle or a tiles folder on Dask (or in this process); returns ``render.json``.
 
-    ``kill_marker`` is a test aid: the first unit to finish a chunk kills its worker once.
+    Several AOI bundles (a list) are rendered in one job into one dataset each, ``OUT/<folder name>``, with
+    an index ``OUT/datasets.json`` (written last); the summary it holds is returned.
+
+    ``resume=False`` discards the parts of an earlier run. ``kill_marker`` is a test aid: the first unit
+    to finish a chunk kills its worker once.
     """
     t0 = time.perf_counter()
     if scheduler and dask:
@@ -286,7 +308,15 @@ def main(source: str | Path, out_dir: str | Path, *, scheduler: str | None = Non
     if retries < 0:
         raise CityGeoError(f"--retries {retries}: zero or more")
     local = parse_local(dask) if dask else None
-    source, out = Path(source), Path(out_dir)
+    many = isinstance(source, list | tuple) and len(source) > 1
+    if isinstance(source, list | tuple):
+        if not source:
+            raise CityGeoError("no AOI folder given")
+        source = [Path(p) for p in source] if many else Path(source[0])
+    else:
+        source = Path(source)
+    out = Path(out_dir)
+    _check_out(out, resume)
     options: dict[str, Any] = {"variant": variant, "size": list(size) if size else None, "fov_deg": fov_deg,
                                "batch": batch, "split": split, "limit": limit, "chunk_views": chunk_views}
     if depth_far is not None:
@@ -294,7 +324,7 @@ def main(source: str | Path, out_dir: str | Path, *, scheduler: str | None = Non
     with _maybe_client(scheduler, local) as client:
         workers = local or (_workers(client) if client is not None else 1)
         index, units, fp = plan_units(source, out, options, shards, workers)
-        done = _read_json(out / RENDER_JSON)
+        done = _read_json(out / (DATASETS_JSON if many else RENDER_JSON)) if resume else None
         if done is not None and (done.get("distributed") or {}).get("fingerprint") == fp:
             if progress:
                 print(f"render: {out} is already rendered by this job ({done.get('views')} views)")
@@ -319,11 +349,27 @@ def main(source: str | Path, out_dir: str | Path, *, scheduler: str | None = Non
     for u in units:
         by_tile.setdefault(u["tile"], []).append(u)
     tile_dirs = [_merge_tile(out, name, us, progress) for name, us in by_tile.items()]
+    if many:
+        return _finish_many(list(by_tile), tile_dirs, out, info, t0)
     if index is None:
         meta = _finish_single(tile_dirs[0], out, info, t0)
     else:
         meta = mosaic(index, list(by_tile), tile_dirs, out, info, progress, t0)
     return meta
+
+
+def _check_out(out: Path, resume: bool) -> None:
+    """``out`` is new, or a dataset / unfinished job of ours (never replace someone's folder)."""
+    if out.exists() and not out.is_dir():
+        raise CityGeoError(f"{out}: exists and is not a folder")
+    if out.is_dir():
+        entries = {p.name for p in out.iterdir() if not (p / RENDER_JSON).is_file()}  # datasets of a list
+        if entries - {RENDER_JSON, POSES, "images.zarr", PARTS, ".render", DATASETS_JSON}:
+            raise CityGeoError(f"{out}: folder exists and is not a citygeo dataset; choose a new output folder")
+        if not resume and (out / PARTS).is_dir():
+            import shutil
+
+            shutil.rmtree(out / PARTS)
 
 
 def _workers(client: Any) -> int:
@@ -345,7 +391,7 @@ def _maybe_client(scheduler: str | None, local: int | None) -> Iterator[Any]:
 
 
 def _shard_views(u: dict[str, Any]) -> int:
-    n_total = _n_views(Path(u["bundle"]), u["options"].get("split", "all"))
+    n_total = _n_views(Path(u["bundle"]), u["options"])
     k, n = u["shard"]
     return (n_total * (k + 1)) // n - (n_total * k) // n
 
@@ -374,6 +420,27 @@ def _finish_single(dataset: Path, out: Path, info: dict[str, Any], t0: float) ->
             os.replace(item, tmp / item.name)
         write_json(tmp / RENDER_JSON, meta)
     return meta
+
+
+def _finish_many(names: list[str], datasets: list[Path], out: Path, info: dict[str, Any], t0: float
+                 ) -> dict[str, Any]:
+    """Move each bundle's dataset to ``OUT/<name>``; ``OUT/datasets.json`` indexes them."""
+    metas = [json.loads((d / RENDER_JSON).read_text()) for d in datasets]
+    total = sum(int(m["views"]) for m in metas)
+    info = {**info, "wall_seconds": round(time.perf_counter() - t0, 3),
+            "views_per_s_wall": _rate(total, info["render_wall_seconds"])}
+    summary = {"format": "citygeo-datasets", "views": total, "valid_views": sum(int(m["valid_views"]) for m in metas),
+               "seconds": round(sum(float(m.get("seconds") or 0) for m in metas), 3),
+               "variant": metas[0].get("variant"), "peak_memory_mb": max(m.get("peak_memory_mb") or 0 for m in metas),
+               "datasets": {n: {"path": n, "aoi_dir": m.get("aoi_dir"), "views": m["views"],
+                                "valid_views": m["valid_views"]} for n, m in zip(names, metas, strict=True)},
+               "distributed": info}
+    with atomic_dir(out) as tmp:
+        for name, d, m in zip(names, datasets, metas, strict=True):
+            os.replace(d, tmp / name)
+            write_json(tmp / name / RENDER_JSON, {**m, "distributed": {**info, "dataset": name}})
+        write_json(tmp / DATASETS_JSON, summary)
+    return summary
 
 
 def _rate(views: int, seconds: float) -> float | None:

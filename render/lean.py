@@ -18,10 +18,11 @@ Ids: facet ids ``0 .. F-1`` (the ground plane is one of them), sky ``F`` (see :m
 * **valid**: ``edge_count >= MIN_EDGES`` (8) and ``sky_top_fraction >= MIN_SKY_TOP`` (0.5); the reason of an
   invalid view is ``few_edges``, ``little_sky`` or both joined by ``+``.
 
-:func:`lean_numpy` is the plain reference; :func:`lean_jit` computes the same in Dr.Jit kernels on the
-tracer's output (parallel, no per-pixel numpy pass): a kernel for edges and faces, a compaction of the
-boundary pixels, and an exact pair count with a per-view hash table (scatter-min elects one key per slot,
-only the elected keys are counted there; the rare keys that lost a slot are counted exactly in numpy).
+:func:`lean_numpy` is the plain reference; :class:`JitLean` computes the same in Dr.Jit kernels on the
+tracer's output (parallel, no per-pixel numpy pass): a kernel for edges, faces and depth, a compaction of
+the pixel groups with a boundary and then of their boundary adjacencies, and an exact pair count with a
+per-view hash table (scatter-min elects one key per slot, only the elected keys are counted there; the
+rare keys that lost a slot are counted exactly in numpy).
 """
 
 from __future__ import annotations
@@ -117,8 +118,8 @@ class JitLean:
 
     A lane handles a group of ``G`` = 4 horizontally adjacent pixels (1 where the width is not a multiple
     of 4), read with packet loads; its edges, faces and depth come out packed in pixel order (4 bytes,
-    4 bytes, 4 x 16 bits), so the numpy arrays are views, not copies. The edge count runs on the groups
-    that hold a boundary only (a compaction of about 5% of them).
+    4 bytes, 4 x 16 bits), so the numpy arrays are views, not copies. The edge count runs on the boundary
+    adjacencies only, one lane each (about 120,000 of the 9.8 million adjacencies of 256 Berlin views).
     """
 
     def __init__(self, camera: Camera, sky_id: int, min_pixels: int = MIN_PIXELS,
@@ -135,6 +136,7 @@ class JitLean:
         self.wide = self.n_ids * self.n_ids >= 2**32 - 1  # pair keys need 64 bits
         self.group = 4 if camera.width % 4 == 0 else 1
         self._array4u = getattr(dr, mi.variant().split("_")[0]).ad.Array4u
+        self.host = not mi.variant().startswith("cuda")  # arrays live in host memory (numpy views)
 
     def _load(self, src: Any, index: Any, active: Any = True) -> list[Any]:
         if self.group == 4:
@@ -203,57 +205,69 @@ class JitLean:
             edges, faces, depth = edge[0], (c[0] & 1) != 0, q
         dr.eval(edges, faces, depth, anyedge)
 
-        # 2) sky in the top row, per view
-        t = dr.arange(mi.UInt32, n_views * w)
-        top = dr.gather(mi.UInt32, code, (t // w) * npix + t % w) >> 1
-        sky_top = dr.block_sum(dr.select(top == self.sky_id, mi.UInt32(1), mi.UInt32(0)), w)
+        # 2) sky in the top row, per view: few pixels, counted in numpy (on the CPU ``code`` is read in
+        # place; from a GPU only the top rows are copied)
+        if self.host:
+            top = code.numpy().reshape(n_views, npix)[:, :w]
+        else:
+            t = dr.arange(mi.UInt32, n_views * w)
+            top = dr.gather(mi.UInt32, code, (t // w) * npix + t % w).numpy().reshape(n_views, w)
+        sky_top = ((top >> 1) == self.sky_id).mean(axis=1, dtype=np.float32)
 
-        # 3) edge count on the groups with a boundary
+        # 3) edge count: the boundary adjacencies of the groups with a boundary, one lane each
         edge_count = np.zeros(n_views, np.int32)
         gi = dr.compress(anyedge)
         if dr.width(gi):
-            slots = n_views << self.table_bits
+            m, _, _, _ = self._boundary(code, gi, dr.arange(mi.UInt32, dr.width(gi) * 2 * G))
+            ai = dr.compress(m)
+            _, view, a, b = self._boundary(code, gi, ai)
+            key, slot = self._key_slot(a, b, view)
             key_t = mi.UInt64 if self.wide else mi.UInt32
-            table = dr.full(key_t, 2**64 - 1 if self.wide else 2**32 - 1, slots)
-            view, _, adj = self._adjacency(code, gi)
-            for m, a, b in adj:
-                key, slot = self._key_slot(a, b, view)
-                dr.scatter_reduce(dr.ReduceOp.Min, table, key, slot, m)
+            table = dr.full(key_t, 2**64 - 1 if self.wide else 2**32 - 1, n_views << self.table_bits)
+            dr.scatter_reduce(dr.ReduceOp.Min, table, key, slot)
             dr.eval(table)
-            count = dr.zeros(mi.UInt32, slots)
-            lose = mi.UInt32(0)
-            view, _, adj = self._adjacency(code, gi)
-            for i, (m, a, b) in enumerate(adj):
-                key, slot = self._key_slot(a, b, view)
-                win = m & (dr.gather(key_t, table, slot, m) == key)
-                dr.scatter_reduce(dr.ReduceOp.Add, count, 1, slot, win)
-                lose = lose | dr.select(m & ~win, mi.UInt32(1 << i), 0)
-            dr.eval(count, lose)
+            _, view, a, b = self._boundary(code, gi, ai)
+            key, slot = self._key_slot(a, b, view)
+            win = dr.gather(key_t, table, slot) == key
+            count = dr.zeros(mi.UInt32, n_views << self.table_bits)
+            dr.scatter_reduce(dr.ReduceOp.Add, count, 1, slot, win)
+            dr.eval(count, win)
             per_view = dr.block_sum(dr.select(count >= self.min_pixels, mi.UInt32(1), mi.UInt32(0)),
                                     1 << self.table_bits)
             edge_count += per_view.numpy().astype(np.int32)
-            self._add_losers(edge_count, lose.numpy(), gi.numpy(), code.numpy())
+            lost = ~win.numpy()
+            if lost.any():
+                self._add_losers(edge_count, ai.numpy()[lost], gi.numpy(), code.numpy())
 
         if G == 4:
             e, f, d = (edges.numpy().view(np.uint8), faces.numpy().view(np.uint8),
                        depth.numpy().view(np.uint16))
         else:
             e, f, d = edges.numpy().view(np.uint8), faces.numpy().view(np.uint8), depth.numpy()
-        return LeanBatch(e.reshape(shape), f.reshape(shape), d.reshape(shape), edge_count,
-                         (sky_top.numpy() / np.float32(w)).astype(np.float32))
+        return LeanBatch(e.reshape(shape), f.reshape(shape), d.reshape(shape), edge_count, sky_top)
 
-    def _add_losers(self, edge_count: np.ndarray, lose: np.ndarray, groups: np.ndarray,
-                    code: np.ndarray) -> None:
-        """Exact counts of the pair keys that lost their hash slot (few), added in place."""
-        hit = np.flatnonzero(lose)
-        if len(hit) == 0:
-            return
+    def _boundary(self, code: Any, gi: Any, t: Any) -> tuple[Any, Any, Any, Any]:
+        """Adjacency ``t`` of the groups ``gi`` (``t = 2G * j + k``: group ``gi[j]``, its pixel ``k`` and
+        the right neighbour for ``k < G``, pixel ``k - G`` and the lower one otherwise): (boundary mask,
+        view, id, neighbour id)."""
+        dr, mi = self.dr, self.mi
         G, w = self.group, self.camera.width
-        bits = (lose[hit, None] >> np.arange(2 * G, dtype=np.uint32)) & 1
-        gi, i = np.nonzero(bits)
-        k = i % G
-        p = groups[hit[gi]].astype(np.int64) * G + k
-        nb = np.where(i < G, p + 1, p + w)
+        k = t % (2 * G)
+        p = dr.gather(mi.UInt32, gi, t // (2 * G)) * G + k % G
+        right = k < G
+        inside = dr.select(right, p % w < w - 1, (p // w) % self.camera.height < self.camera.height - 1)
+        a = dr.gather(mi.UInt32, code, p) >> 1
+        b = dr.gather(mi.UInt32, code, dr.select(right, p + 1, p + w), inside) >> 1
+        return inside & (a != b), p // self.camera.pixels, a, b
+
+    def _add_losers(self, edge_count: np.ndarray, lost: np.ndarray, groups: np.ndarray,
+                    code: np.ndarray) -> None:
+        """Exact counts of the pair keys whose adjacencies ``lost`` (as in :meth:`_boundary`) lost their hash
+        slot (few), added in place."""
+        G, w = self.group, self.camera.width
+        k = lost % (2 * G)
+        p = groups[lost // (2 * G)].astype(np.int64) * G + k % G
+        nb = np.where(k < G, p + 1, p + w)
         a, b = code[p] >> 1, code[nb] >> 1
         view = p // self.camera.pixels
         keys = np.stack([view, np.minimum(a, b), np.maximum(a, b)], axis=1).astype(np.int64)

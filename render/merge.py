@@ -79,6 +79,8 @@ def merge(shard_dirs: list[str | Path], out_dir: str | Path, progress: bool = Tr
             "seconds": round(seconds, 3), "views_per_s": round(total / seconds, 1) if seconds > 0 else None,
             "total_seconds": round(float(sum(m.get("total_seconds") or 0 for m in metas)), 3),
             "peak_memory_mb": max(m.get("peak_memory_mb") or 0 for m in metas),
+            "cpu_seconds": round(float(sum(m.get("cpu_seconds") or 0 for m in metas)), 3),
+            "cpu_views": int(sum(m.get("cpu_views") or 0 for m in metas)),
             "shard": [0, 1], "table_rows": [0, int(first["table_size"])],
             "settings": {**first["settings"], "shard": [0, 1]},
             "fingerprint": fp,

@@ -390,8 +390,11 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
         info = {"variant": renderer.variant.name, "variant_info": renderer.variant.as_dict(),
                 "tracer": renderer.tracer_name, "setup_seconds": round(time.perf_counter() - t0, 3)}
         write_json(out / STATE_DIR / STATE_JSON, {"fingerprint": fingerprint, "info": info})
+        c0 = time.process_time()
         session_seconds = _render_chunks(renderer, out, todo, cv, n_views, origins, rots, batch, progress,
                                          on_chunk)
+        info["cpu_seconds"] = round(time.process_time() - c0, 3)  # all threads; this session's chunks
+        info["cpu_views"] = int(sum(min(cv, n_views - c * cv) for c in todo))
         parts = {c: _load_part(out, c) for c in range(n_chunks)}
         lost = [c for c, p in parts.items() if p is None]
         if lost:

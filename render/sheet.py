@@ -49,8 +49,9 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
     aoi = ds.meta.get("aoi", {})
     origin = aoi.get("origin", [0.0, 0.0])
     panel_w = 1.9
-    fig, axes = plt.subplots(rows, 3 * cols, figsize=(3 * cols * panel_w, rows * (panel_w * h / w + 0.55)),
-                             squeeze=False)
+    fig, axes = plt.subplots(rows, 3 * cols, figsize=(3 * cols * panel_w, rows * (panel_w * h / w + 0.45) + 0.4),
+                             squeeze=False, layout="constrained")
+    fig.get_layout_engine().set(h_pad=0.04, w_pad=0.02, hspace=0.02, wspace=0.03)
     dmax = float(np.iinfo(depth.dtype).max)
     for ax in axes.ravel():
         ax.axis("off")
@@ -67,12 +68,12 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
                  f"{status}  edges {int(row['edge_count'])}  sky top {row['sky_top_fraction']:.2f}")
         a[1].set_title(title, fontsize=7, color="black" if ok else "firebrick")
         for j, label in enumerate(("edges", "faces", "depth (sqrt)")):
-            a[j].text(2, h - 3, label, fontsize=5, color="tab:blue", va="bottom")
+            a[j].text(2, h - 3, label, fontsize=5, color="tab:blue", va="bottom",
+                      bbox={"facecolor": "white", "edgecolor": "none", "pad": 0.6, "alpha": 0.8})
     far = ds.meta.get("depth_far")
     fig.suptitle(f"{Path(ds.root).name}: {k} {'invalid' if invalid else 'valid'} views of {len(ds.poses)} "
                  f"poses ({w}x{h}, fov {ds.meta.get('fov_deg')}\N{DEGREE SIGN}, depth far {far} m)",
                  fontsize=9)
-    fig.tight_layout(rect=(0, 0, 1, 0.97), h_pad=0.6, w_pad=0.3)
     out = Path(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)

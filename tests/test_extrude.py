@@ -401,3 +401,24 @@ def test_main_osm_with_glb(data_dir, tmp_path):
 
     doc = json.loads(gzip.decompress(out.read_bytes()))
     assert doc["metadata"]["referenceSystem"].endswith("/32633")
+
+
+def test_round_trip_extrude_cityjson_aoi(mitte, mitte_cityjson, tmp_path):
+    """extrude -> CityJSON -> aoi gives the bundle the extruded city gives directly."""
+    from citygeo.aoi import aoi_from_city, build_aoi
+    from citygeo.bundle import read_bundle
+    from citygeo.settings import get_preset
+
+    centre, size = (391075.0, 5818920.0), (60.0, 60.0)  # Leipziger Str., EPSG:25833
+    a = build_aoi([mitte_cityjson], tmp_path / "a", center_xy=centre, size=size, preset="demo", margin=50)
+    b = aoi_from_city(mitte, tmp_path / "b", origin=(centre[0] - 30, centre[1] - 30), size=size,
+                      grid=get_preset("demo").grid, margin=50)
+    assert a["crs"] == "EPSG:25833" and a["sources"][0]["format"] == "cityjson"
+    assert a["counts"] == b["counts"]
+    assert a["counts"]["buildings_in_aoi"] >= 2 and 0 < a["counts"]["positions_valid"] < a["counts"]["positions"]
+    pa, pb = read_bundle(tmp_path / "a").poses(), read_bundle(tmp_path / "b").poses()
+    assert (pa["valid"].to_numpy() == pb["valid"].to_numpy()).all()
+    ba = gpd.read_parquet(tmp_path / "a" / "buildings.parquet")
+    bb = gpd.read_parquet(tmp_path / "b" / "buildings.parquet")
+    assert list(ba.source_id) == list(bb.source_id)
+    assert np.allclose(ba.height, bb.height, atol=1e-3) and np.allclose(ba.area, bb.area, rtol=1e-3)

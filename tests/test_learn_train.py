@@ -16,7 +16,10 @@ from citygeo.errors import CityGeoError
 from learn import evaluate, train
 from learn.train import TrainConfig
 
-FAST = {"epochs": 3, "batch_size": 32, "lr": 3e-3, "progress": False, "monitor_views": 64, "arch": "resnet18-w0.25"}
+# one thread count for the whole module (it changes float sums): runs compared bit for bit must share it
+THREADS = train.auto_threads()
+FAST = {"epochs": 3, "batch_size": 32, "lr": 3e-3, "progress": False, "monitor_views": 64, "arch": "resnet18-w0.25",
+        "threads": THREADS}
 METRIC_KEYS = ("task", "split", "n", "1nn", "3nn", "D<1_2d", "D<3_2d", "D<1_4d", "D<3_4d", "xy_err_mean_m",
                "xy_err_median_m", "yaw_err_mean_deg", "yaw_err_median_deg", "pitch_err_mean_deg",
                "pitch_err_median_deg", "inference_ms_per_image")
@@ -89,6 +92,18 @@ def test_resume_equals_uninterrupted(run_a, dataset, tmp_path):
     assert train.main(cfg(dataset, d, task="A", input="edges+faces", resume=True)).epochs_done == 3
 
 
+def test_threads_resolved_recorded_and_kept_on_resume(dataset, tmp_path):
+    assert 1 <= train.auto_threads() <= train.cpu_cores()
+    kw = {**FAST, "threads": None, "epochs": 2, "input": "edges", "image_size": "32x24", "monitor_views": 0}
+    d = tmp_path / "t"
+    train.main(cfg(dataset, d, **{**kw, "threads": 1}, stop_after=1))
+    assert json.loads((d / "config.json").read_text())["threads"] == 1
+    train.main(cfg(dataset, d, **kw, resume=True))  # no --threads: the run's own count, whatever the load
+    assert json.loads((d / "config.json").read_text())["threads"] == 1
+    fresh = train.main(cfg(dataset, tmp_path / "f", **{**kw, "epochs": 1}))
+    assert 1 <= json.loads((fresh.run_dir / "config.json").read_text())["threads"] <= train.cpu_cores()
+
+
 def test_eval_task_a_and_c_of_one_run(run_a):
     m = evaluate.main(run_a.run_dir)
     assert set(METRIC_KEYS) <= set(m)
@@ -98,7 +113,7 @@ def test_eval_task_a_and_c_of_one_run(run_a):
     c = evaluate.main(run_a.run_dir, split="test")
     assert c["task"] == "C" and c["split"] == "test" and c["1nn"] is None and c["D<1_2d"] is not None
     d = run_a.run_dir
-    assert json.loads((d / "metrics.json").read_text())["split"] == "train"  # the run's own task
+    assert json.loads((d / "metrics.json").read_text()) == json.loads((d / "metrics_test.json").read_text())
     assert (d / "metrics_train.json").is_file() and (d / "metrics_test.json").is_file()
     pred = pd.read_parquet(d / "predictions.parquet")
     assert set(PRED_COLS) <= set(pred.columns)

@@ -244,6 +244,7 @@ def read_osm_buildings(path: str | Path) -> gpd.GeoDataFrame:
     gdf["osm_id"] = gdf["osm_id"].astype("int64")
     gdf.attrs["source"] = str(path)
     gdf.attrs["format"] = "osm"
+    gdf.attrs["version"] = "0.6"  # the OSM data model libosmium reads (XML and PBF alike)
     gdf.attrs["skipped"] = dict(skipped)
     gdf.attrs["repaired"] = dict(repaired)
     gdf.attrs["counts"] = dict(counts)

@@ -1,0 +1,184 @@
+"""``citygeo demo``: the whole study on the Berlin LoD2 sample embedded in the package, with a report.
+
+AOI -> render -> one training with true poses (evaluated on the training views: task A, and on the
+mid-point views: task C, as the paper does) and one with shuffled poses (task B) -> evaluation ->
+``DIR/report.md`` with Table 1's columns, the contact sheet, the sampling map, the distinctiveness maps
+and the learning curves. It runs on :func:`citygeo.study.run_study`, so a rerun reuses finished stages.
+
+``--preset demo`` (default, CPU): the paper's dense angular grid (yaw 5°, pitch 0-15° step 3°) on a
+60x60 m AOI at step 10 m, 80x60 images, a 0.7 M-parameter ResNet-18 at quarter width; about 10 minutes
+on 2 cores. ``--preset paper``: 400x400 m at step 20 m, 160x120 images, ResNet-50, for a GPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+from citygeo.errors import CityGeoError
+
+SAMPLE = Path(__file__).resolve().parent / "samples" / "berlin_lod2_3910_5817.gml.gz"
+SAMPLE_CENTER_XY = (391490.0, 5817850.0)  # EPSG:25833: a square in Kreuzberg with streets around it
+TILE_CENTER_XY = SAMPLE_CENTER_XY  # the sample is a 985 x 334 m strip: 400x400 m overhangs it
+FIGURES = "figures"
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "demo": {"size": (60.0, 60.0), "center_xy": SAMPLE_CENTER_XY, "step": 10.0, "yaw_step": 5.0,
+             "pitch": (0.0, 3.0, 6.0, 9.0, 12.0, 15.0), "render_size": (80, 60), "train": "cpu", "epochs": 16},
+    "paper": {"size": (400.0, 400.0), "center_xy": TILE_CENTER_XY, "step": 20.0, "yaw_step": 5.0,
+              "pitch": (0.0, 3.0, 6.0, 9.0, 12.0, 15.0), "render_size": (160, 120), "train": "gpu", "epochs": 40},
+}
+
+
+def add_demo_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-o", "--output", default="demo", help="demo folder (default: demo); a rerun reuses its stages")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="demo",
+                   help="demo: reduced area and network for a CPU, ~10 min on 2 cores (default); paper: "
+                        "400x400 m, step 20, 160x120, ResNet-50 (for a GPU)")
+    p.add_argument("--device", default="auto", help="training device: auto (CUDA when available), cpu, cuda")
+    p.add_argument("--epochs", type=int, default=None, help="training epochs (default: the preset's)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    # hidden overrides (tests, quick looks)
+    for flag in ("--aoi-size", "--step", "--yaw-step"):
+        p.add_argument(flag, type=float, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--pitch", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--render-size", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--train-option", action="append", default=[], metavar="KEY=VALUE", help=argparse.SUPPRESS)
+
+
+def demo_config(preset: str = "demo", *, device: str = "auto", epochs: int | None = None,
+                aoi_size: float | None = None, step: float | None = None, yaw_step: float | None = None,
+                pitch: tuple[float, ...] | None = None, render_size: tuple[int, int] | None = None,
+                train: dict[str, Any] | None = None) -> Any:
+    """The demo as a one-dataset study config."""
+    from citygeo.study import AOISpec, GridSpecEntry, StudyConfig, train_preset
+
+    if preset not in PRESETS:
+        raise CityGeoError(f"unknown demo preset {preset!r}; use {' or '.join(PRESETS)}")
+    pre = PRESETS[preset]
+    size = (aoi_size, aoi_size) if aoi_size else pre["size"]
+    tr = {**train_preset(pre["train"]), "epochs": epochs or pre["epochs"], "device": device}
+    rs = render_size or pre["render_size"]
+    if tr.get("image_size"):  # never train above the rendered size
+        from render.camera import parse_size
+
+        w, h = parse_size(str(tr["image_size"]))
+        if w > rs[0] or h > rs[1]:
+            tr["image_size"] = None
+    tr.update(train or {})
+    grid = GridSpecEntry(f"s{step or pre['step']:g}", step or pre["step"], yaw_step or pre["yaw_step"],
+                         tuple(pitch) if pitch else pre["pitch"])
+    return StudyConfig(
+        name=f"demo ({preset})", sources={"berlin": [SAMPLE]},
+        aois=[AOISpec("berlin", "berlin", size, center_xy=pre["center_xy"], label="Berlin Kreuzberg")],
+        grids=[grid], inputs=["edges+faces"], tasks=["A", "B", "C"], seeds=[0], train=tr,
+        render={"size": rs},
+        description="The demo on the Berlin LoD2 sample tile embedded in citygeo.")
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    from citygeo.settings import parse_range
+
+    train: dict[str, Any] = {}
+    for kv in args.train_option:
+        k, _, v = kv.partition("=")
+        try:
+            train[k] = json.loads(v)
+        except ValueError:
+            train[k] = v
+    rs = None
+    if args.render_size:
+        from render.camera import parse_size
+
+        rs = parse_size(args.render_size)
+    cfg = demo_config(args.preset, device=args.device, epochs=args.epochs, aoi_size=args.aoi_size, step=args.step,
+                      yaw_step=args.yaw_step, pitch=parse_range(args.pitch) if args.pitch else None,
+                      render_size=rs, train=train)
+    path = run(cfg, args.output, preset=args.preset, progress=not args.quiet)
+    print(f"demo: report {path}")
+    return 0
+
+
+def run(cfg: Any, out: str | Path, *, preset: str = "demo", progress: bool = True) -> Path:
+    """Run the demo study in ``out`` and write ``out/report.md``; returns its path."""
+    from citygeo import report, study
+
+    t0 = time.perf_counter()
+    load0 = _load()
+    out = Path(out)
+    if preset == "paper" and not study._has_cuda() and cfg.train.get("device") != "cpu":
+        print("demo: warning: --preset paper trains a ResNet-50 on 160x120 images; without a GPU this takes "
+              "many hours (use the default preset on a CPU)", flush=True)
+    res = study.run_study(cfg, out, progress=progress)
+    log = study.Log(not progress)
+    figs = figures(res, out / FIGURES, log)
+    seconds = time.perf_counter() - t0
+    timings = _timings(out, res.stages + log.stages, seconds, {"start": load0, "end": _load(),
+                                                               "cores": os.cpu_count()})
+    path = out / "report.md"
+    report.write_text(path, report.demo_markdown(res, figs, timings, preset))
+    return path
+
+
+def figures(res: Any, fig_dir: Path, log: Any) -> dict[str, Path]:
+    """The report's figures (each redrawn only when missing or older than what it shows)."""
+    import pandas as pd
+
+    from citygeo.plots import sampling_map
+    from learn.evaluate import make_map
+    from render.sheet import contact_sheet
+
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    ds = res.datasets[0]
+    row = res.rows[0]
+    true_run, shuf_run = Path(row["runs"]["true"]), Path(row["runs"]["shuffled"])
+    out: dict[str, Path] = {}
+
+    def make(name: str, source: Path, draw: Any) -> None:
+        path = fig_dir / name
+        t = time.perf_counter()
+        fresh = path.is_file() and path.stat().st_mtime >= source.stat().st_mtime
+        if not fresh:
+            draw(path)
+        out[name] = path
+        log.stage(f"figure {name}", time.perf_counter() - t, fresh)
+
+    import geopandas as gpd
+
+    make("sampling_map.png", ds.dataset_dir / "poses.parquet",
+         lambda p: sampling_map(gpd.read_parquet(ds.aoi_dir / "buildings.parquet"),
+                                pd.read_parquet(ds.dataset_dir / "poses.parquet"), ds.aoi, p))
+    make("contact_sheet.png", ds.dataset_dir / "render.json", lambda p: contact_sheet(ds.dataset_dir, p, n=16))
+    make("contact_sheet_invalid.png", ds.dataset_dir / "render.json",
+         lambda p: contact_sheet(ds.dataset_dir, p, n=8, invalid=True))
+    make("distinctiveness_C.png", true_run / "eval_C.json",
+         lambda p: make_map(true_run, p, split="test", aoi_dir=ds.aoi_dir))
+    make("distinctiveness_A.png", true_run / "eval_A.json",
+         lambda p: make_map(true_run, p, split="train", aoi_dir=ds.aoi_dir))
+    for name, run in (("curves_true_poses.png", true_run), ("curves_shuffled_poses.png", shuf_run)):
+        make(name, run / "metrics.jsonl", lambda p, run=run: shutil.copyfile(run / "curves.png", p))
+    return out
+
+
+def _load() -> float | None:
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return None
+
+
+def _timings(out: Path, stages: list[dict[str, Any]], seconds: float, load: dict[str, Any]) -> dict[str, Any]:
+    """This call's stage times, and the first complete call's (kept in ``timings.json``)."""
+    from citygeo.bundle import write_json
+
+    path = out / "timings.json"
+    doc = json.loads(path.read_text()) if path.is_file() else {"calls": []}
+    doc["calls"].append({"seconds": round(seconds, 1), "stages": stages, "load_average": load,
+                         "at": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())})
+    write_json(path, doc)
+    return doc

@@ -1,0 +1,629 @@
+"""Experiment grids (``citygeo study``): the paper's Table 1 from one TOML file, resumable cell by cell.
+
+A study config names city-model sources, AOIs (by coordinates), pose grids (step, yaw step, pitches),
+the render size, lean-image inputs, tasks, training settings and seeds. A *dataset* is one AOI on one
+grid; a *cell* is one dataset x input x seed. Per cell the study trains once with true poses (evaluated
+on the training views: task A, last epoch; and on the mid-point views: task C, best epoch on validation,
+as the paper does) and once with shuffled poses (task B), when those tasks are asked for.
+
+Everything lands in the study folder, named after what it holds plus a short hash of the settings that
+made it, so a changed setting makes a new folder and an unchanged one is reused::
+
+    aois/<aoi>-<grid>-<hash>/        AOI bundles (citygeo.aoi)
+    datasets/<aoi>-<grid>-<hash>/    rendered lean images (render.run)
+    runs/<dataset>/<input>/<kind>-s<seed>-<hash>/   training runs (learn.train), with eval_<task>.json
+    results.md, results.csv          the tables (citygeo.report)
+
+A stage whose output is complete is skipped (AOI: ``aoi.json`` written last and atomically; render:
+``render.json`` with the same settings; training: all epochs in ``metrics.jsonl``; evaluation:
+``eval_<task>.json``), so a rerun after a crash does only what is missing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+import time
+import tomllib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from citygeo.errors import CityGeoError
+
+PACKAGE_DIR = Path(__file__).resolve().parent
+TASKS = ("A", "B", "C")
+INPUTS = ("edges", "faces", "depth", "edges+faces", "edges+faces+depth")
+
+# CPU training defaults (learn/presets.py overrides them where it exists); GPU: the paper's network.
+CPU_TRAIN: dict[str, Any] = {"arch": "resnet18-w0.25", "orientation": "circle", "orientation_weight": 3.0,
+                             "batch_size": 32, "lr": 3e-3, "schedule": "onecycle", "epochs": 15,
+                             "image_size": "80x60", "threads": "auto"}
+GPU_TRAIN: dict[str, Any] = {"arch": "resnet50", "orientation": "quaternion", "orientation_weight": 1.0,
+                             "batch_size": 64, "lr": 2e-3, "schedule": "onecycle", "epochs": 40,
+                             "image_size": None}
+
+
+def train_preset(name: str) -> dict[str, Any]:
+    """Training settings by name: ``cpu`` (small ResNet, 80x60) or ``gpu``/``paper`` (ResNet-50, 160x120)."""
+    if name == "cpu":
+        base = dict(CPU_TRAIN)
+        try:  # the learn stage's tuned CPU settings, when present
+            from learn import presets  # type: ignore[attr-defined]
+
+            tuned = getattr(presets, "CPU_SMALL", None)
+            if isinstance(tuned, dict):
+                base.update({k: v for k, v in tuned.items() if k in _train_fields()})
+        except ImportError:
+            pass
+        return base
+    if name in ("gpu", "paper"):
+        return dict(GPU_TRAIN)
+    raise CityGeoError(f"unknown training preset {name!r}; use cpu or gpu")
+
+
+def _train_fields() -> set[str]:
+    from dataclasses import fields
+
+    from learn.train import TrainConfig
+
+    return {f.name for f in fields(TrainConfig)}
+
+
+# -- the config --------------------------------------------------------------------------------------------
+
+@dataclass
+class AOISpec:
+    name: str
+    source: str
+    size: tuple[float, float]
+    center_xy: tuple[float, float] | None = None
+    center: tuple[float, float] | None = None  # (lat, lon)
+    label: str = ""
+    group: str = ""  # AOIs of one group are averaged into one Table 1 block (the paper: three AOIs a block)
+
+
+@dataclass
+class GridSpecEntry:
+    name: str
+    step: float
+    yaw_step: float = 5.0
+    pitch: tuple[float, ...] = (0.0, 3.0, 6.0, 9.0, 12.0, 15.0)
+
+
+@dataclass
+class StudyConfig:
+    """A parsed study config (see ``configs/*.toml`` and :func:`load_config`)."""
+
+    name: str
+    sources: dict[str, list[Path]]
+    aois: list[AOISpec]
+    grids: list[GridSpecEntry]
+    inputs: list[str] = field(default_factory=lambda: ["edges+faces"])
+    tasks: list[str] = field(default_factory=lambda: list(TASKS))
+    seeds: list[int] = field(default_factory=lambda: [0])
+    train: dict[str, Any] = field(default_factory=dict)
+    render: dict[str, Any] = field(default_factory=dict)
+    aoi_options: dict[str, Any] = field(default_factory=dict)
+    extras: dict[str, Any] = field(default_factory=dict)
+    description: str = ""
+    base: Path = Path(".")  # the folder relative source paths start from
+    grid_for: dict[str, list[str]] = field(default_factory=dict)  # AOI name -> its grids (default: all)
+
+    def datasets(self) -> list[tuple[AOISpec, GridSpecEntry]]:
+        return [(a, g) for a in self.aois for g in self.grids if g.name in self.grid_for.get(a.name, [g.name])]
+
+
+def resolve_path(text: str, base: Path) -> Path:
+    """A source path: ``package:samples/x.gml.gz`` (inside the installed citygeo package), absolute, or
+    relative to the config file's folder."""
+    if text.startswith("package:"):
+        return PACKAGE_DIR / text.removeprefix("package:")
+    p = Path(text).expanduser()
+    return p if p.is_absolute() else (base / p).resolve()
+
+
+def _pair(v: Any, what: str) -> tuple[float, float]:
+    if isinstance(v, int | float):
+        return float(v), float(v)
+    try:
+        a, b = (float(x) for x in v)
+    except (TypeError, ValueError):
+        raise CityGeoError(f"{what}: give two numbers, e.g. [400, 400]") from None
+    return a, b
+
+
+def _pitch(v: Any, what: str) -> tuple[float, ...]:
+    if isinstance(v, str):
+        from citygeo.settings import parse_range
+
+        return parse_range(v)
+    try:
+        return tuple(float(x) for x in v)
+    except (TypeError, ValueError):
+        raise CityGeoError(f"{what}: give a list of degrees or START:STOP:STEP") from None
+
+
+def parse_config(doc: dict[str, Any], base: Path, *, check_files: bool = True) -> StudyConfig:
+    """Validate a study config document (``base``: the folder relative paths start from)."""
+    known = {"name", "description", "sources", "aoi", "grid", "grid_for", "inputs", "tasks", "seeds", "train", "render",
+             "aoi_options", "extras"}
+    unknown = set(doc) - known
+    if unknown:
+        raise CityGeoError(f"unknown study settings: {', '.join(sorted(unknown))} (known: {', '.join(sorted(known))})")
+    sources: dict[str, list[Path]] = {}
+    for name, paths in (doc.get("sources") or {}).items():
+        paths = [paths] if isinstance(paths, str) else list(paths)
+        sources[name] = []
+        for text in map(str, paths):
+            p = resolve_path(text, base)
+            found = sorted(p.parent.glob(p.name)) if any(c in p.name for c in "*?[") else [p]
+            if check_files and (not found or not all(f.is_file() for f in found)):
+                what = "matches no file" if any(c in p.name for c in "*?[") else "does not exist"
+                raise CityGeoError(f"source {name!r}: {p} {what} (paths are relative to the config file; "
+                                   "`package:samples/...` points into the installed package)")
+            sources[name] += found or [p]
+    if not sources:
+        raise CityGeoError("the study names no [sources]")
+    aois = []
+    for i, a in enumerate(doc.get("aoi") or []):
+        name = str(a.get("name") or f"aoi{i}")
+        src = str(a.get("source") or next(iter(sources)))
+        if src not in sources:
+            raise CityGeoError(f"aoi {name!r}: unknown source {src!r} (have {', '.join(sources)})")
+        if ("center_xy" in a) == ("center" in a):
+            raise CityGeoError(f"aoi {name!r}: give either center_xy = [x, y] (model CRS) or center = [lat, lon]")
+        aois.append(AOISpec(name, src, _pair(a.get("size", 400), f"aoi {name!r} size"),
+                            _pair(a["center_xy"], f"aoi {name!r} center_xy") if "center_xy" in a else None,
+                            _pair(a["center"], f"aoi {name!r} center") if "center" in a else None,
+                            str(a.get("label", "")), str(a.get("group", ""))))
+    if not aois:
+        raise CityGeoError("the study names no [[aoi]]")
+    grids = []
+    for i, g in enumerate(doc.get("grid") or [{"step": 20}]):
+        if "step" not in g:
+            raise CityGeoError(f"grid {i}: give its step in metres")
+        step = float(g["step"])
+        grids.append(GridSpecEntry(str(g.get("name") or f"s{step:g}"), step, float(g.get("yaw_step", 5.0)),
+                                   _pitch(g.get("pitch", [0, 3, 6, 9, 12, 15]), f"grid {i} pitch")))
+    names = [g.name for g in grids]
+    if len(set(names)) < len(names) or len({a.name for a in aois}) < len(aois):
+        raise CityGeoError("aoi and grid names must be unique")
+    inputs = list(doc.get("inputs") or ["edges+faces"])
+    for inp in inputs:
+        if inp not in INPUTS:
+            raise CityGeoError(f"unknown input {inp!r}; use {', '.join(INPUTS)}")
+    tasks = [str(t).upper() for t in doc.get("tasks") or TASKS]
+    for t in tasks:
+        if t not in TASKS:
+            raise CityGeoError(f"unknown task {t!r}; use A, B, C")
+    train = dict(doc.get("train") or {})
+    preset = train.pop("preset", None)
+    if preset:
+        train = {**train_preset(str(preset)), **train}
+    seeds = [int(s) for s in doc.get("seeds") or [0]]
+    grid_for = {str(k): [str(x) for x in v] for k, v in (doc.get("grid_for") or {}).items()}
+    for k, v in grid_for.items():
+        if k not in {a.name for a in aois} or not set(v) <= set(names):
+            raise CityGeoError(f"grid_for.{k}: names an unknown AOI or grid")
+    return StudyConfig(str(doc.get("name") or "study"), sources, aois, grids, inputs, tasks, seeds, train,
+                       dict(doc.get("render") or {}), dict(doc.get("aoi_options") or {}),
+                       dict(doc.get("extras") or {}), str(doc.get("description", "")), base, grid_for)
+
+
+def load_config(path: str | Path, sources: dict[str, list[str]] | None = None) -> StudyConfig:
+    """Read a study config; ``sources`` replaces named sources (paths relative to the working directory)."""
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise CityGeoError(f"{path}: no such study config") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise CityGeoError(f"{path}: not valid TOML ({exc})") from None
+    for name, paths in (sources or {}).items():
+        if name not in (doc.get("sources") or {}):
+            raise CityGeoError(f"--source {name}=...: the config has no source {name!r} "
+                               f"(it has {', '.join(doc.get('sources') or {}) or 'none'})")
+        doc["sources"][name] = [str(Path(p).expanduser().resolve()) for p in paths]
+    return parse_config(doc, path.resolve().parent)
+
+
+# -- stages, each skipped when its output is complete ------------------------------------------------------
+
+def short_hash(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:8]
+
+
+class Log:
+    """Stage lines on stderr, with the time each took; also kept for the report."""
+
+    def __init__(self, quiet: bool = False) -> None:
+        self.quiet = quiet
+        self.stages: list[dict[str, Any]] = []
+
+    def __call__(self, msg: str) -> None:
+        if not self.quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    def stage(self, name: str, seconds: float, reused: bool, **info: Any) -> None:
+        self.stages.append({"stage": name, "seconds": round(seconds, 1), "reused": reused, **info})
+        self(f"  {name}: {'reused' if reused else 'done'} in {seconds:.1f} s")
+
+
+@dataclass
+class DatasetResult:
+    name: str
+    label: str
+    aoi_dir: Path
+    dataset_dir: Path
+    aoi: dict[str, Any]
+    render: dict[str, Any]
+    aoi_name: str = ""
+    block: str = ""  # the Table 1 block: AOI group (or name) and grid
+    block_label: str = ""
+
+    def valid_views(self) -> dict[str, int]:
+        import pandas as pd
+
+        poses = pd.read_parquet(self.dataset_dir / "poses.parquet", columns=["split", "valid"])
+        out = {s: int(poses["valid"][poses["split"] == s].sum()) for s in ("train", "test")}
+        out["rendered"] = len(poses)
+        out["grid_train"] = int(self.aoi["counts"]["train_poses"])
+        out["grid_test"] = int(self.aoi["counts"]["test_poses"])
+        return out
+
+
+def _aoi_key(spec: AOISpec) -> dict[str, Any]:
+    """What makes an AOI bundle: where and how large (not its name, label or table group)."""
+    d = {k: v for k, v in asdict(spec).items() if k != "group"}
+    return d | {"label": None, "name": None}
+
+
+def ensure_aoi(cfg: StudyConfig, spec: AOISpec, grid: GridSpecEntry, root: Path, log: Log,
+               plot: bool = True) -> tuple[Path, dict[str, Any]]:
+    """The AOI bundle of ``spec`` on ``grid`` (built unless a complete one exists)."""
+    from citygeo.aoi import build_aoi, sha256
+
+    sources = cfg.sources[spec.source]
+    key = {"sources": [sha256(p) for p in sources], "aoi": _aoi_key(spec),
+           "grid": asdict(grid) | {"name": None}, "options": cfg.aoi_options}
+    out = root / "aois" / f"{spec.name}-{grid.name}-{short_hash(key)}"
+    t0 = time.perf_counter()
+    if (out / "aoi.json").is_file():
+        meta = json.loads((out / "aoi.json").read_text())
+        log.stage(f"AOI {out.name}", time.perf_counter() - t0, True)
+        return out, meta
+    log(f"AOI {out.name}: {spec.size[0]:g}x{spec.size[1]:g} m, step {grid.step:g} m, yaw step "
+        f"{grid.yaw_step:g}, pitch {', '.join(f'{p:g}' for p in grid.pitch)}")
+    opts = dict(cfg.aoi_options)
+    meta = build_aoi(sources, out, center=spec.center, center_xy=spec.center_xy, size=spec.size,
+                     preset=str(opts.pop("preset", "paper")), step=grid.step, yaw_step=grid.yaw_step,
+                     pitch=grid.pitch, plot=plot, **opts)
+    c = meta["counts"]
+    log.stage(f"AOI {out.name}", time.perf_counter() - t0, False, train_poses_valid=c["train_poses_valid"],
+              test_poses_valid=c["test_poses_valid"])
+    return out, meta
+
+
+def ensure_dataset(cfg: StudyConfig, aoi_dir: Path, root: Path, log: Log, progress: bool = True) -> Path:
+    """Render the AOI (render.run resumes an interrupted render and skips a finished one)."""
+    from render.run import main as render
+
+    size = cfg.render.get("size")
+    size = tuple(int(v) for v in _pair(size, "render size")) if size is not None else None
+    opts = {"size": size, "fov_deg": cfg.render.get("fov"), "depth_far": float(cfg.render.get("depth_far", 500.0))}
+    out = root / "datasets" / f"{aoi_dir.name}-{short_hash(opts)}"
+    done = (out / "render.json").is_file()
+    t0 = time.perf_counter()
+    if not done:
+        log(f"render {out.name}")
+    meta = render(aoi_dir, out, size=opts["size"], fov_deg=opts["fov_deg"], depth_far=opts["depth_far"],
+                  variant=cfg.render.get("variant"), progress=progress and not done)
+    log.stage(f"render {out.name}", time.perf_counter() - t0, done, views=meta.get("views"),
+              valid_views=meta.get("valid_views"), views_per_s=meta.get("views_per_s"))
+    return out
+
+
+def train_settings(cfg: StudyConfig, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    base = train_preset("cpu" if cfg.train.get("device", "auto") == "cpu" or not _has_cuda() else "gpu")
+    return {**base, **cfg.train, **(extra or {})}
+
+
+def auto_threads(samples: int = 10, interval: float = 0.05) -> int | None:
+    """Torch CPU threads for a training that starts now: all cores on an idle machine, one when other
+    processes keep the cores busy (oversubscribed OpenMP threads make torch up to 10x slower: measured
+    7 against 76 images/s for 2 against 1 thread beside other jobs on 2 cores). ``None``: torch's default."""
+    import os
+
+    cores = os.cpu_count() or 1
+    if cores < 2:
+        return None
+    runnable = []
+    for _ in range(samples):
+        try:
+            runnable.append(int(Path("/proc/loadavg").read_text().split()[3].split("/")[0]) - 1)
+        except (OSError, ValueError, IndexError):
+            return None
+        time.sleep(interval)
+    others = sorted(runnable)[len(runnable) // 2]
+    return None if others < 1 else max(1, cores - others)
+
+
+def _has_cuda() -> bool:
+    try:
+        import torch
+
+        return bool(torch.cuda.is_available())
+    except ImportError:
+        return False
+
+
+def run_finished(run_dir: Path, epochs: int) -> bool:
+    hist = run_dir / "metrics.jsonl"
+    if not ((run_dir / "last.pt").is_file() and hist.is_file()):
+        return False
+    return sum(1 for line in hist.read_text().splitlines() if line.strip()) >= epochs
+
+
+def ensure_run(dataset_dir: Path, run_dir: Path, settings: dict[str, Any], task: str, log: Log,
+               progress: bool = True) -> Path:
+    """Train (or finish) one run; ``task`` C trains on true poses (best epoch kept), B on shuffled ones."""
+    from learn.train import main as train
+
+    t0 = time.perf_counter()
+    epochs = int(settings.get("epochs", 20))
+    if run_finished(run_dir, epochs):
+        log.stage(f"train {run_dir.relative_to(run_dir.parents[2])}", time.perf_counter() - t0, True)
+        return run_dir
+    log(f"train {run_dir.relative_to(run_dir.parents[2])} (task {task}, {settings.get('arch')}, {epochs} epochs)")
+    conf = {**settings, "dataset": str(dataset_dir), "run_dir": str(run_dir), "task": task, "resume": True,
+            "progress": progress}
+    if conf.get("threads") == "auto":
+        conf["threads"] = auto_threads() if conf.get("device", "auto") == "cpu" or not _has_cuda() else None
+        if conf["threads"]:
+            log(f"  {conf['threads']} torch thread(s): other processes keep the cores busy")
+    res = train(conf)
+    log.stage(f"train {run_dir.relative_to(run_dir.parents[2])}", time.perf_counter() - t0, False,
+              images_per_s=res.images_per_s, epochs=res.epochs_done)
+    return run_dir
+
+
+def ensure_eval(run_dir: Path, task: str, log: Log, dataset_dir: Path | None = None) -> dict[str, Any]:
+    """Evaluate a run for ``task`` (A: training views, last epoch; B: training views with the shuffled
+    labels; C: mid-point views, best epoch); cached in ``eval_<task>.json`` of the run (one per dataset)."""
+    from citygeo.bundle import write_json
+    from learn.evaluate import main as evaluate
+
+    tag = "" if dataset_dir is None else f"_{dataset_dir.name}"
+    path = run_dir / f"eval_{task}{tag}.json"
+    t0 = time.perf_counter()
+    if path.is_file() and path.stat().st_mtime >= (run_dir / "last.pt").stat().st_mtime:
+        log.stage(f"eval {task} {run_dir.name}", time.perf_counter() - t0, True)
+        return json.loads(path.read_text())
+    split, checkpoint = {"A": ("train", "last"), "B": ("train", "last"), "C": ("test", "best")}[task]
+    metrics = evaluate(run_dir, dataset=dataset_dir, split=split, checkpoint=checkpoint)
+    metrics["task"] = task
+    write_json(path, metrics)
+    log.stage(f"eval {task} {run_dir.name}", time.perf_counter() - t0, False)
+    return metrics
+
+
+# -- the study ---------------------------------------------------------------------------------------------
+
+@dataclass
+class StudyResult:
+    root: Path
+    config: StudyConfig
+    datasets: list[DatasetResult]
+    rows: list[dict[str, Any]]  # one per dataset x input x seed: metrics per task
+    extras: dict[str, Any]
+    stages: list[dict[str, Any]]
+    seconds: float
+
+
+def dataset_label(spec: AOISpec, grid: GridSpecEntry) -> str:
+    base = spec.label or spec.name
+    return f"{base} {spec.size[0]:g}x{spec.size[1]:g} m, step {grid.step:g} m"
+
+
+def run_dir_for(root: Path, ds_dir: Path, inp: str, kind: str, seed: int, settings: dict[str, Any]) -> Path:
+    key = {k: v for k, v in settings.items() if k not in ("progress", "device", "workers", "threads", "cache")}
+    return root / "runs" / ds_dir.name / inp / f"{kind}-s{seed}-{short_hash(key)}"
+
+
+def run_study(cfg: StudyConfig, root: str | Path, *, progress: bool = True, quiet: bool = False,
+              write: bool = True) -> StudyResult:
+    """Run every missing stage of the study in ``root``; write results.md / results.csv; return the results."""
+    from citygeo import report
+
+    t_start = time.perf_counter()
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    log = Log(quiet)
+    settings = train_settings(cfg)
+    datasets: list[DatasetResult] = []
+    rows: list[dict[str, Any]] = []
+    cells = [(a, g, i, s) for a, g in cfg.datasets() for i in cfg.inputs for s in cfg.seeds]
+    log(f"study {cfg.name}: {len(cfg.datasets())} dataset(s), {len(cells)} cell(s), tasks {''.join(cfg.tasks)}; "
+        f"training {settings.get('arch')}, {settings.get('epochs')} epochs -> {root}")
+    for spec, grid in cfg.datasets():
+        aoi_dir, meta = ensure_aoi(cfg, spec, grid, root, log)
+        ds_dir = ensure_dataset(cfg, aoi_dir, root, log, progress)
+        render_meta = json.loads((ds_dir / "render.json").read_text())
+        group = spec.group or spec.name
+        glabel = dataset_label(spec, grid) if not spec.group else (
+            f"{spec.group} ({sum(1 for a, g in cfg.datasets() if a.group == spec.group and g == grid)} AOIs) "
+            f"{spec.size[0]:g}x{spec.size[1]:g} m, step {grid.step:g} m")
+        datasets.append(DatasetResult(f"{spec.name}-{grid.name}", dataset_label(spec, grid), aoi_dir, ds_dir, meta,
+                                      render_meta, spec.name, f"{group}-{grid.name}", glabel))
+    # cells input by input, and per input the true-pose runs (A, C) of every dataset before the shuffled
+    # ones (B): a long study shows a full row of A and C early
+    for inp in cfg.inputs:
+        for seed in cfg.seeds:
+            block = [{"dataset": ds.name, "label": ds.label, "block": ds.block, "block_label": ds.block_label,
+                      "input": inp, "seed": seed, "runs": {}, "_ds": ds} for ds in datasets]
+            rows += block
+            st = {**settings, "input": inp, "seed": seed}
+            for kind, task, evals in (("true", "C", ("A", "C")), ("shuffled", "B", ("B",))):
+                if not set(evals) & set(cfg.tasks):
+                    continue
+                for row in block:
+                    ds_dir = row["_ds"].dataset_dir
+                    rd = run_dir_for(root, ds_dir, inp, kind, seed, st)
+                    ensure_run(ds_dir, rd, st, task, log, progress)
+                    row["runs"][kind] = str(rd)
+                    for t in evals:
+                        if t in cfg.tasks:
+                            row[t] = ensure_eval(rd, t, log)
+                    if write:  # the tables so far: a long study shows its finished cells while it runs
+                        done = [r for r in rows if any(t in r for t in TASKS)]
+                        report.write_study(StudyResult(root, cfg, datasets, done, {}, log.stages,
+                                                       time.perf_counter() - t_start))
+    for row in rows:
+        row.pop("_ds", None)
+    extras = run_extras(cfg, root, datasets, rows, settings, log, progress)
+    result = StudyResult(root, cfg, datasets, rows, extras, log.stages, time.perf_counter() - t_start)
+    if write:
+        report.write_study(result)
+        log(f"study {cfg.name}: {root / 'results.md'} and results.csv written ({result.seconds:.0f} s)")
+    return result
+
+
+# -- beyond the paper --------------------------------------------------------------------------------------
+
+def run_extras(cfg: StudyConfig, root: Path, datasets: list[DatasetResult], rows: list[dict[str, Any]],
+               settings: dict[str, Any], log: Log, progress: bool) -> dict[str, Any]:
+    """The optional sections: ``retrieval``, ``orientation``, ``lod_swap``, ``transfer`` (see configs)."""
+    ex = cfg.extras
+    out: dict[str, Any] = {}
+    if _on(ex.get("retrieval")):
+        out["retrieval"] = _retrieval(_opts(ex["retrieval"]), root, datasets, rows, log)
+    if _on(ex.get("orientation")):
+        out["orientation"] = _orientation(cfg, _opts(ex["orientation"]), root, datasets, settings, log, progress)
+    for name in ("lod_swap", "transfer"):
+        if _on(ex.get(name)):
+            out[name] = _experiment(name, _opts(ex[name]), cfg, root, datasets, rows, settings, log)
+    return out
+
+
+def _on(v: Any) -> bool:
+    """An extras entry is on when it is ``true`` or a table (``[extras.name]``) without ``enabled = false``."""
+    return v.get("enabled", True) is not False if isinstance(v, dict) else bool(v)
+
+
+def _opts(v: Any) -> dict[str, Any]:
+    return {k: x for k, x in v.items() if k != "enabled"} if isinstance(v, dict) else {}
+
+
+def _retrieval(opts: dict[str, Any], root: Path, datasets: list[DatasetResult], rows: list[dict[str, Any]],
+               log: Log) -> dict[str, Any]:
+    """Nearest-neighbour retrieval over lean-image descriptors (:mod:`learn.retrieval`), tasks A and C, beside
+    the regressor trained on the same dataset and input."""
+    try:
+        from learn import retrieval
+    except ImportError:
+        log("retrieval baseline: learn.retrieval is not available in this installation; section skipped")
+        return {"error": "learn.retrieval not available"}
+    inp = str(opts.get("input", rows[0]["input"] if rows else "edges+faces"))
+    descriptors = list(opts.get("descriptors") or [opts.get("descriptor", "thumb")])
+    k = int(opts.get("k", 4))
+    res: dict[str, Any] = {"input": inp, "k": k, "rows": []}
+    for ds in datasets:
+        row = next((r for r in rows if r["dataset"] == ds.name and r["input"] == inp), None)
+        true_run = (row or {}).get("runs", {}).get("true")
+        for desc in descriptors:
+            if desc == "learned" and not true_run:
+                log(f"retrieval {ds.name}: the learned descriptor needs a true-pose run of input {inp}; skipped")
+                continue
+            for task, split in (("A", "train"), ("C", "test")):
+                out_dir = root / "retrieval" / ds.dataset_dir.name / f"{inp}-{desc}-k{k}"
+                if desc == "learned":
+                    out_dir = out_dir.with_name(out_dir.name + "-" + Path(true_run).name)
+                cache = out_dir / f"retrieval_{split}.json"
+                t0 = time.perf_counter()
+                done = cache.is_file()
+                if done:
+                    m = json.loads(cache.read_text())
+                else:
+                    m = retrieval.main(ds.dataset_dir, out_dir, input=inp, descriptor=desc, k=k, split=split,
+                                       db_split="train", run_dir=true_run if desc == "learned" else None)
+                log.stage(f"retrieval {task} {ds.name} {desc}", time.perf_counter() - t0, done)
+                res["rows"].append({"dataset": ds.label, "descriptor": desc, "task": task, "metrics": m,
+                                    "regressor": (row or {}).get(task)})
+    return res
+
+
+def _orientation(cfg: StudyConfig, opts: dict[str, Any], root: Path, datasets: list[DatasetResult],
+                 settings: dict[str, Any], log: Log, progress: bool) -> dict[str, Any]:
+    """Task C with the paper's hemisphere quaternion versus the continuous (circle) orientation target."""
+    inp = str(opts.get("input", cfg.inputs[0]))
+    targets = list(opts.get("targets", ["quaternion", "circle"]))
+    weights = {"quaternion": 1.0, "circle": float(settings.get("orientation_weight", 1.0)),
+               **{k: float(v) for k, v in dict(opts.get("orientation_weight", {})).items()}}
+    res: dict[str, Any] = {"input": inp, "rows": []}
+    for ds in datasets:
+        for target in targets:
+            st = {**settings, "input": inp, "seed": cfg.seeds[0], "orientation": target,
+                  "orientation_weight": weights.get(target, 1.0)}
+            rd = run_dir_for(root, ds.dataset_dir, inp, "true", cfg.seeds[0], st)
+            ensure_run(ds.dataset_dir, rd, st, "C", log, progress)
+            res["rows"].append({"dataset": ds.label, "orientation": target,
+                                "orientation_weight": st["orientation_weight"], "C": ensure_eval(rd, "C", log),
+                                "run": str(rd)})
+    return res
+
+
+def _find_dataset(datasets: list[DatasetResult], name: str, what: str) -> DatasetResult:
+    for d in datasets:
+        if name in (d.name, d.aoi_name):
+            return d
+    raise CityGeoError(f"extras.{what}: no dataset {name!r} in the study (have {', '.join(d.name for d in datasets)})")
+
+
+def _experiment(name: str, opts: dict[str, Any], cfg: StudyConfig, root: Path, datasets: list[DatasetResult],
+                rows: list[dict[str, Any]], settings: dict[str, Any], log: Log) -> dict[str, Any]:
+    """LoD1-OSM vs LoD2 swap and transfer learning, by :mod:`citygeo.experiments`."""
+    try:
+        from citygeo import experiments
+    except ImportError:
+        log(f"{name}: citygeo.experiments is not available in this installation; section skipped")
+        return {"error": "citygeo.experiments not available"}
+    t0 = time.perf_counter()
+    inp = str(opts.pop("input", cfg.inputs[0]))
+    st = {**settings, "input": inp, "seed": cfg.seeds[0], **dict(opts.pop("train", {}))}
+    if st.get("threads") == "auto":
+        st["threads"] = auto_threads()
+    out_dir = root / name
+    existed = (out_dir / f"{name}.json").is_file()  # a finished experiment: its stages are all reused
+    log(f"{name} -> {out_dir}")
+    if name == "lod_swap":
+        osm = [resolve_path(str(p), cfg.base) for p in _list(opts.pop("osm", []))]
+        gml = [resolve_path(str(p), cfg.base) for p in _list(opts.pop("citygml", []))]
+        for key in ("center_xy", "size", "image_size"):
+            if key in opts:
+                opts[key] = tuple(_pair(opts[key], f"extras.lod_swap.{key}"))
+        if "image_size" in opts:
+            opts["image_size"] = tuple(int(v) for v in opts["image_size"])
+        if "pitch" in opts:
+            opts["pitch"] = _pitch(opts["pitch"], "extras.lod_swap.pitch")
+        result = experiments.lod_swap(osm, gml, out_dir, train_settings=st, progress=False, **opts)
+        md = experiments.lod_swap_markdown(result)
+    else:
+        src = _find_dataset(datasets, str(opts.pop("source")), name)
+        dst = _find_dataset(datasets, str(opts.pop("target")), name)
+        src_row = next((r for r in rows if r["dataset"] == src.name and r["input"] == inp), None)
+        source_run = (src_row or {}).get("runs", {}).get("true")
+        st["task"] = "C"
+        result = experiments.transfer(src.dataset_dir, dst.dataset_dir, out_dir, train_settings=st,
+                                      source_run=source_run, **opts)
+        md = experiments.transfer_markdown(result)
+        plot = Path(result.get("plot", ""))
+        if plot.is_file():  # its link is relative to its own folder; results.md sits above it
+            md = md.replace(f"]({plot.name})", f"]({plot.resolve().relative_to(root.resolve())})")
+    log.stage(name, time.perf_counter() - t0, existed)
+    return {"result": result, "markdown": md}
+
+
+def _list(v: Any) -> list[Any]:
+    return [v] if isinstance(v, str) else list(v or [])

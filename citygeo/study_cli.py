@@ -1,0 +1,46 @@
+"""``citygeo study CONFIG.toml -o DIR``: run an experiment grid (see :mod:`citygeo.study`)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_study_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", help="study config (TOML), e.g. configs/cpu_table1.toml")
+    p.add_argument("-o", "--output", required=True, help="study folder; a rerun reuses what it holds")
+    p.add_argument("--source", action="append", default=[], metavar="NAME=PATH",
+                   help="use these files for the config's source NAME (repeat for several files; a * pattern "
+                        "is expanded), e.g. --source berlin=tiles/LoD2_33_391_5817_1_BE.gml")
+    p.add_argument("--device", default=None, help="training device: auto, cpu, cuda (default: the config's)")
+    p.add_argument("--epochs", type=int, default=None, help="override the config's training epochs")
+    p.add_argument("--dry-run", action="store_true", help="list the datasets and cells, run nothing")
+    p.add_argument("--quiet", action="store_true", help="no progress bars, no stage lines")
+
+
+def run_study(args: argparse.Namespace) -> int:
+    from citygeo import study
+    from citygeo.errors import CityGeoError
+
+    sources: dict[str, list[str]] = {}
+    for kv in args.source:
+        name, sep, path = kv.partition("=")
+        if not sep or not name or not path:
+            raise CityGeoError(f"--source {kv!r}: use NAME=PATH")
+        sources.setdefault(name, []).append(path)
+    cfg = study.load_config(args.config, sources)
+    if args.device:
+        cfg.train["device"] = args.device
+    if args.epochs:
+        cfg.train["epochs"] = args.epochs
+    if args.dry_run:
+        settings = study.train_settings(cfg)
+        for spec, grid in cfg.datasets():
+            srcs = ", ".join(map(str, cfg.sources[spec.source]))
+            print(f"dataset {study.dataset_label(spec, grid)} (yaw step {grid.yaw_step:g}, pitch "
+                  f"{', '.join(f'{p:g}' for p in grid.pitch)}); sources {srcs}")
+        print(f"{len(cfg.datasets()) * len(cfg.inputs) * len(cfg.seeds)} cells: inputs {', '.join(cfg.inputs)}, "
+              f"seeds {cfg.seeds}, tasks {''.join(cfg.tasks)}; training {settings}")
+        print(f"extras: {', '.join(k for k in cfg.extras if not k.startswith('_')) or 'none'}")
+        return 0
+    study.run_study(cfg, args.output, progress=not args.quiet, quiet=args.quiet)
+    return 0

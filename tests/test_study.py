@@ -1,0 +1,136 @@
+"""`citygeo study` end to end on a tiny grid of the embedded Berlin sample: the table's shape, and reruns
+that skip finished cells."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from citygeo import study
+from citygeo.cli import main as cli
+from citygeo.errors import CityGeoError
+
+TINY = """
+name = "tiny"
+inputs = ["edges", "edges+faces"]
+tasks = ["A", "B", "C"]
+seeds = [0]
+
+[sources]
+berlin = ["{sample}"]
+
+[[aoi]]
+name = "kreuzberg"
+source = "berlin"
+center_xy = [391490, 5817850]
+size = [20, 20]
+
+[[grid]]
+name = "s10"
+step = 10
+yaw_step = 45
+pitch = "0:6:6"
+
+[render]
+size = [40, 30]
+
+[train]
+arch = "resnet18-w0.25"
+epochs = 1
+batch_size = 32
+image_size = "40x30"
+monitor_views = 32
+device = "cpu"
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny_study(tmp_path_factory, berlin_sample):
+    root = tmp_path_factory.mktemp("study")
+    cfg_path = root / "tiny.toml"
+    cfg_path.write_text(TINY.format(sample=berlin_sample))
+    out = root / "out"
+    rc = cli(["study", str(cfg_path), "-o", str(out), "--quiet"])
+    assert rc == 0
+    return cfg_path, out
+
+
+def test_study_writes_table1_layout(tiny_study):
+    _, out = tiny_study
+    md = (out / "results.md").read_text()
+    assert "Table 1" in md and "ℓ2 errors" in md and "Valid views per dataset" in md
+    header = next(line for line in md.splitlines() if line.startswith("| dataset | input |"))
+    assert header.split("|")[3:10] == [f" {c} " for c in ("B 1nn", "A 1nn", "A 3nn", "C 2D D<1", "C 2D D<3",
+                                                             "C 4D D<1", "C 4D D<3")]
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert [r["input"] for r in rows] == ["edges", "edges+faces"]  # one dataset x two inputs
+    for r in rows:
+        assert int(r["valid_train_views"]) > 0 and int(r["valid_test_views"]) > 0
+        for col in ("B 1nn", "A 1nn", "A 3nn", "C 2D D<1", "C 2D D<3", "C 4D D<1", "C 4D D<3"):
+            assert 0.0 <= float(r[col]) <= 1.0
+        assert float(r["A 3nn"]) >= float(r["A 1nn"])
+        assert float(r["C 2D D<3"]) >= float(r["C 2D D<1"]) >= float(r["C 4D D<1"])
+        assert float(r["C xy mean m"]) > 0
+    # the markdown table: 2 inputs + the constant baseline, 7 figures each
+    body = [line for line in md.split("## Table 1")[1].split("##")[0].splitlines() if line.startswith("| ")][1:]
+    assert len(body) == 3 and "constant baseline" in body[2]
+    assert all(len(line.strip("|").split("|")) == 9 for line in body)
+
+
+def test_study_rerun_skips_finished_cells(tiny_study):
+    cfg_path, out = tiny_study
+    runs = sorted(out.glob("runs/*/*/*/last.pt"))
+    assert len(runs) == 4  # 2 inputs x (true poses, shuffled poses)
+    before = {p: p.stat().st_mtime_ns for p in runs + sorted(out.glob("runs/*/*/*/eval_*.json"))}
+    res = study.run_study(study.load_config(cfg_path), out, progress=False, quiet=True)
+    assert res.stages and all(s["reused"] for s in res.stages)
+    assert {p: p.stat().st_mtime_ns for p in before} == before
+    # a lost evaluation is the only thing redone
+    lost = out.glob("runs/*/edges/true-*/eval_C.json").__next__()
+    lost.unlink()
+    res = study.run_study(study.load_config(cfg_path), out, progress=False, quiet=True)
+    redone = [s["stage"] for s in res.stages if not s["reused"]]
+    assert len(redone) == 1 and redone[0].startswith("eval C")
+    assert json.loads(lost.read_text())["task"] == "C"
+
+
+def test_study_config_errors(tmp_path, berlin_sample):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(TINY.format(sample=tmp_path / "missing.gml"))
+    with pytest.raises(CityGeoError, match="does not exist"):
+        study.load_config(bad)
+    bad.write_text(TINY.format(sample=berlin_sample).replace('inputs = ["edges", "edges+faces"]', 'inputs = ["rgb"]'))
+    with pytest.raises(CityGeoError, match="unknown input"):
+        study.load_config(bad)
+    assert cli(["study", str(tmp_path / "nope.toml"), "-o", str(tmp_path / "o")]) == 2
+
+
+@pytest.mark.parametrize("name", ["paper_table1", "paper_low_density", "cpu_table1"])
+def test_shipped_configs_parse(name):
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "configs" / f"{name}.toml"
+    import tomllib
+
+    cfg = study.parse_config(tomllib.loads(path.read_text()), path.parent, check_files=name == "cpu_table1")
+    assert cfg.datasets() and cfg.inputs and set(cfg.tasks) <= {"A", "B", "C"}
+
+
+def test_table1_averages_the_aois_of_a_group():
+    from citygeo import report
+
+    def metrics(a1, c1):
+        return {"1nn": a1, "3nn": a1, "D<1_2d": c1, "D<3_2d": c1, "D<1_4d": c1, "D<3_4d": c1,
+                "baseline": {"1nn": 0.01, "D<1_2d": 0.02}}
+
+    rows = [{"dataset": f"{name}-s20", "label": name, "block": "Berlin-s20", "block_label": "Berlin (2 AOIs)",
+             "input": "edges", "seed": 0, "A": metrics(a1, c1), "C": metrics(None, c1), "B": metrics(b1, None)}
+            for name, a1, b1, c1 in (("k", 0.9, 0.2, 0.5), ("m", 1.0, 0.4, 0.7))]
+    (e,) = report.aggregate(rows)
+    assert e["aois"] == 2 and e["label"] == "Berlin (2 AOIs)"
+    assert e["A 1nn"] == pytest.approx(0.95) and e["B 1nn"] == pytest.approx(0.3)
+    assert e["C 2D D<1"] == pytest.approx(0.6) and e["baseline C 2D D<1"] == pytest.approx(0.02)
+    md = report.table1_markdown([e])
+    assert "| Berlin (2 AOIs) | Edges | 0.30 | 0.95 | 0.95 | 0.60 |" in md
