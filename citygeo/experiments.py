@@ -413,6 +413,11 @@ def transfer_plot(histories: dict[str, list[dict[str, Any]]], out: Path, title: 
     return out
 
 
+def _short(path: Path) -> str:
+    """The last two parts of a dataset path (``study/ds`` says more than ``ds``)."""
+    return "/".join(path.parts[-2:])
+
+
 def _final(run_dir: Path, dataset: Path) -> dict[str, Any]:
     """Task A and (when the dataset has mid-point views) task C figures of a run on its dataset."""
     from learn import evaluate
@@ -453,8 +458,8 @@ def transfer(source_dataset: str | Path | None, target_dataset: str | Path, out_
     histories = {name: _history(r) for name, r in runs.items()}
     src_cfg = json.loads((source / "config.json").read_text())
     plot = transfer_plot(histories, out / "transfer.png",
-                         title=f"transfer to {target.name}: {settings['arch']}, {settings['input']}, "
-                               f"source {Path(src_cfg.get('dataset', '?')).name}")
+                         title=f"transfer to {_short(target)}: {settings['arch']}, {settings['input']}, "
+                               f"source {_short(Path(src_cfg.get('dataset', '?')))}")
     result: dict[str, Any] = {"source_run": str(source), "source_dataset": src_cfg.get("dataset"),
                               "target_dataset": str(target), "plot": str(plot), "train_settings": settings,
                               "runs": {}}

@@ -36,39 +36,31 @@ PACKAGE_DIR = Path(__file__).resolve().parent
 TASKS = ("A", "B", "C")
 INPUTS = ("edges", "faces", "depth", "edges+faces", "edges+faces+depth")
 
-# CPU training defaults (learn/presets.py overrides them where it exists); GPU: the paper's network.
+# CPU training settings of the demo (measured with them: see the demo's report) and the paper's network
+# for a GPU. A study config may also name any preset of learn.presets (e.g. "cpu-small").
 CPU_TRAIN: dict[str, Any] = {"arch": "resnet18-w0.25", "orientation": "circle", "orientation_weight": 3.0,
-                             "batch_size": 32, "lr": 3e-3, "schedule": "onecycle", "epochs": 15,
-                             "image_size": "80x60", "threads": "auto"}
+                             "batch_size": 32, "lr": 3e-3, "schedule": "onecycle", "epochs": 16,
+                             "image_size": "80x60"}
 GPU_TRAIN: dict[str, Any] = {"arch": "resnet50", "orientation": "quaternion", "orientation_weight": 1.0,
                              "batch_size": 64, "lr": 2e-3, "schedule": "onecycle", "epochs": 40,
                              "image_size": None}
 
 
 def train_preset(name: str) -> dict[str, Any]:
-    """Training settings by name: ``cpu`` (small ResNet, 80x60) or ``gpu``/``paper`` (ResNet-50, 160x120)."""
+    """Training settings by name: ``cpu`` (small ResNet, 80x60), ``gpu``/``paper`` (ResNet-50, 160x120), or
+    a preset of :mod:`learn.presets`."""
     if name == "cpu":
-        base = dict(CPU_TRAIN)
-        try:  # the learn stage's tuned CPU settings, when present
-            from learn import presets  # type: ignore[attr-defined]
-
-            tuned = getattr(presets, "CPU_SMALL", None)
-            if isinstance(tuned, dict):
-                base.update({k: v for k, v in tuned.items() if k in _train_fields()})
-        except ImportError:
-            pass
-        return base
+        return dict(CPU_TRAIN)
     if name in ("gpu", "paper"):
         return dict(GPU_TRAIN)
-    raise CityGeoError(f"unknown training preset {name!r}; use cpu or gpu")
-
-
-def _train_fields() -> set[str]:
-    from dataclasses import fields
-
-    from learn.train import TrainConfig
-
-    return {f.name for f in fields(TrainConfig)}
+    try:
+        from learn import presets
+    except ImportError:
+        presets = None
+    if presets is not None and name in presets.PRESETS:
+        return {k: v for k, v in presets.preset(name).items() if k != "input"}
+    known = ["cpu", "gpu"] + (sorted(presets.PRESETS) if presets is not None else [])
+    raise CityGeoError(f"unknown training preset {name!r}; use {', '.join(known)}")
 
 
 # -- the config --------------------------------------------------------------------------------------------
@@ -330,26 +322,6 @@ def train_settings(cfg: StudyConfig, extra: dict[str, Any] | None = None) -> dic
     return {**base, **cfg.train, **(extra or {})}
 
 
-def auto_threads(samples: int = 10, interval: float = 0.05) -> int | None:
-    """Torch CPU threads for a training that starts now: all cores on an idle machine, one when other
-    processes keep the cores busy (oversubscribed OpenMP threads make torch up to 10x slower: measured
-    7 against 76 images/s for 2 against 1 thread beside other jobs on 2 cores). ``None``: torch's default."""
-    import os
-
-    cores = os.cpu_count() or 1
-    if cores < 2:
-        return None
-    runnable = []
-    for _ in range(samples):
-        try:
-            runnable.append(int(Path("/proc/loadavg").read_text().split()[3].split("/")[0]) - 1)
-        except (OSError, ValueError, IndexError):
-            return None
-        time.sleep(interval)
-    others = sorted(runnable)[len(runnable) // 2]
-    return None if others < 1 else max(1, cores - others)
-
-
 def _has_cuda() -> bool:
     try:
         import torch
@@ -379,10 +351,8 @@ def ensure_run(dataset_dir: Path, run_dir: Path, settings: dict[str, Any], task:
     log(f"train {run_dir.relative_to(run_dir.parents[2])} (task {task}, {settings.get('arch')}, {epochs} epochs)")
     conf = {**settings, "dataset": str(dataset_dir), "run_dir": str(run_dir), "task": task, "resume": True,
             "progress": progress}
-    if conf.get("threads") == "auto":
-        conf["threads"] = auto_threads() if conf.get("device", "auto") == "cpu" or not _has_cuda() else None
-        if conf["threads"]:
-            log(f"  {conf['threads']} torch thread(s): other processes keep the cores busy")
+    if conf.get("threads") == "auto":  # learn.train picks the cores that other processes leave free
+        conf["threads"] = None
     res = train(conf)
     log.stage(f"train {run_dir.relative_to(run_dir.parents[2])}", time.perf_counter() - t0, False,
               images_per_s=res.images_per_s, epochs=res.epochs_done)
@@ -593,7 +563,7 @@ def _experiment(name: str, opts: dict[str, Any], cfg: StudyConfig, root: Path, d
     inp = str(opts.pop("input", cfg.inputs[0]))
     st = {**settings, "input": inp, "seed": cfg.seeds[0], **dict(opts.pop("train", {}))}
     if st.get("threads") == "auto":
-        st["threads"] = auto_threads()
+        st["threads"] = None
     out_dir = root / name
     existed = (out_dir / f"{name}.json").is_file()  # a finished experiment: its stages are all reused
     log(f"{name} -> {out_dir}")

@@ -14,9 +14,13 @@ Stage function :func:`main` (``aoi_dir`` in, ``out_dir`` out; see :mod:`render.s
   with the same settings skips the recorded chunks, so a killed render continues where it stopped and
   a chunk that was being written is simply rendered again. ``render.json`` is written last, so
   :func:`render.store.open_dataset` never accepts an unfinished folder.
-* **Pipeline**: the tracer and the lean-image kernels run in Dr.Jit (all cores, the GIL released);
-  a writer thread compresses and writes the previous launch's chunk meanwhile, behind a queue of two
-  items, so memory stays flat however many views there are.
+* **Pipeline**: the tracer and the lean-image kernels run in Dr.Jit (the GIL released); a writer thread
+  compresses and writes the previous launch's chunk meanwhile, behind a queue of two items, so memory
+  stays flat however many views there are. The trace uses the whole thread pool. On the CPU with a pool
+  of at most ``SERIAL_LEAN_MAX_THREADS`` threads the lean-image kernels run on the calling thread alone:
+  they are short (a few ms per launch), and Dr.Jit's idle workers spin between short kernels, which on
+  2 cores cost as much CPU as the kernels themselves (measured: 0.050 against 0.099 ms of CPU per view)
+  and took the core the writer needs.
 """
 
 from __future__ import annotations
@@ -51,6 +55,7 @@ STATE_JSON = "state.json"
 SPLITS = ("train", "test", "all")
 DEFAULT_DEPTH_FAR = 500.0
 SCALAR_BATCH = 16
+SERIAL_LEAN_MAX_THREADS = 4
 
 
 @dataclass(frozen=True)
@@ -277,6 +282,9 @@ class _Writer(threading.Thread):
         self.queue.put(item)
 
     def check(self) -> None:
+        if isinstance(self.error, OSError):  # disk full, folder removed, permissions: a user-facing message
+            raise CityGeoError(f"{self.out}: writing the images failed ({self.error.strerror or self.error}); "
+                               "free space or fix the folder, then rerun to resume") from self.error
         if self.error is not None:
             raise self.error
 
@@ -312,6 +320,10 @@ class Renderer:
             self.tracer_name = "wavefront"
             self._wave = WavefrontTracer(self.scene, camera, depth_far)
             self._lean = L.JitLean(camera, self.scene.sky_id, min_pixels)
+            import drjit as dr
+
+            self._pool = int(dr.thread_count())
+            self.serial_lean = self._lean.host and 1 < self._pool <= SERIAL_LEAN_MAX_THREADS
         else:
             self.tracer_name = "aov"
             self._aov = AovTracer(self.scene, camera, batch=SCALAR_BATCH)
@@ -319,7 +331,16 @@ class Renderer:
     def render(self, origins: np.ndarray, rot: np.ndarray) -> L.LeanBatch:
         if self.variant.jit:
             code, q = self._wave.trace(origins, rot)
-            return self._lean(code, q, len(origins))
+            if not self.serial_lean:
+                return self._lean(code, q, len(origins))
+            import drjit as dr
+
+            dr.sync_thread()  # the trace, on the whole pool
+            dr.set_thread_count(1)
+            try:
+                return self._lean(code, q, len(origins))
+            finally:
+                dr.set_thread_count(self._pool)
         parts = []
         for lo in range(0, len(origins), SCALAR_BATCH):
             ids, rng = self._aov.trace_numpy(origins[lo:lo + SCALAR_BATCH], rot[lo:lo + SCALAR_BATCH])
@@ -388,7 +409,9 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
         t0 = time.perf_counter()
         renderer = Renderer(bundle.mesh(), camera, depth_far, settings.min_pixels, variant)
         info = {"variant": renderer.variant.name, "variant_info": renderer.variant.as_dict(),
-                "tracer": renderer.tracer_name, "setup_seconds": round(time.perf_counter() - t0, 3)}
+                "tracer": renderer.tracer_name,
+                "threads": getattr(renderer, "_pool", 1), "serial_lean": getattr(renderer, "serial_lean", False),
+                "setup_seconds": round(time.perf_counter() - t0, 3)}
         write_json(out / STATE_DIR / STATE_JSON, {"fingerprint": fingerprint, "info": info})
         c0 = time.process_time()
         session_seconds = _render_chunks(renderer, out, todo, cv, n_views, origins, rots, batch, progress,

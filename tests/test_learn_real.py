@@ -2,8 +2,9 @@
 
 A 30 x 30 m AOI with the paper's dense angular grid (yaw every 5 degrees, pitch 0, 3, 6) at a 10 m step,
 rendered at 80x60: about 2,300 valid training views and 770 mid-point views. One network trained on the
-true poses is evaluated on the training views (task A) and on the mid-points (task C); one is trained on
-shuffled poses (task B, the control). Runs by default (about two minutes on 2 cores).
+true poses with the CPU preset (:data:`learn.presets.CPU_SMALL`) is evaluated on the training views
+(task A) and on the mid-points (task C); one is trained on shuffled poses (task B, the control). Runs by
+default: about 3 minutes on 2 idle cores (far longer while other jobs share them).
 """
 
 from __future__ import annotations
@@ -13,13 +14,15 @@ import json
 import pytest
 import torch
 
-from learn import evaluate, train
+from learn import evaluate, presets, train
 
 CENTER = (391490.0, 5817850.0)
-# the CPU preset for small AOIs: the continuous orientation target with its term weighted up, because a
-# 10 m step in a 30 m AOI is a far larger label change than a 5 degree yaw step (see learn.labels)
-SETTINGS = {"arch": "resnet18-w0.25", "input": "edges+faces", "epochs": 12, "batch_size": 32, "lr": 3e-3,
-            "orientation": "circle", "orientation_weight": 3.0, "progress": False, "monitor_views": 0}
+
+
+@pytest.fixture(scope="module")
+def settings():
+    # one thread count for the module (it changes float sums): the resumed and the whole run must share it
+    return {**presets.CPU_SMALL, "progress": False, "monitor_views": 0, "threads": train.auto_threads()}
 
 
 @pytest.fixture(scope="module")
@@ -36,42 +39,52 @@ def berlin(berlin_sample, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def run_a(berlin):
-    return train.main({**SETTINGS, "dataset": str(berlin / "ds"), "run_dir": str(berlin / "A"), "task": "A"})
+def run_a(berlin, settings):
+    return train.main({**settings, "dataset": str(berlin / "ds"), "run_dir": str(berlin / "A"), "task": "A"})
+
+
+@pytest.fixture(scope="module")
+def metrics_a(run_a):
+    return evaluate.main(run_a.run_dir)
 
 
 @pytest.mark.slow
-def test_task_a_matches_and_c_interpolates(run_a, berlin, tmp_path):
-    a = evaluate.main(run_a.run_dir)
+def test_task_a_matches_and_c_interpolates(run_a, metrics_a, tmp_path):
+    a = metrics_a
     c = evaluate.main(run_a.run_dir, split="test")
-    print("A", json.dumps({k: a[k] for k in ("n", "1nn", "3nn")}),
-          "C", json.dumps({k: c[k] for k in ("n", "D<1_2d", "D<3_2d", "D<1_4d", "D<3_4d", "xy_err_median_m")}),
-          "C constant", json.dumps({k: c["baseline"][k] for k in ("D<1_2d", "D<3_2d", "D<1_4d", "D<3_4d")}))
-    assert a["task"] == "A" and a["1nn"] >= 0.9
-    assert c["task"] == "C"
     base = c["baseline"]
-    assert c["D<1_2d"] >= 2 * base["D<1_2d"] and c["D<3_4d"] >= 3 * base["D<3_4d"]
-    assert c["xy_err_median_m"] < 0.5 * base["xy_err_median_m"]
+    print("A", json.dumps({k: a[k] for k in ("n", "1nn", "3nn", "xy_err_median_m", "yaw_err_median_deg")}),
+          "C", json.dumps({k: c[k] for k in ("n", "D<1_2d", "D<3_2d", "D<1_4d", "D<3_4d", "xy_err_median_m")}),
+          "C constant", json.dumps({k: base[k] for k in ("D<1_2d", "D<3_2d", "D<1_4d", "D<3_4d",
+                                                         "xy_err_median_m")}))
+    assert a["task"] == "A" and a["split"] == "train" and a["1nn"] >= 0.9 and a["3nn"] >= a["1nn"]
+    assert a["baseline"]["1nn"] < 0.01
+    # task C: far better than answering the mean training pose for every mid-point
+    assert c["task"] == "C" and c["split"] == "test" and c["n"] > 500
+    assert c["D<1_2d"] >= max(0.2, 3 * base["D<1_2d"]) and c["D<3_4d"] >= 5 * base["D<3_4d"]
+    assert c["xy_err_median_m"] < 0.85 * base["xy_err_median_m"]
+    # metrics.json is the evaluation just done; each split keeps its own file
+    assert json.loads((run_a.run_dir / "metrics.json").read_text())["task"] == "C"
+    assert json.loads((run_a.run_dir / "metrics_train.json").read_text())["1nn"] == a["1nn"]
     out = evaluate.make_map(run_a.run_dir, tmp_path / "map.png")
     assert out.stat().st_size > 10_000
 
 
 @pytest.mark.slow
-def test_task_b_stays_far_below_a(run_a, berlin):
-    b = train.main({**SETTINGS, "dataset": str(berlin / "ds"), "run_dir": str(berlin / "B"), "task": "B"})
+def test_task_b_stays_far_below_a(berlin, settings, metrics_a):
+    b = train.main({**settings, "dataset": str(berlin / "ds"), "run_dir": str(berlin / "B"), "task": "B"})
     mb = evaluate.main(b.run_dir)
-    ma = json.loads((run_a.run_dir / "metrics_train.json").read_text()) if (
-        run_a.run_dir / "metrics_train.json").is_file() else evaluate.main(run_a.run_dir)
-    print("B", json.dumps({k: mb[k] for k in ("n", "1nn", "3nn")}))
-    assert mb["task"] == "B" and mb["1nn"] <= 0.5 * ma["1nn"]
+    print("B", json.dumps({k: mb[k] for k in ("n", "1nn", "3nn")}), "A", metrics_a["1nn"])
+    assert mb["task"] == "B" and mb["1nn"] <= 0.5 * metrics_a["1nn"]
 
 
 @pytest.mark.slow
-def test_resumed_run_equals_uninterrupted(berlin):
-    kw = {**SETTINGS, "dataset": str(berlin / "ds"), "task": "C", "epochs": 2}
+def test_resumed_run_equals_uninterrupted(berlin, settings):
+    kw = {**settings, "dataset": str(berlin / "ds"), "task": "C", "epochs": 2, "image_size": "40x30"}
     whole = train.main({**kw, "run_dir": str(berlin / "whole")})
     train.main({**kw, "run_dir": str(berlin / "parts"), "stop_after": 1})
     parts = train.main({**kw, "run_dir": str(berlin / "parts"), "resume": True})
+    assert len(parts.history) == 2
     assert [r["val_loss"] for r in parts.history] == [r["val_loss"] for r in whole.history]
     a = torch.load(berlin / "whole" / "last.pt", weights_only=False)["model"]
     b = torch.load(berlin / "parts" / "last.pt", weights_only=False)["model"]

@@ -178,6 +178,21 @@ def test_transfer_init(run_a, dataset, tmp_path):
         train.main(cfg(dataset, tmp_path / "t5", input="edges+faces", init=str(tmp_path / "nope.pt")))
 
 
+def test_train_flags():
+    import argparse
+
+    from learn.cli import add_train_arguments, train_config
+
+    args = add_train_arguments(argparse.ArgumentParser()).parse_args(
+        ["ds", "-o", "run", "--task", "C", "--input", "edges+faces", "--arch", "resnet34-w0.5", "--epochs", "7",
+         "--batch-size", "16", "--lr", "0.01", "--device", "cpu", "--init", "other/best.pt", "--seed", "3",
+         "--resume", "--orientation", "circle"])
+    c = TrainConfig.from_dict(train_config(args))
+    assert (c.task, c.input, c.arch, c.epochs, c.batch_size, c.lr, c.device, c.init, c.seed, c.resume,
+            c.orientation) == ("C", "edges+faces", "resnet34-w0.5", 7, 16, 0.01, "cpu", "other/best.pt", 3, True,
+                               "circle")
+
+
 def test_bad_input(dataset, tmp_path):
     empty = make_dataset(tmp_path / "empty", all_invalid=True, invalid_every=0)
     with pytest.raises(CityGeoError, match="no valid training views"):
@@ -205,7 +220,24 @@ def test_cli_is_import_light_and_runs(dataset, tmp_path):
                         "--device", "cpu", "--eval"], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     assert "1/1 epochs" in p.stdout and "1nn" in p.stdout
-    assert (run_dir / "metrics.json").is_file()
+    assert json.loads((run_dir / "metrics.json").read_text())["task"] == "A"
+    # citygeo eval --split test on a task-A run: task C figures, in metrics.json and metrics_test.json
+    p = subprocess.run([sys.executable, "-m", "citygeo.cli", "eval", str(run_dir), "--split", "test", "--json",
+                        "--device", "cpu"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    m = json.loads((run_dir / "metrics.json").read_text())
+    assert m["task"] == "C" and m["split"] == "test" and set(METRIC_KEYS) <= set(m)
+    assert json.loads(p.stdout[p.stdout.index("{"):])["n"] == m["n"]
+    assert json.loads((run_dir / "metrics_test.json").read_text()) == m
+    assert json.loads((run_dir / "metrics_train.json").read_text())["task"] == "A"
+    assert set(PRED_COLS) <= set(pd.read_parquet(run_dir / "predictions.parquet").columns)
+    p = subprocess.run([sys.executable, "-m", "citygeo.cli", "map", str(run_dir), "-o", str(tmp_path / "m.png"),
+                        "--device", "cpu"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "m.png").stat().st_size > 10_000
+    p = subprocess.run([sys.executable, "-m", "citygeo.cli", "eval", str(tmp_path / "nope")],
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and "not a training run" in p.stderr and "Traceback" not in p.stderr
     p = subprocess.run([sys.executable, "-m", "learn.train", str(dataset), "-o", str(tmp_path / "x"),
                         "--input", "rgb"], capture_output=True, text=True)
     assert p.returncode == 2 and "unknown input type 'rgb'" in p.stderr and "Traceback" not in p.stderr

@@ -48,8 +48,9 @@ def assert_same_dataset(a, b):
 def test_dataset_contract(ref, aoi):
     m = ref.meta
     for key in ("variant", "size", "fov_deg", "depth_far", "views", "seconds", "views_per_s", "peak_memory_mb",
-                "aoi", "channels", "width", "height"):
+                "aoi", "channels", "width", "height", "cpu_seconds"):
         assert m.get(key) is not None, key
+    assert m["cpu_views"] == m["views"] and m["cpu_seconds"] > 0
     assert m["size"] == [64, 48] and m["fov_deg"] == 60.0 and m["depth_far"] == 500.0
     assert m["rules"]["min_edges"] == 8 and m["rules"]["min_pixels"] == 3 and "edge" in m["rules"]
     n = m["views"]
@@ -190,6 +191,26 @@ def test_unwritable_output_and_foreign_folder(aoi, tmp_path):
     with pytest.raises(CityGeoError, match="not a citygeo dataset"):
         main(aoi, foreign, **OPTS)
     assert (foreign / "notes.txt").read_text() == "keep me"
+
+
+def test_disk_full_mid_render_is_a_clear_error_and_resumes(ref, aoi, tmp_path, monkeypatch):
+    import errno
+
+    out = tmp_path / "full"
+    write = ChunkWriter.write
+
+    def failing(self, name, chunk, data):
+        if chunk == 3:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        write(self, name, chunk, data)
+
+    monkeypatch.setattr(ChunkWriter, "write", failing)
+    with pytest.raises(CityGeoError, match="writing the images failed .No space left on device"):
+        main(aoi, out, **OPTS)
+    assert not (out / "render.json").exists()
+    monkeypatch.setattr(ChunkWriter, "write", write)
+    main(aoi, out, **OPTS)
+    assert_same_dataset(open_dataset(out), ref)
 
 
 def test_variant_that_cannot_load(aoi, tmp_path):

@@ -1,0 +1,50 @@
+"""Named training settings for CPU-sized runs of the study (``train.main({**CPU_SMALL, "dataset": ..., ...})``).
+
+``CPU_SMALL`` was tuned on the embedded Berlin sample (Kreuzberg tile): a 30 x 30 m AOI centred on
+(391490, 5817850) EPSG:25833, AOI preset ``demo`` (step 10 m, yaw every 5 degrees) with pitch 0, 3, 6,
+rendered at 80x60 (3,672 views, 3,094 valid; 2,325 valid training views, 769 valid mid-points).
+Measured there (2 shared cores, 1 torch thread, other jobs running, so ~120 images/s instead of the
+~1,150 of an idle machine with 2 threads), task A on the training views / task C on the mid-points:
+
+==================================  =====  =====  ==========  =========  ==========
+settings (all else as below)        A 1nn  A 3nn  C D<1 (2D)  C D<3 4D   C xy median
+==================================  =====  =====  ==========  =========  ==========
+12 epochs, lr 3e-3 (the old test)   0.52   0.79   0.32        0.39       8.4 m
+24 epochs, lr 3e-3                  0.87   0.97   0.40        0.46       7.3 m
+24 epochs, lr 3e-3, at 40x30        0.80   0.95   0.22        0.25       11.5 m
+30 epochs, lr 3e-3                  0.93   0.98   0.37        0.47       7.3 m
+**30 epochs, lr 6e-3 (CPU_SMALL)**  0.96   0.99   0.43        0.55       6.8 m
+constant prediction (mean label)    0.00          0.00        0.02       10.1 m
+==================================  =====  =====  ==========  =========  ==========
+
+Task B (shuffled poses) with CPU_SMALL: see ``tests/test_learn_real.py`` (it stays far below A).
+Fewer, larger-step settings converge too slowly: the epoch count matters more than the image size
+(40x30 is about twice as fast per image but learns less per epoch and interpolates far worse).
+
+For a larger AOI (more views per epoch, so more steps per epoch) fewer epochs reach the same 1nn:
+``CPU_DEMO`` is the recommendation for ``citygeo demo`` (a ~60 x 60 m AOI at step 10, yaw 5, pitch
+0, 3, 6: about 7,000 valid training views).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+# the continuous orientation target, weighted 3x: a 10 m step in a 30-60 m AOI is a far larger label
+# change (0.17-0.33) than a 5 degree yaw step (0.087) or a 3 degree pitch step (0.052); see learn.labels
+CPU_SMALL: dict[str, Any] = {"arch": "resnet18-w0.25", "input": "edges+faces", "epochs": 30, "batch_size": 32,
+                             "lr": 6e-3, "schedule": "onecycle", "optimizer": "adamw", "orientation": "circle",
+                             "orientation_weight": 3.0}
+
+CPU_DEMO: dict[str, Any] = {**CPU_SMALL, "epochs": 12}
+
+PRESETS = {"cpu-small": CPU_SMALL, "cpu-demo": CPU_DEMO}
+
+
+def preset(name: str) -> dict[str, Any]:
+    """A copy of the named preset's settings."""
+    from citygeo.errors import CityGeoError
+
+    if name not in PRESETS:
+        raise CityGeoError(f"unknown training preset {name!r}; choose {', '.join(PRESETS)}")
+    return dict(PRESETS[name])
