@@ -1,7 +1,7 @@
 """Retrieval baseline cost: query time and memory against the database size, beside the regressor.
 
     .venv/bin/python bench/retrieval.py                         # synthetic descriptors, 1K .. 300K views
-    .venv/bin/python bench/retrieval.py --sizes 1000,100000,1000000 --out bench_retrieval.json
+    .venv/bin/python bench/retrieval.py --sizes 1000,100000,1000000 --threads 2 --out bench_retrieval.json
 
 For each database size N (random unit descriptors in the real format: ``thumb`` of edges+faces is
 2 x 20 x 15 = 600 float16 values, ``learned`` of resnet18-w0.25 is 128) it measures the exact search
@@ -9,7 +9,8 @@ For each database size N (random unit descriptors in the real format: ``thumb`` 
 (descriptors + 4 float32 pose values per view). Beside it: the ``thumb`` descriptor's cost per image
 (from decoded 80x60 images), and the regressor's inference ms/image (the model alone, batches of 256,
 as ``learn.evaluate`` measures it) and its parameter memory. The search time grows linearly with N, the
-regressor's does not depend on the number of training views at all.
+regressor's does not depend on the number of training views at all. Both use ``--threads`` torch threads
+(default 1: with more threads than free cores torch's OpenMP threads thrash on a shared machine).
 """
 
 from __future__ import annotations
@@ -88,9 +89,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--queries", type=int, default=512)
     p.add_argument("--seconds", type=float, default=2.0, help="time per measurement")
     p.add_argument("--archs", default="resnet18-w0.25,resnet50")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads for search and regressor alike (1: steady on a shared machine)")
     p.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
     args = p.parse_args(argv)
     import torch
+
+    torch.set_num_threads(args.threads)
 
     sizes = [int(s) for s in args.sizes.split(",")]
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")

@@ -114,12 +114,16 @@ def run(cfg: Any, out: str | Path, *, preset: str = "demo", progress: bool = Tru
     if preset == "paper" and not study._has_cuda() and cfg.train.get("device") != "cpu":
         print("demo: warning: --preset paper trains a ResNet-50 on 160x120 images; without a GPU this takes "
               "many hours (use the default preset on a CPU)", flush=True)
-    res = study.run_study(cfg, out, progress=progress)
     log = study.Log(not progress)
-    figs = figures(res, out / FIGURES, log)
+    try:
+        res = study.run_study(cfg, out, progress=progress, log=log)
+        figs = figures(res, out / FIGURES, log)
+    except BaseException as exc:  # keep the times of the stages that finished; a rerun resumes from them
+        _timings(out, log.stages, time.perf_counter() - t0,
+                 {"start": load0, "end": _load(), "cores": os.cpu_count()}, failed=type(exc).__name__)
+        raise
     seconds = time.perf_counter() - t0
-    timings = _timings(out, res.stages + log.stages, seconds, {"start": load0, "end": _load(),
-                                                               "cores": os.cpu_count()})
+    timings = _timings(out, log.stages, seconds, {"start": load0, "end": _load(), "cores": os.cpu_count()})
     path = out / "report.md"
     report.write_text(path, report.demo_markdown(res, figs, timings, preset))
     return path
@@ -172,13 +176,16 @@ def _load() -> float | None:
         return None
 
 
-def _timings(out: Path, stages: list[dict[str, Any]], seconds: float, load: dict[str, Any]) -> dict[str, Any]:
-    """This call's stage times, and the first complete call's (kept in ``timings.json``)."""
+def _timings(out: Path, stages: list[dict[str, Any]], seconds: float, load: dict[str, Any],
+             failed: str | None = None) -> dict[str, Any]:
+    """Append this call's stage times to ``timings.json`` (every call's, failed ones too); return them all."""
     from citygeo.bundle import write_json
 
     path = out / "timings.json"
     doc = json.loads(path.read_text()) if path.is_file() else {"calls": []}
-    doc["calls"].append({"seconds": round(seconds, 1), "stages": stages, "load_average": load,
+    if not out.is_dir():
+        return doc
+    doc["calls"].append({"seconds": round(seconds, 1), "stages": stages, "load_average": load, "failed": failed,
                          "at": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())})
     write_json(path, doc)
     return doc

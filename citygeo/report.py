@@ -281,7 +281,8 @@ def demo_markdown(res: Any, figs: dict[str, Path], timings: dict[str, Any], pres
          "epoch on the 10 % validation split) and one with poses shuffled among the views (task B).",
          ]
     if preset != "paper":
-        L.append("- **Reduced from the paper** to run in about 10 minutes on a 2-core CPU: the paper uses "
+        L.append("- **Reduced from the paper**, sized for about 10 minutes on an idle 2-core CPU (the Time section "
+                 "says what this run measured): the paper uses "
                  "400x400 m (and 800x800 m) AOIs at steps 20 and 10 m, 160x120 images and a ResNet-50 "
                  "(`citygeo demo --preset paper` on a GPU). The angular grid is the paper's.")
     L += ["", "## Results (the paper's Table 1 columns)\n", table1_markdown(entries, block_valid_views(res.datasets)),
@@ -314,28 +315,46 @@ def demo_markdown(res: Any, figs: dict[str, Path], timings: dict[str, Any], pres
     for name, path in figs.items():
         rel = f"{path.parent.name}/{path.name}"
         L.append(f"### {captions.get(name, name)}\n\n[![{name}]({rel})]({rel})\n")
-    calls = timings.get("calls", [])
-    this = calls[-1] if calls else {"seconds": 0, "stages": [], "at": "?"}
-    first_full = next((c for c in calls if not any(s["reused"] for s in c["stages"]
-                                                   if not s["stage"].startswith("figure"))), None)
-    shown = first_full or this
-    L.append("## Time\n")
-    if shown is not this:
-        L.append(f"This call reused finished stages and took {this['seconds']:.0f} s. The first call, which ran "
-                 "every stage:\n")
-    load = shown.get("load_average") or {}
-    busy = (f" The machine's 1-minute load average was {load['start']} at the start and {load['end']} at the end "
-            f"on {load['cores']} cores (above the core count, other processes shared the CPU and the times are "
-            "longer than on an idle machine)." if load.get("start") is not None else "")
-    L.append(f"{shown['seconds']:.0f} s wall ({shown['at']}).{busy} Stages:\n")
-    L.append("| stage | seconds | | throughput |\n|---|---|---|---|")
-    for s in shown["stages"]:
-        rate = (f"{s['images_per_s']:.0f} training images/s" if s.get("images_per_s") else
-                f"{s['views_per_s']:.0f} views/s" if s.get("views_per_s") and not s["reused"] else "")
-        L.append(f"| {s['stage']} | {s['seconds']:.1f} | {'reused' if s['reused'] else 'run'} | {rate} |")
+    L += time_markdown(timings.get("calls", []))
     L.append("\nA rerun of `citygeo demo` reuses every finished stage. The tables as CSV: "
              "[results.csv](results.csv); the study view: [results.md](results.md).\n")
     return "\n".join(L) + "\n"
+
+
+def time_markdown(calls: list[dict[str, Any]]) -> list[str]:
+    """The demo's times: every stage from the call that ran it (a rerun reuses finished stages), and the calls."""
+    ran: dict[str, dict[str, Any]] = {}
+    for c in calls:
+        for st in c["stages"]:
+            if not st["reused"] or st["stage"] not in ran:
+                ran[st["stage"]] = {**st, "call": calls.index(c) + 1}
+    total = sum(st["seconds"] for st in ran.values() if not st["reused"])
+    L = ["## Time\n", f"The pipeline took {total:.0f} s of stage time in all (each stage timed in the call that "
+         f"ran it; {len(calls)} call(s) of `citygeo demo` here):\n",
+         "| stage | seconds | call | throughput |", "|---|---|---|---|"]
+    for name, st in ran.items():
+        rate = (f"{st['images_per_s']:.0f} training images/s" if st.get("images_per_s") else
+                f"{st['views_per_s']:.0f} views/s" if st.get("views_per_s") and not st["reused"] else "")
+        L.append(f"| {name} | {st['seconds']:.1f} | {st['call'] if not st['reused'] else 'reused'} | {rate} |")
+    if any(st["reused"] for st in ran.values()):
+        L.append("\nStages marked *reused* were made by a call that recorded no times here (one that was "
+                 "interrupted before this record was kept); the total leaves them out.")
+    L.append("\n| call | at | wall s | stages run | load average (1 min) start / end, cores | |")
+    L.append("|---|---|---|---|---|---|")
+    for i, c in enumerate(calls, 1):
+        load = c.get("load_average") or {}
+        L.append(f"| {i} | {c.get('at', '?')} | {c['seconds']:.0f} | {sum(1 for s in c['stages'] if not s['reused'])}"
+                 f" | {load.get('start')} / {load.get('end')}, {load.get('cores')} | "
+                 f"{'failed: ' + c['failed'] if c.get('failed') else ''} |")
+    if any(_busy(c.get("load_average") or {}) for c in calls):
+        L.append("\nA load average above the core count means other processes shared the CPU: the times are then "
+                 "longer than on an idle machine.")
+    return L
+
+
+def _busy(load: dict[str, Any]) -> bool:
+    peak = max((v for v in (load.get("start"), load.get("end")) if v is not None), default=0.0)
+    return bool(load.get("cores")) and peak > load["cores"]
 
 
 def _read_json(path: Path) -> dict[str, Any]:

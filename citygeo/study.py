@@ -403,14 +403,16 @@ def run_dir_for(root: Path, ds_dir: Path, inp: str, kind: str, seed: int, settin
 
 
 def run_study(cfg: StudyConfig, root: str | Path, *, progress: bool = True, quiet: bool = False,
-              write: bool = True) -> StudyResult:
-    """Run every missing stage of the study in ``root``; write results.md / results.csv; return the results."""
+              write: bool = True, log: Log | None = None) -> StudyResult:
+    """Run every missing stage of the study in ``root``; write results.md / results.csv; return the results.
+
+    ``log`` collects the stage times (also of a call that fails part-way)."""
     from citygeo import report
 
     t_start = time.perf_counter()
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    log = Log(quiet)
+    log = log or Log(quiet)
     settings = train_settings(cfg)
     datasets: list[DatasetResult] = []
     rows: list[dict[str, Any]] = []

@@ -13,13 +13,14 @@ settings (all else as below)        A 1nn  A 3nn  C D<1 (2D)  C D<3 4D   C xy me
 24 epochs, lr 3e-3                  0.87   0.97   0.40        0.46       7.3 m
 24 epochs, lr 3e-3, at 40x30        0.80   0.95   0.22        0.25       11.5 m
 30 epochs, lr 3e-3                  0.93   0.98   0.37        0.47       7.3 m
+24 epochs, lr 1e-2                  0.95   0.99   0.39        0.54       7.7 m
 **30 epochs, lr 6e-3 (CPU_SMALL)**  0.96   0.99   0.43        0.55       6.8 m
+task B (shuffled), CPU_SMALL        0.15   0.34
 constant prediction (mean label)    0.00          0.00        0.02       10.1 m
 ==================================  =====  =====  ==========  =========  ==========
 
-Task B (shuffled poses) with CPU_SMALL: see ``tests/test_learn_real.py`` (it stays far below A).
-Fewer, larger-step settings converge too slowly: the epoch count matters more than the image size
-(40x30 is about twice as fast per image but learns less per epoch and interpolates far worse).
+The epoch count matters most; a higher peak learning rate helps (onecycle keeps it stable up to 1e-2);
+40x30 images are about twice as fast per image but learn less per epoch and interpolate far worse.
 
 For a larger AOI (more views per epoch, so more steps per epoch) fewer epochs reach the same 1nn:
 ``CPU_DEMO`` is the recommendation for ``citygeo demo`` (a ~60 x 60 m AOI at step 10, yaw 5, pitch

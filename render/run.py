@@ -328,19 +328,28 @@ class Renderer:
             self.tracer_name = "aov"
             self._aov = AovTracer(self.scene, camera, batch=SCALAR_BATCH)
 
-    def render(self, origins: np.ndarray, rot: np.ndarray) -> L.LeanBatch:
+    def render(self, origins: np.ndarray, rot: np.ndarray, on_traced: Callable[[], None] | None = None
+               ) -> L.LeanBatch:
+        """Lean images of the views; ``on_traced`` is called once their trace is done (or launched, where
+        the lean kernels share the pool)."""
         if self.variant.jit:
             code, q = self._wave.trace(origins, rot)
             if not self.serial_lean:
+                if on_traced is not None:
+                    on_traced()
                 return self._lean(code, q, len(origins))
             import drjit as dr
 
             dr.sync_thread()  # the trace, on the whole pool
+            if on_traced is not None:
+                on_traced()
             dr.set_thread_count(1)
             try:
                 return self._lean(code, q, len(origins))
             finally:
                 dr.set_thread_count(self._pool)
+        if on_traced is not None:
+            on_traced()
         parts = []
         for lo in range(0, len(origins), SCALAR_BATCH):
             ids, rng = self._aov.trace_numpy(origins[lo:lo + SCALAR_BATCH], rot[lo:lo + SCALAR_BATCH])
@@ -444,28 +453,37 @@ def _render_chunks(renderer: Renderer, out: Path, todo: list[int], cv: int, n_vi
     bar = tqdm(total=n_views, initial=done, unit=" views", desc="render", disable=not progress,
                dynamic_ncols=True, file=sys.stderr, smoothing=0.05)
     t0 = time.perf_counter()
+    pending: list[tuple[int, L.LeanBatch]] = []
+
+    def hand_over() -> None:
+        """Give the finished chunks to the writer: called once the next trace is done, so the writer works
+        beside the (serial) lean-image kernels rather than against the trace."""
+        while pending:
+            item = pending.pop(0)
+            writer.put(item)
+            if on_chunk is not None:
+                on_chunk(item[0])
+
     writer.start()
     try:
         for g in range(0, len(todo), per_launch):
             chunks = [_Chunk(c, np.arange(c * cv, min((c + 1) * cv, n_views))) for c in todo[g:g + per_launch]]
             if per_launch > 1 or len(chunks[0].views) <= sub:
                 views = np.concatenate([c.views for c in chunks])
-                lb = renderer.render(origins[views], rots[views])
+                lb = renderer.render(origins[views], rots[views], on_traced=hand_over)
                 lo = 0
                 for c in chunks:
-                    writer.put((c.index, _slice(lb, lo, lo + len(c.views))))
+                    pending.append((c.index, _slice(lb, lo, lo + len(c.views))))
                     lo += len(c.views)
                 bar.update(len(views))
             else:
                 c = chunks[0]
                 for lo in range(0, len(c.views), sub):
                     v = c.views[lo:lo + sub]
-                    c.parts.append(renderer.render(origins[v], rots[v]))
+                    c.parts.append(renderer.render(origins[v], rots[v], on_traced=hand_over))
                     bar.update(len(v))
-                writer.put((c.index, _concat(c.parts)))
-            if on_chunk is not None:
-                for c in chunks:
-                    on_chunk(c.index)
+                pending.append((c.index, _concat(c.parts)))
+        hand_over()
         writer.close()
         writer.check()
     except BaseException:

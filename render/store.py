@@ -146,9 +146,10 @@ class ChunkWriter:
         self.root = Path(root)
         self.group = zarr.open_group(self.root / IMAGES, mode="r+")
         self._direct: dict[str, tuple[Any, Any, Path]] = {}
+        self._arrays: dict[str, Any] = {}  # opened once: each zarr lookup is a round trip through its event loop
         for name in CHANNELS:
             if name in self.group:
-                arr = self.group[name]
+                arr = self._arrays[name] = self.group[name]
                 enc = _direct_encoder(arr)
                 if enc is not None:
                     self._direct[name] = (arr, enc, self.root / IMAGES / name)
@@ -158,7 +159,7 @@ class ChunkWriter:
 
     def write(self, name: str, chunk: int, data: np.ndarray) -> None:
         """Write chunk ``chunk`` of array ``name``: ``data`` holds its views (all of them)."""
-        arr = self.group[name]
+        arr = self._arrays[name] if name in self._arrays else self.group[name]
         cv, n = arr.chunks[0], arr.shape[0]
         lo = chunk * cv
         rows = min(cv, n - lo)

@@ -35,4 +35,5 @@ def test_demo_report_links_every_figure(tmp_path):
     assert cli(["demo", "-o", str(out), *TINY]) == 0
     calls = json.loads((out / "timings.json").read_text())["calls"]
     assert len(calls) == 2 and all(s["reused"] for s in calls[1]["stages"])
-    assert "reused" in (out / "report.md").read_text()
+    time_section = (out / "report.md").read_text().split("## Time")[1]
+    assert "| 2 |" in time_section and "| 1 |" in time_section  # both calls listed, stages from call 1
