@@ -11,11 +11,12 @@ Measures, in one run and on the same views (training poses of the whole tile, ev
 (a) and (b) alternate over ``--rounds`` rounds and the medians are reported, since other processes may
 share the CPU; the load average before and after is reported too. Under contention wall-clock rates say
 more about the scheduler than about the code, so the process CPU time per view (all threads) of (a) and of
-(b)'s render loop is reported too, and ``b_over_a_cpu`` is their ratio. Memory: (b) is also run in fresh
-processes for ``--views / 4`` and ``--views`` views; their peak RSS and their RSS after the first and the
-last chunk should be about the same (streamed, not held; the peak is mostly the pose table read at the
-start). Run: ``.venv/bin/python bench/render_throughput.py [--views N] [--rounds R]``; results are printed
-as JSON and written to ``bench/out/render_throughput.json``.
+(b)'s render loop is reported too, and ``b_over_a_cpu`` is their ratio; (b)'s CPU time is split into the
+lean-image kernels and the writer thread (codecs and chunk files) as ``render.json`` records them.
+Memory: (b) is also run in fresh processes for ``--views / 4`` and ``--views`` views; their peak RSS and
+their RSS after the first and the last chunk should be about the same (streamed, not held; the peak is
+mostly the pose table read at the start). Run: ``.venv/bin/python bench/render_throughput.py [--views N]
+[--rounds R]``; results are printed as JSON and written to ``bench/out/render_throughput.json``.
 """
 
 from __future__ import annotations
@@ -200,7 +201,10 @@ def main() -> None:
         "b_end_to_end_views_per_s": round(median(b_e2e), 1),
         "b_over_a": round(median(b_loop) / a_best, 3),
         "cpu_ms_per_view": {"a_wavefront": round(median(a_cpu), 4),
-                            "b_render": round(median([m["cpu_seconds"] / m["cpu_views"] * 1e3 for m in metas]), 4)},
+                            "b_render": round(median([m["cpu_seconds"] / m["cpu_views"] * 1e3 for m in metas]), 4),
+                            # (b)'s parts: serial lean kernels, writer thread (codecs, files), the rest (trace)
+                            **{f"b_{k}": round(median([m.get(f"{k}_cpu_seconds", float("nan")) / m["cpu_views"]
+                                                       * 1e3 for m in metas]), 4) for k in ("lean", "writer")}},
         "b_over_a_cpu": round(median(a_cpu) / median([m["cpu_seconds"] / m["cpu_views"] * 1e3 for m in metas]), 3),
         "c_embree_trimesh_views_per_s": round(c_embree, 1) if c_embree else None,
         "peak_memory_mb": max(m["peak_memory_mb"] for m in metas),

@@ -31,6 +31,8 @@ def _plt() -> Any:
 def learning_curves(history: list[dict[str, Any]], out: Path, title: str = "") -> Path:
     """Train / validation loss (log scale) and the tasks' metrics per epoch."""
     plt = _plt()
+    from matplotlib.ticker import MaxNLocator
+
     h = pd.DataFrame(history)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
     ep = h["epoch"]
@@ -41,7 +43,7 @@ def learning_curves(history: list[dict[str, Any]], out: Path, title: str = "") -
         a1.axvline(float(h["best_epoch"].dropna().iloc[-1]), color="0.6", ls=":", lw=1, label="best (validation)")
     a1.set_yscale("log")
     a1.set_xlabel("epoch")
-    a1.set_ylabel("loss: |Δposition| + |Δorientation|")
+    a1.set_ylabel("loss: |Δposition| + w |Δorientation|")
     a1.legend(fontsize=8)
     a1.grid(alpha=0.3, which="both")
     labels = {"fit_1nn": "1nn, training views (A/B)", "fit_3nn": "3nn, training views",
@@ -53,6 +55,8 @@ def learning_curves(history: list[dict[str, Any]], out: Path, title: str = "") -
             a2.plot(ep, h[key], "o-" if "fit" in key or "val" in key else "s--", ms=3, label=lab)
     a2.set_ylim(-0.02, 1.02)
     a2.set_xlabel("epoch")
+    for ax in (a1, a2):
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     a2.set_ylabel("share of views")
     a2.legend(fontsize=7, loc="best", framealpha=0.8)
     a2.grid(alpha=0.3)

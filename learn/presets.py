@@ -22,9 +22,18 @@ constant prediction (mean label)    0.00          0.00        0.02       10.1 m
 The epoch count matters most; a higher peak learning rate helps (onecycle keeps it stable up to 1e-2);
 40x30 images are about twice as fast per image but learn less per epoch and interpolate far worse.
 
-For a larger AOI (more views per epoch, so more steps per epoch) fewer epochs reach the same 1nn:
-``CPU_DEMO`` is the recommendation for ``citygeo demo`` (a ~60 x 60 m AOI at step 10, yaw 5, pitch
-0, 3, 6: about 7,000 valid training views).
+For a larger AOI (more views, so more steps per epoch) fewer epochs reach the same 1nn. ``CPU_DEMO``
+is the recommendation for ``citygeo demo``, measured on a 60 x 60 m AOI at the same centre (step 10,
+yaw 5, pitch 0, 3, 6, 80x60: 13,464 views, 6,995 valid training views, 3,665 valid mid-points; same
+shared machine, 1 thread, 130-200 images/s; ~6 s per epoch expected on 2 idle cores):
+
+=========================  =====  =====  ==========  =========  ===========
+60 x 60 m                  A 1nn  A 3nn  C D<1 (2D)  C D<3 4D   C xy median
+=========================  =====  =====  ==========  =========  ===========
+12 epochs, lr 6e-3         0.77   0.92   0.30        0.57       8.8 m
+**20 epochs (CPU_DEMO)**   0.94   0.98   0.40        0.67       7.1 m
+constant prediction        0.00          0.03        0.007      21.9 m
+=========================  =====  =====  ==========  =========  ===========
 """
 
 from __future__ import annotations
@@ -37,7 +46,7 @@ CPU_SMALL: dict[str, Any] = {"arch": "resnet18-w0.25", "input": "edges+faces", "
                              "lr": 6e-3, "schedule": "onecycle", "optimizer": "adamw", "orientation": "circle",
                              "orientation_weight": 3.0}
 
-CPU_DEMO: dict[str, Any] = {**CPU_SMALL, "epochs": 12}
+CPU_DEMO: dict[str, Any] = {**CPU_SMALL, "epochs": 20}
 
 PRESETS = {"cpu-small": CPU_SMALL, "cpu-demo": CPU_DEMO}
 

@@ -690,7 +690,8 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
             from learn.plots import learning_curves
 
             learning_curves(history, run_dir / "curves.png", title=f"task {cfg.task}: {cfg.arch}, "
-                            f"{'+'.join(prep.channels)}, {len(prep.views)} views")
+                            f"{'+'.join(prep.channels)}, {len(prep.views)} views, {cfg.orientation} target, "
+                            f"w = {cfg.orientation_weight:g}")
         except Exception as exc:  # noqa: BLE001 - a plot must never lose a finished training
             log(f"warning: learning curves not drawn ({exc})")
     return RunResult(run_dir, epochs_done, cfg.epochs, best_epoch, None if best_epoch is None else best_val,

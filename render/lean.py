@@ -225,9 +225,7 @@ class JitLean:
             key_t = mi.UInt64 if self.wide else mi.UInt32
             table = dr.full(key_t, 2**64 - 1 if self.wide else 2**32 - 1, n_views << self.table_bits)
             dr.scatter_reduce(dr.ReduceOp.Min, table, key, slot)
-            dr.eval(table)
-            _, view, a, b = self._boundary(code, gi, ai)
-            key, slot = self._key_slot(a, b, view)
+            dr.eval(table, key, slot)  # one kernel: the keys are kept, not recomputed from the ids
             win = dr.gather(key_t, table, slot) == key
             count = dr.zeros(mi.UInt32, n_views << self.table_bits)
             dr.scatter_reduce(dr.ReduceOp.Add, count, 1, slot, win)

@@ -256,12 +256,15 @@ class _Writer(threading.Thread):
         self.queue: queue.Queue = queue.Queue(maxsize=2)
         self.error: BaseException | None = None
         self.written = 0
+        self.cpu_seconds = 0.0  # this thread's CPU time (codecs, file writes)
         self._last = time.perf_counter()
 
     def run(self) -> None:
+        c0 = time.thread_time()
         while True:
             item = self.queue.get()
             if item is None:
+                self.cpu_seconds = time.thread_time() - c0
                 return
             if self.error is not None:
                 continue
@@ -315,6 +318,7 @@ class Renderer:
 
         self.variant = setup_variant(variant)
         self.camera, self.depth_far, self.min_pixels = camera, float(depth_far), int(min_pixels)
+        self.lean_cpu_seconds = 0.0  # CPU time of the lean-image step on the calling thread
         self.scene = CityScene(mesh)
         if self.variant.jit:
             self.tracer_name = "wavefront"
@@ -344,9 +348,11 @@ class Renderer:
             if on_traced is not None:
                 on_traced()
             dr.set_thread_count(1)
+            c0 = time.thread_time()
             try:
                 return self._lean(code, q, len(origins))
             finally:
+                self.lean_cpu_seconds += time.thread_time() - c0
                 dr.set_thread_count(self._pool)
         if on_traced is not None:
             on_traced()
@@ -423,9 +429,11 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
                 "setup_seconds": round(time.perf_counter() - t0, 3)}
         write_json(out / STATE_DIR / STATE_JSON, {"fingerprint": fingerprint, "info": info})
         c0 = time.process_time()
-        session_seconds = _render_chunks(renderer, out, todo, cv, n_views, origins, rots, batch, progress,
-                                         on_chunk)
+        session_seconds, writer_cpu = _render_chunks(renderer, out, todo, cv, n_views, origins, rots, batch,
+                                                     progress, on_chunk)
         info["cpu_seconds"] = round(time.process_time() - c0, 3)  # all threads; this session's chunks
+        info["lean_cpu_seconds"] = round(renderer.lean_cpu_seconds, 3)  # serial lean kernels (CPU jit)
+        info["writer_cpu_seconds"] = round(writer_cpu, 3)  # codecs and file writes
         info["cpu_views"] = int(sum(min(cv, n_views - c * cv) for c in todo))
         parts = {c: _load_part(out, c) for c in range(n_chunks)}
         lost = [c for c, p in parts.items() if p is None]
@@ -441,8 +449,8 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
 
 def _render_chunks(renderer: Renderer, out: Path, todo: list[int], cv: int, n_views: int,
                    origins: np.ndarray, rots: np.ndarray, batch: int | None, progress: bool,
-                   on_chunk: Callable[[int], None] | None) -> float:
-    """Trace, compute and write the chunks in ``todo``; returns the wall time."""
+                   on_chunk: Callable[[int], None] | None) -> tuple[float, float]:
+    """Trace, compute and write the chunks in ``todo``; returns the wall time and the writer's CPU time."""
     from tqdm import tqdm
 
     batch = int(batch or cv)
@@ -492,7 +500,7 @@ def _render_chunks(renderer: Renderer, out: Path, todo: list[int], cv: int, n_vi
         raise
     finally:
         bar.close()
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, writer.cpu_seconds
 
 
 def _finish(out: Path, bundle: Bundle, sel: Selection, settings: Settings, fingerprint: dict[str, Any],

@@ -14,8 +14,9 @@ Layout::
 
 Codec: Blosc-LZ4 compresses the three images of a 160x120 view in about 40 us on one core; Blosc-zstd-3
 with bit-shuffle took about 250 us, half of what the trace of the view costs on two cores, for 20% smaller
-files. The renderer writes whole chunks itself (:class:`ChunkWriter`: the array's own codec, a temporary
-file renamed into place), so a chunk file is either complete or absent.
+files; ``depth`` uses 256 KiB Blosc blocks (``DEPTH_BLOCK``). The renderer writes whole chunks itself
+(:class:`ChunkWriter`: the array's own codec, a temporary file written in 256 KiB pieces and renamed into
+place), so a chunk file is either complete or absent.
 """
 
 from __future__ import annotations
@@ -38,14 +39,21 @@ CHANNELS = ("edges", "faces", "depth")
 DEPTH_DTYPE = np.uint16
 DEPTH_MAX = int(np.iinfo(DEPTH_DTYPE).max)
 CHUNK_VIEWS = 256
+DEPTH_BLOCK = 256 << 10
+"""Blosc block of ``depth``: 2.9x smaller than raw instead of 2.5x with Blosc's automatic (small) block, at
+the same speed (0.03 ms of CPU per 160x120 view)."""
+WRITE_PIECE = 256 << 10
+"""Bytes per ``write`` of a chunk file. One multi-megabyte write cost 10 ms of CPU here once dirty pages
+piled up (the kernel throttles the writer inside the call), the same bytes in 256 KiB writes 1 ms."""
 
 
 def compressors(name: str | None = None) -> list:
     """The codec of an image array (``depth`` byte-shuffled, the binary images plain LZ4)."""
     import zarr
 
-    shuffle = "shuffle" if name in (None, "depth") else "noshuffle"
-    return [zarr.codecs.BloscCodec(cname="lz4", clevel=1 if name in (None, "depth") else 5, shuffle=shuffle)]
+    if name in (None, "depth"):
+        return [zarr.codecs.BloscCodec(cname="lz4", clevel=1, shuffle="shuffle", blocksize=DEPTH_BLOCK)]
+    return [zarr.codecs.BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle")]
 
 
 def create_arrays(root: Path, n_views: int, width: int, height: int, chunk_views: int = CHUNK_VIEWS,
@@ -147,6 +155,7 @@ class ChunkWriter:
         self.group = zarr.open_group(self.root / IMAGES, mode="r+")
         self._direct: dict[str, tuple[Any, Any, Path]] = {}
         self._arrays: dict[str, Any] = {}  # opened once: each zarr lookup is a round trip through its event loop
+        self._made: set[Path] = set()  # chunk folders known to exist
         for name in CHANNELS:
             if name in self.group:
                 arr = self._arrays[name] = self.group[name]
@@ -175,15 +184,25 @@ class ChunkWriter:
             full[:rows] = data
             data = full
         path = folder / key_of(chunk)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.parent not in self._made:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._made.add(path.parent)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
         try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(encode(data))
+            with os.fdopen(fd, "wb", buffering=0) as f:
+                _write_pieces(f, encode(data))
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise
+
+
+def _write_pieces(f: Any, data: Any, piece: int = WRITE_PIECE) -> None:
+    """Write a buffer in ``piece``-byte writes (see ``WRITE_PIECE``)."""
+    view = memoryview(data).cast("B")
+    lo = 0
+    while lo < len(view):
+        lo += f.write(view[lo:lo + piece])  # a raw file may write less than asked
 
 
 def _direct_encoder(arr: Any) -> tuple[Any, Any] | None:

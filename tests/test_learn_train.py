@@ -241,3 +241,15 @@ def test_cli_is_import_light_and_runs(dataset, tmp_path):
     p = subprocess.run([sys.executable, "-m", "learn.train", str(dataset), "-o", str(tmp_path / "x"),
                         "--input", "rgb"], capture_output=True, text=True)
     assert p.returncode == 2 and "unknown input type 'rgb'" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_presets_are_valid_settings():
+    from learn import presets
+
+    for name in presets.PRESETS:
+        p = presets.preset(name)
+        TrainConfig.from_dict({**p, "dataset": "d", "run_dir": "r"})  # every key a training setting
+        p["epochs"] = -1
+        assert presets.preset(name)["epochs"] > 0  # a copy
+    with pytest.raises(CityGeoError, match="unknown training preset"):
+        presets.preset("gpu-huge")
