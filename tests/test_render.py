@@ -58,6 +58,8 @@ def test_old_libllvm_is_never_chosen(monkeypatch, tmp_path):
     lib, note = V.choose_libllvm()
     assert lib is None and "only libLLVM < 16" in note and "is not a libLLVM >= 16" in note
     monkeypatch.setattr(V, "_ACTIVE", None)
+    # when an earlier test has imported Dr.Jit already, the variant is judged by the library it loaded
+    monkeypatch.setattr(V, "loaded_libllvm", lambda: str(old))
     with pytest.raises(CityGeoError, match="apt-get install libllvm19"):
         V.setup_variant("llvm_ad_rgb")
 
