@@ -24,6 +24,8 @@ bench: $(STAMP)
 	$(VENV)/bin/python bench/aoi_build.py
 	$(VENV)/bin/python bench/render_throughput.py
 	$(VENV)/bin/python bench/train_throughput.py
+	$(VENV)/bin/python bench/retrieval.py
+	$(VENV)/bin/python bench/scale_out.py
 
 clean:
 	rm -rf $(DEMO_DIR) .pytest_cache .ruff_cache

@@ -16,7 +16,6 @@ from the buildings' ground heights (linear between footprints, nearest outside),
 
 from __future__ import annotations
 
-import hashlib
 import time
 from collections import Counter
 from pathlib import Path
@@ -27,7 +26,7 @@ import pandas as pd
 import shapely
 from pyproj import CRS
 
-from citygeo.bundle import AOI_JSON, BUILDINGS, MESH_NPZ, MESH_PLY, POSES, Mesh, atomic_dir, write_json
+from citygeo.bundle import AOI_JSON, BUILDINGS, MESH_NPZ, MESH_PLY, POSES, Mesh, atomic_dir, sha256, write_json
 from citygeo.city import City, SurfaceClass, skipped_note
 from citygeo.crs import CRS_HINT, check_metric, crs_label, from_wgs84, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError, CRSError
@@ -62,14 +61,6 @@ def load_sources(sources: list[Path], crs: str | CRS | None = None) -> City:
             raise CRSError(f"{p}: its CRS {crs_label(c.crs)} differs from {crs_label(target)}; load sources "
                            "of one CRS together, or pass --crs to read them all as one")
     return City.merge(cities)
-
-
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def parse_size(text: str) -> tuple[float, float]:

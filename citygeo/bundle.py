@@ -18,6 +18,7 @@ temporary sibling and moved into place, so an interrupted run never leaves a bun
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -184,3 +185,12 @@ def atomic_dir(target: str | Path) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def sha256(path: str | Path) -> str:
+    """The SHA-256 of a file, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

@@ -42,10 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"citygeo {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, add, run, help_) in COMMANDS.items():
-        try:
-            mod = importlib.import_module(module)
-        except ImportError:  # a stage whose package is not installed: leave it out of the menu
-            continue
+        mod = importlib.import_module(module)
         p = sub.add_parser(name, help=help_, description=help_)
         getattr(mod, add)(p)
         p.set_defaults(_run=getattr(mod, run))

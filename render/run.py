@@ -25,7 +25,6 @@ Stage function :func:`main` (``aoi_dir`` in, ``out_dir`` out; see :mod:`render.s
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import queue
@@ -43,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from citygeo.bundle import MESH_NPZ, POSES, Bundle, read_bundle, write_json
+from citygeo.bundle import MESH_NPZ, POSES, Bundle, read_bundle, sha256, write_json
 from citygeo.errors import CityGeoError
 from render import lean as L
 from render.camera import DEFAULT_FOV_DEG, DEFAULT_SIZE, Camera, rotations
@@ -169,16 +168,8 @@ def parse_shard(text: str | None) -> tuple[int, int]:
     return (k - 1, n)
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _fingerprint(bundle: Bundle, settings: Settings, n_views: int) -> dict[str, Any]:
-    return {"mesh_sha256": _sha256(bundle.root / MESH_NPZ), "poses_sha256": _sha256(bundle.root / POSES),
+    return {"mesh_sha256": sha256(bundle.root / MESH_NPZ), "poses_sha256": sha256(bundle.root / POSES),
             "views": int(n_views), **settings.as_dict()}
 
 
