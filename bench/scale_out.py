@@ -2,10 +2,10 @@
 
 Measures, each part in fresh processes:
 
-(a) **Tiling memory**: ``citygeo tiles`` of the largest city model file available (``../shared/data`` when
-    present, else ``tests/data`` and the embedded sample), its whole extent in ``--tile`` metre tiles with
-    ``--jobs 2`` (paper preset), at two tile sizes: peak RSS of the reading process (the one pass over
-    the source) and of the tile-building worker processes, against the peak RSS of loading the whole
+(a) **Tiling memory**: ``citygeo tiles`` of the largest city model file available (in the folder named by
+    ``CITYGEO_BENCH_DATA`` when set, else ``tests/data`` and the embedded sample), its whole extent in
+    ``--tile`` metre tiles with ``--jobs 2`` (paper preset), at two tile sizes: peak RSS of the reading
+    process (the one pass over the source) and of the tile-building worker processes, against the peak RSS of loading the whole
     file at once (``load_city``).
 (b) **Dask rendering**: 3 x 2 tiles of 60 m of the embedded Berlin sample (10 m grid, 4 yaws, 2 pitches)
     rendered by :mod:`render.distributed` at 80x60 in this process, on a ``LocalCluster`` of 1 worker and
@@ -35,7 +35,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 SAMPLE = ROOT / "citygeo" / "samples" / "berlin_lod2_3910_5817.gml.gz"
-SHARED = ROOT.parent / "shared" / "data"
+EXTRA_DATA = Path(os.environ["CITYGEO_BENCH_DATA"]) if os.environ.get("CITYGEO_BENCH_DATA") else None
 OUT = ROOT / "bench" / "out"
 MODEL_EXT = (".gml", ".gml.gz", ".osm.pbf", ".city.json", ".city.json.gz", ".jsonl", ".obj", ".obj.gz")
 RENDER_BBOX = (391400.0, 5817780.0, 391580.0, 5817900.0)  # 3 x 2 tiles of 60 m in Kreuzberg
@@ -43,7 +43,7 @@ RENDER_BBOX = (391400.0, 5817780.0, 391580.0, 5817900.0)  # 3 x 2 tiles of 60 m 
 
 def largest_source() -> Path:
     """The largest city model file here (by bytes; uncompressed files count as they are)."""
-    roots = [SHARED] if SHARED.is_dir() else []
+    roots = [EXTRA_DATA] if EXTRA_DATA is not None and EXTRA_DATA.is_dir() else []
     roots += [ROOT / "tests" / "data", SAMPLE.parent]
     files = [p for r in roots for p in r.rglob("*") if p.is_file() and p.name.endswith(MODEL_EXT)]
     return max(files, key=lambda p: p.stat().st_size)
