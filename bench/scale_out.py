@@ -5,8 +5,8 @@ Measures, each part in fresh processes:
 (a) **Tiling memory**: ``citygeo tiles`` of the largest city model file available (in the folder named by
     ``CITYGEO_BENCH_DATA`` when set, else ``tests/data`` and the embedded sample), its whole extent in
     ``--tile`` metre tiles with ``--jobs 2`` (paper preset), at two tile sizes: peak RSS of the reading
-    process (the one pass over the source) and of the tile-building worker processes, against the peak RSS of loading the whole
-    file at once (``load_city``).
+    process (the one pass over the source) and of the tile-building worker processes, against the peak
+    RSS of loading the whole file at once (``load_city``).
 (b) **Dask rendering**: 3 x 2 tiles of 60 m of the embedded Berlin sample (10 m grid, 4 yaws, 2 pitches)
     rendered by :mod:`render.distributed` at 80x60 in this process, on a ``LocalCluster`` of 1 worker and
     of 2 workers (same units: ``--shards`` parts per tile); views/s over the rendering (cluster start
