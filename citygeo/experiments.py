@@ -199,6 +199,7 @@ def lod_swap(osm_paths: list[str | Path], citygml_paths: list[str | Path], out_d
     "common": {"train": n, "test": n}, ...}`` with models ``osm`` and ``lod2``.
     """
     from citygeo.bundle import write_json
+    from citygeo.report import write_text
     from citygeo.settings import GridSpec
     from learn.metrics import Grid, NearestGridPose, per_view, summarize
     from render.run import main as render
@@ -266,9 +267,8 @@ def lod_swap(osm_paths: list[str | Path], citygml_paths: list[str | Path], out_d
                 "image_size": list(image_size), "common_buildings": common_buildings},
         "train_settings": settings, "seconds": round(time.perf_counter() - t0, 2),
     }
-    write_json(out / "lod_swap.json", result)
-    (out / ".lod_swap.md.tmp").write_text(lod_swap_markdown(result))
-    (out / ".lod_swap.md.tmp").replace(out / "lod_swap.md")
+    write_text(out / "lod_swap.md", lod_swap_markdown(result))
+    write_json(out / "lod_swap.json", result)  # last: it marks the experiment finished
     return result
 
 
@@ -439,6 +439,7 @@ def transfer(source_dataset: str | Path | None, target_dataset: str | Path, out_
     ``source_dataset`` into ``out_dir/source``. Writes ``transfer.png``, ``transfer.json``, ``transfer.md``.
     """
     from citygeo.bundle import write_json
+    from citygeo.report import write_text
 
     t0 = time.perf_counter()
     out = Path(out_dir)
@@ -476,9 +477,8 @@ def transfer(source_dataset: str | Path | None, target_dataset: str | Path, out_
     reach = next((i + 1 for i, v in enumerate(init_vals) if scratch_final is not None and v <= scratch_final), None)
     result["init_epochs_to_scratch_final_loss"] = reach
     result["seconds"] = round(time.perf_counter() - t0, 2)
-    write_json(out / "transfer.json", result)
-    (out / ".transfer.md.tmp").write_text(transfer_markdown(result))
-    (out / ".transfer.md.tmp").replace(out / "transfer.md")
+    write_text(out / "transfer.md", transfer_markdown(result))
+    write_json(out / "transfer.json", result)  # last: it marks the experiment finished
     return result
 
 

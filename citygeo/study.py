@@ -254,16 +254,21 @@ class DatasetResult:
     aoi_name: str = ""
     block: str = ""  # the Table 1 block: AOI group (or name) and grid
     block_label: str = ""
+    _valid: dict[str, int] | None = field(default=None, repr=False, compare=False)
 
     def valid_views(self) -> dict[str, int]:
+        """Valid and grid views per split (read once: the dataset is finished when its result is made)."""
         import pandas as pd
 
+        if self._valid is not None:
+            return dict(self._valid)
         poses = pd.read_parquet(self.dataset_dir / "poses.parquet", columns=["split", "valid"])
         out = {s: int(poses["valid"][poses["split"] == s].sum()) for s in ("train", "test")}
         out["rendered"] = len(poses)
         out["grid_train"] = int(self.aoi["counts"]["train_poses"])
         out["grid_test"] = int(self.aoi["counts"]["test_poses"])
-        return out
+        self._valid = out
+        return dict(out)
 
 
 def _aoi_key(spec: AOISpec) -> dict[str, Any]:
@@ -582,6 +587,9 @@ def _experiment(name: str, opts: dict[str, Any], cfg: StudyConfig, root: Path, d
         result = experiments.lod_swap(osm, gml, out_dir, train_settings=st, progress=False, **opts)
         md = experiments.lod_swap_markdown(result)
     else:
+        missing = [k for k in ("source", "target") if k not in opts]
+        if missing:
+            raise CityGeoError(f"extras.{name}: give {' and '.join(missing)} (a dataset or AOI name)")
         src = _find_dataset(datasets, str(opts.pop("source")), name)
         dst = _find_dataset(datasets, str(opts.pop("target")), name)
         src_row = next((r for r in rows if r["dataset"] == src.name and r["input"] == inp), None)

@@ -315,9 +315,6 @@ def _stream_citygml(path: Path, sink: _PolygonSink, crs: CRS | None) -> None:
 
 
 def _stream_cityjson(path: Path, sink: _PolygonSink, crs: CRS | None) -> None:
-    import gzip
-    import zlib
-
     from citygeo.sources import cityjson as cj
 
     class _Streaming(cj._Loader):
@@ -327,15 +324,7 @@ def _stream_cityjson(path: Path, sink: _PolygonSink, crs: CRS | None) -> None:
 
     loader = _Streaming(path, None, crs)
     loader.builder = sink  # type: ignore[assignment]
-    try:
-        with cj._open_text(path) as fh:
-            loader.read(fh)
-    except (EOFError, zlib.error, gzip.BadGzipFile) as exc:
-        raise SourceError(path, f"truncated or corrupt gzip data: {exc}") from exc
-    except UnicodeDecodeError as exc:
-        raise SourceError(path, f"not UTF-8 text: {exc}") from exc
-    except OSError as exc:
-        raise SourceError(path, f"cannot read file: {exc.strerror or exc}") from exc
+    cj.read_file(loader, path)
     sink.end_buildings()
 
 

@@ -265,11 +265,12 @@ class LeanViews:
 
             bar = tqdm(total=len(chunks) * len(self.spec.channels), desc="caching images", unit="chunk",
                        leave=False)
+        chunk_of = self.chunk_of
         for name in self.spec.channels:
             parts = []
+            arr = self._array(name)
             for c in chunks:
-                sel = self.views[self.chunk_of == c]
-                arr = self._array(name)
+                sel = self.views[chunk_of == c]
                 block = np.asarray(arr[c * self.chunk:min((c + 1) * self.chunk, arr.shape[0])])
                 parts.append(_reduce(block[sel - c * self.chunk], name, self.spec.factor))
                 if bar is not None:

@@ -196,23 +196,13 @@ def _baseline(codec: Any, grid: Any, run_views: pd.DataFrame, by_pose: pd.DataFr
 
 
 def _merge_predictions(path: Path, rows: pd.DataFrame, split: str) -> None:
-    import os
-    import tempfile
-
-    from learn.train import publish
+    from learn.train import atomic_write
 
     if path.is_file():
         old = pd.read_parquet(path)
         old = old[old["split"] != split]
         rows = pd.concat([old, rows], ignore_index=True) if len(old) else rows
-    fd, tmp = tempfile.mkstemp(prefix=".predictions.", suffix=".parquet", dir=path.parent)
-    os.close(fd)
-    try:
-        rows.to_parquet(tmp, index=False)
-        publish(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda tmp: rows.to_parquet(tmp, index=False))
 
 
 def make_map(run_dir: str | Path, out: str | Path, split: str | None = None, measure: str | None = None,

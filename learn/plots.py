@@ -15,8 +15,27 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from citygeo.errors import CityGeoError
+
 MEASURES = {"1nn": ("nn1", None), "3nn": ("nn3", None), "D<1_2d": ("d2", 1), "D<3_2d": ("d2", 3),
             "D<1_4d": ("d4", 1), "D<3_4d": ("d4", 3)}
+
+
+def _save(fig: Any, out: Path) -> Path:
+    """Save ``fig`` atomically as ``out`` (format from its suffix) and close it."""
+    from learn.train import atomic_write
+
+    out = Path(out)
+    fmt = out.suffix.lstrip(".").lower() or "png"
+    if fmt not in fig.canvas.get_supported_filetypes():
+        _plt().close(fig)
+        raise CityGeoError(f"{out}: cannot draw a .{fmt} file; use .png, .pdf or .svg")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        atomic_write(out, lambda tmp: fig.savefig(tmp, format=fmt))
+    finally:
+        _plt().close(fig)
+    return out
 
 
 def _plt() -> Any:
@@ -62,22 +81,15 @@ def learning_curves(history: list[dict[str, Any]], out: Path, title: str = "") -
     a2.grid(alpha=0.3)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    out = Path(out)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return _save(fig, out)
 
 
 def correct(pred: pd.DataFrame, measure: str) -> np.ndarray:
     """Per-view hit of ``measure`` from the outcome columns of predictions.parquet."""
     if measure not in MEASURES:
-        from citygeo.errors import CityGeoError
-
         raise CityGeoError(f"unknown measure {measure!r}; use one of {', '.join(MEASURES)}")
     col, below = MEASURES[measure]
     if col not in pred or pred[col].isna().all():
-        from citygeo.errors import CityGeoError
-
         raise CityGeoError(f"measure {measure} is not defined for these views (1nn/3nn need training views)")
     v = pred[col].to_numpy()
     return v.astype(bool) if below is None else v < below
@@ -148,8 +160,4 @@ def distinctiveness_map(pred: pd.DataFrame, aoi: dict[str, Any], out: Path, meas
         ax.text(0.01, 0.01, note, transform=ax.transAxes, fontsize=7, color="w", va="bottom",
                 bbox={"facecolor": "0.1", "alpha": 0.7, "lw": 0})
     fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return _save(fig, out)

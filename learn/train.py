@@ -35,6 +35,7 @@ import platform
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -194,18 +195,27 @@ def pose_loss(pred: Any, target: Any, kind: str = "l2", orientation_weight: floa
     return lp + orientation_weight * lo, lp, lo
 
 
-def atomic_save(obj: Any, path: Path) -> None:
-    """torch.save to a temporary file in the same folder, then rename (never a half-written checkpoint)."""
-    import torch
+def atomic_write(path: Path, write: Callable[[str], object]) -> None:
+    """``write(tmp)`` to a temporary file in ``path``'s folder, then rename it onto ``path``.
 
+    Nothing half-written ever carries the final name; the temporary file is removed on any error.
+    """
+    path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     os.close(fd)
     try:
-        torch.save(obj, tmp)
+        write(tmp)
         publish(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def atomic_save(obj: Any, path: Path) -> None:
+    """torch.save atomically (never a half-written checkpoint)."""
+    import torch
+
+    atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
 
 def publish(tmp: str | Path, path: Path) -> None:
@@ -606,10 +616,10 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
         config_doc["ddp"] = {"world_size": dist.world, "backend": dist.backend,
                              "batch_per_rank": cfg.batch_size / dist.world}
     if dist.is_main:
-        write_json(run_dir / "config.json", config_doc)
         if not (run_dir / "views.parquet").is_file() or resume_ckpt is None:
-            prep.views.to_parquet(run_dir / "views.parquet")
+            atomic_write(run_dir / "views.parquet", prep.views.to_parquet)
         _write_history(run_dir, history)
+        write_json(run_dir / "config.json", config_doc)  # last: a config.json means the run folder is whole
 
     ckpt_common = {"arch": cfg.arch, "channels": list(prep.channels), "orientation": cfg.orientation,
                    "image_hw": list(prep.hw), "aoi": {k: prep.ds.meta["aoi"][k] for k in ("origin", "size")},
@@ -700,11 +710,8 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
 
 
 def _write_history(run_dir: Path, history: list[dict[str, Any]]) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=".metrics.jsonl.", dir=run_dir)
-    with os.fdopen(fd, "w") as f:
-        for row in history:
-            f.write(json.dumps(row) + "\n")
-    publish(tmp, run_dir / "metrics.jsonl")
+    text = "".join(json.dumps(row) + "\n" for row in history)
+    atomic_write(run_dir / "metrics.jsonl", lambda tmp: Path(tmp).write_text(text))
 
 
 def _epoch_line(row: dict[str, Any], epochs: int) -> str:

@@ -330,10 +330,11 @@ def main(source: str | Path | list[str | Path], out_dir: str | Path, *, schedule
                 print(f"render: {out} is already rendered by this job ({done.get('views')} views)")
             return done
         threads = max(1, (os.cpu_count() or 1) // local) if local else None
+        n_views = {b: _n_views(Path(b), options) for b in {u["bundle"] for u in units}}  # one read per bundle
         for u in units:
             u["fp"], u["threads"] = fp, threads
             u["kill_marker"] = str(kill_marker) if kill_marker and client is not None else None
-            u["views"] = _shard_views(u)
+            u["views"] = _shard_views(n_views[u["bundle"]], *u["shard"])
         if client is not None:
             _check_paths(client, [str(out.resolve())] + sorted({u["bundle"] for u in units}))
         t_render = time.perf_counter()
@@ -390,9 +391,8 @@ def _maybe_client(scheduler: str | None, local: int | None) -> Iterator[Any]:
         yield client
 
 
-def _shard_views(u: dict[str, Any]) -> int:
-    n_total = _n_views(Path(u["bundle"]), u["options"])
-    k, n = u["shard"]
+def _shard_views(n_total: int, k: int, n: int) -> int:
+    """Views of shard ``k`` of ``n`` of a bundle that renders ``n_total`` views."""
     return (n_total * (k + 1)) // n - (n_total * k) // n
 
 

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from citygeo.bundle import MESH_NPZ, POSES, Bundle, read_bundle, sha256, write_json
+from citygeo.bundle import MESH_NPZ, POSES, Bundle, _umask, read_bundle, sha256, write_json
 from citygeo.errors import CityGeoError
 from render import lean as L
 from render.camera import DEFAULT_FOV_DEG, DEFAULT_SIZE, Camera, rotations
@@ -586,6 +586,7 @@ def _atomic_parquet(table: Any, path: Path) -> None:
     os.close(fd)
     try:
         table.to_parquet(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())  # not mkstemp's 0600
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from citygeo.bundle import _umask
 from citygeo.errors import CityGeoError
 
 IMAGES = "images.zarr"
@@ -133,7 +134,10 @@ def open_dataset(path: str | Path) -> LeanDataset:
         meta = json.loads(meta_path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise CityGeoError(f"{meta_path}: unreadable ({exc})") from exc
-    poses = pd.read_parquet(root / POSES)
+    try:
+        poses = pd.read_parquet(root / POSES)
+    except (OSError, ValueError) as exc:  # missing or damaged table (pyarrow's errors are OSError/ValueError)
+        raise CityGeoError(f"{root / POSES}: unreadable ({exc}); render the dataset again") from exc
     if "geometry" in poses.columns:
         poses = poses.drop(columns="geometry")
     return LeanDataset(root, meta, poses)
@@ -156,6 +160,7 @@ class ChunkWriter:
         self._direct: dict[str, tuple[Any, Any, Path]] = {}
         self._arrays: dict[str, Any] = {}  # opened once: each zarr lookup is a round trip through its event loop
         self._made: set[Path] = set()  # chunk folders known to exist
+        self._mode = 0o666 & ~_umask()  # mkstemp's 0600 would make the images private to this user
         for name in CHANNELS:
             if name in self.group:
                 arr = self._arrays[name] = self.group[name]
@@ -191,6 +196,7 @@ class ChunkWriter:
         try:
             with os.fdopen(fd, "wb", buffering=0) as f:
                 _write_pieces(f, encode(data))
+            os.chmod(tmp, self._mode)
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)

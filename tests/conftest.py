@@ -1,4 +1,4 @@
-"""Shared fixtures: paths of the real city data shipped with the project (never ../shared)."""
+"""Shared fixtures: paths of the real city data shipped with the project (tests/data, citygeo/samples)."""
 
 from __future__ import annotations
 

@@ -75,6 +75,12 @@ def load_cityjson(path: str | Path, crs: str | CRS | None = None, lod: str | flo
     path = Path(path)
     user_crs = parse_crs(crs)
     loader = _Loader(path, _lod_arg(lod), user_crs)
+    read_file(loader, path)
+    return loader.builder.build()
+
+
+def read_file(loader: _Loader, path: Path) -> None:
+    """Feed the (possibly gzipped) file at ``path`` to ``loader``; I/O and decoding errors name the file."""
     try:
         with _open_text(path) as fh:
             loader.read(fh)
@@ -84,7 +90,6 @@ def load_cityjson(path: str | Path, crs: str | CRS | None = None, lod: str | flo
         raise SourceError(path, f"not UTF-8 text: {exc}") from exc
     except OSError as exc:
         raise SourceError(path, f"cannot read file: {exc.strerror or exc}") from exc
-    return loader.builder.build()
 
 
 class _Malformed(Exception):
