@@ -86,7 +86,9 @@ def run_demo(args: argparse.Namespace) -> int:
 
     train: dict[str, Any] = {}
     for kv in args.train_option:
-        k, _, v = kv.partition("=")
+        k, sep, v = kv.partition("=")
+        if not sep or not k:
+            raise CityGeoError(f"--train-option {kv!r}: use KEY=VALUE")
         try:
             train[k] = json.loads(v)
         except ValueError:

@@ -30,7 +30,9 @@ def run_study(args: argparse.Namespace) -> int:
     cfg = study.load_config(args.config, sources)
     if args.device:
         cfg.train["device"] = args.device
-    if args.epochs:
+    if args.epochs is not None:
+        if args.epochs < 1:
+            raise CityGeoError(f"--epochs {args.epochs}: must be at least 1")
         cfg.train["epochs"] = args.epochs
     if args.dry_run:
         settings = study.train_settings(cfg)
