@@ -30,6 +30,7 @@ from citygeo.bundle import AOI_JSON, BUILDINGS, MESH_NPZ, MESH_PLY, POSES, Mesh,
 from citygeo.city import City, SurfaceClass, skipped_note
 from citygeo.crs import CRS_HINT, check_metric, crs_label, from_wgs84, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError, CRSError
+from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.grid import pose_grid
 from citygeo.settings import DEFAULT_MARGIN_M, GridSpec, get_preset
 from citygeo.sources import is_footprint_source, load_city
@@ -227,8 +228,8 @@ def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], s
         mesh.save(tmp / MESH_NPZ)
         _write_ply(mesh, tmp / MESH_PLY)
         buildings = _buildings_frame(crop, in_aoi)
-        buildings.to_parquet(tmp / BUILDINGS)
-        _poses_frame(poses, city.crs).to_parquet(tmp / POSES, geometry_encoding="geoarrow")
+        write_geoparquet(buildings, tmp / BUILDINGS)
+        write_geoparquet(with_heading(_poses_frame(poses, city.crs)), tmp / POSES)
         if plot:
             from citygeo.plots import sampling_map
 

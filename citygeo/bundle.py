@@ -9,8 +9,8 @@ Layout::
                           (citygeo.city.SurfaceClass), ground_facet () int32
     DIR/mesh.ply          the same mesh for viewers (MeshLab, Blender, QGIS 3D)
     DIR/buildings.parquet GeoParquet footprints: building_id, source_id, source, height, ground_z, parts, in_aoi
-    DIR/poses.parquet     GeoParquet points: pose, split, ix, iy, iyaw, ipitch, x, y, z, yaw_deg, pitch_deg,
-                          valid, reason
+    DIR/poses.parquet     GeoParquet points: pose, split, ix, iy, iyaw, ipitch, x, y, z, yaw_deg, heading_deg,
+                          pitch_deg, valid, reason (WKB geometry, see citygeo.geoparquet)
 
 ``aoi.json`` is written last: a folder without it is not a bundle. The whole folder is built in a
 temporary sibling and moved into place, so an interrupted run never leaves a bundle that looks complete.

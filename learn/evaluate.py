@@ -17,7 +17,8 @@ Writes into the run folder:
     1nn / 3nn are null on mid-point views.
 ``predictions.parquet``  one row per evaluated view and split (a new evaluation of a split replaces that
     split's rows): view, pose, split, role, ix, iy, iyaw, ipitch (the view's grid cell), the true
-    ``x, y, yaw_deg, pitch_deg`` (for task B the shuffled label), ``pred_x, pred_y, pred_yaw_deg,
+    ``x, y, yaw_deg, pitch_deg`` (for task B the shuffled label; ``heading_deg`` and ``pred_heading_deg`` beside
+    the yaws, clockwise from north), ``pred_x, pred_y, pred_yaw_deg,
     pred_pitch_deg``, and the per-view outcomes nn1, nn3, d2, d4 (cube distances).
 """
 
@@ -32,6 +33,7 @@ import numpy as np
 import pandas as pd
 
 from citygeo.errors import CityGeoError
+from citygeo.geoparquet import with_heading
 
 POSE_COLS = ("x", "y", "yaw_deg", "pitch_deg")
 
@@ -168,6 +170,7 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
     if split == "test":
         rows["nn1"] = rows["nn1"].astype("boolean")
         rows["nn3"] = rows["nn3"].astype("boolean")
+    rows = with_heading(with_heading(rows), "pred_yaw_deg", "pred_heading_deg")  # GIS convention beside the yaw
     rows.insert(2, "label_pose", pd.array(label_pose if label_pose is not None else [None] * len(rows),
                                           dtype="Int64"))
     if write:

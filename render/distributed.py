@@ -44,7 +44,9 @@ import numpy as np
 
 from citygeo.bundle import AOI_JSON, atomic_dir, read_bundle, write_json
 from citygeo.errors import CityGeoError
+from citygeo.geoparquet import with_heading, write_geoparquet
 from render.store import CHANNELS, POSES, RENDER_JSON, ChunkWriter, create_arrays
+from render.store_attrs import describe_store
 
 PARTS = ".parts"
 PLAN_JSON = "plan.json"
@@ -534,7 +536,7 @@ def mosaic(index: dict[str, Any], names: list[str], datasets: list[Path], out: P
                         buf, n_buf = [data[cv:]], n_buf - cv
             if n_buf:
                 writer.write(name, chunk, np.concatenate(buf))
-        table.to_parquet(tmp / POSES)
+        write_geoparquet(with_heading(table), tmp / POSES)
         meta = {
             **first,
             "aoi_dir": str(Path(index["root"]).resolve()), "aoi": aoi,
@@ -550,6 +552,7 @@ def mosaic(index: dict[str, Any], names: list[str], datasets: list[Path], out: P
         }
         meta.pop("merged_from", None)
         meta["fingerprint"] = {"distributed": info["fingerprint"]}
+        describe_store(tmp, float(meta["depth_far"]))
         write_json(tmp / RENDER_JSON, meta)
     return meta
 

@@ -16,7 +16,9 @@ import numpy as np
 
 from citygeo.bundle import atomic_dir, write_json
 from citygeo.errors import CityGeoError
+from citygeo.geoparquet import with_heading, write_geoparquet
 from render.store import CHANNELS, POSES, RENDER_JSON, ChunkWriter, create_arrays, open_dataset
+from render.store_attrs import describe_store
 
 
 def merge(shard_dirs: list[str | Path], out_dir: str | Path, progress: bool = True) -> dict[str, Any]:
@@ -68,7 +70,11 @@ def merge(shard_dirs: list[str | Path], out_dir: str | Path, progress: bool = Tr
         table = pd.concat(tables, ignore_index=True)
         if hasattr(tables[0], "crs"):
             table = gpd.GeoDataFrame(table, geometry="geometry", crs=tables[0].crs)
-        table.to_parquet(tmp / POSES)
+        table = with_heading(table)
+        if isinstance(table, gpd.GeoDataFrame):
+            write_geoparquet(table, tmp / POSES)
+        else:
+            table.to_parquet(tmp / POSES)
         seconds = float(sum(m.get("seconds") or 0 for m in metas))
         fp = dict(first["fingerprint"])
         fp["shard"], fp["views"] = [0, 1], total
@@ -87,6 +93,7 @@ def merge(shard_dirs: list[str | Path], out_dir: str | Path, progress: bool = Tr
             "merged_from": [str(Path(s.root).resolve()) for s in shards],
             "variants": sorted({str(m.get("variant")) for m in metas}),
         }
+        describe_store(tmp, float(meta["depth_far"]))
         write_json(tmp / RENDER_JSON, meta)
     return meta
 

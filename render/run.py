@@ -44,10 +44,12 @@ import numpy as np
 
 from citygeo.bundle import MESH_NPZ, POSES, Bundle, _umask, read_bundle, sha256, write_json
 from citygeo.errors import CityGeoError
+from citygeo.geoparquet import with_heading, write_geoparquet
 from render import lean as L
 from render.camera import DEFAULT_FOV_DEG, DEFAULT_SIZE, Camera, rotations
 from render.store import CHANNELS, CHUNK_VIEWS, IMAGES, RENDER_JSON, ChunkWriter, create_arrays
 from render.store import POSES as DS_POSES
+from render.store_attrs import describe_store
 
 STATE_DIR = ".render"
 STATE_JSON = "state.json"
@@ -546,6 +548,7 @@ def _finish(out: Path, bundle: Bundle, sel: Selection, settings: Settings, finge
         "versions": _versions(),
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
     }
+    describe_store(out, settings.depth_far)
     write_json(out / RENDER_JSON, meta)
     shutil.rmtree(out / STATE_DIR, ignore_errors=True)
     return meta
@@ -558,7 +561,7 @@ def _with_geometry(table: Any, bundle: Bundle) -> Any:
 
     crs = bundle.meta.get("crs_wkt") or bundle.meta.get("crs")
     points = shapely.points(table["x"].to_numpy(), table["y"].to_numpy())
-    return gpd.GeoDataFrame(table, geometry=points, crs=crs)
+    return gpd.GeoDataFrame(with_heading(table), geometry=points, crs=crs)
 
 
 def _scene_counts(bundle: Bundle) -> dict[str, int]:
@@ -585,7 +588,7 @@ def _atomic_parquet(table: Any, path: Path) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     os.close(fd)
     try:
-        table.to_parquet(tmp)
+        write_geoparquet(table, tmp)
         os.chmod(tmp, 0o666 & ~_umask())  # not mkstemp's 0600
         os.replace(tmp, path)
     except BaseException:

@@ -32,6 +32,7 @@ import numpy as np
 
 from citygeo.bundle import _umask
 from citygeo.errors import CityGeoError
+from render.store_attrs import DIMS
 
 IMAGES = "images.zarr"
 POSES = "poses.parquet"
@@ -73,7 +74,7 @@ def create_arrays(root: Path, n_views: int, width: int, height: int, chunk_views
                                    "render into a new folder or remove the old one")
             continue
         group.create_array(name, shape=(n_views, height, width), chunks=(chunk_views, height, width),
-                           dtype=dtype, compressors=compressors(name), fill_value=0)
+                           dtype=dtype, compressors=compressors(name), fill_value=0, dimension_names=DIMS)
     return group
 
 

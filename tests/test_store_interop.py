@@ -1,0 +1,98 @@
+"""Third-party readers of the outputs: the zarr store in xarray, GeoParquet in one encoding with a heading."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+import xarray as xr
+from bundles import berlin_bundle
+
+from citygeo.geoparquet import heading_from_yaw
+from render.merge import merge
+from render.run import main as render
+from render.store import open_dataset
+
+OPTS = {"size": (48, 36), "split": "test", "limit": 24, "chunk_views": 16, "progress": False}
+
+
+@pytest.fixture(scope="module")
+def aoi(tmp_path_factory):
+    return berlin_bundle(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def dataset(aoi, tmp_path_factory):
+    out = tmp_path_factory.mktemp("interop") / "ds"
+    render(aoi, out, depth_far=300.0, **OPTS)
+    return open_dataset(out)
+
+
+def geo_meta(path):
+    return json.loads(pq.read_schema(path).metadata[b"geo"])
+
+
+def test_xarray_opens_the_store_with_dimensions_units_and_decoded_depth(dataset):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "missing dimension_names", no "consolidated metadata" warning
+        ds = xr.open_zarr(dataset.root / "images.zarr")
+    n = dataset.meta["views"]
+    assert dict(ds.sizes) == {"view": n, "y": 36, "x": 48}
+    for name in ("edges", "faces", "depth"):
+        assert ds[name].dims == ("view", "y", "x")
+        assert ds[name].attrs["long_name"] and "units" in ds[name].attrs
+    assert ds["depth"].attrs["units"] == "m"
+    assert ds["depth"].encoding["scale_factor"] == pytest.approx(300.0 / 65535)
+    assert ds["depth"].attrs["sky_value"] == 65535
+    raw = dataset.array("depth")[:]
+    metres = ds["depth"].values
+    assert np.allclose(metres, raw * (300.0 / 65535))
+    assert np.allclose(metres[raw == 65535], 300.0) and (raw == 65535).any()  # sky decodes to depth_far
+    assert np.array_equal(ds["edges"].values, dataset.array("edges")[:])  # binary images are not masked
+    assert ds["edges"].dtype == np.uint8
+    raw_ds = xr.open_zarr(dataset.root / "images.zarr", mask_and_scale=False)
+    assert raw_ds["depth"].dtype == np.uint16
+
+
+def test_group_attributes_link_views_to_their_poses(dataset):
+    ds = xr.open_zarr(dataset.root / "images.zarr")
+    assert ds.attrs["poses"] == "../poses.parquet" and ds.attrs["poses_view_column"] == "view"
+    poses = pd.read_parquet((dataset.root / "images.zarr" / ds.attrs["poses"]).resolve())
+    rendered = poses[poses[ds.attrs["poses_view_column"]] >= 0].sort_values("view")
+    assert rendered["view"].tolist() == list(range(ds.sizes["view"]))
+    # the sky share of each view's top row, from the images, agrees with the table's sky_top_fraction
+    top = ds["depth"].isel(y=0).values == 300.0
+    assert np.allclose(top.mean(axis=1), rendered["sky_top_fraction"].to_numpy(), atol=1e-6)
+
+
+def test_merged_shards_are_xarray_ready_too(aoi, tmp_path):
+    parts = []
+    for k in (1, 2):
+        p = tmp_path / f"part{k}"
+        render(aoi, p, **{**OPTS, "shard": (k - 1, 2)})
+        parts.append(p)
+    merge(parts, tmp_path / "merged", progress=False)
+    ds = xr.open_zarr(tmp_path / "merged" / "images.zarr", consolidated=True)  # consolidated: fails if absent
+    assert ds["depth"].dims == ("view", "y", "x") and ds["depth"].attrs["units"] == "m"
+
+
+def test_every_geoparquet_file_is_wkb_with_a_heading(aoi, dataset):
+    for path in (aoi / "poses.parquet", aoi / "buildings.parquet", dataset.root / "poses.parquet"):
+        meta = geo_meta(path)
+        for col, spec in meta["columns"].items():
+            assert spec["encoding"] == "WKB", (path.name, col)
+            assert spec["crs"]["id"]["code"] == 25833  # PROJJSON
+    for path in (aoi / "poses.parquet", dataset.root / "poses.parquet"):
+        t = pd.read_parquet(path)
+        cols = list(t.columns)
+        assert cols.index("heading_deg") == cols.index("yaw_deg") + 1
+        assert np.allclose(t["heading_deg"], (90.0 - t["yaw_deg"]) % 360.0)
+        assert t["heading_deg"].between(0, 360, inclusive="left").all()
+
+
+def test_heading_convention():
+    assert np.allclose(heading_from_yaw([0, 90, 180, 270, 45, 359]), [90, 0, 270, 180, 45, 91])
