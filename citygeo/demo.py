@@ -70,6 +70,11 @@ def demo_config(preset: str = "demo", *, device: str = "auto", epochs: int | Non
         w, h = parse_size(str(tr["image_size"]))
         if w > rs[0] or h > rs[1]:
             tr["image_size"] = None
+    if train:
+        from citygeo.keys import check_keys
+        from citygeo.study_keys import train_keys
+
+        check_keys(train, train_keys(), "--train-option")
     tr.update(train or {})
     grid = GridSpecEntry(f"s{step or pre['step']:g}", step or pre["step"], yaw_step or pre["yaw_step"],
                          tuple(pitch) if pitch else pre["pitch"])

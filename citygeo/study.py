@@ -139,11 +139,9 @@ def _pitch(v: Any, what: str) -> tuple[float, ...]:
 
 def parse_config(doc: dict[str, Any], base: Path, *, check_files: bool = True) -> StudyConfig:
     """Validate a study config document (``base``: the folder relative paths start from)."""
-    known = {"name", "description", "sources", "aoi", "grid", "grid_for", "inputs", "tasks", "seeds", "train", "render",
-             "aoi_options", "extras"}
-    unknown = set(doc) - known
-    if unknown:
-        raise CityGeoError(f"unknown study settings: {', '.join(sorted(unknown))} (known: {', '.join(sorted(known))})")
+    from citygeo.study_keys import check_study_keys
+
+    check_study_keys(doc)  # every key of every section is one a stage reads
     sources: dict[str, list[Path]] = {}
     for name, paths in (doc.get("sources") or {}).items():
         paths = [paths] if isinstance(paths, str) else list(paths)
