@@ -333,14 +333,35 @@ def choose_crs(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, what: str = 
 
 
 # -- geometry ------------------------------------------------------------------------------------------
-def _solid(geom: Polygon | MultiPolygon, base: float, top: float, origin: np.ndarray) -> manifold3d.Manifold:
-    """Extrude a footprint (valid, metric) from ``base`` to ``top``, relative to ``origin`` (x, y)."""
+def _cross_section(contours: list[np.ndarray]) -> manifold3d.CrossSection:
+    """Oriented rings (exteriors counter-clockwise, holes clockwise) to a cross-section, positive fill rule.
+
+    manifold3d 3.x takes the fill rule as an argument; 4.0 removed ``FillRule`` and always fills by the
+    positive rule, which is the one wanted here, so both give the same cross-section.
+    """
+    fill_rule = getattr(manifold3d, "FillRule", None)
+    if fill_rule is None:
+        return manifold3d.CrossSection(contours)
+    return manifold3d.CrossSection(contours, fill_rule.Positive)
+
+
+def _solid(geom: Polygon | MultiPolygon, base: float, top: float, origin: np.ndarray, simplify: bool = False
+           ) -> manifold3d.Manifold:
+    """Extrude a footprint (valid, metric) from ``base`` to ``top``, relative to ``origin`` (x, y).
+
+    ``simplify`` drops ring vertices within ``WELD`` of the line through their neighbours before
+    extruding, so the top and the bottom of the prism lose the same ones (manifold3d 4's 3D
+    ``Manifold.simplify`` may collapse such a vertex at one end only, which leaves the wall with a
+    T-junction once the builder welds). Not for the cells of one arrangement: they share their walls.
+    """
     contours = []
     for poly in getattr(geom, "geoms", [geom]):
         poly = shapely.orient_polygons(poly)  # exterior counter-clockwise, holes clockwise
         contours.append(np.asarray(poly.exterior.coords)[:-1, :2] - origin)
         contours.extend(np.asarray(r.coords)[:-1, :2] - origin for r in poly.interiors)
-    cs = manifold3d.CrossSection(contours, manifold3d.FillRule.Positive)
+    cs = _cross_section(contours)
+    if simplify:
+        cs = cs.simplify(WELD)
     if cs.is_empty():
         return manifold3d.Manifold()
     return cs.extrude(top - base).translate((0.0, 0.0, base))
@@ -672,7 +693,7 @@ def extrude(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, rules: HeightRu
             fill = _Piece(geo[i], h.min_height, h.height)
         filled = False
         if len(pieces) == 1 and fill is None:
-            solid = _solid(pieces[0].geom, pieces[0].base, pieces[0].top, origin)
+            solid = _solid(pieces[0].geom, pieces[0].base, pieces[0].top, origin, simplify=True)
         else:
             solid, filled = _cells_solid(pieces, fill, origin)
         if solid.is_empty():
@@ -681,7 +702,10 @@ def extrude(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, rules: HeightRu
         if filled:
             builder.counts["outlines_filled_under_parts"] += 1
         # Collapse what is thinner than the weld, keeping the mesh manifold, before the builder welds.
-        solid = solid.simplify(WELD)
+        # A single prism was simplified in 2D already: manifold3d 4's 3D simplify may collapse a short
+        # edge at its top only, which leaves the wall with a T-junction once the builder welds.
+        if len(pieces) != 1 or fill is not None:
+            solid = solid.simplify(WELD)
         if solid.status() != manifold3d.Error.NoError or solid.is_empty():
             builder.skip("extrusion_failed")
             continue

@@ -422,3 +422,38 @@ def test_round_trip_extrude_cityjson_aoi(mitte, mitte_cityjson, tmp_path):
     bb = gpd.read_parquet(tmp_path / "b" / "buildings.parquet")
     assert list(ba.source_id) == list(bb.source_id)
     assert np.allclose(ba.height, bb.height, atol=1e-3) and np.allclose(ba.area, bb.area, rtol=1e-3)
+
+
+def test_cross_section_without_fill_rule(monkeypatch):
+    """manifold3d 4 has no ``FillRule``; 3.x needs it passed. Both give the positive fill of oriented rings."""
+    import manifold3d
+
+    from citygeo.extrude import _cross_section, _solid
+
+    monkeypatch.delattr(manifold3d, "FillRule", raising=False)  # as in manifold3d >= 4.0
+    hole = [(2, 2), (4, 2), (4, 4), (2, 4)]
+    ring = shapely.orient_polygons(shapely.Polygon([(0, 0), (10, 0), (10, 8), (0, 8)], [hole]))
+    solid = _solid(ring, 1.0, 4.0, np.zeros(2))
+    assert solid.volume() == pytest.approx((80 - 4) * 3.0)
+    seen = []
+
+    class FillRule:  # the 3.x API: the rule is an argument
+        Positive = "positive"
+
+    real = manifold3d.CrossSection
+    monkeypatch.setattr(manifold3d, "FillRule", FillRule, raising=False)
+    monkeypatch.setattr(manifold3d, "CrossSection", lambda *a: seen.append(a[1:]) or real(a[0]))
+    _cross_section([np.array([[0.0, 0], [1, 0], [0, 1]])])
+    assert seen == [("positive",)]
+
+
+def test_single_prism_top_matches_bottom(helsinki):
+    """A footprint with near-collinear vertices keeps the same ring at its top and its bottom (manifold3d 4's
+    3D simplify collapsed a 1 m edge at the top only of way/28903274: an edge of four triangles)."""
+    tight = watertight(helsinki)
+    b = next(b for b in helsinki.buildings if b.source_id == "way/28903274")
+    assert tight[b.id]
+    v = helsinki.vertices[np.unique(helsinki.triangles[helsinki.tri_building == b.id])]
+    zs = np.unique(np.round(v[:, 2], 3))
+    rings = [{tuple(p) for p in np.round(v[np.isclose(v[:, 2], z)][:, :2], 3)} for z in zs]
+    assert len(rings) == 2 and rings[0] == rings[1]
