@@ -43,22 +43,39 @@ def schema_errors(validator, doc):
     return [f"{'/'.join(map(str, e.absolute_path))}: {e.message}" for e in validator.iter_errors(doc)]
 
 
+def sample(doc, every=10):
+    """The document with every ``every``-th top-level object (and its children), all vertices: jsonschema
+    takes about 0.1 s per object, so the 410 Mitte buildings are validated in a spread of about 40."""
+    objs = doc["CityObjects"]
+    top = [k for k, o in objs.items() if not o.get("parents")][::every]
+    keep = {k: objs[k] for k in top}
+    for k in top:
+        keep.update({c: objs[c] for c in objs[k].get("children", [])})
+    return {**doc, "CityObjects": keep}
+
+
 def test_extruded_cityjson_is_valid_cityjson_2(validator, extruded):
     assert extruded["type"] == "CityJSON" and extruded["version"] == "2.0"
-    assert schema_errors(validator, extruded) == []
-    assert len(extruded["CityObjects"]) > 100
+    part = sample(extruded)
+    assert len(part["CityObjects"]) >= 40
+    with_parts = [k for k, o in extruded["CityObjects"].items() if "parts" in o.get("attributes", {})]
+    part["CityObjects"].update({k: extruded["CityObjects"][k] for k in with_parts[:5]})  # merged OSM parts too
+    assert with_parts
+    assert schema_errors(validator, part) == []
 
 
 def test_a_broken_document_fails_the_schema(validator, extruded):
     """The validator is live: documents that break the 2.0 rules are caught."""
-    bad = copy.deepcopy(extruded)
+    small = sample(extruded, every=200)
+    assert schema_errors(validator, small) == []
+    bad = copy.deepcopy(small)
     bad["version"] = "1.1"
     assert schema_errors(validator, bad)
-    bad = copy.deepcopy(extruded)
+    bad = copy.deepcopy(small)
     first = next(iter(bad["CityObjects"].values()))
     first["geometry"][0]["type"] = "Sphere"
     assert schema_errors(validator, bad)
-    bad = copy.deepcopy(extruded)
+    bad = copy.deepcopy(small)
     del bad["transform"]
     assert schema_errors(validator, bad)
 
