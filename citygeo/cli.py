@@ -29,6 +29,8 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "train": ("learn.cli", "add_train_arguments", "run_train", "train the pose-regression network"),
     "eval": ("learn.cli", "add_eval_arguments", "run_eval", "evaluate a run: the paper's metrics"),
     "map": ("learn.cli", "add_map_arguments", "run_map", "distinctiveness map of a run"),
+    "export": ("learn.export", "add_export_arguments", "run_export",
+               "export a run's network as safetensors weights with its config beside them"),
     "demo": ("citygeo.demo", "add_demo_arguments", "run_demo",
              "the whole study on the embedded Berlin sample: AOI, render, train A/B/C, evaluate, report"),
     "study": ("citygeo.study_cli", "add_study_arguments", "run_study",
