@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from citygeo.errors import CityGeoError
+from citygeo.figures import add_format_argument, check_format
 
 SAMPLE = Path(__file__).resolve().parent / "samples" / "berlin_lod2_3910_5817.gml.gz"
 SAMPLE_CENTER_XY = (391490.0, 5817850.0)  # EPSG:25833: a square in Kreuzberg with streets around it
@@ -43,6 +44,7 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help="training device: auto (CUDA when available), cpu, cuda")
     p.add_argument("--epochs", type=int, default=None, help="training epochs (default: the preset's)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_format_argument(p, "the report's figures", "png")
     # hidden overrides (tests, quick looks)
     for flag in ("--aoi-size", "--step", "--yaw-step"):
         p.add_argument(flag, type=float, default=None, help=argparse.SUPPRESS)
@@ -106,13 +108,13 @@ def run_demo(args: argparse.Namespace) -> int:
     cfg = demo_config(args.preset, device=args.device, epochs=args.epochs, aoi_size=args.aoi_size, step=args.step,
                       yaw_step=args.yaw_step, pitch=parse_range(args.pitch) if args.pitch else None,
                       render_size=rs, train=train)
-    path = run(cfg, args.output, preset=args.preset, progress=not args.quiet)
+    path = run(cfg, args.output, preset=args.preset, progress=not args.quiet, fmt=args.format or "png")
     print(f"demo: report {path}")
     return 0
 
 
-def run(cfg: Any, out: str | Path, *, preset: str = "demo", progress: bool = True) -> Path:
-    """Run the demo study in ``out`` and write ``out/report.md``; returns its path."""
+def run(cfg: Any, out: str | Path, *, preset: str = "demo", progress: bool = True, fmt: str = "png") -> Path:
+    """Run the demo study in ``out`` and write ``out/report.md``; returns its path (figures as ``fmt``)."""
     from citygeo import report, study
 
     t0 = time.perf_counter()
@@ -124,7 +126,7 @@ def run(cfg: Any, out: str | Path, *, preset: str = "demo", progress: bool = Tru
     log = study.Log(not progress)
     try:
         res = study.run_study(cfg, out, progress=progress, log=log)
-        figs = figures(res, out / FIGURES, log)
+        figs = figures(res, out / FIGURES, log, fmt)
     except BaseException as exc:  # keep the times of the stages that finished; a rerun resumes from them
         _timings(out, log.stages, time.perf_counter() - t0,
                  {"start": load0, "end": _load(), "cores": os.cpu_count()}, failed=type(exc).__name__)
@@ -136,8 +138,9 @@ def run(cfg: Any, out: str | Path, *, preset: str = "demo", progress: bool = Tru
     return path
 
 
-def figures(res: Any, fig_dir: Path, log: Any) -> dict[str, Path]:
-    """The report's figures (each redrawn only when missing or older than what it shows)."""
+def figures(res: Any, fig_dir: Path, log: Any, fmt: str = "png") -> dict[str, Path]:
+    """The report's figures as ``fmt`` (png, pdf, svg), each redrawn only when missing or older than what it
+    shows; keyed by their PNG names (the report's captions)."""
     import pandas as pd
 
     from citygeo.plots import sampling_map
@@ -150,8 +153,10 @@ def figures(res: Any, fig_dir: Path, log: Any) -> dict[str, Path]:
     true_run, shuf_run = Path(row["runs"]["true"]), Path(row["runs"]["shuffled"])
     out: dict[str, Path] = {}
 
+    fmt = check_format(fmt)
+
     def make(name: str, source: Path, draw: Any) -> None:
-        path = fig_dir / name
+        path = fig_dir / f"{Path(name).stem}.{fmt}"
         t = time.perf_counter()
         fresh = path.is_file() and path.stat().st_mtime >= source.stat().st_mtime
         if not fresh:
@@ -172,8 +177,20 @@ def figures(res: Any, fig_dir: Path, log: Any) -> dict[str, Path]:
     make("distinctiveness_A.png", true_run / "eval_A.json",
          lambda p: make_map(true_run, p, split="train", aoi_dir=ds.aoi_dir))
     for name, run in (("curves_true_poses.png", true_run), ("curves_shuffled_poses.png", shuf_run)):
-        make(name, run / "metrics.jsonl", lambda p, run=run: shutil.copyfile(run / "curves.png", p))
+        make(name, run / "metrics.jsonl", lambda p, run=run: _curves(run, p))
     return out
+
+
+def _curves(run: Path, out: Path) -> None:
+    """The run's learning curves: its own curves.png, redrawn from metrics.jsonl for another format."""
+    if out.suffix == ".png" and (run / "curves.png").is_file():
+        shutil.copyfile(run / "curves.png", out)
+        return
+    from learn.plots import learning_curves
+
+    cfg = json.loads((run / "config.json").read_text())
+    history = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    learning_curves(history, out, title=f"task {cfg.get('task')}: {cfg.get('arch')}, {cfg.get('input')}")
 
 
 def _load() -> float | None:

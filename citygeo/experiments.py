@@ -192,7 +192,7 @@ def lod_swap(osm_paths: list[str | Path], citygml_paths: list[str | Path], out_d
              pitch: tuple[float, ...] = (0.0, 6.0, 12.0), image_size: tuple[int, int] = (80, 60),
              fov_deg: float | None = None, crs: str = "EPSG:25833", margin: float = 300.0,
              common_buildings: bool = True, min_overlap: float = 0.2, preset: str = "demo",
-             progress: bool = False) -> dict[str, Any]:
+             progress: bool = False, figure_format: str = "png") -> dict[str, Any]:
     """Train on each city model, test on both (see the module doc); writes ``lod_swap.json`` / ``.md``.
 
     Returns ``{"table": {train_model: {test_model: {"A": metrics, "C": metrics}}}, "models": {...},
@@ -248,7 +248,7 @@ def lod_swap(osm_paths: list[str | Path], citygml_paths: list[str | Path], out_d
                 cell[task] = summarize(per_view(g, true, pred, matcher if ids is not None else None, ids))
             table[tm][em] = cell
     baseline = _constant_baseline(common, g, matcher)
-    pairs = pair_sheet(datasets, common, out / "lod_swap_views.png")
+    pairs = pair_sheet(datasets, common, out / f"lod_swap_views.{figure_format}")
     result = {
         "table": table, "baseline": baseline, "views_png": str(pairs),
         "models": {m: {"name": MODEL_NAMES[m], "aoi_dir": str(out / f"aoi_{m}"), "dataset": str(out / f"ds_{m}"),
@@ -298,11 +298,9 @@ def pair_sheet(datasets: dict[str, Any], common: Any, out: Path, n: int = 6, see
                 ax.set_ylabel(f"yaw {row['yaw_deg']:.0f}\N{DEGREE SIGN} pitch {row['pitch_deg']:.0f}\N{DEGREE SIGN}\n"
                               f"cell {int(row['ix'])},{int(row['iy'])}", fontsize=7)
     fig.suptitle("same poses, both city models (edges black, faces grey)", fontsize=8)
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    from citygeo.figures import save_figure
+
+    return save_figure(fig, out, dpi=110)
 
 
 def _constant_baseline(common: Any, grid: Any, matcher: Any) -> dict[str, Any]:
@@ -403,14 +401,12 @@ def transfer_plot(histories: dict[str, list[dict[str, Any]]], out: Path, title: 
     a2.set_ylabel("share of views")
     a2.grid(alpha=0.3)
     a2.legend(fontsize=7, framealpha=0.8)
+    from citygeo.figures import plain_log_ticks, save_figure
+
+    plain_log_ticks(a1.yaxis)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    out = Path(out)
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    return save_figure(fig, out)
 
 
 def _short(path: Path) -> str:
@@ -431,8 +427,8 @@ def _final(run_dir: Path, dataset: Path) -> dict[str, Any]:
 
 
 def transfer(source_dataset: str | Path | None, target_dataset: str | Path, out_dir: str | Path, *,
-             train_settings: dict[str, Any] | None = None, source_run: str | Path | None = None
-             ) -> dict[str, Any]:
+             train_settings: dict[str, Any] | None = None, source_run: str | Path | None = None,
+             figure_format: str = "png") -> dict[str, Any]:
     """Scratch versus initialized training on ``target_dataset`` (see the module doc).
 
     ``source_run`` (a finished run folder) is used as it is; otherwise a run is trained on
@@ -458,7 +454,7 @@ def transfer(source_dataset: str | Path | None, target_dataset: str | Path, out_
             "init": train_run(target, out / "init", settings, init=source)}
     histories = {name: _history(r) for name, r in runs.items()}
     src_cfg = json.loads((source / "config.json").read_text())
-    plot = transfer_plot(histories, out / "transfer.png",
+    plot = transfer_plot(histories, out / f"transfer.{figure_format}",
                          title=f"transfer to {_short(target)}: {settings['arch']}, {settings['input']}, "
                                f"source {_short(Path(src_cfg.get('dataset', '?')))}")
     result: dict[str, Any] = {"source_run": str(source), "source_dataset": src_cfg.get("dataset"),

@@ -60,12 +60,9 @@ def sampling_map(buildings: Any, poses: pd.DataFrame, meta: dict[str, Any], out:
     # below the axes, so it never hides positions
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=4, fontsize=7, frameon=False)
     fig.tight_layout()
-    out = Path(out)
-    fig.savefig(out, bbox_inches="tight")
-    import matplotlib.pyplot as plt
+    from citygeo.figures import save_figure
 
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, bbox_inches="tight")
 
 
 def _title(meta: dict[str, Any], poses: pd.DataFrame) -> str:

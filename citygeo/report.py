@@ -314,7 +314,7 @@ def demo_markdown(res: Any, figs: dict[str, Path], timings: dict[str, Any], pres
     }
     for name, path in figs.items():
         rel = f"{path.parent.name}/{path.name}"
-        L.append(f"### {captions.get(name, name)}\n\n[![{name}]({rel})]({rel})\n")
+        L.append(f"### {captions.get(name, name)}\n\n[![{path.name}]({rel})]({rel})\n")
     L += time_markdown(timings.get("calls", []))
     L.append("\nA rerun of `citygeo demo` reuses every finished stage. The tables as CSV: "
              "[results.csv](results.csv); the study view: [results.md](results.md).\n")

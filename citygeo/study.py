@@ -406,10 +406,11 @@ def run_dir_for(root: Path, ds_dir: Path, inp: str, kind: str, seed: int, settin
 
 
 def run_study(cfg: StudyConfig, root: str | Path, *, progress: bool = True, quiet: bool = False,
-              write: bool = True, log: Log | None = None) -> StudyResult:
+              write: bool = True, log: Log | None = None, figure_format: str = "png") -> StudyResult:
     """Run every missing stage of the study in ``root``; write results.md / results.csv; return the results.
 
-    ``log`` collects the stage times (also of a call that fails part-way)."""
+    ``log`` collects the stage times (also of a call that fails part-way); the extras' plots are drawn as
+    ``figure_format`` (png, pdf or svg)."""
     from citygeo import report
 
     t_start = time.perf_counter()
@@ -457,7 +458,7 @@ def run_study(cfg: StudyConfig, root: str | Path, *, progress: bool = True, quie
                                                        time.perf_counter() - t_start))
     for row in rows:
         row.pop("_ds", None)
-    extras = run_extras(cfg, root, datasets, rows, settings, log, progress)
+    extras = run_extras(cfg, root, datasets, rows, settings, log, progress, figure_format)
     result = StudyResult(root, cfg, datasets, rows, extras, log.stages, time.perf_counter() - t_start)
     if write:
         report.write_study(result)
@@ -468,7 +469,7 @@ def run_study(cfg: StudyConfig, root: str | Path, *, progress: bool = True, quie
 # -- beyond the paper --------------------------------------------------------------------------------------
 
 def run_extras(cfg: StudyConfig, root: Path, datasets: list[DatasetResult], rows: list[dict[str, Any]],
-               settings: dict[str, Any], log: Log, progress: bool) -> dict[str, Any]:
+               settings: dict[str, Any], log: Log, progress: bool, figure_format: str = "png") -> dict[str, Any]:
     """The optional sections: ``retrieval``, ``orientation``, ``lod_swap``, ``transfer`` (see configs)."""
     ex = cfg.extras
     out: dict[str, Any] = {}
@@ -478,7 +479,8 @@ def run_extras(cfg: StudyConfig, root: Path, datasets: list[DatasetResult], rows
         out["orientation"] = _orientation(cfg, _opts(ex["orientation"]), root, datasets, settings, log, progress)
     for name in ("lod_swap", "transfer"):
         if _on(ex.get(name)):
-            out[name] = _experiment(name, _opts(ex[name]), cfg, root, datasets, rows, settings, log)
+            out[name] = _experiment(name, {**_opts(ex[name]), "figure_format": figure_format}, cfg, root, datasets,
+                                    rows, settings, log)
     return out
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from citygeo.figures import add_format_argument
+
 
 def add_study_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("config", help="study config (TOML), e.g. configs/cpu_table1.toml")
@@ -15,6 +17,7 @@ def add_study_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, default=None, help="override the config's training epochs")
     p.add_argument("--dry-run", action="store_true", help="list the datasets and cells, run nothing")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no stage lines")
+    add_format_argument(p, "the plots of the extras (transfer, LoD swap)", "png")
 
 
 def run_study(args: argparse.Namespace) -> int:
@@ -44,5 +47,5 @@ def run_study(args: argparse.Namespace) -> int:
               f"seeds {cfg.seeds}, tasks {''.join(cfg.tasks)}; training {settings}")
         print(f"extras: {', '.join(k for k in cfg.extras if not k.startswith('_')) or 'none'}")
         return 0
-    study.run_study(cfg, args.output, progress=not args.quiet, quiet=args.quiet)
+    study.run_study(cfg, args.output, progress=not args.quiet, quiet=args.quiet, figure_format=args.format or "png")
     return 0

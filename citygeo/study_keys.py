@@ -56,9 +56,9 @@ def extras_keys() -> dict[str, set[str]]:
     return {
         "retrieval": set(RETRIEVAL), "orientation": set(ORIENTATION),
         "lod_swap": common | {"osm", "citygml"} | _params(experiments.lod_swap, (
-            "osm_paths", "citygml_paths", "out_dir", "train_settings", "progress")),
+            "osm_paths", "citygml_paths", "out_dir", "train_settings", "progress", "figure_format")),
         "transfer": common | {"source", "target"} | _params(experiments.transfer, (
-            "source_dataset", "target_dataset", "out_dir", "train_settings", "source_run")),
+            "source_dataset", "target_dataset", "out_dir", "train_settings", "source_run", "figure_format")),
     }
 
 

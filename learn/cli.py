@@ -11,6 +11,7 @@ import argparse
 import json
 import sys
 
+from citygeo.figures import add_format_argument
 from learn.labels import ORIENTATIONS
 
 INPUT_HELP = "lean image type(s): edges, faces, depth, edges+faces, edges+faces+depth"
@@ -152,7 +153,8 @@ def _print_metrics(m: dict) -> None:
 def add_map_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p = parser
     p.add_argument("run_dir", help="run folder written by `citygeo train`")
-    p.add_argument("-o", "--output", required=True, help="PNG to write")
+    p.add_argument("-o", "--output", required=True, help="figure to write (.png, .pdf or .svg)")
+    add_format_argument(p, "the map")
     p.add_argument("--split", choices=("train", "test"), default=None, help="default: the run's task's")
     p.add_argument("--measure", default=None, help="1nn, 3nn, D<1_2d, D<3_2d, D<1_4d or D<3_4d "
                                                     "(default: 1nn on training views, D<1_2d on mid-points)")
@@ -163,9 +165,11 @@ def add_map_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
 
 
 def run_map(args: argparse.Namespace) -> int:
+    from citygeo.figures import figure_path
     from learn import evaluate
 
-    out = evaluate.make_map(args.run_dir, args.output, split=args.split, measure=args.measure, aoi_dir=args.aoi,
+    out = evaluate.make_map(args.run_dir, figure_path(args.output, args.format), split=args.split,
+                            measure=args.measure, aoi_dir=args.aoi,
                             dataset=args.dataset, device=args.device)
     print(out)
     return 0

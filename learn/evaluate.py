@@ -208,6 +208,14 @@ def _merge_predictions(path: Path, rows: pd.DataFrame, split: str) -> None:
     atomic_write(path, lambda tmp: rows.to_parquet(tmp, index=False))
 
 
+def map_task(run_task: str, split: str) -> str:
+    """What a map of ``split`` shows for a run trained for ``run_task``: the training views are task A (B for
+    shuffled poses), the mid-point views task C, whichever task the run was trained for."""
+    if split == "test":
+        return "task C (mid-point views)"
+    return "task B (training views, shuffled poses)" if run_task == "B" else "task A (training views)"
+
+
 def make_map(run_dir: str | Path, out: str | Path, split: str | None = None, measure: str | None = None,
              aoi_dir: str | Path | None = None, dataset: str | Path | None = None, device: str = "auto") -> Path:
     """The distinctiveness map of a run (evaluating the split first when it has no predictions yet)."""
@@ -224,5 +232,5 @@ def make_map(run_dir: str | Path, out: str | Path, split: str | None = None, mea
     pred = pred[pred["split"] == split]
     measure = measure or ("1nn" if split == "train" else "D<1_2d")
     footprints, note = load_footprints(aoi_dir or cfg.get("aoi_dir"))
-    title = f"run {run_dir.name}: task {cfg['task']}, {cfg['arch']}, {'+'.join(cfg['channels'])}"
+    title = f"{map_task(cfg['task'], split)}: run {run_dir.name}, {cfg['arch']}, {'+'.join(cfg['channels'])}"
     return distinctiveness_map(pred, cfg["aoi"], Path(out), measure, split, footprints, note, title)

@@ -2,8 +2,10 @@
 
 Distinctiveness map: for each grid position, the share of its evaluated views localized correctly (1nn
 for the training views, 2D ``D<1`` for the mid-point views by default), drawn as a cell of the grid's
-step around the position, coloured from blue (low) to red (high), with the building footprints on top in
-white. Footprints come from the AOI bundle's ``buildings.parquet`` (``aoi_dir`` in render.json, or given);
+step around the position, on a sequential colour map (``SHARE_CMAP``, dark = 0 to light = 1), with the
+building footprints on top in white. Positions of the grid with no valid view are mid grey and hatched;
+outside the sampled grid the map is left blank (a pale background), and a legend names the three.
+Footprints come from the AOI bundle's ``buildings.parquet`` (``aoi_dir`` in render.json, or given);
 without them the map says so.
 """
 
@@ -17,25 +19,22 @@ import pandas as pd
 
 from citygeo.errors import CityGeoError
 
+SHARE_CMAP = "viridis"  # sequential, perceptually uniform, readable in grey and by colour-blind readers
+NO_VIEW = "0.55"  # grid positions without a valid view (hatched)
+OUTSIDE = "0.96"  # beyond the sampled grid
+BUILDING = "white"
 MEASURES = {"1nn": ("nn1", None), "3nn": ("nn3", None), "D<1_2d": ("d2", 1), "D<3_2d": ("d2", 3),
             "D<1_4d": ("d4", 1), "D<3_4d": ("d4", 3)}
 
 
 def _save(fig: Any, out: Path) -> Path:
-    """Save ``fig`` atomically as ``out`` (format from its suffix) and close it."""
-    from learn.train import atomic_write
+    """Save ``fig`` atomically as ``out`` (png, pdf or svg from its suffix) and close it."""
+    from citygeo.figures import save_figure
 
-    out = Path(out)
-    fmt = out.suffix.lstrip(".").lower() or "png"
-    if fmt not in fig.canvas.get_supported_filetypes():
-        _plt().close(fig)
-        raise CityGeoError(f"{out}: cannot draw a .{fmt} file; use .png, .pdf or .svg")
-    out.parent.mkdir(parents=True, exist_ok=True)
     try:
-        atomic_write(out, lambda tmp: fig.savefig(tmp, format=fmt))
+        return save_figure(fig, out)
     finally:
         _plt().close(fig)
-    return out
 
 
 def _plt() -> Any:
@@ -51,6 +50,8 @@ def learning_curves(history: list[dict[str, Any]], out: Path, title: str = "") -
     """Train / validation loss (log scale) and the tasks' metrics per epoch."""
     plt = _plt()
     from matplotlib.ticker import MaxNLocator
+
+    from citygeo.figures import plain_log_ticks
 
     h = pd.DataFrame(history)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4), dpi=110)
@@ -79,6 +80,7 @@ def learning_curves(history: list[dict[str, Any]], out: Path, title: str = "") -
     a2.set_ylabel("share of views")
     a2.legend(fontsize=7, loc="best", framealpha=0.8)
     a2.grid(alpha=0.3)
+    plain_log_ticks(a1.yaxis)  # 0.2, 0.5, 1 rather than 2x10^-1 ...
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return _save(fig, out)
@@ -129,20 +131,27 @@ def distinctiveness_map(pred: pd.DataFrame, aoi: dict[str, Any], out: Path, meas
     nx, ny = int(shares["ix"].max()) + 1, int(shares["iy"].max()) + 1
     img = np.full((ny, nx), np.nan)
     img[shares["iy"].to_numpy(), shares["ix"].to_numpy()] = shares["share"].to_numpy()
+    from matplotlib import patheffects as pe
+    from matplotlib.patches import Patch, Rectangle
+
     fig, ax = plt.subplots(figsize=(8, 7.2 * max(0.4, min(2.0, h / w if w else 1.0))), dpi=120)
-    ax.set_facecolor("0.25")
+    ax.set_facecolor(OUTSIDE)
     extent = (x0 + off - step / 2, x0 + off + (nx - 0.5) * step, y0 + off - step / 2, y0 + off + (ny - 0.5) * step)
-    im = ax.imshow(img, origin="lower", extent=extent, cmap="RdYlBu_r", norm=Normalize(0, 1),
+    ax.add_patch(Rectangle((extent[0], extent[2]), extent[1] - extent[0], extent[3] - extent[2], facecolor=NO_VIEW,
+                           hatch="///", edgecolor="0.75", lw=0, zorder=0.5))  # shows through the NaN cells
+    im = ax.imshow(img, origin="lower", extent=extent, cmap=SHARE_CMAP, norm=Normalize(0, 1),
                    interpolation="nearest", zorder=1)
     if footprints is not None and len(footprints):
-        footprints.plot(ax=ax, facecolor="white", edgecolor="0.35", linewidth=0.4, zorder=2)
+        footprints.plot(ax=ax, facecolor=BUILDING, edgecolor="0.2", linewidth=0.5, zorder=2)
     if nx * ny <= 400:  # small grids: each position's share and view count written in its cell
         for r in shares.itertuples():
             cx, cy = x0 + off + r.ix * step, y0 + off + r.iy * step
             ax.text(cx, cy, f"{r.share:.2f}\n{r.n}", ha="center", va="center", zorder=4,
                     fontsize=max(5.0, min(9.0, 90.0 / max(nx, ny))), color="k",
                     bbox={"boxstyle": "round,pad=0.15", "facecolor": "w", "alpha": 0.6, "lw": 0})
-    ax.plot([x0, x0 + w, x0 + w, x0, x0], [y0, y0, y0 + h, y0 + h, y0], color="k", lw=0.8, ls="--", zorder=3)
+    aoi_line = {"color": "w", "lw": 1.0, "ls": "--",
+                "path_effects": [pe.Stroke(linewidth=2.4, foreground="k"), pe.Normal()]}  # seen on dark and light
+    ax.plot([x0, x0 + w, x0 + w, x0, x0], [y0, y0, y0 + h, y0 + h, y0], zorder=3, **aoi_line)
     pad = 0.6 * step
     ax.set_xlim(min(extent[0], x0) - pad, max(extent[1], x0 + w) + pad)
     ax.set_ylim(min(extent[2], y0) - pad, max(extent[3], y0 + h) + pad)
@@ -153,9 +162,13 @@ def distinctiveness_map(pred: pd.DataFrame, aoi: dict[str, Any], out: Path, meas
     cb = fig.colorbar(im, ax=ax, shrink=0.8)
     cb.set_label(f"share of a position's views localized correctly ({measure})")
     overall = float(np.mean(correct(pred, measure)))
-    ax.set_title((title + "\n" if title else "") + f"{measure} over {len(pred)} {split} views: {overall:.3f}; "
-                 "cells: share, number of views; grey: no valid view;\nwhite: buildings; dashed: the AOI "
-                 "(training positions on and inside it)", fontsize=9)
+    ax.set_title((title + "\n" if title else "") + f"{measure} over {len(pred)} {split} views: {overall:.3f}"
+                 + ("; cells: share, number of views" if nx * ny <= 400 else ""), fontsize=10)
+    handles = [Patch(facecolor=BUILDING, edgecolor="0.2", label="building"),
+               Patch(facecolor=NO_VIEW, hatch="///", edgecolor="0.75", label="no valid view"),
+               Patch(facecolor=OUTSIDE, edgecolor="0.6", label="outside the sampled grid"),
+               plt.Line2D([], [], label="AOI (training positions on and in it)", **aoi_line)]
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=2, fontsize=9, frameon=False)
     if note:
         ax.text(0.01, 0.01, note, transform=ax.transAxes, fontsize=7, color="w", va="bottom",
                 bbox={"facecolor": "0.1", "alpha": 0.7, "lw": 0})

@@ -20,6 +20,7 @@ import json
 import sys
 
 from citygeo.errors import CityGeoError
+from citygeo.figures import add_format_argument, figure_path
 
 
 def add_render_arguments(parser: argparse.ArgumentParser) -> None:
@@ -113,7 +114,8 @@ def run_merge(args: argparse.Namespace) -> int:
 
 def add_sheet_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dataset_dir", metavar="DATASET_DIR", help="dataset folder (from `citygeo render`)")
-    parser.add_argument("-o", "--out", required=True, metavar="PNG", help="image file to write")
+    parser.add_argument("-o", "--out", required=True, metavar="FILE", help="image file to write (.png, .pdf, .svg)")
+    add_format_argument(parser, "the sheet")
     parser.add_argument("--n", type=int, default=16, help="number of views (default 16)")
     parser.add_argument("--invalid", action="store_true", help="show invalid views (with their reasons)")
     parser.add_argument("--seed", type=int, default=0, help="which views are drawn (default 0)")
@@ -124,7 +126,8 @@ def run_sheet(args: argparse.Namespace) -> int:
 
     if args.n < 1:
         raise CityGeoError(f"--n {args.n}: must be at least 1")
-    path = contact_sheet(args.dataset_dir, args.out, n=args.n, invalid=args.invalid, seed=args.seed)
+    path = contact_sheet(args.dataset_dir, figure_path(args.out, args.format), n=args.n, invalid=args.invalid,
+                         seed=args.seed)
     print(f"sheet: wrote {path}", file=sys.stderr)
     return 0
 

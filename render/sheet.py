@@ -9,13 +9,19 @@ reason when it is invalid).
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
 from citygeo.errors import CityGeoError
 from render.store import open_dataset
+
+PANEL_IN = 1.6  # width of one image, inches
+CAPTION_IN = 0.5  # two caption lines
+GAP_IN = 0.25  # between views
+FOOTER_IN = 1.25  # the depth colour bar and the legend line
+CAPTION_PT, LABEL_PT, TITLE_PT = 10, 9, 13
+DPI = 130
 
 
 def pick_views(poses: object, n: int, invalid: bool, seed: int) -> object:
@@ -33,12 +39,20 @@ def pick_views(poses: object, n: int, invalid: bool, seed: int) -> object:
 
 def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid: bool = False,
                   seed: int = 0, per_row: int | None = None) -> Path:
-    """Write the contact sheet PNG and return its path."""
+    """Write the contact sheet (png, pdf or svg by the suffix of ``out``) and return its path.
+
+    Each view is a framed block (a gap and a light background between views) of its three images under a
+    two-line caption; a colour bar at the bottom gives the depth shading in metres."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import FuncNorm
 
+    from citygeo.figures import figure_path, save_figure
+
+    out = figure_path(out)
     ds = open_dataset(dataset_dir)
     sel = pick_views(ds.poses, n, invalid, seed)
     views = sel["view"].to_numpy()
@@ -49,43 +63,42 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
     rows = -(-k // cols)
     aoi = ds.meta.get("aoi", {})
     origin = aoi.get("origin", [0.0, 0.0])
-    panel_w = 1.9
-    fig, axes = plt.subplots(rows, 3 * cols, figsize=(3 * cols * panel_w, rows * (panel_w * h / w + 0.45) + 0.4),
-                             squeeze=False, layout="constrained")
-    fig.get_layout_engine().set(h_pad=0.04, w_pad=0.02, hspace=0.02, wspace=0.03)
+    far = float(ds.meta.get("depth_far") or 1.0)
     dmax = float(np.iinfo(depth.dtype).max)
-    for ax in axes.ravel():
-        ax.axis("off")
+    norm = FuncNorm((np.sqrt, np.square), vmin=0.0, vmax=far)  # sqrt shading: street-scale ranges visible
+    view_h = PANEL_IN * h / w + CAPTION_IN
+    fig = plt.figure(figsize=(cols * (3 * PANEL_IN + GAP_IN), rows * (view_h + GAP_IN) + FOOTER_IN + 0.5),
+                     layout="constrained")
+    top, bottom = fig.subfigures(2, 1, height_ratios=[rows * (view_h + GAP_IN), FOOTER_IN])
+    cells = top.subfigures(rows, cols, wspace=0.02, hspace=0.02, squeeze=False)
     for i, (_, row) in enumerate(sel.iterrows()):
-        r, c = divmod(i, cols)
-        a = axes[r, 3 * c:3 * c + 3]
+        cell = cells[divmod(i, cols)]
+        cell.set_facecolor("0.93")
+        a = cell.subplots(1, 3)
         a[0].imshow(edges[i], cmap="gray_r", vmin=0, vmax=1, interpolation="nearest")
         a[1].imshow(faces[i], cmap="Greys", vmin=0, vmax=1.6, interpolation="nearest")
-        a[2].imshow(np.sqrt(depth[i] / dmax), cmap="gray", vmin=0, vmax=1, interpolation="nearest")
+        a[2].imshow(depth[i] / dmax * far, cmap="gray", norm=norm, interpolation="nearest")
+        for ax, label in zip(a, ("edges", "faces", "depth"), strict=True):
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_xlabel(label, fontsize=LABEL_PT, labelpad=1)
         ok = bool(row["valid"])
         status = "valid" if ok else f"INVALID: {row['reason']}"
-        title = (f"pose {int(row['pose'])}  x {row['x'] - origin[0]:.0f} y {row['y'] - origin[1]:.0f} m  "
-                 f"yaw {row['yaw_deg']:.1f}\N{DEGREE SIGN} pitch {row['pitch_deg']:.1f}\N{DEGREE SIGN}\n"
-                 f"{status}  edges {int(row['edge_count'])}  sky top {row['sky_top_fraction']:.2f}")
-        a[1].set_title(title, fontsize=7, color="black" if ok else "firebrick")
-        for j, label in enumerate(("edges", "faces", "depth (sqrt)")):
-            a[j].text(2, h - 3, label, fontsize=5, color="tab:blue", va="bottom",
-                      bbox={"facecolor": "white", "edgecolor": "none", "pad": 0.6, "alpha": 0.8})
-    far = ds.meta.get("depth_far")
+        cell.suptitle(f"pose {int(row['pose'])}   x {row['x'] - origin[0]:.0f} m  y {row['y'] - origin[1]:.0f} m   "
+                      f"yaw {row['yaw_deg']:.0f}\N{DEGREE SIGN}  pitch {row['pitch_deg']:.0f}\N{DEGREE SIGN}\n"
+                      f"{status}   edges {int(row['edge_count'])}   sky top {row['sky_top_fraction']:.2f}",
+                      fontsize=CAPTION_PT, color="black" if ok else "firebrick")
+    for j in range(k, rows * cols):
+        cells[divmod(j, cols)].set_facecolor("none")
+    cax = bottom.add_axes((0.30, 0.70, 0.40, 0.12))
+    cb = bottom.colorbar(ScalarMappable(norm=norm, cmap="gray"), cax=cax, orientation="horizontal")
+    ticks = [t for t in (0, 5, 10, 20, 50, 100, 200, 500, 1000, 2000) if t < far] + [far]
+    cb.set_ticks(ticks, labels=[f"{t:g}" for t in ticks[:-1]] + [f"{far:g} / sky"], fontsize=LABEL_PT)
+    cb.set_label("depth: range along the ray [m] (square-root shading)", fontsize=LABEL_PT)
+    bottom.text(0.5, 0.02, "edges: black = an edge pixel;  faces: dark = a building surface;  x, y: metres from "
+                "the AOI's lower-left corner; yaw counter-clockwise from east", ha="center", va="bottom",
+                fontsize=LABEL_PT)
     fig.suptitle(f"{Path(ds.root).name}: {k} {'invalid' if invalid else 'valid'} views of {len(ds.poses)} "
-                 f"poses ({w}x{h}, fov {ds.meta.get('fov_deg')}\N{DEGREE SIGN}, depth far {far} m)",
-                 fontsize=9)
-    out = Path(out)
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(f".{out.name}.tmp{out.suffix}")  # same suffix: matplotlib picks the format by it
-        try:
-            fig.savefig(tmp, dpi=110)
-            os.replace(tmp, out)  # an interrupted write leaves no half image under the final name
-        finally:
-            tmp.unlink(missing_ok=True)
-    except OSError as exc:
-        raise CityGeoError(f"{out}: cannot write ({exc.strerror or exc})") from exc
-    finally:
-        plt.close(fig)
-    return out
+                 f"poses ({w}x{h}, fov {ds.meta.get('fov_deg')}\N{DEGREE SIGN}, depth far {far:g} m)",
+                 fontsize=TITLE_PT)
+    return save_figure(fig, out, dpi=DPI)

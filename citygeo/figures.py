@@ -1,0 +1,98 @@
+"""Figure files: one format switch (``--format png|pdf|svg``), atomic saving, plain log-axis ticks.
+
+* :func:`figure_path`: the file a figure command writes, from ``-o`` and ``--format``: the format names the
+  suffix (``-o sheet --format pdf`` writes ``sheet.pdf``); without ``--format`` the suffix of ``-o`` decides
+  (``.png`` when it has none). A suffix that contradicts ``--format``, or one that is not png/pdf/svg, is
+  one clear error.
+* :func:`save_figure`: ``fig.savefig`` to a temporary file beside the target, renamed into place; the
+  figure is closed. PDF and SVG keep text as text and the images as embedded rasters.
+* :func:`plain_log_ticks`: tick labels on a log axis as plain numbers (0.2, 0.5, 1, 2) instead of
+  matplotlib's ``2×10⁰``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from citygeo.errors import CityGeoError
+
+FORMATS = ("png", "pdf", "svg")
+
+
+def add_format_argument(p: argparse.ArgumentParser, what: str = "the figure",
+                        default: str = "the suffix of -o, else png") -> None:
+    p.add_argument("--format", choices=FORMATS, default=None, help=f"file format of {what} (default: {default})")
+
+
+def check_format(fmt: str | None) -> str:
+    fmt = (fmt or "png").lower().lstrip(".")
+    if fmt not in FORMATS:
+        raise CityGeoError(f"unknown figure format {fmt!r}; use {', '.join(FORMATS)}")
+    return fmt
+
+
+def figure_path(out: str | Path, fmt: str | None = None) -> Path:
+    """The path to write (see the module doc)."""
+    out = Path(out)
+    suffix = out.suffix.lower().lstrip(".")
+    if fmt is None:
+        if not suffix:
+            return out.with_name(out.name + ".png")
+        if suffix not in FORMATS:
+            raise CityGeoError(f"{out}: cannot draw a .{suffix} file; use .png, .pdf or .svg (or --format)")
+        return out
+    fmt = check_format(fmt)
+    if not suffix:
+        return out.with_name(f"{out.name}.{fmt}")
+    if suffix != fmt:
+        raise CityGeoError(f"-o {out} and --format {fmt} disagree; give -o {out.with_suffix('.' + fmt)}")
+    return out
+
+
+def save_figure(fig: Any, out: str | Path, **savefig: Any) -> Path:
+    """Save ``fig`` atomically as ``out`` (format from the suffix) and close it."""
+    import matplotlib.pyplot as plt
+
+    out = figure_path(out)
+    fmt = out.suffix.lstrip(".").lower()
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=f".{fmt}", dir=out.parent)
+        os.close(fd)
+        try:
+            fig.savefig(tmp, format=fmt, **savefig)
+            mask = os.umask(0)
+            os.umask(mask)
+            os.chmod(tmp, 0o666 & ~mask)
+            os.replace(tmp, out)
+        finally:
+            Path(tmp).unlink(missing_ok=True)
+    except OSError as exc:
+        raise CityGeoError(f"{out}: cannot write ({exc.strerror or exc})") from exc
+    finally:
+        plt.close(fig)
+    return out
+
+
+def _plain(v: float) -> str:
+    return f"{v:.10g}" if v >= 1e-4 else f"{v:.1e}"
+
+
+def plain_log_ticks(axis: Any) -> None:
+    """Plain-number labels on a log-scaled axis (``ax.yaxis``): decades always, 2 and 5 between them when the
+    axis spans less than two decades (so a short loss curve still has labelled ticks)."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    lo, hi = sorted(axis.get_view_interval())
+    axis.set_major_locator(LogLocator(base=10))
+    axis.set_major_formatter(FuncFormatter(lambda v, _: _plain(v)))
+    if lo > 0 and hi / lo < 100:
+        axis.set_minor_locator(LogLocator(base=10, subs=(2.0, 5.0)))
+        axis.set_minor_formatter(FuncFormatter(lambda v, _: _plain(v)))
+    else:
+        axis.set_minor_locator(LogLocator(base=10, subs=tuple(range(2, 10))))
+        axis.set_minor_formatter(NullFormatter())
