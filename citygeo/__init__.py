@@ -1,0 +1,42 @@
+"""citygeo: camera geo-localization from city geometry alone (the city-model layer).
+
+The stage functions of the city-model layer, under their real names (each imported on first use)::
+
+    import citygeo
+    city = citygeo.load_city(citygeo.SAMPLE)              # CityGML / CityJSON / OBJ / OSM / footprints
+    meta = citygeo.build_aoi([citygeo.SAMPLE], "aoi", center_xy=(391490, 5817850), size=(20, 20))
+    bundle = citygeo.read_bundle("aoi")
+
+Rendering and learning are the packages above this one (layers go one way: citygeo <- render <- learn):
+:mod:`render` exports ``render_aoi``, ``contact_sheet``, ``open_dataset`` ...; :mod:`learn` exports
+``train_run``, ``evaluate_run``, ``make_map``, ``export_run`` .... The walkthrough is docs/api.md.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from citygeo.lazy import lazy_exports
+
+SAMPLE = Path(__file__).resolve().parent / "samples" / "berlin_lod2_3910_5817.gml.gz"
+"""The embedded Berlin LoD2 tile (Kreuzberg, CityGML 2.0, EPSG:25833) the demo and the walkthrough use."""
+SAMPLE_CENTER_XY = (391490.0, 5817850.0)
+"""A square in Kreuzberg with streets around it (EPSG:25833)."""
+
+EXPORTS: dict[str, tuple[str, str]] = {
+    "__version__": ("citygeo.lazy", "VERSION"),
+    "load_city": ("citygeo.sources", "load_city"),
+    "file_info": ("citygeo.info", "file_info"),
+    "build_aoi": ("citygeo.aoi", "build_aoi"),
+    "read_bundle": ("citygeo.bundle", "read_bundle"),
+    "make_tiles": ("citygeo.tiles", "make_tiles"),
+    "read_tiles": ("citygeo.tiles", "read_tiles"),
+    "write_cityjson": ("citygeo.cityjson_write", "write_cityjson"),
+    "write_glb": ("citygeo.cityjson_write", "write_glb"),
+    "heading_from_yaw": ("citygeo.geoparquet", "heading_from_yaw"),
+    "City": ("citygeo.city", "City"),
+    "Bundle": ("citygeo.bundle", "Bundle"),
+    "CityGeoError": ("citygeo.errors", "CityGeoError"),
+}
+__all__ = ["SAMPLE", "SAMPLE_CENTER_XY", *EXPORTS]
+__getattr__, __dir__ = lazy_exports(__name__, EXPORTS)

@@ -2,8 +2,33 @@
 
 Importing the package points ``DRJIT_LIBLLVM_PATH`` at a working libLLVM (>= 16) if none is set, so that
 Dr.Jit, whoever imports it first, never loads one it aborts on (see :mod:`render.variant`).
+
+The stage functions, imported on first use (Mitsuba and zarr load only then)::
+
+    import render
+    meta = render.render_aoi("aoi", "dataset", size=(160, 120))   # render.run.main
+    ds = render.open_dataset("dataset")                          # images lazily from images.zarr
+    render.contact_sheet("dataset", "sheet.png", n=16)
+
+``render_aoi`` is :func:`render.run.main`, ``merge_shards`` :func:`render.merge.merge` and
+``render_distributed`` :func:`render.distributed.main` (the modules' own names are ``main`` / ``merge``,
+which a package attribute cannot be without shadowing its submodules).
 """
 
+from citygeo.lazy import lazy_exports
 from render.variant import prepare_environment as _prepare_environment
 
 _prepare_environment()
+
+EXPORTS: dict[str, tuple[str, str]] = {
+    "render_aoi": ("render.run", "main"),
+    "merge_shards": ("render.merge", "merge"),
+    "render_distributed": ("render.distributed", "main"),
+    "contact_sheet": ("render.sheet", "contact_sheet"),
+    "open_dataset": ("render.store", "open_dataset"),
+    "LeanDataset": ("render.store", "LeanDataset"),
+    "describe_store": ("render.store_attrs", "describe_store"),
+    "Camera": ("render.camera", "Camera"),
+}
+__all__ = list(EXPORTS)
+__getattr__, __dir__ = lazy_exports(__name__, EXPORTS)
