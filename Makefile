@@ -1,12 +1,13 @@
 # The two set-up commands: `make demo` (the main job on the embedded sample) and `make test`.
-# Each installs what it needs into .venv first (idempotent; reinstalls when pyproject.toml changes).
+# Each installs what it needs into .venv first, exactly the tested versions of requirements.lock
+# (idempotent; reinstalls when the lock, pyproject.toml or the set-up script change).
 VENV ?= .venv
 STAMP := $(VENV)/.installed
 DEMO_DIR ?= demo
 
-.PHONY: demo test lint bench setup clean
+.PHONY: demo test lint bench setup clean lock test-latest
 
-$(STAMP): pyproject.toml scripts/setup.sh
+$(STAMP): requirements.lock pyproject.toml scripts/setup.sh scripts/uv_sources.sh
 	VENV=$(VENV) bash scripts/setup.sh
 
 setup: $(STAMP)
@@ -16,6 +17,15 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q
+
+# Regenerate requirements.lock from pyproject.toml's ranges (uv pip compile); commit it with the change.
+lock:
+	bash scripts/lock.sh
+
+# The newest versions the ranges allow, in .venv-latest, then the suite: finds the next break before users
+# do. Not part of .ci/run.
+test-latest:
+	bash scripts/test_latest.sh
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
@@ -28,4 +38,4 @@ bench: $(STAMP)
 	$(VENV)/bin/python bench/scale_out.py
 
 clean:
-	rm -rf $(DEMO_DIR) .pytest_cache .ruff_cache
+	rm -rf $(DEMO_DIR) .pytest_cache .ruff_cache .venv-latest

@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
-# Install everything citygeo needs into .venv, idempotently, on a fresh Debian machine.
+# Install exactly the tested environment (requirements.lock) into .venv, idempotently, on a fresh Debian machine.
 # - libLLVM >= 16 for Mitsuba's LLVM (CPU) variant: Debian's libllvm19 where none is present
 #   (with only LLVM 15, drjit aborts at its first JIT launch).
-# - torch 2.13.0 first (the CPU build; a bare `torch` requirement would pull a CUDA build of several GB).
+# - uv (pinned in the lock) installs the lock's exact versions with --no-deps, then citygeo itself
+#   editable; pip is the fallback where uv cannot be had. torch is the lock's CPU build.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
+LOCK=${LOCK:-requirements.lock}
 
 have_llvm() {
   for f in /usr/lib/x86_64-linux-gnu/libLLVM*.so* /usr/lib/aarch64-linux-gnu/libLLVM*.so* /usr/lib/llvm-*/lib/libLLVM*.so*; do
@@ -27,14 +29,23 @@ if ! have_llvm; then
   fi
 fi
 
-if [ ! -x "$VENV/bin/python" ]; then
-  "$PYTHON" -m venv "$VENV"
+[ -x "$VENV/bin/python" ] || "$PYTHON" -m venv "$VENV"
+# shellcheck source=scripts/uv_sources.sh
+source scripts/uv_sources.sh
+uv_pin=$(grep -iE '^uv==' "$LOCK" || true)
+if [ -n "$uv_pin" ] && "$VENV/bin/python" -m pip install -q "$uv_pin" 2>/dev/null; then
+  echo "setup: installing $LOCK with $uv_pin"
+  "$VENV/bin/uv" pip install -q --python "$VENV/bin/python" "${UV_LINK_ARGS[@]}" --no-deps -r "$LOCK"
+  "$VENV/bin/uv" pip install -q --python "$VENV/bin/python" "${UV_LINK_ARGS[@]}" --no-deps -e .
+  "$VENV/bin/uv" pip check --python "$VENV/bin/python" >/dev/null \
+    || { "$VENV/bin/uv" pip check --python "$VENV/bin/python"; echo "setup: $LOCK is inconsistent" >&2; exit 1; }
+else
+  echo "setup: uv unavailable; installing $LOCK with pip"
+  "$VENV/bin/python" -m pip install -q --no-deps -r "$LOCK"
+  "$VENV/bin/python" -m pip install -q --no-deps --no-build-isolation -e . 2>/dev/null \
+    || "$VENV/bin/python" -m pip install -q --no-deps -e .
+  "$VENV/bin/python" -m pip check
 fi
-"$VENV/bin/python" -m pip install -q --upgrade pip 2>&1 | grep -v "is ignored" || true
-if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
-  "$VENV/bin/pip" install -q "torch==2.13.0" 2>&1 | grep -v "is ignored" || true
-fi
-"$VENV/bin/pip" install -q -e ".[dev,scale]" 2>&1 | grep -v "is ignored" || true
 "$VENV/bin/python" -c "import citygeo, render, learn, torch, mitsuba, osmium, manifold3d, zarr" \
   || { echo "setup: the environment is incomplete" >&2; exit 1; }
 touch "$VENV/.installed"

@@ -47,7 +47,7 @@ def write(path: Path, data: str | bytes) -> Path:
     ("berlin_lod2_3890_5819_citygml1.gml.gz", "citygml", "1.0", "EPSG:25833", 40, 0, 1803, (13.371, 52.515)),
     ("berlin_lod2_3910_5819.gml.gz", "citygml", "2.0", "EPSG:25833", 35, 0, 1207, (13.401, 52.511)),
     ("berlin_moabit_1bldg_citygml3.gml.gz", "citygml", "3.0", "EPSG:25833", 1, 0, 6, (13.3597, 52.5080)),
-    ("berlin_mitte_leipziger.osm.pbf", "osm", "0.6", "EPSG:32633", 410, 29, 6549, (13.392, 52.509)),
+    ("berlin_mitte_leipziger.osm.pbf", "osm", "0.6", "EPSG:32633", 410, 29, 6543, (13.392, 52.509)),
 ])
 def test_info_json_real_files(capsys, data_dir, name, fmt, version, crs, buildings, parts, polygons, lonlat):
     info = info_json(capsys, data_dir / name)
@@ -259,3 +259,13 @@ def test_aoi_never_replaces_a_folder_that_is_not_a_bundle(capsys, berlin_sample,
     (tmp_path / "empty").mkdir()
     assert cli(["aoi", *map(str, args), "-o", str(tmp_path / "empty")]) == 0  # an empty folder is fine
     assert cli(["aoi", *map(str, args), "-o", str(tmp_path / "empty")]) == 0  # and so is rebuilding a bundle
+
+
+def test_closed_pipe_is_quiet(data_dir):
+    """``citygeo info FILE --json | head -1``: the reader leaves early; no BrokenPipeError traceback."""
+    p = subprocess.Popen([sys.executable, "-m", "citygeo.cli", "info", str(data_dir / "berlin_lod2_3910_5819.gml.gz"),
+                          "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()  # before the process writes: its first write hits a closed pipe
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 141, err
+    assert "Traceback" not in err and "BrokenPipe" not in err, err

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Regenerate requirements.lock from pyproject.toml's ranges (all extras), with uv's resolver.
+# torch is held at the CPU build named below; `make test-latest` is how a newer one is tried.
+# setuptools is left out: pip freeze does not list it on Python < 3.12, and the venv's own copy
+# satisfies torch's requirement.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PYTHON=${PYTHON:-python3}
+TORCH=${TORCH:-torch==2.13.0+cpu}
+OUT=${OUT:-requirements.lock}
+tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
+"$PYTHON" -m venv "$tmp/venv" && "$tmp/venv/bin/python" -m pip install -q uv 2>&1 | grep -v "is ignored" || true
+source scripts/uv_sources.sh
+echo "$TORCH" > "$tmp/override.txt"
+# Plain name==version lines only, no comments: the lock equals `pip freeze --exclude-editable` of .venv.
+"$tmp/venv/bin/uv" pip compile pyproject.toml --all-extras --python-version 3.11 --no-annotate --no-header \
+    "${UV_LINK_ARGS[@]}" --override "$tmp/override.txt" --quiet | grep -viE '^setuptools==' > "$tmp/lock"
+mv "$tmp/lock" "$OUT"
+echo "lock: wrote $OUT ($(wc -l < "$OUT") distributions)"
