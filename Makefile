@@ -7,7 +7,7 @@ DEMO_DIR ?= demo
 
 .PHONY: demo test lint bench setup clean lock test-latest
 
-$(STAMP): requirements.lock pyproject.toml scripts/setup.sh scripts/uv_sources.sh
+$(STAMP): requirements.lock requirements-venv.lock pyproject.toml scripts/setup.sh scripts/uv_sources.sh
 	VENV=$(VENV) bash scripts/setup.sh
 
 setup: $(STAMP)

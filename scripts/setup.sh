@@ -9,6 +9,7 @@ cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
 LOCK=${LOCK:-requirements.lock}
+VENV_LOCK=${LOCK%.lock}-venv.lock  # setuptools: pinned too, but pip freeze does not list it
 
 have_llvm() {
   for f in /usr/lib/x86_64-linux-gnu/libLLVM*.so* /usr/lib/aarch64-linux-gnu/libLLVM*.so* /usr/lib/llvm-*/lib/libLLVM*.so*; do
@@ -35,13 +36,13 @@ source scripts/uv_sources.sh
 uv_pin=$(grep -iE '^uv==' "$LOCK" || true)
 if [ -n "$uv_pin" ] && "$VENV/bin/python" -m pip install -q "$uv_pin" 2>/dev/null; then
   echo "setup: installing $LOCK with $uv_pin"
-  "$VENV/bin/uv" pip install -q --python "$VENV/bin/python" "${UV_LINK_ARGS[@]}" --no-deps -r "$LOCK"
-  "$VENV/bin/uv" pip install -q --python "$VENV/bin/python" "${UV_LINK_ARGS[@]}" --no-deps -e .
+  "$VENV/bin/uv" pip install -q --python "$VENV/bin/python" "${UV_LINK_ARGS[@]}" --no-deps -r "$LOCK" -r "$VENV_LOCK"
+  "$VENV/bin/uv" pip install -q --python "$VENV/bin/python" --no-deps --no-build-isolation -e .
   "$VENV/bin/uv" pip check --python "$VENV/bin/python" >/dev/null \
     || { "$VENV/bin/uv" pip check --python "$VENV/bin/python"; echo "setup: $LOCK is inconsistent" >&2; exit 1; }
 else
   echo "setup: uv unavailable; installing $LOCK with pip"
-  "$VENV/bin/python" -m pip install -q --no-deps -r "$LOCK"
+  "$VENV/bin/python" -m pip install -q --no-deps -r "$LOCK" -r "$VENV_LOCK"
   "$VENV/bin/python" -m pip install -q --no-deps --no-build-isolation -e . 2>/dev/null \
     || "$VENV/bin/python" -m pip install -q --no-deps -e .
   "$VENV/bin/python" -m pip check
