@@ -20,6 +20,8 @@ from typing import Any
 
 DIMS = ("view", "y", "x")
 DEPTH_MAX = 65535  # render.lean.DEPTH_MAX (uint16), repeated here so the store module stays import-light
+STORE = "images.zarr"  # render.store.IMAGES and CHANNELS, repeated: render.store imports this module
+ARRAYS = ("edges", "faces", "depth")
 
 
 def array_attributes(name: str, depth_far: float) -> dict[str, Any]:
@@ -54,11 +56,9 @@ def describe_store(root: str | Path, depth_far: float) -> None:
     import zarr
     from zarr.errors import ZarrUserWarning
 
-    from render.store import CHANNELS, IMAGES
-
-    store = Path(root) / IMAGES
+    store = Path(root) / STORE
     group = zarr.open_group(store, mode="r+")
-    for name in CHANNELS:
+    for name in ARRAYS:
         if name in group:
             group[name].attrs.update(array_attributes(name, depth_far))
     group.attrs.update(group_attributes(depth_far))

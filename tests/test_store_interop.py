@@ -94,5 +94,12 @@ def test_every_geoparquet_file_is_wkb_with_a_heading(aoi, dataset):
         assert t["heading_deg"].between(0, 360, inclusive="left").all()
 
 
+def test_store_attrs_names_agree_with_the_store():
+    from render import store, store_attrs
+
+    assert store_attrs.ARRAYS == store.CHANNELS and store_attrs.STORE == store.IMAGES
+    assert store_attrs.DEPTH_MAX == store.DEPTH_MAX
+
+
 def test_heading_convention():
     assert np.allclose(heading_from_yaw([0, 90, 180, 270, 45, 359]), [90, 0, 270, 180, 45, 91])
