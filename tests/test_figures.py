@@ -45,20 +45,20 @@ def study_like(tmp_path_factory):
 
 @pytest.fixture
 def captured(monkeypatch):
-    """Figures handed to save_figure, kept open for inspection (and still written)."""
+    """Figures saved while the test runs, kept for inspection (and still written)."""
+    from matplotlib.figure import Figure
+
     figs = []
-    real = F.save_figure
+    real = Figure.savefig
 
-    def keep(fig, out, **kw):
-        figs.append(fig)
-        fig.savefig(F.figure_path(out), **kw)
-        return F.figure_path(out)
+    def keep(self, *args, **kw):
+        figs.append(self)
+        return real(self, *args, **kw)
 
-    monkeypatch.setattr(F, "save_figure", keep)
+    monkeypatch.setattr(Figure, "savefig", keep)
     yield figs
     for f in figs:
         plt.close(f)
-    assert real is not keep
 
 
 def test_figure_path_rules(tmp_path):
