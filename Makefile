@@ -15,10 +15,12 @@ demo: $(STAMP)
 	$(VENV)/bin/citygeo demo -o $(DEMO_DIR)
 
 test: $(STAMP)
+	$(VENV)/bin/lint-imports
 	$(VENV)/bin/python -m pytest -q
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports
 
 bench: $(STAMP)
 	$(VENV)/bin/python bench/aoi_build.py

@@ -28,7 +28,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from citygeo.aoi import _inside_buildings, build_aoi
-    from citygeo.sources import load_city
+    from citygeo.load import load_city
 
     t0 = time.perf_counter()
     city = load_city(SAMPLE)

@@ -41,8 +41,9 @@ OUT = ROOT / "bench" / "out"
 
 def build_aoi(path: Path) -> Path:
     """The whole tile as one AOI (paper preset, 20 m grid); reused when already built from the same file."""
-    from citygeo.aoi import build_aoi, sha256
-    from citygeo.sources import load_city
+    from citygeo.aoi import build_aoi
+    from citygeo.io import sha256
+    from citygeo.load import load_city
 
     meta = path / "aoi.json"
     if meta.is_file() and json.loads(meta.read_text())["sources"][0]["sha256"] == sha256(SAMPLE):

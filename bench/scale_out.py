@@ -61,7 +61,7 @@ def _child(code: str, *args: str, env: dict[str, str] | None = None) -> dict:
 TILE_CODE = r"""
 import json, resource, sys
 from pathlib import Path
-from citygeo.sources import load_city
+from citygeo.load import load_city
 from citygeo.tiles import make_tiles
 src, out, tile, jobs = Path(sys.argv[1]), Path(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
 ext = json.loads(sys.argv[5])
@@ -75,7 +75,7 @@ print(json.dumps({"tiles": len(index["tiles"]), "grid": [index["nx"], index["ny"
 
 LOAD_CODE = r"""
 import json, resource, sys, time
-from citygeo.sources import load_city
+from citygeo.load import load_city
 t = time.perf_counter()
 city = load_city(sys.argv[1])
 ext = city.extent()

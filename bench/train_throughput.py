@@ -67,8 +67,10 @@ def bench_arch(arch: str, args: argparse.Namespace, store: Path, device) -> dict
     import torch
 
     from learn import data as D
+    from learn.inference import batches
     from learn.models import build_model, count_parameters
-    from learn.train import amp_dtype, batches, pose_loss
+    from learn.optim import pose_loss
+    from learn.runtime import amp_dtype
     from render.store import open_dataset
 
     c = len(args.input.split("+"))
@@ -180,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from learn.train import auto_threads, resolve_device, set_threads
+    from learn.runtime import auto_threads, resolve_device, set_threads
 
     device = resolve_device(args.device)
     if device.type == "cpu":

@@ -26,13 +26,16 @@ import pandas as pd
 import shapely
 from pyproj import CRS
 
-from citygeo.bundle import AOI_JSON, BUILDINGS, MESH_NPZ, MESH_PLY, POSES, Mesh, atomic_dir, sha256, write_json
+from citygeo.bundle import AOI_JSON, BUILDINGS, MESH_NPZ, MESH_PLY, POSES, Mesh
 from citygeo.city import City, SurfaceClass, skipped_note
 from citygeo.crs import CRS_HINT, check_metric, crs_label, from_wgs84, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError, CRSError
 from citygeo.grid import pose_grid
-from citygeo.settings import DEFAULT_MARGIN_M, GridSpec, get_preset
-from citygeo.sources import is_footprint_source, load_city
+from citygeo.io import atomic_dir, sha256, write_json
+from citygeo.load import load_city
+from citygeo.plots import sampling_map
+from citygeo.settings import DEFAULT_MARGIN_M, GridSpec, grid_preset
+from citygeo.sources import is_footprint_source
 
 SAMPLING_MAP = "sampling_map.png"
 GROUND_EXTENT_M = 5000.0
@@ -63,7 +66,7 @@ def load_sources(sources: list[Path], crs: str | CRS | None = None) -> City:
     return City.merge(cities)
 
 
-def parse_size(text: str) -> tuple[float, float]:
+def parse_aoi_size_m(text: str) -> tuple[float, float]:
     """``W`` or ``WxH`` in metres."""
     try:
         parts = [float(p) for p in text.lower().split("x")]
@@ -122,7 +125,7 @@ def build_aoi(
         raise CityGeoError("give the AOI centre either as --center LAT,LON or as --center-xy X,Y")
     if terrain not in ("flat", "keep"):
         raise CityGeoError(f"unknown terrain mode {terrain!r}: use flat or keep")
-    pre = get_preset(preset)
+    pre = grid_preset(preset)
     size = size or pre.size
     try:
         grid = GridSpec(step=step or pre.grid.step, yaw_step=yaw_step or pre.grid.yaw_step,
@@ -230,8 +233,6 @@ def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], s
         buildings.to_parquet(tmp / BUILDINGS)
         _poses_frame(poses, city.crs).to_parquet(tmp / POSES, geometry_encoding="geoarrow")
         if plot:
-            from citygeo.plots import sampling_map
-
             sampling_map(buildings, poses, meta, tmp / SAMPLING_MAP)
         meta["seconds"] = round(time.perf_counter() - t0, 3)
         write_json(tmp / AOI_JSON, meta)

@@ -22,7 +22,7 @@ CityJSON
   along an edge), else ``MultiSurface``.
 * ``semantics``: ``WallSurface`` / ``RoofSurface`` / ``GroundSurface`` from the facet class (``null``
   for unclassified facets).
-* The file is written to a temporary file next to the target and moved into place (``os.replace``), so
+* The file is written to a temporary file next to the target and moved into place (:mod:`citygeo.io`), so
   a reader never sees half a file. A ``.gz`` suffix writes gzip.
 
 GLB
@@ -37,8 +37,6 @@ from __future__ import annotations
 import gzip
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +48,7 @@ from shapely.geometry import Polygon
 
 from citygeo.city import City, SurfaceClass
 from citygeo.errors import CityGeoError
+from citygeo.io import atomic_file
 
 SCALE = 0.001
 PLANAR_TOL = 0.01  # m: surfaces written are flat within this (readers check 0.1 m)
@@ -471,24 +470,14 @@ def cityjson_dict(city: City, lod: str = "1") -> dict[str, Any]:
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    """Write to a temporary sibling, then rename (mode as ``open`` would give it, not mkstemp's 0600)."""
+    """Write ``data`` atomically (:func:`citygeo.io.atomic_file`), creating the folder."""
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     except OSError as exc:
         raise CityGeoError(f"{path}: cannot write there ({exc.strerror or exc})") from exc
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_file(path, "wb") as fh:
+        fh.write(data)
 
 
 def write_cityjson(city: City, path: Path, lod: str = "1") -> None:

@@ -1,4 +1,4 @@
-"""Arguments and entry points of the city-model commands: ``info``, ``extrude``, ``aoi`` (import-light)."""
+"""Arguments and runners of the city-model commands: ``info``, ``extrude``, ``aoi``, ``tiles``."""
 
 from __future__ import annotations
 
@@ -6,7 +6,11 @@ import argparse
 import json
 from pathlib import Path
 
-from citygeo.settings import DEFAULT_MARGIN_M, PRESETS
+from citygeo import extrude, info
+from citygeo.aoi import build_aoi, parse_aoi_size_m, parse_pair
+from citygeo.cliargs import add_output_argument, add_quiet_argument
+from citygeo.settings import DEFAULT_MARGIN_M, GRID_PRESETS, parse_range
+from citygeo.tiles import make_tiles, parse_bbox
 
 
 def add_info_arguments(p: argparse.ArgumentParser) -> None:
@@ -16,38 +20,34 @@ def add_info_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_info(args: argparse.Namespace) -> int:
-    from citygeo.info import main
-
-    print(main(args.file, as_json=args.json, crs=args.crs))
+    print(info.main(args.file, as_json=args.json, crs=args.crs))
     return 0
 
 
 def add_extrude_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("sources", nargs="+", type=Path, help="OSM (.osm, .osm.bz2, .osm.pbf) or footprint files "
                    "(.geojson, .gpkg, .parquet)")
-    p.add_argument("-o", "--output", type=Path, required=True, help="CityJSON file to write (.city.json)")
+    add_output_argument(p, "CityJSON file to write (.city.json)")
     p.add_argument("--crs", help="metric CRS of the output (default: the local UTM zone)")
     p.add_argument("--glb", type=Path, help="also write a GLB mesh for viewers")
     p.add_argument("--level-height", type=float, default=None, help="metres per building level (default 3)")
 
 
 def run_extrude(args: argparse.Namespace) -> int:
-    from citygeo.extrude import HeightRules, main
-
-    rules = HeightRules() if args.level_height is None else HeightRules(level_height=args.level_height)
-    summary = main(args.sources, args.output, crs=args.crs, glb=args.glb, rules=rules)
+    rules = extrude.HeightRules() if args.level_height is None else extrude.HeightRules(level_height=args.level_height)
+    summary = extrude.main(args.sources, args.output, crs=args.crs, glb=args.glb, rules=rules)
     print(json.dumps(summary, indent=2, default=str))
     return 0
 
 
 def add_aoi_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("sources", nargs="+", type=Path, help="city model files (any format citygeo reads)")
-    p.add_argument("-o", "--output", type=Path, required=True, help="AOI bundle folder to write")
+    add_output_argument(p, "AOI bundle folder to write")
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--center", metavar="LAT,LON", help="AOI centre in WGS84")
     where.add_argument("--center-xy", metavar="X,Y", help="AOI centre in the model CRS")
     p.add_argument("--size", metavar="W[xH]", help="AOI size in metres (default: the preset's)")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="grid preset (default paper)")
+    p.add_argument("--preset", choices=sorted(GRID_PRESETS), default="paper", help="grid preset (default paper)")
     p.add_argument("--step", type=float, help="grid step in metres")
     p.add_argument("--yaw-step", type=float, help="yaw step in degrees (must divide 360)")
     p.add_argument("--pitch", metavar="START:STOP:STEP", help="pitch values in degrees, e.g. 0:15:3 or 0,6,12")
@@ -59,17 +59,15 @@ def add_aoi_arguments(p: argparse.ArgumentParser) -> None:
                    help="flat: every building on one ground plane (default); keep: absolute heights")
     p.add_argument("--camera-height", type=float, help="camera height above ground (default 1.7 m)")
     p.add_argument("--plot", action="store_true", help="write sampling_map.png into the bundle")
+    add_quiet_argument(p)
 
 
 def run_aoi(args: argparse.Namespace) -> int:
-    from citygeo.aoi import build_aoi, parse_pair, parse_size
-    from citygeo.settings import parse_range
-
     meta = build_aoi(
         args.sources, args.output,
         center=parse_pair(args.center, "--center") if args.center else None,
         center_xy=parse_pair(args.center_xy, "--center-xy") if args.center_xy else None,
-        size=parse_size(args.size) if args.size else None,
+        size=parse_aoi_size_m(args.size) if args.size else None,
         preset=args.preset, step=args.step, yaw_step=args.yaw_step,
         pitch=parse_range(args.pitch) if args.pitch else None,
         margin=args.margin, crs=args.crs, terrain=args.terrain, camera_height=args.camera_height,
@@ -80,4 +78,47 @@ def run_aoi(args: argparse.Namespace) -> int:
           f"{c['facets']} facets, {c['triangles']} triangles; {c['positions_valid']}/{c['positions']} positions "
           f"outside buildings; {c['train_poses_valid']} train and {c['test_poses_valid']} test poses valid "
           f"({meta['seconds']:.1f} s)")
+    return 0
+
+
+def add_tiles_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("sources", nargs="+", type=Path, help="city model files (any format citygeo reads)")
+    add_output_argument(p, "folder for the tiles and tiles.json")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--bbox", metavar="MINX,MINY,MAXX,MAXY", help="area to tile, in the model CRS")
+    where.add_argument("--bbox-wgs84", metavar="W,S,E,N", help="area to tile, in WGS84 degrees (lon,lat,lon,lat)")
+    p.add_argument("--tile", type=float, default=500.0, help="tile size in metres (default 500)")
+    p.add_argument("--preset", choices=sorted(GRID_PRESETS), default="paper", help="grid preset (default paper)")
+    p.add_argument("--step", type=float, help="grid step in metres")
+    p.add_argument("--yaw-step", type=float, help="yaw step in degrees (must divide 360)")
+    p.add_argument("--pitch", metavar="START:STOP:STEP", help="pitch values in degrees, e.g. 0:15:3 or 0,6,12")
+    p.add_argument("--margin", type=float, default=DEFAULT_MARGIN_M,
+                   help=f"keep buildings this far outside each tile (default {DEFAULT_MARGIN_M:g} m)")
+    p.add_argument("--crs", help="CRS of the sources where they declare none; also the CRS for OSM extrusion")
+    p.add_argument("--terrain", choices=("flat", "keep"), default="flat",
+                   help="flat: every building on one ground plane (default); keep: absolute heights")
+    p.add_argument("--camera-height", type=float, help="camera height above ground (default 1.7 m)")
+    p.add_argument("--jobs", type=int, default=1, help="tiles built at once, one process each (default 1)")
+    p.add_argument("--overwrite", action="store_true", help="replace tiles made with other settings")
+    add_quiet_argument(p)
+
+
+def run_tiles(args: argparse.Namespace) -> int:
+    index = make_tiles(
+        args.sources, args.output,
+        bbox=parse_bbox(args.bbox) if args.bbox else None,
+        bbox_wgs84=parse_bbox(args.bbox_wgs84, "--bbox-wgs84") if args.bbox_wgs84 else None,
+        tile=args.tile, preset=args.preset, step=args.step, yaw_step=args.yaw_step,
+        pitch=parse_range(args.pitch) if args.pitch else None, margin=args.margin, crs=args.crs,
+        terrain=args.terrain, camera_height=args.camera_height, jobs=args.jobs, overwrite=args.overwrite,
+        progress=not args.quiet,
+    )
+    c = index["counts"]
+    print(f"tiles {args.output}: {len(index['tiles'])} of {index['nx']}x{index['ny']} tiles of {index['tile']:g} m "
+          f"built ({index['tiles_margin_only']} with margin buildings only, {index['tiles_empty']} empty); "
+          f"{c['train_poses_valid']} train and {c['test_poses_valid']} test poses valid; "
+          f"{index['seconds']:.1f} s, peak memory {index['peak_rss_mb']:.0f} MB")
+    if not index["grid_joins"]:
+        print(f"note: the step {index['grid']['step']:g} m does not divide the tile {index['tile']:g} m, so the "
+              "tiles' pose grids do not join into one grid")
     return 0

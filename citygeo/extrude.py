@@ -122,8 +122,9 @@ from shapely.geometry import MultiPolygon, Polygon
 from citygeo.city import City, CityBuilder, SurfaceClass, skipped_note
 from citygeo.cityjson_write import cross_rows, facet_surfaces, planar_pieces, write_cityjson, write_glb
 from citygeo.crs import CRS_HINT, check_metric, crs_label, parse_crs, utm_crs
-from citygeo.errors import CityGeoError, CRSError, SourceError
+from citygeo.errors import CityGeoError, CRSError
 from citygeo.facets import ANGLE_TOL_DEG, MIN_AREA, WELD
+from citygeo.sources import read_footprint_file
 from citygeo.sources.osm import TAG_KEYS, polygonal, repair
 
 #: Levels by ``building`` / ``building:part`` type when nothing is tagged (see the module docstring).
@@ -743,18 +744,8 @@ def is_osm_file(path: Path) -> bool:
 
 
 def read_buildings(path: Path, crs: str | None = None) -> gpd.GeoDataFrame:
-    """OSM buildings or footprints, by file name (3D city models are refused: they need no extrusion)."""
-    if is_osm_file(Path(path)):
-        from citygeo.sources.osm import read_osm_buildings
-
-        return read_osm_buildings(path)
-    if Path(path).name.lower().removesuffix(".gz").endswith(MODEL_SUFFIXES):
-        raise SourceError(path, "a 3D city model, not footprints: citygeo extrude reads OSM and footprint "
-                                "files (.osm, .osm.pbf, .geojson, .gpkg, .parquet); give this file to citygeo aoi "
-                                "directly")
-    from citygeo.sources.footprints import read_footprints
-
-    return read_footprints(path, crs=crs)
+    """OSM buildings or footprints (:func:`citygeo.sources.read_footprint_file`)."""
+    return read_footprint_file(path, crs=crs)
 
 
 def _combine(frames: list[gpd.GeoDataFrame], crs: str | None) -> gpd.GeoDataFrame:

@@ -12,6 +12,7 @@ from pyproj import CRS
 from citygeo.city import skipped_note
 from citygeo.crs import crs_label, to_wgs84
 from citygeo.errors import SourceError
+from citygeo.load import load_city
 
 
 def file_info(path: str | Path, crs: str | CRS | None = None) -> dict[str, Any]:
@@ -19,8 +20,6 @@ def file_info(path: str | Path, crs: str | CRS | None = None) -> dict[str, Any]:
 
     A file that yields no building is an error (:class:`SourceError`) that says what was skipped.
     """
-    from citygeo.sources import load_city
-
     t0 = time.perf_counter()
     city = load_city(path, crs=crs)
     src = city.sources[0]

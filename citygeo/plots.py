@@ -8,6 +8,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from citygeo.io import save_figure
+
 
 def _axes(meta: dict[str, Any], title: str):  # -> (Figure, Axes)
     import matplotlib
@@ -61,7 +63,7 @@ def sampling_map(buildings: Any, poses: pd.DataFrame, meta: dict[str, Any], out:
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=4, fontsize=7, frameon=False)
     fig.tight_layout()
     out = Path(out)
-    fig.savefig(out, bbox_inches="tight")
+    save_figure(fig, out, bbox_inches="tight")
     import matplotlib.pyplot as plt
 
     plt.close(fig)

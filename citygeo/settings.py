@@ -9,7 +9,16 @@ pitch 0-15 step 3, camera 1.7 m above ground, 160x120 images, 400x400 m AOIs.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 from typing import Any
+
+from citygeo.errors import CityGeoError
+
+PACKAGE_DIR = Path(__file__).resolve().parent
+"""The installed citygeo package (a study config's ``package:samples/...`` paths are relative to it)."""
+SAMPLES_DIR = PACKAGE_DIR / "samples"
+BERLIN_SAMPLE = SAMPLES_DIR / "berlin_lod2_3910_5817.gml.gz"
+"""The embedded LoD2 CityGML sample (Berlin Kreuzberg), the demo's and the tests' city."""
 
 CAMERA_HEIGHT_M = 1.7
 DEFAULT_MARGIN_M = 300.0
@@ -57,25 +66,21 @@ class Preset:
         return replace(self, grid=replace(self.grid, **changes))
 
 
-PRESETS: dict[str, Preset] = {
+GRID_PRESETS: dict[str, Preset] = {
     "paper": Preset("paper", GridSpec(step=20.0), size=(400.0, 400.0)),
     "demo": Preset("demo", GridSpec(step=10.0), size=(60.0, 60.0), image_size=(80, 60)),
 }
 
 
-def get_preset(name: str) -> Preset:
+def grid_preset(name: str) -> Preset:
     try:
-        return PRESETS[name]
+        return GRID_PRESETS[name]
     except KeyError:
-        from citygeo.errors import CityGeoError
-
-        raise CityGeoError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}") from None
+        raise CityGeoError(f"unknown preset {name!r}; choose one of {', '.join(GRID_PRESETS)}") from None
 
 
 def parse_range(text: str) -> tuple[float, ...]:
     """``START:STOP:STEP`` (stop included) or a comma list ``0,6,12``."""
-    from citygeo.errors import CityGeoError
-
     try:
         if ":" in text:
             parts = [float(p) for p in text.split(":")]

@@ -46,13 +46,18 @@ from typing import Any
 import numpy as np
 from pyproj import CRS
 
-from citygeo.aoi import aoi_from_city, sha256
-from citygeo.bundle import AOI_JSON, write_json
+from citygeo.aoi import aoi_from_city
+from citygeo.bundle import AOI_JSON
 from citygeo.city import City, CityBuilder, SurfaceClass
 from citygeo.crs import CRS_HINT, crs_label, from_wgs84, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError, CRSError, SourceError
-from citygeo.settings import DEFAULT_MARGIN_M, GridSpec, get_preset
-from citygeo.sources import detect_format, is_footprint_source
+from citygeo.extrude import choose_crs, extrude
+from citygeo.io import read_json, sha256, write_json
+from citygeo.load import load_city
+from citygeo.settings import DEFAULT_MARGIN_M, GridSpec, grid_preset
+from citygeo.sources import cityjson as cj
+from citygeo.sources import detect_format, is_footprint_source, read_footprint_file
+from citygeo.sources.citygml import _Reader, sniff_citygml
 
 TILES_JSON = "tiles.json"
 SPILL_DIR = ".spill"
@@ -304,8 +309,6 @@ class _PolygonSink:
 
 
 def _stream_citygml(path: Path, sink: _PolygonSink, crs: CRS | None) -> None:
-    from citygeo.sources.citygml import _Reader, sniff_citygml
-
     kind, version = sniff_citygml(path)
     if kind != "citygml":
         raise SourceError(path, "not a CityGML file: no CityGML namespace is declared")
@@ -315,8 +318,6 @@ def _stream_citygml(path: Path, sink: _PolygonSink, crs: CRS | None) -> None:
 
 
 def _stream_cityjson(path: Path, sink: _PolygonSink, crs: CRS | None) -> None:
-    from citygeo.sources import cityjson as cj
-
     class _Streaming(cj._Loader):
         def _objects(self, objects: Any, verts: np.ndarray, tag: str) -> None:
             super()._objects(objects, verts, tag)
@@ -330,8 +331,6 @@ def _stream_cityjson(path: Path, sink: _PolygonSink, crs: CRS | None) -> None:
 
 def _spill_sources(paths: list[Path], router: _Router, crs: CRS | None) -> list[dict[str, Any]]:
     """Read every source once into the spill; returns what was read from each (for the plan)."""
-    from citygeo.sources import load_city
-
     models = [p for p in paths if not is_footprint_source(p)]
     footprints = [p for p in paths if is_footprint_source(p)]
     infos: list[dict[str, Any]] = []
@@ -359,8 +358,7 @@ def _spill_sources(paths: list[Path], router: _Router, crs: CRS | None) -> list[
             entry.update(version=info.version, crs_name=info.crs_name, buildings=len(city.buildings),
                          counts=info.counts, skipped=info.skipped)
         else:
-            gdf = _read_footprints(path)
-            from citygeo.extrude import choose_crs
+            gdf = read_footprint_file(path)
 
             target = choose_crs(gdf, crs if crs is not None else router.crs)
             router.use_crs(target, str(path))
@@ -376,16 +374,6 @@ def _spill_sources(paths: list[Path], router: _Router, crs: CRS | None) -> list[
         infos.append(entry)
     router.flush()
     return infos
-
-
-def _read_footprints(path: Path) -> Any:
-    if detect_format(path) == "osm":
-        from citygeo.sources.osm import read_osm_buildings
-
-        return read_osm_buildings(path)
-    from citygeo.sources.footprints import read_footprints
-
-    return read_footprints(path)
 
 
 def _records(path: Path) -> Iterator[Any]:
@@ -430,8 +418,6 @@ def _tile_city(spill: Path, sources: list[dict[str, Any]], crs: CRS) -> City:
         elif src["format"] in ("osm", "footprints"):
             import pandas as pd
 
-            from citygeo.extrude import extrude
-
             gdf = pd.concat(pieces[si]) if len(pieces[si]) > 1 else pieces[si][0]
             gdf.attrs = {"format": src["format"], "source": src["path"]}
             try:
@@ -468,7 +454,7 @@ def _build_tile(job: dict[str, Any]) -> dict[str, Any]:
 # -- the stage --------------------------------------------------------------------------------------------
 def _grid_spec(preset: str, step: float | None, yaw_step: float | None, pitch: tuple[float, ...] | None,
                camera_height: float | None) -> GridSpec:
-    pre = get_preset(preset)
+    pre = grid_preset(preset)
     try:
         return GridSpec(step=step or pre.grid.step, yaw_step=yaw_step or pre.grid.yaw_step,
                         pitch=tuple(pitch) if pitch else pre.grid.pitch,
@@ -545,7 +531,7 @@ def make_tiles(
 
     index_path = out / TILES_JSON
     if index_path.is_file():
-        old = _read_json(index_path)
+        old = read_json(index_path)
         if old.get("params", {}).get("tiles") == tile_key and all(
                 _tile_done(out / t["name"], tile_key) for t in old.get("tiles", [])):
             return old
@@ -558,7 +544,7 @@ def make_tiles(
         index_path.unlink()
 
     plan_path = spill / PLAN_JSON
-    plan = _read_json(plan_path) if plan_path.is_file() else None
+    plan = read_json(plan_path) if plan_path.is_file() else None
     if plan is None or plan.get("key") != read_key:
         shutil.rmtree(spill, ignore_errors=True)
         created = not out.exists()
@@ -590,7 +576,7 @@ def make_tiles(
 
     tiles = []
     for t in plan["tiles"]:
-        meta = _read_json(out / t["name"] / AOI_JSON)
+        meta = read_json(out / t["name"] / AOI_JSON)
         c = meta["counts"]
         tiles.append({**t, "path": t["name"], "buildings": c["buildings"], "buildings_in_aoi": c["buildings_in_aoi"],
                       "triangles": c["triangles"], "train_poses_valid": c["train_poses_valid"],
@@ -702,13 +688,6 @@ def _tile_done(folder: Path, key: str) -> bool:
         return False
 
 
-def _read_json(path: Path) -> dict[str, Any]:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise CityGeoError(f"{path}: unreadable ({exc})") from exc
-
-
 def _divides(step: float, tile: float) -> bool:
     r = tile / step
     return abs(r - round(r)) < 1e-9
@@ -720,7 +699,7 @@ def read_tiles(path: str | Path) -> dict[str, Any]:
     index = p / TILES_JSON if p.is_dir() else p
     if not index.is_file():
         raise CityGeoError(f"{p}: no {TILES_JSON} (build the tiles with `citygeo tiles`, or finish the run)")
-    meta = _read_json(index)
+    meta = read_json(index)
     if meta.get("format") != "citygeo-tiles":
         raise CityGeoError(f"{index}: not a citygeo tiles index")
     meta["root"] = str(index.parent)

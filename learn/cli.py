@@ -1,8 +1,10 @@
 """Command-line layer of the learn stages (``citygeo train``, ``citygeo eval``, ``citygeo map``).
 
-Import-light: torch is imported only when a command runs. ``add_*_arguments(parser)`` fills an argparse
-parser; ``run_*(args)`` runs the stage and returns the exit status (errors are raised as
-:class:`citygeo.errors.CityGeoError`, which the caller prints and turns into status 2).
+``add_*_arguments(parser)`` fills an argparse parser; ``run_*(args)`` runs the stage and returns the exit
+status (errors are raised as :class:`citygeo.errors.CityGeoError`, which the caller prints and turns into
+status 2). The train options are the :class:`learn.train.TrainConfig` fields (same names, ``-`` for ``_``;
+their defaults are the dataclass's), and :func:`train_config` reads them back by those fields.
+``python -m learn`` runs ``citygeo train`` alone (the module torchrun starts for DDP: :mod:`learn.ddp`).
 """
 
 from __future__ import annotations
@@ -10,91 +12,104 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Sequence
+from dataclasses import MISSING, fields
+from pathlib import Path
+from typing import Any
 
+from citygeo.cliargs import add_output_argument, add_quiet_argument, check_required
+from citygeo.errors import CityGeoError
+from learn import ddp, evaluate, train
+from learn.data import INPUTS
 from learn.labels import ORIENTATIONS
+from learn.optim import LOSSES, OPTIMIZERS, SCHEDULES
+from learn.runs import SELECTIONS, TASKS
+from learn.train import TrainConfig
 
-INPUT_HELP = "lean image type(s): edges, faces, depth, edges+faces, edges+faces+depth"
+INPUT_HELP = f"lean image type(s): {', '.join(INPUTS)}"
+DEFAULTS: dict[str, Any] = {f.name: f.default for f in fields(TrainConfig) if f.default is not MISSING}
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    p = parser
-    p.add_argument("dataset", help="dataset folder written by `citygeo render`")
-    p.add_argument("-o", "--output", "--run-dir", dest="run_dir", required=True, help="run folder to write")
-    p.add_argument("--task", choices=("A", "B", "C", "a", "b", "c"), default="A",
+    p, d = parser, DEFAULTS
+    p.add_argument("dataset", type=Path, help="dataset folder written by `citygeo render`")
+    add_output_argument(p, "run folder to write", aliases=("--run-dir",), dest="run_dir")
+    p.add_argument("--task", choices=(*TASKS, *(t.lower() for t in TASKS)), default=d["task"],
                    help="A: true poses, keep the last epoch (geo-matching); B: poses shuffled among the views "
                         "(the control); C: true poses, keep the best epoch on validation (geo-interpolation)")
-    p.add_argument("--input", default="edges", help=INPUT_HELP + " (default edges)")
-    p.add_argument("--arch", default=None,
+    p.add_argument("--input", default=d["input"], help=INPUT_HELP)
+    p.add_argument("--arch", default=d["arch"],
                    help="resnet18, resnet34, resnet50, optionally with a width multiplier (resnet18-w0.25); "
                         "default resnet50 on CUDA, resnet18-w0.25 on the CPU")
-    p.add_argument("--epochs", type=int, default=20)
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (default 2e-3)")
-    p.add_argument("--weight-decay", type=float, default=1e-4)
-    p.add_argument("--optimizer", choices=("adamw", "adam"), default="adamw")
-    p.add_argument("--schedule", choices=("onecycle", "cosine", "constant"), default="onecycle")
-    p.add_argument("--loss", choices=("l2", "mse"), default="l2",
+    p.add_argument("--epochs", type=int, default=d["epochs"], help="training epochs")
+    p.add_argument("--batch-size", type=int, default=d["batch_size"], help="global batch size")
+    p.add_argument("--lr", type=float, default=d["lr"], help="peak learning rate")
+    p.add_argument("--weight-decay", type=float, default=d["weight_decay"], help="weight decay (not on biases, norms)")
+    p.add_argument("--optimizer", choices=OPTIMIZERS, default=d["optimizer"], help="optimizer")
+    p.add_argument("--schedule", choices=SCHEDULES, default=d["schedule"], help="learning-rate schedule")
+    p.add_argument("--warmup", type=float, default=d["warmup"], help="share of the steps spent warming up")
+    p.add_argument("--loss", choices=LOSSES, default=d["loss"],
                    help="l2: |Δposition| + |Δorientation| (the paper); mse: squared errors")
-    p.add_argument("--orientation-weight", type=float, default=1.0,
-                   help="weight of the orientation loss (default 1: the paper's unweighted sum)")
-    p.add_argument("--orientation", choices=ORIENTATIONS, default="quaternion",
+    p.add_argument("--orientation-weight", type=float, default=d["orientation_weight"],
+                   help="weight of the orientation loss (1: the paper's unweighted sum)")
+    p.add_argument("--orientation", choices=ORIENTATIONS, default=d["orientation"],
                    help="quaternion: the paper's w>=0 quaternion (jumps at yaw 180); circle: continuous "
                         "(cos, sin) of yaw and pitch")
-    p.add_argument("--image-size", default=None, help="train at a reduced size, e.g. 80x60 from 160x120")
-    p.add_argument("--val-fraction", type=float, default=0.1)
-    p.add_argument("--seed", type=int, default=0, help="initialization, data order; splits and shuffles too")
-    p.add_argument("--split-seed", type=int, default=None, help="validation split (default: --seed)")
-    p.add_argument("--label-seed", type=int, default=None, help="task B's label shuffle (default: --seed)")
-    p.add_argument("--select", choices=("auto", "best", "last"), default="auto",
+    p.add_argument("--image-size", default=d["image_size"], metavar="WxH",
+                   help="train at a reduced size in pixels, e.g. 80x60 from 160x120 (default: the stored size)")
+    p.add_argument("--val-fraction", type=float, default=d["val_fraction"], help="share of views for validation")
+    p.add_argument("--seed", type=int, default=d["seed"], help="initialization, data order; splits and shuffles too")
+    p.add_argument("--split-seed", type=int, default=d["split_seed"], help="validation split (default: --seed)")
+    p.add_argument("--label-seed", type=int, default=d["label_seed"], help="task B's label shuffle (default: --seed)")
+    p.add_argument("--select", choices=SELECTIONS, default=d["select"],
                    help="checkpoint to evaluate: auto = best on validation for C, last for A and B")
-    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
-    p.add_argument("--amp", choices=("auto", "bf16", "fp16", "off"), default="auto",
+    p.add_argument("--device", default=d["device"], help="auto, cpu, cuda or cuda:N")
+    p.add_argument("--amp", choices=("auto", "bf16", "fp16", "off"), default=d["amp"],
                    help="mixed precision on CUDA (auto: bf16 where supported)")
     p.add_argument("--compile", action="store_true", help="torch.compile the model (CUDA)")
-    p.add_argument("--cache", choices=("auto", "on", "off"), default="auto",
+    p.add_argument("--cache", choices=("auto", "on", "off"), default=d["cache"],
                    help="keep the images in memory (auto: when they take at most a third of free memory)")
-    p.add_argument("--workers", type=int, default=None, help="data loader worker processes")
-    p.add_argument("--threads", type=int, default=None,
+    p.add_argument("--workers", type=int, default=d["workers"],
+                   help="data loader worker processes (default: 0 on the CPU, up to 8 on CUDA)")
+    p.add_argument("--threads", type=int, default=d["threads"],
                    help="torch CPU threads (default: the cores other processes leave free)")
-    p.add_argument("--init", default=None, help="checkpoint or run folder to start from (transfer learning)")
+    p.add_argument("--init", default=d["init"], help="checkpoint or run folder to start from (transfer learning)")
     p.add_argument("--resume", action="store_true", help="continue the run in the folder from its last epoch")
-    p.add_argument("--monitor-views", type=int, default=512, help="views scored each epoch for the curves")
-    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
-    p.add_argument("--stop-after", type=int, default=None, help="stop after N epochs (resume later)")
+    p.add_argument("--monitor-views", type=int, default=d["monitor_views"],
+                   help="views scored each epoch for the curves")
+    add_quiet_argument(p)
+    p.add_argument("--stop-after", type=int, default=d["stop_after"], help="stop after N epochs (resume later)")
     p.add_argument("--eval", dest="evaluate", action="store_true",
                    help="evaluate after training (the run's own split)")
     p.add_argument("--ddp", type=int, default=None, metavar="N",
                    help="train with DistributedDataParallel on N processes of this machine (runs torchrun; "
                         "--batch-size stays the global batch). Across machines start `torchrun ... -m "
-                        "learn.train` on each (see docs/scale-out.md)")
+                        "learn` on each (see docs/scale-out.md)")
     return p
 
 
-def train_config(args: argparse.Namespace) -> dict:
-    keys = ("dataset", "run_dir", "task", "input", "arch", "epochs", "batch_size", "lr", "weight_decay",
-            "optimizer", "schedule", "loss", "orientation_weight", "orientation", "image_size", "val_fraction", "seed",
-            "split_seed",
-            "label_seed", "select", "device", "amp", "compile", "cache", "workers", "threads", "init", "resume",
-            "monitor_views", "progress", "stop_after")
-    cfg = {k: getattr(args, k) for k in keys if hasattr(args, k)}
+def train_config(args: argparse.Namespace) -> dict[str, Any]:
+    """The training settings of parsed ``citygeo train`` arguments (by the :class:`TrainConfig` fields)."""
+    cfg = {f.name: getattr(args, f.name) for f in fields(TrainConfig) if hasattr(args, f.name)}
+    for key in ("dataset", "run_dir"):
+        if cfg.get(key) is not None:
+            cfg[key] = str(cfg[key])
+    if hasattr(args, "quiet"):
+        cfg["progress"] = not args.quiet
     cfg["task"] = str(cfg.get("task", "A")).upper()
     return cfg
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from learn import ddp, train
-
     cfg = train_config(args)
     if getattr(args, "ddp", None) is not None and not ddp.launched_by_torchrun():
         status = ddp.relaunch(args.ddp, ddp.train_argv(cfg))
         if status != 0:
             return status
         if getattr(args, "evaluate", False) and cfg.get("stop_after") is None:
-            from learn import evaluate
-
             _print_metrics(evaluate.main(cfg["run_dir"], device=args.device))
         return 0
-    result = train.main(train.TrainConfig.from_dict(cfg))
+    result = train.main(TrainConfig.from_dict(cfg))
     if not ddp.is_rank_zero():
         return 0
     last = result.history[-1] if result.history else {}
@@ -103,32 +118,30 @@ def run_train(args: argparse.Namespace) -> int:
           + (f", best epoch {result.best_epoch} (val loss {result.best_val_loss:.4f})" if result.best_epoch else "")
           + (f", last train loss {last['train_loss']:.4f}" if last else ""))
     if getattr(args, "evaluate", False) and result.finished:
-        from learn import evaluate
-
         _print_metrics(evaluate.main(result.run_dir, device=args.device))
     return 0
 
 
 def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p = parser
-    p.add_argument("run_dir", help="run folder written by `citygeo train`")
-    p.add_argument("--dataset", default=None, help="dataset folder (default: the one the run was trained on)")
+    p.add_argument("run_dir", type=Path, help="run folder written by `citygeo train`")
+    p.add_argument("--dataset", type=Path, default=None,
+                   help="dataset folder (default: the one the run was trained on)")
     p.add_argument("--split", choices=("train", "test"), default=None,
                    help="train: the training views (tasks A, B: 1nn/3nn); test: the mid-point views (task C: "
                         "D<1/D<3). Default: the run's task's. A run trained with true poses can be evaluated "
                         "both ways.")
     p.add_argument("--checkpoint", default=None, help="best, last or a path (default: the run's selection)")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    p.add_argument("--batch-size", type=int, default=256, help="inference batch size")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    add_quiet_argument(p)
     return p
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    from learn import evaluate
-
     m = evaluate.main(args.run_dir, dataset=args.dataset, split=args.split, checkpoint=args.checkpoint,
-                      device=args.device, batch_size=args.batch_size, progress=True)
+                      device=args.device, batch_size=args.batch_size, progress=not args.quiet)
     if args.json:
         print(json.dumps(m, indent=2))
     else:
@@ -151,21 +164,37 @@ def _print_metrics(m: dict) -> None:
 
 def add_map_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p = parser
-    p.add_argument("run_dir", help="run folder written by `citygeo train`")
-    p.add_argument("-o", "--output", required=True, help="PNG to write")
-    p.add_argument("--split", choices=("train", "test"), default=None, help="default: the run's task's")
+    p.add_argument("run_dir", type=Path, help="run folder written by `citygeo train`")
+    add_output_argument(p, "image to write (.png, .pdf or .svg)")
+    p.add_argument("--split", choices=("train", "test"), default=None,
+                   help="train or test views (default: the run's task's)")
     p.add_argument("--measure", default=None, help="1nn, 3nn, D<1_2d, D<3_2d, D<1_4d or D<3_4d "
                                                     "(default: 1nn on training views, D<1_2d on mid-points)")
-    p.add_argument("--aoi", default=None, help="AOI bundle folder for the footprints (default: render.json's)")
-    p.add_argument("--dataset", default=None)
-    p.add_argument("--device", default="auto")
+    p.add_argument("--aoi", type=Path, default=None,
+                   help="AOI bundle folder for the footprints (default: render.json's)")
+    p.add_argument("--dataset", type=Path, default=None,
+                   help="dataset folder (default: the one the run was trained on)")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    add_quiet_argument(p)
     return p
 
 
 def run_map(args: argparse.Namespace) -> int:
-    from learn import evaluate
-
     out = evaluate.make_map(args.run_dir, args.output, split=args.split, measure=args.measure, aoi_dir=args.aoi,
                             dataset=args.dataset, device=args.device)
     print(out)
     return 0
+
+
+def train_main(argv: Sequence[str] | None = None) -> int:
+    """``python -m learn``: ``citygeo train`` on its own (what torchrun starts on each process)."""
+    parser = argparse.ArgumentParser(prog="python -m learn", description="train the pose-regression network",
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_train_arguments(parser)
+    args = parser.parse_args(argv)
+    check_required(args, parser)
+    try:
+        return run_train(args)
+    except CityGeoError as exc:
+        print(f"citygeo: error: {exc}", file=sys.stderr)
+        return 2

@@ -33,7 +33,7 @@ import pandas as pd
 from citygeo.errors import CityGeoError
 from render.store import CHANNELS, DEPTH_MAX, IMAGES, LeanDataset
 
-INPUT_TYPES = ("edges", "faces", "depth", "edges+faces", "edges+faces+depth")
+INPUTS = ("edges", "faces", "depth", "edges+faces", "edges+faces+depth")
 
 
 def parse_input(input_type: str) -> tuple[str, ...]:
@@ -41,7 +41,7 @@ def parse_input(input_type: str) -> tuple[str, ...]:
     names = tuple(p.strip() for p in str(input_type).split("+"))
     bad = [n for n in names if n not in CHANNELS]
     if not names or bad or len(set(names)) != len(names):
-        raise CityGeoError(f"unknown input type {input_type!r}; use one of {', '.join(INPUT_TYPES)} "
+        raise CityGeoError(f"unknown input type {input_type!r}; use one of {', '.join(INPUTS)} "
                            f"(or another '+'-joined set of {', '.join(CHANNELS)})")
     return names
 

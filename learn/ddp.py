@@ -2,11 +2,11 @@
 
 **Launch.** ``torchrun`` starts the processes and sets ``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``,
 ``LOCAL_WORLD_SIZE``, ``MASTER_ADDR`` and ``MASTER_PORT``; :func:`init` reads them, so the same command
-trains on one process (plain ``python -m learn.train``) or many::
+trains on one process (plain ``python -m learn``) or many::
 
-    torchrun --nproc-per-node 2 -m learn.train DATASET -o RUN ...            # one machine
+    torchrun --nproc-per-node 2 -m learn DATASET -o RUN ...            # one machine
     torchrun --nnodes 2 --node-rank 0 --nproc-per-node 4 \\
-             --rdzv-backend c10d --rdzv-endpoint HOST:29400 -m learn.train ...  # on each node
+             --rdzv-backend c10d --rdzv-endpoint HOST:29400 -m learn ...  # on each node
     citygeo train --ddp 2 DATASET -o RUN ...    # the same as the first line (re-executed under torchrun)
 
 **Backend.** ``gloo`` on the CPU, ``nccl`` on GPUs (each process takes ``cuda:LOCAL_RANK``); the
@@ -207,7 +207,7 @@ def cpu_threads(dist: Dist, threads: int | None) -> int | None:
 
 
 def torchrun_command(nproc: int, module_args: list[str]) -> list[str]:
-    """``torchrun --standalone --nproc-per-node N -m learn.train ARGS`` for this Python."""
+    """``torchrun --standalone --nproc-per-node N -m learn ARGS`` for this Python."""
     try:
         import torch.distributed.run  # noqa: F401
     except ImportError as exc:
@@ -215,7 +215,7 @@ def torchrun_command(nproc: int, module_args: list[str]) -> list[str]:
     exe = shutil.which("torchrun")
     launcher = [exe] if exe and os.path.dirname(exe) == os.path.dirname(sys.executable) else \
         [sys.executable, "-m", "torch.distributed.run"]
-    return [*launcher, "--standalone", f"--nproc-per-node={nproc}", "-m", "learn.train", *module_args]
+    return [*launcher, "--standalone", f"--nproc-per-node={nproc}", "-m", "learn", *module_args]
 
 
 def is_rank_zero() -> bool:
@@ -227,7 +227,7 @@ FLAGS_TRUE = {"compile": "--compile", "resume": "--resume"}
 
 
 def train_argv(cfg: dict[str, Any]) -> list[str]:
-    """``python -m learn.train`` arguments that parse back to the training settings ``cfg``."""
+    """``python -m learn`` arguments that parse back to the training settings ``cfg``."""
     argv = [str(cfg["dataset"]), "-o", str(cfg["run_dir"])]
     for key, value in cfg.items():
         if key in ("dataset", "run_dir") or value is None:
@@ -235,14 +235,14 @@ def train_argv(cfg: dict[str, Any]) -> list[str]:
         if key in FLAGS_TRUE:
             argv += [FLAGS_TRUE[key]] if value else []
         elif key == "progress":
-            argv += [] if value else ["--no-progress"]
+            argv += [] if value else ["--quiet"]
         else:
             argv += [f"--{key.replace('_', '-')}", str(value)]
     return argv
 
 
 def relaunch(nproc: int, module_args: list[str]) -> int:
-    """Run ``python -m learn.train ARGS`` under torchrun with ``nproc`` processes here; its exit status."""
+    """Run ``python -m learn ARGS`` under torchrun with ``nproc`` processes here; its exit status."""
     if nproc < 1:
         raise CityGeoError(f"--ddp {nproc}: at least one process")
     cmd = torchrun_command(nproc, module_args)

@@ -23,7 +23,6 @@ Writes into the run folder:
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any
@@ -32,15 +31,17 @@ import numpy as np
 import pandas as pd
 
 from citygeo.errors import CityGeoError
+from citygeo.io import atomic_path, write_json
+from learn import data as D
+from learn.inference import predict
+from learn.labels import LabelCodec
+from learn.metrics import Grid, NearestGridPose, per_view, summarize
+from learn.plots import distinctiveness_map, load_footprints
+from learn.runs import VIEWS, checkpoint_path, load_checkpoint, read_config
+from learn.runtime import amp_dtype, auto_threads, resolve_device, set_threads
+from render.store import open_dataset
 
 POSE_COLS = ("x", "y", "yaw_deg", "pitch_deg")
-
-
-def read_config(run_dir: Path) -> dict[str, Any]:
-    path = Path(run_dir) / "config.json"
-    if not path.is_file():
-        raise CityGeoError(f"{run_dir}: not a training run (no config.json); train one with `citygeo train`")
-    return json.loads(path.read_text())
 
 
 def _dataset_path(cfg: dict[str, Any], dataset: str | Path | None) -> Path:
@@ -60,15 +61,10 @@ def load_model(run_dir: Path, checkpoint: str | None, device: Any) -> tuple[Any,
     """The run's model (``checkpoint``: best, last, a path, or None for the run's selection)."""
     import torch
 
-    from learn.models import build_model
-    from learn.train import load_checkpoint
+    from learn.models import build_model  # imports torch: only when a model is loaded
 
     cfg = read_config(run_dir)
-    sel = checkpoint or cfg.get("select_resolved", "last")
-    path = Path(run_dir) / f"{sel}.pt" if sel in ("best", "last") else Path(sel)
-    if sel == "best" and not path.is_file():
-        path = Path(run_dir) / "last.pt"
-    ckpt = load_checkpoint(path)
+    ckpt = load_checkpoint(checkpoint_path(run_dir, checkpoint))
     model = build_model(ckpt["arch"], len(ckpt["channels"]))
     model.load_state_dict(ckpt["model"])
     model.to(device)
@@ -82,12 +78,6 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
          checkpoint: str | None = None, device: str = "auto", batch_size: int = 256, write: bool = True,
          progress: bool = False) -> dict[str, Any]:
     """Evaluate a run (see the module doc); returns the metrics dict."""
-    from learn import data as D
-    from learn.labels import LabelCodec
-    from learn.metrics import Grid, NearestGridPose, per_view, summarize
-    from learn.train import amp_dtype, auto_threads, predict, resolve_device, set_threads
-    from render.store import open_dataset
-
     run_dir = Path(run_dir)
     cfg = read_config(run_dir)
     run_task = cfg["task"]
@@ -111,7 +101,7 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
     train = D.select_views(ds, "train")
     if len(train) == 0:
         raise CityGeoError(f"{ds.root}: no valid training views")
-    run_views = pd.read_parquet(run_dir / "views.parquet")
+    run_views = pd.read_parquet(run_dir / VIEWS)
     same_views = np.array_equal(run_views["view"].to_numpy(), train["view"].to_numpy())
     if run_task == "B" and split == "train" and not same_views:
         raise CityGeoError(f"{ds.root}: not the dataset this task-B run was trained on (its shuffled labels "
@@ -171,8 +161,6 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
     rows.insert(2, "label_pose", pd.array(label_pose if label_pose is not None else [None] * len(rows),
                                           dtype="Int64"))
     if write:
-        from learn.train import write_json
-
         write_json(run_dir / f"metrics_{split}.json", metrics)
         write_json(run_dir / "metrics.json", metrics)
         _merge_predictions(run_dir / "predictions.parquet", rows, split)
@@ -182,8 +170,6 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
 def _baseline(codec: Any, grid: Any, run_views: pd.DataFrame, by_pose: pd.DataFrame, true: dict[str, np.ndarray],
               matcher: Any, true_ids: np.ndarray | None) -> dict[str, Any]:
     """The figures of answering the mean training label for every view."""
-    from learn.metrics import per_view, summarize
-
     fit = run_views[run_views["role"] == "fit"]
     src = by_pose.loc[fit["label_pose"].to_numpy()]
     mean = codec.encode(*(src[k].to_numpy() for k in POSE_COLS)).mean(0, keepdims=True)
@@ -196,20 +182,17 @@ def _baseline(codec: Any, grid: Any, run_views: pd.DataFrame, by_pose: pd.DataFr
 
 
 def _merge_predictions(path: Path, rows: pd.DataFrame, split: str) -> None:
-    from learn.train import atomic_write
-
     if path.is_file():
         old = pd.read_parquet(path)
         old = old[old["split"] != split]
         rows = pd.concat([old, rows], ignore_index=True) if len(old) else rows
-    atomic_write(path, lambda tmp: rows.to_parquet(tmp, index=False))
+    with atomic_path(path) as tmp:
+        rows.to_parquet(tmp, index=False)
 
 
 def make_map(run_dir: str | Path, out: str | Path, split: str | None = None, measure: str | None = None,
              aoi_dir: str | Path | None = None, dataset: str | Path | None = None, device: str = "auto") -> Path:
     """The distinctiveness map of a run (evaluating the split first when it has no predictions yet)."""
-    from learn.plots import distinctiveness_map, load_footprints
-
     run_dir = Path(run_dir)
     cfg = read_config(run_dir)
     split = split or default_split(cfg["task"])

@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from citygeo.errors import CityGeoError
+from citygeo.io import save_figure
 
 MEASURES = {"1nn": ("nn1", None), "3nn": ("nn3", None), "D<1_2d": ("d2", 1), "D<3_2d": ("d2", 3),
             "D<1_4d": ("d4", 1), "D<3_4d": ("d4", 3)}
@@ -23,8 +24,6 @@ MEASURES = {"1nn": ("nn1", None), "3nn": ("nn3", None), "D<1_2d": ("d2", 1), "D<
 
 def _save(fig: Any, out: Path) -> Path:
     """Save ``fig`` atomically as ``out`` (format from its suffix) and close it."""
-    from learn.train import atomic_write
-
     out = Path(out)
     fmt = out.suffix.lstrip(".").lower() or "png"
     if fmt not in fig.canvas.get_supported_filetypes():
@@ -32,7 +31,7 @@ def _save(fig: Any, out: Path) -> Path:
         raise CityGeoError(f"{out}: cannot draw a .{fmt} file; use .png, .pdf or .svg")
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
-        atomic_write(out, lambda tmp: fig.savefig(tmp, format=fmt))
+        save_figure(fig, out, format=fmt)
     finally:
         _plt().close(fig)
     return out

@@ -36,6 +36,13 @@ from typing import Any
 import numpy as np
 
 from citygeo.errors import CityGeoError
+from citygeo.io import write_json
+from learn import data as D
+from learn.data import LeanViews
+from learn.evaluate import load_model
+from learn.metrics import Grid, NearestGridPose, per_view, summarize
+from learn.runs import read_config
+from render.store import open_dataset
 
 DESCRIPTORS = ("thumb", "learned")
 THUMB_WH = (20, 15)
@@ -61,7 +68,6 @@ class Describer:
         if descriptor == "learned":
             if run_dir is None:
                 raise CityGeoError("descriptor 'learned' needs a trained run (run_dir)")
-            from learn.evaluate import load_model, read_config
 
             cfg = read_config(Path(run_dir))
             self.model, ckpt = load_model(Path(run_dir), None, torch.device("cpu"))
@@ -140,8 +146,6 @@ def interpolate(poses: dict[str, np.ndarray], sims: np.ndarray, rows: np.ndarray
 def _describe(ds: Any, views: np.ndarray, channels: tuple[str, ...], factor: int, describer: Describer,
               progress: bool, desc: str) -> tuple[np.ndarray, float, float]:
     """Raw descriptors of ``views``, the seconds spent reading and the seconds spent describing."""
-    from learn.data import LeanViews
-
     lv = LeanViews(ds, views, None, channels, factor)
     out: list[np.ndarray] = []
     read_s = desc_s = 0.0
@@ -166,8 +170,6 @@ def _describe(ds: Any, views: np.ndarray, channels: tuple[str, ...], factor: int
 
 def _metrics(grid: Any, true: dict[str, np.ndarray], pred: dict[str, np.ndarray], matcher: Any,
              true_ids: np.ndarray | None) -> dict[str, Any]:
-    from learn.metrics import per_view, summarize
-
     return summarize(per_view(grid, true, pred, matcher, true_ids))
 
 
@@ -175,10 +177,6 @@ def main(dataset_dir: str | Path, out_dir: str | Path | None = None, *, input: s
          descriptor: str = "thumb", k: int = 4, split: str = "train", db_split: str = "train",
          run_dir: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
     """Run the retrieval baseline (see the module doc); writes ``out_dir/retrieval_<split>.json``."""
-    from learn import data as D
-    from learn.metrics import Grid, NearestGridPose
-    from render.store import open_dataset
-
     if descriptor not in DESCRIPTORS:
         raise CityGeoError(f"unknown descriptor {descriptor!r}; use {' or '.join(DESCRIPTORS)}")
     if split not in ("train", "test"):
@@ -246,8 +244,6 @@ def main(dataset_dir: str | Path, out_dir: str | Path | None = None, *, input: s
             "interpolated": _metrics(grid, true, interpolate(db_poses, ls, lr), matcher, true_ids),
             "search_ms_per_image": 1e3 * loo_s / n}
     if out_dir is not None:
-        from citygeo.bundle import write_json
-
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / f"retrieval_{split}.json", result)

@@ -6,45 +6,58 @@ poses shuffled among the training views. So ``task`` A and C train alike (true l
 the checkpoint kept by default (C: the best epoch on validation, A: the last) and in what ``citygeo eval``
 evaluates by default; B trains on shuffled labels drawn once from ``label_seed``.
 
-Loss: ``mean(||p - p'|| + ||o - o'||)``, the Euclidean (ℓ2) norms of the position and orientation errors
-with no weighting, as in the paper (PoseNet's form); ``loss="mse"`` uses squared errors instead.
-
-Run folder::
-
-    config.json      every setting (resolved), the data sizes, versions
-    views.parquet    the training views: view, pose, role (fit / val), label_pose (the pose of its label;
-                     differs from ``pose`` for task B)
-    last.pt          model, optimizer, schedule and history after the last finished epoch (atomic)
-    best.pt          the epoch with the lowest validation loss (atomic)
-    metrics.jsonl    one line per epoch: losses, validation and monitoring metrics, images/s
-    curves.png       learning curves
+The loss, optimizer and schedule are :mod:`learn.optim`'s, the run folder's format :mod:`learn.runs`'s, the
+device, threads and mixed precision :mod:`learn.runtime`'s, batching and prediction :mod:`learn.inference`'s;
+this module holds the settings (:class:`TrainConfig`), the data preparation, the per-epoch monitor and the loop.
 
 ``resume=True`` continues from ``last.pt``; the epoch order of the data is fixed by (seed, epoch), so a
 resumed run ends with the same weights as an uninterrupted one on the CPU.
 
 Under ``torchrun`` (or ``citygeo train --ddp N``) the same function trains with DistributedDataParallel:
 each process takes its share of every global batch, rank 0 alone writes the run folder; see :mod:`learn.ddp`.
+
+torch (and :mod:`learn.models`, which needs it) is imported inside the functions that use it, so that importing
+this module (``citygeo --help``, the CLI's argument parsing) stays fast.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import os
-import platform
 import sys
-import tempfile
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from citygeo.errors import CityGeoError
+from citygeo.io import atomic_path, write_json
+from learn import data as D
+from learn import ddp
+from learn.inference import Indexed, batches, predict, subset
+from learn.labels import LabelCodec, check_orientation
+from learn.metrics import Grid, NearestGridPose, per_view
+from learn.optim import LOSSES, OPTIMIZERS, SCHEDULES, build_optimizer, pose_loss
+from learn.plots import learning_curves
+from learn.runs import (
+    BEST,
+    CONFIG_JSON,
+    CURVES,
+    LAST,
+    SELECTIONS,
+    TASKS,
+    VIEWS,
+    load_checkpoint,
+    resolve_select,
+    save_checkpoint,
+    write_history,
+)
+from learn.runtime import amp_dtype, auto_threads, resolve_device, set_threads, versions
+from render.store import open_dataset
 
-TASKS = ("A", "B", "C")
 CPU_ARCH = "resnet18-w0.25"
 GPU_ARCH = "resnet50"
 
@@ -115,146 +128,27 @@ class RunResult:
         return self.epochs_done >= self.epochs
 
 
-# -- helpers shared with evaluation ---------------------------------------------------------------------
-
-def resolve_device(name: str) -> Any:
-    """``auto`` → cuda when available, else cpu; a clear error for CUDA where there is none."""
-    import torch
-
-    name = (name or "auto").lower()
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            build = f"torch {torch.__version__}" + (" is a CPU-only build" if torch.version.cuda is None
-                                                    else " finds no CUDA device")
-            raise CityGeoError(f"--device {name}: CUDA is not available here ({build}); use --device cpu or auto")
-        dev = torch.device(name)
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise CityGeoError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s)")
-        return dev
-    if name == "cpu":
-        return torch.device("cpu")
-    raise CityGeoError(f"unknown device {name!r}; use auto, cpu or cuda")
 
 
-def cpu_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
 
 
-def auto_threads(samples: int = 5) -> int:
-    """Torch CPU threads for a run: the cores not kept busy by other processes right now (at least 1).
-
-    On a shared machine torch's OpenMP threads thrash when there are more runnable threads than cores
-    (measured on 2 cores with other jobs running: 1 thread 190-420 images/s, 2 threads 7-105). The
-    count of runnable tasks is sampled from ``/proc/loadavg`` (instantaneous, unlike the load average);
-    where that is not readable, all cores.
-    """
-    cores = cpu_cores()
-    seen = []
-    for i in range(samples):
-        try:
-            with open("/proc/loadavg") as f:
-                seen.append(int(f.read().split()[3].split("/")[0]) - 1)  # minus this process
-        except (OSError, ValueError, IndexError):
-            return cores
-        if i + 1 < samples:
-            time.sleep(0.01)
-    return max(1, min(cores, cores - int(np.median(seen))))
 
 
-def set_threads(threads: int | None) -> None:
-    import torch
-
-    n = threads or cpu_cores()
-    if torch.get_num_threads() != n:
-        torch.set_num_threads(n)
 
 
-def amp_dtype(setting: str, device: Any) -> Any:
-    import torch
-
-    if device.type != "cuda" or setting == "off":
-        return None
-    if setting == "auto":
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-    return {"bf16": torch.bfloat16, "fp16": torch.float16}[setting]
 
 
-def pose_loss(pred: Any, target: Any, kind: str = "l2", orientation_weight: float = 1.0) -> tuple[Any, Any, Any]:
-    """(total, position, orientation) losses, batch means; total = position + weight * orientation."""
-    dp, do = pred[:, :2] - target[:, :2], pred[:, 2:] - target[:, 2:]
-    if kind == "mse":
-        lp, lo = (dp * dp).sum(1), (do * do).sum(1)
-    else:
-        lp, lo = dp.norm(dim=1), do.norm(dim=1)
-    lp, lo = lp.mean(), lo.mean()
-    return lp + orientation_weight * lo, lp, lo
 
 
-def atomic_write(path: Path, write: Callable[[str], object]) -> None:
-    """``write(tmp)`` to a temporary file in ``path``'s folder, then rename it onto ``path``.
-
-    Nothing half-written ever carries the final name; the temporary file is removed on any error.
-    """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        publish(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
-def atomic_save(obj: Any, path: Path) -> None:
-    """torch.save atomically (never a half-written checkpoint)."""
-    import torch
-
-    atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
 
-def publish(tmp: str | Path, path: Path) -> None:
-    """Rename a finished temporary file onto ``path`` with the usual permissions (mkstemp's are 0600)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    os.chmod(tmp, 0o666 & ~mask)
-    os.replace(tmp, path)
 
 
-def write_json(path: Path, obj: Any) -> None:
-    from citygeo.bundle import write_json as _write
-
-    _write(path, obj)
 
 
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """A checkpoint file, or a run folder's selected checkpoint."""
-    import torch
 
-    p = Path(path)
-    if p.is_dir():
-        cfg = p / "config.json"
-        sel = json.loads(cfg.read_text()).get("select_resolved", "last") if cfg.is_file() else "last"
-        cand = [p / f"{sel}.pt", p / "last.pt", p / "best.pt"]
-        found = next((c for c in cand if c.is_file()), None)
-        if found is None:
-            raise CityGeoError(f"{p}: no checkpoint (best.pt / last.pt) in this run folder")
-        p = found
-    if not p.is_file():
-        raise CityGeoError(f"{p}: no such checkpoint")
-    try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=False)
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure
-        raise CityGeoError(f"{p}: not a readable checkpoint ({exc})") from exc
-    if not isinstance(ckpt, dict) or "model" not in ckpt or "arch" not in ckpt:
-        raise CityGeoError(f"{p}: not a citygeo checkpoint")
-    ckpt["path"] = str(p)
-    return ckpt
 
 
 # -- data preparation -----------------------------------------------------------------------------------
@@ -273,13 +167,6 @@ class Prepared:
 
 def prepare(cfg: TrainConfig, run_dir: Path) -> Prepared:
     """Open the dataset, check the input type, choose the views, split them, build the labels."""
-    import pandas as pd
-
-    from learn import data as D
-    from learn.labels import LabelCodec
-    from learn.metrics import Grid
-    from render.store import open_dataset
-
     ds = open_dataset(cfg.dataset)
     channels = D.check_channels(ds, cfg.input)
     stored = D.store_size(ds)
@@ -296,7 +183,7 @@ def prepare(cfg: TrainConfig, run_dir: Path) -> Prepared:
                            "rendered); check the AOI (is it inside the city?) and the validity rules")
     if len(train) < 2:
         raise CityGeoError(f"{ds.root}: only {len(train)} valid training view; need at least 2")
-    saved = run_dir / "views.parquet"
+    saved = run_dir / VIEWS
     if cfg.resume and saved.is_file():
         views = pd.read_parquet(saved)
         if not np.array_equal(views["view"].to_numpy(), train["view"].to_numpy()):
@@ -319,8 +206,7 @@ def prepare(cfg: TrainConfig, run_dir: Path) -> Prepared:
 
 def resolve(cfg: TrainConfig, device: Any) -> TrainConfig:
     """Fill the automatic settings for this device; validate the rest."""
-    from learn.labels import check_orientation
-    from learn.models import parse_arch
+    from learn.models import parse_arch  # learn.models imports torch, which the CLI's --help must not wait for
 
     cfg.task = str(cfg.task).upper()
     if cfg.task not in TASKS:
@@ -331,17 +217,17 @@ def resolve(cfg: TrainConfig, device: Any) -> TrainConfig:
     check_orientation(cfg.orientation)
     if cfg.epochs < 1 or cfg.batch_size < 2:
         raise CityGeoError("epochs must be at least 1 and the batch size at least 2")
-    if cfg.optimizer not in ("adamw", "adam"):
+    if cfg.optimizer not in OPTIMIZERS:
         raise CityGeoError(f"unknown optimizer {cfg.optimizer!r}; use adamw or adam")
-    if cfg.schedule not in ("onecycle", "cosine", "constant"):
+    if cfg.schedule not in SCHEDULES:
         raise CityGeoError(f"unknown schedule {cfg.schedule!r}; use onecycle, cosine or constant")
     if not cfg.orientation_weight > 0:
         raise CityGeoError(f"orientation weight {cfg.orientation_weight}: must be positive")
-    if cfg.loss not in ("l2", "mse"):
+    if cfg.loss not in LOSSES:
         raise CityGeoError(f"unknown loss {cfg.loss!r}; use l2 or mse")
     if cfg.amp not in ("auto", "bf16", "fp16", "off"):
         raise CityGeoError(f"amp {cfg.amp!r}: use auto, bf16, fp16 or off")
-    if cfg.select not in ("auto", "best", "last"):
+    if cfg.select not in SELECTIONS:
         raise CityGeoError(f"select {cfg.select!r}: use auto, best or last")
     cfg.split_seed = cfg.seed if cfg.split_seed is None else cfg.split_seed
     cfg.label_seed = cfg.seed if cfg.label_seed is None else cfg.label_seed
@@ -352,76 +238,12 @@ def resolve(cfg: TrainConfig, device: Any) -> TrainConfig:
     return cfg
 
 
-def build_optimizer(cfg: TrainConfig, model: Any, steps_per_epoch: int) -> tuple[Any, Any]:
-    import torch
-
-    decay, no_decay = [], []
-    for name, p in model.named_parameters():
-        (no_decay if p.ndim <= 1 or name.endswith(".bias") else decay).append(p)
-    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-    opt_cls = torch.optim.AdamW if cfg.optimizer == "adamw" else torch.optim.Adam
-    opt = opt_cls(groups, lr=cfg.lr)
-    total = max(1, cfg.epochs * steps_per_epoch)
-    warm = min(total - 1, int(round(cfg.warmup * total))) if cfg.warmup > 0 else 0
-    # onecycle: from lr/25 up to lr, cosine down to lr/25000 (as torch's OneCycleLR, robust to few steps);
-    # cosine: from 0 up to lr, cosine down to 0; constant: lr throughout
-    lo, end = (1 / 25, 1 / 25e3) if cfg.schedule == "onecycle" else (0.0, 0.0)
-
-    def factor(step: int) -> float:
-        if cfg.schedule == "constant":
-            return 1.0
-        if step < warm:
-            return lo + (1 - lo) * (step + (lo == 0)) / warm
-        t = min(1.0, (step - warm) / max(1, total - warm))
-        return end + (1 - end) * 0.5 * (1 + math.cos(math.pi * t))
-
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
-    return opt, sched
 
 
-def batches(dataset: Any, plan: list[np.ndarray], workers: int, pin: bool) -> Any:
-    """Batches of ``dataset`` in ``plan`` order, in this process or from loader workers."""
-    if workers <= 0:
-        for idx in plan:
-            yield dataset[idx]
-        return
-    import torch
-
-    loader = torch.utils.data.DataLoader(dataset, batch_size=None, sampler=plan, num_workers=workers,
-                                         pin_memory=pin, prefetch_factor=4, persistent_workers=False)
-    yield from loader
 
 
-def predict(model: Any, dataset: Any, device: Any, batch_size: int = 256, amp: Any = None,
-            channels_last: bool = False, workers: int = 0) -> tuple[np.ndarray, float]:
-    """Network outputs (n, 6) for every item, and the seconds spent in the model (synchronized)."""
-    import torch
-
-    model.eval()
-    n = len(dataset)
-    out = np.empty((n, 6), np.float32)
-    plan = [np.arange(s, min(n, s + batch_size)) for s in range(0, n, batch_size)]
-    model_s = 0.0
-    with torch.inference_mode():
-        for x, _, i in batches(dataset, plan, workers, device.type == "cuda"):
-            x = x.to(device, non_blocking=True)
-            if channels_last:
-                x = x.contiguous(memory_format=torch.channels_last)
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            t = time.perf_counter()
-            with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
-                y = model(x)
-            y = y.float().cpu().numpy()
-            model_s += time.perf_counter() - t
-            out[i.numpy()] = y
-    return out, model_s
 
 
-def _subset(n: int, k: int, seed: int) -> np.ndarray:
-    if n <= k:
-        return np.arange(n)
-    return np.sort(np.random.default_rng([seed, 99]).choice(n, k, replace=False))
 
 
 class _Monitor:
@@ -429,8 +251,6 @@ class _Monitor:
 
     def __init__(self, cfg: TrainConfig, prep: Prepared, views_ds: Any, test_ds: Any | None,
                  test_true: dict[str, np.ndarray] | None) -> None:
-        from learn.metrics import NearestGridPose
-
         self.cfg, self.prep = cfg, prep
         v = prep.views
         poses = prep.ds.poses.set_index("pose").loc[v["pose"].to_numpy()]
@@ -440,13 +260,11 @@ class _Monitor:
         self.views_ds = views_ds
         self.val_idx = np.flatnonzero(v["role"].to_numpy() == "val")
         fit = np.flatnonzero(v["role"].to_numpy() == "fit")
-        self.fit_idx = fit[_subset(len(fit), cfg.monitor_views, cfg.seed)]
+        self.fit_idx = fit[subset(len(fit), cfg.monitor_views, cfg.seed)]
         self.test_ds, self.test_true = test_ds, test_true
 
     def __call__(self, model: Any, device: Any, amp: Any) -> dict[str, Any]:
         import torch
-
-        from learn.metrics import per_view
 
         cfg, prep = self.cfg, self.prep
         row: dict[str, Any] = {}
@@ -454,7 +272,7 @@ class _Monitor:
         for name, idx in (("val", self.val_idx), ("fit", self.fit_idx)):
             if len(idx) == 0:
                 continue
-            sub = _Indexed(self.views_ds, idx)
+            sub = Indexed(self.views_ds, idx)
             out, _ = predict(model, sub, device, amp=amp, channels_last=cfg.channels_last)
             if name == "val":
                 t = torch.from_numpy(prep.labels[idx])
@@ -475,20 +293,6 @@ class _Monitor:
         return row
 
 
-class _Indexed:
-    """A view of a batch-indexed dataset restricted to ``idx``."""
-
-    def __init__(self, base: Any, idx: np.ndarray) -> None:
-        self.base, self.idx = base, np.asarray(idx, np.int64)
-
-    def __len__(self) -> int:
-        return len(self.idx)
-
-    def __getitem__(self, i: Any) -> Any:
-        import torch
-
-        x, y, _ = self.base[self.idx[np.atleast_1d(i)]]
-        return x, y, torch.from_numpy(np.atleast_1d(np.asarray(i, np.int64)))
 
 
 def _check_init(ckpt: dict[str, Any], arch: str, channels: tuple[str, ...], orientation: str) -> None:
@@ -504,11 +308,6 @@ def _check_init(ckpt: dict[str, Any], arch: str, channels: tuple[str, ...], orie
                            f"{orientation}; pass --orientation {ckpt.get('orientation')}")
 
 
-def _versions() -> dict[str, str]:
-    import torch
-
-    return {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
-            "platform": platform.platform()}
 
 
 COMPARED = ("dataset", "task", "input", "arch", "epochs", "batch_size", "lr", "weight_decay", "optimizer",
@@ -521,9 +320,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     """Train (or resume) one run; see the module doc. Returns a :class:`RunResult`."""
     import torch
 
-    from learn import data as D
-    from learn import ddp
-    from learn.models import build_model, count_parameters
+    from learn.models import build_model, count_parameters  # imports torch (see resolve)
 
     t_start = time.perf_counter()
     cfg = config if isinstance(config, TrainConfig) else TrainConfig.from_dict(dict(config))
@@ -533,7 +330,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     cfg = resolve(cfg, device)
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
+    last_path, best_path = run_dir / LAST, run_dir / BEST
     resume_ckpt = None
     if last_path.is_file():
         if not cfg.resume:
@@ -559,11 +356,11 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     train_all = D.LeanViews(prep.ds, prep.views["view"].to_numpy(), labels, prep.channels, prep.factor,
                             cache=cache, progress=cfg.progress and dist.is_main)
     fit_idx = np.flatnonzero(prep.views["role"].to_numpy() == "fit")
-    fit_ds = _Indexed(train_all, fit_idx)
+    fit_ds = Indexed(train_all, fit_idx)
     test_ds = test_true = None
     test_views = D.select_views(prep.ds, "test")
     if len(test_views) and cfg.task != "B" and cfg.monitor_views > 0:
-        sub = test_views.iloc[_subset(len(test_views), cfg.monitor_views, cfg.seed)]
+        sub = test_views.iloc[subset(len(test_views), cfg.monitor_views, cfg.seed)]
         test_ds = D.LeanViews(prep.ds, sub["view"].to_numpy(), None, prep.channels, prep.factor, cache=cache)
         test_true = {k: sub[k].to_numpy() for k in ("x", "y", "yaw_deg", "pitch_deg")}
     monitor = _Monitor(cfg, prep, train_all, test_ds, test_true)
@@ -601,7 +398,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
         best_val = float(resume_ckpt.get("best_val", math.inf))
         best_epoch = resume_ckpt.get("best_epoch")
         init_from = resume_ckpt.get("init_from")
-    select = cfg.select if cfg.select != "auto" else ("best" if cfg.task == "C" else "last")
+    select = resolve_select(cfg.select, cfg.task)
     n_params = count_parameters(model)
     config_doc = {**asdict(cfg), "select_resolved": select, "device_resolved": str(device),
                   "amp_resolved": str(amp).replace("torch.", "") if amp else "off", "cache_resolved": cache,
@@ -611,15 +408,16 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
                   "n_val": int(len(prep.views) - len(fit_idx)), "n_test_views": int(len(test_views)),
                   "steps_per_epoch": steps, "aoi": prep.ds.meta["aoi"], "aoi_dir": prep.ds.meta.get("aoi_dir"),
                   "dataset_abs": str(Path(cfg.dataset).resolve()), "init_from": init_from,
-                  "versions": _versions(), "command": " ".join(sys.argv)}
+                  "versions": versions(), "command": " ".join(sys.argv)}
     if dist.enabled:
         config_doc["ddp"] = {"world_size": dist.world, "backend": dist.backend,
                              "batch_per_rank": cfg.batch_size / dist.world}
     if dist.is_main:
-        if not (run_dir / "views.parquet").is_file() or resume_ckpt is None:
-            atomic_write(run_dir / "views.parquet", prep.views.to_parquet)
-        _write_history(run_dir, history)
-        write_json(run_dir / "config.json", config_doc)  # last: a config.json means the run folder is whole
+        if not (run_dir / VIEWS).is_file() or resume_ckpt is None:
+            with atomic_path(run_dir / VIEWS) as tmp:
+                prep.views.to_parquet(tmp)
+        write_history(run_dir, history)
+        write_json(run_dir / CONFIG_JSON, config_doc)  # last: a config.json means the run folder is whole
 
     ckpt_common = {"arch": cfg.arch, "channels": list(prep.channels), "orientation": cfg.orientation,
                    "image_hw": list(prep.hw), "aoi": {k: prep.ds.meta["aoi"][k] for k in ("origin", "size")},
@@ -686,10 +484,10 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
             state = {**ckpt_common, "model": model.state_dict(), "epoch": epoch + 1, "history": history,
                      "best_val": best_val, "best_epoch": best_epoch}
             if improved:
-                atomic_save(state, best_path)
-            atomic_save({**state, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                save_checkpoint(state, best_path)
+            save_checkpoint({**state, "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                          "scaler": scaler.state_dict() if scaler.is_enabled() else None}, last_path)
-            _write_history(run_dir, history)
+            write_history(run_dir, history)
         dist.barrier()  # the epoch's checkpoint is on disk for every rank
         ips_all.append(row["images_per_s"])
         log(_epoch_line(row, cfg.epochs))
@@ -697,9 +495,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     dist.close()
     if history and dist.is_main:
         try:
-            from learn.plots import learning_curves
-
-            learning_curves(history, run_dir / "curves.png", title=f"task {cfg.task}: {cfg.arch}, "
+            learning_curves(history, run_dir / CURVES, title=f"task {cfg.task}: {cfg.arch}, "
                             f"{'+'.join(prep.channels)}, {len(prep.views)} views, {cfg.orientation} target, "
                             f"w = {cfg.orientation_weight:g}")
         except Exception as exc:  # noqa: BLE001 - a plot must never lose a finished training
@@ -709,9 +505,6 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
                      time.perf_counter() - t_start, float(np.median(ips_all)) if ips_all else None, history)
 
 
-def _write_history(run_dir: Path, history: list[dict[str, Any]]) -> None:
-    text = "".join(json.dumps(row) + "\n" for row in history)
-    atomic_write(run_dir / "metrics.jsonl", lambda tmp: Path(tmp).write_text(text))
 
 
 def _epoch_line(row: dict[str, Any], epochs: int) -> str:
@@ -744,21 +537,9 @@ def _bar(on: bool, total: int, desc: str) -> Any:
     return tqdm(total=total, desc=desc, unit="batch", leave=False, dynamic_ncols=True, file=sys.stderr)
 
 
-def cli(argv: list[str] | None = None) -> int:
-    """``python -m learn.train``: the same arguments as ``citygeo train``."""
-    import argparse
-
-    from learn.cli import add_train_arguments, run_train
-
-    parser = argparse.ArgumentParser(prog="python -m learn.train", description=__doc__.splitlines()[0])
-    add_train_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run_train(args)
-    except CityGeoError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
 
 
-if __name__ == "__main__":
-    sys.exit(cli())
+if __name__ == "__main__":  # the older spelling of ``python -m learn`` (torchrun scripts may still use it)
+    import runpy
+
+    runpy.run_module("learn", run_name="__main__", alter_sys=True)

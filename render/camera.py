@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from citygeo.errors import CityGeoError
+
 DEFAULT_SIZE = (160, 120)
 DEFAULT_FOV_DEG = 60.0
 
@@ -72,10 +74,8 @@ def rotations(yaw_deg: np.ndarray, pitch_deg: np.ndarray) -> np.ndarray:
     return np.stack([forward, left, up], axis=2)
 
 
-def parse_size(text: str) -> tuple[int, int]:
+def parse_image_size_px(text: str) -> tuple[int, int]:
     """``WxH`` in pixels, e.g. ``160x120``."""
-    from citygeo.errors import CityGeoError
-
     try:
         w, h = (int(p) for p in text.lower().split("x"))
         Camera(w, h)

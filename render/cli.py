@@ -1,6 +1,6 @@
 """Arguments and entry points of ``citygeo render``, ``citygeo render-merge`` and ``citygeo sheet``.
 
-Import-light: Mitsuba, Dr.Jit and zarr are imported only when a command runs.
+Mitsuba, Dr.Jit and zarr are imported only when a command runs (by the stage modules).
 
 * ``citygeo render AOI_DIR -o DATASET_DIR [--variant V] [--size WxH] [--fov DEG] [--depth-far M]
   [--batch N] [--split train|test|all] [--limit N] [--shard K/N] [--resume/--no-resume]``
@@ -17,16 +17,26 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
+import logging
+from pathlib import Path
 
+from citygeo.cliargs import add_output_argument, add_quiet_argument
 from citygeo.errors import CityGeoError
+from render.camera import parse_image_size_px
+from render.distributed import main as render_distributed
+from render.merge import merge
+from render.run import main as render_aoi
+from render.run import parse_shard
+from render.sheet import contact_sheet
+
+log = logging.getLogger("citygeo")
 
 
 def add_render_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("aoi_dir", metavar="AOI_DIR", nargs="+",
+    parser.add_argument("aoi_dir", metavar="AOI_DIR", nargs="+", type=Path,
                         help="AOI bundle folder (from `citygeo aoi`) or tiles folder (from `citygeo tiles`); "
                              "several AOI folders are rendered in one job into DATASET_DIR/<folder name>")
-    parser.add_argument("-o", "--out", required=True, metavar="DATASET_DIR", help="dataset folder to write")
+    add_output_argument(parser, "dataset folder to write", aliases=("--out",), metavar="DATASET_DIR")
     parser.add_argument("--variant", default=None,
                         help="Mitsuba variant (default: cuda_ad_rgb with a GPU, else llvm_ad_rgb, else scalar_rgb)")
     parser.add_argument("--size", default=None, metavar="WxH",
@@ -37,14 +47,15 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
                         help="depth normalization range in metres; sky and beyond = far (default 500)")
     parser.add_argument("--batch", type=int, default=None, metavar="N",
                         help="views per launch (default: one store chunk, 256 views at 160x120)")
-    parser.add_argument("--split", choices=("train", "test", "all"), default="all", help="poses to render")
+    parser.add_argument("--split", choices=("train", "test", "all"), default="all",
+                        help="poses to render: the training grid, the mid-points or both")
     parser.add_argument("--limit", type=int, default=None, metavar="N",
                         help="render only N poses spread over the selection (quick looks)")
     parser.add_argument("--shard", default=None, metavar="K/N",
                         help="render the K-th of N disjoint parts (join them with `citygeo render-merge`)")
     parser.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
                         help="continue an interrupted render in DATASET_DIR (default); --no-resume starts over")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_quiet_argument(parser)
     dist = parser.add_argument_group("distributed rendering (dask.distributed)")
     dist.add_argument("--dask", default=None, metavar="local:N",
                       help="render on a LocalCluster of N single-threaded worker processes on this machine")
@@ -59,76 +70,64 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_render(args: argparse.Namespace) -> int:
-    from render.camera import parse_size
-    from render.run import main, parse_shard
-
     if args.dask or args.scheduler or args.shards is not None or len(args.aoi_dir) > 1 or \
             _is_tiles(args.aoi_dir[0]):
         return _run_distributed(args)
-    meta = main(args.aoi_dir[0], args.out, variant=args.variant,
-                size=parse_size(args.size) if args.size else None, fov_deg=args.fov,
+    meta = render_aoi(args.aoi_dir[0], args.output, variant=args.variant,
+                      size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov,
                 depth_far=args.depth_far, batch=args.batch, split=args.split, limit=args.limit,
                 shard=parse_shard(args.shard), resume=args.resume, progress=not args.quiet)
-    _summary(meta, args.out)
+    _summary(meta, args.output)
     return 0
 
 
-def _is_tiles(path: str) -> bool:
-    from pathlib import Path
-
+def _is_tiles(path: Path) -> bool:
     return (Path(path) / "tiles.json").is_file()
 
 
 def _run_distributed(args: argparse.Namespace) -> int:
-    from render.camera import parse_size
-    from render.distributed import main
-
     if args.shard:
         raise CityGeoError("--shard K/N renders one part by hand; with --dask, --scheduler or a tiles folder "
                            "use --shards N (parts per tile) instead")
-    meta = main(args.aoi_dir, args.out, scheduler=args.scheduler, dask=args.dask, shards=args.shards,
+    meta = render_distributed(args.aoi_dir, args.output, scheduler=args.scheduler, dask=args.dask, shards=args.shards,
                 retries=args.retries, progress=not args.quiet, variant=args.variant,
-                size=parse_size(args.size) if args.size else None, fov_deg=args.fov, depth_far=args.depth_far,
+                size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov, depth_far=args.depth_far,
                 batch=args.batch, split=args.split, limit=args.limit, resume=args.resume)
-    _summary(meta, args.out)
+    _summary(meta, args.output)
     d = meta.get("distributed") or {}
-    print(json.dumps({k: d.get(k) for k in ("scheduler", "workers", "units", "render_wall_seconds",
-                                           "views_per_s_wall")}), file=sys.stderr)
+    log.info(json.dumps({k: d.get(k) for k in ("scheduler", "workers", "units", "render_wall_seconds",
+                                              "views_per_s_wall")}))
     return 0
 
 
 def add_merge_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("shards", nargs="+", metavar="SHARD_DIR", help="finished shard datasets")
-    parser.add_argument("-o", "--out", required=True, metavar="DATASET_DIR", help="merged dataset folder")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("shards", nargs="+", metavar="SHARD_DIR", type=Path, help="finished shard datasets")
+    add_output_argument(parser, "merged dataset folder", aliases=("--out",), metavar="DATASET_DIR")
+    add_quiet_argument(parser)
 
 
 def run_merge(args: argparse.Namespace) -> int:
-    from render.merge import merge
-
-    meta = merge(args.shards, args.out, progress=not args.quiet)
-    _summary(meta, args.out)
+    meta = merge(args.shards, args.output, progress=not args.quiet)
+    _summary(meta, args.output)
     return 0
 
 
 def add_sheet_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("dataset_dir", metavar="DATASET_DIR", help="dataset folder (from `citygeo render`)")
-    parser.add_argument("-o", "--out", required=True, metavar="PNG", help="image file to write")
+    parser.add_argument("dataset_dir", metavar="DATASET_DIR", type=Path, help="dataset folder (from `citygeo render`)")
+    add_output_argument(parser, "image file to write", aliases=("--out",), metavar="PNG")
     parser.add_argument("--n", type=int, default=16, help="number of views (default 16)")
     parser.add_argument("--invalid", action="store_true", help="show invalid views (with their reasons)")
     parser.add_argument("--seed", type=int, default=0, help="which views are drawn (default 0)")
 
 
 def run_sheet(args: argparse.Namespace) -> int:
-    from render.sheet import contact_sheet
-
     if args.n < 1:
         raise CityGeoError(f"--n {args.n}: must be at least 1")
-    path = contact_sheet(args.dataset_dir, args.out, n=args.n, invalid=args.invalid, seed=args.seed)
-    print(f"sheet: wrote {path}", file=sys.stderr)
+    path = contact_sheet(args.dataset_dir, args.output, n=args.n, invalid=args.invalid, seed=args.seed)
+    log.info(f"sheet: wrote {path}")
     return 0
 
 
-def _summary(meta: dict, out: str) -> None:
+def _summary(meta: dict, out: Path) -> None:
     keys = ("variant", "views", "valid_views", "invalid", "seconds", "views_per_s", "peak_memory_mb")
     print(json.dumps({"dataset": str(out), **{k: meta.get(k) for k in keys}}))

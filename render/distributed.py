@@ -42,8 +42,13 @@ from typing import Any
 
 import numpy as np
 
-from citygeo.bundle import AOI_JSON, atomic_dir, read_bundle, write_json
+from citygeo.bundle import AOI_JSON, read_bundle
+from citygeo.crs import to_wgs84
 from citygeo.errors import CityGeoError
+from citygeo.io import atomic_dir, read_json, replace, write_json
+from citygeo.tiles import is_tiles_dir, read_tiles
+from render.merge import merge
+from render.run import main as render_main
 from render.store import CHANNELS, POSES, RENDER_JSON, ChunkWriter, create_arrays
 
 PARTS = ".parts"
@@ -71,8 +76,6 @@ def parse_local(text: str) -> int:
 
 def _tiles(source: Path | list[Path]) -> tuple[dict[str, Any] | None, list[tuple[str, Path]]]:
     """(tiles index or None, [(name, bundle folder)]) of an AOI bundle, a tiles folder or several bundles."""
-    from citygeo.tiles import is_tiles_dir, read_tiles
-
     if isinstance(source, list):
         named: list[tuple[str, Path]] = []
         for p in source:
@@ -123,7 +126,7 @@ def plan_units(source: Path | list[Path], out: Path, options: dict[str, Any], sh
     index, tiles = _tiles(source)
     fp = _fingerprint(source, index, options)
     plan_path = out / PARTS / PLAN_JSON
-    old = _read_json(plan_path)
+    old = read_json(plan_path, missing_ok=True)
     if old is not None and old.get("fingerprint") == fp and (shards is None or old.get("shards") == shards):
         return index, old["units"], fp
     if shards is None:  # enough units to keep every worker busy, whole tiles when there are many
@@ -151,10 +154,8 @@ def plan_units(source: Path | list[Path], out: Path, options: dict[str, Any], sh
 # -- one unit (runs on a worker) ------------------------------------------------------------------------
 def render_unit(unit: dict[str, Any]) -> dict[str, Any]:
     """Render one (tile, shard) into its part folder; idempotent (see the module docstring)."""
-    from render.run import main as render_main
-
     final = Path(unit["part"])
-    done = _read_json(final / RENDER_JSON)
+    done = read_json(final / RENDER_JSON, missing_ok=True)
     if done is not None:
         return _unit_result(unit, done, cached=True)
     threads = unit.get("threads") or os.environ.get("CITYGEO_RENDER_THREADS")
@@ -175,9 +176,9 @@ def render_unit(unit: dict[str, Any]) -> dict[str, Any]:
 
         shutil.rmtree(final)
     try:
-        os.replace(partial, final)
+        replace(partial, final)
     except OSError:
-        if _read_json(final / RENDER_JSON) is None:  # not a twin attempt that finished first
+        if read_json(final / RENDER_JSON, missing_ok=True) is None:  # not a twin attempt that finished first
             raise
     return _unit_result(unit, meta, cached=False)
 
@@ -324,7 +325,7 @@ def main(source: str | Path | list[str | Path], out_dir: str | Path, *, schedule
     with _maybe_client(scheduler, local) as client:
         workers = local or (_workers(client) if client is not None else 1)
         index, units, fp = plan_units(source, out, options, shards, workers)
-        done = _read_json(out / (DATASETS_JSON if many else RENDER_JSON)) if resume else None
+        done = read_json(out / (DATASETS_JSON if many else RENDER_JSON), missing_ok=True) if resume else None
         if done is not None and (done.get("distributed") or {}).get("fingerprint") == fp:
             if progress:
                 print(f"render: {out} is already rendered by this job ({done.get('views')} views)")
@@ -402,9 +403,7 @@ def _merge_tile(out: Path, name: str, units: list[dict[str, Any]], progress: boo
     if len(parts) == 1:
         return parts[0]
     merged = out / PARTS / name / "merged"
-    if _read_json(merged / RENDER_JSON) is None:
-        from render.merge import merge
-
+    if read_json(merged / RENDER_JSON, missing_ok=True) is None:
         merge(parts, merged, progress=False)
     return merged
 
@@ -415,9 +414,9 @@ def _finish_single(dataset: Path, out: Path, info: dict[str, Any], t0: float) ->
     meta["distributed"] = {**info, "wall_seconds": round(time.perf_counter() - t0, 3),
                            "views_per_s_wall": _rate(meta["views"], info["render_wall_seconds"])}
     with atomic_dir(out) as tmp:  # a crash here loses this part only (its render.json moves first)
-        os.replace(dataset / RENDER_JSON, tmp / RENDER_JSON)
+        replace(dataset / RENDER_JSON, tmp / RENDER_JSON)
         for item in dataset.iterdir():
-            os.replace(item, tmp / item.name)
+            replace(item, tmp / item.name)
         write_json(tmp / RENDER_JSON, meta)
     return meta
 
@@ -437,7 +436,7 @@ def _finish_many(names: list[str], datasets: list[Path], out: Path, info: dict[s
                "distributed": info}
     with atomic_dir(out) as tmp:
         for name, d, m in zip(names, datasets, metas, strict=True):
-            os.replace(d, tmp / name)
+            replace(d, tmp / name)
             write_json(tmp / name / RENDER_JSON, {**m, "distributed": {**info, "dataset": name}})
         write_json(tmp / DATASETS_JSON, summary)
     return summary
@@ -558,8 +557,6 @@ def _mosaic_aoi(first: dict[str, Any], index: dict[str, Any], tiles: list[dict[s
     """The frame of the whole tile grid, in the form of a bundle's ``aoi.json``."""
     from pyproj import CRS
 
-    from citygeo.crs import to_wgs84
-
     x0, y0 = (float(v) for v in index["origin"])
     size = [float(index["nx"] * index["tile"]), float(index["ny"] * index["tile"])]
     cx, cy = x0 + size[0] / 2, y0 + size[1] / 2
@@ -574,10 +571,3 @@ def _mosaic_aoi(first: dict[str, Any], index: dict[str, Any], tiles: list[dict[s
                tiles={"index": str(Path(index["root"]).resolve()), "tile": index["tile"], "nx": index["nx"],
                       "ny": index["ny"], "names": [t["tile"]["name"] for t in tiles if "tile" in t]})
     return aoi
-
-
-def _read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None

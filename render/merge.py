@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from citygeo.bundle import atomic_dir, write_json
 from citygeo.errors import CityGeoError
+from citygeo.io import atomic_dir, write_json
 from render.store import CHANNELS, POSES, RENDER_JSON, ChunkWriter, create_arrays, open_dataset
 
 

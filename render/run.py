@@ -26,12 +26,10 @@ Stage function :func:`main` (``aoi_dir`` in, ``out_dir`` out; see :mod:`render.s
 from __future__ import annotations
 
 import json
-import os
 import queue
 import resource
 import shutil
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -42,12 +40,15 @@ from typing import Any
 
 import numpy as np
 
-from citygeo.bundle import MESH_NPZ, POSES, Bundle, _umask, read_bundle, sha256, write_json
+from citygeo.bundle import MESH_NPZ, POSES, Bundle, read_bundle
 from citygeo.errors import CityGeoError
+from citygeo.io import atomic_file, atomic_path, read_json, sha256, write_json
 from render import lean as L
 from render.camera import DEFAULT_FOV_DEG, DEFAULT_SIZE, Camera, rotations
+from render.scene import AovTracer, CityScene, WavefrontTracer
 from render.store import CHANNELS, CHUNK_VIEWS, IMAGES, RENDER_JSON, ChunkWriter, create_arrays
 from render.store import POSES as DS_POSES
+from render.variant import setup_variant
 
 STATE_DIR = ".render"
 STATE_JSON = "state.json"
@@ -98,9 +99,9 @@ class _Chunk:
 def default_camera(bundle: Bundle) -> tuple[tuple[int, int], float]:
     """Image size and field of view of the bundle's preset (160x120 and 60 deg if it names none)."""
     try:
-        from citygeo.settings import get_preset
+        from citygeo.settings import grid_preset
 
-        pre = get_preset(str(bundle.meta.get("preset")))
+        pre = grid_preset(str(bundle.meta.get("preset")))
         return tuple(pre.image_size), float(pre.fov_deg)  # type: ignore[return-value]
     except Exception:  # noqa: BLE001 - an unknown or missing preset: the defaults
         return DEFAULT_SIZE, DEFAULT_FOV_DEG
@@ -173,13 +174,6 @@ def _fingerprint(bundle: Bundle, settings: Settings, n_views: int) -> dict[str, 
             "views": int(n_views), **settings.as_dict()}
 
 
-def _read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
 def _prepare_out(out: Path, fingerprint: dict[str, Any], resume: bool) -> dict[str, Any] | None:
     """Make ``out`` ready; returns the finished dataset's render.json when there is nothing to do."""
     ours = (RENDER_JSON, DS_POSES, IMAGES, STATE_DIR)
@@ -189,8 +183,8 @@ def _prepare_out(out: Path, fingerprint: dict[str, Any], resume: bool) -> dict[s
         entries = {p.name for p in out.iterdir()}
         if entries and not entries & set(ours):
             raise CityGeoError(f"{out}: folder exists and is not a citygeo dataset; choose a new output folder")
-        done = _read_json(out / RENDER_JSON)
-        state = _read_json(out / STATE_DIR / STATE_JSON)
+        done = read_json(out / RENDER_JSON, missing_ok=True)
+        state = read_json(out / STATE_DIR / STATE_JSON, missing_ok=True)
         if resume and done is not None:
             if done.get("fingerprint") == fingerprint:
                 return done
@@ -228,14 +222,8 @@ def _load_part(out: Path, chunk: int) -> dict[str, np.ndarray] | None:
 
 def _save_part(out: Path, chunk: int, lb: L.LeanBatch, seconds: float) -> None:
     path = _part_path(out, chunk)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, edge_count=lb.edge_count, sky_top_fraction=lb.sky_top_fraction, seconds=seconds)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_file(path, "wb") as f:
+        np.savez(f, edge_count=lb.edge_count, sky_top_fraction=lb.sky_top_fraction, seconds=seconds)
 
 
 class _Writer(threading.Thread):
@@ -304,9 +292,6 @@ class Renderer:
 
     def __init__(self, mesh: Any, camera: Camera, depth_far: float, min_pixels: int = L.MIN_PIXELS,
                  variant: str | None = None) -> None:
-        from render.scene import AovTracer, CityScene, WavefrontTracer
-        from render.variant import setup_variant
-
         self.variant = setup_variant(variant)
         self.camera, self.depth_far, self.min_pixels = camera, float(depth_far), int(min_pixels)
         self.lean_cpu_seconds = 0.0  # CPU time of the lean-image step on the calling thread
@@ -431,7 +416,7 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
         if lost:
             raise CityGeoError(f"{out}: chunks {lost[:5]} were not recorded; rerun to finish the render")
     else:
-        prev = _read_json(out / STATE_DIR / STATE_JSON) or {}
+        prev = read_json(out / STATE_DIR / STATE_JSON, missing_ok=True) or {}
         info = prev.get("info", info)
 
     return _finish(out, bundle, sel, settings, fingerprint, parts, n_views, info, session_seconds,
@@ -582,12 +567,5 @@ def _versions() -> dict[str, str]:
 
 
 def _atomic_parquet(table: Any, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         table.to_parquet(tmp)
-        os.chmod(tmp, 0o666 & ~_umask())  # not mkstemp's 0600
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

@@ -24,6 +24,8 @@ from typing import Any
 import numpy as np
 
 from citygeo.bundle import Mesh
+from citygeo.city import SurfaceClass
+from citygeo.errors import CityGeoError
 from render.camera import Camera
 
 DEPTH_DEFAULT_FAR = 500.0
@@ -33,8 +35,6 @@ FAR_CLIP = 1e6
 
 def face_flags(mesh: Mesh) -> np.ndarray:
     """Per facet: a building surface (not the ground plane, not a building's ground surface)."""
-    from citygeo.city import SurfaceClass
-
     return (mesh.facet_building >= 0) & (mesh.facet_class != SurfaceClass.GROUND)
 
 
@@ -49,8 +49,6 @@ class CityScene:
         self.n_facets = mesh.n_facets
         self.sky_id = mesh.n_facets
         if self.n_triangles == 0:
-            from citygeo.errors import CityGeoError
-
             raise CityGeoError("the AOI mesh has no triangles")
         shape = mi.Mesh("city", len(mesh.vertices), self.n_triangles, has_vertex_normals=False,
                         has_vertex_texcoords=False)

@@ -9,12 +9,12 @@ reason when it is invalid).
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
 from citygeo.errors import CityGeoError
+from citygeo.io import save_figure
 from render.store import open_dataset
 
 
@@ -78,12 +78,7 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
     out = Path(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(f".{out.name}.tmp{out.suffix}")  # same suffix: matplotlib picks the format by it
-        try:
-            fig.savefig(tmp, dpi=110)
-            os.replace(tmp, out)  # an interrupted write leaves no half image under the final name
-        finally:
-            tmp.unlink(missing_ok=True)
+        save_figure(fig, out, dpi=110)
     except OSError as exc:
         raise CityGeoError(f"{out}: cannot write ({exc.strerror or exc})") from exc
     finally:

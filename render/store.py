@@ -22,16 +22,14 @@ place), so a chunk file is either complete or absent.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from citygeo.bundle import _umask
 from citygeo.errors import CityGeoError
+from citygeo.io import atomic_file, file_mode
 
 IMAGES = "images.zarr"
 POSES = "poses.parquet"
@@ -160,7 +158,7 @@ class ChunkWriter:
         self._direct: dict[str, tuple[Any, Any, Path]] = {}
         self._arrays: dict[str, Any] = {}  # opened once: each zarr lookup is a round trip through its event loop
         self._made: set[Path] = set()  # chunk folders known to exist
-        self._mode = 0o666 & ~_umask()  # mkstemp's 0600 would make the images private to this user
+        self._mode = file_mode()  # read once: the umask costs two system calls per chunk otherwise
         for name in CHANNELS:
             if name in self.group:
                 arr = self._arrays[name] = self.group[name]
@@ -192,15 +190,8 @@ class ChunkWriter:
         if path.parent not in self._made:
             path.parent.mkdir(parents=True, exist_ok=True)
             self._made.add(path.parent)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb", buffering=0) as f:
-                _write_pieces(f, encode(data))
-            os.chmod(tmp, self._mode)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        with atomic_file(path, "wb", buffering=0, file_mode=self._mode) as f:
+            _write_pieces(f, encode(data))
 
 
 def _write_pieces(f: Any, data: Any, piece: int = WRITE_PIECE) -> None:

@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from citygeo.bundle import AOI_JSON, BUILDINGS, MESH_NPZ, POSES, Mesh, write_json
+from citygeo.bundle import AOI_JSON, BUILDINGS, MESH_NPZ, POSES, Mesh
 from citygeo.city import SurfaceClass
+from citygeo.io import write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "citygeo" / "samples" / "berlin_lod2_3910_5817.gml.gz"

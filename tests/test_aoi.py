@@ -13,8 +13,8 @@ from citygeo import aoi as aoi_mod
 from citygeo.aoi import build_aoi
 from citygeo.bundle import read_bundle
 from citygeo.city import SurfaceClass
-from citygeo.cli import main as cli
 from citygeo.errors import CityGeoError, CRSError
+from pipeline.cli import main as cli
 
 CENTER = (391490.0, 5817850.0)
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from pyproj import Transformer
 
-from citygeo.cli import main as cli
+from pipeline.cli import main as cli
 
 INFO_KEYS = {"format", "version", "crs", "buildings", "building_parts", "polygons", "extent", "extent_wgs84",
              "skipped"}
@@ -240,7 +240,7 @@ def test_extrude_refuses_wrong_inputs(capsys, data_dir, tmp_path):
 
 def test_console_script_prints_no_traceback(tmp_path):
     cut = write(tmp_path / "cut.city.json", '{"type": "CityJSON", "version": "2.0", "vertices": [[1, 2')
-    r = subprocess.run([sys.executable, "-m", "citygeo.cli", "info", str(cut)], capture_output=True, text=True,
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "info", str(cut)], capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 2 and r.stdout == ""
     (line,) = r.stderr.strip().splitlines()

@@ -44,7 +44,7 @@ def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("ddp")
     ds = make_dataset(root / "ds", width=32, height=24, chunk_views=64)
     one = train.main({**ARGS, "dataset": str(ds), "run_dir": str(root / "one"), "threads": 1})
-    cmd = [*_torchrun(), "--standalone", "--nproc-per-node", "2", "-m", "learn.train",
+    cmd = [*_torchrun(), "--standalone", "--nproc-per-node", "2", "-m", "learn",
            *ddp.train_argv({**ARGS, "dataset": str(ds), "run_dir": str(root / "two")})]
     p = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=150)
     assert p.returncode == 0, p.stderr[-4000:]
@@ -81,12 +81,12 @@ def test_one_writer_and_a_plain_checkpoint(runs):
 
 def test_citygeo_train_ddp_runs_the_same_job(runs, tmp_path):
     ds, _, two, _ = runs
-    from citygeo.cli import main as cli
+    from pipeline.cli import main as cli
 
     run_dir = tmp_path / "cli"
     argv = ddp.train_argv({**ARGS, "dataset": str(ds), "run_dir": str(run_dir), "stop_after": 1})
     env = _env()
-    code = subprocess.run([sys.executable, "-c", "import sys; from citygeo.cli import main; "
+    code = subprocess.run([sys.executable, "-c", "import sys; from pipeline.cli import main; "
                            "sys.exit(main(sys.argv[1:]))", "train", *argv, "--ddp", "2"],
                           env=env, capture_output=True, text=True, timeout=150)
     assert code.returncode == 0, code.stderr[-4000:]
@@ -122,4 +122,4 @@ def test_train_argv_parses_back_to_the_settings():
     cmd = ddp.torchrun_command(2, ddp.train_argv(cfg))
     assert "--nproc-per-node=2" in cmd and "--standalone" in cmd
     at = max(i for i, a in enumerate(cmd) if a == "-m")
-    assert cmd[at + 1] == "learn.train" and cmd[at + 2:] == ddp.train_argv(cfg)
+    assert cmd[at + 1] == "learn" and cmd[at + 2:] == ddp.train_argv(cfg)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import re
 
-from citygeo.cli import main as cli
+from pipeline.cli import main as cli
 
 TINY = ["--aoi-size", "20", "--step", "10", "--yaw-step", "45", "--pitch", "0,6", "--render-size", "40x30",
         "--epochs", "1", "--device", "cpu", "--train-option", "monitor_views=32", "--quiet"]

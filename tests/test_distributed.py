@@ -10,9 +10,9 @@ import pandas as pd
 import pytest
 import zarr
 
-from citygeo.cli import main as cli
 from citygeo.errors import CityGeoError
 from citygeo.tiles import make_tiles
+from pipeline.cli import main as cli
 from render import distributed as RD
 from render.run import main as render_main
 

@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from citygeo import experiments as E
 from citygeo.errors import CityGeoError
+from pipeline import experiments as E
 
 CENTER = (391225.0, 5819060.0)  # the street north of the Leipziger Strasse row both models have
 TINY = {"epochs": 1, "arch": "resnet18-w0.125", "batch_size": 32, "threads": 1, "monitor_views": 64}

@@ -7,15 +7,15 @@ import pytest
 
 from citygeo.errors import CityGeoError
 from citygeo.grid import axis_positions, pose_grid
-from citygeo.settings import PRESETS, GridSpec, parse_range
+from citygeo.settings import GRID_PRESETS, GridSpec, parse_range
 
 
 def test_paper_preset_matches_the_paper():
-    g = PRESETS["paper"].grid
+    g = GRID_PRESETS["paper"].grid
     assert g.yaws == [5.0 * i for i in range(72)]
     assert g.pitch == (0.0, 3.0, 6.0, 9.0, 12.0, 15.0)
     assert g.camera_height == 1.7
-    assert PRESETS["paper"].image_size == (160, 120)
+    assert GRID_PRESETS["paper"].image_size == (160, 120)
 
 
 def test_grid_counts_and_midpoints():

@@ -2,7 +2,7 @@
 
 A 30 x 30 m AOI with the paper's dense angular grid (yaw every 5 degrees, pitch 0, 3, 6) at a 10 m step,
 rendered at 80x60: about 2,300 valid training views and 770 mid-point views. One network trained on the
-true poses with the CPU preset (:data:`learn.presets.CPU_SMALL`) is evaluated on the training views
+true poses with the CPU preset (:data:`learn.training_presets.CPU_SMALL`) is evaluated on the training views
 (task A) and on the mid-points (task C); one is trained on shuffled poses (task B, the control). Runs by
 default: about 3 minutes on 2 idle cores (far longer while other jobs share them).
 """
@@ -14,7 +14,8 @@ import json
 import pytest
 import torch
 
-from learn import evaluate, presets, train
+from learn import evaluate, runtime, train
+from learn import training_presets as presets
 
 CENTER = (391490.0, 5817850.0)
 
@@ -22,7 +23,7 @@ CENTER = (391490.0, 5817850.0)
 @pytest.fixture(scope="module")
 def settings():
     # one thread count for the module (it changes float sums): the resumed and the whole run must share it
-    return {**presets.CPU_SMALL, "progress": False, "monitor_views": 0, "threads": train.auto_threads()}
+    return {**presets.CPU_SMALL, "progress": False, "monitor_views": 0, "threads": runtime.auto_threads()}
 
 
 @pytest.fixture(scope="module")

@@ -13,11 +13,11 @@ import torch
 from datasets import make_dataset  # tests/datasets.py
 
 from citygeo.errors import CityGeoError
-from learn import evaluate, train
+from learn import evaluate, runtime, train
 from learn.train import TrainConfig
 
 # one thread count for the whole module (it changes float sums): runs compared bit for bit must share it
-THREADS = train.auto_threads()
+THREADS = runtime.auto_threads()
 FAST = {"epochs": 3, "batch_size": 32, "lr": 3e-3, "progress": False, "monitor_views": 64, "arch": "resnet18-w0.25",
         "threads": THREADS}
 METRIC_KEYS = ("task", "split", "n", "1nn", "3nn", "D<1_2d", "D<3_2d", "D<1_4d", "D<3_4d", "xy_err_mean_m",
@@ -93,7 +93,7 @@ def test_resume_equals_uninterrupted(run_a, dataset, tmp_path):
 
 
 def test_threads_resolved_recorded_and_kept_on_resume(dataset, tmp_path):
-    assert 1 <= train.auto_threads() <= train.cpu_cores()
+    assert 1 <= runtime.auto_threads() <= runtime.cpu_cores()
     kw = {**FAST, "threads": None, "epochs": 2, "input": "edges", "image_size": "32x24", "monitor_views": 0}
     d = tmp_path / "t"
     train.main(cfg(dataset, d, **{**kw, "threads": 1}, stop_after=1))
@@ -101,7 +101,7 @@ def test_threads_resolved_recorded_and_kept_on_resume(dataset, tmp_path):
     train.main(cfg(dataset, d, **kw, resume=True))  # no --threads: the run's own count, whatever the load
     assert json.loads((d / "config.json").read_text())["threads"] == 1
     fresh = train.main(cfg(dataset, tmp_path / "f", **{**kw, "epochs": 1}))
-    assert 1 <= json.loads((fresh.run_dir / "config.json").read_text())["threads"] <= train.cpu_cores()
+    assert 1 <= json.loads((fresh.run_dir / "config.json").read_text())["threads"] <= runtime.cpu_cores()
 
 
 def test_eval_task_a_and_c_of_one_run(run_a):
@@ -215,14 +215,14 @@ def test_cli_is_import_light_and_runs(dataset, tmp_path):
     code = "import sys, learn.cli; assert 'torch' not in sys.modules, 'torch imported'"
     subprocess.run([sys.executable, "-c", code], check=True)
     run_dir = tmp_path / "cli"
-    p = subprocess.run([sys.executable, "-m", "learn.train", str(dataset), "-o", str(run_dir), "--input", "edges",
+    p = subprocess.run([sys.executable, "-m", "learn", str(dataset), "-o", str(run_dir), "--input", "edges",
                         "--epochs", "1", "--arch", "resnet18-w0.25", "--no-progress", "--monitor-views", "16",
                         "--device", "cpu", "--eval"], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     assert "1/1 epochs" in p.stdout and "1nn" in p.stdout
     assert json.loads((run_dir / "metrics.json").read_text())["task"] == "A"
     # citygeo eval --split test on a task-A run: task C figures, in metrics.json and metrics_test.json
-    p = subprocess.run([sys.executable, "-m", "citygeo.cli", "eval", str(run_dir), "--split", "test", "--json",
+    p = subprocess.run([sys.executable, "-m", "pipeline.cli", "eval", str(run_dir), "--split", "test", "--json",
                         "--device", "cpu"], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     m = json.loads((run_dir / "metrics.json").read_text())
@@ -231,11 +231,11 @@ def test_cli_is_import_light_and_runs(dataset, tmp_path):
     assert json.loads((run_dir / "metrics_test.json").read_text()) == m
     assert json.loads((run_dir / "metrics_train.json").read_text())["task"] == "A"
     assert set(PRED_COLS) <= set(pd.read_parquet(run_dir / "predictions.parquet").columns)
-    p = subprocess.run([sys.executable, "-m", "citygeo.cli", "map", str(run_dir), "-o", str(tmp_path / "m.png"),
+    p = subprocess.run([sys.executable, "-m", "pipeline.cli", "map", str(run_dir), "-o", str(tmp_path / "m.png"),
                         "--device", "cpu"], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     assert (tmp_path / "m.png").stat().st_size > 10_000
-    p = subprocess.run([sys.executable, "-m", "citygeo.cli", "eval", str(tmp_path / "nope")],
+    p = subprocess.run([sys.executable, "-m", "pipeline.cli", "eval", str(tmp_path / "nope")],
                        capture_output=True, text=True)
     assert p.returncode == 2 and "not a training run" in p.stderr and "Traceback" not in p.stderr
     p = subprocess.run([sys.executable, "-m", "learn.train", str(dataset), "-o", str(tmp_path / "x"),
@@ -244,12 +244,12 @@ def test_cli_is_import_light_and_runs(dataset, tmp_path):
 
 
 def test_presets_are_valid_settings():
-    from learn import presets
+    from learn import training_presets as presets
 
-    for name in presets.PRESETS:
-        p = presets.preset(name)
+    for name in presets.TRAINING_PRESETS:
+        p = presets.training_preset(name)
         TrainConfig.from_dict({**p, "dataset": "d", "run_dir": "r"})  # every key a training setting
         p["epochs"] = -1
-        assert presets.preset(name)["epochs"] > 0  # a copy
+        assert presets.training_preset(name)["epochs"] > 0  # a copy
     with pytest.raises(CityGeoError, match="unknown training preset"):
-        presets.preset("gpu-huge")
+        presets.training_preset("gpu-huge")

@@ -15,8 +15,8 @@ import pandas as pd
 import pytest
 from bundles import ROOT, berlin_bundle, make_bundle, poses_frame, street_mesh
 
-from citygeo.cli import main as cli
 from citygeo.errors import CityGeoError
+from pipeline.cli import main as cli
 from render import lean as L
 from render.run import STATE_DIR, main
 from render.store import CHANNELS, ChunkWriter, create_arrays, open_dataset

@@ -8,9 +8,9 @@ import json
 
 import pytest
 
-from citygeo import study
-from citygeo.cli import main as cli
 from citygeo.errors import CityGeoError
+from pipeline import study
+from pipeline.cli import main as cli
 
 TINY = """
 name = "tiny"
@@ -119,7 +119,7 @@ def test_shipped_configs_parse(name):
 
 
 def test_table1_averages_the_aois_of_a_group():
-    from citygeo import report
+    from pipeline import report
 
     def metrics(a1, c1):
         return {"1nn": a1, "3nn": a1, "D<1_2d": c1, "D<3_2d": c1, "D<1_4d": c1, "D<3_4d": c1,

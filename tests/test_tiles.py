@@ -10,10 +10,10 @@ import pytest
 from citygeo import tiles as tiles_mod
 from citygeo.aoi import build_aoi
 from citygeo.bundle import read_bundle
-from citygeo.cli import main as cli
 from citygeo.crs import to_wgs84
 from citygeo.errors import CityGeoError
 from citygeo.tiles import TileGrid, make_tiles, read_tiles
+from pipeline.cli import main as cli
 
 BBOX = (391450.0, 5817830.0, 391530.0, 5817870.0)  # 2 x 1 tiles of 40 m in Kreuzberg
 GRID = {"preset": "demo", "yaw_step": 90.0, "pitch": (0.0,), "margin": 80.0}

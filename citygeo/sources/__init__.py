@@ -12,18 +12,26 @@ footprints         ``.geojson``, ``.gpkg``, ``.parquet``,      :mod:`citygeo.sou
                    ``.shp``                                    + extrusion
 =================  ==========================================  =========================================
 
-OSM and footprint files are extruded to LoD1 on the fly (:mod:`citygeo.extrude`); ``citygeo extrude``
-writes the same result to a CityJSON file once, to be reused.
+OSM and footprint files are read to footprints here (:func:`read_footprint_file`) and extruded to LoD1 on the
+fly by :func:`citygeo.load.load_city` (:mod:`citygeo.extrude`); ``citygeo extrude`` writes the same result to a
+CityJSON file once, to be reused. :func:`citygeo.load.load_city` is the one entry point for any file.
+
+A new 3D format: a module here with ``load_<format>(path, crs=None) -> City`` (build the city with
+:class:`citygeo.city.CityBuilder`), its suffixes in :func:`detect_format`, its branch in
+:func:`citygeo.load.load_city`; a streaming reader for :mod:`citygeo.tiles` implements
+:class:`citygeo.sources.stream.PolygonSink`'s producer side (see that module).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from pyproj import CRS
 
-from citygeo.city import City
 from citygeo.errors import SourceError
+from citygeo.sources.footprints import read_footprints
+from citygeo.sources.osm import read_osm_buildings
 
 FOOTPRINT_SUFFIXES = (".geojson", ".gpkg", ".parquet", ".geoparquet", ".shp", ".fgb")
 
@@ -53,32 +61,13 @@ def is_footprint_source(path: str | Path) -> bool:
     return detect_format(path) in ("osm", "footprints")
 
 
-def load_city(path: str | Path, crs: str | CRS | None = None) -> City:
-    """Load any supported file; OSM and footprint files are extruded (to ``crs``, default local UTM)."""
-    path = Path(path)
-    if not path.is_file():
-        raise SourceError(path, "no such file")
+def read_footprint_file(path: str | Path, crs: str | CRS | None = None) -> Any:
+    """The buildings of an OSM or footprint file as a GeoDataFrame (the one dispatcher over 2D formats);
+    ``crs``: the footprint file's CRS where it declares none. A 3D city model is refused: it needs no extrusion."""
     fmt = detect_format(path)
-    if fmt == "citygml":
-        from citygeo.sources.citygml import load_citygml
-
-        return load_citygml(path, crs=crs)
-    if fmt == "cityjson":
-        from citygeo.sources.cityjson import load_cityjson
-
-        return load_cityjson(path, crs=crs)
-    if fmt == "obj":
-        from citygeo.sources.obj import load_obj
-
-        return load_obj(path, crs=crs)
-    from citygeo.extrude import extrude
-
     if fmt == "osm":
-        from citygeo.sources.osm import read_osm_buildings
-
-        gdf = read_osm_buildings(path)
-    else:
-        from citygeo.sources.footprints import read_footprints
-
-        gdf = read_footprints(path)
-    return extrude(gdf, crs=crs, source_path=str(path))
+        return read_osm_buildings(path)
+    if fmt == "footprints":
+        return read_footprints(path) if crs is None else read_footprints(path, crs=crs)
+    raise SourceError(path, "a 3D city model, not footprints: citygeo extrude reads OSM and footprint files "
+                            "(.osm, .osm.pbf, .geojson, .gpkg, .parquet); give this file to citygeo aoi directly")

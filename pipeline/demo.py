@@ -3,7 +3,7 @@
 AOI -> render -> one training with true poses (evaluated on the training views: task A, and on the
 mid-point views: task C, as the paper does) and one with shuffled poses (task B) -> evaluation ->
 ``DIR/report.md`` with Table 1's columns, the contact sheet, the sampling map, the distinctiveness maps
-and the learning curves. It runs on :func:`citygeo.study.run_study`, so a rerun reuses finished stages.
+and the learning curves. It runs on :func:`pipeline.study.run_study`, so a rerun reuses finished stages.
 
 ``--preset demo`` (default, CPU): the paper's dense angular grid (yaw 5°, pitch 0-15° step 3°) on a
 60x60 m AOI at step 10 m, 80x60 images, a 0.7 M-parameter ResNet-18 at quarter width; about 10 minutes
@@ -20,14 +20,23 @@ import time
 from pathlib import Path
 from typing import Any
 
+from citygeo.cliargs import add_output_argument, add_quiet_argument
 from citygeo.errors import CityGeoError
+from citygeo.io import write_json
+from citygeo.plots import sampling_map
+from citygeo.settings import parse_range
+from learn.evaluate import make_map
+from pipeline import report, study
+from pipeline.study import AOISpec, GridSpecEntry, StudyConfig, train_preset
+from render.camera import parse_image_size_px
+from render.sheet import contact_sheet
 
 SAMPLE = Path(__file__).resolve().parent / "samples" / "berlin_lod2_3910_5817.gml.gz"
 SAMPLE_CENTER_XY = (391490.0, 5817850.0)  # EPSG:25833: a square in Kreuzberg with streets around it
 TILE_CENTER_XY = SAMPLE_CENTER_XY  # the sample is a 985 x 334 m strip: 400x400 m overhangs it
 FIGURES = "figures"
 
-PRESETS: dict[str, dict[str, Any]] = {
+DEMO_PRESETS: dict[str, dict[str, Any]] = {
     "demo": {"size": (60.0, 60.0), "center_xy": SAMPLE_CENTER_XY, "step": 10.0, "yaw_step": 5.0,
              "pitch": (0.0, 3.0, 6.0, 9.0, 12.0, 15.0), "render_size": (80, 60), "train": "cpu", "epochs": 16},
     "paper": {"size": (400.0, 400.0), "center_xy": TILE_CENTER_XY, "step": 20.0, "yaw_step": 5.0,
@@ -36,13 +45,13 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def add_demo_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("-o", "--output", default="demo", help="demo folder (default: demo); a rerun reuses its stages")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="demo",
+    add_output_argument(p, "demo folder; a rerun reuses its stages", default=Path("demo"))
+    p.add_argument("--preset", choices=sorted(DEMO_PRESETS), default="demo",
                    help="demo: reduced area and network for a CPU, ~10 min on 2 cores (default); paper: "
                         "400x400 m, step 20, 160x120, ResNet-50 (for a GPU)")
     p.add_argument("--device", default="auto", help="training device: auto (CUDA when available), cpu, cuda")
     p.add_argument("--epochs", type=int, default=None, help="training epochs (default: the preset's)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_quiet_argument(p)
     # hidden overrides (tests, quick looks)
     for flag in ("--aoi-size", "--step", "--yaw-step"):
         p.add_argument(flag, type=float, default=None, help=argparse.SUPPRESS)
@@ -56,18 +65,15 @@ def demo_config(preset: str = "demo", *, device: str = "auto", epochs: int | Non
                 pitch: tuple[float, ...] | None = None, render_size: tuple[int, int] | None = None,
                 train: dict[str, Any] | None = None) -> Any:
     """The demo as a one-dataset study config."""
-    from citygeo.study import AOISpec, GridSpecEntry, StudyConfig, train_preset
-
-    if preset not in PRESETS:
-        raise CityGeoError(f"unknown demo preset {preset!r}; use {' or '.join(PRESETS)}")
-    pre = PRESETS[preset]
+    if preset not in DEMO_PRESETS:
+        raise CityGeoError(f"unknown demo preset {preset!r}; use {' or '.join(DEMO_PRESETS)}")
+    pre = DEMO_PRESETS[preset]
     size = (aoi_size, aoi_size) if aoi_size else pre["size"]
     tr = {**train_preset(pre["train"]), "epochs": epochs or pre["epochs"], "device": device}
     rs = render_size or pre["render_size"]
     if tr.get("image_size"):  # never train above the rendered size
-        from render.camera import parse_size
 
-        w, h = parse_size(str(tr["image_size"]))
+        w, h = parse_image_size_px(str(tr["image_size"]))
         if w > rs[0] or h > rs[1]:
             tr["image_size"] = None
     tr.update(train or {})
@@ -82,8 +88,6 @@ def demo_config(preset: str = "demo", *, device: str = "auto", epochs: int | Non
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    from citygeo.settings import parse_range
-
     train: dict[str, Any] = {}
     for kv in args.train_option:
         k, sep, v = kv.partition("=")
@@ -95,9 +99,7 @@ def run_demo(args: argparse.Namespace) -> int:
             train[k] = v
     rs = None
     if args.render_size:
-        from render.camera import parse_size
-
-        rs = parse_size(args.render_size)
+        rs = parse_image_size_px(args.render_size)
     cfg = demo_config(args.preset, device=args.device, epochs=args.epochs, aoi_size=args.aoi_size, step=args.step,
                       yaw_step=args.yaw_step, pitch=parse_range(args.pitch) if args.pitch else None,
                       render_size=rs, train=train)
@@ -108,8 +110,6 @@ def run_demo(args: argparse.Namespace) -> int:
 
 def run(cfg: Any, out: str | Path, *, preset: str = "demo", progress: bool = True) -> Path:
     """Run the demo study in ``out`` and write ``out/report.md``; returns its path."""
-    from citygeo import report, study
-
     t0 = time.perf_counter()
     load0 = _load()
     out = Path(out)
@@ -134,10 +134,6 @@ def run(cfg: Any, out: str | Path, *, preset: str = "demo", progress: bool = Tru
 def figures(res: Any, fig_dir: Path, log: Any) -> dict[str, Path]:
     """The report's figures (each redrawn only when missing or older than what it shows)."""
     import pandas as pd
-
-    from citygeo.plots import sampling_map
-    from learn.evaluate import make_map
-    from render.sheet import contact_sheet
 
     fig_dir.mkdir(parents=True, exist_ok=True)
     ds = res.datasets[0]
@@ -181,8 +177,6 @@ def _load() -> float | None:
 def _timings(out: Path, stages: list[dict[str, Any]], seconds: float, load: dict[str, Any],
              failed: str | None = None) -> dict[str, Any]:
     """Append this call's stage times to ``timings.json`` (every call's, failed ones too); return them all."""
-    from citygeo.bundle import write_json
-
     path = out / "timings.json"
     doc = json.loads(path.read_text()) if path.is_file() else {"calls": []}
     if not out.is_dir():

@@ -32,16 +32,29 @@ from typing import Any
 
 import numpy as np
 
+from citygeo.aoi import aoi_from_city, load_sources
 from citygeo.errors import CityGeoError
+from citygeo.io import save_figure, sha256, write_json, write_text
+from citygeo.settings import GridSpec
+from learn import data as D
+from learn import evaluate, train
+from learn.data import select_views
+from learn.evaluate import load_model
+from learn.inference import predict
+from learn.labels import LabelCodec
+from learn.metrics import Grid, NearestGridPose, per_view, summarize
+from learn.retrieval import interpolate
+from learn.runs import read_config, read_history, run_finished
+from learn.runtime import resolve_device
+from learn.training_presets import training_preset
+from render.run import main as render
+from render.store import open_dataset
 
 MODELS = ("osm", "lod2")
 MODEL_NAMES = {"osm": "LoD1 (OSM, extruded)", "lod2": "LoD2 (CityGML)"}
 KEY_COLS = ["split", "ix", "iy", "iyaw", "ipitch"]
 POSE_COLS = ("x", "y", "yaw_deg", "pitch_deg")
-TRAIN_DEFAULTS: dict[str, Any] = {
-    "task": "A", "arch": "resnet18-w0.25", "input": "edges+faces", "epochs": 12, "batch_size": 32, "lr": 3e-3,
-    "orientation": "circle", "orientation_weight": 3.0, "progress": False, "device": "auto"}
-"""The CPU settings of the real-data tests (small AOIs: the continuous orientation target, weighted up)."""
+TRAIN_DEFAULTS: dict[str, Any] = training_preset("cpu-experiments")
 SHOWN = ("1nn", "3nn", "D<1_2d", "D<3_2d", "D<1_4d", "D<3_4d", "xy_err_median_m", "yaw_err_median_deg")
 
 
@@ -54,18 +67,9 @@ def _settings(train_settings: dict[str, Any] | None) -> dict[str, Any]:
     return s
 
 
-def _finished(run_dir: Path, epochs: int) -> bool:
-    hist = run_dir / "metrics.jsonl"
-    if not (run_dir / "last.pt").is_file() or not hist.is_file():
-        return False
-    return sum(1 for line in hist.read_text().splitlines() if line.strip()) >= epochs
-
-
 def train_run(dataset: str | Path, run_dir: str | Path, settings: dict[str, Any], init: str | Path | None = None
               ) -> Path:
     """Train ``run_dir`` on ``dataset`` unless it is finished already (an unfinished one is resumed)."""
-    from learn import train
-
     run_dir = Path(run_dir)
     cfg_path = run_dir / "config.json"
     if cfg_path.is_file():  # a run made with other settings is never reused (nor resumed: train refuses)
@@ -77,7 +81,7 @@ def train_run(dataset: str | Path, run_dir: str | Path, settings: dict[str, Any]
         if differ:
             raise CityGeoError(f"{run_dir}: holds a run with other settings ({', '.join(differ)}); "
                                "choose another output folder")
-    if not _finished(run_dir, int(settings["epochs"])):
+    if not run_finished(run_dir, int(settings["epochs"])):
         cfg = {**settings, "dataset": str(dataset), "run_dir": str(run_dir), "resume": True}
         if init is not None:
             cfg["init"] = str(init)
@@ -88,12 +92,6 @@ def train_run(dataset: str | Path, run_dir: str | Path, settings: dict[str, Any]
 def predict_views(run_dir: str | Path, dataset: str | Path, views: np.ndarray, device: str = "auto"
                   ) -> dict[str, np.ndarray]:
     """The run's predicted poses for store rows ``views`` of any dataset with the run's input channels."""
-    from learn import data as D
-    from learn.evaluate import load_model, read_config
-    from learn.labels import LabelCodec
-    from learn.train import predict, resolve_device
-    from render.store import open_dataset
-
     cfg = read_config(Path(run_dir))
     dev = resolve_device(device)
     ds = open_dataset(dataset)
@@ -124,8 +122,6 @@ def _common_buildings(a: Any, b: Any, min_overlap: float) -> tuple[np.ndarray, n
 
 def _aoi_settings(center_xy: tuple[float, float], size: tuple[float, float], grid: Any, margin: float,
                   common: bool, min_overlap: float, sources: dict[str, list[Path]]) -> dict[str, Any]:
-    from citygeo.aoi import sha256
-
     return {"center_xy": [float(v) for v in center_xy], "size": [float(v) for v in size], "grid": grid.as_dict(),
             "margin": float(margin), "common_buildings": bool(common), "min_overlap": float(min_overlap),
             "sources": {m: [sha256(p) for p in ps] for m, ps in sources.items()}}
@@ -135,8 +131,6 @@ def _build_aois(sources: dict[str, list[Path]], out: Path, center_xy: tuple[floa
                 size: tuple[float, float], grid: Any, margin: float, crs: str, common: bool, min_overlap: float,
                 preset: str) -> dict[str, dict[str, Any]]:
     """The two AOI bundles ``out/aoi_<model>`` (reused; an error when they were built with other settings)."""
-    from citygeo.aoi import aoi_from_city, load_sources, sha256
-
     want = _aoi_settings(center_xy, size, grid, margin, common, min_overlap, sources)
     metas: dict[str, dict[str, Any]] = {}
     for m in MODELS:
@@ -198,13 +192,6 @@ def lod_swap(osm_paths: list[str | Path], citygml_paths: list[str | Path], out_d
     Returns ``{"table": {train_model: {test_model: {"A": metrics, "C": metrics}}}, "models": {...},
     "common": {"train": n, "test": n}, ...}`` with models ``osm`` and ``lod2``.
     """
-    from citygeo.bundle import write_json
-    from citygeo.report import write_text
-    from citygeo.settings import GridSpec
-    from learn.metrics import Grid, NearestGridPose, per_view, summarize
-    from render.run import main as render
-    from render.store import open_dataset
-
     t0 = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -298,18 +285,13 @@ def pair_sheet(datasets: dict[str, Any], common: Any, out: Path, n: int = 6, see
                 ax.set_ylabel(f"yaw {row['yaw_deg']:.0f}\N{DEGREE SIGN} pitch {row['pitch_deg']:.0f}\N{DEGREE SIGN}\n"
                               f"cell {int(row['ix'])},{int(row['iy'])}", fontsize=7)
     fig.suptitle("same poses, both city models (edges black, faces grey)", fontsize=8)
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp, dpi=110)
+    save_figure(fig, out, dpi=110)
     plt.close(fig)
-    tmp.replace(out)
     return out
 
 
 def _constant_baseline(common: Any, grid: Any, matcher: Any) -> dict[str, Any]:
     """Task A / C figures of answering the mean common training pose (circular mean of yaw) everywhere."""
-    from learn.metrics import per_view, summarize
-    from learn.retrieval import interpolate
-
     tr = common[common["split"] == "train"]
     poses = {c: tr[c].to_numpy(np.float64) for c in POSE_COLS}
     mean = interpolate(poses, np.ones((1, len(tr))), np.arange(len(tr))[None])
@@ -361,11 +343,6 @@ def lod_swap_markdown(result: dict[str, Any]) -> str:
 
 # -- transfer -------------------------------------------------------------------------------------------
 
-def _history(run_dir: Path) -> list[dict[str, Any]]:
-    path = run_dir / "metrics.jsonl"
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
-
-
 CURVE_METRICS = {"fit_1nn": "1nn, training views (A)", "test_D<1_2d": "D<1 2D, mid-points (C)",
                  "test_D<3_2d": "D<3 2D, mid-points (C)"}
 
@@ -406,10 +383,8 @@ def transfer_plot(histories: dict[str, list[dict[str, Any]]], out: Path, title: 
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     out = Path(out)
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp)
+    save_figure(fig, out)
     plt.close(fig)
-    tmp.replace(out)
     return out
 
 
@@ -420,10 +395,6 @@ def _short(path: Path) -> str:
 
 def _final(run_dir: Path, dataset: Path) -> dict[str, Any]:
     """Task A and (when the dataset has mid-point views) task C figures of a run on its dataset."""
-    from learn import evaluate
-    from learn.data import select_views
-    from render.store import open_dataset
-
     out = {"A": evaluate.main(run_dir, dataset=dataset, split="train")}
     if len(select_views(open_dataset(dataset), "test")):
         out["C"] = evaluate.main(run_dir, dataset=dataset, split="test")
@@ -438,9 +409,6 @@ def transfer(source_dataset: str | Path | None, target_dataset: str | Path, out_
     ``source_run`` (a finished run folder) is used as it is; otherwise a run is trained on
     ``source_dataset`` into ``out_dir/source``. Writes ``transfer.png``, ``transfer.json``, ``transfer.md``.
     """
-    from citygeo.bundle import write_json
-    from citygeo.report import write_text
-
     t0 = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -456,7 +424,7 @@ def transfer(source_dataset: str | Path | None, target_dataset: str | Path, out_
     target = Path(target_dataset)
     runs = {"scratch": train_run(target, out / "scratch", settings),
             "init": train_run(target, out / "init", settings, init=source)}
-    histories = {name: _history(r) for name, r in runs.items()}
+    histories = {name: read_history(r) for name, r in runs.items()}
     src_cfg = json.loads((source / "config.json").read_text())
     plot = transfer_plot(histories, out / "transfer.png",
                          title=f"transfer to {_short(target)}: {settings['arch']}, {settings['input']}, "

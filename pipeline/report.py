@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import csv
 import io
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from citygeo.io import read_json, write_text
+from learn import retrieval
 
 TABLE1 = [("B 1nn", "B", "1nn"), ("A 1nn", "A", "1nn"), ("A 3nn", "A", "3nn"), ("C 2D D<1", "C", "D<1_2d"),
           ("C 2D D<3", "C", "D<3_2d"), ("C 4D D<1", "C", "D<1_4d"), ("C 4D D<3", "C", "D<3_4d")]
@@ -130,27 +131,11 @@ def csv_text(entries: list[dict[str, Any]], valid: dict[str, dict[str, int]] | N
     return buf.getvalue()
 
 
-def write_text(path: Path, text: str) -> None:
-    """Write a text file atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 # -- the beyond-paper sections -----------------------------------------------------------------------------
 
 def retrieval_markdown(res: dict[str, Any]) -> str:
     if res.get("error"):
         return f"*Not run: {res['error']}.*\n"
-    from learn.retrieval import retrieval_markdown as table
 
     parts = [f"\"Store all images and search\": nearest-neighbour retrieval over compact descriptors of the "
              f"{res['input']} lean images, answering the nearest database pose or a pose interpolated from the "
@@ -158,7 +143,7 @@ def retrieval_markdown(res: dict[str, Any]) -> str:
              "4), beside the CNN regressor trained on the same views.\n"]
     for r in res["rows"]:
         parts.append(f"### {r['dataset']}: task {r['task']}, descriptor `{r['descriptor']}`\n")
-        parts.append(table(r["metrics"], r.get("regressor")))
+        parts.append(retrieval.retrieval_markdown(r["metrics"], r.get("regressor")))
     return "\n".join(parts) + "\n"
 
 
@@ -196,7 +181,7 @@ def extras_markdown(extras: dict[str, Any]) -> str:
 # -- the study's results.md --------------------------------------------------------------------------------
 
 def write_study(result: Any) -> None:
-    """``results.md`` and ``results.csv`` of a study (``citygeo.study.StudyResult``)."""
+    """``results.md`` and ``results.csv`` of a study (``pipeline.study.StudyResult``)."""
     root = Path(result.root)
     cfg = result.config
     entries = aggregate(result.rows)
@@ -253,7 +238,7 @@ def demo_markdown(res: Any, figs: dict[str, Path], timings: dict[str, Any], pres
     a = ds.aoi
     row = res.rows[0]
     m_a = row.get("A") or {}
-    run_cfg = _read_json(Path(row["runs"]["true"]) / "config.json")
+    run_cfg = (read_json(Path(row["runs"]["true"]) / "config.json", missing_ok=True) or {})
     g = a["grid"]
     pitches = ", ".join(f"{p:g}" for p in g["pitch"])
     render = ds.render
@@ -355,12 +340,3 @@ def time_markdown(calls: list[dict[str, Any]]) -> list[str]:
 def _busy(load: dict[str, Any]) -> bool:
     peak = max((v for v in (load.get("start"), load.get("end")) if v is not None), default=0.0)
     return bool(load.get("cores")) and peak > load["cores"]
-
-
-def _read_json(path: Path) -> dict[str, Any]:
-    import json
-
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return {}

@@ -1,26 +1,28 @@
-"""``citygeo study CONFIG.toml -o DIR``: run an experiment grid (see :mod:`citygeo.study`)."""
+"""``citygeo study CONFIG.toml -o DIR``: run an experiment grid (see :mod:`pipeline.study`)."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+from citygeo.cliargs import add_output_argument, add_quiet_argument
+from citygeo.errors import CityGeoError
+from pipeline import study
 
 
 def add_study_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("config", help="study config (TOML), e.g. configs/cpu_table1.toml")
-    p.add_argument("-o", "--output", required=True, help="study folder; a rerun reuses what it holds")
+    p.add_argument("config", type=Path, help="study config (TOML), e.g. configs/cpu_table1.toml")
+    add_output_argument(p, "study folder; a rerun reuses what it holds")
     p.add_argument("--source", action="append", default=[], metavar="NAME=PATH",
                    help="use these files for the config's source NAME (repeat for several files; a * pattern "
                         "is expanded), e.g. --source berlin=tiles/LoD2_33_391_5817_1_BE.gml")
     p.add_argument("--device", default=None, help="training device: auto, cpu, cuda (default: the config's)")
     p.add_argument("--epochs", type=int, default=None, help="override the config's training epochs")
     p.add_argument("--dry-run", action="store_true", help="list the datasets and cells, run nothing")
-    p.add_argument("--quiet", action="store_true", help="no progress bars, no stage lines")
+    add_quiet_argument(p)
 
 
 def run_study(args: argparse.Namespace) -> int:
-    from citygeo import study
-    from citygeo.errors import CityGeoError
-
     sources: dict[str, list[str]] = {}
     for kv in args.source:
         name, sep, path = kv.partition("=")

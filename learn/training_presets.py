@@ -1,4 +1,9 @@
-"""Named training settings for CPU-sized runs of the study (``train.main({**CPU_SMALL, "dataset": ..., ...})``).
+"""Training presets: the one owner of named training settings (``cpu``, ``gpu``/``paper``, ``cpu-small``,
+``cpu-demo``); a study config's ``train.preset`` and ``citygeo train --preset`` name one of them
+(``train.main({**CPU_SMALL, "dataset": ..., ...})``).
+
+``CPU_TRAIN`` is the demo's CPU setting (measured with it: see the demo's report); ``GPU_TRAIN`` is the
+paper's network for a GPU.
 
 ``CPU_SMALL`` was tuned on the embedded Berlin sample (Kreuzberg tile): a 30 x 30 m AOI centred on
 (391490, 5817850) EPSG:25833, AOI preset ``demo`` (step 10 m, yaw every 5 degrees) with pitch 0, 3, 6,
@@ -40,6 +45,15 @@ from __future__ import annotations
 
 from typing import Any
 
+from citygeo.errors import CityGeoError
+
+CPU_TRAIN: dict[str, Any] = {"arch": "resnet18-w0.25", "orientation": "circle", "orientation_weight": 3.0,
+                             "batch_size": 32, "lr": 3e-3, "schedule": "onecycle", "epochs": 16,
+                             "image_size": "80x60"}
+GPU_TRAIN: dict[str, Any] = {"arch": "resnet50", "orientation": "quaternion", "orientation_weight": 1.0,
+                             "batch_size": 64, "lr": 2e-3, "schedule": "onecycle", "epochs": 40,
+                             "image_size": None}
+
 # the continuous orientation target, weighted 3x: a 10 m step in a 30-60 m AOI is a far larger label
 # change (0.17-0.33) than a 5 degree yaw step (0.087) or a 3 degree pitch step (0.052); see learn.labels
 CPU_SMALL: dict[str, Any] = {"arch": "resnet18-w0.25", "input": "edges+faces", "epochs": 30, "batch_size": 32,
@@ -48,13 +62,19 @@ CPU_SMALL: dict[str, Any] = {"arch": "resnet18-w0.25", "input": "edges+faces", "
 
 CPU_DEMO: dict[str, Any] = {**CPU_SMALL, "epochs": 20}
 
-PRESETS = {"cpu-small": CPU_SMALL, "cpu-demo": CPU_DEMO}
+CPU_EXPERIMENTS: dict[str, Any] = {"task": "A", "arch": "resnet18-w0.25", "input": "edges+faces", "epochs": 12,
+                                   "batch_size": 32, "lr": 3e-3, "orientation": "circle", "orientation_weight": 3.0,
+                                   "progress": False, "device": "auto"}
+"""The CPU settings of :mod:`pipeline.experiments` and its real-data tests (small AOIs: the continuous orientation
+target, weighted up)."""
+
+TRAINING_PRESETS: dict[str, dict[str, Any]] = {"cpu": CPU_TRAIN, "gpu": GPU_TRAIN, "paper": GPU_TRAIN,
+                                               "cpu-small": CPU_SMALL, "cpu-demo": CPU_DEMO,
+                                               "cpu-experiments": CPU_EXPERIMENTS}
 
 
-def preset(name: str) -> dict[str, Any]:
-    """A copy of the named preset's settings."""
-    from citygeo.errors import CityGeoError
-
-    if name not in PRESETS:
-        raise CityGeoError(f"unknown training preset {name!r}; choose {', '.join(PRESETS)}")
-    return dict(PRESETS[name])
+def training_preset(name: str) -> dict[str, Any]:
+    """A copy of the named training preset's settings."""
+    if name not in TRAINING_PRESETS:
+        raise CityGeoError(f"unknown training preset {name!r}; use {', '.join(TRAINING_PRESETS)}")
+    return dict(TRAINING_PRESETS[name])

@@ -12,7 +12,7 @@ made it, so a changed setting makes a new folder and an unchanged one is reused:
     aois/<aoi>-<grid>-<hash>/        AOI bundles (citygeo.aoi)
     datasets/<aoi>-<grid>-<hash>/    rendered lean images (render.run)
     runs/<dataset>/<input>/<kind>-s<seed>-<hash>/   training runs (learn.train), with eval_<task>.json
-    results.md, results.csv          the tables (citygeo.report)
+    results.md, results.csv          the tables (pipeline.report)
 
 A stage whose output is complete is skipped (AOI: ``aoi.json`` written last and atomically; render:
 ``render.json`` with the same settings; training: all epochs in ``metrics.jsonl``; evaluation:
@@ -30,37 +30,24 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from citygeo.aoi import build_aoi
 from citygeo.errors import CityGeoError
-
-PACKAGE_DIR = Path(__file__).resolve().parent
-TASKS = ("A", "B", "C")
-INPUTS = ("edges", "faces", "depth", "edges+faces", "edges+faces+depth")
-
-# CPU training settings of the demo (measured with them: see the demo's report) and the paper's network
-# for a GPU. A study config may also name any preset of learn.presets (e.g. "cpu-small").
-CPU_TRAIN: dict[str, Any] = {"arch": "resnet18-w0.25", "orientation": "circle", "orientation_weight": 3.0,
-                             "batch_size": 32, "lr": 3e-3, "schedule": "onecycle", "epochs": 16,
-                             "image_size": "80x60"}
-GPU_TRAIN: dict[str, Any] = {"arch": "resnet50", "orientation": "quaternion", "orientation_weight": 1.0,
-                             "batch_size": 64, "lr": 2e-3, "schedule": "onecycle", "epochs": 40,
-                             "image_size": None}
+from citygeo.io import sha256, write_json
+from citygeo.settings import PACKAGE_DIR, parse_range
+from learn import retrieval
+from learn.data import INPUTS
+from learn.evaluate import main as evaluate
+from learn.runs import TASKS, run_finished
+from learn.train import main as train
+from learn.training_presets import training_preset
+from pipeline import experiments, report
+from render.run import main as render
 
 
 def train_preset(name: str) -> dict[str, Any]:
-    """Training settings by name: ``cpu`` (small ResNet, 80x60), ``gpu``/``paper`` (ResNet-50, 160x120), or
-    a preset of :mod:`learn.presets`."""
-    if name == "cpu":
-        return dict(CPU_TRAIN)
-    if name in ("gpu", "paper"):
-        return dict(GPU_TRAIN)
-    try:
-        from learn import presets
-    except ImportError:
-        presets = None
-    if presets is not None and name in presets.PRESETS:
-        return {k: v for k, v in presets.preset(name).items() if k != "input"}
-    known = ["cpu", "gpu"] + (sorted(presets.PRESETS) if presets is not None else [])
-    raise CityGeoError(f"unknown training preset {name!r}; use {', '.join(known)}")
+    """The study's training settings of a training preset (:mod:`learn.training_presets`; its ``input`` is the
+    config's business, so it is dropped)."""
+    return {k: v for k, v in training_preset(name).items() if k != "input"}
 
 
 # -- the config --------------------------------------------------------------------------------------------
@@ -128,8 +115,6 @@ def _pair(v: Any, what: str) -> tuple[float, float]:
 
 def _pitch(v: Any, what: str) -> tuple[float, ...]:
     if isinstance(v, str):
-        from citygeo.settings import parse_range
-
         return parse_range(v)
     try:
         return tuple(float(x) for x in v)
@@ -280,8 +265,6 @@ def _aoi_key(spec: AOISpec) -> dict[str, Any]:
 def ensure_aoi(cfg: StudyConfig, spec: AOISpec, grid: GridSpecEntry, root: Path, log: Log,
                plot: bool = True) -> tuple[Path, dict[str, Any]]:
     """The AOI bundle of ``spec`` on ``grid`` (built unless a complete one exists)."""
-    from citygeo.aoi import build_aoi, sha256
-
     sources = cfg.sources[spec.source]
     key = {"sources": [sha256(p) for p in sources], "aoi": _aoi_key(spec),
            "grid": asdict(grid) | {"name": None}, "options": cfg.aoi_options}
@@ -305,8 +288,6 @@ def ensure_aoi(cfg: StudyConfig, spec: AOISpec, grid: GridSpecEntry, root: Path,
 
 def ensure_dataset(cfg: StudyConfig, aoi_dir: Path, root: Path, log: Log, progress: bool = True) -> Path:
     """Render the AOI (render.run resumes an interrupted render and skips a finished one)."""
-    from render.run import main as render
-
     size = cfg.render.get("size")
     size = tuple(int(v) for v in _pair(size, "render size")) if size is not None else None
     opts = {"size": size, "fov_deg": cfg.render.get("fov"), "depth_far": float(cfg.render.get("depth_far", 500.0))}
@@ -336,18 +317,9 @@ def _has_cuda() -> bool:
         return False
 
 
-def run_finished(run_dir: Path, epochs: int) -> bool:
-    hist = run_dir / "metrics.jsonl"
-    if not ((run_dir / "last.pt").is_file() and hist.is_file()):
-        return False
-    return sum(1 for line in hist.read_text().splitlines() if line.strip()) >= epochs
-
-
 def ensure_run(dataset_dir: Path, run_dir: Path, settings: dict[str, Any], task: str, log: Log,
                progress: bool = True) -> Path:
     """Train (or finish) one run; ``task`` C trains on true poses (best epoch kept), B on shuffled ones."""
-    from learn.train import main as train
-
     t0 = time.perf_counter()
     epochs = int(settings.get("epochs", 20))
     if run_finished(run_dir, epochs):
@@ -367,9 +339,6 @@ def ensure_run(dataset_dir: Path, run_dir: Path, settings: dict[str, Any], task:
 def ensure_eval(run_dir: Path, task: str, log: Log, dataset_dir: Path | None = None) -> dict[str, Any]:
     """Evaluate a run for ``task`` (A: training views, last epoch; B: training views with the shuffled
     labels; C: mid-point views, best epoch); cached in ``eval_<task>.json`` of the run (one per dataset)."""
-    from citygeo.bundle import write_json
-    from learn.evaluate import main as evaluate
-
     tag = "" if dataset_dir is None else f"_{dataset_dir.name}"
     path = run_dir / f"eval_{task}{tag}.json"
     t0 = time.perf_counter()
@@ -412,8 +381,6 @@ def run_study(cfg: StudyConfig, root: str | Path, *, progress: bool = True, quie
     """Run every missing stage of the study in ``root``; write results.md / results.csv; return the results.
 
     ``log`` collects the stage times (also of a call that fails part-way)."""
-    from citygeo import report
-
     t_start = time.perf_counter()
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
@@ -497,11 +464,6 @@ def _retrieval(opts: dict[str, Any], root: Path, datasets: list[DatasetResult], 
                log: Log) -> dict[str, Any]:
     """Nearest-neighbour retrieval over lean-image descriptors (:mod:`learn.retrieval`), tasks A and C, beside
     the regressor trained on the same dataset and input."""
-    try:
-        from learn import retrieval
-    except ImportError:
-        log("retrieval baseline: learn.retrieval is not available in this installation; section skipped")
-        return {"error": "learn.retrieval not available"}
     inp = str(opts.get("input", rows[0]["input"] if rows else "edges+faces"))
     descriptors = list(opts.get("descriptors") or [opts.get("descriptor", "thumb")])
     k = int(opts.get("k", 4))
@@ -560,12 +522,7 @@ def _find_dataset(datasets: list[DatasetResult], name: str, what: str) -> Datase
 
 def _experiment(name: str, opts: dict[str, Any], cfg: StudyConfig, root: Path, datasets: list[DatasetResult],
                 rows: list[dict[str, Any]], settings: dict[str, Any], log: Log) -> dict[str, Any]:
-    """LoD1-OSM vs LoD2 swap and transfer learning, by :mod:`citygeo.experiments`."""
-    try:
-        from citygeo import experiments
-    except ImportError:
-        log(f"{name}: citygeo.experiments is not available in this installation; section skipped")
-        return {"error": "citygeo.experiments not available"}
+    """LoD1-OSM vs LoD2 swap and transfer learning, by :mod:`pipeline.experiments`."""
     t0 = time.perf_counter()
     inp = str(opts.pop("input", cfg.inputs[0]))
     st = {**settings, "input": inp, "seed": cfg.seeds[0], **dict(opts.pop("train", {}))}

@@ -1,0 +1,45 @@
+"""Argument helpers shared by every command's CLI module (the ``citygeo`` CLI convention).
+
+``-o/--output`` for what a command writes (older spellings such as ``--out`` kept as hidden aliases) and
+``-q/--quiet`` for no progress bars and no status lines (``--no-progress`` kept as a hidden alias).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+
+def add_output_argument(p: argparse.ArgumentParser, help: str, *, aliases: tuple[str, ...] = (), dest: str = "output",
+                        **kwargs: Any) -> None:
+    """``-o/--output PATH`` (required unless ``default`` or ``required=False`` is given); ``aliases`` are older
+    spellings, accepted but not shown in ``--help``."""
+    kwargs.setdefault("type", Path)
+    kwargs.setdefault("required", "default" not in kwargs)
+    required = kwargs.pop("required")
+    if aliases:  # an alias must be able to stand in for -o, so the requirement is checked after parsing
+        p.add_argument("-o", "--output", dest=dest, help=help + (" (required)" if required else ""), **kwargs)
+        for alias in aliases:
+            p.add_argument(alias, dest=dest, help=argparse.SUPPRESS, **{k: v for k, v in kwargs.items()
+                                                                         if k != "default"})
+        if required:
+            p.set_defaults(**{f"_required_{dest}": "-o/--output"})
+    else:
+        p.add_argument("-o", "--output", dest=dest, required=required, help=help, **kwargs)
+
+
+def check_required(args: argparse.Namespace, parser: argparse.ArgumentParser | None = None) -> None:
+    """The requirement :func:`add_output_argument` could not leave to argparse (an alias was given)."""
+    for key, flag in vars(args).items():
+        if key.startswith("_required_") and getattr(args, key.removeprefix("_required_"), None) is None:
+            msg = f"the following arguments are required: {flag}"
+            if parser is not None:
+                parser.error(msg)
+            raise SystemExit(msg)
+
+
+def add_quiet_argument(p: argparse.ArgumentParser) -> None:
+    """``-q/--quiet``: no progress bars, warnings only; ``--no-progress`` is its hidden older spelling."""
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars, no status lines (warnings only)")
+    p.add_argument("--no-progress", dest="quiet", action="store_true", help=argparse.SUPPRESS)

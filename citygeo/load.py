@@ -1,0 +1,35 @@
+"""``load_city``: any supported city-model file read into one :class:`citygeo.city.City`.
+
+3D formats (CityGML, CityJSON, OBJ) are read by their :mod:`citygeo.sources` module; OSM and footprint
+files are read by :func:`citygeo.sources.read_footprint_file` and extruded to LoD1 by :mod:`citygeo.extrude`.
+This sits above both, so neither imports the other's way round.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pyproj import CRS
+
+from citygeo.city import City
+from citygeo.errors import SourceError
+from citygeo.extrude import extrude
+from citygeo.sources import detect_format, read_footprint_file
+from citygeo.sources.citygml import load_citygml
+from citygeo.sources.cityjson import load_cityjson
+from citygeo.sources.obj import load_obj
+
+
+def load_city(path: str | Path, crs: str | CRS | None = None) -> City:
+    """Load any supported file; OSM and footprint files are extruded (to ``crs``, default local UTM)."""
+    path = Path(path)
+    if not path.is_file():
+        raise SourceError(path, "no such file")
+    fmt = detect_format(path)
+    if fmt == "citygml":
+        return load_citygml(path, crs=crs)
+    if fmt == "cityjson":
+        return load_cityjson(path, crs=crs)
+    if fmt == "obj":
+        return load_obj(path, crs=crs)
+    return extrude(read_footprint_file(path), crs=crs, source_path=str(path))

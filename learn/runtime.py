@@ -1,0 +1,90 @@
+"""Where and how fast learn runs: the device, torch's CPU threads, mixed precision, library versions.
+
+torch is imported inside the functions: ``citygeo --help`` and the CLI's argument parsing stay fast.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from typing import Any
+
+import numpy as np
+
+from citygeo.errors import CityGeoError
+
+
+def resolve_device(name: str) -> Any:
+    """``auto`` → cuda when available, else cpu; a clear error for CUDA where there is none."""
+    import torch
+
+    name = (name or "auto").lower()
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            build = f"torch {torch.__version__}" + (" is a CPU-only build" if torch.version.cuda is None
+                                                    else " finds no CUDA device")
+            raise CityGeoError(f"--device {name}: CUDA is not available here ({build}); use --device cpu or auto")
+        dev = torch.device(name)
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise CityGeoError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s)")
+        return dev
+    if name == "cpu":
+        return torch.device("cpu")
+    raise CityGeoError(f"unknown device {name!r}; use auto, cpu or cuda")
+
+
+def cpu_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def auto_threads(samples: int = 5) -> int:
+    """Torch CPU threads for a run: the cores not kept busy by other processes right now (at least 1).
+
+    On a shared machine torch's OpenMP threads thrash when there are more runnable threads than cores
+    (measured on 2 cores with other jobs running: 1 thread 190-420 images/s, 2 threads 7-105). The
+    count of runnable tasks is sampled from ``/proc/loadavg`` (instantaneous, unlike the load average);
+    where that is not readable, all cores.
+    """
+    cores = cpu_cores()
+    seen = []
+    for i in range(samples):
+        try:
+            with open("/proc/loadavg") as f:
+                seen.append(int(f.read().split()[3].split("/")[0]) - 1)  # minus this process
+        except (OSError, ValueError, IndexError):
+            return cores
+        if i + 1 < samples:
+            time.sleep(0.01)
+    return max(1, min(cores, cores - int(np.median(seen))))
+
+
+def set_threads(threads: int | None) -> None:
+    import torch
+
+    n = threads or cpu_cores()
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+
+
+def amp_dtype(setting: str, device: Any) -> Any:
+    import torch
+
+    if device.type != "cuda" or setting == "off":
+        return None
+    if setting == "auto":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return {"bf16": torch.bfloat16, "fp16": torch.float16}[setting]
+
+
+def versions() -> dict[str, str]:
+    """Versions recorded in a run's config.json."""
+    import torch
+
+    return {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
+            "platform": platform.platform()}

@@ -1,0 +1,128 @@
+"""The ``citygeo`` command line: the registry of every command, one per stage, over the layers' CLI modules.
+
+Each command's arguments and runner sit next to each other in its own package's CLI module
+(:mod:`citygeo.commands`, :mod:`render.cli`, :mod:`learn.cli`, :mod:`pipeline.demo`, :mod:`pipeline.study_cli`);
+this module lists them and imports only the module of the command being run. The stages keep torch, Mitsuba,
+Dr.Jit, zarr and matplotlib imports inside the functions that use them, so parsing any command stays fast.
+
+Conventions of every command: ``-o/--output`` for what it writes, ``-q/--quiet`` for no progress bars and no
+status lines, paths as :class:`pathlib.Path`, every option with a help text and its default shown. Status and
+progress lines go to the ``citygeo`` logger (stderr; ``-q``: warnings only); results go to stdout. A user's
+mistake ends in one ``citygeo: error: ...`` line and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+from importlib.metadata import PackageNotFoundError, version
+
+from citygeo.cliargs import check_required
+from citygeo.errors import CityGeoError
+
+# name: (CLI module, add-arguments function, run function, help). A command's module is imported only when
+# that command is parsed: its stages import pandas, geopandas, shapely at import time (about 1.5 s), which
+# ``citygeo --help`` and the other commands must not wait for.
+COMMANDS: dict[str, tuple[str, str, str, str]] = {
+    "info": ("citygeo.commands", "add_info_arguments", "run_info", "what a city model file holds"),
+    "extrude": ("citygeo.commands", "add_extrude_arguments", "run_extrude",
+                "extrude OSM or footprint files to a LoD1 CityJSON city"),
+    "aoi": ("citygeo.commands", "add_aoi_arguments", "run_aoi",
+            "build an AOI bundle (crop, pose grid, in-building mask) from city models"),
+    "tiles": ("citygeo.commands", "add_tiles_arguments", "run_tiles",
+              "split a large city model into AOI bundles on a regular grid"),
+    "render": ("render.cli", "add_render_arguments", "run_render", "render the lean images of an AOI"),
+    "render-merge": ("render.cli", "add_merge_arguments", "run_merge", "merge rendered shards into one dataset"),
+    "sheet": ("render.cli", "add_sheet_arguments", "run_sheet", "contact sheet of rendered views"),
+    "train": ("learn.cli", "add_train_arguments", "run_train", "train the pose-regression network"),
+    "eval": ("learn.cli", "add_eval_arguments", "run_eval", "evaluate a run: the paper's metrics"),
+    "map": ("learn.cli", "add_map_arguments", "run_map", "distinctiveness map of a run"),
+    "demo": ("pipeline.demo", "add_demo_arguments", "run_demo",
+             "the whole study on the embedded Berlin sample: AOI, render, train A/B/C, evaluate, report"),
+    "study": ("pipeline.study_cli", "add_study_arguments", "run_study",
+              "run an experiment grid from a TOML config and write the paper's tables"),
+}
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Defaults shown where they say something: not for flags, ``None`` or help that names its default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if action.default in (None, False, True, [], argparse.SUPPRESS) or "default" in text:
+            return text
+        return super()._get_help_string(action)
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; the arguments of ``command`` only (every command's when it is ``"*"``)."""
+    parser = argparse.ArgumentParser(prog="citygeo", formatter_class=HelpFormatter,
+                                     description="Camera geo-localization from city geometry alone: city models "
+                                                 "-> AOI -> lean images -> pose network -> study.")
+    parser.add_argument("--version", action="version", version=f"citygeo {_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, add, run, help_) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_, description=help_, formatter_class=HelpFormatter)
+        if command in (name, "*"):
+            mod = importlib.import_module(module)
+            getattr(mod, add)(p)
+            p.set_defaults(_run=getattr(mod, run))
+    return parser
+
+
+def _version() -> str:
+    try:
+        return version("citygeo")
+    except PackageNotFoundError:  # running from a source tree
+        return "dev"
+
+
+class _StderrHandler(logging.StreamHandler):
+    """A stream handler on whatever ``sys.stderr`` is when it writes (tests and tqdm swap it)."""
+
+    @property  # type: ignore[override]
+    def stream(self) -> object:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value: object) -> None:
+        pass
+
+
+def setup_logging(quiet: bool) -> None:
+    """The ``citygeo`` logger: status lines to stderr (INFO), warnings only with ``-q``."""
+    logger = logging.getLogger("citygeo")
+    if not any(getattr(h, "_citygeo", False) for h in logger.handlers):
+        handler = _StderrHandler()
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        handler._citygeo = True  # type: ignore[attr-defined]
+        logger.addHandler(handler)
+        logger.propagate = False
+    logger.setLevel(logging.WARNING if quiet else logging.INFO)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    parser = build_parser(next((a for a in argv if a in COMMANDS), None))
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    check_required(args, parser)
+    setup_logging(bool(getattr(args, "quiet", False)))
+    try:
+        return int(args._run(args) or 0)
+    except CityGeoError as exc:
+        print(f"citygeo: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("citygeo: interrupted; finished outputs are kept, unfinished ones were not written "
+              "as complete (rerun to resume)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
