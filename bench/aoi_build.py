@@ -17,8 +17,11 @@ from pathlib import Path
 import numpy as np
 import shapely
 
+from citygeo.settings import BERLIN_SAMPLE
+
 ROOT = Path(__file__).resolve().parents[1]
-SAMPLE = ROOT / "citygeo" / "samples" / "berlin_lod2_3910_5817.gml.gz"
+
+SAMPLE = BERLIN_SAMPLE
 
 
 def main() -> None:

@@ -35,7 +35,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-SAMPLE = ROOT / "citygeo" / "samples" / "berlin_lod2_3910_5817.gml.gz"
+from citygeo.settings import BERLIN_SAMPLE  # noqa: E402 - after the path insert
+
+SAMPLE = BERLIN_SAMPLE
 OUT = ROOT / "bench" / "out"
 
 

@@ -34,7 +34,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-SAMPLE = ROOT / "citygeo" / "samples" / "berlin_lod2_3910_5817.gml.gz"
+from citygeo.settings import BERLIN_SAMPLE  # noqa: E402 - after the path insert
+
+SAMPLE = BERLIN_SAMPLE
 EXTRA_DATA = Path(os.environ["CITYGEO_BENCH_DATA"]) if os.environ.get("CITYGEO_BENCH_DATA") else None
 OUT = ROOT / "bench" / "out"
 MODEL_EXT = (".gml", ".gml.gz", ".osm.pbf", ".city.json", ".city.json.gz", ".jsonl", ".obj", ".obj.gz")

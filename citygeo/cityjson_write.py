@@ -30,6 +30,9 @@ GLB
 :func:`write_glb`: the triangle mesh with per-face colours by surface class, in glTF's Y-up frame
 (x, z, -y) and shifted by ``offset`` (the centre of the model's x/y extent, stored in the mesh's
 ``extras``) so float32 positions keep millimetres.
+
+Size: one writer for CityJSON 2.0 and GLB, which share the facet-to-surface mapping; split, each half would
+import the other's helpers.
 """
 
 from __future__ import annotations

@@ -1,12 +1,15 @@
 """Argument helpers shared by every command's CLI module (the ``citygeo`` CLI convention).
 
 ``-o/--output`` for what a command writes (older spellings such as ``--out`` kept as hidden aliases) and
-``-q/--quiet`` for no progress bars and no status lines (``--no-progress`` kept as a hidden alias).
+``-q/--quiet`` for no progress bars and no status lines (``--no-progress`` kept as a hidden alias), and the
+``citygeo`` logger every stage writes its status lines to (:func:`setup_logging`: stderr, INFO; ``-q``: WARNING).
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -43,3 +46,26 @@ def add_quiet_argument(p: argparse.ArgumentParser) -> None:
     """``-q/--quiet``: no progress bars, warnings only; ``--no-progress`` is its hidden older spelling."""
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars, no status lines (warnings only)")
     p.add_argument("--no-progress", dest="quiet", action="store_true", help=argparse.SUPPRESS)
+
+
+class _StderrHandler(logging.StreamHandler):
+    """A stream handler on whatever ``sys.stderr`` is when it writes (tests and tqdm swap it)."""
+
+    @property  # type: ignore[override]
+    def stream(self) -> object:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value: object) -> None:
+        pass
+
+
+def setup_logging(quiet: bool) -> None:
+    """The ``citygeo`` logger: status lines to stderr (INFO), warnings only with ``-q``."""
+    logger = logging.getLogger("citygeo")
+    if not any(getattr(h, "_citygeo", False) for h in logger.handlers):
+        handler = _StderrHandler()
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        handler._citygeo = True  # type: ignore[attr-defined]
+        logger.addHandler(handler)
+    logger.setLevel(logging.WARNING if quiet else logging.INFO)

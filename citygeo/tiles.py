@@ -25,6 +25,8 @@ format's reader holds (2D footprints for OSM, the document for plain CityJSON).
 with the same inputs and settings skips the reading pass if it finished (``.spill/plan.json``) and every
 tile already built with these settings. Other settings in a folder with tiles raise an error unless
 ``overwrite``.
+
+Size: the spill, the router and the per-tile build are one streaming protocol over the spill files' format.
 """
 
 from __future__ import annotations
@@ -55,9 +57,8 @@ from citygeo.extrude import choose_crs, extrude
 from citygeo.io import read_json, sha256, write_json
 from citygeo.load import load_city
 from citygeo.settings import DEFAULT_MARGIN_M, GridSpec, grid_preset
-from citygeo.sources import cityjson as cj
 from citygeo.sources import detect_format, is_footprint_source, read_footprint_file
-from citygeo.sources.citygml import _Reader, sniff_citygml
+from citygeo.sources.stream import stream_buildings
 
 TILES_JSON = "tiles.json"
 SPILL_DIR = ".spill"
@@ -241,7 +242,7 @@ class _Pending:
 
 
 class _PolygonSink:
-    """The loader side of :class:`CityBuilder`: collects buildings and routes each one when it ends.
+    """A :class:`citygeo.sources.stream.PolygonSink`: collects buildings and routes each one when it ends.
 
     ``sequential`` loaders (CityGML) finish a building before they start the next, so a building ends at the
     next :meth:`add_building`; others end their buildings with :meth:`end_buildings` (CityJSON: per feature).
@@ -308,27 +309,6 @@ class _PolygonSink:
         self._pending.clear()
 
 
-def _stream_citygml(path: Path, sink: _PolygonSink, crs: CRS | None) -> None:
-    kind, version = sniff_citygml(path)
-    if kind != "citygml":
-        raise SourceError(path, "not a CityGML file: no CityGML namespace is declared")
-    sink.version = version
-    _Reader(path, sink, crs, None).read()  # type: ignore[arg-type]
-    sink.end_buildings()
-
-
-def _stream_cityjson(path: Path, sink: _PolygonSink, crs: CRS | None) -> None:
-    class _Streaming(cj._Loader):
-        def _objects(self, objects: Any, verts: np.ndarray, tag: str) -> None:
-            super()._objects(objects, verts, tag)
-            self.builder.end_buildings()  # type: ignore[attr-defined]
-
-    loader = _Streaming(path, None, crs)
-    loader.builder = sink  # type: ignore[assignment]
-    cj.read_file(loader, path)
-    sink.end_buildings()
-
-
 def _spill_sources(paths: list[Path], router: _Router, crs: CRS | None) -> list[dict[str, Any]]:
     """Read every source once into the spill; returns what was read from each (for the plan)."""
     models = [p for p in paths if not is_footprint_source(p)]
@@ -339,7 +319,7 @@ def _spill_sources(paths: list[Path], router: _Router, crs: CRS | None) -> list[
         entry: dict[str, Any] = {"path": str(path), "name": path.name, "format": fmt, "sha256": sha256(path)}
         if fmt in ("citygml", "cityjson"):
             sink = _PolygonSink(path, fmt, router, si, sequential=fmt == "citygml")
-            (_stream_citygml if fmt == "citygml" else _stream_cityjson)(path, sink, crs)
+            stream_buildings(path, sink, crs)
             router.use_crs(sink.crs, str(path))
             entry.update(version=sink.version, crs_name=sink.crs_name, buildings=sink.buildings,
                          counts=dict(sink.counts), skipped=dict(sink.skipped))
@@ -661,7 +641,7 @@ def _run_jobs(jobs_todo: list[dict[str, Any]], jobs: int, progress: bool) -> Non
     if progress and jobs_todo:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(jobs_todo), desc="tiles", unit="tile")
+        bar = tqdm(total=len(jobs_todo), desc="tiles", unit="tile", disable=None)
     try:
         if jobs == 1 or len(jobs_todo) <= 1:
             for job in jobs_todo:

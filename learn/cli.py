@@ -17,7 +17,7 @@ from dataclasses import MISSING, fields
 from pathlib import Path
 from typing import Any
 
-from citygeo.cliargs import add_output_argument, add_quiet_argument, check_required
+from citygeo.cliargs import add_output_argument, add_quiet_argument, check_required, setup_logging
 from citygeo.errors import CityGeoError
 from learn import ddp, evaluate, train
 from learn.data import INPUTS
@@ -66,6 +66,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     p.add_argument("--device", default=d["device"], help="auto, cpu, cuda or cuda:N")
     p.add_argument("--amp", choices=("auto", "bf16", "fp16", "off"), default=d["amp"],
                    help="mixed precision on CUDA (auto: bf16 where supported)")
+    p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=d["channels_last"],
+                   help="channels-last memory format (default: on CUDA only)")
     p.add_argument("--compile", action="store_true", help="torch.compile the model (CUDA)")
     p.add_argument("--cache", choices=("auto", "on", "off"), default=d["cache"],
                    help="keep the images in memory (auto: when they take at most a third of free memory)")
@@ -193,6 +195,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
     add_train_arguments(parser)
     args = parser.parse_args(argv)
     check_required(args, parser)
+    setup_logging(args.quiet)
     try:
         return run_train(args)
     except CityGeoError as exc:

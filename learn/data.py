@@ -264,7 +264,7 @@ class LeanViews:
             from tqdm import tqdm
 
             bar = tqdm(total=len(chunks) * len(self.spec.channels), desc="caching images", unit="chunk",
-                       leave=False)
+                       leave=False, disable=None)
         chunk_of = self.chunk_of
         for name in self.spec.channels:
             parts = []

@@ -234,6 +234,8 @@ def train_argv(cfg: dict[str, Any]) -> list[str]:
             continue
         if key in FLAGS_TRUE:
             argv += [FLAGS_TRUE[key]] if value else []
+        elif key == "channels_last":
+            argv += ["--channels-last" if value else "--no-channels-last"]
         elif key == "progress":
             argv += [] if value else ["--quiet"]
         else:

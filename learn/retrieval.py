@@ -153,7 +153,7 @@ def _describe(ds: Any, views: np.ndarray, channels: tuple[str, ...], factor: int
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(views), desc=desc, unit="view", leave=False)
+        bar = tqdm(total=len(views), desc=desc, unit="view", leave=False, disable=None)
     for s in range(0, len(views), READ_BLOCK):
         t0 = time.perf_counter()
         images = lv.images(np.arange(s, min(len(views), s + READ_BLOCK)))
@@ -271,7 +271,7 @@ def _bytes(n: float | None) -> str:
 def _model_bytes(regressor: dict[str, Any]) -> int | None:
     """Parameter bytes (float32) of the regressor's architecture, when its metrics name it."""
     try:
-        from learn.models import build_model, count_parameters
+        from learn.models import build_model, count_parameters  # imports torch: only for this cell
 
         return 4 * count_parameters(build_model(regressor["arch"], len(str(regressor["input"]).split("+"))))
     except Exception:  # noqa: BLE001 - a missing or odd key only leaves the cell empty

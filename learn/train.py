@@ -22,6 +22,7 @@ this module (``citygeo --help``, the CLI's argument parsing) stays fast.
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import sys
@@ -37,9 +38,10 @@ from citygeo.errors import CityGeoError
 from citygeo.io import atomic_path, write_json
 from learn import data as D
 from learn import ddp
-from learn.inference import Indexed, batches, predict, subset
+from learn.inference import Indexed, batches, subset
 from learn.labels import LabelCodec, check_orientation
-from learn.metrics import Grid, NearestGridPose, per_view
+from learn.metrics import Grid
+from learn.monitor import Monitor, epoch_line
 from learn.optim import LOSSES, OPTIMIZERS, SCHEDULES, build_optimizer, pose_loss
 from learn.plots import learning_curves
 from learn.runs import (
@@ -57,6 +59,8 @@ from learn.runs import (
 )
 from learn.runtime import amp_dtype, auto_threads, resolve_device, set_threads, versions
 from render.store import open_dataset
+
+logger = logging.getLogger("citygeo")
 
 CPU_ARCH = "resnet18-w0.25"
 GPU_ARCH = "resnet50"
@@ -246,55 +250,6 @@ def resolve(cfg: TrainConfig, device: Any) -> TrainConfig:
 
 
 
-class _Monitor:
-    """Per-epoch scores: validation loss and 1nn/3nn, fit-subset 1nn, test-subset D (tasks A and C)."""
-
-    def __init__(self, cfg: TrainConfig, prep: Prepared, views_ds: Any, test_ds: Any | None,
-                 test_true: dict[str, np.ndarray] | None) -> None:
-        self.cfg, self.prep = cfg, prep
-        v = prep.views
-        poses = prep.ds.poses.set_index("pose").loc[v["pose"].to_numpy()]
-        ref_units = prep.grid.units(poses["x"].to_numpy(), poses["y"].to_numpy(), poses["yaw_deg"].to_numpy(),
-                                    poses["pitch_deg"].to_numpy())
-        self.matcher = NearestGridPose(prep.grid, ref_units, v["pose"].to_numpy())
-        self.views_ds = views_ds
-        self.val_idx = np.flatnonzero(v["role"].to_numpy() == "val")
-        fit = np.flatnonzero(v["role"].to_numpy() == "fit")
-        self.fit_idx = fit[subset(len(fit), cfg.monitor_views, cfg.seed)]
-        self.test_ds, self.test_true = test_ds, test_true
-
-    def __call__(self, model: Any, device: Any, amp: Any) -> dict[str, Any]:
-        import torch
-
-        cfg, prep = self.cfg, self.prep
-        row: dict[str, Any] = {}
-        label_pose = prep.views["label_pose"].to_numpy()
-        for name, idx in (("val", self.val_idx), ("fit", self.fit_idx)):
-            if len(idx) == 0:
-                continue
-            sub = Indexed(self.views_ds, idx)
-            out, _ = predict(model, sub, device, amp=amp, channels_last=cfg.channels_last)
-            if name == "val":
-                t = torch.from_numpy(prep.labels[idx])
-                total, lp, lo = pose_loss(torch.from_numpy(out), t, cfg.loss, cfg.orientation_weight)
-                row.update(val_loss=float(total), val_pos_loss=float(lp), val_ori_loss=float(lo))
-            pred = prep.codec.decode(out)
-            true = prep.codec.decode(prep.labels[idx])
-            o = per_view(prep.grid, true, pred, self.matcher, label_pose[idx])
-            row[f"{name}_1nn"] = float(o["nn1"].mean())
-            row[f"{name}_3nn"] = float(o["nn3"].mean())
-            row[f"{name}_xy_err_median_m"] = float(np.median(o["err_xy_m"]))
-        if self.test_ds is not None and cfg.task != "B":
-            out, _ = predict(model, self.test_ds, device, amp=amp, channels_last=cfg.channels_last)
-            o = per_view(prep.grid, self.test_true, prep.codec.decode(out))
-            row.update({"test_D<1_2d": float((o["d2"] < 1).mean()), "test_D<3_2d": float((o["d2"] < 3).mean()),
-                        "test_D<1_4d": float((o["d4"] < 1).mean()), "test_D<3_4d": float((o["d4"] < 3).mean()),
-                        "test_xy_err_median_m": float(np.median(o["err_xy_m"]))})
-        return row
-
-
-
-
 def _check_init(ckpt: dict[str, Any], arch: str, channels: tuple[str, ...], orientation: str) -> None:
     src = ckpt.get("path", "the checkpoint")
     if ckpt["arch"] != arch:
@@ -363,7 +318,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
         sub = test_views.iloc[subset(len(test_views), cfg.monitor_views, cfg.seed)]
         test_ds = D.LeanViews(prep.ds, sub["view"].to_numpy(), None, prep.channels, prep.factor, cache=cache)
         test_true = {k: sub[k].to_numpy() for k in ("x", "y", "yaw_deg", "pitch_deg")}
-    monitor = _Monitor(cfg, prep, train_all, test_ds, test_true)
+    monitor = Monitor(cfg, prep, train_all, test_ds, test_true)
 
     torch.manual_seed(cfg.seed)
     model = build_model(cfg.arch, len(prep.channels))
@@ -490,7 +445,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
             write_history(run_dir, history)
         dist.barrier()  # the epoch's checkpoint is on disk for every rank
         ips_all.append(row["images_per_s"])
-        log(_epoch_line(row, cfg.epochs))
+        log(epoch_line(row, cfg.epochs))
     epochs_done = history[-1]["epoch"] if history else 0
     dist.close()
     if history and dist.is_main:
@@ -507,26 +462,13 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
 
 
 
-def _epoch_line(row: dict[str, Any], epochs: int) -> str:
-    parts = [f"epoch {row['epoch']}/{epochs}", f"loss {row['train_loss']:.4f}"]
-    if "val_loss" in row:
-        parts.append(f"val {row['val_loss']:.4f}")
-    for k in ("fit_1nn", "val_1nn", "test_D<1_2d", "test_D<3_2d"):
-        if k in row:
-            parts.append(f"{k} {row[k]:.3f}")
-    parts.append(f"{row['images_per_s']:.0f} img/s")
-    return ", ".join(parts)
-
-
 class _Log:
     def __init__(self, on: bool) -> None:
         self.on = on
 
     def __call__(self, msg: str) -> None:
         if self.on:
-            from tqdm import tqdm
-
-            tqdm.write(msg, file=sys.stderr)
+            logger.info(msg)
 
 
 def _bar(on: bool, total: int, desc: str) -> Any:
@@ -534,7 +476,7 @@ def _bar(on: bool, total: int, desc: str) -> Any:
         return None
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit="batch", leave=False, dynamic_ncols=True, file=sys.stderr)
+    return tqdm(total=total, desc=desc, unit="batch", leave=False, dynamic_ncols=True, file=sys.stderr, disable=None)
 
 
 

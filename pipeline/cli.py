@@ -15,12 +15,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import logging
 import sys
 from collections.abc import Sequence
 from importlib.metadata import PackageNotFoundError, version
 
-from citygeo.cliargs import check_required
+from citygeo.cliargs import check_required, setup_logging
 from citygeo.errors import CityGeoError
 
 # name: (CLI module, add-arguments function, run function, help). A command's module is imported only when
@@ -78,30 +77,6 @@ def _version() -> str:
         return version("citygeo")
     except PackageNotFoundError:  # running from a source tree
         return "dev"
-
-
-class _StderrHandler(logging.StreamHandler):
-    """A stream handler on whatever ``sys.stderr`` is when it writes (tests and tqdm swap it)."""
-
-    @property  # type: ignore[override]
-    def stream(self) -> object:
-        return sys.stderr
-
-    @stream.setter
-    def stream(self, _value: object) -> None:
-        pass
-
-
-def setup_logging(quiet: bool) -> None:
-    """The ``citygeo`` logger: status lines to stderr (INFO), warnings only with ``-q``."""
-    logger = logging.getLogger("citygeo")
-    if not any(getattr(h, "_citygeo", False) for h in logger.handlers):
-        handler = _StderrHandler()
-        handler.setFormatter(logging.Formatter("%(message)s"))
-        handler._citygeo = True  # type: ignore[attr-defined]
-        logger.addHandler(handler)
-        logger.propagate = False
-    logger.setLevel(logging.WARNING if quiet else logging.INFO)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

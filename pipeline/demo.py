@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import shutil
 import time
@@ -24,14 +25,16 @@ from citygeo.cliargs import add_output_argument, add_quiet_argument
 from citygeo.errors import CityGeoError
 from citygeo.io import write_json
 from citygeo.plots import sampling_map
-from citygeo.settings import parse_range
+from citygeo.settings import BERLIN_SAMPLE, parse_range
 from learn.evaluate import make_map
 from pipeline import report, study
 from pipeline.study import AOISpec, GridSpecEntry, StudyConfig, train_preset
 from render.camera import parse_image_size_px
 from render.sheet import contact_sheet
 
-SAMPLE = Path(__file__).resolve().parent / "samples" / "berlin_lod2_3910_5817.gml.gz"
+logger = logging.getLogger("citygeo")
+
+SAMPLE = BERLIN_SAMPLE
 SAMPLE_CENTER_XY = (391490.0, 5817850.0)  # EPSG:25833: a square in Kreuzberg with streets around it
 TILE_CENTER_XY = SAMPLE_CENTER_XY  # the sample is a 985 x 334 m strip: 400x400 m overhangs it
 FIGURES = "figures"
@@ -114,8 +117,8 @@ def run(cfg: Any, out: str | Path, *, preset: str = "demo", progress: bool = Tru
     load0 = _load()
     out = Path(out)
     if preset == "paper" and not study._has_cuda() and cfg.train.get("device") != "cpu":
-        print("demo: warning: --preset paper trains a ResNet-50 on 160x120 images; without a GPU this takes "
-              "many hours (use the default preset on a CPU)", flush=True)
+        logger.warning("demo: warning: --preset paper trains a ResNet-50 on 160x120 images; without a GPU this takes "
+              "many hours (use the default preset on a CPU)")
     log = study.Log(not progress)
     try:
         res = study.run_study(cfg, out, progress=progress, log=log)

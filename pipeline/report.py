@@ -18,6 +18,7 @@ import numpy as np
 
 from citygeo.io import read_json, write_text
 from learn import retrieval
+from learn.runs import TASKS
 
 TABLE1 = [("B 1nn", "B", "1nn"), ("A 1nn", "A", "1nn"), ("A 3nn", "A", "3nn"), ("C 2D D<1", "C", "D<1_2d"),
           ("C 2D D<3", "C", "D<3_2d"), ("C 4D D<1", "C", "D<1_4d"), ("C 4D D<3", "C", "D<3_4d")]
@@ -58,7 +59,7 @@ def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         for col, task, key in TABLE1 + L2:
             e[col] = _mean([r[task].get(key) for r in rs if r.get(task)])
             e[f"baseline {col}"] = _mean([r[task].get("baseline", {}).get(key) for r in rs if r.get(task)])
-        for task in ("A", "B", "C"):
+        for task in TASKS:
             e[f"{task} n"] = next((r[task].get("n") for r in rs if r.get(task)), None)
         out.append(e)
     return out
@@ -186,7 +187,7 @@ def write_study(result: Any) -> None:
     cfg = result.config
     entries = aggregate(result.rows)
     valid = block_valid_views(result.datasets)
-    arch = next((r[t]["arch"] for r in result.rows for t in ("A", "B", "C") if r.get(t)), "?")
+    arch = next((r[t]["arch"] for r in result.rows for t in TASKS if r.get(t)), "?")
     lines = [f"# Study {cfg.name}\n"]
     if cfg.description:
         lines.append(cfg.description.strip() + "\n")

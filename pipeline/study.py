@@ -17,13 +17,16 @@ made it, so a changed setting makes a new folder and an unchanged one is reused:
 A stage whose output is complete is skipped (AOI: ``aoi.json`` written last and atomically; render:
 ``render.json`` with the same settings; training: all epochs in ``metrics.jsonl``; evaluation:
 ``eval_<task>.json``), so a rerun after a crash does only what is missing.
+
+Size: the config schema, its validation and the stage runner (AOI, render, train, eval) are read together when
+a study is debugged; the report and experiments are their own modules.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import sys
+import logging
 import time
 import tomllib
 from dataclasses import asdict, dataclass, field
@@ -42,6 +45,8 @@ from learn.train import main as train
 from learn.training_presets import training_preset
 from pipeline import experiments, report
 from render.run import main as render
+
+logger = logging.getLogger("citygeo")
 
 
 def train_preset(name: str) -> dict[str, Any]:
@@ -213,7 +218,7 @@ def short_hash(obj: Any) -> str:
 
 
 class Log:
-    """Stage lines on stderr, with the time each took; also kept for the report."""
+    """Stage lines (the ``citygeo`` logger: stderr), with the time each took; also kept for the report."""
 
     def __init__(self, quiet: bool = False) -> None:
         self.quiet = quiet
@@ -221,7 +226,7 @@ class Log:
 
     def __call__(self, msg: str) -> None:
         if not self.quiet:
-            print(msg, file=sys.stderr, flush=True)
+            logger.info(msg)
 
     def stage(self, name: str, seconds: float, reused: bool, **info: Any) -> None:
         self.stages.append({"stage": name, "seconds": round(seconds, 1), "reused": reused, **info})

@@ -29,7 +29,7 @@ from render.run import main as render_aoi
 from render.run import parse_shard
 from render.sheet import contact_sheet
 
-log = logging.getLogger("citygeo")
+logger = logging.getLogger("citygeo")
 
 
 def add_render_arguments(parser: argparse.ArgumentParser) -> None:
@@ -95,7 +95,7 @@ def _run_distributed(args: argparse.Namespace) -> int:
                 batch=args.batch, split=args.split, limit=args.limit, resume=args.resume)
     _summary(meta, args.output)
     d = meta.get("distributed") or {}
-    log.info(json.dumps({k: d.get(k) for k in ("scheduler", "workers", "units", "render_wall_seconds",
+    logger.info(json.dumps({k: d.get(k) for k in ("scheduler", "workers", "units", "render_wall_seconds",
                                               "views_per_s_wall")}))
     return 0
 
@@ -124,7 +124,7 @@ def run_sheet(args: argparse.Namespace) -> int:
     if args.n < 1:
         raise CityGeoError(f"--n {args.n}: must be at least 1")
     path = contact_sheet(args.dataset_dir, args.output, n=args.n, invalid=args.invalid, seed=args.seed)
-    log.info(f"sheet: wrote {path}")
+    logger.info(f"sheet: wrote {path}")
     return 0
 
 

@@ -24,6 +24,9 @@ their borders are kept once (from the first tile that has them). The final datas
 moved into place, which also removes ``OUT/.parts``; the result does not depend on the number of
 workers or shards (rerun with other numbers: the plan saved in ``.parts`` is kept). Several AOI bundles
 give one dataset each, ``OUT/<folder name>``, indexed by ``OUT/datasets.json`` (written last).
+
+Size: the plan, the idempotent unit, the Dask driver and the finish are one protocol (one fingerprint, one
+folder layout).
 """
 
 from __future__ import annotations
@@ -50,6 +53,8 @@ from citygeo.tiles import is_tiles_dir, read_tiles
 from render.merge import merge
 from render.run import main as render_main
 from render.store import CHANNELS, POSES, RENDER_JSON, ChunkWriter, create_arrays
+
+logger = logging.getLogger("citygeo")
 
 PARTS = ".parts"
 PLAN_JSON = "plan.json"
@@ -188,6 +193,10 @@ def _unit_result(unit: dict[str, Any], meta: dict[str, Any], cached: bool) -> di
             "seconds": float(meta.get("seconds") or 0.0), "cached": cached, "pid": os.getpid()}
 
 
+KILL_MARKER_ENV = "CITYGEO_TEST_KILL_MARKER"
+"""Tests only: a file name; the first worker to finish a chunk creates it and kills itself (see :func:`main`)."""
+
+
 def _killer(marker: Path) -> Any:
     """Test aid: after the first chunk, kill this process once (the marker file records that it happened)."""
 
@@ -253,7 +262,8 @@ def _run_units(units: list[dict[str, Any]], client: Any | None, retries: int, pr
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=sum(_unit_views(u) for u in units), unit=" views", desc="render", dynamic_ncols=True)
+        bar = tqdm(total=sum(_unit_views(u) for u in units), unit=" views", desc="render", dynamic_ncols=True,
+                   disable=None)
     results: list[dict[str, Any]] = []
     try:
         if client is None:
@@ -293,15 +303,14 @@ def main(source: str | Path | list[str | Path], out_dir: str | Path, *, schedule
          dask: str | None = None, shards: int | None = None, retries: int = DEFAULT_RETRIES, progress: bool = True,
          variant: str | None = None, size: tuple[int, int] | None = None, fov_deg: float | None = None,
          depth_far: float | None = None, batch: int | None = None, split: str = "all",
-         limit: int | None = None, chunk_views: int | None = None, resume: bool = True,
-         kill_marker: str | Path | None = None) -> dict[str, Any]:
+         limit: int | None = None, chunk_views: int | None = None, resume: bool = True) -> dict[str, Any]:
     """Render an AOI bundle or a tiles folder on Dask (or in this process); returns ``render.json``.
 
     Several AOI bundles (a list) are rendered in one job into one dataset each, ``OUT/<folder name>``, with
     an index ``OUT/datasets.json`` (written last); the summary it holds is returned.
 
-    ``resume=False`` discards the parts of an earlier run. ``kill_marker`` is a test aid: the first unit
-    to finish a chunk kills its worker once.
+    ``resume=False`` discards the parts of an earlier run. A test aid: with a scheduler and the environment
+    variable :data:`KILL_MARKER_ENV` naming a file, the first unit to finish a chunk kills its worker once.
     """
     t0 = time.perf_counter()
     if scheduler and dask:
@@ -328,13 +337,13 @@ def main(source: str | Path | list[str | Path], out_dir: str | Path, *, schedule
         done = read_json(out / (DATASETS_JSON if many else RENDER_JSON), missing_ok=True) if resume else None
         if done is not None and (done.get("distributed") or {}).get("fingerprint") == fp:
             if progress:
-                print(f"render: {out} is already rendered by this job ({done.get('views')} views)")
+                logger.info(f"render: {out} is already rendered by this job ({done.get('views')} views)")
             return done
         threads = max(1, (os.cpu_count() or 1) // local) if local else None
         n_views = {b: _n_views(Path(b), options) for b in {u["bundle"] for u in units}}  # one read per bundle
         for u in units:
             u["fp"], u["threads"] = fp, threads
-            u["kill_marker"] = str(kill_marker) if kill_marker and client is not None else None
+            u["kill_marker"] = os.environ.get(KILL_MARKER_ENV) if client is not None else None
             u["views"] = _shard_views(n_views[u["bundle"]], *u["shard"])
         if client is not None:
             _check_paths(client, [str(out.resolve())] + sorted({u["bundle"] for u in units}))

@@ -46,7 +46,7 @@ def merge(shard_dirs: list[str | Path], out_dir: str | Path, progress: bool = Tr
         create_arrays(tmp, total, w, h, chunk_views=cv)
         writer = ChunkWriter(tmp)
         srcs = [zarr.open_group(s.root / "images.zarr", mode="r") for s in shards]
-        bar = tqdm(total=total, unit=" views", desc="merge", disable=not progress)
+        bar = tqdm(total=total, unit=" views", desc="merge", disable=None if progress else True)
         for c in range(-(-total // cv)):
             lo, hi = c * cv, min((c + 1) * cv, total)
             for name in CHANNELS:

@@ -21,11 +21,15 @@ Stage function :func:`main` (``aoi_dir`` in, ``out_dir`` out; see :mod:`render.s
   they are short (a few ms per launch), and Dr.Jit's idle workers spin between short kernels, which on
   2 cores cost as much CPU as the kernels themselves (measured: 0.050 against 0.099 ms of CPU per view)
   and took the core the writer needs.
+
+Size: the resumable render loop with its state file, chunk writer thread and fingerprint is one protocol;
+splitting it would scatter the resume rules.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import queue
 import resource
 import shutil
@@ -43,12 +47,15 @@ import numpy as np
 from citygeo.bundle import MESH_NPZ, POSES, Bundle, read_bundle
 from citygeo.errors import CityGeoError
 from citygeo.io import atomic_file, atomic_path, read_json, sha256, write_json
+from citygeo.settings import GRID_PRESETS
 from render import lean as L
 from render.camera import DEFAULT_FOV_DEG, DEFAULT_SIZE, Camera, rotations
 from render.scene import AovTracer, CityScene, WavefrontTracer
 from render.store import CHANNELS, CHUNK_VIEWS, IMAGES, RENDER_JSON, ChunkWriter, create_arrays
 from render.store import POSES as DS_POSES
 from render.variant import setup_variant
+
+logger = logging.getLogger("citygeo")
 
 STATE_DIR = ".render"
 STATE_JSON = "state.json"
@@ -98,13 +105,10 @@ class _Chunk:
 
 def default_camera(bundle: Bundle) -> tuple[tuple[int, int], float]:
     """Image size and field of view of the bundle's preset (160x120 and 60 deg if it names none)."""
-    try:
-        from citygeo.settings import grid_preset
-
-        pre = grid_preset(str(bundle.meta.get("preset")))
-        return tuple(pre.image_size), float(pre.fov_deg)  # type: ignore[return-value]
-    except Exception:  # noqa: BLE001 - an unknown or missing preset: the defaults
+    pre = GRID_PRESETS.get(str(bundle.meta.get("preset")))
+    if pre is None:  # an unknown or missing preset: the defaults
         return DEFAULT_SIZE, DEFAULT_FOV_DEG
+    return tuple(pre.image_size), float(pre.fov_deg)  # type: ignore[return-value]
 
 
 def select(poses: Any, settings: Settings) -> Selection:
@@ -384,8 +388,7 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
     finished = _prepare_out(out, fingerprint, resume)
     if finished is not None:
         if progress:
-            print(f"render: {out} is already rendered with these settings ({finished.get('views')} views)",
-                  file=sys.stderr)
+            logger.info(f"render: {out} is already rendered with these settings ({finished.get('views')} views)")
         return finished
 
     create_arrays(out, n_views, camera.width, camera.height, chunk_views=cv)
@@ -434,7 +437,7 @@ def _render_chunks(renderer: Renderer, out: Path, todo: list[int], cv: int, n_vi
     sub = min(batch, cv)  # views per launch within a chunk
     writer = _Writer(out, ChunkWriter(out))
     done = n_views - sum(min(cv, n_views - c * cv) for c in todo)
-    bar = tqdm(total=n_views, initial=done, unit=" views", desc="render", disable=not progress,
+    bar = tqdm(total=n_views, initial=done, unit=" views", desc="render", disable=None if progress else True,
                dynamic_ncols=True, file=sys.stderr, smoothing=0.05)
     t0 = time.perf_counter()
     pending: list[tuple[int, L.LeanBatch]] = []

@@ -6,9 +6,10 @@ from pathlib import Path
 
 import pytest
 
+from citygeo.settings import BERLIN_SAMPLE
+
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "tests" / "data"
-SAMPLES = ROOT / "citygeo" / "samples"
 
 
 @pytest.fixture(scope="session")
@@ -19,4 +20,4 @@ def data_dir() -> Path:
 @pytest.fixture(scope="session")
 def berlin_sample() -> Path:
     """The embedded Berlin LoD2 tile (Kreuzberg), CityGML 2.0, gzip."""
-    return SAMPLES / "berlin_lod2_3910_5817.gml.gz"
+    return BERLIN_SAMPLE

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from datasets import make_dataset  # tests/datasets.py
+from helpers.datasets import make_dataset
 
 from learn import ddp, evaluate, train
 from learn.cli import add_train_arguments, train_config

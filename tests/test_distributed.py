@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
 
 import numpy as np
@@ -80,10 +81,11 @@ def test_in_process_tiles_join_the_plain_tile_renders(tiles, reference, tmp_path
         assert np.array_equal(rows["valid"].to_numpy(), ref_rows["valid"].to_numpy())
 
 
-def test_local_cluster_with_a_killed_worker_gives_the_same_views(tiles, reference, tmp_path, capsys):
+def test_local_cluster_with_a_killed_worker_gives_the_same_views(tiles, reference, tmp_path, caplog, monkeypatch):
     marker, out = tmp_path / "killed", tmp_path / "dask"
-    meta = RD.main(tiles, out, dask="local:2", shards=2, size=(40, 30), chunk_views=8, progress=False,
-                   kill_marker=marker)
+    monkeypatch.setenv(RD.KILL_MARKER_ENV, str(marker))  # inherited by the cluster's worker processes
+    meta = RD.main(tiles, out, dask="local:2", shards=2, size=(40, 30), chunk_views=8, progress=False)
+    monkeypatch.delenv(RD.KILL_MARKER_ENV)
     killed = int(marker.read_text())  # a worker died after rendering its first chunk
     d = meta["distributed"]
     assert d["workers"] == 2 and d["units"] == 4 and d["scheduler"].startswith("tcp://")
@@ -91,9 +93,10 @@ def test_local_cluster_with_a_killed_worker_gives_the_same_views(tiles, referenc
     _assert_same_dataset(reference, out)
     assert not (out / RD.PARTS).exists()
     # the same job again: nothing to do
-    again = RD.main(tiles, out, size=(40, 30), chunk_views=8, shards=2, progress=True)
+    with caplog.at_level(logging.INFO, logger="citygeo"):  # a status line: the citygeo logger's
+        again = RD.main(tiles, out, size=(40, 30), chunk_views=8, shards=2, progress=True)
     assert again["distributed"]["fingerprint"] == d["fingerprint"]
-    assert "already rendered by this job" in capsys.readouterr().out
+    assert "already rendered by this job" in caplog.text
 
 
 def test_cli_on_a_running_scheduler_equals_plain_renders(tiles, tmp_path):

@@ -428,7 +428,7 @@ def test_cross_section_without_fill_rule(monkeypatch):
     """manifold3d 4 has no ``FillRule``; 3.x needs it passed. Both give the positive fill of oriented rings."""
     import manifold3d
 
-    from citygeo.extrude import _cross_section, _solid
+    from citygeo.extrude.solids import _cross_section, _solid
 
     monkeypatch.delattr(manifold3d, "FillRule", raising=False)  # as in manifold3d >= 4.0
     hole = [(2, 2), (4, 2), (4, 4), (2, 4)]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from datasets import make_dataset  # tests/datasets.py
+from helpers.datasets import make_dataset
 
 from citygeo.errors import CityGeoError
 from learn import data as D

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from datasets import make_dataset  # tests/datasets.py
+from helpers.datasets import make_dataset
 
 from citygeo.errors import CityGeoError
 from learn import evaluate, runtime, train
@@ -191,6 +191,24 @@ def test_train_flags():
     assert (c.task, c.input, c.arch, c.epochs, c.batch_size, c.lr, c.device, c.init, c.seed, c.resume,
             c.orientation) == ("C", "edges+faces", "resnet34-w0.5", 7, 16, 0.01, "cpu", "other/best.pt", 3, True,
                                "circle")
+
+
+def test_train_options_are_the_config_fields():
+    """Every TrainConfig field is a `citygeo train` option with the dataclass's default, and old spellings parse."""
+    import argparse
+    from dataclasses import fields
+
+    from learn.cli import add_train_arguments, train_config
+
+    parser = add_train_arguments(argparse.ArgumentParser())
+    dests = {a.dest for a in parser._actions}
+    missing = {f.name for f in fields(TrainConfig)} - dests - {"progress"}  # progress is -q/--quiet
+    assert not missing, missing
+    defaults = TrainConfig.from_dict(train_config(parser.parse_args(["ds", "-o", "run"])))
+    assert defaults == TrainConfig(dataset="ds", run_dir="run")
+    old = train_config(parser.parse_args(["ds", "--run-dir", "run", "--no-progress"]))
+    assert old["run_dir"] == "run" and old["progress"] is False
+    assert train_config(parser.parse_args(["ds", "-o", "run", "-q"]))["progress"] is False
 
 
 def test_bad_input(dataset, tmp_path):

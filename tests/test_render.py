@@ -8,7 +8,7 @@ import textwrap
 
 import numpy as np
 import pytest
-from bundles import berlin_bundle, street_mesh, wall_mesh
+from helpers.bundles import berlin_bundle, street_mesh, wall_mesh
 
 from citygeo.bundle import read_bundle
 from citygeo.errors import CityGeoError

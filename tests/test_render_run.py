@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from bundles import ROOT, berlin_bundle, make_bundle, poses_frame, street_mesh
+from helpers.bundles import ROOT, berlin_bundle, make_bundle, poses_frame, street_mesh
 
 from citygeo.errors import CityGeoError
 from pipeline.cli import main as cli

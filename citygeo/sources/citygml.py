@@ -55,6 +55,8 @@ not CityGML raises :class:`SourceError` saying so; a CityGML file without buildi
 (``counts['city_objects']`` and ``skipped['non_building_object']`` say what was there). Polygons with
 unparseable coordinates (non-numbers, NaN, a count not a multiple of the dimension) are skipped
 (``skipped['bad_coordinates']``); degenerate, non-planar and self-intersecting ones are the builder's.
+
+Size: one streaming reader for CityGML 1.0, 2.0 and 3.0 (LoD selection, CRS, repairs), one pass over the XML.
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 import numpy as np
 from lxml import etree
@@ -210,6 +212,17 @@ def load_citygml(path: str | Path, crs: str | CRS | None = None, *, lod: int | N
     builder = CityBuilder(path, "citygml", version)
     _Reader(path, builder, crs, lod).read()
     return builder.build()
+
+
+def stream_citygml(path: str | Path, sink: Any, crs: str | CRS | None = None, *, lod: int | None = None) -> None:
+    """Read a CityGML file into ``sink`` (a :class:`citygeo.sources.stream.PolygonSink`), building by building;
+    ``sink.version`` is set from the file's namespace."""
+    path = Path(path)
+    kind, version = sniff_citygml(path)
+    if kind != "citygml":
+        raise SourceError(path, "not a CityGML file: no CityGML namespace is declared")
+    sink.version = version
+    _Reader(path, sink, crs, lod).read()
 
 
 @dataclass

@@ -92,13 +92,24 @@ def read_file(loader: _Loader, path: Path) -> None:
         raise SourceError(path, f"cannot read file: {exc.strerror or exc}") from exc
 
 
+def stream_cityjson(path: str | Path, sink: Any, crs: CRS | None = None) -> None:
+    """Read a CityJSON file (or CityJSONSeq) into ``sink`` (a :class:`citygeo.sources.stream.PolygonSink`),
+    ending its buildings after the file's objects and after each feature."""
+    path = Path(path)
+    loader = _Loader(path, None, crs, end_each_feature=True)
+    loader.builder = sink
+    read_file(loader, path)
+
+
 class _Malformed(Exception):
     """A structural problem local to one feature / object (turned into a count or a SourceError)."""
 
 
 class _Loader:
-    def __init__(self, path: Path, max_lod: float | None, user_crs: CRS | None) -> None:
+    def __init__(self, path: Path, max_lod: float | None, user_crs: CRS | None, end_each_feature: bool = False
+                 ) -> None:
         self.path = path
+        self.end_each_feature = end_each_feature  # streaming: a feature's buildings are complete after it
         self.max_lod = max_lod
         self.user_crs = user_crs
         self.builder = CityBuilder(path, "cityjson")
@@ -106,6 +117,10 @@ class _Loader:
         self.translate = np.zeros(3)
         self.index: dict[str, int] = {}  # Building (or orphan part) id -> builder building index
         self.part_lod: dict[int, float] = {}  # building index -> highest LoD taken from its parts
+
+    def _feature_done(self) -> None:
+        if self.end_each_feature:
+            self.builder.end_buildings()
 
     # -- file level ---------------------------------------------------------------------------------
     def read(self, fh: IO[str]) -> None:
@@ -126,6 +141,7 @@ class _Loader:
         except _Malformed as exc:
             raise SourceError(self.path, str(exc)) from None
         self._objects(doc.get("CityObjects"), verts, "")
+        self._feature_done()
         if not seq:
             return
         b = self.builder
@@ -143,6 +159,7 @@ class _Loader:
                 continue
             b.counts["features"] += 1
             self._objects(feat.get("CityObjects"), verts, f"{lineno}:")
+            self._feature_done()
 
     def _header(self, doc: Any) -> None:
         if not isinstance(doc, dict) or doc.get("type") != "CityJSON":

@@ -15,9 +15,10 @@ import pandas as pd
 from citygeo.bundle import AOI_JSON, BUILDINGS, MESH_NPZ, POSES, Mesh
 from citygeo.city import SurfaceClass
 from citygeo.io import write_json
+from citygeo.settings import BERLIN_SAMPLE
 
-ROOT = Path(__file__).resolve().parents[1]
-SAMPLE = ROOT / "citygeo" / "samples" / "berlin_lod2_3910_5817.gml.gz"
+ROOT = Path(__file__).resolve().parents[2]
+SAMPLE = BERLIN_SAMPLE
 BERLIN_CENTER = (391490.0, 5817850.0)
 _CACHE: dict[str, Path] = {}
 

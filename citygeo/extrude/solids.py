@@ -1,63 +1,4 @@
-"""LoD1 city from building footprints: OSM outlines and parts (or any footprint file) extruded to blocks.
-
-Height rules
-------------
-Every footprint row (outline or ``building:part``) gets a base (``min_height``) and a top (``height``),
-in metres above the ground (the ground is z = 0: OSM has no terrain). The first rule that applies wins;
-the rule's name is kept as ``source`` and counted in the summary.
-
-Top (``height``):
-
-``height``
-    the ``height`` tag (Simple 3D Buildings: ground to the top of the roof).
-``building:height``
-    the older ``building:height`` tag, where ``height`` is missing.
-``levels``
-    ``building:levels`` x ``level_height``, plus the roof: ``roof:height`` if tagged, else
-    ``roof:levels`` x ``roof_level_height``. ``building:levels`` counts every level above ground,
-    including those a part skips with ``building:min_level`` (Simple 3D Buildings).
-``roof_only``
-    no ``height`` and no levels, but ``min_height`` and ``roof:height`` are tagged: a part that is only a
-    roof (domes, spires on a base): top = ``min_height`` + ``roof:height``.
-``inherited``
-    a ``building:part`` with none of the above takes its outline's top when the outline has one from a
-    tag (OSM2World does the same: parts inherit the tags they lack from their building).
-``type_default``
-    nothing tagged: :data:`DEFAULT_LEVELS` levels for the building type (``building:part`` value, else
-    the ``building`` value, else the outline's ``building`` value) x ``level_height``, plus a tagged roof.
-``fallback_default``
-    nothing tagged and a type not in :data:`DEFAULT_LEVELS`: ``fallback_levels`` x ``level_height``.
-
-A defaulted top is at least one level above the base.
-
-Base (``min_height``), reported as ``min_source``:
-
-``min_height``
-    the ``min_height`` tag.
-``min_level``
-    ``building:min_level`` x ``level_height``.
-``ground``
-    0.
-
-Lengths are parsed as OSM writes them: ``12``, ``12.5``, ``12 m``, ``12,5`` (decimal comma), feet
-``40'``, ``40 ft``, ``12'6"``. Values that cannot be parsed (or are negative) are ignored, the next
-rule is used and the key is counted in ``unparsable:<key>``. A row whose top is not above its base
-(e.g. ``min_height=10`` with ``height=8``) is skipped (``height_not_above_min_height``).
-
-Defaults and where they come from
----------------------------------
-* ``level_height = 3.0`` m: OSM Buildings (osmbuildings.org) counts 3 m per level; OSM2World uses 2.5 m
-  and OpenMapTiles' ``render_height`` 3.66 m, so 3 m is the middle of common OSM-3D practice.
-* ``roof_level_height``: the same as ``level_height`` unless set.
-* ``fallback_levels = 3``: OSM2World's default for a building type it does not know.
-* :data:`DEFAULT_LEVELS` by ``building`` type: one level for the small single-storey types
-  (garage, garages, carport, shed, hut, cabin, greenhouse, roof: OSM2World's one-level types; kiosk,
-  toilets, service, guardhouse, pavilion, bungalow, static_caravan, container, bunker, shelter: small
-  single-storey structures as the OSM wiki's Key:building describes them); two for single-family
-  houses (house, detached, semidetached_house, terrace, farm); ``apartments`` 5 (the median of tagged
-  ``building:levels`` of apartment buildings is 6 in the Berlin-Mitte extract (84 tagged) and 5 in the
-  Helsinki extract (24 tagged)).
-  Everything else falls back to 3 levels.
+"""The solids of the extrusion: footprints to closed LoD1 meshes, handed to the :class:`~citygeo.city.CityBuilder`.
 
 Simple 3D Buildings
 -------------------
@@ -97,22 +38,20 @@ GROUND), and the edge-connected coplanar triangles of one class (the builder's f
 to the :class:`~citygeo.city.CityBuilder` as one polygon each, split into flat pieces where the angle
 rule chains a gently curved wall; the builder merges them into facets (one per wall plane, one per
 flat roof). Handing it triangles one by one gives the same facets, four times slower.
+
+Size: the Simple 3D Buildings assignment and the cell union are one algorithm over the same pieces; the
+docstring above is a fifth of it.
 """
 
 from __future__ import annotations
 
-import math
-import re
-import time
 from collections import Counter
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any
 
 import geopandas as gpd
 import manifold3d
 import numpy as np
-import pandas as pd
 import shapely
 from pyproj import CRS
 from scipy.sparse import coo_matrix
@@ -120,196 +59,16 @@ from scipy.sparse.csgraph import connected_components
 from shapely.geometry import MultiPolygon, Polygon
 
 from citygeo.city import City, CityBuilder, SurfaceClass, skipped_note
-from citygeo.cityjson_write import cross_rows, facet_surfaces, planar_pieces, write_cityjson, write_glb
+from citygeo.cityjson_write import cross_rows, facet_surfaces, planar_pieces
 from citygeo.crs import CRS_HINT, check_metric, crs_label, parse_crs, utm_crs
 from citygeo.errors import CityGeoError, CRSError
+from citygeo.extrude.heights import HeightRules, RowHeight, building_type, row_height, row_tags
 from citygeo.facets import ANGLE_TOL_DEG, MIN_AREA, WELD
-from citygeo.sources import read_footprint_file
-from citygeo.sources.osm import TAG_KEYS, polygonal, repair
-
-#: Levels by ``building`` / ``building:part`` type when nothing is tagged (see the module docstring).
-DEFAULT_LEVELS: dict[str, float] = {
-    # single storey (OSM2World one-level types, then OSM wiki Key:building small structures)
-    "garage": 1, "garages": 1, "carport": 1, "shed": 1, "hut": 1, "cabin": 1, "greenhouse": 1, "roof": 1,
-    "kiosk": 1, "toilets": 1, "service": 1, "guardhouse": 1, "pavilion": 1, "bungalow": 1,
-    "static_caravan": 1, "container": 1, "bunker": 1, "shelter": 1,
-    # single-family houses
-    "house": 2, "detached": 2, "semidetached_house": 2, "terrace": 2, "farm": 2,
-    # apartment blocks (median of the tagged ones in the shipped Berlin-Mitte and Helsinki extracts)
-    "apartments": 5,
-}
+from citygeo.sources.osm import polygonal, repair
 
 MIN_FOOTPRINT_AREA = 0.01  # m²: smaller footprints (after make_valid) are degenerate
 PLANAR_TOL = 1e-3  # m: a merged polygon handed to the builder must be this flat
 WALL_NZ = 1e-3  # |normal z| below this: a wall (extruded walls are exactly vertical)
-
-OSM_SUFFIXES = (".osm", ".pbf", ".o5m", ".opl", ".osc")
-MODEL_SUFFIXES = (".gml", ".xml", ".citygml", ".obj", ".city.json", ".cityjson", ".jsonl")  # not extruded
-
-
-@dataclass
-class HeightRules:
-    """Height rules and Simple 3D Buildings thresholds (module docstring: meaning and sources)."""
-
-    level_height: float = 3.0
-    roof_level_height: float | None = None  # None: level_height
-    default_levels: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_LEVELS))
-    fallback_levels: float = 3.0
-    inherit_from_outline: bool = True
-    fill_under_parts: bool = True
-    part_min_overlap: float = 0.5
-    remainder_min_fraction: float = 0.1
-    remainder_min_area: float = 10.0
-    sliver_width: float = 0.5
-
-    def __post_init__(self) -> None:
-        checks = {"level_height": (self.level_height > 0, "> 0 m"),
-                  "fallback_levels": (self.fallback_levels > 0, "> 0"),
-                  "roof_level_height": (self.roof_level >= 0, ">= 0 m"),
-                  "remainder_min_area": (self.remainder_min_area >= 0, ">= 0 m²"),
-                  "sliver_width": (self.sliver_width >= 0, ">= 0 m"),
-                  "part_min_overlap": (0 <= self.part_min_overlap <= 1, "within 0..1"),
-                  "remainder_min_fraction": (0 <= self.remainder_min_fraction <= 1, "within 0..1")}
-        for name, (ok, rule) in checks.items():
-            value = getattr(self, name)
-            if not ok or not math.isfinite(value if value is not None else 0.0):
-                raise CityGeoError(f"bad {name.replace('_', ' ')} {value!r}: must be {rule}")
-
-    @property
-    def roof_level(self) -> float:
-        return self.level_height if self.roof_level_height is None else self.roof_level_height
-
-
-# -- parsing -------------------------------------------------------------------------------------------
-_METRIC = re.compile(r"^([+-]?\d+(?:[.,]\d+)?|[+-]?[.,]\d+)\s*(m|meters?|metres?)?$", re.IGNORECASE)
-_FEET = re.compile(
-    r"^(\d+(?:\.\d+)?)\s*(?:'|ft|feet|foot)\s*(?:(\d+(?:\.\d+)?)\s*(?:\"|''|in|inch|inches))?$", re.IGNORECASE)
-_INCHES = re.compile(r"^(\d+(?:\.\d+)?)\s*(?:\"|in|inch|inches)$", re.IGNORECASE)
-
-
-def _missing(value: Any) -> bool:
-    return value is None or (isinstance(value, float) and math.isnan(value)) or (
-        isinstance(value, str) and not value.strip())
-
-
-def parse_length(value: Any) -> float | None:
-    """Metres from an OSM length (``12``, ``12.5 m``, ``12,5``, ``40'``, ``12'6"``); None if missing.
-
-    Raises ``ValueError`` for values that are present but not a non-negative length.
-    """
-    if _missing(value):
-        return None
-    if isinstance(value, int | float | np.integer | np.floating):
-        out = float(value)
-    else:
-        text = str(value).strip()
-        if m := _METRIC.match(text):
-            out = float(m.group(1).replace(",", "."))
-        elif m := _FEET.match(text):
-            out = float(m.group(1)) * 0.3048 + (float(m.group(2)) * 0.0254 if m.group(2) else 0.0)
-        elif m := _INCHES.match(text):
-            out = float(m.group(1)) * 0.0254
-        else:
-            raise ValueError(f"not a length: {value!r}")
-    if not math.isfinite(out) or out < 0:
-        raise ValueError(f"not a length: {value!r}")
-    return out
-
-
-def parse_levels(value: Any) -> float | None:
-    """A level count (``5``, ``2.5``); None if missing; ``ValueError`` if not a non-negative number."""
-    if _missing(value):
-        return None
-    try:
-        out = float(str(value).strip().replace(",", ".")) if isinstance(value, str) else float(value)
-    except ValueError:
-        raise ValueError(f"not a level count: {value!r}") from None
-    if not math.isfinite(out) or out < 0:
-        raise ValueError(f"not a level count: {value!r}")
-    return out
-
-
-@dataclass
-class _RowHeight:
-    min_height: float
-    height: float
-    source: str
-    min_source: str
-    unparsable: tuple[str, ...]
-    type: str | None
-
-
-def _building_type(tags: dict[str, Any], outline_type: str | None = None) -> str | None:
-    part = tags.get("building:part")
-    if isinstance(part, str) and part not in ("yes", "no"):
-        return part
-    b = tags.get("building")
-    if isinstance(b, str) and b not in ("yes", "no"):
-        return b
-    return outline_type or (b if isinstance(b, str) else None)
-
-
-def _row_height(tags: dict[str, Any], rules: HeightRules, outline_type: str | None = None) -> _RowHeight:
-    bad: list[str] = []
-
-    def get(key: str, parser: Any) -> float | None:
-        try:
-            return parser(tags.get(key))
-        except ValueError:
-            bad.append(key)
-            return None
-
-    lh = rules.level_height
-    top = get("height", parse_length)
-    source = "height"
-    if top is None:
-        top = get("building:height", parse_length)
-        source = "building:height"
-    tagged_min = get("min_height", parse_length)
-    min_level = get("building:min_level", parse_levels)
-    if tagged_min is not None:
-        base, min_source = tagged_min, "min_height"
-    elif min_level is not None:
-        base, min_source = min_level * lh, "min_level"
-    else:
-        base, min_source = 0.0, "ground"
-    roof_h = get("roof:height", parse_length)
-    roof_levels = get("roof:levels", parse_levels)
-    roof_from_levels = roof_levels * rules.roof_level if roof_levels is not None else 0.0
-    roof = roof_h if roof_h is not None else roof_from_levels
-    btype = _building_type(tags, outline_type)
-    if top is None:
-        levels = get("building:levels", parse_levels)
-        if levels is not None:
-            top, source = levels * lh + roof, "levels"
-        elif tagged_min is not None and roof_h is not None:
-            top, source = tagged_min + roof_h, "roof_only"
-        else:
-            if btype in rules.default_levels:
-                n, source = rules.default_levels[btype], "type_default"  # type: ignore[index]
-            else:
-                n, source = rules.fallback_levels, "fallback_default"
-            top = max(n * lh + roof, base + lh)
-    return _RowHeight(float(base), float(top), source, min_source, tuple(bad), btype)
-
-
-def _tags(row: Any) -> dict[str, Any]:
-    return {k: (None if _missing(row.get(k)) else row.get(k)) for k in TAG_KEYS}
-
-
-def building_heights(gdf: pd.DataFrame, rules: HeightRules | None = None) -> pd.DataFrame:
-    """Per row: ``min_height``, ``height`` (metres above ground), ``source`` (the rule for the top),
-    ``min_source`` (the rule for the base), ``unparsable`` (keys whose value could not be parsed).
-
-    Rows are judged on their own tags (no inheritance from outlines; :func:`extrude` adds that).
-    """
-    rules = rules or HeightRules()
-    out = []
-    for _, row in gdf.iterrows():
-        h = _row_height(_tags(row), rules)
-        out.append((h.min_height, h.height, h.source, h.min_source, ",".join(h.unparsable)))
-    return pd.DataFrame(out, index=gdf.index, columns=["min_height", "height", "source", "min_source",
-                                                       "unparsable"])
 
 
 # -- CRS -----------------------------------------------------------------------------------------------
@@ -627,7 +386,7 @@ def extrude(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, rules: HeightRu
 
     # Heights: own tags first, then inheritance for untagged parts.
     records = sub.to_dict("records")
-    heights: list[_RowHeight] = [_row_height(_tags(r), rules) for r in records]
+    heights: list[RowHeight] = [row_height(row_tags(r), rules) for r in records]
     for p in parts:
         o = int(owner[p])
         if o < 0:
@@ -635,13 +394,13 @@ def extrude(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, rules: HeightRu
         h = heights[p]
         oh = heights[o]
         if h.source in ("type_default", "fallback_default"):
-            tags = _tags(records[p])
+            tags = row_tags(records[p])
             if rules.inherit_from_outline and oh.source not in ("type_default", "fallback_default") \
                     and oh.height > h.min_height:
-                heights[p] = _RowHeight(h.min_height, oh.height, "inherited", h.min_source, h.unparsable,
+                heights[p] = RowHeight(h.min_height, oh.height, "inherited", h.min_source, h.unparsable,
                                         h.type)
-            elif _building_type(tags) is None:
-                heights[p] = _row_height(tags, rules, outline_type=oh.type)
+            elif building_type(tags) is None:
+                heights[p] = row_height(tags, rules, outline_type=oh.type)
     for h in heights:
         for key in h.unparsable:
             builder.counts[f"unparsable:{key}"] += 1
@@ -651,7 +410,7 @@ def extrude(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, rules: HeightRu
         return f"{r.get('osm_type') or 'feature'}/{r.get('osm_id')}"
 
     def attributes(i: int, rule: str) -> dict[str, Any]:
-        tags = {k: _jsonable(v) for k, v in _tags(records[i]).items() if v is not None}
+        tags = {k: _jsonable(v) for k, v in row_tags(records[i]).items() if v is not None}
         h = heights[i]
         return {**tags, "kind": str(kinds[i]), "height_source": rule, "min_height_source": h.min_source}
 
@@ -760,78 +519,3 @@ def watertight(city: City) -> np.ndarray:
     return ok
 
 
-# -- command -------------------------------------------------------------------------------------------
-def is_osm_file(path: Path) -> bool:
-    """Whether libosmium reads the file (``.osm``, ``.osm.pbf``, ``.osm.bz2`` ...)."""
-    name = path.name.lower()
-    return any(name.endswith(s + comp) for s in OSM_SUFFIXES for comp in ("", ".bz2", ".gz"))
-
-
-def read_buildings(path: Path, crs: str | None = None) -> gpd.GeoDataFrame:
-    """OSM buildings or footprints (:func:`citygeo.sources.read_footprint_file`)."""
-    return read_footprint_file(path, crs=crs)
-
-
-def _combine(frames: list[gpd.GeoDataFrame], crs: str | None) -> gpd.GeoDataFrame:
-    if len(frames) == 1:
-        return frames[0]
-    target = parse_crs(crs) if crs else None
-    if target is None:
-        crss = {f.crs.to_wkt() if f.crs is not None else None for f in frames}
-        if len(crss) == 1 and frames[0].crs is not None and frames[0].crs.is_projected:
-            target = frames[0].crs
-        else:
-            target = choose_crs(pd.concat([f.to_crs("EPSG:4326") for f in frames], ignore_index=True))  # type: ignore[arg-type]
-    out = gpd.GeoDataFrame(pd.concat([f.to_crs(target) for f in frames], ignore_index=True), crs=target)
-    osm = out["osm_type"].isin(["way", "relation"]) if "osm_type" in out.columns else None
-    dup = np.zeros(len(out), bool)
-    if osm is not None:
-        dup = (out.duplicated(subset=["osm_type", "osm_id"]) & osm).to_numpy()
-        out = out.loc[~dup].reset_index(drop=True)
-    merged: dict[str, Counter] = {"skipped": Counter(), "repaired": Counter(), "counts": Counter()}
-    for f in frames:
-        for k in merged:
-            merged[k].update(f.attrs.get(k) or {})
-    if dup.any():
-        merged["skipped"]["duplicate_across_sources"] += int(dup.sum())
-    out.attrs.update({k: dict(v) for k, v in merged.items()})
-    out.attrs["format"] = "+".join(sorted({str(f.attrs.get("format", "footprints")) for f in frames}))
-    return out
-
-
-def main(sources: list[Path], output: Path, crs: str | None = None, glb: Path | None = None,
-         rules: HeightRules | None = None, lod: str = "1") -> dict[str, Any]:
-    """``citygeo extrude``: read OSM / footprint files, extrude, write CityJSON 2.0 (and GLB).
-
-    Returns a summary: sources, output paths, CRS, counts, what was skipped or repaired, how many
-    heights each rule gave and how many buildings are watertight.
-    """
-    t0 = time.perf_counter()
-    sources = [Path(s) for s in sources]
-    if not sources:
-        raise CityGeoError("no input files")
-    frames = [read_buildings(s, crs) for s in sources]
-    gdf = _combine(frames, crs)
-    city = extrude(gdf, crs, rules, ";".join(str(s) for s in sources))
-    write_cityjson(city, Path(output), lod=lod)
-    if glb is not None:
-        write_glb(city, Path(glb))
-    info = city.sources[0]
-    tight = watertight(city)
-    return {
-        "sources": [str(s) for s in sources],
-        "output": str(output),
-        "glb": str(glb) if glb is not None else None,
-        "crs": crs_label(city.crs),
-        "buildings": len(city.buildings),
-        "building_parts": int(sum(b.parts for b in city.buildings)),
-        "facets": city.n_facets,
-        "triangles": int(len(city.triangles)),
-        "counts": {k: v for k, v in info.counts.items() if not k.startswith("height_rule:")},
-        "skipped": dict(info.skipped),
-        "repaired": dict(info.repaired),
-        "height_rules": {k.split(":", 1)[1]: v for k, v in info.counts.items()
-                         if k.startswith("height_rule:")},
-        "watertight": {"yes": int(tight.sum()), "no": int((~tight).sum())},
-        "seconds": round(time.perf_counter() - t0, 2),
-    }
