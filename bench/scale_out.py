@@ -12,7 +12,7 @@ Measures, each part in fresh processes:
     of 2 workers (same units: ``--shards`` parts per tile); views/s over the rendering (cluster start
     excluded) and over the whole call.
 (c) **DDP training**: ``torchrun --nproc-per-node 1`` (1 and 2 torch threads) and ``2`` (1 thread each;
-    gloo, CPU) on a synthetic dataset (``tests/datasets.py``), the same global batch; images/s of the job
+    gloo, CPU) on a synthetic dataset (``tests/helpers/datasets.py``), the same global batch; images/s of the job
     (median over the epochs).
 
 The machine may be shared: figures are as measured, the load average is reported; the ratios matter.
@@ -136,7 +136,7 @@ def bench_render(size: tuple[int, int], shards: int, limit: int) -> dict:
 
 def bench_ddp(epochs: int, batch: int, width: int, height: int, arch: str) -> dict:
     sys.path.insert(0, str(ROOT / "tests"))
-    from datasets import make_dataset
+    from helpers.datasets import make_dataset
 
     from learn.ddp import torchrun_command, train_argv
 

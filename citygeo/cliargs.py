@@ -14,6 +14,16 @@ from pathlib import Path
 from typing import Any
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Defaults shown where they say something: not for flags, ``None`` or help that names its default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if action.default in (None, False, True, [], argparse.SUPPRESS) or "default" in text:
+            return text
+        return super()._get_help_string(action)
+
+
 def add_output_argument(p: argparse.ArgumentParser, help: str, *, aliases: tuple[str, ...] = (), dest: str = "output",
                         **kwargs: Any) -> None:
     """``-o/--output PATH`` (required unless ``default`` or ``required=False`` is given); ``aliases`` are older

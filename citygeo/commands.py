@@ -17,6 +17,7 @@ def add_info_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", type=Path, help="CityGML, CityJSON, OBJ, OSM or footprint file")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--crs", help="the file's CRS where it declares none (e.g. EPSG:28992)")
+    add_quiet_argument(p)
 
 
 def run_info(args: argparse.Namespace) -> int:
@@ -31,6 +32,7 @@ def add_extrude_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--crs", help="metric CRS of the output (default: the local UTM zone)")
     p.add_argument("--glb", type=Path, help="also write a GLB mesh for viewers")
     p.add_argument("--level-height", type=float, default=None, help="metres per building level (default 3)")
+    add_quiet_argument(p)
 
 
 def run_extrude(args: argparse.Namespace) -> int:

@@ -17,7 +17,7 @@ from dataclasses import MISSING, fields
 from pathlib import Path
 from typing import Any
 
-from citygeo.cliargs import add_output_argument, add_quiet_argument, check_required, setup_logging
+from citygeo.cliargs import HelpFormatter, add_output_argument, add_quiet_argument, check_required, setup_logging
 from citygeo.errors import CityGeoError
 from learn import ddp, evaluate, train
 from learn.data import INPUTS
@@ -75,7 +75,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                    help="data loader worker processes (default: 0 on the CPU, up to 8 on CUDA)")
     p.add_argument("--threads", type=int, default=d["threads"],
                    help="torch CPU threads (default: the cores other processes leave free)")
-    p.add_argument("--init", default=d["init"], help="checkpoint or run folder to start from (transfer learning)")
+    p.add_argument("--init", type=Path, default=d["init"],
+                   help="checkpoint or run folder to start from (transfer learning)")
     p.add_argument("--resume", action="store_true", help="continue the run in the folder from its last epoch")
     p.add_argument("--monitor-views", type=int, default=d["monitor_views"],
                    help="views scored each epoch for the curves")
@@ -93,7 +94,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
 def train_config(args: argparse.Namespace) -> dict[str, Any]:
     """The training settings of parsed ``citygeo train`` arguments (by the :class:`TrainConfig` fields)."""
     cfg = {f.name: getattr(args, f.name) for f in fields(TrainConfig) if hasattr(args, f.name)}
-    for key in ("dataset", "run_dir"):
+    for key in ("dataset", "run_dir", "init"):
         if cfg.get(key) is not None:
             cfg[key] = str(cfg[key])
     if hasattr(args, "quiet"):
@@ -191,7 +192,7 @@ def run_map(args: argparse.Namespace) -> int:
 def train_main(argv: Sequence[str] | None = None) -> int:
     """``python -m learn``: ``citygeo train`` on its own (what torchrun starts on each process)."""
     parser = argparse.ArgumentParser(prog="python -m learn", description="train the pose-regression network",
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                     formatter_class=HelpFormatter)
     add_train_arguments(parser)
     args = parser.parse_args(argv)
     check_required(args, parser)

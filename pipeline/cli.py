@@ -19,7 +19,7 @@ import sys
 from collections.abc import Sequence
 from importlib.metadata import PackageNotFoundError, version
 
-from citygeo.cliargs import check_required, setup_logging
+from citygeo.cliargs import HelpFormatter, check_required, setup_logging
 from citygeo.errors import CityGeoError
 
 # name: (CLI module, add-arguments function, run function, help). A command's module is imported only when
@@ -44,16 +44,6 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "study": ("pipeline.study_cli", "add_study_arguments", "run_study",
               "run an experiment grid from a TOML config and write the paper's tables"),
 }
-
-
-class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Defaults shown where they say something: not for flags, ``None`` or help that names its default."""
-
-    def _get_help_string(self, action: argparse.Action) -> str | None:
-        text = action.help or ""
-        if action.default in (None, False, True, [], argparse.SUPPRESS) or "default" in text:
-            return text
-        return super()._get_help_string(action)
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:

@@ -118,6 +118,7 @@ def add_sheet_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n", type=int, default=16, help="number of views (default 16)")
     parser.add_argument("--invalid", action="store_true", help="show invalid views (with their reasons)")
     parser.add_argument("--seed", type=int, default=0, help="which views are drawn (default 0)")
+    add_quiet_argument(parser)
 
 
 def run_sheet(args: argparse.Namespace) -> int:

@@ -240,7 +240,7 @@ def test_extrude_refuses_wrong_inputs(capsys, data_dir, tmp_path):
 
 def test_console_script_prints_no_traceback(tmp_path):
     cut = write(tmp_path / "cut.city.json", '{"type": "CityJSON", "version": "2.0", "vertices": [[1, 2')
-    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "info", str(cut)], capture_output=True, text=True,
+    r = subprocess.run([sys.executable, "-m", "pipeline", "info", str(cut)], capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 2 and r.stdout == ""
     (line,) = r.stderr.strip().splitlines()
@@ -259,3 +259,31 @@ def test_aoi_never_replaces_a_folder_that_is_not_a_bundle(capsys, berlin_sample,
     (tmp_path / "empty").mkdir()
     assert cli(["aoi", *map(str, args), "-o", str(tmp_path / "empty")]) == 0  # an empty folder is fine
     assert cli(["aoi", *map(str, args), "-o", str(tmp_path / "empty")]) == 0  # and so is rebuilding a bundle
+
+
+def test_cli_convention_and_old_spellings(capsys):
+    """-o/--output and -q/--quiet everywhere; the old --out, --run-dir and --no-progress still parse (hidden)."""
+    import argparse
+
+    from pipeline.cli import COMMANDS, build_parser
+
+    parser = build_parser("*")
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for name, sp in sub.choices.items():
+        flags = {s for a in sp._actions for s in a.option_strings}
+        assert name in ("info", "eval") or {"-o", "--output"} <= flags, name  # info and eval only print
+        assert {"-q", "--quiet"} <= flags and all(a.help for a in sp._actions), name
+    assert set(sub.choices) == set(COMMANDS)
+    old = {"render": ["aoi", "--out", "ds", "--quiet"], "render-merge": ["s1", "--out", "ds"],
+           "sheet": ["ds", "--out", "s.png"], "train": ["ds", "--run-dir", "r", "--no-progress"],
+           "tiles": ["m.gml", "-o", "t", "--bbox", "0,0,1,1", "--no-progress"]}
+    for name, argv in old.items():
+        args = parser.parse_args([name, *argv])
+        assert (args.run_dir if name == "train" else args.output) is not None
+        assert args.quiet is ("--quiet" in argv or "--no-progress" in argv)
+    for name in ("render", "sheet", "train"):
+        sp = sub.choices[name]
+        assert "--out " not in sp.format_help() and "--run-dir" not in sp.format_help()
+    with pytest.raises(SystemExit) as exc:  # no -o/--output nor its old spelling
+        cli(["sheet", "ds"])
+    assert exc.value.code == 2 and "-o/--output" in capsys.readouterr().err

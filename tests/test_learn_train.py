@@ -240,7 +240,7 @@ def test_cli_is_import_light_and_runs(dataset, tmp_path):
     assert "1/1 epochs" in p.stdout and "1nn" in p.stdout
     assert json.loads((run_dir / "metrics.json").read_text())["task"] == "A"
     # citygeo eval --split test on a task-A run: task C figures, in metrics.json and metrics_test.json
-    p = subprocess.run([sys.executable, "-m", "pipeline.cli", "eval", str(run_dir), "--split", "test", "--json",
+    p = subprocess.run([sys.executable, "-m", "pipeline", "eval", str(run_dir), "--split", "test", "--json",
                         "--device", "cpu"], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     m = json.loads((run_dir / "metrics.json").read_text())
@@ -249,11 +249,11 @@ def test_cli_is_import_light_and_runs(dataset, tmp_path):
     assert json.loads((run_dir / "metrics_test.json").read_text()) == m
     assert json.loads((run_dir / "metrics_train.json").read_text())["task"] == "A"
     assert set(PRED_COLS) <= set(pd.read_parquet(run_dir / "predictions.parquet").columns)
-    p = subprocess.run([sys.executable, "-m", "pipeline.cli", "map", str(run_dir), "-o", str(tmp_path / "m.png"),
+    p = subprocess.run([sys.executable, "-m", "pipeline", "map", str(run_dir), "-o", str(tmp_path / "m.png"),
                         "--device", "cpu"], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     assert (tmp_path / "m.png").stat().st_size > 10_000
-    p = subprocess.run([sys.executable, "-m", "pipeline.cli", "eval", str(tmp_path / "nope")],
+    p = subprocess.run([sys.executable, "-m", "pipeline", "eval", str(tmp_path / "nope")],
                        capture_output=True, text=True)
     assert p.returncode == 2 and "not a training run" in p.stderr and "Traceback" not in p.stderr
     p = subprocess.run([sys.executable, "-m", "learn.train", str(dataset), "-o", str(tmp_path / "x"),
