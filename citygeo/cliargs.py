@@ -1,7 +1,7 @@
 """Argument helpers shared by every command's CLI module (the ``citygeo`` CLI convention).
 
 ``-o/--output`` for what a command writes (older spellings such as ``--out`` kept as hidden aliases) and
-``-q/--quiet`` for no progress bars and no status lines (``--no-progress`` kept as a hidden alias), and the
+``-q/--quiet`` for no progress bars and no status lines (the older ``--no-progress``, hidden, for no bars), and the
 ``citygeo`` logger every stage writes its status lines to (:func:`setup_logging`: stderr, INFO; ``-q``: WARNING).
 """
 
@@ -53,9 +53,15 @@ def check_required(args: argparse.Namespace, parser: argparse.ArgumentParser | N
 
 
 def add_quiet_argument(p: argparse.ArgumentParser) -> None:
-    """``-q/--quiet``: no progress bars, warnings only; ``--no-progress`` is its hidden older spelling."""
+    """``-q/--quiet``: no progress bars, warnings only. The older ``--no-progress`` (hidden) keeps its meaning:
+    no progress bars, status lines still shown."""
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars, no status lines (warnings only)")
-    p.add_argument("--no-progress", dest="quiet", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--no-progress", dest="no_progress", action="store_true", help=argparse.SUPPRESS)
+
+
+def show_progress(args: argparse.Namespace) -> bool:
+    """Whether progress bars may be drawn (they also switch off by themselves when stderr is not a terminal)."""
+    return not (getattr(args, "quiet", False) or getattr(args, "no_progress", False))
 
 
 class _StderrHandler(logging.StreamHandler):

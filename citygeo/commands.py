@@ -8,7 +8,7 @@ from pathlib import Path
 
 from citygeo import extrude, info
 from citygeo.aoi import build_aoi, parse_aoi_size_m, parse_pair
-from citygeo.cliargs import add_output_argument, add_quiet_argument
+from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.settings import DEFAULT_MARGIN_M, GRID_PRESETS, parse_range
 from citygeo.tiles import make_tiles, parse_bbox
 
@@ -113,7 +113,7 @@ def run_tiles(args: argparse.Namespace) -> int:
         tile=args.tile, preset=args.preset, step=args.step, yaw_step=args.yaw_step,
         pitch=parse_range(args.pitch) if args.pitch else None, margin=args.margin, crs=args.crs,
         terrain=args.terrain, camera_height=args.camera_height, jobs=args.jobs, overwrite=args.overwrite,
-        progress=not args.quiet,
+        progress=show_progress(args),
     )
     c = index["counts"]
     print(f"tiles {args.output}: {len(index['tiles'])} of {index['nx']}x{index['ny']} tiles of {index['tile']:g} m "

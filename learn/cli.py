@@ -17,7 +17,14 @@ from dataclasses import MISSING, fields
 from pathlib import Path
 from typing import Any
 
-from citygeo.cliargs import HelpFormatter, add_output_argument, add_quiet_argument, check_required, setup_logging
+from citygeo.cliargs import (
+    HelpFormatter,
+    add_output_argument,
+    add_quiet_argument,
+    check_required,
+    setup_logging,
+    show_progress,
+)
 from citygeo.errors import CityGeoError
 from learn import ddp, evaluate, train
 from learn.data import INPUTS
@@ -97,8 +104,7 @@ def train_config(args: argparse.Namespace) -> dict[str, Any]:
     for key in ("dataset", "run_dir", "init"):
         if cfg.get(key) is not None:
             cfg[key] = str(cfg[key])
-    if hasattr(args, "quiet"):
-        cfg["progress"] = not args.quiet
+    cfg["progress"] = show_progress(args)
     cfg["task"] = str(cfg.get("task", "A")).upper()
     return cfg
 
@@ -144,7 +150,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
 
 def run_eval(args: argparse.Namespace) -> int:
     m = evaluate.main(args.run_dir, dataset=args.dataset, split=args.split, checkpoint=args.checkpoint,
-                      device=args.device, batch_size=args.batch_size, progress=not args.quiet)
+                      device=args.device, batch_size=args.batch_size, progress=show_progress(args))
     if args.json:
         print(json.dumps(m, indent=2))
     else:

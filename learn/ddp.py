@@ -237,7 +237,7 @@ def train_argv(cfg: dict[str, Any]) -> list[str]:
         elif key == "channels_last":
             argv += ["--channels-last" if value else "--no-channels-last"]
         elif key == "progress":
-            argv += [] if value else ["--quiet"]
+            argv += [] if value else ["--no-progress"]
         else:
             argv += [f"--{key.replace('_', '-')}", str(value)]
     return argv

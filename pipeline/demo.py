@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from citygeo.cliargs import add_output_argument, add_quiet_argument
+from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.errors import CityGeoError
 from citygeo.io import write_json
 from citygeo.plots import sampling_map
@@ -106,7 +106,7 @@ def run_demo(args: argparse.Namespace) -> int:
     cfg = demo_config(args.preset, device=args.device, epochs=args.epochs, aoi_size=args.aoi_size, step=args.step,
                       yaw_step=args.yaw_step, pitch=parse_range(args.pitch) if args.pitch else None,
                       render_size=rs, train=train)
-    path = run(cfg, args.output, preset=args.preset, progress=not args.quiet)
+    path = run(cfg, args.output, preset=args.preset, progress=show_progress(args))
     print(f"demo: report {path}")
     return 0
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from citygeo.cliargs import add_output_argument, add_quiet_argument
+from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.errors import CityGeoError
 from pipeline import study
 
@@ -46,5 +46,5 @@ def run_study(args: argparse.Namespace) -> int:
               f"seeds {cfg.seeds}, tasks {''.join(cfg.tasks)}; training {settings}")
         print(f"extras: {', '.join(k for k in cfg.extras if not k.startswith('_')) or 'none'}")
         return 0
-    study.run_study(cfg, args.output, progress=not args.quiet, quiet=args.quiet)
+    study.run_study(cfg, args.output, progress=show_progress(args), quiet=args.quiet)
     return 0

@@ -20,7 +20,7 @@ import json
 import logging
 from pathlib import Path
 
-from citygeo.cliargs import add_output_argument, add_quiet_argument
+from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.errors import CityGeoError
 from render.camera import parse_image_size_px
 from render.distributed import main as render_distributed
@@ -76,7 +76,7 @@ def run_render(args: argparse.Namespace) -> int:
     meta = render_aoi(args.aoi_dir[0], args.output, variant=args.variant,
                       size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov,
                 depth_far=args.depth_far, batch=args.batch, split=args.split, limit=args.limit,
-                shard=parse_shard(args.shard), resume=args.resume, progress=not args.quiet)
+                shard=parse_shard(args.shard), resume=args.resume, progress=show_progress(args))
     _summary(meta, args.output)
     return 0
 
@@ -90,7 +90,7 @@ def _run_distributed(args: argparse.Namespace) -> int:
         raise CityGeoError("--shard K/N renders one part by hand; with --dask, --scheduler or a tiles folder "
                            "use --shards N (parts per tile) instead")
     meta = render_distributed(args.aoi_dir, args.output, scheduler=args.scheduler, dask=args.dask, shards=args.shards,
-                retries=args.retries, progress=not args.quiet, variant=args.variant,
+                retries=args.retries, progress=show_progress(args), variant=args.variant,
                 size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov, depth_far=args.depth_far,
                 batch=args.batch, split=args.split, limit=args.limit, resume=args.resume)
     _summary(meta, args.output)
@@ -107,7 +107,7 @@ def add_merge_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_merge(args: argparse.Namespace) -> int:
-    meta = merge(args.shards, args.output, progress=not args.quiet)
+    meta = merge(args.shards, args.output, progress=show_progress(args))
     _summary(meta, args.output)
     return 0
 

@@ -265,6 +265,7 @@ def test_cli_convention_and_old_spellings(capsys):
     """-o/--output and -q/--quiet everywhere; the old --out, --run-dir and --no-progress still parse (hidden)."""
     import argparse
 
+    from citygeo.cliargs import show_progress
     from pipeline.cli import COMMANDS, build_parser
 
     parser = build_parser("*")
@@ -280,7 +281,8 @@ def test_cli_convention_and_old_spellings(capsys):
     for name, argv in old.items():
         args = parser.parse_args([name, *argv])
         assert (args.run_dir if name == "train" else args.output) is not None
-        assert args.quiet is ("--quiet" in argv or "--no-progress" in argv)
+        assert show_progress(args) is not ("--quiet" in argv or "--no-progress" in argv)
+        assert args.quiet is ("--quiet" in argv)  # --no-progress: no bars, status lines kept
     for name in ("render", "sheet", "train"):
         sp = sub.choices[name]
         assert "--out " not in sp.format_help() and "--run-dir" not in sp.format_help()
