@@ -15,8 +15,7 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/citygeo demo -o $(DEMO_DIR)
 
-test: $(STAMP)
-	$(VENV)/bin/lint-imports
+test: lint
 	$(VENV)/bin/python -m pytest -q
 
 # Regenerate requirements.lock from pyproject.toml's ranges (uv pip compile); commit it with the change.
