@@ -15,7 +15,7 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/citygeo demo -o $(DEMO_DIR)
 
-test: $(STAMP)
+test: lint
 	$(VENV)/bin/python -m pytest -q
 
 # Regenerate requirements.lock from pyproject.toml's ranges (uv pip compile); commit it with the change.
@@ -29,6 +29,7 @@ test-latest:
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports
 
 bench: $(STAMP)
 	$(VENV)/bin/python bench/aoi_build.py

@@ -12,7 +12,7 @@ Measures, each part in fresh processes:
     of 2 workers (same units: ``--shards`` parts per tile); views/s over the rendering (cluster start
     excluded) and over the whole call.
 (c) **DDP training**: ``torchrun --nproc-per-node 1`` (1 and 2 torch threads) and ``2`` (1 thread each;
-    gloo, CPU) on a synthetic dataset (``tests/datasets.py``), the same global batch; images/s of the job
+    gloo, CPU) on a synthetic dataset (``tests/helpers/datasets.py``), the same global batch; images/s of the job
     (median over the epochs).
 
 The machine may be shared: figures are as measured, the load average is reported; the ratios matter.
@@ -34,7 +34,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-SAMPLE = ROOT / "citygeo" / "samples" / "berlin_lod2_3910_5817.gml.gz"
+from citygeo.settings import BERLIN_SAMPLE  # noqa: E402 - after the path insert
+
+SAMPLE = BERLIN_SAMPLE
 EXTRA_DATA = Path(os.environ["CITYGEO_BENCH_DATA"]) if os.environ.get("CITYGEO_BENCH_DATA") else None
 OUT = ROOT / "bench" / "out"
 MODEL_EXT = (".gml", ".gml.gz", ".osm.pbf", ".city.json", ".city.json.gz", ".jsonl", ".obj", ".obj.gz")
@@ -61,7 +63,7 @@ def _child(code: str, *args: str, env: dict[str, str] | None = None) -> dict:
 TILE_CODE = r"""
 import json, resource, sys
 from pathlib import Path
-from citygeo.sources import load_city
+from citygeo.load import load_city
 from citygeo.tiles import make_tiles
 src, out, tile, jobs = Path(sys.argv[1]), Path(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
 ext = json.loads(sys.argv[5])
@@ -75,7 +77,7 @@ print(json.dumps({"tiles": len(index["tiles"]), "grid": [index["nx"], index["ny"
 
 LOAD_CODE = r"""
 import json, resource, sys, time
-from citygeo.sources import load_city
+from citygeo.load import load_city
 t = time.perf_counter()
 city = load_city(sys.argv[1])
 ext = city.extent()
@@ -134,7 +136,7 @@ def bench_render(size: tuple[int, int], shards: int, limit: int) -> dict:
 
 def bench_ddp(epochs: int, batch: int, width: int, height: int, arch: str) -> dict:
     sys.path.insert(0, str(ROOT / "tests"))
-    from datasets import make_dataset
+    from helpers.datasets import make_dataset
 
     from learn.ddp import torchrun_command, train_argv
 

@@ -25,7 +25,7 @@ SAMPLE_CENTER_XY = (391490.0, 5817850.0)
 
 EXPORTS: dict[str, tuple[str, str]] = {
     "__version__": ("citygeo.lazy", "VERSION"),
-    "load_city": ("citygeo.sources", "load_city"),
+    "load_city": ("citygeo.load", "load_city"),
     "file_info": ("citygeo.info", "file_info"),
     "build_aoi": ("citygeo.aoi", "build_aoi"),
     "read_bundle": ("citygeo.bundle", "read_bundle"),

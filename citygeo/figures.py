@@ -4,8 +4,8 @@
   suffix (``-o sheet --format pdf`` writes ``sheet.pdf``); without ``--format`` the suffix of ``-o`` decides
   (``.png`` when it has none). A suffix that contradicts ``--format``, or one that is not png/pdf/svg, is
   one clear error.
-* :func:`save_figure`: ``fig.savefig`` to a temporary file beside the target, renamed into place; the
-  figure is closed. PDF and SVG keep text as text and the images as embedded rasters.
+* :func:`save_figure`: :func:`citygeo.io.save_figure` (a temporary file beside the target, renamed into
+  place) for a checked path; the figure is closed. PDF and SVG keep text as text and the images as embedded rasters.
 * :func:`plain_log_ticks`: tick labels on a log axis as plain numbers (0.2, 0.5, 1, 2) instead of
   matplotlib's ``2×10⁰``.
 """
@@ -13,8 +13,6 @@
 from __future__ import annotations
 
 import argparse
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -54,23 +52,16 @@ def figure_path(out: str | Path, fmt: str | None = None) -> Path:
 
 
 def save_figure(fig: Any, out: str | Path, **savefig: Any) -> Path:
-    """Save ``fig`` atomically as ``out`` (format from the suffix) and close it."""
+    """Save ``fig`` atomically as ``out`` (png, pdf or svg by its suffix; :func:`citygeo.io.save_figure`) and
+    close it; an unwritable place is one :class:`CityGeoError`."""
     import matplotlib.pyplot as plt
 
+    from citygeo import io
+
     out = figure_path(out)
-    fmt = out.suffix.lstrip(".").lower()
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=f".{fmt}", dir=out.parent)
-        os.close(fd)
-        try:
-            fig.savefig(tmp, format=fmt, **savefig)
-            mask = os.umask(0)
-            os.umask(mask)
-            os.chmod(tmp, 0o666 & ~mask)
-            os.replace(tmp, out)
-        finally:
-            Path(tmp).unlink(missing_ok=True)
+        io.save_figure(fig, out, **savefig)
     except OSError as exc:
         raise CityGeoError(f"{out}: cannot write ({exc.strerror or exc})") from exc
     finally:

@@ -8,6 +8,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from citygeo.figures import save_figure
+
 
 def _axes(meta: dict[str, Any], title: str):  # -> (Figure, Axes)
     import matplotlib
@@ -60,9 +62,7 @@ def sampling_map(buildings: Any, poses: pd.DataFrame, meta: dict[str, Any], out:
     # below the axes, so it never hides positions
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=4, fontsize=7, frameon=False)
     fig.tight_layout()
-    from citygeo.figures import save_figure
-
-    return save_figure(fig, out, bbox_inches="tight")
+    return save_figure(fig, out, bbox_inches="tight")  # closes the figure
 
 
 def _title(meta: dict[str, Any], poses: pd.DataFrame) -> str:

@@ -125,7 +125,7 @@ def export(run: str | Path, out: str | Path | None = None, *, checkpoint: str | 
     """Write ``model.safetensors`` and ``config.json`` of a run (see the module doc); returns a summary."""
     from safetensors.torch import save_file
 
-    from citygeo.bundle import atomic_dir, sha256, write_json
+    from citygeo.io import atomic_dir, sha256, write_json
 
     run = Path(run)
     path = _checkpoint_path(run, checkpoint)

@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 
 from citygeo.errors import CityGeoError
+from citygeo.figures import save_figure
 
 SHARE_CMAP = "viridis"  # sequential, perceptually uniform, readable in grey and by colour-blind readers
 NO_VIEW = "0.55"  # grid positions without a valid view (hatched)
@@ -29,8 +30,6 @@ MEASURES = {"1nn": ("nn1", None), "3nn": ("nn3", None), "D<1_2d": ("d2", 1), "D<
 
 def _save(fig: Any, out: Path) -> Path:
     """Save ``fig`` atomically as ``out`` (png, pdf or svg from its suffix) and close it."""
-    from citygeo.figures import save_figure
-
     try:
         return save_figure(fig, out)
     finally:

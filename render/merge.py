@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from citygeo.bundle import atomic_dir, write_json
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
+from citygeo.io import atomic_dir, write_json
 from render.store import CHANNELS, POSES, RENDER_JSON, ChunkWriter, create_arrays, open_dataset
 from render.store_attrs import describe_store
 
@@ -48,7 +48,7 @@ def merge(shard_dirs: list[str | Path], out_dir: str | Path, progress: bool = Tr
         create_arrays(tmp, total, w, h, chunk_views=cv)
         writer = ChunkWriter(tmp)
         srcs = [zarr.open_group(s.root / "images.zarr", mode="r") for s in shards]
-        bar = tqdm(total=total, unit=" views", desc="merge", disable=not progress)
+        bar = tqdm(total=total, unit=" views", desc="merge", disable=None if progress else True)
         for c in range(-(-total // cv)):
             lo, hi = c * cv, min((c + 1) * cv, total)
             for name in CHANNELS:

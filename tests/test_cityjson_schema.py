@@ -13,8 +13,8 @@ import pytest
 from referencing import Registry, Resource
 
 from citygeo.cityjson_write import cityjson_dict
-from citygeo.cli import main as cli
-from citygeo.sources import load_city
+from citygeo.load import load_city
+from pipeline.cli import main as cli
 
 SCHEMA_VERSION = "2.0.2"
 

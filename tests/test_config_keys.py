@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from citygeo import study
-from citygeo.cli import main as cli
 from citygeo.errors import CityGeoError
 from citygeo.keys import closest
+from pipeline import study
+from pipeline.cli import main as cli
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = """
@@ -79,7 +79,7 @@ def test_dry_run_fails_on_a_typo(tmp_path, capsys):
 
 
 def test_demo_train_options_are_checked_before_anything_runs():
-    from citygeo.demo import demo_config
+    from pipeline.demo import demo_config
 
     with pytest.raises(CityGeoError, match=r"'batchsize' in --train-option; did you mean 'batch_size'"):
         demo_config("demo", train={"batchsize": 8})

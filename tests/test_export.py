@@ -8,14 +8,14 @@ import pickle
 
 import pytest
 import torch
-from datasets import make_dataset  # tests/datasets.py
+from helpers.datasets import make_dataset
 from safetensors import safe_open
 
-from citygeo.cli import main as cli
 from citygeo.errors import CityGeoError
 from learn import train
 from learn.export import export, load_exported
 from learn.train import TrainConfig
+from pipeline.cli import main as cli
 
 
 @pytest.fixture(scope="module")

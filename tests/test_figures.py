@@ -11,13 +11,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
-from bundles import berlin_bundle
+from helpers.bundles import berlin_bundle
 
 from citygeo import figures as F
-from citygeo.cli import main as cli
 from citygeo.errors import CityGeoError
 from learn import evaluate, plots
 from learn import train as T
+from pipeline.cli import main as cli
 from render.run import main as render
 
 MAGIC = {"png": b"\x89PNG", "pdf": b"%PDF", "svg": b"<?xml"}
@@ -26,7 +26,7 @@ MAGIC = {"png": b"\x89PNG", "pdf": b"%PDF", "svg": b"<?xml"}
 @pytest.fixture(scope="module")
 def study_like(tmp_path_factory):
     """A real dataset of the Berlin sample and two 1-epoch runs (true poses for A/C, shuffled for B)."""
-    from citygeo import study
+    from pipeline import study
 
     root = tmp_path_factory.mktemp("figs")
     aoi = berlin_bundle(tmp_path_factory)
@@ -151,7 +151,7 @@ def test_contact_sheet_text_gaps_and_depth_colour_bar(study_like, captured, tmp_
 def test_demo_figures_in_another_format(study_like, tmp_path, fmt):
     import json
 
-    from citygeo.demo import figures
+    from pipeline.demo import figures
     from render.store import open_dataset
 
     ds = open_dataset(study_like.ds)

@@ -10,7 +10,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 import xarray as xr
-from bundles import berlin_bundle
+from helpers.bundles import berlin_bundle
 
 from citygeo.geoparquet import heading_from_yaw
 from render.merge import merge

@@ -3,7 +3,7 @@
 AOI -> render -> one training with true poses (evaluated on the training views: task A, and on the
 mid-point views: task C, as the paper does) and one with shuffled poses (task B) -> evaluation ->
 ``DIR/report.md`` with Table 1's columns, the contact sheet, the sampling map, the distinctiveness maps
-and the learning curves. It runs on :func:`citygeo.study.run_study`, so a rerun reuses finished stages.
+and the learning curves. It runs on :func:`pipeline.study.run_study`, so a rerun reuses finished stages.
 
 ``--preset demo`` (default, CPU): the paper's dense angular grid (yaw 5°, pitch 0-15° step 3°) on a
 60x60 m AOI at step 10 m, 80x60 images, a 0.7 M-parameter ResNet-18 at quarter width; about 10 minutes
@@ -14,21 +14,33 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import shutil
 import time
 from pathlib import Path
 from typing import Any
 
+from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, check_format
+from citygeo.io import write_json
+from citygeo.plots import sampling_map
+from citygeo.settings import BERLIN_SAMPLE, parse_range
+from learn.evaluate import make_map
+from pipeline import report, study
+from pipeline.study import AOISpec, GridSpecEntry, StudyConfig, train_preset
+from render.camera import parse_image_size_px
+from render.sheet import contact_sheet
 
-SAMPLE = Path(__file__).resolve().parent / "samples" / "berlin_lod2_3910_5817.gml.gz"
+logger = logging.getLogger("citygeo")
+
+SAMPLE = BERLIN_SAMPLE
 SAMPLE_CENTER_XY = (391490.0, 5817850.0)  # EPSG:25833: a square in Kreuzberg with streets around it
 TILE_CENTER_XY = SAMPLE_CENTER_XY  # the sample is a 985 x 334 m strip: 400x400 m overhangs it
 FIGURES = "figures"
 
-PRESETS: dict[str, dict[str, Any]] = {
+DEMO_PRESETS: dict[str, dict[str, Any]] = {
     "demo": {"size": (60.0, 60.0), "center_xy": SAMPLE_CENTER_XY, "step": 10.0, "yaw_step": 5.0,
              "pitch": (0.0, 3.0, 6.0, 9.0, 12.0, 15.0), "render_size": (80, 60), "train": "cpu", "epochs": 16},
     "paper": {"size": (400.0, 400.0), "center_xy": TILE_CENTER_XY, "step": 20.0, "yaw_step": 5.0,
@@ -37,13 +49,13 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def add_demo_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("-o", "--output", default="demo", help="demo folder (default: demo); a rerun reuses its stages")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="demo",
+    add_output_argument(p, "demo folder; a rerun reuses its stages", default=Path("demo"))
+    p.add_argument("--preset", choices=sorted(DEMO_PRESETS), default="demo",
                    help="demo: reduced area and network for a CPU, ~10 min on 2 cores (default); paper: "
                         "400x400 m, step 20, 160x120, ResNet-50 (for a GPU)")
     p.add_argument("--device", default="auto", help="training device: auto (CUDA when available), cpu, cuda")
     p.add_argument("--epochs", type=int, default=None, help="training epochs (default: the preset's)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_quiet_argument(p)
     add_format_argument(p, "the report's figures", "png")
     # hidden overrides (tests, quick looks)
     for flag in ("--aoi-size", "--step", "--yaw-step"):
@@ -58,23 +70,20 @@ def demo_config(preset: str = "demo", *, device: str = "auto", epochs: int | Non
                 pitch: tuple[float, ...] | None = None, render_size: tuple[int, int] | None = None,
                 train: dict[str, Any] | None = None) -> Any:
     """The demo as a one-dataset study config."""
-    from citygeo.study import AOISpec, GridSpecEntry, StudyConfig, train_preset
-
-    if preset not in PRESETS:
-        raise CityGeoError(f"unknown demo preset {preset!r}; use {' or '.join(PRESETS)}")
-    pre = PRESETS[preset]
+    if preset not in DEMO_PRESETS:
+        raise CityGeoError(f"unknown demo preset {preset!r}; use {' or '.join(DEMO_PRESETS)}")
+    pre = DEMO_PRESETS[preset]
     size = (aoi_size, aoi_size) if aoi_size else pre["size"]
     tr = {**train_preset(pre["train"]), "epochs": epochs or pre["epochs"], "device": device}
     rs = render_size or pre["render_size"]
     if tr.get("image_size"):  # never train above the rendered size
-        from render.camera import parse_size
 
-        w, h = parse_size(str(tr["image_size"]))
+        w, h = parse_image_size_px(str(tr["image_size"]))
         if w > rs[0] or h > rs[1]:
             tr["image_size"] = None
     if train:
         from citygeo.keys import check_keys
-        from citygeo.study_keys import train_keys
+        from pipeline.study_keys import train_keys
 
         check_keys(train, train_keys(), "--train-option")
     tr.update(train or {})
@@ -89,8 +98,6 @@ def demo_config(preset: str = "demo", *, device: str = "auto", epochs: int | Non
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    from citygeo.settings import parse_range
-
     train: dict[str, Any] = {}
     for kv in args.train_option:
         k, sep, v = kv.partition("=")
@@ -102,27 +109,23 @@ def run_demo(args: argparse.Namespace) -> int:
             train[k] = v
     rs = None
     if args.render_size:
-        from render.camera import parse_size
-
-        rs = parse_size(args.render_size)
+        rs = parse_image_size_px(args.render_size)
     cfg = demo_config(args.preset, device=args.device, epochs=args.epochs, aoi_size=args.aoi_size, step=args.step,
                       yaw_step=args.yaw_step, pitch=parse_range(args.pitch) if args.pitch else None,
                       render_size=rs, train=train)
-    path = run(cfg, args.output, preset=args.preset, progress=not args.quiet, fmt=args.format or "png")
+    path = run(cfg, args.output, preset=args.preset, progress=show_progress(args), fmt=args.format or "png")
     print(f"demo: report {path}")
     return 0
 
 
 def run(cfg: Any, out: str | Path, *, preset: str = "demo", progress: bool = True, fmt: str = "png") -> Path:
     """Run the demo study in ``out`` and write ``out/report.md``; returns its path (figures as ``fmt``)."""
-    from citygeo import report, study
-
     t0 = time.perf_counter()
     load0 = _load()
     out = Path(out)
     if preset == "paper" and not study._has_cuda() and cfg.train.get("device") != "cpu":
-        print("demo: warning: --preset paper trains a ResNet-50 on 160x120 images; without a GPU this takes "
-              "many hours (use the default preset on a CPU)", flush=True)
+        logger.warning("demo: warning: --preset paper trains a ResNet-50 on 160x120 images; without a GPU this takes "
+              "many hours (use the default preset on a CPU)")
     log = study.Log(not progress)
     try:
         res = study.run_study(cfg, out, progress=progress, log=log)
@@ -142,10 +145,6 @@ def figures(res: Any, fig_dir: Path, log: Any, fmt: str = "png") -> dict[str, Pa
     """The report's figures as ``fmt`` (png, pdf, svg), each redrawn only when missing or older than what it
     shows; keyed by their PNG names (the report's captions)."""
     import pandas as pd
-
-    from citygeo.plots import sampling_map
-    from learn.evaluate import make_map
-    from render.sheet import contact_sheet
 
     fig_dir.mkdir(parents=True, exist_ok=True)
     ds = res.datasets[0]
@@ -203,8 +202,6 @@ def _load() -> float | None:
 def _timings(out: Path, stages: list[dict[str, Any]], seconds: float, load: dict[str, Any],
              failed: str | None = None) -> dict[str, Any]:
     """Append this call's stage times to ``timings.json`` (every call's, failed ones too); return them all."""
-    from citygeo.bundle import write_json
-
     path = out / "timings.json"
     doc = json.loads(path.read_text()) if path.is_file() else {"calls": []}
     if not out.is_dir():

@@ -50,7 +50,7 @@ def aoi_option_keys() -> set[str]:
 
 def extras_keys() -> dict[str, set[str]]:
     """Valid keys of each ``[extras.NAME]`` table."""
-    from citygeo import experiments
+    from pipeline import experiments
 
     common = {"enabled", "input", "train"}
     return {

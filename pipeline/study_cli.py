@@ -1,29 +1,30 @@
-"""``citygeo study CONFIG.toml -o DIR``: run an experiment grid (see :mod:`citygeo.study`)."""
+"""``citygeo study CONFIG.toml -o DIR``: run an experiment grid (see :mod:`pipeline.study`)."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
+from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
+from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument
+from pipeline import study
 
 
 def add_study_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("config", help="study config (TOML), e.g. configs/cpu_table1.toml")
-    p.add_argument("-o", "--output", required=True, help="study folder; a rerun reuses what it holds")
+    p.add_argument("config", type=Path, help="study config (TOML), e.g. configs/cpu_table1.toml")
+    add_output_argument(p, "study folder; a rerun reuses what it holds")
     p.add_argument("--source", action="append", default=[], metavar="NAME=PATH",
                    help="use these files for the config's source NAME (repeat for several files; a * pattern "
                         "is expanded), e.g. --source berlin=tiles/LoD2_33_391_5817_1_BE.gml")
     p.add_argument("--device", default=None, help="training device: auto, cpu, cuda (default: the config's)")
     p.add_argument("--epochs", type=int, default=None, help="override the config's training epochs")
     p.add_argument("--dry-run", action="store_true", help="list the datasets and cells, run nothing")
-    p.add_argument("--quiet", action="store_true", help="no progress bars, no stage lines")
+    add_quiet_argument(p)
     add_format_argument(p, "the plots of the extras (transfer, LoD swap)", "png")
 
 
 def run_study(args: argparse.Namespace) -> int:
-    from citygeo import study
-    from citygeo.errors import CityGeoError
-
     sources: dict[str, list[str]] = {}
     for kv in args.source:
         name, sep, path = kv.partition("=")
@@ -47,5 +48,6 @@ def run_study(args: argparse.Namespace) -> int:
               f"seeds {cfg.seeds}, tasks {''.join(cfg.tasks)}; training {settings}")
         print(f"extras: {', '.join(k for k in cfg.extras if not k.startswith('_')) or 'none'}")
         return 0
-    study.run_study(cfg, args.output, progress=not args.quiet, quiet=args.quiet, figure_format=args.format or "png")
+    study.run_study(cfg, args.output, progress=show_progress(args), quiet=args.quiet,
+                    figure_format=args.format or "png")
     return 0
