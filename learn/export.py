@@ -31,10 +31,13 @@ FORMAT = "citygeo-model"
 
 
 def add_export_arguments(p: argparse.ArgumentParser) -> None:
+    from citygeo.cliargs import add_output_argument, add_quiet_argument
+
     p.add_argument("run", type=Path, help="training run folder (or a checkpoint .pt file)")
-    p.add_argument("-o", "--output", type=Path, help="folder to write (default: RUN/export)")
+    add_output_argument(p, "folder to write (default: RUN/export)", default=None)
     p.add_argument("--checkpoint", default=None,
                    help="best, last or a .pt path (default: the run's selection, as `citygeo eval`)")
+    add_quiet_argument(p)
 
 
 def run_export(args: argparse.Namespace) -> int:
