@@ -4,6 +4,8 @@ Import-light: Mitsuba, Dr.Jit and zarr are imported only when a command runs.
 
 * ``citygeo render AOI_DIR -o DATASET_DIR [--variant V] [--size WxH] [--fov DEG] [--depth-far M]
   [--batch N] [--split train|test|all] [--limit N] [--shard K/N] [--resume/--no-resume]``
+* ``citygeo render AOI_DIR --poses POSES.parquet -o DATASET_DIR [--size WxH] [--fov DEG]``: the views of a
+  pose table (``citygeo queries``) instead of the grid; the dataset's poses.parquet keeps its columns.
 * ``citygeo render AOI_DIR|TILES_DIR -o DATASET_DIR (--dask local:N | --scheduler ADDRESS) [--shards N]
   [--retries N]``: the same on ``dask.distributed`` workers (see :mod:`render.distributed`); a tiles folder
   (``citygeo tiles``) is rendered tile by tile (in this process without a scheduler) into one dataset;
@@ -44,6 +46,9 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
                         help="render the K-th of N disjoint parts (join them with `citygeo render-merge`)")
     parser.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
                         help="continue an interrupted render in DATASET_DIR (default); --no-resume starts over")
+    parser.add_argument("--poses", default=None, metavar="POSES.parquet",
+                        help="render this pose table (from `citygeo queries`: x, y, yaw_deg, pitch_deg, optional z "
+                             "above ground) instead of the AOI's grid")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     dist = parser.add_argument_group("distributed rendering (dask.distributed)")
     dist.add_argument("--dask", default=None, metavar="local:N",
@@ -62,13 +67,16 @@ def run_render(args: argparse.Namespace) -> int:
     from render.camera import parse_size
     from render.run import main, parse_shard
 
+    poses = getattr(args, "poses", None)
     if args.dask or args.scheduler or args.shards is not None or len(args.aoi_dir) > 1 or \
             _is_tiles(args.aoi_dir[0]):
+        if poses:
+            raise CityGeoError("--poses renders one AOI in this process; drop --dask/--scheduler/--shards")
         return _run_distributed(args)
     meta = main(args.aoi_dir[0], args.out, variant=args.variant,
                 size=parse_size(args.size) if args.size else None, fov_deg=args.fov,
                 depth_far=args.depth_far, batch=args.batch, split=args.split, limit=args.limit,
-                shard=parse_shard(args.shard), resume=args.resume, progress=not args.quiet)
+                shard=parse_shard(args.shard), resume=args.resume, progress=not args.quiet, poses=poses)
     _summary(meta, args.out)
     return 0
 

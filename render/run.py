@@ -106,9 +106,9 @@ def default_camera(bundle: Bundle) -> tuple[tuple[int, int], float]:
         return DEFAULT_SIZE, DEFAULT_FOV_DEG
 
 
-def select(poses: Any, settings: Settings) -> Selection:
-    """Apply split, validity, limit and shard to the bundle's pose table."""
-    need = {"pose", "split", "x", "y", "z", "yaw_deg", "pitch_deg", "valid"}
+def select(poses: Any, settings: Settings, need: set[str] | None = None) -> Selection:
+    """Apply split, validity, limit and shard to the bundle's pose table (or a ``--poses`` table: ``need``)."""
+    need = need or {"pose", "split", "x", "y", "z", "yaw_deg", "pitch_deg", "valid"}
     missing = sorted(need - set(poses.columns))
     if missing:
         raise CityGeoError(f"the bundle's poses table lacks {', '.join(missing)} (rebuild it with `citygeo aoi`)")
@@ -168,8 +168,9 @@ def parse_shard(text: str | None) -> tuple[int, int]:
     return (k - 1, n)
 
 
-def _fingerprint(bundle: Bundle, settings: Settings, n_views: int) -> dict[str, Any]:
-    return {"mesh_sha256": sha256(bundle.root / MESH_NPZ), "poses_sha256": sha256(bundle.root / POSES),
+def _fingerprint(bundle: Bundle, settings: Settings, n_views: int, poses: Path | None = None) -> dict[str, Any]:
+    return {"mesh_sha256": sha256(bundle.root / MESH_NPZ),
+            "poses_sha256": sha256(poses if poses is not None else bundle.root / POSES),
             "views": int(n_views), **settings.as_dict()}
 
 
@@ -367,8 +368,11 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
          depth_far: float = DEFAULT_DEPTH_FAR, batch: int | None = None, split: str = "all",
          limit: int | None = None, shard: tuple[int, int] = (0, 1), resume: bool = True,
          progress: bool = True, chunk_views: int | None = None,
-         on_chunk: Callable[[int], None] | None = None) -> dict[str, Any]:
+         on_chunk: Callable[[int], None] | None = None, poses: str | Path | None = None) -> dict[str, Any]:
     """Render an AOI bundle into a dataset folder; returns the ``render.json`` content.
+
+    ``poses``: render this pose table (``citygeo queries``, see :func:`citygeo.queries.read_pose_table`)
+    instead of the bundle's grid; its rows keep their columns, ``z`` is the height above the ground.
 
     ``size`` (w, h) and ``fov_deg`` default to the bundle's preset (160x120, 60 deg for ``paper``).
     ``batch`` is the number of views per launch (default: one chunk, 256 views at 160x120).
@@ -393,9 +397,16 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
     cv = int(chunk_views or max(8, min(CHUNK_VIEWS, CHUNK_VIEWS * 160 * 120 // camera.pixels)))
     settings = Settings((camera.width, camera.height), camera.fov_deg, float(depth_far), split, limit,
                         (k, n), cv)
-    sel = select(read_poses(bundle), settings)
+    if poses is not None:
+        from citygeo.queries import read_pose_table
+
+        if split != "all":
+            raise CityGeoError("--split applies to the bundle's grid, not to a --poses table")
+        sel = select(read_pose_table(poses, bundle), settings, need={"x", "y", "z", "yaw_deg", "pitch_deg", "valid"})
+    else:
+        sel = select(read_poses(bundle), settings)
     n_views = len(sel.render_rows)
-    fingerprint = _fingerprint(bundle, settings, n_views)
+    fingerprint = _fingerprint(bundle, settings, n_views, None if poses is None else Path(poses))
     finished = _prepare_out(out, fingerprint, resume)
     if finished is not None:
         if progress:
@@ -408,6 +419,10 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
     parts = {c: _load_part(out, c) for c in range(n_chunks)}
     todo = [c for c in range(n_chunks) if parts[c] is None]
     origins, rots = camera_inputs(sel.table.iloc[sel.render_rows], bundle.origin)
+    if poses is not None:  # heights above the ground
+        from citygeo.queries import ground_height
+
+        origins[:, 2] += ground_height(bundle, origins[:, 0] + bundle.origin[0], origins[:, 1] + bundle.origin[1])
 
     info: dict[str, Any] = {"variant": None, "tracer": None, "setup_seconds": 0.0}
     session_seconds = 0.0
@@ -434,6 +449,8 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
         prev = _read_json(out / STATE_DIR / STATE_JSON) or {}
         info = prev.get("info", info)
 
+    if poses is not None:
+        info["poses_file"] = str(Path(poses).resolve())
     return _finish(out, bundle, sel, settings, fingerprint, parts, n_views, info, session_seconds,
                    time.perf_counter() - t_start)
 

@@ -121,6 +121,17 @@ class WavefrontTracer:
         dr.eval(t, prim)
         return t, prim
 
+    def trace_code(self, origins: np.ndarray, rotations: np.ndarray) -> Any:
+        """Only ``code = 2 * id + is_face`` per pixel (UInt32, evaluated): what render-and-compare scores."""
+        import drjit as dr
+
+        mi = self.mi
+        pi = self.scene.scene.ray_intersect_preliminary(self._rays(origins, rotations), coherent=True)
+        hit = pi.is_valid()
+        code = dr.select(hit, dr.gather(mi.UInt32, self._tri_code, pi.prim_index, hit), self.sky_code)
+        dr.eval(code)
+        return code
+
     def trace(self, origins: np.ndarray, rotations: np.ndarray) -> tuple[Any, Any]:
         """Per pixel ``code = 2 * id + is_face`` (UInt32) and depth quantized to 16 bits (UInt32).
 

@@ -1,0 +1,148 @@
+"""Arguments and entry point of ``citygeo locate`` (import-light: torch and Mitsuba load when it runs).
+
+* ``citygeo locate RUN QUERIES -o OUT [--aoi AOI] [--refine none|local] [--seeds K] [--split S] [--limit N]
+  [--height]``: every valid view of the query dataset QUERIES (``citygeo render``, ``render --poses``,
+  ``citygeo corrupt``) → ``OUT/predictions.parquet`` and ``OUT/metrics.json`` (see :mod:`learn.locate`).
+* ``citygeo locate RUN --edges E.png --faces F.png [--depth D.png] [--aoi AOI] [--fov F]``: one query from
+  image files (8-bit single-channel PNGs, non-zero = edge / building face; depth a 16-bit PNG in the
+  store's encoding) → JSON with x, y (model CRS), lat, lon, heading_deg (clockwise from north), yaw_deg
+  (counter-clockwise from east), pitch_deg and score.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from citygeo.errors import CityGeoError
+
+
+def add_locate_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", metavar="RUN", help="training run folder (from `citygeo train`)")
+    p.add_argument("queries", metavar="QUERIES", nargs="?", default=None,
+                   help="query dataset folder (from `citygeo render [--poses]` or `citygeo corrupt`)")
+    p.add_argument("-o", "--output", default=None, metavar="OUT",
+                   help="folder for predictions.parquet and metrics.json")
+    p.add_argument("--aoi", default=None, metavar="AOI", help="AOI bundle (default: the run's own)")
+    p.add_argument("--refine", choices=("none", "local"), default="local",
+                   help="local: render-and-compare search around the seeds (default); none: the network alone")
+    p.add_argument("--seeds", type=int, default=4, metavar="K",
+                   help="retrieval seeds besides the network's answer (default 4)")
+    p.add_argument("--split", default=None, help="for a grid dataset: train or test (default test, the mid-points)")
+    p.add_argument("--limit", type=int, default=None, metavar="N", help="only N queries spread over the set")
+    p.add_argument("--height", action="store_true", help="search the camera height too (a fifth dimension)")
+    p.add_argument("--device", default="cpu", help="network device (default cpu)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    one = p.add_argument_group("one query from image files")
+    one.add_argument("--edges", default=None, metavar="E.png", help="edges image (8-bit, non-zero = edge)")
+    one.add_argument("--faces", default=None, metavar="F.png", help="faces image (8-bit, non-zero = building)")
+    one.add_argument("--depth", default=None, metavar="D.png", help="depth image (16-bit, the store's encoding)")
+    one.add_argument("--fov", type=float, default=None, metavar="DEG",
+                     help="the query's horizontal field of view (default: the run's dataset's)")
+
+
+def run_locate(args: argparse.Namespace) -> int:
+    from learn.locate import SearchConfig, localize_dataset, summary_line
+
+    files = [args.edges, args.faces, args.depth]
+    if any(f is not None for f in files):
+        if args.queries is not None:
+            raise CityGeoError("give either a QUERIES dataset or image files (--edges/--faces), not both")
+        print(json.dumps(locate_files(args)))
+        return 0
+    if args.queries is None:
+        raise CityGeoError("nothing to localize: give a QUERIES dataset folder, or --edges E.png --faces F.png")
+    if args.output is None:
+        raise CityGeoError("-o OUT is required with a QUERIES dataset")
+    if args.seeds < 0:
+        raise CityGeoError(f"--seeds {args.seeds}: must be 0 or more")
+    cfg = SearchConfig(seeds=args.seeds, height=args.height)
+    res = localize_dataset(args.run_dir, args.queries, args.output, aoi_dir=args.aoi, refine=args.refine,
+                           split=args.split, limit=args.limit, config=cfg, device=args.device,
+                           progress=not args.quiet)
+    print(summary_line(res["metrics"]))
+    print(f"locate: wrote {Path(args.output) / 'predictions.parquet'} and metrics.json", file=sys.stderr)
+    return 0
+
+
+def read_png(path: str, kind: str, size: tuple[int, int]) -> Any:
+    """A query image as (h, w) numpy: edges/faces 0/1 uint8 from an 8-bit single-channel PNG, depth uint16."""
+    import numpy as np
+    from PIL import Image, UnidentifiedImageError
+
+    p = Path(path)
+    if not p.is_file():
+        raise CityGeoError(f"--{kind} {p}: no such file")
+    try:
+        with Image.open(p) as im:
+            im.load()
+            mode, arr = im.mode, np.asarray(im)
+    except (UnidentifiedImageError, OSError) as exc:
+        raise CityGeoError(f"--{kind} {p}: not a readable image ({exc})") from None
+    if arr.ndim != 2:
+        raise CityGeoError(f"--{kind} {p}: a {mode} image with {arr.shape[-1]} channels; expected a single-channel "
+                           "(grayscale) PNG")
+    w, h = size
+    if arr.shape != (h, w):
+        raise CityGeoError(f"--{kind} {p}: {arr.shape[1]}x{arr.shape[0]} pixels; the run expects {w}x{h}")
+    if kind == "depth":
+        if arr.dtype not in (np.uint16, np.int32) and mode not in ("I;16", "I"):
+            raise CityGeoError(f"--depth {p}: a {mode} image; expected a 16-bit PNG (value / 65535 * depth_far)")
+        return np.clip(arr, 0, 65535).astype(np.uint16)
+    if arr.dtype != np.uint8 and mode not in ("1", "L", "P"):
+        raise CityGeoError(f"--{kind} {p}: a {mode} image; expected an 8-bit single-channel PNG")
+    return (arr > 0).astype(np.uint8)
+
+
+def locate_files(args: argparse.Namespace) -> dict[str, Any]:
+    """The single-query form (see the module doc)."""
+    import numpy as np
+
+    from citygeo.crs import parse_crs, to_wgs84
+    from learn.data import channel_scale, reduction_factor
+    from learn.locate import Localizer, SearchConfig
+
+    if args.output is not None:
+        raise CityGeoError("-o is for a QUERIES dataset; the single-query form prints JSON")
+    loc = Localizer(args.run_dir, args.aoi, refine=args.refine, config=SearchConfig(seeds=args.seeds,
+                                                                                  height=args.height),
+                    device=args.device)
+    if args.fov is not None:
+        if not 0 < args.fov < 180:
+            raise CityGeoError(f"--fov {args.fov}: must be between 0 and 180")
+        loc.camera = (loc.camera[0], loc.camera[1], float(args.fov))
+    given = {"edges": args.edges, "faces": args.faces, "depth": args.depth}
+    for name, path in given.items():
+        if path is not None and name not in loc.channels and not (loc.refine == "local" and name in ("edges", "faces")):
+            raise CityGeoError(f"--{name}: the run was trained on {'+'.join(loc.channels)}, not on {name} images")
+    need = set(loc.channels) | ({"edges", "faces"} if loc.refine == "local" else set())
+    missing = [c for c in ("edges", "faces", "depth") if c in need and given[c] is None]
+    if missing:
+        raise CityGeoError(f"the run needs {' and '.join('--' + m for m in missing)} "
+                           f"(it was trained on {'+'.join(loc.channels)}; refinement needs edges and faces)")
+    size = loc.camera[:2]
+    imgs = {c: read_png(p, c, size) for c, p in given.items() if p is not None}
+    factor = reduction_factor(size, (loc.image_hw[1], loc.image_hw[0]))
+    x = np.empty((1, len(loc.channels), *loc.image_hw), np.float32)
+    from learn.data import _reduce
+
+    for k, c in enumerate(loc.channels):
+        x[0, k] = _reduce(imgs[c][None], c, factor)[0] * channel_scale(c, factor)
+    prior = loc.predict(x)
+    seeds = np.concatenate([prior, loc.retrieve(x, loc.config.seeds)[0]]) if loc.refine == "local" else prior
+    if loc.refine == "local":
+        ans = loc.localize(imgs["edges"], imgs["faces"], seeds)
+        pose, score = ans.pose, ans.score
+    else:
+        pose, score = np.append(prior[0], loc.camera_height), float("nan")
+    crs = parse_crs(loc.bundle.meta.get("crs_wkt") or loc.bundle.meta.get("crs"))
+    lon, lat = to_wgs84(crs).transform(float(pose[0]), float(pose[1]))
+    yaw = float(pose[2]) % 360.0
+    return {"x": float(pose[0]), "y": float(pose[1]), "lat": float(lat), "lon": float(lon),
+            "heading_deg": (90.0 - yaw) % 360.0, "yaw_deg": yaw, "pitch_deg": float(pose[3]),
+            "score": None if not np.isfinite(score) else float(score),
+            "prior": {"x": float(prior[0, 0]), "y": float(prior[0, 1]), "yaw_deg": float(prior[0, 2]),
+                      "pitch_deg": float(prior[0, 3])}}
