@@ -63,6 +63,9 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     p.add_argument("--stop-after", type=int, default=None, help="stop after N epochs (resume later)")
     p.add_argument("--eval", dest="evaluate", action="store_true",
                    help="evaluate after training (the run's own split)")
+    p.add_argument("--augment", default=None, metavar="edge-drop=P,edge-add=P,occluders=K",
+                   help="corrupt the training images on the fly (learn.augment), e.g. "
+                        "edge-drop=0.2,edge-add=0.01,occluders=1")
     p.add_argument("--ddp", type=int, default=None, metavar="N",
                    help="train with DistributedDataParallel on N processes of this machine (runs torchrun; "
                         "--batch-size stays the global batch). Across machines start `torchrun ... -m "
@@ -75,7 +78,7 @@ def train_config(args: argparse.Namespace) -> dict:
             "optimizer", "schedule", "loss", "orientation_weight", "orientation", "image_size", "val_fraction", "seed",
             "split_seed",
             "label_seed", "select", "device", "amp", "compile", "cache", "workers", "threads", "init", "resume",
-            "monitor_views", "progress", "stop_after")
+            "monitor_views", "progress", "stop_after", "augment")
     cfg = {k: getattr(args, k) for k in keys if hasattr(args, k)}
     cfg["task"] = str(cfg.get("task", "A")).upper()
     return cfg

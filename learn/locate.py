@@ -95,104 +95,27 @@ class Answer:
     seeds: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))
 
 
-class Localizer:
-    """A trained run, its AOI's scene and retrieval database, ready to localize queries.
+class Refiner:
+    """Render-and-compare refinement in one AOI (see the module doc), independent of any network.
 
-    ``camera`` (width, height, fov) is the query camera: hypotheses are rendered with it (the
-    intrinsics of a query are known; only its pose is sought). Default: the run's dataset's camera.
+    ``camera`` (width, height, fov) is the query camera: hypotheses are rendered with it (the intrinsics of
+    a query are known; only its pose is sought).
     """
 
-    def __init__(self, run_dir: str | Path, aoi_dir: str | Path | None = None, *,
-                 camera: tuple[int, int, float] | None = None, refine: str = "local",
-                 config: SearchConfig | None = None, device: str = "cpu", variant: str | None = None) -> None:
-        from citygeo.bundle import read_bundle
-        from learn.evaluate import load_model, read_config
-        from learn.labels import LabelCodec
-        from learn.train import resolve_device
-
+    def __init__(self, bundle: Any, camera: tuple[int, int, float], *, refine: str = "local",
+                 config: SearchConfig | None = None, variant: str | None = None) -> None:
         if refine not in REFINE:
             raise CityGeoError(f"--refine {refine!r}: use none or local")
-        self.run_dir = Path(run_dir)
-        self.cfg = read_config(self.run_dir)
-        self.device = resolve_device(device)
-        self.model, ckpt = load_model(self.run_dir, None, self.device)
-        self.channels = tuple(ckpt["channels"])
-        self.image_hw = tuple(int(v) for v in self.cfg["image_hw"])
-        self.codec = LabelCodec(ckpt["aoi"]["origin"], ckpt["aoi"]["size"], ckpt["orientation"])
-        self.aoi = self.cfg["aoi"]
-        aoi_dir = aoi_dir or self.cfg.get("aoi_dir")
-        if not aoi_dir:
-            raise CityGeoError(f"{run_dir}: the run does not name its AOI bundle; pass --aoi")
-        self.bundle = read_bundle(aoi_dir)
-        check_same_aoi(self.bundle.meta, self.aoi, f"--aoi {aoi_dir}", f"the run {run_dir}")
-        self.grid = self.bundle.meta["grid"]
+        self.bundle = bundle
+        self.grid = bundle.meta["grid"]
         self.camera_height = float(self.grid.get("camera_height", 1.7))
         pitch = np.asarray(self.grid["pitch"], float)
         self.pitch_range = (float(pitch.min()) - 3.0, float(pitch.max()) + 3.0)
-        stored = self.cfg.get("stored_wh") or [self.image_hw[1], self.image_hw[0]]
-        self.stored_wh = (int(stored[0]), int(stored[1]))
         self.refine = refine
         self.config = config or SearchConfig()
-        if camera is None:
-            camera = (*self.stored_wh, _run_fov(self.cfg))
         self.camera = camera
         self.variant = variant
         self._scorers: dict[int, Any] = {}
-        self._db: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-        self._ground: Any = None
-
-    # -- the network and retrieval -------------------------------------------------------------------------
-    def predict(self, images: np.ndarray) -> np.ndarray:
-        """Network answers (n, 4: x, y, yaw, pitch) of network inputs (n, C, h, w) float32."""
-        import torch
-
-        out = []
-        with torch.inference_mode():
-            for s in range(0, len(images), 256):
-                x = torch.from_numpy(np.ascontiguousarray(images[s:s + 256])).to(self.device)
-                out.append(self.model(x).float().cpu().numpy())
-        p = self.codec.decode(np.concatenate(out) if out else np.zeros((0, 6), np.float32))
-        return np.stack([p["x"], p["y"], p["yaw_deg"], p["pitch_deg"]], axis=1)
-
-    def _database(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Thumbnail descriptors, their mean and the poses (x, y, yaw, pitch) of the run's training views."""
-        if self._db is None:
-            from learn import data as D
-            from learn.evaluate import _dataset_path
-            from learn.retrieval import Describer, normalize
-            from render.store import open_dataset
-
-            ds = open_dataset(_dataset_path(self.cfg, None))
-            views = D.select_views(ds, "train")
-            factor = D.reduction_factor(D.store_size(ds), (self.image_hw[1], self.image_hw[0]))
-            lv = D.LeanViews(ds, views["view"].to_numpy(), None, self.channels, factor)
-            describe = Describer("thumb", self.channels)
-            raw = np.concatenate([describe(lv.images(np.arange(s, min(len(views), s + 2048))))
-                                  for s in range(0, len(views), 2048)])
-            mean = raw.mean(0, keepdims=True).astype(np.float32)
-            poses = views[["x", "y", "yaw_deg", "pitch_deg"]].to_numpy(np.float64)
-            self._db = (normalize(raw, mean), mean, poses)
-        return self._db
-
-    def retrieve(self, images: np.ndarray, k: int) -> np.ndarray:
-        """(n, k', 4) poses of the most similar distinct training views (k' <= k)."""
-        from learn.retrieval import Describer, normalize, search
-
-        if k <= 0 or len(images) == 0:
-            return np.zeros((len(images), 0, 4))
-        db, mean, poses = self._database()
-        q = normalize(Describer("thumb", self.channels)(images), mean)
-        _, rows = search(q, db, min(len(db), 8 * k))
-        out = np.full((len(images), k, 4), np.nan)
-        for i, r in enumerate(rows):
-            chosen: list[np.ndarray] = []
-            for p in poses[r]:
-                if all(np.hypot(*(p[:2] - c[:2])) > 3.0 or _yaw_diff(p[2], c[2]) > 15.0 for c in chosen):
-                    chosen.append(p)
-                if len(chosen) == k:
-                    break
-            out[i, :len(chosen)] = chosen
-        return out
 
     # -- render and compare -------------------------------------------------------------------------------
     def scorer(self, factor: int) -> Any:
@@ -336,6 +259,95 @@ class Localizer:
         hyp[:, 4] = np.clip(hyp[:, 4], self.camera_height + lo, self.camera_height + hi)
         return hyp
 
+
+
+class Localizer(Refiner):
+    """A trained run, its AOI's scene and retrieval database, ready to localize queries.
+
+    ``camera``: the query camera (default: the run's dataset's size and field of view).
+    """
+
+    def __init__(self, run_dir: str | Path, aoi_dir: str | Path | None = None, *,
+                 camera: tuple[int, int, float] | None = None, refine: str = "local",
+                 config: SearchConfig | None = None, device: str = "cpu", variant: str | None = None) -> None:
+        from citygeo.bundle import read_bundle
+        from learn.evaluate import load_model, read_config
+        from learn.labels import LabelCodec
+        from learn.train import resolve_device
+
+        if refine not in REFINE:
+            raise CityGeoError(f"--refine {refine!r}: use none or local")
+        self.run_dir = Path(run_dir)
+        self.cfg = read_config(self.run_dir)
+        self.device = resolve_device(device)
+        self.model, ckpt = load_model(self.run_dir, None, self.device)
+        self.channels = tuple(ckpt["channels"])
+        self.image_hw = tuple(int(v) for v in self.cfg["image_hw"])
+        self.codec = LabelCodec(ckpt["aoi"]["origin"], ckpt["aoi"]["size"], ckpt["orientation"])
+        self.aoi = self.cfg["aoi"]
+        aoi_dir = aoi_dir or self.cfg.get("aoi_dir")
+        if not aoi_dir:
+            raise CityGeoError(f"{run_dir}: the run does not name its AOI bundle; pass --aoi")
+        bundle = read_bundle(aoi_dir)
+        check_same_aoi(bundle.meta, self.aoi, f"--aoi {aoi_dir}", f"the run {run_dir}")
+        stored = self.cfg.get("stored_wh") or [self.image_hw[1], self.image_hw[0]]
+        self.stored_wh = (int(stored[0]), int(stored[1]))
+        super().__init__(bundle, camera or (*self.stored_wh, _run_fov(self.cfg)), refine=refine, config=config,
+                         variant=variant)
+        self._db: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    # -- the network and retrieval -------------------------------------------------------------------------
+    def predict(self, images: np.ndarray) -> np.ndarray:
+        """Network answers (n, 4: x, y, yaw, pitch) of network inputs (n, C, h, w) float32."""
+        import torch
+
+        out = []
+        with torch.inference_mode():
+            for s in range(0, len(images), 256):
+                x = torch.from_numpy(np.ascontiguousarray(images[s:s + 256])).to(self.device)
+                out.append(self.model(x).float().cpu().numpy())
+        p = self.codec.decode(np.concatenate(out) if out else np.zeros((0, 6), np.float32))
+        return np.stack([p["x"], p["y"], p["yaw_deg"], p["pitch_deg"]], axis=1)
+
+    def _database(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Thumbnail descriptors, their mean and the poses (x, y, yaw, pitch) of the run's training views."""
+        if self._db is None:
+            from learn import data as D
+            from learn.evaluate import _dataset_path
+            from learn.retrieval import Describer, normalize
+            from render.store import open_dataset
+
+            ds = open_dataset(_dataset_path(self.cfg, None))
+            views = D.select_views(ds, "train")
+            factor = D.reduction_factor(D.store_size(ds), (self.image_hw[1], self.image_hw[0]))
+            lv = D.LeanViews(ds, views["view"].to_numpy(), None, self.channels, factor)
+            describe = Describer("thumb", self.channels)
+            raw = np.concatenate([describe(lv.images(np.arange(s, min(len(views), s + 2048))))
+                                  for s in range(0, len(views), 2048)])
+            mean = raw.mean(0, keepdims=True).astype(np.float32)
+            poses = views[["x", "y", "yaw_deg", "pitch_deg"]].to_numpy(np.float64)
+            self._db = (normalize(raw, mean), mean, poses)
+        return self._db
+
+    def retrieve(self, images: np.ndarray, k: int) -> np.ndarray:
+        """(n, k', 4) poses of the most similar distinct training views (k' <= k)."""
+        from learn.retrieval import Describer, normalize, search
+
+        if k <= 0 or len(images) == 0:
+            return np.zeros((len(images), 0, 4))
+        db, mean, poses = self._database()
+        q = normalize(Describer("thumb", self.channels)(images), mean)
+        _, rows = search(q, db, min(len(db), 8 * k))
+        out = np.full((len(images), k, 4), np.nan)
+        for i, r in enumerate(rows):
+            chosen: list[np.ndarray] = []
+            for p in poses[r]:
+                if all(np.hypot(*(p[:2] - c[:2])) > 3.0 or _yaw_diff(p[2], c[2]) > 15.0 for c in chosen):
+                    chosen.append(p)
+                if len(chosen) == k:
+                    break
+            out[i, :len(chosen)] = chosen
+        return out
 
 def _run_fov(cfg: dict[str, Any]) -> float:
     """The field of view the run's dataset was rendered with (60 where unknown)."""

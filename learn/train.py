@@ -86,6 +86,7 @@ class TrainConfig:
     monitor_views: int = 512  # views of the fit set (and of the test set) scored each epoch
     progress: bool = True
     stop_after: int | None = None  # end after this many epochs of this call (time boxes, tests); resumable
+    augment: str | None = None  # e.g. "edge-drop=0.2,edge-add=0.01,occluders=1" (learn.augment)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
@@ -343,6 +344,10 @@ def resolve(cfg: TrainConfig, device: Any) -> TrainConfig:
         raise CityGeoError(f"amp {cfg.amp!r}: use auto, bf16, fp16 or off")
     if cfg.select not in ("auto", "best", "last"):
         raise CityGeoError(f"select {cfg.select!r}: use auto, best or last")
+    if cfg.augment:
+        from learn.augment import parse_augment
+
+        parse_augment(cfg.augment)
     cfg.split_seed = cfg.seed if cfg.split_seed is None else cfg.split_seed
     cfg.label_seed = cfg.seed if cfg.label_seed is None else cfg.label_seed
     if cfg.workers is None:
@@ -514,7 +519,7 @@ def _versions() -> dict[str, str]:
 COMPARED = ("dataset", "task", "input", "arch", "epochs", "batch_size", "lr", "weight_decay", "optimizer",
             "schedule", "warmup", "loss", "orientation_weight", "orientation", "image_size", "val_fraction", "seed",
             "split_seed",
-            "label_seed", "init")
+            "label_seed", "init", "augment")
 
 
 def main(config: TrainConfig | dict[str, Any]) -> RunResult:
@@ -559,7 +564,15 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     train_all = D.LeanViews(prep.ds, prep.views["view"].to_numpy(), labels, prep.channels, prep.factor,
                             cache=cache, progress=cfg.progress and dist.is_main)
     fit_idx = np.flatnonzero(prep.views["role"].to_numpy() == "fit")
-    fit_ds = _Indexed(train_all, fit_idx)
+    fit_ds: Any = _Indexed(train_all, fit_idx)
+    if cfg.augment:
+        from learn.augment import AugmentedViews, parse_augment
+
+        spec = parse_augment(cfg.augment)
+        if spec is not None:
+            if "edges" not in prep.channels:
+                raise CityGeoError("--augment corrupts edges images; this run's input has none")
+            fit_ds = AugmentedViews(fit_ds, spec, prep.channels, cfg.seed, prep.ds.depth_far)
     test_ds = test_true = None
     test_views = D.select_views(prep.ds, "test")
     if len(test_views) and cfg.task != "B" and cfg.monitor_views > 0:
@@ -634,6 +647,8 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     for epoch in range(start_epoch, end_epoch):
         model.train()
         plan = D.batch_plan(len(fit_idx), cfg.batch_size, cfg.seed, epoch, chunk_of=chunk_of)
+        if hasattr(fit_ds, "epoch"):
+            fit_ds.epoch = epoch  # the augmentation's draw
         weights = None
         if dist.enabled:  # this rank's share of each global batch, and its loss weight
             plan, weights = dist.shard_plan(plan)
