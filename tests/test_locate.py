@@ -1,0 +1,188 @@
+"""Render and compare, refinement and ``citygeo locate`` on the real Berlin sample with a tiny network."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from citygeo.bundle import read_bundle
+from citygeo.cli import main as cli
+from tests.bundles import berlin_bundle
+
+SIZE = (40, 30)
+
+
+@pytest.fixture(scope="module")
+def aoi(tmp_path_factory):
+    return berlin_bundle(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def scene(aoi):
+    from render.scene import CityScene
+    from render.variant import setup_variant
+
+    setup_variant(None)
+    return CityScene(read_bundle(aoi).mesh())
+
+
+@pytest.fixture(scope="module")
+def trained(aoi, tmp_path_factory):
+    """A grid dataset at 40x30, a network trained 2 epochs on it, and a rendered off-grid query set."""
+    from learn.train import main as train
+    from render.run import main as render
+
+    root = tmp_path_factory.mktemp("locate")
+    render(aoi, root / "grid", size=SIZE, progress=False)
+    train({"dataset": str(root / "grid"), "run_dir": str(root / "run"), "task": "C", "input": "edges+faces",
+           "arch": "resnet18-w0.25", "epochs": 2, "batch_size": 32, "lr": 3e-3, "orientation": "circle",
+           "orientation_weight": 3.0, "progress": False, "monitor_views": 0, "threads": 1})
+    assert cli(["queries", str(aoi), "-o", str(root / "q.parquet"), "--n", "10", "--seed", "4"]) == 0
+    assert cli(["render", str(aoi), "--poses", str(root / "q.parquet"), "-o", str(root / "queries"),
+                "--size", f"{SIZE[0]}x{SIZE[1]}", "--quiet"]) == 0
+    return root
+
+
+def test_scorer_matches_numpy_reference(aoi, scene):
+    from render.camera import Camera
+    from render.compare import HypothesisScorer, camera_inputs, score_numpy
+
+    b = read_bundle(aoi)
+    sc = HypothesisScorer(scene, Camera(*SIZE, 60.0))
+    truth = np.array([[b.origin[0] + 20.0, b.origin[1] + 20.0, 30.0, 6.0, 1.7]])
+    o, r = camera_inputs(truth, b.origin)
+    qe, qf = sc.render(o, r)
+    rng = np.random.default_rng(0)
+    hyp = truth + rng.normal(0, 1, (64, 5)) * [2.0, 2.0, 6.0, 2.0, 0.0]
+    hyp[0] = truth[0]
+    o, r = camera_inputs(hyp, b.origin)
+    e, f = sc.render(o, r)
+    for exact in (False, True):
+        q = sc.prepare(qe[0], qf[0], exact=exact)
+        got = sc.score(q, o, r)
+        ref = score_numpy(e, f, qe[0], qf[0], exact=exact)
+        assert np.allclose(got.score, ref.score, atol=1e-6) and np.allclose(got.edge_f, ref.edge_f, atol=1e-6)
+        assert got.score[0] == pytest.approx(1.0) and (got.score[1:] < 1.0).all()
+    # farther hypotheses score lower on average
+    d = np.hypot(hyp[:, 0] - truth[0, 0], hyp[:, 1] - truth[0, 1])
+    s = sc.score(sc.prepare(qe[0], qf[0]), o, r).score
+    assert s[d < 1.5].mean() > s[d > 3].mean()
+
+
+def test_refinement_returns_near_the_truth(aoi, tmp_path):
+    from citygeo.queries import free_space_poses
+    from learn.locate import Refiner, SearchConfig
+    from render.compare import camera_inputs
+
+    b = read_bundle(aoi)
+    ref = Refiner(b, (*SIZE, 60.0), config=SearchConfig(coarse_factor=1, coarse_xy=2.0, coarse_yaw=5.0,
+                                                          coarse_pitch=(0.0,), keep=2))
+    truth = free_space_poses(b, 6, seed=11)[["x", "y", "yaw_deg", "pitch_deg", "z"]].to_numpy()
+    rng = np.random.default_rng(1)
+    before, after = [], []
+    for t in truth:
+        o, r = camera_inputs(t[None], b.origin)
+        e, f = ref.scorer(1).render(o, r)
+        seed = t[:4] + rng.normal(0, 1, 4) * [1.5, 1.5, 4.0, 1.5]
+        ans = ref.localize(e[0], f[0], seed[None])
+        before.append(np.hypot(*(seed[:2] - t[:2])))
+        after.append(np.hypot(*(ans.pose[:2] - t[:2])))
+        assert ans.score > 0.9 and ans.hypotheses > 0
+    assert np.median(after) < 0.6 * np.median(before) and np.median(after) < 1.0
+
+
+def test_locate_dataset_and_outputs(trained, capsys):
+    out = trained / "out"
+    assert cli(["locate", str(trained / "run"), str(trained / "queries"), "-o", str(out), "--seeds", "2",
+                "--quiet"]) == 0
+    from learn.locate import METRIC_KEYS, PRED_COLUMNS
+
+    pred = pd.read_parquet(out / "predictions.parquet")
+    assert tuple(pred.columns) == PRED_COLUMNS and len(pred) >= 1
+    m = json.loads((out / "metrics.json").read_text())
+    assert set(METRIC_KEYS) <= set(m) and set(METRIC_KEYS) <= set(m["prior"])
+    assert m["n"] == len(pred) and (pred["ms"] > 0).all() and np.isfinite(pred["score"]).all()
+    err = np.hypot(pred.pred_x - pred.x, pred.pred_y - pred.y)
+    prior = np.hypot(pred.prior_x - pred.x, pred.prior_y - pred.y)
+    assert err.mean() < prior.mean()  # refinement beats a 2-epoch network
+    assert m["within_5m"] >= m["prior"]["within_5m"]
+    # the network alone: prior and answer agree
+    assert cli(["locate", str(trained / "run"), str(trained / "queries"), "-o", str(trained / "none"),
+                "--refine", "none", "--quiet"]) == 0
+    p0 = pd.read_parquet(trained / "none" / "predictions.parquet")
+    assert np.allclose(p0.pred_x, p0.prior_x) and np.allclose(p0.prior_x, pred.prior_x)
+
+
+def test_locate_grid_split_has_paper_metrics(trained):
+    from learn.locate import localize_dataset
+
+    m = localize_dataset(trained / "run", trained / "grid", None, split="test", limit=2, seeds=1)["metrics"]
+    for key in ("D<1_2d", "D<3_2d", "D<1_4d", "D<3_4d"):
+        assert key in m and key in m["prior"]
+    assert m["split"] == "test" and m["n"] == 2
+
+
+def test_locate_one_query_from_files(trained, tmp_path, capsys):
+    from PIL import Image
+
+    from render.store import open_dataset
+
+    ds = open_dataset(trained / "queries")
+    v = int(ds.poses[ds.poses.valid].view.iloc[0])
+    Image.fromarray(ds.read("edges", [v])[0] * 255).save(tmp_path / "e.png")
+    Image.fromarray(ds.read("faces", [v])[0] * 255).save(tmp_path / "f.png")
+    capsys.readouterr()
+    assert cli(["locate", str(trained / "run"), "--edges", str(tmp_path / "e.png"), "--faces",
+                str(tmp_path / "f.png"), "--seeds", "2"]) == 0
+    ans = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert {"x", "y", "lat", "lon", "heading_deg", "yaw_deg", "pitch_deg", "score"} <= set(ans)
+    assert 52.4 < ans["lat"] < 52.6 and 13.3 < ans["lon"] < 13.5
+    assert ans["heading_deg"] == pytest.approx((90 - ans["yaw_deg"]) % 360)
+    # wrong size, wrong kind, a channel the run was not trained on
+    Image.fromarray(np.zeros((10, 10), np.uint8)).save(tmp_path / "small.png")
+    Image.fromarray(np.zeros((SIZE[1], SIZE[0], 3), np.uint8)).save(tmp_path / "rgb.png")
+    Image.fromarray(np.zeros((SIZE[1], SIZE[0]), np.uint16)).save(tmp_path / "d.png")
+    for extra, what in ((["--edges", str(tmp_path / "small.png"), "--faces", str(tmp_path / "f.png")], "expects"),
+                        (["--edges", str(tmp_path / "rgb.png"), "--faces", str(tmp_path / "f.png")], "channels"),
+                        (["--edges", str(tmp_path / "e.png"), "--faces", str(tmp_path / "f.png"), "--depth",
+                          str(tmp_path / "d.png")], "not on depth")):
+        assert cli(["locate", str(trained / "run"), *extra]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("citygeo: error:") and what in err[0], err
+
+
+def test_locate_bad_inputs(trained, tmp_path, capsys):
+    from tests.datasets import make_dataset
+
+    def fails(args: list[str], what: str, out=None) -> None:
+        capsys.readouterr()
+        assert cli(["locate", *args]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("citygeo: error:") and what in err[0], err
+        if out is not None:
+            assert not (out / "metrics.json").exists() and not (out / "predictions.parquet").exists()
+
+    run, queries = str(trained / "run"), str(trained / "queries")
+    other = make_dataset(tmp_path / "other", width=SIZE[0], height=SIZE[1])  # another AOI
+    fails([run, str(other), "-o", str(tmp_path / "o1")], "another AOI", tmp_path / "o1")
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    shutil.copy(trained / "run" / "config.json", bare / "config.json")
+    fails([str(bare), queries, "-o", str(tmp_path / "o2")], "checkpoint", tmp_path / "o2")
+    empty = make_dataset(tmp_path / "empty", width=SIZE[0], height=SIZE[1], all_invalid=True)
+    ds_meta = json.loads((trained / "queries" / "render.json").read_text())
+    meta = json.loads((empty / "render.json").read_text())
+    meta["aoi"] = ds_meta["aoi"]
+    (empty / "render.json").write_text(json.dumps(meta))
+    fails([run, str(empty), "-o", str(tmp_path / "o3")], "no valid query views", tmp_path / "o3")
+    nan = tmp_path / "nanq"
+    shutil.copytree(trained / "queries", nan)
+    t = pd.read_parquet(nan / "poses.parquet")
+    t.loc[t.index[t.valid][0], "x"] = np.nan
+    t.to_parquet(nan / "poses.parquet")
+    fails([run, str(nan), "-o", str(tmp_path / "o4")], "non-finite", tmp_path / "o4")
+    fails([run, queries], "-o OUT", None)
