@@ -33,6 +33,7 @@ grid dataset's split (train: tasks A/B's 1nn and 3nn; test: task C's D<1 / D<3 i
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -516,6 +517,11 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
     views = queries["view"].to_numpy()
     images = D.LeanViews(ds, views, None, loc.channels, factor).images(np.arange(len(views)))
     read_s = time.perf_counter() - t0
+    db_s = 0.0
+    if loc.refine == "local" and loc.config.seeds > 0:
+        t = time.perf_counter()
+        loc._database()  # the retrieval index: built once, not a per-query cost
+        db_s = time.perf_counter() - t
     t1 = time.perf_counter()
     prior = loc.predict(images)
     retrieved = loc.retrieve(images, loc.config.seeds) if loc.refine == "local" else np.zeros((len(views), 0, 4))
@@ -523,6 +529,7 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
     edges = ds.read("edges", views) if loc.refine == "local" else None
     faces = ds.read("faces", views) if loc.refine == "local" else None
     answers: list[Answer] = []
+    cpu0 = time.process_time()
     bar = None
     if progress:
         from tqdm import tqdm
@@ -538,6 +545,7 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
             bar.update()
     if bar is not None:
         bar.close()
+    cpu_s = time.process_time() - cpu0
     ms = np.array([1e3 * (a.seconds + shared_s / len(views)) for a in answers])
     pred_pose = np.stack([a.pose for a in answers])
     pred = {"x": pred_pose[:, 0], "y": pred_pose[:, 1], "yaw_deg": pred_pose[:, 2] % 360.0,
@@ -566,7 +574,9 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
     metrics.update({
         "refine": loc.refine, "split": grid_split, "queries": str(ds.root), "run": str(loc.run_dir),
         "hypotheses_per_query": float(np.mean([a.hypotheses for a in answers])),
-        "read_s": round(read_s, 3), "network_and_retrieval_s": round(shared_s, 3),
+        "refine_cpu_ms_per_query": round(1e3 * cpu_s / len(views), 1),  # all threads: robust to a shared machine
+        "load_average": round(os.getloadavg()[0], 2),
+        "read_s": round(read_s, 3), "network_and_retrieval_s": round(shared_s, 3), "database_s": round(db_s, 3),
         "camera": list(_query_camera(ds.meta)), "search": loc.config.as_dict(),
         "corruption": ds.meta.get("corruption"),
     })

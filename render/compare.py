@@ -9,18 +9,22 @@ hypothesis leave the kernels, never an image.
 Score of a hypothesis with rendered edges ``E`` and faces ``F`` against the query's ``Q_e`` and ``Q_f``
 (edges as in :mod:`render.lean`: an id change to the right or below):
 
-* **edge term**: the F-score of edge pixels matched within 1 px (chessboard distance, a 3x3
-  neighbourhood), so a one-pixel shift is not a miss. ``precision = |E ∩ dil(Q_e)| / |E|`` (the
-  dilation of the query is precomputed once per query), ``recall = |Q_e ∩ dil(E)| / |Q_e|`` (for each
-  query edge pixel the rendered edges of its 3x3 neighbourhood are looked up), ``F = 2PR / (P + R)``
-  (0 when either side has no edge pixel);
+* **edge term**: a distance-tolerant F-score of edge pixels, so a one-pixel shift is not a miss. An edge
+  pixel counts as matched with weight 1 when an edge pixel of the other image lies within 1 px
+  (chessboard distance: its 3x3 neighbourhood), with weight 1/2 when the nearest lies 2 px away (5x5),
+  else 0. ``precision`` = the mean weight of the rendered edge pixels against the query's edges (a weight
+  map of the query, precomputed once per query), ``recall`` = the mean weight of the query's edge pixels
+  against the rendered edges (each query edge pixel looks up the rendered edges of its 5x5 neighbourhood
+  in the kernel), ``F = 2PR / (P + R)`` (0 when either image has no edge pixel). The half weight at 2 px
+  gives the score a slope where a hypothesis is close but not yet within a pixel. With ``exact=True``
+  (the optional polish stage of :mod:`learn.locate`) only the same pixel matches;
 * **faces term**: ``IoU = |F ∩ Q_f| / |F ∪ Q_f|`` (1 when both are empty);
 * ``score = (F + IoU) / 2``, in [0, 1]; 1 only for a perfect match.
 
 Kernels per launch of ``B`` hypotheses: the trace (ids only), one per-pixel kernel for ``E``, ``F`` and
-the precision and faces counts (block sums per hypothesis), and one over the ``B x |Q_e|`` query edge
-pixels for the recall. :func:`score_numpy` is the plain reference of the same score (tests, the scalar
-variant's path).
+the precision and faces counts (block sums per hypothesis, two 32-bit counts packed per 64-bit lane), and
+one over the ``B x |Q_e|`` query edge pixels for the recall; ``B`` numbers per count leave Dr.Jit.
+:func:`score_numpy` is the plain reference of the same score (tests, the scalar variant's path).
 """
 
 from __future__ import annotations
