@@ -110,6 +110,12 @@ def test_locate_dataset_and_outputs(trained, capsys):
     prior = np.hypot(pred.prior_x - pred.x, pred.prior_y - pred.y)
     assert err.mean() < prior.mean()  # refinement beats a 2-epoch network
     assert m["within_5m"] >= m["prior"]["within_5m"]
+    # the figure the demo report shows: query, best hypothesis, score landscape
+    from learn.locate_plots import figure_from_outputs
+
+    png = figure_from_outputs(json.loads((trained / "run" / "config.json").read_text())["aoi_dir"],
+                              trained / "queries", out, trained / "fig.png")
+    assert png.stat().st_size > 10_000
     # the network alone: prior and answer agree
     assert cli(["locate", str(trained / "run"), str(trained / "queries"), "-o", str(trained / "none"),
                 "--refine", "none", "--quiet"]) == 0

@@ -1,0 +1,130 @@
+"""Figures of localization: a query, its best hypothesis and the score landscape around the truth.
+
+:func:`locate_figure` draws one query (edges over faces), the rendered lean image of the answer, and the
+render-and-compare score over a grid of positions around the true pose (the truth's yaw and pitch, or the
+answer's when the truth is unknown), with the truth, the network's answer (prior) and the final answer
+marked. :func:`figure_from_outputs` does it for one view of a ``citygeo locate`` output folder.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from citygeo.errors import CityGeoError
+
+
+def _overlay(edges: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    img = np.ones((*edges.shape, 3), np.float32)
+    img[faces > 0] = (0.62, 0.74, 0.9)
+    img[edges > 0] = (0.05, 0.05, 0.1)
+    return img
+
+
+def landscape(refiner: Any, edges: np.ndarray, faces: np.ndarray, centre: np.ndarray, half: float = 6.0,
+              step: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scores (ny, nx) over x, y within ``±half`` m of ``centre`` (x, y, yaw, pitch, z) and the axes."""
+    q = refiner.scorer(1).prepare(edges, faces)
+    xs = centre[0] + np.arange(-half, half + 1e-9, step)
+    ys = centre[1] + np.arange(-half, half + 1e-9, step)
+    gx, gy = np.meshgrid(xs, ys)
+    hyp = np.tile(np.asarray(centre, float)[None], (gx.size, 1))
+    hyp[:, 0], hyp[:, 1] = gx.ravel(), gy.ravel()
+    return refiner._score(1, q, hyp).reshape(gx.shape), xs, ys
+
+
+def locate_figure(refiner: Any, edges: np.ndarray, faces: np.ndarray, answer: np.ndarray, out: str | Path, *,
+                  truth: np.ndarray | None = None, prior: np.ndarray | None = None, half: float = 6.0,
+                  step: float = 0.5, title: str | None = None) -> Path:
+    """Write the three-panel figure (see the module doc) to ``out``; poses are (x, y, yaw, pitch[, z])."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from render.compare import camera_inputs
+
+    def full(p: np.ndarray | None) -> np.ndarray | None:
+        if p is None:
+            return None
+        p = np.asarray(p, float)
+        return p if len(p) == 5 else np.append(p[:4], refiner.camera_height)
+
+    answer, truth, prior = full(answer), full(truth), full(prior)
+    centre = truth if truth is not None else answer
+    o, r = camera_inputs(answer[None], refiner.bundle.origin, refiner.ground(answer[None, 0], answer[None, 1]))
+    be, bf = refiner.scorer(1).render(o, r)
+    s, xs, ys = landscape(refiner, edges, faces, centre, half, step)
+    fig, ax = plt.subplots(1, 3, figsize=(13, 4.2), gridspec_kw={"width_ratios": [1.3, 1.3, 1]})
+    ax[0].imshow(_overlay(edges, faces), interpolation="nearest")
+    ax[0].set_title("query (edges over faces)")
+    ax[1].imshow(_overlay(be[0], bf[0]), interpolation="nearest")
+    ax[1].set_title("best hypothesis")
+    for a in ax[:2]:
+        a.set_xticks([])
+        a.set_yticks([])
+    ox, oy = centre[0], centre[1]
+    im = ax[2].imshow(s, origin="lower", extent=(xs[0] - ox - step / 2, xs[-1] - ox + step / 2,
+                                                  ys[0] - oy - step / 2, ys[-1] - oy + step / 2), cmap="viridis")
+    fig.colorbar(im, ax=ax[2], fraction=0.046, label="score")
+    for p, mark, label in ((truth, "*", "truth"), (prior, "o", "network"), (answer, "x", "answer")):
+        if p is not None:
+            ax[2].plot(p[0] - ox, p[1] - oy, mark, color="w" if mark != "o" else "orange", ms=11, mec="k",
+                       label=label)
+    ax[2].set_xlim(-half - step / 2, half + step / 2)
+    ax[2].set_ylim(-half - step / 2, half + step / 2)
+    ax[2].set_xlabel("x − centre (m)")
+    ax[2].set_ylabel("y − centre (m)")
+    ax[2].set_title(f"score at yaw {centre[2]:.1f}°, pitch {centre[3]:.1f}°")
+    ax[2].legend(loc="lower left", fontsize=8, framealpha=0.7)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def figure_from_outputs(aoi_dir: str | Path, queries_dir: str | Path, locate_dir: str | Path, out: str | Path,
+                        view: int | None = None) -> Path:
+    """The figure of one query of a ``citygeo locate`` output (default: the query of median error)."""
+    import pandas as pd
+
+    from citygeo.bundle import read_bundle
+    from learn.locate import Refiner
+    from render.store import open_dataset
+
+    pred = pd.read_parquet(Path(locate_dir) / "predictions.parquet")
+    if len(pred) == 0:
+        raise CityGeoError(f"{locate_dir}: no predictions")
+    has_truth = "x" in pred.columns
+    if view is None:
+        if has_truth:
+            err = np.hypot(pred.pred_x - pred.x, pred.pred_y - pred.y).to_numpy()
+            row = pred.iloc[int(np.argsort(err)[len(err) // 2])]
+        else:
+            row = pred.iloc[0]
+    else:
+        sel = pred[pred.view == view]
+        if len(sel) == 0:
+            raise CityGeoError(f"{locate_dir}: no prediction for view {view}")
+        row = sel.iloc[0]
+    ds = open_dataset(queries_dir)
+    camera = (int(ds.meta["width"]), int(ds.meta["height"]), float(ds.meta.get("fov_deg", 60.0)))
+    refiner = Refiner(read_bundle(aoi_dir), camera)
+    v = int(row["view"])
+    e, f = ds.read("edges", [v])[0], ds.read("faces", [v])[0]
+    cols = ("x", "y", "yaw_deg", "pitch_deg")
+    truth = row[list(cols)].to_numpy(float) if has_truth else None
+    if truth is not None and "z" in ds.poses.columns:
+        z = float(ds.poses.set_index("view").loc[v, "z"])
+        truth = np.append(truth, z)
+    answer = row[[f"pred_{c}" for c in cols]].to_numpy(float)
+    prior = row[[f"prior_{c}" for c in cols]].to_numpy(float)
+    err = f", error {np.hypot(*(answer[:2] - truth[:2])):.2f} m" if truth is not None else ""
+    return locate_figure(refiner, e, f, answer, out, truth=truth, prior=prior,
+                         title=f"view {v}: score {row['score']:.3f}{err}")
