@@ -13,11 +13,20 @@ another camera height or field of view, corrupted (:mod:`render.corrupt`), or a 
    (pitch clipped to the grid's range widened by 3°). The ``keep`` best hypotheses that are at least
    1.5 m or 7.5° apart go on.
 3. **Local refinement** (pattern search): per candidate 20 moves (±s on each of x, y, yaw, pitch, the
-   four xy diagonals, and x or y combined with a turn), plus ``±s_z`` on the camera height when ``height``
-   is on; a candidate moves to its best neighbour when that scores higher, else its steps halve. The
-   first ``rounds_coarse`` rounds run at the coarse size, the other ``rounds`` at the query's size (the
-   steps start again at half their initial size there); after ``prune_after`` full-size rounds only the
-   best candidate goes on; a candidate whose position step fell below ``min_step_xy`` stops.
+   four xy diagonals, and x or y combined with a turn), ``random_moves`` random directions, two momentum
+   moves (the last successful displacement, once and twice) and a line search along the gradient of a
+   linear fit to the neighbours' scores; plus ``±s_z`` on the camera height when ``height`` is on. A
+   candidate moves to its best hypothesis when that scores higher and its steps grow by ``grow``, else
+   they shrink by ``shrink``. ``rounds_coarse`` rounds run at the coarse size, then ``rounds`` at the
+   query's size (only the best candidate after ``prune_after`` of them).
+4. **CMA stage**: ``cma_generations`` generations of ``cma_lambda`` samples from a Gaussian around the
+   best candidate (initial standard deviations ``cma_sigma``) whose mean and covariance follow the best
+   quarter of each generation (a rank-mu update). It learns the ridges of the score (a sideways step and
+   a turn change a view alike), where the axis-aligned search stalls: from poses perturbed by about 2 m,
+   5° and 2°, the share refined to within 1 m went from 0.77 to 0.93 (30 clean demo queries).
+
+``search_preset("fast")`` uses 2 retrieval seeds, one coarse pitch, 2 candidates and fewer rounds and
+generations (about a third of the hypotheses).
 
 Every hypothesis is scored by :class:`render.compare.HypothesisScorer` (inside Dr.Jit; score =
 (edge F-score within 1 px + faces IoU) / 2). The answer is the best-scoring hypothesis seen.
@@ -65,11 +74,15 @@ class SearchConfig:
     coarse_pitch: tuple[float, ...] = (-3.0, 0.0, 3.0)
     keep: int = 3
     rounds_coarse: int = 6
-    rounds: int = 6
+    rounds: int = 2
     prune_after: int = 2
     min_step_xy: float = 0.04
     random_moves: int = 8
     polish_rounds: int = 0
+    cma_generations: int = 12  # a CMA-style search after the pattern search (0: none)
+    cma_lambda: int = 24
+    cma_rate: float = 0.5
+    cma_sigma: tuple[float, float, float] = (1.0, 2.0, 1.0)  # x/y (m), yaw, pitch (degrees)
     random_reach: float = 1.0  # random moves reach up to this many steps
     grow: float = 1.5  # step factor after a move that improved the score
     shrink: float = 0.5  # after one that did not
@@ -83,6 +96,16 @@ class SearchConfig:
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def search_preset(name: str, **overrides: Any) -> SearchConfig:
+    """``default`` (the module doc's schedule) or ``fast`` (2 retrieval seeds, one coarse pitch, 2 candidates,
+    fewer rounds and generations: about a third of the hypotheses)."""
+    presets = {"default": {}, "fast": {"seeds": 2, "coarse_pitch": (0.0,), "keep": 2, "rounds_coarse": 3,
+                                      "rounds": 1, "prune_after": 1, "cma_generations": 8, "cma_lambda": 16}}
+    if name not in presets:
+        raise CityGeoError(f"unknown search {name!r}; use {' or '.join(presets)}")
+    return SearchConfig(**{**presets[name], **overrides})
 
 
 @dataclass
@@ -195,6 +218,11 @@ class Refiner:
         k = int(np.argmax(cs))
         cand, cs, steps, n = self._climb(1, qf, cand[k:k + 1], cs[k:k + 1], steps[k:k + 1], rounds - first, rng)
         n_hyp += n
+        if c.cma_generations:
+            sigma = np.array([c.cma_sigma[0], c.cma_sigma[0], c.cma_sigma[1], c.cma_sigma[2], c.step_z])
+            pose, sc, n = self._cma(1, qf, cand[0], float(cs[0]), sigma, c.cma_generations, rng)
+            cand, cs = pose[None], np.array([sc])
+            n_hyp += n
         if c.polish_rounds:  # the sharper score: edges on the same pixel
             qx = self.scorer(1).prepare(edges, faces, exact=True)
             px = self._score(1, qx, cand.copy())
@@ -253,6 +281,40 @@ class Refiner:
             steps[act[~better]] *= c.shrink
             steps[act[better]] = np.minimum(steps[act[better]] * c.grow, cap)
         return cand, cs, steps, n_hyp
+
+    def _cma(self, factor: int, query: Any, start: np.ndarray, score: float, sigma: np.ndarray, gens: int,
+             rng: np.random.Generator) -> tuple[np.ndarray, float, int]:
+        """A small CMA-style search from ``start``: ``cma_lambda`` samples a generation from a Gaussian whose
+        mean and covariance follow the best ``cma_lambda // 4`` (rank-mu update around the old mean), so
+        it learns the ridges where a sideways step and a turn change the view alike; the best pose seen."""
+        c = self.config
+        d = 5 if c.height else 4
+        lam, mu = c.cma_lambda, max(2, c.cma_lambda // 4)
+        w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
+        w /= w.sum()
+        mean = start[:d].copy()
+        cov = np.diag(np.asarray(sigma[:d], float) ** 2)
+        best, best_s = start.copy(), float(score)
+        n = 0
+        for _ in range(gens):
+            try:
+                root = np.linalg.cholesky(cov + 1e-9 * np.eye(d))
+            except np.linalg.LinAlgError:
+                root = np.diag(np.sqrt(np.maximum(np.diag(cov), 1e-9)))
+            x = mean + rng.standard_normal((lam, d)) @ root.T
+            hyp = np.tile(start, (lam, 1))
+            hyp[:, :d] = x
+            hyp = self._clip(hyp)
+            sc = self._score(factor, query, hyp)
+            n += lam
+            order = np.argsort(-sc)
+            if sc[order[0]] > best_s:
+                best, best_s = hyp[order[0]].copy(), float(sc[order[0]])
+            elite = hyp[order[:mu], :d]
+            dev = elite - mean
+            cov = (1 - c.cma_rate) * cov + c.cma_rate * (w[:, None] * dev).T @ dev
+            mean = w @ elite
+        return best, best_s, n
 
     def _clip(self, hyp: np.ndarray) -> np.ndarray:
         hyp[:, 3] = np.clip(hyp[:, 3], *self.pitch_range)

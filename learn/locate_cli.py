@@ -29,8 +29,10 @@ def add_locate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--aoi", default=None, metavar="AOI", help="AOI bundle (default: the run's own)")
     p.add_argument("--refine", choices=("none", "local"), default="local",
                    help="local: render-and-compare search around the seeds (default); none: the network alone")
-    p.add_argument("--seeds", type=int, default=4, metavar="K",
-                   help="retrieval seeds besides the network's answer (default 4)")
+    p.add_argument("--seeds", type=int, default=None, metavar="K",
+                   help="retrieval seeds besides the network's answer (default 4; 2 with --search fast)")
+    p.add_argument("--search", choices=("default", "fast"), default="default",
+                   help="search schedule: default, or fast (about a third of the hypotheses)")
     p.add_argument("--split", default=None, help="for a grid dataset: train or test (default test, the mid-points)")
     p.add_argument("--limit", type=int, default=None, metavar="N", help="only N queries spread over the set")
     p.add_argument("--height", action="store_true", help="search the camera height too (a fifth dimension)")
@@ -45,7 +47,7 @@ def add_locate_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_locate(args: argparse.Namespace) -> int:
-    from learn.locate import SearchConfig, localize_dataset, summary_line
+    from learn.locate import localize_dataset, summary_line
 
     files = [args.edges, args.faces, args.depth]
     if any(f is not None for f in files):
@@ -57,15 +59,24 @@ def run_locate(args: argparse.Namespace) -> int:
         raise CityGeoError("nothing to localize: give a QUERIES dataset folder, or --edges E.png --faces F.png")
     if args.output is None:
         raise CityGeoError("-o OUT is required with a QUERIES dataset")
-    if args.seeds < 0:
-        raise CityGeoError(f"--seeds {args.seeds}: must be 0 or more")
-    cfg = SearchConfig(seeds=args.seeds, height=args.height)
+    cfg = _search(args)
     res = localize_dataset(args.run_dir, args.queries, args.output, aoi_dir=args.aoi, refine=args.refine,
                            split=args.split, limit=args.limit, config=cfg, device=args.device,
                            progress=not args.quiet)
     print(summary_line(res["metrics"]))
     print(f"locate: wrote {Path(args.output) / 'predictions.parquet'} and metrics.json", file=sys.stderr)
     return 0
+
+
+def _search(args: argparse.Namespace) -> Any:
+    from learn.locate import search_preset
+
+    extra: dict[str, Any] = {"height": bool(args.height)}
+    if args.seeds is not None:
+        if args.seeds < 0:
+            raise CityGeoError(f"--seeds {args.seeds}: must be 0 or more")
+        extra["seeds"] = args.seeds
+    return search_preset(args.search, **extra)
 
 
 def read_png(path: str, kind: str, size: tuple[int, int]) -> Any:
@@ -103,13 +114,11 @@ def locate_files(args: argparse.Namespace) -> dict[str, Any]:
 
     from citygeo.crs import parse_crs, to_wgs84
     from learn.data import channel_scale, reduction_factor
-    from learn.locate import Localizer, SearchConfig
+    from learn.locate import Localizer
 
     if args.output is not None:
         raise CityGeoError("-o is for a QUERIES dataset; the single-query form prints JSON")
-    loc = Localizer(args.run_dir, args.aoi, refine=args.refine, config=SearchConfig(seeds=args.seeds,
-                                                                                  height=args.height),
-                    device=args.device)
+    loc = Localizer(args.run_dir, args.aoi, refine=args.refine, config=_search(args), device=args.device)
     if args.fov is not None:
         if not 0 < args.fov < 180:
             raise CityGeoError(f"--fov {args.fov}: must be between 0 and 180")
