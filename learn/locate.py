@@ -44,7 +44,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -557,8 +557,10 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
     from learn.train import auto_threads, set_threads
     from render.store import open_dataset
 
+    if out_dir is not None:
+        _check_out(Path(out_dir))
     ds = open_dataset(queries_dir)
-    config = config or SearchConfig()
+    config = replace(config or SearchConfig())
     if seeds is not None:
         if seeds < 0:
             raise CityGeoError(f"--seeds {seeds}: must be 0 or more")
@@ -647,15 +649,19 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
     return {"metrics": metrics, "predictions": predictions, "answers": answers}
 
 
+def _check_out(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise CityGeoError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / "metrics.json").is_file():
+        raise CityGeoError(f"{out}: folder exists and is not a locate output; choose a new output folder")
+
+
 def write_outputs(out_dir: str | Path, predictions: pd.DataFrame, metrics: dict[str, Any]) -> Path:
     """``predictions.parquet`` and ``metrics.json`` into ``out_dir``, the folder replaced whole."""
     from citygeo.bundle import atomic_dir, write_json
 
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise CityGeoError(f"{out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not (out / "metrics.json").is_file():
-        raise CityGeoError(f"{out}: folder exists and is not a locate output; choose a new output folder")
+    _check_out(out)
     with atomic_dir(out) as tmp:
         predictions.to_parquet(tmp / "predictions.parquet", index=False)
         write_json(tmp / "metrics.json", metrics)
