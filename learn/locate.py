@@ -335,8 +335,8 @@ class Localizer(Refiner):
                  config: SearchConfig | None = None, device: str = "cpu", variant: str | None = None) -> None:
         from citygeo.bundle import read_bundle
         from learn.evaluate import load_model
-        from learn.runs import read_config
         from learn.labels import LabelCodec
+        from learn.runs import read_config
         from learn.runtime import resolve_device
 
         if refine not in REFINE:
