@@ -41,9 +41,11 @@ FIGURES = "figures"
 
 DEMO_PRESETS: dict[str, dict[str, Any]] = {
     "demo": {"size": (60.0, 60.0), "center_xy": SAMPLE_CENTER_XY, "step": 10.0, "yaw_step": 5.0,
-             "pitch": (0.0, 3.0, 6.0, 9.0, 12.0, 15.0), "render_size": (80, 60), "train": "cpu", "epochs": 16},
+             "pitch": (0.0, 3.0, 6.0, 9.0, 12.0, 15.0), "render_size": (80, 60), "train": "cpu", "epochs": 16,
+             "localize": 40},
     "paper": {"size": (400.0, 400.0), "center_xy": TILE_CENTER_XY, "step": 20.0, "yaw_step": 5.0,
-              "pitch": (0.0, 3.0, 6.0, 9.0, 12.0, 15.0), "render_size": (160, 120), "train": "gpu", "epochs": 40},
+              "pitch": (0.0, 3.0, 6.0, 9.0, 12.0, 15.0), "render_size": (160, 120), "train": "gpu", "epochs": 40,
+              "localize": 200},
 }
 
 
@@ -61,13 +63,15 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pitch", default=None, help=argparse.SUPPRESS)
     p.add_argument("--render-size", default=None, help=argparse.SUPPRESS)
     p.add_argument("--train-option", action="append", default=[], metavar="KEY=VALUE", help=argparse.SUPPRESS)
+    p.add_argument("--localize", type=int, default=None, metavar="N", help=argparse.SUPPRESS)  # queries; 0: none
 
 
 def demo_config(preset: str = "demo", *, device: str = "auto", epochs: int | None = None,
                 aoi_size: float | None = None, step: float | None = None, yaw_step: float | None = None,
                 pitch: tuple[float, ...] | None = None, render_size: tuple[int, int] | None = None,
-                train: dict[str, Any] | None = None) -> Any:
-    """The demo as a one-dataset study config."""
+                train: dict[str, Any] | None = None, localize: int | None = None) -> Any:
+    """The demo as a one-dataset study config (``localize``: off-grid queries of the localization section,
+    default the preset's; 0 leaves the section out)."""
     if preset not in DEMO_PRESETS:
         raise CityGeoError(f"unknown demo preset {preset!r}; use {' or '.join(DEMO_PRESETS)}")
     pre = DEMO_PRESETS[preset]
@@ -80,13 +84,17 @@ def demo_config(preset: str = "demo", *, device: str = "auto", epochs: int | Non
         if w > rs[0] or h > rs[1]:
             tr["image_size"] = None
     tr.update(train or {})
+    n = pre["localize"] if localize is None else localize
+    if n < 0:
+        raise CityGeoError(f"--localize {n}: must be 0 or more")
+    extras = {"localization": {"n": n}} if n else {}
     grid = GridSpecEntry(f"s{step or pre['step']:g}", step or pre["step"], yaw_step or pre["yaw_step"],
                          tuple(pitch) if pitch else pre["pitch"])
     return StudyConfig(
         name=f"demo ({preset})", sources={"berlin": [SAMPLE]},
         aois=[AOISpec("berlin", "berlin", size, center_xy=pre["center_xy"], label="Berlin Kreuzberg")],
         grids=[grid], inputs=["edges+faces"], tasks=["A", "B", "C"], seeds=[0], train=tr,
-        render={"size": rs},
+        render={"size": rs}, extras=extras,
         description="The demo on the Berlin LoD2 sample tile embedded in citygeo.")
 
 
@@ -105,7 +113,7 @@ def run_demo(args: argparse.Namespace) -> int:
         rs = parse_image_size_px(args.render_size)
     cfg = demo_config(args.preset, device=args.device, epochs=args.epochs, aoi_size=args.aoi_size, step=args.step,
                       yaw_step=args.yaw_step, pitch=parse_range(args.pitch) if args.pitch else None,
-                      render_size=rs, train=train)
+                      render_size=rs, train=train, localize=args.localize)
     path = run(cfg, args.output, preset=args.preset, progress=show_progress(args))
     print(f"demo: report {path}")
     return 0

@@ -19,6 +19,7 @@ import numpy as np
 from citygeo.io import read_json, write_text
 from learn import retrieval
 from learn.runs import TASKS
+from pipeline.localization import localization_markdown
 
 TABLE1 = [("B 1nn", "B", "1nn"), ("A 1nn", "A", "1nn"), ("A 3nn", "A", "3nn"), ("C 2D D<1", "C", "D<1_2d"),
           ("C 2D D<3", "C", "D<3_2d"), ("C 4D D<1", "C", "D<1_4d"), ("C 4D D<3", "C", "D<3_4d")]
@@ -176,6 +177,10 @@ def extras_markdown(extras: dict[str, Any]) -> str:
             body = (f"*Not run: {e['error']}.*\n" if e.get("error") else
                     (e.get("markdown") or f"```\n{e.get('result')}\n```\n"))
             parts.append(f"## {title}\n\n{body}")
+    if extras.get("localization"):
+        parts.append("## Localizing unseen views\n\n" + "\n".join(
+            f"### {doc.get('label', name)} (input {doc.get('input')})\n\n"
+            + localization_markdown(doc, doc.get("figure_rel")) for name, doc in extras["localization"].items()))
     return "\n".join(parts)
 
 
@@ -283,6 +288,11 @@ def demo_markdown(res: Any, figs: dict[str, Path], timings: dict[str, Any], pres
                  "is not tuned until it does (a larger AOI, more epochs or the paper preset on a GPU are the "
                  "levers; see `configs/cpu_table1.toml`).")
     L += ["", "## ℓ2 errors\n", l2_markdown(entries)]
+    loc = next(iter((getattr(res, "extras", None) or {}).get("localization", {}).values()), None)
+    if loc:
+        L += ["## Localizing unseen views\n", "Beyond the paper: where was a view taken that is not on the grid, "
+              "seen by another camera or degraded like a photo's segmentation? The network above gives a first "
+              "answer; render and compare refines it.\n", localization_markdown(loc, loc.get("figure_rel"))]
     if m_a.get("inference_ms_per_image") is not None:
         L.append(f"Inference: {m_a['inference_ms_per_image']:.3f} ms per image ({m_a.get('device')}).\n")
     L.append("## Figures\n")

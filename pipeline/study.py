@@ -44,6 +44,7 @@ from learn.runs import TASKS, run_finished
 from learn.train import main as train
 from learn.training_presets import training_preset
 from pipeline import experiments, report
+from pipeline.localization import RESULT_JSON, LocalizationOptions, run_localization
 from render.run import main as render
 
 logger = logging.getLogger("citygeo")
@@ -443,7 +444,8 @@ def run_study(cfg: StudyConfig, root: str | Path, *, progress: bool = True, quie
 
 def run_extras(cfg: StudyConfig, root: Path, datasets: list[DatasetResult], rows: list[dict[str, Any]],
                settings: dict[str, Any], log: Log, progress: bool) -> dict[str, Any]:
-    """The optional sections: ``retrieval``, ``orientation``, ``lod_swap``, ``transfer`` (see configs)."""
+    """The optional sections: ``retrieval``, ``orientation``, ``lod_swap``, ``transfer``, ``localization``
+    (see configs)."""
     ex = cfg.extras
     out: dict[str, Any] = {}
     if _on(ex.get("retrieval")):
@@ -453,6 +455,30 @@ def run_extras(cfg: StudyConfig, root: Path, datasets: list[DatasetResult], rows
     for name in ("lod_swap", "transfer"):
         if _on(ex.get(name)):
             out[name] = _experiment(name, _opts(ex[name]), cfg, root, datasets, rows, settings, log)
+    if _on(ex.get("localization")):
+        opts = LocalizationOptions.from_dict(_opts(ex["localization"]))
+        out["localization"] = _localization(opts, root, datasets, rows, log, progress)
+    return out
+
+
+def _localization(opts: LocalizationOptions, root: Path, datasets: list[DatasetResult], rows: list[dict[str, Any]],
+                  log: Log, progress: bool) -> dict[str, Any]:
+    """Localizing unseen views (:mod:`pipeline.localization`) with each dataset's first true-pose run."""
+    out: dict[str, Any] = {}
+    for ds in datasets:
+        row = next((r for r in rows if r["dataset"] == ds.name and "true" in r["runs"]), None)
+        if row is None:
+            log(f"localization {ds.name}: no run with true poses; skipped")
+            continue
+        t0 = time.perf_counter()
+        loc_root = root / "localization" / ds.dataset_dir.name
+        done = (loc_root / RESULT_JSON).is_file()
+        doc = run_localization(row["runs"]["true"], ds.aoi_dir, ds.dataset_dir, loc_root, opts, progress=progress)
+        if doc.get("figure"):
+            doc["figure_rel"] = str(Path(doc["figure"]).relative_to(root))
+        doc["label"], doc["input"] = ds.label, row["input"]
+        out[ds.name] = doc
+        log.stage(f"localization {ds.name}", time.perf_counter() - t0, done)
     return out
 
 

@@ -9,7 +9,7 @@ import re
 from pipeline.cli import main as cli
 
 TINY = ["--aoi-size", "20", "--step", "10", "--yaw-step", "45", "--pitch", "0,6", "--render-size", "40x30",
-        "--epochs", "1", "--device", "cpu", "--train-option", "monitor_views=32", "--quiet"]
+        "--epochs", "1", "--device", "cpu", "--train-option", "monitor_views=32", "--localize", "3", "--quiet"]
 
 
 def test_demo_report_links_every_figure(tmp_path):
@@ -30,6 +30,10 @@ def test_demo_report_links_every_figure(tmp_path):
     assert "Do the paper's findings hold" in report
     assert "20 x 20 m" in report and "resnet18-w0.25" in report
     assert (out / "results.csv").is_file()
+    loc = report.split("## Localizing unseen views")[1].split("\n## ")[0]
+    for row in ("| network |", "| retrieval |", "| network + refine |", "| network + retrieval + refine |"):
+        assert loc.count(row) == 4, row  # one table per query set: clean, higher, other fov, corrupted
+    assert "localization.png" in names
 
     # a rerun reuses every stage and records that it did
     assert cli(["demo", "-o", str(out), *TINY]) == 0

@@ -1,0 +1,183 @@
+"""Localizing unseen views: the ``localization`` extra of a study and the demo's section of the same name.
+
+For one AOI and one network trained with true poses, four query sets of ``n`` random off-grid poses
+(:mod:`citygeo.queries`, rendered with ``render --poses``):
+
+- ``clean``: the training camera (size and field of view), the grid's camera height;
+- ``height``: the same poses with the camera ``height_offset`` (0.4 m) higher;
+- ``fov``: the same poses seen with a ``fov`` of 55° (the network was trained at 60°);
+- ``corrupted``: ``clean`` degraded as a photo's segmentation would be (:mod:`render.corrupt`: 20% of edge
+  pixels dropped, 1% spurious, one occluder).
+
+Four methods each (:mod:`learn.locate`): the network alone; retrieval alone (the pose of the most similar
+training view by the thumbnail descriptor); the network's answer refined by render and compare; and the
+refinement seeded by the network and the ``seeds`` best retrievals. Rows report within_1m, within_5m, the
+median position and yaw errors and milliseconds per query (the network's and retrieval's share of the set's
+time plus the query's own refinement). Everything is kept under ``root`` and reused by a rerun.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from citygeo import queries as Q
+from citygeo.bundle import read_bundle
+from citygeo.errors import CityGeoError
+from citygeo.io import read_json, write_json
+from learn import data as D
+from learn.locate import Localizer, localize_dataset, locate_metrics, search_preset, select_queries, write_outputs
+from learn.locate_plots import figure_from_outputs
+from render import corrupt as C
+from render.run import main as render_aoi
+from render.store import open_dataset
+
+log = logging.getLogger("citygeo")
+
+QUERY_SETS = {"clean": "clean, off-grid", "height": "camera {height_offset:g} m higher",
+              "fov": "field of view {fov:g}° (trained at {train_fov:g}°)",
+              "corrupted": "corrupted (edge-drop {edge_drop:g}, edge-add {edge_add:g}, {occluders} occluder(s))"}
+METHODS = ("network", "retrieval", "network + refine", "network + retrieval + refine")
+COLUMNS = ("within_1m", "within_5m", "xy_err_median_m", "yaw_err_median_deg", "ms_per_query")
+RESULT_JSON = "localization.json"
+
+
+@dataclass(frozen=True)
+class LocalizationOptions:
+    """The experiment's settings (``[extras.localization]`` keys)."""
+
+    n: int = 40
+    seed: int = 11
+    height_offset: float = 0.4
+    fov: float = 55.0
+    edge_drop: float = 0.2
+    edge_add: float = 0.01
+    occluders: int = 1
+    seeds: int = 4
+    search: str = "default"
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> LocalizationOptions:
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise CityGeoError(f"extras.localization: unknown key(s) {', '.join(unknown)}; "
+                               f"valid: {', '.join(sorted(known))}")
+        opts = cls(**d)
+        if opts.n < 1:
+            raise CityGeoError(f"extras.localization.n {opts.n}: must be at least 1")
+        return opts
+
+
+def query_sets(aoi_dir: Path, dataset_dir: Path, root: Path, opts: LocalizationOptions) -> dict[str, Path]:
+    """Render (or reuse) the four query datasets under ``root``; returns their folders by set name."""
+    meta = open_dataset(dataset_dir).meta
+    size = (int(meta["width"]), int(meta["height"]))
+    fov = float(meta.get("fov_deg", 60.0))
+    bundle = read_bundle(aoi_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    poses = root / "queries.parquet"
+    if not poses.is_file():
+        Q.main(aoi_dir, poses, opts.n, seed=opts.seed)
+    higher = root / "queries_higher.parquet"
+    if not higher.is_file():
+        table = Q.read_pose_table(poses, bundle)
+        table["z"] = table["z"] + opts.height_offset
+        Q.write_poses(table[[c for c in table.columns if c in Q.COLUMNS]], bundle, higher)
+    sets = {"clean": root / "clean", "height": root / "height", "fov": root / "fov", "corrupted": root / "corrupted"}
+    for name, pose_file, f in (("clean", poses, fov), ("height", higher, fov), ("fov", poses, opts.fov)):
+        if not (sets[name] / "render.json").is_file():
+            render_aoi(aoi_dir, sets[name], size=size, fov_deg=f, poses=pose_file, progress=False)
+    if not (sets["corrupted"] / "render.json").is_file():
+        spec = C.Corruption(opts.edge_drop, opts.edge_add, int(opts.occluders))
+        C.main(sets["clean"], sets["corrupted"], spec, seed=opts.seed)
+    return sets
+
+
+def _retrieval_only(loc: Localizer, queries_dir: Path) -> dict[str, Any]:
+    """The top-1 retrieval's pose as the answer (no network, no refinement)."""
+    ds = open_dataset(queries_dir)
+    q, _ = select_queries(ds, None, None)
+    views = q["view"].to_numpy()
+    factor = D.reduction_factor(D.store_size(ds), (loc.image_hw[1], loc.image_hw[0]))
+    images = D.LeanViews(ds, views, None, loc.channels, factor).images(np.arange(len(views)))
+    loc._database()  # the index is built once, not a per-query cost
+    t = time.perf_counter()
+    top = loc.retrieve(images, 1)[:, 0]
+    ms = np.full(len(views), 1e3 * (time.perf_counter() - t) / max(len(views), 1))
+    true = {c: q[c].to_numpy(np.float64) for c in ("x", "y", "yaw_deg", "pitch_deg")}
+    pred = {"x": top[:, 0], "y": top[:, 1], "yaw_deg": top[:, 2], "pitch_deg": top[:, 3]}
+    return locate_metrics(true, pred, ms)
+
+
+def run_localization(run_dir: str | Path, aoi_dir: str | Path, dataset_dir: str | Path, root: str | Path,
+                     opts: LocalizationOptions | None = None, *, progress: bool = False) -> dict[str, Any]:
+    """The experiment (module doc); results in ``root/localization.json``, reused while the settings match."""
+    opts = opts or LocalizationOptions()
+    run_dir, aoi_dir, dataset_dir, root = Path(run_dir), Path(aoi_dir), Path(dataset_dir), Path(root)
+    cached = read_json(root / RESULT_JSON, missing_ok=True)
+    if cached and cached.get("options") == asdict(opts) and cached.get("run") == str(run_dir):
+        return cached
+    t0 = time.perf_counter()
+    sets = query_sets(aoi_dir, dataset_dir, root, opts)
+    base = search_preset(opts.search)
+    train_fov = float(open_dataset(dataset_dir).meta.get("fov_deg", 60.0))
+    rows: dict[str, dict[str, Any]] = {}
+    for name, qdir in sets.items():
+        camera = (int(open_dataset(qdir).meta["width"]), int(open_dataset(qdir).meta["height"]),
+                  float(open_dataset(qdir).meta.get("fov_deg", train_fov)))
+        loc = Localizer(run_dir, aoi_dir, camera=camera, refine="local", config=replace(base, seeds=opts.seeds))
+        res: dict[str, Any] = {}
+        full = localize_dataset(run_dir, qdir, localizer=loc, progress=progress)
+        res["network + retrieval + refine"] = full["metrics"]
+        res["network"] = full["metrics"]["prior"]
+        loc.config = replace(base, seeds=0)
+        res["network + refine"] = localize_dataset(run_dir, qdir, localizer=loc, progress=progress)["metrics"]
+        res["retrieval"] = _retrieval_only(loc, qdir)
+        if name == "clean":
+            write_outputs(root / "clean_located", full["predictions"], full["metrics"])
+        rows[name] = {m: {k: res[m].get(k) for k in (*COLUMNS, "n", "within_2m")} for m in METHODS}
+        log.info("localization %s: %s", name, ", ".join(
+            f"{m} {rows[name][m]['within_5m']:.2f}" for m in METHODS))
+    labels = {k: v.format(**asdict(opts), train_fov=train_fov) for k, v in QUERY_SETS.items()}
+    doc = {"options": asdict(opts), "run": str(run_dir), "aoi": str(aoi_dir), "labels": labels, "rows": rows,
+           "seconds": round(time.perf_counter() - t0, 1)}
+    fig = root / "localization.png"
+    try:
+        figure_from_outputs(aoi_dir, sets["clean"], root / "clean_located", fig)
+        doc["figure"] = str(fig)
+    except CityGeoError as exc:  # no valid query: the table says so
+        log.warning("localization figure: %s", exc)
+    write_json(root / RESULT_JSON, doc)
+    return doc
+
+
+def localization_markdown(doc: dict[str, Any], figure: str | None = None) -> str:
+    """The section's text: one table per query set, the methods as rows."""
+    o = doc["options"]
+    parts = [f"{o['n']} random off-grid poses over the AOI's free space (outside the footprints, yaw uniform, "
+             "pitch over the grid's range), rendered as queries; the network trained with true poses; refinement "
+             "renders hypotheses around the seeds and keeps the best by edge F-score within 1 px plus faces IoU "
+             f"({o['seeds']} retrieval seeds for the last row). ms/query: the network's and retrieval's share of "
+             "the set plus the query's own search, on this machine."]
+    head = "| method | within 1 m | within 5 m | median xy error (m) | median yaw error (°) | ms/query |"
+    for name, rows in doc["rows"].items():
+        parts.append(f"**{doc['labels'].get(name, name)}** (n = {rows['network'].get('n')})\n\n{head}\n"
+                     "|---|---|---|---|---|---|\n" + "\n".join(
+                         f"| {m} | " + " | ".join(_fmt(rows[m].get(c), c) for c in COLUMNS) + " |" for m in METHODS))
+    if figure:
+        parts.append(f"![A query, its best hypothesis and the score over x, y around the truth]({figure})")
+    return "\n\n".join(parts) + "\n"
+
+
+def _fmt(v: Any, key: str) -> str:
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "–"
+    if key == "ms_per_query":
+        return f"{v:.0f}"
+    return f"{v:.2f}"
