@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from citygeo import extrude, info
+from citygeo import extrude, info, queries
 from citygeo.aoi import build_aoi, parse_aoi_size_m, parse_pair
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.settings import DEFAULT_MARGIN_M, GRID_PRESETS, parse_range
@@ -123,4 +123,20 @@ def run_tiles(args: argparse.Namespace) -> int:
     if not index["grid_joins"]:
         print(f"note: the step {index['grid']['step']:g} m does not divide the tile {index['tile']:g} m, so the "
               "tiles' pose grids do not join into one grid")
+    return 0
+
+
+def add_queries_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("aoi_dir", metavar="AOI", type=Path, help="AOI bundle folder (from `citygeo aoi`)")
+    add_output_argument(p, "pose table to write", metavar="POSES.parquet")
+    p.add_argument("--n", type=int, required=True, help="number of poses")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--z-jitter", type=float, default=0.0, metavar="M",
+                   help="jitter the camera height by up to ±M metres (default 0)")
+    add_quiet_argument(p)
+
+
+def run_queries(args: argparse.Namespace) -> int:
+    summary = queries.main(args.aoi_dir, args.output, args.n, args.seed, args.z_jitter)
+    print(json.dumps(summary))
     return 0

@@ -215,18 +215,3 @@ def main(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: 
         raise CityGeoError(f"{out}: cannot write there ({exc.strerror or exc})") from exc
     return {"poses": str(out), "n": int(n), "seed": int(seed), "z_jitter": float(z_jitter),
             "aoi": str(bundle.root)}
-
-
-def add_queries_arguments(p: Any) -> None:
-    p.add_argument("aoi_dir", metavar="AOI", help="AOI bundle folder (from `citygeo aoi`)")
-    p.add_argument("-o", "--output", required=True, metavar="POSES.parquet", help="pose table to write")
-    p.add_argument("--n", type=int, required=True, help="number of poses")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--z-jitter", type=float, default=0.0, metavar="M",
-                   help="jitter the camera height by up to ±M metres (default 0)")
-
-
-def run_queries(args: Any) -> int:
-    summary = main(args.aoi_dir, args.output, args.n, args.seed, args.z_jitter)
-    print(json.dumps(summary))
-    return 0

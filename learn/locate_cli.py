@@ -17,16 +17,17 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.errors import CityGeoError
 
 
 def add_locate_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("run_dir", metavar="RUN", help="training run folder (from `citygeo train`)")
-    p.add_argument("queries", metavar="QUERIES", nargs="?", default=None,
+    p.add_argument("run_dir", metavar="RUN", type=Path, help="training run folder (from `citygeo train`)")
+    p.add_argument("queries", metavar="QUERIES", nargs="?", default=None, type=Path,
                    help="query dataset folder (from `citygeo render [--poses]` or `citygeo corrupt`)")
-    p.add_argument("-o", "--output", default=None, metavar="OUT",
-                   help="folder for predictions.parquet and metrics.json")
-    p.add_argument("--aoi", default=None, metavar="AOI", help="AOI bundle (default: the run's own)")
+    add_output_argument(p, "folder for predictions.parquet and metrics.json (with QUERIES)", default=None,
+                        metavar="OUT")
+    p.add_argument("--aoi", default=None, metavar="AOI", type=Path, help="AOI bundle (default: the run's own)")
     p.add_argument("--refine", choices=("none", "local"), default="local",
                    help="local: render-and-compare search around the seeds (default); none: the network alone")
     p.add_argument("--seeds", type=int, default=None, metavar="K",
@@ -37,11 +38,13 @@ def add_locate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--limit", type=int, default=None, metavar="N", help="only N queries spread over the set")
     p.add_argument("--height", action="store_true", help="search the camera height too (a fifth dimension)")
     p.add_argument("--device", default="cpu", help="network device (default cpu)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_quiet_argument(p)
     one = p.add_argument_group("one query from image files")
-    one.add_argument("--edges", default=None, metavar="E.png", help="edges image (8-bit, non-zero = edge)")
-    one.add_argument("--faces", default=None, metavar="F.png", help="faces image (8-bit, non-zero = building)")
-    one.add_argument("--depth", default=None, metavar="D.png", help="depth image (16-bit, the store's encoding)")
+    one.add_argument("--edges", default=None, metavar="E.png", type=Path, help="edges image (8-bit, non-zero = edge)")
+    one.add_argument("--faces", default=None, metavar="F.png", type=Path,
+                     help="faces image (8-bit, non-zero = building)")
+    one.add_argument("--depth", default=None, metavar="D.png", type=Path,
+                     help="depth image (16-bit, the store's encoding)")
     one.add_argument("--fov", type=float, default=None, metavar="DEG",
                      help="the query's horizontal field of view (default: the run's dataset's)")
 
@@ -62,7 +65,7 @@ def run_locate(args: argparse.Namespace) -> int:
     cfg = _search(args)
     res = localize_dataset(args.run_dir, args.queries, args.output, aoi_dir=args.aoi, refine=args.refine,
                            split=args.split, limit=args.limit, config=cfg, device=args.device,
-                           progress=not args.quiet)
+                           progress=show_progress(args))
     print(summary_line(res["metrics"]))
     print(f"locate: wrote {Path(args.output) / 'predictions.parquet'} and metrics.json", file=sys.stderr)
     return 0

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.errors import CityGeoError
+from render import corrupt
 from render.camera import parse_image_size_px
 from render.distributed import main as render_distributed
 from render.merge import merge
@@ -140,3 +141,21 @@ def run_sheet(args: argparse.Namespace) -> int:
 def _summary(meta: dict, out: Path) -> None:
     keys = ("variant", "views", "valid_views", "invalid", "seconds", "views_per_s", "peak_memory_mb")
     print(json.dumps({"dataset": str(out), **{k: meta.get(k) for k in keys}}))
+
+
+def add_corrupt_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dataset", metavar="DATASET", type=Path, help="dataset folder (from `citygeo render`)")
+    add_output_argument(p, "corrupted dataset folder to write", metavar="DATASET2")
+    p.add_argument("--edge-drop", type=float, default=0.0, metavar="P", help="drop each edge pixel with probability P")
+    p.add_argument("--edge-add", type=float, default=0.0, metavar="P",
+                   help="turn each non-edge pixel into an edge pixel with probability P")
+    p.add_argument("--occluders", type=int, default=0, metavar="K", help="occluder rectangles per view (lower half)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    add_quiet_argument(p)
+
+
+def run_corrupt(args: argparse.Namespace) -> int:
+    spec = corrupt.Corruption(args.edge_drop, args.edge_add, args.occluders)
+    meta = corrupt.main(args.dataset, args.output, spec, args.seed, progress=show_progress(args))
+    print(json.dumps({"dataset": str(args.output), "views": meta.get("views"), "corruption": meta["corruption"]}))
+    return 0

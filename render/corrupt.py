@@ -20,8 +20,6 @@ an edge; the training augmentation of :mod:`learn.augment` uses it on network in
 
 from __future__ import annotations
 
-import argparse
-import json
 import shutil
 import sys
 from dataclasses import asdict, dataclass
@@ -170,20 +168,3 @@ def main(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, 
     if progress:
         print(file=sys.stderr)
     return meta
-
-
-def add_corrupt_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("dataset", metavar="DATASET", help="dataset folder (from `citygeo render`)")
-    p.add_argument("-o", "--output", required=True, metavar="DATASET2", help="corrupted dataset folder to write")
-    p.add_argument("--edge-drop", type=float, default=0.0, metavar="P", help="drop each edge pixel with probability P")
-    p.add_argument("--edge-add", type=float, default=0.0, metavar="P",
-                   help="turn each non-edge pixel into an edge pixel with probability P")
-    p.add_argument("--occluders", type=int, default=0, metavar="K", help="occluder rectangles per view (lower half)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-
-
-def run_corrupt(args: argparse.Namespace) -> int:
-    spec = Corruption(args.edge_drop, args.edge_add, args.occluders)
-    meta = main(args.dataset, args.output, spec, args.seed)
-    print(json.dumps({"dataset": str(args.output), "views": meta.get("views"), "corruption": meta["corruption"]}))
-    return 0
