@@ -55,3 +55,4 @@ def test_readme_commands_run(tmp_path):
     assert (tmp_path / "out" / "kreuzberg" / "aoi.json").exists()
     assert (tmp_path / "out" / "kreuzberg-sheet.png").stat().st_size > 10_000
     assert (tmp_path / "out" / "kreuzberg-map.png").stat().st_size > 10_000
+    assert (tmp_path / "out" / "kreuzberg-located" / "predictions.parquet").is_file()
