@@ -53,8 +53,11 @@ def extras_keys() -> dict[str, set[str]]:
     from pipeline import experiments
 
     common = {"enabled", "input", "train"}
+    from pipeline.localization import LocalizationOptions
+
     return {
         "retrieval": set(RETRIEVAL), "orientation": set(ORIENTATION),
+        "localization": {"enabled"} | {f.name for f in fields(LocalizationOptions)},
         "lod_swap": common | {"osm", "citygml"} | _params(experiments.lod_swap, (
             "osm_paths", "citygml_paths", "out_dir", "train_settings", "progress", "figure_format")),
         "transfer": common | {"source", "target"} | _params(experiments.transfer, (

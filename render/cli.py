@@ -4,6 +4,8 @@ Mitsuba, Dr.Jit and zarr are imported only when a command runs (by the stage mod
 
 * ``citygeo render AOI_DIR -o DATASET_DIR [--variant V] [--size WxH] [--fov DEG] [--depth-far M]
   [--batch N] [--split train|test|all] [--limit N] [--shard K/N] [--resume/--no-resume]``
+* ``citygeo render AOI_DIR --poses POSES.parquet -o DATASET_DIR [--size WxH] [--fov DEG]``: the views of a
+  pose table (``citygeo queries``) instead of the grid; the dataset's poses.parquet keeps its columns.
 * ``citygeo render AOI_DIR|TILES_DIR -o DATASET_DIR (--dask local:N | --scheduler ADDRESS) [--shards N]
   [--retries N]``: the same on ``dask.distributed`` workers (see :mod:`render.distributed`); a tiles folder
   (``citygeo tiles``) is rendered tile by tile (in this process without a scheduler) into one dataset;
@@ -23,6 +25,7 @@ from pathlib import Path
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, figure_path
+from render import corrupt
 from render.camera import parse_image_size_px
 from render.distributed import main as render_distributed
 from render.merge import merge
@@ -56,6 +59,9 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
                         help="render the K-th of N disjoint parts (join them with `citygeo render-merge`)")
     parser.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
                         help="continue an interrupted render in DATASET_DIR (default); --no-resume starts over")
+    parser.add_argument("--poses", type=Path, default=None, metavar="POSES.parquet",
+                        help="render this pose table (from `citygeo queries`: x, y, yaw_deg, pitch_deg, optional z "
+                             "above ground) instead of the AOI's grid")
     add_quiet_argument(parser)
     dist = parser.add_argument_group("distributed rendering (dask.distributed)")
     dist.add_argument("--dask", default=None, metavar="local:N",
@@ -71,13 +77,16 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_render(args: argparse.Namespace) -> int:
+    poses = getattr(args, "poses", None)
     if args.dask or args.scheduler or args.shards is not None or len(args.aoi_dir) > 1 or \
             _is_tiles(args.aoi_dir[0]):
+        if poses:
+            raise CityGeoError("--poses renders one AOI in this process; drop --dask/--scheduler/--shards")
         return _run_distributed(args)
     meta = render_aoi(args.aoi_dir[0], args.output, variant=args.variant,
                       size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov,
                 depth_far=args.depth_far, batch=args.batch, split=args.split, limit=args.limit,
-                shard=parse_shard(args.shard), resume=args.resume, progress=show_progress(args))
+                shard=parse_shard(args.shard), resume=args.resume, progress=show_progress(args), poses=poses)
     _summary(meta, args.output)
     return 0
 
@@ -135,3 +144,21 @@ def run_sheet(args: argparse.Namespace) -> int:
 def _summary(meta: dict, out: Path) -> None:
     keys = ("variant", "views", "valid_views", "invalid", "seconds", "views_per_s", "peak_memory_mb")
     print(json.dumps({"dataset": str(out), **{k: meta.get(k) for k in keys}}))
+
+
+def add_corrupt_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dataset", metavar="DATASET", type=Path, help="dataset folder (from `citygeo render`)")
+    add_output_argument(p, "corrupted dataset folder to write", metavar="DATASET2")
+    p.add_argument("--edge-drop", type=float, default=0.0, metavar="P", help="drop each edge pixel with probability P")
+    p.add_argument("--edge-add", type=float, default=0.0, metavar="P",
+                   help="turn each non-edge pixel into an edge pixel with probability P")
+    p.add_argument("--occluders", type=int, default=0, metavar="K", help="occluder rectangles per view (lower half)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    add_quiet_argument(p)
+
+
+def run_corrupt(args: argparse.Namespace) -> int:
+    spec = corrupt.Corruption(args.edge_drop, args.edge_add, args.occluders)
+    meta = corrupt.main(args.dataset, args.output, spec, args.seed, progress=show_progress(args))
+    print(json.dumps({"dataset": str(args.output), "views": meta.get("views"), "corruption": meta["corruption"]}))
+    return 0

@@ -49,6 +49,8 @@ def parse(text):
     ("[train]", "[extras]\nretreival = true\n[train]", r"'retreival' in \[extras\]; did you mean 'retrieval'"),
     ("[train]", "[extras.retrieval]\ndescriptrs = ['thumb']\n[train]",
      r"'descriptrs' in \[extras.retrieval\]; did you mean 'descriptors'"),
+    ("[train]", "[extras.localization]\nheigth_offset = 0.4\n[train]",
+     r"'heigth_offset' in \[extras.localization\]; did you mean 'height_offset'"),
     ("[train]", "[extras.transfer]\nsource = 'k'\ntarget = 'k'\ntrain = { lrr = 0.1 }\n[train]",
      r"'lrr' in \[extras.transfer.train\]; did you mean 'lr'"),
 ])

@@ -101,5 +101,18 @@ def test_store_attrs_names_agree_with_the_store():
     assert store_attrs.DEPTH_MAX == store.DEPTH_MAX
 
 
+def test_query_poses_are_wkb_with_a_heading(aoi, tmp_path):
+    from citygeo.bundle import read_bundle
+    from citygeo.queries import write_poses
+
+    bundle = read_bundle(aoi)
+    x0, y0 = bundle.origin
+    table = pd.DataFrame({"pose": [0, 1], "x": [x0 + 5, x0 + 9], "y": [y0 + 5, y0 + 7], "z": [1.7, 1.7],
+                          "yaw_deg": [0.0, 135.0], "pitch_deg": [3.0, 6.0]})
+    path = write_poses(table, bundle, tmp_path / "queries.parquet")
+    assert geo_meta(path)["columns"]["geometry"]["encoding"] == "WKB"
+    assert pd.read_parquet(path)["heading_deg"].tolist() == [90.0, 315.0]
+
+
 def test_heading_convention():
     assert np.allclose(heading_from_yaw([0, 90, 180, 270, 45, 359]), [90, 0, 270, 180, 45, 91])
