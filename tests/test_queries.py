@@ -55,7 +55,7 @@ def test_queries_cli_and_render_poses(aoi, tmp_path, capsys):
                 "--quiet"]) == 0
     ds = open_dataset(ds_dir)
     cols = list(ds.poses.columns)
-    assert cols[:6] == ["pose", "x", "y", "yaw_deg", "pitch_deg", "z"]
+    assert cols[:7] == ["pose", "x", "y", "yaw_deg", "heading_deg", "pitch_deg", "z"]  # heading beside the yaw
     assert {"view", "valid", "reason", "edge_count", "sky_top_fraction"} <= set(cols)
     assert np.allclose(ds.poses.z, 1.7) and len(ds.poses) == 13
     # the same pose through the grid render: identical images
