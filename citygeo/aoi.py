@@ -26,7 +26,19 @@ import pandas as pd
 import shapely
 from pyproj import CRS
 
-from citygeo.bundle import AOI_JSON, BUILDINGS, MESH_NPZ, MESH_PLY, POSES, Mesh, atomic_dir, sha256, write_json
+from citygeo.bundle import (
+    AOI_JSON,
+    BUILDINGS,
+    BUNDLE_FILES,
+    MESH_NPZ,
+    MESH_PLY,
+    POSES,
+    Mesh,
+    atomic_dir,
+    sha256,
+    write_json,
+)
+from citygeo.checks import check_pair, check_size, non_negative
 from citygeo.city import City, SurfaceClass, skipped_note
 from citygeo.crs import CRS_HINT, check_metric, crs_label, from_wgs84, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError, CRSError
@@ -35,6 +47,8 @@ from citygeo.settings import DEFAULT_MARGIN_M, GridSpec, get_preset
 from citygeo.sources import is_footprint_source, load_city
 
 SAMPLING_MAP = "sampling_map.png"
+OWN_FILES = frozenset((*BUNDLE_FILES, MESH_PLY, SAMPLING_MAP))
+"""What a bundle folder holds of its own; a rebuild refuses a bundle holding anything else."""
 GROUND_EXTENT_M = 5000.0
 """The ground plane reaches this far beyond the AOI and margin, so level rays meet it below the horizon."""
 
@@ -69,11 +83,11 @@ def parse_size(text: str) -> tuple[float, float]:
         parts = [float(p) for p in text.lower().split("x")]
         if len(parts) == 1:
             parts = parts * 2
-        if len(parts) != 2 or min(parts) <= 0:
+        if len(parts) != 2:
             raise ValueError
     except ValueError:
         raise CityGeoError(f"bad size {text!r}: use W or WxH in metres, e.g. 400 or 400x300") from None
-    return parts[0], parts[1]
+    return check_size(parts, f"bad size {text!r}")
 
 
 def parse_pair(text: str, what: str) -> tuple[float, float]:
@@ -81,7 +95,7 @@ def parse_pair(text: str, what: str) -> tuple[float, float]:
         a, b = (float(p) for p in text.split(","))
     except ValueError:
         raise CityGeoError(f"bad {what} {text!r}: use two numbers separated by a comma") from None
-    return a, b
+    return check_pair((a, b), f"bad {what} {text!r}")
 
 
 def check_output(out: str | Path) -> None:
@@ -92,6 +106,11 @@ def check_output(out: str | Path) -> None:
                            "folder, so choose a new one (or remove it)")
     if out.exists() and not out.is_dir():
         raise CityGeoError(f"{out}: exists and is not a folder; choose another output path")
+    foreign = sorted(p.name for p in out.iterdir() if p.name not in OWN_FILES) if out.is_dir() else []
+    if foreign:  # a rebuild replaces the whole folder: never delete what the user put there
+        raise CityGeoError(f"{out}: the AOI bundle also holds {', '.join(foreign[:5])}"
+                           f"{' ...' if len(foreign) > 5 else ''}, which a rebuild would delete; move "
+                           "them out of the bundle (or choose another output folder)")
 
 
 def build_aoi(
@@ -123,9 +142,12 @@ def build_aoi(
     if terrain not in ("flat", "keep"):
         raise CityGeoError(f"unknown terrain mode {terrain!r}: use flat or keep")
     pre = get_preset(preset)
-    size = size or pre.size
+    size, margin = check_size(size or pre.size), non_negative(margin, "margin")
+    center, center_xy = (None if c is None else check_pair(c, w) for c, w in ((center, "center"),
+                                                                            (center_xy, "center_xy")))
     try:
-        grid = GridSpec(step=step or pre.grid.step, yaw_step=yaw_step or pre.grid.yaw_step,
+        grid = GridSpec(step=pre.grid.step if step is None else step,
+                        yaw_step=pre.grid.yaw_step if yaw_step is None else yaw_step,
                         pitch=tuple(pitch) if pitch else pre.grid.pitch,
                         camera_height=camera_height if camera_height is not None else pre.grid.camera_height)
     except ValueError as exc:

@@ -11,6 +11,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from citygeo.errors import CityGeoError
 
@@ -36,8 +37,15 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
 }
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse with one ``citygeo: error: ...`` line (exit 2) for a bad flag or value, like every other error."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"citygeo: error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="citygeo", description="Camera geo-localization from city geometry "
+    parser = Parser(prog="citygeo", description="Camera geo-localization from city geometry "
                                      "alone: city models -> AOI -> lean images -> pose network -> study.")
     parser.add_argument("--version", action="version", version=f"citygeo {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -60,7 +68,10 @@ def _version() -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # a bad flag (one error line printed), --help or --version
+        return exc.code if isinstance(exc.code, int) else 2
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2

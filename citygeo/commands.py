@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from citygeo.checks import arg_non_negative, arg_positive
 from citygeo.settings import DEFAULT_MARGIN_M, PRESETS
 
 
@@ -48,16 +49,16 @@ def add_aoi_arguments(p: argparse.ArgumentParser) -> None:
     where.add_argument("--center-xy", metavar="X,Y", help="AOI centre in the model CRS")
     p.add_argument("--size", metavar="W[xH]", help="AOI size in metres (default: the preset's)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="grid preset (default paper)")
-    p.add_argument("--step", type=float, help="grid step in metres")
-    p.add_argument("--yaw-step", type=float, help="yaw step in degrees (must divide 360)")
+    p.add_argument("--step", type=arg_positive, help="grid step in metres")
+    p.add_argument("--yaw-step", type=arg_positive, help="yaw step in degrees (must divide 360)")
     p.add_argument("--pitch", metavar="START:STOP:STEP", help="pitch values in degrees, e.g. 0:15:3 or 0,6,12")
-    p.add_argument("--margin", type=float, default=DEFAULT_MARGIN_M,
+    p.add_argument("--margin", type=arg_non_negative, default=DEFAULT_MARGIN_M,
                    help=f"keep buildings this far outside the AOI (default {DEFAULT_MARGIN_M:g} m)")
     p.add_argument("--crs", help="CRS of the sources (where they declare none; overrides a declared one); "
                    "also the metric CRS OSM and footprints are extruded to")
     p.add_argument("--terrain", choices=("flat", "keep"), default="flat",
                    help="flat: every building on one ground plane (default); keep: absolute heights")
-    p.add_argument("--camera-height", type=float, help="camera height above ground (default 1.7 m)")
+    p.add_argument("--camera-height", type=arg_positive, help="camera height above ground (default 1.7 m)")
     p.add_argument("--plot", action="store_true", help="write sampling_map.png into the bundle")
 
 

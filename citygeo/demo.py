@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from citygeo.checks import arg_int, arg_positive
 from citygeo.errors import CityGeoError
 
 SAMPLE = Path(__file__).resolve().parent / "samples" / "berlin_lod2_3910_5817.gml.gz"
@@ -41,11 +42,11 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
                    help="demo: reduced area and network for a CPU, ~10 min on 2 cores (default); paper: "
                         "400x400 m, step 20, 160x120, ResNet-50 (for a GPU)")
     p.add_argument("--device", default="auto", help="training device: auto (CUDA when available), cpu, cuda")
-    p.add_argument("--epochs", type=int, default=None, help="training epochs (default: the preset's)")
+    p.add_argument("--epochs", type=arg_int(1), default=None, help="training epochs (default: the preset's)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     # hidden overrides (tests, quick looks)
     for flag in ("--aoi-size", "--step", "--yaw-step"):
-        p.add_argument(flag, type=float, default=None, help=argparse.SUPPRESS)
+        p.add_argument(flag, type=arg_positive, default=None, help=argparse.SUPPRESS)
     p.add_argument("--pitch", default=None, help=argparse.SUPPRESS)
     p.add_argument("--render-size", default=None, help=argparse.SUPPRESS)
     p.add_argument("--train-option", action="append", default=[], metavar="KEY=VALUE", help=argparse.SUPPRESS)

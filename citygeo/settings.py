@@ -8,12 +8,27 @@ pitch 0-15 step 3, camera 1.7 m above ground, 160x120 images, 400x400 m AOIs.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 CAMERA_HEIGHT_M = 1.7
 DEFAULT_MARGIN_M = 300.0
 """Buildings this far outside the AOI are kept: they are seen from inside it."""
+
+
+def _check_grid(grid: GridSpec) -> None:
+    """Finite, in-range grid numbers (:mod:`citygeo.checks`; ValueError, as the other grid checks)."""
+    from citygeo import checks
+    from citygeo.errors import CityGeoError
+
+    try:
+        checks.positive(grid.step, "grid step")
+        checks.in_range(grid.yaw_step, 0, 360, "yaw step", lo_open=True)
+        checks.check_pitch(grid.pitch, "pitch")
+        checks.positive(grid.camera_height, "camera height")
+    except CityGeoError as exc:
+        raise ValueError(str(exc)) from None
 
 
 @dataclass(frozen=True)
@@ -26,6 +41,7 @@ class GridSpec:
     camera_height: float = CAMERA_HEIGHT_M
 
     def __post_init__(self) -> None:
+        _check_grid(self)
         if self.step <= 0:
             raise ValueError("grid step must be positive")
         if not 0 < self.yaw_step <= 360 or abs(360 / self.yaw_step - round(360 / self.yaw_step)) > 1e-9:
@@ -79,12 +95,16 @@ def parse_range(text: str) -> tuple[float, ...]:
     try:
         if ":" in text:
             parts = [float(p) for p in text.split(":")]
-            if len(parts) != 3 or parts[2] <= 0 or parts[1] < parts[0]:
+            if len(parts) != 3 or not all(map(math.isfinite, parts)) or parts[2] <= 0 or parts[1] < parts[0] \
+                    or (parts[1] - parts[0]) / parts[2] > 1e4:
                 raise ValueError
             start, stop, step = parts
             n = int(round((stop - start) / step)) + 1
             vals = [start + i * step for i in range(n) if start + i * step <= stop + 1e-9]
             return tuple(round(v, 9) for v in vals)
-        return tuple(float(p) for p in text.split(","))
+        vals = tuple(float(p) for p in text.split(","))
+        if not all(map(math.isfinite, vals)):
+            raise ValueError
+        return vals
     except ValueError:
         raise CityGeoError(f"bad range {text!r}: use START:STOP:STEP (e.g. 0:15:3) or a list (0,6,12)") from None

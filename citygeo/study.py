@@ -30,6 +30,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from citygeo import checks
 from citygeo.errors import CityGeoError
 
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -44,6 +45,13 @@ CPU_TRAIN: dict[str, Any] = {"arch": "resnet18-w0.25", "orientation": "circle", 
 GPU_TRAIN: dict[str, Any] = {"arch": "resnet50", "orientation": "quaternion", "orientation_weight": 1.0,
                              "batch_size": 64, "lr": 2e-3, "schedule": "onecycle", "epochs": 40,
                              "image_size": None}
+
+
+RENDER_RULES: dict[str, checks.Rule] = {
+    "size": lambda v, w: checks.check_pixels(*_pair(v, w), w),
+    "fov": lambda v, w: checks.in_range(v, 0, 180, w, lo_open=True, hi_open=True),
+    "depth_far": checks.positive,
+}
 
 
 def train_preset(name: str) -> dict[str, Any]:
@@ -123,16 +131,16 @@ def _pair(v: Any, what: str) -> tuple[float, float]:
         a, b = (float(x) for x in v)
     except (TypeError, ValueError):
         raise CityGeoError(f"{what}: give two numbers, e.g. [400, 400]") from None
-    return a, b
+    return checks.check_pair((a, b), what)
 
 
 def _pitch(v: Any, what: str) -> tuple[float, ...]:
     if isinstance(v, str):
         from citygeo.settings import parse_range
 
-        return parse_range(v)
+        return checks.check_pitch(parse_range(v), what)
     try:
-        return tuple(float(x) for x in v)
+        return checks.check_pitch([float(x) for x in v], what)
     except (TypeError, ValueError):
         raise CityGeoError(f"{what}: give a list of degrees or START:STOP:STEP") from None
 
@@ -160,7 +168,7 @@ def parse_config(doc: dict[str, Any], base: Path, *, check_files: bool = True) -
         raise CityGeoError("the study names no [sources]")
     aois = []
     for i, a in enumerate(doc.get("aoi") or []):
-        name = str(a.get("name") or f"aoi{i}")
+        name = checks.check_name(a.get("name") or f"aoi{i}", "aoi name")
         src = str(a.get("source") or next(iter(sources)))
         if src not in sources:
             raise CityGeoError(f"aoi {name!r}: unknown source {src!r} (have {', '.join(sources)})")
@@ -176,8 +184,9 @@ def parse_config(doc: dict[str, Any], base: Path, *, check_files: bool = True) -
     for i, g in enumerate(doc.get("grid") or [{"step": 20}]):
         if "step" not in g:
             raise CityGeoError(f"grid {i}: give its step in metres")
-        step = float(g["step"])
-        grids.append(GridSpecEntry(str(g.get("name") or f"s{step:g}"), step, float(g.get("yaw_step", 5.0)),
+        step = checks.positive(g["step"], f"grid {i} step")
+        grids.append(GridSpecEntry(checks.check_name(g.get("name") or f"s{step:g}", "grid name"), step,
+                                   checks.positive(g.get("yaw_step", 5.0), f"grid {i} yaw_step"),
                                    _pitch(g.get("pitch", [0, 3, 6, 9, 12, 15]), f"grid {i} pitch")))
     names = [g.name for g in grids]
     if len(set(names)) < len(names) or len({a.name for a in aois}) < len(aois):
@@ -194,7 +203,9 @@ def parse_config(doc: dict[str, Any], base: Path, *, check_files: bool = True) -
     preset = train.pop("preset", None)
     if preset:
         train = {**train_preset(str(preset)), **train}
-    seeds = [int(s) for s in doc.get("seeds") or [0]]
+    seeds = [checks.integer(s, "seeds", 0) for s in doc.get("seeds") or [0]]
+    checks.check_fields(train, checks.TRAIN_RULES, "train")
+    checks.check_fields(dict(doc.get("render") or {}), RENDER_RULES, "render")
     grid_for = {str(k): [str(x) for x in v] for k, v in (doc.get("grid_for") or {}).items()}
     for k, v in grid_for.items():
         if k not in {a.name for a in aois} or not set(v) <= set(names):
@@ -213,12 +224,22 @@ def load_config(path: str | Path, sources: dict[str, list[str]] | None = None) -
         raise CityGeoError(f"{path}: no such study config") from None
     except tomllib.TOMLDecodeError as exc:
         raise CityGeoError(f"{path}: not valid TOML ({exc})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CityGeoError(f"{path}: cannot read the study config ({getattr(exc, 'strerror', None) or exc})"
+                           ) from None
     for name, paths in (sources or {}).items():
-        if name not in (doc.get("sources") or {}):
-            raise CityGeoError(f"--source {name}=...: the config has no source {name!r} "
-                               f"(it has {', '.join(doc.get('sources') or {}) or 'none'})")
+        if not isinstance(doc.get("sources"), dict) or name not in doc["sources"]:
+            have = doc.get("sources") if isinstance(doc.get("sources"), dict) else {}
+            raise CityGeoError(f"--source {name}=...: the config {path} has no source {name!r} "
+                               f"(it has {', '.join(have) or 'none'})")
         doc["sources"][name] = [str(Path(p).expanduser().resolve()) for p in paths]
-    return parse_config(doc, path.resolve().parent)
+    try:
+        return parse_config(doc, path.resolve().parent)
+    except CityGeoError as exc:
+        raise CityGeoError(f"{path}: {exc}") from None
+    except (TypeError, ValueError, AttributeError, KeyError, IndexError) as exc:
+        # a value of the wrong kind somewhere in the document (a table where a list belongs, ...)
+        raise CityGeoError(f"{path}: malformed study config ({type(exc).__name__}: {exc})") from None
 
 
 # -- stages, each skipped when its output is complete ------------------------------------------------------

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from citygeo.checks import arg_int
+
 
 def add_study_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("config", help="study config (TOML), e.g. configs/cpu_table1.toml")
@@ -12,7 +14,7 @@ def add_study_arguments(p: argparse.ArgumentParser) -> None:
                    help="use these files for the config's source NAME (repeat for several files; a * pattern "
                         "is expanded), e.g. --source berlin=tiles/LoD2_33_391_5817_1_BE.gml")
     p.add_argument("--device", default=None, help="training device: auto, cpu, cuda (default: the config's)")
-    p.add_argument("--epochs", type=int, default=None, help="override the config's training epochs")
+    p.add_argument("--epochs", type=arg_int(1), default=None, help="override the config's training epochs")
     p.add_argument("--dry-run", action="store_true", help="list the datasets and cells, run nothing")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no stage lines")
 

@@ -470,7 +470,8 @@ def _grid_spec(preset: str, step: float | None, yaw_step: float | None, pitch: t
                camera_height: float | None) -> GridSpec:
     pre = get_preset(preset)
     try:
-        return GridSpec(step=step or pre.grid.step, yaw_step=yaw_step or pre.grid.yaw_step,
+        return GridSpec(step=pre.grid.step if step is None else step,
+                        yaw_step=pre.grid.yaw_step if yaw_step is None else yaw_step,
                         pitch=tuple(pitch) if pitch else pre.grid.pitch,
                         camera_height=camera_height if camera_height is not None else pre.grid.camera_height)
     except ValueError as exc:

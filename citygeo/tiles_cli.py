@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from citygeo.checks import arg_int, arg_non_negative, arg_positive
 from citygeo.settings import DEFAULT_MARGIN_M, PRESETS
 
 
@@ -14,18 +15,18 @@ def add_tiles_arguments(p: argparse.ArgumentParser) -> None:
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--bbox", metavar="MINX,MINY,MAXX,MAXY", help="area to tile, in the model CRS")
     where.add_argument("--bbox-wgs84", metavar="W,S,E,N", help="area to tile, in WGS84 degrees (lon,lat,lon,lat)")
-    p.add_argument("--tile", type=float, default=500.0, help="tile size in metres (default 500)")
+    p.add_argument("--tile", type=arg_positive, default=500.0, help="tile size in metres (default 500)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="grid preset (default paper)")
-    p.add_argument("--step", type=float, help="grid step in metres")
-    p.add_argument("--yaw-step", type=float, help="yaw step in degrees (must divide 360)")
+    p.add_argument("--step", type=arg_positive, help="grid step in metres")
+    p.add_argument("--yaw-step", type=arg_positive, help="yaw step in degrees (must divide 360)")
     p.add_argument("--pitch", metavar="START:STOP:STEP", help="pitch values in degrees, e.g. 0:15:3 or 0,6,12")
-    p.add_argument("--margin", type=float, default=DEFAULT_MARGIN_M,
+    p.add_argument("--margin", type=arg_non_negative, default=DEFAULT_MARGIN_M,
                    help=f"keep buildings this far outside each tile (default {DEFAULT_MARGIN_M:g} m)")
     p.add_argument("--crs", help="CRS of the sources where they declare none; also the CRS for OSM extrusion")
     p.add_argument("--terrain", choices=("flat", "keep"), default="flat",
                    help="flat: every building on one ground plane (default); keep: absolute heights")
-    p.add_argument("--camera-height", type=float, help="camera height above ground (default 1.7 m)")
-    p.add_argument("--jobs", type=int, default=1, help="tiles built at once, one process each (default 1)")
+    p.add_argument("--camera-height", type=arg_positive, help="camera height above ground (default 1.7 m)")
+    p.add_argument("--jobs", type=arg_int(1), default=1, help="tiles built at once, one process each (default 1)")
     p.add_argument("--overwrite", action="store_true", help="replace tiles made with other settings")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
 

@@ -11,6 +11,7 @@ import argparse
 import json
 import sys
 
+from citygeo.checks import arg_int, arg_non_negative, arg_positive, arg_range
 from learn.labels import ORIENTATIONS
 
 INPUT_HELP = "lean image type(s): edges, faces, depth, edges+faces, edges+faces+depth"
@@ -27,24 +28,24 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     p.add_argument("--arch", default=None,
                    help="resnet18, resnet34, resnet50, optionally with a width multiplier (resnet18-w0.25); "
                         "default resnet50 on CUDA, resnet18-w0.25 on the CPU")
-    p.add_argument("--epochs", type=int, default=20)
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (default 2e-3)")
-    p.add_argument("--weight-decay", type=float, default=1e-4)
+    p.add_argument("--epochs", type=arg_int(1), default=20)
+    p.add_argument("--batch-size", type=arg_int(2), default=64)
+    p.add_argument("--lr", type=arg_positive, default=2e-3, help="peak learning rate (default 2e-3)")
+    p.add_argument("--weight-decay", type=arg_non_negative, default=1e-4)
     p.add_argument("--optimizer", choices=("adamw", "adam"), default="adamw")
     p.add_argument("--schedule", choices=("onecycle", "cosine", "constant"), default="onecycle")
     p.add_argument("--loss", choices=("l2", "mse"), default="l2",
                    help="l2: |Δposition| + |Δorientation| (the paper); mse: squared errors")
-    p.add_argument("--orientation-weight", type=float, default=1.0,
+    p.add_argument("--orientation-weight", type=arg_positive, default=1.0,
                    help="weight of the orientation loss (default 1: the paper's unweighted sum)")
     p.add_argument("--orientation", choices=ORIENTATIONS, default="quaternion",
                    help="quaternion: the paper's w>=0 quaternion (jumps at yaw 180); circle: continuous "
                         "(cos, sin) of yaw and pitch")
     p.add_argument("--image-size", default=None, help="train at a reduced size, e.g. 80x60 from 160x120")
-    p.add_argument("--val-fraction", type=float, default=0.1)
-    p.add_argument("--seed", type=int, default=0, help="initialization, data order; splits and shuffles too")
-    p.add_argument("--split-seed", type=int, default=None, help="validation split (default: --seed)")
-    p.add_argument("--label-seed", type=int, default=None, help="task B's label shuffle (default: --seed)")
+    p.add_argument("--val-fraction", type=arg_range(0, 1, hi_open=True), default=0.1)
+    p.add_argument("--seed", type=arg_int(0), default=0, help="initialization, data order; splits and shuffles too")
+    p.add_argument("--split-seed", type=arg_int(0), default=None, help="validation split (default: --seed)")
+    p.add_argument("--label-seed", type=arg_int(0), default=None, help="task B's label shuffle (default: --seed)")
     p.add_argument("--select", choices=("auto", "best", "last"), default="auto",
                    help="checkpoint to evaluate: auto = best on validation for C, last for A and B")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
@@ -53,17 +54,17 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     p.add_argument("--compile", action="store_true", help="torch.compile the model (CUDA)")
     p.add_argument("--cache", choices=("auto", "on", "off"), default="auto",
                    help="keep the images in memory (auto: when they take at most a third of free memory)")
-    p.add_argument("--workers", type=int, default=None, help="data loader worker processes")
-    p.add_argument("--threads", type=int, default=None,
+    p.add_argument("--workers", type=arg_int(0), default=None, help="data loader worker processes")
+    p.add_argument("--threads", type=arg_int(1), default=None,
                    help="torch CPU threads (default: the cores other processes leave free)")
     p.add_argument("--init", default=None, help="checkpoint or run folder to start from (transfer learning)")
     p.add_argument("--resume", action="store_true", help="continue the run in the folder from its last epoch")
-    p.add_argument("--monitor-views", type=int, default=512, help="views scored each epoch for the curves")
+    p.add_argument("--monitor-views", type=arg_int(0), default=512, help="views scored each epoch for the curves")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
-    p.add_argument("--stop-after", type=int, default=None, help="stop after N epochs (resume later)")
+    p.add_argument("--stop-after", type=arg_int(1), default=None, help="stop after N epochs (resume later)")
     p.add_argument("--eval", dest="evaluate", action="store_true",
                    help="evaluate after training (the run's own split)")
-    p.add_argument("--ddp", type=int, default=None, metavar="N",
+    p.add_argument("--ddp", type=arg_int(1), default=None, metavar="N",
                    help="train with DistributedDataParallel on N processes of this machine (runs torchrun; "
                         "--batch-size stays the global batch). Across machines start `torchrun ... -m "
                         "learn.train` on each (see docs/scale-out.md)")
@@ -119,7 +120,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
                         "both ways.")
     p.add_argument("--checkpoint", default=None, help="best, last or a path (default: the run's selection)")
     p.add_argument("--device", default="auto")
-    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--batch-size", type=arg_int(1), default=256)
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     return p
 

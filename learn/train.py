@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from citygeo.checks import TRAIN_RULES, check_fields
 from citygeo.errors import CityGeoError
 
 TASKS = ("A", "B", "C")
@@ -329,6 +330,7 @@ def resolve(cfg: TrainConfig, device: Any) -> TrainConfig:
         cfg.arch = GPU_ARCH if device.type == "cuda" else CPU_ARCH
     parse_arch(cfg.arch)
     check_orientation(cfg.orientation)
+    check_fields(cfg, TRAIN_RULES)  # finite, in range, whole numbers where counts (citygeo.checks)
     if cfg.epochs < 1 or cfg.batch_size < 2:
         raise CityGeoError("epochs must be at least 1 and the batch size at least 2")
     if cfg.optimizer not in ("adamw", "adam"):

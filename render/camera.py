@@ -74,6 +74,7 @@ def rotations(yaw_deg: np.ndarray, pitch_deg: np.ndarray) -> np.ndarray:
 
 def parse_size(text: str) -> tuple[int, int]:
     """``WxH`` in pixels, e.g. ``160x120``."""
+    from citygeo.checks import check_pixels
     from citygeo.errors import CityGeoError
 
     try:
@@ -81,4 +82,4 @@ def parse_size(text: str) -> tuple[int, int]:
         Camera(w, h)
     except ValueError:
         raise CityGeoError(f"bad image size {text!r}: use WxH in pixels, e.g. 160x120") from None
-    return w, h
+    return check_pixels(w, h, f"image size {text!r}")

@@ -19,6 +19,7 @@ import argparse
 import json
 import sys
 
+from citygeo.checks import arg_int, arg_positive, arg_range
 from citygeo.errors import CityGeoError
 
 
@@ -31,14 +32,14 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Mitsuba variant (default: cuda_ad_rgb with a GPU, else llvm_ad_rgb, else scalar_rgb)")
     parser.add_argument("--size", default=None, metavar="WxH",
                         help="image size in pixels (default: the AOI preset's, 160x120 for paper)")
-    parser.add_argument("--fov", type=float, default=None, metavar="DEG",
+    parser.add_argument("--fov", type=arg_range(0, 180, lo_open=True, hi_open=True), default=None, metavar="DEG",
                         help="horizontal field of view in degrees (default: the preset's, 60)")
-    parser.add_argument("--depth-far", type=float, default=500.0, metavar="M",
+    parser.add_argument("--depth-far", type=arg_positive, default=500.0, metavar="M",
                         help="depth normalization range in metres; sky and beyond = far (default 500)")
-    parser.add_argument("--batch", type=int, default=None, metavar="N",
+    parser.add_argument("--batch", type=arg_int(1), default=None, metavar="N",
                         help="views per launch (default: one store chunk, 256 views at 160x120)")
     parser.add_argument("--split", choices=("train", "test", "all"), default="all", help="poses to render")
-    parser.add_argument("--limit", type=int, default=None, metavar="N",
+    parser.add_argument("--limit", type=arg_int(1), default=None, metavar="N",
                         help="render only N poses spread over the selection (quick looks)")
     parser.add_argument("--shard", default=None, metavar="K/N",
                         help="render the K-th of N disjoint parts (join them with `citygeo render-merge`)")
@@ -51,9 +52,9 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     dist.add_argument("--scheduler", default=None, metavar="ADDRESS",
                       help="render on the workers of a running Dask scheduler, e.g. tcp://head:8786 (the "
                            "workers must see the same paths)")
-    dist.add_argument("--shards", type=int, default=None, metavar="N",
+    dist.add_argument("--shards", type=arg_int(1), default=None, metavar="N",
                       help="parts per tile (default: enough to keep every worker busy)")
-    dist.add_argument("--retries", type=int, default=3, metavar="N",
+    dist.add_argument("--retries", type=arg_int(0), default=3, metavar="N",
                       help="times a part that fails is run again (default 3); a part whose worker dies "
                            "goes to another worker (up to distributed.scheduler.allowed-failures)")
 
@@ -114,9 +115,9 @@ def run_merge(args: argparse.Namespace) -> int:
 def add_sheet_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dataset_dir", metavar="DATASET_DIR", help="dataset folder (from `citygeo render`)")
     parser.add_argument("-o", "--out", required=True, metavar="PNG", help="image file to write")
-    parser.add_argument("--n", type=int, default=16, help="number of views (default 16)")
+    parser.add_argument("--n", type=arg_int(1), default=16, help="number of views (default 16)")
     parser.add_argument("--invalid", action="store_true", help="show invalid views (with their reasons)")
-    parser.add_argument("--seed", type=int, default=0, help="which views are drawn (default 0)")
+    parser.add_argument("--seed", type=arg_int(0), default=0, help="which views are drawn (default 0)")
 
 
 def run_sheet(args: argparse.Namespace) -> int:

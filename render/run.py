@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from citygeo.bundle import MESH_NPZ, POSES, Bundle, _umask, read_bundle, sha256, write_json
+from citygeo.checks import check_memory
 from citygeo.errors import CityGeoError
 from render import lean as L
 from render.camera import DEFAULT_FOV_DEG, DEFAULT_SIZE, Camera, rotations
@@ -55,6 +56,9 @@ SPLITS = ("train", "test", "all")
 DEFAULT_DEPTH_FAR = 500.0
 SCALAR_BATCH = 16
 SERIAL_LEAN_MAX_THREADS = 4
+TRACE_BYTES_PER_PIXEL = 48
+"""A lower bound of the bytes one view in flight takes per pixel (rays, hits, lean images): a size whose
+buffers cannot fit in the available memory is refused before anything is written."""
 
 
 @dataclass(frozen=True)
@@ -391,6 +395,7 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
     if not (0 <= k < n):
         raise CityGeoError(f"bad shard {k + 1}/{n}")
     cv = int(chunk_views or max(8, min(CHUNK_VIEWS, CHUNK_VIEWS * 160 * 120 // camera.pixels)))
+    check_memory(camera.pixels * (TRACE_BYTES_PER_PIXEL * min(batch or cv, cv) + 4 * cv), f"image size {w}x{h}")
     settings = Settings((camera.width, camera.height), camera.fov_deg, float(depth_far), split, limit,
                         (k, n), cv)
     sel = select(read_poses(bundle), settings)
