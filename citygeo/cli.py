@@ -13,7 +13,7 @@ import sys
 from collections.abc import Sequence
 from typing import NoReturn
 
-from citygeo.errors import CityGeoError
+from citygeo.errors import CityGeoError, os_error_message
 
 # name: (module, add-arguments function, run function, help)
 COMMANDS: dict[str, tuple[str, str, str, str]] = {
@@ -79,6 +79,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args._run(args) or 0)
     except CityGeoError as exc:
         print(f"citygeo: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the system refused (full disk, read-only folder, ...): say what and where
+        print(f"citygeo: error: {os_error_message(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("citygeo: interrupted; finished outputs are kept, unfinished ones were not written "

@@ -20,3 +20,13 @@ class SourceError(CityGeoError):
 
 class CRSError(CityGeoError):
     """A missing or unknown coordinate reference system."""
+
+
+def os_error_message(exc: OSError) -> str:
+    """One line for an error of the operating system: the file (where known) and the reason."""
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    where = exc.filename if exc.filename is not None else None
+    text = f"{where}: {reason}" if where is not None else reason
+    if exc.filename2 is not None:
+        text += f" (-> {exc.filename2})"
+    return " ".join(str(text).split())  # one line whatever the library put in it

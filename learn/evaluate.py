@@ -87,6 +87,7 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
     from learn.metrics import Grid, NearestGridPose, per_view, summarize
     from learn.train import amp_dtype, auto_threads, predict, resolve_device, set_threads
     from render.store import open_dataset
+    from render.verify import verify_chunks
 
     run_dir = Path(run_dir)
     cfg = read_config(run_dir)
@@ -132,6 +133,7 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
         label_pose = None
         true = {k: views[k].to_numpy() for k in POSE_COLS}
 
+    verify_chunks(ds, channels, views["view"].to_numpy())  # missing or corrupt chunks: an error, not zeros
     images = D.LeanViews(ds, views["view"].to_numpy(), None, channels, factor,
                          cache=D.should_cache("auto", D.LeanViews.estimate_bytes(len(views), channels,
                                                                                   tuple(cfg["image_hw"]))),

@@ -213,10 +213,10 @@ def atomic_write(path: Path, write: Callable[[str], object]) -> None:
 
 
 def atomic_save(obj: Any, path: Path) -> None:
-    """torch.save atomically (never a half-written checkpoint)."""
-    import torch
+    """torch.save atomically (never a half-written checkpoint), plain data only (:mod:`learn.checkpoint`)."""
+    from learn.checkpoint import save_checkpoint
 
-    atomic_write(path, lambda tmp: torch.save(obj, tmp))
+    save_checkpoint(obj, path)
 
 
 def publish(tmp: str | Path, path: Path) -> None:
@@ -234,8 +234,8 @@ def write_json(path: Path, obj: Any) -> None:
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """A checkpoint file, or a run folder's selected checkpoint."""
-    import torch
+    """A checkpoint file, or a run folder's selected checkpoint (read as data only: learn.checkpoint)."""
+    from learn.checkpoint import load_checkpoint_file
 
     p = Path(path)
     if p.is_dir():
@@ -248,12 +248,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         p = found
     if not p.is_file():
         raise CityGeoError(f"{p}: no such checkpoint")
-    try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=False)
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure
-        raise CityGeoError(f"{p}: not a readable checkpoint ({exc})") from exc
-    if not isinstance(ckpt, dict) or "model" not in ckpt or "arch" not in ckpt:
-        raise CityGeoError(f"{p}: not a citygeo checkpoint")
+    ckpt = load_checkpoint_file(p)
     ckpt["path"] = str(p)
     return ckpt
 
@@ -280,6 +275,7 @@ def prepare(cfg: TrainConfig, run_dir: Path) -> Prepared:
     from learn.labels import LabelCodec
     from learn.metrics import Grid
     from render.store import open_dataset
+    from render.verify import valid_views, verify_chunks
 
     ds = open_dataset(cfg.dataset)
     channels = D.check_channels(ds, cfg.input)
@@ -297,6 +293,7 @@ def prepare(cfg: TrainConfig, run_dir: Path) -> Prepared:
                            "rendered); check the AOI (is it inside the city?) and the validity rules")
     if len(train) < 2:
         raise CityGeoError(f"{ds.root}: only {len(train)} valid training view; need at least 2")
+    verify_chunks(ds, channels, valid_views(ds))  # a missing chunk is an error, never blank images
     saved = run_dir / "views.parquet"
     if cfg.resume and saved.is_file():
         views = pd.read_parquet(saved)

@@ -16,6 +16,7 @@ import numpy as np
 
 from citygeo.errors import CityGeoError
 from render.store import open_dataset
+from render.verify import verify_chunks
 
 
 def pick_views(poses: object, n: int, invalid: bool, seed: int) -> object:
@@ -42,6 +43,7 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
     ds = open_dataset(dataset_dir)
     sel = pick_views(ds.poses, n, invalid, seed)
     views = sel["view"].to_numpy()
+    verify_chunks(ds, ("edges", "faces", "depth"), views)
     edges, faces, depth = (ds.read(c, views) for c in ("edges", "faces", "depth"))
     h, w = edges.shape[1:]
     k = len(views)

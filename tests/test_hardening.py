@@ -178,3 +178,16 @@ def test_nothing_non_finite_reaches_a_pose_grid(berlin_sample, tmp_path):
 
     poses = pd.read_parquet(tmp_path / "a" / "poses.parquet", columns=["x", "y", "z", "yaw_deg", "pitch_deg"])
     assert np.isfinite(poses.to_numpy(float)).all() and meta["grid"]["pitch"] == [0, 10]
+
+
+# -- 8. errors of the operating system -------------------------------------------------------------------
+def test_aoi_full_disk_is_one_error(capsys, berlin_sample, tmp_path, monkeypatch):
+    import geopandas as gpd
+
+    def no_space(self, *a, **k):  # what pyarrow raises on a full disk
+        raise OSError("[Errno 28] Error writing bytes to file. Detail: [errno 28] No space left on device")
+
+    monkeypatch.setattr(gpd.GeoDataFrame, "to_parquet", no_space)
+    fails(capsys, ["aoi", berlin_sample, "-o", tmp_path / "A", "--center-xy", CENTER, "--size", "20", *QUICK],
+          "No space left on device")
+    assert list(tmp_path.iterdir()) == []  # no bundle, no partial folder
