@@ -40,7 +40,7 @@ from citygeo.bundle import (
 )
 from citygeo.checks import check_pair, check_size, non_negative
 from citygeo.city import City, SurfaceClass, skipped_note
-from citygeo.crs import CRS_HINT, check_metric, crs_label, from_wgs84, parse_crs, to_wgs84
+from citygeo.crs import CRS_HINT, check_extent, check_metric, crs_label, from_wgs84, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError, CRSError
 from citygeo.grid import pose_grid
 from citygeo.settings import DEFAULT_MARGIN_M, GridSpec, get_preset
@@ -71,6 +71,7 @@ def load_sources(sources: list[Path], crs: str | CRS | None = None) -> City:
         if c.crs is None:
             raise CRSError(f"{p}: the file declares no coordinate reference system; {CRS_HINT}")
         check_metric(c.crs, str(p))
+        check_extent(c.crs, c.extent(), str(p))
         if target is not None and not c.crs.equals(target):
             raise CRSError(f"{p}: its CRS {crs_label(c.crs)} differs from {crs_label(target)}; load sources "
                            "of one CRS together, or pass --crs to read them all as one")

@@ -33,11 +33,16 @@ class SurfaceClass(IntEnum):
 
 
 SURFACE_NAMES = {c: c.name.lower() for c in SurfaceClass}
+MAX_COORDINATE = 1e8
+"""Largest coordinate magnitude taken (metres, or degrees before projection): 100,000 km, far beyond any
+real CRS's range. A polygon with a larger or non-finite coordinate is skipped (``absurd_coordinate``): it
+would give infinite extents and overflow the float32 mesh."""
 
 
 def surface_class_from_name(name: str | None) -> SurfaceClass:
-    """Map CityGML / CityJSON / material names (``WallSurface``, ``RoofSurface``, ``BuildingWall`` ...)."""
-    if not name:
+    """Map CityGML / CityJSON / material names (``WallSurface``, ``RoofSurface``, ``BuildingWall`` ...);
+    anything that is not a string (a number in a damaged file) is ``OTHER``."""
+    if not name or not isinstance(name, str):
         return SurfaceClass.OTHER
     n = name.lower()
     if "outerfloor" in n:  # an upward-facing outdoor floor (balcony, terrace): seen like a roof
@@ -243,6 +248,9 @@ class CityBuilder:
                 return False
             self._seen_keys.add(key)
         self.counts["polygons"] += 1
+        if not all(_plausible(r) for r in (exterior, *interiors)):
+            self.skip("absurd_coordinate")
+            return False
         rings = []
         ext = _clean_ring(exterior)
         if ext is None:
@@ -323,6 +331,17 @@ def _renumber(city: City, keep: np.ndarray) -> City:
     for b in city.buildings:
         b.id = int(new_id[b.id])
     return city
+
+
+def _plausible(ring: np.ndarray) -> bool:
+    """All coordinates finite and within :data:`MAX_COORDINATE` (a ring that is not numeric passes: the
+    ring checks after this one count it)."""
+    try:
+        r = np.asarray(ring, dtype=np.float64)
+    except (TypeError, ValueError):
+        return True
+    with np.errstate(invalid="ignore"):
+        return bool(np.all(np.abs(r) <= MAX_COORDINATE))
 
 
 def _clean_ring(ring: np.ndarray) -> np.ndarray | None:

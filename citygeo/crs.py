@@ -60,6 +60,28 @@ def check_metric(crs: CRS | None, what: str = "") -> None:
                        "pass a metric CRS with --crs")
 
 
+def check_extent(crs: CRS | None, extent: tuple[float, ...] | list[float] | None, what: str = "") -> None:
+    """Raise :class:`CRSError` when the coordinates cannot be in ``crs``: beyond +-180 / +-90 for degrees
+    (metre coordinates declared as EPSG:4326), or, for a projected CRS, not mappable to longitudes and
+    latitudes. ``extent`` is (minx, miny, maxx, maxy) in the file's coordinates."""
+    import math
+
+    if crs is None or extent is None or not all(math.isfinite(v) for v in extent):
+        return
+    pre = f"{what}: " if what else ""
+    x0, y0, x1, y1 = extent
+    if crs.is_geographic:
+        ax, ay = max(abs(x0), abs(x1)), max(abs(y0), abs(y1))
+        if max(ax, ay) > 180 or min(ax, ay) > 90:
+            raise CRSError(f"{pre}declares {crs_label(crs)} (degrees), but its coordinates reach x {x1:.0f}, y "
+                           f"{y1:.0f}: they are not longitudes and latitudes; {CRS_HINT}")
+        return
+    lons, lats = to_wgs84(crs).transform([x0, x1, x0, x1], [y0, y0, y1, y1], errcheck=False)
+    if not all(math.isfinite(v) for v in (*lons, *lats)) or max(abs(v) for v in lats) > 90:
+        raise CRSError(f"{pre}its coordinates (x {x0:.0f} .. {x1:.0f}, y {y0:.0f} .. {y1:.0f}) lie outside "
+                       f"the range of {crs_label(crs)}; {CRS_HINT}")
+
+
 def crs_label(crs: CRS | None) -> str | None:
     """Short name of a CRS, ``EPSG:25833`` where it has an EPSG code."""
     if crs is None:

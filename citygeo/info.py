@@ -10,7 +10,7 @@ from typing import Any
 from pyproj import CRS
 
 from citygeo.city import skipped_note
-from citygeo.crs import crs_label, to_wgs84
+from citygeo.crs import check_extent, crs_label, to_wgs84
 from citygeo.errors import SourceError
 
 
@@ -27,6 +27,7 @@ def file_info(path: str | Path, crs: str | CRS | None = None) -> dict[str, Any]:
     if not city.buildings:
         raise SourceError(path, f"no buildings found{skipped_note(src.skipped)}")
     extent = [round(v, 3) for v in city.extent()] if city.buildings else None
+    check_extent(city.crs, extent, str(path))  # e.g. EPSG:4326 declared on metre coordinates
     extent_wgs84 = None
     if extent and city.crs is not None:
         tr = to_wgs84(city.crs)

@@ -113,7 +113,7 @@ class _Loader:
         try:
             doc = json.loads(first)
             seq = True
-        except json.JSONDecodeError:
+        except (json.JSONDecodeError, RecursionError):  # the whole-document read below names the problem
             seq = False
         if not seq:
             text = first + fh.read()
@@ -348,6 +348,9 @@ class _Loader:
         out = []
         n = len(verts)
         for ring in surface:
+            if not isinstance(ring, list) or not all(type(i) is int for i in ring):  # 3.5, "3", true: not ids
+                self.builder.skip("malformed_boundary")
+                return None
             try:
                 idx = np.asarray(ring, dtype=np.int64)
             except (TypeError, ValueError, OverflowError):
@@ -376,6 +379,9 @@ def _loads(text: str, path: Path, line: int | None = None) -> Any:
     """``json.loads`` with a SourceError naming the line and column (``line``: the file line of ``text``)."""
     try:
         return json.loads(text)
+    except RecursionError:
+        where = "" if line is None else f" at line {line}"
+        raise SourceError(path, f"JSON nested too deeply{where} (thousands of levels: not a city model)") from None
     except json.JSONDecodeError as exc:
         lineno = exc.lineno if line is None else line
         hint = " (the data ends early: truncated file?)" if exc.pos >= len(text.rstrip()) else ""
