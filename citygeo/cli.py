@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
@@ -80,6 +81,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CityGeoError as exc:
         print(f"citygeo: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        return _closed_pipe()
     except OSError as exc:  # the system refused (full disk, read-only folder, ...): say what and where
         print(f"citygeo: error: {os_error_message(exc)}", file=sys.stderr)
         return 2
@@ -87,6 +90,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("citygeo: interrupted; finished outputs are kept, unfinished ones were not written "
               "as complete (rerun to resume)", file=sys.stderr)
         return 130
+
+
+def _closed_pipe() -> int:
+    """The reader of stdout went away (``citygeo info F --json | head -1``): stop quietly, as Unix tools do.
+
+    stdout is pointed at /dev/null so the interpreter's final flush does not fail again; the status is
+    the shell's for a process ended by SIGPIPE.
+    """
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
+    return 128 + 13
 
 
 if __name__ == "__main__":
