@@ -188,7 +188,7 @@ def read_osm_buildings(path: str | Path) -> gpd.GeoDataFrame:
                     ways[obj.id] = {"tags": tags, "coords": _way_coords(obj), "closed": obj.is_closed()}
                 if obj.id in collector.member_ways:
                     member_lines[obj.id] = _way_coords(obj)
-    except RuntimeError as exc:
+    except (RuntimeError, ValueError, osmium.InvalidLocationError) as exc:  # bad XML, a bad id, a bad lat/lon
         raise SourceError(path, f"cannot read OSM data: {exc}") from exc
 
     rows: list[dict[str, Any]] = []

@@ -1,0 +1,239 @@
+"""Property-based fuzzing of the readers (CityGML, CityJSON, OBJ, OSM) and of the study TOML loader.
+
+The property: whatever the damage, a reader either returns a city whose coordinates and extent are finite,
+or raises the project's own :class:`~citygeo.errors.CityGeoError` with a message that names the file. Any
+other exception (a traceback for the user) fails the test, and Hypothesis shrinks it to a minimal file.
+Cases come from :mod:`fuzzing` (mutations of small extracts of the real files); ``CITYGEO_FUZZ=long`` (``make
+fuzz``) runs many more. Crashes the fuzzer found are kept below as regression tests (``test_found_*``).
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from pathlib import Path
+
+import fuzzing as F  # tests/fuzzing.py
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from citygeo.errors import CityGeoError
+from citygeo.sources import load_city
+
+pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
+
+
+def _load_checked(path: Path, crs: str | None = None) -> None:
+    """The property: a sound city or one CityGeoError naming ``path``."""
+    try:
+        city = load_city(path, crs=crs)
+    except CityGeoError as exc:
+        assert str(path) in str(exc), f"error does not name the file: {exc}"
+        assert "\n" not in str(exc).strip() or str(path) in str(exc).splitlines()[0], str(exc)
+        return
+    if city.buildings:
+        assert np.isfinite(city.extent()).all(), city.extent()
+        assert np.isfinite(city.vertices[city.triangles]).all()
+        assert np.abs(city.vertices[city.triangles]).max() <= 1e8
+
+
+def _write(data: bytes | str, name: str, extra: Path | None = None) -> Path:
+    folder = Path(tempfile.mkdtemp(prefix="citygeo-fuzz-"))
+    path = folder / name
+    path.write_bytes(data if isinstance(data, bytes) else data.encode())
+    if extra is not None:
+        shutil.copy(extra, folder / extra.name)
+    return path
+
+
+def _run(data: bytes | str, name: str, crs: str | None = None, extra: Path | None = None) -> None:
+    path = _write(data, name, extra)
+    try:
+        _load_checked(path, crs)
+    finally:
+        shutil.rmtree(path.parent, ignore_errors=True)
+
+
+def _json_bytes(doc: object) -> bytes:
+    import json
+
+    try:
+        return json.dumps(doc).encode()
+    except (RecursionError, ValueError):  # a mutation too deep for the encoder: send it as it would be typed
+        return b"[" * 5000 + b"]" * 5000
+
+
+# -- CityJSON -------------------------------------------------------------------------------------------------
+@settings(max_examples=F.examples(120))
+@given(doc=F.mutated_tree(F.cityjson_seed()))
+def test_fuzz_cityjson_structure(doc):
+    _run(_json_bytes(doc), "m.city.json", crs="EPSG:28992")
+
+
+@settings(max_examples=F.examples(60))
+@given(data=F.damaged_file(_json_bytes(F.cityjson_seed()), "gz"))
+def test_fuzz_cityjson_bytes(data):
+    payload, kind = data
+    _run(payload, "m.city.json.gz" if kind == "gz" else "m.city.json", crs="EPSG:28992")
+
+
+@settings(max_examples=F.examples(40))
+@given(lines=st.lists(F.mutated_tree(F.cityjson_seed(1), max_ops=2), min_size=1, max_size=3))
+def test_fuzz_cityjsonseq(lines):
+    import json
+
+    header = {k: v for k, v in F.cityjson_seed(1).items() if k not in ("CityObjects", "vertices")}
+    header |= {"CityObjects": {}, "vertices": []}
+    feats = []
+    for doc in lines:
+        feats.append({"type": "CityJSONFeature", "id": next(iter(doc.get("CityObjects") or {"x": 0}), "x")
+                      if isinstance(doc, dict) else "x",
+                      "CityObjects": doc.get("CityObjects") if isinstance(doc, dict) else doc,
+                      "vertices": doc.get("vertices") if isinstance(doc, dict) else []})
+    text = "\n".join(json.dumps(x) if len(json.dumps(x)) < 10**6 else "[" for x in [header, *feats])
+    _run(text, "m.city.jsonl", crs="EPSG:28992")
+
+
+# -- CityGML --------------------------------------------------------------------------------------------------
+GML_ATTRS = ("srsName", "srsDimension", "{http://www.opengis.net/gml}id", "{http://www.w3.org/1999/xlink}href")
+
+
+@settings(max_examples=F.examples(80))
+@given(data=st.sampled_from(sorted(F.citygml_seeds())).flatmap(
+    lambda name: F.mutated_xml(F.citygml_seeds()[name], GML_ATTRS)))
+def test_fuzz_citygml_structure(data):
+    _run(data, "m.gml")
+
+
+@settings(max_examples=F.examples(60))
+@given(data=st.sampled_from(sorted(F.citygml_seeds())).flatmap(
+    lambda name: F.damaged_file(F.citygml_seeds()[name], "gz")))
+def test_fuzz_citygml_bytes(data):
+    payload, kind = data
+    _run(payload, "m.gml.gz" if kind == "gz" else "m.gml")
+
+
+# -- OBJ ------------------------------------------------------------------------------------------------------
+MTL = F.DATA / "3dfier.mtl"
+
+
+@settings(max_examples=F.examples(80))
+@given(text=F.mutated_obj(F.obj_seed()))
+def test_fuzz_obj_structure(text):
+    _run(text, "m.obj", crs="EPSG:28992", extra=MTL)
+
+
+@settings(max_examples=F.examples(40))
+@given(data=F.damaged_file(F.obj_seed().encode(), "gz"))
+def test_fuzz_obj_bytes(data):
+    payload, kind = data
+    _run(payload, "m.obj.gz" if kind == "gz" else "m.obj", crs="EPSG:28992", extra=MTL)
+
+
+# -- OSM (read and extruded, as `citygeo aoi` does) -----------------------------------------------------------
+OSM_ATTRS = ("lat", "lon", "ref", "k", "v", "id", "type", "role")
+
+
+@settings(max_examples=F.examples(50))
+@given(data=F.mutated_xml(F.osm_seed(), OSM_ATTRS))
+def test_fuzz_osm_structure(data):
+    _run(data, "m.osm")
+
+
+@settings(max_examples=F.examples(25))
+@given(data=F.damaged_file(F.osm_seed(), "bz2"))
+def test_fuzz_osm_bytes(data):
+    payload, kind = data
+    _run(payload, "m.osm.bz2" if kind == "bz2" else "m.osm")
+
+
+# -- the study TOML loader ------------------------------------------------------------------------------------
+def _load_config_checked(text: str | bytes) -> None:
+    from citygeo.study import load_config
+
+    path = _write(text, "study.toml")
+    try:
+        load_config(path)
+    except CityGeoError as exc:
+        assert str(path) in str(exc), f"error does not name the file: {exc}"
+    finally:
+        shutil.rmtree(path.parent, ignore_errors=True)
+
+
+@settings(max_examples=F.examples(120))
+@given(doc=st.sampled_from(sorted(F.toml_seeds())).flatmap(
+    lambda name: F.mutated_tree(F.toml_seeds()[name], F.toml_values)))
+def test_fuzz_study_config_structure(doc):
+    _load_config_checked(F.toml_text(doc))
+
+
+@settings(max_examples=F.examples(60))
+@given(data=st.sampled_from(sorted(F.toml_seeds())).flatmap(
+    lambda name: F.mutated_bytes(F.toml_text(F.toml_seeds()[name]).encode())))
+def test_fuzz_study_config_bytes(data):
+    _load_config_checked(data)
+
+
+def test_seeds_are_real_and_load():
+    """The unmutated seeds load into buildings (so the fuzz cases start from working files)."""
+    import json
+
+    for data, name, crs in ((json.dumps(F.cityjson_seed()), "s.city.json", "EPSG:28992"),
+                            (F.obj_seed(), "s.obj", "EPSG:28992"), (F.osm_seed(), "s.osm", None),
+                            *((v, f"{k}.gml", None) for k, v in F.citygml_seeds().items())):
+        path = _write(data, name, MTL if name.endswith(".obj") else None)
+        try:
+            assert load_city(path, crs=crs).buildings, name
+        finally:
+            shutil.rmtree(path.parent, ignore_errors=True)
+    from citygeo.study import load_config
+
+    for name, doc in F.toml_seeds().items():
+        path = _write(F.toml_text(doc), f"{name}.toml")
+        try:
+            assert load_config(path).aois, name
+        finally:
+            shutil.rmtree(path.parent, ignore_errors=True)
+
+
+# -- crashes the fuzzer found, kept as regression tests -------------------------------------------------------
+OSM_NODE = ('<node id="{id}" version="1" lat="{lat}" lon="{lon}"/>')
+
+
+def _osm(nodes: str, way: str = "") -> str:
+    return f'<?xml version="1.0" encoding="UTF-8"?>\n<osm version="0.6">{nodes}{way}</osm>\n'
+
+
+def test_found_osm_fractional_node_id():
+    """osmium raised ``ValueError: illegal id: '3.5'`` (a traceback), now a SourceError naming the file."""
+    text = _osm(OSM_NODE.format(id="3.5", lat="52.5", lon="13.4"))
+    path = _write(text, "m.osm")
+    try:
+        with pytest.raises(CityGeoError, match=f"{path}: cannot read OSM data: .*illegal id"):
+            load_city(path)
+    finally:
+        shutil.rmtree(path.parent, ignore_errors=True)
+
+
+def test_found_cityjson_numeric_surface_type():
+    """The issue's fuzzer find: ``"surfaces": [{"type": 5}]`` was an AttributeError at city.py:42."""
+    doc = F.cityjson_seed(1)
+    import copy
+    import json
+
+    doc = copy.deepcopy(doc)
+    g = next(iter(doc["CityObjects"].values()))["geometry"][0]
+    g["semantics"] = {"surfaces": [{"type": 5}], "values": [0]}
+    _run(json.dumps(doc), "m.city.json", crs="EPSG:28992")
+
+
+def test_found_osm_unparsable_coordinate():
+    """osmium raised ``InvalidLocationError: wrong format for coordinate: '1e+300'`` (not a RuntimeError)."""
+    path = _write(_osm(OSM_NODE.format(id="1", lat="1e+300", lon="13.4")), "m.osm")
+    try:
+        with pytest.raises(CityGeoError, match=f"{path}: cannot read OSM data: .*coordinate"):
+            load_city(path)
+    finally:
+        shutil.rmtree(path.parent, ignore_errors=True)
