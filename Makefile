@@ -5,7 +5,7 @@ VENV ?= .venv
 STAMP := $(VENV)/.installed
 DEMO_DIR ?= demo
 
-.PHONY: demo test lint bench setup clean lock test-latest
+.PHONY: demo test lint bench setup clean lock test-latest fuzz
 
 $(STAMP): requirements.lock pyproject.toml scripts/setup.sh scripts/uv_sources.sh
 	VENV=$(VENV) bash scripts/setup.sh
@@ -26,6 +26,11 @@ lock:
 # do. Not part of .ci/run.
 test-latest:
 	bash scripts/test_latest.sh
+
+# The readers and the config loader under the long fuzz profile (tests/fuzzing.py: 1500 cases per target,
+# random seeds; failures are kept in .hypothesis/ and replayed first). `make test` runs the short ci profile.
+fuzz: $(STAMP)
+	CITYGEO_FUZZ=long $(VENV)/bin/python -m pytest -q tests/test_fuzz.py --hypothesis-show-statistics
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

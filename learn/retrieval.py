@@ -178,6 +178,7 @@ def main(dataset_dir: str | Path, out_dir: str | Path | None = None, *, input: s
     from learn import data as D
     from learn.metrics import Grid, NearestGridPose
     from render.store import open_dataset
+    from render.verify import verify_chunks
 
     if descriptor not in DESCRIPTORS:
         raise CityGeoError(f"unknown descriptor {descriptor!r}; use {' or '.join(DESCRIPTORS)}")
@@ -201,6 +202,7 @@ def main(dataset_dir: str | Path, out_dir: str | Path | None = None, *, input: s
     queries = db_views if split == "train" else D.select_views(ds, "test")
     if len(queries) == 0:
         raise CityGeoError(f"{ds.root}: no valid mid-point (test) views; render the test split")
+    verify_chunks(ds, channels, np.concatenate([db_views["view"].to_numpy(), queries["view"].to_numpy()]))
 
     # database
     t0 = time.perf_counter()
