@@ -88,10 +88,9 @@ def test_fuzz_cityjsonseq(lines):
     header |= {"CityObjects": {}, "vertices": []}
     feats = []
     for doc in lines:
-        feats.append({"type": "CityJSONFeature", "id": next(iter(doc.get("CityObjects") or {"x": 0}), "x")
-                      if isinstance(doc, dict) else "x",
-                      "CityObjects": doc.get("CityObjects") if isinstance(doc, dict) else doc,
-                      "vertices": doc.get("vertices") if isinstance(doc, dict) else []})
+        objects = doc.get("CityObjects") if isinstance(doc, dict) else doc
+        feats.append({"type": "CityJSONFeature", "id": next(iter(objects), "x") if isinstance(objects, dict) else "x",
+                      "CityObjects": objects, "vertices": doc.get("vertices") if isinstance(doc, dict) else []})
     text = "\n".join(json.dumps(x) if len(json.dumps(x)) < 10**6 else "[" for x in [header, *feats])
     _run(text, "m.city.jsonl", crs="EPSG:28992")
 
@@ -235,5 +234,22 @@ def test_found_osm_unparsable_coordinate():
     try:
         with pytest.raises(CityGeoError, match=f"{path}: cannot read OSM data: .*coordinate"):
             load_city(path)
+    finally:
+        shutil.rmtree(path.parent, ignore_errors=True)
+
+
+def test_found_cityjson_geometry_type_list():
+    """``"type": [...]`` on a geometry was ``TypeError: unhashable type: 'list'`` (a set lookup)."""
+    import copy
+    import json
+
+    doc = copy.deepcopy(F.cityjson_seed(1))
+    next(iter(doc["CityObjects"].values()))["geometry"][0]["type"] = ["MultiSurface"]
+    path = _write(json.dumps(doc), "m.city.json")
+    try:
+        with pytest.raises(CityGeoError, match=f"{path}: no buildings found.*malformed_geometry"):
+            from citygeo.info import file_info
+
+            file_info(path, crs="EPSG:28992")
     finally:
         shutil.rmtree(path.parent, ignore_errors=True)

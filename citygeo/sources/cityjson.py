@@ -267,6 +267,7 @@ class _Loader:
         cands: list[tuple[float, dict[str, Any]]] = []
         for g in geoms:
             gtype = g.get("type") if isinstance(g, dict) else None
+            gtype = gtype if isinstance(gtype, str) else None  # a list or number is no geometry type
             if gtype == "GeometryInstance":
                 b.skip("geometry_instance")
             elif gtype in SURFACE_TYPES:
