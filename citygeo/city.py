@@ -35,8 +35,8 @@ class SurfaceClass(IntEnum):
 SURFACE_NAMES = {c: c.name.lower() for c in SurfaceClass}
 MAX_COORDINATE = 1e8
 """Largest coordinate magnitude taken (metres, or degrees before projection): 100,000 km, far beyond any
-real CRS's range. A polygon with a larger or non-finite coordinate is skipped (``absurd_coordinate``): it
-would give infinite extents and overflow the float32 mesh."""
+real CRS's range. A polygon with a larger (or infinite) coordinate is skipped (``absurd_coordinate``): it
+would give infinite extents and overflow the float32 mesh. A NaN coordinate makes the polygon degenerate."""
 
 
 def surface_class_from_name(name: str | None) -> SurfaceClass:
@@ -334,14 +334,14 @@ def _renumber(city: City, keep: np.ndarray) -> City:
 
 
 def _plausible(ring: np.ndarray) -> bool:
-    """All coordinates finite and within :data:`MAX_COORDINATE` (a ring that is not numeric passes: the
-    ring checks after this one count it)."""
+    """No coordinate beyond :data:`MAX_COORDINATE` (infinities included). NaN, which loaders use for an
+    unreadable vertex, and rings that are not numeric pass: the ring checks after this one count them."""
     try:
         r = np.asarray(ring, dtype=np.float64)
     except (TypeError, ValueError):
         return True
     with np.errstate(invalid="ignore"):
-        return bool(np.all(np.abs(r) <= MAX_COORDINATE))
+        return not bool(np.any(np.abs(r) > MAX_COORDINATE))  # NaN (a loader's "unreadable") is not absurd
 
 
 def _clean_ring(ring: np.ndarray) -> np.ndarray | None:

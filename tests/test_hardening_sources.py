@@ -108,7 +108,10 @@ def test_numeric_semantic_surface_type(rotterdam, tmp_path):
 
 def test_non_finite_transform(rotterdam, tmp_path):
     doc = copy.deepcopy(rotterdam)
-    doc["transform"] = {"scale": [1e308, 1e308, 1e308], "translate": [0, 0, 0]}
+    doc["transform"] = {"scale": [1e308, 1e308, 1e308], "translate": [0, 0, 0]}  # every vertex overflows
     path = write_doc(tmp_path / "t.city.json", doc)
     with pytest.raises(CityGeoError, match="t.city.json: no buildings found.*absurd_coordinate"):
         file_info(path)
+    doc["transform"] = {"scale": [1e300, 1e300, 1e300], "translate": [0, 0, 0]}  # finite, but absurd
+    with pytest.raises(CityGeoError, match="t.city.json: no buildings found.*absurd_coordinate"):
+        file_info(write_doc(path, doc))
