@@ -7,7 +7,7 @@ DEMO_DIR ?= demo
 
 .PHONY: demo test lint bench setup clean lock test-latest fuzz
 
-$(STAMP): requirements.lock pyproject.toml scripts/setup.sh scripts/uv_sources.sh
+$(STAMP): requirements.lock requirements-venv.lock pyproject.toml scripts/setup.sh scripts/uv_sources.sh
 	VENV=$(VENV) bash scripts/setup.sh
 
 setup: $(STAMP)
@@ -15,7 +15,7 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/citygeo demo -o $(DEMO_DIR)
 
-test: $(STAMP)
+test: lint
 	$(VENV)/bin/python -m pytest -q
 
 # Regenerate requirements.lock from pyproject.toml's ranges (uv pip compile); commit it with the change.
@@ -27,13 +27,14 @@ lock:
 test-latest:
 	bash scripts/test_latest.sh
 
-# The readers and the config loader under the long fuzz profile (tests/fuzzing.py: 1500 cases per target,
+# The readers and the config loader under the long fuzz profile (tests/helpers/fuzzing.py: 1500 cases per target,
 # random seeds; failures are kept in .hypothesis/ and replayed first). `make test` runs the short ci profile.
 fuzz: $(STAMP)
 	CITYGEO_FUZZ=long $(VENV)/bin/python -m pytest -q tests/test_fuzz.py --hypothesis-show-statistics
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports
 
 bench: $(STAMP)
 	$(VENV)/bin/python bench/aoi_build.py

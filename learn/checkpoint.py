@@ -16,14 +16,13 @@ is never trusted:
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from citygeo.errors import CityGeoError
+from citygeo.io import atomic_path
 
 
 def plain(obj: Any, where: str = "checkpoint") -> Any:
@@ -68,23 +67,11 @@ def save_checkpoint(obj: dict[str, Any], path: str | Path) -> None:
     path = Path(path)
     data = plain(obj)
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+        with atomic_path(path) as tmp:
+            torch.save(data, tmp)
     except OSError as exc:
-        raise CityGeoError(f"{path}: cannot write the checkpoint ({exc.strerror or exc})") from exc
-    os.close(fd)
-    try:
-        torch.save(data, tmp)
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)
-        os.replace(tmp, path)
-    except OSError as exc:
-        Path(tmp).unlink(missing_ok=True)
         raise CityGeoError(f"{path}: cannot write the checkpoint ({exc.strerror or exc}); the run folder keeps "
                            "the last epoch that was saved (free space, then rerun with --resume)") from exc
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _numpy_globals() -> list[Any]:

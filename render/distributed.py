@@ -24,6 +24,9 @@ their borders are kept once (from the first tile that has them). The final datas
 moved into place, which also removes ``OUT/.parts``; the result does not depend on the number of
 workers or shards (rerun with other numbers: the plan saved in ``.parts`` is kept). Several AOI bundles
 give one dataset each, ``OUT/<folder name>``, indexed by ``OUT/datasets.json`` (written last).
+
+Size: the plan, the idempotent unit, the Dask driver and the finish are one protocol (one fingerprint, one
+folder layout).
 """
 
 from __future__ import annotations
@@ -42,9 +45,16 @@ from typing import Any
 
 import numpy as np
 
-from citygeo.bundle import AOI_JSON, atomic_dir, read_bundle, write_json
+from citygeo.bundle import AOI_JSON, read_bundle
+from citygeo.crs import to_wgs84
 from citygeo.errors import CityGeoError
+from citygeo.io import atomic_dir, read_json, replace, write_json
+from citygeo.tiles import is_tiles_dir, read_tiles
+from render.merge import merge
+from render.run import main as render_main
 from render.store import CHANNELS, POSES, RENDER_JSON, ChunkWriter, create_arrays
+
+logger = logging.getLogger("citygeo")
 
 PARTS = ".parts"
 PLAN_JSON = "plan.json"
@@ -71,8 +81,6 @@ def parse_local(text: str) -> int:
 
 def _tiles(source: Path | list[Path]) -> tuple[dict[str, Any] | None, list[tuple[str, Path]]]:
     """(tiles index or None, [(name, bundle folder)]) of an AOI bundle, a tiles folder or several bundles."""
-    from citygeo.tiles import is_tiles_dir, read_tiles
-
     if isinstance(source, list):
         named: list[tuple[str, Path]] = []
         for p in source:
@@ -123,7 +131,7 @@ def plan_units(source: Path | list[Path], out: Path, options: dict[str, Any], sh
     index, tiles = _tiles(source)
     fp = _fingerprint(source, index, options)
     plan_path = out / PARTS / PLAN_JSON
-    old = _read_json(plan_path)
+    old = read_json(plan_path, missing_ok=True)
     if old is not None and old.get("fingerprint") == fp and (shards is None or old.get("shards") == shards):
         return index, old["units"], fp
     if shards is None:  # enough units to keep every worker busy, whole tiles when there are many
@@ -151,10 +159,8 @@ def plan_units(source: Path | list[Path], out: Path, options: dict[str, Any], sh
 # -- one unit (runs on a worker) ------------------------------------------------------------------------
 def render_unit(unit: dict[str, Any]) -> dict[str, Any]:
     """Render one (tile, shard) into its part folder; idempotent (see the module docstring)."""
-    from render.run import main as render_main
-
     final = Path(unit["part"])
-    done = _read_json(final / RENDER_JSON)
+    done = read_json(final / RENDER_JSON, missing_ok=True)
     if done is not None:
         return _unit_result(unit, done, cached=True)
     threads = unit.get("threads") or os.environ.get("CITYGEO_RENDER_THREADS")
@@ -175,9 +181,9 @@ def render_unit(unit: dict[str, Any]) -> dict[str, Any]:
 
         shutil.rmtree(final)
     try:
-        os.replace(partial, final)
+        replace(partial, final)
     except OSError:
-        if _read_json(final / RENDER_JSON) is None:  # not a twin attempt that finished first
+        if read_json(final / RENDER_JSON, missing_ok=True) is None:  # not a twin attempt that finished first
             raise
     return _unit_result(unit, meta, cached=False)
 
@@ -185,6 +191,10 @@ def render_unit(unit: dict[str, Any]) -> dict[str, Any]:
 def _unit_result(unit: dict[str, Any], meta: dict[str, Any], cached: bool) -> dict[str, Any]:
     return {"tile": unit["tile"], "shard": unit["shard"], "views": int(meta["views"]),
             "seconds": float(meta.get("seconds") or 0.0), "cached": cached, "pid": os.getpid()}
+
+
+KILL_MARKER_ENV = "CITYGEO_TEST_KILL_MARKER"
+"""Tests only: a file name; the first worker to finish a chunk creates it and kills itself (see :func:`main`)."""
 
 
 def _killer(marker: Path) -> Any:
@@ -252,7 +262,8 @@ def _run_units(units: list[dict[str, Any]], client: Any | None, retries: int, pr
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=sum(_unit_views(u) for u in units), unit=" views", desc="render", dynamic_ncols=True)
+        bar = tqdm(total=sum(_unit_views(u) for u in units), unit=" views", desc="render", dynamic_ncols=True,
+                   disable=None)
     results: list[dict[str, Any]] = []
     try:
         if client is None:
@@ -292,15 +303,14 @@ def main(source: str | Path | list[str | Path], out_dir: str | Path, *, schedule
          dask: str | None = None, shards: int | None = None, retries: int = DEFAULT_RETRIES, progress: bool = True,
          variant: str | None = None, size: tuple[int, int] | None = None, fov_deg: float | None = None,
          depth_far: float | None = None, batch: int | None = None, split: str = "all",
-         limit: int | None = None, chunk_views: int | None = None, resume: bool = True,
-         kill_marker: str | Path | None = None) -> dict[str, Any]:
+         limit: int | None = None, chunk_views: int | None = None, resume: bool = True) -> dict[str, Any]:
     """Render an AOI bundle or a tiles folder on Dask (or in this process); returns ``render.json``.
 
     Several AOI bundles (a list) are rendered in one job into one dataset each, ``OUT/<folder name>``, with
     an index ``OUT/datasets.json`` (written last); the summary it holds is returned.
 
-    ``resume=False`` discards the parts of an earlier run. ``kill_marker`` is a test aid: the first unit
-    to finish a chunk kills its worker once.
+    ``resume=False`` discards the parts of an earlier run. A test aid: with a scheduler and the environment
+    variable :data:`KILL_MARKER_ENV` naming a file, the first unit to finish a chunk kills its worker once.
     """
     t0 = time.perf_counter()
     if scheduler and dask:
@@ -324,16 +334,16 @@ def main(source: str | Path | list[str | Path], out_dir: str | Path, *, schedule
     with _maybe_client(scheduler, local) as client:
         workers = local or (_workers(client) if client is not None else 1)
         index, units, fp = plan_units(source, out, options, shards, workers)
-        done = _read_json(out / (DATASETS_JSON if many else RENDER_JSON)) if resume else None
+        done = read_json(out / (DATASETS_JSON if many else RENDER_JSON), missing_ok=True) if resume else None
         if done is not None and (done.get("distributed") or {}).get("fingerprint") == fp:
             if progress:
-                print(f"render: {out} is already rendered by this job ({done.get('views')} views)")
+                logger.info(f"render: {out} is already rendered by this job ({done.get('views')} views)")
             return done
         threads = max(1, (os.cpu_count() or 1) // local) if local else None
         n_views = {b: _n_views(Path(b), options) for b in {u["bundle"] for u in units}}  # one read per bundle
         for u in units:
             u["fp"], u["threads"] = fp, threads
-            u["kill_marker"] = str(kill_marker) if kill_marker and client is not None else None
+            u["kill_marker"] = os.environ.get(KILL_MARKER_ENV) if client is not None else None
             u["views"] = _shard_views(n_views[u["bundle"]], *u["shard"])
         if client is not None:
             _check_paths(client, [str(out.resolve())] + sorted({u["bundle"] for u in units}))
@@ -402,9 +412,7 @@ def _merge_tile(out: Path, name: str, units: list[dict[str, Any]], progress: boo
     if len(parts) == 1:
         return parts[0]
     merged = out / PARTS / name / "merged"
-    if _read_json(merged / RENDER_JSON) is None:
-        from render.merge import merge
-
+    if read_json(merged / RENDER_JSON, missing_ok=True) is None:
         merge(parts, merged, progress=False)
     return merged
 
@@ -415,9 +423,9 @@ def _finish_single(dataset: Path, out: Path, info: dict[str, Any], t0: float) ->
     meta["distributed"] = {**info, "wall_seconds": round(time.perf_counter() - t0, 3),
                            "views_per_s_wall": _rate(meta["views"], info["render_wall_seconds"])}
     with atomic_dir(out) as tmp:  # a crash here loses this part only (its render.json moves first)
-        os.replace(dataset / RENDER_JSON, tmp / RENDER_JSON)
+        replace(dataset / RENDER_JSON, tmp / RENDER_JSON)
         for item in dataset.iterdir():
-            os.replace(item, tmp / item.name)
+            replace(item, tmp / item.name)
         write_json(tmp / RENDER_JSON, meta)
     return meta
 
@@ -437,7 +445,7 @@ def _finish_many(names: list[str], datasets: list[Path], out: Path, info: dict[s
                "distributed": info}
     with atomic_dir(out) as tmp:
         for name, d, m in zip(names, datasets, metas, strict=True):
-            os.replace(d, tmp / name)
+            replace(d, tmp / name)
             write_json(tmp / name / RENDER_JSON, {**m, "distributed": {**info, "dataset": name}})
         write_json(tmp / DATASETS_JSON, summary)
     return summary
@@ -558,8 +566,6 @@ def _mosaic_aoi(first: dict[str, Any], index: dict[str, Any], tiles: list[dict[s
     """The frame of the whole tile grid, in the form of a bundle's ``aoi.json``."""
     from pyproj import CRS
 
-    from citygeo.crs import to_wgs84
-
     x0, y0 = (float(v) for v in index["origin"])
     size = [float(index["nx"] * index["tile"]), float(index["ny"] * index["tile"])]
     cx, cy = x0 + size[0] / 2, y0 + size[1] / 2
@@ -574,10 +580,3 @@ def _mosaic_aoi(first: dict[str, Any], index: dict[str, Any], tiles: list[dict[s
                tiles={"index": str(Path(index["root"]).resolve()), "tile": index["tile"], "nx": index["nx"],
                       "ny": index["ny"], "names": [t["tile"]["name"] for t in tiles if "tile" in t]})
     return aoi
-
-
-def _read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None

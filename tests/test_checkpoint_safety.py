@@ -10,12 +10,12 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from datasets import make_dataset  # tests/datasets.py
+from helpers.datasets import make_dataset  # tests/helpers/datasets.py
 
-from citygeo.cli import main as cli
 from citygeo.errors import CityGeoError
 from learn import train
 from learn.checkpoint import load_checkpoint_file, plain, save_checkpoint
+from pipeline.cli import main as cli
 
 FAST = ["--epochs", "1", "--batch-size", "32", "--arch", "resnet18-w0.25", "--no-progress", "--monitor-views", "16",
         "--threads", "1"]

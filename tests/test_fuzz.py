@@ -3,7 +3,7 @@
 The property: whatever the damage, a reader either returns a city whose coordinates and extent are finite,
 or raises the project's own :class:`~citygeo.errors.CityGeoError` with a message that names the file. Any
 other exception (a traceback for the user) fails the test, and Hypothesis shrinks it to a minimal file.
-Cases come from :mod:`fuzzing` (mutations of small extracts of the real files); ``CITYGEO_FUZZ=long`` (``make
+Cases come from :mod:`helpers.fuzzing` (mutations of small extracts of the real files); ``CITYGEO_FUZZ=long`` (``make
 fuzz``) runs many more. Crashes the fuzzer found are kept below as regression tests (``test_found_*``).
 """
 
@@ -13,14 +13,14 @@ import shutil
 import tempfile
 from pathlib import Path
 
-import fuzzing as F  # tests/fuzzing.py
 import numpy as np
 import pytest
+from helpers import fuzzing as F  # tests/helpers/fuzzing.py
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from citygeo.errors import CityGeoError
-from citygeo.sources import load_city
+from citygeo.load import load_city
 
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
 
@@ -150,7 +150,7 @@ def test_fuzz_osm_bytes(data):
 
 # -- the study TOML loader ------------------------------------------------------------------------------------
 def _load_config_checked(text: str | bytes) -> None:
-    from citygeo.study import load_config
+    from pipeline.study import load_config
 
     path = _write(text, "study.toml")
     try:
@@ -187,7 +187,7 @@ def test_seeds_are_real_and_load():
             assert load_city(path, crs=crs).buildings, name
         finally:
             shutil.rmtree(path.parent, ignore_errors=True)
-    from citygeo.study import load_config
+    from pipeline.study import load_config
 
     for name, doc in F.toml_seeds().items():
         path = _write(F.toml_text(doc), f"{name}.toml")

@@ -10,9 +10,9 @@ import pytest
 
 from citygeo import checks
 from citygeo.aoi import build_aoi
-from citygeo.cli import main as cli
 from citygeo.errors import CityGeoError
 from citygeo.settings import GridSpec
+from pipeline.cli import main as cli
 
 CENTER = "391490,5817850"
 QUICK = ["--preset", "demo", "--yaw-step", "90", "--pitch", "0", "--margin", "20"]
@@ -81,7 +81,7 @@ def test_every_command_checks_its_numbers(capsys, argv, needle):
 
 
 def test_render_size_beyond_memory_is_refused(capsys, tmp_path):
-    from bundles import make_bundle, poses_frame, wall_mesh  # tests/bundles.py
+    from helpers.bundles import make_bundle, poses_frame, wall_mesh  # tests/helpers/bundles.py
 
     pose = {"x": 0.0, "y": 0.0, "yaw_deg": 0.0, "pitch_deg": 0.0}
     aoi = make_bundle(tmp_path / "aoi", wall_mesh(), poses_frame([pose]))
@@ -160,7 +160,7 @@ def test_study_aoi_name_cannot_escape(capsys, tmp_path, berlin_sample):
     ("grid = 3|", "malformed study config"),
 ])
 def test_study_config_numbers(tmp_path, berlin_sample, text, needle):
-    from citygeo.study import load_config
+    from pipeline.study import load_config
 
     cfg = tmp_path / "s.toml"
     top, _, tables = text.rpartition("|")

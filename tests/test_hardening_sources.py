@@ -12,10 +12,10 @@ import pytest
 
 from citygeo.aoi import build_aoi
 from citygeo.bundle import Mesh
-from citygeo.cli import main as cli
 from citygeo.errors import CityGeoError, CRSError, SourceError
 from citygeo.info import file_info
 from citygeo.sources.cityjson import load_cityjson
+from pipeline.cli import main as cli
 
 ROTTERDAM = "rotterdam_subset_lod2.city.json.gz"
 MOABIT3 = "berlin_moabit_1bldg_citygml3.gml.gz"

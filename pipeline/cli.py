@@ -1,8 +1,14 @@
-"""The ``citygeo`` command line: a thin layer over the stage functions.
+"""The ``citygeo`` command line: the registry of every command, one per stage, over the layers' CLI modules.
 
-Every stage's arguments are defined in an import-light module; the stage's heavy dependencies (Mitsuba,
-torch, zarr) are imported only when that stage runs, so ``citygeo --help`` and ``citygeo aoi`` start fast.
-A user's mistake ends in one ``citygeo: error: ...`` line and exit status 2, never a traceback.
+Each command's arguments and runner sit next to each other in its own package's CLI module
+(:mod:`citygeo.commands`, :mod:`render.cli`, :mod:`learn.cli`, :mod:`pipeline.demo`, :mod:`pipeline.study_cli`);
+this module lists them and imports only the module of the command being run. The stages keep torch, Mitsuba,
+Dr.Jit, zarr and matplotlib imports inside the functions that use them, so parsing any command stays fast.
+
+Conventions of every command: ``-o/--output`` for what it writes, ``-q/--quiet`` for no progress bars and no
+status lines, paths as :class:`pathlib.Path`, every option with a help text and its default shown. Status and
+progress lines go to the ``citygeo`` logger (stderr; ``-q``: warnings only); results go to stdout. A user's
+mistake ends in one ``citygeo: error: ...`` line and exit status 2, never a traceback.
 """
 
 from __future__ import annotations
@@ -12,18 +18,22 @@ import importlib
 import os
 import sys
 from collections.abc import Sequence
+from importlib.metadata import PackageNotFoundError, version
 from typing import NoReturn
 
+from citygeo.cliargs import HelpFormatter, check_required, setup_logging
 from citygeo.errors import CityGeoError, os_error_message
 
-# name: (module, add-arguments function, run function, help)
+# name: (CLI module, add-arguments function, run function, help). A command's module is imported only when
+# that command is parsed: its stages import pandas, geopandas, shapely at import time (about 1.5 s), which
+# ``citygeo --help`` and the other commands must not wait for.
 COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "info": ("citygeo.commands", "add_info_arguments", "run_info", "what a city model file holds"),
     "extrude": ("citygeo.commands", "add_extrude_arguments", "run_extrude",
                 "extrude OSM or footprint files to a LoD1 CityJSON city"),
     "aoi": ("citygeo.commands", "add_aoi_arguments", "run_aoi",
             "build an AOI bundle (crop, pose grid, in-building mask) from city models"),
-    "tiles": ("citygeo.tiles_cli", "add_tiles_arguments", "run_tiles",
+    "tiles": ("citygeo.commands", "add_tiles_arguments", "run_tiles",
               "split a large city model into AOI bundles on a regular grid"),
     "render": ("render.cli", "add_render_arguments", "run_render", "render the lean images of an AOI"),
     "render-merge": ("render.cli", "add_merge_arguments", "run_merge", "merge rendered shards into one dataset"),
@@ -31,9 +41,9 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "train": ("learn.cli", "add_train_arguments", "run_train", "train the pose-regression network"),
     "eval": ("learn.cli", "add_eval_arguments", "run_eval", "evaluate a run: the paper's metrics"),
     "map": ("learn.cli", "add_map_arguments", "run_map", "distinctiveness map of a run"),
-    "demo": ("citygeo.demo", "add_demo_arguments", "run_demo",
+    "demo": ("pipeline.demo", "add_demo_arguments", "run_demo",
              "the whole study on the embedded Berlin sample: AOI, render, train A/B/C, evaluate, report"),
-    "study": ("citygeo.study_cli", "add_study_arguments", "run_study",
+    "study": ("pipeline.study_cli", "add_study_arguments", "run_study",
               "run an experiment grid from a TOML config and write the paper's tables"),
 }
 
@@ -42,40 +52,46 @@ class Parser(argparse.ArgumentParser):
     """argparse with one ``citygeo: error: ...`` line (exit 2) for a bad flag or value, like every other error."""
 
     def error(self, message: str) -> NoReturn:
-        self.exit(2, f"citygeo: error: {self.prog}: {message} (see {self.prog} --help)\n")
+        where = "" if self.prog == "citygeo" else f"{self.prog}: "
+        self.exit(2, f"citygeo: error: {where}{message} (see {self.prog} --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = Parser(prog="citygeo", description="Camera geo-localization from city geometry "
-                                     "alone: city models -> AOI -> lean images -> pose network -> study.")
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; the arguments of ``command`` only (every command's when it is ``"*"``)."""
+    parser = Parser(prog="citygeo", formatter_class=HelpFormatter,
+                    description="Camera geo-localization from city geometry alone: city models "
+                                "-> AOI -> lean images -> pose network -> study.")
     parser.add_argument("--version", action="version", version=f"citygeo {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, add, run, help_) in COMMANDS.items():
-        mod = importlib.import_module(module)
-        p = sub.add_parser(name, help=help_, description=help_)
-        getattr(mod, add)(p)
-        p.set_defaults(_run=getattr(mod, run))
+        p = sub.add_parser(name, help=help_, description=help_, formatter_class=HelpFormatter)
+        if command in (name, "*"):
+            mod = importlib.import_module(module)
+            getattr(mod, add)(p)
+            p.set_defaults(_run=getattr(mod, run))
     return parser
 
 
 def _version() -> str:
     try:
-        from importlib.metadata import version
-
         return version("citygeo")
-    except Exception:  # noqa: BLE001 - running from a source tree
+    except PackageNotFoundError:  # running from a source tree
         return "dev"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    parser = build_parser(next((a for a in argv if a in COMMANDS), None))
     try:
         args = parser.parse_args(argv)
+        if getattr(args, "_run", None):
+            check_required(args, parser)
     except SystemExit as exc:  # a bad flag (one error line printed), --help or --version
         return exc.code if isinstance(exc.code, int) else 2
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
+    setup_logging(bool(getattr(args, "quiet", False)))
     try:
         return int(args._run(args) or 0)
     except CityGeoError as exc:
