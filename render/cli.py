@@ -63,7 +63,7 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     dist.add_argument("--scheduler", default=None, metavar="ADDRESS",
                       help="render on the workers of a running Dask scheduler, e.g. tcp://head:8786 (the "
                            "workers must see the same paths)")
-    dist.add_argument("--shards", type=arg_int(1), default=None, metavar="N",
+    dist.add_argument("--shards", type=int, default=None, metavar="N",
                       help="parts per tile (default: enough to keep every worker busy)")
     dist.add_argument("--retries", type=arg_int(0), default=3, metavar="N",
                       help="times a part that fails is run again (default 3); a part whose worker dies "

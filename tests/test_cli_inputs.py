@@ -286,9 +286,9 @@ def test_cli_convention_and_old_spellings(capsys):
     for name in ("render", "sheet", "train"):
         sp = sub.choices[name]
         assert "--out " not in sp.format_help() and "--run-dir" not in sp.format_help()
-    with pytest.raises(SystemExit) as exc:  # no -o/--output nor its old spelling
-        cli(["sheet", "ds"])
-    assert exc.value.code == 2 and "-o/--output" in capsys.readouterr().err
+    assert cli(["sheet", "ds"]) == 2  # no -o/--output nor its old spelling: one error line, status 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("citygeo: error: ") and "\n" not in err and "-o/--output" in err
 
 
 def test_closed_pipe_is_quiet(data_dir):
