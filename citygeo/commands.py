@@ -8,6 +8,7 @@ from pathlib import Path
 
 from citygeo import extrude, info, queries
 from citygeo.aoi import build_aoi, parse_aoi_size_m, parse_pair
+from citygeo.checks import arg_int, arg_non_negative, arg_positive
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.settings import DEFAULT_MARGIN_M, GRID_PRESETS, parse_range
 from citygeo.tiles import make_tiles, parse_bbox
@@ -50,16 +51,16 @@ def add_aoi_arguments(p: argparse.ArgumentParser) -> None:
     where.add_argument("--center-xy", metavar="X,Y", help="AOI centre in the model CRS")
     p.add_argument("--size", metavar="W[xH]", help="AOI size in metres (default: the preset's)")
     p.add_argument("--preset", choices=sorted(GRID_PRESETS), default="paper", help="grid preset (default paper)")
-    p.add_argument("--step", type=float, help="grid step in metres")
-    p.add_argument("--yaw-step", type=float, help="yaw step in degrees (must divide 360)")
+    p.add_argument("--step", type=arg_positive, help="grid step in metres")
+    p.add_argument("--yaw-step", type=arg_positive, help="yaw step in degrees (must divide 360)")
     p.add_argument("--pitch", metavar="START:STOP:STEP", help="pitch values in degrees, e.g. 0:15:3 or 0,6,12")
-    p.add_argument("--margin", type=float, default=DEFAULT_MARGIN_M,
+    p.add_argument("--margin", type=arg_non_negative, default=DEFAULT_MARGIN_M,
                    help=f"keep buildings this far outside the AOI (default {DEFAULT_MARGIN_M:g} m)")
     p.add_argument("--crs", help="CRS of the sources (where they declare none; overrides a declared one); "
                    "also the metric CRS OSM and footprints are extruded to")
     p.add_argument("--terrain", choices=("flat", "keep"), default="flat",
                    help="flat: every building on one ground plane (default); keep: absolute heights")
-    p.add_argument("--camera-height", type=float, help="camera height above ground (default 1.7 m)")
+    p.add_argument("--camera-height", type=arg_positive, help="camera height above ground (default 1.7 m)")
     p.add_argument("--plot", action="store_true", help="write sampling_map.png into the bundle")
     add_quiet_argument(p)
 
@@ -89,18 +90,18 @@ def add_tiles_arguments(p: argparse.ArgumentParser) -> None:
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--bbox", metavar="MINX,MINY,MAXX,MAXY", help="area to tile, in the model CRS")
     where.add_argument("--bbox-wgs84", metavar="W,S,E,N", help="area to tile, in WGS84 degrees (lon,lat,lon,lat)")
-    p.add_argument("--tile", type=float, default=500.0, help="tile size in metres (default 500)")
+    p.add_argument("--tile", type=arg_positive, default=500.0, help="tile size in metres (default 500)")
     p.add_argument("--preset", choices=sorted(GRID_PRESETS), default="paper", help="grid preset (default paper)")
-    p.add_argument("--step", type=float, help="grid step in metres")
-    p.add_argument("--yaw-step", type=float, help="yaw step in degrees (must divide 360)")
+    p.add_argument("--step", type=arg_positive, help="grid step in metres")
+    p.add_argument("--yaw-step", type=arg_positive, help="yaw step in degrees (must divide 360)")
     p.add_argument("--pitch", metavar="START:STOP:STEP", help="pitch values in degrees, e.g. 0:15:3 or 0,6,12")
-    p.add_argument("--margin", type=float, default=DEFAULT_MARGIN_M,
+    p.add_argument("--margin", type=arg_non_negative, default=DEFAULT_MARGIN_M,
                    help=f"keep buildings this far outside each tile (default {DEFAULT_MARGIN_M:g} m)")
     p.add_argument("--crs", help="CRS of the sources where they declare none; also the CRS for OSM extrusion")
     p.add_argument("--terrain", choices=("flat", "keep"), default="flat",
                    help="flat: every building on one ground plane (default); keep: absolute heights")
-    p.add_argument("--camera-height", type=float, help="camera height above ground (default 1.7 m)")
-    p.add_argument("--jobs", type=int, default=1, help="tiles built at once, one process each (default 1)")
+    p.add_argument("--camera-height", type=arg_positive, help="camera height above ground (default 1.7 m)")
+    p.add_argument("--jobs", type=arg_int(1), default=1, help="tiles built at once, one process each (default 1)")
     p.add_argument("--overwrite", action="store_true", help="replace tiles made with other settings")
     add_quiet_argument(p)
 
@@ -130,8 +131,8 @@ def add_queries_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("aoi_dir", metavar="AOI", type=Path, help="AOI bundle folder (from `citygeo aoi`)")
     add_output_argument(p, "pose table to write", metavar="POSES.parquet")
     p.add_argument("--n", type=int, required=True, help="number of poses")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--z-jitter", type=float, default=0.0, metavar="M",
+    p.add_argument("--seed", type=arg_int(0), default=0, help="random seed (default 0)")
+    p.add_argument("--z-jitter", type=arg_non_negative, default=0.0, metavar="M",
                    help="jitter the camera height by up to ±M metres (default 0)")
     add_quiet_argument(p)
 

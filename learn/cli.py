@@ -17,6 +17,7 @@ from dataclasses import MISSING, fields
 from pathlib import Path
 from typing import Any
 
+from citygeo.checks import arg_int, arg_non_negative, arg_positive, arg_range
 from citygeo.cliargs import (
     HelpFormatter,
     add_output_argument,
@@ -49,26 +50,31 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     p.add_argument("--arch", default=d["arch"],
                    help="resnet18, resnet34, resnet50, optionally with a width multiplier (resnet18-w0.25); "
                         "default resnet50 on CUDA, resnet18-w0.25 on the CPU")
-    p.add_argument("--epochs", type=int, default=d["epochs"], help="training epochs")
-    p.add_argument("--batch-size", type=int, default=d["batch_size"], help="global batch size")
-    p.add_argument("--lr", type=float, default=d["lr"], help="peak learning rate")
-    p.add_argument("--weight-decay", type=float, default=d["weight_decay"], help="weight decay (not on biases, norms)")
+    p.add_argument("--epochs", type=arg_int(1), default=d["epochs"], help="training epochs")
+    p.add_argument("--batch-size", type=arg_int(2), default=d["batch_size"], help="global batch size")
+    p.add_argument("--lr", type=arg_positive, default=d["lr"], help="peak learning rate")
+    p.add_argument("--weight-decay", type=arg_non_negative, default=d["weight_decay"],
+                   help="weight decay (not on biases, norms)")
     p.add_argument("--optimizer", choices=OPTIMIZERS, default=d["optimizer"], help="optimizer")
     p.add_argument("--schedule", choices=SCHEDULES, default=d["schedule"], help="learning-rate schedule")
-    p.add_argument("--warmup", type=float, default=d["warmup"], help="share of the steps spent warming up")
+    p.add_argument("--warmup", type=arg_range(0, 1, hi_open=True), default=d["warmup"],
+                   help="share of the steps spent warming up")
     p.add_argument("--loss", choices=LOSSES, default=d["loss"],
                    help="l2: |Δposition| + |Δorientation| (the paper); mse: squared errors")
-    p.add_argument("--orientation-weight", type=float, default=d["orientation_weight"],
+    p.add_argument("--orientation-weight", type=arg_positive, default=d["orientation_weight"],
                    help="weight of the orientation loss (1: the paper's unweighted sum)")
     p.add_argument("--orientation", choices=ORIENTATIONS, default=d["orientation"],
                    help="quaternion: the paper's w>=0 quaternion (jumps at yaw 180); circle: continuous "
                         "(cos, sin) of yaw and pitch")
     p.add_argument("--image-size", default=d["image_size"], metavar="WxH",
                    help="train at a reduced size in pixels, e.g. 80x60 from 160x120 (default: the stored size)")
-    p.add_argument("--val-fraction", type=float, default=d["val_fraction"], help="share of views for validation")
-    p.add_argument("--seed", type=int, default=d["seed"], help="initialization, data order; splits and shuffles too")
-    p.add_argument("--split-seed", type=int, default=d["split_seed"], help="validation split (default: --seed)")
-    p.add_argument("--label-seed", type=int, default=d["label_seed"], help="task B's label shuffle (default: --seed)")
+    p.add_argument("--val-fraction", type=arg_range(0, 1, hi_open=True), default=d["val_fraction"],
+                   help="share of views for validation")
+    p.add_argument("--seed", type=arg_int(0), default=d["seed"],
+                   help="initialization, data order; splits and shuffles too")
+    p.add_argument("--split-seed", type=arg_int(0), default=d["split_seed"], help="validation split (default: --seed)")
+    p.add_argument("--label-seed", type=arg_int(0), default=d["label_seed"],
+                   help="task B's label shuffle (default: --seed)")
     p.add_argument("--select", choices=SELECTIONS, default=d["select"],
                    help="checkpoint to evaluate: auto = best on validation for C, last for A and B")
     p.add_argument("--device", default=d["device"], help="auto, cpu, cuda or cuda:N")
@@ -79,23 +85,23 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     p.add_argument("--compile", action="store_true", help="torch.compile the model (CUDA)")
     p.add_argument("--cache", choices=("auto", "on", "off"), default=d["cache"],
                    help="keep the images in memory (auto: when they take at most a third of free memory)")
-    p.add_argument("--workers", type=int, default=d["workers"],
+    p.add_argument("--workers", type=arg_int(0), default=d["workers"],
                    help="data loader worker processes (default: 0 on the CPU, up to 8 on CUDA)")
-    p.add_argument("--threads", type=int, default=d["threads"],
+    p.add_argument("--threads", type=arg_int(1), default=d["threads"],
                    help="torch CPU threads (default: the cores other processes leave free)")
     p.add_argument("--init", type=Path, default=d["init"],
                    help="checkpoint or run folder to start from (transfer learning)")
     p.add_argument("--resume", action="store_true", help="continue the run in the folder from its last epoch")
-    p.add_argument("--monitor-views", type=int, default=d["monitor_views"],
+    p.add_argument("--monitor-views", type=arg_int(0), default=d["monitor_views"],
                    help="views scored each epoch for the curves")
     add_quiet_argument(p)
-    p.add_argument("--stop-after", type=int, default=d["stop_after"], help="stop after N epochs (resume later)")
+    p.add_argument("--stop-after", type=arg_int(1), default=d["stop_after"], help="stop after N epochs (resume later)")
     p.add_argument("--eval", dest="evaluate", action="store_true",
                    help="evaluate after training (the run's own split)")
     p.add_argument("--augment", default=None, metavar="edge-drop=P,edge-add=P,occluders=K",
                    help="corrupt the training images on the fly (learn.augment), e.g. "
                         "edge-drop=0.2,edge-add=0.01,occluders=1")
-    p.add_argument("--ddp", type=int, default=None, metavar="N",
+    p.add_argument("--ddp", type=arg_int(1), default=None, metavar="N",
                    help="train with DistributedDataParallel on N processes of this machine (runs torchrun; "
                         "--batch-size stays the global batch). Across machines start `torchrun ... -m "
                         "learn` on each (see docs/scale-out.md)")
@@ -146,7 +152,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
                         "both ways.")
     p.add_argument("--checkpoint", default=None, help="best, last or a path (default: the run's selection)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
-    p.add_argument("--batch-size", type=int, default=256, help="inference batch size")
+    p.add_argument("--batch-size", type=arg_int(1), default=256, help="inference batch size")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     add_quiet_argument(p)
     return p

@@ -42,6 +42,7 @@ from learn.plots import distinctiveness_map, load_footprints
 from learn.runs import VIEWS, checkpoint_path, load_checkpoint, read_config
 from learn.runtime import amp_dtype, auto_threads, resolve_device, set_threads
 from render.store import open_dataset
+from render.verify import verify_chunks
 
 POSE_COLS = ("x", "y", "yaw_deg", "pitch_deg")
 
@@ -124,6 +125,7 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
         label_pose = None
         true = {k: views[k].to_numpy() for k in POSE_COLS}
 
+    verify_chunks(ds, channels, views["view"].to_numpy())  # missing or corrupt chunks: an error, not zeros
     images = D.LeanViews(ds, views["view"].to_numpy(), None, channels, factor,
                          cache=D.should_cache("auto", D.LeanViews.estimate_bytes(len(views), channels,
                                                                                   tuple(cfg["image_hw"]))),

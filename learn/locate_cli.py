@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from citygeo.checks import arg_int, arg_range
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.errors import CityGeoError
 
@@ -30,12 +31,12 @@ def add_locate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--aoi", default=None, metavar="AOI", type=Path, help="AOI bundle (default: the run's own)")
     p.add_argument("--refine", choices=("none", "local"), default="local",
                    help="local: render-and-compare search around the seeds (default); none: the network alone")
-    p.add_argument("--seeds", type=int, default=None, metavar="K",
+    p.add_argument("--seeds", type=arg_int(1), default=None, metavar="K",
                    help="retrieval seeds besides the network's answer (default 4; 2 with --search fast)")
     p.add_argument("--search", choices=("default", "fast"), default="default",
                    help="search schedule: default, or fast (about a third of the hypotheses)")
     p.add_argument("--split", default=None, help="for a grid dataset: train or test (default test, the mid-points)")
-    p.add_argument("--limit", type=int, default=None, metavar="N", help="only N queries spread over the set")
+    p.add_argument("--limit", type=arg_int(1), default=None, metavar="N", help="only N queries spread over the set")
     p.add_argument("--height", action="store_true", help="search the camera height too (a fifth dimension)")
     p.add_argument("--device", default="cpu", help="network device (default cpu)")
     add_quiet_argument(p)
@@ -45,7 +46,7 @@ def add_locate_arguments(p: argparse.ArgumentParser) -> None:
                      help="faces image (8-bit, non-zero = building)")
     one.add_argument("--depth", default=None, metavar="D.png", type=Path,
                      help="depth image (16-bit, the store's encoding)")
-    one.add_argument("--fov", type=float, default=None, metavar="DEG",
+    one.add_argument("--fov", type=arg_range(0, 180, lo_open=True, hi_open=True), default=None, metavar="DEG",
                      help="the query's horizontal field of view (default: the run's dataset's)")
 
 

@@ -43,6 +43,7 @@ from learn.evaluate import load_model
 from learn.metrics import Grid, NearestGridPose, per_view, summarize
 from learn.runs import read_config
 from render.store import open_dataset
+from render.verify import verify_chunks
 
 DESCRIPTORS = ("thumb", "learned")
 THUMB_WH = (20, 15)
@@ -199,6 +200,7 @@ def main(dataset_dir: str | Path, out_dir: str | Path | None = None, *, input: s
     queries = db_views if split == "train" else D.select_views(ds, "test")
     if len(queries) == 0:
         raise CityGeoError(f"{ds.root}: no valid mid-point (test) views; render the test split")
+    verify_chunks(ds, channels, np.concatenate([db_views["view"].to_numpy(), queries["view"].to_numpy()]))
 
     # database
     t0 = time.perf_counter()

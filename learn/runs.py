@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from citygeo.errors import CityGeoError
-from citygeo.io import atomic_path, read_json, write_text
+from citygeo.io import read_json, write_text
 
 TASKS = ("A", "B", "C")
 CONFIG_JSON = "config.json"
@@ -64,30 +64,22 @@ def checkpoint_path(run_dir: str | Path, checkpoint: str | None = None) -> Path:
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """A checkpoint file, or a run folder's selected checkpoint."""
-    import torch
+    """A checkpoint file, or a run folder's selected checkpoint (read as data only: :mod:`learn.checkpoint`)."""
+    from learn.checkpoint import load_checkpoint_file
 
     p = Path(path)
     if p.is_dir():
         p = checkpoint_path(p)
-    if not p.is_file():
-        raise CityGeoError(f"{p}: no such checkpoint")
-    try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=False)
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure
-        raise CityGeoError(f"{p}: not a readable checkpoint ({exc})") from exc
-    if not isinstance(ckpt, dict) or "model" not in ckpt or "arch" not in ckpt:
-        raise CityGeoError(f"{p}: not a citygeo checkpoint")
+    ckpt = load_checkpoint_file(p)
     ckpt["path"] = str(p)
     return ckpt
 
 
 def save_checkpoint(state: dict[str, Any], path: Path) -> None:
-    """``torch.save`` atomically (never a half-written checkpoint)."""
-    import torch
+    """``torch.save`` atomically (never a half-written checkpoint), plain data only (:mod:`learn.checkpoint`)."""
+    from learn import checkpoint
 
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+    checkpoint.save_checkpoint(state, path)
 
 
 def read_history(run_dir: str | Path) -> list[dict[str, Any]]:

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from citygeo.checks import TRAIN_RULES, check_fields
 from citygeo.errors import CityGeoError
 from citygeo.io import atomic_path, write_json
 from learn import data as D
@@ -59,6 +60,7 @@ from learn.runs import (
 )
 from learn.runtime import amp_dtype, auto_threads, resolve_device, set_threads, versions
 from render.store import open_dataset
+from render.verify import valid_views, verify_chunks
 
 logger = logging.getLogger("citygeo")
 
@@ -188,6 +190,7 @@ def prepare(cfg: TrainConfig, run_dir: Path) -> Prepared:
                            "rendered); check the AOI (is it inside the city?) and the validity rules")
     if len(train) < 2:
         raise CityGeoError(f"{ds.root}: only {len(train)} valid training view; need at least 2")
+    verify_chunks(ds, channels, valid_views(ds))  # a missing chunk is an error, never blank images
     saved = run_dir / VIEWS
     if cfg.resume and saved.is_file():
         views = pd.read_parquet(saved)
@@ -220,6 +223,7 @@ def resolve(cfg: TrainConfig, device: Any) -> TrainConfig:
         cfg.arch = GPU_ARCH if device.type == "cuda" else CPU_ARCH
     parse_arch(cfg.arch)
     check_orientation(cfg.orientation)
+    check_fields(cfg, TRAIN_RULES)  # finite, in range, whole numbers where counts (citygeo.checks)
     if cfg.epochs < 1 or cfg.batch_size < 2:
         raise CityGeoError("epochs must be at least 1 and the batch size at least 2")
     if cfg.optimizer not in OPTIMIZERS:

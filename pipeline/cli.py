@@ -19,9 +19,10 @@ import os
 import sys
 from collections.abc import Sequence
 from importlib.metadata import PackageNotFoundError, version
+from typing import NoReturn
 
 from citygeo.cliargs import HelpFormatter, check_required, setup_logging
-from citygeo.errors import CityGeoError
+from citygeo.errors import CityGeoError, os_error_message
 
 # name: (CLI module, add-arguments function, run function, help). A command's module is imported only when
 # that command is parsed: its stages import pandas, geopandas, shapely at import time (about 1.5 s), which
@@ -55,11 +56,19 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
 }
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse with one ``citygeo: error: ...`` line (exit 2) for a bad flag or value, like every other error."""
+
+    def error(self, message: str) -> NoReturn:
+        where = "" if self.prog == "citygeo" else f"{self.prog}: "
+        self.exit(2, f"citygeo: error: {where}{message} (see {self.prog} --help)\n")
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The parser; the arguments of ``command`` only (every command's when it is ``"*"``)."""
-    parser = argparse.ArgumentParser(prog="citygeo", formatter_class=HelpFormatter,
-                                     description="Camera geo-localization from city geometry alone: city models "
-                                                 "-> AOI -> lean images -> pose network -> study.")
+    parser = Parser(prog="citygeo", formatter_class=HelpFormatter,
+                    description="Camera geo-localization from city geometry alone: city models "
+                                "-> AOI -> lean images -> pose network -> study.")
     parser.add_argument("--version", action="version", version=f"citygeo {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, add, run, help_) in COMMANDS.items():
@@ -81,11 +90,15 @@ def _version() -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
     parser = build_parser(next((a for a in argv if a in COMMANDS), None))
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+        if getattr(args, "_run", None):
+            check_required(args, parser)
+    except SystemExit as exc:  # a bad flag (one error line printed), --help or --version
+        return exc.code if isinstance(exc.code, int) else 2
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
-    check_required(args, parser)
     setup_logging(bool(getattr(args, "quiet", False)))
     try:
         return int(args._run(args) or 0)
@@ -94,6 +107,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except BrokenPipeError:
         return _closed_pipe()
+    except OSError as exc:  # the system refused (full disk, read-only folder, ...): say what and where
+        print(f"citygeo: error: {os_error_message(exc)}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("citygeo: interrupted; finished outputs are kept, unfinished ones were not written "
               "as complete (rerun to resume)", file=sys.stderr)

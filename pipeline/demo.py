@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from citygeo.checks import arg_int, arg_positive
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, check_format
@@ -56,16 +57,16 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
                    help="demo: reduced area and network for a CPU, ~10 min on 2 cores (default); paper: "
                         "400x400 m, step 20, 160x120, ResNet-50 (for a GPU)")
     p.add_argument("--device", default="auto", help="training device: auto (CUDA when available), cpu, cuda")
-    p.add_argument("--epochs", type=int, default=None, help="training epochs (default: the preset's)")
+    p.add_argument("--epochs", type=arg_int(1), default=None, help="training epochs (default: the preset's)")
     add_quiet_argument(p)
     add_format_argument(p, "the report's figures", "png")
     # hidden overrides (tests, quick looks)
     for flag in ("--aoi-size", "--step", "--yaw-step"):
-        p.add_argument(flag, type=float, default=None, help=argparse.SUPPRESS)
+        p.add_argument(flag, type=arg_positive, default=None, help=argparse.SUPPRESS)
     p.add_argument("--pitch", default=None, help=argparse.SUPPRESS)
     p.add_argument("--render-size", default=None, help=argparse.SUPPRESS)
     p.add_argument("--train-option", action="append", default=[], metavar="KEY=VALUE", help=argparse.SUPPRESS)
-    p.add_argument("--localize", type=int, default=None, metavar="N", help=argparse.SUPPRESS)  # queries; 0: none
+    p.add_argument("--localize", type=arg_int(0), default=None, metavar="N", help=argparse.SUPPRESS)  # queries; 0: none
 
 
 def demo_config(preset: str = "demo", *, device: str = "auto", epochs: int | None = None,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from citygeo.checks import arg_int
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument
@@ -18,7 +19,7 @@ def add_study_arguments(p: argparse.ArgumentParser) -> None:
                    help="use these files for the config's source NAME (repeat for several files; a * pattern "
                         "is expanded), e.g. --source berlin=tiles/LoD2_33_391_5817_1_BE.gml")
     p.add_argument("--device", default=None, help="training device: auto, cpu, cuda (default: the config's)")
-    p.add_argument("--epochs", type=int, default=None, help="override the config's training epochs")
+    p.add_argument("--epochs", type=arg_int(1), default=None, help="override the config's training epochs")
     p.add_argument("--dry-run", action="store_true", help="list the datasets and cells, run nothing")
     add_quiet_argument(p)
     add_format_argument(p, "the plots of the extras (transfer, LoD swap)", "png")

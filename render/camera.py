@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from citygeo.checks import check_pixels
 from citygeo.errors import CityGeoError
 
 DEFAULT_SIZE = (160, 120)
@@ -81,4 +82,4 @@ def parse_image_size_px(text: str) -> tuple[int, int]:
         Camera(w, h)
     except ValueError:
         raise CityGeoError(f"bad image size {text!r}: use WxH in pixels, e.g. 160x120") from None
-    return w, h
+    return check_pixels(w, h, f"image size {text!r}")

@@ -22,6 +22,7 @@ import json
 import logging
 from pathlib import Path
 
+from citygeo.checks import arg_int, arg_positive, arg_range
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, figure_path
@@ -45,15 +46,15 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Mitsuba variant (default: cuda_ad_rgb with a GPU, else llvm_ad_rgb, else scalar_rgb)")
     parser.add_argument("--size", default=None, metavar="WxH",
                         help="image size in pixels (default: the AOI preset's, 160x120 for paper)")
-    parser.add_argument("--fov", type=float, default=None, metavar="DEG",
+    parser.add_argument("--fov", type=arg_range(0, 180, lo_open=True, hi_open=True), default=None, metavar="DEG",
                         help="horizontal field of view in degrees (default: the preset's, 60)")
-    parser.add_argument("--depth-far", type=float, default=500.0, metavar="M",
+    parser.add_argument("--depth-far", type=arg_positive, default=500.0, metavar="M",
                         help="depth normalization range in metres; sky and beyond = far (default 500)")
-    parser.add_argument("--batch", type=int, default=None, metavar="N",
+    parser.add_argument("--batch", type=arg_int(1), default=None, metavar="N",
                         help="views per launch (default: one store chunk, 256 views at 160x120)")
     parser.add_argument("--split", choices=("train", "test", "all"), default="all",
                         help="poses to render: the training grid, the mid-points or both")
-    parser.add_argument("--limit", type=int, default=None, metavar="N",
+    parser.add_argument("--limit", type=arg_int(1), default=None, metavar="N",
                         help="render only N poses spread over the selection (quick looks)")
     parser.add_argument("--shard", default=None, metavar="K/N",
                         help="render the K-th of N disjoint parts (join them with `citygeo render-merge`)")
@@ -71,7 +72,7 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
                            "workers must see the same paths)")
     dist.add_argument("--shards", type=int, default=None, metavar="N",
                       help="parts per tile (default: enough to keep every worker busy)")
-    dist.add_argument("--retries", type=int, default=3, metavar="N",
+    dist.add_argument("--retries", type=arg_int(0), default=3, metavar="N",
                       help="times a part that fails is run again (default 3); a part whose worker dies "
                            "goes to another worker (up to distributed.scheduler.allowed-failures)")
 
@@ -126,9 +127,9 @@ def add_sheet_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dataset_dir", metavar="DATASET_DIR", type=Path, help="dataset folder (from `citygeo render`)")
     add_output_argument(parser, "image file to write (.png, .pdf or .svg)", aliases=("--out",), metavar="FILE")
     add_format_argument(parser, "the sheet")
-    parser.add_argument("--n", type=int, default=16, help="number of views (default 16)")
+    parser.add_argument("--n", type=arg_int(1), default=16, help="number of views (default 16)")
     parser.add_argument("--invalid", action="store_true", help="show invalid views (with their reasons)")
-    parser.add_argument("--seed", type=int, default=0, help="which views are drawn (default 0)")
+    parser.add_argument("--seed", type=arg_int(0), default=0, help="which views are drawn (default 0)")
     add_quiet_argument(parser)
 
 
@@ -149,11 +150,13 @@ def _summary(meta: dict, out: Path) -> None:
 def add_corrupt_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset", metavar="DATASET", type=Path, help="dataset folder (from `citygeo render`)")
     add_output_argument(p, "corrupted dataset folder to write", metavar="DATASET2")
-    p.add_argument("--edge-drop", type=float, default=0.0, metavar="P", help="drop each edge pixel with probability P")
-    p.add_argument("--edge-add", type=float, default=0.0, metavar="P",
+    p.add_argument("--edge-drop", type=arg_range(0, 1), default=0.0, metavar="P",
+                   help="drop each edge pixel with probability P")
+    p.add_argument("--edge-add", type=arg_range(0, 1), default=0.0, metavar="P",
                    help="turn each non-edge pixel into an edge pixel with probability P")
-    p.add_argument("--occluders", type=int, default=0, metavar="K", help="occluder rectangles per view (lower half)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--occluders", type=arg_int(0), default=0, metavar="K",
+                   help="occluder rectangles per view (lower half)")
+    p.add_argument("--seed", type=arg_int(0), default=0, help="random seed (default 0)")
     add_quiet_argument(p)
 
 

@@ -15,6 +15,7 @@ import numpy as np
 
 from citygeo.errors import CityGeoError
 from render.store import open_dataset
+from render.verify import verify_chunks
 
 PANEL_IN = 1.6  # width of one image, inches
 CAPTION_IN = 0.5  # two caption lines
@@ -56,6 +57,7 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
     ds = open_dataset(dataset_dir)
     sel = pick_views(ds.poses, n, invalid, seed)
     views = sel["view"].to_numpy()
+    verify_chunks(ds, ("edges", "faces", "depth"), views)
     edges, faces, depth = (ds.read(c, views) for c in ("edges", "faces", "depth"))
     h, w = edges.shape[1:]
     k = len(views)
