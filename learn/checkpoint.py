@@ -87,6 +87,14 @@ def _numpy_globals() -> list[Any]:
     return out
 
 
+def _torch_reason(exc: Exception) -> str:
+    """The line of torch's weights-only error that says what it refused (not its boilerplate)."""
+    text = str(exc).replace("WeightsUnpickler error:", "\n\n")
+    boiler = ("Weights only load failed", "Please file an issue", "Check the documentation")
+    parts = [p.strip() for p in text.split("\n\n") if p.strip() and not p.strip().startswith(boiler)]
+    return parts[0].splitlines()[0] if parts else type(exc).__name__
+
+
 def load_checkpoint_file(path: str | Path) -> dict[str, Any]:
     """A checkpoint file's dict, read without running code; a clear error for anything else."""
     import pickle
@@ -99,10 +107,9 @@ def load_checkpoint_file(path: str | Path) -> dict[str, Any]:
     try:
         with torch.serialization.safe_globals(_numpy_globals()):
             ckpt = torch.load(p, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    except pickle.UnpicklingError as exc:  # torch's restricted unpickler met something that is not data
         raise CityGeoError(f"{p}: refused: not a plain citygeo checkpoint, it holds code or objects that are "
-                           f"not data ({first[:200]}); nothing in it was run") from None
+                           f"not data ({_torch_reason(exc)[:200]}); nothing in it was run") from None
     except OSError as exc:
         raise CityGeoError(f"{p}: cannot read the checkpoint ({exc.strerror or exc})") from None
     except Exception as exc:  # noqa: BLE001 - torch raises RuntimeError, EOFError, ValueError... on garbage

@@ -8,9 +8,8 @@ Folder written (default ``RUN/export``; built in a temporary sibling and renamed
                         label encoding (AOI origin and size, orientation target), the checkpoint and epoch
                         it came from, the SHA-256 of model.safetensors, and the run's training config
 
-The checkpoint is read with ``torch.load(..., weights_only=True)`` (torch's restricted unpickler: tensors
-and plain containers, no code runs); numpy's scalar reconstructor and dtypes are allowed so that
-checkpoints whose history holds numpy floats still load. Anything else is one clear error.
+The checkpoint is read as data only (:func:`learn.checkpoint.load_checkpoint_file`: ``torch.load(...,
+weights_only=True)``, no code runs); anything else is one clear error.
 :func:`load_exported` builds the network back from the folder with nothing but safetensors and
 :mod:`learn.models`.
 """
@@ -19,11 +18,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import warnings
 from pathlib import Path
 from typing import Any
 
 from citygeo.errors import CityGeoError
+from learn.checkpoint import load_checkpoint_file
+from learn.runs import checkpoint_path
 
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
@@ -47,72 +47,6 @@ def run_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def _numpy_globals() -> list[Any]:
-    """numpy's scalar reconstructor and dtype classes (data, no code): old checkpoints' float64 history."""
-    import numpy as np
-
-    try:
-        from numpy._core.multiarray import scalar  # numpy >= 2
-    except ImportError:  # pragma: no cover - numpy 1.x
-        from numpy.core.multiarray import scalar  # type: ignore[no-redef]
-    return [scalar, np.dtype, *(type(np.dtype(t)) for t in ("float64", "float32", "int64", "int32", "bool"))]
-
-
-def _checkpoint_path(run: Path, checkpoint: str | None) -> Path:
-    if run.is_file():
-        return run
-    if not run.is_dir():
-        raise CityGeoError(f"{run}: no such run folder or checkpoint")
-    if checkpoint not in (None, "best", "last"):
-        return Path(checkpoint)
-    sel = checkpoint
-    if sel is None:
-        try:
-            sel = json.loads((run / CONFIG).read_text()).get("select_resolved", "last")
-        except (OSError, ValueError):
-            sel = "last"
-    for name in (f"{sel}.pt", "last.pt", "best.pt"):
-        if (run / name).is_file():
-            return run / name
-    raise CityGeoError(f"{run}: no checkpoint (best.pt / last.pt) in this run folder")
-
-
-def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """A checkpoint's dict, read with ``weights_only=True``; a clear error for a foreign or hostile file."""
-    import pickle
-
-    import torch
-
-    p = Path(path)
-    if not p.is_file():
-        raise CityGeoError(f"{p}: no such checkpoint")
-    try:
-        with torch.serialization.safe_globals(_numpy_globals()), warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # torch's note on a foreign pickle protocol
-            ckpt = torch.load(p, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:  # torch's restricted unpickler met something that is not data
-        detail = _torch_reason(exc)
-        raise CityGeoError(f"{p}: refused: not a plain-data citygeo checkpoint (torch's weights-only loader: "
-                           f"{detail[:160]}); nothing in it was run") from None
-    except Exception as exc:  # noqa: BLE001 - torch raises RuntimeError, EOFError, ValueError... on garbage
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        raise CityGeoError(f"{p}: not a readable checkpoint ({first[:160]})") from None
-    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("model"), dict) or not isinstance(ckpt.get("arch"), str):
-        raise CityGeoError(f"{p}: not a citygeo checkpoint (no model weights and architecture)")
-    bad = [k for k, v in ckpt["model"].items() if not isinstance(v, torch.Tensor)]
-    if bad:
-        raise CityGeoError(f"{p}: not a citygeo checkpoint (model entry {bad[0]!r} is not a tensor)")
-    return ckpt
-
-
-def _torch_reason(exc: Exception) -> str:
-    """The line of torch's weights-only error that says what it refused (not its boilerplate)."""
-    text = str(exc).replace("WeightsUnpickler error:", "\n\n")
-    boiler = ("Weights only load failed", "Please file an issue", "Check the documentation")
-    parts = [p.strip() for p in text.split("\n\n") if p.strip() and not p.strip().startswith(boiler)]
-    return parts[0].splitlines()[0] if parts else type(exc).__name__
-
-
 def _plain(obj: Any) -> Any:
     """JSON-ready: numpy scalars to numbers, tuples to lists (the training config holds only these)."""
     if isinstance(obj, dict):
@@ -131,8 +65,10 @@ def export(run: str | Path, out: str | Path | None = None, *, checkpoint: str | 
     from citygeo.io import atomic_dir, sha256, write_json
 
     run = Path(run)
-    path = _checkpoint_path(run, checkpoint)
-    ckpt = read_checkpoint(path)
+    if not (run.is_file() or run.is_dir()):
+        raise CityGeoError(f"{run}: no such run folder or checkpoint")
+    path = run if run.is_file() else checkpoint_path(run, checkpoint)
+    ckpt = load_checkpoint_file(path)
     out = Path(out) if out is not None else (run if run.is_dir() else run.parent) / "export"
     tensors = {k: v.detach().to("cpu").contiguous().clone() for k, v in ckpt["model"].items()}
     channels = [str(c) for c in ckpt.get("channels", [])]

@@ -82,7 +82,7 @@ def test_a_malicious_checkpoint_is_refused_and_not_run(tmp_path, capsys, how):
 def test_foreign_files_are_one_clear_error(tmp_path):
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint at all")
-    with pytest.raises(CityGeoError, match="refused: not a plain-data citygeo checkpoint"):
+    with pytest.raises(CityGeoError, match="refused: not a plain citygeo checkpoint"):
         export(junk, tmp_path / "o")
     other = tmp_path / "other.pt"
     torch.save({"weights": torch.zeros(3)}, other)
