@@ -14,6 +14,7 @@ import pytest
 from pyproj import Transformer
 
 from pipeline.cli import main as cli
+from tests.helpers.cli import fails
 
 INFO_KEYS = {"format", "version", "crs", "buildings", "building_parts", "polygons", "extent", "extent_wgs84",
              "skipped"}
@@ -23,18 +24,6 @@ ROTTERDAM = "rotterdam_subset_lod2.city.json.gz"
 def info_json(capsys, *argv: str) -> dict:
     assert cli(["info", *map(str, argv), "--json"]) == 0
     return json.loads(capsys.readouterr().out)
-
-
-def fails(capsys, argv: list, *needles: str) -> str:
-    """Run the CLI; it must exit 2 with exactly one stderr line holding every needle."""
-    rc = cli([str(a) for a in argv])
-    captured = capsys.readouterr()
-    err = captured.err.strip()
-    assert rc == 2, (argv, captured.out, err)
-    assert err.startswith("citygeo: error: ") and "\n" not in err, err
-    for n in needles:
-        assert n in err, (n, err)
-    return err
 
 
 def write(path: Path, data: str | bytes) -> Path:

@@ -13,22 +13,10 @@ from citygeo.aoi import build_aoi
 from citygeo.errors import CityGeoError
 from citygeo.settings import GridSpec
 from pipeline.cli import main as cli
+from tests.helpers.cli import fails
 
 CENTER = "391490,5817850"
 QUICK = ["--preset", "demo", "--yaw-step", "90", "--pitch", "0", "--margin", "20"]
-
-
-def fails(capsys, argv: list, *needles: str) -> str:
-    """The CLI exits 2 with exactly one stderr line ``citygeo: error: ...`` holding every needle."""
-    rc = cli([str(a) for a in argv])
-    captured = capsys.readouterr()
-    err = captured.err.strip()
-    assert rc == 2, (argv, captured.out, err)
-    assert err.startswith("citygeo: error: ") and "\n" not in err, err
-    assert "Traceback" not in err
-    for n in needles:
-        assert n in err, (n, err)
-    return err
 
 
 # -- 4. numbers ------------------------------------------------------------------------------------------
