@@ -41,7 +41,7 @@ INPUTS = ("edges", "faces", "depth", "edges+faces", "edges+faces+depth")
 CPU_TRAIN: dict[str, Any] = {"arch": "resnet18-w0.25", "orientation": "circle", "orientation_weight": 3.0,
                              "batch_size": 32, "lr": 3e-3, "schedule": "onecycle", "epochs": 16,
                              "image_size": "80x60"}
-GPU_TRAIN: dict[str, Any] = {"arch": "resnet50", "orientation": "quaternion", "orientation_weight": 1.0,
+GPU_TRAIN: dict[str, Any] = {"arch": "resnet50-c4", "orientation": "quaternion", "orientation_weight": 1.0,
                              "batch_size": 64, "lr": 2e-3, "schedule": "onecycle", "epochs": 40,
                              "image_size": None}
 

@@ -12,6 +12,7 @@ import json
 import sys
 
 from learn.labels import ORIENTATIONS
+from learn.presets import PRESETS as PRESET_NAMES
 
 INPUT_HELP = "lean image type(s): edges, faces, depth, edges+faces, edges+faces+depth"
 
@@ -24,22 +25,28 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                    help="A: true poses, keep the last epoch (geo-matching); B: poses shuffled among the views "
                         "(the control); C: true poses, keep the best epoch on validation (geo-interpolation)")
     p.add_argument("--input", default="edges", help=INPUT_HELP + " (default edges)")
+    p.add_argument("--preset", choices=sorted(PRESET_NAMES), default=None,
+                   help="training settings to start from; the flags below override it (default: cpu-demo on a "
+                        "CPU, paper on CUDA; see learn/presets.py)")
+    # the settings a preset holds default to None here: given on the command line, a flag always wins
     p.add_argument("--arch", default=None,
-                   help="resnet18, resnet34, resnet50, optionally with a width multiplier (resnet18-w0.25); "
-                        "default resnet50 on CUDA, resnet18-w0.25 on the CPU")
-    p.add_argument("--epochs", type=int, default=20)
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (default 2e-3)")
-    p.add_argument("--weight-decay", type=float, default=1e-4)
-    p.add_argument("--optimizer", choices=("adamw", "adam"), default="adamw")
-    p.add_argument("--schedule", choices=("onecycle", "cosine", "constant"), default="onecycle")
-    p.add_argument("--loss", choices=("l2", "mse"), default="l2",
-                   help="l2: |Δposition| + |Δorientation| (the paper); mse: squared errors")
-    p.add_argument("--orientation-weight", type=float, default=1.0,
-                   help="weight of the orientation loss (default 1: the paper's unweighted sum)")
-    p.add_argument("--orientation", choices=ORIENTATIONS, default="quaternion",
+                   help="resnet18, resnet34, resnet50, resnet50-c4 (ResNet-50 through conv4_x, 8.5 M parameters: "
+                        "the paper's size), optionally with a width multiplier (resnet18-w0.25); default: the "
+                        "preset's (resnet50-c4 for paper, resnet18-w0.25 for the CPU presets)")
+    p.add_argument("--epochs", type=int, default=None, help="default: the preset's")
+    p.add_argument("--batch-size", type=int, default=None, help="default: the preset's")
+    p.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the preset's)")
+    p.add_argument("--weight-decay", type=float, default=None, help="default: the preset's, else 1e-4")
+    p.add_argument("--optimizer", choices=("adamw", "adam"), default=None, help="default: the preset's")
+    p.add_argument("--schedule", choices=("onecycle", "cosine", "constant"), default=None,
+                   help="default: the preset's")
+    p.add_argument("--loss", choices=("l2", "mse"), default=None,
+                   help="l2: |Δposition| + |Δorientation| (the paper); mse: squared errors (default: the preset's)")
+    p.add_argument("--orientation-weight", type=float, default=None,
+                   help="weight of the orientation loss (1: the paper's unweighted sum; default: the preset's)")
+    p.add_argument("--orientation", choices=ORIENTATIONS, default=None,
                    help="quaternion: the paper's w>=0 quaternion (jumps at yaw 180); circle: continuous "
-                        "(cos, sin) of yaw and pitch")
+                        "(cos, sin) of yaw and pitch (default: the preset's)")
     p.add_argument("--image-size", default=None, help="train at a reduced size, e.g. 80x60 from 160x120")
     p.add_argument("--val-fraction", type=float, default=0.1)
     p.add_argument("--seed", type=int, default=0, help="initialization, data order; splits and shuffles too")
@@ -78,7 +85,9 @@ def train_config(args: argparse.Namespace) -> dict:
             "monitor_views", "progress", "stop_after")
     cfg = {k: getattr(args, k) for k in keys if hasattr(args, k)}
     cfg["task"] = str(cfg.get("task", "A")).upper()
-    return cfg
+    from learn import presets
+
+    return presets.apply(getattr(args, "preset", None), cfg.get("device"), cfg)
 
 
 def run_train(args: argparse.Namespace) -> int:

@@ -7,7 +7,13 @@ may have any number of channels and the classifier is replaced by a regression h
 a 4-vector for the orientation, see :mod:`learn.labels`).
 
 Names: ``resnet18``, ``resnet34``, ``resnet50``, each optionally with a width multiplier suffix ``-wF``
-(``resnet18-w0.25``: a quarter of the channels at every stage, stem included) for CPU-sized runs.
+(``resnet18-w0.25``: a quarter of the channels at every stage, stem included) for CPU-sized runs, and
+``resnet50-c4``: ResNet-50 cut after conv4_x (stem and the first three stages, 1024 features into the
+head), 8.54 M parameters at 3 input channels with the 6-output head, the paper's "around 8.5 million
+parameters" (the full ``resnet50`` has 23.5 M with this head). ``-c4`` also takes a width suffix.
+
+The head (global average pooling and the fully connected layer) always runs in float32, autocast off: under
+bf16 autocast a bf16 output resolves only 2^-8 of the AOI side (1.6 m at 400 m), coarser than the metrics.
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ from citygeo.errors import CityGeoError
 LAYERS = {"resnet18": ("basic", (2, 2, 2, 2)), "resnet34": ("basic", (3, 4, 6, 3)),
           "resnet50": ("bottleneck", (3, 4, 6, 3))}
 WIDTHS = (64, 128, 256, 512)
-NAME_RE = re.compile(r"^(resnet(?:18|34|50))(?:-w(\d+(?:\.\d+)?|\.\d+))?$")
+NAME_RE = re.compile(r"^(resnet(?:18|34|50))(-c4)?(?:-w(\d+(?:\.\d+)?|\.\d+))?$")
 
 
 @dataclass(frozen=True)
@@ -33,6 +39,7 @@ class ArchSpec:
     name: str
     depth: str
     width: float
+    stages: int = 4  # 3: cut after conv4_x (``-c4``)
 
     @property
     def block(self) -> str:
@@ -47,12 +54,14 @@ def parse_arch(name: str) -> ArchSpec:
     """``resnet50`` or ``resnet18-w0.25`` → :class:`ArchSpec`; a clear error for anything else."""
     m = NAME_RE.match(name.strip().lower())
     if not m:
-        raise CityGeoError(f"unknown architecture {name!r}; use resnet18, resnet34 or resnet50, optionally with "
-                           "a width multiplier such as resnet18-w0.25")
-    width = float(m.group(2)) if m.group(2) else 1.0
+        raise CityGeoError(f"unknown architecture {name!r}; use resnet18, resnet34, resnet50 or resnet50-c4 "
+                           "(ResNet-50 through conv4_x), optionally with a width multiplier such as resnet18-w0.25")
+    width = float(m.group(3)) if m.group(3) else 1.0
     if not 0 < width <= 4:
         raise CityGeoError(f"{name}: the width multiplier must be in (0, 4]")
-    return ArchSpec(name.strip().lower(), m.group(1), width)
+    if m.group(2) and m.group(1) != "resnet50":
+        raise CityGeoError(f"unknown architecture {name!r}: the conv4_x cut (-c4) is defined for resnet50 only")
+    return ArchSpec(name.strip().lower(), m.group(1), width, 3 if m.group(2) else 4)
 
 
 def _conv3(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:
@@ -117,8 +126,10 @@ class ResNet(nn.Module):
     """A ResNet with ``in_channels`` inputs and ``outputs`` regression outputs."""
 
     def __init__(self, block: str, layers: tuple[int, ...], in_channels: int = 1, outputs: int = 6,
-                 width: float = 1.0, zero_init_residual: bool = True) -> None:
+                 width: float = 1.0, zero_init_residual: bool = True, stages: int = 4) -> None:
         super().__init__()
+        if stages not in (3, 4):
+            raise CityGeoError(f"stages {stages}: use 4 (the full network) or 3 (cut after conv4_x)")
         if in_channels < 1:
             raise CityGeoError("a model needs at least one input channel")
         cls = BasicBlock if block == "basic" else Bottleneck
@@ -129,14 +140,15 @@ class ResNet(nn.Module):
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
         cin = stem
-        stages = []
-        for i, (w, n) in enumerate(zip(widths, layers, strict=True)):
+        blocks_of = []
+        for i, (w, n) in enumerate(zip(widths[:stages], layers[:stages], strict=True)):
             blocks = []
             for j in range(n):
                 blocks.append(cls(cin, w, stride=2 if (i > 0 and j == 0) else 1))
                 cin = w * cls.expansion
-            stages.append(nn.Sequential(*blocks))
-        self.layer1, self.layer2, self.layer3, self.layer4 = stages
+            blocks_of.append(nn.Sequential(*blocks))
+        self.layer1, self.layer2, self.layer3 = blocks_of[:3]
+        self.layer4 = blocks_of[3] if stages == 4 else nn.Identity()
         self.avgpool = nn.AdaptiveAvgPool2d(1)
         self.fc = nn.Linear(cin, outputs)
         self.features = cin
@@ -154,13 +166,15 @@ class ResNet(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
-        return self.fc(torch.flatten(self.avgpool(x), 1))
+        with torch.autocast(x.device.type, enabled=False):  # the head in float32 (see the module doc)
+            return self.fc(torch.flatten(self.avgpool(x.float()), 1))
 
 
 def build_model(name: str, in_channels: int, outputs: int = 6) -> ResNet:
     """The named architecture (see module doc) with ``in_channels`` inputs and ``outputs`` outputs."""
     spec = parse_arch(name)
-    return ResNet(spec.block, spec.layers, in_channels=in_channels, outputs=outputs, width=spec.width)
+    return ResNet(spec.block, spec.layers, in_channels=in_channels, outputs=outputs, width=spec.width,
+                  stages=spec.stages)
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -1,4 +1,13 @@
-"""Named training settings for CPU-sized runs of the study (``train.main({**CPU_SMALL, "dataset": ..., ...})``).
+"""Named training settings: ``citygeo train --preset NAME`` and ``train.main({**CPU_SMALL, "dataset": ...})``.
+
+``citygeo train`` starts from a preset and applies the flags given on the command line over it (a flag
+always wins, whatever its value). Without ``--preset`` the choice is device-aware: ``cpu-demo``
+(:data:`CPU_DEFAULT`) on a CPU, ``paper`` (:data:`CUDA_DEFAULT`) on CUDA. A preset never chooses the input
+type (``--input``, default edges): that is the experiment's variable. config.json records the preset.
+
+``paper``: the paper's setting as far as it states one: ResNet-50 through conv4_x (``resnet50-c4``,
+8.54 M parameters, the paper's "around 8.5 million"), the unweighted l2 loss on the w >= 0 quaternion,
+160x120 (the store's size), 40 epochs; the optimizer and schedule are this project's (the paper names none).
 
 ``CPU_SMALL`` was tuned on the embedded Berlin sample (Kreuzberg tile): a 30 x 30 m AOI centred on
 (391490, 5817850) EPSG:25833, AOI preset ``demo`` (step 10 m, yaw every 5 degrees) with pitch 0, 3, 6,
@@ -48,7 +57,14 @@ CPU_SMALL: dict[str, Any] = {"arch": "resnet18-w0.25", "input": "edges+faces", "
 
 CPU_DEMO: dict[str, Any] = {**CPU_SMALL, "epochs": 20}
 
-PRESETS = {"cpu-small": CPU_SMALL, "cpu-demo": CPU_DEMO}
+PAPER: dict[str, Any] = {"arch": "resnet50-c4", "epochs": 40, "batch_size": 64, "lr": 2e-3, "schedule": "onecycle",
+                         "optimizer": "adamw", "loss": "l2", "orientation": "quaternion", "orientation_weight": 1.0}
+
+PRESETS = {"cpu-small": CPU_SMALL, "cpu-demo": CPU_DEMO, "paper": PAPER}
+CPU_DEFAULT = "cpu-demo"
+CUDA_DEFAULT = "paper"
+NOT_FROM_PRESET = ("input",)
+"""Keys a preset holds for ``train.main`` callers but the CLI never takes from it."""
 
 
 def preset(name: str) -> dict[str, Any]:
@@ -58,3 +74,27 @@ def preset(name: str) -> dict[str, Any]:
     if name not in PRESETS:
         raise CityGeoError(f"unknown training preset {name!r}; choose {', '.join(PRESETS)}")
     return dict(PRESETS[name])
+
+
+def default_for(device: str | None) -> str:
+    """The preset used when none is named: :data:`CUDA_DEFAULT` where training runs on CUDA (``cuda``,
+    ``cuda:N``, or ``auto`` with a GPU present), else :data:`CPU_DEFAULT`."""
+    d = (device or "auto").strip().lower()
+    if d == "auto":
+        import torch
+
+        cuda = torch.cuda.is_available()
+    else:
+        cuda = d.startswith("cuda")
+    return CUDA_DEFAULT if cuda else CPU_DEFAULT
+
+
+def apply(name: str | None, device: str | None, given: dict[str, Any]) -> dict[str, Any]:
+    """Training settings: the preset ``name`` (or the device's default), overridden by every ``given`` value
+    that is not None (the CLI's flags default to None, so a flag given on the command line always wins,
+    even where it equals a built-in default). The result holds ``preset``."""
+    name = name or default_for(device)
+    base = {k: v for k, v in preset(name).items() if k not in NOT_FROM_PRESET}
+    out = {**base, **{k: v for k, v in given.items() if v is not None}}
+    out["preset"] = name
+    return out

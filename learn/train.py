@@ -46,7 +46,7 @@ from citygeo.errors import CityGeoError
 
 TASKS = ("A", "B", "C")
 CPU_ARCH = "resnet18-w0.25"
-GPU_ARCH = "resnet50"
+GPU_ARCH = "resnet50-c4"  # the paper's 8.5 M parameters (learn.models)
 
 
 @dataclass
@@ -57,7 +57,7 @@ class TrainConfig:
     run_dir: str
     task: str = "A"
     input: str = "edges"
-    arch: str | None = None  # None: resnet50 on CUDA, resnet18-w0.25 on the CPU
+    arch: str | None = None  # None: resnet50-c4 on CUDA, resnet18-w0.25 on the CPU
     epochs: int = 20
     batch_size: int = 64
     lr: float = 2e-3  # peak learning rate
@@ -86,6 +86,7 @@ class TrainConfig:
     monitor_views: int = 512  # views of the fit set (and of the test set) scored each epoch
     progress: bool = True
     stop_after: int | None = None  # end after this many epochs of this call (time boxes, tests); resumable
+    preset: str | None = None  # the learn.presets entry the settings started from (recorded; CLI runs)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:

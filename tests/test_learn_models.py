@@ -50,3 +50,39 @@ def test_residual_blocks_start_as_identity():
 def test_bad_names(bad):
     with pytest.raises(CityGeoError, match="architecture|width"):
         parse_arch(bad)
+
+
+def test_resnet50_c4_has_the_papers_size():
+    """The paper's "around 8.5 million parameters": ResNet-50 through conv4_x with the 6-output head."""
+    m = build_model("resnet50-c4", 3)
+    assert abs(count_parameters(m) - 8.5e6) <= 0.1e6
+    assert m.fc.in_features == 1024 and isinstance(m.layer4, torch.nn.Identity)
+    assert [len(getattr(m, f"layer{i}")) for i in range(1, 4)] == [3, 4, 6]
+    full = build_model("resnet50", 3)
+    assert count_parameters(full) > 23e6 and full.fc.in_features == 2048  # the full network stays available
+    with torch.no_grad():
+        assert m.eval()(torch.rand(2, 3, 60, 80)).shape == (2, 6)
+    assert parse_arch("resnet50-c4-w0.5").stages == 3
+    with pytest.raises(CityGeoError, match="resnet50 only"):
+        parse_arch("resnet18-c4")
+
+
+@pytest.mark.parametrize("name", ["resnet18-w0.25", "resnet50-c4-w0.25"])
+def test_head_runs_in_float32_under_autocast(name):
+    """bf16 autocast for the trunk, float32 for the head: the position output keeps its resolution."""
+    m = build_model(name, 2).eval()
+    x = torch.rand(3, 2, 60, 80)
+    seen = {}
+    m.fc.register_forward_hook(lambda mod, inp, out: seen.update(inp=inp[0].dtype, out=out.dtype))
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = m(x)
+        trunk = m.layer3(torch.rand(1, m.layer3[0].conv1.in_channels, 8, 10))
+    assert trunk.dtype == torch.bfloat16  # autocast is on for the convolutions
+    assert seen == {"inp": torch.float32, "out": torch.float32} and out.dtype == torch.float32
+    # an output of 0.3 + a small offset keeps the offset: bf16 would round it to a 2^-9 step
+    with torch.no_grad():
+        m.fc.weight.zero_()
+        m.fc.bias.fill_(0.3 + 1e-4)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            y = m(x)
+    assert torch.allclose(y, torch.full_like(y, 0.3 + 1e-4), atol=1e-7)

@@ -1,0 +1,80 @@
+"""Training presets: `citygeo train --preset`, flags over presets, the device-aware default, config.json."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import pytest
+import torch
+from datasets import make_dataset  # tests/datasets.py
+
+from citygeo import cli as citygeo_cli
+from citygeo.study import train_preset
+from learn import presets
+from learn.cli import add_train_arguments, run_train, train_config
+from learn.models import build_model, count_parameters
+
+
+def parse(*argv: str) -> dict:
+    p = add_train_arguments(argparse.ArgumentParser())
+    return train_config(p.parse_args(["DS", "-o", "RUN", *argv]))
+
+
+@pytest.fixture
+def no_cuda(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+
+
+def test_cpu_default_is_the_tuned_preset(no_cuda):
+    cfg = parse("--task", "A", "--input", "edges+faces", "--arch", "resnet18-w0.25", "--epochs", "20")
+    assert cfg["preset"] == presets.CPU_DEFAULT == "cpu-demo"
+    for k in ("lr", "batch_size", "orientation", "orientation_weight", "schedule"):
+        assert cfg[k] == presets.CPU_DEMO[k], k
+    assert (cfg["lr"], cfg["batch_size"], cfg["orientation"], cfg["orientation_weight"]) == (6e-3, 32, "circle", 3.0)
+    assert cfg["input"] == "edges+faces" and cfg["epochs"] == 20
+
+
+def test_cuda_default_is_paper(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    cfg = parse()
+    assert cfg["preset"] == "paper" and cfg["arch"] == "resnet50-c4" and cfg["orientation"] == "quaternion"
+    assert cfg["orientation_weight"] == 1.0 and cfg["loss"] == "l2"
+    assert parse("--device", "cuda:0")["preset"] == "paper"  # named CUDA: no need to look
+    assert parse("--device", "cpu")["preset"] == "cpu-demo"
+
+
+def test_explicit_flags_always_win(no_cuda):
+    """A flag equal to a built-in default still overrides the preset (argparse defaults are None)."""
+    cfg = parse("--preset", "cpu-small", "--batch-size", "64", "--lr", "2e-3", "--orientation", "quaternion",
+                "--orientation-weight", "1")
+    assert cfg["preset"] == "cpu-small" and cfg["epochs"] == presets.CPU_SMALL["epochs"] == 30
+    assert (cfg["batch_size"], cfg["lr"], cfg["orientation"], cfg["orientation_weight"]) == (64, 2e-3, "quaternion",
+                                                                                           1.0)
+    paper = parse("--preset", "paper", "--arch", "resnet50", "--epochs", "3")
+    assert paper["arch"] == "resnet50" and paper["epochs"] == 3 and paper["batch_size"] == 64
+    assert parse("--preset", "cpu-small")["input"] == "edges"  # a preset never picks the input type
+
+
+def test_unknown_preset_is_a_clear_error(capsys):
+    with pytest.raises(SystemExit) as exc:
+        citygeo_cli.main(["train", "DS", "-o", "RUN", "--preset", "nope"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "--preset" in err and "Traceback" not in err
+
+
+def test_paper_preset_is_the_papers_network():
+    assert presets.PAPER["arch"] == train_preset("paper")["arch"] == train_preset("gpu")["arch"] == "resnet50-c4"
+    assert abs(count_parameters(build_model(presets.PAPER["arch"], 3)) - 8.5e6) <= 0.1e6
+
+
+def test_config_json_records_the_preset(tmp_path, no_cuda):
+    ds = make_dataset(tmp_path / "ds", chunk_views=64)
+    p = add_train_arguments(argparse.ArgumentParser())
+    args = p.parse_args([str(ds), "-o", str(tmp_path / "run"), "--preset", "cpu-small", "--epochs", "1",
+                         "--no-progress", "--monitor-views", "16", "--threads", "1"])
+    assert run_train(args) == 0
+    conf = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert conf["preset"] == "cpu-small" and conf["epochs"] == 1 and conf["lr"] == presets.CPU_SMALL["lr"]
+    assert conf["orientation"] == "circle" and conf["batch_size"] == 32
