@@ -80,4 +80,7 @@ def run_aoi(args: argparse.Namespace) -> int:
           f"{c['facets']} facets, {c['triangles']} triangles; {c['positions_valid']}/{c['positions']} positions "
           f"outside buildings; {c['train_poses_valid']} train and {c['test_poses_valid']} test poses valid "
           f"({meta['seconds']:.1f} s)")
+    tp = max(1, c["train_poses"])
+    print(f"valid share by rule (train poses): inside building {1 - c['train_poses_valid'] / tp:.1%} rejected, "
+          f"{c['train_poses_valid'] / tp:.1%} left for the image rules (few edges, little sky) of `citygeo render`")
     return 0

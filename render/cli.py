@@ -35,6 +35,9 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
                         help="horizontal field of view in degrees (default: the preset's, 60)")
     parser.add_argument("--depth-far", type=float, default=500.0, metavar="M",
                         help="depth normalization range in metres; sky and beyond = far (default 500)")
+    parser.add_argument("--horizon-edge", action=argparse.BooleanOptionalAction, default=True,
+                        help="count the horizon (ground/sky boundary) as one of the 8 edges a valid view needs "
+                             "(default); --no-horizon-edge leaves it out (the paper's model has no ground)")
     parser.add_argument("--batch", type=int, default=None, metavar="N",
                         help="views per launch (default: one store chunk, 256 views at 160x120)")
     parser.add_argument("--split", choices=("train", "test", "all"), default="all", help="poses to render")
@@ -68,7 +71,8 @@ def run_render(args: argparse.Namespace) -> int:
     meta = main(args.aoi_dir[0], args.out, variant=args.variant,
                 size=parse_size(args.size) if args.size else None, fov_deg=args.fov,
                 depth_far=args.depth_far, batch=args.batch, split=args.split, limit=args.limit,
-                shard=parse_shard(args.shard), resume=args.resume, progress=not args.quiet)
+                shard=parse_shard(args.shard), resume=args.resume, progress=not args.quiet,
+                horizon_edge=args.horizon_edge)
     _summary(meta, args.out)
     return 0
 
@@ -83,6 +87,9 @@ def _run_distributed(args: argparse.Namespace) -> int:
     from render.camera import parse_size
     from render.distributed import main
 
+    if not args.horizon_edge:
+        raise CityGeoError("--no-horizon-edge is not supported with --dask, --scheduler or a tiles folder; "
+                           "render the AOI in this process")
     if args.shard:
         raise CityGeoError("--shard K/N renders one part by hand; with --dask, --scheduler or a tiles folder "
                            "use --shards N (parts per tile) instead")
@@ -132,3 +139,8 @@ def run_sheet(args: argparse.Namespace) -> int:
 def _summary(meta: dict, out: str) -> None:
     keys = ("variant", "views", "valid_views", "invalid", "seconds", "views_per_s", "peak_memory_mb")
     print(json.dumps({"dataset": str(out), **{k: meta.get(k) for k in keys}}))
+    if meta.get("valid_share"):
+        from render.run import share_line
+
+        split = "train" if "train" in meta["valid_share"] else "all"
+        print(f"render: {share_line(meta['valid_share'], split)}", file=sys.stderr)

@@ -540,6 +540,7 @@ def mosaic(index: dict[str, Any], names: list[str], datasets: list[Path], out: P
             "aoi_dir": str(Path(index["root"]).resolve()), "aoi": aoi,
             "views": total, "poses": int(len(table)), "valid_views": int(table["valid"].sum()),
             "invalid": invalid, "seconds": round(seconds, 3), "views_per_s": _rate(total, seconds),
+            "valid_share": _valid_shares(table, first),
             "total_seconds": round(float(sum(m.get("total_seconds") or 0 for m in metas)), 3),
             "peak_memory_mb": max(m.get("peak_memory_mb") or 0 for m in metas),
             "scene": {k: int(sum(m["scene"][k] for m in metas)) for k in first.get("scene", {})},
@@ -581,3 +582,10 @@ def _read_json(path: Path) -> dict[str, Any] | None:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         return None
+
+
+def _valid_shares(table: object, first: dict) -> dict:
+    from render.run import valid_shares
+
+    rules = first.get("rules", {})
+    return valid_shares(table, int(rules.get("min_edges", 8)), float(rules.get("min_sky_top_fraction", 0.5)))

@@ -14,9 +14,13 @@ Ids: facet ids ``0 .. F-1`` (the ground plane is one of them), sky ``F`` (see :m
   ``{a, b}`` (sky and ground count as ids) that meet across at least ``MIN_PIXELS`` = 3 pixel adjacencies
   (4-neighbourhood: horizontally or vertically adjacent pixel pairs with ids a and b). A pair needs a few
   pixels so that a corner touched by a single pixel is not a visible model edge.
+* **horizon**: whether the ground/sky pair (the horizon line) is one of the pairs counted in the edge count.
+  The paper's model has no ground plane, so whether its horizon was an "edge" is unknown; the render setting
+  ``horizon_edge`` (default: counted) decides whether the rule counts it.
 * **sky_top_fraction**: the share of the top pixel row that is sky.
 * **valid**: ``edge_count >= MIN_EDGES`` (8) and ``sky_top_fraction >= MIN_SKY_TOP`` (0.5); the reason of an
-  invalid view is ``few_edges``, ``little_sky`` or both joined by ``+``.
+  invalid view is ``few_edges``, ``little_sky`` or both joined by ``+``. With ``horizon_edge`` off the count
+  compared with ``MIN_EDGES`` is ``edge_count - horizon``.
 
 :func:`lean_numpy` is the plain reference; :class:`JitLean` computes the same in Dr.Jit kernels on the
 tracer's output (parallel, no per-pixel numpy pass): a kernel for edges, faces and depth, a compaction of
@@ -55,6 +59,7 @@ class LeanBatch:
     depth: np.ndarray  # (n, h, w) uint16 (or uint32 holding 16-bit values, cast when stored)
     edge_count: np.ndarray  # (n,) int32
     sky_top_fraction: np.ndarray  # (n,) float32
+    horizon: np.ndarray | None = None  # (n,) bool: the ground/sky pair is among the counted pairs
 
     def __len__(self) -> int:
         return len(self.edge_count)
@@ -89,24 +94,32 @@ def edge_image(ids: np.ndarray) -> np.ndarray:
 
 
 def lean_numpy(ids: np.ndarray, rng: np.ndarray, face_of_id: np.ndarray, sky_id: int, depth_far: float,
-               min_pixels: int = MIN_PIXELS) -> LeanBatch:
+               min_pixels: int = MIN_PIXELS, ground_id: int | None = None) -> LeanBatch:
     """Lean images from ids (n, h, w) and ranges (n, h, w; inf for sky) in numpy."""
     ids = np.asarray(ids, np.int64)
     counts = pair_counts(ids)
     edge_count = np.array([sum(c >= min_pixels for c in pc.values()) for pc in counts], np.int32)
+    key = None if ground_id is None else (min(ground_id, sky_id), max(ground_id, sky_id))
+    horizon = np.array([key is not None and pc.get(key, 0) >= min_pixels for pc in counts], bool)
     return LeanBatch(
         edges=edge_image(ids),
         faces=np.asarray(face_of_id, bool)[ids].view(np.uint8),
         depth=quantize_depth(rng, depth_far),
         edge_count=edge_count,
         sky_top_fraction=(ids[:, 0, :] == sky_id).mean(axis=1).astype(np.float32),
+        horizon=horizon,
     )
 
 
 def validity(edge_count: np.ndarray, sky_top_fraction: np.ndarray, min_edges: int = MIN_EDGES,
-             min_sky_top: float = MIN_SKY_TOP) -> tuple[np.ndarray, np.ndarray]:
-    """The paper's rules: (valid bool, reason str) per view."""
-    few = np.asarray(edge_count) < min_edges
+             min_sky_top: float = MIN_SKY_TOP, horizon: np.ndarray | None = None,
+             horizon_edge: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's rules: (valid bool, reason str) per view; ``horizon_edge=False`` leaves the horizon
+    (``horizon``: the ground/sky pair was counted) out of the edge count."""
+    count = np.asarray(edge_count)
+    if not horizon_edge and horizon is not None:
+        count = count - np.asarray(horizon, bool)
+    few = count < min_edges
     little = np.asarray(sky_top_fraction) < min_sky_top
     reason = np.where(few & little, "few_edges+little_sky",
                       np.where(few, "few_edges", np.where(little, "little_sky", "")))
@@ -123,13 +136,14 @@ class JitLean:
     """
 
     def __init__(self, camera: Camera, sky_id: int, min_pixels: int = MIN_PIXELS,
-                 table_bits: int = TABLE_BITS) -> None:
+                 table_bits: int = TABLE_BITS, ground_id: int | None = None) -> None:
         import drjit as dr
         import mitsuba as mi
 
         self.mi, self.dr = mi, dr
         self.camera = camera
         self.sky_id = int(sky_id)
+        self.ground_id = None if ground_id is None else int(ground_id)
         self.n_ids = self.sky_id + 1
         self.min_pixels = int(min_pixels)
         self.table_bits = int(table_bits)
@@ -216,6 +230,7 @@ class JitLean:
 
         # 3) edge count: the boundary adjacencies of the groups with a boundary, one lane each
         edge_count = np.zeros(n_views, np.int32)
+        horizon = np.zeros(n_views, bool)
         gi = dr.compress(anyedge)
         if dr.width(gi):
             m, _, _, _ = self._boundary(code, gi, dr.arange(mi.UInt32, dr.width(gi) * 2 * G))
@@ -233,16 +248,32 @@ class JitLean:
             per_view = dr.block_sum(dr.select(count >= self.min_pixels, mi.UInt32(1), mi.UInt32(0)),
                                     1 << self.table_bits)
             edge_count += per_view.numpy().astype(np.int32)
+            if self.ground_id is not None:  # the horizon's key, looked up in each view's slot for it
+                hkey, hslot = self._horizon_slots(n_views)
+                sl = mi.UInt32(hslot.astype(np.uint32))
+                hit = ((dr.gather(key_t, table, sl).numpy() == hkey)
+                       & (dr.gather(mi.UInt32, count, sl).numpy() >= self.min_pixels))
+                horizon |= hit
             lost = ~win.numpy()
             if lost.any():
-                self._add_losers(edge_count, ai.numpy()[lost], gi.numpy(), code.numpy())
+                self._add_losers(edge_count, ai.numpy()[lost], gi.numpy(), code.numpy(), horizon)
 
         if G == 4:
             e, f, d = (edges.numpy().view(np.uint8), faces.numpy().view(np.uint8),
                        depth.numpy().view(np.uint16))
         else:
             e, f, d = edges.numpy().view(np.uint8), faces.numpy().view(np.uint8), depth.numpy()
-        return LeanBatch(e.reshape(shape), f.reshape(shape), d.reshape(shape), edge_count, sky_top)
+        return LeanBatch(e.reshape(shape), f.reshape(shape), d.reshape(shape), edge_count, sky_top, horizon)
+
+    def _horizon_slots(self, n_views: int) -> tuple[int, np.ndarray]:
+        """The ground/sky pair's key and its hash slot in each view's table (as :meth:`_key_slot`)."""
+        lo, hi = min(self.ground_id, self.sky_id), max(self.ground_id, self.sky_id)  # type: ignore[type-var]
+        key = lo * self.n_ids + hi
+        if self.wide:  # unsigned products modulo 2**64 / 2**32, as in the kernel
+            h = ((key * 0x9E3779B97F4A7C15) % 2**64) >> (64 - self.table_bits)
+        else:
+            h = ((key * 2654435761) % 2**32) >> (32 - self.table_bits)
+        return key, (np.arange(n_views, dtype=np.int64) << self.table_bits) + h
 
     def _boundary(self, code: Any, gi: Any, t: Any) -> tuple[Any, Any, Any, Any]:
         """Adjacency ``t`` of the groups ``gi`` (``t = 2G * j + k``: group ``gi[j]``, its pixel ``k`` and
@@ -259,7 +290,7 @@ class JitLean:
         return inside & (a != b), p // self.camera.pixels, a, b
 
     def _add_losers(self, edge_count: np.ndarray, lost: np.ndarray, groups: np.ndarray,
-                    code: np.ndarray) -> None:
+                    code: np.ndarray, horizon: np.ndarray | None = None) -> None:
         """Exact counts of the pair keys whose adjacencies ``lost`` (as in :meth:`_boundary`) lost their hash
         slot (few), added in place."""
         G, w = self.group, self.camera.width
@@ -271,3 +302,7 @@ class JitLean:
         keys = np.stack([view, np.minimum(a, b), np.maximum(a, b)], axis=1).astype(np.int64)
         uniq, counts = np.unique(keys, axis=0, return_counts=True)
         np.add.at(edge_count, uniq[counts >= self.min_pixels, 0], 1)
+        if horizon is not None and self.ground_id is not None:
+            lo, hi = min(self.ground_id, self.sky_id), max(self.ground_id, self.sky_id)
+            h = (uniq[:, 1] == lo) & (uniq[:, 2] == hi) & (counts >= self.min_pixels)
+            horizon[uniq[h, 0]] = True

@@ -76,6 +76,7 @@ def merge(shard_dirs: list[str | Path], out_dir: str | Path, progress: bool = Tr
             **first,
             "views": total, "poses": int(len(table)), "valid_views": int(table["valid"].sum()),
             "invalid": _sum_dicts([m.get("invalid", {}) for m in metas]),
+            "valid_share": _valid_shares(table, first),
             "seconds": round(seconds, 3), "views_per_s": round(total / seconds, 1) if seconds > 0 else None,
             "total_seconds": round(float(sum(m.get("total_seconds") or 0 for m in metas)), 3),
             "peak_memory_mb": max(m.get("peak_memory_mb") or 0 for m in metas),
@@ -144,3 +145,10 @@ def _sum_dicts(ds: list[dict[str, int]]) -> dict[str, int]:
         for k, v in d.items():
             out[k] = out.get(k, 0) + int(v)
     return out
+
+
+def _valid_shares(table: object, first: dict) -> dict:
+    from render.run import valid_shares
+
+    rules = first.get("rules", {})
+    return valid_shares(table, int(rules.get("min_edges", 8)), float(rules.get("min_sky_top_fraction", 0.5)))

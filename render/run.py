@@ -71,6 +71,7 @@ class Settings:
     min_pixels: int = L.MIN_PIXELS
     min_edges: int = L.MIN_EDGES
     min_sky_top: float = L.MIN_SKY_TOP
+    horizon_edge: bool = True  # the ground/sky pair counts in the edge rule (see render.lean)
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -221,7 +222,7 @@ def _part_path(out: Path, chunk: int) -> Path:
 def _load_part(out: Path, chunk: int) -> dict[str, np.ndarray] | None:
     try:
         with np.load(_part_path(out, chunk)) as z:
-            return {k: z[k] for k in ("edge_count", "sky_top_fraction", "seconds")}
+            return {k: z[k] for k in ("edge_count", "sky_top_fraction", "horizon", "seconds")}
     except (OSError, ValueError, KeyError):
         return None
 
@@ -231,7 +232,9 @@ def _save_part(out: Path, chunk: int, lb: L.LeanBatch, seconds: float) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez(f, edge_count=lb.edge_count, sky_top_fraction=lb.sky_top_fraction, seconds=seconds)
+            horizon = lb.horizon if lb.horizon is not None else np.zeros(len(lb), bool)
+            np.savez(f, edge_count=lb.edge_count, sky_top_fraction=lb.sky_top_fraction, horizon=horizon,
+                     seconds=seconds)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -290,13 +293,14 @@ class _Writer(threading.Thread):
 def _concat(parts: list[L.LeanBatch]) -> L.LeanBatch:
     if len(parts) == 1:
         return parts[0]
+    horizon = (None if any(p.horizon is None for p in parts) else np.concatenate([p.horizon for p in parts]))
     return L.LeanBatch(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                         ("edges", "faces", "depth", "edge_count", "sky_top_fraction")))
+                         ("edges", "faces", "depth", "edge_count", "sky_top_fraction")), horizon)
 
 
 def _slice(lb: L.LeanBatch, lo: int, hi: int) -> L.LeanBatch:
     return L.LeanBatch(lb.edges[lo:hi], lb.faces[lo:hi], lb.depth[lo:hi], lb.edge_count[lo:hi],
-                       lb.sky_top_fraction[lo:hi])
+                       lb.sky_top_fraction[lo:hi], None if lb.horizon is None else lb.horizon[lo:hi])
 
 
 class Renderer:
@@ -311,10 +315,11 @@ class Renderer:
         self.camera, self.depth_far, self.min_pixels = camera, float(depth_far), int(min_pixels)
         self.lean_cpu_seconds = 0.0  # CPU time of the lean-image step on the calling thread
         self.scene = CityScene(mesh)
+        self.ground_id = getattr(mesh, "ground_facet", None)  # the horizon is the ground/sky boundary
         if self.variant.jit:
             self.tracer_name = "wavefront"
             self._wave = WavefrontTracer(self.scene, camera, depth_far)
-            self._lean = L.JitLean(camera, self.scene.sky_id, min_pixels)
+            self._lean = L.JitLean(camera, self.scene.sky_id, min_pixels, ground_id=self.ground_id)
             import drjit as dr
 
             self._pool = int(dr.thread_count())
@@ -351,7 +356,7 @@ class Renderer:
         for lo in range(0, len(origins), SCALAR_BATCH):
             ids, rng = self._aov.trace_numpy(origins[lo:lo + SCALAR_BATCH], rot[lo:lo + SCALAR_BATCH])
             parts.append(L.lean_numpy(ids, rng, self.scene.face_of_id, self.scene.sky_id, self.depth_far,
-                                      self.min_pixels))
+                                      self.min_pixels, self.ground_id))
         return _concat(parts)
 
 
@@ -367,12 +372,13 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
          depth_far: float = DEFAULT_DEPTH_FAR, batch: int | None = None, split: str = "all",
          limit: int | None = None, shard: tuple[int, int] = (0, 1), resume: bool = True,
          progress: bool = True, chunk_views: int | None = None,
-         on_chunk: Callable[[int], None] | None = None) -> dict[str, Any]:
+         on_chunk: Callable[[int], None] | None = None, horizon_edge: bool = True) -> dict[str, Any]:
     """Render an AOI bundle into a dataset folder; returns the ``render.json`` content.
 
     ``size`` (w, h) and ``fov_deg`` default to the bundle's preset (160x120, 60 deg for ``paper``).
     ``batch`` is the number of views per launch (default: one chunk, 256 views at 160x120).
     ``on_chunk`` is called after each chunk is handed to the writer (tests use it to interrupt a run).
+    ``horizon_edge=False``: the horizon (ground/sky boundary) does not count in the few-edges rule.
     """
     t_start = time.perf_counter()
     bundle = read_bundle(aoi_dir)
@@ -392,7 +398,7 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
         raise CityGeoError(f"bad shard {k + 1}/{n}")
     cv = int(chunk_views or max(8, min(CHUNK_VIEWS, CHUNK_VIEWS * 160 * 120 // camera.pixels)))
     settings = Settings((camera.width, camera.height), camera.fov_deg, float(depth_far), split, limit,
-                        (k, n), cv)
+                        (k, n), cv, horizon_edge=bool(horizon_edge))
     sel = select(read_poses(bundle), settings)
     n_views = len(sel.render_rows)
     fingerprint = _fingerprint(bundle, settings, n_views)
@@ -500,8 +506,9 @@ def _finish(out: Path, bundle: Bundle, sel: Selection, settings: Settings, finge
     table = sel.table.copy()
     ec = np.concatenate([parts[c]["edge_count"] for c in sorted(parts)]).astype(np.int32)  # type: ignore[index]
     sky = np.concatenate([parts[c]["sky_top_fraction"] for c in sorted(parts)]).astype(np.float32)  # type: ignore[index]
+    hz = np.concatenate([parts[c]["horizon"] for c in sorted(parts)]).astype(bool)  # type: ignore[index]
     render_seconds = float(sum(float(parts[c]["seconds"]) for c in parts))  # type: ignore[index]
-    ok, why = L.validity(ec, sky, settings.min_edges, settings.min_sky_top)
+    ok, why = L.validity(ec, sky, settings.min_edges, settings.min_sky_top, hz, settings.horizon_edge)
     view = np.full(len(table), -1, np.int64)
     view[sel.render_rows] = np.arange(n_views)
     edge_count = np.full(len(table), -1, np.int32)
@@ -514,7 +521,10 @@ def _finish(out: Path, bundle: Bundle, sel: Selection, settings: Settings, finge
         np.full(len(table), "", object)
     reason[sel.render_rows] = why
     reason[view < 0] = np.where(reason[view < 0] == "", "invalid_in_bundle", reason[view < 0])
+    horizon = np.zeros(len(table), bool)
+    horizon[sel.render_rows] = hz
     table["view"], table["edge_count"], table["sky_top_fraction"] = view, edge_count, sky_top
+    table["horizon_edge"] = horizon
     table["valid"], table["reason"] = valid, reason.astype(str)
     _atomic_parquet(_with_geometry(table, bundle), out / DS_POSES)
 
@@ -532,10 +542,11 @@ def _finish(out: Path, bundle: Bundle, sel: Selection, settings: Settings, finge
         "depth_max": L.DEPTH_MAX, "depth": "range along the ray = value / depth_max * depth_far; sky = depth_max",
         "channels": list(CHANNELS),
         "rules": {"edge": L.EDGE_RULE, "min_pixels": settings.min_pixels, "min_edges": settings.min_edges,
-                  "min_sky_top_fraction": settings.min_sky_top},
+                  "min_sky_top_fraction": settings.min_sky_top, "horizon_edge": settings.horizon_edge},
         "settings": settings.as_dict(),
         "views": int(n_views), "poses": int(len(table)), "valid_views": int(valid.sum()),
         "invalid": counts,
+        "valid_share": valid_shares(table, settings.min_edges, settings.min_sky_top),
         "seconds": round(seconds, 3), "views_per_s": round(n_views / seconds, 1) if seconds > 0 else None,
         "total_seconds": round(total_seconds, 3),
         "peak_memory_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
@@ -549,6 +560,52 @@ def _finish(out: Path, bundle: Bundle, sel: Selection, settings: Settings, finge
     write_json(out / RENDER_JSON, meta)
     shutil.rmtree(out / STATE_DIR, ignore_errors=True)
     return meta
+
+
+SHARE_RULES = ("inside_building", "few_edges", "little_sky")
+
+
+def valid_shares(table: Any, min_edges: int = L.MIN_EDGES, min_sky_top: float = L.MIN_SKY_TOP) -> dict[str, Any]:
+    """The valid share of the poses and the share each rule rejects, for all poses and per split.
+
+    Shares are of the split's poses in the table; a view may fail both image rules (few edges, little
+    sky), and poses inside a building are not rendered (so no image rule is known for them).
+    ``valid_horizon_counted`` / ``valid_horizon_not_counted``: the valid share under either choice of the
+    ``horizon_edge`` setting, from the same images (column ``horizon_edge``: the horizon was counted).
+    """
+    reason = table["reason"].astype(str).to_numpy()
+    valid = table["valid"].to_numpy(bool)
+    rendered = table["view"].to_numpy() >= 0
+    ec = table["edge_count"].to_numpy(np.int64)
+    sky_ok = np.nan_to_num(table["sky_top_fraction"].to_numpy(np.float64), nan=-1.0) >= min_sky_top
+    hz = table["horizon_edge"].to_numpy(bool) if "horizon_edge" in table else np.zeros(len(table), bool)
+    alt = {"valid_horizon_counted": rendered & sky_ok & (ec >= min_edges),
+           "valid_horizon_not_counted": rendered & sky_ok & (ec - hz >= min_edges)}
+    splits = table["split"].astype(str).to_numpy() if "split" in table else np.full(len(table), "all")
+    out: dict[str, Any] = {}
+    for name in ("all", *sorted(set(splits))):
+        m = np.ones(len(table), bool) if name == "all" else splits == name
+        n = int(m.sum())
+        if n == 0:
+            continue
+        row: dict[str, Any] = {"poses": n, "valid": int(valid[m].sum()),
+                               "valid_share": round(float(valid[m].mean()), 4)}
+        for rule in SHARE_RULES:
+            row[rule] = round(float(np.mean([rule in r for r in reason[m]])), 4)
+        row.update({k: round(float(v[m].mean()), 4) for k, v in alt.items()})
+        out[name] = row
+    return out
+
+
+def share_line(shares: dict[str, Any], split: str = "all") -> str:
+    """One line for the terminal: the valid share and the share each rule rejects."""
+    s = shares.get(split) or shares.get("all")
+    if not s:
+        return "valid share: no poses"
+    return (f"valid share ({split}): {s['valid_share']:.1%} of {s['poses']} poses valid; rejected by rule: inside "
+            f"building {s['inside_building']:.1%}, few edges {s['few_edges']:.1%}, little sky {s['little_sky']:.1%}"
+            f" (valid with the horizon counted as an edge {s['valid_horizon_counted']:.1%}, not counted "
+            f"{s['valid_horizon_not_counted']:.1%})")
 
 
 def _with_geometry(table: Any, bundle: Bundle) -> Any:

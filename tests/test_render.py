@@ -192,6 +192,20 @@ def test_edge_count_rule():
     assert ok.tolist() == [True, False, False] and why.tolist() == ["", "few_edges", "little_sky"]
 
 
+def test_horizon_edge_rule():
+    """The ground/sky boundary (the horizon) is flagged, and ``horizon_edge=False`` takes it out of the count."""
+    ids = np.zeros((2, 10, 12), np.int64)  # ground = 0, sky = 9
+    ids[:, :5] = 9
+    ids[1, 5:] = 1  # view 1: a facade hides the ground: no horizon
+    lb = L.lean_numpy(ids, np.ones(ids.shape), np.zeros(10, bool), 9, 500.0, ground_id=0)
+    assert lb.horizon.tolist() == [True, False]
+    assert L.lean_numpy(ids, np.ones(ids.shape), np.zeros(10, bool), 9, 500.0).horizon.tolist() == [False, False]
+    ok, _ = L.validity(np.array([8, 8, 9]), np.ones(3), horizon=np.array([True, False, True]))
+    assert ok.all()
+    ok, why = L.validity(np.array([8, 8, 9]), np.ones(3), horizon=np.array([True, False, True]), horizon_edge=False)
+    assert ok.tolist() == [False, True, True] and why[0] == "few_edges"
+
+
 # -- the real sample: kernels against numpy, and two other ray casters --------------------------------------
 
 @pytest.fixture(scope="module")
@@ -221,6 +235,21 @@ def test_jit_lean_images_equal_the_numpy_reference(berlin):
     wide = L.JitLean(r.camera, r.scene.sky_id)
     wide.wide = True  # 64-bit pair keys, as for AOIs of more than 65535 facets
     assert np.array_equal(wide(code, q, len(o)).edge_count, ref.edge_count)
+
+
+def test_jit_horizon_flag_equals_the_numpy_reference(berlin):
+    r, o, rot = berlin
+    assert r.ground_id == r.scene.mesh.ground_facet
+    lb = r.render(o, rot)
+    ids, rng = trace_ids(r, o, rot)
+    ref = L.lean_numpy(ids, rng, r.scene.face_of_id, r.scene.sky_id, 500.0, ground_id=r.ground_id)
+    assert np.array_equal(lb.horizon, ref.horizon) and 0 < lb.horizon.sum() < len(o)
+    code, q = r._wave.trace(o, rot)
+    for lean in (L.JitLean(r.camera, r.scene.sky_id, table_bits=2, ground_id=r.ground_id),):  # fallbacks
+        assert np.array_equal(lean(code, q, len(o)).horizon, ref.horizon)
+    wide = L.JitLean(r.camera, r.scene.sky_id, ground_id=r.ground_id)
+    wide.wide = True
+    assert np.array_equal(wide(code, q, len(o)).horizon, ref.horizon)
 
 
 def test_jit_lean_images_of_widths_not_a_multiple_of_4(berlin):

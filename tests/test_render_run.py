@@ -80,6 +80,30 @@ def test_dataset_contract(ref, aoi):
     assert not (Path(ref.root) / STATE_DIR).exists()
 
 
+def test_valid_share_by_rule(ref, aoi, tmp_path):
+    """render.json records the valid share and the share each rule rejects, consistent with poses.parquet."""
+    p, vs = ref.poses, ref.meta["valid_share"]
+    assert set(vs) == {"all", "test"} and ref.meta["rules"]["horizon_edge"] is True
+    s = vs["test"]
+    assert s["poses"] == len(p) and s["valid"] == int(p["valid"].sum())
+    assert s["valid_share"] == pytest.approx(p["valid"].mean(), abs=1e-4)
+    for rule in ("inside_building", "few_edges", "little_sky"):
+        assert s[rule] == pytest.approx(p["reason"].str.contains(rule).mean(), abs=1e-4), rule
+    assert 0 < s["inside_building"] < 1 and s["few_edges"] + s["little_sky"] > 0
+    assert s["valid_horizon_counted"] == s["valid_share"]
+    assert s["valid_horizon_not_counted"] <= s["valid_horizon_counted"]
+    assert p["horizon_edge"].any() and not p.loc[p["view"] < 0, "horizon_edge"].any()
+    main(aoi, tmp_path / "nohz", **OPTS, horizon_edge=False)
+    off = open_dataset(tmp_path / "nohz")
+    so = off.meta["valid_share"]["test"]
+    assert off.meta["rules"]["horizon_edge"] is False
+    assert so["valid_share"] == s["valid_horizon_not_counted"] and so["valid_horizon_counted"] == s["valid_share"]
+    rendered = off.poses[off.poses["view"] >= 0]
+    ok, _ = L.validity(rendered["edge_count"], rendered["sky_top_fraction"], horizon=rendered["horizon_edge"],
+                       horizon_edge=False)
+    assert (rendered["valid"].to_numpy() == ok).all()
+
+
 def test_rerun_skips_and_changed_settings_need_no_resume(ref, aoi, tmp_path):
     out = tmp_path / "ds"
     shutil.copytree(ref.root, out)
@@ -280,8 +304,10 @@ def test_cli_render_and_sheet(aoi, tmp_path, capsys):
     out = tmp_path / "cli"
     assert cli(["render", str(aoi), "-o", str(out), "--size", "48x36", "--limit", "40", "--split", "train",
                 "--quiet"]) == 0
-    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    cap = capsys.readouterr()
+    summary = json.loads(cap.out.strip().splitlines()[-1])
     assert summary["views"] == 40 and summary["variant"]
+    assert "valid share (train)" in cap.err and "few edges" in cap.err and "little sky" in cap.err
     png = tmp_path / "sheet.png"
     assert cli(["sheet", str(out), "-o", str(png), "--n", "6"]) == 0
     import matplotlib.image as mpimg
