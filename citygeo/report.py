@@ -207,7 +207,8 @@ def write_study(result: Any) -> None:
         lines.append(cfg.description.strip() + "\n")
     lines.append(f"Tasks {', '.join(cfg.tasks)}; inputs {', '.join(cfg.inputs)}; seeds {', '.join(map(str, cfg.seeds))}"
                  f"; network {arch}. Entries are shares of the valid views evaluated (higher is better); "
-                 "*constant baseline*: the mean training pose answered for every view.\n")
+                 "*constant baseline*: the mean training pose answered for every view. A and B are scored on the "
+                 "views the network was fitted on (the 10 % validation views apart: metrics.json by_role.val).\n")
     lines.append("## Table 1: geo-matching (A, B) and geo-interpolation (C)\n")
     lines.append(table1_markdown(entries, valid))
     lines.append("## ℓ2 errors (position in metres, orientation in degrees)\n")
@@ -286,7 +287,8 @@ def demo_markdown(res: Any, figs: dict[str, Path], timings: dict[str, Any], pres
                  "400x400 m (and 800x800 m) AOIs at steps 20 and 10 m, 160x120 images and a ResNet-50 "
                  "(`citygeo demo --preset paper` on a GPU). The angular grid is the paper's.")
     L += ["", "## Results (the paper's Table 1 columns)\n", table1_markdown(entries, block_valid_views(res.datasets)),
-          "Shares of the valid views (higher is better). B, A: geo-matching on the training views (1nn / 3nn: "
+          "Shares of the valid views (higher is better). B, A: geo-matching on the fitted training views (the "
+          "10 % validation views are reported apart, metrics.json by_role.val; 1nn / 3nn: "
           "the true grid pose is the nearest / among the 3 nearest to the prediction); C: geo-interpolation on "
           "the mid-point views (D: Manhattan distance between the grid cells of prediction and truth).\n",
           "### Do the paper's findings hold at this scale?\n"]

@@ -1,9 +1,12 @@
 """The evaluation stage: the paper's measures for one trained run (see :mod:`learn.metrics`).
 
 ``split="train"`` evaluates every valid training-grid view (tasks A and B: geo-matching, 1nn / 3nn;
-for B against the shuffled labels the network was trained on); ``split="test"`` the valid mid-point
-views (task C: geo-interpolation, D < 1 / D < 3). One run trained with true poses (``--task A`` or
-``C``) can be evaluated both ways: ``--split train`` gives its task-A figures, ``--split test`` its
+for B against the shuffled labels the network was trained on); the headline figures are those of the
+views the network was fitted on (role ``fit``: the paper's "images from the training set"), the 10 %
+validation views, never fitted, are reported apart in ``by_role.val`` (``headline_views`` says which set
+the headline is; ``all`` where the dataset is not the run's own, so no roles are known); ``split="test"``
+the valid mid-point views (task C: geo-interpolation, D < 1 / D < 3). One run trained with true poses
+(``--task A`` or ``C``) can be evaluated both ways: ``--split train`` gives its task-A figures, ``--split test`` its
 task-C figures. The default split is the run's own task's (A, B: train; C: test).
 
 Writes into the run folder:
@@ -12,8 +15,10 @@ Writes into the run folder:
     latest of each split. Keys: task, split, n, 1nn, 3nn, D<1_2d, D<3_2d, D<1_4d, D<3_4d, xy_err_mean_m,
     xy_err_median_m, yaw_err_mean_deg, yaw_err_median_deg, pitch_err_mean_deg, pitch_err_median_deg,
     inference_ms_per_image (the model alone, batches of ``batch_size``), images_per_s (reading included),
-    ``by_role`` (the same figures for the ``fit`` and ``val`` training views), ``baseline`` (the figures of
-    a constant prediction, the mean training label: what a network that learned nothing would answer).
+    ``by_role`` (the same figures for the ``fit`` and ``val`` training views, and ``all`` of them),
+    ``headline_views`` (``fit``, ``all`` or ``test``: the views the top-level figures are over), ``baseline``
+    (the figures of a constant prediction, the mean training label, over the same views: what a network that
+    learned nothing would answer).
     1nn / 3nn are null on mid-point views.
 ``predictions.parquet``  one row per evaluated view and split (a new evaluation of a split replaces that
     split's rows): view, pose, split, role, ix, iy, iyaw, ipitch (the view's grid cell), the true
@@ -147,7 +152,11 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
     matcher = NearestGridPose(grid, ref_units, train["pose"].to_numpy())
     outcomes = per_view(grid, true, pred, matcher if split == "train" else None, label_pose)
     task = (run_task if run_task == "B" else "A") if split == "train" else ("C" if run_task != "B" else "B")
-    metrics: dict[str, Any] = {"task": task, "split": split, **summarize(outcomes)}
+    # the headline: the fitted views (A, B); the validation views apart (by_role); mid-points: all (C)
+    head = (role == "fit") if split == "train" and (role == "fit").any() else np.ones(len(role), bool)
+    headline_views = "test" if split == "test" else ("fit" if split == "train" and (role == "fit").any() else "all")
+    metrics: dict[str, Any] = {"task": task, "split": split, "headline_views": headline_views,
+                               **summarize({k: v if v is None else v[head] for k, v in outcomes.items()})}
     metrics.update(inference_ms_per_image=1e3 * model_s / max(1, len(views)),
                    images_per_s=len(views) / wall if wall > 0 else None, inference_batch_size=batch_size,
                    device=str(dev), amp=str(amp).replace("torch.", "") if amp else "off",
@@ -157,8 +166,10 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
     if split == "train":
         metrics["by_role"] = {r: summarize({k: v[role == r] for k, v in outcomes.items()})
                               for r in ("fit", "val") if (role == r).any()}
-    metrics["baseline"] = _baseline(codec, grid, run_views, by_pose, true, matcher if split == "train" else None,
-                                    label_pose)
+        metrics["by_role"]["all"] = summarize(outcomes)
+    metrics["baseline"] = _baseline(codec, grid, run_views, by_pose, {k: v[head] for k, v in true.items()},
+                                    matcher if split == "train" else None,
+                                    None if label_pose is None else label_pose[head])
 
     rows = pd.DataFrame({"view": views["view"].to_numpy(), "pose": views["pose"].to_numpy(), "split": split,
                          "role": role, **{k: views[k].to_numpy() for k in ("ix", "iy", "iyaw", "ipitch")},

@@ -108,7 +108,11 @@ def test_eval_task_a_and_c_of_one_run(run_a):
     m = evaluate.main(run_a.run_dir)
     assert set(METRIC_KEYS) <= set(m)
     assert m["task"] == "A" and m["split"] == "train" and m["1nn"] is not None
-    assert set(m["by_role"]) == {"fit", "val"} and m["by_role"]["fit"]["n"] + m["by_role"]["val"]["n"] == m["n"]
+    # the headline is over the fitted views; the validation views apart (by_role), and all of them too
+    br = m["by_role"]
+    assert set(br) == {"fit", "val", "all"} and br["fit"]["n"] + br["val"]["n"] == br["all"]["n"]
+    assert m["headline_views"] == "fit" and m["n"] == br["fit"]["n"] and m["1nn"] == br["fit"]["1nn"]
+    assert m["3nn"] == br["fit"]["3nn"] and m["baseline"]["n"] == m["n"]
     assert m["baseline"]["1nn"] < 0.05
     c = evaluate.main(run_a.run_dir, split="test")
     assert c["task"] == "C" and c["split"] == "test" and c["1nn"] is None and c["D<1_2d"] is not None
@@ -117,11 +121,14 @@ def test_eval_task_a_and_c_of_one_run(run_a):
     assert (d / "metrics_train.json").is_file() and (d / "metrics_test.json").is_file()
     pred = pd.read_parquet(d / "predictions.parquet")
     assert set(PRED_COLS) <= set(pred.columns)
-    assert pred["split"].value_counts().to_dict() == {"train": m["n"], "test": c["n"]}
+    assert pred["split"].value_counts().to_dict() == {"train": br["all"]["n"], "test": c["n"]}
+    assert c["headline_views"] == "test" and "by_role" not in c
     # the true columns are the views' poses, predictions are in the model CRS, yaw in [0, 360)
     tr = pred[pred["split"] == "train"]
     assert tr["x"].min() >= 1000 and tr["pred_yaw_deg"].between(0, 360).all()
-    assert float(tr["nn1"].mean()) == pytest.approx(m["1nn"])
+    assert float(tr.loc[tr["role"] == "fit", "nn1"].mean()) == pytest.approx(m["1nn"])
+    assert float(tr.loc[tr["role"] == "val", "nn1"].mean()) == pytest.approx(br["val"]["1nn"])
+    assert float(tr["nn1"].mean()) == pytest.approx(br["all"]["1nn"])
     evaluate.main(d, split="test")  # re-evaluating a split replaces its rows
     assert len(pd.read_parquet(d / "predictions.parquet")) == len(pred)
 

@@ -134,3 +134,31 @@ def test_table1_averages_the_aois_of_a_group():
     assert e["C 2D D<1"] == pytest.approx(0.6) and e["baseline C 2D D<1"] == pytest.approx(0.02)
     md = report.table1_markdown([e])
     assert "| Berlin (2 AOIs) | Edges | 0.30 | 0.95 | 0.95 | 0.60 |" in md
+
+
+def test_paper_table1_has_three_aois_per_block():
+    """The paper averages three AOIs in every block, the 800x800 m one included; they do not overlap and lie in
+    the nine tiles the header names."""
+    import tomllib
+    from pathlib import Path
+
+    import shapely
+
+    path = Path(__file__).resolve().parents[1] / "configs" / "paper_table1.toml"
+    text = path.read_text()
+    cfg = study.parse_config(tomllib.loads(text), path.parent, check_files=False)
+    by_size: dict = {}
+    for a in cfg.aois:
+        by_size.setdefault(tuple(a.size), []).append(a)
+    assert sorted(by_size) == [(400.0, 400.0), (800.0, 800.0)]
+    big = by_size[(800.0, 800.0)]
+    assert len(big) == 3 and len(by_size[(400.0, 400.0)]) == 3 and len({a.group for a in big}) == 1 and big[0].group
+    boxes = [shapely.box(a.center_xy[0] - 400, a.center_xy[1] - 400, a.center_xy[0] + 400, a.center_xy[1] + 400)
+             for a in big]
+    assert all(boxes[i].intersection(boxes[j]).area == 0 for i in range(3) for j in range(i + 1, 3))
+    assert all(shapely.box(390000, 5817000, 393000, 5820000).contains(b) for b in boxes)
+    grids = {}
+    for a, g in cfg.datasets():
+        grids.setdefault(a.name, set()).add(g.name)
+    assert all(grids[a.name] == {"s20"} for a in big)  # the paper's 800 m block: step 20 only
+    assert "three 800x800 m AOIs" in text and "one AOI" not in text
