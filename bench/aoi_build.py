@@ -17,8 +17,11 @@ from pathlib import Path
 import numpy as np
 import shapely
 
+from citygeo.settings import BERLIN_SAMPLE
+
 ROOT = Path(__file__).resolve().parents[1]
-SAMPLE = ROOT / "citygeo" / "samples" / "berlin_lod2_3910_5817.gml.gz"
+
+SAMPLE = BERLIN_SAMPLE
 
 
 def main() -> None:
@@ -28,7 +31,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from citygeo.aoi import _inside_buildings, build_aoi
-    from citygeo.sources import load_city
+    from citygeo.load import load_city
 
     t0 = time.perf_counter()
     city = load_city(SAMPLE)

@@ -7,13 +7,13 @@ import json
 
 import pytest
 import torch
-from datasets import make_dataset  # tests/datasets.py
+from helpers.datasets import make_dataset
 
-from citygeo import cli as citygeo_cli
-from citygeo.study import train_preset
-from learn import presets
+from learn import training_presets as presets
 from learn.cli import add_train_arguments, run_train, train_config
 from learn.models import build_model, count_parameters
+from pipeline.cli import main as citygeo_cli
+from pipeline.study import train_preset
 
 
 def parse(*argv: str) -> dict:
@@ -54,26 +54,31 @@ def test_explicit_flags_always_win(no_cuda):
     paper = parse("--preset", "paper", "--arch", "resnet50", "--epochs", "3")
     assert paper["arch"] == "resnet50" and paper["epochs"] == 3 and paper["batch_size"] == 64
     assert parse("--preset", "cpu-small")["input"] == "edges"  # a preset never picks the input type
+    exp = parse("--preset", "cpu-experiments")  # nor the task, the device or the progress display
+    assert exp["task"] == "A" and exp["device"] == "auto" and exp["epochs"] == 12
+    assert parse("--preset", "cpu-experiments", "--task", "c")["task"] == "C"
+    # a key only other presets hold gets the built-in default
+    assert parse("--preset", "paper")["optimizer"] == "adamw" and parse("--preset", "cpu-demo")["image_size"] is None
 
 
 def test_unknown_preset_is_a_clear_error(capsys):
     with pytest.raises(SystemExit) as exc:
-        citygeo_cli.main(["train", "DS", "-o", "RUN", "--preset", "nope"])
+        citygeo_cli(["train", "DS", "-o", "RUN", "--preset", "nope"])
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "--preset" in err and "Traceback" not in err
 
 
 def test_paper_preset_is_the_papers_network():
-    assert presets.PAPER["arch"] == train_preset("paper")["arch"] == train_preset("gpu")["arch"] == "resnet50-c4"
-    assert abs(count_parameters(build_model(presets.PAPER["arch"], 3)) - 8.5e6) <= 0.1e6
+    assert presets.GPU_TRAIN["arch"] == train_preset("paper")["arch"] == train_preset("gpu")["arch"] == "resnet50-c4"
+    assert abs(count_parameters(build_model(presets.GPU_TRAIN["arch"], 3)) - 8.5e6) <= 0.1e6
 
 
 def test_config_json_records_the_preset(tmp_path, no_cuda):
     ds = make_dataset(tmp_path / "ds", chunk_views=64)
     p = add_train_arguments(argparse.ArgumentParser())
     args = p.parse_args([str(ds), "-o", str(tmp_path / "run"), "--preset", "cpu-small", "--epochs", "1",
-                         "--no-progress", "--monitor-views", "16", "--threads", "1"])
+                         "-q", "--monitor-views", "16", "--threads", "1"])
     assert run_train(args) == 0
     conf = json.loads((tmp_path / "run" / "config.json").read_text())
     assert conf["preset"] == "cpu-small" and conf["epochs"] == 1 and conf["lr"] == presets.CPU_SMALL["lr"]

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from bundles import ROOT, berlin_bundle, make_bundle, poses_frame, street_mesh
+from helpers.bundles import ROOT, berlin_bundle, make_bundle, poses_frame, street_mesh
 
-from citygeo.cli import main as cli
 from citygeo.errors import CityGeoError
+from pipeline.cli import main as cli
 from render import lean as L
 from render.run import STATE_DIR, main
 from render.store import CHANNELS, ChunkWriter, create_arrays, open_dataset
@@ -307,7 +307,8 @@ def test_cli_render_and_sheet(aoi, tmp_path, capsys):
     cap = capsys.readouterr()
     summary = json.loads(cap.out.strip().splitlines()[-1])
     assert summary["views"] == 40 and summary["variant"]
-    assert "valid share (train)" in cap.err and "few edges" in cap.err and "little sky" in cap.err
+    vs = summary["valid_share"]["train"]  # the valid share by rule, in the summary line
+    assert vs["poses"] == 40 and {"inside_building", "few_edges", "little_sky", "valid_share"} <= set(vs)
     png = tmp_path / "sheet.png"
     assert cli(["sheet", str(out), "-o", str(png), "--n", "6"]) == 0
     import matplotlib.image as mpimg
