@@ -32,7 +32,7 @@ from learn.labels import ORIENTATIONS
 from learn.optim import LOSSES, OPTIMIZERS, SCHEDULES
 from learn.runs import SELECTIONS, TASKS
 from learn.train import TrainConfig
-from learn.training_presets import NOT_FROM_PRESET, TRAINING_PRESETS
+from learn.training_presets import NO_PRESET, NOT_FROM_PRESET, TRAINING_PRESETS
 
 INPUT_HELP = f"lean image type(s): {', '.join(INPUTS)}"
 DEFAULTS: dict[str, Any] = {f.name: f.default for f in fields(TrainConfig) if f.default is not MISSING}
@@ -49,9 +49,9 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                    help="A: true poses, keep the last epoch (geo-matching); B: poses shuffled among the views "
                         "(the control); C: true poses, keep the best epoch on validation (geo-interpolation)")
     p.add_argument("--input", default=d["input"], help=INPUT_HELP)
-    p.add_argument("--preset", choices=sorted(TRAINING_PRESETS), default=None,
+    p.add_argument("--preset", choices=[*sorted(TRAINING_PRESETS), NO_PRESET], default=None,
                    help="training settings to start from; the flags given override it (default: cpu-demo on a "
-                        "CPU, paper on CUDA; see learn/training_presets.py)")
+                        "CPU, paper on CUDA; none: the built-in defaults; see learn/training_presets.py)")
     p.add_argument("--arch", default=d["arch"],
                    help="resnet18, resnet34, resnet50, resnet50-c4 (ResNet-50 through conv4_x, 8.5 M parameters: "
                         "the paper's size), optionally with a width multiplier (resnet18-w0.25); default: the "

@@ -105,6 +105,8 @@ def training_preset(name: str) -> dict[str, Any]:
     return dict(TRAINING_PRESETS[name])
 
 
+NO_PRESET = "none"
+"""``citygeo train --preset none``: no preset, the built-in defaults of :class:`learn.train.TrainConfig`."""
 CPU_DEFAULT = "cpu-demo"
 CUDA_DEFAULT = "paper"
 NOT_FROM_PRESET = ("input", "task", "device", "progress")
@@ -129,7 +131,7 @@ def apply(name: str | None, device: str | None, given: dict[str, Any]) -> dict[s
     that is not None (the CLI's preset-held flags default to None, so a flag given on the command line always
     wins, even where it equals a built-in default). The result holds ``preset``."""
     name = name or default_for(device)
-    base = {k: v for k, v in training_preset(name).items() if k not in NOT_FROM_PRESET}
+    base = {} if name == NO_PRESET else {k: v for k, v in training_preset(name).items() if k not in NOT_FROM_PRESET}
     out = {**base, **{k: v for k, v in given.items() if v is not None or k not in base}}
     out["preset"] = name
     return out
