@@ -28,7 +28,8 @@ Rotterdam CityJSON, (90963, 435651) (1,630: 1,467 fit)  0.813  0.954  0.421     
 Rotterdam's subset has 16 buildings in one block: 91 % of its AOI's poses are invalid, so an epoch is 45
 steps (Berlin's 407). There the 20 epochs fall short of 0.9 whatever the batch (8, 16: 0.78, 0.77 on the
 per-epoch monitor), peak rate (1e-2, 2e-2: 0.85, 0.81), orientation weight (5: 0.80) or weight decay (0:
-0.81); more epochs do (ROT_E60).
+0.81); more epochs do: ``--epochs 60`` (cpu-demo otherwise) reaches A 1nn 0.999, 3nn 1.000, C 2D
+D<1 0.485, D<3 0.900 there.
 
 ``CPU_SMALL`` was tuned on the embedded Berlin sample (Kreuzberg tile): a 30 x 30 m AOI centred on
 (391490, 5817850) EPSG:25833, AOI preset ``demo`` (step 10 m, yaw every 5 degrees) with pitch 0, 3, 6,
