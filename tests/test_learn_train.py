@@ -211,8 +211,13 @@ def test_train_options_are_the_config_fields():
     dests = {a.dest for a in parser._actions}
     missing = {f.name for f in fields(TrainConfig)} - dests - {"progress"}  # progress is -q/--quiet
     assert not missing, missing
-    defaults = TrainConfig.from_dict(train_config(parser.parse_args(["ds", "-o", "run"])))
-    assert defaults == TrainConfig(dataset="ds", run_dir="run")
+    defaults = TrainConfig.from_dict(train_config(parser.parse_args(["ds", "-o", "run", "--preset", "none"])))
+    assert defaults == TrainConfig(dataset="ds", run_dir="run", preset="none")
+    from learn import training_presets
+
+    auto = train_config(parser.parse_args(["ds", "-o", "run"]))  # no --preset: the device's (issue 14)
+    name = training_presets.default_for("auto")
+    assert auto["preset"] == name and auto["lr"] == training_presets.training_preset(name)["lr"]
     old = train_config(parser.parse_args(["ds", "--run-dir", "run", "--no-progress"]))
     assert old["run_dir"] == "run" and old["progress"] is False
     assert train_config(parser.parse_args(["ds", "-o", "run", "-q"]))["progress"] is False
