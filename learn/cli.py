@@ -28,46 +28,58 @@ from citygeo.cliargs import (
 )
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument
-from learn import ddp, evaluate, train
+from learn import ddp, evaluate, train, training_presets
 from learn.data import INPUTS
 from learn.labels import ORIENTATIONS
 from learn.optim import LOSSES, OPTIMIZERS, SCHEDULES
 from learn.runs import SELECTIONS, TASKS
 from learn.train import TrainConfig
+from learn.training_presets import NO_PRESET, NOT_FROM_PRESET, TRAINING_PRESETS
 
 INPUT_HELP = f"lean image type(s): {', '.join(INPUTS)}"
 DEFAULTS: dict[str, Any] = {f.name: f.default for f in fields(TrainConfig) if f.default is not MISSING}
+PRESET_KEYS = tuple(sorted({k for p in TRAINING_PRESETS.values() for k in p} - set(NOT_FROM_PRESET)))
+"""The settings some preset holds: their flags default to None, so one given on the command line always wins
+over the preset (even where it equals a built-in default); :func:`learn.training_presets.apply` merges."""
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    p, d = parser, DEFAULTS
+    p, d = parser, {**DEFAULTS, **{k: None for k in PRESET_KEYS}}  # None: the preset's value
     p.add_argument("dataset", type=Path, help="dataset folder written by `citygeo render`")
     add_output_argument(p, "run folder to write", aliases=("--run-dir",), dest="run_dir")
     p.add_argument("--task", choices=(*TASKS, *(t.lower() for t in TASKS)), default=d["task"],
                    help="A: true poses, keep the last epoch (geo-matching); B: poses shuffled among the views "
                         "(the control); C: true poses, keep the best epoch on validation (geo-interpolation)")
     p.add_argument("--input", default=d["input"], help=INPUT_HELP)
+    p.add_argument("--preset", choices=[*sorted(TRAINING_PRESETS), NO_PRESET], default=None,
+                   help="training settings to start from; the flags given override it (default: cpu-demo on a "
+                        "CPU, paper on CUDA; none: the built-in defaults; see learn/training_presets.py)")
     p.add_argument("--arch", default=d["arch"],
-                   help="resnet18, resnet34, resnet50, optionally with a width multiplier (resnet18-w0.25); "
-                        "default resnet50 on CUDA, resnet18-w0.25 on the CPU")
-    p.add_argument("--epochs", type=arg_int(1), default=d["epochs"], help="training epochs")
-    p.add_argument("--batch-size", type=arg_int(2), default=d["batch_size"], help="global batch size")
-    p.add_argument("--lr", type=arg_positive, default=d["lr"], help="peak learning rate")
+                   help="resnet18, resnet34, resnet50, resnet50-c4 (ResNet-50 through conv4_x, 8.5 M parameters: "
+                        "the paper's size), optionally with a width multiplier (resnet18-w0.25); default: the "
+                        "preset's (resnet50-c4 for paper, resnet18-w0.25 for the CPU presets)")
+    p.add_argument("--epochs", type=arg_int(1), default=d["epochs"], help="training epochs (default: the preset's)")
+    p.add_argument("--batch-size", type=arg_int(2), default=d["batch_size"],
+                   help="global batch size (default: the preset's)")
+    p.add_argument("--lr", type=arg_positive, default=d["lr"], help="peak learning rate (default: the preset's)")
     p.add_argument("--weight-decay", type=arg_non_negative, default=d["weight_decay"],
                    help="weight decay (not on biases, norms)")
-    p.add_argument("--optimizer", choices=OPTIMIZERS, default=d["optimizer"], help="optimizer")
-    p.add_argument("--schedule", choices=SCHEDULES, default=d["schedule"], help="learning-rate schedule")
+    p.add_argument("--optimizer", choices=OPTIMIZERS, default=d["optimizer"],
+                   help="optimizer (default: the preset's, else adamw)")
+    p.add_argument("--schedule", choices=SCHEDULES, default=d["schedule"],
+                   help="learning-rate schedule (default: the preset's)")
     p.add_argument("--warmup", type=arg_range(0, 1, hi_open=True), default=d["warmup"],
                    help="share of the steps spent warming up")
     p.add_argument("--loss", choices=LOSSES, default=d["loss"],
                    help="l2: |Δposition| + |Δorientation| (the paper); mse: squared errors")
     p.add_argument("--orientation-weight", type=arg_positive, default=d["orientation_weight"],
-                   help="weight of the orientation loss (1: the paper's unweighted sum)")
+                   help="weight of the orientation loss (1: the paper's unweighted sum; default: the preset's)")
     p.add_argument("--orientation", choices=ORIENTATIONS, default=d["orientation"],
                    help="quaternion: the paper's w>=0 quaternion (jumps at yaw 180); circle: continuous "
-                        "(cos, sin) of yaw and pitch")
+                        "(cos, sin) of yaw and pitch (default: the preset's)")
     p.add_argument("--image-size", default=d["image_size"], metavar="WxH",
-                   help="train at a reduced size in pixels, e.g. 80x60 from 160x120 (default: the stored size)")
+                   help="train at a reduced size in pixels, e.g. 80x60 from 160x120 (default: the preset's, else "
+                        "the stored size)")
     p.add_argument("--val-fraction", type=arg_range(0, 1, hi_open=True), default=d["val_fraction"],
                    help="share of views for validation")
     p.add_argument("--seed", type=arg_int(0), default=d["seed"],
@@ -116,6 +128,10 @@ def train_config(args: argparse.Namespace) -> dict[str, Any]:
             cfg[key] = str(cfg[key])
     cfg["progress"] = show_progress(args)
     cfg["task"] = str(cfg.get("task", "A")).upper()
+    cfg = training_presets.apply(cfg.get("preset"), cfg.get("device"), cfg)
+    for key in PRESET_KEYS:  # held by other presets, not this one: the built-in default
+        if cfg.get(key) is None:
+            cfg[key] = DEFAULTS.get(key)
     return cfg
 
 

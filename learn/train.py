@@ -65,7 +65,7 @@ from render.verify import valid_views, verify_chunks
 logger = logging.getLogger("citygeo")
 
 CPU_ARCH = "resnet18-w0.25"
-GPU_ARCH = "resnet50"
+GPU_ARCH = "resnet50-c4"  # the paper's 8.5 M parameters (learn.models)
 
 
 @dataclass
@@ -76,7 +76,7 @@ class TrainConfig:
     run_dir: str
     task: str = "A"
     input: str = "edges"
-    arch: str | None = None  # None: resnet50 on CUDA, resnet18-w0.25 on the CPU
+    arch: str | None = None  # None: resnet50-c4 on CUDA, resnet18-w0.25 on the CPU
     epochs: int = 20
     batch_size: int = 64
     lr: float = 2e-3  # peak learning rate
@@ -106,6 +106,7 @@ class TrainConfig:
     progress: bool = True
     stop_after: int | None = None  # end after this many epochs of this call (time boxes, tests); resumable
     augment: str | None = None  # e.g. "edge-drop=0.2,edge-add=0.01,occluders=1" (learn.augment)
+    preset: str | None = None  # the learn.training_presets entry the settings started from (recorded; CLI runs)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:

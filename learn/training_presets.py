@@ -2,8 +2,34 @@
 ``cpu-demo``); a study config's ``train.preset`` and ``citygeo train --preset`` name one of them
 (``train.main({**CPU_SMALL, "dataset": ..., ...})``).
 
-``CPU_TRAIN`` is the demo's CPU setting (measured with it: see the demo's report); ``GPU_TRAIN`` is the
-paper's network for a GPU.
+``citygeo train`` starts from a preset and applies the flags given on the command line over it (a flag
+always wins, whatever its value: :func:`apply`). Without ``--preset`` the choice is device-aware:
+``cpu-demo`` (:data:`CPU_DEFAULT`) on a CPU, ``paper`` (:data:`CUDA_DEFAULT`) on CUDA. A preset never
+chooses the input type, the task or the device there (:data:`NOT_FROM_PRESET`). config.json records the
+preset.
+
+``CPU_TRAIN`` is the demo's CPU setting (measured with it: see the demo's report); ``GPU_TRAIN`` (``gpu``,
+``paper``) is the paper's setting as far as it states one: ResNet-50 through conv4_x (``resnet50-c4``,
+8.55 M parameters, the paper's "around 8.5 million"), the unweighted l2 loss on the w >= 0 quaternion,
+160x120 (the store's size), 40 epochs; the optimizer and schedule are this project's (the paper names none).
+
+``cpu-demo`` as the CPU default of ``citygeo train DS -o RUN --task A --input edges+faces --arch
+resnet18-w0.25 --epochs 20``, measured on 60 x 60 m AOIs at step 10, yaw 5, pitch 0-15 step 3, 80x60
+(shared 2-core machine; A over the fitted views, C over all mid-points, last epoch):
+
+=====================================================  =====  =====  ==========  =========  ==========
+AOI (valid training views)                             A 1nn  A 3nn  C D<1 (2D)  C D<3 2D   constant
+                                                                                             C D<1 / D<3
+=====================================================  =====  =====  ==========  =========  ==========
+Berlin sample, (391490, 5817850) (14,481: 13,033 fit)  0.987  0.998  0.668       0.973      0.032 / 0.389
+Rotterdam CityJSON, (90963, 435651) (1,630: 1,467 fit)  0.813  0.954  0.421       0.867      0.000 / 0.419
+=====================================================  =====  =====  ==========  =========  ==========
+
+Rotterdam's subset has 16 buildings in one block: 91 % of its AOI's poses are invalid, so an epoch is 45
+steps (Berlin's 407). There the 20 epochs fall short of 0.9 whatever the batch (8, 16: 0.78, 0.77 on the
+per-epoch monitor), peak rate (1e-2, 2e-2: 0.85, 0.81), orientation weight (5: 0.80) or weight decay (0:
+0.81); more epochs do: ``--epochs 60`` (cpu-demo otherwise) reaches A 1nn 0.999, 3nn 1.000, C 2D
+D<1 0.485, D<3 0.900 there.
 
 ``CPU_SMALL`` was tuned on the embedded Berlin sample (Kreuzberg tile): a 30 x 30 m AOI centred on
 (391490, 5817850) EPSG:25833, AOI preset ``demo`` (step 10 m, yaw every 5 degrees) with pitch 0, 3, 6,
@@ -50,7 +76,7 @@ from citygeo.errors import CityGeoError
 CPU_TRAIN: dict[str, Any] = {"arch": "resnet18-w0.25", "orientation": "circle", "orientation_weight": 3.0,
                              "batch_size": 32, "lr": 3e-3, "schedule": "onecycle", "epochs": 16,
                              "image_size": "80x60"}
-GPU_TRAIN: dict[str, Any] = {"arch": "resnet50", "orientation": "quaternion", "orientation_weight": 1.0,
+GPU_TRAIN: dict[str, Any] = {"arch": "resnet50-c4", "orientation": "quaternion", "orientation_weight": 1.0,
                              "batch_size": 64, "lr": 2e-3, "schedule": "onecycle", "epochs": 40,
                              "image_size": None}
 
@@ -78,3 +104,35 @@ def training_preset(name: str) -> dict[str, Any]:
     if name not in TRAINING_PRESETS:
         raise CityGeoError(f"unknown training preset {name!r}; use {', '.join(TRAINING_PRESETS)}")
     return dict(TRAINING_PRESETS[name])
+
+
+NO_PRESET = "none"
+"""``citygeo train --preset none``: no preset, the built-in defaults of :class:`learn.train.TrainConfig`."""
+CPU_DEFAULT = "cpu-demo"
+CUDA_DEFAULT = "paper"
+NOT_FROM_PRESET = ("input", "task", "device", "progress")
+"""Keys a preset may hold for ``train.main`` callers that ``citygeo train`` never takes from it."""
+
+
+def default_for(device: str | None) -> str:
+    """The preset used when none is named: :data:`CUDA_DEFAULT` where training runs on CUDA (``cuda``,
+    ``cuda:N``, or ``auto`` with a GPU present), else :data:`CPU_DEFAULT`."""
+    d = (device or "auto").strip().lower()
+    if d == "auto":
+        import torch
+
+        cuda = torch.cuda.is_available()
+    else:
+        cuda = d.startswith("cuda")
+    return CUDA_DEFAULT if cuda else CPU_DEFAULT
+
+
+def apply(name: str | None, device: str | None, given: dict[str, Any]) -> dict[str, Any]:
+    """Training settings: the preset ``name`` (or the device's default), overridden by every ``given`` value
+    that is not None (the CLI's preset-held flags default to None, so a flag given on the command line always
+    wins, even where it equals a built-in default). The result holds ``preset``."""
+    name = name or default_for(device)
+    base = {} if name == NO_PRESET else {k: v for k, v in training_preset(name).items() if k not in NOT_FROM_PRESET}
+    out = {**base, **{k: v for k, v in given.items() if v is not None or k not in base}}
+    out["preset"] = name
+    return out

@@ -50,6 +50,9 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
                         help="horizontal field of view in degrees (default: the preset's, 60)")
     parser.add_argument("--depth-far", type=arg_positive, default=500.0, metavar="M",
                         help="depth normalization range in metres; sky and beyond = far (default 500)")
+    parser.add_argument("--horizon-edge", action=argparse.BooleanOptionalAction, default=True,
+                        help="count the horizon (ground/sky boundary) as one of the 8 edges a valid view needs "
+                             "(default); --no-horizon-edge leaves it out (the paper's model has no ground)")
     parser.add_argument("--batch", type=arg_int(1), default=None, metavar="N",
                         help="views per launch (default: one store chunk, 256 views at 160x120)")
     parser.add_argument("--split", choices=("train", "test", "all"), default="all",
@@ -86,8 +89,9 @@ def run_render(args: argparse.Namespace) -> int:
         return _run_distributed(args)
     meta = render_aoi(args.aoi_dir[0], args.output, variant=args.variant,
                       size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov,
-                depth_far=args.depth_far, batch=args.batch, split=args.split, limit=args.limit,
-                shard=parse_shard(args.shard), resume=args.resume, progress=show_progress(args), poses=poses)
+                      depth_far=args.depth_far, batch=args.batch, split=args.split, limit=args.limit,
+                      shard=parse_shard(args.shard), resume=args.resume, progress=show_progress(args), poses=poses,
+                      horizon_edge=args.horizon_edge)
     _summary(meta, args.output)
     return 0
 
@@ -97,6 +101,9 @@ def _is_tiles(path: Path) -> bool:
 
 
 def _run_distributed(args: argparse.Namespace) -> int:
+    if not args.horizon_edge:
+        raise CityGeoError("--no-horizon-edge is not supported with --dask, --scheduler or a tiles folder; "
+                           "render the AOI in this process")
     if args.shard:
         raise CityGeoError("--shard K/N renders one part by hand; with --dask, --scheduler or a tiles folder "
                            "use --shards N (parts per tile) instead")
@@ -143,8 +150,14 @@ def run_sheet(args: argparse.Namespace) -> int:
 
 
 def _summary(meta: dict, out: Path) -> None:
-    keys = ("variant", "views", "valid_views", "invalid", "seconds", "views_per_s", "peak_memory_mb")
+    keys = ("variant", "views", "valid_views", "invalid", "valid_share", "seconds", "views_per_s",
+            "peak_memory_mb")
     print(json.dumps({"dataset": str(out), **{k: meta.get(k) for k in keys}}))
+    if meta.get("valid_share"):
+        from render.run import share_line
+
+        split = "train" if "train" in meta["valid_share"] else "all"
+        logger.info(f"render: {share_line(meta['valid_share'], split)}")
 
 
 def add_corrupt_arguments(p: argparse.ArgumentParser) -> None:

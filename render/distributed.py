@@ -550,6 +550,7 @@ def mosaic(index: dict[str, Any], names: list[str], datasets: list[Path], out: P
             "aoi_dir": str(Path(index["root"]).resolve()), "aoi": aoi,
             "views": total, "poses": int(len(table)), "valid_views": int(table["valid"].sum()),
             "invalid": invalid, "seconds": round(seconds, 3), "views_per_s": _rate(total, seconds),
+            "valid_share": _valid_shares(table, first),
             "total_seconds": round(float(sum(m.get("total_seconds") or 0 for m in metas)), 3),
             "peak_memory_mb": max(m.get("peak_memory_mb") or 0 for m in metas),
             "scene": {k: int(sum(m["scene"][k] for m in metas)) for k in first.get("scene", {})},
@@ -583,3 +584,10 @@ def _mosaic_aoi(first: dict[str, Any], index: dict[str, Any], tiles: list[dict[s
                tiles={"index": str(Path(index["root"]).resolve()), "tile": index["tile"], "nx": index["nx"],
                       "ny": index["ny"], "names": [t["tile"]["name"] for t in tiles if "tile" in t]})
     return aoi
+
+
+def _valid_shares(table: object, first: dict) -> dict:
+    from render.run import valid_shares
+
+    rules = first.get("rules", {})
+    return valid_shares(table, int(rules.get("min_edges", 8)), float(rules.get("min_sky_top_fraction", 0.5)))
