@@ -64,9 +64,7 @@ def test_explicit_flags_always_win(no_cuda):
 
 
 def test_unknown_preset_is_a_clear_error(capsys):
-    with pytest.raises(SystemExit) as exc:
-        citygeo_cli(["train", "DS", "-o", "RUN", "--preset", "nope"])
-    assert exc.value.code == 2
+    assert citygeo_cli(["train", "DS", "-o", "RUN", "--preset", "nope"]) == 2  # argparse's error: one line
     err = capsys.readouterr().err
     assert "--preset" in err and "Traceback" not in err
 
