@@ -599,7 +599,7 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(views), desc="locate", unit="query", leave=False)
+        bar = tqdm(total=len(views), desc="locate", unit="query", leave=False, disable=None)
     for i in range(len(views)):
         seeds_i = np.concatenate([prior[i:i + 1], retrieved[i]], axis=0)
         if loc.refine == "local":

@@ -161,7 +161,8 @@ def localization_markdown(doc: dict[str, Any], figure: str | None = None) -> str
     """The section's text: one table per query set, the methods as rows."""
     o = doc["options"]
     parts = [f"{o['n']} random off-grid poses over the AOI's free space (outside the footprints, yaw uniform, "
-             "pitch over the grid's range), rendered as queries; the network trained with true poses; refinement "
+             "pitch over the grid's range), rendered; the valid views among them (the grid's rules: n below) are "
+             "the queries. The network is the one trained with true poses; refinement "
              "renders hypotheses around the seeds and keeps the best by edge F-score within 1 px plus faces IoU "
              f"({o['seeds']} retrieval seeds for the last row). ms/query: the network's and retrieval's share of "
              "the set plus the query's own search, on this machine."]
