@@ -42,6 +42,7 @@ bench: $(STAMP)
 	$(VENV)/bin/python bench/train_throughput.py
 	$(VENV)/bin/python bench/retrieval.py
 	$(VENV)/bin/python bench/scale_out.py
+	$(VENV)/bin/python bench/locate.py
 
 clean:
 	rm -rf $(DEMO_DIR) .pytest_cache .ruff_cache .venv-latest
