@@ -76,7 +76,7 @@ def test_dry_run_fails_on_a_typo(tmp_path, capsys):
     path.write_text(BASE.replace("epochs = 2", "epochz = 12"))
     assert cli(["study", str(path), "-o", str(tmp_path / "out"), "--dry-run"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("citygeo: error: unknown key 'epochz' in [train]")
+    assert len(err) == 1 and err[0].startswith(f"citygeo: error: {path}: unknown key 'epochz' in [train]")
     assert not (tmp_path / "out").exists()
 
 
