@@ -373,7 +373,7 @@ class Localizer(Refiner):
         p = self.codec.decode(np.concatenate(out) if out else np.zeros((0, 6), np.float32))
         return np.stack([p["x"], p["y"], p["yaw_deg"], p["pitch_deg"]], axis=1)
 
-    def _database(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def database(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Thumbnail descriptors, their mean and the poses (x, y, yaw, pitch) of the run's training views."""
         if self._db is None:
             from learn import data as D
@@ -399,7 +399,7 @@ class Localizer(Refiner):
 
         if k <= 0 or len(images) == 0:
             return np.zeros((len(images), 0, 4))
-        db, mean, poses = self._database()
+        db, mean, poses = self.database()
         q = normalize(Describer("thumb", self.channels)(images), mean)
         _, rows = search(q, db, min(len(db), 8 * k))
         out = np.full((len(images), k, 4), np.nan)
@@ -585,7 +585,7 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
     db_s = 0.0
     if loc.refine == "local" and loc.config.seeds > 0:
         t = time.perf_counter()
-        loc._database()  # the retrieval index: built once, not a per-query cost
+        loc.database()  # the retrieval index: built once, not a per-query cost
         db_s = time.perf_counter() - t
     t1 = time.perf_counter()
     prior = loc.predict(images)

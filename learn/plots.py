@@ -77,7 +77,8 @@ def learning_curves(history: list[dict[str, Any]], out: Path, title: str = "") -
     for ax in (a1, a2):
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     a2.set_ylabel("share of views")
-    a2.legend(fontsize=7, loc="best", framealpha=0.8)
+    if a2.get_legend_handles_labels()[0]:  # no monitored shares (monitor_views 0): no empty legend
+        a2.legend(fontsize=7, loc="best", framealpha=0.8)
     a2.grid(alpha=0.3)
     plain_log_ticks(a1.yaxis)  # 0.2, 0.5, 1 rather than 2x10^-1 ...
     fig.suptitle(title, fontsize=10)

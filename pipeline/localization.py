@@ -106,7 +106,7 @@ def _retrieval_only(loc: Localizer, queries_dir: Path) -> dict[str, Any]:
     views = q["view"].to_numpy()
     factor = D.reduction_factor(D.store_size(ds), (loc.image_hw[1], loc.image_hw[0]))
     images = D.LeanViews(ds, views, None, loc.channels, factor).images(np.arange(len(views)))
-    loc._database()  # the index is built once, not a per-query cost
+    loc.database()  # the index is built once, not a per-query cost
     t = time.perf_counter()
     top = loc.retrieve(images, 1)[:, 0]
     ms = np.full(len(views), 1e3 * (time.perf_counter() - t) / max(len(views), 1))
