@@ -28,6 +28,8 @@ EXPORTS: dict[str, tuple[str, str]] = {
     "load_city": ("citygeo.load", "load_city"),
     "file_info": ("citygeo.info", "file_info"),
     "build_aoi": ("citygeo.aoi", "build_aoi"),
+    "free_space_poses": ("citygeo.queries", "free_space_poses"),
+    "write_poses": ("citygeo.queries", "write_poses"),
     "read_bundle": ("citygeo.bundle", "read_bundle"),
     "make_tiles": ("citygeo.tiles", "make_tiles"),
     "read_tiles": ("citygeo.tiles", "read_tiles"),

@@ -29,6 +29,8 @@ EXPORTS: dict[str, tuple[str, str]] = {
     "LeanDataset": ("render.store", "LeanDataset"),
     "describe_store": ("render.store_attrs", "describe_store"),
     "Camera": ("render.camera", "Camera"),
+    "corrupt_dataset": ("render.corrupt", "main"),
+    "HypothesisScorer": ("render.compare", "HypothesisScorer"),
 }
 __all__ = list(EXPORTS)
 __getattr__, __dir__ = lazy_exports(__name__, EXPORTS)
