@@ -129,8 +129,8 @@ def run_localization(run_dir: str | Path, aoi_dir: str | Path, dataset_dir: str 
     train_fov = float(open_dataset(dataset_dir).meta.get("fov_deg", 60.0))
     rows: dict[str, dict[str, Any]] = {}
     for name, qdir in sets.items():
-        camera = (int(open_dataset(qdir).meta["width"]), int(open_dataset(qdir).meta["height"]),
-                  float(open_dataset(qdir).meta.get("fov_deg", train_fov)))
+        qmeta = open_dataset(qdir).meta
+        camera = (int(qmeta["width"]), int(qmeta["height"]), float(qmeta.get("fov_deg", train_fov)))
         loc = Localizer(run_dir, aoi_dir, camera=camera, refine="local", config=replace(base, seeds=opts.seeds))
         res: dict[str, Any] = {}
         full = localize_dataset(run_dir, qdir, localizer=loc, progress=progress)
