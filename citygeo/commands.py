@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 from pathlib import Path
 
 from citygeo import extrude, info, queries
@@ -125,8 +126,9 @@ def run_tiles(args: argparse.Namespace) -> int:
           f"{c['train_poses_valid']} train and {c['test_poses_valid']} test poses valid; "
           f"{index['seconds']:.1f} s, peak memory {index['peak_rss_mb']:.0f} MB")
     if not index["grid_joins"]:
-        print(f"note: the step {index['grid']['step']:g} m does not divide the tile {index['tile']:g} m, so the "
-              "tiles' pose grids do not join into one grid")
+        logging.getLogger("citygeo").warning(
+            "note: the step %g m does not divide the tile %g m, so the tiles' pose grids do not join into one grid",
+            index["grid"]["step"], index["tile"])
     return 0
 
 
