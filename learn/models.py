@@ -177,5 +177,17 @@ def build_model(name: str, in_channels: int, outputs: int = 6) -> ResNet:
                   stages=spec.stages)
 
 
+def training_gflop_per_image(name: str, in_channels: int, hw: tuple[int, int]) -> float:
+    """GFLOP of one training image (forward and backward) of the named network at ``hw`` = (height, width):
+    torch's ``FlopCounterMode`` (matmuls and convolutions, 2 per multiply-add) on a batch of 8."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    model = build_model(name, in_channels)
+    x = torch.rand(8, in_channels, *hw)
+    with FlopCounterMode(display=False) as counter:
+        model(x).sum().backward()
+    return counter.get_total_flops() / 8 / 1e9
+
+
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())

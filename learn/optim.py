@@ -12,6 +12,7 @@ from typing import Any
 LOSSES = ("l2", "mse")
 OPTIMIZERS = ("adamw", "adam")
 SCHEDULES = ("onecycle", "cosine", "constant")
+IMPLEMENTATIONS = ("fused", "foreach", "loop")
 
 
 def pose_loss(pred: Any, target: Any, kind: str = "l2", orientation_weight: float = 1.0) -> tuple[Any, Any, Any]:
@@ -25,16 +26,28 @@ def pose_loss(pred: Any, target: Any, kind: str = "l2", orientation_weight: floa
     return lp + orientation_weight * lo, lp, lo
 
 
-def build_optimizer(cfg: Any, model: Any, steps_per_epoch: int) -> tuple[Any, Any]:
-    """(optimizer, LambdaLR schedule) of ``cfg`` (a :class:`learn.train.TrainConfig`) for ``steps_per_epoch``."""
+def build_optimizer(cfg: Any, model: Any, steps_per_epoch: int, implementation: str = "fused") -> tuple[Any, Any]:
+    """(optimizer, LambdaLR schedule) of ``cfg`` (a :class:`learn.train.TrainConfig`) for ``steps_per_epoch``.
+
+    ``implementation``: ``fused`` (one kernel for all parameters; on 2 CPU cores about 5x faster than the
+    per-parameter loop on the demo network, see ``bench/train_throughput.py``), ``foreach`` or ``loop`` (torch's
+    default on the CPU). Where torch cannot fuse (an old version, a device without the kernel) it loops.
+    """
     import torch
+
+    if implementation not in IMPLEMENTATIONS:
+        raise ValueError(f"optimizer implementation {implementation!r}: use {', '.join(IMPLEMENTATIONS)}")
 
     decay, no_decay = [], []
     for name, p in model.named_parameters():
         (no_decay if p.ndim <= 1 or name.endswith(".bias") else decay).append(p)
     groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
     opt_cls = torch.optim.AdamW if cfg.optimizer == "adamw" else torch.optim.Adam
-    opt = opt_cls(groups, lr=cfg.lr)
+    kw = {"fused": True} if implementation == "fused" else {"foreach": implementation == "foreach"}
+    try:
+        opt = opt_cls(groups, lr=cfg.lr, **kw)
+    except (RuntimeError, TypeError, ValueError):  # no fused kernel for these parameters here
+        opt = opt_cls(groups, lr=cfg.lr)
     total = max(1, cfg.epochs * steps_per_epoch)
     warm = min(total - 1, int(round(cfg.warmup * total))) if cfg.warmup > 0 else 0
     # onecycle: from lr/25 up to lr, cosine down to lr/25000 (as torch's OneCycleLR, robust to few steps);

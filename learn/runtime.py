@@ -72,6 +72,46 @@ def set_threads(threads: int | None) -> None:
         torch.set_num_threads(n)
 
 
+def default_channels_last(device: Any) -> bool:
+    """The memory format :mod:`learn.train` uses when the settings leave it open: channels_last on CUDA only."""
+    return device.type == "cuda"
+
+
+MATMUL_N = 2048
+
+
+def matmul_gflops(threads: int | None = None, n: int = MATMUL_N, seconds: float = 1.0, rounds: int = 3) -> float:
+    """The machine's float32 matmul rate in GFLOP/s: ``n`` x ``n`` products on torch's CPU threads (``threads``,
+    default the current count), the best of ``rounds`` turns of about ``seconds / rounds`` each.
+
+    The reference for "share of the machine's peak": a dense matmul is the fastest thing the CPU does, so a
+    training's GFLOP/s over this rate says how much of the machine the training used.
+    """
+    import torch
+
+    old = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        gen = torch.Generator().manual_seed(0)
+        a, b = torch.rand(n, n, generator=gen), torch.rand(n, n, generator=gen)
+        out = torch.empty(n, n)
+        torch.mm(a, b, out=out)  # warm-up (thread pool, MKL's buffers)
+        best = 0.0
+        for _ in range(max(1, rounds)):
+            k, t0 = 0, time.perf_counter()
+            while True:
+                torch.mm(a, b, out=out)
+                k += 1
+                dt = time.perf_counter() - t0
+                if dt >= seconds / max(1, rounds):
+                    break
+            best = max(best, 2.0 * n ** 3 * k / dt / 1e9)
+        return best
+    finally:
+        torch.set_num_threads(old)
+
+
 def amp_dtype(setting: str, device: Any) -> Any:
     import torch
 

@@ -41,9 +41,10 @@ from learn import data as D
 from learn import ddp
 from learn.inference import Indexed, batches, subset
 from learn.labels import LabelCodec, check_orientation
+from learn.loop import Step, compile_model, train_epoch
 from learn.metrics import Grid
 from learn.monitor import Monitor, epoch_line
-from learn.optim import LOSSES, OPTIMIZERS, SCHEDULES, build_optimizer, pose_loss
+from learn.optim import LOSSES, OPTIMIZERS, SCHEDULES, build_optimizer
 from learn.plots import learning_curves
 from learn.runs import (
     BEST,
@@ -58,7 +59,7 @@ from learn.runs import (
     save_checkpoint,
     write_history,
 )
-from learn.runtime import amp_dtype, auto_threads, resolve_device, set_threads, versions
+from learn.runtime import amp_dtype, auto_threads, default_channels_last, resolve_device, set_threads, versions
 from render.store import open_dataset
 from render.verify import valid_views, verify_chunks
 
@@ -248,7 +249,7 @@ def resolve(cfg: TrainConfig, device: Any) -> TrainConfig:
     if cfg.workers is None:
         cfg.workers = min(8, max(0, (os.cpu_count() or 1) - 2)) if device.type == "cuda" else 0
     if cfg.channels_last is None:
-        cfg.channels_last = device.type == "cuda"
+        cfg.channels_last = default_channels_last(device)
     return cfg
 
 
@@ -352,12 +353,19 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     model.to(device)
     if cfg.channels_last:
         model.to(memory_format=torch.channels_last)
-    fwd = dist.wrap(model, device)  # DistributedDataParallel in a DDP job; ``model`` holds the weights
-    fwd = torch.compile(fwd) if cfg.compile else fwd
+    log = _Log(dist.is_main)
+    wrapped = dist.wrap(model, device)  # DistributedDataParallel in a DDP job; ``model`` holds the weights
+    fwd = wrapped
+    if cfg.compile:
+        fwd, why_not = compile_model(wrapped, device)
+        if why_not:
+            log(f"warning: {why_not}; training eagerly")
     chunk_of = None if cache else train_all.chunk_of[fit_idx]
     steps = len(D.batch_plan(len(fit_idx), cfg.batch_size, cfg.seed, 0, chunk_of=chunk_of))
     opt, sched = build_optimizer(cfg, model, steps)
     scaler = torch.amp.GradScaler("cuda", enabled=amp == torch.float16)
+    step = Step(fwd, opt, sched, scaler, device, amp=amp, channels_last=cfg.channels_last, loss=cfg.loss,
+                orientation_weight=cfg.orientation_weight, eager=wrapped)
     history: list[dict[str, Any]] = []
     start_epoch, best_val, best_epoch = 0, math.inf, None
     if resume_ckpt is not None:
@@ -395,7 +403,6 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     ckpt_common = {"arch": cfg.arch, "channels": list(prep.channels), "orientation": cfg.orientation,
                    "image_hw": list(prep.hw), "aoi": {k: prep.ds.meta["aoi"][k] for k in ("origin", "size")},
                    "task": cfg.task, "config": asdict(cfg), "init_from": init_from}
-    log = _Log(dist.is_main)
     log(f"{cfg.task}: {cfg.arch} ({n_params / 1e6:.2f} M params) on {device}, input {'+'.join(prep.channels)} "
         f"{prep.hw[1]}x{prep.hw[0]}, {len(fit_idx)} fit / {len(prep.views) - len(fit_idx)} val views"
         f"{' (cached)' if cache else ''}, {steps} steps/epoch"
@@ -411,28 +418,8 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
         if dist.enabled:  # this rank's share of each global batch, and its loss weight
             plan, weights = dist.shard_plan(plan)
         bar = _bar(cfg.progress and dist.is_main, len(plan), f"epoch {epoch + 1}/{cfg.epochs}")
-        sums = np.zeros(3)
-        seen = 0
         t0 = time.perf_counter()
-        for step, (x, y, _) in enumerate(batches(fit_ds, plan, cfg.workers, device.type == "cuda")):
-            x = x.to(device, non_blocking=True)
-            y = y.to(device, non_blocking=True)
-            if cfg.channels_last:
-                x = x.contiguous(memory_format=torch.channels_last)
-            with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
-                out = fwd(x)
-            total, lp, lo = pose_loss(out.float(), y, cfg.loss, cfg.orientation_weight)
-            opt.zero_grad(set_to_none=True)
-            scaler.scale(total if weights is None else total * weights[step]).backward()
-            scaler.step(opt)
-            scaler.update()
-            sched.step()
-            b = len(y)
-            sums += np.array([total.item(), lp.item(), lo.item()]) * b
-            seen += b
-            if bar is not None:
-                bar.update()
-                bar.set_postfix(loss=f"{sums[0] / seen:.4f}", img_s=f"{seen / (time.perf_counter() - t0):.0f}")
+        sums, seen = train_epoch(step, batches(fit_ds, plan, cfg.workers, device.type == "cuda"), weights, bar)
         train_s = time.perf_counter() - t0
         if dist.enabled:  # the whole job's losses and images/s
             red = dist.all_reduce_sum([*sums, seen])

@@ -131,6 +131,7 @@ def run(cfg: Any, out: str | Path, *, preset: str = "demo", progress: bool = Tru
     """Run the demo study in ``out`` and write ``out/report.md``; returns its path (figures as ``fmt``)."""
     t0 = time.perf_counter()
     load0 = _load()
+    machine = machine_rate()
     out = Path(out)
     if preset == "paper" and not study._has_cuda() and cfg.train.get("device") != "cpu":
         logger.warning("demo: warning: --preset paper trains a ResNet-50 on 160x120 images; without a GPU this takes "
@@ -141,10 +142,11 @@ def run(cfg: Any, out: str | Path, *, preset: str = "demo", progress: bool = Tru
         figs = figures(res, out / FIGURES, log, fmt)
     except BaseException as exc:  # keep the times of the stages that finished; a rerun resumes from them
         _timings(out, log.stages, time.perf_counter() - t0,
-                 {"start": load0, "end": _load(), "cores": os.cpu_count()}, failed=type(exc).__name__)
+                 {"start": load0, "end": _load(), "cores": os.cpu_count()}, machine, failed=type(exc).__name__)
         raise
     seconds = time.perf_counter() - t0
-    timings = _timings(out, log.stages, seconds, {"start": load0, "end": _load(), "cores": os.cpu_count()})
+    training_flops(out, log.stages)
+    timings = _timings(out, log.stages, seconds, {"start": load0, "end": _load(), "cores": os.cpu_count()}, machine)
     path = out / "report.md"
     report.write_text(path, report.demo_markdown(res, figs, timings, preset))
     return path
@@ -208,14 +210,36 @@ def _load() -> float | None:
         return None
 
 
+def training_flops(out: Path, stages: list[dict[str, Any]]) -> None:
+    """Each training stage's GFLOP per image (forward and backward, :func:`learn.models.training_gflop_per_image`)
+    beside its images/s, so the report can say what share of the machine's matmul rate the training used."""
+    from learn.models import training_gflop_per_image
+
+    for st in stages:
+        cfg_path = out / "runs" / st["stage"].removeprefix("train ") / "config.json"
+        if st["stage"].startswith("train ") and st.get("images_per_s") and cfg_path.is_file():
+            cfg = json.loads(cfg_path.read_text())
+            st["gflop_per_image"] = round(training_gflop_per_image(cfg["arch"], int(cfg["in_channels"]),
+                                                                   tuple(cfg["image_hw"])), 5)
+
+
+def machine_rate() -> dict[str, Any]:
+    """The machine's float32 matmul rate (GFLOP/s, 2048² on every core: :func:`learn.runtime.matmul_gflops`, about
+    a second), so that the report's times compare across machines."""
+    from learn.runtime import cpu_cores, matmul_gflops
+
+    threads = cpu_cores()
+    return {"matmul_gflops": round(matmul_gflops(threads), 1), "threads": threads}
+
+
 def _timings(out: Path, stages: list[dict[str, Any]], seconds: float, load: dict[str, Any],
-             failed: str | None = None) -> dict[str, Any]:
+             machine: dict[str, Any] | None = None, failed: str | None = None) -> dict[str, Any]:
     """Append this call's stage times to ``timings.json`` (every call's, failed ones too); return them all."""
     path = out / "timings.json"
     doc = json.loads(path.read_text()) if path.is_file() else {"calls": []}
     if not out.is_dir():
         return doc
     doc["calls"].append({"seconds": round(seconds, 1), "stages": stages, "load_average": load, "failed": failed,
-                         "at": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())})
+                         "machine": machine, "at": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())})
     write_json(path, doc)
     return doc

@@ -327,27 +327,41 @@ def time_markdown(calls: list[dict[str, Any]]) -> list[str]:
             if not st["reused"] or st["stage"] not in ran:
                 ran[st["stage"]] = {**st, "call": calls.index(c) + 1}
     total = sum(st["seconds"] for st in ran.values() if not st["reused"])
+    machine = next((c["machine"] for c in reversed(calls) if c.get("machine")), None)
     L = ["## Time\n", f"The pipeline took {total:.0f} s of stage time in all (each stage timed in the call that "
-         f"ran it; {len(calls)} call(s) of `citygeo demo` here):\n",
+         f"ran it; {len(calls)} call(s) of `citygeo demo` here)"
+         + (f" on a machine whose float32 matmul (2048², {machine['threads']} threads) ran at "
+            f"**{machine['matmul_gflops']:.0f} GFLOP/s** when the call started" if machine else "") + ":\n",
          "| stage | seconds | call | throughput |", "|---|---|---|---|"]
     for name, st in ran.items():
         rate = (f"{st['images_per_s']:.0f} training images/s" if st.get("images_per_s") else
                 f"{st['views_per_s']:.0f} views/s" if st.get("views_per_s") and not st["reused"] else "")
+        rate += _share(st, calls[st["call"] - 1].get("machine") if not st["reused"] else None)
         L.append(f"| {name} | {st['seconds']:.1f} | {st['call'] if not st['reused'] else 'reused'} | {rate} |")
     if any(st["reused"] for st in ran.values()):
         L.append("\nStages marked *reused* were made by a call that recorded no times here (one that was "
                  "interrupted before this record was kept); the total leaves them out.")
-    L.append("\n| call | at | wall s | stages run | load average (1 min) start / end, cores | |")
-    L.append("|---|---|---|---|---|---|")
+    L.append("\n| call | at | wall s | stages run | load average (1 min) start / end, cores | matmul GFLOP/s | |")
+    L.append("|---|---|---|---|---|---|---|")
     for i, c in enumerate(calls, 1):
         load = c.get("load_average") or {}
+        rate = (c.get("machine") or {}).get("matmul_gflops")
         L.append(f"| {i} | {c.get('at', '?')} | {c['seconds']:.0f} | {sum(1 for s in c['stages'] if not s['reused'])}"
                  f" | {load.get('start')} / {load.get('end')}, {load.get('cores')} | "
-                 f"{'failed: ' + c['failed'] if c.get('failed') else ''} |")
+                 f"{'' if rate is None else f'{rate:.0f}'} | {'failed: ' + c['failed'] if c.get('failed') else ''} |")
     if any(_busy(c.get("load_average") or {}) for c in calls):
         L.append("\nA load average above the core count means other processes shared the CPU: the times are then "
                  "longer than on an idle machine.")
     return L
+
+
+def _share(stage: dict[str, Any], machine: dict[str, Any] | None) -> str:
+    """``" (31 GFLOP/s, 27 % of the matmul rate)"`` for a training stage whose FLOPs per image are known."""
+    if not stage.get("images_per_s") or not stage.get("gflop_per_image"):
+        return ""
+    gflops = stage["images_per_s"] * stage["gflop_per_image"]
+    peak = (machine or {}).get("matmul_gflops")
+    return f" ({gflops:.0f} GFLOP/s" + (f", {100 * gflops / peak:.0f} % of the matmul rate)" if peak else ")")
 
 
 def _busy(load: dict[str, Any]) -> bool:

@@ -34,6 +34,16 @@ def test_demo_report_links_every_figure(tmp_path):
     for row in ("| network |", "| retrieval |", "| network + refine |", "| network + retrieval + refine |"):
         assert loc.count(row) == 4, row  # one table per query set: clean, higher, other fov, corrupted
     assert "localization.png" in names
+    # the Time section says what the machine is (its measured matmul rate) and what share of it training used
+    first = json.loads((out / "timings.json").read_text())["calls"][0]
+    assert first["machine"]["matmul_gflops"] > 0 and first["machine"]["threads"] >= 1
+    time_section = report.split("## Time")[1]
+    assert f"**{first['machine']['matmul_gflops']:.0f} GFLOP/s**" in time_section
+    train_rows = [line for line in time_section.splitlines() if line.startswith("| train ")]
+    assert len(train_rows) == 2 and all("training images/s (" in r and "% of the matmul rate)" in r
+                                        for r in train_rows)
+    trained = [st for st in first["stages"] if st["stage"].startswith("train ")]
+    assert all(0.0005 < st["gflop_per_image"] < 0.05 for st in trained)  # resnet18-w0.25 at 40x30: ~0.019
 
     # a rerun reuses every stage and records that it did
     assert cli(["demo", "-o", str(out), *TINY]) == 0
