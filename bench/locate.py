@@ -7,7 +7,7 @@
     ``--batch`` views at the query size. ``ratio`` = scored per second / traced per second (goal >= 0.8),
     medians over ``--rounds`` rounds; the process CPU time per hypothesis is reported too, since the
     machine may be shared.
-(b) **Per query** (with ``--run`` and ``--queries``): :func:`learn.locate.localize_dataset` on ``--limit``
+(b) **Per query** (with ``--run`` and ``--queries``): :func:`locate.localize_dataset` on ``--limit``
     queries: ms per query (network and retrieval included), hypotheses per query, and the accuracy.
 
 Run: ``.venv/bin/python bench/locate.py --aoi AOI [--size 80x60] [--run RUN --queries DATASET]``; without
@@ -96,7 +96,7 @@ def scoring_rate(aoi: Path, size: tuple[int, int], fov: float, n: int, batch: in
 
 
 def per_query(run: Path, queries: Path, limit: int) -> dict:
-    from learn.locate import localize_dataset
+    from locate.run import localize_dataset
 
     t0 = time.perf_counter()
     res = localize_dataset(run, queries, None, limit=limit)

@@ -26,8 +26,6 @@ EXPORTS: dict[str, tuple[str, str]] = {
     "load_exported": ("learn.export", "load_exported"),
     "retrieval_run": ("learn.retrieval", "main"),
     "LabelCodec": ("learn.labels", "LabelCodec"),
-    "Localizer": ("learn.locate", "Localizer"),
-    "localize_dataset": ("learn.locate", "localize_dataset"),
 }
 __all__ = list(EXPORTS)
 __getattr__, __dir__ = lazy_exports(__name__, EXPORTS)

@@ -150,7 +150,7 @@ def batch_plan(n: int, batch_size: int, seed: int, epoch: int, shuffle: bool = T
     return batches
 
 
-def _reduce(block: np.ndarray, name: str, f: int) -> np.ndarray:
+def reduce_images(block: np.ndarray, name: str, f: int) -> np.ndarray:
     """Integer reduction of (n, h, w) images: edges max, faces and depth mean (faces → 0..255)."""
     if f == 1:
         return block
@@ -241,7 +241,7 @@ class LeanViews:
             self._lru.move_to_end(key)
             return hit
         arr = self._array(name)
-        block = _reduce(np.asarray(arr[c * self.chunk:(c + 1) * self.chunk]), name, self.spec.factor)
+        block = reduce_images(np.asarray(arr[c * self.chunk:(c + 1) * self.chunk]), name, self.spec.factor)
         self._lru[key] = block
         while len(self._lru) > self.lru_chunks * len(self.spec.channels):
             self._lru.popitem(last=False)
@@ -272,7 +272,7 @@ class LeanViews:
             for c in chunks:
                 sel = self.views[chunk_of == c]
                 block = np.asarray(arr[c * self.chunk:min((c + 1) * self.chunk, arr.shape[0])])
-                parts.append(_reduce(block[sel - c * self.chunk], name, self.spec.factor))
+                parts.append(reduce_images(block[sel - c * self.chunk], name, self.spec.factor))
                 if bar is not None:
                     bar.update()
             out.append(np.ascontiguousarray(np.concatenate(parts)) if parts else

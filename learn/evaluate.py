@@ -52,7 +52,8 @@ from render.verify import verify_chunks
 POSE_COLS = ("x", "y", "yaw_deg", "pitch_deg")
 
 
-def _dataset_path(cfg: dict[str, Any], dataset: str | Path | None) -> Path:
+def dataset_path(cfg: dict[str, Any], dataset: str | Path | None) -> Path:
+    """``dataset`` if given, else the run's own dataset (``cfg``: its config.json), where it still is."""
     if dataset is not None:
         return Path(dataset)
     for cand in (cfg.get("dataset"), cfg.get("dataset_abs")):
@@ -95,7 +96,7 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
     dev = resolve_device(device)
     if dev.type == "cpu":
         set_threads(auto_threads())
-    ds = open_dataset(_dataset_path(cfg, dataset))
+    ds = open_dataset(dataset_path(cfg, dataset))
     channels = tuple(cfg["channels"])
     D.check_channels(ds, "+".join(channels))
     factor = D.reduction_factor(D.store_size(ds), (cfg["image_hw"][1], cfg["image_hw"][0]))

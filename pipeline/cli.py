@@ -1,9 +1,10 @@
 """The ``citygeo`` command line: the registry of every command, one per stage, over the layers' CLI modules.
 
 Each command's arguments and runner sit next to each other in its own package's CLI module
-(:mod:`citygeo.commands`, :mod:`render.cli`, :mod:`learn.cli`, :mod:`pipeline.demo`, :mod:`pipeline.study_cli`);
-this module lists them and imports only the module of the command being run. The stages keep torch, Mitsuba,
-Dr.Jit, zarr and matplotlib imports inside the functions that use them, so parsing any command stays fast.
+(:mod:`citygeo.commands`, :mod:`render.cli`, :mod:`learn.cli`, :mod:`locate.cli`, :mod:`pipeline.demo`,
+:mod:`pipeline.study_cli`); this module lists them and imports only the module of the command being run. The
+stages keep torch, Mitsuba, Dr.Jit, zarr and matplotlib imports inside the functions that use them, so parsing
+any command stays fast.
 
 Conventions of every command: ``-o/--output`` for what it writes, ``-q/--quiet`` for no progress bars and no
 status lines, paths as :class:`pathlib.Path`, every option with a help text and its default shown. Status and
@@ -47,7 +48,7 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "map": ("learn.cli", "add_map_arguments", "run_map", "distinctiveness map of a run"),
     "export": ("learn.export", "add_export_arguments", "run_export",
                "export a run's network as safetensors weights with its config beside them"),
-    "locate": ("learn.locate_cli", "add_locate_arguments", "run_locate",
+    "locate": ("locate.cli", "add_locate_arguments", "run_locate",
                "localize query views: the network's answer refined by render and compare"),
     "demo": ("pipeline.demo", "add_demo_arguments", "run_demo",
              "the whole study on the embedded Berlin sample: AOI, render, train A/B/C, evaluate, report"),

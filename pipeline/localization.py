@@ -9,7 +9,7 @@ For one AOI and one network trained with true poses, four query sets of ``n`` ra
 - ``corrupted``: ``clean`` degraded as a photo's segmentation would be (:mod:`render.corrupt`: 20% of edge
   pixels dropped, 1% spurious, one occluder).
 
-Four methods each (:mod:`learn.locate`): the network alone; retrieval alone (the pose of the most similar
+Four methods each (:mod:`locate`): the network alone; retrieval alone (the pose of the most similar
 training view by the thumbnail descriptor); the network's answer refined by render and compare; and the
 refinement seeded by the network and the ``seeds`` best retrievals. Rows report within_1m, within_5m, the
 median position and yaw errors and milliseconds per query (the network's and retrieval's share of the set's
@@ -26,16 +26,19 @@ from typing import Any
 
 import numpy as np
 
-from citygeo import queries as Q
+from citygeo import queries
 from citygeo.bundle import read_bundle
 from citygeo.errors import CityGeoError
 from citygeo.io import read_json, write_json
-from learn import data as D
-from learn.locate import Localizer, localize_dataset, locate_metrics, search_preset, select_queries, write_outputs
-from learn.locate_plots import figure_from_outputs
-from render import corrupt as C
+from learn.data import LeanViews, reduction_factor, store_size
+from locate.localizer import Localizer
+from locate.measures import locate_metrics
+from locate.plots import figure_from_outputs
+from locate.run import localize_dataset, select_queries, write_outputs
+from locate.search import search_preset
+from render import corrupt
 from render.run import main as render_aoi
-from render.store import open_dataset
+from render.store import dataset_camera, open_dataset
 
 log = logging.getLogger("citygeo")
 
@@ -76,26 +79,25 @@ class LocalizationOptions:
 
 def query_sets(aoi_dir: Path, dataset_dir: Path, root: Path, opts: LocalizationOptions) -> dict[str, Path]:
     """Render (or reuse) the four query datasets under ``root``; returns their folders by set name."""
-    meta = open_dataset(dataset_dir).meta
-    size = (int(meta["width"]), int(meta["height"]))
-    fov = float(meta.get("fov_deg", 60.0))
+    camera = dataset_camera(open_dataset(dataset_dir))
+    size, fov = (camera.width, camera.height), camera.fov_deg
     bundle = read_bundle(aoi_dir)
     root.mkdir(parents=True, exist_ok=True)
     poses = root / "queries.parquet"
     if not poses.is_file():
-        Q.main(aoi_dir, poses, opts.n, seed=opts.seed)
+        queries.main(aoi_dir, poses, opts.n, seed=opts.seed)
     higher = root / "queries_higher.parquet"
     if not higher.is_file():
-        table = Q.read_pose_table(poses, bundle)
+        table = queries.read_pose_table(poses, bundle)
         table["z"] = table["z"] + opts.height_offset
-        Q.write_poses(table[[c for c in table.columns if c in Q.COLUMNS]], bundle, higher)
+        queries.write_poses(table[[c for c in table.columns if c in queries.COLUMNS]], bundle, higher)
     sets = {"clean": root / "clean", "height": root / "height", "fov": root / "fov", "corrupted": root / "corrupted"}
     for name, pose_file, f in (("clean", poses, fov), ("height", higher, fov), ("fov", poses, opts.fov)):
         if not (sets[name] / "render.json").is_file():
             render_aoi(aoi_dir, sets[name], size=size, fov_deg=f, poses=pose_file, progress=False)
     if not (sets["corrupted"] / "render.json").is_file():
-        spec = C.Corruption(opts.edge_drop, opts.edge_add, int(opts.occluders))
-        C.main(sets["clean"], sets["corrupted"], spec, seed=opts.seed)
+        spec = corrupt.Corruption(opts.edge_drop, opts.edge_add, int(opts.occluders))
+        corrupt.main(sets["clean"], sets["corrupted"], spec, seed=opts.seed)
     return sets
 
 
@@ -104,8 +106,8 @@ def _retrieval_only(loc: Localizer, queries_dir: Path) -> dict[str, Any]:
     ds = open_dataset(queries_dir)
     q, _ = select_queries(ds, None, None)
     views = q["view"].to_numpy()
-    factor = D.reduction_factor(D.store_size(ds), (loc.image_hw[1], loc.image_hw[0]))
-    images = D.LeanViews(ds, views, None, loc.channels, factor).images(np.arange(len(views)))
+    factor = reduction_factor(store_size(ds), (loc.image_hw[1], loc.image_hw[0]))
+    images = LeanViews(ds, views, None, loc.channels, factor).images(np.arange(len(views)))
     loc.database()  # the index is built once, not a per-query cost
     t = time.perf_counter()
     top = loc.retrieve(images, 1)[:, 0]
@@ -126,18 +128,18 @@ def run_localization(run_dir: str | Path, aoi_dir: str | Path, dataset_dir: str 
     t0 = time.perf_counter()
     sets = query_sets(aoi_dir, dataset_dir, root, opts)
     base = search_preset(opts.search)
-    train_fov = float(open_dataset(dataset_dir).meta.get("fov_deg", 60.0))
+    train_fov = dataset_camera(open_dataset(dataset_dir)).fov_deg
     rows: dict[str, dict[str, Any]] = {}
     for name, qdir in sets.items():
-        qmeta = open_dataset(qdir).meta
-        camera = (int(qmeta["width"]), int(qmeta["height"]), float(qmeta.get("fov_deg", train_fov)))
+        camera = dataset_camera(open_dataset(qdir))
         loc = Localizer(run_dir, aoi_dir, camera=camera, refine="local", config=replace(base, seeds=opts.seeds))
         res: dict[str, Any] = {}
         full = localize_dataset(run_dir, qdir, localizer=loc, progress=progress)
         res["network + retrieval + refine"] = full["metrics"]
         res["network"] = full["metrics"]["prior"]
-        loc.config = replace(base, seeds=0)
-        res["network + refine"] = localize_dataset(run_dir, qdir, localizer=loc, progress=progress)["metrics"]
+        no_retrieval = loc.with_config(replace(base, seeds=0))
+        res["network + refine"] = localize_dataset(run_dir, qdir, localizer=no_retrieval,
+                                                   progress=progress)["metrics"]
         res["retrieval"] = _retrieval_only(loc, qdir)
         if name == "clean":
             write_outputs(root / "clean_located", full["predictions"], full["metrics"])

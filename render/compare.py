@@ -17,7 +17,7 @@ Score of a hypothesis with rendered edges ``E`` and faces ``F`` against the quer
   against the rendered edges (each query edge pixel looks up the rendered edges of its 5x5 neighbourhood
   in the kernel), ``F = 2PR / (P + R)`` (0 when either image has no edge pixel). The half weight at 2 px
   gives the score a slope where a hypothesis is close but not yet within a pixel. With ``exact=True``
-  (the optional polish stage of :mod:`learn.locate`) only the same pixel matches;
+  (the optional polish stage of :mod:`locate.search`) only the same pixel matches;
 * **faces term**: ``IoU = |F ∩ Q_f| / |F ∪ Q_f|`` (1 when both are empty);
 * ``score = (F + IoU) / 2``, in [0, 1]; 1 only for a perfect match.
 

@@ -30,6 +30,7 @@ import numpy as np
 
 from citygeo.errors import CityGeoError
 from citygeo.io import atomic_file, file_mode
+from render.camera import DEFAULT_FOV_DEG, Camera
 from render.store_attrs import DIMS
 
 IMAGES = "images.zarr"
@@ -140,6 +141,15 @@ def open_dataset(path: str | Path) -> LeanDataset:
     if "geometry" in poses.columns:
         poses = poses.drop(columns="geometry")
     return LeanDataset(root, meta, poses)
+
+
+def dataset_camera(ds: LeanDataset) -> Camera:
+    """The camera a dataset was rendered with (``render.json``: width, height, fov_deg), the one reader of it."""
+    meta = ds.meta
+    try:
+        return Camera(int(meta["width"]), int(meta["height"]), float(meta.get("fov_deg", DEFAULT_FOV_DEG)))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CityGeoError(f"{ds.root / RENDER_JSON}: no valid camera ({type(exc).__name__}: {exc})") from None
 
 
 class ChunkWriter:

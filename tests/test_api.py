@@ -16,7 +16,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("package", ["citygeo", "render", "learn"])
+@pytest.mark.parametrize("package", ["citygeo", "render", "learn", "locate"])
 def test_exports_resolve_to_the_stage_functions(package):
     pkg = importlib.import_module(package)
     assert set(pkg.EXPORTS) <= set(dir(pkg)) and set(pkg.EXPORTS) <= set(pkg.__all__)
@@ -40,7 +40,7 @@ def test_version_and_named_functions():
 
 
 def test_layers_go_one_way_and_imports_stay_light():
-    code = ("import sys, citygeo, render, learn; dir(citygeo); dir(render); dir(learn); "
+    code = ("import sys, citygeo, render, learn, locate; dir(citygeo); dir(render); dir(learn); dir(locate); "
             "heavy = ('torch', 'mitsuba', 'drjit', 'zarr', 'shapely', 'geopandas'); "
             "print(sorted(m for m in heavy if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
@@ -52,6 +52,9 @@ def test_layers_go_one_way_and_imports_stay_light():
     import render
 
     assert not any(m.startswith("learn") for m, _ in render.EXPORTS.values())
+    import learn
+
+    assert all(m.startswith("learn.") for m, _ in learn.EXPORTS.values())  # the localizer is locate's, above
 
 
 def code_blocks(path: Path) -> list[str]:

@@ -75,11 +75,12 @@ def test_scorer_matches_numpy_reference(aoi, scene):
 
 def test_refinement_returns_near_the_truth(aoi, tmp_path):
     from citygeo.queries import free_space_poses
-    from learn.locate import Refiner, SearchConfig
+    from locate.search import Refiner, SearchConfig
+    from render.camera import Camera
     from render.compare import camera_inputs
 
     b = read_bundle(aoi)
-    ref = Refiner(b, (*SIZE, 60.0), config=SearchConfig(coarse_factor=1, coarse_xy=2.0, coarse_yaw=5.0,
+    ref = Refiner(b, Camera(*SIZE, 60.0), config=SearchConfig(coarse_factor=1, coarse_xy=2.0, coarse_yaw=5.0,
                                                           coarse_pitch=(0.0,), keep=2))
     truth = free_space_poses(b, 6, seed=11)[["x", "y", "yaw_deg", "pitch_deg", "z"]].to_numpy()
     rng = np.random.default_rng(1)
@@ -99,7 +100,8 @@ def test_locate_dataset_and_outputs(trained, capsys):
     out = trained / "out"
     assert cli(["locate", str(trained / "run"), str(trained / "queries"), "-o", str(out), "--seeds", "2",
                 "--quiet"]) == 0
-    from learn.locate import METRIC_KEYS, PRED_COLUMNS
+    from locate.measures import METRIC_KEYS
+    from locate.run import PRED_COLUMNS
 
     pred = pd.read_parquet(out / "predictions.parquet")
     assert tuple(pred.columns) == PRED_COLUMNS and len(pred) >= 1
@@ -111,7 +113,7 @@ def test_locate_dataset_and_outputs(trained, capsys):
     assert err.mean() < prior.mean()  # refinement beats a 2-epoch network
     assert m["within_5m"] >= m["prior"]["within_5m"]
     # the figure the demo report shows: query, best hypothesis, score landscape
-    from learn.locate_plots import figure_from_outputs
+    from locate.plots import figure_from_outputs
 
     png = figure_from_outputs(json.loads((trained / "run" / "config.json").read_text())["aoi_dir"],
                               trained / "queries", out, trained / "fig.png")
@@ -124,7 +126,7 @@ def test_locate_dataset_and_outputs(trained, capsys):
 
 
 def test_locate_grid_split_has_paper_metrics(trained):
-    from learn.locate import localize_dataset
+    from locate.run import localize_dataset
 
     m = localize_dataset(trained / "run", trained / "grid", None, split="test", limit=2, seeds=1)["metrics"]
     for key in ("D<1_2d", "D<3_2d", "D<1_4d", "D<3_4d"):

@@ -2,7 +2,7 @@
 
 * ``citygeo locate RUN QUERIES -o OUT [--aoi AOI] [--refine none|local] [--seeds K] [--split S] [--limit N]
   [--height]``: every valid view of the query dataset QUERIES (``citygeo render``, ``render --poses``,
-  ``citygeo corrupt``) → ``OUT/predictions.parquet`` and ``OUT/metrics.json`` (see :mod:`learn.locate`).
+  ``citygeo corrupt``) → ``OUT/predictions.parquet`` and ``OUT/metrics.json`` (see :mod:`locate.run`).
 * ``citygeo locate RUN --edges E.png --faces F.png [--depth D.png] [--aoi AOI] [--fov F]``: one query from
   image files (8-bit single-channel PNGs, non-zero = edge / building face; depth a 16-bit PNG in the
   store's encoding) → JSON with x, y (model CRS), lat, lon, heading_deg (clockwise from north), yaw_deg
@@ -14,12 +14,22 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
 from citygeo.checks import arg_int, arg_range
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
+from citygeo.crs import parse_crs, to_wgs84
 from citygeo.errors import CityGeoError
+from learn.runs import read_config
+from locate.localizer import Localizer, run_camera
+from locate.measures import summary_line
+from locate.run import localize_dataset
+from locate.search import REFINE, SEARCH_PRESETS, SearchConfig, search_preset
 
 
 def add_locate_arguments(p: argparse.ArgumentParser) -> None:
@@ -29,11 +39,11 @@ def add_locate_arguments(p: argparse.ArgumentParser) -> None:
     add_output_argument(p, "folder for predictions.parquet and metrics.json (with QUERIES)", default=None,
                         metavar="OUT")
     p.add_argument("--aoi", default=None, metavar="AOI", type=Path, help="AOI bundle (default: the run's own)")
-    p.add_argument("--refine", choices=("none", "local"), default="local",
+    p.add_argument("--refine", choices=REFINE, default="local",
                    help="local: render-and-compare search around the seeds (default); none: the network alone")
     p.add_argument("--seeds", type=arg_int(1), default=None, metavar="K",
                    help="retrieval seeds besides the network's answer (default 4; 2 with --search fast)")
-    p.add_argument("--search", choices=("default", "fast"), default="default",
+    p.add_argument("--search", choices=tuple(SEARCH_PRESETS), default="default",
                    help="search schedule: default, or fast (about a third of the hypotheses)")
     p.add_argument("--split", default=None, help="for a grid dataset: train or test (default test, the mid-points)")
     p.add_argument("--limit", type=arg_int(1), default=None, metavar="N", help="only N queries spread over the set")
@@ -51,8 +61,6 @@ def add_locate_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_locate(args: argparse.Namespace) -> int:
-    from learn.locate import localize_dataset, summary_line
-
     files = [args.edges, args.faces, args.depth]
     if any(f is not None for f in files):
         if args.queries is not None:
@@ -72,9 +80,7 @@ def run_locate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _search(args: argparse.Namespace) -> Any:
-    from learn.locate import search_preset
-
+def _search(args: argparse.Namespace) -> SearchConfig:
     extra: dict[str, Any] = {"height": bool(args.height)}
     if args.seeds is not None:
         if args.seeds < 0:
@@ -83,11 +89,8 @@ def _search(args: argparse.Namespace) -> Any:
     return search_preset(args.search, **extra)
 
 
-def read_png(path: str, kind: str, size: tuple[int, int]) -> Any:
+def read_png(path: str, kind: str, size: tuple[int, int]) -> np.ndarray:
     """A query image as (h, w) numpy: edges/faces 0/1 uint8 from an 8-bit single-channel PNG, depth uint16."""
-    import numpy as np
-    from PIL import Image, UnidentifiedImageError
-
     p = Path(path)
     if not p.is_file():
         raise CityGeoError(f"--{kind} {p}: no such file")
@@ -114,19 +117,15 @@ def read_png(path: str, kind: str, size: tuple[int, int]) -> Any:
 
 def locate_files(args: argparse.Namespace) -> dict[str, Any]:
     """The single-query form (see the module doc)."""
-    import numpy as np
-
-    from citygeo.crs import parse_crs, to_wgs84
-    from learn.data import channel_scale, reduction_factor
-    from learn.locate import Localizer
-
     if args.output is not None:
         raise CityGeoError("-o is for a QUERIES dataset; the single-query form prints JSON")
-    loc = Localizer(args.run_dir, args.aoi, refine=args.refine, config=_search(args), device=args.device)
+    camera = None
     if args.fov is not None:
         if not 0 < args.fov < 180:
             raise CityGeoError(f"--fov {args.fov}: must be between 0 and 180")
-        loc.camera = (loc.camera[0], loc.camera[1], float(args.fov))
+        camera = replace(run_camera(read_config(args.run_dir)), fov_deg=float(args.fov))
+    loc = Localizer(args.run_dir, args.aoi, camera=camera, refine=args.refine, config=_search(args),
+                    device=args.device)
     given = {"edges": args.edges, "faces": args.faces, "depth": args.depth}
     for name, path in given.items():
         if path is not None and name not in loc.channels and not (loc.refine == "local" and name in ("edges", "faces")):
@@ -136,26 +135,15 @@ def locate_files(args: argparse.Namespace) -> dict[str, Any]:
     if missing:
         raise CityGeoError(f"the run needs {' and '.join('--' + m for m in missing)} "
                            f"(it was trained on {'+'.join(loc.channels)}; refinement needs edges and faces)")
-    size = loc.camera[:2]
+    size = (loc.camera.width, loc.camera.height)
     imgs = {c: read_png(p, c, size) for c, p in given.items() if p is not None}
-    factor = reduction_factor(size, (loc.image_hw[1], loc.image_hw[0]))
-    x = np.empty((1, len(loc.channels), *loc.image_hw), np.float32)
-    from learn.data import _reduce
-
-    for k, c in enumerate(loc.channels):
-        x[0, k] = _reduce(imgs[c][None], c, factor)[0] * channel_scale(c, factor)
-    prior = loc.predict(x)
-    seeds = np.concatenate([prior, loc.retrieve(x, loc.config.seeds)[0]]) if loc.refine == "local" else prior
-    if loc.refine == "local":
-        ans = loc.localize(imgs["edges"], imgs["faces"], seeds)
-        pose, score = ans.pose, ans.score
-    else:
-        pose, score = np.append(prior[0], loc.camera_height), float("nan")
+    prior, ans = loc.localize_view(imgs)
+    pose, score = ans.pose, ans.score
     crs = parse_crs(loc.bundle.meta.get("crs_wkt") or loc.bundle.meta.get("crs"))
     lon, lat = to_wgs84(crs).transform(float(pose[0]), float(pose[1]))
     yaw = float(pose[2]) % 360.0
     return {"x": float(pose[0]), "y": float(pose[1]), "lat": float(lat), "lon": float(lon),
             "heading_deg": (90.0 - yaw) % 360.0, "yaw_deg": yaw, "pitch_deg": float(pose[3]),
             "score": None if not np.isfinite(score) else float(score),
-            "prior": {"x": float(prior[0, 0]), "y": float(prior[0, 1]), "yaw_deg": float(prior[0, 2]),
-                      "pitch_deg": float(prior[0, 3])}}
+            "prior": {"x": float(prior[0]), "y": float(prior[1]), "yaw_deg": float(prior[2]),
+                      "pitch_deg": float(prior[3])}}

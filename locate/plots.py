@@ -9,11 +9,15 @@ marked. :func:`figure_from_outputs` does it for one view of a ``citygeo locate``
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 import numpy as np
+import pandas as pd
 
+from citygeo.bundle import read_bundle
 from citygeo.errors import CityGeoError
+from locate.search import Refiner
+from render.compare import camera_inputs
+from render.store import dataset_camera, open_dataset
 
 
 def _overlay(edges: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -23,7 +27,7 @@ def _overlay(edges: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return img
 
 
-def landscape(refiner: Any, edges: np.ndarray, faces: np.ndarray, centre: np.ndarray, half: float = 6.0,
+def landscape(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, centre: np.ndarray, half: float = 6.0,
               step: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Scores (ny, nx) over x, y within ``±half`` m of ``centre`` (x, y, yaw, pitch, z) and the axes."""
     q = refiner.scorer(1).prepare(edges, faces)
@@ -32,19 +36,17 @@ def landscape(refiner: Any, edges: np.ndarray, faces: np.ndarray, centre: np.nda
     gx, gy = np.meshgrid(xs, ys)
     hyp = np.tile(np.asarray(centre, float)[None], (gx.size, 1))
     hyp[:, 0], hyp[:, 1] = gx.ravel(), gy.ravel()
-    return refiner._score(1, q, hyp).reshape(gx.shape), xs, ys
+    return refiner.score(1, q, hyp).reshape(gx.shape), xs, ys
 
 
-def locate_figure(refiner: Any, edges: np.ndarray, faces: np.ndarray, answer: np.ndarray, out: str | Path, *,
+def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer: np.ndarray, out: str | Path, *,
                   truth: np.ndarray | None = None, prior: np.ndarray | None = None, half: float = 6.0,
                   step: float = 0.5, title: str | None = None) -> Path:
     """Write the three-panel figure (see the module doc) to ``out``; poses are (x, y, yaw, pitch[, z])."""
-    import matplotlib
+    import matplotlib  # loaded, and set to its file backend, only when a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from render.compare import camera_inputs
 
     def full(p: np.ndarray | None) -> np.ndarray | None:
         if p is None:
@@ -92,12 +94,6 @@ def locate_figure(refiner: Any, edges: np.ndarray, faces: np.ndarray, answer: np
 def figure_from_outputs(aoi_dir: str | Path, queries_dir: str | Path, locate_dir: str | Path, out: str | Path,
                         view: int | None = None) -> Path:
     """The figure of one query of a ``citygeo locate`` output (default: the query of median error)."""
-    import pandas as pd
-
-    from citygeo.bundle import read_bundle
-    from learn.locate import Refiner
-    from render.store import open_dataset
-
     pred = pd.read_parquet(Path(locate_dir) / "predictions.parquet")
     if len(pred) == 0:
         raise CityGeoError(f"{locate_dir}: no predictions")
@@ -114,8 +110,7 @@ def figure_from_outputs(aoi_dir: str | Path, queries_dir: str | Path, locate_dir
             raise CityGeoError(f"{locate_dir}: no prediction for view {view}")
         row = sel.iloc[0]
     ds = open_dataset(queries_dir)
-    camera = (int(ds.meta["width"]), int(ds.meta["height"]), float(ds.meta.get("fov_deg", 60.0)))
-    refiner = Refiner(read_bundle(aoi_dir), camera)
+    refiner = Refiner(read_bundle(aoi_dir), dataset_camera(ds))
     v = int(row["view"])
     e, f = ds.read("edges", [v])[0], ds.read("faces", [v])[0]
     cols = ("x", "y", "yaw_deg", "pitch_deg")

@@ -1,0 +1,36 @@
+"""Localizing unseen views in an AOI: a trained network's answer and retrieval seeds, refined by render and
+compare (the layer between :mod:`learn` and :mod:`pipeline`).
+
+The modules, one job each: :mod:`locate.search` (the search schedule and the render-and-compare search, no
+network), :mod:`locate.localizer` (a trained run: network prior and retrieval seeds, holding a search),
+:mod:`locate.measures`, :mod:`locate.run` (a query dataset and its outputs), :mod:`locate.plots` and
+:mod:`locate.cli` (``citygeo locate``). Exported, each imported on first use (torch and Mitsuba load only
+when a network runs or a hypothesis is rendered)::
+
+    import locate
+    from render.store import dataset_camera, open_dataset
+
+    located = locate.localize_dataset("run", "queries", "located")        # predictions.parquet, metrics.json
+    loc = locate.Localizer("run", camera=dataset_camera(open_dataset("queries")))
+    prior, answer = loc.localize_view({"edges": edges, "faces": faces})   # one query's (h, w) images
+"""
+
+from citygeo.lazy import lazy_exports
+
+EXPORTS: dict[str, tuple[str, str]] = {
+    "Localizer": ("locate.localizer", "Localizer"),
+    "run_camera": ("locate.localizer", "run_camera"),
+    "localize_dataset": ("locate.run", "localize_dataset"),
+    "select_queries": ("locate.run", "select_queries"),
+    "write_outputs": ("locate.run", "write_outputs"),
+    "Refiner": ("locate.search", "Refiner"),
+    "SearchConfig": ("locate.search", "SearchConfig"),
+    "SEARCH_PRESETS": ("locate.search", "SEARCH_PRESETS"),
+    "search_preset": ("locate.search", "search_preset"),
+    "Answer": ("locate.search", "Answer"),
+    "locate_metrics": ("locate.measures", "locate_metrics"),
+    "locate_figure": ("locate.plots", "locate_figure"),
+    "figure_from_outputs": ("locate.plots", "figure_from_outputs"),
+}
+__all__ = list(EXPORTS)
+__getattr__, __dir__ = lazy_exports(__name__, EXPORTS)

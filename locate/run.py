@@ -1,0 +1,176 @@
+"""Localizing a query dataset: every valid view, its answer, and the outputs of ``citygeo locate``.
+
+:func:`localize_dataset` reads a query dataset (``citygeo render [--poses]``, ``citygeo corrupt``; its
+camera by :func:`render.store.dataset_camera`), localizes each valid view with a
+:class:`locate.localizer.Localizer` and writes ``predictions.parquet`` (:data:`PRED_COLUMNS`: the truth
+where known, the network's answer ``prior_*``, the answer ``pred_*``, its score and milliseconds) and
+``metrics.json`` (:mod:`locate.measures`, plus the search settings, the camera and the timings).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from citygeo.errors import CityGeoError
+from citygeo.io import atomic_dir, write_json
+from learn.data import LeanViews, check_channels, reduction_factor, store_size
+from learn.runtime import auto_threads, set_threads
+from locate.localizer import Localizer, check_same_aoi
+from locate.measures import locate_metrics, paper_metrics
+from locate.search import Answer, SearchConfig
+from render.store import LeanDataset, dataset_camera, open_dataset
+
+PRED_COLUMNS = ("view", "x", "y", "yaw_deg", "pitch_deg", "prior_x", "prior_y", "prior_yaw_deg",
+                "prior_pitch_deg", "pred_x", "pred_y", "pred_yaw_deg", "pred_pitch_deg", "score", "ms")
+
+
+def select_queries(ds: LeanDataset, split: str | None, limit: int | None) -> tuple[pd.DataFrame, str | None]:
+    """The valid rendered query views (and the grid split they come from, if any)."""
+    p = ds.poses
+    is_grid = "split" in p.columns and set(p["split"].astype(str).unique()) <= {"train", "test"}
+    if is_grid:
+        split = split or "test"
+        if split not in ("train", "test"):
+            raise CityGeoError(f"--split {split!r}: use train or test for a grid dataset")
+        p = p[p["split"].astype(str) == split]
+    elif split not in (None, "all"):
+        raise CityGeoError(f"--split {split}: {ds.root} is not a grid dataset (no train/test split)")
+    q = p[p["valid"].astype(bool) & (p["view"] >= 0)].sort_values("view").reset_index(drop=True)
+    if len(q) == 0:
+        raise CityGeoError(f"{ds.root}: no valid query views{f' in split {split!r}' if is_grid else ''}")
+    if limit is not None:
+        if limit < 1:
+            raise CityGeoError(f"--limit {limit}: must be at least 1")
+        if limit < len(q):
+            q = q.iloc[np.unique(np.linspace(0, len(q) - 1, limit).round().astype(np.int64))].reset_index(drop=True)
+    truth = [c for c in ("x", "y", "yaw_deg", "pitch_deg") if c in q.columns]
+    if truth and len(truth) < 4:
+        raise CityGeoError(f"{ds.root}: the query table has only some pose columns ({', '.join(truth)})")
+    for c in truth:
+        bad = ~np.isfinite(q[c].to_numpy(np.float64))
+        if bad.any():
+            raise CityGeoError(f"{ds.root}: {int(bad.sum())} query pose(s) have a missing or non-finite {c}")
+    return q, (split if is_grid else None)
+
+
+def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str | Path | None = None, *,
+                     aoi_dir: str | Path | None = None, refine: str = "local", seeds: int | None = None,
+                     split: str | None = None, limit: int | None = None, config: SearchConfig | None = None,
+                     device: str = "cpu", progress: bool = False, localizer: Localizer | None = None
+                     ) -> dict[str, Any]:
+    """Localize every valid view of a query dataset; writes ``out_dir/predictions.parquet`` and
+    ``out_dir/metrics.json`` (built in a temporary folder and moved into place) when ``out_dir`` is given.
+    Returns ``{"metrics": ..., "predictions": DataFrame, "answers": [Answer]}``."""
+    if out_dir is not None:
+        _check_out(Path(out_dir))
+    ds = open_dataset(queries_dir)
+    camera = dataset_camera(ds)
+    config = replace(config or SearchConfig())
+    if seeds is not None:
+        if seeds < 0:
+            raise CityGeoError(f"--seeds {seeds}: must be 0 or more")
+        config.seeds = int(seeds)
+    if localizer is None:
+        localizer = Localizer(run_dir, aoi_dir, camera=camera, refine=refine, config=config, device=device)
+    loc = localizer
+    check_same_aoi(ds.meta.get("aoi", {}), loc.aoi, f"the query dataset {ds.root}", f"the run {run_dir}")
+    queries, grid_split = select_queries(ds, split, limit)
+    check_channels(ds, "+".join(loc.channels))
+    if loc.refine == "local":
+        check_channels(ds, "edges+faces")
+    if loc.device.type == "cpu":
+        set_threads(auto_threads())
+    factor = reduction_factor(store_size(ds), (loc.image_hw[1], loc.image_hw[0]))
+    t0 = time.perf_counter()
+    views = queries["view"].to_numpy()
+    images = LeanViews(ds, views, None, loc.channels, factor).images(np.arange(len(views)))
+    read_s = time.perf_counter() - t0
+    db_s = 0.0
+    if loc.refine == "local" and loc.config.seeds > 0:
+        t = time.perf_counter()
+        loc.database()  # the retrieval index: built once, not a per-query cost
+        db_s = time.perf_counter() - t
+    t1 = time.perf_counter()
+    prior = loc.predict(images)
+    retrieved = loc.retrieve(images, loc.config.seeds) if loc.refine == "local" else np.zeros((len(views), 0, 4))
+    shared_s = time.perf_counter() - t1
+    edges = ds.read("edges", views) if loc.refine == "local" else None
+    faces = ds.read("faces", views) if loc.refine == "local" else None
+    answers: list[Answer] = []
+    cpu0 = time.process_time()
+    bar = None
+    if progress:
+        bar = tqdm(total=len(views), desc="locate", unit="query", leave=False, disable=None)
+    for i in range(len(views)):
+        seeds_i = np.concatenate([prior[i:i + 1], retrieved[i]], axis=0)
+        if loc.refine == "local":
+            answers.append(loc.localize(edges[i], faces[i], seeds_i))
+        else:
+            answers.append(Answer(np.append(prior[i], loc.camera_height), float("nan"), 0, 0.0, seeds_i))
+        if bar is not None:
+            bar.update()
+    if bar is not None:
+        bar.close()
+    cpu_s = time.process_time() - cpu0
+    ms = np.array([1e3 * (a.seconds + shared_s / len(views)) for a in answers])
+    pred_pose = np.stack([a.pose for a in answers])
+    pred = {"x": pred_pose[:, 0], "y": pred_pose[:, 1], "yaw_deg": pred_pose[:, 2] % 360.0,
+            "pitch_deg": pred_pose[:, 3]}
+    prior_d = {"x": prior[:, 0], "y": prior[:, 1], "yaw_deg": prior[:, 2], "pitch_deg": prior[:, 3]}
+    rows: dict[str, Any] = {"view": views}
+    has_truth = all(c in queries.columns for c in ("x", "y", "yaw_deg", "pitch_deg"))
+    if has_truth:
+        rows.update({c: queries[c].to_numpy(np.float64) for c in ("x", "y", "yaw_deg", "pitch_deg")})
+    rows.update({f"prior_{k}": v for k, v in prior_d.items()})
+    rows.update({f"pred_{k}": v for k, v in pred.items()})
+    rows.update(score=np.array([a.score for a in answers], np.float64), ms=ms)
+    predictions = pd.DataFrame(rows)
+    prior_ms = np.full(len(views), 1e3 * shared_s / len(views))
+    metrics: dict[str, Any]
+    if has_truth:
+        true = {c: queries[c].to_numpy(np.float64) for c in ("x", "y", "yaw_deg", "pitch_deg")}
+        metrics = locate_metrics(true, pred, ms)
+        metrics["prior"] = locate_metrics(true, prior_d, prior_ms)
+        if grid_split is not None:
+            metrics.update(paper_metrics(ds.meta["aoi"], ds.poses, queries, grid_split, pred))
+            metrics["prior"].update(paper_metrics(ds.meta["aoi"], ds.poses, queries, grid_split, prior_d))
+    else:
+        metrics = {"n": len(views), "ms_per_query": float(np.mean(ms)),
+                   "prior": {"n": len(views), "ms_per_query": float(np.mean(prior_ms))}}
+    metrics.update({
+        "refine": loc.refine, "split": grid_split, "queries": str(ds.root), "run": str(loc.run_dir),
+        "hypotheses_per_query": float(np.mean([a.hypotheses for a in answers])),
+        "refine_cpu_ms_per_query": round(1e3 * cpu_s / len(views), 1),  # all threads: robust to a shared machine
+        "load_average": round(os.getloadavg()[0], 2),
+        "read_s": round(read_s, 3), "network_and_retrieval_s": round(shared_s, 3), "database_s": round(db_s, 3),
+        "camera": [camera.width, camera.height, camera.fov_deg], "search": loc.config.as_dict(),
+        "corruption": ds.meta.get("corruption"),
+    })
+    if out_dir is not None:
+        write_outputs(out_dir, predictions, metrics)
+    return {"metrics": metrics, "predictions": predictions, "answers": answers}
+
+
+def _check_out(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise CityGeoError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / "metrics.json").is_file():
+        raise CityGeoError(f"{out}: folder exists and is not a locate output; choose a new output folder")
+
+
+def write_outputs(out_dir: str | Path, predictions: pd.DataFrame, metrics: dict[str, Any]) -> Path:
+    """``predictions.parquet`` and ``metrics.json`` into ``out_dir``, the folder replaced whole."""
+    out = Path(out_dir)
+    _check_out(out)
+    with atomic_dir(out) as tmp:
+        predictions.to_parquet(tmp / "predictions.parquet", index=False)
+        write_json(tmp / "metrics.json", metrics)
+    return out
