@@ -93,8 +93,9 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     p.add_argument("--amp", choices=("auto", "bf16", "fp16", "off"), default=d["amp"],
                    help="mixed precision on CUDA (auto: bf16 where supported)")
     p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=d["channels_last"],
-                   help="channels-last memory format (default: on CUDA only)")
-    p.add_argument("--compile", action="store_true", help="torch.compile the model (CUDA)")
+                   help="channels-last memory format (default: on; faster on CPU and CUDA)")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the model (on the CPU it needs a C++ compiler: without one it trains eagerly)")
     p.add_argument("--cache", choices=("auto", "on", "off"), default=d["cache"],
                    help="keep the images in memory (auto: when they take at most a third of free memory)")
     p.add_argument("--workers", type=arg_int(0), default=d["workers"],

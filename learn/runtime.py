@@ -73,8 +73,10 @@ def set_threads(threads: int | None) -> None:
 
 
 def default_channels_last(device: Any) -> bool:
-    """The memory format :mod:`learn.train` uses when the settings leave it open: channels_last on CUDA only."""
-    return device.type == "cuda"
+    """The memory format :mod:`learn.train` uses when the settings leave it open: channels_last, on CUDA and on the
+    CPU (oneDNN's convolutions, max-pooling and batch norm run faster on it; on 2 cores the demo's network trains
+    1.2-1.5x faster and infers 1.35x faster than channels-first, ``bench/train_throughput.py``)."""
+    return device.type in ("cuda", "cpu")
 
 
 MATMUL_N = 2048

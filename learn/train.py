@@ -96,8 +96,8 @@ class TrainConfig:
     select: str = "auto"  # checkpoint for evaluation: best | last | auto (C: best, A and B: last)
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     amp: str = "auto"  # auto (bf16/fp16 on CUDA, off on CPU) | bf16 | fp16 | off
-    channels_last: bool | None = None  # None: on CUDA only
-    compile: bool = False  # torch.compile the model (CUDA)
+    channels_last: bool | None = None  # None: learn.runtime.default_channels_last (on, CPU and CUDA)
+    compile: bool = False  # torch.compile the model (on the CPU it needs a C++ compiler; else it trains eagerly)
     cache: str = "auto"  # keep the images in memory: auto | on | off
     workers: int | None = None  # loader worker processes; None: 0 on the CPU, up to 8 on CUDA
     threads: int | None = None  # torch CPU threads; None: the free cores (auto_threads), kept on --resume
