@@ -22,6 +22,11 @@ BERLIN_SAMPLE = SAMPLES_DIR / "berlin_lod2_3910_5817.gml.gz"
 """The embedded LoD2 CityGML sample (Berlin Kreuzberg), the demo's and the tests' city."""
 
 CAMERA_HEIGHT_M = 1.7
+DEFAULT_IMAGE_SIZE = (160, 120)
+"""Lean-image size (width, height) in pixels where a preset names none: the paper's."""
+DEFAULT_FOV_DEG = 60.0
+"""Horizontal field of view in degrees where nothing names one (this is its one owner: :class:`Preset`,
+``render.camera.Camera`` and ``render.store.dataset_camera`` take it from here)."""
 DEFAULT_MARGIN_M = 300.0
 """Buildings this far outside the AOI are kept: they are seen from inside it."""
 
@@ -74,8 +79,8 @@ class Preset:
     name: str
     grid: GridSpec
     size: tuple[float, float] = (400.0, 400.0)
-    image_size: tuple[int, int] = (160, 120)
-    fov_deg: float = 60.0
+    image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE
+    fov_deg: float = DEFAULT_FOV_DEG
     extra: dict[str, Any] = field(default_factory=dict)
 
     def with_grid(self, **changes: Any) -> Preset:

@@ -41,10 +41,12 @@ def add_locate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--aoi", default=None, metavar="AOI", type=Path, help="AOI bundle (default: the run's own)")
     p.add_argument("--refine", choices=REFINE, default="local",
                    help="local: render-and-compare search around the seeds (default); none: the network alone")
-    p.add_argument("--seeds", type=arg_int(1), default=None, metavar="K",
-                   help="retrieval seeds besides the network's answer (default 4; 2 with --search fast)")
+    p.add_argument("--seeds", type=arg_int(0), default=None, metavar="K",
+                   help=f"retrieval seeds besides the network's answer (0: refine that alone; default "
+                        f"{SearchConfig().seeds}; {SEARCH_PRESETS['fast']['seeds']} with --search fast)")
     p.add_argument("--search", choices=tuple(SEARCH_PRESETS), default="default",
-                   help="search schedule: default, or fast (about a third of the hypotheses)")
+                   help=f"search schedule: {', '.join(SEARCH_PRESETS)} (fast: about a third of the hypotheses; "
+                        "locate.search.SEARCH_PRESETS)")
     p.add_argument("--split", default=None, help="for a grid dataset: train or test (default test, the mid-points)")
     p.add_argument("--limit", type=arg_int(1), default=None, metavar="N", help="only N queries spread over the set")
     p.add_argument("--height", action="store_true", help="search the camera height too (a fifth dimension)")
@@ -83,8 +85,6 @@ def run_locate(args: argparse.Namespace) -> int:
 def _search(args: argparse.Namespace) -> SearchConfig:
     extra: dict[str, Any] = {"height": bool(args.height)}
     if args.seeds is not None:
-        if args.seeds < 0:
-            raise CityGeoError(f"--seeds {args.seeds}: must be 0 or more")
         extra["seeds"] = args.seeds
     return search_preset(args.search, **extra)
 

@@ -16,17 +16,15 @@ import numpy as np
 
 from citygeo.checks import check_pixels
 from citygeo.errors import CityGeoError
-
-DEFAULT_SIZE = (160, 120)
-DEFAULT_FOV_DEG = 60.0
+from citygeo.settings import DEFAULT_FOV_DEG, DEFAULT_IMAGE_SIZE
 
 
 @dataclass(frozen=True)
 class Camera:
-    """Image size and horizontal field of view."""
+    """Image size and horizontal field of view (the defaults: :mod:`citygeo.settings`)."""
 
-    width: int = DEFAULT_SIZE[0]
-    height: int = DEFAULT_SIZE[1]
+    width: int = DEFAULT_IMAGE_SIZE[0]
+    height: int = DEFAULT_IMAGE_SIZE[1]
     fov_deg: float = DEFAULT_FOV_DEG
 
     def __post_init__(self) -> None:

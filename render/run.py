@@ -49,9 +49,9 @@ from citygeo.checks import check_memory
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.io import atomic_file, atomic_path, read_json, sha256, write_json
-from citygeo.settings import GRID_PRESETS
+from citygeo.settings import DEFAULT_FOV_DEG, DEFAULT_IMAGE_SIZE, GRID_PRESETS
 from render import lean as L
-from render.camera import DEFAULT_FOV_DEG, DEFAULT_SIZE, Camera, rotations
+from render.camera import Camera, rotations
 from render.scene import AovTracer, CityScene, WavefrontTracer
 from render.store import CHANNELS, CHUNK_VIEWS, IMAGES, RENDER_JSON, ChunkWriter, create_arrays
 from render.store import POSES as DS_POSES
@@ -75,7 +75,7 @@ buffers cannot fit in the available memory is refused before anything is written
 class Settings:
     """Everything that decides the rendered images (the resume fingerprint holds all of it)."""
 
-    size: tuple[int, int] = DEFAULT_SIZE
+    size: tuple[int, int] = DEFAULT_IMAGE_SIZE
     fov_deg: float = DEFAULT_FOV_DEG
     depth_far: float = DEFAULT_DEPTH_FAR
     split: str = "all"
@@ -114,7 +114,7 @@ def default_camera(bundle: Bundle) -> tuple[tuple[int, int], float]:
     """Image size and field of view of the bundle's preset (160x120 and 60 deg if it names none)."""
     pre = GRID_PRESETS.get(str(bundle.meta.get("preset")))
     if pre is None:  # an unknown or missing preset: the defaults
-        return DEFAULT_SIZE, DEFAULT_FOV_DEG
+        return DEFAULT_IMAGE_SIZE, DEFAULT_FOV_DEG
     return tuple(pre.image_size), float(pre.fov_deg)  # type: ignore[return-value]
 
 

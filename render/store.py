@@ -30,7 +30,8 @@ import numpy as np
 
 from citygeo.errors import CityGeoError
 from citygeo.io import atomic_file, file_mode
-from render.camera import DEFAULT_FOV_DEG, Camera
+from citygeo.settings import DEFAULT_FOV_DEG
+from render.camera import Camera
 from render.store_attrs import DIMS
 
 IMAGES = "images.zarr"

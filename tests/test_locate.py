@@ -194,3 +194,47 @@ def test_locate_bad_inputs(trained, tmp_path, capsys):
     t.to_parquet(nan / "poses.parquet")
     fails([run, str(nan), "-o", str(tmp_path / "o4")], "non-finite", tmp_path / "o4")
     fails([run, queries], "-o OUT", None)
+
+
+def test_one_camera_reader(trained, tmp_path):
+    """The query camera is a Camera, read from a dataset in one place; the localizer refuses a tuple."""
+    from citygeo.errors import CityGeoError
+    from citygeo.settings import DEFAULT_FOV_DEG
+    from learn.runs import read_config
+    from locate.localizer import Localizer, run_camera
+    from render.camera import Camera
+    from render.store import dataset_camera, open_dataset
+
+    meta = json.loads((trained / "queries" / "render.json").read_text())
+    cam = dataset_camera(open_dataset(trained / "queries"))
+    assert cam == Camera(meta["width"], meta["height"], meta["fov_deg"]) and cam.width == SIZE[0]
+    assert run_camera(read_config(trained / "run")) == dataset_camera(open_dataset(trained / "grid"))
+    old = tmp_path / "old"  # a dataset that names no field of view: the one default
+    shutil.copytree(trained / "queries", old)
+    (old / "render.json").write_text(json.dumps({k: v for k, v in meta.items() if k != "fov_deg"}))
+    assert dataset_camera(open_dataset(old)).fov_deg == DEFAULT_FOV_DEG == Camera().fov_deg
+    (old / "render.json").write_text(json.dumps({**meta, "width": 1}))
+    with pytest.raises(CityGeoError, match="render.json: no valid camera"):
+        dataset_camera(open_dataset(old))
+    with pytest.raises(TypeError, match="Camera"):
+        Localizer(trained / "run", camera=(SIZE[0], SIZE[1], 60.0))
+    loc = Localizer(trained / "run", camera=Camera(SIZE[0], SIZE[1], 50.0), refine="none")
+    assert loc.camera.fov_deg == 50.0 and loc.search.scorer(1).camera == loc.camera
+
+
+def test_locate_seeds_zero_and_search_presets(trained):
+    """``--seeds 0`` refines the network's answer alone; ``--search`` offers the table's presets."""
+    import argparse
+
+    from locate.cli import add_locate_arguments
+    from locate.search import SEARCH_PRESETS
+
+    parser = argparse.ArgumentParser()
+    add_locate_arguments(parser)
+    assert "--search {" + ",".join(SEARCH_PRESETS) + "}" in parser.format_usage().replace("\n", " ").replace("  ", "")
+    out = trained / "seeds0"
+    assert cli(["locate", str(trained / "run"), str(trained / "queries"), "-o", str(out), "--seeds", "0",
+                "--search", "fast", "--limit", "2", "--quiet"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["search"]["seeds"] == 0 and m["search"]["keep"] == SEARCH_PRESETS["fast"]["keep"] and m["n"] == 2
+    assert cli(["locate", str(trained / "run"), str(trained / "queries"), "-o", str(out), "--seeds", "-1"]) == 2
