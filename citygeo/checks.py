@@ -16,7 +16,7 @@ Two forms of each check:
 
 Compound values: :func:`check_pair` (a centre), :func:`check_size` (an AOI size in metres),
 :func:`check_pixels` (an image size), :func:`check_pitch` (pitch angles), :func:`check_fields` (a table of
-rules over a settings object, e.g. :data:`TRAIN_RULES`), :func:`check_name` (a name that becomes a folder),
+rules over a settings object, e.g. ``learn.settings.TRAIN_RULES``), :func:`check_name` (a name that becomes a folder),
 :func:`check_memory` (refuse a job whose buffers cannot fit in memory).
 """
 
@@ -160,24 +160,7 @@ def check_pitch(values: Iterable[Any], what: str = "pitch") -> tuple[float, ...]
 
 
 Rule = Callable[[Any, str], Any]
-
-TRAIN_RULES: dict[str, Rule] = {
-    "epochs": lambda v, w: integer(v, w, 1),
-    "batch_size": lambda v, w: integer(v, w, 2),
-    "lr": positive,
-    "weight_decay": non_negative,
-    "warmup": lambda v, w: in_range(v, 0, 1, w, hi_open=True),
-    "orientation_weight": positive,
-    "val_fraction": lambda v, w: in_range(v, 0, 1, w, hi_open=True),
-    "seed": lambda v, w: integer(v, w, 0),
-    "split_seed": lambda v, w: integer(v, w, 0),
-    "label_seed": lambda v, w: integer(v, w, 0),
-    "workers": lambda v, w: integer(v, w, 0),
-    "threads": lambda v, w: integer(v, w, 1),
-    "monitor_views": lambda v, w: integer(v, w, 0),
-    "stop_after": lambda v, w: integer(v, w, 1),
-}
-"""The numeric training settings (``learn.train.TrainConfig``); ``None`` means "the default" for each."""
+"""A check of one setting: ``rule(value, what)`` returns the value normalized or raises :class:`CityGeoError`."""
 
 
 def check_fields(obj: Any, rules: dict[str, Rule], where: str = "") -> None:

@@ -28,11 +28,12 @@ from citygeo.cliargs import (
 )
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument
-from learn import ddp, evaluate, train, training_presets
+from learn import ddp, evaluate, train
 from learn.data import INPUTS
 from learn.labels import ORIENTATIONS
 from learn.optim import LOSSES, OPTIMIZERS, SCHEDULES
 from learn.runs import SELECTIONS, TASKS
+from learn.settings import resolve_training
 from learn.train import TrainConfig
 from learn.training_presets import NO_PRESET, NOT_FROM_PRESET, TRAINING_PRESETS
 
@@ -40,7 +41,7 @@ INPUT_HELP = f"lean image type(s): {', '.join(INPUTS)}"
 DEFAULTS: dict[str, Any] = {f.name: f.default for f in fields(TrainConfig) if f.default is not MISSING}
 PRESET_KEYS = tuple(sorted({k for p in TRAINING_PRESETS.values() for k in p} - set(NOT_FROM_PRESET)))
 """The settings some preset holds: their flags default to None, so one given on the command line always wins
-over the preset (even where it equals a built-in default); :func:`learn.training_presets.apply` merges."""
+over the preset (even where it equals a built-in default); :func:`learn.settings.resolve_training` merges."""
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -128,7 +129,7 @@ def train_config(args: argparse.Namespace) -> dict[str, Any]:
             cfg[key] = str(cfg[key])
     cfg["progress"] = show_progress(args)
     cfg["task"] = str(cfg.get("task", "A")).upper()
-    cfg = training_presets.apply(cfg.get("preset"), cfg.get("device"), cfg)
+    cfg = {**cfg, **resolve_training(flags=cfg)}  # an option not given and held by no preset stays None
     for key in PRESET_KEYS:  # held by other presets, not this one: the built-in default
         if cfg.get(key) is None:
             cfg[key] = DEFAULTS.get(key)

@@ -15,6 +15,13 @@ import numpy as np
 from citygeo.errors import CityGeoError
 
 
+def cuda_available() -> bool:
+    """Whether torch finds a CUDA device here."""
+    import torch
+
+    return bool(torch.cuda.is_available())
+
+
 def resolve_device(name: str) -> Any:
     """``auto`` → cuda when available, else cpu; a clear error for CUDA where there is none."""
     import torch

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from citygeo.checks import TRAIN_RULES, check_fields
+from citygeo.checks import check_fields
 from citygeo.errors import CityGeoError
 from citygeo.io import atomic_path, write_json
 from learn import data as D
@@ -59,6 +59,7 @@ from learn.runs import (
     write_history,
 )
 from learn.runtime import amp_dtype, auto_threads, resolve_device, set_threads, versions
+from learn.settings import TRAIN_RULES
 from render.store import open_dataset
 from render.verify import valid_views, verify_chunks
 
@@ -224,7 +225,7 @@ def resolve(cfg: TrainConfig, device: Any) -> TrainConfig:
         cfg.arch = GPU_ARCH if device.type == "cuda" else CPU_ARCH
     parse_arch(cfg.arch)
     check_orientation(cfg.orientation)
-    check_fields(cfg, TRAIN_RULES)  # finite, in range, whole numbers where counts (citygeo.checks)
+    check_fields(cfg, TRAIN_RULES)  # finite, in range, whole numbers where counts (learn.settings)
     if cfg.epochs < 1 or cfg.batch_size < 2:
         raise CityGeoError("epochs must be at least 1 and the batch size at least 2")
     if cfg.optimizer not in OPTIMIZERS:

@@ -29,8 +29,10 @@ from citygeo.io import write_json
 from citygeo.plots import sampling_map
 from citygeo.settings import BERLIN_SAMPLE, parse_range
 from learn.evaluate import make_map
+from learn.runtime import cuda_available
+from learn.settings import resolve_training
 from pipeline import report, study
-from pipeline.study import AOISpec, GridSpecEntry, StudyConfig, train_preset
+from pipeline.study import AOISpec, GridSpecEntry, StudyConfig
 from render.camera import parse_image_size_px
 from render.sheet import contact_sheet
 
@@ -79,11 +81,11 @@ def demo_config(preset: str = "demo", *, device: str = "auto", epochs: int | Non
         raise CityGeoError(f"unknown demo preset {preset!r}; use {' or '.join(DEMO_PRESETS)}")
     pre = DEMO_PRESETS[preset]
     size = (aoi_size, aoi_size) if aoi_size else pre["size"]
-    tr = {**train_preset(pre["train"]), "epochs": epochs or pre["epochs"], "device": device}
+    tr: dict[str, Any] = {"preset": pre["train"], "epochs": epochs or pre["epochs"], "device": device}
     rs = render_size or pre["render_size"]
-    if tr.get("image_size"):  # never train above the rendered size
-
-        w, h = parse_image_size_px(str(tr["image_size"]))
+    image_size = resolve_training(tr).get("image_size")
+    if image_size:  # never train above the rendered size
+        w, h = parse_image_size_px(str(image_size))
         if w > rs[0] or h > rs[1]:
             tr["image_size"] = None
     if train:
@@ -132,7 +134,7 @@ def run(cfg: Any, out: str | Path, *, preset: str = "demo", progress: bool = Tru
     t0 = time.perf_counter()
     load0 = _load()
     out = Path(out)
-    if preset == "paper" and not study._has_cuda() and cfg.train.get("device") != "cpu":
+    if preset == "paper" and not cuda_available() and cfg.train.get("device") != "cpu":
         logger.warning("demo: warning: --preset paper trains a ResNet-50 on 160x120 images; without a GPU this takes "
               "many hours (use the default preset on a CPU)")
     log = study.Log(not progress)

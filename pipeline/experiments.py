@@ -47,7 +47,7 @@ from learn.metrics import Grid, NearestGridPose, per_view, summarize
 from learn.retrieval import interpolate
 from learn.runs import read_config, read_history, run_finished
 from learn.runtime import resolve_device
-from learn.training_presets import training_preset
+from learn.settings import resolve_training
 from render.run import main as render
 from render.store import open_dataset
 
@@ -55,14 +55,19 @@ MODELS = ("osm", "lod2")
 MODEL_NAMES = {"osm": "LoD1 (OSM, extruded)", "lod2": "LoD2 (CityGML)"}
 KEY_COLS = ["split", "ix", "iy", "iyaw", "ipitch"]
 POSE_COLS = ("x", "y", "yaw_deg", "pitch_deg")
-TRAIN_DEFAULTS: dict[str, Any] = training_preset("cpu-experiments")
+TRAIN_PRESET = "cpu-experiments"
+"""The experiments' training preset where their ``train_settings`` name none (:mod:`learn.training_presets`)."""
+TRAIN_DEFAULTS: dict[str, Any] = {"task": "A", "input": "edges+faces", "device": "auto", "progress": False}
+"""What the experiments decide where their ``train_settings`` do not (a preset never does)."""
 SHOWN = ("1nn", "3nn", "D<1_2d", "D<3_2d", "D<1_4d", "D<3_4d", "xy_err_median_m", "yaw_err_median_deg")
 
 
 # -- shared stages --------------------------------------------------------------------------------------
 
 def _settings(train_settings: dict[str, Any] | None) -> dict[str, Any]:
-    s = {**TRAIN_DEFAULTS, **(train_settings or {})}
+    """The training settings of an experiment (:func:`learn.settings.resolve_training`: ``train_settings``
+    over their preset, else :data:`TRAIN_PRESET`)."""
+    s = resolve_training({**TRAIN_DEFAULTS, **(train_settings or {})}, preset=TRAIN_PRESET)
     for key in ("dataset", "run_dir", "init", "resume"):
         s.pop(key, None)
     return s

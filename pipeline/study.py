@@ -42,8 +42,9 @@ from learn import retrieval
 from learn.data import INPUTS
 from learn.evaluate import main as evaluate
 from learn.runs import TASKS, run_finished
+from learn.settings import TRAIN_RULES, resolve_training
 from learn.train import main as train
-from learn.training_presets import training_preset
+from learn.training_presets import NO_PRESET, training_preset
 from pipeline import experiments, report
 from pipeline.localization import RESULT_JSON, LocalizationOptions, run_localization
 from render.run import main as render
@@ -56,12 +57,6 @@ RENDER_RULES: dict[str, checks.Rule] = {
     "fov": lambda v, w: checks.in_range(v, 0, 180, w, lo_open=True, hi_open=True),
     "depth_far": checks.positive,
 }
-
-
-def train_preset(name: str) -> dict[str, Any]:
-    """The study's training settings of a training preset (:mod:`learn.training_presets`; its ``input`` is the
-    config's business, so it is dropped)."""
-    return {k: v for k, v in training_preset(name).items() if k != "input"}
 
 
 # -- the config --------------------------------------------------------------------------------------------
@@ -189,11 +184,12 @@ def parse_config(doc: dict[str, Any], base: Path, *, check_files: bool = True) -
         if t not in TASKS:
             raise CityGeoError(f"unknown task {t!r}; use A, B, C")
     train = dict(doc.get("train") or {})
-    preset = train.pop("preset", None)
-    if preset:
-        train = {**train_preset(str(preset)), **train}
+    if train.get("preset") is not None:
+        train["preset"] = str(train["preset"])
+        if train["preset"] != NO_PRESET:
+            training_preset(train["preset"])  # a known name (the settings are resolved when the study runs)
     seeds = [checks.integer(s, "seeds", 0) for s in doc.get("seeds") or [0]]
-    checks.check_fields(train, checks.TRAIN_RULES, "train")
+    checks.check_fields(train, TRAIN_RULES, "train")
     checks.check_fields(dict(doc.get("render") or {}), RENDER_RULES, "render")
     grid_for = {str(k): [str(x) for x in v] for k, v in (doc.get("grid_for") or {}).items()}
     for k, v in grid_for.items():
@@ -328,18 +324,10 @@ def ensure_dataset(cfg: StudyConfig, aoi_dir: Path, root: Path, log: Log, progre
     return out
 
 
-def train_settings(cfg: StudyConfig, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    base = train_preset("cpu" if cfg.train.get("device", "auto") == "cpu" or not _has_cuda() else "gpu")
-    return {**base, **cfg.train, **(extra or {})}
-
-
-def _has_cuda() -> bool:
-    try:
-        import torch
-
-        return bool(torch.cuda.is_available())
-    except ImportError:
-        return False
+def train_settings(cfg: StudyConfig) -> dict[str, Any]:
+    """The study's training settings: its ``[train]`` table over its preset (named, else the device's), by
+    :func:`learn.settings.resolve_training`, as ``citygeo train`` resolves its flags."""
+    return resolve_training(cfg.train)
 
 
 def ensure_run(dataset_dir: Path, run_dir: Path, settings: dict[str, Any], task: str, log: Log,
@@ -397,7 +385,8 @@ def dataset_label(spec: AOISpec, grid: GridSpecEntry) -> str:
 
 
 def run_dir_for(root: Path, ds_dir: Path, inp: str, kind: str, seed: int, settings: dict[str, Any]) -> Path:
-    key = {k: v for k, v in settings.items() if k not in ("progress", "device", "workers", "threads", "cache")}
+    key = {k: v for k, v in settings.items()
+           if k not in ("progress", "device", "workers", "threads", "cache", "preset")}  # not what is trained
     return root / "runs" / ds_dir.name / inp / f"{kind}-s{seed}-{short_hash(key)}"
 
 

@@ -13,7 +13,6 @@ from learn import training_presets as presets
 from learn.cli import add_train_arguments, run_train, train_config
 from learn.models import build_model, count_parameters
 from pipeline.cli import main as citygeo_cli
-from pipeline.study import train_preset
 
 
 def parse(*argv: str) -> dict:
@@ -70,7 +69,8 @@ def test_unknown_preset_is_a_clear_error(capsys):
 
 
 def test_paper_preset_is_the_papers_network():
-    assert presets.GPU_TRAIN["arch"] == train_preset("paper")["arch"] == train_preset("gpu")["arch"] == "resnet50-c4"
+    assert presets.GPU_TRAIN["arch"] == presets.training_preset("paper")["arch"] == "resnet50-c4"
+    assert presets.training_preset("gpu") == presets.training_preset("paper")
     assert abs(count_parameters(build_model(presets.GPU_TRAIN["arch"], 3)) - 8.5e6) <= 0.1e6
 
 
@@ -83,3 +83,21 @@ def test_config_json_records_the_preset(tmp_path, no_cuda):
     conf = json.loads((tmp_path / "run" / "config.json").read_text())
     assert conf["preset"] == "cpu-small" and conf["epochs"] == 1 and conf["lr"] == presets.CPU_SMALL["lr"]
     assert conf["orientation"] == "circle" and conf["batch_size"] == 32
+
+
+def test_one_resolver_in_one_order(no_cuda):
+    """learn.settings.resolve_training: defaults < one preset (named, else the device's) < config < flags."""
+    from learn.settings import resolve_training
+
+    assert resolve_training()["preset"] == "cpu-demo" and resolve_training({"device": "cuda"})["preset"] == "paper"
+    s = resolve_training({"preset": "cpu-small", "epochs": 3, "lr": 1e-3}, {"epochs": 5, "lr": None})
+    assert s["epochs"] == 5 and s["lr"] == 1e-3 and s["batch_size"] == presets.CPU_SMALL["batch_size"]
+    assert "image_size" not in s  # a named preset replaces the device's: nothing of cpu-demo's (nor cpu's)
+    assert "input" not in s  # a preset never picks the input type
+    assert resolve_training({"preset": "cpu"})["image_size"] == "80x60"
+    assert resolve_training({"preset": "cpu", "image_size": None})["image_size"] is None  # a config's None counts
+    assert resolve_training(flags={"preset": "cpu", "image_size": None})["image_size"] == "80x60"  # a flag's not
+    assert resolve_training({"preset": "cpu"}, {"preset": "paper"})["arch"] == "resnet50-c4"  # flags name first
+    assert resolve_training(preset="cpu-experiments")["epochs"] == presets.CPU_EXPERIMENTS["epochs"]
+    assert resolve_training({"preset": "cpu-small"}, preset="cpu-experiments")["preset"] == "cpu-small"
+    assert resolve_training({"preset": "none"}) == {"preset": "none"}

@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 
 import pytest
 
 from citygeo.errors import CityGeoError
+from learn.train import TrainConfig
 from pipeline import study
 from pipeline.cli import main as cli
 
@@ -162,3 +164,55 @@ def test_paper_table1_has_three_aois_per_block():
         grids.setdefault(a.name, set()).add(g.name)
     assert all(grids[a.name] == {"s20"} for a in big)  # the paper's 800 m block: step 20 only
     assert "three 800x800 m AOIs" in text and "one AOI" not in text
+
+
+SAME_PRESET = """
+name = "same"
+inputs = ["edges+faces"]
+tasks = ["A"]
+
+[sources]
+berlin = ["{sample}"]
+
+[[aoi]]
+name = "kreuzberg"
+center_xy = [391490, 5817850]
+size = [20, 20]
+
+[[grid]]
+step = 10
+yaw_step = 90
+pitch = [0]
+
+[render]
+size = [80, 60]
+
+[train]
+preset = "cpu-small"
+epochs = 1
+batch_size = 16
+monitor_views = 8
+device = "cpu"
+threads = 1
+"""
+
+
+def test_study_and_cli_resolve_the_same_settings(tmp_path, berlin_sample, monkeypatch):
+    """A study naming a preset and ``citygeo train`` given the same preset and flags write the same settings
+    into config.json (the study once laid the device's ``cpu`` preset under the named one: ``cpu-small`` then
+    trained at the ``cpu`` preset's 80x60 whatever the render size)."""
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    cfg_path = tmp_path / "same.toml"
+    cfg_path.write_text(SAME_PRESET.format(sample=berlin_sample))
+    res = study.run_study(study.load_config(cfg_path), tmp_path / "out", progress=False, quiet=True, write=False)
+    run = Path(res.rows[0]["runs"]["true"])
+    assert cli(["train", str(res.datasets[0].dataset_dir), "-o", str(tmp_path / "cli"), "--task", "C", "--input",
+                "edges+faces", "--preset", "cpu-small", "--epochs", "1", "--batch-size", "16", "--monitor-views",
+                "8", "--device", "cpu", "--threads", "1", "--quiet"]) == 0
+    by_study, by_cli = (json.loads((r / "config.json").read_text()) for r in (run, tmp_path / "cli"))
+    own = {"run_dir", "resume", "progress"}  # where and how each was started, not what it trained
+    settings = sorted(k for k in TrainConfig.__dataclass_fields__ if k not in own)
+    assert {k: by_study.get(k) for k in settings} == {k: by_cli.get(k) for k in settings}
+    assert by_study["preset"] == "cpu-small" and by_study["image_size"] is None  # the store's 80x60, as named
