@@ -30,7 +30,7 @@ def main() -> None:
     ap.add_argument("--loop-points", type=int, default=2_000, help="points for the slow per-point loop")
     args = ap.parse_args()
 
-    from citygeo.aoi import _inside_buildings, build_aoi
+    from citygeo.aoi import build_aoi, inside_buildings
     from citygeo.load import load_city
 
     t0 = time.perf_counter()
@@ -47,7 +47,7 @@ def main() -> None:
     x = rng.uniform(x0, x1, args.points)
     y = rng.uniform(y0, y1, args.points)
     t0 = time.perf_counter()
-    inside = _inside_buildings(city, x, y)
+    inside = inside_buildings(city, x, y)
     t_vec = time.perf_counter() - t0
 
     n = args.loop_points

@@ -5,7 +5,7 @@ Measures, in one run and on the same views (training poses of the whole tile, ev
 (a) the raw Mitsuba trace in the fastest batched ways the library allows: a wavefront of rays built in
     the kernel from per-view camera arrays and ``Scene.ray_intersect_preliminary`` (distance and
     primitive index, evaluated), and the ``batch`` sensor with the ``aov`` integrator (``mi.render``);
-(b) the full ``citygeo render`` path, :func:`render.run.main`: trace, lean images, validity, zarr writes;
+(b) the full ``citygeo render`` path, :func:`render.run.render_aoi`: trace, lean images, validity, zarr writes;
 (c) a second ray caster as the baseline: Embree through trimesh (``intersects_first``) on the same rays.
 
 (a) and (b) alternate over ``--rounds`` rounds and the medians are reported, since other processes may
@@ -63,11 +63,11 @@ def median(xs: list[float]) -> float:
 
 def run_full(aoi: Path, views: int, batch: int) -> tuple[float, float, dict]:
     """(render-loop views/s, end-to-end views/s, render.json) of one `citygeo render` into a temp folder."""
-    from render.run import main
+    from render.run import render_aoi
 
     with tempfile.TemporaryDirectory(dir=OUT) as tmp:
         t0 = time.perf_counter()
-        meta = main(aoi, Path(tmp) / "ds", size=(160, 120), fov_deg=60.0, split="train", limit=views,
+        meta = render_aoi(aoi, Path(tmp) / "ds", size=(160, 120), fov_deg=60.0, split="train", limit=views,
                     batch=batch, progress=False, resume=False)
         wall = time.perf_counter() - t0
     return meta["views"] / meta["seconds"], meta["views"] / wall, meta
@@ -77,14 +77,14 @@ def peak_rss_subprocess(aoi: Path, views: int, batch: int) -> dict:
     """A fresh process renders ``views`` views: its peak RSS, and its current RSS after the first and the
     last chunk (the growth while rendering is what must stay flat; the peak includes the pose table)."""
     code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); import tempfile, json\n"
-            "from render.run import main\n"
+            "from render.run import render_aoi\n"
             "rss = []\n"
             "def sample(chunk):\n"
             "    for line in open('/proc/self/status'):\n"
             "        if line.startswith('VmRSS:'):\n"
             "            rss.append(int(line.split()[1]) / 1024)\n"
             f"with tempfile.TemporaryDirectory(dir={str(OUT)!r}) as t:\n"
-            f"    m = main({str(aoi)!r}, t + '/ds', size=(160, 120), split='train', limit={views}, "
+            f"    m = render_aoi({str(aoi)!r}, t + '/ds', size=(160, 120), split='train', limit={views}, "
             f"batch={batch}, progress=False, on_chunk=sample)\n"
             "print(json.dumps([m['peak_memory_mb'], m['views_per_s'], rss[0], rss[-1]]))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

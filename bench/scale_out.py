@@ -102,10 +102,10 @@ def bench_tiling(tiles: tuple[float, ...], jobs: int) -> dict:
 
 RENDER_CODE = r"""
 import json, sys, time
-from render.distributed import main
+from render.distributed import render_distributed
 tiles, out, dask, shards, w, h, limit = sys.argv[1:8]
 t = time.perf_counter()
-m = main(tiles, out, dask=None if dask == "none" else dask, shards=int(shards), size=(int(w), int(h)),
+m = render_distributed(tiles, out, dask=None if dask == "none" else dask, shards=int(shards), size=(int(w), int(h)),
          limit=int(limit) if limit != "0" else None, progress=False)
 d = m["distributed"]
 print(json.dumps({"views": m["views"], "units": d["units"], "workers": d["workers"],

@@ -66,7 +66,7 @@ def timed_steps(step, batch: int, seconds: float, sync) -> float:
 def bench_arch(arch: str, args: argparse.Namespace, store: Path, device) -> dict:
     import torch
 
-    from learn import data as D
+    from learn import data
     from learn.inference import batches
     from learn.models import build_model, count_parameters
     from learn.optim import pose_loss
@@ -115,14 +115,14 @@ def bench_arch(arch: str, args: argparse.Namespace, store: Path, device) -> dict
     for mode, cache in (("loader", True), ("stream", False)):
         if mode == "stream" and not args.stream:
             continue
-        views = D.LeanViews(ds, np.arange(args.views), labels, channels, cache=cache)
+        views = data.LeanViews(ds, np.arange(args.views), labels, channels, cache=cache)
         chunk_of = None if cache else views.chunk_of
         state = {"it": None, "epoch": 0}
 
         def next_batch(views=views, chunk_of=chunk_of, state=state):
             while True:
                 if state["it"] is None:
-                    plan = D.batch_plan(len(views), b, 0, state["epoch"], chunk_of=chunk_of)
+                    plan = data.batch_plan(len(views), b, 0, state["epoch"], chunk_of=chunk_of)
                     state["it"] = batches(views, plan, args.workers, device.type == "cuda")
                     state["epoch"] += 1
                 try:

@@ -197,7 +197,7 @@ def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], s
 
     mesh, z_ref, ground_fn = _local_mesh(crop, origin, size, margin, terrain)
     poses = pose_grid(origin, size, grid)
-    inside = _inside_buildings(crop, poses["x"].to_numpy(), poses["y"].to_numpy())
+    inside = inside_buildings(crop, poses["x"].to_numpy(), poses["y"].to_numpy())
     poses["valid"] = ~inside
     poses["reason"] = np.where(inside, "inside_building", "")
     if ground_fn is not None:
@@ -261,7 +261,7 @@ def _source_entry(path: Path, info: Any) -> dict[str, Any]:
             "counts": info.counts, "skipped": info.skipped, "repaired": info.repaired}
 
 
-def _inside_buildings(city: City, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+def inside_buildings(city: City, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Positions on or inside any footprint (vectorized; each distinct position tested once)."""
     codes, uniq = pd.factorize(np.asarray(x, float) + 1j * np.asarray(y, float))  # hashing, not sorting
     union = shapely.union_all([b.footprint for b in city.buildings])

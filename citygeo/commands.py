@@ -23,7 +23,7 @@ def add_info_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_info(args: argparse.Namespace) -> int:
-    print(info.main(args.file, as_json=args.json, crs=args.crs))
+    print(info.info_report(args.file, as_json=args.json, crs=args.crs))
     return 0
 
 
@@ -39,7 +39,7 @@ def add_extrude_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_extrude(args: argparse.Namespace) -> int:
     rules = extrude.HeightRules() if args.level_height is None else extrude.HeightRules(level_height=args.level_height)
-    summary = extrude.main(args.sources, args.output, crs=args.crs, glb=args.glb, rules=rules)
+    summary = extrude.extrude_files(args.sources, args.output, crs=args.crs, glb=args.glb, rules=rules)
     print(json.dumps(summary, indent=2, default=str))
     return 0
 
@@ -143,6 +143,6 @@ def add_queries_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_queries(args: argparse.Namespace) -> int:
-    summary = queries.main(args.aoi_dir, args.output, args.n, args.seed, args.z_jitter)
+    summary = queries.write_query_poses(args.aoi_dir, args.output, args.n, args.seed, args.z_jitter)
     print(json.dumps(summary))
     return 0

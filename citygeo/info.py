@@ -75,6 +75,6 @@ def format_info(info: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def main(path: str | Path, as_json: bool = False, crs: str | None = None) -> str:
+def info_report(path: str | Path, as_json: bool = False, crs: str | None = None) -> str:
     info = file_info(path, crs=crs)
     return json.dumps(info, indent=2) if as_json else format_info(info)

@@ -204,7 +204,8 @@ def ground_height(bundle: Bundle, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out
 
 
-def main(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0) -> dict[str, Any]:
+def write_query_poses(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0
+                      ) -> dict[str, Any]:
     """Write ``n`` random free-space poses of the AOI to ``out``; returns a summary."""
     bundle = read_bundle(aoi_dir)
     out = Path(out)

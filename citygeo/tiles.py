@@ -415,7 +415,7 @@ def _tile_city(spill: Path, sources: list[dict[str, Any]], crs: CRS) -> City:
     return City.merge(cities)
 
 
-def _build_tile(job: dict[str, Any]) -> dict[str, Any]:
+def build_tile(job: dict[str, Any]) -> dict[str, Any]:
     """Build one tile bundle from its spill (runs in a worker process when ``jobs`` > 1)."""
     t0 = time.perf_counter()
     crs = CRS.from_wkt(job["crs_wkt"])
@@ -646,12 +646,12 @@ def _run_jobs(jobs_todo: list[dict[str, Any]], jobs: int, progress: bool) -> Non
     try:
         if jobs == 1 or len(jobs_todo) <= 1:
             for job in jobs_todo:
-                _build_tile(job)
+                build_tile(job)
                 if bar is not None:
                     bar.update()
         else:
             with ProcessPoolExecutor(max_workers=min(jobs, len(jobs_todo))) as pool:
-                for _ in pool.map(_build_tile, jobs_todo):
+                for _ in pool.map(build_tile, jobs_todo):
                     if bar is not None:
                         bar.update()
     finally:

@@ -9,23 +9,23 @@ The stage functions, imported on first use (torch loads only then)::
     learn.export_run("run")                                     # run/export: safetensors + config.json
     model, config = learn.load_exported("run/export")
 
-``train_run`` is :func:`learn.train.main`, ``evaluate_run`` :func:`learn.evaluate.main`, ``export_run``
-:func:`learn.export.export` and ``retrieval_run`` :func:`learn.retrieval.main` (a package attribute named
-like its submodule ``train`` / ``evaluate`` / ``export`` would shadow it).
+Each export keeps its module's own name (``learn.train.train_run``, ``learn.evaluate.evaluate_run``, ...).
+Localizing unseen views with a trained run is the layer above: :mod:`locate`.
 """
 
 from citygeo.lazy import lazy_exports
 
 EXPORTS: dict[str, tuple[str, str]] = {
-    "train_run": ("learn.train", "main"),
+    "train_run": ("learn.train", "train_run"),
     "TrainConfig": ("learn.train", "TrainConfig"),
-    "evaluate_run": ("learn.evaluate", "main"),
+    "evaluate_run": ("learn.evaluate", "evaluate_run"),
     "make_map": ("learn.evaluate", "make_map"),
     "load_model": ("learn.evaluate", "load_model"),
-    "export_run": ("learn.export", "export"),
+    "export_run": ("learn.export", "export_run"),
     "load_exported": ("learn.export", "load_exported"),
-    "retrieval_run": ("learn.retrieval", "main"),
+    "retrieval_run": ("learn.retrieval", "retrieval_run"),
     "LabelCodec": ("learn.labels", "LabelCodec"),
+    "resolve_training": ("learn.settings", "resolve_training"),
 }
 __all__ = list(EXPORTS)
 __getattr__, __dir__ = lazy_exports(__name__, EXPORTS)

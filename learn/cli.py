@@ -143,9 +143,9 @@ def run_train(args: argparse.Namespace) -> int:
         if status != 0:
             return status
         if getattr(args, "evaluate", False) and cfg.get("stop_after") is None:
-            _print_metrics(evaluate.main(cfg["run_dir"], device=args.device))
+            _print_metrics(evaluate.evaluate_run(cfg["run_dir"], device=args.device))
         return 0
-    result = train.main(TrainConfig.from_dict(cfg))
+    result = train.train_run(TrainConfig.from_dict(cfg))
     if not ddp.is_rank_zero():
         return 0
     last = result.history[-1] if result.history else {}
@@ -154,7 +154,7 @@ def run_train(args: argparse.Namespace) -> int:
           + (f", best epoch {result.best_epoch} (val loss {result.best_val_loss:.4f})" if result.best_epoch else "")
           + (f", last train loss {last['train_loss']:.4f}" if last else ""))
     if getattr(args, "evaluate", False) and result.finished:
-        _print_metrics(evaluate.main(result.run_dir, device=args.device))
+        _print_metrics(evaluate.evaluate_run(result.run_dir, device=args.device))
     return 0
 
 
@@ -176,7 +176,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    m = evaluate.main(args.run_dir, dataset=args.dataset, split=args.split, checkpoint=args.checkpoint,
+    m = evaluate.evaluate_run(args.run_dir, dataset=args.dataset, split=args.split, checkpoint=args.checkpoint,
                       device=args.device, batch_size=args.batch_size, progress=show_progress(args))
     if args.json:
         print(json.dumps(m, indent=2))

@@ -228,7 +228,7 @@ FLAGS_TRUE = {"compile": "--compile", "resume": "--resume"}
 
 def train_argv(cfg: dict[str, Any]) -> list[str]:
     """``python -m learn`` arguments that parse back to the training settings ``cfg`` (``--preset none``
-    where ``cfg`` names no preset: its unset keys are the built-in defaults, as in ``train.main``)."""
+    where ``cfg`` names no preset: its unset keys are the built-in defaults, as in :func:`learn.train.train_run`)."""
     argv = [str(cfg["dataset"]), "-o", str(cfg["run_dir"])]
     if cfg.get("preset") is None:
         argv += ["--preset", "none"]

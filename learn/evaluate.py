@@ -39,7 +39,7 @@ import pandas as pd
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading
 from citygeo.io import atomic_path, write_json
-from learn import data as D
+from learn import data
 from learn.inference import predict
 from learn.labels import LabelCodec
 from learn.metrics import Grid, NearestGridPose, per_view, summarize
@@ -83,7 +83,7 @@ def load_model(run_dir: Path, checkpoint: str | None, device: Any) -> tuple[Any,
     return model, ckpt
 
 
-def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | None = None,
+def evaluate_run(run_dir: str | Path, dataset: str | Path | None = None, split: str | None = None,
          checkpoint: str | None = None, device: str = "auto", batch_size: int = 256, write: bool = True,
          progress: bool = False) -> dict[str, Any]:
     """Evaluate a run (see the module doc); returns the metrics dict."""
@@ -98,8 +98,8 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
         set_threads(auto_threads())
     ds = open_dataset(dataset_path(cfg, dataset))
     channels = tuple(cfg["channels"])
-    D.check_channels(ds, "+".join(channels))
-    factor = D.reduction_factor(D.store_size(ds), (cfg["image_hw"][1], cfg["image_hw"][0]))
+    data.check_channels(ds, "+".join(channels))
+    factor = data.reduction_factor(data.store_size(ds), (cfg["image_hw"][1], cfg["image_hw"][0]))
     model, ckpt = load_model(run_dir, checkpoint, dev)
     if tuple(ckpt["channels"]) != channels:
         raise CityGeoError(f"{ckpt['path']}: its input {'+'.join(ckpt['channels'])} is not the run's")
@@ -107,7 +107,7 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
     aoi = ds.meta["aoi"]
     grid = Grid.from_aoi(aoi)
 
-    train = D.select_views(ds, "train")
+    train = data.select_views(ds, "train")
     if len(train) == 0:
         raise CityGeoError(f"{ds.root}: no valid training views")
     run_views = pd.read_parquet(run_dir / VIEWS)
@@ -124,7 +124,7 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
         src = by_pose.loc[label_pose]
         true = {k: src[k].to_numpy() for k in POSE_COLS}
     else:
-        views = D.select_views(ds, "test")
+        views = data.select_views(ds, "test")
         if len(views) == 0:
             raise CityGeoError(f"{ds.root}: no valid mid-point (test) views to evaluate; render the test split")
         role = np.full(len(views), "test")
@@ -132,8 +132,8 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
         true = {k: views[k].to_numpy() for k in POSE_COLS}
 
     verify_chunks(ds, channels, views["view"].to_numpy())  # missing or corrupt chunks: an error, not zeros
-    images = D.LeanViews(ds, views["view"].to_numpy(), None, channels, factor,
-                         cache=D.should_cache("auto", D.LeanViews.estimate_bytes(len(views), channels,
+    images = data.LeanViews(ds, views["view"].to_numpy(), None, channels, factor,
+                         cache=data.should_cache("auto", data.LeanViews.estimate_bytes(len(views), channels,
                                                                                   tuple(cfg["image_hw"]))),
                          progress=progress)
     amp = amp_dtype(cfg.get("amp", "auto"), dev)
@@ -224,7 +224,7 @@ def make_map(run_dir: str | Path, out: str | Path, split: str | None = None, mea
     path = run_dir / "predictions.parquet"
     pred = pd.read_parquet(path) if path.is_file() else None
     if pred is None or not (pred["split"] == split).any():
-        main(run_dir, dataset=dataset, split=split, device=device)
+        evaluate_run(run_dir, dataset=dataset, split=split, device=device)
         pred = pd.read_parquet(path)
     pred = pred[pred["split"] == split]
     measure = measure or ("1nn" if split == "train" else "D<1_2d")

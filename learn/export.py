@@ -41,7 +41,7 @@ def add_export_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_export(args: argparse.Namespace) -> int:
-    info = export(args.run, args.output, checkpoint=args.checkpoint)
+    info = export_run(args.run, args.output, checkpoint=args.checkpoint)
     print(f"export: {info['folder']}/{WEIGHTS} ({info['tensors']} tensors, {info['parameters']} parameters, "
           f"{info['arch']}, epoch {info['epoch']}) and {CONFIG}")
     return 0
@@ -58,7 +58,7 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
-def export(run: str | Path, out: str | Path | None = None, *, checkpoint: str | None = None) -> dict[str, Any]:
+def export_run(run: str | Path, out: str | Path | None = None, *, checkpoint: str | None = None) -> dict[str, Any]:
     """Write ``model.safetensors`` and ``config.json`` of a run (see the module doc); returns a summary."""
     from safetensors.torch import save_file
 

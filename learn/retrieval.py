@@ -37,7 +37,7 @@ import numpy as np
 
 from citygeo.errors import CityGeoError
 from citygeo.io import write_json
-from learn import data as D
+from learn import data
 from learn.data import LeanViews
 from learn.evaluate import load_model
 from learn.metrics import Grid, NearestGridPose, per_view, summarize
@@ -80,14 +80,14 @@ class Describer:
             self.factor_hw = (int(cfg["image_hw"][0]), int(cfg["image_hw"][1]))
 
     def __call__(self, images: np.ndarray) -> np.ndarray:
-        import torch
-        import torch.nn.functional as F
+        import torch  # heavy: loaded when a descriptor is computed
+        from torch.nn.functional import adaptive_avg_pool2d
 
         x = torch.from_numpy(images)
         with torch.inference_mode():
             if self.model is None:
                 w, h = THUMB_WH
-                return F.adaptive_avg_pool2d(x, (h, w)).flatten(1).numpy()
+                return adaptive_avg_pool2d(x, (h, w)).flatten(1).numpy()
             return self.model(x).float().numpy()
 
 
@@ -174,7 +174,7 @@ def _metrics(grid: Any, true: dict[str, np.ndarray], pred: dict[str, np.ndarray]
     return summarize(per_view(grid, true, pred, matcher, true_ids))
 
 
-def main(dataset_dir: str | Path, out_dir: str | Path | None = None, *, input: str = "edges+faces",
+def retrieval_run(dataset_dir: str | Path, out_dir: str | Path | None = None, *, input: str = "edges+faces",
          descriptor: str = "thumb", k: int = 4, split: str = "train", db_split: str = "train",
          run_dir: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
     """Run the retrieval baseline (see the module doc); writes ``out_dir/retrieval_<split>.json``."""
@@ -187,17 +187,17 @@ def main(dataset_dir: str | Path, out_dir: str | Path | None = None, *, input: s
     if k < 1:
         raise CityGeoError(f"k {k}: must be at least 1")
     ds = open_dataset(dataset_dir)
-    channels = D.check_channels(ds, input)
+    channels = data.check_channels(ds, input)
     describer = Describer(descriptor, channels, run_dir)
     factor = 1
     if describer.factor_hw is not None:
         h, w = describer.factor_hw
-        factor = D.reduction_factor(D.store_size(ds), (w, h))
+        factor = data.reduction_factor(data.store_size(ds), (w, h))
     grid = Grid.from_aoi(ds.meta["aoi"])
-    db_views = D.select_views(ds, "train")
+    db_views = data.select_views(ds, "train")
     if len(db_views) < 2:
         raise CityGeoError(f"{ds.root}: only {len(db_views)} valid training views; nothing to retrieve from")
-    queries = db_views if split == "train" else D.select_views(ds, "test")
+    queries = db_views if split == "train" else data.select_views(ds, "test")
     if len(queries) == 0:
         raise CityGeoError(f"{ds.root}: no valid mid-point (test) views; render the test split")
     verify_chunks(ds, channels, np.concatenate([db_views["view"].to_numpy(), queries["view"].to_numpy()]))
@@ -282,7 +282,7 @@ def _model_bytes(regressor: dict[str, Any]) -> int | None:
 
 def retrieval_markdown(result: dict[str, Any], regressor: dict[str, Any] | None = None) -> str:
     """A side-by-side markdown table: retrieval (nearest, interpolated, and leave-one-out for task A) and
-    the regressor's metrics dict (``learn.evaluate.main``'s) when given."""
+    the regressor's metrics dict (``learn.evaluate.evaluate_run``'s) when given."""
     cols: list[tuple[str, dict[str, Any]]] = [("retrieval, nearest", result["nearest"]),
                                               (f"retrieval, interpolated (k={result['k']})", result["interpolated"])]
     loo = result.get("leave_one_out")

@@ -37,8 +37,7 @@ import pandas as pd
 from citygeo.checks import check_fields
 from citygeo.errors import CityGeoError
 from citygeo.io import atomic_path, write_json
-from learn import data as D
-from learn import ddp
+from learn import data, ddp
 from learn.inference import Indexed, batches, subset
 from learn.labels import LabelCodec, check_orientation
 from learn.metrics import Grid
@@ -177,15 +176,15 @@ class Prepared:
 def prepare(cfg: TrainConfig, run_dir: Path) -> Prepared:
     """Open the dataset, check the input type, choose the views, split them, build the labels."""
     ds = open_dataset(cfg.dataset)
-    channels = D.check_channels(ds, cfg.input)
-    stored = D.store_size(ds)
-    factor = D.reduction_factor(stored, D.parse_image_size(cfg.image_size))
+    channels = data.check_channels(ds, cfg.input)
+    stored = data.store_size(ds)
+    factor = data.reduction_factor(stored, data.parse_image_size(cfg.image_size))
     aoi = ds.meta.get("aoi")
     if not aoi or "origin" not in aoi or "grid" not in aoi:
         raise CityGeoError(f"{ds.root}: render.json has no AOI frame ('aoi' with origin, size, grid)")
     codec = LabelCodec.from_aoi(aoi, cfg.orientation)
     grid = Grid.from_aoi(aoi)
-    train = D.select_views(ds, "train")
+    train = data.select_views(ds, "train")
     if len(train) == 0:
         n_train = int((ds.poses["split"].astype(str) == "train").sum())
         raise CityGeoError(f"{ds.root}: no valid training views (0 of {n_train} training poses are valid and "
@@ -200,8 +199,8 @@ def prepare(cfg: TrainConfig, run_dir: Path) -> Prepared:
             raise CityGeoError(f"{run_dir}: the dataset's valid views changed since this run started; "
                                "start a new run")
     else:
-        val = D.validation_mask(len(train), cfg.val_fraction, cfg.split_seed)
-        perm = (D.shuffled_labels(len(train), cfg.label_seed) if cfg.task == "B" else np.arange(len(train)))
+        val = data.validation_mask(len(train), cfg.val_fraction, cfg.split_seed)
+        perm = (data.shuffled_labels(len(train), cfg.label_seed) if cfg.task == "B" else np.arange(len(train)))
         views = pd.DataFrame({"view": train["view"].to_numpy(), "pose": train["pose"].to_numpy(),
                               "role": np.where(val, "val", "fit"),
                               "label_pose": train["pose"].to_numpy()[perm]})
@@ -282,7 +281,7 @@ COMPARED = ("dataset", "task", "input", "arch", "epochs", "batch_size", "lr", "w
             "label_seed", "init", "augment")
 
 
-def main(config: TrainConfig | dict[str, Any]) -> RunResult:
+def train_run(config: TrainConfig | dict[str, Any]) -> RunResult:
     """Train (or resume) one run; see the module doc. Returns a :class:`RunResult`."""
     import torch
 
@@ -316,10 +315,10 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     dist.barrier()  # every rank has read the run folder before rank 0 writes to it
     amp = amp_dtype(cfg.amp, device)
 
-    n_bytes = D.LeanViews.estimate_bytes(len(prep.views), prep.channels, prep.hw)
-    cache = D.should_cache(cfg.cache, n_bytes)
+    n_bytes = data.LeanViews.estimate_bytes(len(prep.views), prep.channels, prep.hw)
+    cache = data.should_cache(cfg.cache, n_bytes)
     labels = prep.labels
-    train_all = D.LeanViews(prep.ds, prep.views["view"].to_numpy(), labels, prep.channels, prep.factor,
+    train_all = data.LeanViews(prep.ds, prep.views["view"].to_numpy(), labels, prep.channels, prep.factor,
                             cache=cache, progress=cfg.progress and dist.is_main)
     fit_idx = np.flatnonzero(prep.views["role"].to_numpy() == "fit")
     fit_ds: Any = Indexed(train_all, fit_idx)
@@ -332,10 +331,10 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
                 raise CityGeoError("--augment corrupts edges images; this run's input has none")
             fit_ds = AugmentedViews(fit_ds, spec, prep.channels, cfg.seed, prep.ds.depth_far)
     test_ds = test_true = None
-    test_views = D.select_views(prep.ds, "test")
+    test_views = data.select_views(prep.ds, "test")
     if len(test_views) and cfg.task != "B" and cfg.monitor_views > 0:
         sub = test_views.iloc[subset(len(test_views), cfg.monitor_views, cfg.seed)]
-        test_ds = D.LeanViews(prep.ds, sub["view"].to_numpy(), None, prep.channels, prep.factor, cache=cache)
+        test_ds = data.LeanViews(prep.ds, sub["view"].to_numpy(), None, prep.channels, prep.factor, cache=cache)
         test_true = {k: sub[k].to_numpy() for k in ("x", "y", "yaw_deg", "pitch_deg")}
     monitor = Monitor(cfg, prep, train_all, test_ds, test_true)
 
@@ -356,7 +355,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     fwd = dist.wrap(model, device)  # DistributedDataParallel in a DDP job; ``model`` holds the weights
     fwd = torch.compile(fwd) if cfg.compile else fwd
     chunk_of = None if cache else train_all.chunk_of[fit_idx]
-    steps = len(D.batch_plan(len(fit_idx), cfg.batch_size, cfg.seed, 0, chunk_of=chunk_of))
+    steps = len(data.batch_plan(len(fit_idx), cfg.batch_size, cfg.seed, 0, chunk_of=chunk_of))
     opt, sched = build_optimizer(cfg, model, steps)
     scaler = torch.amp.GradScaler("cuda", enabled=amp == torch.float16)
     history: list[dict[str, Any]] = []
@@ -377,7 +376,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     config_doc = {**asdict(cfg), "select_resolved": select, "device_resolved": str(device),
                   "amp_resolved": str(amp).replace("torch.", "") if amp else "off", "cache_resolved": cache,
                   "channels": list(prep.channels), "in_channels": len(prep.channels),
-                  "image_hw": list(prep.hw), "stored_wh": list(D.store_size(prep.ds)), "factor": prep.factor,
+                  "image_hw": list(prep.hw), "stored_wh": list(data.store_size(prep.ds)), "factor": prep.factor,
                   "parameters": n_params, "n_train_views": len(prep.views), "n_fit": int(len(fit_idx)),
                   "n_val": int(len(prep.views) - len(fit_idx)), "n_test_views": int(len(test_views)),
                   "steps_per_epoch": steps, "aoi": prep.ds.meta["aoi"], "aoi_dir": prep.ds.meta.get("aoi_dir"),
@@ -405,7 +404,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     end_epoch = cfg.epochs if cfg.stop_after is None else min(cfg.epochs, start_epoch + cfg.stop_after)
     for epoch in range(start_epoch, end_epoch):
         model.train()
-        plan = D.batch_plan(len(fit_idx), cfg.batch_size, cfg.seed, epoch, chunk_of=chunk_of)
+        plan = data.batch_plan(len(fit_idx), cfg.batch_size, cfg.seed, epoch, chunk_of=chunk_of)
         if hasattr(fit_ds, "epoch"):
             fit_ds.epoch = epoch  # the augmentation's draw
         weights = None

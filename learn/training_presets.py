@@ -1,6 +1,6 @@
 """Training presets: the one owner of named training settings (``cpu``, ``gpu``/``paper``, ``cpu-small``,
 ``cpu-demo``, ``cpu-experiments``); a study config's ``train.preset`` and ``citygeo train --preset`` name one
-of them (``train.main({**CPU_SMALL, "dataset": ..., ...})``).
+of them (``train.train_run({**CPU_SMALL, "dataset": ..., ...})``).
 
 How a preset, a config and flags combine is :func:`learn.settings.resolve_training`'s one order: the flags
 given always win over the config, the config over the preset; without a named preset the choice is
@@ -60,7 +60,7 @@ NO_PRESET = "none"
 CPU_DEFAULT = "cpu-demo"
 CUDA_DEFAULT = "paper"
 NOT_FROM_PRESET = ("input", "task", "device", "progress")
-"""Keys a preset may hold for ``train.main`` callers that the resolver (:func:`learn.settings.resolve_training`)
+"""Keys a preset may hold for ``train_run`` callers that the resolver (:func:`learn.settings.resolve_training`)
 never takes from it: the caller decides them."""
 
 

@@ -37,8 +37,7 @@ from citygeo.errors import CityGeoError
 from citygeo.figures import plain_log_ticks, save_figure
 from citygeo.io import sha256, write_json, write_text
 from citygeo.settings import GridSpec
-from learn import data as D
-from learn import evaluate, train
+from learn import data, evaluate, train
 from learn.data import select_views
 from learn.evaluate import load_model
 from learn.inference import predict
@@ -48,7 +47,7 @@ from learn.retrieval import interpolate
 from learn.runs import read_config, read_history, run_finished
 from learn.runtime import resolve_device
 from learn.settings import resolve_training
-from render.run import main as render
+from render.run import render_aoi
 from render.store import open_dataset
 
 MODELS = ("osm", "lod2")
@@ -91,7 +90,7 @@ def train_run(dataset: str | Path, run_dir: str | Path, settings: dict[str, Any]
         cfg = {**settings, "dataset": str(dataset), "run_dir": str(run_dir), "resume": True}
         if init is not None:
             cfg["init"] = str(init)
-        train.main(cfg)
+        train.train_run(cfg)
     return run_dir
 
 
@@ -103,9 +102,9 @@ def predict_views(run_dir: str | Path, dataset: str | Path, views: np.ndarray, d
     ds = open_dataset(dataset)
     model, ckpt = load_model(Path(run_dir), None, dev)
     channels = tuple(ckpt["channels"])
-    D.check_channels(ds, "+".join(channels))
-    factor = D.reduction_factor(D.store_size(ds), (cfg["image_hw"][1], cfg["image_hw"][0]))
-    images = D.LeanViews(ds, np.asarray(views, np.int64), None, channels, factor)
+    data.check_channels(ds, "+".join(channels))
+    factor = data.reduction_factor(data.store_size(ds), (cfg["image_hw"][1], cfg["image_hw"][0]))
+    images = data.LeanViews(ds, np.asarray(views, np.int64), None, channels, factor)
     out, _ = predict(model, images, dev)
     return LabelCodec(ckpt["aoi"]["origin"], ckpt["aoi"]["size"], ckpt["orientation"]).decode(out)
 
@@ -212,7 +211,7 @@ def lod_swap(osm_paths: list[str | Path], citygml_paths: list[str | Path], out_d
     settings = _settings(train_settings)
     metas = _build_aois(sources, out, tuple(center_xy), tuple(size), grid, margin, crs, common_buildings,
                         min_overlap, preset)
-    renders = {m: render(out / f"aoi_{m}", out / f"ds_{m}", size=tuple(image_size), fov_deg=fov_deg,
+    renders = {m: render_aoi(out / f"aoi_{m}", out / f"ds_{m}", size=tuple(image_size), fov_deg=fov_deg,
                          progress=progress) for m in MODELS}
     datasets = {m: open_dataset(out / f"ds_{m}") for m in MODELS}
     common = _common_views(datasets)
@@ -397,9 +396,9 @@ def _short(path: Path) -> str:
 
 def _final(run_dir: Path, dataset: Path) -> dict[str, Any]:
     """Task A and (when the dataset has mid-point views) task C figures of a run on its dataset."""
-    out = {"A": evaluate.main(run_dir, dataset=dataset, split="train")}
+    out = {"A": evaluate.evaluate_run(run_dir, dataset=dataset, split="train")}
     if len(select_views(open_dataset(dataset), "test")):
-        out["C"] = evaluate.main(run_dir, dataset=dataset, split="test")
+        out["C"] = evaluate.evaluate_run(run_dir, dataset=dataset, split="test")
     return out
 
 

@@ -37,7 +37,7 @@ from locate.plots import figure_from_outputs
 from locate.run import localize_dataset, select_queries, write_outputs
 from locate.search import search_preset
 from render import corrupt
-from render.run import main as render_aoi
+from render.run import render_aoi
 from render.store import dataset_camera, open_dataset
 
 log = logging.getLogger("citygeo")
@@ -85,7 +85,7 @@ def query_sets(aoi_dir: Path, dataset_dir: Path, root: Path, opts: LocalizationO
     root.mkdir(parents=True, exist_ok=True)
     poses = root / "queries.parquet"
     if not poses.is_file():
-        queries.main(aoi_dir, poses, opts.n, seed=opts.seed)
+        queries.write_query_poses(aoi_dir, poses, opts.n, seed=opts.seed)
     higher = root / "queries_higher.parquet"
     if not higher.is_file():
         table = queries.read_pose_table(poses, bundle)
@@ -97,7 +97,7 @@ def query_sets(aoi_dir: Path, dataset_dir: Path, root: Path, opts: LocalizationO
             render_aoi(aoi_dir, sets[name], size=size, fov_deg=f, poses=pose_file, progress=False)
     if not (sets["corrupted"] / "render.json").is_file():
         spec = corrupt.Corruption(opts.edge_drop, opts.edge_add, int(opts.occluders))
-        corrupt.main(sets["clean"], sets["corrupted"], spec, seed=opts.seed)
+        corrupt.corrupt_dataset(sets["clean"], sets["corrupted"], spec, seed=opts.seed)
     return sets
 
 

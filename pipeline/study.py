@@ -40,14 +40,14 @@ from citygeo.io import sha256, write_json
 from citygeo.settings import PACKAGE_DIR, parse_range
 from learn import retrieval
 from learn.data import INPUTS
-from learn.evaluate import main as evaluate
+from learn.evaluate import evaluate_run
 from learn.runs import TASKS, run_finished
 from learn.settings import TRAIN_RULES, resolve_training
-from learn.train import main as train
+from learn.train import train_run
 from learn.training_presets import NO_PRESET, training_preset
 from pipeline import experiments, report
 from pipeline.localization import RESULT_JSON, LocalizationOptions, run_localization
-from render.run import main as render
+from render.run import render_aoi
 
 logger = logging.getLogger("citygeo")
 
@@ -317,7 +317,7 @@ def ensure_dataset(cfg: StudyConfig, aoi_dir: Path, root: Path, log: Log, progre
     t0 = time.perf_counter()
     if not done:
         log(f"render {out.name}")
-    meta = render(aoi_dir, out, size=opts["size"], fov_deg=opts["fov_deg"], depth_far=opts["depth_far"],
+    meta = render_aoi(aoi_dir, out, size=opts["size"], fov_deg=opts["fov_deg"], depth_far=opts["depth_far"],
                   variant=cfg.render.get("variant"), progress=progress and not done)
     log.stage(f"render {out.name}", time.perf_counter() - t0, done, views=meta.get("views"),
               valid_views=meta.get("valid_views"), views_per_s=meta.get("views_per_s"))
@@ -343,7 +343,7 @@ def ensure_run(dataset_dir: Path, run_dir: Path, settings: dict[str, Any], task:
             "progress": progress}
     if conf.get("threads") == "auto":  # learn.train picks the cores that other processes leave free
         conf["threads"] = None
-    res = train(conf)
+    res = train_run(conf)
     log.stage(f"train {run_dir.relative_to(run_dir.parents[2])}", time.perf_counter() - t0, False,
               images_per_s=res.images_per_s, epochs=res.epochs_done)
     return run_dir
@@ -359,7 +359,7 @@ def ensure_eval(run_dir: Path, task: str, log: Log, dataset_dir: Path | None = N
         log.stage(f"eval {task} {run_dir.name}", time.perf_counter() - t0, True)
         return json.loads(path.read_text())
     split, checkpoint = {"A": ("train", "last"), "B": ("train", "last"), "C": ("test", "best")}[task]
-    metrics = evaluate(run_dir, dataset=dataset_dir, split=split, checkpoint=checkpoint)
+    metrics = evaluate_run(run_dir, dataset=dataset_dir, split=split, checkpoint=checkpoint)
     metrics["task"] = task
     write_json(path, metrics)
     log.stage(f"eval {task} {run_dir.name}", time.perf_counter() - t0, False)
@@ -526,7 +526,7 @@ def _retrieval(opts: dict[str, Any], root: Path, datasets: list[DatasetResult], 
                 if done:
                     m = json.loads(cache.read_text())
                 else:
-                    m = retrieval.main(ds.dataset_dir, out_dir, input=inp, descriptor=desc, k=k, split=split,
+                    m = retrieval.retrieval_run(ds.dataset_dir, out_dir, input=inp, descriptor=desc, k=k, split=split,
                                        db_split="train", run_dir=true_run if desc == "learned" else None)
                 log.stage(f"retrieval {task} {ds.name} {desc}", time.perf_counter() - t0, done)
                 res["rows"].append({"dataset": ds.label, "descriptor": desc, "task": task, "metrics": m,

@@ -6,13 +6,11 @@ Dr.Jit, whoever imports it first, never loads one it aborts on (see :mod:`render
 The stage functions, imported on first use (Mitsuba and zarr load only then)::
 
     import render
-    meta = render.render_aoi("aoi", "dataset", size=(160, 120))   # render.run.main
+    meta = render.render_aoi("aoi", "dataset", size=(160, 120))   # render.run.render_aoi
     ds = render.open_dataset("dataset")                          # images lazily from images.zarr
     render.contact_sheet("dataset", "sheet.png", n=16)
 
-``render_aoi`` is :func:`render.run.main`, ``merge_shards`` :func:`render.merge.merge` and
-``render_distributed`` :func:`render.distributed.main` (the modules' own names are ``main`` / ``merge``,
-which a package attribute cannot be without shadowing its submodules).
+Each export keeps its module's own name (``render.merge.merge_shards``, ``render.corrupt.corrupt_dataset``, ...).
 """
 
 from citygeo.lazy import lazy_exports
@@ -21,15 +19,16 @@ from render.variant import prepare_environment as _prepare_environment
 _prepare_environment()
 
 EXPORTS: dict[str, tuple[str, str]] = {
-    "render_aoi": ("render.run", "main"),
-    "merge_shards": ("render.merge", "merge"),
-    "render_distributed": ("render.distributed", "main"),
+    "render_aoi": ("render.run", "render_aoi"),
+    "merge_shards": ("render.merge", "merge_shards"),
+    "render_distributed": ("render.distributed", "render_distributed"),
     "contact_sheet": ("render.sheet", "contact_sheet"),
     "open_dataset": ("render.store", "open_dataset"),
     "LeanDataset": ("render.store", "LeanDataset"),
     "describe_store": ("render.store_attrs", "describe_store"),
     "Camera": ("render.camera", "Camera"),
-    "corrupt_dataset": ("render.corrupt", "main"),
+    "dataset_camera": ("render.store", "dataset_camera"),
+    "corrupt_dataset": ("render.corrupt", "corrupt_dataset"),
     "HypothesisScorer": ("render.compare", "HypothesisScorer"),
 }
 __all__ = list(EXPORTS)

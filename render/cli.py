@@ -28,10 +28,9 @@ from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, figure_path
 from render import corrupt
 from render.camera import parse_image_size_px
-from render.distributed import main as render_distributed
-from render.merge import merge
-from render.run import main as render_aoi
-from render.run import parse_shard
+from render.distributed import render_distributed
+from render.merge import merge_shards
+from render.run import parse_shard, render_aoi
 from render.sheet import contact_sheet
 
 logger = logging.getLogger("citygeo")
@@ -125,7 +124,7 @@ def add_merge_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_merge(args: argparse.Namespace) -> int:
-    meta = merge(args.shards, args.output, progress=show_progress(args))
+    meta = merge_shards(args.shards, args.output, progress=show_progress(args))
     _summary(meta, args.output)
     return 0
 
@@ -175,6 +174,6 @@ def add_corrupt_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_corrupt(args: argparse.Namespace) -> int:
     spec = corrupt.Corruption(args.edge_drop, args.edge_add, args.occluders)
-    meta = corrupt.main(args.dataset, args.output, spec, args.seed, progress=show_progress(args))
+    meta = corrupt.corrupt_dataset(args.dataset, args.output, spec, args.seed, progress=show_progress(args))
     print(json.dumps({"dataset": str(args.output), "views": meta.get("views"), "corruption": meta["corruption"]}))
     return 0

@@ -14,7 +14,7 @@ Per view, in this order (all deterministic for a seed; a dataset's view ``v`` dr
 
 :func:`corrupt_batch` is the numpy function on (n, h, w) image batches of any numeric dtype (edges > 0 is
 an edge; the training augmentation of :mod:`learn.augment` uses it on network inputs);
-:func:`main` writes a corrupted copy of a dataset folder (images re-encoded, ``poses.parquet`` copied,
+:func:`corrupt_dataset` writes a corrupted copy of a dataset folder (images re-encoded, ``poses.parquet`` copied,
 ``render.json`` with a ``corruption`` entry), built in a temporary folder and moved into place whole.
 """
 
@@ -118,7 +118,7 @@ def view_rngs(seed: int, views: np.ndarray) -> list[np.random.Generator]:
     return [np.random.default_rng([int(seed), int(v)]) for v in views]
 
 
-def main(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, progress: bool = False
+def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, progress: bool = False
          ) -> dict[str, Any]:
     """Write the corrupted copy of ``dataset`` to ``out``; returns its render.json."""
     import zarr

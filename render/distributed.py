@@ -16,7 +16,7 @@ running scheduler, whose workers must see the same paths (a shared file system);
 the cores of their machine, or ``CITYGEO_RENDER_THREADS`` (set in the workers' environment). With
 neither, the same units run one after another in this process.
 
-**Merge.** The shards of each tile are merged with :func:`render.merge.merge`. A single bundle's merged
+**Merge.** The shards of each tile are merged with :func:`render.merge.merge_shards`. A single bundle's merged
 dataset is ``OUT``. The tiles of a tiles folder are joined into one dataset ``OUT`` in tile order
 (:func:`mosaic`): poses get global ids and global grid indices, ``aoi`` in ``render.json`` becomes the
 frame of the whole tile grid (origin, size), and the training positions that neighbouring tiles share on
@@ -51,8 +51,8 @@ from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.io import atomic_dir, read_json, replace, write_json
 from citygeo.tiles import is_tiles_dir, read_tiles
-from render.merge import merge
-from render.run import main as render_main
+from render.merge import merge_shards
+from render.run import render_aoi
 from render.store import CHANNELS, POSES, RENDER_JSON, ChunkWriter, create_arrays
 from render.store_attrs import describe_store
 
@@ -176,7 +176,7 @@ def render_unit(unit: dict[str, Any]) -> dict[str, Any]:
     opts = dict(unit["options"])
     if opts.get("size") is not None:
         opts["size"] = tuple(opts["size"])
-    meta = render_main(unit["bundle"], partial, shard=tuple(unit["shard"]), resume=True, progress=False,
+    meta = render_aoi(unit["bundle"], partial, shard=tuple(unit["shard"]), resume=True, progress=False,
                        on_chunk=on_chunk, **opts)
     if final.exists():  # left by an interrupted finish: its render.json is gone, so it is not a part
         import shutil
@@ -196,7 +196,8 @@ def _unit_result(unit: dict[str, Any], meta: dict[str, Any], cached: bool) -> di
 
 
 KILL_MARKER_ENV = "CITYGEO_TEST_KILL_MARKER"
-"""Tests only: a file name; the first worker to finish a chunk creates it and kills itself (see :func:`main`)."""
+"""Tests only: a file name; the first worker to finish a chunk creates it and kills itself (see
+:func:`render_distributed`)."""
 
 
 def _killer(marker: Path) -> Any:
@@ -301,7 +302,7 @@ def _unit_views(u: dict[str, Any]) -> int:
 
 
 # -- the stage ----------------------------------------------------------------------------------------------
-def main(source: str | Path | list[str | Path], out_dir: str | Path, *, scheduler: str | None = None,
+def render_distributed(source: str | Path | list[str | Path], out_dir: str | Path, *, scheduler: str | None = None,
          dask: str | None = None, shards: int | None = None, retries: int = DEFAULT_RETRIES, progress: bool = True,
          variant: str | None = None, size: tuple[int, int] | None = None, fov_deg: float | None = None,
          depth_far: float | None = None, batch: int | None = None, split: str = "all",
@@ -415,7 +416,7 @@ def _merge_tile(out: Path, name: str, units: list[dict[str, Any]], progress: boo
         return parts[0]
     merged = out / PARTS / name / "merged"
     if read_json(merged / RENDER_JSON, missing_ok=True) is None:
-        merge(parts, merged, progress=False)
+        merge_shards(parts, merged, progress=False)
     return merged
 
 

@@ -21,7 +21,7 @@ from render.store import CHANNELS, POSES, RENDER_JSON, ChunkWriter, create_array
 from render.store_attrs import describe_store
 
 
-def merge(shard_dirs: list[str | Path], out_dir: str | Path, progress: bool = True) -> dict[str, Any]:
+def merge_shards(shard_dirs: list[str | Path], out_dir: str | Path, progress: bool = True) -> dict[str, Any]:
     """Merge finished shard datasets into ``out_dir``; returns the merged ``render.json``."""
     import geopandas as gpd
     import pandas as pd

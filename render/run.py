@@ -1,6 +1,6 @@
 """``citygeo render``: the lean images of an AOI bundle's poses, streamed into a dataset folder.
 
-Stage function :func:`main` (``aoi_dir`` in, ``out_dir`` out; see :mod:`render.store` for the layout):
+Stage function :func:`render_aoi` (``aoi_dir`` in, ``out_dir`` out; see :mod:`render.store` for the layout):
 
 * **Selection**: the bundle's poses of ``split`` (``train``, ``test`` or ``all``), in bundle order. Poses
   the bundle already marks invalid (camera inside a building) are kept in ``poses.parquet`` with
@@ -50,7 +50,7 @@ from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.io import atomic_file, atomic_path, read_json, sha256, write_json
 from citygeo.settings import DEFAULT_FOV_DEG, DEFAULT_IMAGE_SIZE, GRID_PRESETS
-from render import lean as L
+from render import lean
 from render.camera import Camera, rotations
 from render.scene import AovTracer, CityScene, WavefrontTracer
 from render.store import CHANNELS, CHUNK_VIEWS, IMAGES, RENDER_JSON, ChunkWriter, create_arrays
@@ -82,9 +82,9 @@ class Settings:
     limit: int | None = None
     shard: tuple[int, int] = (0, 1)
     chunk_views: int = CHUNK_VIEWS
-    min_pixels: int = L.MIN_PIXELS
-    min_edges: int = L.MIN_EDGES
-    min_sky_top: float = L.MIN_SKY_TOP
+    min_pixels: int = lean.MIN_PIXELS
+    min_edges: int = lean.MIN_EDGES
+    min_sky_top: float = lean.MIN_SKY_TOP
     horizon_edge: bool = True  # the ground/sky pair counts in the edge rule (see render.lean)
 
     def as_dict(self) -> dict[str, Any]:
@@ -107,7 +107,7 @@ class Selection:
 class _Chunk:
     index: int
     views: np.ndarray  # view numbers
-    parts: list[L.LeanBatch] = field(default_factory=list)
+    parts: list[lean.LeanBatch] = field(default_factory=list)
 
 
 def default_camera(bundle: Bundle) -> tuple[tuple[int, int], float]:
@@ -232,7 +232,7 @@ def _load_part(out: Path, chunk: int) -> dict[str, np.ndarray] | None:
         return None
 
 
-def _save_part(out: Path, chunk: int, lb: L.LeanBatch, seconds: float) -> None:
+def _save_part(out: Path, chunk: int, lb: lean.LeanBatch, seconds: float) -> None:
     path = _part_path(out, chunk)
     horizon = lb.horizon if lb.horizon is not None else np.zeros(len(lb), bool)
     with atomic_file(path, "wb") as f:
@@ -273,7 +273,7 @@ class _Writer(threading.Thread):
             except BaseException as exc:  # noqa: BLE001 - handed to the main thread
                 self.error = exc
 
-    def put(self, item: tuple[int, L.LeanBatch]) -> None:
+    def put(self, item: tuple[int, lean.LeanBatch]) -> None:
         self.check()
         self.queue.put(item)
 
@@ -289,23 +289,23 @@ class _Writer(threading.Thread):
         self.join()
 
 
-def _concat(parts: list[L.LeanBatch]) -> L.LeanBatch:
+def _concat(parts: list[lean.LeanBatch]) -> lean.LeanBatch:
     if len(parts) == 1:
         return parts[0]
     horizon = (None if any(p.horizon is None for p in parts) else np.concatenate([p.horizon for p in parts]))
-    return L.LeanBatch(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+    return lean.LeanBatch(*(np.concatenate([getattr(p, f) for p in parts]) for f in
                          ("edges", "faces", "depth", "edge_count", "sky_top_fraction")), horizon)
 
 
-def _slice(lb: L.LeanBatch, lo: int, hi: int) -> L.LeanBatch:
-    return L.LeanBatch(lb.edges[lo:hi], lb.faces[lo:hi], lb.depth[lo:hi], lb.edge_count[lo:hi],
+def _slice(lb: lean.LeanBatch, lo: int, hi: int) -> lean.LeanBatch:
+    return lean.LeanBatch(lb.edges[lo:hi], lb.faces[lo:hi], lb.depth[lo:hi], lb.edge_count[lo:hi],
                        lb.sky_top_fraction[lo:hi], None if lb.horizon is None else lb.horizon[lo:hi])
 
 
 class Renderer:
     """Scene, tracer and lean-image computation for one AOI and camera; ``render(o, R) -> LeanBatch``."""
 
-    def __init__(self, mesh: Any, camera: Camera, depth_far: float, min_pixels: int = L.MIN_PIXELS,
+    def __init__(self, mesh: Any, camera: Camera, depth_far: float, min_pixels: int = lean.MIN_PIXELS,
                  variant: str | None = None) -> None:
         self.variant = setup_variant(variant)
         self.camera, self.depth_far, self.min_pixels = camera, float(depth_far), int(min_pixels)
@@ -315,7 +315,7 @@ class Renderer:
         if self.variant.jit:
             self.tracer_name = "wavefront"
             self._wave = WavefrontTracer(self.scene, camera, depth_far)
-            self._lean = L.JitLean(camera, self.scene.sky_id, min_pixels, ground_id=self.ground_id)
+            self._lean = lean.JitLean(camera, self.scene.sky_id, min_pixels, ground_id=self.ground_id)
             import drjit as dr
 
             self._pool = int(dr.thread_count())
@@ -325,7 +325,7 @@ class Renderer:
             self._aov = AovTracer(self.scene, camera, batch=SCALAR_BATCH)
 
     def render(self, origins: np.ndarray, rot: np.ndarray, on_traced: Callable[[], None] | None = None
-               ) -> L.LeanBatch:
+               ) -> lean.LeanBatch:
         """Lean images of the views; ``on_traced`` is called once their trace is done (or launched, where
         the lean kernels share the pool)."""
         if self.variant.jit:
@@ -351,7 +351,7 @@ class Renderer:
         parts = []
         for lo in range(0, len(origins), SCALAR_BATCH):
             ids, rng = self._aov.trace_numpy(origins[lo:lo + SCALAR_BATCH], rot[lo:lo + SCALAR_BATCH])
-            parts.append(L.lean_numpy(ids, rng, self.scene.face_of_id, self.scene.sky_id, self.depth_far,
+            parts.append(lean.lean_numpy(ids, rng, self.scene.face_of_id, self.scene.sky_id, self.depth_far,
                                       self.min_pixels, self.ground_id))
         return _concat(parts)
 
@@ -363,7 +363,7 @@ def camera_inputs(table: Any, origin: tuple[float, float]) -> tuple[np.ndarray, 
     return o, rotations(table["yaw_deg"].to_numpy(), table["pitch_deg"].to_numpy())
 
 
-def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None,
+def render_aoi(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None,
          size: tuple[int, int] | None = None, fov_deg: float | None = None,
          depth_far: float = DEFAULT_DEPTH_FAR, batch: int | None = None, split: str = "all",
          limit: int | None = None, shard: tuple[int, int] = (0, 1), resume: bool = True,
@@ -471,7 +471,7 @@ def _render_chunks(renderer: Renderer, out: Path, todo: list[int], cv: int, n_vi
     bar = tqdm(total=n_views, initial=done, unit=" views", desc="render", disable=None if progress else True,
                dynamic_ncols=True, file=sys.stderr, smoothing=0.05)
     t0 = time.perf_counter()
-    pending: list[tuple[int, L.LeanBatch]] = []
+    pending: list[tuple[int, lean.LeanBatch]] = []
 
     def hand_over() -> None:
         """Give the finished chunks to the writer: called once the next trace is done, so the writer works
@@ -521,7 +521,7 @@ def _finish(out: Path, bundle: Bundle, sel: Selection, settings: Settings, finge
     sky = np.concatenate([parts[c]["sky_top_fraction"] for c in sorted(parts)]).astype(np.float32)  # type: ignore[index]
     hz = np.concatenate([parts[c]["horizon"] for c in sorted(parts)]).astype(bool)  # type: ignore[index]
     render_seconds = float(sum(float(parts[c]["seconds"]) for c in parts))  # type: ignore[index]
-    ok, why = L.validity(ec, sky, settings.min_edges, settings.min_sky_top, hz, settings.horizon_edge)
+    ok, why = lean.validity(ec, sky, settings.min_edges, settings.min_sky_top, hz, settings.horizon_edge)
     view = np.full(len(table), -1, np.int64)
     view[sel.render_rows] = np.arange(n_views)
     edge_count = np.full(len(table), -1, np.int32)
@@ -552,9 +552,9 @@ def _finish(out: Path, bundle: Bundle, sel: Selection, settings: Settings, finge
         **info,
         "size": list(settings.size), "width": settings.size[0], "height": settings.size[1],
         "fov_deg": settings.fov_deg, "depth_far": settings.depth_far, "depth_dtype": "uint16",
-        "depth_max": L.DEPTH_MAX, "depth": "range along the ray = value / depth_max * depth_far; sky = depth_max",
+        "depth_max": lean.DEPTH_MAX, "depth": "range along the ray = value / depth_max * depth_far; sky = depth_max",
         "channels": list(CHANNELS),
-        "rules": {"edge": L.EDGE_RULE, "min_pixels": settings.min_pixels, "min_edges": settings.min_edges,
+        "rules": {"edge": lean.EDGE_RULE, "min_pixels": settings.min_pixels, "min_edges": settings.min_edges,
                   "min_sky_top_fraction": settings.min_sky_top, "horizon_edge": settings.horizon_edge},
         "settings": settings.as_dict(),
         "views": int(n_views), "poses": int(len(table)), "valid_views": int(valid.sum()),
@@ -579,7 +579,7 @@ def _finish(out: Path, bundle: Bundle, sel: Selection, settings: Settings, finge
 SHARE_RULES = ("inside_building", "few_edges", "little_sky")
 
 
-def valid_shares(table: Any, min_edges: int = L.MIN_EDGES, min_sky_top: float = L.MIN_SKY_TOP) -> dict[str, Any]:
+def valid_shares(table: Any, min_edges: int = lean.MIN_EDGES, min_sky_top: float = lean.MIN_SKY_TOP) -> dict[str, Any]:
     """The valid share of the poses and the share each rule rejects, for all poses and per split.
 
     Shares are of the split's poses in the table; a view may fail both image rules (few edges, little

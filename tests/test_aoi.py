@@ -68,9 +68,9 @@ def test_in_building_marks(bundle):
     assert ((pos.reason == "inside_building").to_numpy() == truth).all()
     # points known to be inside (a footprint's representative point) and outside (far from all)
     city_pts = np.array([g.representative_point().coords[0] for g in b.geometry.values])
-    inside = aoi_mod._inside_buildings(_city(bundle), city_pts[:, 0], city_pts[:, 1])
+    inside = aoi_mod.inside_buildings(_city(bundle), city_pts[:, 0], city_pts[:, 1])
     assert inside.all()
-    far = aoi_mod._inside_buildings(_city(bundle), np.array([CENTER[0] + 5000.0]), np.array([CENTER[1]]))
+    far = aoi_mod.inside_buildings(_city(bundle), np.array([CENTER[0] + 5000.0]), np.array([CENTER[1]]))
     assert not far.any()
 
 

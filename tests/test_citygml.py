@@ -391,9 +391,9 @@ def test_tree_is_released_while_streaming(berlin_sample: Path, monkeypatch: pyte
     """
     before: list[int] = []
     ahead: list[int] = []
-    original = cg._Reader._building
+    original = cg.GMLReader._building
 
-    def spy(self: cg._Reader, b: etree._Element) -> None:
+    def spy(self: cg.GMLReader, b: etree._Element) -> None:
         ancestors = set(b.iterancestors())
         nodes = list(b.getroottree().getroot().iter())
         k = nodes.index(b)
@@ -401,9 +401,9 @@ def test_tree_is_released_while_streaming(berlin_sample: Path, monkeypatch: pyte
         ahead.append(len(nodes) - k - sum(1 for _ in b.iter()))
         original(self, b)
 
-    monkeypatch.setattr(cg._Reader, "_building", spy)
+    monkeypatch.setattr(cg.GMLReader, "_building", spy)
     builder = CityBuilder(berlin_sample, "citygml", "2.0")
-    cg._Reader(berlin_sample, builder, None, None).read()
+    cg.GMLReader(berlin_sample, builder, None, None).read()
     assert len(before) == 166 == builder.counts["buildings_read"]
     assert max(before) <= 1  # the previous member, cleared, until this building is released
     assert max(ahead) < 1000  # the sample has 25,000 elements
@@ -413,11 +413,11 @@ RSS_SCRIPT = textwrap.dedent("""
     import resource, sys
     from pathlib import Path
     from citygeo.city import CityBuilder
-    from citygeo.sources.citygml import _Reader
+    from citygeo.sources.citygml import GMLReader
 
     def read(path):
         builder = CityBuilder(path, "citygml", "2.0")
-        _Reader(path, builder, None, None).read()
+        GMLReader(path, builder, None, None).read()
         return builder.counts["buildings_read"]
 
     def peak_mib():

@@ -122,14 +122,14 @@ def test_augment_parse_and_views():
 def test_train_augment_is_wired(tmp_path, capsys):
     import torch
 
-    from learn.train import main as train
+    from learn.train import train_run
 
     ds = make_dataset(tmp_path / "syn", width=32, height=24, yaw_step=60.0, pitch=(0.0,))
     fast = {"dataset": str(ds), "task": "A", "input": "edges+faces", "arch": "resnet18-w0.25", "epochs": 1,
             "batch_size": 16, "progress": False, "monitor_views": 0, "threads": 1}
-    plain = train({**fast, "run_dir": str(tmp_path / "plain")})
-    aug = train({**fast, "run_dir": str(tmp_path / "aug"), "augment": "edge-drop=0.3,occluders=1"})
-    again = train({**fast, "run_dir": str(tmp_path / "again"), "augment": "edge-drop=0.3,occluders=1"})
+    plain = train_run({**fast, "run_dir": str(tmp_path / "plain")})
+    aug = train_run({**fast, "run_dir": str(tmp_path / "aug"), "augment": "edge-drop=0.3,occluders=1"})
+    again = train_run({**fast, "run_dir": str(tmp_path / "again"), "augment": "edge-drop=0.3,occluders=1"})
     w = [torch.load(r.run_dir / "last.pt", weights_only=False)["model"] for r in (plain, aug, again)]
     assert not all(torch.equal(w[0][k], w[1][k]) for k in w[0])  # the corruption changed what was learned
     assert all(torch.equal(w[1][k], w[2][k]) for k in w[1])  # and is fixed by the seed

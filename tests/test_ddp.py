@@ -43,7 +43,7 @@ def _history(run_dir: Path) -> list[dict]:
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("ddp")
     ds = make_dataset(root / "ds", width=32, height=24, chunk_views=64)
-    one = train.main({**ARGS, "dataset": str(ds), "run_dir": str(root / "one"), "threads": 1})
+    one = train.train_run({**ARGS, "dataset": str(ds), "run_dir": str(root / "one"), "threads": 1})
     cmd = [*_torchrun(), "--standalone", "--nproc-per-node", "2", "-m", "learn",
            *ddp.train_argv({**ARGS, "dataset": str(ds), "run_dir": str(root / "two")})]
     p = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=150)
@@ -75,7 +75,7 @@ def test_one_writer_and_a_plain_checkpoint(runs):
     b = torch.load(two / "last.pt", weights_only=False)
     assert list(a["model"]) == list(b["model"])  # no DistributedDataParallel "module." prefix
     assert b["epoch"] == 2 and len(b["history"]) == 2
-    m = evaluate.main(two, progress=False)
+    m = evaluate.evaluate_run(two, progress=False)
     assert m["n"] > 0 and 0 <= m["1nn"] <= 1
 
 
@@ -93,7 +93,7 @@ def test_citygeo_train_ddp_runs_the_same_job(runs, tmp_path):
     got, ref = _history(run_dir), _history(two)
     assert len(got) == 1 and got[0]["train_loss"] == pytest.approx(ref[0]["train_loss"], rel=1e-5)
     # the DDP run resumes in one process (the data order depends on the global batch only)
-    done = train.main({**ARGS, "dataset": str(ds), "run_dir": str(run_dir), "threads": 1, "resume": True})
+    done = train.train_run({**ARGS, "dataset": str(ds), "run_dir": str(run_dir), "threads": 1, "resume": True})
     assert [r["epoch"] for r in done.history] == [1, 2] and done.history[0] == got[0]
     assert done.history[1]["train_loss"] == pytest.approx(ref[1]["train_loss"], rel=0.03)
     assert cli(["train", str(ds), "-o", str(tmp_path / "bad"), "--ddp", "0"]) == 2

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from citygeo.errors import CityGeoError
-from pipeline import experiments as E
+from pipeline import experiments
 
 CENTER = (391225.0, 5819060.0)  # the street north of the Leipziger Strasse row both models have
 TINY = {"epochs": 1, "arch": "resnet18-w0.125", "batch_size": 32, "threads": 1, "monitor_views": 64}
@@ -18,7 +18,7 @@ GRID = {"size": (20.0, 20.0), "step": 10.0, "yaw_step": 30.0, "pitch": (0.0, 6.0
 def swap(data_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("lod") / "swap"
     osm, gml = [data_dir / "berlin_mitte_leipziger.osm.pbf"], [data_dir / "berlin_lod2_3910_5819.gml.gz"]
-    result = E.lod_swap(osm, gml, out, center_xy=CENTER, train_settings=TINY, **GRID)
+    result = experiments.lod_swap(osm, gml, out, center_xy=CENTER, train_settings=TINY, **GRID)
     return out, osm, gml, result
 
 
@@ -44,14 +44,15 @@ def test_lod_swap_table_and_files(swap):
     assert (out / "lod_swap_views.png").stat().st_size > 5_000
     assert json.loads((out / "lod_swap.json").read_text())["common"] == r["common"]
     md = (out / "lod_swap.md").read_text()
-    assert md == E.lod_swap_markdown(r) and md.count("\n| LoD") == 4 and "(same)" in md and "constant prediction" in md
+    assert md == experiments.lod_swap_markdown(r) and md.count("\n| LoD") == 4 and "(same)" in md
+    assert "constant prediction" in md
 
 
 def test_lod_swap_rerun_reuses_stages(swap):
     out, osm, gml, r = swap
     stamps = {p: p.stat().st_mtime_ns for p in (out / "aoi_osm" / "aoi.json", out / "ds_lod2" / "render.json",
                                                 out / "run_osm" / "last.pt", out / "run_lod2" / "last.pt")}
-    again = E.lod_swap(osm, gml, out, center_xy=CENTER, train_settings=TINY, **GRID)
+    again = experiments.lod_swap(osm, gml, out, center_xy=CENTER, train_settings=TINY, **GRID)
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     assert again["table"] == r["table"]
 
@@ -59,17 +60,17 @@ def test_lod_swap_rerun_reuses_stages(swap):
 def test_lod_swap_errors(swap, tmp_path):
     out, osm, gml, _ = swap
     with pytest.raises(CityGeoError, match="no .*source files"):
-        E.lod_swap([], gml, tmp_path, center_xy=CENTER, train_settings=TINY, **GRID)
+        experiments.lod_swap([], gml, tmp_path, center_xy=CENTER, train_settings=TINY, **GRID)
     with pytest.raises(CityGeoError, match=r"other AOI settings \(grid\)"):
-        E.lod_swap(osm, gml, out, center_xy=CENTER, train_settings=TINY, **{**GRID, "yaw_step": 60.0})
+        experiments.lod_swap(osm, gml, out, center_xy=CENTER, train_settings=TINY, **{**GRID, "yaw_step": 60.0})
     with pytest.raises(CityGeoError, match="bad grid"):
-        E.lod_swap(osm, gml, tmp_path, center_xy=CENTER, train_settings=TINY, **{**GRID, "yaw_step": 7.0})
+        experiments.lod_swap(osm, gml, tmp_path, center_xy=CENTER, train_settings=TINY, **{**GRID, "yaw_step": 7.0})
 
 
 def test_transfer_curves_and_table(swap, tmp_path):
     out, _, _, _ = swap
     settings = {**TINY, "epochs": 2}
-    r = E.transfer(None, out / "ds_lod2", tmp_path, train_settings=settings, source_run=out / "run_osm")
+    r = experiments.transfer(None, out / "ds_lod2", tmp_path, train_settings=settings, source_run=out / "run_osm")
     assert set(r["runs"]) == {"scratch", "init"}
     for name, run in r["runs"].items():
         assert run["epochs"] == 2 and len(run["history"]) == 2, name
@@ -84,7 +85,7 @@ def test_transfer_curves_and_table(swap, tmp_path):
     md = (tmp_path / "transfer.md").read_text()
     assert "from scratch" in md and "initialized from source" in md and "transfer.png" in md
     with pytest.raises(CityGeoError, match=r"other settings \(lr\)"):
-        E.transfer(None, out / "ds_lod2", tmp_path, train_settings={**settings, "lr": 1e-3},
+        experiments.transfer(None, out / "ds_lod2", tmp_path, train_settings={**settings, "lr": 1e-3},
                    source_run=out / "run_osm")
     with pytest.raises(CityGeoError, match="not a training run"):
-        E.transfer(None, out / "ds_lod2", tmp_path / "x", train_settings=settings, source_run=tmp_path)
+        experiments.transfer(None, out / "ds_lod2", tmp_path / "x", train_settings=settings, source_run=tmp_path)

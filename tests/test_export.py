@@ -13,7 +13,7 @@ from safetensors import safe_open
 
 from citygeo.errors import CityGeoError
 from learn import train
-from learn.export import export, load_exported
+from learn.export import export_run, load_exported
 from learn.train import TrainConfig
 from pipeline.cli import main as cli
 
@@ -22,7 +22,7 @@ from pipeline.cli import main as cli
 def run_dir(tmp_path_factory):
     ds = make_dataset(tmp_path_factory.mktemp("syn") / "ds", pitch=(0.0,), chunk_views=64)
     out = tmp_path_factory.mktemp("runs") / "a"
-    train.main(TrainConfig(dataset=str(ds), run_dir=str(out), task="A", input="edges+faces", epochs=1,
+    train.train_run(TrainConfig(dataset=str(ds), run_dir=str(out), task="A", input="edges+faces", epochs=1,
                            batch_size=32, progress=False, monitor_views=32, arch="resnet18-w0.25"))
     return out
 
@@ -45,7 +45,7 @@ def test_export_writes_safetensors_and_config(run_dir, capsys):
 def test_exported_network_computes_what_the_checkpoint_does(run_dir, tmp_path):
     from learn.evaluate import load_model
 
-    export(run_dir, tmp_path / "exp")
+    export_run(run_dir, tmp_path / "exp")
     model, cfg = load_exported(tmp_path / "exp")
     ref, _ = load_model(run_dir, None, torch.device("cpu"))
     x = torch.rand(3, cfg["in_channels"], *cfg["image_hw"])
@@ -83,10 +83,10 @@ def test_foreign_files_are_one_clear_error(tmp_path):
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint at all")
     with pytest.raises(CityGeoError, match="refused: not a plain citygeo checkpoint"):
-        export(junk, tmp_path / "o")
+        export_run(junk, tmp_path / "o")
     other = tmp_path / "other.pt"
     torch.save({"weights": torch.zeros(3)}, other)
     with pytest.raises(CityGeoError, match="not a citygeo checkpoint"):
-        export(other, tmp_path / "o")
+        export_run(other, tmp_path / "o")
     with pytest.raises(CityGeoError, match="no such run folder"):
-        export(tmp_path / "missing", tmp_path / "o")
+        export_run(tmp_path / "missing", tmp_path / "o")

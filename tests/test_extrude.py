@@ -21,7 +21,7 @@ from citygeo.extrude import (
     building_heights,
     choose_crs,
     extrude,
-    main,
+    extrude_files,
     parse_length,
     parse_levels,
     watertight,
@@ -321,7 +321,7 @@ def test_bad_footprints(tmp_path):
     path.write_text(json.dumps(_fc([_poly(bow_tie, building="yes", height=6),
                                     _poly(two_points, building="yes")])))
     out = tmp_path / "bad.city.json"
-    summary = main([path], out)
+    summary = extrude_files([path], out)
     assert summary["buildings"] == 1
     assert summary["repaired"] == {"invalid_polygon_repaired": 1}
     assert summary["skipped"] == {"degenerate_polygon": 1}
@@ -334,11 +334,11 @@ def test_bad_footprints(tmp_path):
     empty = tmp_path / "empty.geojson"
     empty.write_text(json.dumps(_fc([])))
     with pytest.raises(CityGeoError, match="no buildings in"):
-        main([empty], tmp_path / "empty.city.json")
+        extrude_files([empty], tmp_path / "empty.city.json")
     only_bad = tmp_path / "only_bad.geojson"
     only_bad.write_text(json.dumps(_fc([_poly(two_points, building="yes")])))
     with pytest.raises(CityGeoError, match="only_bad.geojson"):
-        main([only_bad], tmp_path / "x.city.json")
+        extrude_files([only_bad], tmp_path / "x.city.json")
     assert not (tmp_path / "x.city.json").exists()
 
 
@@ -385,7 +385,7 @@ def test_cityjson_round_trip(mitte, mitte_cityjson, helsinki, tmp_path):
 
 def test_main_osm_with_glb(data_dir, tmp_path):
     out, glb = tmp_path / "mitte.city.json.gz", tmp_path / "mitte.glb"
-    summary = main([data_dir / "berlin_mitte_leipziger.osm.pbf", data_dir / "berlin_mitte_leipziger.osm.bz2"],
+    summary = extrude_files([data_dir / "berlin_mitte_leipziger.osm.pbf", data_dir / "berlin_mitte_leipziger.osm.bz2"],
                    out, glb=glb)
     assert summary["crs"] == "EPSG:32633"
     assert summary["buildings"] == 410  # 409 outlines, 2 parts of their own, 1 with top <= base
@@ -428,12 +428,12 @@ def test_cross_section_without_fill_rule(monkeypatch):
     """manifold3d 4 has no ``FillRule``; 3.x needs it passed. Both give the positive fill of oriented rings."""
     import manifold3d
 
-    from citygeo.extrude.solids import _cross_section, _solid
+    from citygeo.extrude.solids import cross_section, extrude_solid
 
     monkeypatch.delattr(manifold3d, "FillRule", raising=False)  # as in manifold3d >= 4.0
     hole = [(2, 2), (4, 2), (4, 4), (2, 4)]
     ring = shapely.orient_polygons(shapely.Polygon([(0, 0), (10, 0), (10, 8), (0, 8)], [hole]))
-    solid = _solid(ring, 1.0, 4.0, np.zeros(2))
+    solid = extrude_solid(ring, 1.0, 4.0, np.zeros(2))
     assert solid.volume() == pytest.approx((80 - 4) * 3.0)
     seen = []
 
@@ -443,7 +443,7 @@ def test_cross_section_without_fill_rule(monkeypatch):
     real = manifold3d.CrossSection
     monkeypatch.setattr(manifold3d, "FillRule", FillRule, raising=False)
     monkeypatch.setattr(manifold3d, "CrossSection", lambda *a: seen.append(a[1:]) or real(a[0]))
-    _cross_section([np.array([[0.0, 0], [1, 0], [0, 1]])])
+    cross_section([np.array([[0.0, 0], [1, 0], [0, 1]])])
     assert seen == [("positive",)]
 
 

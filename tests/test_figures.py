@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 from helpers.bundles import berlin_bundle
 
-from citygeo import figures as F
 from citygeo.errors import CityGeoError
+from citygeo.figures import figure_path, plain_log_ticks
 from learn import evaluate, plots
-from learn import train as T
+from learn.train import TrainConfig, train_run
 from pipeline.cli import main as cli
-from render.run import main as render
+from render.run import render_aoi
 
 MAGIC = {"png": b"\x89PNG", "pdf": b"%PDF", "svg": b"<?xml"}
 
@@ -31,11 +31,11 @@ def study_like(tmp_path_factory):
     root = tmp_path_factory.mktemp("figs")
     aoi = berlin_bundle(tmp_path_factory)
     ds = root / "ds"
-    render(aoi, ds, size=(48, 36), split="all", progress=False)
+    render_aoi(aoi, ds, size=(48, 36), split="all", progress=False)
     runs = {}
     for kind, task in (("true", "C"), ("shuffled", "B")):
         runs[kind] = root / kind
-        T.main(T.TrainConfig(dataset=str(ds), run_dir=str(runs[kind]), task=task, input="edges+faces", epochs=1,
+        train_run(TrainConfig(dataset=str(ds), run_dir=str(runs[kind]), task=task, input="edges+faces", epochs=1,
                              batch_size=64, progress=False, monitor_views=32, arch="resnet18-w0.25"))
     log = study.Log(quiet=True)
     for t in ("A", "C"):
@@ -62,13 +62,13 @@ def captured(monkeypatch):
 
 
 def test_figure_path_rules(tmp_path):
-    assert F.figure_path(tmp_path / "a") == tmp_path / "a.png"
-    assert F.figure_path(tmp_path / "a", "pdf") == tmp_path / "a.pdf"
-    assert F.figure_path(tmp_path / "a.svg") == tmp_path / "a.svg"
+    assert figure_path(tmp_path / "a") == tmp_path / "a.png"
+    assert figure_path(tmp_path / "a", "pdf") == tmp_path / "a.pdf"
+    assert figure_path(tmp_path / "a.svg") == tmp_path / "a.svg"
     with pytest.raises(CityGeoError, match="disagree"):
-        F.figure_path(tmp_path / "a.png", "pdf")
+        figure_path(tmp_path / "a.png", "pdf")
     with pytest.raises(CityGeoError, match="cannot draw a .jpg"):
-        F.figure_path(tmp_path / "a.jpg")
+        figure_path(tmp_path / "a.jpg")
 
 
 def tick_labels(ax):
@@ -81,7 +81,7 @@ def test_plain_log_ticks():
     ax.plot([1, 2, 3], [1.4, 2.2, 2.9])
     ax.set_yscale("log")
     assert any("times" in t or "^" in t for t in tick_labels(ax))  # matplotlib's default: 2×10^0
-    F.plain_log_ticks(ax.yaxis)
+    plain_log_ticks(ax.yaxis)
     labels = tick_labels(ax)
     assert labels and not any("times" in t or "^" in t or "$" in t for t in labels)
     assert "2" in labels

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import fuzzing as F  # tests/helpers/fuzzing.py
+from helpers import fuzzing  # tests/helpers/fuzzing.py
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -66,25 +66,25 @@ def _json_bytes(doc: object) -> bytes:
 
 
 # -- CityJSON -------------------------------------------------------------------------------------------------
-@settings(max_examples=F.examples(120))
-@given(doc=F.mutated_tree(F.cityjson_seed()))
+@settings(max_examples=fuzzing.examples(120))
+@given(doc=fuzzing.mutated_tree(fuzzing.cityjson_seed()))
 def test_fuzz_cityjson_structure(doc):
     _run(_json_bytes(doc), "m.city.json", crs="EPSG:28992")
 
 
-@settings(max_examples=F.examples(60))
-@given(data=F.damaged_file(_json_bytes(F.cityjson_seed()), "gz"))
+@settings(max_examples=fuzzing.examples(60))
+@given(data=fuzzing.damaged_file(_json_bytes(fuzzing.cityjson_seed()), "gz"))
 def test_fuzz_cityjson_bytes(data):
     payload, kind = data
     _run(payload, "m.city.json.gz" if kind == "gz" else "m.city.json", crs="EPSG:28992")
 
 
-@settings(max_examples=F.examples(40))
-@given(lines=st.lists(F.mutated_tree(F.cityjson_seed(1), max_ops=2), min_size=1, max_size=3))
+@settings(max_examples=fuzzing.examples(40))
+@given(lines=st.lists(fuzzing.mutated_tree(fuzzing.cityjson_seed(1), max_ops=2), min_size=1, max_size=3))
 def test_fuzz_cityjsonseq(lines):
     import json
 
-    header = {k: v for k, v in F.cityjson_seed(1).items() if k not in ("CityObjects", "vertices")}
+    header = {k: v for k, v in fuzzing.cityjson_seed(1).items() if k not in ("CityObjects", "vertices")}
     header |= {"CityObjects": {}, "vertices": []}
     feats = []
     for doc in lines:
@@ -99,33 +99,33 @@ def test_fuzz_cityjsonseq(lines):
 GML_ATTRS = ("srsName", "srsDimension", "{http://www.opengis.net/gml}id", "{http://www.w3.org/1999/xlink}href")
 
 
-@settings(max_examples=F.examples(80))
-@given(data=st.sampled_from(sorted(F.citygml_seeds())).flatmap(
-    lambda name: F.mutated_xml(F.citygml_seeds()[name], GML_ATTRS)))
+@settings(max_examples=fuzzing.examples(80))
+@given(data=st.sampled_from(sorted(fuzzing.citygml_seeds())).flatmap(
+    lambda name: fuzzing.mutated_xml(fuzzing.citygml_seeds()[name], GML_ATTRS)))
 def test_fuzz_citygml_structure(data):
     _run(data, "m.gml")
 
 
-@settings(max_examples=F.examples(60))
-@given(data=st.sampled_from(sorted(F.citygml_seeds())).flatmap(
-    lambda name: F.damaged_file(F.citygml_seeds()[name], "gz")))
+@settings(max_examples=fuzzing.examples(60))
+@given(data=st.sampled_from(sorted(fuzzing.citygml_seeds())).flatmap(
+    lambda name: fuzzing.damaged_file(fuzzing.citygml_seeds()[name], "gz")))
 def test_fuzz_citygml_bytes(data):
     payload, kind = data
     _run(payload, "m.gml.gz" if kind == "gz" else "m.gml")
 
 
 # -- OBJ ------------------------------------------------------------------------------------------------------
-MTL = F.DATA / "3dfier.mtl"
+MTL = fuzzing.DATA / "3dfier.mtl"
 
 
-@settings(max_examples=F.examples(80))
-@given(text=F.mutated_obj(F.obj_seed()))
+@settings(max_examples=fuzzing.examples(80))
+@given(text=fuzzing.mutated_obj(fuzzing.obj_seed()))
 def test_fuzz_obj_structure(text):
     _run(text, "m.obj", crs="EPSG:28992", extra=MTL)
 
 
-@settings(max_examples=F.examples(40))
-@given(data=F.damaged_file(F.obj_seed().encode(), "gz"))
+@settings(max_examples=fuzzing.examples(40))
+@given(data=fuzzing.damaged_file(fuzzing.obj_seed().encode(), "gz"))
 def test_fuzz_obj_bytes(data):
     payload, kind = data
     _run(payload, "m.obj.gz" if kind == "gz" else "m.obj", crs="EPSG:28992", extra=MTL)
@@ -135,14 +135,14 @@ def test_fuzz_obj_bytes(data):
 OSM_ATTRS = ("lat", "lon", "ref", "k", "v", "id", "type", "role")
 
 
-@settings(max_examples=F.examples(50))
-@given(data=F.mutated_xml(F.osm_seed(), OSM_ATTRS))
+@settings(max_examples=fuzzing.examples(50))
+@given(data=fuzzing.mutated_xml(fuzzing.osm_seed(), OSM_ATTRS))
 def test_fuzz_osm_structure(data):
     _run(data, "m.osm")
 
 
-@settings(max_examples=F.examples(25))
-@given(data=F.damaged_file(F.osm_seed(), "bz2"))
+@settings(max_examples=fuzzing.examples(25))
+@given(data=fuzzing.damaged_file(fuzzing.osm_seed(), "bz2"))
 def test_fuzz_osm_bytes(data):
     payload, kind = data
     _run(payload, "m.osm.bz2" if kind == "bz2" else "m.osm")
@@ -161,16 +161,16 @@ def _load_config_checked(text: str | bytes) -> None:
         shutil.rmtree(path.parent, ignore_errors=True)
 
 
-@settings(max_examples=F.examples(120))
-@given(doc=st.sampled_from(sorted(F.toml_seeds())).flatmap(
-    lambda name: F.mutated_tree(F.toml_seeds()[name], F.toml_values)))
+@settings(max_examples=fuzzing.examples(120))
+@given(doc=st.sampled_from(sorted(fuzzing.toml_seeds())).flatmap(
+    lambda name: fuzzing.mutated_tree(fuzzing.toml_seeds()[name], fuzzing.toml_values)))
 def test_fuzz_study_config_structure(doc):
-    _load_config_checked(F.toml_text(doc))
+    _load_config_checked(fuzzing.toml_text(doc))
 
 
-@settings(max_examples=F.examples(60))
-@given(data=st.sampled_from(sorted(F.toml_seeds())).flatmap(
-    lambda name: F.mutated_bytes(F.toml_text(F.toml_seeds()[name]).encode())))
+@settings(max_examples=fuzzing.examples(60))
+@given(data=st.sampled_from(sorted(fuzzing.toml_seeds())).flatmap(
+    lambda name: fuzzing.mutated_bytes(fuzzing.toml_text(fuzzing.toml_seeds()[name]).encode())))
 def test_fuzz_study_config_bytes(data):
     _load_config_checked(data)
 
@@ -179,9 +179,9 @@ def test_seeds_are_real_and_load():
     """The unmutated seeds load into buildings (so the fuzz cases start from working files)."""
     import json
 
-    for data, name, crs in ((json.dumps(F.cityjson_seed()), "s.city.json", "EPSG:28992"),
-                            (F.obj_seed(), "s.obj", "EPSG:28992"), (F.osm_seed(), "s.osm", None),
-                            *((v, f"{k}.gml", None) for k, v in F.citygml_seeds().items())):
+    for data, name, crs in ((json.dumps(fuzzing.cityjson_seed()), "s.city.json", "EPSG:28992"),
+                            (fuzzing.obj_seed(), "s.obj", "EPSG:28992"), (fuzzing.osm_seed(), "s.osm", None),
+                            *((v, f"{k}.gml", None) for k, v in fuzzing.citygml_seeds().items())):
         path = _write(data, name, MTL if name.endswith(".obj") else None)
         try:
             assert load_city(path, crs=crs).buildings, name
@@ -189,8 +189,8 @@ def test_seeds_are_real_and_load():
             shutil.rmtree(path.parent, ignore_errors=True)
     from pipeline.study import load_config
 
-    for name, doc in F.toml_seeds().items():
-        path = _write(F.toml_text(doc), f"{name}.toml")
+    for name, doc in fuzzing.toml_seeds().items():
+        path = _write(fuzzing.toml_text(doc), f"{name}.toml")
         try:
             assert load_config(path).aois, name
         finally:
@@ -218,7 +218,7 @@ def test_found_osm_fractional_node_id():
 
 def test_found_cityjson_numeric_surface_type():
     """The issue's fuzzer find: ``"surfaces": [{"type": 5}]`` was an AttributeError at city.py:42."""
-    doc = F.cityjson_seed(1)
+    doc = fuzzing.cityjson_seed(1)
     import copy
     import json
 
@@ -243,7 +243,7 @@ def test_found_cityjson_geometry_type_list():
     import copy
     import json
 
-    doc = copy.deepcopy(F.cityjson_seed(1))
+    doc = copy.deepcopy(fuzzing.cityjson_seed(1))
     next(iter(doc["CityObjects"].values()))["geometry"][0]["type"] = ["MultiSurface"]
     path = _write(json.dumps(doc), "m.city.json")
     try:

@@ -53,7 +53,7 @@ def test_explicit_flags_always_win(no_cuda):
     paper = parse("--preset", "paper", "--arch", "resnet50", "--epochs", "3")
     assert paper["arch"] == "resnet50" and paper["epochs"] == 3 and paper["batch_size"] == 64
     assert parse("--preset", "cpu-small")["input"] == "edges"  # a preset never picks the input type
-    plain = parse("--preset", "none")  # the built-in defaults, as train.main without settings
+    plain = parse("--preset", "none")  # the built-in defaults, as train_run without settings
     assert (plain["lr"], plain["batch_size"], plain["orientation"], plain["epochs"]) == (2e-3, 64, "quaternion", 20)
     exp = parse("--preset", "cpu-experiments")  # nor the task, the device or the progress display
     assert exp["task"] == "A" and exp["device"] == "auto" and exp["epochs"] == 12

@@ -29,30 +29,30 @@ def settings():
 @pytest.fixture(scope="module")
 def berlin(berlin_sample, tmp_path_factory):
     from citygeo.aoi import build_aoi
-    from render.run import main as render
+    from render.run import render_aoi
 
     root = tmp_path_factory.mktemp("berlin")
     build_aoi([berlin_sample], root / "aoi", center_xy=CENTER, size=(30.0, 30.0), preset="demo",
               pitch=(0.0, 3.0, 6.0))
-    meta = render(root / "aoi", root / "ds", size=(80, 60), progress=False)
+    meta = render_aoi(root / "aoi", root / "ds", size=(80, 60), progress=False)
     assert meta["valid_views"] > 2000
     return root
 
 
 @pytest.fixture(scope="module")
 def run_a(berlin, settings):
-    return train.main({**settings, "dataset": str(berlin / "ds"), "run_dir": str(berlin / "A"), "task": "A"})
+    return train.train_run({**settings, "dataset": str(berlin / "ds"), "run_dir": str(berlin / "A"), "task": "A"})
 
 
 @pytest.fixture(scope="module")
 def metrics_a(run_a):
-    return evaluate.main(run_a.run_dir)
+    return evaluate.evaluate_run(run_a.run_dir)
 
 
 @pytest.mark.slow
 def test_task_a_matches_and_c_interpolates(run_a, metrics_a, tmp_path):
     a = metrics_a
-    c = evaluate.main(run_a.run_dir, split="test")
+    c = evaluate.evaluate_run(run_a.run_dir, split="test")
     base = c["baseline"]
     print("A", json.dumps({k: a[k] for k in ("n", "1nn", "3nn", "xy_err_median_m", "yaw_err_median_deg")}),
           "C", json.dumps({k: c[k] for k in ("n", "D<1_2d", "D<3_2d", "D<1_4d", "D<3_4d", "xy_err_median_m")}),
@@ -73,8 +73,8 @@ def test_task_a_matches_and_c_interpolates(run_a, metrics_a, tmp_path):
 
 @pytest.mark.slow
 def test_task_b_stays_far_below_a(berlin, settings, metrics_a):
-    b = train.main({**settings, "dataset": str(berlin / "ds"), "run_dir": str(berlin / "B"), "task": "B"})
-    mb = evaluate.main(b.run_dir)
+    b = train.train_run({**settings, "dataset": str(berlin / "ds"), "run_dir": str(berlin / "B"), "task": "B"})
+    mb = evaluate.evaluate_run(b.run_dir)
     print("B", json.dumps({k: mb[k] for k in ("n", "1nn", "3nn")}), "A", metrics_a["1nn"])
     assert mb["task"] == "B" and mb["1nn"] <= 0.5 * metrics_a["1nn"]
 
@@ -82,9 +82,9 @@ def test_task_b_stays_far_below_a(berlin, settings, metrics_a):
 @pytest.mark.slow
 def test_resumed_run_equals_uninterrupted(berlin, settings):
     kw = {**settings, "dataset": str(berlin / "ds"), "task": "C", "epochs": 2, "image_size": "40x30"}
-    whole = train.main({**kw, "run_dir": str(berlin / "whole")})
-    train.main({**kw, "run_dir": str(berlin / "parts"), "stop_after": 1})
-    parts = train.main({**kw, "run_dir": str(berlin / "parts"), "resume": True})
+    whole = train.train_run({**kw, "run_dir": str(berlin / "whole")})
+    train.train_run({**kw, "run_dir": str(berlin / "parts"), "stop_after": 1})
+    parts = train.train_run({**kw, "run_dir": str(berlin / "parts"), "resume": True})
     assert len(parts.history) == 2
     assert [r["val_loss"] for r in parts.history] == [r["val_loss"] for r in whole.history]
     a = torch.load(berlin / "whole" / "last.pt", weights_only=False)["model"]

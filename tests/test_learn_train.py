@@ -47,7 +47,7 @@ def same_weights(a, b):
 @pytest.fixture(scope="module")
 def run_a(dataset, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("runs") / "a"
-    return train.main(cfg(dataset, run_dir, task="A", input="edges+faces"))
+    return train.train_run(cfg(dataset, run_dir, task="A", input="edges+faces"))
 
 
 def test_run_folder(run_a):
@@ -68,7 +68,7 @@ def test_run_folder(run_a):
 
 
 def test_same_seed_same_numbers(run_a, dataset, tmp_path):
-    again = train.main(cfg(dataset, tmp_path / "again", task="A", input="edges+faces"))
+    again = train.train_run(cfg(dataset, tmp_path / "again", task="A", input="edges+faces"))
     assert [r["train_loss"] for r in again.history] == [r["train_loss"] for r in run_a.history]
     assert [r["val_loss"] for r in again.history] == [r["val_loss"] for r in run_a.history]
     assert same_weights(weights(again.run_dir), weights(run_a.run_dir))
@@ -76,36 +76,36 @@ def test_same_seed_same_numbers(run_a, dataset, tmp_path):
 
 def test_resume_equals_uninterrupted(run_a, dataset, tmp_path):
     d = tmp_path / "killed"
-    part = train.main(cfg(dataset, d, task="A", input="edges+faces", stop_after=1))
+    part = train.train_run(cfg(dataset, d, task="A", input="edges+faces", stop_after=1))
     assert part.epochs_done == 1 and not part.finished
     with pytest.raises(CityGeoError, match="--resume"):
-        train.main(cfg(dataset, d, task="A", input="edges+faces"))
+        train.train_run(cfg(dataset, d, task="A", input="edges+faces"))
     with pytest.raises(CityGeoError, match="settings differ.*lr"):
-        train.main(cfg(dataset, d, task="A", input="edges+faces", resume=True, lr=1e-3))
+        train.train_run(cfg(dataset, d, task="A", input="edges+faces", resume=True, lr=1e-3))
     (d / ".last.pt.partial").write_bytes(b"junk from a kill during a save")  # never read
-    done = train.main(cfg(dataset, d, task="A", input="edges+faces", resume=True))
+    done = train.train_run(cfg(dataset, d, task="A", input="edges+faces", resume=True))
     assert done.epochs_done == 3
     assert [r["train_loss"] for r in done.history] == [r["train_loss"] for r in run_a.history]
     assert same_weights(weights(d), weights(run_a.run_dir))
     assert len((d / "metrics.jsonl").read_text().splitlines()) == 3
     # resuming a finished run does nothing more
-    assert train.main(cfg(dataset, d, task="A", input="edges+faces", resume=True)).epochs_done == 3
+    assert train.train_run(cfg(dataset, d, task="A", input="edges+faces", resume=True)).epochs_done == 3
 
 
 def test_threads_resolved_recorded_and_kept_on_resume(dataset, tmp_path):
     assert 1 <= runtime.auto_threads() <= runtime.cpu_cores()
     kw = {**FAST, "threads": None, "epochs": 2, "input": "edges", "image_size": "32x24", "monitor_views": 0}
     d = tmp_path / "t"
-    train.main(cfg(dataset, d, **{**kw, "threads": 1}, stop_after=1))
+    train.train_run(cfg(dataset, d, **{**kw, "threads": 1}, stop_after=1))
     assert json.loads((d / "config.json").read_text())["threads"] == 1
-    train.main(cfg(dataset, d, **kw, resume=True))  # no --threads: the run's own count, whatever the load
+    train.train_run(cfg(dataset, d, **kw, resume=True))  # no --threads: the run's own count, whatever the load
     assert json.loads((d / "config.json").read_text())["threads"] == 1
-    fresh = train.main(cfg(dataset, tmp_path / "f", **{**kw, "epochs": 1}))
+    fresh = train.train_run(cfg(dataset, tmp_path / "f", **{**kw, "epochs": 1}))
     assert 1 <= json.loads((fresh.run_dir / "config.json").read_text())["threads"] <= runtime.cpu_cores()
 
 
 def test_eval_task_a_and_c_of_one_run(run_a):
-    m = evaluate.main(run_a.run_dir)
+    m = evaluate.evaluate_run(run_a.run_dir)
     assert set(METRIC_KEYS) <= set(m)
     assert m["task"] == "A" and m["split"] == "train" and m["1nn"] is not None
     # the headline is over the fitted views; the validation views apart (by_role), and all of them too
@@ -114,7 +114,7 @@ def test_eval_task_a_and_c_of_one_run(run_a):
     assert m["headline_views"] == "fit" and m["n"] == br["fit"]["n"] and m["1nn"] == br["fit"]["1nn"]
     assert m["3nn"] == br["fit"]["3nn"] and m["baseline"]["n"] == m["n"]
     assert m["baseline"]["1nn"] < 0.05
-    c = evaluate.main(run_a.run_dir, split="test")
+    c = evaluate.evaluate_run(run_a.run_dir, split="test")
     assert c["task"] == "C" and c["split"] == "test" and c["1nn"] is None and c["D<1_2d"] is not None
     d = run_a.run_dir
     assert json.loads((d / "metrics.json").read_text()) == json.loads((d / "metrics_test.json").read_text())
@@ -129,7 +129,7 @@ def test_eval_task_a_and_c_of_one_run(run_a):
     assert float(tr.loc[tr["role"] == "fit", "nn1"].mean()) == pytest.approx(m["1nn"])
     assert float(tr.loc[tr["role"] == "val", "nn1"].mean()) == pytest.approx(br["val"]["1nn"])
     assert float(tr["nn1"].mean()) == pytest.approx(br["all"]["1nn"])
-    evaluate.main(d, split="test")  # re-evaluating a split replaces its rows
+    evaluate.evaluate_run(d, split="test")  # re-evaluating a split replaces its rows
     assert len(pd.read_parquet(d / "predictions.parquet")) == len(pred)
 
 
@@ -141,13 +141,13 @@ def test_map_png(run_a, tmp_path):
 
 
 def test_task_b_shuffled_labels_recorded(dataset, tmp_path):
-    r = train.main(cfg(dataset, tmp_path / "b", task="B", input="edges", epochs=1, label_seed=5))
+    r = train.train_run(cfg(dataset, tmp_path / "b", task="B", input="edges", epochs=1, label_seed=5))
     views = pd.read_parquet(r.run_dir / "views.parquet")
     assert (views["label_pose"] != views["pose"]).mean() > 0.9
     assert sorted(views["label_pose"]) == sorted(views["pose"])
-    r2 = train.main(cfg(dataset, tmp_path / "b2", task="B", input="edges", epochs=1, label_seed=5))
+    r2 = train.train_run(cfg(dataset, tmp_path / "b2", task="B", input="edges", epochs=1, label_seed=5))
     assert pd.read_parquet(r2.run_dir / "views.parquet").equals(views)
-    m = evaluate.main(r.run_dir)
+    m = evaluate.evaluate_run(r.run_dir)
     assert m["task"] == "B" and m["split"] == "train"
     pred = pd.read_parquet(r.run_dir / "predictions.parquet")
     # the true columns hold the shuffled label the network was trained on
@@ -158,31 +158,31 @@ def test_task_b_shuffled_labels_recorded(dataset, tmp_path):
 
 
 def test_task_c_selects_best_epoch_and_circle_target(dataset, tmp_path):
-    r = train.main(cfg(dataset, tmp_path / "c", task="C", input="faces", orientation="circle", epochs=2,
+    r = train.train_run(cfg(dataset, tmp_path / "c", task="C", input="faces", orientation="circle", epochs=2,
                        image_size="32x24", schedule="cosine"))
     conf = json.loads((r.run_dir / "config.json").read_text())
     assert conf["select_resolved"] == "best" and conf["image_hw"] == [24, 32]
     assert r.checkpoint.name == "best.pt"
-    m = evaluate.main(r.run_dir)
+    m = evaluate.evaluate_run(r.run_dir)
     assert m["task"] == "C" and m["split"] == "test" and m["orientation"] == "circle"
     assert m["checkpoint"] == "best.pt" and m["checkpoint_epoch"] == r.best_epoch
 
 
 def test_transfer_init(run_a, dataset, tmp_path):
-    r = train.main(cfg(dataset, tmp_path / "t", task="A", input="edges+faces", epochs=1, init=str(run_a.run_dir)))
+    r = train.train_run(cfg(dataset, tmp_path / "t", task="A", input="edges+faces", epochs=1, init=str(run_a.run_dir)))
     conf = json.loads((r.run_dir / "config.json").read_text())
     assert conf["init_from"].endswith("last.pt")
     assert r.history[0]["train_loss"] < run_a.history[0]["train_loss"]  # starts from learned weights
     with pytest.raises(CityGeoError, match="architecture is resnet18-w0.25"):
-        train.main(cfg(dataset, tmp_path / "t2", input="edges+faces", arch="resnet34-w0.25",
+        train.train_run(cfg(dataset, tmp_path / "t2", input="edges+faces", arch="resnet34-w0.25",
                        init=str(run_a.run_dir)))
     with pytest.raises(CityGeoError, match="trained on input 'edges\\+faces'"):
-        train.main(cfg(dataset, tmp_path / "t3", input="edges+depth", init=str(run_a.run_dir / "best.pt")))
+        train.train_run(cfg(dataset, tmp_path / "t3", input="edges+depth", init=str(run_a.run_dir / "best.pt")))
     with pytest.raises(CityGeoError, match="orientation target"):
-        train.main(cfg(dataset, tmp_path / "t4", input="edges+faces", orientation="circle",
+        train.train_run(cfg(dataset, tmp_path / "t4", input="edges+faces", orientation="circle",
                        init=str(run_a.run_dir)))
     with pytest.raises(CityGeoError, match="no such checkpoint"):
-        train.main(cfg(dataset, tmp_path / "t5", input="edges+faces", init=str(tmp_path / "nope.pt")))
+        train.train_run(cfg(dataset, tmp_path / "t5", input="edges+faces", init=str(tmp_path / "nope.pt")))
 
 
 def test_train_flags():
@@ -226,19 +226,19 @@ def test_train_options_are_the_config_fields():
 def test_bad_input(dataset, tmp_path):
     empty = make_dataset(tmp_path / "empty", all_invalid=True, invalid_every=0)
     with pytest.raises(CityGeoError, match="no valid training views"):
-        train.main(cfg(empty, tmp_path / "r1"))
+        train.train_run(cfg(empty, tmp_path / "r1"))
     nodepth = make_dataset(tmp_path / "nodepth", drop_channels=("depth",), invalid_every=0)
     with pytest.raises(CityGeoError, match="needs 'depth' images"):
-        train.main(cfg(nodepth, tmp_path / "r2", input="edges+faces+depth"))
+        train.train_run(cfg(nodepth, tmp_path / "r2", input="edges+faces+depth"))
     if not torch.cuda.is_available():
         with pytest.raises(CityGeoError, match="CUDA is not available"):
-            train.main(cfg(dataset, tmp_path / "r3", device="cuda"))
+            train.train_run(cfg(dataset, tmp_path / "r3", device="cuda"))
     with pytest.raises(CityGeoError, match="unknown task"):
-        train.main(cfg(dataset, tmp_path / "r4", task="D"))
+        train.train_run(cfg(dataset, tmp_path / "r4", task="D"))
     with pytest.raises(CityGeoError, match="no such dataset"):
-        train.main(cfg(tmp_path / "missing", tmp_path / "r5"))
+        train.train_run(cfg(tmp_path / "missing", tmp_path / "r5"))
     with pytest.raises(CityGeoError, match="not a training run"):
-        evaluate.main(tmp_path / "r5")
+        evaluate.evaluate_run(tmp_path / "r5")
 
 
 def test_cli_is_import_light_and_runs(dataset, tmp_path):

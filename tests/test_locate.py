@@ -33,12 +33,12 @@ def scene(aoi):
 @pytest.fixture(scope="module")
 def trained(aoi, tmp_path_factory):
     """A grid dataset at 40x30, a network trained 2 epochs on it, and a rendered off-grid query set."""
-    from learn.train import main as train
-    from render.run import main as render
+    from learn.train import train_run
+    from render.run import render_aoi
 
     root = tmp_path_factory.mktemp("locate")
-    render(aoi, root / "grid", size=SIZE, progress=False)
-    train({"dataset": str(root / "grid"), "run_dir": str(root / "run"), "task": "C", "input": "edges+faces",
+    render_aoi(aoi, root / "grid", size=SIZE, progress=False)
+    train_run({"dataset": str(root / "grid"), "run_dir": str(root / "run"), "task": "C", "input": "edges+faces",
            "arch": "resnet18-w0.25", "epochs": 2, "batch_size": 32, "lr": 3e-3, "orientation": "circle",
            "orientation_weight": 3.0, "progress": False, "monitor_views": 0, "threads": 1})
     assert cli(["queries", str(aoi), "-o", str(root / "q.parquet"), "--n", "10", "--seed", "4"]) == 0

@@ -60,9 +60,9 @@ def test_queries_cli_and_render_poses(aoi, tmp_path, capsys):
     assert np.allclose(ds.poses.z, 1.7) and len(ds.poses) == 13
     # the same pose through the grid render: identical images
     grid_dir = tmp_path / "grid"
-    from render.run import main as render
+    from render.run import render_aoi
 
-    render(aoi, grid_dir, size=(40, 30), split="train", progress=False)
+    render_aoi(aoi, grid_dir, size=(40, 30), split="train", progress=False)
     gds = open_dataset(grid_dir)
     gv = int(gds.poses.set_index("pose").loc[int(g["pose"].iloc[0]), "view"])
     qv = int(ds.poses.set_index("pose").loc[99, "view"])
@@ -105,7 +105,7 @@ def test_bad_inputs(aoi, tmp_path, capsys):
 
 
 def test_inside_building_pose_not_rendered(aoi, tmp_path):
-    from render.run import main as render
+    from render.run import render_aoi
     from render.store import open_dataset
 
     b = read_bundle(aoi)
@@ -114,6 +114,6 @@ def test_inside_building_pose_not_rendered(aoi, tmp_path):
                    pd.DataFrame({"pose": [7], "x": [c.x], "y": [c.y], "z": [1.7], "yaw_deg": [0.0],
                                  "pitch_deg": [0.0]})], ignore_index=True)
     write_poses(p, b, tmp_path / "p.parquet")
-    render(aoi, tmp_path / "ds", size=(40, 30), poses=tmp_path / "p.parquet", progress=False)
+    render_aoi(aoi, tmp_path / "ds", size=(40, 30), poses=tmp_path / "p.parquet", progress=False)
     t = open_dataset(tmp_path / "ds").poses.set_index("pose")
     assert t.loc[7, "view"] == -1 and t.loc[7, "reason"] == "inside_building" and not t.loc[7, "valid"]

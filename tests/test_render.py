@@ -12,14 +12,13 @@ from helpers.bundles import berlin_bundle, street_mesh, wall_mesh
 
 from citygeo.bundle import read_bundle
 from citygeo.errors import CityGeoError
-from render import lean as L
-from render import variant as V
+from render import lean, variant
 from render.camera import Camera, rotations
 
 
 @pytest.fixture(scope="module")
 def jit():
-    info = V.setup_variant()
+    info = variant.setup_variant()
     if not info.jit:
         pytest.skip(f"no JIT variant here ({info.notes})")
     return info
@@ -43,46 +42,46 @@ def trace_ids(r, origins, rot):
 # -- variant ------------------------------------------------------------------------------------------------
 
 def test_llvm_version_from_names():
-    assert V.llvm_version("/usr/lib/x86_64-linux-gnu/libLLVM.so.19.1") == 19
-    assert V.llvm_version("/usr/lib/x86_64-linux-gnu/libLLVM-15.so.1") == 15
-    assert V.llvm_version("/usr/lib/llvm-14/lib/libLLVM-14.0.6.so.1") == 14
-    assert V.llvm_version("/usr/lib/llvm-17/lib/libLLVM.so") == 17
-    assert V.llvm_version("/opt/homebrew/opt/llvm/lib/libLLVM.18.dylib") == 18
+    assert variant.llvm_version("/usr/lib/x86_64-linux-gnu/libLLVM.so.19.1") == 19
+    assert variant.llvm_version("/usr/lib/x86_64-linux-gnu/libLLVM-15.so.1") == 15
+    assert variant.llvm_version("/usr/lib/llvm-14/lib/libLLVM-14.0.6.so.1") == 14
+    assert variant.llvm_version("/usr/lib/llvm-17/lib/libLLVM.so") == 17
+    assert variant.llvm_version("/opt/homebrew/opt/llvm/lib/libLLVM.18.dylib") == 18
 
 
 def test_old_libllvm_is_never_chosen(monkeypatch, tmp_path):
     old = tmp_path / "libLLVM-15.so.1"
     old.write_bytes(b"")
     monkeypatch.setenv("DRJIT_LIBLLVM_PATH", str(old))
-    monkeypatch.setattr(V, "find_libllvm", lambda: [(15, str(old))])
-    lib, note = V.choose_libllvm()
+    monkeypatch.setattr(variant, "find_libllvm", lambda: [(15, str(old))])
+    lib, note = variant.choose_libllvm()
     assert lib is None and "only libLLVM < 16" in note and "is not a libLLVM >= 16" in note
-    monkeypatch.setattr(V, "_ACTIVE", None)
+    monkeypatch.setattr(variant, "_ACTIVE", None)
     # when an earlier test has imported Dr.Jit already, the variant is judged by the library it loaded
-    monkeypatch.setattr(V, "loaded_libllvm", lambda: str(old))
+    monkeypatch.setattr(variant, "loaded_libllvm", lambda: str(old))
     with pytest.raises(CityGeoError, match="apt-get install libllvm19"):
-        V.setup_variant("llvm_ad_rgb")
+        variant.setup_variant("llvm_ad_rgb")
 
 
 def test_unloadable_variants_are_clear_errors(jit, monkeypatch):
-    monkeypatch.setattr(V, "_ACTIVE", None)
+    monkeypatch.setattr(variant, "_ACTIVE", None)
     with pytest.raises(CityGeoError, match="not in this Mitsuba build"):
-        V.setup_variant("no_such_variant")
-    if not V.cuda_driver_present():
+        variant.setup_variant("no_such_variant")
+    if not variant.cuda_driver_present():
         with pytest.raises(CityGeoError, match="needs an NVIDIA GPU"):
-            V.setup_variant("cuda_ad_rgb")
+            variant.setup_variant("cuda_ad_rgb")
 
 
 def test_scalar_fallback_warns_and_says_how_to_fix():
     """Without a usable libLLVM the scalar variant is used, with a warning naming the fix (own process)."""
     code = textwrap.dedent("""
         import warnings
-        from render import variant as V
-        V.choose_libllvm = lambda: (None, "only libLLVM < 16 found (libLLVM-15.so.1)")
-        V.cuda_driver_present = lambda: False
+        from render import variant
+        variant.choose_libllvm = lambda: (None, "only libLLVM < 16 found (libLLVM-15.so.1)")
+        variant.cuda_driver_present = lambda: False
         with warnings.catch_warnings(record=True) as w:
             warnings.simplefilter("always")
-            info = V.setup_variant()
+            info = variant.setup_variant()
         print(info.name, "|", w[0].message)
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
@@ -97,8 +96,8 @@ def test_libllvm_is_set_before_drjit_loads():
         import os
         os.environ.pop("DRJIT_LIBLLVM_PATH", None)
         import render
-        from render import variant as V
-        print(V.llvm_version(os.environ["DRJIT_LIBLLVM_PATH"]) >= V.LLVM_MIN)
+        from render import variant
+        print(variant.llvm_version(os.environ["DRJIT_LIBLLVM_PATH"]) >= variant.LLVM_MIN)
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     if "KeyError" in out.stderr:
@@ -106,14 +105,14 @@ def test_libllvm_is_set_before_drjit_loads():
     assert out.stdout.strip() == "True", out.stderr
     code = textwrap.dedent("""
         import drjit
-        from render import variant as V
-        info = V.setup_variant()
-        print(info.name, V.llvm_version(V.loaded_libllvm() or "") or 0)
+        from render import variant
+        info = variant.setup_variant()
+        print(info.name, variant.llvm_version(variant.loaded_libllvm() or "") or 0)
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     name, version = out.stdout.split()
-    assert (name == "llvm_ad_rgb") == (int(version) >= V.LLVM_MIN)
+    assert (name == "llvm_ad_rgb") == (int(version) >= variant.LLVM_MIN)
 
 
 # -- camera -------------------------------------------------------------------------------------------------
@@ -169,7 +168,7 @@ def test_view_into_a_wall_is_invalid_street_view_is_valid(jit):
     o = np.array([[0.0, 0.0, 1.7], [50.0, 0.0, 1.7], [20.0, 0.0, 1.7], [3.0, 0.0, 1.7]])
     rot = rotations([0.0, 180.0, 90.0, 0.0], [6.0, 3.0, 0.0, 0.0])
     lb = r.render(o, rot)
-    ok, why = L.validity(lb.edge_count, lb.sky_top_fraction)
+    ok, why = lean.validity(lb.edge_count, lb.sky_top_fraction)
     assert ok[0] and ok[1], (lb.edge_count, lb.sky_top_fraction)  # down the street, both ways
     assert (lb.edge_count[:2] >= 8).all() and (lb.sky_top_fraction[:2] >= 0.5).all()
     assert not ok[2] and why[2] == "few_edges+little_sky"  # facing a facade 8 m away
@@ -182,13 +181,13 @@ def test_edge_count_rule():
     ids[0, :5] = 9  # sky above
     ids[0, 5:, 6:] = 1  # two facets below the horizon
     ids[0, 9, 0] = 2  # a single-pixel speck: 2 adjacencies, below MIN_PIXELS
-    counts = L.pair_counts(ids)[0]
+    counts = lean.pair_counts(ids)[0]
     assert counts[(0, 9)] == 6 and counts[(1, 9)] == 6 and counts[(0, 1)] == 5 and counts[(0, 2)] == 2
-    lb = L.lean_numpy(ids, np.ones(ids.shape), np.zeros(10, bool), 9, 500.0)
+    lb = lean.lean_numpy(ids, np.ones(ids.shape), np.zeros(10, bool), 9, 500.0)
     assert lb.edge_count[0] == 3
     assert lb.edges[0, 4].all() and lb.edges[0, 5:9, 5].all() and lb.edges[0, 9, 0]
     assert lb.sky_top_fraction[0] == 1.0
-    ok, why = L.validity(np.array([8, 7, 9]), np.array([0.5, 0.9, 0.49]))
+    ok, why = lean.validity(np.array([8, 7, 9]), np.array([0.5, 0.9, 0.49]))
     assert ok.tolist() == [True, False, False] and why.tolist() == ["", "few_edges", "little_sky"]
 
 
@@ -197,12 +196,12 @@ def test_horizon_edge_rule():
     ids = np.zeros((2, 10, 12), np.int64)  # ground = 0, sky = 9
     ids[:, :5] = 9
     ids[1, 5:] = 1  # view 1: a facade hides the ground: no horizon
-    lb = L.lean_numpy(ids, np.ones(ids.shape), np.zeros(10, bool), 9, 500.0, ground_id=0)
+    lb = lean.lean_numpy(ids, np.ones(ids.shape), np.zeros(10, bool), 9, 500.0, ground_id=0)
     assert lb.horizon.tolist() == [True, False]
-    assert L.lean_numpy(ids, np.ones(ids.shape), np.zeros(10, bool), 9, 500.0).horizon.tolist() == [False, False]
-    ok, _ = L.validity(np.array([8, 8, 9]), np.ones(3), horizon=np.array([True, False, True]))
+    assert lean.lean_numpy(ids, np.ones(ids.shape), np.zeros(10, bool), 9, 500.0).horizon.tolist() == [False, False]
+    ok, _ = lean.validity(np.array([8, 8, 9]), np.ones(3), horizon=np.array([True, False, True]))
     assert ok.all()
-    ok, why = L.validity(np.array([8, 8, 9]), np.ones(3), horizon=np.array([True, False, True]), horizon_edge=False)
+    ok, why = lean.validity(np.array([8, 8, 9]), np.ones(3), horizon=np.array([True, False, True]), horizon_edge=False)
     assert ok.tolist() == [False, True, True] and why[0] == "few_edges"
 
 
@@ -224,15 +223,15 @@ def test_jit_lean_images_equal_the_numpy_reference(berlin):
     r, o, rot = berlin
     lb = r.render(o, rot)
     ids, rng = trace_ids(r, o, rot)
-    ref = L.lean_numpy(ids, rng, r.scene.face_of_id, r.scene.sky_id, 500.0)
+    ref = lean.lean_numpy(ids, rng, r.scene.face_of_id, r.scene.sky_id, 500.0)
     assert np.array_equal(lb.edges, ref.edges) and np.array_equal(lb.faces, ref.faces)
     assert np.array_equal(lb.edge_count, ref.edge_count) and (lb.edge_count > 0).any()
     assert np.allclose(lb.sky_top_fraction, ref.sky_top_fraction)
     assert np.abs(lb.depth.astype(np.int64) - ref.depth).max() <= 1
-    small = L.JitLean(r.camera, r.scene.sky_id, table_bits=2)  # a tiny hash table: many exact fallbacks
+    small = lean.JitLean(r.camera, r.scene.sky_id, table_bits=2)  # a tiny hash table: many exact fallbacks
     code, q = r._wave.trace(o, rot)
     assert np.array_equal(small(code, q, len(o)).edge_count, ref.edge_count)
-    wide = L.JitLean(r.camera, r.scene.sky_id)
+    wide = lean.JitLean(r.camera, r.scene.sky_id)
     wide.wide = True  # 64-bit pair keys, as for AOIs of more than 65535 facets
     assert np.array_equal(wide(code, q, len(o)).edge_count, ref.edge_count)
 
@@ -242,12 +241,12 @@ def test_jit_horizon_flag_equals_the_numpy_reference(berlin):
     assert r.ground_id == r.scene.mesh.ground_facet
     lb = r.render(o, rot)
     ids, rng = trace_ids(r, o, rot)
-    ref = L.lean_numpy(ids, rng, r.scene.face_of_id, r.scene.sky_id, 500.0, ground_id=r.ground_id)
+    ref = lean.lean_numpy(ids, rng, r.scene.face_of_id, r.scene.sky_id, 500.0, ground_id=r.ground_id)
     assert np.array_equal(lb.horizon, ref.horizon) and 0 < lb.horizon.sum() < len(o)
     code, q = r._wave.trace(o, rot)
-    for lean in (L.JitLean(r.camera, r.scene.sky_id, table_bits=2, ground_id=r.ground_id),):  # fallbacks
-        assert np.array_equal(lean(code, q, len(o)).horizon, ref.horizon)
-    wide = L.JitLean(r.camera, r.scene.sky_id, ground_id=r.ground_id)
+    for kernels in (lean.JitLean(r.camera, r.scene.sky_id, table_bits=2, ground_id=r.ground_id),):  # fallbacks
+        assert np.array_equal(kernels(code, q, len(o)).horizon, ref.horizon)
+    wide = lean.JitLean(r.camera, r.scene.sky_id, ground_id=r.ground_id)
     wide.wide = True
     assert np.array_equal(wide(code, q, len(o)).horizon, ref.horizon)
 
@@ -260,7 +259,7 @@ def test_jit_lean_images_of_widths_not_a_multiple_of_4(berlin):
     assert r._lean.group == 1
     lb = r.render(o[:10], rot[:10])
     ids, rng = trace_ids(r, o[:10], rot[:10])
-    ref = L.lean_numpy(ids, rng, r.scene.face_of_id, r.scene.sky_id, 300.0)
+    ref = lean.lean_numpy(ids, rng, r.scene.face_of_id, r.scene.sky_id, 300.0)
     assert np.array_equal(lb.edges, ref.edges) and np.array_equal(lb.faces, ref.faces)
     assert np.array_equal(lb.edge_count, ref.edge_count)
     assert np.abs(lb.depth.astype(np.int64) - ref.depth).max() <= 1

@@ -17,8 +17,8 @@ from helpers.bundles import ROOT, berlin_bundle, make_bundle, poses_frame, stree
 
 from citygeo.errors import CityGeoError
 from pipeline.cli import main as cli
-from render import lean as L
-from render.run import STATE_DIR, main
+from render import lean
+from render.run import STATE_DIR, render_aoi
 from render.store import CHANNELS, ChunkWriter, create_arrays, open_dataset
 
 OPTS = {"size": (64, 48), "split": "test", "chunk_views": 32, "progress": False}
@@ -32,7 +32,7 @@ def aoi(tmp_path_factory):
 @pytest.fixture(scope="module")
 def ref(aoi, tmp_path_factory):
     out = tmp_path_factory.mktemp("ref") / "ds"
-    main(aoi, out, **OPTS)
+    render_aoi(aoi, out, **OPTS)
     return open_dataset(out)
 
 
@@ -70,7 +70,7 @@ def test_dataset_contract(ref, aoi):
     assert (p["reason"].to_numpy()[inside] == "inside_building").all()
     rendered = p[p["view"] >= 0]
     assert (rendered["view"].to_numpy() == np.arange(n)).all()
-    ok, why = L.validity(rendered["edge_count"], rendered["sky_top_fraction"])
+    ok, why = lean.validity(rendered["edge_count"], rendered["sky_top_fraction"])
     assert (rendered["valid"].to_numpy() == ok).all() and (rendered["reason"].to_numpy() == why).all()
     assert 0 < ok.sum() < n
     e, f, d = (ref.read(c, np.arange(n)) for c in CHANNELS)
@@ -93,13 +93,13 @@ def test_valid_share_by_rule(ref, aoi, tmp_path):
     assert s["valid_horizon_counted"] == s["valid_share"]
     assert s["valid_horizon_not_counted"] <= s["valid_horizon_counted"]
     assert p["horizon_edge"].any() and not p.loc[p["view"] < 0, "horizon_edge"].any()
-    main(aoi, tmp_path / "nohz", **OPTS, horizon_edge=False)
+    render_aoi(aoi, tmp_path / "nohz", **OPTS, horizon_edge=False)
     off = open_dataset(tmp_path / "nohz")
     so = off.meta["valid_share"]["test"]
     assert off.meta["rules"]["horizon_edge"] is False
     assert so["valid_share"] == s["valid_horizon_not_counted"] and so["valid_horizon_counted"] == s["valid_share"]
     rendered = off.poses[off.poses["view"] >= 0]
-    ok, _ = L.validity(rendered["edge_count"], rendered["sky_top_fraction"], horizon=rendered["horizon_edge"],
+    ok, _ = lean.validity(rendered["edge_count"], rendered["sky_top_fraction"], horizon=rendered["horizon_edge"],
                        horizon_edge=False)
     assert (rendered["valid"].to_numpy() == ok).all()
 
@@ -107,10 +107,10 @@ def test_valid_share_by_rule(ref, aoi, tmp_path):
 def test_rerun_skips_and_changed_settings_need_no_resume(ref, aoi, tmp_path):
     out = tmp_path / "ds"
     shutil.copytree(ref.root, out)
-    assert main(aoi, out, **OPTS)["created"] == ref.meta["created"]  # nothing to do
+    assert render_aoi(aoi, out, **OPTS)["created"] == ref.meta["created"]  # nothing to do
     with pytest.raises(CityGeoError, match="--no-resume"):
-        main(aoi, out, **{**OPTS, "fov_deg": 70.0})
-    m = main(aoi, out, **{**OPTS, "fov_deg": 70.0}, resume=False)
+        render_aoi(aoi, out, **{**OPTS, "fov_deg": 70.0})
+    m = render_aoi(aoi, out, **{**OPTS, "fov_deg": 70.0}, resume=False)
     assert m["fov_deg"] == 70.0 and open_dataset(out).meta["fov_deg"] == 70.0
 
 
@@ -119,11 +119,11 @@ def test_killed_render_resumes_to_the_same_dataset(ref, aoi, tmp_path):
     code = textwrap.dedent(f"""
         import os, signal, sys
         sys.path.insert(0, {str(ROOT)!r})
-        from render.run import main
+        from render.run import render_aoi
         def kill(chunk):
             if chunk == 4:
                 os.kill(os.getpid(), signal.SIGKILL)
-        main({str(aoi)!r}, {str(out)!r}, size=(64, 48), split="test", chunk_views=32, progress=False,
+        render_aoi({str(aoi)!r}, {str(out)!r}, size=(64, 48), split="test", chunk_views=32, progress=False,
              on_chunk=kill)
     """)
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
@@ -137,7 +137,7 @@ def test_killed_render_resumes_to_the_same_dataset(ref, aoi, tmp_path):
     bad = out / "images.zarr" / "edges" / "c" / str(todo) / "0" / "0"
     bad.parent.mkdir(parents=True, exist_ok=True)
     bad.write_bytes(b"half a chunk")
-    main(aoi, out, **OPTS)
+    render_aoi(aoi, out, **OPTS)
     assert_same_dataset(open_dataset(out), ref)
 
 
@@ -149,33 +149,33 @@ def test_interrupted_render_resumes(ref, aoi, tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        main(aoi, out, **OPTS, on_chunk=stop)
+        render_aoi(aoi, out, **OPTS, on_chunk=stop)
     assert not (out / "render.json").exists()
-    main(aoi, out, **OPTS, batch=8)  # another batch size changes nothing
+    render_aoi(aoi, out, **OPTS, batch=8)  # another batch size changes nothing
     assert_same_dataset(open_dataset(out), ref)
 
 
 def test_shards_merged_equal_one_run(ref, aoi, tmp_path):
-    from render.merge import merge
+    from render.merge import merge_shards
 
     shards = []
     for k in range(3):
         out = tmp_path / f"shard{k}"
-        m = main(aoi, out, **OPTS, shard=(k, 3), batch=64)
+        m = render_aoi(aoi, out, **OPTS, shard=(k, 3), batch=64)
         assert m["shard"] == [k, 3]
         shards.append(out)
     assert ref.meta["shard"] == [0, 1]
     sizes = [open_dataset(s).meta["views"] for s in shards]
     assert sum(sizes) == ref.meta["views"] and max(sizes) - min(sizes) <= 1
-    merged = merge(list(reversed(shards)), tmp_path / "merged", progress=False)
+    merged = merge_shards(list(reversed(shards)), tmp_path / "merged", progress=False)
     assert merged["views"] == ref.meta["views"]
     assert_same_dataset(open_dataset(tmp_path / "merged"), ref)
     with pytest.raises(CityGeoError, match="missing 2/3"):
-        merge([shards[0], shards[2]], tmp_path / "bad", progress=False)
+        merge_shards([shards[0], shards[2]], tmp_path / "bad", progress=False)
     with pytest.raises(CityGeoError, match="given twice"):
-        merge([shards[0], shards[1], shards[1], shards[2]], tmp_path / "bad", progress=False)
+        merge_shards([shards[0], shards[1], shards[1], shards[2]], tmp_path / "bad", progress=False)
     assert not (tmp_path / "bad").exists()
-    merge([ref.root], tmp_path / "one", progress=False)  # an unsharded run is the one shard of 1
+    merge_shards([ref.root], tmp_path / "one", progress=False)  # an unsharded run is the one shard of 1
     assert_same_dataset(open_dataset(tmp_path / "one"), ref)
     assert cli(["render-merge", *map(str, shards), "-o", str(tmp_path / "m2"), "--quiet"]) == 0
     assert_same_dataset(open_dataset(tmp_path / "m2"), ref)
@@ -185,12 +185,12 @@ def test_shards_merged_equal_one_run(ref, aoi, tmp_path):
 
 def test_missing_or_incomplete_bundle(tmp_path, aoi):
     with pytest.raises(CityGeoError, match="no such AOI bundle"):
-        main(tmp_path / "nowhere", tmp_path / "ds", **OPTS)
+        render_aoi(tmp_path / "nowhere", tmp_path / "ds", **OPTS)
     broken = tmp_path / "broken"
     shutil.copytree(aoi, broken)
     (broken / "poses.parquet").unlink()
     with pytest.raises(CityGeoError, match="incomplete AOI bundle, missing poses.parquet"):
-        main(broken, tmp_path / "ds", **OPTS)
+        render_aoi(broken, tmp_path / "ds", **OPTS)
     assert not (tmp_path / "ds").exists()
 
 
@@ -198,7 +198,7 @@ def test_no_valid_poses(tmp_path):
     poses = poses_frame([{"x": 0.0, "y": 0.0, "yaw_deg": 0.0, "pitch_deg": 0.0, "valid": False}] * 3)
     b = make_bundle(tmp_path / "aoi", street_mesh(), poses)
     with pytest.raises(CityGeoError, match="no valid poses to render"):
-        main(b, tmp_path / "ds", **{**OPTS, "split": "all"})
+        render_aoi(b, tmp_path / "ds", **{**OPTS, "split": "all"})
     assert not (tmp_path / "ds").exists()
 
 
@@ -206,14 +206,14 @@ def test_unwritable_output_and_foreign_folder(aoi, tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
     with pytest.raises(CityGeoError, match="cannot write there|not a folder"):
-        main(aoi, blocker / "ds", **OPTS)
+        render_aoi(aoi, blocker / "ds", **OPTS)
     with pytest.raises(CityGeoError, match="not a folder"):
-        main(aoi, blocker, **OPTS)
+        render_aoi(aoi, blocker, **OPTS)
     foreign = tmp_path / "mine"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("keep me")
     with pytest.raises(CityGeoError, match="not a citygeo dataset"):
-        main(aoi, foreign, **OPTS)
+        render_aoi(aoi, foreign, **OPTS)
     assert (foreign / "notes.txt").read_text() == "keep me"
 
 
@@ -230,16 +230,16 @@ def test_disk_full_mid_render_is_a_clear_error_and_resumes(ref, aoi, tmp_path, m
 
     monkeypatch.setattr(ChunkWriter, "write", failing)
     with pytest.raises(CityGeoError, match="writing the images failed .No space left on device"):
-        main(aoi, out, **OPTS)
+        render_aoi(aoi, out, **OPTS)
     assert not (out / "render.json").exists()
     monkeypatch.setattr(ChunkWriter, "write", write)
-    main(aoi, out, **OPTS)
+    render_aoi(aoi, out, **OPTS)
     assert_same_dataset(open_dataset(out), ref)
 
 
 def test_variant_that_cannot_load(aoi, tmp_path):
     with pytest.raises(CityGeoError, match="no_such_variant"):
-        main(aoi, tmp_path / "ds", **OPTS, variant="no_such_variant")
+        render_aoi(aoi, tmp_path / "ds", **OPTS, variant="no_such_variant")
     assert not (tmp_path / "ds" / "render.json").exists()
     with pytest.raises(CityGeoError, match="unfinished"):
         open_dataset(tmp_path / "ds")
@@ -252,9 +252,9 @@ def test_bad_settings(aoi, tmp_path):
         parse_shard("3/2")
     assert parse_shard("2/4") == (1, 4)
     with pytest.raises(CityGeoError, match="at least 2 pixels"):
-        main(aoi, tmp_path / "ds", **{**OPTS, "size": (1, 48)})
+        render_aoi(aoi, tmp_path / "ds", **{**OPTS, "size": (1, 48)})
     with pytest.raises(CityGeoError, match="fewer than 500 shards"):
-        main(aoi, tmp_path / "ds", **OPTS, shard=(0, 500))
+        render_aoi(aoi, tmp_path / "ds", **OPTS, shard=(0, 500))
 
 
 # -- store, scalar path, CLI, sheet -------------------------------------------------------------------------
@@ -281,12 +281,12 @@ def test_chunk_writer_roundtrip(tmp_path):
 
 def test_scalar_variant_renders_the_same(aoi, tmp_path):
     opts = {**OPTS, "limit": 12, "split": "train"}
-    main(aoi, tmp_path / "llvm", **opts)
+    render_aoi(aoi, tmp_path / "llvm", **opts)
     code = textwrap.dedent(f"""
         import sys
         sys.path.insert(0, {str(ROOT)!r})
-        from render.run import main
-        m = main({str(aoi)!r}, {str(tmp_path / "scalar")!r}, variant="scalar_rgb", size=(64, 48),
+        from render.run import render_aoi
+        m = render_aoi({str(aoi)!r}, {str(tmp_path / "scalar")!r}, variant="scalar_rgb", size=(64, 48),
                  split="train", limit=12, chunk_views=32, progress=False)
         print(m["variant"], m["tracer"])
     """)

@@ -16,18 +16,18 @@ CENTER = (391490.0, 5817850.0)
 @pytest.fixture(scope="module")
 def ds(berlin_sample, tmp_path_factory):
     from citygeo.aoi import build_aoi
-    from render.run import main as render
+    from render.run import render_aoi
 
     root = tmp_path_factory.mktemp("retrieval")
     build_aoi([berlin_sample], root / "aoi", center_xy=CENTER, size=(30.0, 30.0), preset="demo", yaw_step=15.0,
               pitch=(0.0, 3.0, 6.0))
-    meta = render(root / "aoi", root / "ds", size=(40, 30), progress=False)
+    meta = render_aoi(root / "aoi", root / "ds", size=(40, 30), progress=False)
     assert meta["valid_views"] > 700
     return root / "ds"
 
 
 def test_task_a_exact_and_leave_one_out(ds, tmp_path):
-    r = retrieval.main(ds, tmp_path, split="train", k=4)
+    r = retrieval.retrieval_run(ds, tmp_path, split="train", k=4)
     assert r["task"] == "A" and r["n"] == r["n_db"] > 700
     assert r["dims"] == 2 * 20 * 15 and r["dtype"] == "float16" and r["model_bytes"] == 0
     # the database holds every query: exact retrieval finds the view itself
@@ -45,7 +45,7 @@ def test_task_a_exact_and_leave_one_out(ds, tmp_path):
 
 
 def test_task_c_interpolation_beats_nearest(ds, tmp_path):
-    r = retrieval.main(ds, tmp_path, split="test", k=4)
+    r = retrieval.retrieval_run(ds, tmp_path, split="test", k=4)
     assert r["task"] == "C" and "leave_one_out" not in r
     near, interp = r["nearest"], r["interpolated"]
     assert near["1nn"] is None and near["n"] == r["n"] > 200
@@ -60,16 +60,16 @@ def test_task_c_interpolation_beats_nearest(ds, tmp_path):
 def test_learned_descriptor(ds, tmp_path):
     from learn import train
 
-    run = train.main({"dataset": str(ds), "run_dir": str(tmp_path / "run"), "input": "edges+faces",
+    run = train.train_run({"dataset": str(ds), "run_dir": str(tmp_path / "run"), "input": "edges+faces",
                       "arch": "resnet18-w0.125", "epochs": 1, "batch_size": 32, "progress": False,
                       "monitor_views": 0, "threads": 1})
-    r = retrieval.main(ds, None, split="test", descriptor="learned", run_dir=run.run_dir)
+    r = retrieval.retrieval_run(ds, None, split="test", descriptor="learned", run_dir=run.run_dir)
     assert r["dims"] == 64 and r["nearest"]["n"] > 200 and r["query_ms_per_image"] > 0
     assert r["model_bytes"] > 4 * 100_000 and " model |" in retrieval.retrieval_markdown(r)
     with pytest.raises(CityGeoError, match="needs a trained run"):
-        retrieval.main(ds, None, descriptor="learned")
+        retrieval.retrieval_run(ds, None, descriptor="learned")
     with pytest.raises(CityGeoError, match="not edges"):
-        retrieval.main(ds, None, input="edges", descriptor="learned", run_dir=run.run_dir)
+        retrieval.retrieval_run(ds, None, input="edges", descriptor="learned", run_dir=run.run_dir)
 
 
 def test_blocked_search_equals_one_block(monkeypatch):
@@ -95,4 +95,4 @@ def test_search_and_interpolate_units():
     assert p["x"][0] == pytest.approx(5.0) and p["pitch_deg"][0] == pytest.approx(3.0)
     assert min(p["yaw_deg"][0], 360 - p["yaw_deg"][0]) == pytest.approx(0.0, abs=1e-9)  # circular mean
     with pytest.raises(CityGeoError, match="descriptor"):
-        retrieval.main("nowhere", None, descriptor="sift")
+        retrieval.retrieval_run("nowhere", None, descriptor="sift")

@@ -13,8 +13,8 @@ import xarray as xr
 from helpers.bundles import berlin_bundle
 
 from citygeo.geoparquet import heading_from_yaw
-from render.merge import merge
-from render.run import main as render
+from render.merge import merge_shards
+from render.run import render_aoi
 from render.store import open_dataset
 
 OPTS = {"size": (48, 36), "split": "test", "limit": 24, "chunk_views": 16, "progress": False}
@@ -28,7 +28,7 @@ def aoi(tmp_path_factory):
 @pytest.fixture(scope="module")
 def dataset(aoi, tmp_path_factory):
     out = tmp_path_factory.mktemp("interop") / "ds"
-    render(aoi, out, depth_far=300.0, **OPTS)
+    render_aoi(aoi, out, depth_far=300.0, **OPTS)
     return open_dataset(out)
 
 
@@ -73,9 +73,9 @@ def test_merged_shards_are_xarray_ready_too(aoi, tmp_path):
     parts = []
     for k in (1, 2):
         p = tmp_path / f"part{k}"
-        render(aoi, p, **{**OPTS, "shard": (k - 1, 2)})
+        render_aoi(aoi, p, **{**OPTS, "shard": (k - 1, 2)})
         parts.append(p)
-    merge(parts, tmp_path / "merged", progress=False)
+    merge_shards(parts, tmp_path / "merged", progress=False)
     ds = xr.open_zarr(tmp_path / "merged" / "images.zarr", consolidated=True)  # consolidated: fails if absent
     assert ds["depth"].dims == ("view", "y", "x") and ds["depth"].attrs["units"] == "m"
 

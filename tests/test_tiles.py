@@ -66,7 +66,7 @@ def test_small_spill_buffer_and_jobs_give_the_same_tiles(tiled, berlin_sample, t
 
 def test_resume(berlin_sample, tmp_path, monkeypatch):
     out = tmp_path / "t"
-    real = tiles_mod._build_tile
+    real = tiles_mod.build_tile
     calls = []
 
     def fail_second(job):
@@ -75,7 +75,7 @@ def test_resume(berlin_sample, tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(job)
 
-    monkeypatch.setattr(tiles_mod, "_build_tile", fail_second)
+    monkeypatch.setattr(tiles_mod, "build_tile", fail_second)
     with pytest.raises(KeyboardInterrupt):
         make_tiles([berlin_sample], out, bbox=BBOX, tile=40.0, **GRID)
     assert (out / "tile_0_0" / "aoi.json").is_file() and not (out / "tile_1_0").exists()
@@ -86,7 +86,7 @@ def test_resume(berlin_sample, tmp_path, monkeypatch):
 
     monkeypatch.setattr(tiles_mod, "_read_pass", no_read)
     built = []
-    monkeypatch.setattr(tiles_mod, "_build_tile", lambda job: built.append(job["tile_entry"]["name"]) or real(job))
+    monkeypatch.setattr(tiles_mod, "build_tile", lambda job: built.append(job["tile_entry"]["name"]) or real(job))
     index = make_tiles([berlin_sample], out, bbox=BBOX, tile=40.0, **GRID)
     assert built == ["tile_1_0"] and len(index["tiles"]) == 2 and not (out / ".spill").exists()
     stamp = (out / "tile_0_0" / "aoi.json").stat().st_mtime_ns

@@ -6,9 +6,9 @@
 * :mod:`citygeo.extrude.files`: ``citygeo extrude`` (files in, CityJSON and GLB out).
 """
 
-from citygeo.extrude.files import main, read_buildings
+from citygeo.extrude.files import extrude_files, read_buildings
 from citygeo.extrude.heights import DEFAULT_LEVELS, HeightRules, building_heights, parse_length, parse_levels
 from citygeo.extrude.solids import choose_crs, extrude, planar_groups, watertight
 
-__all__ = ["DEFAULT_LEVELS", "HeightRules", "building_heights", "choose_crs", "extrude", "main", "parse_length",
-           "parse_levels", "planar_groups", "read_buildings", "watertight"]
+__all__ = ["DEFAULT_LEVELS", "HeightRules", "building_heights", "choose_crs", "extrude", "extrude_files",
+           "parse_length", "parse_levels", "planar_groups", "read_buildings", "watertight"]

@@ -62,7 +62,7 @@ def _combine(frames: list[gpd.GeoDataFrame], crs: str | None) -> gpd.GeoDataFram
     return out
 
 
-def main(sources: list[Path], output: Path, crs: str | None = None, glb: Path | None = None,
+def extrude_files(sources: list[Path], output: Path, crs: str | None = None, glb: Path | None = None,
          rules: HeightRules | None = None, lod: str = "1") -> dict[str, Any]:
     """``citygeo extrude``: read OSM / footprint files, extrude, write CityJSON 2.0 (and GLB).
 

@@ -93,7 +93,7 @@ def choose_crs(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, what: str = 
 
 
 # -- geometry ------------------------------------------------------------------------------------------
-def _cross_section(contours: list[np.ndarray]) -> manifold3d.CrossSection:
+def cross_section(contours: list[np.ndarray]) -> manifold3d.CrossSection:
     """Oriented rings (exteriors counter-clockwise, holes clockwise) to a cross-section, positive fill rule.
 
     manifold3d 3.x takes the fill rule as an argument; 4.0 removed ``FillRule`` and always fills by the
@@ -105,7 +105,7 @@ def _cross_section(contours: list[np.ndarray]) -> manifold3d.CrossSection:
     return manifold3d.CrossSection(contours, fill_rule.Positive)
 
 
-def _solid(geom: Polygon | MultiPolygon, base: float, top: float, origin: np.ndarray, simplify: bool = False
+def extrude_solid(geom: Polygon | MultiPolygon, base: float, top: float, origin: np.ndarray, simplify: bool = False
            ) -> manifold3d.Manifold:
     """Extrude a footprint (valid, metric) from ``base`` to ``top``, relative to ``origin`` (x, y).
 
@@ -119,7 +119,7 @@ def _solid(geom: Polygon | MultiPolygon, base: float, top: float, origin: np.nda
         poly = shapely.orient_polygons(poly)  # exterior counter-clockwise, holes clockwise
         contours.append(np.asarray(poly.exterior.coords)[:-1, :2] - origin)
         contours.extend(np.asarray(r.coords)[:-1, :2] - origin for r in poly.interiors)
-    cs = _cross_section(contours)
+    cs = cross_section(contours)
     if simplify:
         cs = cs.simplify(WELD)
     if cs.is_empty():
@@ -186,7 +186,7 @@ def _cells_solid(pieces: list[_Piece], fill: _Piece | None, origin: np.ndarray
                 spans.append((fill.base, min(fill.top, lowest)))
                 filled = True
         for b, t in _merge_spans(spans):
-            prisms.append(_solid(cell, b, t, origin))
+            prisms.append(extrude_solid(cell, b, t, origin))
     prisms = [p for p in prisms if not p.is_empty()]
     if not prisms:
         return manifold3d.Manifold(), False
@@ -453,7 +453,7 @@ def extrude(gdf: gpd.GeoDataFrame, crs: str | CRS | None = None, rules: HeightRu
             fill = _Piece(geo[i], h.min_height, h.height)
         filled = False
         if len(pieces) == 1 and fill is None:
-            solid = _solid(pieces[0].geom, pieces[0].base, pieces[0].top, origin, simplify=True)
+            solid = extrude_solid(pieces[0].geom, pieces[0].base, pieces[0].top, origin, simplify=True)
         else:
             solid, filled = _cells_solid(pieces, fill, origin)
         if solid.is_empty():

@@ -210,7 +210,7 @@ def load_citygml(path: str | Path, crs: str | CRS | None = None, *, lod: int | N
         raise SourceError(path, f"not a CityGML file: the root element is <{_local(root_tag)}> ({ns}) and "
                                 "no CityGML namespace is declared")
     builder = CityBuilder(path, "citygml", version)
-    _Reader(path, builder, crs, lod).read()
+    GMLReader(path, builder, crs, lod).read()
     return builder.build()
 
 
@@ -222,7 +222,7 @@ def stream_citygml(path: str | Path, sink: Any, crs: str | CRS | None = None, *,
     if kind != "citygml":
         raise SourceError(path, "not a CityGML file: no CityGML namespace is declared")
     sink.version = version
-    _Reader(path, sink, crs, lod).read()
+    GMLReader(path, sink, crs, lod).read()
 
 
 @dataclass
@@ -237,7 +237,7 @@ class _Poly:
     excluded: bool = False
 
 
-class _Reader:
+class GMLReader:
     """Streams one file into a :class:`CityBuilder`."""
 
     def __init__(self, path: Path, builder: CityBuilder, crs: str | CRS | None, lod: int | None) -> None:
