@@ -30,7 +30,7 @@ def main() -> None:
     ap.add_argument("--loop-points", type=int, default=2_000, help="points for the slow per-point loop")
     args = ap.parse_args()
 
-    from citygeo.aoi import build_aoi, inside_buildings
+    from citygeo.aoi import GridOptions, build_aoi, inside_buildings
     from citygeo.load import load_city
 
     t0 = time.perf_counter()
@@ -39,8 +39,8 @@ def main() -> None:
     x0, y0, x1, y1 = city.extent()
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        meta = build_aoi([SAMPLE], Path(tmp) / "aoi", center_xy=((x0 + x1) / 2, (y0 + y1) / 2),
-                         size=(x1 - x0, y1 - y0), preset="paper", step=10.0)
+        meta = build_aoi([SAMPLE], Path(tmp) / "aoi", center_xy=((x0 + x1) / 2, (y0 + y1) / 2), size=(x1 - x0, y1 - y0),
+                         options=GridOptions(preset="paper", step=10.0))
         t_aoi = time.perf_counter() - t0
 
     rng = np.random.default_rng(0)

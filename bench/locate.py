@@ -32,14 +32,14 @@ OUT = ROOT / "bench" / "out"
 
 
 def demo_aoi(path: Path) -> Path:
-    from citygeo.aoi import build_aoi
+    from citygeo.aoi import GridOptions, build_aoi
     from pipeline.demo import DEMO_PRESETS as PRESETS
     from pipeline.demo import SAMPLE
 
     if not (path / "aoi.json").is_file():
         pre = PRESETS["demo"]
-        build_aoi([SAMPLE], path, center_xy=pre["center_xy"], size=pre["size"], preset="paper", step=pre["step"],
-                  yaw_step=pre["yaw_step"], pitch=pre["pitch"])
+        build_aoi([SAMPLE], path, center_xy=pre["center_xy"], size=pre["size"],
+                  options=GridOptions(preset="paper", step=pre["step"], yaw_step=pre["yaw_step"], pitch=pre["pitch"]))
     return path
 
 

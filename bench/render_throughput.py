@@ -43,7 +43,7 @@ OUT = ROOT / "bench" / "out"
 
 def build_aoi(path: Path) -> Path:
     """The whole tile as one AOI (paper preset, 20 m grid); reused when already built from the same file."""
-    from citygeo.aoi import build_aoi
+    from citygeo.aoi import GridOptions, build_aoi
     from citygeo.io import sha256
     from citygeo.load import load_city
 
@@ -53,7 +53,7 @@ def build_aoi(path: Path) -> Path:
     city = load_city(SAMPLE)
     x0, y0, x1, y1 = city.extent()
     build_aoi([SAMPLE], path, center_xy=((x0 + x1) / 2, (y0 + y1) / 2), size=(x1 - x0, y1 - y0),
-              preset="paper", step=20.0)
+              options=GridOptions(preset="paper", step=20.0))
     return path
 
 

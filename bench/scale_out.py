@@ -64,10 +64,12 @@ TILE_CODE = r"""
 import json, resource, sys
 from pathlib import Path
 from citygeo.load import load_city
+from citygeo.aoi import GridOptions
 from citygeo.tiles import make_tiles
 src, out, tile, jobs = Path(sys.argv[1]), Path(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
 ext = json.loads(sys.argv[5])
-index = make_tiles([src], out, bbox=tuple(ext), tile=tile, preset="paper", jobs=jobs, progress=False)
+index = make_tiles([src], out, bbox=tuple(ext), tile=tile, options=GridOptions(preset="paper"), jobs=jobs,
+                   progress=False)
 ru = resource.getrusage
 print(json.dumps({"tiles": len(index["tiles"]), "grid": [index["nx"], index["ny"]], "seconds": index["seconds"],
                   "reader_peak_rss_mb": ru(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -116,12 +118,13 @@ print(json.dumps({"views": m["views"], "units": d["units"], "workers": d["worker
 
 
 def bench_render(size: tuple[int, int], shards: int, limit: int) -> dict:
+    from citygeo.aoi import GridOptions
     from citygeo.tiles import make_tiles
 
     with tempfile.TemporaryDirectory(prefix="citygeo-bench-render-") as tmp:
         tiles = Path(tmp) / "tiles"
-        make_tiles([SAMPLE], tiles, bbox=RENDER_BBOX, tile=60.0, preset="demo", yaw_step=90.0, pitch=(0.0, 6.0),
-                   progress=False)
+        make_tiles([SAMPLE], tiles, bbox=RENDER_BBOX, tile=60.0,
+                   options=GridOptions(preset="demo", yaw_step=90.0, pitch=(0.0, 6.0)), progress=False)
         res = {}
         for label, dask in (("in_process", "none"), ("dask_1", "local:1"), ("dask_2", "local:2")):
             out = Path(tmp) / label

@@ -4,7 +4,8 @@ The stage functions of the city-model layer, under their real names (each import
 
     import citygeo
     city = citygeo.load_city(citygeo.SAMPLE)              # CityGML / CityJSON / OBJ / OSM / footprints
-    meta = citygeo.build_aoi([citygeo.SAMPLE], "aoi", center_xy=(391490, 5817850), size=(20, 20))
+    meta = citygeo.build_aoi([citygeo.SAMPLE], "aoi", center_xy=(391490, 5817850), size=(20, 20),
+                             options=citygeo.GridOptions(step=10, yaw_step=45))
     bundle = citygeo.read_bundle("aoi")
 
 Rendering and learning are the packages above this one (layers go one way: citygeo <- render <- learn):
@@ -28,6 +29,7 @@ EXPORTS: dict[str, tuple[str, str]] = {
     "load_city": ("citygeo.load", "load_city"),
     "file_info": ("citygeo.info", "file_info"),
     "build_aoi": ("citygeo.aoi", "build_aoi"),
+    "GridOptions": ("citygeo.aoi", "GridOptions"),
     "free_space_poses": ("citygeo.queries", "free_space_poses"),
     "write_poses": ("citygeo.queries", "write_poses"),
     "read_bundle": ("citygeo.bundle", "read_bundle"),

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import time
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -107,6 +108,44 @@ def check_output(out: str | Path) -> None:
                            "them out of the bundle (or choose another output folder)")
 
 
+TERRAIN = ("flat", "keep")
+
+
+@dataclass(frozen=True)
+class GridOptions:
+    """How AOI bundles are made, as :func:`build_aoi` and :func:`citygeo.tiles.make_tiles` (``citygeo aoi``,
+    ``citygeo tiles``: :func:`citygeo.commands.add_grid_arguments`) take it: a grid preset, what overrides
+    its pose grid (None: the preset's), the sources' CRS, the crop margin and the terrain mode."""
+
+    preset: str = "paper"
+    step: float | None = None  # grid step (m)
+    yaw_step: float | None = None  # degrees; must divide 360
+    pitch: tuple[float, ...] | None = None  # degrees
+    camera_height: float | None = None  # m above ground
+    margin: float = DEFAULT_MARGIN_M  # buildings this far outside the AOI are kept (m)
+    crs: str | CRS | None = None  # the sources' CRS where they declare none (and OSM's extrusion CRS)
+    terrain: str = "flat"  # flat: one ground plane; keep: absolute heights
+
+    def checked(self) -> GridOptions:
+        """These options with a known preset and terrain and a margin of 0 or more (a clear error if not)."""
+        grid_preset(self.preset)
+        if self.terrain not in TERRAIN:
+            raise CityGeoError(f"unknown terrain mode {self.terrain!r}: use flat or keep")
+        non_negative(self.margin, "margin")
+        return self
+
+    def grid(self) -> GridSpec:
+        """The preset's pose grid with the overrides."""
+        pre = grid_preset(self.preset).grid
+        try:
+            return GridSpec(step=pre.step if self.step is None else self.step,
+                            yaw_step=pre.yaw_step if self.yaw_step is None else self.yaw_step,
+                            pitch=tuple(self.pitch) if self.pitch else pre.pitch,
+                            camera_height=pre.camera_height if self.camera_height is None else self.camera_height)
+        except ValueError as exc:
+            raise CityGeoError(f"bad grid: {exc}") from None
+
+
 def build_aoi(
     sources: list[str | Path],
     out: str | Path,
@@ -114,40 +153,26 @@ def build_aoi(
     center: tuple[float, float] | None = None,
     center_xy: tuple[float, float] | None = None,
     size: tuple[float, float] | None = None,
-    preset: str = "paper",
-    step: float | None = None,
-    yaw_step: float | None = None,
-    pitch: tuple[float, ...] | None = None,
-    margin: float = DEFAULT_MARGIN_M,
-    crs: str | CRS | None = None,
-    terrain: str = "flat",
-    camera_height: float | None = None,
+    options: GridOptions | None = None,
     plot: bool = False,
 ) -> dict[str, Any]:
     """Build the AOI bundle in ``out``; returns the ``aoi.json`` content.
 
-    ``center`` is (lat, lon) in WGS84, ``center_xy`` (x, y) in the model CRS; ``size`` (W, H) metres.
-    Grid parameters default to the preset's.
+    ``center`` is (lat, lon) in WGS84, ``center_xy`` (x, y) in the model CRS; ``size`` (W, H) metres
+    (default: the preset's); ``options``: the grid preset and its overrides, the CRS, margin and terrain.
     """
     t0 = time.perf_counter()
     check_output(out)
     if (center is None) == (center_xy is None):
         raise CityGeoError("give the AOI centre either as --center LAT,LON or as --center-xy X,Y")
-    if terrain not in ("flat", "keep"):
-        raise CityGeoError(f"unknown terrain mode {terrain!r}: use flat or keep")
-    pre = grid_preset(preset)
-    size, margin = check_size(size or pre.size), non_negative(margin, "margin")
+    options = (options or GridOptions()).checked()
+    preset, margin, terrain = options.preset, float(options.margin), options.terrain
+    size = check_size(size or grid_preset(preset).size)
     center, center_xy = (None if c is None else check_pair(c, w) for c, w in ((center, "center"),
                                                                             (center_xy, "center_xy")))
-    try:
-        grid = GridSpec(step=pre.grid.step if step is None else step,
-                        yaw_step=pre.grid.yaw_step if yaw_step is None else yaw_step,
-                        pitch=tuple(pitch) if pitch else pre.grid.pitch,
-                        camera_height=camera_height if camera_height is not None else pre.grid.camera_height)
-    except ValueError as exc:
-        raise CityGeoError(f"bad grid: {exc}") from None
+    grid = options.grid()
     paths = [Path(p) for p in sources]
-    city = load_sources(paths, crs)
+    city = load_sources(paths, options.crs)
     if not city.buildings:
         skipped: Counter[str] = Counter()
         for src in city.sources:

@@ -1,4 +1,7 @@
-"""Arguments and runners of the city-model commands: ``info``, ``extrude``, ``aoi``, ``tiles``."""
+"""Arguments and runners of the city-model commands: ``info``, ``extrude``, ``aoi``, ``tiles``, ``queries``.
+
+``aoi`` and ``tiles`` share their grid options (:func:`add_grid_arguments`, read back by :func:`grid_options`
+into a :class:`citygeo.aoi.GridOptions`)."""
 
 from __future__ import annotations
 
@@ -8,7 +11,7 @@ import logging
 from pathlib import Path
 
 from citygeo import extrude, info, queries
-from citygeo.aoi import build_aoi, parse_aoi_size_m, parse_pair
+from citygeo.aoi import TERRAIN, GridOptions, build_aoi, parse_aoi_size_m, parse_pair
 from citygeo.checks import arg_int, arg_non_negative, arg_positive
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.settings import DEFAULT_MARGIN_M, GRID_PRESETS, parse_range
@@ -51,19 +54,32 @@ def add_aoi_arguments(p: argparse.ArgumentParser) -> None:
     where.add_argument("--center", metavar="LAT,LON", help="AOI centre in WGS84")
     where.add_argument("--center-xy", metavar="X,Y", help="AOI centre in the model CRS")
     p.add_argument("--size", metavar="W[xH]", help="AOI size in metres (default: the preset's)")
+    add_grid_arguments(p, "the AOI", "CRS of the sources (where they declare none; overrides a declared one); "
+                       "also the metric CRS OSM and footprints are extruded to")
+    p.add_argument("--plot", action="store_true", help="write sampling_map.png into the bundle")
+    add_quiet_argument(p)
+
+
+def add_grid_arguments(p: argparse.ArgumentParser, area: str, crs_help: str) -> None:
+    """The options of a :class:`citygeo.aoi.GridOptions` (``citygeo aoi``, ``citygeo tiles``); ``area`` names what
+    the margin is around."""
     p.add_argument("--preset", choices=sorted(GRID_PRESETS), default="paper", help="grid preset (default paper)")
     p.add_argument("--step", type=arg_positive, help="grid step in metres")
     p.add_argument("--yaw-step", type=arg_positive, help="yaw step in degrees (must divide 360)")
     p.add_argument("--pitch", metavar="START:STOP:STEP", help="pitch values in degrees, e.g. 0:15:3 or 0,6,12")
     p.add_argument("--margin", type=arg_non_negative, default=DEFAULT_MARGIN_M,
-                   help=f"keep buildings this far outside the AOI (default {DEFAULT_MARGIN_M:g} m)")
-    p.add_argument("--crs", help="CRS of the sources (where they declare none; overrides a declared one); "
-                   "also the metric CRS OSM and footprints are extruded to")
-    p.add_argument("--terrain", choices=("flat", "keep"), default="flat",
+                   help=f"keep buildings this far outside {area} (default {DEFAULT_MARGIN_M:g} m)")
+    p.add_argument("--crs", help=crs_help)
+    p.add_argument("--terrain", choices=TERRAIN, default="flat",
                    help="flat: every building on one ground plane (default); keep: absolute heights")
     p.add_argument("--camera-height", type=arg_positive, help="camera height above ground (default 1.7 m)")
-    p.add_argument("--plot", action="store_true", help="write sampling_map.png into the bundle")
-    add_quiet_argument(p)
+
+
+def grid_options(args: argparse.Namespace) -> GridOptions:
+    """The :class:`citygeo.aoi.GridOptions` of arguments parsed with :func:`add_grid_arguments`."""
+    return GridOptions(preset=args.preset, step=args.step, yaw_step=args.yaw_step,
+                       pitch=parse_range(args.pitch) if args.pitch else None, camera_height=args.camera_height,
+                       margin=args.margin, crs=args.crs, terrain=args.terrain)
 
 
 def run_aoi(args: argparse.Namespace) -> int:
@@ -72,10 +88,7 @@ def run_aoi(args: argparse.Namespace) -> int:
         center=parse_pair(args.center, "--center") if args.center else None,
         center_xy=parse_pair(args.center_xy, "--center-xy") if args.center_xy else None,
         size=parse_aoi_size_m(args.size) if args.size else None,
-        preset=args.preset, step=args.step, yaw_step=args.yaw_step,
-        pitch=parse_range(args.pitch) if args.pitch else None,
-        margin=args.margin, crs=args.crs, terrain=args.terrain, camera_height=args.camera_height,
-        plot=args.plot,
+        options=grid_options(args), plot=args.plot,
     )
     c = meta["counts"]
     print(f"AOI bundle {args.output}: {c['buildings']} buildings ({c['buildings_in_aoi']} in the AOI), "
@@ -95,16 +108,7 @@ def add_tiles_arguments(p: argparse.ArgumentParser) -> None:
     where.add_argument("--bbox", metavar="MINX,MINY,MAXX,MAXY", help="area to tile, in the model CRS")
     where.add_argument("--bbox-wgs84", metavar="W,S,E,N", help="area to tile, in WGS84 degrees (lon,lat,lon,lat)")
     p.add_argument("--tile", type=arg_positive, default=500.0, help="tile size in metres (default 500)")
-    p.add_argument("--preset", choices=sorted(GRID_PRESETS), default="paper", help="grid preset (default paper)")
-    p.add_argument("--step", type=arg_positive, help="grid step in metres")
-    p.add_argument("--yaw-step", type=arg_positive, help="yaw step in degrees (must divide 360)")
-    p.add_argument("--pitch", metavar="START:STOP:STEP", help="pitch values in degrees, e.g. 0:15:3 or 0,6,12")
-    p.add_argument("--margin", type=arg_non_negative, default=DEFAULT_MARGIN_M,
-                   help=f"keep buildings this far outside each tile (default {DEFAULT_MARGIN_M:g} m)")
-    p.add_argument("--crs", help="CRS of the sources where they declare none; also the CRS for OSM extrusion")
-    p.add_argument("--terrain", choices=("flat", "keep"), default="flat",
-                   help="flat: every building on one ground plane (default); keep: absolute heights")
-    p.add_argument("--camera-height", type=arg_positive, help="camera height above ground (default 1.7 m)")
+    add_grid_arguments(p, "each tile", "CRS of the sources where they declare none; also the CRS for OSM extrusion")
     p.add_argument("--jobs", type=arg_int(1), default=1, help="tiles built at once, one process each (default 1)")
     p.add_argument("--overwrite", action="store_true", help="replace tiles made with other settings")
     add_quiet_argument(p)
@@ -115,9 +119,7 @@ def run_tiles(args: argparse.Namespace) -> int:
         args.sources, args.output,
         bbox=parse_bbox(args.bbox) if args.bbox else None,
         bbox_wgs84=parse_bbox(args.bbox_wgs84, "--bbox-wgs84") if args.bbox_wgs84 else None,
-        tile=args.tile, preset=args.preset, step=args.step, yaw_step=args.yaw_step,
-        pitch=parse_range(args.pitch) if args.pitch else None, margin=args.margin, crs=args.crs,
-        terrain=args.terrain, camera_height=args.camera_height, jobs=args.jobs, overwrite=args.overwrite,
+        tile=args.tile, options=grid_options(args), jobs=args.jobs, overwrite=args.overwrite,
         progress=show_progress(args),
     )
     c = index["counts"]

@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 from pyproj import CRS
 
-from citygeo.aoi import aoi_from_city
+from citygeo.aoi import GridOptions, aoi_from_city
 from citygeo.bundle import AOI_JSON
 from citygeo.city import City, CityBuilder, SurfaceClass
 from citygeo.crs import CRS_HINT, crs_label, from_wgs84, parse_crs, to_wgs84
@@ -56,7 +56,7 @@ from citygeo.errors import CityGeoError, CRSError, SourceError
 from citygeo.extrude import choose_crs, extrude
 from citygeo.io import read_json, sha256, write_json
 from citygeo.load import load_city
-from citygeo.settings import DEFAULT_MARGIN_M, GridSpec, grid_preset
+from citygeo.settings import GridSpec
 from citygeo.sources import detect_format, is_footprint_source, read_footprint_file
 from citygeo.sources.stream import stream_buildings
 
@@ -432,18 +432,6 @@ def build_tile(job: dict[str, Any]) -> dict[str, Any]:
 
 
 # -- the stage --------------------------------------------------------------------------------------------
-def _grid_spec(preset: str, step: float | None, yaw_step: float | None, pitch: tuple[float, ...] | None,
-               camera_height: float | None) -> GridSpec:
-    pre = grid_preset(preset)
-    try:
-        return GridSpec(step=pre.grid.step if step is None else step,
-                        yaw_step=pre.grid.yaw_step if yaw_step is None else yaw_step,
-                        pitch=tuple(pitch) if pitch else pre.grid.pitch,
-                        camera_height=camera_height if camera_height is not None else pre.grid.camera_height)
-    except ValueError as exc:
-        raise CityGeoError(f"bad grid: {exc}") from None
-
-
 def _digest(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -461,22 +449,16 @@ def make_tiles(
     bbox: tuple[float, float, float, float] | None = None,
     bbox_wgs84: tuple[float, float, float, float] | None = None,
     tile: float = DEFAULT_TILE_M,
-    preset: str = "paper",
-    step: float | None = None,
-    yaw_step: float | None = None,
-    pitch: tuple[float, ...] | None = None,
-    margin: float = DEFAULT_MARGIN_M,
-    crs: str | CRS | None = None,
-    terrain: str = "flat",
-    camera_height: float | None = None,
+    options: GridOptions | None = None,
     jobs: int = 1,
     overwrite: bool = False,
     progress: bool = False,
 ) -> dict[str, Any]:
     """Split ``sources`` into AOI bundles ``out/tile_<ix>_<iy>`` and write ``out/tiles.json``; returns it.
 
-    Give the area as ``bbox`` (model CRS) or ``bbox_wgs84`` (W, S, E, N). Grid parameters default to the
-    preset's; ``jobs`` builds that many tiles at once (one process each). See the module docstring.
+    Give the area as ``bbox`` (model CRS) or ``bbox_wgs84`` (W, S, E, N); ``options``: the grid preset and its
+    overrides, the CRS, margin and terrain of every tile (:class:`citygeo.aoi.GridOptions`); ``jobs`` builds
+    that many tiles at once (one process each). See the module docstring.
     """
     t0 = time.perf_counter()
     if (bbox is None) == (bbox_wgs84 is None):
@@ -484,13 +466,11 @@ def make_tiles(
                            "--bbox-wgs84 W,S,E,N")
     if not (tile > 0 and math.isfinite(tile)):
         raise CityGeoError(f"bad --tile {tile}: the tile size must be a positive number of metres")
-    if margin < 0:
-        raise CityGeoError(f"bad --margin {margin}: it must be zero or more metres")
-    if terrain not in ("flat", "keep"):
-        raise CityGeoError(f"unknown terrain mode {terrain!r}: use flat or keep")
+    options = (options or GridOptions()).checked()
+    preset, margin, terrain, crs = options.preset, float(options.margin), options.terrain, options.crs
     if jobs < 1:
         raise CityGeoError(f"bad --jobs {jobs}: at least one")
-    grid = _grid_spec(preset, step, yaw_step, pitch, camera_height)
+    grid = options.grid()
     paths = [Path(p) for p in sources]
     if not paths:
         raise CityGeoError("no source files given")

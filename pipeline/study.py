@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from citygeo import checks
-from citygeo.aoi import build_aoi
+from citygeo.aoi import GridOptions, build_aoi
 from citygeo.errors import CityGeoError
 from citygeo.io import sha256, write_json
 from citygeo.settings import PACKAGE_DIR, parse_range
@@ -297,10 +297,9 @@ def ensure_aoi(cfg: StudyConfig, spec: AOISpec, grid: GridSpecEntry, root: Path,
         return out, meta
     log(f"AOI {out.name}: {spec.size[0]:g}x{spec.size[1]:g} m, step {grid.step:g} m, yaw step "
         f"{grid.yaw_step:g}, pitch {', '.join(f'{p:g}' for p in grid.pitch)}")
-    opts = dict(cfg.aoi_options)
-    meta = build_aoi(sources, out, center=spec.center, center_xy=spec.center_xy, size=spec.size,
-                     preset=str(opts.pop("preset", "paper")), step=grid.step, yaw_step=grid.yaw_step,
-                     pitch=grid.pitch, plot=plot, **opts)
+    options = GridOptions(**{**cfg.aoi_options, "step": grid.step, "yaw_step": grid.yaw_step, "pitch": grid.pitch})
+    meta = build_aoi(sources, out, center=spec.center, center_xy=spec.center_xy, size=spec.size, options=options,
+                     plot=plot)
     c = meta["counts"]
     log.stage(f"AOI {out.name}", time.perf_counter() - t0, False, train_poses_valid=c["train_poses_valid"],
               test_poses_valid=c["test_poses_valid"])

@@ -14,6 +14,7 @@ from collections.abc import Callable
 from dataclasses import fields
 from typing import Any
 
+from citygeo.aoi import GridOptions
 from citygeo.errors import CityGeoError
 from citygeo.keys import check_keys
 
@@ -43,9 +44,8 @@ def _params(fn: Callable[..., Any], drop: tuple[str, ...]) -> set[str]:
 
 
 def aoi_option_keys() -> set[str]:
-    from citygeo.aoi import build_aoi
-
-    return _params(build_aoi, AOI_SET)
+    """Valid keys of ``[aoi_options]``: the :class:`citygeo.aoi.GridOptions` the grids do not set."""
+    return {f.name for f in fields(GridOptions)} - set(AOI_SET)
 
 
 def extras_keys() -> dict[str, set[str]]:

@@ -10,7 +10,7 @@ import pytest
 import shapely
 
 from citygeo import aoi as aoi_mod
-from citygeo.aoi import build_aoi
+from citygeo.aoi import GridOptions, build_aoi
 from citygeo.bundle import read_bundle
 from citygeo.city import SurfaceClass
 from citygeo.errors import CityGeoError, CRSError
@@ -22,7 +22,7 @@ CENTER = (391490.0, 5817850.0)
 @pytest.fixture(scope="module")
 def bundle(berlin_sample, tmp_path_factory):
     out = tmp_path_factory.mktemp("aoi") / "kreuzberg"
-    build_aoi([berlin_sample], out, center_xy=CENTER, size=(100.0, 60.0), preset="demo", plot=True)
+    build_aoi([berlin_sample], out, center_xy=CENTER, size=(100.0, 60.0), options=GridOptions(preset="demo"), plot=True)
     return read_bundle(out)
 
 
@@ -97,13 +97,14 @@ def test_center_latlon_equals_center_xy(berlin_sample, tmp_path):
     from pyproj import Transformer
 
     lon, lat = Transformer.from_crs("EPSG:25833", "EPSG:4326", always_xy=True).transform(*CENTER)
-    m = build_aoi([berlin_sample], tmp_path / "a", center=(lat, lon), size=(40.0, 40.0), preset="demo")
+    m = build_aoi([berlin_sample], tmp_path / "a", center=(lat, lon), size=(40.0, 40.0),
+                  options=GridOptions(preset="demo"))
     assert np.allclose(m["center"], CENTER, atol=1e-3)
 
 
 def test_terrain_keep(berlin_sample, tmp_path):
-    m = build_aoi([berlin_sample], tmp_path / "k", center_xy=CENTER, size=(40.0, 40.0), preset="demo",
-                  terrain="keep")
+    m = build_aoi([berlin_sample], tmp_path / "k", center_xy=CENTER, size=(40.0, 40.0),
+                  options=GridOptions(preset="demo", terrain="keep"))
     poses = read_bundle(tmp_path / "k").poses()
     assert m["terrain"] == "keep" and m["z_offset"] > 20  # Berlin ground is ~30-40 m above sea level
     assert (poses.z >= 1.7 - 1e-6).all() and poses.z.std() >= 0
@@ -127,15 +128,16 @@ def test_interrupted_build_leaves_nothing(berlin_sample, tmp_path, monkeypatch):
 
     monkeypatch.setattr(aoi_mod, "_poses_frame", boom)
     with pytest.raises(KeyboardInterrupt):
-        build_aoi([berlin_sample], tmp_path / "i", center_xy=CENTER, size=(40.0, 40.0), preset="demo")
+        build_aoi([berlin_sample], tmp_path / "i", center_xy=CENTER, size=(40.0, 40.0),
+                  options=GridOptions(preset="demo"))
     assert not (tmp_path / "i").exists()
     assert not list(tmp_path.iterdir())  # no partial folder left behind either
 
 
 def test_rebuild_replaces_atomically(berlin_sample, tmp_path):
     out = tmp_path / "r"
-    build_aoi([berlin_sample], out, center_xy=CENTER, size=(40.0, 40.0), preset="demo")
-    build_aoi([berlin_sample], out, center_xy=CENTER, size=(20.0, 20.0), preset="demo")
+    build_aoi([berlin_sample], out, center_xy=CENTER, size=(40.0, 40.0), options=GridOptions(preset="demo"))
+    build_aoi([berlin_sample], out, center_xy=CENTER, size=(20.0, 20.0), options=GridOptions(preset="demo"))
     assert read_bundle(out).meta["size"] == [20.0, 20.0]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]
 

@@ -11,6 +11,7 @@ import pandas as pd
 import pytest
 import zarr
 
+from citygeo.aoi import GridOptions
 from citygeo.errors import CityGeoError
 from citygeo.tiles import make_tiles
 from pipeline.cli import main as cli
@@ -20,14 +21,14 @@ from render.run import render_aoi
 pytest.importorskip("distributed")
 
 BBOX = (391450.0, 5817830.0, 391530.0, 5817870.0)  # 2 x 1 tiles of 40 m in Kreuzberg
-GRID = {"preset": "demo", "yaw_step": 90.0, "pitch": (0.0,), "margin": 80.0}
+GRID = GridOptions(preset="demo", yaw_step=90.0, pitch=(0.0,), margin=80.0)
 SIZE = ["--size", "40x30"]
 
 
 @pytest.fixture(scope="module")
 def tiles(berlin_sample, tmp_path_factory):
     out = tmp_path_factory.mktemp("dtiles") / "kreuzberg"
-    make_tiles([berlin_sample], out, bbox=BBOX, tile=40.0, **GRID)
+    make_tiles([berlin_sample], out, bbox=BBOX, tile=40.0, options=GRID)
     return out
 
 

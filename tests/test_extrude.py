@@ -405,12 +405,13 @@ def test_main_osm_with_glb(data_dir, tmp_path):
 
 def test_round_trip_extrude_cityjson_aoi(mitte, mitte_cityjson, tmp_path):
     """extrude -> CityJSON -> aoi gives the bundle the extruded city gives directly."""
-    from citygeo.aoi import aoi_from_city, build_aoi
+    from citygeo.aoi import GridOptions, aoi_from_city, build_aoi
     from citygeo.bundle import read_bundle
     from citygeo.settings import grid_preset
 
     centre, size = (391075.0, 5818920.0), (60.0, 60.0)  # Leipziger Str., EPSG:25833
-    a = build_aoi([mitte_cityjson], tmp_path / "a", center_xy=centre, size=size, preset="demo", margin=50)
+    a = build_aoi([mitte_cityjson], tmp_path / "a", center_xy=centre, size=size,
+                  options=GridOptions(preset="demo", margin=50))
     b = aoi_from_city(mitte, tmp_path / "b", origin=(centre[0] - 30, centre[1] - 30), size=size,
                       grid=grid_preset("demo").grid, margin=50)
     assert a["crs"] == "EPSG:25833" and a["sources"][0]["format"] == "cityjson"

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from citygeo import checks
-from citygeo.aoi import build_aoi
+from citygeo.aoi import GridOptions, build_aoi
 from citygeo.errors import CityGeoError
 from citygeo.settings import GridSpec
 from pipeline.cli import main as cli
@@ -45,11 +45,11 @@ def test_center_xy_nan(capsys, berlin_sample, tmp_path):
 
 def test_zero_step_is_not_the_preset_default(berlin_sample, tmp_path):
     with pytest.raises(CityGeoError, match="grid step"):
-        build_aoi([berlin_sample], tmp_path / "a", center_xy=(391490, 5817850), size=(20, 20), preset="demo",
-                  step=0, yaw_step=90, pitch=(0,))
+        build_aoi([berlin_sample], tmp_path / "a", center_xy=(391490, 5817850), size=(20, 20),
+                  options=GridOptions(preset="demo", step=0, yaw_step=90, pitch=(0,)))
     with pytest.raises(CityGeoError, match="yaw step"):
-        build_aoi([berlin_sample], tmp_path / "a", center_xy=(391490, 5817850), size=(20, 20), preset="demo",
-                  step=10, yaw_step=0.0, pitch=(0,))
+        build_aoi([berlin_sample], tmp_path / "a", center_xy=(391490, 5817850), size=(20, 20),
+                  options=GridOptions(preset="demo", step=10, yaw_step=0.0, pitch=(0,)))
 
 
 @pytest.mark.parametrize("argv, needle", [
@@ -160,8 +160,8 @@ def test_study_config_numbers(tmp_path, berlin_sample, text, needle):
 
 
 def test_nothing_non_finite_reaches_a_pose_grid(berlin_sample, tmp_path):
-    meta = build_aoi([berlin_sample], tmp_path / "a", center_xy=(391490, 5817850), size=(20, 20), preset="demo",
-                     yaw_step=90, pitch=(0, 10), margin=20)
+    meta = build_aoi([berlin_sample], tmp_path / "a", center_xy=(391490, 5817850), size=(20, 20),
+                     options=GridOptions(preset="demo", yaw_step=90, pitch=(0, 10), margin=20))
     import pandas as pd
 
     poses = pd.read_parquet(tmp_path / "a" / "poses.parquet", columns=["x", "y", "z", "yaw_deg", "pitch_deg"])

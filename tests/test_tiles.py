@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from citygeo import tiles as tiles_mod
-from citygeo.aoi import build_aoi
+from citygeo.aoi import GridOptions, build_aoi
 from citygeo.bundle import read_bundle
 from citygeo.crs import to_wgs84
 from citygeo.errors import CityGeoError
@@ -16,14 +17,14 @@ from citygeo.tiles import TileGrid, make_tiles, read_tiles
 from pipeline.cli import main as cli
 
 BBOX = (391450.0, 5817830.0, 391530.0, 5817870.0)  # 2 x 1 tiles of 40 m in Kreuzberg
-GRID = {"preset": "demo", "yaw_step": 90.0, "pitch": (0.0,), "margin": 80.0}
+GRID = GridOptions(preset="demo", yaw_step=90.0, pitch=(0.0,), margin=80.0)
 MESH_KEYS = ("vertices", "triangles", "tri_facet", "facet_building", "facet_class")
 
 
 @pytest.fixture(scope="module")
 def tiled(berlin_sample, tmp_path_factory):
     out = tmp_path_factory.mktemp("tiles") / "kreuzberg"
-    index = make_tiles([berlin_sample], out, bbox=BBOX, tile=40.0, **GRID)
+    index = make_tiles([berlin_sample], out, bbox=BBOX, tile=40.0, options=GRID)
     return out, index
 
 
@@ -50,7 +51,7 @@ def test_index_and_tiles_equal_aoi_bundles(tiled, berlin_sample, tmp_path):
         assert meta["sources"][0]["sha256"] == index["sources"][0]["sha256"]
         ref = tmp_path / t["name"]
         x, y = t["origin"]
-        build_aoi([berlin_sample], ref, center_xy=(x + 20, y + 20), size=(40.0, 40.0), **GRID)
+        build_aoi([berlin_sample], ref, center_xy=(x + 20, y + 20), size=(40.0, 40.0), options=GRID)
         _same_bundle(out / t["name"], ref)
     assert index["counts"]["train_poses_valid"] == sum(t["train_poses_valid"] for t in index["tiles"])
     assert index["peak_rss_mb"] > 0
@@ -59,7 +60,7 @@ def test_index_and_tiles_equal_aoi_bundles(tiled, berlin_sample, tmp_path):
 def test_small_spill_buffer_and_jobs_give_the_same_tiles(tiled, berlin_sample, tmp_path, monkeypatch):
     out, _ = tiled
     monkeypatch.setattr(tiles_mod, "SPILL_BUFFER_BYTES", 1000)  # flush after about every building
-    index = make_tiles([berlin_sample], tmp_path / "t", bbox=BBOX, tile=40.0, jobs=2, **GRID)
+    index = make_tiles([berlin_sample], tmp_path / "t", bbox=BBOX, tile=40.0, options=GRID, jobs=2)
     for t in index["tiles"]:
         _same_bundle(tmp_path / "t" / t["name"], out / t["name"])
 
@@ -77,7 +78,7 @@ def test_resume(berlin_sample, tmp_path, monkeypatch):
 
     monkeypatch.setattr(tiles_mod, "build_tile", fail_second)
     with pytest.raises(KeyboardInterrupt):
-        make_tiles([berlin_sample], out, bbox=BBOX, tile=40.0, **GRID)
+        make_tiles([berlin_sample], out, bbox=BBOX, tile=40.0, options=GRID)
     assert (out / "tile_0_0" / "aoi.json").is_file() and not (out / "tile_1_0").exists()
     assert not (out / "tiles.json").exists() and (out / ".spill" / "plan.json").is_file()
 
@@ -87,17 +88,17 @@ def test_resume(berlin_sample, tmp_path, monkeypatch):
     monkeypatch.setattr(tiles_mod, "_read_pass", no_read)
     built = []
     monkeypatch.setattr(tiles_mod, "build_tile", lambda job: built.append(job["tile_entry"]["name"]) or real(job))
-    index = make_tiles([berlin_sample], out, bbox=BBOX, tile=40.0, **GRID)
+    index = make_tiles([berlin_sample], out, bbox=BBOX, tile=40.0, options=GRID)
     assert built == ["tile_1_0"] and len(index["tiles"]) == 2 and not (out / ".spill").exists()
     stamp = (out / "tile_0_0" / "aoi.json").stat().st_mtime_ns
     built.clear()
-    assert make_tiles([berlin_sample], out, bbox=BBOX, tile=40.0, **GRID)["tiles"] == index["tiles"]
+    assert make_tiles([berlin_sample], out, bbox=BBOX, tile=40.0, options=GRID)["tiles"] == index["tiles"]
     assert built == [] and (out / "tile_0_0" / "aoi.json").stat().st_mtime_ns == stamp
     # other settings into the same folder: refused, unless --overwrite
     monkeypatch.undo()
     with pytest.raises(CityGeoError, match="other sources or settings"):
-        make_tiles([berlin_sample], out, bbox=BBOX, tile=40.0, **{**GRID, "yaw_step": 45.0})
-    index = make_tiles([berlin_sample], out, bbox=BBOX, tile=40.0, overwrite=True, **{**GRID, "yaw_step": 45.0})
+        make_tiles([berlin_sample], out, bbox=BBOX, tile=40.0, options=replace(GRID, yaw_step=45.0))
+    index = make_tiles([berlin_sample], out, bbox=BBOX, tile=40.0, options=replace(GRID, yaw_step=45.0), overwrite=True)
     assert index["grid"]["yaw_step"] == 45.0
 
 
@@ -106,12 +107,12 @@ def test_bbox_wgs84_and_margin_only_tiles(tiled, berlin_sample, tmp_path):
     from pyproj import CRS
 
     w, s, e, n = to_wgs84(CRS.from_epsg(25833)).transform_bounds(*BBOX)
-    got = make_tiles([berlin_sample], tmp_path / "w", bbox_wgs84=(w, s, e, n), tile=40.0, **GRID)
+    got = make_tiles([berlin_sample], tmp_path / "w", bbox_wgs84=(w, s, e, n), tile=40.0, options=GRID)
     assert got["crs"] == "EPSG:25833" and got["nx"] * got["ny"] >= 2
     assert np.allclose(got["origin"], BBOX[:2], atol=1.0)
     # east of the data: the tiles there have margin buildings at most, and are not built
     x0, y0, x1, y1 = index["extent"]
-    east = make_tiles([berlin_sample], tmp_path / "e", bbox=(x1 - 20, y0, x1 + 100, y1), tile=120.0, **GRID)
+    east = make_tiles([berlin_sample], tmp_path / "e", bbox=(x1 - 20, y0, x1 + 100, y1), tile=120.0, options=GRID)
     assert len(east["tiles"]) >= 1 and east["tiles_margin_only"] >= 1
     assert len(east["tiles"]) + east["tiles_margin_only"] + east["tiles_empty"] == east["nx"] * east["ny"]
 
@@ -122,13 +123,13 @@ def test_bbox_wgs84_and_margin_only_tiles(tiled, berlin_sample, tmp_path):
     ("delft_3dfier_testarea.obj.gz", (84900.0, 447500.0, 85000.0, 447550.0), 50.0, "EPSG:28992"),
 ])
 def test_other_formats_equal_aoi_bundles(data_dir, tmp_path, source, bbox, tile, crs):
-    grid = {**GRID, "margin": 60.0}
-    index = make_tiles([data_dir / source], tmp_path / "t", bbox=bbox, tile=tile, crs=crs, **grid)
+    grid = replace(GRID, margin=60.0)
+    index = make_tiles([data_dir / source], tmp_path / "t", bbox=bbox, tile=tile, options=replace(grid, crs=crs))
     assert index["tiles"]
     for t in index["tiles"]:
         x, y = t["origin"]
-        build_aoi([data_dir / source], tmp_path / t["name"], center_xy=(x + tile / 2, y + tile / 2),
-                  size=(tile, tile), crs=crs or index["crs"], **grid)
+        build_aoi([data_dir / source], tmp_path / t["name"], center_xy=(x + tile / 2, y + tile / 2), size=(tile, tile),
+                  options=replace(grid, crs=crs or index["crs"]))
         _same_bundle(tmp_path / "t" / t["name"], tmp_path / t["name"])
 
 

@@ -141,10 +141,10 @@ def berlin_bundle(tmp_path_factory: object) -> Path:
     """A small AOI of the real Berlin sample (built once per test session): 40 x 40 m, step 10 m, yaw every
     30 deg, pitch 0/6/12, so ~400 grid poses; the buildings within 300 m are all in the scene."""
     if "berlin" not in _CACHE:
-        from citygeo.aoi import build_aoi
+        from citygeo.aoi import GridOptions, build_aoi
 
         out = tmp_path_factory.mktemp("render_aoi") / "berlin"  # type: ignore[attr-defined]
-        build_aoi([SAMPLE], out, center_xy=BERLIN_CENTER, size=(40.0, 40.0), preset="paper", step=10.0,
-                  yaw_step=30.0, pitch=(0.0, 6.0, 12.0))
+        build_aoi([SAMPLE], out, center_xy=BERLIN_CENTER, size=(40.0, 40.0),
+                  options=GridOptions(preset="paper", step=10.0, yaw_step=30.0, pitch=(0.0, 6.0, 12.0)))
         _CACHE["berlin"] = out
     return _CACHE["berlin"]
