@@ -4,7 +4,7 @@ The stage functions of the city-model layer, under their real names (each import
 
     import citygeo
     city = citygeo.load_city(citygeo.SAMPLE)              # CityGML / CityJSON / OBJ / OSM / footprints
-    meta = citygeo.build_aoi([citygeo.SAMPLE], "aoi", center_xy=(391490, 5817850), size=(20, 20),
+    meta = citygeo.build_aoi([citygeo.SAMPLE], "aoi", center_xy=citygeo.SAMPLE_CENTER_XY, size=(20, 20),
                              options=citygeo.GridOptions(step=10, yaw_step=45))
     bundle = citygeo.read_bundle("aoi")
 
@@ -15,14 +15,9 @@ Rendering and learning are the packages above this one (layers go one way: cityg
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from citygeo.lazy import lazy_exports
-
-SAMPLE = Path(__file__).resolve().parent / "samples" / "berlin_lod2_3910_5817.gml.gz"
-"""The embedded Berlin LoD2 tile (Kreuzberg, CityGML 2.0, EPSG:25833) the demo and the walkthrough use."""
-SAMPLE_CENTER_XY = (391490.0, 5817850.0)
-"""A square in Kreuzberg with streets around it (EPSG:25833)."""
+from citygeo.settings import BERLIN_SAMPLE as SAMPLE
+from citygeo.settings import SAMPLE_CENTER_XY
 
 EXPORTS: dict[str, tuple[str, str]] = {
     "__version__": ("citygeo.lazy", "VERSION"),

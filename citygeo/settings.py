@@ -20,6 +20,9 @@ PACKAGE_DIR = Path(__file__).resolve().parent
 SAMPLES_DIR = PACKAGE_DIR / "samples"
 BERLIN_SAMPLE = SAMPLES_DIR / "berlin_lod2_3910_5817.gml.gz"
 """The embedded LoD2 CityGML sample (Berlin Kreuzberg), the demo's and the tests' city."""
+SAMPLE_CENTER_XY = (391490.0, 5817850.0)
+"""A square in Kreuzberg with streets around it (EPSG:25833): the demo's, the walkthrough's and the tests' AOI
+centre in the sample."""
 
 CAMERA_HEIGHT_M = 1.7
 DEFAULT_IMAGE_SIZE = (160, 120)

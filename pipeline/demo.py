@@ -27,7 +27,7 @@ from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, check_format
 from citygeo.io import write_json
 from citygeo.plots import sampling_map
-from citygeo.settings import BERLIN_SAMPLE, parse_range
+from citygeo.settings import BERLIN_SAMPLE, SAMPLE_CENTER_XY, parse_range
 from learn.evaluate import make_map
 from learn.runtime import cuda_available
 from learn.settings import resolve_training
@@ -39,7 +39,6 @@ from render.sheet import contact_sheet
 logger = logging.getLogger("citygeo")
 
 SAMPLE = BERLIN_SAMPLE
-SAMPLE_CENTER_XY = (391490.0, 5817850.0)  # EPSG:25833: a square in Kreuzberg with streets around it
 TILE_CENTER_XY = SAMPLE_CENTER_XY  # the sample is a 985 x 334 m strip: 400x400 m overhangs it
 FIGURES = "figures"
 

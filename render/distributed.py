@@ -18,15 +18,12 @@ neither, the same units run one after another in this process.
 
 **Merge.** The shards of each tile are merged with :func:`render.merge.merge_shards`. A single bundle's merged
 dataset is ``OUT``. The tiles of a tiles folder are joined into one dataset ``OUT`` in tile order
-(:func:`mosaic`): poses get global ids and global grid indices, ``aoi`` in ``render.json`` becomes the
+(:func:`render.merge.mosaic`): poses get global ids and global grid indices, ``aoi`` in ``render.json`` becomes the
 frame of the whole tile grid (origin, size), and the training positions that neighbouring tiles share on
 their borders are kept once (from the first tile that has them). The final dataset is written aside and
 moved into place, which also removes ``OUT/.parts``; the result does not depend on the number of
 workers or shards (rerun with other numbers: the plan saved in ``.parts`` is kept). Several AOI bundles
 give one dataset each, ``OUT/<folder name>``, indexed by ``OUT/datasets.json`` (written last).
-
-Size: the plan, the idempotent unit, the Dask driver and the finish are one protocol (one fingerprint, one
-folder layout).
 """
 
 from __future__ import annotations
@@ -36,25 +33,19 @@ import json
 import logging
 import math
 import os
-import signal
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from citygeo.bundle import AOI_JSON, read_bundle
-from citygeo.crs import to_wgs84
 from citygeo.errors import CityGeoError
-from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.io import atomic_dir, read_json, replace, write_json
 from citygeo.tiles import is_tiles_dir, read_tiles
-from render.merge import merge_shards
+from render.merge import merge_shards, mosaic, views_per_second
 from render.run import render_aoi
-from render.store import CHANNELS, POSES, RENDER_JSON, ChunkWriter, create_arrays
-from render.store_attrs import describe_store
+from render.store import POSES, RENDER_JSON
 
 logger = logging.getLogger("citygeo")
 
@@ -172,12 +163,11 @@ def render_unit(unit: dict[str, Any]) -> dict[str, Any]:
         dr.set_thread_count(int(threads))
     partial = final.with_name(final.name + ".partial")
     partial.parent.mkdir(parents=True, exist_ok=True)
-    on_chunk = _killer(Path(unit["kill_marker"])) if unit.get("kill_marker") else None
     opts = dict(unit["options"])
     if opts.get("size") is not None:
         opts["size"] = tuple(opts["size"])
     meta = render_aoi(unit["bundle"], partial, shard=tuple(unit["shard"]), resume=True, progress=False,
-                       on_chunk=on_chunk, **opts)
+                      on_chunk=unit.get("on_chunk"), **opts)
     if final.exists():  # left by an interrupted finish: its render.json is gone, so it is not a part
         import shutil
 
@@ -193,26 +183,6 @@ def render_unit(unit: dict[str, Any]) -> dict[str, Any]:
 def _unit_result(unit: dict[str, Any], meta: dict[str, Any], cached: bool) -> dict[str, Any]:
     return {"tile": unit["tile"], "shard": unit["shard"], "views": int(meta["views"]),
             "seconds": float(meta.get("seconds") or 0.0), "cached": cached, "pid": os.getpid()}
-
-
-KILL_MARKER_ENV = "CITYGEO_TEST_KILL_MARKER"
-"""Tests only: a file name; the first worker to finish a chunk creates it and kills itself (see
-:func:`render_distributed`)."""
-
-
-def _killer(marker: Path) -> Any:
-    """Test aid: after the first chunk, kill this process once (the marker file records that it happened)."""
-
-    def on_chunk(_chunk: int) -> None:
-        try:
-            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            return
-        os.write(fd, str(os.getpid()).encode())
-        os.close(fd)
-        os.kill(os.getpid(), signal.SIGKILL)
-
-    return on_chunk
 
 
 # -- running the units --------------------------------------------------------------------------------------
@@ -306,14 +276,15 @@ def render_distributed(source: str | Path | list[str | Path], out_dir: str | Pat
          dask: str | None = None, shards: int | None = None, retries: int = DEFAULT_RETRIES, progress: bool = True,
          variant: str | None = None, size: tuple[int, int] | None = None, fov_deg: float | None = None,
          depth_far: float | None = None, batch: int | None = None, split: str = "all",
-         limit: int | None = None, chunk_views: int | None = None, resume: bool = True) -> dict[str, Any]:
+         limit: int | None = None, chunk_views: int | None = None, resume: bool = True,
+         on_chunk: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Render an AOI bundle or a tiles folder on Dask (or in this process); returns ``render.json``.
 
     Several AOI bundles (a list) are rendered in one job into one dataset each, ``OUT/<folder name>``, with
     an index ``OUT/datasets.json`` (written last); the summary it holds is returned.
 
-    ``resume=False`` discards the parts of an earlier run. A test aid: with a scheduler and the environment
-    variable :data:`KILL_MARKER_ENV` naming a file, the first unit to finish a chunk kills its worker once.
+    ``resume=False`` discards the parts of an earlier run. ``on_chunk(chunk)`` is called after each chunk in the
+    process that renders the unit (a worker: it must pickle; tests use it to kill a worker mid-unit).
     """
     t0 = time.perf_counter()
     if scheduler and dask:
@@ -346,7 +317,7 @@ def render_distributed(source: str | Path | list[str | Path], out_dir: str | Pat
         n_views = {b: _n_views(Path(b), options) for b in {u["bundle"] for u in units}}  # one read per bundle
         for u in units:
             u["fp"], u["threads"] = fp, threads
-            u["kill_marker"] = os.environ.get(KILL_MARKER_ENV) if client is not None else None
+            u["on_chunk"] = on_chunk
             u["views"] = _shard_views(n_views[u["bundle"]], *u["shard"])
         if client is not None:
             _check_paths(client, [str(out.resolve())] + sorted({u["bundle"] for u in units}))
@@ -424,7 +395,7 @@ def _finish_single(dataset: Path, out: Path, info: dict[str, Any], t0: float) ->
     """Move the one dataset to ``OUT`` (replacing ``OUT`` and its parts) with the job's record."""
     meta = json.loads((dataset / RENDER_JSON).read_text())
     meta["distributed"] = {**info, "wall_seconds": round(time.perf_counter() - t0, 3),
-                           "views_per_s_wall": _rate(meta["views"], info["render_wall_seconds"])}
+                           "views_per_s_wall": views_per_second(meta["views"], info["render_wall_seconds"])}
     with atomic_dir(out) as tmp:  # a crash here loses this part only (its render.json moves first)
         replace(dataset / RENDER_JSON, tmp / RENDER_JSON)
         for item in dataset.iterdir():
@@ -439,7 +410,7 @@ def _finish_many(names: list[str], datasets: list[Path], out: Path, info: dict[s
     metas = [json.loads((d / RENDER_JSON).read_text()) for d in datasets]
     total = sum(int(m["views"]) for m in metas)
     info = {**info, "wall_seconds": round(time.perf_counter() - t0, 3),
-            "views_per_s_wall": _rate(total, info["render_wall_seconds"])}
+            "views_per_s_wall": views_per_second(total, info["render_wall_seconds"])}
     summary = {"format": "citygeo-datasets", "views": total, "valid_views": sum(int(m["valid_views"]) for m in metas),
                "seconds": round(sum(float(m.get("seconds") or 0) for m in metas), 3),
                "variant": metas[0].get("variant"), "peak_memory_mb": max(m.get("peak_memory_mb") or 0 for m in metas),
@@ -453,142 +424,3 @@ def _finish_many(names: list[str], datasets: list[Path], out: Path, info: dict[s
         write_json(tmp / DATASETS_JSON, summary)
     return summary
 
-
-def _rate(views: int, seconds: float) -> float | None:
-    return round(views / seconds, 1) if seconds > 0 else None
-
-
-# -- mosaic of tiles --------------------------------------------------------------------------------------
-def mosaic(index: dict[str, Any], names: list[str], datasets: list[Path], out: Path, info: dict[str, Any],
-           progress: bool = False, t0: float | None = None) -> dict[str, Any]:
-    """Join the tile datasets (in tile order) into one dataset in ``out``; see the module docstring."""
-    import geopandas as gpd
-    import pandas as pd
-    import zarr
-    from pyproj import CRS
-
-    t0 = time.perf_counter() if t0 is None else t0
-    metas = [json.loads((d / RENDER_JSON).read_text()) for d in datasets]
-    first = metas[0]
-    for n, m in zip(names, metas, strict=True):
-        for key in ("size", "fov_deg", "depth_far", "channels"):
-            if m.get(key) != first.get(key):
-                raise CityGeoError(f"tile {n}: rendered with another {key} than {names[0]}; render them together")
-    grid = first["aoi"]["grid"]
-    step = float(grid["step"])
-    x0, y0 = (float(v) for v in index["origin"])
-    if not index.get("grid_joins", True):
-        raise CityGeoError(f"the tiles' pose grids do not join (step {step:g} m does not divide the tile "
-                           f"{index['tile']:g} m), so they cannot form one dataset; render each tile on its own")
-    w, h = first["size"]
-    cv = int(first["settings"]["chunk_views"])
-
-    tables, keeps, tile_info = [], [], []
-    taken: set[tuple[int, int]] = set()
-    pose_offset = 0
-    for name, d, m in zip(names, datasets, metas, strict=True):
-        t = pd.read_parquet(d / POSES)
-        t = t.drop(columns=[c for c in ("geometry",) if c in t.columns])
-        gx = np.floor((t["x"].to_numpy() - x0) / step + 1e-6).astype(np.int64)
-        gy = np.floor((t["y"].to_numpy() - y0) / step + 1e-6).astype(np.int64)
-        train = t["split"].astype(str).to_numpy() == "train"
-        pos = set(zip(gx[train].tolist(), gy[train].tolist(), strict=True))
-        dup_pos = pos & taken
-        dup = train & np.fromiter(((a, b) in dup_pos for a, b in zip(gx, gy, strict=True)), bool, len(t))
-        taken |= pos
-        keep = ~dup
-        t = t.assign(tile=name, tile_pose=t["pose"].to_numpy(), tile_view=t["view"].to_numpy(),
-                     tile_ix=t["ix"].to_numpy(), tile_iy=t["iy"].to_numpy())
-        t["pose"] = t["pose"].to_numpy() + pose_offset
-        t["ix"], t["iy"] = gx.astype(np.int32), gy.astype(np.int32)
-        c = m["aoi"]["counts"]
-        pose_offset += int(c["train_poses"]) + int(c["test_poses"])
-        t = t[keep].reset_index(drop=True)
-        views = t["tile_view"].to_numpy()
-        keeps.append(np.sort(views[views >= 0]))
-        tables.append(t)
-        tile_info.append({"name": name, "views": int((views >= 0).sum()), "poses": len(t),
-                          "shared_border_poses_dropped": int(dup.sum()), "seconds": m.get("seconds")})
-    offsets = np.concatenate([[0], np.cumsum([len(k) for k in keeps])]).astype(np.int64)
-    total = int(offsets[-1])
-    for t, k, off in zip(tables, keeps, offsets[:-1], strict=True):
-        v = t["tile_view"].to_numpy()
-        t["view"] = np.where(v >= 0, np.searchsorted(k, v) + off, -1).astype(np.int64)
-
-    table = pd.concat(tables, ignore_index=True)
-    crs = CRS.from_wkt(index["crs_wkt"])
-    table = gpd.GeoDataFrame(table, geometry=gpd.points_from_xy(table["x"], table["y"]), crs=crs)
-    aoi = _mosaic_aoi(first["aoi"], index, [m["aoi"] for m in metas])
-    seconds = float(sum(m.get("seconds") or 0 for m in metas))
-    invalid: dict[str, int] = {}
-    for r in table.loc[~table["valid"].astype(bool), "reason"].astype(str):
-        for part in r.split("+"):
-            invalid[part] = invalid.get(part, 0) + 1
-    with atomic_dir(out) as tmp:
-        create_arrays(tmp, total, w, h, chunk_views=cv)
-        writer = ChunkWriter(tmp)
-        srcs = [zarr.open_group(d / "images.zarr", mode="r") for d in datasets]
-        for name in CHANNELS:
-            buf: list[np.ndarray] = []
-            n_buf, chunk = 0, 0
-            for g, k in zip(srcs, keeps, strict=True):
-                arr = g[name]
-                for s in range(0, len(k), cv):
-                    sel = k[s:s + cv]
-                    block = arr[int(sel[0]):int(sel[-1]) + 1][sel - sel[0]]
-                    buf.append(block)
-                    n_buf += len(block)
-                    while n_buf >= cv:
-                        data = np.concatenate(buf)
-                        writer.write(name, chunk, data[:cv])
-                        chunk += 1
-                        buf, n_buf = [data[cv:]], n_buf - cv
-            if n_buf:
-                writer.write(name, chunk, np.concatenate(buf))
-        write_geoparquet(with_heading(table), tmp / POSES)
-        meta = {
-            **first,
-            "aoi_dir": str(Path(index["root"]).resolve()), "aoi": aoi,
-            "views": total, "poses": int(len(table)), "valid_views": int(table["valid"].sum()),
-            "invalid": invalid, "seconds": round(seconds, 3), "views_per_s": _rate(total, seconds),
-            "valid_share": _valid_shares(table, first),
-            "total_seconds": round(float(sum(m.get("total_seconds") or 0 for m in metas)), 3),
-            "peak_memory_mb": max(m.get("peak_memory_mb") or 0 for m in metas),
-            "scene": {k: int(sum(m["scene"][k] for m in metas)) for k in first.get("scene", {})},
-            "shard": None, "table_rows": [0, int(len(table))], "table_size": int(len(table)),
-            "tiles": tile_info,
-            "distributed": {**info, "wall_seconds": round(time.perf_counter() - t0, 3),
-                            "views_per_s_wall": _rate(total, info["render_wall_seconds"])},
-        }
-        meta.pop("merged_from", None)
-        meta["fingerprint"] = {"distributed": info["fingerprint"]}
-        describe_store(tmp, float(meta["depth_far"]))
-        write_json(tmp / RENDER_JSON, meta)
-    return meta
-
-
-def _mosaic_aoi(first: dict[str, Any], index: dict[str, Any], tiles: list[dict[str, Any]]) -> dict[str, Any]:
-    """The frame of the whole tile grid, in the form of a bundle's ``aoi.json``."""
-    from pyproj import CRS
-
-    x0, y0 = (float(v) for v in index["origin"])
-    size = [float(index["nx"] * index["tile"]), float(index["ny"] * index["tile"])]
-    cx, cy = x0 + size[0] / 2, y0 + size[1] / 2
-    lon, lat = to_wgs84(CRS.from_wkt(index["crs_wkt"])).transform(cx, cy)
-    counts: dict[str, int] = {}
-    for t in tiles:
-        for k, v in t.get("counts", {}).items():
-            counts[k] = counts.get(k, 0) + int(v)
-    aoi = {k: v for k, v in first.items() if k not in ("tile", "mesh", "sources", "z_offset", "seconds")}
-    aoi.update(origin=[x0, y0], size=size, center=[cx, cy], center_wgs84=[float(lat), float(lon)], counts=counts,
-               mesh=None, sources=index.get("sources", []),
-               tiles={"index": str(Path(index["root"]).resolve()), "tile": index["tile"], "nx": index["nx"],
-                      "ny": index["ny"], "names": [t["tile"]["name"] for t in tiles if "tile" in t]})
-    return aoi
-
-
-def _valid_shares(table: object, first: dict) -> dict:
-    from render.run import valid_shares
-
-    rules = first.get("rules", {})
-    return valid_shares(table, int(rules.get("min_edges", 8)), float(rules.get("min_sky_top_fraction", 0.5)))

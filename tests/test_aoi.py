@@ -8,6 +8,7 @@ import geopandas as gpd
 import numpy as np
 import pytest
 import shapely
+from helpers.bundles import BERLIN_CENTER
 
 from citygeo import aoi as aoi_mod
 from citygeo.aoi import GridOptions, build_aoi
@@ -16,7 +17,7 @@ from citygeo.city import SurfaceClass
 from citygeo.errors import CityGeoError, CRSError
 from pipeline.cli import main as cli
 
-CENTER = (391490.0, 5817850.0)
+CENTER = BERLIN_CENTER
 
 
 @pytest.fixture(scope="module")

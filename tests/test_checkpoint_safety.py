@@ -10,7 +10,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from helpers.datasets import make_dataset  # tests/helpers/datasets.py
+from helpers.datasets import make_dataset
 
 from citygeo.errors import CityGeoError
 from learn import train

@@ -11,10 +11,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers.cli import fails
 from pyproj import Transformer
 
 from pipeline.cli import main as cli
-from tests.helpers.cli import fails
 
 INFO_KEYS = {"format", "version", "crs", "buildings", "building_parts", "polygons", "extent", "extent_wgs84",
              "skipped"}

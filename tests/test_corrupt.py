@@ -6,11 +6,11 @@ import json
 
 import numpy as np
 import pytest
+from helpers.datasets import make_dataset
 
 from citygeo.errors import CityGeoError
 from pipeline.cli import main as cli
 from render.corrupt import Corruption, corrupt_batch, view_rngs
-from tests.helpers.datasets import make_dataset
 
 
 def _images(n: int = 6, h: int = 30, w: int = 40) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -10,12 +10,13 @@ import numpy as np
 import pandas as pd
 import pytest
 import zarr
+from helpers.processes import KillOnce
 
 from citygeo.aoi import GridOptions
 from citygeo.errors import CityGeoError
 from citygeo.tiles import make_tiles
 from pipeline.cli import main as cli
-from render import distributed as RD
+from render.distributed import DATASETS_JSON, PARTS, render_distributed
 from render.run import render_aoi
 
 pytest.importorskip("distributed")
@@ -59,7 +60,7 @@ def _assert_same_dataset(a, b):
 def test_in_process_tiles_join_the_plain_tile_renders(tiles, reference, tmp_path):
     meta = json.loads((reference / "render.json").read_text())
     t = _table(reference)
-    assert not (reference / RD.PARTS).exists()
+    assert not (reference / PARTS).exists()
     assert meta["distributed"]["workers"] == 0 and meta["distributed"]["units"] == 4  # 2 tiles x 2 shards
     assert meta["views"] == int((t["view"] >= 0).sum()) and meta["views"] > 100
     assert np.array_equal(np.sort(t.loc[t["view"] >= 0, "view"]), np.arange(meta["views"]))
@@ -84,18 +85,17 @@ def test_in_process_tiles_join_the_plain_tile_renders(tiles, reference, tmp_path
 
 def test_local_cluster_with_a_killed_worker_gives_the_same_views(tiles, reference, tmp_path, caplog, monkeypatch):
     marker, out = tmp_path / "killed", tmp_path / "dask"
-    monkeypatch.setenv(RD.KILL_MARKER_ENV, str(marker))  # inherited by the cluster's worker processes
-    meta = RD.render_distributed(tiles, out, dask="local:2", shards=2, size=(40, 30), chunk_views=8, progress=False)
-    monkeypatch.delenv(RD.KILL_MARKER_ENV)
+    meta = render_distributed(tiles, out, dask="local:2", shards=2, size=(40, 30), chunk_views=8, progress=False,
+                              on_chunk=KillOnce(marker))  # sent to the cluster's worker processes
     killed = int(marker.read_text())  # a worker died after rendering its first chunk
     d = meta["distributed"]
     assert d["workers"] == 2 and d["units"] == 4 and d["scheduler"].startswith("tcp://")
     assert killed not in d["unit_pids"] and os.getpid() not in d["unit_pids"]
     _assert_same_dataset(reference, out)
-    assert not (out / RD.PARTS).exists()
+    assert not (out / PARTS).exists()
     # the same job again: nothing to do
     with caplog.at_level(logging.INFO, logger="citygeo"):  # a status line: the citygeo logger's
-        again = RD.render_distributed(tiles, out, size=(40, 30), chunk_views=8, shards=2, progress=True)
+        again = render_distributed(tiles, out, size=(40, 30), chunk_views=8, shards=2, progress=True)
     assert again["distributed"]["fingerprint"] == d["fingerprint"]
     assert "already rendered by this job" in caplog.text
 
@@ -115,9 +115,9 @@ def test_cli_on_a_running_scheduler_equals_plain_renders(tiles, tmp_path):
     assert meta["distributed"]["units"] == 4 and meta["distributed"]["workers"] == 2  # 4 shards, merged
     _assert_same_dataset(tmp_path / "plain" / "tile_0_0", tmp_path / "d")
     # several AOI folders: one dataset each, and an index written last
-    index = json.loads((tmp_path / "m" / RD.DATASETS_JSON).read_text())
+    index = json.loads((tmp_path / "m" / DATASETS_JSON).read_text())
     assert sorted(index["datasets"]) == ["tile_0_0", "tile_1_0"] and index["distributed"]["units"] == 4
-    assert index["views"] == 80 and not (tmp_path / "m" / RD.PARTS).exists()
+    assert index["views"] == 80 and not (tmp_path / "m" / PARTS).exists()
     for b in bundles:
         _assert_same_dataset(tmp_path / "plain" / b.name, tmp_path / "m" / b.name)
 
@@ -135,8 +135,8 @@ def test_errors(tiles, tmp_path, capsys, monkeypatch):
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("keep me")
     with pytest.raises(CityGeoError, match="not a citygeo dataset"):
-        RD.render_distributed(tiles, tmp_path / "mine", size=(40, 30), progress=False)
+        render_distributed(tiles, tmp_path / "mine", size=(40, 30), progress=False)
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
-    monkeypatch.setattr(RD, "CONNECT_TIMEOUT_S", 1.0)
+    monkeypatch.setattr("render.distributed.CONNECT_TIMEOUT_S", 1.0)
     assert cli(["render", str(tiles), "-o", out, "--scheduler", "tcp://127.0.0.1:9", "--quiet"]) == 2
     assert "cannot reach the Dask scheduler" in capsys.readouterr().err

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import fuzzing  # tests/helpers/fuzzing.py
+from helpers import fuzzing
 from hypothesis import given, settings
 from hypothesis import strategies as st
 

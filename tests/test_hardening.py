@@ -7,15 +7,16 @@ import json
 
 import numpy as np
 import pytest
+from helpers.bundles import BERLIN_CENTER
+from helpers.cli import fails
 
 from citygeo import checks
 from citygeo.aoi import GridOptions, build_aoi
 from citygeo.errors import CityGeoError
 from citygeo.settings import GridSpec
 from pipeline.cli import main as cli
-from tests.helpers.cli import fails
 
-CENTER = "391490,5817850"
+CENTER = ",".join(f"{v:g}" for v in BERLIN_CENTER)
 QUICK = ["--preset", "demo", "--yaw-step", "90", "--pitch", "0", "--margin", "20"]
 
 
@@ -45,10 +46,10 @@ def test_center_xy_nan(capsys, berlin_sample, tmp_path):
 
 def test_zero_step_is_not_the_preset_default(berlin_sample, tmp_path):
     with pytest.raises(CityGeoError, match="grid step"):
-        build_aoi([berlin_sample], tmp_path / "a", center_xy=(391490, 5817850), size=(20, 20),
+        build_aoi([berlin_sample], tmp_path / "a", center_xy=BERLIN_CENTER, size=(20, 20),
                   options=GridOptions(preset="demo", step=0, yaw_step=90, pitch=(0,)))
     with pytest.raises(CityGeoError, match="yaw step"):
-        build_aoi([berlin_sample], tmp_path / "a", center_xy=(391490, 5817850), size=(20, 20),
+        build_aoi([berlin_sample], tmp_path / "a", center_xy=BERLIN_CENTER, size=(20, 20),
                   options=GridOptions(preset="demo", step=10, yaw_step=0.0, pitch=(0,)))
 
 
@@ -69,7 +70,7 @@ def test_every_command_checks_its_numbers(capsys, argv, needle):
 
 
 def test_render_size_beyond_memory_is_refused(capsys, tmp_path):
-    from helpers.bundles import make_bundle, poses_frame, wall_mesh  # tests/helpers/bundles.py
+    from helpers.bundles import make_bundle, poses_frame, wall_mesh
 
     pose = {"x": 0.0, "y": 0.0, "yaw_deg": 0.0, "pitch_deg": 0.0}
     aoi = make_bundle(tmp_path / "aoi", wall_mesh(), poses_frame([pose]))
@@ -160,7 +161,7 @@ def test_study_config_numbers(tmp_path, berlin_sample, text, needle):
 
 
 def test_nothing_non_finite_reaches_a_pose_grid(berlin_sample, tmp_path):
-    meta = build_aoi([berlin_sample], tmp_path / "a", center_xy=(391490, 5817850), size=(20, 20),
+    meta = build_aoi([berlin_sample], tmp_path / "a", center_xy=BERLIN_CENTER, size=(20, 20),
                      options=GridOptions(preset="demo", yaw_step=90, pitch=(0, 10), margin=20))
     import pandas as pd
 

@@ -13,11 +13,12 @@ import json
 
 import pytest
 import torch
+from helpers.bundles import BERLIN_CENTER
 
 from learn import evaluate, runtime, train
 from learn import training_presets as presets
 
-CENTER = (391490.0, 5817850.0)
+CENTER = BERLIN_CENTER
 
 
 @pytest.fixture(scope="module")

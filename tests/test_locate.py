@@ -8,10 +8,10 @@ import shutil
 import numpy as np
 import pandas as pd
 import pytest
+from helpers.bundles import berlin_bundle
 
 from citygeo.bundle import read_bundle
 from pipeline.cli import main as cli
-from tests.helpers.bundles import berlin_bundle
 
 SIZE = (40, 30)
 
@@ -164,7 +164,7 @@ def test_locate_one_query_from_files(trained, tmp_path, capsys):
 
 
 def test_locate_bad_inputs(trained, tmp_path, capsys):
-    from tests.helpers.datasets import make_dataset
+    from helpers.datasets import make_dataset
 
     def fails(args: list[str], what: str, out=None) -> None:
         capsys.readouterr()

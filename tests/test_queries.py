@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
+from helpers.bundles import berlin_bundle
 
 from citygeo.bundle import read_bundle
 from citygeo.queries import footprint_union, free_space_poses, inside_footprints, write_poses
 from pipeline.cli import main as cli
-from tests.helpers.bundles import berlin_bundle
 
 
 @pytest.fixture(scope="module")

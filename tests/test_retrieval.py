@@ -6,11 +6,12 @@ import json
 
 import numpy as np
 import pytest
+from helpers.bundles import BERLIN_CENTER
 
 from citygeo.errors import CityGeoError
 from learn import retrieval
 
-CENTER = (391490.0, 5817850.0)
+CENTER = BERLIN_CENTER
 
 
 @pytest.fixture(scope="module")

@@ -1,1 +1,3 @@
-"""Test helpers: synthetic lean-image datasets (:mod:`helpers.datasets`) and AOI bundles (:mod:`helpers.bundles`)."""
+"""Test helpers, imported as ``from helpers.X import ...`` (pytest puts tests/ on the path): synthetic lean-image
+datasets (:mod:`helpers.datasets`), AOI bundles (:mod:`helpers.bundles`, with the Berlin test centre), the CLI
+(:mod:`helpers.cli`), fuzzing (:mod:`helpers.fuzzing`) and process aids (:mod:`helpers.processes`)."""

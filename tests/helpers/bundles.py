@@ -15,11 +15,12 @@ import pandas as pd
 from citygeo.bundle import AOI_JSON, BUILDINGS, MESH_NPZ, POSES, Mesh
 from citygeo.city import SurfaceClass
 from citygeo.io import write_json
-from citygeo.settings import BERLIN_SAMPLE
+from citygeo.settings import BERLIN_SAMPLE, SAMPLE_CENTER_XY
 
 ROOT = Path(__file__).resolve().parents[2]
 SAMPLE = BERLIN_SAMPLE
-BERLIN_CENTER = (391490.0, 5817850.0)
+BERLIN_CENTER = SAMPLE_CENTER_XY
+"""The tests' AOI centre in the Berlin sample (EPSG:25833): the demo's (citygeo.settings)."""
 _CACHE: dict[str, Path] = {}
 
 
