@@ -118,12 +118,12 @@ def main() -> None:
     ap.add_argument("--queries", type=Path, default=None)
     ap.add_argument("--limit", type=int, default=50)
     args = ap.parse_args()
-    from render.camera import parse_image_size_px as parse_size
+    from render.camera import parse_image_size_px
 
     OUT.mkdir(parents=True, exist_ok=True)
     load0 = os.getloadavg()
     aoi = args.aoi or demo_aoi(OUT / "locate_aoi")
-    result = {"aoi": str(aoi), "scoring": scoring_rate(aoi, parse_size(args.size), args.fov, args.hypotheses,
+    result = {"aoi": str(aoi), "scoring": scoring_rate(aoi, parse_image_size_px(args.size), args.fov, args.hypotheses,
                                                          args.batch, args.rounds)}
     if args.run is not None and args.queries is not None:
         result["per_query"] = per_query(args.run, args.queries, args.limit)

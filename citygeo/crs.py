@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 
 from pyproj import CRS, Transformer
@@ -64,8 +65,6 @@ def check_extent(crs: CRS | None, extent: tuple[float, ...] | list[float] | None
     """Raise :class:`CRSError` when the coordinates cannot be in ``crs``: beyond +-180 / +-90 for degrees
     (metre coordinates declared as EPSG:4326), or, for a projected CRS, not mappable to longitudes and
     latitudes. ``extent`` is (minx, miny, maxx, maxy) in the file's coordinates."""
-    import math
-
     if crs is None or extent is None or not all(math.isfinite(v) for v in extent):
         return
     pre = f"{what}: " if what else ""

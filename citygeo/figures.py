@@ -16,6 +16,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from citygeo import io
 from citygeo.errors import CityGeoError
 
 FORMATS = ("png", "pdf", "svg")
@@ -55,8 +56,6 @@ def save_figure(fig: Any, out: str | Path, **savefig: Any) -> Path:
     """Save ``fig`` atomically as ``out`` (png, pdf or svg by its suffix; :func:`citygeo.io.save_figure`) and
     close it; an unwritable place is one :class:`CityGeoError`."""
     import matplotlib.pyplot as plt
-
-    from citygeo import io
 
     out = figure_path(out)
     try:

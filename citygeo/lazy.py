@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _version
 from typing import Any
 
 
@@ -29,9 +31,6 @@ def lazy_exports(package: str, table: dict[str, tuple[str, str]]
 
 def version(dist: str = "citygeo") -> str:
     """The installed distribution's version (``0+unknown`` when running from a tree that is not installed)."""
-    from importlib.metadata import PackageNotFoundError
-    from importlib.metadata import version as _version
-
     try:
         return _version(dist)
     except PackageNotFoundError:

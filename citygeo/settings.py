@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from citygeo import checks
 from citygeo.errors import CityGeoError
 
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -36,9 +37,6 @@ DEFAULT_MARGIN_M = 300.0
 
 def _check_grid(grid: GridSpec) -> None:
     """Finite, in-range grid numbers (:mod:`citygeo.checks`; ValueError, as the other grid checks)."""
-    from citygeo import checks
-    from citygeo.errors import CityGeoError
-
     try:
         checks.positive(grid.step, "grid step")
         checks.in_range(grid.yaw_step, 0, 360, "yaw step", lo_open=True)

@@ -27,7 +27,7 @@ from citygeo.cliargs import (
     show_progress,
 )
 from citygeo.errors import CityGeoError
-from citygeo.figures import add_format_argument
+from citygeo.figures import add_format_argument, figure_path
 from learn import ddp, evaluate, train
 from learn.data import INPUTS
 from learn.labels import ORIENTATIONS
@@ -217,8 +217,6 @@ def add_map_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
 
 
 def run_map(args: argparse.Namespace) -> int:
-    from citygeo.figures import figure_path
-
     out = evaluate.make_map(args.run_dir, figure_path(args.output, args.format), split=args.split,
                             measure=args.measure, aoi_dir=args.aoi,
                             dataset=args.dataset, device=args.device)

@@ -21,7 +21,9 @@ import json
 from pathlib import Path
 from typing import Any
 
+from citygeo.cliargs import add_output_argument, add_quiet_argument
 from citygeo.errors import CityGeoError
+from citygeo.io import atomic_dir, sha256, write_json
 from learn.checkpoint import load_checkpoint_file
 from learn.runs import checkpoint_path
 
@@ -31,8 +33,6 @@ FORMAT = "citygeo-model"
 
 
 def add_export_arguments(p: argparse.ArgumentParser) -> None:
-    from citygeo.cliargs import add_output_argument, add_quiet_argument
-
     p.add_argument("run", type=Path, help="training run folder (or a checkpoint .pt file)")
     add_output_argument(p, "folder to write (default: RUN/export)", default=None)
     p.add_argument("--checkpoint", default=None,
@@ -61,8 +61,6 @@ def _plain(obj: Any) -> Any:
 def export_run(run: str | Path, out: str | Path | None = None, *, checkpoint: str | None = None) -> dict[str, Any]:
     """Write ``model.safetensors`` and ``config.json`` of a run (see the module doc); returns a summary."""
     from safetensors.torch import save_file
-
-    from citygeo.io import atomic_dir, sha256, write_json
 
     run = Path(run)
     if not (run.is_file() or run.is_dir()):

@@ -38,6 +38,7 @@ from citygeo.checks import check_fields
 from citygeo.errors import CityGeoError
 from citygeo.io import atomic_path, write_json
 from learn import data, ddp
+from learn.augment import AugmentedViews, parse_augment
 from learn.inference import Indexed, batches, subset
 from learn.labels import LabelCodec, check_orientation
 from learn.metrics import Grid
@@ -136,29 +137,6 @@ class RunResult:
         return self.epochs_done >= self.epochs
 
 
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 # -- data preparation -----------------------------------------------------------------------------------
 
 @dataclass
@@ -240,7 +218,6 @@ def resolve(cfg: TrainConfig, device: Any) -> TrainConfig:
     if cfg.select not in SELECTIONS:
         raise CityGeoError(f"select {cfg.select!r}: use auto, best or last")
     if cfg.augment:
-        from learn.augment import parse_augment
 
         parse_augment(cfg.augment)
     cfg.split_seed = cfg.seed if cfg.split_seed is None else cfg.split_seed
@@ -250,14 +227,6 @@ def resolve(cfg: TrainConfig, device: Any) -> TrainConfig:
     if cfg.channels_last is None:
         cfg.channels_last = device.type == "cuda"
     return cfg
-
-
-
-
-
-
-
-
 
 
 def _check_init(ckpt: dict[str, Any], arch: str, channels: tuple[str, ...], orientation: str) -> None:
@@ -271,8 +240,6 @@ def _check_init(ckpt: dict[str, Any], arch: str, channels: tuple[str, ...], orie
     if ckpt.get("orientation") != orientation:
         raise CityGeoError(f"--init {src}: its orientation target is {ckpt.get('orientation')}, this run's is "
                            f"{orientation}; pass --orientation {ckpt.get('orientation')}")
-
-
 
 
 COMPARED = ("dataset", "task", "input", "arch", "epochs", "batch_size", "lr", "weight_decay", "optimizer",
@@ -323,7 +290,6 @@ def train_run(config: TrainConfig | dict[str, Any]) -> RunResult:
     fit_idx = np.flatnonzero(prep.views["role"].to_numpy() == "fit")
     fit_ds: Any = Indexed(train_all, fit_idx)
     if cfg.augment:
-        from learn.augment import AugmentedViews, parse_augment
 
         spec = parse_augment(cfg.augment)
         if spec is not None:
@@ -480,8 +446,6 @@ def train_run(config: TrainConfig | dict[str, Any]) -> RunResult:
                      time.perf_counter() - t_start, float(np.median(ips_all)) if ips_all else None, history)
 
 
-
-
 class _Log:
     def __init__(self, on: bool) -> None:
         self.on = on
@@ -497,8 +461,6 @@ def _bar(on: bool, total: int, desc: str) -> Any:
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit="batch", leave=False, dynamic_ncols=True, file=sys.stderr, disable=None)
-
-
 
 
 if __name__ == "__main__":  # the older spelling of ``python -m learn`` (torchrun scripts may still use it)

@@ -26,13 +26,16 @@ from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progre
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, check_format
 from citygeo.io import write_json
+from citygeo.keys import check_keys
 from citygeo.plots import sampling_map
 from citygeo.settings import BERLIN_SAMPLE, SAMPLE_CENTER_XY, parse_range
 from learn.evaluate import make_map
+from learn.plots import learning_curves
 from learn.runtime import cuda_available
 from learn.settings import resolve_training
 from pipeline import report, study
 from pipeline.study import AOISpec, GridSpecEntry, StudyConfig
+from pipeline.study_keys import train_keys
 from render.camera import parse_image_size_px
 from render.sheet import contact_sheet
 
@@ -88,9 +91,6 @@ def demo_config(preset: str = "demo", *, device: str = "auto", epochs: int | Non
         if w > rs[0] or h > rs[1]:
             tr["image_size"] = None
     if train:
-        from citygeo.keys import check_keys
-        from pipeline.study_keys import train_keys
-
         check_keys(train, train_keys(), "--train-option")
     tr.update(train or {})
     n = pre["localize"] if localize is None else localize
@@ -195,7 +195,6 @@ def _curves(run: Path, out: Path) -> None:
     if out.suffix == ".png" and (run / "curves.png").is_file():
         shutil.copyfile(run / "curves.png", out)
         return
-    from learn.plots import learning_curves
 
     cfg = json.loads((run / "config.json").read_text())
     history = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]

@@ -47,6 +47,7 @@ from learn.train import train_run
 from learn.training_presets import NO_PRESET, training_preset
 from pipeline import experiments, report
 from pipeline.localization import RESULT_JSON, LocalizationOptions, run_localization
+from pipeline.study_keys import check_study_keys
 from render.run import render_aoi
 
 logger = logging.getLogger("citygeo")
@@ -133,8 +134,6 @@ def _pitch(v: Any, what: str) -> tuple[float, ...]:
 
 def parse_config(doc: dict[str, Any], base: Path, *, check_files: bool = True) -> StudyConfig:
     """Validate a study config document (``base``: the folder relative paths start from)."""
-    from pipeline.study_keys import check_study_keys
-
     check_study_keys(doc)  # every key of every section is one a stage reads
     sources: dict[str, list[Path]] = {}
     for name, paths in (doc.get("sources") or {}).items():

@@ -17,6 +17,9 @@ from typing import Any
 from citygeo.aoi import GridOptions
 from citygeo.errors import CityGeoError
 from citygeo.keys import check_keys
+from learn.train import TrainConfig
+from pipeline import experiments
+from pipeline.localization import LocalizationOptions
 
 TOP = ("name", "description", "sources", "aoi", "grid", "grid_for", "inputs", "tasks", "seeds", "train", "render",
        "aoi_options", "extras")
@@ -34,8 +37,6 @@ ORIENTATION = ("enabled", "input", "targets", "orientation_weight")
 
 def train_keys() -> set[str]:
     """Valid keys of a ``[train]`` table."""
-    from learn.train import TrainConfig
-
     return {f.name for f in fields(TrainConfig)} - set(STUDY_SETS) | {"preset"}
 
 
@@ -50,10 +51,7 @@ def aoi_option_keys() -> set[str]:
 
 def extras_keys() -> dict[str, set[str]]:
     """Valid keys of each ``[extras.NAME]`` table."""
-    from pipeline import experiments
-
     common = {"enabled", "input", "train"}
-    from pipeline.localization import LocalizationOptions
 
     return {
         "retrieval": set(RETRIEVAL), "orientation": set(ORIENTATION),

@@ -30,7 +30,7 @@ from render import corrupt
 from render.camera import parse_image_size_px
 from render.distributed import render_distributed
 from render.merge import merge_shards
-from render.run import parse_shard, render_aoi
+from render.run import parse_shard, render_aoi, share_line
 from render.sheet import contact_sheet
 
 logger = logging.getLogger("citygeo")
@@ -153,8 +153,6 @@ def _summary(meta: dict, out: Path) -> None:
             "peak_memory_mb")
     print(json.dumps({"dataset": str(out), **{k: meta.get(k) for k in keys}}))
     if meta.get("valid_share"):
-        from render.run import share_line
-
         split = "train" if "train" in meta["valid_share"] else "all"
         logger.info(f"render: {share_line(meta['valid_share'], split)}")
 

@@ -29,6 +29,8 @@ from typing import Any
 import numpy as np
 
 from citygeo.errors import CityGeoError
+from citygeo.io import atomic_dir, write_json
+from render.store import CHANNELS, DEPTH_MAX, IMAGES, POSES, RENDER_JSON, create_arrays, open_dataset
 
 OCCLUDER_DEPTH_M = 3.0
 OCCLUDER_W = (0.10, 0.35)
@@ -119,12 +121,9 @@ def view_rngs(seed: int, views: np.ndarray) -> list[np.random.Generator]:
 
 
 def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, progress: bool = False
-         ) -> dict[str, Any]:
+                    ) -> dict[str, Any]:
     """Write the corrupted copy of ``dataset`` to ``out``; returns its render.json."""
     import zarr
-
-    from citygeo.io import atomic_dir, write_json
-    from render.store import CHANNELS, DEPTH_MAX, IMAGES, POSES, RENDER_JSON, create_arrays, open_dataset
 
     ds = open_dataset(dataset)
     out = Path(out)

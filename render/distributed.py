@@ -33,6 +33,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -140,8 +141,6 @@ def plan_units(source: Path | list[Path], out: Path, options: dict[str, Any], sh
                           "options": options})
     (out / PARTS).mkdir(parents=True, exist_ok=True)
     if old is not None and old.get("fingerprint") != fp:
-        import shutil
-
         for d in (out / PARTS).iterdir():  # parts of another job
             if d.is_dir():
                 shutil.rmtree(d, ignore_errors=True)
@@ -169,7 +168,6 @@ def render_unit(unit: dict[str, Any]) -> dict[str, Any]:
     meta = render_aoi(unit["bundle"], partial, shard=tuple(unit["shard"]), resume=True, progress=False,
                       on_chunk=unit.get("on_chunk"), **opts)
     if final.exists():  # left by an interrupted finish: its render.json is gone, so it is not a part
-        import shutil
 
         shutil.rmtree(final)
     try:
@@ -352,8 +350,6 @@ def _check_out(out: Path, resume: bool) -> None:
         if entries - {RENDER_JSON, POSES, "images.zarr", PARTS, ".render", DATASETS_JSON}:
             raise CityGeoError(f"{out}: folder exists and is not a citygeo dataset; choose a new output folder")
         if not resume and (out / PARTS).is_dir():
-            import shutil
-
             shutil.rmtree(out / PARTS)
 
 

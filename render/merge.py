@@ -27,6 +27,7 @@ from citygeo.crs import to_wgs84
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.io import atomic_dir, write_json
+from render.run import valid_shares
 from render.store import CHANNELS, POSES, RENDER_JSON, ChunkWriter, create_arrays, open_dataset
 from render.store_attrs import describe_store
 
@@ -165,8 +166,6 @@ def _sum_dicts(ds: list[dict[str, int]]) -> dict[str, int]:
 
 
 def _valid_shares(table: object, first: dict) -> dict:
-    from render.run import valid_shares
-
     rules = first.get("rules", {})
     return valid_shares(table, int(rules.get("min_edges", 8)), float(rules.get("min_sky_top_fraction", 0.5)))
 

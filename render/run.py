@@ -39,6 +39,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +50,7 @@ from citygeo.checks import check_memory
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.io import atomic_file, atomic_path, read_json, sha256, write_json
+from citygeo.queries import ground_height, read_pose_table
 from citygeo.settings import DEFAULT_FOV_DEG, DEFAULT_IMAGE_SIZE, GRID_PRESETS
 from render import lean
 from render.camera import Camera, rotations
@@ -401,8 +403,6 @@ def render_aoi(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None 
     settings = Settings((camera.width, camera.height), camera.fov_deg, float(depth_far), split, limit,
                         (k, n), cv, horizon_edge=bool(horizon_edge))
     if poses is not None:
-        from citygeo.queries import read_pose_table
-
         if split != "all":
             raise CityGeoError("--split applies to the bundle's grid, not to a --poses table")
         sel = select(read_pose_table(poses, bundle), settings, need={"x", "y", "z", "yaw_deg", "pitch_deg", "valid"})
@@ -422,7 +422,6 @@ def render_aoi(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None 
     todo = [c for c in range(n_chunks) if parts[c] is None]
     origins, rots = camera_inputs(sel.table.iloc[sel.render_rows], bundle.origin)
     if poses is not None:  # heights above the ground
-        from citygeo.queries import ground_height
 
         origins[:, 2] += ground_height(bundle, origins[:, 0] + bundle.origin[0], origins[:, 1] + bundle.origin[1])
 
@@ -641,8 +640,6 @@ def _scene_counts(bundle: Bundle) -> dict[str, int]:
 
 
 def _versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
     out = {}
     for pkg in ("mitsuba", "drjit", "zarr", "citygeo"):
         try:

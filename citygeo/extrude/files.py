@@ -22,7 +22,6 @@ OSM_SUFFIXES = (".osm", ".pbf", ".o5m", ".opl", ".osc")
 MODEL_SUFFIXES = (".gml", ".xml", ".citygml", ".obj", ".city.json", ".cityjson", ".jsonl")  # not extruded
 
 
-
 # -- command -------------------------------------------------------------------------------------------
 def is_osm_file(path: Path) -> bool:
     """Whether libosmium reads the file (``.osm``, ``.osm.pbf``, ``.osm.bz2`` ...)."""
