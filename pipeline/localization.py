@@ -5,7 +5,8 @@ For one AOI and one network trained with true poses, four query sets of ``n`` ra
 
 - ``clean``: the training camera (size and field of view), the grid's camera height;
 - ``height``: the same poses with the camera ``height_offset`` (0.4 m) higher;
-- ``fov``: the same poses seen with a ``fov`` of 55° (the network was trained at 60°);
+- ``fov``: the same poses seen with a ``fov`` of 55° (the training camera's field of view is another, 60° by
+  default);
 - ``corrupted``: ``clean`` degraded as a photo's segmentation would be (:mod:`render.corrupt`: 20% of edge
   pixels dropped, 1% spurious, one occluder).
 
