@@ -28,6 +28,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from citygeo.settings import DEFAULT_FOV_DEG  # noqa: E402 - after the path insert
+
 OUT = ROOT / "bench" / "out"
 
 
@@ -110,7 +112,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--aoi", type=Path, default=None)
     ap.add_argument("--size", default="80x60")
-    ap.add_argument("--fov", type=float, default=60.0)
+    ap.add_argument("--fov", type=float, default=DEFAULT_FOV_DEG)
     ap.add_argument("--hypotheses", type=int, default=4096)
     ap.add_argument("--batch", type=int, default=512)
     ap.add_argument("--rounds", type=int, default=3)
