@@ -1,128 +1,97 @@
-"""Render and compare: score batches of hypothesis poses against one query's lean images.
+"""Render and compare: score batches of hypothesis poses against queries' images, inside Dr.Jit.
 
 A query is an ``edges`` and a ``faces`` image (0/1, ``h x w``; from a render, a corrupted render or a
-segmentation of a photograph). A hypothesis is a camera pose; it is traced with the scene's wavefront
-tracer (:meth:`render.scene.WavefrontTracer.trace_code`: facet id and face flag per pixel) and its edges
-and faces are compared with the query's **inside Dr.Jit**, on the traced ids: only four counts per
-hypothesis leave the kernels, never an image.
+segmentation of a photograph), optionally a ``sky`` mask (the silhouette mode needs it) and an
+``unknown`` mask; :meth:`HypothesisScorer.prepare` makes it ready once. A hypothesis is a camera view
+(:class:`render.camera.CameraPoses`: position, yaw, pitch, roll and, optionally, its own field of view
+and radial distortion); it is traced with the scene's wavefront tracer (facet id and face flag per
+pixel) and compared with its query **inside Dr.Jit**, on the traced ids: only a few counts per
+hypothesis leave the kernels, never an image. The score (modes ``lean`` and ``silhouette``, the unknown
+rule) is defined in :mod:`render.score`, whose numpy functions are its reference.
 
-Score of a hypothesis with rendered edges ``E`` and faces ``F`` against the query's ``Q_e`` and ``Q_f``
-(edges as in :mod:`render.lean`: an id change to the right or below):
+**Batching.** :meth:`HypothesisScorer.score_many` scores the hypotheses of *several queries* in the same
+launches: all hypotheses are laid end to end (queries of one mode, ``exact`` setting and intrinsics kind
+together) and cut into launches of up to ``MAX_LANES`` pixels; each view finds its query's per-pixel
+word through a per-view slot, so a launch may hold any mix of queries. :meth:`HypothesisScorer.score` is
+the one-query case. Results do not depend on what else shares a launch (the counts are integers).
 
-* **edge term**: a distance-tolerant F-score of edge pixels, so a one-pixel shift is not a miss. An edge
-  pixel counts as matched with weight 1 when an edge pixel of the other image lies within 1 px
-  (chessboard distance: its 3x3 neighbourhood), with weight 1/2 when the nearest lies 2 px away (5x5),
-  else 0. ``precision`` = the mean weight of the rendered edge pixels against the query's edges (a weight
-  map of the query, precomputed once per query), ``recall`` = the mean weight of the query's edge pixels
-  against the rendered edges (each query edge pixel looks up the rendered edges of its 5x5 neighbourhood
-  in the kernel), ``F = 2PR / (P + R)`` (0 when either image has no edge pixel). The half weight at 2 px
-  gives the score a slope where a hypothesis is close but not yet within a pixel. With ``exact=True``
-  (the optional polish stage of :mod:`learn.locate`) only the same pixel matches;
-* **faces term**: ``IoU = |F ∩ Q_f| / |F ∪ Q_f|`` (1 when both are empty);
-* ``score = (F + IoU) / 2``, in [0, 1]; 1 only for a perfect match.
+Kernels per launch of ``B`` views: the trace (ids only); one per-pixel kernel for the rendered edges (or
+boundaries), faces and the precision and faces counts (block sums per view, two 32-bit counts packed per
+64-bit lane); one over the query edge pixels of every view (``B x |Q_e|`` lanes, laid out in numpy and
+scatter-added per view and boundary kind) for the recall. No kernel holds a per-query constant, so
+each compiles once per scorer and mode (a query's edge count used to be a literal: a compile per query).
 
-Kernels per launch of ``B`` hypotheses: the trace (ids only), one per-pixel kernel for ``E``, ``F`` and
-the precision and faces counts (block sums per hypothesis, two 32-bit counts packed per 64-bit lane), and
-one over the ``B x |Q_e|`` query edge pixels for the recall; ``B`` numbers per count leave Dr.Jit.
-:func:`score_numpy` is the plain reference of the same score (tests, the scalar variant's path).
+Per-pixel query word (uint32): bits 0-1 twice the match weight against the query's edges (silhouette:
+its building/sky boundary), bits 2-3 the same against its building/ground boundary, bit 4 the query face,
+bit 5 known.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from render.camera import Camera, rotations
+from render.camera import Camera, CameraPoses
+from render.scene import as_views
+from render.score import (
+    MODES,
+    ScoreParts,
+    combine,
+    combine_silhouette,
+    downsample_mask,
+    downsample_query,
+    lean_edges,
+    match_weight,
+    score_numpy,
+    score_silhouette_numpy,
+    silhouette_boundaries,
+)
+
+__all__ = ["MAX_LANES", "MODES", "HypothesisScorer", "PreparedQuery", "ScoreParts", "camera_inputs",
+           "combine", "downsample_mask", "downsample_query", "match_weight", "score_numpy",
+           "score_silhouette_numpy"]
 
 MAX_LANES = 1 << 23
 """Pixels per launch (hypotheses x pixels); larger batches are split."""
+KNOWN_BIT, FACE_BIT = 5, 4
+TYPE_SHIFT = 31
 
 
-@dataclass
-class ScoreParts:
-    """Score and its terms per hypothesis."""
-
-    score: np.ndarray
-    edge_f: np.ndarray
-    faces_iou: np.ndarray
-
-
-def dilate3(mask: np.ndarray) -> np.ndarray:
-    """3x3 (chessboard distance 1) dilation of (..., h, w) boolean images."""
-    m = np.asarray(mask, bool)
-    p = np.pad(m, [(0, 0)] * (m.ndim - 2) + [(1, 1), (1, 1)])
-    h, w = m.shape[-2:]
-    out = np.zeros_like(m)
-    for dy in range(3):
-        for dx in range(3):
-            out |= p[..., dy:dy + h, dx:dx + w]
-    return out
-
-
-def combine(n_e: np.ndarray, tp_p: np.ndarray, n_q: int, tp_r: np.ndarray, inter: np.ndarray,
-            union: np.ndarray) -> ScoreParts:
-    """The score from its counts (see the module doc)."""
-    n_e, tp_p, tp_r = (np.asarray(a, np.float64) for a in (n_e, tp_p, tp_r))
-    p = np.where(n_e > 0, tp_p / np.maximum(2 * n_e, 1), 0.0)  # matches are counted twice (weights 2 and 1)
-    r = tp_r / (2 * n_q) if n_q > 0 else np.zeros_like(p)
-    f = np.where(p + r > 0, 2 * p * r / np.maximum(p + r, 1e-12), 0.0)
-    union = np.asarray(union, np.float64)
-    iou = np.where(union > 0, np.asarray(inter, np.float64) / np.maximum(union, 1), 1.0)
-    return ScoreParts(((f + iou) / 2).astype(np.float32), f.astype(np.float32), iou.astype(np.float32))
-
-
-def match_weight(edges: np.ndarray, exact: bool = False) -> np.ndarray:
-    """Twice the match weight of every pixel against edge images (..., h, w): 2 within 1 px of an edge
-    pixel (chessboard distance), 1 at 2 px, else 0; ``exact``: 2 on an edge pixel, else 0."""
-    if exact:
-        return 2 * np.asarray(edges, bool).astype(np.int64)
-    d1 = dilate3(edges)
-    return d1.astype(np.int64) + dilate3(d1)
-
-
-def score_numpy(edges: np.ndarray, faces: np.ndarray, q_edges: np.ndarray, q_faces: np.ndarray,
-                exact: bool = False) -> ScoreParts:
-    """Reference score of rendered (B, h, w) edges/faces against one query's (h, w) images."""
-    e, f = np.asarray(edges, bool), np.asarray(faces, bool)
-    qe, qf = np.asarray(q_edges, bool), np.asarray(q_faces, bool)
-    axes = (-2, -1)
-    return combine(e.sum(axes), (e * match_weight(qe, exact)).sum(axes), int(qe.sum()),
-                   (qe * match_weight(e, exact)).sum(axes), (f & qf).sum(axes), (f | qf).sum(axes))
-
-
-def downsample_query(edges: np.ndarray, faces: np.ndarray, factor: int) -> tuple[np.ndarray, np.ndarray]:
-    """A query at ``1/factor`` of its size: edges by max-pooling (a line survives), faces by a majority."""
-    if factor == 1:
-        return np.asarray(edges, np.uint8), np.asarray(faces, np.uint8)
-    h, w = edges.shape
-    e = np.asarray(edges, bool)[:h - h % factor, :w - w % factor]
-    f = np.asarray(faces, np.float32)[:h - h % factor, :w - w % factor]
-    e = e.reshape(h // factor, factor, w // factor, factor).any(axis=(1, 3))
-    f = f.reshape(h // factor, factor, w // factor, factor).mean(axis=(1, 3)) >= 0.5
-    return e.astype(np.uint8), f.astype(np.uint8)
-
-
-@dataclass
+@dataclass(frozen=True)
 class PreparedQuery:
-    """A query's images as Dr.Jit arrays (for :meth:`HypothesisScorer.score`)."""
+    """A query ready to score (see :meth:`HypothesisScorer.prepare`)."""
 
-    weight: Any  # UInt32 (h*w,): twice the match weight against the query's edges (2, 1, 0)
-    faces: Any  # Bool (h*w,)
-    edge_pixels: Any  # UInt32 (|Q_e|,): flat indices of the query's edge pixels
-    n_edges: int
-    edges_np: np.ndarray
-    faces_np: np.ndarray
-    exact: bool = False
+    mode: str
+    exact: bool
+    words: np.ndarray  # uint32 (h*w,): the per-pixel query word (module doc)
+    lanes: np.ndarray  # uint32 (k,): flat index of each query edge/boundary pixel | kind << 31
+    n_q: tuple[int, int]  # query edge pixels (silhouette: sky boundary), building/ground boundary pixels
+    edges: np.ndarray  # bool (h, w): the compared query images (after the unknown rule)
+    faces: np.ndarray
+    sky: np.ndarray | None = None
+    unknown: np.ndarray | None = None
+    boundaries: tuple[np.ndarray, np.ndarray] | None = None  # silhouette: (building/sky, building/ground)
+
+    @property
+    def n_edges(self) -> int:
+        """Query edge (or boundary) pixels compared."""
+        return len(self.lanes)
+
+    @property
+    def masked(self) -> bool:
+        return self.unknown is not None
 
 
 class HypothesisScorer:
-    """Scores hypothesis poses of one camera against prepared queries on a JIT variant.
+    """Scores hypothesis views of one camera (image size; default field of view and distortion) against
+    prepared queries on a JIT variant.
 
-    ``scene`` is a :class:`render.scene.CityScene`; poses are local AOI coordinates (see
-    :func:`camera_inputs`). On the scalar variant (no Dr.Jit JIT) the batch-sensor path renders the ids and
-    :func:`score_numpy` scores them.
+    ``scene`` is a :class:`render.scene.CityScene`; views are local AOI coordinates (see
+    :meth:`render.camera.CameraPoses.from_array`). On the scalar variant (no Dr.Jit JIT) the batch-sensor
+    path renders the ids and the numpy reference scores them.
     """
 
     def __init__(self, scene: Any, camera: Camera, depth_far: float = 500.0) -> None:
@@ -138,75 +107,181 @@ class HypothesisScorer:
             self.tracer = AovTracer(scene, camera, batch=16)
         self.max_views = max(1, MAX_LANES // camera.pixels)
         self.traced = 0  # hypotheses traced so far
+        self.launches = 0  # trace launches so far
 
-    def prepare(self, edges: np.ndarray, faces: np.ndarray, exact: bool = False) -> PreparedQuery:
-        """A query of this camera's size (uint8/bool (h, w) images); ``exact``: edges match only on the
-        same pixel (the polish stage's sharper score) instead of within 1 px (2 px at half weight)."""
+    # -- queries ------------------------------------------------------------------------------------------
+    def prepare(self, edges: np.ndarray | None, faces: np.ndarray, exact: bool = False, *,
+                unknown: np.ndarray | None = None, sky: np.ndarray | None = None,
+                mode: str = "lean") -> PreparedQuery:
+        """A query of this camera's size ((h, w) images, nonzero = set).
+
+        ``exact``: edges match only on the same pixel (the polish stage's sharper score) instead of within
+        1 px (2 px at half weight). ``unknown``: pixels left out of every term. ``mode``: ``lean`` (edges
+        and faces) or ``silhouette`` (faces and the building/sky and building/ground boundaries, from
+        ``faces`` and ``sky``; ``edges`` is not used and may be None).
+        """
+        if mode not in MODES:
+            raise ValueError(f"score mode {mode!r}: use {' or '.join(MODES)}")
         h, w = self.camera.height, self.camera.width
-        e, f = np.asarray(edges) > 0, np.asarray(faces) > 0
-        if e.shape != (h, w) or f.shape != (h, w):
-            raise ValueError(f"query images {e.shape} / {f.shape}, expected ({h}, {w})")
-        idx = np.flatnonzero(e.ravel()).astype(np.uint32)
-        if not self.jit:
-            return PreparedQuery(None, None, None, len(idx), e, f, exact)
-        mi = self.mi
-        return PreparedQuery(mi.UInt32(match_weight(e, exact).astype(np.uint32).ravel()), mi.Bool(f.ravel()),
-                             mi.UInt32(idx), len(idx), e, f, exact)
 
-    def score(self, query: PreparedQuery, origins: np.ndarray, rots: np.ndarray) -> ScoreParts:
-        """Scores of hypotheses with local camera origins (n, 3) and rotations (n, 3, 3)."""
-        n = len(origins)
-        parts = []
-        for lo in range(0, n, self.max_views):
-            parts.append(self._score(query, origins[lo:lo + self.max_views], rots[lo:lo + self.max_views]))
-        self.traced += n
-        if len(parts) == 1:
-            return parts[0]
-        return ScoreParts(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("score", "edge_f",
-                                                                                     "faces_iou")))
+        def mask(a: np.ndarray | None, what: str) -> np.ndarray | None:
+            if a is None:
+                return None
+            m = np.asarray(a) > 0
+            if m.shape != (h, w):
+                raise ValueError(f"query {what} {m.shape}, expected ({h}, {w})")
+            return m
 
-    def _score(self, query: PreparedQuery, origins: np.ndarray, rots: np.ndarray) -> ScoreParts:
+        f = mask(faces, "faces")
+        unk = mask(unknown, "unknown mask")
+        if unk is not None and not unk.any():
+            unk = None  # nothing unknown: the plain score
+        known = np.ones((h, w), bool) if unk is None else ~unk
+        s = mask(sky, "sky mask")
+        f = f & known
+        if mode == "lean":
+            e = mask(edges, "edges")
+            if e is None:
+                raise ValueError("the lean score needs the query's edges")
+            e = e & known
+            word = match_weight(e, exact).astype(np.uint32)
+            lanes = np.flatnonzero(e.ravel()).astype(np.uint32)
+            n_q = (len(lanes), 0)
+            bounds = None
+        else:
+            if s is None:
+                raise ValueError("the silhouette score needs the query's sky mask")
+            if (s & f).any():
+                raise ValueError("query sky and faces overlap: a pixel is building or sky, not both")
+            sb, gb = silhouette_boundaries(f, s, None if unk is None else known)
+            word = (match_weight(sb, exact) | (match_weight(gb, exact) << 2)).astype(np.uint32)
+            a, b = np.flatnonzero(sb.ravel()), np.flatnonzero(gb.ravel())
+            lanes = np.concatenate([a, b | (1 << TYPE_SHIFT)]).astype(np.uint32)
+            n_q = (len(a), len(b))
+            e, bounds = sb | gb, (sb, gb)
+        word |= f.ravel().astype(np.uint32).reshape(h, w) << FACE_BIT
+        word |= known.astype(np.uint32) << KNOWN_BIT
+        return PreparedQuery(mode, bool(exact), np.ascontiguousarray(word.ravel()), lanes, n_q, e, f,
+                             None if s is None else s & known, unk, bounds)
+
+    # -- scoring ------------------------------------------------------------------------------------------
+    def score(self, query: PreparedQuery, views: CameraPoses | np.ndarray,
+              rotations: np.ndarray | None = None) -> ScoreParts:
+        """Scores of hypothesis views (or, as before, local origins (n, 3) and rotations (n, 3, 3))."""
+        return self.score_many([(query, as_views(views, rotations))])[0]
+
+    def score_many(self, items: Sequence[tuple[PreparedQuery, CameraPoses]]) -> list[ScoreParts]:
+        """Scores of several queries' hypotheses, batched into shared launches (see the module doc):
+        ``[(query, views), ...]`` -> one :class:`ScoreParts` per item, in order."""
+        items = [(q, as_views(v) if isinstance(v, CameraPoses) else as_views(*v)) for q, v in items]
+        out: list[ScoreParts | None] = [None] * len(items)
+        groups: dict[tuple[str, bool, bool], list[int]] = {}
+        for i, (q, v) in enumerate(items):
+            v.check_lens(self.camera)
+            groups.setdefault((q.mode, q.exact, v.per_view_intrinsics), []).append(i)
+        for members in groups.values():
+            counts = [len(items[i][1]) for i in members]
+            views = CameraPoses.concat([items[i][1] for i in members], self.camera)
+            slot = np.repeat(np.arange(len(members)), counts)
+            parts = []
+            for lo in range(0, len(views), self.max_views):
+                hi = min(lo + self.max_views, len(views))
+                parts.append(self._launch([items[members[j]][0] for j in range(len(members))], slot[lo:hi],
+                                          views.take(slice(lo, hi))))
+            res = ScoreParts.concat(parts) if parts else None
+            start = 0
+            for i, c in zip(members, counts, strict=True):
+                out[i] = res.take(slice(start, start + c)) if res is not None else _empty(items[i][0].mode)
+                start += c
+        self.traced += sum(len(v) for _, v in items)
+        return out  # type: ignore[return-value]
+
+    def _launch(self, queries: list[PreparedQuery], which: np.ndarray, views: CameraPoses) -> ScoreParts:
+        """One launch: views (n) of the queries ``queries[which[i]]``."""
+        self.launches += 1
         if not self.jit:
-            return self._score_numpy(query, origins, rots)
+            return self._launch_numpy(queries, which, views)
+        used, slot = np.unique(which, return_inverse=True)
+        qs = [queries[j] for j in used]
+        code = self.tracer.trace_code(views)
+        counts = self._count(code, qs, slot.astype(np.uint32), len(views))
+        n_q = np.array([q.n_q for q in qs], np.int64)[slot]
+        if qs[0].mode == "lean":
+            (n_e, tp_p), (inter, union), tp_r = counts
+            return combine(n_e, tp_p, n_q[:, 0], tp_r[:, 0], inter, union)
+        (n_s, tp_s), (inter, union), tp_r, (n_g, tp_g) = counts
+        return combine_silhouette((n_s, tp_s, n_q[:, 0], tp_r[:, 0]), (n_g, tp_g, n_q[:, 1], tp_r[:, 1]),
+                                  inter, union)
+
+    def _count(self, code: Any, qs: list[PreparedQuery], slot: np.ndarray, n: int) -> list[Any]:
+        """The per-view counts of a traced launch (see the module doc), as numpy arrays."""
         import drjit as dr
 
         mi = self.mi
         cam = self.camera
         w, h, npix = cam.width, cam.height, cam.pixels
-        n = len(origins)
-        code = self.tracer.trace_code(origins, rots)
+        silhouette = qs[0].mode == "silhouette"
+        masked = any(q.masked for q in qs)
+        words = mi.UInt32(np.concatenate([q.words for q in qs]) if len(qs) > 1 else qs[0].words)
+        slots = mi.UInt32(slot)
 
-        # per pixel: rendered edge and face, precision and faces counts
+        # per pixel: rendered edges (or boundaries), faces; precision and faces counts
         idx = dr.arange(mi.UInt32, n * npix)
-        pix = idx % npix
+        view = idx // npix
+        pix = idx - view * npix
         x, y = pix % w, pix // w
+        qbase = dr.gather(mi.UInt32, slots, view) * npix + pix
+        qw = dr.gather(mi.UInt32, words, qbase)
         c = dr.gather(mi.UInt32, code, idx)
-        a = c >> 1
         has_r, has_b = x < w - 1, y < h - 1
-        right = dr.gather(mi.UInt32, code, idx + 1, has_r) >> 1
-        below = dr.gather(mi.UInt32, code, idx + w, has_b) >> 1
-        e = (has_r & (right != a)) | (has_b & (below != a))
-        f = (c & 1) == 1
-        qw = dr.gather(mi.UInt32, query.weight, pix)
-        qf = dr.gather(mi.Bool, query.faces, pix)
+        known = mi.Bool(True)
+        if masked:
+            known = ((qw >> KNOWN_BIT) & 1) == 1
+            has_r &= known & (((dr.gather(mi.UInt32, words, qbase + 1, has_r) >> KNOWN_BIT) & 1) == 1)
+            has_b &= known & (((dr.gather(mi.UInt32, words, qbase + w, has_b) >> KNOWN_BIT) & 1) == 1)
+        right = dr.gather(mi.UInt32, code, idx + 1, has_r)
+        below = dr.gather(mi.UInt32, code, idx + w, has_b)
+        f = ((c & 1) == 1) & known
         one, zero = mi.UInt64(1), mi.UInt64(0)
-        v1 = dr.select(e, one, zero) | (mi.UInt64(dr.select(e, qw, 0)) << 32)
-        v2 = dr.select(f & qf, one, zero) | (dr.select(f | qf, one, zero) << 32)
-        dr.eval(e)
-        s1 = dr.block_sum(v1, npix)
-        s2 = dr.block_sum(v2, npix)
-        dr.eval(s1, s2)
 
-        # recall: each query edge pixel looks for a rendered edge in its 3x3 neighbourhood
-        k = query.n_edges
-        if k:
-            lane = dr.arange(mi.UInt32, n * k)
-            view = lane // k
-            p = dr.gather(mi.UInt32, query.edge_pixels, lane - view * k)
+        def packed(flag: Any, weight: Any) -> Any:  # (count, weight sum) of a flag in one 64-bit lane
+            return dr.select(flag, one, zero) | (mi.UInt64(dr.select(flag, weight, 0)) << 32)
+
+        qf = ((qw >> FACE_BIT) & 1) == 1
+        faces = dr.select(f & qf, one, zero) | (dr.select(f | qf, one, zero) << 32)
+        if not silhouette:
+            e = (has_r & ((right >> 1) != (c >> 1))) | (has_b & ((below >> 1) != (c >> 1)))
+            bits = dr.select(e, mi.UInt32(1), mi.UInt32(0))
+            sums = [packed(e, qw & 3), faces]
+        else:
+            sky_code = self.tracer.sky_code
+
+            def pair_sky(a: Any, b: Any) -> Any:  # building/sky in either order
+                return (((a & 1) == 1) & (b == sky_code)) | ((a == sky_code) & ((b & 1) == 1))
+
+            def pair_ground(a: Any, b: Any) -> Any:  # building/ground: a face beside neither face nor sky
+                ga, gb = ((a & 1) == 0) & (a != sky_code), ((b & 1) == 0) & (b != sky_code)
+                return (((a & 1) == 1) & gb) | (ga & ((b & 1) == 1))
+
+            sb = (has_r & pair_sky(c, right)) | (has_b & pair_sky(c, below))
+            gb = (has_r & pair_ground(c, right)) | (has_b & pair_ground(c, below))
+            bits = dr.select(sb, mi.UInt32(1), mi.UInt32(0)) | dr.select(gb, mi.UInt32(2), mi.UInt32(0))
+            sums = [packed(sb, qw & 3), faces, packed(gb, (qw >> 2) & 3)]
+        dr.eval(bits, *sums)
+        blocks = [dr.block_sum(s, npix) for s in sums]
+
+        # recall: each query edge (boundary) pixel looks for a rendered one of its kind within 2 px
+        lane_view = np.repeat(np.arange(n, dtype=np.uint32), np.array([len(q.lanes) for q in qs])[slot])
+        rec = dr.zeros(mi.UInt32, 2 * n)
+        if len(lane_view):
+            lane_word = np.concatenate([qs[s].lanes for s in slot]) if n else np.zeros(0, np.uint32)
+            lv, lw = mi.UInt32(lane_view), mi.UInt32(lane_word)
+            kind = lw >> TYPE_SHIFT
+            p = lw & ((1 << TYPE_SHIFT) - 1)
             px, py = p % w, p // w
-            base = view * npix + p
-            near, far = mi.Bool(False), mi.Bool(False)  # a rendered edge within 1 px, within 2 px
-            reach = 0 if query.exact else 2
+            base = lv * npix + p
+            near, far = mi.Bool(False), mi.Bool(False)
+            reach = 0 if qs[0].exact else 2
             for dy in range(-reach, reach + 1):
                 for dx in range(-reach, reach + 1):
                     ok = mi.Bool(True)
@@ -220,47 +295,84 @@ class HypothesisScorer:
                         ok &= py < h - dy
                     off = dy * w + dx
                     j = base + off if off >= 0 else base - (-off)
-                    g = dr.gather(mi.Bool, e, j, ok)
+                    g = ((dr.gather(mi.UInt32, bits, j, ok) >> kind) & 1) == 1
                     if max(abs(dx), abs(dy)) <= 1:
                         near |= g
                     else:
                         far |= g
-            rec = dr.block_sum(dr.select(near, mi.UInt32(2), dr.select(far, mi.UInt32(1), mi.UInt32(0))), k)
-            tp_r = rec.numpy().astype(np.int64)
-        else:
-            tp_r = np.zeros(n, np.int64)
-        a1, a2 = s1.numpy(), s2.numpy()
-        mask = np.uint64(0xFFFFFFFF)
-        return combine(a1 & mask, a1 >> np.uint64(32), k, tp_r, a2 & mask, a2 >> np.uint64(32))
+            weight = dr.select(near, mi.UInt32(2), dr.select(far, mi.UInt32(1), mi.UInt32(0)))
+            dr.scatter_reduce(dr.ReduceOp.Add, rec, weight, lv * 2 + kind)
+        dr.eval(rec, *blocks)
+        lo32 = np.uint64(0xFFFFFFFF)
+        out: list[Any] = []
+        for b in blocks:
+            a = b.numpy()
+            out.append(((a & lo32).astype(np.int64), (a >> np.uint64(32)).astype(np.int64)))
+        tp_r = rec.numpy().astype(np.int64).reshape(n, 2)
+        return [out[0], out[1], tp_r, *out[2:]]
 
-    def _score_numpy(self, query: PreparedQuery, origins: np.ndarray, rots: np.ndarray) -> ScoreParts:
-        from render.lean import edge_image
-
-        ids_parts = []
-        for lo in range(0, len(origins), self.tracer.batch):
-            ids, _ = self.tracer.trace_numpy(origins[lo:lo + self.tracer.batch], rots[lo:lo + self.tracer.batch])
-            ids_parts.append(ids)
-        ids = np.concatenate(ids_parts)
+    def _launch_numpy(self, queries: list[PreparedQuery], which: np.ndarray, views: CameraPoses) -> ScoreParts:
+        ids = self.trace_ids(views)
         faces = self.scene.face_of_id[ids]
-        return score_numpy(edge_image(ids), faces, query.edges_np, query.faces_np, query.exact)
+        sky = ids == self.scene.sky_id
+        parts = []
+        for j in np.unique(which):
+            q, rows = queries[j], np.flatnonzero(which == j)
+            known = None if q.unknown is None else ~q.unknown
+            if q.mode == "lean":
+                parts.append((rows, score_numpy(lean_edges(ids[rows], known), faces[rows], q.edges, q.faces,
+                                                q.exact, q.unknown)))
+            else:
+                sb, gb = silhouette_boundaries(faces[rows], sky[rows], known)
+                qsb, qgb = q.boundaries  # type: ignore[misc]
+                parts.append((rows, score_silhouette_numpy(sb, gb, faces[rows], qsb, qgb, q.faces, q.exact,
+                                                           q.unknown)))
+        order = np.argsort(np.concatenate([r for r, _ in parts]), kind="stable")
+        return ScoreParts.concat([p for _, p in parts]).take(order)
 
-    def render(self, origins: np.ndarray, rots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Edges and faces (n, h, w) uint8 of hypotheses (for figures and tests; copies the images)."""
-        from render.lean import edge_image
-
+    # -- images -------------------------------------------------------------------------------------------
+    def trace_ids(self, views: CameraPoses | np.ndarray, rotations: np.ndarray | None = None) -> np.ndarray:
+        """(n, h, w) int64 ids (facets, sky = ``scene.sky_id``) of views (tests and figures)."""
+        views = as_views(views, rotations)
         cam = self.camera
         if self.jit:
-            code = self.tracer.trace_code(origins, rots).numpy().reshape(len(origins), cam.height, cam.width)
-            ids = code >> 1
-            return edge_image(ids), (code & 1).astype(np.uint8)
-        ids, _ = self.tracer.trace_numpy(origins, rots)
+            code = self.tracer.trace_code(views).numpy().reshape(len(views), cam.height, cam.width)
+            return (code >> 1).astype(np.int64)
+        b = self.tracer.batch
+        return np.concatenate([self.tracer.trace_numpy(views.take(slice(lo, lo + b)))[0]
+                               for lo in range(0, len(views), b)])
+
+    def render(self, views: CameraPoses | np.ndarray, rotations: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Edges and faces (n, h, w) uint8 of views (for figures and tests; copies the images)."""
+        from render.lean import edge_image
+
+        ids = self.trace_ids(views, rotations)
         return edge_image(ids), self.scene.face_of_id[ids].astype(np.uint8)
+
+    def render_sky(self, views: CameraPoses | np.ndarray, rotations: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Edges, faces and sky (n, h, w) uint8 of views: a rendered query for either score mode."""
+        from render.lean import edge_image
+
+        ids = self.trace_ids(views, rotations)
+        return (edge_image(ids), self.scene.face_of_id[ids].astype(np.uint8),
+                (ids == self.scene.sky_id).astype(np.uint8))
+
+
+def _empty(mode: str) -> ScoreParts:
+    z = np.zeros(0, np.float32)
+    return ScoreParts(z, z, z, *((z, z) if mode == "silhouette" else (None, None)))
 
 
 def camera_inputs(poses: np.ndarray, origin: tuple[float, float], ground: float | np.ndarray = 0.0
                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Local origins (n, 3) and rotations (n, 3, 3) of poses (n, 5): x, y (model CRS), yaw, pitch (degrees),
-    camera height above the ground ``ground`` (local z of the ground under each camera)."""
-    p = np.asarray(poses, np.float64).reshape(-1, 5)
-    o = np.stack([p[:, 0] - origin[0], p[:, 1] - origin[1], p[:, 4] + ground], axis=1)
-    return o, rotations(p[:, 2], p[:, 3])
+    """Local origins (n, 3) and rotations (n, 3, 3) of poses (n, 5 or 6): x, y (model CRS), yaw, pitch
+    (degrees), camera height above the ground ``ground`` (local z of the ground under each camera) and
+    optionally roll. Views with a field of view or distortion of their own: use
+    :meth:`render.camera.CameraPoses.from_array`, which this wraps."""
+    p = np.asarray(poses, np.float64)
+    if p.ndim == 2 and p.shape[1] > 6:
+        raise ValueError("camera_inputs returns no per-view field of view; use CameraPoses.from_array")
+    v = CameraPoses.from_array(p.reshape(-1, p.shape[-1]) if p.ndim else p, origin, ground)
+    return v.origins, v.rotations
