@@ -11,8 +11,10 @@ The table is written as GeoParquet like the bundle's poses (points in the bundle
 ``pose, x, y, z, yaw_deg, pitch_deg``; ``citygeo render AOI --poses FILE`` renders it.
 
 :func:`read_pose_table` reads any such table for rendering: ``x, y, yaw_deg, pitch_deg`` required and
-finite, ``z`` (height above ground) optional (default the grid's camera height); a GeoParquet table must
-be in the bundle's CRS. Rows on or inside a footprint are kept but marked invalid (``inside_building``).
+finite, ``z`` (height above ground) optional (default the grid's camera height), and the optional camera
+columns ``roll_deg`` in [-90, 90], ``fov_deg`` in (10, 120) and ``k1`` in [-0.5, 0.5] (see
+:mod:`render.camera`; :func:`check_pose_columns` holds every column check). A GeoParquet table must be
+in the bundle's CRS. Rows on or inside a footprint are kept but marked invalid (``inside_building``).
 """
 
 from __future__ import annotations
@@ -33,6 +35,15 @@ if TYPE_CHECKING:
 
 COLUMNS = ("x", "y", "z", "yaw_deg", "pitch_deg")
 REQUIRED = ("x", "y", "yaw_deg", "pitch_deg")
+FOV_RANGE_DEG = (10.0, 120.0)
+"""Fields of view a pose (or a search) may have, exclusive: from a long telephoto to an ultra-wide phone
+lens; beyond them a pinhole's lean image of a street says little (the same bounds as ``--fov-range``)."""
+CAMERA_COLUMNS: dict[str, tuple[float, float, bool, str]] = {
+    "roll_deg": (-90.0, 90.0, True, "degrees about the viewing direction; beyond 90 the camera is upside down"),
+    "fov_deg": (*FOV_RANGE_DEG, False, "horizontal field of view in degrees"),
+    "k1": (-0.5, 0.5, True, "radial distortion, the first Brown-Conrady coefficient"),
+}
+"""Optional per-pose camera columns of a table to render: (low, high, closed interval, meaning)."""
 MAX_TRIES = 200
 
 
@@ -130,6 +141,34 @@ def _table_crs(path: Path) -> Any:
     return col["crs"]
 
 
+def check_pose_columns(table: pd.DataFrame, path: str | Path) -> None:
+    """Every column check of a pose table to render, in one place (converts the checked columns to float):
+    the pose columns (:data:`COLUMNS`) numeric and finite, ``z`` > 0, and the optional camera columns
+    (:data:`CAMERA_COLUMNS`) numeric, finite and within their ranges."""
+    for c in (*COLUMNS, *(c for c in CAMERA_COLUMNS if c in table.columns)):
+        try:
+            v = table[c].to_numpy(np.float64)
+        except (TypeError, ValueError):
+            raise CityGeoError(f"{path}: column {c} is not numeric") from None
+        bad = ~np.isfinite(v)
+        if bad.any():
+            raise CityGeoError(f"{path}: {int(bad.sum())} pose(s) have a missing or non-finite {c} "
+                               f"(first at row {int(np.flatnonzero(bad)[0])})")
+        table[c] = v
+    if (table["z"] <= 0).any():
+        raise CityGeoError(f"{path}: camera heights z must be above the ground (> 0 m)")
+    for c, (lo, hi, closed, what) in CAMERA_COLUMNS.items():
+        if c not in table.columns:
+            continue
+        v = table[c].to_numpy()
+        out = (v < lo) | (v > hi) if closed else (v <= lo) | (v >= hi)
+        if out.any():
+            i = int(np.flatnonzero(out)[0])
+            interval = f"[{lo:g}, {hi:g}]" if closed else f"({lo:g}, {hi:g})"
+            raise CityGeoError(f"{path}: {c} {v[i]:g} at row {i} is outside {interval} ({what}); "
+                               f"{int(out.sum())} pose(s) out of range")
+
+
 def read_pose_table(path: str | Path, bundle: Bundle) -> pd.DataFrame:
     """A pose table to render (see the module doc): the input columns (geometry dropped), ``z`` added when
     absent, ``valid`` and ``reason`` (``inside_building``)."""
@@ -164,18 +203,7 @@ def read_pose_table(path: str | Path, bundle: Bundle) -> pd.DataFrame:
     height = float(bundle.meta["grid"].get("camera_height", 1.7))
     if "z" not in table.columns:
         table["z"] = height
-    for c in COLUMNS:
-        try:
-            v = table[c].to_numpy(np.float64)
-        except (TypeError, ValueError):
-            raise CityGeoError(f"{path}: column {c} is not numeric") from None
-        bad = ~np.isfinite(v)
-        if bad.any():
-            raise CityGeoError(f"{path}: {int(bad.sum())} pose(s) have a missing or non-finite {c} "
-                               f"(first at row {int(np.flatnonzero(bad)[0])})")
-        table[c] = v
-    if (table["z"] <= 0).any():
-        raise CityGeoError(f"{path}: camera heights z must be above the ground (> 0 m)")
+    check_pose_columns(table, path)
     for c in ("view", "valid", "reason", "edge_count", "sky_top_fraction"):
         if c in table.columns:  # a rendered dataset's table given back: its render columns are redone
             table = table.drop(columns=c)

@@ -29,6 +29,7 @@ EXPORTS: dict[str, tuple[str, str]] = {
     "LeanDataset": ("render.store", "LeanDataset"),
     "describe_store": ("render.store_attrs", "describe_store"),
     "Camera": ("render.camera", "Camera"),
+    "CameraPoses": ("render.camera", "CameraPoses"),
     "corrupt_dataset": ("render.corrupt", "main"),
     "HypothesisScorer": ("render.compare", "HypothesisScorer"),
 }

@@ -51,8 +51,8 @@ from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.io import atomic_file, atomic_path, read_json, sha256, write_json
 from citygeo.settings import GRID_PRESETS
 from render import lean as L
-from render.camera import DEFAULT_FOV_DEG, DEFAULT_SIZE, Camera, rotations
-from render.scene import AovTracer, CityScene, WavefrontTracer
+from render.camera import DEFAULT_FOV_DEG, DEFAULT_SIZE, Camera, CameraPoses
+from render.scene import AovTracer, CityScene, WavefrontTracer, as_views
 from render.store import CHANNELS, CHUNK_VIEWS, IMAGES, RENDER_JSON, ChunkWriter, create_arrays
 from render.store import POSES as DS_POSES
 from render.store_attrs import describe_store
@@ -324,16 +324,18 @@ class Renderer:
             self.tracer_name = "aov"
             self._aov = AovTracer(self.scene, camera, batch=SCALAR_BATCH)
 
-    def render(self, origins: np.ndarray, rot: np.ndarray, on_traced: Callable[[], None] | None = None
-               ) -> L.LeanBatch:
-        """Lean images of the views; ``on_traced`` is called once their trace is done (or launched, where
-        the lean kernels share the pool)."""
+    def render(self, views: CameraPoses | np.ndarray, rot: np.ndarray | None = None,
+               on_traced: Callable[[], None] | None = None) -> L.LeanBatch:
+        """Lean images of the views (:class:`render.camera.CameraPoses`, or origins and rotations);
+        ``on_traced`` is called once their trace is done (or launched, where the lean kernels share the
+        pool)."""
+        views = as_views(views, rot)
         if self.variant.jit:
-            code, q = self._wave.trace(origins, rot)
+            code, q = self._wave.trace(views)
             if not self.serial_lean:
                 if on_traced is not None:
                     on_traced()
-                return self._lean(code, q, len(origins))
+                return self._lean(code, q, len(views))
             import drjit as dr
 
             dr.sync_thread()  # the trace, on the whole pool
@@ -342,25 +344,25 @@ class Renderer:
             dr.set_thread_count(1)
             c0 = time.thread_time()
             try:
-                return self._lean(code, q, len(origins))
+                return self._lean(code, q, len(views))
             finally:
                 self.lean_cpu_seconds += time.thread_time() - c0
                 dr.set_thread_count(self._pool)
         if on_traced is not None:
             on_traced()
         parts = []
-        for lo in range(0, len(origins), SCALAR_BATCH):
-            ids, rng = self._aov.trace_numpy(origins[lo:lo + SCALAR_BATCH], rot[lo:lo + SCALAR_BATCH])
+        for lo in range(0, len(views), SCALAR_BATCH):
+            ids, rng = self._aov.trace_numpy(views.take(slice(lo, lo + SCALAR_BATCH)))
             parts.append(L.lean_numpy(ids, rng, self.scene.face_of_id, self.scene.sky_id, self.depth_far,
                                       self.min_pixels, self.ground_id))
         return _concat(parts)
 
 
 def camera_inputs(table: Any, origin: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
-    """Local camera origins (n, 3) and rotations (n, 3, 3) of the pose rows."""
-    o = np.stack([table["x"].to_numpy(np.float64) - origin[0], table["y"].to_numpy(np.float64) - origin[1],
-                  table["z"].to_numpy(np.float64)], axis=1)
-    return o, rotations(table["yaw_deg"].to_numpy(), table["pitch_deg"].to_numpy())
+    """Local camera origins (n, 3) and rotations (n, 3, 3; with ``roll_deg`` where the table has it) of the
+    pose rows (``z`` is the local camera height)."""
+    v = CameraPoses.from_table(table, origin)
+    return v.origins, v.rotations
 
 
 def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None,
@@ -373,7 +375,9 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
     """Render an AOI bundle into a dataset folder; returns the ``render.json`` content.
 
     ``poses``: render this pose table (``citygeo queries``, see :func:`citygeo.queries.read_pose_table`)
-    instead of the bundle's grid; its rows keep their columns, ``z`` is the height above the ground.
+    instead of the bundle's grid; its rows keep their columns, ``z`` is the height above the ground, and
+    the optional ``roll_deg``, ``fov_deg`` and ``k1`` give a view its own roll, field of view and radial
+    distortion (``fov_deg`` then overrides ``fov_deg`` here, which stays the dataset's default camera).
 
     ``size`` (w, h) and ``fov_deg`` default to the bundle's preset (160x120, 60 deg for ``paper``).
     ``batch`` is the number of views per launch (default: one chunk, 256 views at 160x120).
@@ -409,6 +413,17 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
     else:
         sel = select(read_poses(bundle), settings)
     n_views = len(sel.render_rows)
+    rows = sel.table.iloc[sel.render_rows]
+    ground: float | np.ndarray = 0.0
+    if poses is not None:  # heights above the ground
+        from citygeo.queries import ground_height
+
+        ground = ground_height(bundle, rows["x"].to_numpy(np.float64), rows["y"].to_numpy(np.float64))
+    views = CameraPoses.from_table(rows, bundle.origin, ground)
+    try:
+        views.check_lens(camera)
+    except ValueError as exc:
+        raise CityGeoError(f"{poses}: {exc}") from None
     fingerprint = _fingerprint(bundle, settings, n_views, None if poses is None else Path(poses))
     finished = _prepare_out(out, fingerprint, resume)
     if finished is not None:
@@ -420,11 +435,6 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
     n_chunks = -(-n_views // cv)
     parts = {c: _load_part(out, c) for c in range(n_chunks)}
     todo = [c for c in range(n_chunks) if parts[c] is None]
-    origins, rots = camera_inputs(sel.table.iloc[sel.render_rows], bundle.origin)
-    if poses is not None:  # heights above the ground
-        from citygeo.queries import ground_height
-
-        origins[:, 2] += ground_height(bundle, origins[:, 0] + bundle.origin[0], origins[:, 1] + bundle.origin[1])
 
     info: dict[str, Any] = {"variant": None, "tracer": None, "setup_seconds": 0.0}
     session_seconds = 0.0
@@ -437,8 +447,8 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
                 "setup_seconds": round(time.perf_counter() - t0, 3)}
         write_json(out / STATE_DIR / STATE_JSON, {"fingerprint": fingerprint, "info": info})
         c0 = time.process_time()
-        session_seconds, writer_cpu = _render_chunks(renderer, out, todo, cv, n_views, origins, rots, batch,
-                                                     progress, on_chunk)
+        session_seconds, writer_cpu = _render_chunks(renderer, out, todo, cv, n_views, views, batch, progress,
+                                                     on_chunk)
         info["cpu_seconds"] = round(time.process_time() - c0, 3)  # all threads; this session's chunks
         info["lean_cpu_seconds"] = round(renderer.lean_cpu_seconds, 3)  # serial lean kernels (CPU jit)
         info["writer_cpu_seconds"] = round(writer_cpu, 3)  # codecs and file writes
@@ -453,13 +463,14 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
 
     if poses is not None:
         info["poses_file"] = str(Path(poses).resolve())
+        # the table's own camera columns: each view rendered with its roll, field of view, distortion
+        info["camera_columns"] = [c for c in ("roll_deg", "fov_deg", "k1") if c in sel.table.columns]
     return _finish(out, bundle, sel, settings, fingerprint, parts, n_views, info, session_seconds,
                    time.perf_counter() - t_start)
 
 
-def _render_chunks(renderer: Renderer, out: Path, todo: list[int], cv: int, n_views: int,
-                   origins: np.ndarray, rots: np.ndarray, batch: int | None, progress: bool,
-                   on_chunk: Callable[[int], None] | None) -> tuple[float, float]:
+def _render_chunks(renderer: Renderer, out: Path, todo: list[int], cv: int, n_views: int, cameras: CameraPoses,
+                   batch: int | None, progress: bool, on_chunk: Callable[[int], None] | None) -> tuple[float, float]:
     """Trace, compute and write the chunks in ``todo``; returns the wall time and the writer's CPU time."""
     from tqdm import tqdm
 
@@ -488,7 +499,7 @@ def _render_chunks(renderer: Renderer, out: Path, todo: list[int], cv: int, n_vi
             chunks = [_Chunk(c, np.arange(c * cv, min((c + 1) * cv, n_views))) for c in todo[g:g + per_launch]]
             if per_launch > 1 or len(chunks[0].views) <= sub:
                 views = np.concatenate([c.views for c in chunks])
-                lb = renderer.render(origins[views], rots[views], on_traced=hand_over)
+                lb = renderer.render(cameras.take(views), on_traced=hand_over)
                 lo = 0
                 for c in chunks:
                     pending.append((c.index, _slice(lb, lo, lo + len(c.views))))
@@ -498,7 +509,7 @@ def _render_chunks(renderer: Renderer, out: Path, todo: list[int], cv: int, n_vi
                 c = chunks[0]
                 for lo in range(0, len(c.views), sub):
                     v = c.views[lo:lo + sub]
-                    c.parts.append(renderer.render(origins[v], rots[v], on_traced=hand_over))
+                    c.parts.append(renderer.render(cameras.take(v), on_traced=hand_over))
                     bar.update(len(v))
                 pending.append((c.index, _concat(c.parts)))
         hand_over()
