@@ -263,3 +263,47 @@ def test_roll_and_fov_score_best_at_the_rendered_values(aoi, scorer, mode):
     s = scorer.score(q, CameraPoses.from_array(hyp, b.origin)).score.reshape(rr.shape)
     assert np.unravel_index(np.argmax(s), s.shape) == (2, 2) and s[2, 2] == pytest.approx(1.0)
     assert (np.delete(s.ravel(), 12) < 1.0).all()
+
+
+def test_scalar_variant_scores_the_same(aoi, scorer, tmp_path):
+    """The scalar variant's path (batch sensor, numpy reference) gives the JIT scores: both modes, a mask,
+    roll and per-view fields of view (own process: the variant is global)."""
+    import json
+    import subprocess
+    import sys
+    import textwrap
+
+    from tests.helpers.bundles import ROOT
+
+    b = read_bundle(aoi)
+    truth = street_poses(aoi, 1, seed=17)
+    hyp = np.c_[around(truth[0], 6, seed=3), np.linspace(-5, 5, 6), np.linspace(55, 70, 6)]
+    hyp[0, 5:] = (0.0, 60.0)
+    qe, qf, qs = scorer.render_sky(CameraPoses.from_array(truth, b.origin))
+    unknown = occluders(qf[0].shape, seed=2)
+    np.savez(tmp_path / "in.npz", hyp=hyp, qe=qe[0], qf=qf[0], qs=qs[0], unknown=unknown)
+    views = CameraPoses.from_array(hyp, b.origin)
+    want = [scorer.score(scorer.prepare(qe[0], qf[0], unknown=unknown, sky=qs[0], mode=m), views).score.tolist()
+            for m in ("lean", "silhouette")]
+    code = textwrap.dedent(f"""
+        import sys, json
+        sys.path.insert(0, {str(ROOT)!r})
+        import numpy as np
+        from render.variant import setup_variant
+        setup_variant("scalar_rgb")
+        from citygeo.bundle import read_bundle
+        from render.camera import Camera, CameraPoses
+        from render.compare import HypothesisScorer
+        from render.scene import CityScene
+        b = read_bundle({str(aoi)!r})
+        z = np.load({str(tmp_path / "in.npz")!r})
+        sc = HypothesisScorer(CityScene(b.mesh()), Camera({SIZE[0]}, {SIZE[1]}, 60.0))
+        views = CameraPoses.from_array(z["hyp"], b.origin)
+        print(json.dumps([sc.score(sc.prepare(z["qe"], z["qf"], unknown=z["unknown"], sky=z["qs"], mode=m),
+                                   views).score.tolist() for m in ("lean", "silhouette")]))
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    for g, w in zip(got, want, strict=True):
+        assert np.abs(np.array(g) - np.array(w)).max() < 0.01 and g[0] == pytest.approx(w[0], abs=1e-6)
