@@ -15,7 +15,7 @@
     Each in launches of at most ``MAX_LANES`` pixels. Reported: rays/s (hypotheses x pixels per wall
     second), rays per CPU second of the process (robust to a shared machine), hypotheses per launch, and
     the ratio of each to ``raw`` (goal: scoring >= 0.8 of the raw trace) and to ``raw_full``.
-(b) **Per query** (with ``--run`` and ``--query-set``): :func:`learn.locate.localize_dataset` on ``--limit``
+(b) **Per query** (with ``--run`` and ``--query-set``): :func:`locate.localize_dataset` on ``--limit``
     queries: ms per query (network and retrieval included), hypotheses per query, and the accuracy.
 
 Run: ``.venv/bin/python bench/locate.py [--aoi AOI] [--sizes 80x60,160x120] [--run RUN --query-set DATASET]``;
@@ -135,7 +135,7 @@ def scoring_rate(aoi: Path, size: tuple[int, int], fov: float, n_queries: int, n
 
 
 def per_query(run: Path, queries: Path, limit: int) -> dict:
-    from learn.locate import localize_dataset
+    from locate.run import localize_dataset
 
     t0 = time.perf_counter()
     res = localize_dataset(run, queries, None, limit=limit)

@@ -9,7 +9,8 @@ A hypothesis' rendered images are compared with one query's. Two modes (``MODES`
   (5x5), else 0. ``precision`` = the mean weight of the rendered edge pixels against the query's edges,
   ``recall`` = the mean weight of the query's edge pixels against the rendered edges, ``F = 2PR / (P +
   R)`` (0 when either image has no edge pixel). The half weight at 2 px gives the score a slope where a
-  hypothesis is close but not yet within a pixel. With ``exact`` only the same pixel matches. **Faces
+  hypothesis is close but not yet within a pixel. With ``exact`` (the optional polish stage of
+  :mod:`locate.search`) only the same pixel matches. **Faces
   term**: ``IoU = |F ∩ Q_f| / |F ∪ Q_f|`` (1 when both are empty). ``score = (F + IoU) / 2``, in [0, 1];
   1 only for a perfect match.
 * **silhouette**: only what a semantic segmentation gives reliably. Every pixel is *building* (a face),
