@@ -168,7 +168,7 @@ class HypothesisScorer:
             lanes = np.concatenate([a, b | (1 << TYPE_SHIFT)]).astype(np.uint32)
             n_q = (len(a), len(b))
             e, bounds = sb | gb, (sb, gb)
-        word |= f.ravel().astype(np.uint32).reshape(h, w) << FACE_BIT
+        word |= f.astype(np.uint32) << FACE_BIT
         word |= known.astype(np.uint32) << KNOWN_BIT
         return PreparedQuery(mode, bool(exact), np.ascontiguousarray(word.ravel()), lanes, n_q, e, f,
                              None if s is None else s & known, unk, bounds)
@@ -179,9 +179,11 @@ class HypothesisScorer:
         """Scores of hypothesis views (or, as before, local origins (n, 3) and rotations (n, 3, 3))."""
         return self.score_many([(query, as_views(views, rotations))])[0]
 
-    def score_many(self, items: Sequence[tuple[PreparedQuery, CameraPoses]]) -> list[ScoreParts]:
+    def score_many(self, items: Sequence[tuple[PreparedQuery, CameraPoses | tuple[np.ndarray, np.ndarray]]]
+                   ) -> list[ScoreParts]:
         """Scores of several queries' hypotheses, batched into shared launches (see the module doc):
-        ``[(query, views), ...]`` -> one :class:`ScoreParts` per item, in order."""
+        ``[(query, views), ...]`` -> one :class:`ScoreParts` per item, in order (``views``: CameraPoses,
+        or a pair of origins and rotations). A query may appear in several items."""
         items = [(q, as_views(v) if isinstance(v, CameraPoses) else as_views(*v)) for q, v in items]
         out: list[ScoreParts | None] = [None] * len(items)
         groups: dict[tuple[str, bool, bool], list[int]] = {}
@@ -192,11 +194,11 @@ class HypothesisScorer:
             counts = [len(items[i][1]) for i in members]
             views = CameraPoses.concat([items[i][1] for i in members], self.camera)
             slot = np.repeat(np.arange(len(members)), counts)
+            queries = [items[i][0] for i in members]
             parts = []
             for lo in range(0, len(views), self.max_views):
                 hi = min(lo + self.max_views, len(views))
-                parts.append(self._launch([items[members[j]][0] for j in range(len(members))], slot[lo:hi],
-                                          views.take(slice(lo, hi))))
+                parts.append(self._launch(queries, slot[lo:hi], views.take(slice(lo, hi))))
             res = ScoreParts.concat(parts) if parts else None
             start = 0
             for i, c in zip(members, counts, strict=True):
