@@ -12,7 +12,7 @@ import pytest
 from citygeo.bundle import read_bundle
 from render.camera import Camera, CameraPoses, rotations
 from render.score import lean_edges, score_numpy, score_silhouette_numpy, silhouette_boundaries
-from tests.helpers.bundles import berlin_bundle
+from tests.helpers.bundles import berlin_bundle, city_scene
 
 SIZE = (40, 30)
 
@@ -24,11 +24,7 @@ def aoi(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def scene(aoi):
-    from render.scene import CityScene
-    from render.variant import setup_variant
-
-    setup_variant(None)
-    return CityScene(read_bundle(aoi).mesh())
+    return city_scene(aoi)
 
 
 @pytest.fixture(scope="module")

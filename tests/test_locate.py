@@ -11,7 +11,7 @@ import pytest
 
 from citygeo.bundle import read_bundle
 from pipeline.cli import main as cli
-from tests.helpers.bundles import berlin_bundle
+from tests.helpers.bundles import berlin_bundle, city_scene
 
 SIZE = (40, 30)
 
@@ -23,11 +23,7 @@ def aoi(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def scene(aoi):
-    from render.scene import CityScene
-    from render.variant import setup_variant
-
-    setup_variant(None)
-    return CityScene(read_bundle(aoi).mesh())
+    return city_scene(aoi)
 
 
 @pytest.fixture(scope="module")

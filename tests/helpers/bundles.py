@@ -148,3 +148,13 @@ def berlin_bundle(tmp_path_factory: object) -> Path:
                   yaw_step=30.0, pitch=(0.0, 6.0, 12.0))
         _CACHE["berlin"] = out
     return _CACHE["berlin"]
+
+
+def city_scene(aoi: Path) -> object:
+    """The Mitsuba scene of an AOI bundle on the default variant (:class:`render.scene.CityScene`)."""
+    from citygeo.bundle import read_bundle
+    from render.scene import CityScene
+    from render.variant import setup_variant
+
+    setup_variant(None)
+    return CityScene(read_bundle(aoi).mesh())
