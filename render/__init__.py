@@ -28,6 +28,7 @@ EXPORTS: dict[str, tuple[str, str]] = {
     "describe_store": ("render.store_attrs", "describe_store"),
     "Camera": ("render.camera", "Camera"),
     "dataset_camera": ("render.store", "dataset_camera"),
+    "CameraPoses": ("render.camera", "CameraPoses"),
     "corrupt_dataset": ("render.corrupt", "corrupt_dataset"),
     "HypothesisScorer": ("render.compare", "HypothesisScorer"),
 }

@@ -8,7 +8,7 @@ import shutil
 import numpy as np
 import pandas as pd
 import pytest
-from helpers.bundles import berlin_bundle
+from helpers.bundles import berlin_bundle, city_scene
 
 from citygeo.bundle import read_bundle
 from pipeline.cli import main as cli
@@ -23,11 +23,7 @@ def aoi(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def scene(aoi):
-    from render.scene import CityScene
-    from render.variant import setup_variant
-
-    setup_variant(None)
-    return CityScene(read_bundle(aoi).mesh())
+    return city_scene(aoi)
 
 
 @pytest.fixture(scope="module")
