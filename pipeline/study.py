@@ -34,19 +34,21 @@ from pathlib import Path
 from typing import Any
 
 from citygeo import checks
-from citygeo.aoi import build_aoi
+from citygeo.aoi import GridOptions, build_aoi
 from citygeo.errors import CityGeoError
 from citygeo.io import sha256, write_json
 from citygeo.settings import PACKAGE_DIR, parse_range
 from learn import retrieval
 from learn.data import INPUTS
-from learn.evaluate import main as evaluate
+from learn.evaluate import evaluate_run
 from learn.runs import TASKS, run_finished
-from learn.train import main as train
-from learn.training_presets import training_preset
+from learn.settings import TRAIN_RULES, resolve_training
+from learn.train import train_run
+from learn.training_presets import NO_PRESET, training_preset
 from pipeline import experiments, report
 from pipeline.localization import RESULT_JSON, LocalizationOptions, run_localization
-from render.run import main as render
+from pipeline.study_keys import check_study_keys
+from render.run import render_aoi
 
 logger = logging.getLogger("citygeo")
 
@@ -56,12 +58,6 @@ RENDER_RULES: dict[str, checks.Rule] = {
     "fov": lambda v, w: checks.in_range(v, 0, 180, w, lo_open=True, hi_open=True),
     "depth_far": checks.positive,
 }
-
-
-def train_preset(name: str) -> dict[str, Any]:
-    """The study's training settings of a training preset (:mod:`learn.training_presets`; its ``input`` is the
-    config's business, so it is dropped)."""
-    return {k: v for k, v in training_preset(name).items() if k != "input"}
 
 
 # -- the config --------------------------------------------------------------------------------------------
@@ -138,8 +134,6 @@ def _pitch(v: Any, what: str) -> tuple[float, ...]:
 
 def parse_config(doc: dict[str, Any], base: Path, *, check_files: bool = True) -> StudyConfig:
     """Validate a study config document (``base``: the folder relative paths start from)."""
-    from pipeline.study_keys import check_study_keys
-
     check_study_keys(doc)  # every key of every section is one a stage reads
     sources: dict[str, list[Path]] = {}
     for name, paths in (doc.get("sources") or {}).items():
@@ -189,11 +183,12 @@ def parse_config(doc: dict[str, Any], base: Path, *, check_files: bool = True) -
         if t not in TASKS:
             raise CityGeoError(f"unknown task {t!r}; use A, B, C")
     train = dict(doc.get("train") or {})
-    preset = train.pop("preset", None)
-    if preset:
-        train = {**train_preset(str(preset)), **train}
+    if train.get("preset") is not None:
+        train["preset"] = str(train["preset"])
+        if train["preset"] != NO_PRESET:
+            training_preset(train["preset"])  # a known name (the settings are resolved when the study runs)
     seeds = [checks.integer(s, "seeds", 0) for s in doc.get("seeds") or [0]]
-    checks.check_fields(train, checks.TRAIN_RULES, "train")
+    checks.check_fields(train, TRAIN_RULES, "train")
     checks.check_fields(dict(doc.get("render") or {}), RENDER_RULES, "render")
     grid_for = {str(k): [str(x) for x in v] for k, v in (doc.get("grid_for") or {}).items()}
     for k, v in grid_for.items():
@@ -301,10 +296,9 @@ def ensure_aoi(cfg: StudyConfig, spec: AOISpec, grid: GridSpecEntry, root: Path,
         return out, meta
     log(f"AOI {out.name}: {spec.size[0]:g}x{spec.size[1]:g} m, step {grid.step:g} m, yaw step "
         f"{grid.yaw_step:g}, pitch {', '.join(f'{p:g}' for p in grid.pitch)}")
-    opts = dict(cfg.aoi_options)
-    meta = build_aoi(sources, out, center=spec.center, center_xy=spec.center_xy, size=spec.size,
-                     preset=str(opts.pop("preset", "paper")), step=grid.step, yaw_step=grid.yaw_step,
-                     pitch=grid.pitch, plot=plot, **opts)
+    options = GridOptions(**{**cfg.aoi_options, "step": grid.step, "yaw_step": grid.yaw_step, "pitch": grid.pitch})
+    meta = build_aoi(sources, out, center=spec.center, center_xy=spec.center_xy, size=spec.size, options=options,
+                     plot=plot)
     c = meta["counts"]
     log.stage(f"AOI {out.name}", time.perf_counter() - t0, False, train_poses_valid=c["train_poses_valid"],
               test_poses_valid=c["test_poses_valid"])
@@ -321,25 +315,17 @@ def ensure_dataset(cfg: StudyConfig, aoi_dir: Path, root: Path, log: Log, progre
     t0 = time.perf_counter()
     if not done:
         log(f"render {out.name}")
-    meta = render(aoi_dir, out, size=opts["size"], fov_deg=opts["fov_deg"], depth_far=opts["depth_far"],
+    meta = render_aoi(aoi_dir, out, size=opts["size"], fov_deg=opts["fov_deg"], depth_far=opts["depth_far"],
                   variant=cfg.render.get("variant"), progress=progress and not done)
     log.stage(f"render {out.name}", time.perf_counter() - t0, done, views=meta.get("views"),
               valid_views=meta.get("valid_views"), views_per_s=meta.get("views_per_s"))
     return out
 
 
-def train_settings(cfg: StudyConfig, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    base = train_preset("cpu" if cfg.train.get("device", "auto") == "cpu" or not _has_cuda() else "gpu")
-    return {**base, **cfg.train, **(extra or {})}
-
-
-def _has_cuda() -> bool:
-    try:
-        import torch
-
-        return bool(torch.cuda.is_available())
-    except ImportError:
-        return False
+def train_settings(cfg: StudyConfig) -> dict[str, Any]:
+    """The study's training settings: its ``[train]`` table over its preset (named, else the device's), by
+    :func:`learn.settings.resolve_training`, as ``citygeo train`` resolves its flags."""
+    return resolve_training(cfg.train)
 
 
 def ensure_run(dataset_dir: Path, run_dir: Path, settings: dict[str, Any], task: str, log: Log,
@@ -355,7 +341,7 @@ def ensure_run(dataset_dir: Path, run_dir: Path, settings: dict[str, Any], task:
             "progress": progress}
     if conf.get("threads") == "auto":  # learn.train picks the cores that other processes leave free
         conf["threads"] = None
-    res = train(conf)
+    res = train_run(conf)
     log.stage(f"train {run_dir.relative_to(run_dir.parents[2])}", time.perf_counter() - t0, False,
               images_per_s=res.images_per_s, epochs=res.epochs_done)
     return run_dir
@@ -371,7 +357,7 @@ def ensure_eval(run_dir: Path, task: str, log: Log, dataset_dir: Path | None = N
         log.stage(f"eval {task} {run_dir.name}", time.perf_counter() - t0, True)
         return json.loads(path.read_text())
     split, checkpoint = {"A": ("train", "last"), "B": ("train", "last"), "C": ("test", "best")}[task]
-    metrics = evaluate(run_dir, dataset=dataset_dir, split=split, checkpoint=checkpoint)
+    metrics = evaluate_run(run_dir, dataset=dataset_dir, split=split, checkpoint=checkpoint)
     metrics["task"] = task
     write_json(path, metrics)
     log.stage(f"eval {task} {run_dir.name}", time.perf_counter() - t0, False)
@@ -397,7 +383,8 @@ def dataset_label(spec: AOISpec, grid: GridSpecEntry) -> str:
 
 
 def run_dir_for(root: Path, ds_dir: Path, inp: str, kind: str, seed: int, settings: dict[str, Any]) -> Path:
-    key = {k: v for k, v in settings.items() if k not in ("progress", "device", "workers", "threads", "cache")}
+    key = {k: v for k, v in settings.items()
+           if k not in ("progress", "device", "workers", "threads", "cache", "preset")}  # not what is trained
     return root / "runs" / ds_dir.name / inp / f"{kind}-s{seed}-{short_hash(key)}"
 
 
@@ -537,7 +524,7 @@ def _retrieval(opts: dict[str, Any], root: Path, datasets: list[DatasetResult], 
                 if done:
                     m = json.loads(cache.read_text())
                 else:
-                    m = retrieval.main(ds.dataset_dir, out_dir, input=inp, descriptor=desc, k=k, split=split,
+                    m = retrieval.retrieval_run(ds.dataset_dir, out_dir, input=inp, descriptor=desc, k=k, split=split,
                                        db_split="train", run_dir=true_run if desc == "learned" else None)
                 log.stage(f"retrieval {task} {ds.name} {desc}", time.perf_counter() - t0, done)
                 res["rows"].append({"dataset": ds.label, "descriptor": desc, "task": task, "metrics": m,
