@@ -163,18 +163,36 @@ def _summary(meta: dict, out: Path) -> None:
 def add_corrupt_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset", metavar="DATASET", type=Path, help="dataset folder (from `citygeo render`)")
     add_output_argument(p, "corrupted dataset folder to write", metavar="DATASET2")
-    p.add_argument("--edge-drop", type=arg_range(0, 1), default=0.0, metavar="P",
+    p.add_argument("--recipe", choices=tuple(corrupt.RECIPES), default=None,
+                   help="named settings (photo-like: distortion, trees, windows, missing vertical edges, an "
+                        "occluder, edge noise); the flags below override it")
+    p.add_argument("--edge-drop", type=arg_range(0, 1), default=None, metavar="P",
                    help="drop each edge pixel with probability P")
-    p.add_argument("--edge-add", type=arg_range(0, 1), default=0.0, metavar="P",
+    p.add_argument("--edge-add", type=arg_range(0, 1), default=None, metavar="P",
                    help="turn each non-edge pixel into an edge pixel with probability P")
-    p.add_argument("--occluders", type=arg_int(0), default=0, metavar="K",
+    p.add_argument("--occluders", type=arg_int(0), default=None, metavar="K",
                    help="occluder rectangles per view (lower half)")
+    p.add_argument("--distortion", type=arg_range(0, corrupt.MAX_DISTORTION), default=None, metavar="K",
+                   help="radial distortion: k1 uniform in [-K, K] per view (kept in poses.parquet)")
+    p.add_argument("--trees", type=arg_int(0), default=None, metavar="T",
+                   help="trees per view, in front of everything, marked unknown")
+    p.add_argument("--windows", type=arg_range(0, 1), default=None, metavar="P",
+                   help="window-grid clutter inside the facades of a view, with probability P")
+    p.add_argument("--vertical-drop", type=arg_range(0, 1), default=None, metavar="P",
+                   help="remove each vertical edge run (facade corners) with probability P")
+    p.add_argument("--label-set", default=None, metavar="SET",
+                   help="also write a label map in this label set (cityscapes, cityscapes-train, ade20k, mapillary "
+                        "or MAP.toml)")
     p.add_argument("--seed", type=arg_int(0), default=0, help="random seed (default 0)")
     add_quiet_argument(p)
 
 
 def run_corrupt(args: argparse.Namespace) -> int:
-    spec = corrupt.Corruption(args.edge_drop, args.edge_add, args.occluders)
-    meta = corrupt.main(args.dataset, args.output, spec, args.seed, progress=show_progress(args))
-    print(json.dumps({"dataset": str(args.output), "views": meta.get("views"), "corruption": meta["corruption"]}))
+    spec = corrupt.Corruption.recipe(args.recipe, edge_drop=args.edge_drop, edge_add=args.edge_add,
+                                     occluders=args.occluders, distortion=args.distortion, trees=args.trees,
+                                     windows=args.windows, vertical_drop=args.vertical_drop)
+    meta = corrupt.main(args.dataset, args.output, spec, args.seed, progress=show_progress(args),
+                        label_set_name=args.label_set)
+    print(json.dumps({"dataset": str(args.output), "views": meta.get("views"), "corruption": meta["corruption"],
+                      "labels": meta.get("labels", {}).get("label_set")}))
     return 0

@@ -12,6 +12,21 @@ Per view, in this order (all deterministic for a seed; a dataset's view ``v`` dr
 3. **edge add** ``P``: every non-edge pixel becomes an edge pixel with probability ``P`` (spurious
    boundaries, noise).
 
+The photo-like steps (:mod:`render.degrade`) come first, from a second generator per view
+(``default_rng([seed, v, 1])``, so the three above give what they gave before):
+
+0. **distortion** ``K``: radial distortion with ``k1`` uniform in ``[-K, K]`` per view (the view's ``k1`` is
+   kept in ``poses.parquet``); pixels whose ray left the rendered view are unknown. Then **trees** ``T``
+   (that many trees, unknown), **windows** ``W`` (with probability ``W`` a view's facades get window-grid
+   clutter) and **vertical-drop** ``V`` (each vertical edge run is removed with probability ``V``).
+
+``--label-set S`` also writes a label map (``labels``, class ids of ``S``; :mod:`render.label_sets`): faces
+are building, sky (depth at the far value, not a face) sky, the rest ground, trees vegetation and occluders
+cars (both unknown). Where any pixel is unknown an ``unknown`` array is written (uint8 0/1). Recipes
+(:data:`RECIPES`, ``--recipe``) name settings: ``photo-like`` is distortion 0.1, 2 trees, windows 1,
+vertical-drop 0.3, one occluder, edge-drop 0.1, edge-add 0.002; its camera half (roll ±5°, field of view
+50-75°, height ±0.5 m) is drawn by ``citygeo queries --recipe photo-like`` and rendered by ``render --poses``.
+
 :func:`corrupt_batch` is the numpy function on (n, h, w) image batches of any numeric dtype (edges > 0 is
 an edge; the training augmentation of :mod:`learn.augment` uses it on network inputs);
 :func:`main` writes a corrupted copy of a dataset folder (images re-encoded, ``poses.parquet`` copied,
@@ -29,39 +44,74 @@ from typing import Any
 import numpy as np
 
 from citygeo.errors import CityGeoError
+from render import degrade
+from render.label_sets import BUILDING, GROUND, ROLES, SKY, UNKNOWN, WRITE_KINDS, encode_roles, label_set
 
 OCCLUDER_DEPTH_M = 3.0
 OCCLUDER_W = (0.10, 0.35)
 OCCLUDER_H = (0.20, 0.50)
 
 
+RECIPES: dict[str, dict[str, Any]] = {
+    "photo-like": {"distortion": 0.1, "trees": 2, "windows": 1.0, "vertical_drop": 0.3, "occluders": 1,
+                   "edge_drop": 0.1, "edge_add": 0.002},
+}
+"""Named corruption settings (``citygeo corrupt --recipe``); flags given beside a recipe override it."""
+MAX_DISTORTION = 0.3
+
+
 @dataclass(frozen=True)
 class Corruption:
-    """How much to degrade: edge-drop and edge-add probabilities, number of occluders."""
+    """How much to degrade: edge-drop and edge-add probabilities, number of occluders, and the photo-like
+    steps (largest ``|k1|``, trees, window probability, vertical-edge drop probability)."""
 
     edge_drop: float = 0.0
     edge_add: float = 0.0
     occluders: int = 0
+    distortion: float = 0.0
+    trees: int = 0
+    windows: float = 0.0
+    vertical_drop: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("edge_drop", "edge_add"):
+        for name in ("edge_drop", "edge_add", "windows", "vertical_drop"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and 0.0 <= float(v) <= 1.0):
                 raise CityGeoError(f"{name.replace('_', '-')} {v}: must be a probability in [0, 1]")
-        if not (isinstance(self.occluders, int | np.integer) and 0 <= int(self.occluders) <= 100):
-            raise CityGeoError(f"occluders {self.occluders}: must be a whole number in 0..100")
+        for name in ("occluders", "trees"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | np.integer) and 0 <= int(v) <= 100):
+                raise CityGeoError(f"{name} {v}: must be a whole number in 0..100")
+        if not (isinstance(self.distortion, int | float) and 0.0 <= float(self.distortion) <= MAX_DISTORTION):
+            raise CityGeoError(f"distortion {self.distortion}: the largest |k1|, in [0, {MAX_DISTORTION}]")
 
     @property
     def identity(self) -> bool:
-        return self.edge_drop == 0 and self.edge_add == 0 and self.occluders == 0
+        return all(getattr(self, k) == 0 for k in self.__dataclass_fields__)
+
+    @property
+    def photo_steps(self) -> bool:
+        return any(getattr(self, k) for k in ("distortion", "trees", "windows", "vertical_drop"))
+
+    @classmethod
+    def recipe(cls, name: str | None, **overrides: Any) -> Corruption:
+        """The settings of recipe ``name`` (None: none), with the ``overrides`` that are not None."""
+        if name is not None and name not in RECIPES:
+            raise CityGeoError(f"--recipe {name!r}: use {', '.join(RECIPES)}")
+        base = dict(RECIPES[name]) if name else {}
+        return cls(**{**base, **{k: v for k, v in overrides.items() if v is not None}})
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
+KIND_TREE, KIND_CAR = WRITE_KINDS.index("tree"), WRITE_KINDS.index("car")
+
+
 def _one(e: np.ndarray, f: np.ndarray | None, d: np.ndarray | None, spec: Corruption, rng: np.random.Generator,
-         edge_value: Any, depth_value: Any) -> None:
-    """Corrupt one view's (h, w) images in place."""
+         edge_value: Any, depth_value: Any, kinds: np.ndarray | None = None) -> None:
+    """Corrupt one view's (h, w) images in place (occluders, edge drop, edge add); ``kinds`` marks the
+    occluders' pixels as cars."""
     h, w = e.shape
     for _ in range(int(spec.occluders)):
         ww = max(2, int(round(rng.uniform(*OCCLUDER_W) * w)))
@@ -75,6 +125,8 @@ def _one(e: np.ndarray, f: np.ndarray | None, d: np.ndarray | None, spec: Corrup
             f[y0:y1, x0:x1] = 0
         if d is not None and depth_value is not None:
             d[y0:y1, x0:x1] = depth_value
+        if kinds is not None:
+            kinds[y0:y1, x0:x1] = KIND_CAR
         e[y0, x0:x1] = edge_value
         e[y1 - 1, x0:x1] = edge_value
         e[y0:y1, x0] = edge_value
@@ -88,10 +140,65 @@ def _one(e: np.ndarray, f: np.ndarray | None, d: np.ndarray | None, spec: Corrup
         e[add] = edge_value
 
 
+@dataclass
+class Corrupted:
+    """Corrupted (n, h, w) images, the unknown pixels and pixel kinds (:data:`render.label_sets.WRITE_KINDS`
+    index, 0 where nothing was drawn), and each view's ``k1``."""
+
+    edges: np.ndarray
+    faces: np.ndarray | None
+    depth: np.ndarray | None
+    unknown: np.ndarray
+    kinds: np.ndarray
+    k1: np.ndarray
+
+
+def corrupt_views(edges: np.ndarray, faces: np.ndarray | None, depth: np.ndarray | None, spec: Corruption,
+                  seed: int, views: np.ndarray, *, fov_deg: float = 60.0, edge_value: Any = 1,
+                  depth_value: Any = None, tree_depth: Any = None) -> Corrupted:
+    """Every step of the module doc on (n, h, w) images of dataset views ``views`` (the generators of
+    :func:`view_rngs` and :func:`photo_rngs`); ``fov_deg``: the views' horizontal field of view (for the
+    distortion)."""
+    e = np.array(edges, copy=True)
+    f = None if faces is None else np.array(faces, copy=True)
+    d = None if depth is None else np.array(depth, copy=True)
+    n = len(e)
+    unknown = np.zeros(e.shape, np.uint8)
+    kinds = np.zeros(e.shape, np.uint8)
+    k1 = np.zeros(n)
+    first, second = view_rngs(seed, views), photo_rngs(seed, views)
+    for i in range(n):
+        r2 = second[i]
+        if spec.distortion > 0:
+            k1[i] = r2.uniform(-spec.distortion, spec.distortion)
+            imgs, outside = degrade.distort([e[i], None if f is None else f[i], None if d is None else d[i]],
+                                            fov_deg, float(k1[i]))
+            e[i] = imgs[0]
+            if f is not None:
+                f[i] = imgs[1]
+            if d is not None:
+                d[i] = imgs[2]
+            e[i][outside] = 0
+            if f is not None:
+                f[i][outside] = 0
+            unknown[i][outside] = 1
+        for _ in range(int(spec.trees)):
+            degrade.add_tree(e[i], None if f is None else f[i], None if d is None else d[i], unknown[i], kinds[i],
+                             r2, edge_value, tree_depth, KIND_TREE)
+        if spec.windows > 0 and f is not None and r2.random() < spec.windows:
+            degrade.add_windows(e[i], f[i], r2, edge_value)
+        if spec.vertical_drop > 0:
+            degrade.drop_vertical(e[i], spec.vertical_drop, r2)
+        _one(e[i], None if f is None else f[i], None if d is None else d[i], spec, first[i], edge_value, depth_value,
+             kinds[i])
+    return Corrupted(e, f, d, unknown, kinds, k1)
+
+
 def corrupt_batch(edges: np.ndarray, faces: np.ndarray | None, depth: np.ndarray | None, spec: Corruption,
                   rngs: np.random.Generator | list[np.random.Generator], *, edge_value: Any = 1,
                   depth_value: Any = None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """Corrupted copies of (n, h, w) ``edges``, ``faces`` and ``depth`` (either may be None).
+    """Corrupted copies of (n, h, w) ``edges``, ``faces`` and ``depth`` (either may be None): occluders, edge
+    drop and edge add (the training augmentation's steps; the photo-like ones: :func:`corrupt_views`).
 
     ``rngs``: one generator for the whole batch, or one per view. ``edge_value`` is what an edge pixel holds
     (1 for the stored images and network inputs); ``depth_value`` the depth inside an occluder (None: leave
@@ -118,13 +225,43 @@ def view_rngs(seed: int, views: np.ndarray) -> list[np.random.Generator]:
     return [np.random.default_rng([int(seed), int(v)]) for v in views]
 
 
-def main(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, progress: bool = False
-         ) -> dict[str, Any]:
-    """Write the corrupted copy of ``dataset`` to ``out``; returns its render.json."""
+def photo_rngs(seed: int, views: np.ndarray) -> list[np.random.Generator]:
+    """The generators of the photo-like steps of dataset views ``views``."""
+    return [np.random.default_rng([int(seed), int(v), 1]) for v in views]
+
+
+def label_roles(faces: np.ndarray, depth: np.ndarray, unknown: np.ndarray, kinds: np.ndarray) -> np.ndarray:
+    """Role codes (:data:`render.label_sets.ROLES`) of corrupted views: faces building, far depth sky, the
+    rest ground; unknown pixels, trees and cars unknown."""
+    from render.store import DEPTH_MAX
+
+    roles = np.full(faces.shape, GROUND, np.uint8)
+    roles[(depth >= DEPTH_MAX) & (faces == 0)] = SKY
+    roles[faces > 0] = BUILDING
+    roles[(unknown > 0) | (kinds > 0)] = UNKNOWN
+    return roles
+
+
+def main(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, progress: bool = False,
+         label_set_name: str | None = None) -> dict[str, Any]:
+    """Write the corrupted copy of ``dataset`` to ``out`` (with a label map in ``label_set_name``); returns its
+    render.json."""
+    import pandas as pd
     import zarr
 
     from citygeo.io import atomic_dir, write_json
-    from render.store import CHANNELS, DEPTH_MAX, IMAGES, POSES, RENDER_JSON, create_arrays, open_dataset
+    from render.store import (
+        CHANNELS,
+        DEPTH_MAX,
+        IMAGES,
+        POSES,
+        RENDER_JSON,
+        compressors,
+        create_arrays,
+        dataset_camera,
+        open_dataset,
+    )
+    from render.store_attrs import DIMS
 
     ds = open_dataset(dataset)
     out = Path(out)
@@ -132,38 +269,70 @@ def main(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, 
         raise CityGeoError(f"{out}: is the input dataset; write the corrupted copy to another folder")
     if out.exists() and not (out / RENDER_JSON).is_file() and (not out.is_dir() or any(out.iterdir())):
         raise CityGeoError(f"{out}: exists and is not a citygeo dataset; choose a new output folder")
+    ls = label_set(label_set_name) if label_set_name is not None else None
     src = zarr.open_group(ds.root / IMAGES, mode="r")
     names = [c for c in CHANNELS if c in src]
     if "edges" not in names:
         raise CityGeoError(f"{ds.root}: the dataset has no edges images to corrupt")
+    if ls is not None and not {"faces", "depth"} <= set(names):
+        raise CityGeoError(f"{ds.root}: a label map needs the faces and depth images (sky is where depth is far)")
     first = src["edges"]
     n, h, w = first.shape
     chunk = int(first.chunks[0])
-    depth_value = None
+    fov = dataset_camera(ds).fov_deg
+    depth_value = tree_depth = None
     if "depth" in names:
         far = float(ds.meta.get("depth_far", 500.0))
         depth_value = np.uint16(min(DEPTH_MAX, round(OCCLUDER_DEPTH_M / far * DEPTH_MAX)))
+        tree_depth = np.uint16(min(DEPTH_MAX, round(degrade.TREE_DEPTH_M / far * DEPTH_MAX)))
+    poses = pd.read_parquet(ds.root / POSES)
+    k1_all = np.zeros(n)
+    any_unknown = False
     with atomic_dir(out) as tmp:
         group = create_arrays(tmp, n, w, h, chunk_views=chunk, overwrite=True)
         for name in CHANNELS:
             if name not in names:
                 del group[name]
+        extra_arrays = {}
+        if spec.photo_steps or ls is not None:
+            extra_arrays["unknown"] = np.uint8
+        if ls is not None:
+            extra_arrays["labels"] = np.uint8 if max(ls.roles) <= 255 else np.uint16
+        for name, dtype in extra_arrays.items():
+            group.create_array(name, shape=(n, h, w), chunks=(chunk, h, w), dtype=dtype, compressors=compressors(name),
+                               fill_value=0, dimension_names=DIMS)
         for lo in range(0, n, chunk):
             hi = min(n, lo + chunk)
             block = {c: np.asarray(src[c][lo:hi]) for c in names}
-            e, f, d = corrupt_batch(block["edges"], block.get("faces"), block.get("depth"), spec,
-                                    view_rngs(seed, np.arange(lo, hi)), depth_value=depth_value)
-            group["edges"][lo:hi] = e
-            if f is not None:
-                group["faces"][lo:hi] = f
-            if d is not None:
-                group["depth"][lo:hi] = d
+            res = corrupt_views(block["edges"], block.get("faces"), block.get("depth"), spec, seed,
+                                np.arange(lo, hi), fov_deg=fov, depth_value=depth_value, tree_depth=tree_depth)
+            group["edges"][lo:hi] = res.edges
+            if res.faces is not None:
+                group["faces"][lo:hi] = res.faces
+            if res.depth is not None:
+                group["depth"][lo:hi] = res.depth
+            k1_all[lo:hi] = res.k1
+            unknown = res.unknown | (res.kinds > 0).astype(np.uint8) if ls is not None else res.unknown
+            if "unknown" in extra_arrays:
+                group["unknown"][lo:hi] = res.unknown
+                any_unknown |= bool(res.unknown.any())
+            if ls is not None:
+                roles = label_roles(res.faces, res.depth, unknown, res.kinds)
+                group["labels"][lo:hi] = encode_roles(roles, ls, res.kinds)
             if progress:
                 print(f"corrupt: {hi}/{n} views", file=sys.stderr, end="\r")
-        shutil.copyfile(ds.root / POSES, tmp / POSES)
+        if spec.distortion > 0 and "view" in poses.columns:
+            v = poses["view"].to_numpy()
+            poses["k1"] = np.where(v >= 0, k1_all[np.clip(v, 0, n - 1)], 0.0)
+            poses.to_parquet(tmp / POSES)
+        else:
+            shutil.copyfile(ds.root / POSES, tmp / POSES)
         meta = dict(ds.meta)
         meta["corruption"] = {**spec.as_dict(), "seed": int(seed), "source": str(ds.root.resolve()),
                               "occluder_depth_m": OCCLUDER_DEPTH_M, "source_corruption": ds.meta.get("corruption")}
+        if ls is not None:
+            meta["labels"] = {"label_set": ls.name, "source": ls.source,
+                              "roles": {role: ls.ids(role) for role in ROLES}}
         write_json(tmp / RENDER_JSON, meta)
     if progress:
         print(file=sys.stderr)

@@ -37,6 +37,10 @@ IMAGES = "images.zarr"
 POSES = "poses.parquet"
 RENDER_JSON = "render.json"
 CHANNELS = ("edges", "faces", "depth")
+EXTRAS = ("unknown", "labels")
+"""Optional arrays of a corrupted dataset (:mod:`render.corrupt`): ``unknown`` (uint8 0/1: pixels to leave out
+of a score, e.g. trees) and ``labels`` (a label map of class ids of the label set ``render.json`` names
+under ``labels``)."""
 DEPTH_DTYPE = np.uint16
 DEPTH_MAX = int(np.iinfo(DEPTH_DTYPE).max)
 CHUNK_VIEWS = 256
@@ -88,12 +92,18 @@ class LeanDataset:
     def array(self, name: str) -> Any:  # zarr.Array
         import zarr
 
-        if name not in CHANNELS:
-            raise CityGeoError(f"unknown lean image type {name!r}; the store has {', '.join(CHANNELS)}")
+        if name not in CHANNELS + EXTRAS:
+            raise CityGeoError(f"unknown lean image type {name!r}; the store has {', '.join(CHANNELS + EXTRAS)}")
         group = zarr.open_group(self.root / IMAGES, mode="r")
         if name not in group:
             raise CityGeoError(f"{self.root}: the store has no {name!r} images")
         return group[name]
+
+    def has(self, name: str) -> bool:
+        """Whether the store holds the array ``name``."""
+        import zarr
+
+        return name in zarr.open_group(self.root / IMAGES, mode="r")
 
     @property
     def depth_far(self) -> float:
