@@ -139,10 +139,12 @@ def add_queries_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=arg_int(0), default=0, help="random seed (default 0)")
     p.add_argument("--z-jitter", type=arg_non_negative, default=0.0, metavar="M",
                    help="jitter the camera height by up to ±M metres (default 0)")
+    p.add_argument("--recipe", choices=tuple(queries.CAMERA_RECIPES), default=None,
+                   help="per-pose camera draws: photo-like (roll ±5°, field of view 50-75°, height ±0.5 m)")
     add_quiet_argument(p)
 
 
 def run_queries(args: argparse.Namespace) -> int:
-    summary = queries.main(args.aoi_dir, args.output, args.n, args.seed, args.z_jitter)
+    summary = queries.main(args.aoi_dir, args.output, args.n, args.seed, args.z_jitter, recipe=args.recipe)
     print(json.dumps(summary))
     return 0

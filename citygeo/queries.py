@@ -32,6 +32,12 @@ if TYPE_CHECKING:
     import pandas as pd
 
 COLUMNS = ("x", "y", "z", "yaw_deg", "pitch_deg")
+CAMERA_RECIPES: dict[str, dict[str, Any]] = {
+    "photo-like": {"roll_deg": 5.0, "fov_deg": (50.0, 75.0), "z_jitter": 0.5},
+}
+"""``citygeo queries --recipe``: per-pose camera draws of a photo-like benchmark (roll uniform in ±5°, horizontal
+field of view uniform in 50-75°, height ±0.5 m), kept as ``roll_deg``, ``fov_deg`` and ``z`` columns for
+``citygeo render --poses``; the image half of the recipe is ``citygeo corrupt --recipe photo-like``."""
 REQUIRED = ("x", "y", "yaw_deg", "pitch_deg")
 MAX_TRIES = 200
 
@@ -204,16 +210,38 @@ def ground_height(bundle: Bundle, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out
 
 
-def main(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0) -> dict[str, Any]:
-    """Write ``n`` random free-space poses of the AOI to ``out``; returns a summary."""
+def camera_draws(table: pd.DataFrame, recipe: str, seed: int) -> pd.DataFrame:
+    """``table`` with the per-pose ``roll_deg`` and ``fov_deg`` of a :data:`CAMERA_RECIPES` recipe (its own
+    generator, ``default_rng([seed, 2])``: the positions are those of the plain draw)."""
+    if recipe not in CAMERA_RECIPES:
+        raise CityGeoError(f"--recipe {recipe!r}: use {', '.join(CAMERA_RECIPES)}")
+    r = CAMERA_RECIPES[recipe]
+    rng = np.random.default_rng([int(seed), 2])
+    n = len(table)
+    out = table.copy()
+    out["roll_deg"] = rng.uniform(-r["roll_deg"], r["roll_deg"], n)
+    out["fov_deg"] = rng.uniform(*r["fov_deg"], n)
+    return out
+
+
+def main(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0,
+         recipe: str | None = None) -> dict[str, Any]:
+    """Write ``n`` random free-space poses of the AOI to ``out`` (with a recipe's camera draws); returns a
+    summary."""
     bundle = read_bundle(aoi_dir)
     out = Path(out)
     if out.is_dir():
         raise CityGeoError(f"{out}: is a folder; give the pose table's file name (e.g. queries.parquet)")
+    if recipe is not None and recipe not in CAMERA_RECIPES:
+        raise CityGeoError(f"--recipe {recipe!r}: use {', '.join(CAMERA_RECIPES)}")
+    if recipe is not None and not z_jitter:
+        z_jitter = float(CAMERA_RECIPES[recipe]["z_jitter"])
     table = free_space_poses(bundle, n, seed, z_jitter)
+    if recipe is not None:
+        table = camera_draws(table, recipe, seed)
     try:
         write_poses(table, bundle, out)
     except OSError as exc:
         raise CityGeoError(f"{out}: cannot write there ({exc.strerror or exc})") from exc
-    return {"poses": str(out), "n": int(n), "seed": int(seed), "z_jitter": float(z_jitter),
+    return {"poses": str(out), "n": int(n), "seed": int(seed), "z_jitter": float(z_jitter), "recipe": recipe,
             "aoi": str(bundle.root)}

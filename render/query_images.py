@@ -78,8 +78,13 @@ def image_size(path: str | Path, what: str, max_pixels: int = MAX_PIXELS) -> tup
     p = Path(path)
     fmt = _sniff(p, what)
     try:
-        with Image.open(p, formats=[fmt.upper()]) as im:
-            w, h = im.size
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # refused below, by our own limit
+            with Image.open(p, formats=[fmt.upper()]) as im:
+                w, h = im.size
+    except Image.DecompressionBombError as exc:
+        raise CityGeoError(f"{what}: refused ({str(exc).split(',')[0]}; at most {max_pixels} pixels are "
+                           "decoded)") from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
         raise CityGeoError(f"{what}: not a readable {fmt.upper()} ({str(exc)[:120]})") from None
     if w * h > max_pixels or w < 1 or h < 1:
