@@ -3,10 +3,16 @@
 * ``citygeo locate RUN QUERIES -o OUT [--aoi AOI] [--refine none|local] [--seeds K] [--split S] [--limit N]
   [--height]``: every valid view of the query dataset QUERIES (``citygeo render``, ``render --poses``,
   ``citygeo corrupt``) → ``OUT/predictions.parquet`` and ``OUT/metrics.json`` (see :mod:`locate.run`).
-* ``citygeo locate RUN --edges E.png --faces F.png [--depth D.png] [--aoi AOI] [--fov F]``: one query from
-  image files (8-bit single-channel PNGs, non-zero = edge / building face; depth a 16-bit PNG in the
-  store's encoding) → JSON with x, y (model CRS), lat, lon, heading_deg (clockwise from north), yaw_deg
-  (counter-clockwise from east), pitch_deg and score.
+* ``citygeo locate RUN --edges E --faces F | --labels L --label-set S [--photo IMG.jpg] [--fov DEG |
+  --fov-range A:B] [--fit auto|crop|pad] [--lines] [--depth D.png] [--aoi AOI]``: one query from image
+  files of any size and PNG/JPEG mode (:mod:`locate.photo`) → JSON with x, y (model CRS), lat, lon,
+  heading_deg (clockwise from north), yaw_deg (counter-clockwise from east), pitch_deg, score, the
+  query image's fit and field of view under ``image``, and ``pred_z`` / ``pred_roll_deg`` / ``pred_fov_deg``
+  where searched.
+
+Camera unknowns, for both forms: ``--height`` (the camera height), ``--roll`` (within ±10°), ``--fov-range
+A:B`` (the horizontal field of view); ``--score lean|silhouette`` (default: silhouette for label maps,
+lean for lean images).
 """
 
 from __future__ import annotations
@@ -19,7 +25,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from PIL import Image, UnidentifiedImageError
 
 from citygeo.checks import arg_int, arg_range
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
@@ -28,8 +33,10 @@ from citygeo.errors import CityGeoError
 from learn.runs import read_config
 from locate.localizer import Localizer, run_camera
 from locate.measures import summary_line
+from locate.photo import build_query, parse_fov_range, query_info
 from locate.run import localize_dataset
-from locate.search import REFINE, SEARCH_PRESETS, SearchConfig, search_preset
+from locate.search import REFINE, SCORES, SEARCH_PRESETS, SearchConfig, search_preset
+from render.query_images import FITS, read_picture
 
 
 def add_locate_arguments(p: argparse.ArgumentParser) -> None:
@@ -50,25 +57,55 @@ def add_locate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--height", action="store_true", help="search the camera height too (a fifth dimension)")
     p.add_argument("--device", default="cpu", help="network device (default cpu)")
     add_quiet_argument(p)
-    one = p.add_argument_group("one query from image files")
-    one.add_argument("--edges", default=None, metavar="E.png", type=Path, help="edges image (8-bit, non-zero = edge)")
-    one.add_argument("--faces", default=None, metavar="F.png", type=Path,
-                     help="faces image (8-bit, non-zero = building)")
+    add_camera_search_arguments(p)
+    add_photo_arguments(p)
+
+
+def add_camera_search_arguments(p: argparse.ArgumentParser) -> None:
+    """The camera unknowns a search estimates, and the score (both forms of ``citygeo locate``)."""
+    p.add_argument("--roll", action="store_true", help="search the camera's roll too, within ±10 degrees")
+    p.add_argument("--fov-range", default=None, metavar="A:B",
+                   help="search the horizontal field of view between A and B degrees (10 < A < B < 120)")
+    p.add_argument("--score", choices=SCORES, default=None,
+                   help="lean: edges and faces; silhouette: faces and the building/sky and building/ground "
+                        "boundaries (default: silhouette for label maps, lean otherwise)")
+
+
+def add_photo_arguments(p: argparse.ArgumentParser) -> None:
+    """The single-query form's inputs: masks or a label map, the photo and its camera (:mod:`locate.photo`)."""
+    one = p.add_argument_group("one query from image files (any size; PNG or JPEG; 1-bit, grey, RGB(A), palette)")
+    one.add_argument("--edges", default=None, metavar="E.png", type=Path,
+                     help="edges mask (bright = edge; binarized at half its largest value)")
+    one.add_argument("--faces", default=None, metavar="F.png", type=Path, help="faces mask (bright = building)")
+    one.add_argument("--labels", default=None, metavar="L.png", type=Path,
+                     help="a segmenter's label map (class ids; PNG) instead of the masks")
+    one.add_argument("--label-set", default=None, metavar="SET",
+                     help="the label map's classes: cityscapes, cityscapes-train, ade20k, mapillary or MAP.toml")
+    one.add_argument("--photo", default=None, metavar="IMG.jpg", type=Path,
+                     help="the photo: its EXIF gives the field of view (and --lines its pixels)")
+    one.add_argument("--lines", action="store_true",
+                     help="add line segments detected in --photo inside the building regions to the edges")
+    one.add_argument("--fit", choices=FITS, default="auto",
+                     help="to the run's aspect: auto (crop a wider image, pad a taller one with unknown), crop, pad")
     one.add_argument("--depth", default=None, metavar="D.png", type=Path,
-                     help="depth image (16-bit, the store's encoding)")
+                     help="depth image (16-bit, the store's encoding, the run's size)")
     one.add_argument("--fov", type=arg_range(0, 180, lo_open=True, hi_open=True), default=None, metavar="DEG",
-                     help="the query's horizontal field of view (default: the run's dataset's)")
+                     help="the query image's horizontal field of view (default: --photo's EXIF, else the run's)")
 
 
 def run_locate(args: argparse.Namespace) -> int:
-    files = [args.edges, args.faces, args.depth]
+    files = [args.edges, args.faces, args.depth, args.labels]
     if any(f is not None for f in files):
         if args.queries is not None:
             raise CityGeoError("give either a QUERIES dataset or image files (--edges/--faces), not both")
         print(json.dumps(locate_files(args)))
         return 0
     if args.queries is None:
-        raise CityGeoError("nothing to localize: give a QUERIES dataset folder, or --edges E.png --faces F.png")
+        raise CityGeoError("nothing to localize: give a QUERIES dataset folder, or --edges E.png --faces F.png, or "
+                           "--labels L.png --label-set S")
+    for flag in ("photo", "label_set", "fov"):
+        if getattr(args, flag) is not None:
+            raise CityGeoError(f"--{flag.replace('_', '-')} is for one query from image files, not a QUERIES dataset")
     if args.output is None:
         raise CityGeoError("-o OUT is required with a QUERIES dataset")
     cfg = _search(args)
@@ -80,8 +117,10 @@ def run_locate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _search(args: argparse.Namespace) -> SearchConfig:
-    extra: dict[str, Any] = {"height": bool(args.height)}
+def _search(args: argparse.Namespace, fov_range: tuple[float, float] | None = None) -> SearchConfig:
+    extra: dict[str, Any] = {"height": bool(args.height), "roll": bool(args.roll), "score": args.score}
+    if args.fov_range is not None:
+        extra["fov_range"] = fov_range or parse_fov_range(args.fov_range)
     if args.seeds is not None:
         if args.seeds < 0:
             raise CityGeoError(f"--seeds {args.seeds}: must be 0 or more")
@@ -89,61 +128,61 @@ def _search(args: argparse.Namespace) -> SearchConfig:
     return search_preset(args.search, **extra)
 
 
-def read_png(path: str, kind: str, size: tuple[int, int]) -> np.ndarray:
-    """A query image as (h, w) numpy: edges/faces 0/1 uint8 from an 8-bit single-channel PNG, depth uint16."""
-    p = Path(path)
-    if not p.is_file():
-        raise CityGeoError(f"--{kind} {p}: no such file")
-    try:
-        with Image.open(p) as im:
-            im.load()
-            mode, arr = im.mode, np.asarray(im)
-    except (UnidentifiedImageError, OSError) as exc:
-        raise CityGeoError(f"--{kind} {p}: not a readable image ({exc})") from None
-    if arr.ndim != 2:
-        raise CityGeoError(f"--{kind} {p}: a {mode} image with {arr.shape[-1]} channels; expected a single-channel "
-                           "(grayscale) PNG")
+def read_depth_png(path: Path, size: tuple[int, int]) -> np.ndarray:
+    """A depth image (h, w) uint16 in the store's encoding, of the run's size."""
+    pic = read_picture(path, f"--depth {path}", formats=("png",))
+    arr = pic.pixels
+    if arr.ndim != 2 or pic.mode not in ("I;16", "I;16B", "I;16L", "I"):
+        raise CityGeoError(f"--depth {path}: a {pic.mode} image; expected a 16-bit PNG (value / 65535 * depth_far)")
     w, h = size
     if arr.shape != (h, w):
-        raise CityGeoError(f"--{kind} {p}: {arr.shape[1]}x{arr.shape[0]} pixels; the run expects {w}x{h}")
-    if kind == "depth":
-        if arr.dtype not in (np.uint16, np.int32) and mode not in ("I;16", "I"):
-            raise CityGeoError(f"--depth {p}: a {mode} image; expected a 16-bit PNG (value / 65535 * depth_far)")
-        return np.clip(arr, 0, 65535).astype(np.uint16)
-    if arr.dtype != np.uint8 and mode not in ("1", "L", "P"):
-        raise CityGeoError(f"--{kind} {p}: a {mode} image; expected an 8-bit single-channel PNG")
-    return (arr > 0).astype(np.uint8)
+        raise CityGeoError(f"--depth {path}: {arr.shape[1]}x{arr.shape[0]} pixels; the run expects {w}x{h}")
+    return np.clip(arr, 0, 65535).astype(np.uint16)
 
 
 def locate_files(args: argparse.Namespace) -> dict[str, Any]:
     """The single-query form (see the module doc)."""
     if args.output is not None:
         raise CityGeoError("-o is for a QUERIES dataset; the single-query form prints JSON")
-    camera = None
-    if args.fov is not None:
-        if not 0 < args.fov < 180:
-            raise CityGeoError(f"--fov {args.fov}: must be between 0 and 180")
-        camera = replace(run_camera(read_config(args.run_dir)), fov_deg=float(args.fov))
-    loc = Localizer(args.run_dir, args.aoi, camera=camera, refine=args.refine, config=_search(args),
-                    device=args.device)
-    given = {"edges": args.edges, "faces": args.faces, "depth": args.depth}
-    for name, path in given.items():
-        if path is not None and name not in loc.channels and not (loc.refine == "local" and name in ("edges", "faces")):
-            raise CityGeoError(f"--{name}: the run was trained on {'+'.join(loc.channels)}, not on {name} images")
-    need = set(loc.channels) | ({"edges", "faces"} if loc.refine == "local" else set())
-    missing = [c for c in ("edges", "faces", "depth") if c in need and given[c] is None]
-    if missing:
-        raise CityGeoError(f"the run needs {' and '.join('--' + m for m in missing)} "
-                           f"(it was trained on {'+'.join(loc.channels)}; refinement needs edges and faces)")
-    size = (loc.camera.width, loc.camera.height)
-    imgs = {c: read_png(p, c, size) for c, p in given.items() if p is not None}
+    base = run_camera(read_config(args.run_dir))
+    size = (base.width, base.height)
+    query = build_query(camera_size=size, run_fov=base.fov_deg, edges=args.edges, faces=args.faces,
+                        labels=args.labels, label_set_name=args.label_set, photo=args.photo, fov=args.fov,
+                        fov_range=args.fov_range, fit=args.fit, lines=bool(args.lines))
+    camera = replace(base, fov_deg=query.camera_fov(base.fov_deg))
+    loc = Localizer(args.run_dir, args.aoi, camera=camera, refine=args.refine,
+                    config=_search(args, query.fov_range), device=args.device)
+    if args.depth is not None and "depth" not in loc.channels:
+        raise CityGeoError(f"--depth: the run was trained on {'+'.join(loc.channels)}, not on depth images")
+    if "depth" in loc.channels and args.depth is None:
+        raise CityGeoError(f"the run needs --depth (it was trained on {'+'.join(loc.channels)})")
+    m = query.masks
+    imgs: dict[str, np.ndarray] = {"edges": m.edges, "faces": m.faces}
+    if args.depth is not None:
+        imgs["depth"] = read_depth_png(args.depth, size)
+    if m.unknown is not None:
+        imgs["unknown"] = m.unknown
+    if m.sky is not None:
+        imgs["sky"] = m.sky
     prior, ans = loc.localize_view(imgs)
     pose, score = ans.pose, ans.score
     crs = parse_crs(loc.bundle.meta.get("crs_wkt") or loc.bundle.meta.get("crs"))
     lon, lat = to_wgs84(crs).transform(float(pose[0]), float(pose[1]))
     yaw = float(pose[2]) % 360.0
-    return {"x": float(pose[0]), "y": float(pose[1]), "lat": float(lat), "lon": float(lon),
-            "heading_deg": (90.0 - yaw) % 360.0, "yaw_deg": yaw, "pitch_deg": float(pose[3]),
-            "score": None if not np.isfinite(score) else float(score),
-            "prior": {"x": float(prior[0]), "y": float(prior[1]), "yaw_deg": float(prior[2]),
-                      "pitch_deg": float(prior[3])}}
+    out: dict[str, Any] = {
+        "x": float(pose[0]), "y": float(pose[1]), "lat": float(lat), "lon": float(lon),
+        "heading_deg": (90.0 - yaw) % 360.0, "yaw_deg": yaw, "pitch_deg": float(pose[3]),
+        "score": None if not np.isfinite(score) else float(score),
+        "prior": {"x": float(prior[0]), "y": float(prior[1]), "yaw_deg": float(prior[2]),
+                  "pitch_deg": float(prior[3])}}
+    cfg = loc.config
+    if cfg.height:
+        out["pred_z"] = float(pose[4])
+    if cfg.roll:
+        out["pred_roll_deg"] = float(pose[5])
+    if cfg.fov_range is not None:
+        out["pred_fov_deg"] = query.fit.source_fov(float(pose[6]))  # of the image as given
+        out["pred_fov_fitted_deg"] = float(pose[6])
+    out["image"] = query_info(query, base.fov_deg)
+    out["score_mode"] = loc.search.score_mode(m.sky) if loc.refine == "local" else None
+    return out

@@ -29,7 +29,7 @@ from learn.labels import LabelCodec
 from learn.retrieval import Describer, normalize, search
 from learn.runs import read_config
 from learn.runtime import resolve_device
-from locate.search import REFINE, Answer, Refiner, SearchConfig, yaw_diff
+from locate.search import REFINE, Answer, Refiner, SearchConfig, full_poses, yaw_diff
 from render.camera import Camera
 from render.store import dataset_camera, open_dataset
 
@@ -116,9 +116,11 @@ class Localizer:
         other.search = self.search.with_config(config)
         return other
 
-    def localize(self, edges: np.ndarray, faces: np.ndarray, seeds: np.ndarray) -> Answer:
-        """The search from ``seeds`` (m, 4 or 5) for one query's edges and faces (h, w)."""
-        return self.search.localize(edges, faces, seeds)
+    def localize(self, edges: np.ndarray, faces: np.ndarray, seeds: np.ndarray, *, unknown: np.ndarray | None = None,
+                 sky: np.ndarray | None = None) -> Answer:
+        """The search from ``seeds`` (m, 4 to 7) for one query's edges and faces (h, w), its unknown pixels and
+        sky where known (:meth:`locate.search.Refiner.localize`)."""
+        return self.search.localize(edges, faces, seeds, unknown=unknown, sky=sky)
 
     # -- the network and retrieval -------------------------------------------------------------------------
     def predict(self, images: np.ndarray) -> np.ndarray:
@@ -178,11 +180,14 @@ class Localizer:
 
     def localize_view(self, images: Mapping[str, np.ndarray]) -> tuple[np.ndarray, Answer]:
         """One query from its images (``images``: channel name -> (h, w) array: the run's channels, and
-        edges and faces to refine): the network's answer (x, y, yaw, pitch) and the final :class:`Answer`
-        (the network's answer at the grid's camera height without refinement)."""
+        edges and faces to refine; optionally ``unknown`` and ``sky``): the network's answer (x, y, yaw,
+        pitch) and the final :class:`Answer` (the network's answer at the grid's camera height without
+        refinement)."""
         x = self.network_input(images)
         prior = self.predict(x)
         if self.refine != "local":
-            return prior[0], Answer(np.append(prior[0], self.camera_height), float("nan"), 0, 0.0, prior)
+            return prior[0], Answer(full_poses(prior[0], self.camera_height, self.camera.fov_deg)[0], float("nan"),
+                                    0, 0.0, prior)
         seeds = np.concatenate([prior, self.retrieve(x, self.config.seeds)[0]])
-        return prior[0], self.localize(images["edges"], images["faces"], seeds)
+        return prior[0], self.localize(images["edges"], images["faces"], seeds, unknown=images.get("unknown"),
+                                       sky=images.get("sky"))

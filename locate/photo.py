@@ -145,8 +145,9 @@ def build_query(*, camera_size: tuple[int, int], run_fov: float, edges: Path | N
                         first[0], first[1], *cam.size)
             pics = {k: _stretch(v, aspect, "roles" if k == "labels" else k) for k, v in pics.items()}
             sizes = {k: (v.shape[1], v.shape[0]) for k, v in pics.items()}
-    source = next(iter(sizes.values()))
-    the_fit = plan_fit(source, camera_size, fit)
+    fits = {k: plan_fit(v, camera_size, fit) for k, v in sizes.items()}  # one aspect: one field of view
+    source = max(sizes.values())
+    the_fit = fits[next(k for k, v in sizes.items() if v == source)]
     extra = None
     if lines:
         from render.lines import building_lines
@@ -158,9 +159,9 @@ def build_query(*, camera_size: tuple[int, int], run_fov: float, edges: Path | N
         e = f = None
         pad = None
         if "edges" in pics:
-            e, pad = fit_mask(pics["edges"], the_fit, "edges")
+            e, pad = fit_mask(pics["edges"], fits["edges"], "edges")
         if "faces" in pics:
-            f, pad = fit_mask(pics["faces"], the_fit, "faces")
+            f, pad = fit_mask(pics["faces"], fits["faces"], "faces")
         shape = (camera_size[1], camera_size[0])
         e = np.zeros(shape, bool) if e is None else e
         f = np.zeros(shape, bool) if f is None else f

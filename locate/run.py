@@ -25,11 +25,16 @@ from learn.data import LeanViews, check_channels, reduction_factor, store_size
 from learn.runtime import auto_threads, set_threads
 from locate.localizer import Localizer, check_same_aoi
 from locate.measures import locate_metrics, paper_metrics
-from locate.search import Answer, SearchConfig
-from render.store import LeanDataset, dataset_camera, open_dataset
+from locate.search import POSE_COLUMNS, Answer, SearchConfig, full_poses
+from render.label_sets import ROLES, LabelSet, roles_of
+from render.query_images import masks_from_roles, plan_fit
+from render.store import DEPTH_MAX, LeanDataset, dataset_camera, open_dataset
 
 PRED_COLUMNS = ("view", "x", "y", "yaw_deg", "pitch_deg", "prior_x", "prior_y", "prior_yaw_deg",
                 "prior_pitch_deg", "pred_x", "pred_y", "pred_yaw_deg", "pred_pitch_deg", "score", "ms")
+SEARCHED_COLUMNS = {"z": "pred_z", "roll_deg": "pred_roll_deg", "fov_deg": "pred_fov_deg"}
+"""Answer columns added where the search estimated them (``--height``, ``--roll``, ``--fov-range``), each after
+the truth's column where the query table has one (``z``, ``roll_deg``, ``fov_deg``)."""
 
 
 def select_queries(ds: LeanDataset, split: str | None, limit: int | None) -> tuple[pd.DataFrame, str | None]:
@@ -102,8 +107,19 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
     prior = loc.predict(images)
     retrieved = loc.retrieve(images, loc.config.seeds) if loc.refine == "local" else np.zeros((len(views), 0, 4))
     shared_s = time.perf_counter() - t1
-    edges = ds.read("edges", views) if loc.refine == "local" else None
-    faces = ds.read("faces", views) if loc.refine == "local" else None
+    edges = faces = unknown = sky = None
+    kind = "labels" if ds.has("labels") else "lean"
+    if kind == "labels":  # a label map is the query, as for a photo: its masks, not the stored lean images
+        edges, faces, sky, unknown = label_queries(ds, views)
+        x = np.concatenate([loc.network_input({"edges": edges[i], "faces": faces[i]}) for i in range(len(views))])
+        prior = loc.predict(x)
+        retrieved = loc.retrieve(x, loc.config.seeds) if loc.refine == "local" else retrieved
+    elif loc.refine == "local":
+        edges, faces = ds.read("edges", views), ds.read("faces", views)
+        if ds.has("unknown"):
+            unknown = ds.read("unknown", views)
+        if loc.config.score == "silhouette":
+            sky = depth_sky(ds, views, faces)
     answers: list[Answer] = []
     cpu0 = time.process_time()
     bar = None
@@ -112,9 +128,11 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
     for i in range(len(views)):
         seeds_i = np.concatenate([prior[i:i + 1], retrieved[i]], axis=0)
         if loc.refine == "local":
-            answers.append(loc.localize(edges[i], faces[i], seeds_i))
+            answers.append(loc.localize(edges[i], faces[i], seeds_i, unknown=None if unknown is None else unknown[i],
+                                        sky=None if sky is None else sky[i]))
         else:
-            answers.append(Answer(np.append(prior[i], loc.camera_height), float("nan"), 0, 0.0, seeds_i))
+            answers.append(Answer(full_poses(prior[i], loc.camera_height, loc.camera.fov_deg)[0], float("nan"), 0,
+                                  0.0, seeds_i))
         if bar is not None:
             bar.update()
     if bar is not None:
@@ -132,12 +150,19 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
     rows.update({f"prior_{k}": v for k, v in prior_d.items()})
     rows.update({f"pred_{k}": v for k, v in pred.items()})
     rows.update(score=np.array([a.score for a in answers], np.float64), ms=ms)
+    searched = searched_columns(loc.config)
+    truth_extra = extra_truth(queries, camera, searched)
+    for col in searched:
+        if col in truth_extra:
+            rows[col] = truth_extra[col]
+        rows[SEARCHED_COLUMNS[col]] = pred_pose[:, POSE_COLUMNS.index(col)]
     predictions = pd.DataFrame(rows)
     prior_ms = np.full(len(views), 1e3 * shared_s / len(views))
     metrics: dict[str, Any]
     if has_truth:
         true = {c: queries[c].to_numpy(np.float64) for c in ("x", "y", "yaw_deg", "pitch_deg")}
         metrics = locate_metrics(true, pred, ms)
+        metrics.update(camera_errors(truth_extra, {c: pred_pose[:, POSE_COLUMNS.index(c)] for c in searched}))
         metrics["prior"] = locate_metrics(true, prior_d, prior_ms)
         if grid_split is not None:
             metrics.update(paper_metrics(ds.meta["aoi"], ds.poses, queries, grid_split, pred))
@@ -152,11 +177,68 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
         "load_average": round(os.getloadavg()[0], 2),
         "read_s": round(read_s, 3), "network_and_retrieval_s": round(shared_s, 3), "database_s": round(db_s, 3),
         "camera": [camera.width, camera.height, camera.fov_deg], "search": loc.config.as_dict(),
+        "query_kind": kind, "score_mode": loc.config.score or ("silhouette" if kind == "labels" else "lean"),
+        "searched": list(searched),
         "corruption": ds.meta.get("corruption"),
     })
     if out_dir is not None:
         write_outputs(out_dir, predictions, metrics)
     return {"metrics": metrics, "predictions": predictions, "answers": answers}
+
+
+def searched_columns(config: SearchConfig) -> tuple[str, ...]:
+    """The camera columns a search estimates (``z``, ``roll_deg``, ``fov_deg``)."""
+    on = {"z": config.height, "roll_deg": config.roll, "fov_deg": config.fov_range is not None}
+    return tuple(c for c, v in on.items() if v)
+
+
+def extra_truth(queries: pd.DataFrame, camera: Any, searched: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The true height, roll and field of view of the queries, where known (a pose table's columns; roll 0
+    and the dataset camera's field of view where the table has none)."""
+    out: dict[str, np.ndarray] = {}
+    n = len(queries)
+    for col in searched:
+        if col in queries.columns:
+            out[col] = queries[col].to_numpy(np.float64)
+        elif col == "roll_deg":
+            out[col] = np.zeros(n)
+        elif col == "fov_deg":
+            out[col] = np.full(n, float(camera.fov_deg))
+    return out
+
+
+def camera_errors(true: dict[str, np.ndarray], pred: dict[str, np.ndarray]) -> dict[str, float]:
+    """Median absolute errors of the searched camera columns: ``z_err_median_m``, ``roll_err_median_deg``,
+    ``fov_err_median_deg``."""
+    names = {"z": "z_err_median_m", "roll_deg": "roll_err_median_deg", "fov_deg": "fov_err_median_deg"}
+    return {names[c]: float(np.median(np.abs(pred[c] - true[c]))) for c in pred if c in true and len(true[c])}
+
+
+def label_queries(ds: LeanDataset, views: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Edges, faces, sky and unknown (n, h, w) uint8 of a dataset's label maps (``labels`` in the label set its
+    render.json names), as a photo's label map gives them (:func:`render.query_images.masks_from_roles`)."""
+    table = (ds.meta.get("labels") or {}).get("roles")
+    if not isinstance(table, dict):
+        raise CityGeoError(f"{ds.root}: the store has label maps but render.json names no label set (labels.roles)")
+    ls = LabelSet(str(ds.meta["labels"].get("label_set", "dataset")),
+                  {int(i): ROLES.index(r) for r in ROLES for i in table.get(r, [])})
+    labels = ds.read("labels", views)
+    out = [np.zeros(labels.shape, np.uint8) for _ in range(4)]
+    h, w = labels.shape[1:]
+    fit = plan_fit((w, h), (w, h))
+    for i in range(len(views)):
+        m = masks_from_roles(roles_of(labels[i], ls, f"{ds.root} view {views[i]}"), fit)
+        out[0][i], out[1][i], out[2][i] = m.edges, m.faces, m.sky
+        if m.unknown is not None:
+            out[3][i] = m.unknown
+    return tuple(out)
+
+
+def depth_sky(ds: LeanDataset, views: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Sky (n, h, w) uint8 of rendered views: depth at the far value and not a face."""
+    if not ds.has("depth"):
+        raise CityGeoError(f"{ds.root}: --score silhouette needs the sky: a dataset with depth images or label maps")
+    return ((ds.read("depth", views) >= DEPTH_MAX) & (faces == 0)).astype(np.uint8)
 
 
 def _check_out(out: Path) -> None:

@@ -44,7 +44,16 @@ from citygeo.bundle import Bundle
 from citygeo.errors import CityGeoError
 from citygeo.queries import ground_height
 from render.camera import Camera
-from render.compare import HypothesisScorer, PreparedQuery, camera_inputs, downsample_query
+from render.compare import HypothesisScorer, PreparedQuery
+
+try:  # the scorer with roll, fields of view and unknown pixels (branch scorer); until it is merged: lean only
+    from render.camera import CameraPoses  # noqa: I001
+    from render.score import downsample_mask, downsample_query
+except ImportError:  # pragma: no cover - removed with the merge
+    from render.compare import camera_inputs, downsample_query
+
+    CameraPoses = None
+    downsample_mask = None
 from render.scene import CityScene
 from render.variant import setup_variant
 
@@ -84,6 +93,15 @@ class SearchConfig:
     height: bool = False
     step_z: float = 0.2
     height_range: tuple[float, float] = (-0.8, 0.8)  # around the grid's camera height
+    score: str | None = None  # lean or silhouette; None: by the query (silhouette for a label map)
+    roll: bool = False  # search the camera's roll too, within ±roll_limit
+    roll_limit: float = 10.0
+    step_roll: float = 1.5
+    coarse_roll: tuple[float, ...] = (0.0,)
+    fov_range: tuple[float, float] | None = None  # search the horizontal field of view within it (degrees)
+    step_fov: float = 2.0
+    coarse_fov: int = 3  # fields of view across the range in the coarse stage
+    cma_sigma_extra: tuple[float, float, float] = (0.2, 1.5, 2.0)  # z (m), roll, fov (degrees)
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -109,11 +127,25 @@ def search_preset(name: str, **overrides: Any) -> SearchConfig:
 class Answer:
     """One query's answer."""
 
-    pose: np.ndarray  # x, y, yaw, pitch, z (height above ground)
+    pose: np.ndarray  # POSE_COLUMNS: x, y, yaw, pitch, z (height above ground), roll, fov (degrees)
     score: float
     hypotheses: int
     seconds: float
-    seeds: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))
+    seeds: np.ndarray = field(default_factory=lambda: np.zeros((0, len(POSE_COLUMNS))))
+
+
+POSE_COLUMNS = ("x", "y", "yaw_deg", "pitch_deg", "z", "roll_deg", "fov_deg")
+"""The columns of a hypothesis in the search (the order of :data:`render.camera.POSE_ARRAY_COLUMNS`)."""
+SCORES = ("lean", "silhouette")
+
+
+def full_poses(poses: np.ndarray, z: float, fov: float) -> np.ndarray:
+    """Poses (n, 4 to 7) completed to :data:`POSE_COLUMNS`: height ``z``, roll 0, field of view ``fov``."""
+    p = np.atleast_2d(np.asarray(poses, np.float64))
+    out = np.empty((len(p), len(POSE_COLUMNS)))
+    out[:, 4:] = (z, 0.0, fov)
+    out[:, :p.shape[1]] = p
+    return out
 
 
 class Scorers:
@@ -183,32 +215,67 @@ class Refiner:
         return ground_height(self.bundle, x, y)
 
     def score(self, factor: int, query: PreparedQuery, hyp: np.ndarray) -> np.ndarray:
-        """Scores of the hypotheses ``hyp`` (n, 5) against a query prepared by ``scorer(factor)``."""
-        o, r = camera_inputs(hyp, self.bundle.origin, self.ground(hyp[:, 0], hyp[:, 1]))
-        return self.scorer(factor).score(query, o, r).score
+        """Scores of the hypotheses ``hyp`` (n, 7: :data:`POSE_COLUMNS`) against a query prepared by
+        ``scorer(factor)``; the roll and field of view columns go to the tracer only where searched."""
+        c = self.config
+        k = 7 if c.fov_range is not None else 6 if c.roll else 5
+        if CameraPoses is None:
+            if k > 5:
+                raise CityGeoError("--roll and --fov-range need the scorer with per-view roll and field of view")
+            o, r = camera_inputs(hyp[:, :5], self.bundle.origin, self.ground(hyp[:, 0], hyp[:, 1]))
+            return self.scorer(factor).score(query, o, r).score
+        views = CameraPoses.from_array(hyp[:, :k], self.bundle.origin, self.ground(hyp[:, 0], hyp[:, 1]))
+        return self.scorer(factor).score(query, views).score
 
-    def localize(self, edges: np.ndarray, faces: np.ndarray, seeds: np.ndarray) -> Answer:
-        """Refine ``seeds`` (m, 4 or 5) against one query's edges and faces (h, w); see the module doc."""
+    def score_mode(self, sky: np.ndarray | None) -> str:
+        """The score of a query: the configured one, else silhouette where the query knows its sky (a label
+        map), lean otherwise."""
+        mode = self.config.score or ("silhouette" if sky is not None else "lean")
+        if mode not in SCORES:
+            raise CityGeoError(f"--score {mode!r}: use {' or '.join(SCORES)}")
+        if mode == "silhouette" and sky is None:
+            raise CityGeoError("--score silhouette needs to know the sky: a label map (--labels), or a query "
+                               "dataset with depth images")
+        return mode
+
+    def prepare(self, factor: int, edges: np.ndarray, faces: np.ndarray, unknown: np.ndarray | None,
+                sky: np.ndarray | None, mode: str, exact: bool = False) -> PreparedQuery:
+        """A query for ``scorer(factor)`` (downsampled where ``factor`` > 1)."""
+        if downsample_mask is None:
+            if unknown is not None or sky is not None or mode != "lean":
+                raise CityGeoError("unknown pixels and the silhouette score need the scorer with masks")
+            if factor > 1:
+                edges, faces = downsample_query(edges, faces, factor)
+            return self.scorer(factor).prepare(edges, faces, exact)
+        if factor > 1:
+            e, f = downsample_query(edges, faces, factor)
+            unknown = None if unknown is None else downsample_mask(unknown, factor)
+            sky = None if sky is None else downsample_mask(sky, factor)
+            edges, faces = e, f
+        return self.scorer(factor).prepare(edges, faces, exact, unknown=unknown, sky=sky, mode=mode)
+
+    def localize(self, edges: np.ndarray, faces: np.ndarray, seeds: np.ndarray, *, unknown: np.ndarray | None = None,
+                 sky: np.ndarray | None = None) -> Answer:
+        """Refine ``seeds`` (m, 4 to 7 columns of :data:`POSE_COLUMNS`) against one query's edges and faces
+        (h, w), with its unknown pixels (left out of the score) and sky where known; see the module doc."""
         t0 = time.perf_counter()
         c = self.config
-        seeds = np.asarray(seeds, np.float64)
+        seeds = full_poses(np.asarray(seeds, np.float64), self.camera_height, self.camera.fov_deg)
         seeds = seeds[np.isfinite(seeds).all(axis=1)]
-        if seeds.shape[1] == 4:
-            seeds = np.concatenate([seeds, np.full((len(seeds), 1), self.camera_height)], axis=1)
         if self.refine == "none" or len(seeds) == 0:
-            return Answer(seeds[0] if len(seeds) else np.full(5, np.nan), float("nan"), 0,
+            return Answer(seeds[0] if len(seeds) else np.full(len(POSE_COLUMNS), np.nan), float("nan"), 0,
                           time.perf_counter() - t0, seeds)
+        mode = self.score_mode(sky)
         fc = c.coarse_factor
         full = self.scorer(1)
         coarse = self.scorer(fc)
         fc = full.camera.width // coarse.camera.width
-        qf = full.prepare(edges, faces)
-        qc = coarse.prepare(*downsample_query(edges, faces, fc)) if fc > 1 else qf
+        qf = self.prepare(1, edges, faces, unknown, sky, mode)
+        qc = self.prepare(fc, edges, faces, unknown, sky, mode) if fc > 1 else qf
         n_hyp = 0
 
         # coarse grid around every seed
-        off = _offsets(c)
-        hyp = (seeds[:, None, :] + off[None]).reshape(-1, 5)
+        hyp = _coarse(seeds, c)
         hyp = self._clip(hyp)
         s = self.score(fc, qc, hyp)
         n_hyp += len(hyp)
@@ -216,13 +283,14 @@ class Refiner:
 
         # pattern search: at the coarse size, then at the query's size
         rng = np.random.default_rng(0)
-        steps = np.tile([c.step_xy, c.step_yaw, c.step_pitch, c.step_z], (len(cand), 1))
+        step0 = np.array([c.step_xy, c.step_yaw, c.step_pitch, c.step_z, c.step_roll, c.step_fov])
+        steps = np.tile(step0, (len(cand), 1))
         if fc > 1:
             cand, cs, steps, n = self._climb(fc, qc, cand, cs, steps, c.rounds_coarse, rng)
             n_hyp += n
             cs = self.score(1, qf, cand)  # the candidates at the full size
             n_hyp += len(cand)
-            steps = np.maximum(steps, [c.step_xy / 2, c.step_yaw / 2, c.step_pitch / 2, c.step_z / 2])
+            steps = np.maximum(steps, step0 / 2)
         else:
             cs = self.score(1, qf, cand) if fc > 1 else cs
         rounds = c.rounds if fc > 1 else c.rounds_coarse + c.rounds
@@ -233,14 +301,14 @@ class Refiner:
         cand, cs, steps, n = self._climb(1, qf, cand[k:k + 1], cs[k:k + 1], steps[k:k + 1], rounds - first, rng)
         n_hyp += n
         if c.cma_generations:
-            sigma = np.array([c.cma_sigma[0], c.cma_sigma[0], c.cma_sigma[1], c.cma_sigma[2], c.step_z])
+            sigma = np.array([c.cma_sigma[0], c.cma_sigma[0], c.cma_sigma[1], c.cma_sigma[2], *c.cma_sigma_extra])
             pose, sc, n = self._cma(1, qf, cand[0], float(cs[0]), sigma, c.cma_generations, rng)
             cand, cs = pose[None], np.array([sc])
             n_hyp += n
         if c.polish_rounds:  # the sharper score: edges on the same pixel
-            qx = self.scorer(1).prepare(edges, faces, exact=True)
+            qx = self.prepare(1, edges, faces, unknown, sky, mode, exact=True)
             px = self.score(1, qx, cand.copy())
-            steps = np.maximum(steps, [c.step_xy / 4, c.step_yaw / 4, c.step_pitch / 4, c.step_z / 4])
+            steps = np.maximum(steps, step0 / 4)
             cand, px, steps, n = self._climb(1, qx, cand, px, steps, c.polish_rounds, rng)
             n_hyp += n + 1
             cs = self.score(1, qf, cand.copy())
@@ -254,36 +322,40 @@ class Refiner:
         """``rounds`` of pattern search from every candidate (see the module doc); returns the candidates,
         their scores and steps, and the number of hypotheses scored."""
         c = self.config
-        moves = _moves(c.height)
+        free = _free(c)
+        moves = _moves(c)
         last = np.zeros_like(cand)  # the last successful displacement of each candidate
-        cap = np.array([c.step_xy, c.step_yaw, c.step_pitch, c.step_z]) * 2
+        cap = np.array([c.step_xy, c.step_yaw, c.step_pitch, c.step_z, c.step_roll, c.step_fov]) * 2
         n_hyp = 0
+        dim = cand.shape[1]
         for _ in range(rounds):
             act = np.flatnonzero(steps[:, 0] >= c.min_step_xy)
             if len(act) == 0:
                 break
-            rand = rng.normal(size=(c.random_moves, 5))
-            rand[:, 4] = rand[:, 4] if c.height else 0.0
+            rand = rng.normal(size=(c.random_moves, dim)) * free
             rand *= rng.uniform(0.5, c.random_reach, (c.random_moves, 1)) / np.abs(rand).max(axis=1, keepdims=True)
             m = np.concatenate([moves, rand])
-            scale = np.stack([steps[act, 0], steps[act, 0], steps[act, 1], steps[act, 2], steps[act, 3]], 1)
+            scale = np.concatenate([steps[act, :1], steps[act]], axis=1)  # x and y share the xy step
             nb = cand[act, None, :] + m[None] * scale[:, None, :]
             here, mom = cand[act, None, :], last[act, None, :]
             nb = np.concatenate([nb, here + mom, here + 2 * mom], axis=1)  # the pattern (momentum) moves
             k = nb.shape[1]
-            nb = self._clip(nb.reshape(-1, 5))
+            nb = self._clip(nb.reshape(-1, dim))
             ns = self.score(factor, query, nb).reshape(len(act), k)
             n_hyp += len(nb)
-            nb = nb.reshape(len(act), k, 5)
+            nb = nb.reshape(len(act), k, dim)
             if c.line_steps:  # a line search along the gradient of a linear fit to the neighbours' scores
-                g = np.linalg.lstsq(m[:, :4], (ns[:, :len(m)] - cs[act, None]).T, rcond=None)[0].T  # (a, 4)
+                fd = np.flatnonzero(free)
+                g = np.linalg.lstsq(m[:, fd], (ns[:, :len(m)] - cs[act, None]).T, rcond=None)[0].T  # (a, |fd|)
                 g /= np.maximum(np.abs(g).max(axis=1, keepdims=True), 1e-12)
                 t = np.asarray(c.line_steps, float)
-                d = np.concatenate([g, np.zeros((len(act), 1))], axis=1) * scale
-                line = self._clip((cand[act, None, :] + t[None, :, None] * d[:, None, :]).reshape(-1, 5))
+                d = np.zeros((len(act), dim))
+                d[:, fd] = g
+                d *= scale
+                line = self._clip((cand[act, None, :] + t[None, :, None] * d[:, None, :]).reshape(-1, dim))
                 ls = self.score(factor, query, line).reshape(len(act), len(t))
                 n_hyp += len(line)
-                nb = np.concatenate([nb, line.reshape(len(act), len(t), 5)], axis=1)
+                nb = np.concatenate([nb, line.reshape(len(act), len(t), dim)], axis=1)
                 ns = np.concatenate([ns, ls], axis=1)
             j = np.argmax(ns, axis=1)
             top = ns[np.arange(len(act)), j]
@@ -302,12 +374,13 @@ class Refiner:
         mean and covariance follow the best ``cma_lambda // 4`` (rank-mu update around the old mean), so
         it learns the ridges where a sideways step and a turn change the view alike; the best pose seen."""
         c = self.config
-        d = 5 if c.height else 4
+        dims = np.flatnonzero(_free(c))
+        d = len(dims)
         lam, mu = c.cma_lambda, max(2, c.cma_lambda // 4)
         w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
         w /= w.sum()
-        mean = start[:d].copy()
-        cov = np.diag(np.asarray(sigma[:d], float) ** 2)
+        mean = start[dims].copy()
+        cov = np.diag(np.asarray(sigma[dims], float) ** 2)
         best, best_s = start.copy(), float(score)
         n = 0
         for _ in range(gens):
@@ -317,23 +390,27 @@ class Refiner:
                 root = np.diag(np.sqrt(np.maximum(np.diag(cov), 1e-9)))
             x = mean + rng.standard_normal((lam, d)) @ root.T
             hyp = np.tile(start, (lam, 1))
-            hyp[:, :d] = x
+            hyp[:, dims] = x
             hyp = self._clip(hyp)
             sc = self.score(factor, query, hyp)
             n += lam
             order = np.argsort(-sc)
             if sc[order[0]] > best_s:
                 best, best_s = hyp[order[0]].copy(), float(sc[order[0]])
-            elite = hyp[order[:mu], :d]
+            elite = hyp[order[:mu]][:, dims]
             dev = elite - mean
             cov = (1 - c.cma_rate) * cov + c.cma_rate * (w[:, None] * dev).T @ dev
             mean = w @ elite
         return best, best_s, n
 
     def _clip(self, hyp: np.ndarray) -> np.ndarray:
+        c = self.config
         hyp[:, 3] = np.clip(hyp[:, 3], *self.pitch_range)
-        lo, hi = self.config.height_range
+        lo, hi = c.height_range
         hyp[:, 4] = np.clip(hyp[:, 4], self.camera_height + lo, self.camera_height + hi)
+        hyp[:, 5] = np.clip(hyp[:, 5], -c.roll_limit, c.roll_limit) if c.roll else 0.0
+        if c.fov_range is not None:
+            hyp[:, 6] = np.clip(hyp[:, 6], *c.fov_range)
         return hyp
 
 
@@ -343,23 +420,39 @@ def yaw_diff(a: float, b: float) -> float:
     return min(d, 360.0 - d)
 
 
-def _offsets(c: SearchConfig) -> np.ndarray:
-    """The coarse stage's offsets (n, 5) around a seed."""
+def _free(c: SearchConfig) -> np.ndarray:
+    """(7,) 1 on the searched columns of :data:`POSE_COLUMNS`, else 0."""
+    return np.array([1, 1, 1, 1, c.height, c.roll, c.fov_range is not None], np.float64)
+
+
+def _coarse(seeds: np.ndarray, c: SearchConfig) -> np.ndarray:
+    """The coarse stage's hypotheses (n, 7) around the seeds: offsets of x, y, yaw and pitch (and roll
+    values), and ``coarse_fov`` fields of view across a searched range."""
     xy = np.arange(-c.coarse_xy, c.coarse_xy + 1e-9, c.coarse_xy_step)
     yaw = np.arange(-c.coarse_yaw, c.coarse_yaw + 1e-9, c.coarse_yaw_step)
-    g = np.meshgrid(xy, xy, yaw, np.asarray(c.coarse_pitch, float), [0.0], indexing="ij")
-    return np.stack([a.ravel() for a in g], axis=1)
+    roll = np.asarray(c.coarse_roll if c.roll else (0.0,), float)
+    g = np.meshgrid(xy, xy, yaw, np.asarray(c.coarse_pitch, float), [0.0], roll, [0.0], indexing="ij")
+    off = np.stack([a.ravel() for a in g], axis=1)
+    hyp = (seeds[:, None, :] + off[None]).reshape(-1, len(POSE_COLUMNS))
+    if c.fov_range is None:
+        return hyp
+    lo, hi = c.fov_range
+    fovs = np.linspace(lo, hi, max(1, c.coarse_fov) + 2)[1:-1] if c.coarse_fov > 1 else np.array([(lo + hi) / 2])
+    hyp = np.repeat(hyp, len(fovs), axis=0)
+    hyp[:, 6] = np.tile(fovs, len(hyp) // len(fovs))
+    return hyp
 
 
-def _moves(height: bool) -> np.ndarray:
-    """Pattern-search moves (unit steps on x, y, yaw, pitch, z): ±1 on each of x, y, yaw, pitch; the four
-    xy diagonals; x and y each combined with ±yaw (a sideways step and a turn change a view alike); with
-    ``height`` ±1 on z too. 20 moves (22)."""
-    m = [np.eye(5)[i] * s for i in range(4) for s in (-1.0, 1.0)]
-    m += [np.array([sx, sy, 0, 0, 0.0]) for sx in (-1.0, 1.0) for sy in (-1.0, 1.0)]
-    m += [np.eye(5)[i] * s + np.eye(5)[2] * t for i in (0, 1) for s in (-1.0, 1.0) for t in (-1.0, 1.0)]
-    if height:
-        m += [np.eye(5)[4], -np.eye(5)[4]]
+def _moves(c: SearchConfig) -> np.ndarray:
+    """Pattern-search moves (unit steps on the columns of :data:`POSE_COLUMNS`): ±1 on each of x, y, yaw,
+    pitch; the four xy diagonals; x and y each combined with ±yaw (a sideways step and a turn change a view
+    alike); ±1 on each other searched column (z, roll, fov). 20 moves and 2 per searched extra."""
+    e = np.eye(len(POSE_COLUMNS))
+    m = [e[i] * s for i in range(4) for s in (-1.0, 1.0)]
+    m += [e[0] * sx + e[1] * sy for sx in (-1.0, 1.0) for sy in (-1.0, 1.0)]
+    m += [e[i] * s + e[2] * t for i in (0, 1) for s in (-1.0, 1.0) for t in (-1.0, 1.0)]
+    for i in np.flatnonzero(_free(c)[4:]) + 4:
+        m += [e[i], -e[i]]
     return np.stack(m)
 
 

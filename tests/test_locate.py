@@ -150,14 +150,23 @@ def test_locate_one_query_from_files(trained, tmp_path, capsys):
     assert {"x", "y", "lat", "lon", "heading_deg", "yaw_deg", "pitch_deg", "score"} <= set(ans)
     assert 52.4 < ans["lat"] < 52.6 and 13.3 < ans["lon"] < 13.5
     assert ans["heading_deg"] == pytest.approx((90 - ans["yaw_deg"]) % 360)
-    # wrong size, wrong kind, a channel the run was not trained on
-    Image.fromarray(np.zeros((10, 10), np.uint8)).save(tmp_path / "small.png")
-    Image.fromarray(np.zeros((SIZE[1], SIZE[0], 3), np.uint8)).save(tmp_path / "rgb.png")
+    assert ans["image"]["fit"] == "none" and ans["image"]["fov_deg"] == pytest.approx(60.0)
+    # any size and mode: an RGB mask at 4x the size is binarized and brought to the run's size
+    big = np.kron(ds.read("faces", [v])[0], np.ones((4, 4), np.uint8)) * 255
+    Image.fromarray(np.stack([big, big, big], -1)).save(tmp_path / "f_rgb.png")
+    capsys.readouterr()
+    assert cli(["locate", str(trained / "run"), "--edges", str(tmp_path / "e.png"), "--faces",
+                str(tmp_path / "f_rgb.png"), "--seeds", "2"]) == 0
+    ans2 = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert ans2["image"]["source_size"] == [SIZE[0] * 4, SIZE[1] * 4] and np.hypot(
+        ans2["x"] - ans["x"], ans2["y"] - ans["y"]) < 0.01  # the same masks once fitted: the same answer
+    # a channel the run was not trained on
     Image.fromarray(np.zeros((SIZE[1], SIZE[0]), np.uint16)).save(tmp_path / "d.png")
-    for extra, what in ((["--edges", str(tmp_path / "small.png"), "--faces", str(tmp_path / "f.png")], "expects"),
-                        (["--edges", str(tmp_path / "rgb.png"), "--faces", str(tmp_path / "f.png")], "channels"),
-                        (["--edges", str(tmp_path / "e.png"), "--faces", str(tmp_path / "f.png"), "--depth",
-                          str(tmp_path / "d.png")], "not on depth")):
+    for extra, what in ((["--edges", str(tmp_path / "e.png"), "--faces", str(tmp_path / "f.png"), "--depth",
+                          str(tmp_path / "d.png")], "not on depth"),
+                        (["--edges", str(tmp_path / "e.png"), "--faces", str(tmp_path / "f.png"), "--fov-range",
+                          "5:50"], "10 < A < B < 120"),
+                        (["--labels", str(tmp_path / "f.png"), "--label-set", "voc"], "unknown label set")):
         assert cli(["locate", str(trained / "run"), *extra]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("citygeo: error:") and what in err[0], err
