@@ -187,7 +187,7 @@ def lod_swap(osm_paths: list[str | Path], citygml_paths: list[str | Path], out_d
              pitch: tuple[float, ...] = (0.0, 6.0, 12.0), image_size: tuple[int, int] = (80, 60),
              fov_deg: float | None = None, crs: str = "EPSG:25833", margin: float = 300.0,
              common_buildings: bool = True, min_overlap: float = 0.2, preset: str = "demo",
-             progress: bool = False, figure_format: str = "png") -> dict[str, Any]:
+             progress: bool = False, figure_format: str = "png", localize: int = 0) -> dict[str, Any]:
     """Train on each city model, test on both (see the module doc); writes ``lod_swap.json`` / ``.md``.
 
     Returns ``{"table": {train_model: {test_model: {"A": metrics, "C": metrics}}}, "models": {...},
@@ -236,9 +236,15 @@ def lod_swap(osm_paths: list[str | Path], citygml_paths: list[str | Path], out_d
                 cell[task] = summarize(per_view(g, true, pred, matcher if ids is not None else None, ids))
             table[tm][em] = cell
     baseline = _constant_baseline(common, g, matcher)
+    cross = None
+    if localize:  # off-grid queries of one model located in the other model's run (pipeline.cross_model)
+        from pipeline.cross_model import cross_model
+
+        cross = cross_model({m: out / f"aoi_{m}" for m in MODELS}, {m: out / f"ds_{m}" for m in MODELS}, runs,
+                            out / "cross_model", n=int(localize))
     pairs = pair_sheet(datasets, common, out / f"lod_swap_views.{figure_format}")
     result = {
-        "table": table, "baseline": baseline, "views_png": str(pairs),
+        "table": table, "baseline": baseline, "views_png": str(pairs), "cross_model": cross,
         "models": {m: {"name": MODEL_NAMES[m], "aoi_dir": str(out / f"aoi_{m}"), "dataset": str(out / f"ds_{m}"),
                        "run_dir": str(runs[m]), "buildings": metas[m].get("lod_swap_buildings"),
                        "buildings_in_aoi": metas[m]["counts"].get("buildings_in_aoi"),
@@ -337,6 +343,10 @@ def lod_swap_markdown(result: dict[str, Any]) -> str:
             v = base.get(t, {}).get(k)
             vals.append("—" if v is None else f"{v:.3f}" if "err" not in k else f"{v:.1f}")
         lines.append("| constant prediction (mean pose) | either | " + " | ".join(vals) + " |")
+    if result.get("cross_model"):
+        from pipeline.cross_model import cross_model_markdown
+
+        lines += ["", cross_model_markdown(result["cross_model"], {m: MODEL_NAMES[m] for m in MODELS})]
     return "\n".join(lines) + "\n"
 
 

@@ -88,3 +88,28 @@ def test_transfer_curves_and_table(swap, tmp_path):
                    source_run=out / "run_osm")
     with pytest.raises(CityGeoError, match="not a training run"):
         E.transfer(None, out / "ds_lod2", tmp_path / "x", train_settings=settings, source_run=tmp_path)
+
+
+def test_cross_model_queries_of_one_model_in_a_run_of_the_other(swap, capsys):
+    """LoD2 queries located in the OSM (LoD1) run and back: the 2 x 2 table, and the same on the command line."""
+    from pipeline.cli import main as cli
+    from pipeline.cross_model import cross_model, cross_model_markdown
+
+    out, _, _, _ = swap
+    models = ("osm", "lod2")
+    doc = cross_model({m: out / f"aoi_{m}" for m in models}, {m: out / f"ds_{m}" for m in models},
+                      {m: out / f"run_{m}" for m in models}, out / "cross", n=16, seeds=1, search="fast")
+    assert set(doc["rows"]) == {"osm->osm", "osm->lod2", "lod2->osm", "lod2->lod2"}
+    located = [r for r in doc["rows"].values() if r["refined"]["n"]]  # a query set without valid views: n = 0
+    assert located and all(r["refined"]["n"] == r["network"]["n"] for r in doc["rows"].values())
+    for row in located:
+        assert 0.0 <= row["refined"]["within_5m"] <= 1.0 and row["refined"]["xy_err_median_m"] >= 0
+    qm = located[0]["queries"]
+    rm = "lod2" if qm == "osm" else "osm"
+    md = cross_model_markdown(doc, E.MODEL_NAMES)
+    assert md.count("| network + refine |") == 4 and "LoD1 (OSM, extruded)" in md
+    capsys.readouterr()
+    assert cli(["locate", str(out / f"run_{rm}"), str(out / "cross" / f"queries_{qm}"), "-o", str(out / "cli_cross"),
+                "--aoi", str(out / f"aoi_{rm}"), "--seeds", "1", "--search", "fast", "--quiet"]) == 0
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert line["n"] == doc["rows"][f"{qm}->{rm}"]["refined"]["n"]
