@@ -250,7 +250,7 @@ class Refiner:
         if factor > 1:
             e, f = downsample_query(edges, faces, factor)
             unknown = None if unknown is None else downsample_mask(unknown, factor)
-            sky = None if sky is None else downsample_mask(sky, factor)
+            sky = None if sky is None else downsample_mask(sky, factor) & (f == 0)  # a pixel is one or the other
             edges, faces = e, f
         return self.scorer(factor).prepare(edges, faces, exact, unknown=unknown, sky=sky, mode=mode)
 

@@ -183,6 +183,8 @@ def add_corrupt_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--label-set", default=None, metavar="SET",
                    help="also write a label map in this label set (cityscapes, cityscapes-train, ade20k, mapillary "
                         "or MAP.toml)")
+    p.add_argument("--label-pngs", type=arg_int(0), default=0, metavar="N",
+                   help="with --label-set: also save the first N valid views' label maps as DATASET2/labels/<i>.png")
     p.add_argument("--seed", type=arg_int(0), default=0, help="random seed (default 0)")
     add_quiet_argument(p)
 
@@ -192,7 +194,7 @@ def run_corrupt(args: argparse.Namespace) -> int:
                                      occluders=args.occluders, distortion=args.distortion, trees=args.trees,
                                      windows=args.windows, vertical_drop=args.vertical_drop)
     meta = corrupt.main(args.dataset, args.output, spec, args.seed, progress=show_progress(args),
-                        label_set_name=args.label_set)
+                        label_set_name=args.label_set, label_pngs=args.label_pngs)
     print(json.dumps({"dataset": str(args.output), "views": meta.get("views"), "corruption": meta["corruption"],
                       "labels": meta.get("labels", {}).get("label_set")}))
     return 0

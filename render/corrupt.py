@@ -242,10 +242,32 @@ def label_roles(faces: np.ndarray, depth: np.ndarray, unknown: np.ndarray, kinds
     return roles
 
 
+LABEL_PNGS = "labels"
+"""``citygeo corrupt --label-pngs N``: the first ``N`` valid views' label maps as ``DATASET2/labels/<i>.png``."""
+
+
+def _label_pngs(root: Path, poses: Any, k: int) -> list[dict[str, Any]]:
+    """The first ``k`` valid views' label maps as PNG files in ``root/labels`` (the view and pose of each)."""
+    import zarr
+    from PIL import Image
+
+    from render.store import IMAGES
+
+    arr = zarr.open_group(root / IMAGES, mode="r")["labels"]
+    ok = poses[poses["valid"].astype(bool) & (poses["view"] >= 0)].sort_values("view").head(k)
+    (root / LABEL_PNGS).mkdir()
+    out = []
+    for i, (_, row) in enumerate(ok.iterrows()):
+        Image.fromarray(np.asarray(arr[int(row["view"])])).save(root / LABEL_PNGS / f"{i}.png")
+        out.append({"file": f"{LABEL_PNGS}/{i}.png", "view": int(row["view"]),
+                    **{c: float(row[c]) for c in ("x", "y", "yaw_deg", "pitch_deg") if c in row}})
+    return out
+
+
 def main(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, progress: bool = False,
-         label_set_name: str | None = None) -> dict[str, Any]:
-    """Write the corrupted copy of ``dataset`` to ``out`` (with a label map in ``label_set_name``); returns its
-    render.json."""
+         label_set_name: str | None = None, label_pngs: int = 0) -> dict[str, Any]:
+    """Write the corrupted copy of ``dataset`` to ``out`` (with a label map in ``label_set_name``, and the first
+    ``label_pngs`` valid views' as PNG files); returns its render.json."""
     import pandas as pd
     import zarr
 
@@ -270,6 +292,8 @@ def main(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, 
     if out.exists() and not (out / RENDER_JSON).is_file() and (not out.is_dir() or any(out.iterdir())):
         raise CityGeoError(f"{out}: exists and is not a citygeo dataset; choose a new output folder")
     ls = label_set(label_set_name) if label_set_name is not None else None
+    if label_pngs and ls is None:
+        raise CityGeoError("--label-pngs writes label maps: give --label-set too")
     src = zarr.open_group(ds.root / IMAGES, mode="r")
     names = [c for c in CHANNELS if c in src]
     if "edges" not in names:
@@ -333,6 +357,8 @@ def main(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, 
         if ls is not None:
             meta["labels"] = {"label_set": ls.name, "source": ls.source,
                               "roles": {role: ls.ids(role) for role in ROLES}}
+            if label_pngs:
+                meta["labels"]["pngs"] = _label_pngs(tmp, poses, label_pngs)
         write_json(tmp / RENDER_JSON, meta)
     if progress:
         print(file=sys.stderr)
