@@ -5,7 +5,8 @@ it renders random off-grid query sets and locates them:
 
 * ``photo-like``: ``citygeo queries --recipe photo-like`` (roll ±5°, field of view 50-75°, height ±0.5 m),
   ``render --poses``, ``corrupt --recipe photo-like --label-set cityscapes``; located from the label maps
-  (silhouette score) with ``--fov-range 45:80 --roll --height``: within 5 m, median roll and fov errors;
+  (silhouette score) with ``--fov-range 45:80 --roll --height``, ``--search wide`` (a sweep of the AOI adds
+  seeds) and ``default``: within 5 m, median roll and fov errors;
 * ``clean lean``: the same positions at the run's camera, lean images, lean score;
 * ``label map 640x480``: each clean view's label map upscaled to 640x480 and given as ``--labels`` (the
   single-image path: fit, roles, silhouette score).
@@ -70,9 +71,11 @@ def main() -> None:
         if not (out / "photo_like" / "render.json").is_file():
             step(["corrupt", str(out / "photo_render"), "-o", str(out / "photo_like"), "--recipe", "photo-like",
                   "--label-set", "cityscapes", "--seed", str(args.seed), "--quiet"])
-        step(["locate", str(args.run), str(out / "photo_like"), "-o", str(out / "photo_like_located"),
-              "--fov-range", "45:80", "--roll", "--height", "--quiet"])
-        doc["sets"]["photo-like"] = measures(out / "photo_like_located")
+        for search in ("wide", "default"):
+            located = out / f"photo_like_located_{search}"
+            step(["locate", str(args.run), str(out / "photo_like"), "-o", str(located), "--fov-range", "45:80",
+                  "--roll", "--height", "--search", search, "--quiet"])
+            doc["sets"][f"photo-like (--search {search})"] = measures(located)
     if "clean" in sets or "labels640" in sets:
         q = out / "clean.parquet"
         if not q.is_file():

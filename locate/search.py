@@ -23,12 +23,31 @@ without a height starts at the grid's camera height. The schedule (:class:`Searc
    a turn change a view alike), where the axis-aligned search stalls: from poses perturbed by about 2 m,
    5° and 2°, the share refined to within 1 m went from 0.77 to 0.93 (30 clean demo queries).
 
-:data:`SEARCH_PRESETS` names the schedules: ``default`` (the one above) and ``fast`` (2 retrieval seeds,
-one coarse pitch, 2 candidates and fewer rounds and generations: about a third of the hypotheses).
+**Camera unknowns.** A hypothesis has the seven columns of :data:`POSE_COLUMNS`: x, y, yaw, pitch, the
+camera height z, roll and the horizontal field of view. Only the searched ones move: z with ``height``
+(within ``height_range`` of the grid's camera height), roll with ``roll`` (within ±``roll_limit``, 10°;
+the coarse stage tries ``coarse_roll``) and the field of view with ``fov_range`` (the coarse stage tries
+``coarse_fov`` values spread over the range; otherwise the query camera's). Each searched column gets its
+own pattern moves, step (``step_z``, ``step_roll``, ``step_fov``) and CMA deviation
+(``cma_sigma_extra``); the line search fits the gradient over the searched columns only. From a view
+rendered with roll 4° and a 68° field of view and a seed 1.4 m and 3° off, the answer's roll and field of
+view came within 0.3° and 1° (``tests/test_photo_search.py``).
 
-Every hypothesis is scored by :class:`render.compare.HypothesisScorer` (inside Dr.Jit; score =
-(edge F-score within 1 px + faces IoU) / 2), rendered with the query's camera (the intrinsics of a query
-are known; only its pose is sought). The answer is the best-scoring hypothesis seen.
+**Sweep** (``global_step`` > 0, the ``wide`` preset): where the network's answer is weak (a photo's label
+map: the network never saw a view without facet edges), positions every ``global_step`` m over the AOI's
+free space, yaw every ``global_yaw_step``° and three fields of view across a searched range are scored at
+``1 / global_factor`` of the query's size, and the ``global_keep`` best distinct hypotheses join the seeds.
+
+:data:`SEARCH_PRESETS` names the schedules: ``default`` (the one above), ``fast`` (2 retrieval seeds,
+one coarse pitch, 2 candidates and fewer rounds and generations: about a third of the hypotheses) and
+``wide`` (the default plus the sweep).
+
+Every hypothesis is scored by :class:`render.compare.HypothesisScorer` (inside Dr.Jit), rendered with the
+query's camera and the hypothesis' own roll and field of view, in one of two modes (``score``): ``lean``
+((edge F-score within 1 px + faces IoU) / 2) or ``silhouette`` (faces IoU and the building/sky and
+building/ground boundaries: what a label map gives); by default silhouette where the query knows its sky
+(a label map), lean otherwise. A query's unknown pixels (trees, cars, padding) are left out of every term.
+The answer is the best-scoring hypothesis seen.
 """
 
 from __future__ import annotations
@@ -102,6 +121,10 @@ class SearchConfig:
     step_fov: float = 2.0
     coarse_fov: int = 3  # fields of view across the range in the coarse stage
     cma_sigma_extra: tuple[float, float, float] = (0.2, 1.5, 2.0)  # z (m), roll, fov (degrees)
+    global_step: float = 0.0  # > 0: a sweep of the AOI's free space at this step (m) adds seeds (a weak prior)
+    global_yaw_step: float = 15.0
+    global_factor: int = 4  # the sweep's images at 1 / global_factor of the query's size
+    global_keep: int = 6  # the sweep's best distinct hypotheses join the seeds
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -111,6 +134,7 @@ SEARCH_PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "fast": {"seeds": 2, "coarse_pitch": (0.0,), "keep": 2, "rounds_coarse": 3, "rounds": 1, "prune_after": 1,
              "cma_generations": 8, "cma_lambda": 16},
+    "wide": {"global_step": 4.0, "keep": 4},
 }
 """Named search schedules, each as its overrides of :class:`SearchConfig` (``citygeo locate --search``)."""
 
@@ -274,6 +298,11 @@ class Refiner:
         qc = self.prepare(fc, edges, faces, unknown, sky, mode) if fc > 1 else qf
         n_hyp = 0
 
+        if c.global_step > 0:  # a sweep of the whole AOI: seeds where the prior is weak (a photo's label map)
+            sweep, n = self._sweep(edges, faces, unknown, sky, mode, seeds)
+            seeds = np.concatenate([seeds, sweep])
+            n_hyp += n
+
         # coarse grid around every seed
         hyp = _coarse(seeds, c)
         hyp = self._clip(hyp)
@@ -316,6 +345,37 @@ class Refiner:
         best_pose, best_score = cand[0].copy(), float(cs[0])
         best_pose[2] %= 360.0
         return Answer(best_pose, best_score, n_hyp, time.perf_counter() - t0, seeds)
+
+    def _sweep(self, edges: np.ndarray, faces: np.ndarray, unknown: np.ndarray | None, sky: np.ndarray | None,
+               mode: str, seeds: np.ndarray) -> tuple[np.ndarray, int]:
+        """The ``global_keep`` best distinct hypotheses of a sweep: positions every ``global_step`` m over the
+        AOI outside the footprints, yaw every ``global_yaw_step``°, the grid's middle pitch, the seeds' height,
+        and the ends and middle of a searched field-of-view range; scored at ``1 / global_factor`` size."""
+        from citygeo.queries import footprint_union, inside_footprints
+
+        c = self.config
+        (ox, oy), (w, h) = self.bundle.origin, self.bundle.size
+        xs = ox + np.arange(c.global_step / 2, w, c.global_step)
+        ys = oy + np.arange(c.global_step / 2, h, c.global_step)
+        gx, gy = (a.ravel() for a in np.meshgrid(xs, ys))
+        free = ~inside_footprints(footprint_union(self.bundle), gx, gy)
+        gx, gy = gx[free], gy[free]
+        yaws = np.arange(0.0, 360.0, c.global_yaw_step)
+        fovs = np.array([self.camera.fov_deg]) if c.fov_range is None else np.linspace(*c.fov_range, 3)
+        pitch = float(np.mean(self.pitch_range))
+        g = np.array(np.meshgrid(np.arange(len(gx)), yaws, fovs, indexing="ij")).reshape(3, -1)
+        hyp = np.zeros((g.shape[1], len(POSE_COLUMNS)))
+        idx = g[0].astype(int)
+        hyp[:, 0], hyp[:, 1], hyp[:, 2], hyp[:, 3] = gx[idx], gy[idx], g[1], pitch
+        hyp[:, 4], hyp[:, 6] = seeds[0, 4], g[2]
+        f = c.global_factor
+        full = self.scorer(1).camera
+        if full.width % f or full.height % f:
+            f = 1
+        q = self.prepare(f, edges, faces, unknown, sky, mode)
+        s = self.score(f, q, self._clip(hyp))
+        top, _ = _distinct_top(hyp, s, c.global_keep)
+        return top, len(hyp)
 
     def _climb(self, factor: int, query: PreparedQuery, cand: np.ndarray, cs: np.ndarray, steps: np.ndarray,
                rounds: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
