@@ -28,18 +28,20 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from citygeo.settings import DEFAULT_FOV_DEG  # noqa: E402 - after the path insert
+
 OUT = ROOT / "bench" / "out"
 
 
 def demo_aoi(path: Path) -> Path:
-    from citygeo.aoi import build_aoi
+    from citygeo.aoi import GridOptions, build_aoi
     from pipeline.demo import DEMO_PRESETS as PRESETS
     from pipeline.demo import SAMPLE
 
     if not (path / "aoi.json").is_file():
         pre = PRESETS["demo"]
-        build_aoi([SAMPLE], path, center_xy=pre["center_xy"], size=pre["size"], preset="paper", step=pre["step"],
-                  yaw_step=pre["yaw_step"], pitch=pre["pitch"])
+        build_aoi([SAMPLE], path, center_xy=pre["center_xy"], size=pre["size"],
+                  options=GridOptions(preset="paper", step=pre["step"], yaw_step=pre["yaw_step"], pitch=pre["pitch"]))
     return path
 
 
@@ -110,7 +112,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--aoi", type=Path, default=None)
     ap.add_argument("--size", default="80x60")
-    ap.add_argument("--fov", type=float, default=60.0)
+    ap.add_argument("--fov", type=float, default=DEFAULT_FOV_DEG)
     ap.add_argument("--hypotheses", type=int, default=4096)
     ap.add_argument("--batch", type=int, default=512)
     ap.add_argument("--rounds", type=int, default=3)
@@ -118,12 +120,12 @@ def main() -> None:
     ap.add_argument("--queries", type=Path, default=None)
     ap.add_argument("--limit", type=int, default=50)
     args = ap.parse_args()
-    from render.camera import parse_image_size_px as parse_size
+    from render.camera import parse_image_size_px
 
     OUT.mkdir(parents=True, exist_ok=True)
     load0 = os.getloadavg()
     aoi = args.aoi or demo_aoi(OUT / "locate_aoi")
-    result = {"aoi": str(aoi), "scoring": scoring_rate(aoi, parse_size(args.size), args.fov, args.hypotheses,
+    result = {"aoi": str(aoi), "scoring": scoring_rate(aoi, parse_image_size_px(args.size), args.fov, args.hypotheses,
                                                          args.batch, args.rounds)}
     if args.run is not None and args.queries is not None:
         result["per_query"] = per_query(args.run, args.queries, args.limit)

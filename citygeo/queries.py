@@ -224,8 +224,8 @@ def camera_draws(table: pd.DataFrame, recipe: str, seed: int) -> pd.DataFrame:
     return out
 
 
-def main(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0,
-         recipe: str | None = None) -> dict[str, Any]:
+def write_query_poses(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0,
+                      recipe: str | None = None) -> dict[str, Any]:
     """Write ``n`` random free-space poses of the AOI to ``out`` (with a recipe's camera draws); returns a
     summary."""
     bundle = read_bundle(aoi_dir)

@@ -48,6 +48,9 @@ query's camera and the hypothesis' own roll and field of view, in one of two mod
 building/ground boundaries: what a label map gives); by default silhouette where the query knows its sky
 (a label map), lean otherwise. A query's unknown pixels (trees, cars, padding) are left out of every term.
 The answer is the best-scoring hypothesis seen.
+
+Size: one search, its schedule and its stages (coarse grid, sweep, pattern search, CMA) share the
+hypothesis layout and the clipping rules; split, they would pass both back and forth.
 """
 
 from __future__ import annotations

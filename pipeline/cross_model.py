@@ -22,7 +22,7 @@ from citygeo.bundle import read_bundle
 from citygeo.io import read_json, write_json
 from locate.run import localize_dataset
 from locate.search import search_preset
-from render.run import main as render_aoi
+from render.run import render_aoi
 from render.store import dataset_camera, open_dataset
 
 COLUMNS = ("within_1m", "within_5m", "xy_err_median_m", "yaw_err_median_deg")

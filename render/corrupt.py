@@ -29,7 +29,7 @@ vertical-drop 0.3, one occluder, edge-drop 0.1, edge-add 0.002; its camera half 
 
 :func:`corrupt_batch` is the numpy function on (n, h, w) image batches of any numeric dtype (edges > 0 is
 an edge; the training augmentation of :mod:`learn.augment` uses it on network inputs);
-:func:`main` writes a corrupted copy of a dataset folder (images re-encoded, ``poses.parquet`` copied,
+:func:`corrupt_dataset` writes a corrupted copy of a dataset folder (images re-encoded, ``poses.parquet`` copied,
 ``render.json`` with a ``corruption`` entry), built in a temporary folder and moved into place whole.
 """
 
@@ -44,8 +44,21 @@ from typing import Any
 import numpy as np
 
 from citygeo.errors import CityGeoError
+from citygeo.io import atomic_dir, write_json
 from render import degrade
 from render.label_sets import BUILDING, GROUND, ROLES, SKY, UNKNOWN, WRITE_KINDS, encode_roles, label_set
+from render.store import (
+    CHANNELS,
+    DEPTH_MAX,
+    IMAGES,
+    POSES,
+    RENDER_JSON,
+    compressors,
+    create_arrays,
+    dataset_camera,
+    open_dataset,
+)
+from render.store_attrs import DIMS
 
 OCCLUDER_DEPTH_M = 3.0
 OCCLUDER_W = (0.10, 0.35)
@@ -233,8 +246,6 @@ def photo_rngs(seed: int, views: np.ndarray) -> list[np.random.Generator]:
 def label_roles(faces: np.ndarray, depth: np.ndarray, unknown: np.ndarray, kinds: np.ndarray) -> np.ndarray:
     """Role codes (:data:`render.label_sets.ROLES`) of corrupted views: faces building, far depth sky, the
     rest ground; unknown pixels, trees and cars unknown."""
-    from render.store import DEPTH_MAX
-
     roles = np.full(faces.shape, GROUND, np.uint8)
     roles[(depth >= DEPTH_MAX) & (faces == 0)] = SKY
     roles[faces > 0] = BUILDING
@@ -251,8 +262,6 @@ def _label_pngs(root: Path, poses: Any, k: int) -> list[dict[str, Any]]:
     import zarr
     from PIL import Image
 
-    from render.store import IMAGES
-
     arr = zarr.open_group(root / IMAGES, mode="r")["labels"]
     ok = poses[poses["valid"].astype(bool) & (poses["view"] >= 0)].sort_values("view").head(k)
     (root / LABEL_PNGS).mkdir()
@@ -264,26 +273,12 @@ def _label_pngs(root: Path, poses: Any, k: int) -> list[dict[str, Any]]:
     return out
 
 
-def main(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, progress: bool = False,
-         label_set_name: str | None = None, label_pngs: int = 0) -> dict[str, Any]:
+def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, progress: bool = False,
+                    label_set_name: str | None = None, label_pngs: int = 0) -> dict[str, Any]:
     """Write the corrupted copy of ``dataset`` to ``out`` (with a label map in ``label_set_name``, and the first
     ``label_pngs`` valid views' as PNG files); returns its render.json."""
     import pandas as pd
     import zarr
-
-    from citygeo.io import atomic_dir, write_json
-    from render.store import (
-        CHANNELS,
-        DEPTH_MAX,
-        IMAGES,
-        POSES,
-        RENDER_JSON,
-        compressors,
-        create_arrays,
-        dataset_camera,
-        open_dataset,
-    )
-    from render.store_attrs import DIMS
 
     ds = open_dataset(dataset)
     out = Path(out)

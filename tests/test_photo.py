@@ -16,7 +16,7 @@ from PIL import Image
 from citygeo.errors import CityGeoError
 from locate.photo import build_query, parse_fov_range
 from pipeline.cli import main as cli
-from render import label_sets as L
+from render import label_sets
 from render.query_images import binarize, fit_mask, plan_fit, read_picture, role_edges
 from tests.helpers.datasets import make_dataset
 
@@ -25,12 +25,12 @@ RUN_SIZE = (80, 60)
 
 # -- label sets --------------------------------------------------------------------------------------------
 
-def _role(ls: L.LabelSet, cid: int) -> str:
-    return L.ROLES[ls.roles[cid]]
+def _role(ls: label_sets.LabelSet, cid: int) -> str:
+    return label_sets.ROLES[ls.roles[cid]]
 
 
 def test_cityscapes_tables_follow_labels_py():
-    cs = L.label_set("cityscapes")
+    cs = label_sets.label_set("cityscapes")
     # ids 0-33 of the published table, plus the lane lines 34-45 of the newest labels.py
     assert sorted(cs.roles) == list(range(46)) and cs.names[11] == "building" and cs.names[33] == "bicycle"
     assert (_role(cs, 11), _role(cs, 23), _role(cs, 7), _role(cs, 8), _role(cs, 22)) == (
@@ -38,7 +38,7 @@ def test_cityscapes_tables_follow_labels_py():
     for cid in (0, 4, 12, 13, 17, 20, 21, 24, 26, 33):  # void, wall, fence, pole, sign, vegetation, people, cars
         assert _role(cs, cid) == "unknown", cs.names[cid]
     assert cs.colors[(70, 70, 70)] == 11 and cs.colors[(70, 130, 180)] == 23
-    tr = L.label_set("cityscapes-train")
+    tr = label_sets.label_set("cityscapes-train")
     assert [tr.names[i] for i in range(19)] == [
         "road", "sidewalk", "building", "wall", "fence", "pole", "traffic light", "traffic sign", "vegetation",
         "terrain", "sky", "person", "rider", "car", "truck", "bus", "train", "motorcycle", "bicycle"]
@@ -47,13 +47,13 @@ def test_cityscapes_tables_follow_labels_py():
 
 
 def test_ade20k_and_mapillary_tables():
-    ade = L.label_set("ade20k")
+    ade = label_sets.label_set("ade20k")
     assert sorted(ade.roles) == list(range(151)) and ade.names[1] == "wall" and ade.names[150] == "flag"
     assert ade.ids("building") == [2, 26, 49, 80, 85] and ade.ids("sky") == [3]
     assert {7, 12, 10, 14}.issubset(ade.ids("ground"))  # road, sidewalk, grass, earth
     for cid in (0, 1, 5, 9, 13, 21, 94):  # other, wall, tree, windowpane, person, car, pole
         assert _role(ade, cid) == "unknown", ade.names[cid]
-    mv = L.label_set("mapillary")
+    mv = label_sets.label_set("mapillary")
     assert sorted(mv.roles) == list(range(66)) and mv.names[17] == "Building" and mv.names[65] == "Unlabeled"
     assert mv.ids("building") == [17] and mv.ids("sky") == [27] and _role(mv, 13) == "ground"
     assert _role(mv, 30) == "unknown" and _role(mv, 55) == "unknown" and mv.colors[(70, 70, 70)] == 17
@@ -61,33 +61,33 @@ def test_ade20k_and_mapillary_tables():
 
 def test_label_sets_round_trip_toml_and_errors(tmp_path):
     roles = np.array([[0, 1, 2, 3], [1, 1, 3, 3]], np.uint8)
-    for name in L.BUILTIN:
-        ls = L.label_set(name)
-        assert np.array_equal(L.roles_of(L.encode_roles(roles, ls), ls), roles), name
+    for name in label_sets.BUILTIN:
+        ls = label_sets.label_set(name)
+        assert np.array_equal(label_sets.roles_of(label_sets.encode_roles(roles, ls), ls), roles), name
     toml = tmp_path / "mine.toml"
     toml.write_text('name = "mine"\nbuilding = [5, 6]\nsky = [1]\nground = [2]\n')
-    ls = L.label_set(toml)
+    ls = label_sets.label_set(toml)
     assert ls.name == "mine" and ls.ids("building") == [5, 6]
     ids = np.array([[5, 6, 1, 2, 9]])
-    assert L.roles_of(ids, ls).tolist() == [[1, 1, 2, 3, 0]]  # 9 is not listed: unknown
-    assert np.array_equal(L.roles_of(L.encode_roles(roles, ls), ls), roles)
+    assert label_sets.roles_of(ids, ls).tolist() == [[1, 1, 2, 3, 0]]  # 9 is not listed: unknown
+    assert np.array_equal(label_sets.roles_of(label_sets.encode_roles(roles, ls), ls), roles)
     # colours of a published palette
-    cs = L.label_set("cityscapes")
+    cs = label_sets.label_set("cityscapes")
     rgb = np.array([[[70, 70, 70], [70, 130, 180], [128, 64, 128], [107, 142, 35]]], np.uint8)
-    assert L.roles_of(rgb, cs).tolist() == [[1, 2, 3, 0]]
+    assert label_sets.roles_of(rgb, cs).tolist() == [[1, 2, 3, 0]]
     bad = tmp_path / "bad.toml"
     for text, what in (("building = [1]\nroof = [2]\n", "unknown key"), ("sky = [1]\n", "no building"),
                        ("building = [1]\nsky = [1]\n", "both"), ("building = 'x'\n", "list of whole"),
                        ("building = [", "TOML")):
         bad.write_text(text)
         with pytest.raises(CityGeoError, match=what):
-            L.label_set(bad)
+            label_sets.label_set(bad)
     with pytest.raises(CityGeoError, match="unknown label set"):
-        L.label_set("coco")
+        label_sets.label_set("coco")
     with pytest.raises(CityGeoError, match="does not define"):
-        L.roles_of(np.full((4, 4), 200), cs)  # ids of another label set
+        label_sets.roles_of(np.full((4, 4), 200), cs)  # ids of another label set
     with pytest.raises(CityGeoError, match="no colour table"):
-        L.roles_of(rgb, L.label_set("ade20k"))
+        label_sets.roles_of(rgb, label_sets.label_set("ade20k"))
 
 
 # -- images of any mode and size ---------------------------------------------------------------------------
@@ -225,13 +225,13 @@ def test_exif_focal_lengths(tmp_path):
 # -- label maps to queries ----------------------------------------------------------------------------------
 
 def _label_map(ls_name: str, w: int = 640, h: int = 480) -> np.ndarray:
-    ls = L.label_set(ls_name)
-    roles = np.full((h, w), L.GROUND, np.uint8)
-    roles[: h // 2] = L.SKY
-    roles[h // 5:h // 2 + 40, w // 6:w // 2] = L.BUILDING
-    roles[h // 3:h // 2 + 40, 3 * w // 5:9 * w // 10] = L.BUILDING
-    roles[h // 2:h // 2 + 60, w // 3:w // 3 + 80] = L.UNKNOWN  # a car
-    return L.encode_roles(roles, ls)
+    ls = label_sets.label_set(ls_name)
+    roles = np.full((h, w), label_sets.GROUND, np.uint8)
+    roles[: h // 2] = label_sets.SKY
+    roles[h // 5:h // 2 + 40, w // 6:w // 2] = label_sets.BUILDING
+    roles[h // 3:h // 2 + 40, 3 * w // 5:9 * w // 10] = label_sets.BUILDING
+    roles[h // 2:h // 2 + 60, w // 3:w // 3 + 80] = label_sets.UNKNOWN  # a car
+    return label_sets.encode_roles(roles, ls)
 
 
 def test_label_map_query_and_fov(tmp_path):
@@ -304,11 +304,11 @@ def test_corrupt_photo_like_with_label_map(tmp_path, capsys):
     k1 = a.poses.loc[a.poses.view >= 0, "k1"].to_numpy()
     assert (np.abs(k1) <= 0.1).all() and k1.std() > 0.01
     labels, unknown = a.read("labels", views), a.read("unknown", views)
-    mv = L.label_set("mapillary")
-    roles = L.roles_of(labels[3], mv)
+    mv = label_sets.label_set("mapillary")
+    roles = label_sets.roles_of(labels[3], mv)
     assert {int(v) for v in np.unique(labels)} <= set(mv.roles)
-    assert (roles[unknown[3] > 0] == L.UNKNOWN).all() and (labels == 30).any() and (labels == 55).any()
-    assert np.array_equal(roles == L.BUILDING, a.read("faces", views)[3] > 0)
+    assert (roles[unknown[3] > 0] == label_sets.UNKNOWN).all() and (labels == 30).any() and (labels == 55).any()
+    assert np.array_equal(roles == label_sets.BUILDING, a.read("faces", views)[3] > 0)
     # trees are unknown and hide the faces; window outlines only add edges inside faces
     assert unknown.mean() > 0.01 and not (a.read("faces", views)[unknown > 0]).any()
     capsys.readouterr()
