@@ -26,21 +26,20 @@ import pandas as pd
 import shapely
 from pyproj import CRS
 
-from citygeo.bundle import AOI_JSON, BUILDINGS, BUNDLE_FILES, MESH_NPZ, MESH_PLY, POSES, Mesh
+from citygeo.bundle import AOI_JSON, AOI_KIND, BUILDINGS, MESH_NPZ, MESH_PLY, POSES, SAMPLING_MAP, Mesh
 from citygeo.checks import check_pair, check_size, non_negative
 from citygeo.city import City, SurfaceClass, skipped_note
 from citygeo.crs import CRS_HINT, check_extent, check_metric, crs_label, from_wgs84, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError, CRSError
 from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.grid import pose_grid
-from citygeo.io import atomic_dir, sha256, write_json
+from citygeo.io import check_output_dir, output_dir, sha256, write_json
 from citygeo.load import load_city
 from citygeo.plots import sampling_map
 from citygeo.settings import DEFAULT_MARGIN_M, GridSpec, grid_preset
 from citygeo.sources import is_footprint_source
 
-SAMPLING_MAP = "sampling_map.png"
-OWN_FILES = frozenset((*BUNDLE_FILES, MESH_PLY, SAMPLING_MAP))
+OWN_FILES = frozenset(AOI_KIND.holds)
 """What a bundle folder holds of its own; a rebuild refuses a bundle holding anything else."""
 GROUND_EXTENT_M = 5000.0
 """The ground plane reaches this far beyond the AOI and margin, so level rays meet it below the horizon."""
@@ -92,19 +91,10 @@ def parse_pair(text: str, what: str) -> tuple[float, float]:
     return check_pair((a, b), f"bad {what} {text!r}")
 
 
-def check_output(out: str | Path) -> None:
-    """Refuse an output path that holds something other than an AOI bundle (it would be replaced whole)."""
-    out = Path(out)
-    if out.is_dir() and any(out.iterdir()) and not (out / AOI_JSON).is_file():
-        raise CityGeoError(f"{out}: a non-empty folder that is not an AOI bundle; the bundle replaces the whole "
-                           "folder, so choose a new one (or remove it)")
-    if out.exists() and not out.is_dir():
-        raise CityGeoError(f"{out}: exists and is not a folder; choose another output path")
-    foreign = sorted(p.name for p in out.iterdir() if p.name not in OWN_FILES) if out.is_dir() else []
-    if foreign:  # a rebuild replaces the whole folder: never delete what the user put there
-        raise CityGeoError(f"{out}: the AOI bundle also holds {', '.join(foreign[:5])}"
-                           f"{' ...' if len(foreign) > 5 else ''}, which a rebuild would delete; move "
-                           "them out of the bundle (or choose another output folder)")
+def check_output(out: str | Path, inputs: list[str | Path] | tuple[str | Path, ...] = ()) -> Path:
+    """Refuse an output path that is not new, empty or an AOI bundle holding only its own files (the
+    output rule, :func:`citygeo.io.check_output_dir`: a bundle replaces the whole folder)."""
+    return check_output_dir(out, AOI_KIND, inputs)
 
 
 def build_aoi(
@@ -130,7 +120,7 @@ def build_aoi(
     Grid parameters default to the preset's.
     """
     t0 = time.perf_counter()
-    check_output(out)
+    check_output(out, list(sources))
     if (center is None) == (center_xy is None):
         raise CityGeoError("give the AOI centre either as --center LAT,LON or as --center-xy X,Y")
     if terrain not in ("flat", "keep"):
@@ -239,7 +229,7 @@ def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], s
         "seconds": None,
         **(extra or {}),
     }
-    with atomic_dir(out) as tmp:
+    with output_dir(out, AOI_KIND) as tmp:
         mesh.save(tmp / MESH_NPZ)
         _write_ply(mesh, tmp / MESH_PLY)
         buildings = _buildings_frame(crop, in_aoi)

@@ -29,6 +29,7 @@ if TYPE_CHECKING:
     import geopandas as gpd
 
 from citygeo.errors import CityGeoError
+from citygeo.io import OutputKind
 
 AOI_JSON = "aoi.json"
 MESH_NPZ = "mesh.npz"
@@ -36,6 +37,18 @@ MESH_PLY = "mesh.ply"
 BUILDINGS = "buildings.parquet"
 POSES = "poses.parquet"
 BUNDLE_FILES = (AOI_JSON, MESH_NPZ, BUILDINGS, POSES)
+SAMPLING_MAP = "sampling_map.png"
+
+
+def is_bundle(folder: Path) -> bool:
+    """Whether ``folder`` holds an AOI bundle (by its ``aoi.json``; bundles made before output markers)."""
+    meta = json.loads((Path(folder) / AOI_JSON).read_text())
+    return isinstance(meta, dict) and meta.get("format") == "citygeo-aoi"
+
+
+AOI_KIND = OutputKind("aoi", "an AOI bundle", (*BUNDLE_FILES, MESH_PLY, SAMPLING_MAP), legacy=is_bundle)
+"""The output rule's kind of a bundle folder (:mod:`citygeo.io`): a rebuild replaces a bundle only when it
+holds nothing but these."""
 
 
 @dataclass

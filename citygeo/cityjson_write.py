@@ -51,7 +51,7 @@ from shapely.geometry import Polygon
 
 from citygeo.city import City, SurfaceClass
 from citygeo.errors import CityGeoError
-from citygeo.io import atomic_file
+from citygeo.io import FileKind, atomic_file, signature
 
 SCALE = 0.001
 PLANAR_TOL = 0.01  # m: surfaces written are flat within this (readers check 0.1 m)
@@ -465,11 +465,18 @@ def cityjson_dict(city: City, lod: str = "1") -> dict[str, Any]:
     return {
         "type": "CityJSON",
         "version": "2.0",
+        "+citygeo": signature(CITYJSON_FILE.name),  # an extension root property: citygeo wrote this file
         "transform": {"scale": [SCALE, SCALE, SCALE], "translate": [float(x) for x in translate]},
         "metadata": metadata,
         "CityObjects": objects,
         "vertices": uq.tolist(),
     }
+
+
+CITYJSON_FILE = FileKind("cityjson", "a CityJSON file")
+GLB_FILE = FileKind("glb", "a GLB mesh")
+"""The output rule's kinds of ``citygeo extrude`` files (:mod:`citygeo.io`): a rerun replaces a file only
+when it carries citygeo's signature (CityJSON: the ``+citygeo`` root property; GLB: its metadata)."""
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -506,6 +513,7 @@ def write_glb(city: City, path: Path) -> None:
     cls = city.facet_class[city.tri_facet] if len(city.tri_facet) else np.zeros(0, np.uint8)
     colours = np.array([FACE_COLOURS[SurfaceClass(int(c))] for c in range(4)], np.uint8)[cls.astype(int)]
     mesh = trimesh.Trimesh(vertices=yup, faces=city.triangles, face_colors=colours, process=False)
-    mesh.metadata = {"crs": city.crs.to_string() if city.crs is not None else None,
+    mesh.metadata = {"written_by": signature(GLB_FILE.name),
+                     "crs": city.crs.to_string() if city.crs is not None else None,
                      "offset": offset.tolist(), "up": "y", "frame": "x=east, y=up, z=-north"}
     _atomic_write(Path(path), mesh.export(file_type="glb"))

@@ -12,7 +12,11 @@ The table is written as GeoParquet like the bundle's poses (points in the bundle
 
 :func:`read_pose_table` reads any such table for rendering: ``x, y, yaw_deg, pitch_deg`` required and
 finite, ``z`` (height above ground) optional (default the grid's camera height); a GeoParquet table must
-be in the bundle's CRS. Rows on or inside a footprint are kept but marked invalid (``inside_building``).
+be in the bundle's CRS. Every row must lie in the documented ranges (:func:`out_of_range`): ``x, y``
+inside the AOI's extent, ``pitch_deg`` strictly between -90 and 90, ``yaw_deg`` in [-360, 360], ``z``
+above 0 and at most :data:`MAX_CAMERA_HEIGHT_M`; rows outside them are one error naming them and their
+count (``skip_invalid``: dropped and counted instead, in the table's ``attrs["skipped"]``). Rows on or
+inside a footprint are kept but marked invalid (``inside_building``).
 """
 
 from __future__ import annotations
@@ -26,14 +30,34 @@ import numpy as np
 from citygeo.bundle import Bundle, read_bundle
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
-from citygeo.io import atomic_path
+from citygeo.io import FileKind, atomic_path, check_output_file, signature
 
 if TYPE_CHECKING:
     import pandas as pd
 
 COLUMNS = ("x", "y", "z", "yaw_deg", "pitch_deg")
+MAX_CAMERA_HEIGHT_M = 1000.0
+"""Highest camera of a pose table, in metres above the ground."""
+MAX_YAW_DEG = 360.0
+EXTENT_SLACK = 1e-9
+"""Share of the AOI side a pose may lie outside its extent (rounding of coordinates written as text)."""
 REQUIRED = ("x", "y", "yaw_deg", "pitch_deg")
 MAX_TRIES = 200
+
+
+def is_pose_table(path: Path) -> bool:
+    """Whether ``path`` is a pose table citygeo wrote (:func:`write_poses` signs its parquet metadata)."""
+    import pyarrow.parquet as pq
+
+    try:
+        attrs = json.loads((pq.read_schema(path).metadata or {}).get(b"PANDAS_ATTRS", b"{}"))
+    except Exception:  # noqa: BLE001 - not parquet, damaged: not ours
+        return False
+    return isinstance(attrs, dict) and attrs.get("citygeo") == signature("poses")
+
+
+POSES_FILE = FileKind("poses", "a pose table", is_pose_table)
+"""The output rule's kind of a ``citygeo queries`` table (:mod:`citygeo.io`)."""
 
 
 def footprint_union(bundle: Bundle) -> Any:
@@ -98,7 +122,9 @@ def write_poses(table: pd.DataFrame, bundle: Bundle, path: str | Path) -> Path:
     """GeoParquet (WKB points in the bundle's CRS, like the bundle's poses, ``heading_deg`` beside the yaw),
     written atomically."""
     path = Path(path)
-    _atomic_geoparquet(with_geometry(with_heading(table), bundle), path)
+    frame = with_geometry(with_heading(table), bundle)
+    frame.attrs["citygeo"] = signature("poses")  # the output rule recognises it (is_pose_table)
+    _atomic_geoparquet(frame, path)
     return path
 
 
@@ -130,9 +156,46 @@ def _table_crs(path: Path) -> Any:
     return col["crs"]
 
 
-def read_pose_table(path: str | Path, bundle: Bundle) -> pd.DataFrame:
+def out_of_range(table: pd.DataFrame, bundle: Bundle) -> dict[str, np.ndarray]:
+    """Rows of a pose table outside the documented ranges (module doc), by rule (boolean masks)."""
+    (ox, oy), (w, h) = bundle.origin, bundle.size
+    x, y = table["x"].to_numpy(np.float64), table["y"].to_numpy(np.float64)
+    pitch, yaw, z = (table[c].to_numpy(np.float64) for c in ("pitch_deg", "yaw_deg", "z"))
+    sx, sy = EXTENT_SLACK * max(w, 1.0), EXTENT_SLACK * max(h, 1.0)
+    return {
+        f"x outside the AOI's extent [{ox:.1f}, {ox + w:.1f}]": (x < ox - sx) | (x > ox + w + sx),
+        f"y outside the AOI's extent [{oy:.1f}, {oy + h:.1f}]": (y < oy - sy) | (y > oy + h + sy),
+        "pitch_deg outside (-90, 90)": (pitch <= -90.0) | (pitch >= 90.0),
+        f"yaw_deg outside [-{MAX_YAW_DEG:g}, {MAX_YAW_DEG:g}]": np.abs(yaw) > MAX_YAW_DEG,
+        f"z outside (0, {MAX_CAMERA_HEIGHT_M:g}] m above the ground": (z <= 0) | (z > MAX_CAMERA_HEIGHT_M),
+    }
+
+
+def _in_range(table: pd.DataFrame, bundle: Bundle, path: Path, skip_invalid: bool) -> pd.DataFrame:
+    rules = out_of_range(table, bundle)
+    bad = np.zeros(len(table), bool)
+    for m in rules.values():
+        bad |= m
+    if not bad.any():
+        table.attrs["skipped"] = {}
+        return table
+    counts = {rule: int(m.sum()) for rule, m in rules.items() if m.any()}
+    rows = np.flatnonzero(bad)
+    shown = ", ".join(map(str, rows[:8].tolist())) + (f" and {len(rows) - 8} more" if len(rows) > 8 else "")
+    what = "; ".join(f"{rule}: {n}" for rule, n in counts.items())
+    if not skip_invalid or bad.all():
+        hint = "none is left to render" if skip_invalid else "fix them, or pass --skip-invalid to drop them"
+        raise CityGeoError(f"{path}: {int(bad.sum())} of {len(table)} poses are out of range for the AOI "
+                           f"{bundle.root} (rows {shown}; {what}); {hint}")
+    out = table.loc[~bad].reset_index(drop=True)
+    out.attrs["skipped"] = counts
+    return out
+
+
+def read_pose_table(path: str | Path, bundle: Bundle, *, skip_invalid: bool = False) -> pd.DataFrame:
     """A pose table to render (see the module doc): the input columns (geometry dropped), ``z`` added when
-    absent, ``valid`` and ``reason`` (``inside_building``)."""
+    absent, ``valid`` and ``reason`` (``inside_building``); rows out of range are an error (``skip_invalid``:
+    dropped, counted by rule in ``attrs["skipped"]``)."""
     import pandas as pd
     from pyproj import CRS
 
@@ -174,14 +237,15 @@ def read_pose_table(path: str | Path, bundle: Bundle) -> pd.DataFrame:
             raise CityGeoError(f"{path}: {int(bad.sum())} pose(s) have a missing or non-finite {c} "
                                f"(first at row {int(np.flatnonzero(bad)[0])})")
         table[c] = v
-    if (table["z"] <= 0).any():
-        raise CityGeoError(f"{path}: camera heights z must be above the ground (> 0 m)")
+    table = _in_range(table, bundle, path, skip_invalid)
+    skipped = dict(table.attrs.get("skipped", {}))
     for c in ("view", "valid", "reason", "edge_count", "sky_top_fraction"):
         if c in table.columns:  # a rendered dataset's table given back: its render columns are redone
             table = table.drop(columns=c)
     inside = inside_footprints(footprint_union(bundle), table["x"].to_numpy(), table["y"].to_numpy())
     table["valid"] = ~inside
     table["reason"] = np.where(inside, "inside_building", "")
+    table.attrs["skipped"] = skipped
     return table
 
 
@@ -207,12 +271,10 @@ def ground_height(bundle: Bundle, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 def main(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0) -> dict[str, Any]:
     """Write ``n`` random free-space poses of the AOI to ``out``; returns a summary."""
     bundle = read_bundle(aoi_dir)
-    out = Path(out)
-    if out.is_dir():
-        raise CityGeoError(f"{out}: is a folder; give the pose table's file name (e.g. queries.parquet)")
+    target = check_output_file(out, POSES_FILE, [aoi_dir])
     table = free_space_poses(bundle, n, seed, z_jitter)
     try:
-        write_poses(table, bundle, out)
+        write_poses(table, bundle, target)
     except OSError as exc:
         raise CityGeoError(f"{out}: cannot write there ({exc.strerror or exc})") from exc
     return {"poses": str(out), "n": int(n), "seed": int(seed), "z_jitter": float(z_jitter),

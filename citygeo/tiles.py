@@ -31,6 +31,7 @@ Size: the spill, the router and the per-tile build are one streaming protocol ov
 
 from __future__ import annotations
 
+import fnmatch
 import hashlib
 import json
 import math
@@ -54,7 +55,7 @@ from citygeo.city import City, CityBuilder, SurfaceClass
 from citygeo.crs import CRS_HINT, crs_label, from_wgs84, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError, CRSError, SourceError
 from citygeo.extrude import choose_crs, extrude
-from citygeo.io import read_json, sha256, write_json
+from citygeo.io import MARKER, OutputKind, check_output_dir, claim_dir, read_json, sha256, write_json
 from citygeo.load import load_city
 from citygeo.settings import DEFAULT_MARGIN_M, GridSpec, grid_preset
 from citygeo.sources import detect_format, is_footprint_source, read_footprint_file
@@ -68,6 +69,15 @@ SPILL_BUFFER_BYTES = 32 << 20
 ROUTE_SLACK_M = 0.01
 """Buildings are routed by their bounds to margin boxes this much larger (a superset of what the AOI keeps)."""
 DEFAULT_TILE_M = 500.0
+
+
+def _is_tiles_output(folder: Path) -> bool:
+    """A tiles folder made before output markers: its index, or the plan of an unfinished read pass."""
+    return is_tiles_dir(folder) or (folder / SPILL_DIR / PLAN_JSON).is_file()
+
+
+TILES_KIND = OutputKind("tiles", "a tiles folder", (TILES_JSON, SPILL_DIR, "tile_*_*"), legacy=_is_tiles_output)
+"""The output rule's kind of a ``citygeo tiles`` folder (:mod:`citygeo.io`)."""
 
 
 # -- grid -------------------------------------------------------------------------------------------------
@@ -499,7 +509,7 @@ def make_tiles(
             raise SourceError(p, "no such file")
         detect_format(p)
     target = parse_crs(crs) if crs is not None else None
-    out = Path(out)
+    out = check_output_dir(out, TILES_KIND, paths, replace=False)
     spill = out / SPILL_DIR
     read_params = {
         "sources": [{"path": str(p.resolve()), "size": p.stat().st_size, "mtime_ns": p.stat().st_mtime_ns}
@@ -519,9 +529,11 @@ def make_tiles(
         if old.get("params", {}).get("tiles") != tile_key and not overwrite:
             raise CityGeoError(f"{out} holds tiles made from other sources or settings; write to a new folder "
                                "or pass --overwrite")
-        if overwrite:
+        if overwrite:  # only tile folders of our own index (a tampered name never points elsewhere)
             for t in old.get("tiles", []):
-                shutil.rmtree(out / t["name"], ignore_errors=True)
+                name = str(t.get("name", "")) if isinstance(t, dict) else ""
+                if fnmatch.fnmatchcase(name, "tile_*_*") and "/" not in name and ".." not in name:
+                    shutil.rmtree(out / name, ignore_errors=True)
         index_path.unlink()
 
     plan_path = spill / PLAN_JSON
@@ -529,6 +541,7 @@ def make_tiles(
     if plan is None or plan.get("key") != read_key:
         shutil.rmtree(spill, ignore_errors=True)
         created = not out.exists()
+        claim_dir(out, TILES_KIND, paths)
         try:
             spill.mkdir(parents=True)
         except OSError as exc:
@@ -537,7 +550,8 @@ def make_tiles(
             plan = _read_pass(paths, spill, read_key, target, bbox, bbox_wgs84, tile, margin)
         except BaseException:  # an unfinished read pass is redone: drop its spill
             shutil.rmtree(spill, ignore_errors=True)
-            if created and not any(out.iterdir()):
+            if created and {p.name for p in out.iterdir()} <= {MARKER}:  # nothing left behind
+                (out / MARKER).unlink(missing_ok=True)
                 out.rmdir()
             raise
     crs_obj = CRS.from_wkt(plan["crs_wkt"])

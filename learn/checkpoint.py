@@ -11,7 +11,8 @@ is never trusted:
   unpickler, which builds tensors and plain containers and refuses every other global. A file it refuses
   (a malicious pickle, another program's checkpoint, garbage) is one :class:`CityGeoError` naming the file.
   Checkpoints written before this module kept numpy float64 scalars in their history; numpy's scalar
-  reconstructor and dtypes (data, no code) are allowed so that those still load.
+  reconstructor and dtypes (data, no code) are allowed so that those still load. What it read is then
+  checked field by field (:func:`learn.datafiles.check_checkpoint`: weights, architecture, channels, ...).
 """
 
 from __future__ import annotations
@@ -115,10 +116,7 @@ def load_checkpoint_file(path: str | Path) -> dict[str, Any]:
     except Exception as exc:  # noqa: BLE001 - torch raises RuntimeError, EOFError, ValueError... on garbage
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise CityGeoError(f"{p}: not a readable checkpoint ({msg[:200]})") from None
-    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("model"), dict) or not isinstance(ckpt.get("arch"), str):
-        raise CityGeoError(f"{p}: not a citygeo checkpoint (no model weights and architecture)")
-    bad = [k for k, v in ckpt["model"].items() if not isinstance(v, torch.Tensor)]
-    if bad:
-        raise CityGeoError(f"{p}: not a citygeo checkpoint (model entry {bad[0]!r} is not a tensor)")
-    return ckpt
+    from learn.datafiles import check_checkpoint
+
+    return check_checkpoint(ckpt, p)  # every field a reader uses: one error naming the bad ones
 

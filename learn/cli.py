@@ -217,8 +217,11 @@ def add_map_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
 
 def run_map(args: argparse.Namespace) -> int:
     from citygeo.figures import figure_path
+    from citygeo.io import check_output_file
+    from learn.plots import MAP_FILE
 
-    out = evaluate.make_map(args.run_dir, figure_path(args.output, args.format), split=args.split,
+    path = check_output_file(figure_path(args.output, args.format), MAP_FILE, [args.run_dir, args.aoi, args.dataset])
+    out = evaluate.make_map(args.run_dir, path, split=args.split,
                             measure=args.measure, aoi_dir=args.aoi,
                             dataset=args.dataset, device=args.device)
     print(out)

@@ -32,6 +32,7 @@ import pandas as pd
 
 from citygeo.errors import CityGeoError
 from render.store import CHANNELS, DEPTH_MAX, IMAGES, LeanDataset
+from render.verify import verify_chunks
 
 INPUTS = ("edges", "faces", "depth", "edges+faces", "edges+faces+depth")
 
@@ -195,6 +196,7 @@ class LeanViews:
         self.labels = None if labels is None else np.ascontiguousarray(labels, np.float32)
         if self.labels is not None and len(self.labels) != len(self.views):
             raise ValueError("one label per view")
+        verify_chunks(ds, self.spec.channels, self.views, decode=False)  # never zarr's blank fill for a lost chunk
         first = ds.array(self.spec.channels[0])
         self.chunk = int(first.chunks[0])
         self.stored_hw = (int(first.shape[1]), int(first.shape[2]))

@@ -52,13 +52,14 @@ from render.verify import verify_chunks
 POSE_COLS = ("x", "y", "yaw_deg", "pitch_deg")
 
 
-def _dataset_path(cfg: dict[str, Any], dataset: str | Path | None) -> Path:
+def _dataset_path(cfg: dict[str, Any], dataset: str | Path | None, hint: str = "pass --dataset") -> Path:
+    """The dataset to read: ``dataset``, else the run's own (``hint``: what the user can do when it is gone)."""
     if dataset is not None:
         return Path(dataset)
     for cand in (cfg.get("dataset"), cfg.get("dataset_abs")):
         if cand and Path(cand).is_dir():
             return Path(cand)
-    raise CityGeoError(f"the run's dataset {cfg.get('dataset')} is gone; pass --dataset")
+    raise CityGeoError(f"the run's dataset {cfg.get('dataset')} is gone; {hint}")
 
 
 def default_split(task: str) -> str:
@@ -69,12 +70,13 @@ def load_model(run_dir: Path, checkpoint: str | None, device: Any) -> tuple[Any,
     """The run's model (``checkpoint``: best, last, a path, or None for the run's selection)."""
     import torch
 
+    from learn.datafiles import load_weights
     from learn.models import build_model  # imports torch: only when a model is loaded
 
     cfg = read_config(run_dir)
     ckpt = load_checkpoint(checkpoint_path(run_dir, checkpoint))
     model = build_model(ckpt["arch"], len(ckpt["channels"]))
-    model.load_state_dict(ckpt["model"])
+    load_weights(model, ckpt["model"], ckpt["path"])
     model.to(device)
     if cfg.get("channels_last") and device.type == "cuda":
         model.to(memory_format=torch.channels_last)

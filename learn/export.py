@@ -9,25 +9,38 @@ Folder written (default ``RUN/export``; built in a temporary sibling and renamed
                         it came from, the SHA-256 of model.safetensors, and the run's training config
 
 The checkpoint is read as data only (:func:`learn.checkpoint.load_checkpoint_file`: ``torch.load(...,
-weights_only=True)``, no code runs); anything else is one clear error.
+weights_only=True)``, no code runs) and checked field by field; anything else is one clear error. The
+folder follows the output rule (:mod:`citygeo.io`): a new path, an empty folder or an export of ours that
+holds nothing else; never the run folder itself, a dataset or a user's folder.
 :func:`load_exported` builds the network back from the folder with nothing but safetensors and
-:mod:`learn.models`.
+:mod:`learn.models`, after checking every field of its config, the SHA-256 of the weights, their
+safetensors header and that they lie inside the folder (:mod:`learn.datafiles`).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
 from citygeo.errors import CityGeoError
+from citygeo.io import OutputKind, read_json
 from learn.checkpoint import load_checkpoint_file
 from learn.runs import checkpoint_path
 
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
 FORMAT = "citygeo-model"
+
+
+def is_export(folder: Path) -> bool:
+    """An export folder made before output markers (its config.json's format)."""
+    cfg = read_json(Path(folder) / CONFIG, missing_ok=True)
+    return isinstance(cfg, dict) and cfg.get("format") == FORMAT
+
+
+EXPORT_KIND = OutputKind("export", "an exported model", (WEIGHTS, CONFIG), legacy=is_export)
+"""The output rule's kind of an export folder (:mod:`citygeo.io`)."""
 
 
 def add_export_arguments(p: argparse.ArgumentParser) -> None:
@@ -62,14 +75,15 @@ def export(run: str | Path, out: str | Path | None = None, *, checkpoint: str | 
     """Write ``model.safetensors`` and ``config.json`` of a run (see the module doc); returns a summary."""
     from safetensors.torch import save_file
 
-    from citygeo.io import atomic_dir, sha256, write_json
+    from citygeo.io import check_output_dir, output_dir, sha256, write_json
 
     run = Path(run)
     if not (run.is_file() or run.is_dir()):
         raise CityGeoError(f"{run}: no such run folder or checkpoint")
     path = run if run.is_file() else checkpoint_path(run, checkpoint)
-    ckpt = load_checkpoint_file(path)
     out = Path(out) if out is not None else (run if run.is_dir() else run.parent) / "export"
+    check_output_dir(out, EXPORT_KIND, [path])  # before anything is read or written
+    ckpt = load_checkpoint_file(path)
     tensors = {k: v.detach().to("cpu").contiguous().clone() for k, v in ckpt["model"].items()}
     channels = [str(c) for c in ckpt.get("channels", [])]
     meta = {"format": FORMAT, "arch": ckpt["arch"], "channels": "+".join(channels),
@@ -91,7 +105,7 @@ def export(run: str | Path, out: str | Path | None = None, *, checkpoint: str | 
         "tensors": len(tensors), "parameters": int(sum(t.numel() for t in tensors.values() if t.is_floating_point())),
     }
     try:
-        with atomic_dir(out) as tmp:
+        with output_dir(out, EXPORT_KIND, [path]) as tmp:
             save_file(tensors, str(tmp / WEIGHTS), metadata=meta)
             config["sha256"] = sha256(tmp / WEIGHTS)
             write_json(tmp / CONFIG, config)
@@ -101,20 +115,16 @@ def export(run: str | Path, out: str | Path | None = None, *, checkpoint: str | 
 
 
 def load_exported(folder: str | Path) -> tuple[Any, dict[str, Any]]:
-    """The network of an export folder (in eval mode) and its config."""
-    from safetensors.torch import load_file
-
+    """The network of an export folder (in eval mode) and its config; every field, the weights' SHA-256 and
+    their safetensors header checked first (one :class:`CityGeoError` for a damaged or crafted folder)."""
+    from learn.datafiles import load_weights, read_export_config, read_safetensors
     from learn.models import build_model
 
     folder = Path(folder)
-    try:
-        config = json.loads((folder / CONFIG).read_text())
-        weights = load_file(str(folder / config.get("weights", WEIGHTS)))
-    except (OSError, ValueError, KeyError) as exc:
-        raise CityGeoError(f"{folder}: not a citygeo export ({exc})") from None
-    if config.get("format") != FORMAT:
-        raise CityGeoError(f"{folder}: not a citygeo export (format {config.get('format')!r})")
+    config = read_export_config(folder)
+    path = folder / config.get("weights", WEIGHTS)
+    weights = read_safetensors(path, config["sha256"])
     model = build_model(config["arch"], int(config["in_channels"]), int(config.get("outputs", 6)))
-    model.load_state_dict(weights)
+    load_weights(model, weights, path)
     model.eval()
     return model, config

@@ -52,6 +52,8 @@ import numpy as np
 import pandas as pd
 
 from citygeo.errors import CityGeoError
+from citygeo.io import OutputKind
+from render.verify import verify_chunks
 
 PRED_COLUMNS = ("view", "x", "y", "yaw_deg", "pitch_deg", "prior_x", "prior_y", "prior_yaw_deg",
                 "prior_pitch_deg", "pred_x", "pred_y", "pred_yaw_deg", "pred_pitch_deg", "score", "ms")
@@ -381,8 +383,10 @@ class Localizer(Refiner):
             from learn.retrieval import Describer, normalize
             from render.store import open_dataset
 
-            ds = open_dataset(_dataset_path(self.cfg, None))
+            ds = open_dataset(_dataset_path(self.cfg, None, "the retrieval seeds need it: restore it, or pass "
+                                                             "--refine none (the network's answer alone)"))
             views = D.select_views(ds, "train")
+            verify_chunks(ds, self.channels, views["view"].to_numpy())
             factor = D.reduction_factor(D.store_size(ds), (self.image_hw[1], self.image_hw[0]))
             lv = D.LeanViews(ds, views["view"].to_numpy(), None, self.channels, factor)
             describe = Describer("thumb", self.channels)
@@ -558,8 +562,9 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
     from learn.runtime import auto_threads, set_threads
     from render.store import open_dataset
 
+    inputs = [run_dir, queries_dir, aoi_dir]
     if out_dir is not None:
-        _check_out(Path(out_dir))
+        _check_out(Path(out_dir), inputs)
     ds = open_dataset(queries_dir)
     config = replace(config or SearchConfig())
     if seeds is not None:
@@ -580,6 +585,7 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
     factor = D.reduction_factor(D.store_size(ds), (loc.image_hw[1], loc.image_hw[0]))
     t0 = time.perf_counter()
     views = queries["view"].to_numpy()
+    verify_chunks(ds, sorted(set(loc.channels) | ({"edges", "faces"} if loc.refine == "local" else set())), views)
     images = D.LeanViews(ds, views, None, loc.channels, factor).images(np.arange(len(views)))
     read_s = time.perf_counter() - t0
     db_s = 0.0
@@ -646,24 +652,37 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
         "corruption": ds.meta.get("corruption"),
     })
     if out_dir is not None:
-        write_outputs(out_dir, predictions, metrics)
+        write_outputs(out_dir, predictions, metrics, inputs)
     return {"metrics": metrics, "predictions": predictions, "answers": answers}
 
 
-def _check_out(out: Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise CityGeoError(f"{out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not (out / "metrics.json").is_file():
-        raise CityGeoError(f"{out}: folder exists and is not a locate output; choose a new output folder")
+def is_locate_output(folder: Path) -> bool:
+    """A locate output made before output markers: metrics.json of a localization, and no run config."""
+    from citygeo.io import read_json
+
+    m = read_json(Path(folder) / "metrics.json", missing_ok=True)
+    run_config = (Path(folder) / "config.json").exists()
+    return isinstance(m, dict) and {"refine", "queries", "run"} <= set(m) and not run_config
 
 
-def write_outputs(out_dir: str | Path, predictions: pd.DataFrame, metrics: dict[str, Any]) -> Path:
-    """``predictions.parquet`` and ``metrics.json`` into ``out_dir``, the folder replaced whole."""
-    from citygeo.io import atomic_dir, write_json
+LOCATE_KIND = OutputKind("locate", "a locate output", ("predictions.parquet", "metrics.json"), legacy=is_locate_output)
+"""The output rule's kind of a ``citygeo locate`` folder (:mod:`citygeo.io`)."""
+
+
+def _check_out(out: Path, inputs: list[Any] | tuple[Any, ...] = ()) -> Path:
+    from citygeo.io import check_output_dir
+
+    return check_output_dir(out, LOCATE_KIND, inputs)
+
+
+def write_outputs(out_dir: str | Path, predictions: pd.DataFrame, metrics: dict[str, Any],
+                  inputs: list[Any] | tuple[Any, ...] = ()) -> Path:
+    """``predictions.parquet`` and ``metrics.json`` into ``out_dir``, the folder replaced whole (the output rule
+    of :mod:`citygeo.io`: never onto or around ``inputs``, never a folder that is not a locate output)."""
+    from citygeo.io import output_dir, write_json
 
     out = Path(out_dir)
-    _check_out(out)
-    with atomic_dir(out) as tmp:
+    with output_dir(out, LOCATE_KIND, inputs) as tmp:
         predictions.to_parquet(tmp / "predictions.parquet", index=False)
         write_json(tmp / "metrics.json", metrics)
     return out

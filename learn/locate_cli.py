@@ -84,19 +84,15 @@ def _search(args: argparse.Namespace) -> Any:
 
 
 def read_png(path: str, kind: str, size: tuple[int, int]) -> Any:
-    """A query image as (h, w) numpy: edges/faces 0/1 uint8 from an 8-bit single-channel PNG, depth uint16."""
+    """A query image as (h, w) numpy: edges/faces 0/1 uint8 from an 8-bit single-channel PNG, depth uint16
+    (decoded bounded: :func:`citygeo.images.read_image`, a real PNG of the run's size)."""
     import numpy as np
-    from PIL import Image, UnidentifiedImageError
+
+    from citygeo.images import read_image
 
     p = Path(path)
-    if not p.is_file():
-        raise CityGeoError(f"--{kind} {p}: no such file")
-    try:
-        with Image.open(p) as im:
-            im.load()
-            mode, arr = im.mode, np.asarray(im)
-    except (UnidentifiedImageError, OSError) as exc:
-        raise CityGeoError(f"--{kind} {p}: not a readable image ({exc})") from None
+    pic = read_image(p, f"--{kind} {p}", formats=("png",), expect=tuple(size))
+    mode, arr = pic.mode, pic.pixels
     if arr.ndim != 2:
         raise CityGeoError(f"--{kind} {p}: a {mode} image with {arr.shape[-1]} channels; expected a single-channel "
                            "(grayscale) PNG")

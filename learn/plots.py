@@ -19,7 +19,10 @@ import pandas as pd
 
 from citygeo.errors import CityGeoError
 from citygeo.figures import save_figure
+from citygeo.io import FileKind
 
+MAP_FILE = FileKind("map", "a distinctiveness map")
+"""The output rule's kind of ``citygeo map`` figures (:mod:`citygeo.io`: signed in their metadata)."""
 SHARE_CMAP = "viridis"  # sequential, perceptually uniform, readable in grey and by colour-blind readers
 NO_VIEW = "0.55"  # grid positions without a valid view (hatched)
 OUTSIDE = "0.96"  # beyond the sampled grid
@@ -28,10 +31,10 @@ MEASURES = {"1nn": ("nn1", None), "3nn": ("nn3", None), "D<1_2d": ("d2", 1), "D<
             "D<1_4d": ("d4", 1), "D<3_4d": ("d4", 3)}
 
 
-def _save(fig: Any, out: Path) -> Path:
-    """Save ``fig`` atomically as ``out`` (png, pdf or svg from its suffix) and close it."""
+def _save(fig: Any, out: Path, kind: str = "figure") -> Path:
+    """Save ``fig`` atomically as ``out`` (png, pdf or svg from its suffix; signed as ``kind``) and close it."""
     try:
-        return save_figure(fig, out)
+        return save_figure(fig, out, kind=kind)
     finally:
         _plt().close(fig)
 
@@ -173,4 +176,4 @@ def distinctiveness_map(pred: pd.DataFrame, aoi: dict[str, Any], out: Path, meas
         ax.text(0.01, 0.01, note, transform=ax.transAxes, fontsize=7, color="w", va="bottom",
                 bbox={"facecolor": "0.1", "alpha": 0.7, "lw": 0})
     fig.tight_layout()
-    return _save(fig, out)
+    return _save(fig, out, MAP_FILE.name)

@@ -22,9 +22,10 @@ from pathlib import Path
 from typing import Any
 
 from citygeo.errors import CityGeoError
-from citygeo.io import read_json, write_text
+from citygeo.io import OutputKind, read_json, write_text
+from learn.datafiles import TASKS as TASKS  # re-exported: where the run-folder format names its tasks
+from learn.datafiles import read_run_config
 
-TASKS = ("A", "B", "C")
 CONFIG_JSON = "config.json"
 VIEWS = "views.parquet"
 LAST = "last.pt"
@@ -32,6 +33,17 @@ BEST = "best.pt"
 METRICS = "metrics.jsonl"
 CURVES = "curves.png"
 SELECTIONS = ("auto", "best", "last")
+
+
+def is_run(folder: Path) -> bool:
+    """A run folder made before output markers: its config.json names a task and an architecture."""
+    cfg = read_json(Path(folder) / CONFIG_JSON, missing_ok=True)
+    return isinstance(cfg, dict) and "task" in cfg and "arch" in cfg
+
+
+RUN_KIND = OutputKind("run", "a training run", (CONFIG_JSON, VIEWS, LAST, BEST, METRICS, "curves.*", "eval_*.json",
+                                                "metrics*.json", "predictions*.parquet", "export"), legacy=is_run)
+"""The output rule's kind of a run folder (:mod:`citygeo.io`): what train, eval and export write into it."""
 
 
 def resolve_select(select: str, task: str) -> str:
@@ -44,7 +56,7 @@ def read_config(run_dir: str | Path) -> dict[str, Any]:
     path = Path(run_dir) / CONFIG_JSON
     if not path.is_file():
         raise CityGeoError(f"{run_dir}: not a training run (no config.json); train one with `citygeo train`")
-    return read_json(path)
+    return read_run_config(path)  # checked field by field: one error naming the bad ones
 
 
 def checkpoint_path(run_dir: str | Path, checkpoint: str | None = None) -> Path:
@@ -54,6 +66,8 @@ def checkpoint_path(run_dir: str | Path, checkpoint: str | None = None) -> Path:
     run_dir = Path(run_dir)
     cfg = run_dir / CONFIG_JSON
     sel = checkpoint or (read_json(cfg, missing_ok=True) or {}).get("select_resolved", "last")
+    if checkpoint is None and sel not in ("best", "last"):  # a damaged config never names a file to load
+        sel = "last"
     if sel not in ("best", "last"):
         return Path(sel)
     cand = [run_dir / f"{sel}.pt", run_dir / LAST] + ([] if checkpoint else [run_dir / BEST])

@@ -36,9 +36,10 @@ import pandas as pd
 
 from citygeo.checks import TRAIN_RULES, check_fields
 from citygeo.errors import CityGeoError
-from citygeo.io import atomic_path, write_json
+from citygeo.io import atomic_path, check_output_dir, claim_dir, write_json
 from learn import data as D
 from learn import ddp
+from learn.datafiles import load_weights
 from learn.inference import Indexed, batches, subset
 from learn.labels import LabelCodec, check_orientation
 from learn.metrics import Grid
@@ -50,6 +51,7 @@ from learn.runs import (
     CONFIG_JSON,
     CURVES,
     LAST,
+    RUN_KIND,
     SELECTIONS,
     TASKS,
     VIEWS,
@@ -293,8 +295,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     dist = ddp.init(cfg.device)  # one process unless launched by torchrun
     device = resolve_device(ddp.device_for(dist, cfg.device))
     cfg = resolve(cfg, device)
-    run_dir = Path(cfg.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    run_dir = check_output_dir(cfg.run_dir, RUN_KIND, [cfg.dataset, cfg.init], replace=False)  # creates nothing
     last_path, best_path = run_dir / LAST, run_dir / BEST
     resume_ckpt = None
     if last_path.is_file():
@@ -344,7 +345,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     if cfg.init and resume_ckpt is None:
         ck = load_checkpoint(cfg.init)
         _check_init(ck, cfg.arch, prep.channels, cfg.orientation)
-        model.load_state_dict(ck["model"])
+        load_weights(model, ck["model"], f"--init {ck['path']}")
         init_from = ck["path"]
     elif resume_ckpt is None:
         with torch.no_grad():  # start the head at the mean label: no epoch spent learning the offset
@@ -361,11 +362,15 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     history: list[dict[str, Any]] = []
     start_epoch, best_val, best_epoch = 0, math.inf, None
     if resume_ckpt is not None:
-        model.load_state_dict(resume_ckpt["model"])
-        opt.load_state_dict(resume_ckpt["optimizer"])
-        sched.load_state_dict(resume_ckpt["scheduler"])
-        if resume_ckpt.get("scaler"):
-            scaler.load_state_dict(resume_ckpt["scaler"])
+        load_weights(model, resume_ckpt["model"], last_path)
+        try:
+            opt.load_state_dict(resume_ckpt["optimizer"])
+            sched.load_state_dict(resume_ckpt["scheduler"])
+            if resume_ckpt.get("scaler"):
+                scaler.load_state_dict(resume_ckpt["scaler"])
+        except (KeyError, ValueError, TypeError, RuntimeError) as exc:
+            raise CityGeoError(f"{last_path}: its optimizer state does not fit this run ({str(exc)[:120]}); "
+                               "start a new run") from None
         history = list(resume_ckpt["history"])
         start_epoch = int(resume_ckpt["epoch"])
         best_val = float(resume_ckpt.get("best_val", math.inf))
@@ -386,6 +391,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
         config_doc["ddp"] = {"world_size": dist.world, "backend": dist.backend,
                              "batch_per_rank": cfg.batch_size / dist.world}
     if dist.is_main:
+        claim_dir(run_dir, RUN_KIND)  # the first write: a refused run (bad --init, dataset) leaves nothing
         if not (run_dir / VIEWS).is_file() or resume_ckpt is None:
             with atomic_path(run_dir / VIEWS) as tmp:
                 prep.views.to_parquet(tmp)
@@ -475,7 +481,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
                             f"w = {cfg.orientation_weight:g}")
         except Exception as exc:  # noqa: BLE001 - a plot must never lose a finished training
             log(f"warning: learning curves not drawn ({exc})")
-    return RunResult(run_dir, epochs_done, cfg.epochs, best_epoch, None if best_epoch is None else best_val,
+    return RunResult(Path(cfg.run_dir), epochs_done, cfg.epochs, best_epoch, None if best_epoch is None else best_val,
                      best_path if select == "best" and best_path.is_file() else last_path,
                      time.perf_counter() - t_start, float(np.median(ips_all)) if ips_all else None, history)
 

@@ -25,7 +25,7 @@ from citygeo.checks import arg_int, arg_positive
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, check_format
-from citygeo.io import write_json
+from citygeo.io import claim_dir, write_json
 from citygeo.plots import sampling_map
 from citygeo.settings import BERLIN_SAMPLE, parse_range
 from learn.evaluate import make_map
@@ -136,6 +136,7 @@ def run(cfg: Any, out: str | Path, *, preset: str = "demo", progress: bool = Tru
         logger.warning("demo: warning: --preset paper trains a ResNet-50 on 160x120 images; without a GPU this takes "
               "many hours (use the default preset on a CPU)")
     log = study.Log(not progress)
+    out = claim_dir(out, study.STUDY_KIND, [SAMPLE])  # the output rule: before anything is written
     try:
         res = study.run_study(cfg, out, progress=progress, log=log)
         figs = figures(res, out / FIGURES, log, fmt)

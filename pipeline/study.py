@@ -36,7 +36,7 @@ from typing import Any
 from citygeo import checks
 from citygeo.aoi import build_aoi
 from citygeo.errors import CityGeoError
-from citygeo.io import sha256, write_json
+from citygeo.io import OutputKind, claim_dir, sha256, write_json
 from citygeo.settings import PACKAGE_DIR, parse_range
 from learn import retrieval
 from learn.data import INPUTS
@@ -49,6 +49,19 @@ from pipeline.localization import RESULT_JSON, LocalizationOptions, run_localiza
 from render.run import main as render
 
 logger = logging.getLogger("citygeo")
+
+
+def is_study(folder: Path) -> bool:
+    """A study (or demo) folder made before output markers: an ``aois`` folder holding AOI bundles."""
+    aois = Path(folder) / "aois"
+    return aois.is_dir() and any((b / "aoi.json").is_file() for b in aois.iterdir())
+
+
+STUDY_KIND = OutputKind("study", "a study folder", (
+    "aois", "datasets", "runs", "retrieval", "localization", "lod_swap", "transfer", "results.md", "results.csv",
+    "report.md", "timings.json", "figures"), legacy=is_study)
+"""The output rule's kind of a ``citygeo study`` or ``citygeo demo`` folder (:mod:`citygeo.io`): stages are
+added to it piece by piece, each in its own folder of its own kind."""
 
 
 RENDER_RULES: dict[str, checks.Rule] = {
@@ -402,14 +415,15 @@ def run_dir_for(root: Path, ds_dir: Path, inp: str, kind: str, seed: int, settin
 
 
 def run_study(cfg: StudyConfig, root: str | Path, *, progress: bool = True, quiet: bool = False,
-              write: bool = True, log: Log | None = None, figure_format: str = "png") -> StudyResult:
+              write: bool = True, log: Log | None = None, figure_format: str = "png",
+              inputs: list[str | Path] | tuple[str | Path, ...] = ()) -> StudyResult:
     """Run every missing stage of the study in ``root``; write results.md / results.csv; return the results.
 
     ``log`` collects the stage times (also of a call that fails part-way); the extras' plots are drawn as
-    ``figure_format`` (png, pdf or svg)."""
+    ``figure_format`` (png, pdf or svg). ``root`` follows the output rule (:mod:`citygeo.io`) with the
+    config's sources and ``inputs`` (the config file) as the inputs."""
     t_start = time.perf_counter()
-    root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
+    root = claim_dir(root, STUDY_KIND, [*inputs, *(p for ps in cfg.sources.values() for p in ps)])
     log = log or Log(quiet)
     settings = train_settings(cfg)
     datasets: list[DatasetResult] = []

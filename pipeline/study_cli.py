@@ -50,5 +50,5 @@ def run_study(args: argparse.Namespace) -> int:
         print(f"extras: {', '.join(k for k in cfg.extras if not k.startswith('_')) or 'none'}")
         return 0
     study.run_study(cfg, args.output, progress=show_progress(args), quiet=args.quiet,
-                    figure_format=args.format or "png")
+                    figure_format=args.format or "png", inputs=[args.config])
     return 0

@@ -26,13 +26,14 @@ from citygeo.checks import arg_int, arg_positive, arg_range
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, figure_path
+from citygeo.io import check_output_file
 from render import corrupt
 from render.camera import parse_image_size_px
 from render.distributed import main as render_distributed
 from render.merge import merge
 from render.run import main as render_aoi
 from render.run import parse_shard
-from render.sheet import contact_sheet
+from render.sheet import SHEET_FILE, contact_sheet
 
 logger = logging.getLogger("citygeo")
 
@@ -66,6 +67,10 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--poses", type=Path, default=None, metavar="POSES.parquet",
                         help="render this pose table (from `citygeo queries`: x, y, yaw_deg, pitch_deg, optional z "
                              "above ground) instead of the AOI's grid")
+    parser.add_argument("--skip-invalid", action="store_true",
+                        help="with --poses: drop (and count) the rows outside the documented ranges (x, y outside "
+                             "the AOI, pitch not in (-90, 90), yaw beyond ±360, z not in (0, 1000] m) instead of "
+                             "refusing the table")
     add_quiet_argument(parser)
     dist = parser.add_argument_group("distributed rendering (dask.distributed)")
     dist.add_argument("--dask", default=None, metavar="local:N",
@@ -82,6 +87,8 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_render(args: argparse.Namespace) -> int:
     poses = getattr(args, "poses", None)
+    if args.skip_invalid and not poses:
+        raise CityGeoError("--skip-invalid applies to a --poses table")
     if args.dask or args.scheduler or args.shards is not None or len(args.aoi_dir) > 1 or \
             _is_tiles(args.aoi_dir[0]):
         if poses:
@@ -91,7 +98,7 @@ def run_render(args: argparse.Namespace) -> int:
                       size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov,
                       depth_far=args.depth_far, batch=args.batch, split=args.split, limit=args.limit,
                       shard=parse_shard(args.shard), resume=args.resume, progress=show_progress(args), poses=poses,
-                      horizon_edge=args.horizon_edge)
+                      horizon_edge=args.horizon_edge, skip_invalid=args.skip_invalid)
     _summary(meta, args.output)
     return 0
 
@@ -143,8 +150,8 @@ def add_sheet_arguments(parser: argparse.ArgumentParser) -> None:
 def run_sheet(args: argparse.Namespace) -> int:
     if args.n < 1:
         raise CityGeoError(f"--n {args.n}: must be at least 1")
-    path = contact_sheet(args.dataset_dir, figure_path(args.output, args.format), n=args.n, invalid=args.invalid,
-                         seed=args.seed)
+    out = check_output_file(figure_path(args.output, args.format), SHEET_FILE, [args.dataset_dir])
+    path = contact_sheet(args.dataset_dir, out, n=args.n, invalid=args.invalid, seed=args.seed)
     logger.info(f"sheet: wrote {path}")
     return 0
 

@@ -120,18 +120,29 @@ def view_rngs(seed: int, views: np.ndarray) -> list[np.random.Generator]:
 
 def main(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, progress: bool = False
          ) -> dict[str, Any]:
-    """Write the corrupted copy of ``dataset`` to ``out``; returns its render.json."""
+    """Write the corrupted copy of ``dataset`` to ``out``; returns its render.json.
+
+    ``out`` follows the output rule (:mod:`citygeo.io`: new, empty or a corrupted copy of ours, never the
+    input or a folder around it); every chunk is read whole (:func:`render.verify.read_chunk`: a missing or
+    damaged chunk is an error) before its corrupted copy is written, so damage is never hidden."""
     import zarr
 
-    from citygeo.io import atomic_dir, write_json
-    from render.store import CHANNELS, DEPTH_MAX, IMAGES, POSES, RENDER_JSON, create_arrays, open_dataset
+    from citygeo.io import check_output_dir, output_dir, write_json
+    from render.store import (
+        CHANNELS,
+        CORRUPT_KIND,
+        DEPTH_MAX,
+        IMAGES,
+        POSES,
+        RENDER_JSON,
+        ChunkWriter,
+        create_arrays,
+        open_dataset,
+    )
+    from render.verify import read_chunk, verify_chunks
 
     ds = open_dataset(dataset)
-    out = Path(out)
-    if out.resolve() == ds.root.resolve():
-        raise CityGeoError(f"{out}: is the input dataset; write the corrupted copy to another folder")
-    if out.exists() and not (out / RENDER_JSON).is_file() and (not out.is_dir() or any(out.iterdir())):
-        raise CityGeoError(f"{out}: exists and is not a citygeo dataset; choose a new output folder")
+    check_output_dir(out, CORRUPT_KIND, [ds.root])
     src = zarr.open_group(ds.root / IMAGES, mode="r")
     names = [c for c in CHANNELS if c in src]
     if "edges" not in names:
@@ -139,25 +150,27 @@ def main(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, 
     first = src["edges"]
     n, h, w = first.shape
     chunk = int(first.chunks[0])
+    verify_chunks(ds, names, np.arange(n), decode=False)  # every chunk present, before anything is written
     depth_value = None
     if "depth" in names:
         far = float(ds.meta.get("depth_far", 500.0))
         depth_value = np.uint16(min(DEPTH_MAX, round(OCCLUDER_DEPTH_M / far * DEPTH_MAX)))
-    with atomic_dir(out) as tmp:
+    with output_dir(out, CORRUPT_KIND, [ds.root]) as tmp:
         group = create_arrays(tmp, n, w, h, chunk_views=chunk, overwrite=True)
         for name in CHANNELS:
             if name not in names:
                 del group[name]
-        for lo in range(0, n, chunk):
+        writer = ChunkWriter(tmp)
+        for c, lo in enumerate(range(0, n, chunk)):
             hi = min(n, lo + chunk)
-            block = {c: np.asarray(src[c][lo:hi]) for c in names}
+            block = {name: read_chunk(ds, name, c) for name in names}
             e, f, d = corrupt_batch(block["edges"], block.get("faces"), block.get("depth"), spec,
                                     view_rngs(seed, np.arange(lo, hi)), depth_value=depth_value)
-            group["edges"][lo:hi] = e
+            writer.write("edges", c, e)
             if f is not None:
-                group["faces"][lo:hi] = f
+                writer.write("faces", c, f)
             if d is not None:
-                group["depth"][lo:hi] = d
+                writer.write("depth", c, d)
             if progress:
                 print(f"corrupt: {hi}/{n} views", file=sys.stderr, end="\r")
         shutil.copyfile(ds.root / POSES, tmp / POSES)

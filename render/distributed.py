@@ -49,20 +49,18 @@ from citygeo.bundle import AOI_JSON, read_bundle
 from citygeo.crs import to_wgs84
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
-from citygeo.io import atomic_dir, read_json, replace, write_json
+from citygeo.io import check_output_dir, claim_dir, output_dir, read_json, replace, write_json
 from citygeo.tiles import is_tiles_dir, read_tiles
 from render.merge import merge
 from render.run import main as render_main
-from render.store import CHANNELS, POSES, RENDER_JSON, ChunkWriter, create_arrays
+from render.store import CHANNELS, DATASET_KIND, DATASETS_JSON, PARTS, POSES, RENDER_JSON, ChunkWriter, create_arrays
 from render.store_attrs import describe_store
 
 logger = logging.getLogger("citygeo")
 
-PARTS = ".parts"
 PLAN_JSON = "plan.json"
 DEFAULT_RETRIES = 3
 CONNECT_TIMEOUT_S = 10.0
-DATASETS_JSON = "datasets.json"
 SINGLE = "aoi"
 """The part folder name of a plain AOI bundle (tiles use their own names)."""
 
@@ -147,6 +145,7 @@ def plan_units(source: Path | list[Path], out: Path, options: dict[str, Any], sh
             units.append({"tile": name, "bundle": str(bundle.resolve()), "shard": [k, n],
                           "part": str((out / PARTS / name / (f"{k + 1}of{n}" if n > 1 else "full")).resolve()),
                           "options": options})
+    claim_dir(out, DATASET_KIND)
     (out / PARTS).mkdir(parents=True, exist_ok=True)
     if old is not None and old.get("fingerprint") != fp:
         import shutil
@@ -327,8 +326,7 @@ def main(source: str | Path | list[str | Path], out_dir: str | Path, *, schedule
         source = [Path(p) for p in source] if many else Path(source[0])
     else:
         source = Path(source)
-    out = Path(out_dir)
-    _check_out(out, resume)
+    out = _check_out(Path(out_dir), source if many else [source], resume)
     options: dict[str, Any] = {"variant": variant, "size": list(size) if size else None, "fov_deg": fov_deg,
                                "batch": batch, "split": split, "limit": limit, "chunk_views": chunk_views}
     if depth_far is not None:
@@ -371,18 +369,15 @@ def main(source: str | Path | list[str | Path], out_dir: str | Path, *, schedule
     return meta
 
 
-def _check_out(out: Path, resume: bool) -> None:
-    """``out`` is new, or a dataset / unfinished job of ours (never replace someone's folder)."""
-    if out.exists() and not out.is_dir():
-        raise CityGeoError(f"{out}: exists and is not a folder")
-    if out.is_dir():
-        entries = {p.name for p in out.iterdir() if not (p / RENDER_JSON).is_file()}  # datasets of a list
-        if entries - {RENDER_JSON, POSES, "images.zarr", PARTS, ".render", DATASETS_JSON}:
-            raise CityGeoError(f"{out}: folder exists and is not a citygeo dataset; choose a new output folder")
-        if not resume and (out / PARTS).is_dir():
-            import shutil
+def _check_out(out: Path, inputs: list[Path], resume: bool) -> Path:
+    """``out`` resolved, when it is new, empty or a dataset / unfinished job of ours (the output rule of
+    :mod:`citygeo.io`: never someone's folder); ``resume=False`` drops the parts of an earlier job."""
+    out = check_output_dir(out, DATASET_KIND, inputs, replace=False)
+    if not resume and (out / PARTS).is_dir():
+        import shutil
 
-            shutil.rmtree(out / PARTS)
+        shutil.rmtree(out / PARTS)
+    return out
 
 
 def _workers(client: Any) -> int:
@@ -424,7 +419,7 @@ def _finish_single(dataset: Path, out: Path, info: dict[str, Any], t0: float) ->
     meta = json.loads((dataset / RENDER_JSON).read_text())
     meta["distributed"] = {**info, "wall_seconds": round(time.perf_counter() - t0, 3),
                            "views_per_s_wall": _rate(meta["views"], info["render_wall_seconds"])}
-    with atomic_dir(out) as tmp:  # a crash here loses this part only (its render.json moves first)
+    with output_dir(out, DATASET_KIND) as tmp:  # a crash here loses this part only (its render.json moves first)
         replace(dataset / RENDER_JSON, tmp / RENDER_JSON)
         for item in dataset.iterdir():
             replace(item, tmp / item.name)
@@ -445,7 +440,7 @@ def _finish_many(names: list[str], datasets: list[Path], out: Path, info: dict[s
                "datasets": {n: {"path": n, "aoi_dir": m.get("aoi_dir"), "views": m["views"],
                                 "valid_views": m["valid_views"]} for n, m in zip(names, metas, strict=True)},
                "distributed": info}
-    with atomic_dir(out) as tmp:
+    with output_dir(out, DATASET_KIND) as tmp:
         for name, d, m in zip(names, datasets, metas, strict=True):
             replace(d, tmp / name)
             write_json(tmp / name / RENDER_JSON, {**m, "distributed": {**info, "dataset": name}})
@@ -523,7 +518,7 @@ def mosaic(index: dict[str, Any], names: list[str], datasets: list[Path], out: P
     for r in table.loc[~table["valid"].astype(bool), "reason"].astype(str):
         for part in r.split("+"):
             invalid[part] = invalid.get(part, 0) + 1
-    with atomic_dir(out) as tmp:
+    with output_dir(out, DATASET_KIND) as tmp:
         create_arrays(tmp, total, w, h, chunk_views=cv)
         writer = ChunkWriter(tmp)
         srcs = [zarr.open_group(d / "images.zarr", mode="r") for d in datasets]

@@ -16,9 +16,10 @@ import numpy as np
 
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
-from citygeo.io import atomic_dir, write_json
-from render.store import CHANNELS, POSES, RENDER_JSON, ChunkWriter, create_arrays, open_dataset
+from citygeo.io import check_output_dir, output_dir, write_json
+from render.store import CHANNELS, DATASET_KIND, POSES, RENDER_JSON, ChunkWriter, create_arrays, open_dataset
 from render.store_attrs import describe_store
+from render.verify import verify_chunks
 
 
 def merge(shard_dirs: list[str | Path], out_dir: str | Path, progress: bool = True) -> dict[str, Any]:
@@ -30,9 +31,12 @@ def merge(shard_dirs: list[str | Path], out_dir: str | Path, progress: bool = Tr
 
     if not shard_dirs:
         raise CityGeoError("no shard folders given")
+    check_output_dir(out_dir, DATASET_KIND, shard_dirs)
     shards = [open_dataset(p) for p in shard_dirs]
     metas = [s.meta for s in shards]
     _check(shard_dirs, metas)
+    for s in shards:  # every chunk whole: the merged chunks are never written from zarr's blank fill value
+        verify_chunks(s, CHANNELS, np.arange(int(s.meta["views"])))
     order = sorted(range(len(shards)), key=lambda i: metas[i]["shard"][0])
     shards = [shards[i] for i in order]
     metas = [metas[i] for i in order]
@@ -44,7 +48,7 @@ def merge(shard_dirs: list[str | Path], out_dir: str | Path, progress: bool = Tr
     cv = int(first["settings"]["chunk_views"])
 
     out = Path(out_dir)
-    with atomic_dir(out) as tmp:
+    with output_dir(out, DATASET_KIND, shard_dirs) as tmp:
         create_arrays(tmp, total, w, h, chunk_views=cv)
         writer = ChunkWriter(tmp)
         srcs = [zarr.open_group(s.root / "images.zarr", mode="r") for s in shards]

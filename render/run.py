@@ -48,19 +48,18 @@ from citygeo.bundle import MESH_NPZ, POSES, Bundle, read_bundle
 from citygeo.checks import check_memory
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
-from citygeo.io import atomic_file, atomic_path, read_json, sha256, write_json
+from citygeo.io import atomic_file, atomic_path, check_output_dir, claim_dir, read_json, sha256, write_json
 from citygeo.settings import GRID_PRESETS
 from render import lean as L
 from render.camera import DEFAULT_FOV_DEG, DEFAULT_SIZE, Camera, rotations
 from render.scene import AovTracer, CityScene, WavefrontTracer
-from render.store import CHANNELS, CHUNK_VIEWS, IMAGES, RENDER_JSON, ChunkWriter, create_arrays
+from render.store import CHANNELS, CHUNK_VIEWS, DATASET_KIND, IMAGES, RENDER_JSON, STATE_DIR, ChunkWriter, create_arrays
 from render.store import POSES as DS_POSES
 from render.store_attrs import describe_store
 from render.variant import setup_variant
 
 logger = logging.getLogger("citygeo")
 
-STATE_DIR = ".render"
 STATE_JSON = "state.json"
 SPLITS = ("train", "test", "all")
 DEFAULT_DEPTH_FAR = 500.0
@@ -189,12 +188,7 @@ def _fingerprint(bundle: Bundle, settings: Settings, n_views: int, poses: Path |
 def _prepare_out(out: Path, fingerprint: dict[str, Any], resume: bool) -> dict[str, Any] | None:
     """Make ``out`` ready; returns the finished dataset's render.json when there is nothing to do."""
     ours = (RENDER_JSON, DS_POSES, IMAGES, STATE_DIR)
-    if out.exists() and not out.is_dir():
-        raise CityGeoError(f"{out}: exists and is not a folder")
-    if out.is_dir():
-        entries = {p.name for p in out.iterdir()}
-        if entries and not entries & set(ours):
-            raise CityGeoError(f"{out}: folder exists and is not a citygeo dataset; choose a new output folder")
+    if out.is_dir():  # a dataset of ours or empty (the output rule, checked by main)
         done = read_json(out / RENDER_JSON, missing_ok=True)
         state = read_json(out / STATE_DIR / STATE_JSON, missing_ok=True)
         if resume and done is not None:
@@ -212,6 +206,7 @@ def _prepare_out(out: Path, fingerprint: dict[str, Any], resume: bool) -> dict[s
                     shutil.rmtree(p)
                 elif p.exists():
                     p.unlink()
+    claim_dir(out, DATASET_KIND)
     try:
         (out / STATE_DIR).mkdir(parents=True, exist_ok=True)
         write_json(out / STATE_DIR / STATE_JSON, {"fingerprint": fingerprint})
@@ -369,11 +364,12 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
          limit: int | None = None, shard: tuple[int, int] = (0, 1), resume: bool = True,
          progress: bool = True, chunk_views: int | None = None,
          on_chunk: Callable[[int], None] | None = None, poses: str | Path | None = None,
-         horizon_edge: bool = True) -> dict[str, Any]:
+         horizon_edge: bool = True, skip_invalid: bool = False) -> dict[str, Any]:
     """Render an AOI bundle into a dataset folder; returns the ``render.json`` content.
 
     ``poses``: render this pose table (``citygeo queries``, see :func:`citygeo.queries.read_pose_table`)
-    instead of the bundle's grid; its rows keep their columns, ``z`` is the height above the ground.
+    instead of the bundle's grid; its rows keep their columns, ``z`` is the height above the ground. Rows out
+    of the documented ranges are an error, or with ``skip_invalid`` dropped and counted (``skipped_poses``).
 
     ``size`` (w, h) and ``fov_deg`` default to the bundle's preset (160x120, 60 deg for ``paper``).
     ``batch`` is the number of views per launch (default: one chunk, 256 views at 160x120).
@@ -381,8 +377,8 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
     ``horizon_edge=False``: the horizon (ground/sky boundary) does not count in the few-edges rule.
     """
     t_start = time.perf_counter()
+    out = check_output_dir(out_dir, DATASET_KIND, [aoi_dir, poses], replace=False)
     bundle = read_bundle(aoi_dir)
-    out = Path(out_dir)
     d_size, d_fov = default_camera(bundle)
     w, h = size or d_size
     try:
@@ -405,11 +401,19 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
 
         if split != "all":
             raise CityGeoError("--split applies to the bundle's grid, not to a --poses table")
-        sel = select(read_pose_table(poses, bundle), settings, need={"x", "y", "z", "yaw_deg", "pitch_deg", "valid"})
+        table = read_pose_table(poses, bundle, skip_invalid=skip_invalid)
+        skipped = dict(table.attrs.get("skipped", {}))
+        if skipped:
+            logger.warning(f"render: {poses}: skipped {sum(skipped.values())} pose(s) out of range ("
+                           + "; ".join(f"{k}: {v}" for k, v in skipped.items()) + ")")
+        sel = select(table, settings, need={"x", "y", "z", "yaw_deg", "pitch_deg", "valid"})
     else:
+        skipped = {}
         sel = select(read_poses(bundle), settings)
     n_views = len(sel.render_rows)
     fingerprint = _fingerprint(bundle, settings, n_views, None if poses is None else Path(poses))
+    if skip_invalid and poses is not None:
+        fingerprint["skip_invalid"] = True
     finished = _prepare_out(out, fingerprint, resume)
     if finished is not None:
         if progress:
@@ -453,6 +457,7 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
 
     if poses is not None:
         info["poses_file"] = str(Path(poses).resolve())
+        info["skipped_poses"] = skipped
     return _finish(out, bundle, sel, settings, fingerprint, parts, n_views, info, session_seconds,
                    time.perf_counter() - t_start)
 

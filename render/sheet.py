@@ -14,9 +14,12 @@ from pathlib import Path
 import numpy as np
 
 from citygeo.errors import CityGeoError
+from citygeo.io import FileKind
 from render.store import open_dataset
 from render.verify import verify_chunks
 
+SHEET_FILE = FileKind("sheet", "a contact sheet")
+"""The output rule's kind of ``citygeo sheet`` figures (:mod:`citygeo.io`: signed in their metadata)."""
 PANEL_IN = 1.6  # width of one image, inches
 CAPTION_IN = 0.5  # two caption lines
 GAP_IN = 0.25  # between views
@@ -103,4 +106,4 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
     fig.suptitle(f"{Path(ds.root).name}: {k} {'invalid' if invalid else 'valid'} views of {len(ds.poses)} "
                  f"poses ({w}x{h}, fov {ds.meta.get('fov_deg')}\N{DEGREE SIGN}, depth far {far:g} m)",
                  fontsize=TITLE_PT)
-    return save_figure(fig, out, dpi=DPI)
+    return save_figure(fig, out, kind=SHEET_FILE.name, dpi=DPI)

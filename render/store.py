@@ -29,12 +29,17 @@ from typing import Any
 import numpy as np
 
 from citygeo.errors import CityGeoError
-from citygeo.io import atomic_file, file_mode
+from citygeo.io import OutputKind, atomic_file, file_mode, read_json
 from render.store_attrs import DIMS
 
 IMAGES = "images.zarr"
 POSES = "poses.parquet"
 RENDER_JSON = "render.json"
+STATE_DIR = ".render"
+"""An unfinished render's state (render.run)."""
+PARTS = ".parts"
+DATASETS_JSON = "datasets.json"
+"""A distributed job's parts and the index of its datasets (render.distributed)."""
 CHANNELS = ("edges", "faces", "depth")
 DEPTH_DTYPE = np.uint16
 DEPTH_MAX = int(np.iinfo(DEPTH_DTYPE).max)
@@ -45,6 +50,37 @@ the same speed (0.03 ms of CPU per 160x120 view)."""
 WRITE_PIECE = 256 << 10
 """Bytes per ``write`` of a chunk file. One multi-megabyte write cost 10 ms of CPU here once dirty pages
 piled up (the kernel throttles the writer inside the call), the same bytes in 256 KiB writes 1 ms."""
+
+
+def _render_meta(folder: Path) -> dict[str, Any] | None:
+    meta = read_json(Path(folder) / RENDER_JSON, missing_ok=True)
+    return meta if isinstance(meta, dict) else None
+
+
+def is_render(folder: Path) -> bool:
+    """A dataset folder ``citygeo render`` (or render-merge) made before output markers: its render.json
+    (not a corrupted copy's), an unfinished render's state, a distributed job's parts or index."""
+    folder = Path(folder)
+    meta = _render_meta(folder)
+    if meta is not None:
+        return "corruption" not in meta
+    index = read_json(folder / DATASETS_JSON, missing_ok=True)
+    return (folder / STATE_DIR / "state.json").is_file() or (folder / PARTS / "plan.json").is_file() or (
+        isinstance(index, dict) and index.get("format") == "citygeo-datasets")
+
+
+def is_corrupted(folder: Path) -> bool:
+    """A dataset folder ``citygeo corrupt`` made before output markers (its render.json names the corruption)."""
+    meta = _render_meta(folder)
+    return meta is not None and "corruption" in meta
+
+
+DATASET_KIND = OutputKind("dataset", "a rendered dataset",
+                          (RENDER_JSON, POSES, IMAGES, STATE_DIR, PARTS, DATASETS_JSON), legacy=is_render)
+CORRUPT_KIND = OutputKind("corrupt", "a corrupted copy of a dataset", (RENDER_JSON, POSES, IMAGES),
+                          legacy=is_corrupted)
+"""The output rule's kinds of dataset folders (:mod:`citygeo.io`): a render never replaces a corrupted copy,
+nor ``citygeo corrupt`` a render."""
 
 
 def compressors(name: str | None = None) -> list:
@@ -76,6 +112,32 @@ def create_arrays(root: Path, n_views: int, width: int, height: int, chunk_views
     return group
 
 
+SHOWN = 5
+"""Damaged chunks named in a message (the count says how many more)."""
+
+
+def chunk_key(arr: Any, chunk: int) -> str:
+    """The store key of chunk ``chunk`` (along views) of a 3D array, relative to the array's folder."""
+    ndim = len(arr.shape)
+    coords = (int(chunk),) + (0,) * (ndim - 1)
+    enc = getattr(arr.metadata, "chunk_key_encoding", None)
+    if enc is not None:
+        return enc.encode_chunk_key(coords)
+    sep = getattr(arr.metadata, "dimension_separator", ".") or "."  # zarr format 2
+    return sep.join(map(str, coords))
+
+
+def damaged_message(root: Path, missing: list[str], corrupt: list[str]) -> str:
+    """The one line naming a store's missing and corrupt chunks (``edges/c/3/0/0``)."""
+    parts = []
+    for what, keys in (("missing", missing), ("corrupt", corrupt)):
+        if keys:
+            more = f" and {len(keys) - SHOWN} more" if len(keys) > SHOWN else ""
+            parts.append(f"{len(keys)} {what} chunk{'s' if len(keys) > 1 else ''} ({', '.join(keys[:SHOWN])}{more})")
+    return (f"{Path(root) / IMAGES}: damaged image store: {'; '.join(parts)} holding views this command needs; "
+            "render the dataset again")
+
+
 @dataclass
 class LeanDataset:
     """A finished dataset opened for reading; images are read lazily from the zarr store."""
@@ -94,14 +156,27 @@ class LeanDataset:
             raise CityGeoError(f"{self.root}: the store has no {name!r} images")
         return group[name]
 
+    def check_present(self, name: str, arr: Any, views: np.ndarray) -> None:
+        """Raise :class:`CityGeoError` unless every chunk file of ``arr`` holding one of ``views`` exists
+        (the cheap half of :func:`render.verify.verify_chunks`)."""
+        if views.size == 0:
+            return
+        cv, folder = int(arr.chunks[0]), self.root / IMAGES / name
+        keys = [chunk_key(arr, c) for c in np.unique(views // cv).tolist()]
+        missing = [f"{name}/{k}" for k in keys if not (folder / k).is_file()]
+        if missing:
+            raise CityGeoError(damaged_message(self.root, missing, []))
+
     @property
     def depth_far(self) -> float:
         return float(self.meta["depth_far"])
 
     def read(self, name: str, views: np.ndarray) -> np.ndarray:
-        """Images of the given views (any order), reading each touched chunk once."""
+        """Images of the given views (any order), reading each touched chunk once; a missing chunk is an
+        error (:func:`render.verify.verify_chunks`), never zarr's blank fill value."""
         arr = self.array(name)
         views = np.asarray(views, np.int64)
+        self.check_present(name, arr, views)
         out = np.empty((len(views), *arr.shape[1:]), arr.dtype)
         if len(views) == 0:
             return out

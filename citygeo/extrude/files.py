@@ -11,11 +11,12 @@ import geopandas as gpd
 import numpy as np
 import pandas as pd
 
-from citygeo.cityjson_write import write_cityjson, write_glb
+from citygeo.cityjson_write import CITYJSON_FILE, GLB_FILE, write_cityjson, write_glb
 from citygeo.crs import crs_label, parse_crs
 from citygeo.errors import CityGeoError
 from citygeo.extrude.heights import HeightRules
 from citygeo.extrude.solids import choose_crs, extrude, watertight
+from citygeo.io import check_output_file
 from citygeo.sources import read_footprint_file
 
 OSM_SUFFIXES = (".osm", ".pbf", ".o5m", ".opl", ".osc")
@@ -73,12 +74,16 @@ def main(sources: list[Path], output: Path, crs: str | None = None, glb: Path | 
     sources = [Path(s) for s in sources]
     if not sources:
         raise CityGeoError("no input files")
+    target = check_output_file(output, CITYJSON_FILE, sources)
+    glb_target = None if glb is None else check_output_file(glb, GLB_FILE, sources)
+    if glb_target == target:
+        raise CityGeoError(f"--glb {glb}: is the CityJSON output -o {output}; give another file name")
     frames = [read_buildings(s, crs) for s in sources]
     gdf = _combine(frames, crs)
     city = extrude(gdf, crs, rules, ";".join(str(s) for s in sources))
-    write_cityjson(city, Path(output), lod=lod)
-    if glb is not None:
-        write_glb(city, Path(glb))
+    write_cityjson(city, target, lod=lod)
+    if glb_target is not None:
+        write_glb(city, glb_target)
     info = city.sources[0]
     tight = watertight(city)
     return {
