@@ -183,6 +183,11 @@ def read_json(path: str | Path, *, missing_ok: bool = False) -> Any:
         raise CityGeoError(f"{path}: unreadable ({exc})") from exc
 
 
+def json_digest(obj: Any, length: int = 8) -> str:
+    """A short hex SHA-256 of ``obj`` as sorted JSON: the name of an output made from these settings."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:length]
+
+
 def sha256(path: str | Path) -> str:
     """The SHA-256 of a file, read in 1 MiB blocks."""
     h = hashlib.sha256()

@@ -26,10 +26,11 @@ from typing import Any
 
 import numpy as np
 
+from citygeo import checks
 from citygeo import queries as Q
 from citygeo.bundle import read_bundle
 from citygeo.errors import CityGeoError
-from citygeo.io import read_json, write_json
+from citygeo.io import json_digest, read_json, write_json
 from learn import data as D
 from learn.locate import Localizer, localize_dataset, locate_metrics, search_preset, select_queries, write_outputs
 from learn.locate_plots import figure_from_outputs
@@ -45,6 +46,11 @@ QUERY_SETS = {"clean": "clean, off-grid", "height": "camera {height_offset:g} m 
 METHODS = ("network", "retrieval", "network + refine", "network + retrieval + refine")
 COLUMNS = ("within_1m", "within_5m", "xy_err_median_m", "yaw_err_median_deg", "ms_per_query")
 RESULT_JSON = "localization.json"
+MAX_QUERIES = 100_000
+MAX_SEEDS = 64
+MAX_HEIGHT_OFFSET_M = 100.0
+"""Ranges of ``[extras.localization]`` beyond their types (queries per set, retrieval seeds, the higher set's
+offset; the corruption's own ranges are :class:`render.corrupt.Corruption`'s)."""
 
 
 @dataclass(frozen=True)
@@ -63,15 +69,36 @@ class LocalizationOptions:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> LocalizationOptions:
+        """The options of a ``[extras.localization]`` table, each checked for its type and range (one error
+        naming the key), so that ``citygeo study --dry-run`` refuses what the run would fail on."""
         known = set(cls.__dataclass_fields__)
         unknown = sorted(set(d) - known)
         if unknown:
             raise CityGeoError(f"extras.localization: unknown key(s) {', '.join(unknown)}; "
                                f"valid: {', '.join(sorted(known))}")
-        opts = cls(**d)
-        if opts.n < 1:
-            raise CityGeoError(f"extras.localization.n {opts.n}: must be at least 1")
+        w = "extras.localization."
+        v = {**asdict(cls()), **d}
+        if not isinstance(v["search"], str):
+            raise CityGeoError(f"{w}search: give a name, got {v['search']!r}")
+        try:
+            search_preset(v["search"])  # an unknown schedule: one error naming the valid ones
+        except CityGeoError as exc:
+            raise CityGeoError(f"{w}search: {exc}") from None
+        opts = cls(n=checks.integer(v["n"], w + "n", 1, MAX_QUERIES), seed=checks.integer(v["seed"], w + "seed", 0),
+                   height_offset=checks.in_range(v["height_offset"], -MAX_HEIGHT_OFFSET_M, MAX_HEIGHT_OFFSET_M,
+                                                 w + "height_offset"),
+                   fov=checks.in_range(v["fov"], 0, 180, w + "fov", lo_open=True, hi_open=True),
+                   edge_drop=checks.in_range(v["edge_drop"], 0, 1, w + "edge_drop"),
+                   edge_add=checks.in_range(v["edge_add"], 0, 1, w + "edge_add"),
+                   occluders=checks.integer(v["occluders"], w + "occluders", 0, C.MAX_OCCLUDERS),
+                   seeds=checks.integer(v["seeds"], w + "seeds", 0, MAX_SEEDS), search=v["search"])
+        C.Corruption(opts.edge_drop, opts.edge_add, opts.occluders)
         return opts
+
+    def key(self, *names: str) -> str:
+        """A short hash of the named settings: the name of an input made from them (queries, query sets), so
+        that changed settings make new inputs and a file made with other settings is never reused."""
+        return json_digest({k: getattr(self, k) for k in names})
 
 
 def query_sets(aoi_dir: Path, dataset_dir: Path, root: Path, opts: LocalizationOptions) -> dict[str, Path]:
@@ -81,15 +108,18 @@ def query_sets(aoi_dir: Path, dataset_dir: Path, root: Path, opts: LocalizationO
     fov = float(meta.get("fov_deg", 60.0))
     bundle = read_bundle(aoi_dir)
     root.mkdir(parents=True, exist_ok=True)
-    poses = root / "queries.parquet"
+    draw = ("n", "seed")  # every input is named after the settings that made it
+    poses = root / f"queries-{opts.key(*draw)}.parquet"
     if not poses.is_file():
         Q.main(aoi_dir, poses, opts.n, seed=opts.seed)
-    higher = root / "queries_higher.parquet"
+    higher = root / f"queries_higher-{opts.key(*draw, 'height_offset')}.parquet"
     if not higher.is_file():
         table = Q.read_pose_table(poses, bundle)
         table["z"] = table["z"] + opts.height_offset
         Q.write_poses(table[[c for c in table.columns if c in Q.COLUMNS]], bundle, higher)
-    sets = {"clean": root / "clean", "height": root / "height", "fov": root / "fov", "corrupted": root / "corrupted"}
+    sets = {"clean": root / f"clean-{opts.key(*draw)}", "height": root / f"height-{opts.key(*draw, 'height_offset')}",
+            "fov": root / f"fov-{opts.key(*draw, 'fov')}",
+            "corrupted": root / f"corrupted-{opts.key(*draw, 'edge_drop', 'edge_add', 'occluders')}"}
     for name, pose_file, f in (("clean", poses, fov), ("height", higher, fov), ("fov", poses, opts.fov)):
         if not (sets[name] / "render.json").is_file():
             render_aoi(aoi_dir, sets[name], size=size, fov_deg=f, poses=pose_file, progress=False)

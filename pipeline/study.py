@@ -24,7 +24,6 @@ a study is debugged; the report and experiments are their own modules.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import time
@@ -36,7 +35,7 @@ from typing import Any
 from citygeo import checks
 from citygeo.aoi import build_aoi
 from citygeo.errors import CityGeoError
-from citygeo.io import OutputKind, claim_dir, sha256, write_json
+from citygeo.io import OutputKind, claim_dir, json_digest, sha256, write_json
 from citygeo.settings import PACKAGE_DIR, parse_range
 from learn import retrieval
 from learn.data import INPUTS
@@ -46,6 +45,7 @@ from learn.train import main as train
 from learn.training_presets import training_preset
 from pipeline import experiments, report
 from pipeline.localization import RESULT_JSON, LocalizationOptions, run_localization
+from pipeline.study_checks import check_latlon, check_values
 from render.run import main as render
 
 logger = logging.getLogger("citygeo")
@@ -131,8 +131,8 @@ def resolve_path(text: str, base: Path) -> Path:
 
 
 def _pair(v: Any, what: str) -> tuple[float, float]:
-    if isinstance(v, int | float):
-        return float(v), float(v)
+    if isinstance(v, int | float) and not isinstance(v, bool):  # one number for both: checked like two
+        return checks.check_pair((v, v), what)
     try:
         a, b = (float(x) for x in v)
     except (TypeError, ValueError):
@@ -176,9 +176,11 @@ def parse_config(doc: dict[str, Any], base: Path, *, check_files: bool = True) -
             raise CityGeoError(f"aoi {name!r}: unknown source {src!r} (have {', '.join(sources)})")
         if ("center_xy" in a) == ("center" in a):
             raise CityGeoError(f"aoi {name!r}: give either center_xy = [x, y] (model CRS) or center = [lat, lon]")
-        aois.append(AOISpec(name, src, _pair(a.get("size", 400), f"aoi {name!r} size"),
+        aois.append(AOISpec(name, src, checks.check_size(_pair(a.get("size", 400), f"aoi {name!r} size"),
+                                                         f"aoi {name!r} size"),
                             _pair(a["center_xy"], f"aoi {name!r} center_xy") if "center_xy" in a else None,
-                            _pair(a["center"], f"aoi {name!r} center") if "center" in a else None,
+                            check_latlon(_pair(a["center"], f"aoi {name!r} center"), f"aoi {name!r} center")
+                            if "center" in a else None,
                             str(a.get("label", "")), str(a.get("group", ""))))
     if not aois:
         raise CityGeoError("the study names no [[aoi]]")
@@ -212,9 +214,11 @@ def parse_config(doc: dict[str, Any], base: Path, *, check_files: bool = True) -
     for k, v in grid_for.items():
         if k not in {a.name for a in aois} or not set(v) <= set(names):
             raise CityGeoError(f"grid_for.{k}: names an unknown AOI or grid")
-    return StudyConfig(str(doc.get("name") or "study"), sources, aois, grids, inputs, tasks, seeds, train,
-                       dict(doc.get("render") or {}), dict(doc.get("aoi_options") or {}),
-                       dict(doc.get("extras") or {}), str(doc.get("description", "")), base, grid_for)
+    cfg = StudyConfig(str(doc.get("name") or "study"), sources, aois, grids, inputs, tasks, seeds, train,
+                      dict(doc.get("render") or {}), dict(doc.get("aoi_options") or {}),
+                      dict(doc.get("extras") or {}), str(doc.get("description", "")), base, grid_for)
+    check_values(cfg, train_settings(cfg).get("image_size"), resolve_path)  # extras, image-size fit: before any run
+    return cfg
 
 
 def load_config(path: str | Path, sources: dict[str, list[str]] | None = None) -> StudyConfig:
@@ -247,7 +251,7 @@ def load_config(path: str | Path, sources: dict[str, list[str]] | None = None) -
 # -- stages, each skipped when its output is complete ------------------------------------------------------
 
 def short_hash(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:8]
+    return json_digest(obj, 8)
 
 
 class Log:

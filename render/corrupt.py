@@ -31,6 +31,7 @@ import numpy as np
 from citygeo.errors import CityGeoError
 
 OCCLUDER_DEPTH_M = 3.0
+MAX_OCCLUDERS = 100
 OCCLUDER_W = (0.10, 0.35)
 OCCLUDER_H = (0.20, 0.50)
 
@@ -48,8 +49,8 @@ class Corruption:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and 0.0 <= float(v) <= 1.0):
                 raise CityGeoError(f"{name.replace('_', '-')} {v}: must be a probability in [0, 1]")
-        if not (isinstance(self.occluders, int | np.integer) and 0 <= int(self.occluders) <= 100):
-            raise CityGeoError(f"occluders {self.occluders}: must be a whole number in 0..100")
+        if not (isinstance(self.occluders, int | np.integer) and 0 <= int(self.occluders) <= MAX_OCCLUDERS):
+            raise CityGeoError(f"occluders {self.occluders}: must be a whole number in 0..{MAX_OCCLUDERS}")
 
     @property
     def identity(self) -> bool:
