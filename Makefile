@@ -27,10 +27,13 @@ lock:
 test-latest:
 	bash scripts/test_latest.sh
 
-# The readers and the config loader under the long fuzz profile (tests/helpers/fuzzing.py: 1500 cases per target,
-# random seeds; failures are kept in .hypothesis/ and replayed first). `make test` runs the short ci profile.
+# The readers, the config loader, pose tables, PNGs and exports under the long fuzz profile
+# (tests/helpers/fuzzing.py: 1500 cases per target, random seeds; failures are kept in .hypothesis/ and replayed
+# first; `make test` runs the short ci profile), then every command's -o against a user's folder, a file, /, its
+# own input, the folder holding its input and a symlink (scripts/output_fuzz.py: nothing may change).
 fuzz: $(STAMP)
 	CITYGEO_FUZZ=long $(VENV)/bin/python -m pytest -q tests/test_fuzz.py --hypothesis-show-statistics
+	$(VENV)/bin/python scripts/output_fuzz.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

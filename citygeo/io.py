@@ -33,7 +33,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
@@ -312,7 +312,11 @@ def _resolve(out: str | Path) -> Path:
     return given.resolve()
 
 
-def _check_place(given: Path, target: Path, inputs: Iterable[str | Path | None]) -> None:
+Inputs = Iterable[str | Path | None] | Mapping[str, str | Path | None]
+"""A command's inputs: paths, or paths by what they are (``{"the input dataset": path}``, for the messages)."""
+
+
+def _check_place(given: Path, target: Path, inputs: Inputs) -> None:
     """Refuse ``/``, the home folder (and folders above it), an input, a folder inside an input or holding one."""
     shown = str(given) if Path(os.path.abspath(given)) == target else f"{given} (-> {target})"
     if target == Path(target.anchor):
@@ -320,19 +324,20 @@ def _check_place(given: Path, target: Path, inputs: Iterable[str | Path | None])
     home = Path.home().resolve()
     if target == home or target in home.parents:
         raise CityGeoError(f"{shown}: refusing to write to the home folder {home}; give a new folder inside it")
-    for inp in inputs:
+    pairs = inputs.items() if isinstance(inputs, Mapping) else ((None, i) for i in inputs)
+    for label, inp in pairs:
         if inp is None:
             continue
         src = Path(inp).expanduser().resolve()
         if target == src:
-            raise CityGeoError(f"{shown}: is an input of this command; write to another path")
+            raise CityGeoError(f"{shown}: is {label or 'an input of this command'}; write to another path")
         if src.is_relative_to(target):
             raise CityGeoError(f"{shown}: holds the input {inp}; write to a folder that does not hold the inputs")
         if target.is_relative_to(src):
             raise CityGeoError(f"{shown}: lies inside the input {inp}; write outside the inputs")
 
 
-def check_output_dir(out: str | Path, kind: OutputKind, inputs: Iterable[str | Path | None] = (), *,
+def check_output_dir(out: str | Path, kind: OutputKind, inputs: Inputs = (), *,
                      replace: bool = True) -> Path:
     """Refuse (:class:`CityGeoError`) unless ``out`` may be written as a ``kind`` output folder; returns it
     resolved. Creates nothing.
@@ -346,7 +351,7 @@ def check_output_dir(out: str | Path, kind: OutputKind, inputs: Iterable[str | P
     if not target.exists():
         return target
     if not target.is_dir():
-        raise CityGeoError(f"{given}: is a file, not a folder; {kind.what} is a folder: give a new path")
+        raise CityGeoError(f"{given}: exists and is not a folder; {kind.what} is a folder: give a new path")
     try:
         entries = sorted(e for e in os.listdir(target) if e != MARKER)
     except OSError as exc:
@@ -364,8 +369,8 @@ def check_output_dir(out: str | Path, kind: OutputKind, inputs: Iterable[str | P
     elif kind.legacy is not None and _legacy(kind, target):
         holds = kind.holds
     else:
-        raise CityGeoError(f"{given}: a folder that is not {kind.what} (it holds {_listing(entries)}); write to a "
-                           "new or empty folder (an output made by an older citygeo: remove it first)")
+        raise CityGeoError(f"{given}: a non-empty folder that is not {kind.what} (it holds {_listing(entries)}); "
+                           "write to a new or empty folder (one an older citygeo made: remove it first)")
     if replace:
         foreign = [e for e in entries if not _own_entry(e, holds)]
         if foreign:
@@ -382,7 +387,7 @@ def _legacy(kind: OutputKind, folder: Path) -> bool:
 
 
 @contextmanager
-def output_dir(out: str | Path, kind: OutputKind, inputs: Iterable[str | Path | None] = ()) -> Iterator[Path]:
+def output_dir(out: str | Path, kind: OutputKind, inputs: Inputs = ()) -> Iterator[Path]:
     """:func:`check_output_dir`, then the folder built whole in a temporary sibling (:func:`atomic_dir`),
     its marker listing what it holds, and moved onto the (resolved) target when the block succeeds."""
     target = check_output_dir(out, kind, inputs, replace=True)
@@ -391,7 +396,7 @@ def output_dir(out: str | Path, kind: OutputKind, inputs: Iterable[str | Path | 
         write_marker(tmp, kind, os.listdir(tmp))
 
 
-def claim_dir(out: str | Path, kind: OutputKind, inputs: Iterable[str | Path | None] = ()) -> Path:
+def claim_dir(out: str | Path, kind: OutputKind, inputs: Inputs = ()) -> Path:
     """:func:`check_output_dir` (not replacing), then the folder created with a marker of ``kind`` unless it
     has one; returns the resolved folder. For outputs written piece by piece (render, train, study)."""
     target = check_output_dir(out, kind, inputs, replace=False)
@@ -405,7 +410,7 @@ def claim_dir(out: str | Path, kind: OutputKind, inputs: Iterable[str | Path | N
     return target
 
 
-def check_output_file(out: str | Path, kind: FileKind, inputs: Iterable[str | Path | None] = ()) -> Path:
+def check_output_file(out: str | Path, kind: FileKind, inputs: Inputs = ()) -> Path:
     """Refuse unless ``out`` may be written as a ``kind`` file: a new path, or a file of that kind (its
     signature inside); returns it resolved (write there: a symlink stays a link). Creates nothing."""
     given = Path(out).expanduser()

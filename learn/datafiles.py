@@ -10,7 +10,8 @@ safetensors later on.
   (``learn.runs.read_config``), :func:`check_export_config` and :func:`read_safetensors` (``learn.export``:
   the header parsed and bounded before the weights are read, the SHA-256 of ``config.json`` checked, the
   weights file inside the export folder);
-* :func:`load_weights`: a state dict into a model, every key and shape compared first.
+* :func:`load_weights`: a state dict into a model, every key and shape compared first; :func:`require`: the
+  fields a reader needs (a checkpoint of an early version names no channels).
 """
 
 from __future__ import annotations
@@ -109,18 +110,15 @@ def check_checkpoint(ckpt: Any, path: str | Path) -> dict[str, Any]:
     history. Returns it (``orientation`` filled for checkpoints that name none)."""
     import torch
 
-    p = Problems(str(path), "not a usable citygeo checkpoint")
-    if not isinstance(ckpt, dict):
-        raise CityGeoError(f"{path}: not a citygeo checkpoint (a {type(ckpt).__name__}, not a dict of fields)")
-    model = ckpt.get("model")
-    if not isinstance(model, dict) or not model:
-        p.add("model", "no weights (a dict of tensors)")
-    else:
-        bad = [k for k, v in model.items() if not isinstance(k, str) or not isinstance(v, torch.Tensor)]
-        if bad:
-            p.add("model", f"entry {bad[0]!r} is not a named tensor")
-    _arch(p, "arch", ckpt.get("arch"))
-    _channels(p, "channels", ckpt.get("channels"))
+    p = Problems(str(path), "a damaged citygeo checkpoint")
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("model"), dict) or not isinstance(ckpt.get("arch"), str):
+        raise CityGeoError(f"{path}: not a citygeo checkpoint (no model weights and architecture)")
+    bad = [k for k, v in ckpt["model"].items() if not isinstance(k, str) or not isinstance(v, torch.Tensor)]
+    if bad:
+        raise CityGeoError(f"{path}: not a citygeo checkpoint (model entry {bad[0]!r} is not a tensor)")
+    _arch(p, "arch", ckpt["arch"])
+    if "channels" in ckpt:  # checkpoints of early versions name none: readers that need them ask (require)
+        _channels(p, "channels", ckpt["channels"])
     ckpt.setdefault("orientation", "quaternion")
     _choice(p, "orientation", ckpt["orientation"], ORIENTATIONS)
     for key, check in (("image_hw", _image_hw), ("aoi", _aoi)):
@@ -141,6 +139,15 @@ def check_checkpoint(ckpt: Any, path: str | Path) -> dict[str, Any]:
         if ckpt.get(key) is not None and not isinstance(ckpt[key], dict):
             p.add(key, f"not a table, got a {type(ckpt[key]).__name__}")
     p.raise_any()
+    return ckpt
+
+
+def require(ckpt: dict[str, Any], keys: tuple[str, ...], path: str | Path) -> dict[str, Any]:
+    """``ckpt`` when it holds every one of ``keys`` (checked by :func:`check_checkpoint`), else one error."""
+    missing = [k for k in keys if k not in ckpt]
+    if missing:
+        raise CityGeoError(f"{path}: the checkpoint names no {', '.join(missing)} (it was not written by "
+                           "`citygeo train`); use a run's best.pt or last.pt")
     return ckpt
 
 

@@ -70,11 +70,11 @@ def load_model(run_dir: Path, checkpoint: str | None, device: Any) -> tuple[Any,
     """The run's model (``checkpoint``: best, last, a path, or None for the run's selection)."""
     import torch
 
-    from learn.datafiles import load_weights
+    from learn.datafiles import load_weights, require
     from learn.models import build_model  # imports torch: only when a model is loaded
 
     cfg = read_config(run_dir)
-    ckpt = load_checkpoint(checkpoint_path(run_dir, checkpoint))
+    ckpt = require(load_checkpoint(checkpoint_path(run_dir, checkpoint)), ("channels",), checkpoint or run_dir)
     model = build_model(ckpt["arch"], len(ckpt["channels"]))
     load_weights(model, ckpt["model"], ckpt["path"])
     model.to(device)

@@ -26,6 +26,7 @@ from typing import Any
 from citygeo.errors import CityGeoError
 from citygeo.io import OutputKind, read_json
 from learn.checkpoint import load_checkpoint_file
+from learn.datafiles import require
 from learn.runs import checkpoint_path
 
 WEIGHTS = "model.safetensors"
@@ -83,7 +84,7 @@ def export(run: str | Path, out: str | Path | None = None, *, checkpoint: str | 
     path = run if run.is_file() else checkpoint_path(run, checkpoint)
     out = Path(out) if out is not None else (run if run.is_dir() else run.parent) / "export"
     check_output_dir(out, EXPORT_KIND, [path])  # before anything is read or written
-    ckpt = load_checkpoint_file(path)
+    ckpt = require(load_checkpoint_file(path), ("channels",), path)
     tensors = {k: v.detach().to("cpu").contiguous().clone() for k, v in ckpt["model"].items()}
     channels = [str(c) for c in ckpt.get("channels", [])]
     meta = {"format": FORMAT, "arch": ckpt["arch"], "channels": "+".join(channels),

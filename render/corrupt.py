@@ -143,7 +143,7 @@ def main(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, 
     from render.verify import read_chunk, verify_chunks
 
     ds = open_dataset(dataset)
-    check_output_dir(out, CORRUPT_KIND, [ds.root])
+    check_output_dir(out, CORRUPT_KIND, {"the input dataset": ds.root})
     src = zarr.open_group(ds.root / IMAGES, mode="r")
     names = [c for c in CHANNELS if c in src]
     if "edges" not in names:
@@ -156,7 +156,7 @@ def main(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, 
     if "depth" in names:
         far = float(ds.meta.get("depth_far", 500.0))
         depth_value = np.uint16(min(DEPTH_MAX, round(OCCLUDER_DEPTH_M / far * DEPTH_MAX)))
-    with output_dir(out, CORRUPT_KIND, [ds.root]) as tmp:
+    with output_dir(out, CORRUPT_KIND, {"the input dataset": ds.root}) as tmp:
         group = create_arrays(tmp, n, w, h, chunk_views=chunk, overwrite=True)
         for name in CHANNELS:
             if name not in names:

@@ -75,7 +75,7 @@ def is_corrupted(folder: Path) -> bool:
     return meta is not None and "corruption" in meta
 
 
-DATASET_KIND = OutputKind("dataset", "a rendered dataset",
+DATASET_KIND = OutputKind("dataset", "a citygeo dataset",
                           (RENDER_JSON, POSES, IMAGES, STATE_DIR, PARTS, DATASETS_JSON), legacy=is_render)
 CORRUPT_KIND = OutputKind("corrupt", "a corrupted copy of a dataset", (RENDER_JSON, POSES, IMAGES),
                           legacy=is_corrupted)

@@ -109,7 +109,9 @@ def test_inside_building_pose_not_rendered(aoi, tmp_path):
     from render.store import open_dataset
 
     b = read_bundle(aoi)
-    c = b.buildings().geometry.iloc[0].representative_point()
+    (ox, oy), (w, h) = b.origin, b.size  # a pose table must lie in the AOI's extent: a building inside it
+    c = next(pt for pt in b.buildings().geometry.representative_point()
+             if ox <= pt.x <= ox + w and oy <= pt.y <= oy + h)
     p = pd.concat([free_space_poses(b, 3, seed=2),
                    pd.DataFrame({"pose": [7], "x": [c.x], "y": [c.y], "z": [1.7], "yaw_deg": [0.0],
                                  "pitch_deg": [0.0]})], ignore_index=True)
