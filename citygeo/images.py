@@ -131,7 +131,11 @@ def read_image(path: str | Path, what: str | None = None, *, formats: tuple[str,
         raise
     except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
         raise _fail(what, f"refused: {str(exc).split('.')[0]}") from None
-    except (OSError, ValueError, SyntaxError, EOFError, struct.error, MemoryError, Image.UnidentifiedImageError,
+    except ValueError as exc:
+        if "MAX_TEXT" in str(exc):  # Pillow's limit on one text chunk's inflated size
+            raise _fail(what, "a PNG text chunk (metadata) that inflates beyond Pillow's limit; refused") from None
+        raise _fail(what, f"not a readable {want} ({_reason(exc)})") from None
+    except (OSError, SyntaxError, EOFError, struct.error, MemoryError, Image.UnidentifiedImageError,
             TypeError) as exc:
         raise _fail(what, f"not a readable {want} ({_reason(exc)})") from None
     return Picture(pixels, mode, fmt)

@@ -36,7 +36,7 @@ MAX_HEADER_BYTES = 100 << 20
 """Largest safetensors header (safetensors' own limit)."""
 DTYPE_BYTES = {"F64": 8, "F32": 4, "F16": 2, "BF16": 2, "I64": 8, "I32": 4, "I16": 2, "I8": 1, "U8": 1,
                "BOOL": 1}
-SHOWN = 4
+SHOWN = 6
 
 
 class Problems:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -68,7 +68,7 @@ def run_locate(args: argparse.Namespace) -> int:
                            split=args.split, limit=args.limit, config=cfg, device=args.device,
                            progress=show_progress(args))
     print(summary_line(res["metrics"]))
-    print(f"locate: wrote {Path(args.output) / 'predictions.parquet'} and metrics.json", file=sys.stderr)
+    logging.getLogger("citygeo").info(f"locate: wrote {Path(args.output) / 'predictions.parquet'} and metrics.json")
     return 0
 
 

@@ -38,6 +38,7 @@ def user(tmp_path):
 def unchanged(root, argv, capsys, *needles):
     """The CLI refuses ``argv`` with one line holding ``needles`` and leaves ``root`` as it was."""
     before = tree_digest(root)
+    capsys.readouterr()  # what earlier commands printed
     err = fails(capsys, argv, *needles)
     assert tree_digest(root) == before, argv
     return err
@@ -50,7 +51,7 @@ def test_locate_never_onto_its_run_nor_a_folder_holding_a_metrics_json(p, user, 
     unchanged(tmp_path, ["locate", run, p.queries, "-o", run, "-q"], capsys, str(run), "input")
     (user / "metrics.json").write_text("{}")  # any folder with a metrics.json is not a locate output
     unchanged(tmp_path, ["locate", run, p.queries, "-o", user, "-q"], capsys, str(user), "thesis.tex")
-    assert sorted(os.listdir(run)) >= ["best.pt", "config.json", "last.pt"]
+    assert {"best.pt", "config.json", "last.pt"} <= set(os.listdir(run))
 
 
 def test_locate_writes_a_new_folder_and_replaces_only_its_own(p, tmp_path, capsys):
@@ -123,7 +124,7 @@ def test_corrupt_refuses_a_copy_with_notes_another_render_and_its_own_inside(p, 
     q2 = copy(p.queries, tmp_path / "Q2")
     (q2 / "notes.md").write_text("notes")
     d = copy(p.dataset, tmp_path / "D")
-    unchanged(tmp_path, ["corrupt", q, "-o", q2, "--edge-drop", "0.2"], capsys, "notes.md")
+    unchanged(tmp_path, ["corrupt", q, "-o", q2, "--edge-drop", "0.2"], capsys, str(q2), "not a corrupted copy")
     unchanged(tmp_path, ["corrupt", q, "-o", d, "--edge-drop", "0.2"], capsys, "not a corrupted copy")
     unchanged(tmp_path, ["corrupt", q, "-o", q / "sub"], capsys, "inside the input")
     out = tmp_path / "C"

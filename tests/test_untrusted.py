@@ -112,7 +112,8 @@ def test_checkpoints_with_wrong_shapes_or_no_channels(p, tmp_path, capsys):
     run = copy(p.run, tmp_path / "R")
     fails(capsys, ["eval", run, "--checkpoint", wrong], "shapes.pt", "wrong shape")
     fails(capsys, ["eval", run, "--checkpoint", nochan], "nochan.pt", "channels")
-    fails(capsys, ["train", p.dataset, "-o", tmp_path / "R2", "--init", wrong, "--epochs", "1", "-q"], "shapes.pt",
+    fails(capsys, ["train", p.dataset, "-o", tmp_path / "R2", "--init", wrong, "--input", "edges+faces", "--epochs", "1",
+                   "-q"], "shapes.pt",
           "wrong shape")
     assert not (tmp_path / "R2").exists()
 
