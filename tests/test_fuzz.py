@@ -1,4 +1,5 @@
-"""Property-based fuzzing of the readers (CityGML, CityJSON, OBJ, OSM) and of the study TOML loader.
+"""Property-based fuzzing of the readers (CityGML, CityJSON, OBJ, OSM), the study TOML loader, pose tables,
+PNG query images and exported models.
 
 The property: whatever the damage, a reader either returns a city whose coordinates and extent are finite,
 or raises the project's own :class:`~citygeo.errors.CityGeoError` with a message that names the file. Any
@@ -175,6 +176,119 @@ def test_fuzz_study_config_bytes(data):
     _load_config_checked(data)
 
 
+# -- pose tables (render --poses): in range for the AOI, or one error naming the file --------------------------
+@pytest.fixture(scope="module")
+def pose_bundle(tmp_path_factory):
+    from helpers.bundles import make_bundle, poses_frame, wall_mesh
+
+    from citygeo.bundle import read_bundle
+
+    return read_bundle(make_bundle(tmp_path_factory.mktemp("fuzz_bundle") / "b", wall_mesh(),
+                                   poses_frame([{"x": 1.0, "y": 1.0, "yaw_deg": 0.0, "pitch_deg": 0.0}]),
+                                   origin=(1000.0, 2000.0), size=(50.0, 40.0)))
+
+
+@settings(max_examples=F.examples(80))
+@given(cols=F.pose_table((1000.0, 2000.0), (50.0, 40.0)), skip=st.booleans())
+def test_fuzz_pose_table(pose_bundle, cols, skip):
+    import pandas as pd
+
+    from citygeo.queries import out_of_range, read_pose_table
+
+    folder = Path(tempfile.mkdtemp(prefix="citygeo-fuzz-"))
+    path = folder / "poses.parquet"
+    try:
+        try:
+            pd.DataFrame(cols).to_parquet(path)
+        except Exception:  # noqa: BLE001 - pyarrow cannot store this mix of types: not a table anyone can give
+            return
+        try:
+            table = read_pose_table(path, pose_bundle, skip_invalid=skip)
+        except CityGeoError as exc:
+            assert str(path) in str(exc), exc
+            return
+        assert len(table) > 0
+        for c in F.POSE_COLUMNS:
+            assert np.isfinite(table[c].to_numpy(np.float64)).all(), c
+        assert not any(m.any() for m in out_of_range(table, pose_bundle).values())
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+# -- PNG query images: decoded within the limits, or one error naming the file ---------------------------------
+def _png_checked(data: bytes) -> None:
+    from citygeo.images import MAX_PIXELS, read_image
+
+    path = _write(data, "q.png")
+    try:
+        pic = read_image(path, f"--edges {path}")
+        assert pic.pixels.shape[0] * pic.pixels.shape[1] <= MAX_PIXELS
+    except CityGeoError as exc:
+        assert str(path) in str(exc), exc
+    finally:
+        shutil.rmtree(path.parent, ignore_errors=True)
+
+
+@settings(max_examples=F.examples(60))
+@given(data=F.mutated_bytes(F.png_seed()))
+def test_fuzz_png_bytes(data):
+    _png_checked(data)
+
+
+@settings(max_examples=F.examples(60))
+@given(data=F.crafted_png())
+def test_fuzz_png_crafted(data):
+    _png_checked(data)
+
+
+# -- exported models: a network, or one error naming the folder ------------------------------------------------
+def _export_checked(change) -> None:
+    from learn.export import load_exported
+
+    folder = Path(tempfile.mkdtemp(prefix="citygeo-fuzz-")) / "export"
+    shutil.copytree(F.export_seed(), folder)
+    try:
+        change(folder)
+        try:
+            model, cfg = load_exported(folder)
+        except CityGeoError as exc:
+            assert str(folder) in str(exc), exc
+            return
+        assert not model.training and cfg["in_channels"] == len(cfg["channels"])
+    finally:
+        shutil.rmtree(folder.parent, ignore_errors=True)
+
+
+def _export_config():
+    import json
+
+    return json.loads((F.export_seed() / "config.json").read_text())
+
+
+@settings(max_examples=F.examples(60))
+@given(doc=st.builds(lambda: None).flatmap(lambda _: F.mutated_tree(_export_config())))
+def test_fuzz_export_config(doc):
+    _export_checked(lambda f: (f / "config.json").write_bytes(_json_bytes(doc)))
+
+
+@settings(max_examples=F.examples(60))
+@given(data=st.builds(lambda: None).flatmap(
+    lambda _: F.mutated_bytes((F.export_seed() / "model.safetensors").read_bytes()[:4096])), fix_sha=st.booleans())
+def test_fuzz_export_weights(data, fix_sha):
+    import hashlib
+    import json
+
+    def change(folder):
+        tail = (folder / "model.safetensors").read_bytes()[4096:]
+        (folder / "model.safetensors").write_bytes(data + tail)
+        if fix_sha:  # a crafted file with a matching config: the header checks are what stands
+            cfg = json.loads((folder / "config.json").read_text())
+            cfg["sha256"] = hashlib.sha256(data + tail).hexdigest()
+            (folder / "config.json").write_text(json.dumps(cfg))
+
+    _export_checked(change)
+
+
 def test_seeds_are_real_and_load():
     """The unmutated seeds load into buildings (so the fuzz cases start from working files)."""
     import json
@@ -195,6 +309,15 @@ def test_seeds_are_real_and_load():
             assert load_config(path).aois, name
         finally:
             shutil.rmtree(path.parent, ignore_errors=True)
+    from citygeo.images import read_image
+    from learn.export import load_exported
+
+    png = _write(F.png_seed(), "seed.png")
+    try:
+        assert read_image(png).pixels.shape == (30, 40)
+    finally:
+        shutil.rmtree(png.parent, ignore_errors=True)
+    assert load_exported(F.export_seed())[1]["channels"] == ["edges", "faces"]
 
 
 # -- crashes the fuzzer found, kept as regression tests -------------------------------------------------------

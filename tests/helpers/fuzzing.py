@@ -1,4 +1,5 @@
-"""Hypothesis strategies that damage real city files (tests/data, citygeo/samples) and configs (configs/).
+"""Hypothesis strategies that damage real city files (tests/data, citygeo/samples), configs (configs/), pose
+tables, PNG images and exported models.
 
 Seeds are small extracts of the real files (a few buildings each, so one load takes milliseconds); the
 strategies then mutate them
@@ -329,6 +330,11 @@ def toml_seeds() -> dict[str, dict[str, Any]]:
             if not all(p.startswith("package:") or Path(p).is_file() for p in paths):
                 doc["sources"][name] = ["package:samples/berlin_lod2_3910_5817.gml.gz"]
         out[path.stem] = doc
+    loc = copy.deepcopy(out["cpu_table1"])  # every extra's key in play: the localization section in full
+    loc["extras"] = {"localization": {"n": 8, "seed": 11, "height_offset": 0.4, "fov": 55.0, "edge_drop": 0.2,
+                                      "edge_add": 0.01, "occluders": 1, "seeds": 4, "search": "fast"},
+                     "retrieval": {"descriptors": ["thumb"], "k": 4}, "orientation": {"targets": ["circle"]}}
+    out["localization"] = loc
     return out
 
 
@@ -368,3 +374,95 @@ toml_values = st.one_of(
     st.integers(-(2**63), 2**63 - 1), st.floats(allow_nan=True, allow_infinity=True), st.sampled_from(ODD_STRINGS),
     st.text(max_size=8), st.just([]), st.just({}), st.lists(st.integers(-3, 400), max_size=4),
     st.lists(st.sampled_from(ODD_STRINGS), max_size=3))
+
+
+# -- pose tables (render --poses) ----------------------------------------------------------------------------
+POSE_COLUMNS = ("x", "y", "z", "yaw_deg", "pitch_deg")
+pose_values = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from(ODD_NUMBERS[:13]),
+                        st.floats(-100, 200), st.sampled_from(["abc", "", "1.5"]), st.none())
+
+
+@st.composite
+def pose_table(draw: Any, origin: tuple[float, float], size: tuple[float, float]) -> dict[str, list[Any]]:
+    """Columns of a pose table: mostly sound rows in the AOI (origin, size), some values odd, some columns gone."""
+    n = draw(st.integers(0, 6))
+    cols: dict[str, list[Any]] = {
+        "x": [origin[0] + draw(st.floats(0, size[0])) for _ in range(n)],
+        "y": [origin[1] + draw(st.floats(0, size[1])) for _ in range(n)],
+        "z": [draw(st.floats(0.5, 3.0)) for _ in range(n)],
+        "yaw_deg": [draw(st.floats(0, 360)) for _ in range(n)], "pitch_deg": [draw(st.floats(-10, 20)) for _ in range(n)]}
+    for _ in range(draw(st.integers(0, 3))):
+        col = draw(st.sampled_from(sorted(cols) or POSE_COLUMNS))
+        if n and col in cols and draw(st.booleans()):
+            cols[col][draw(st.integers(0, n - 1))] = draw(pose_values)
+        elif draw(st.integers(0, 4)) == 0:
+            del cols[col]
+        else:
+            cols[col] = [draw(pose_values) for _ in range(n)]
+    return cols
+
+
+# -- PNG images ----------------------------------------------------------------------------------------------
+def png_chunk(kind: bytes, data: bytes) -> bytes:
+    import struct
+    import zlib
+
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+
+@cache
+def png_seed() -> bytes:
+    """A real 40x30 8-bit grayscale PNG (Pillow) with edges drawn in it."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    a = np.zeros((30, 40), np.uint8)
+    a[10, 5:35] = 255
+    a[5:25, 20] = 255
+    buf = io.BytesIO()
+    Image.fromarray(a).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+@st.composite
+def crafted_png(draw: Any) -> bytes:
+    """A PNG assembled chunk by chunk with valid CRCs, so the decoder's own checks are reached: any declared
+    size, bit depth and colour type, text chunks of any size, image data short, long or a small zlib bomb."""
+    import struct
+    import zlib
+
+    w = draw(st.sampled_from([0, 1, 40, 65535, 20000, 2**31 - 1, 2**32 - 1]) | st.integers(1, 100))
+    h = draw(st.sampled_from([0, 1, 30, 65535, 20000, 2**31 - 1]) | st.integers(1, 100))
+    depth = draw(st.sampled_from([1, 2, 4, 8, 16, 3, 0, 255]))
+    ctype = draw(st.sampled_from([0, 2, 3, 4, 6, 5, 7]))
+    extra = b""
+    for _ in range(draw(st.integers(0, 2))):
+        kind = draw(st.sampled_from([b"tEXt", b"zTXt", b"iTXt", b"PLTE", b"gAMA", b"xxXx"]))
+        payload = draw(st.sampled_from([b"Comment\x00hi", b"Comment\x00\x00" + zlib.compress(b"a" * 3_000_000),
+                                        b"\x00" * 10, b""]))
+        extra += png_chunk(kind, payload)
+    raw = draw(st.sampled_from([zlib.compress(b"\0" * 16), zlib.compress(b"\0" * 2_000_000), b"garbage", b""]))
+    ihdr = struct.pack(">IIBBBBB", w, h, depth, ctype, 0, 0, 0)
+    out = b"\x89PNG\r\n\x1a\n" + png_chunk(b"IHDR", ihdr) + extra + png_chunk(b"IDAT", raw)
+    return out + (png_chunk(b"IEND", b"") if draw(st.booleans()) else b"")
+
+
+# -- exported models -----------------------------------------------------------------------------------------
+@cache
+def export_seed() -> Path:
+    """A real export (``citygeo export``) of a tiny untrained network, in a temporary folder."""
+    import tempfile
+
+    from learn.checkpoint import save_checkpoint
+    from learn.export import export
+    from learn.models import build_model
+
+    root = Path(tempfile.mkdtemp(prefix="citygeo-fuzz-export-"))
+    model = build_model("resnet18-w0.0625", 2)
+    save_checkpoint({"model": model.state_dict(), "arch": "resnet18-w0.0625", "channels": ["edges", "faces"],
+                     "orientation": "quaternion", "image_hw": [30, 40], "task": "A", "epoch": 1,
+                     "aoi": {"origin": [391470.0, 5817830.0], "size": [40.0, 40.0]}}, root / "last.pt")
+    export(root / "last.pt", root / "export")
+    return root / "export"
