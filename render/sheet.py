@@ -75,7 +75,9 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
     fig = plt.figure(figsize=(cols * (3 * PANEL_IN + GAP_IN), rows * (view_h + GAP_IN) + FOOTER_IN + 0.5),
                      layout="constrained")
     top, bottom = fig.subfigures(2, 1, height_ratios=[rows * (view_h + GAP_IN), FOOTER_IN])
-    cells = top.subfigures(rows, cols, wspace=0.02, hspace=0.02, squeeze=False)
+    # the gap between views is GAP_IN of the figure (wspace and hspace are shares of a view's width and height),
+    # well wider than constrained layout's padding between the three images of one view
+    cells = top.subfigures(rows, cols, wspace=GAP_IN / (3 * PANEL_IN), hspace=GAP_IN / view_h, squeeze=False)
     for i, (_, row) in enumerate(sel.iterrows()):
         cell = cells[divmod(i, cols)]
         cell.set_facecolor("0.93")

@@ -134,9 +134,11 @@ def test_contact_sheet_text_gaps_and_depth_colour_bar(study_like, captured, tmp_
     assert all(t.get_fontsize() >= 8 for ax in fig.get_axes() for t in [ax.xaxis.label] if t.get_text())
     # gaps: between two views of a row much wider than between the images of one view
     fig.canvas.draw()
+    # rows by whole pixels: views of one row differ in y0 by float noise (1e-12 px) that depends on their
+    # captions, so sorting by the exact y0 picked "the second view" at random among the row's views
     boxes = sorted(([ax.get_window_extent() for ax in v.axes] for v in views if v.axes),
-                   key=lambda b: (-b[0].y0, b[0].x0))
-    first, second = boxes[0], boxes[1]  # the first two views of the top row
+                   key=lambda b: (-round(b[0].y0), b[0].x0))
+    first, second = boxes[0], boxes[1]  # the first two views of the top row, side by side
     assert abs(first[0].y0 - second[0].y0) < 1
     inner = first[1].x0 - first[0].x1
     between = second[0].x0 - first[2].x1
