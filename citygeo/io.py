@@ -306,10 +306,13 @@ def _resolve(out: str | Path) -> Path:
     """``out`` with every symlink resolved; a dangling link is refused (its target would be created where
     the user may not expect)."""
     given = Path(out).expanduser()
-    if given.is_symlink() and not given.exists():
-        raise CityGeoError(f"{given}: a symbolic link to {os.readlink(given)}, which does not exist; give the "
-                           "target itself")
-    return given.resolve()
+    try:
+        if given.is_symlink() and not given.exists():
+            raise CityGeoError(f"{given}: a symbolic link to {os.readlink(given)}, which does not exist; give "
+                               "the target itself")
+        return given.resolve()
+    except (OSError, RuntimeError, ValueError) as exc:  # a loop of links, a NUL byte: no place to write
+        raise CityGeoError(f"{given}: cannot resolve the path ({exc})") from None
 
 
 Inputs = Iterable[str | Path | None] | Mapping[str, str | Path | None]
@@ -328,7 +331,7 @@ def _check_place(given: Path, target: Path, inputs: Inputs) -> None:
     for label, inp in pairs:
         if inp is None:
             continue
-        src = Path(inp).expanduser().resolve()
+        src = _resolve(inp)
         if target == src:
             raise CityGeoError(f"{shown}: is {label or 'an input of this command'}; write to another path")
         if src.is_relative_to(target):

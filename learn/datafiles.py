@@ -227,7 +227,7 @@ def check_export_config(cfg: Any, folder: Path) -> dict[str, Any]:
     if not (isinstance(cfg.get("sha256"), str) and _HEX64.match(cfg["sha256"])):
         p.add("sha256", f"not a SHA-256 hex digest, got {_short(cfg.get('sha256'))}")
     weights = cfg.get("weights", "model.safetensors")
-    if not isinstance(weights, str) or not weights:
+    if not isinstance(weights, str) or not weights or "\x00" in weights:
         p.add("weights", f"not a file name, got {_short(weights)}")
     else:
         target = (folder / weights).resolve()

@@ -376,3 +376,15 @@ def test_found_cityjson_geometry_type_list():
             file_info(path, crs="EPSG:28992")
     finally:
         shutil.rmtree(path.parent, ignore_errors=True)
+
+
+def test_found_export_weights_named_with_a_nul_byte():
+    """``"weights": "\\x00"`` made ``Path.resolve`` raise ValueError (embedded null byte)."""
+    import json
+
+    def change(folder):
+        cfg = json.loads((folder / "config.json").read_text())
+        cfg["weights"] = "\x00"
+        (folder / "config.json").write_text(json.dumps(cfg))
+
+    _export_checked(change)
