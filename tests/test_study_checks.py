@@ -107,7 +107,8 @@ def test_localization_inputs_follow_their_settings(p, tmp_path):
     for sets, n, drop in ((first, 2, 0.2), (second, 5, 0.6)):
         assert len(pd.read_parquet(sets["clean"] / "poses.parquet")) == n
         meta = json.loads((sets["corrupted"] / "render.json").read_text())
-        assert meta["corruption"]["edge_drop"] == drop and len(pd.read_parquet(sets["corrupted"] / "poses.parquet")) == n
+        assert meta["corruption"]["edge_drop"] == drop
+        assert len(pd.read_parquet(sets["corrupted"] / "poses.parquet")) == n
     assert set(first.values()).isdisjoint(second.values())
     again = query_sets(p.aoi, p.dataset, root, LocalizationOptions.from_dict({"n": 2}))
     assert again == first  # unchanged settings: the same inputs, reused

@@ -390,7 +390,8 @@ def pose_table(draw: Any, origin: tuple[float, float], size: tuple[float, float]
         "x": [origin[0] + draw(st.floats(0, size[0])) for _ in range(n)],
         "y": [origin[1] + draw(st.floats(0, size[1])) for _ in range(n)],
         "z": [draw(st.floats(0.5, 3.0)) for _ in range(n)],
-        "yaw_deg": [draw(st.floats(0, 360)) for _ in range(n)], "pitch_deg": [draw(st.floats(-10, 20)) for _ in range(n)]}
+        "yaw_deg": [draw(st.floats(0, 360)) for _ in range(n)],
+        "pitch_deg": [draw(st.floats(-10, 20)) for _ in range(n)]}
     for _ in range(draw(st.integers(0, 3))):
         col = draw(st.sampled_from(sorted(cols) or POSE_COLUMNS))
         if n and col in cols and draw(st.booleans()):
