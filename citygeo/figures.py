@@ -36,6 +36,8 @@ def check_format(fmt: str | None) -> str:
 def figure_path(out: str | Path, fmt: str | None = None) -> Path:
     """The path to write (see the module doc)."""
     out = Path(out)
+    if not out.name or out.is_dir():  # -o /, -o a folder: the figure needs a file name
+        raise CityGeoError(f"{out}: is a folder; give the name of the figure file to write (e.g. {out / 'figure.png'})")
     suffix = out.suffix.lower().lstrip(".")
     if fmt is None:
         if not suffix:

@@ -97,9 +97,10 @@ def png_size(path: Path, what: str) -> tuple[int, int]:
 
 
 def read_image(path: str | Path, what: str | None = None, *, formats: tuple[str, ...] = ("png",),
-               expect: tuple[int, int] | None = None, max_pixels: int = MAX_PIXELS) -> Picture:
+               expect: tuple[int, int] | None = None, max_pixels: int = MAX_PIXELS,
+               expected_by: str = "expected") -> Picture:
     """Decode an image file with the checks of the module doc; ``what`` names it in errors (``--edges x.png``),
-    ``expect`` is the (width, height) it must have."""
+    ``expect`` is the (width, height) it must have (``expected_by``: who wants it, for the message)."""
     from PIL import Image
 
     p = Path(path)
@@ -119,12 +120,12 @@ def read_image(path: str | Path, what: str | None = None, *, formats: tuple[str,
         raise _fail(what, f"{found}{named}; expected a {want}")
     try:
         if fmt == "png":  # its size before Pillow sees it
-            _check_size(what, *png_size(p, what), expect, max_pixels)
+            _check_size(what, *png_size(p, what), expect, max_pixels, expected_by)
         with warnings.catch_warnings():
             warnings.simplefilter("error", Image.DecompressionBombWarning)
             with Image.open(p, formats=[NAMES[fmt].upper()]) as im:
                 w, h = im.size  # the header only: nothing decoded yet
-                _check_size(what, w, h, expect, max_pixels)
+                _check_size(what, w, h, expect, max_pixels, expected_by)
                 im.load()
                 mode, pixels = im.mode, np.asarray(im)
     except CityGeoError:
@@ -141,11 +142,12 @@ def read_image(path: str | Path, what: str | None = None, *, formats: tuple[str,
     return Picture(pixels, mode, fmt)
 
 
-def _check_size(what: str, w: int, h: int, expect: tuple[int, int] | None, max_pixels: int) -> None:
+def _check_size(what: str, w: int, h: int, expect: tuple[int, int] | None, max_pixels: int,
+                expected_by: str = "expected") -> None:
     if w < 1 or h < 1 or w * h > max_pixels:
         raise _fail(what, f"{w}x{h} pixels; refused (at most {max_pixels} pixels are decoded)")
     if expect is not None and (w, h) != tuple(expect):
-        raise _fail(what, f"{w}x{h} pixels; expected {expect[0]}x{expect[1]}")
+        raise _fail(what, f"{w}x{h} pixels; {expected_by} {expect[0]}x{expect[1]}")
 
 
 def _reason(exc: Any) -> str:

@@ -93,7 +93,7 @@ def read_png(path: str, kind: str, size: tuple[int, int]) -> np.ndarray:
     """A query image as (h, w) numpy: edges/faces 0/1 uint8 from an 8-bit single-channel PNG, depth uint16
     (decoded bounded: :func:`citygeo.images.read_image`, a real PNG of the run's size)."""
     p = Path(path)
-    pic = read_image(p, f"--{kind} {p}", formats=("png",), expect=tuple(size))
+    pic = read_image(p, f"--{kind} {p}", formats=("png",), expect=tuple(size), expected_by="the run expects")
     mode, arr = pic.mode, pic.pixels
     if arr.ndim != 2:
         raise CityGeoError(f"--{kind} {p}: a {mode} image with {arr.shape[-1]} channels; expected a single-channel "

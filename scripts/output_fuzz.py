@@ -176,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         target = user_file(ws, suffix) if suffix else ws / "notes.txt"
         if not suffix:
             target.write_text("my notes")
-        link = ws / f"link-{name}"
+        link = ws / f"link-{name}{suffix or ''}"  # a file output's link carries its suffix: -o names the link
         link.symlink_to(target if suffix else user)
         outs = {"user": user, "file": target, "root": Path("/"), "input": inp, "ancestor": inp.parent, "symlink": link}
         row = []
