@@ -223,7 +223,8 @@ def test_figure_commands_refuse_a_folder_root_and_a_user_image(p, tmp_path, caps
     from PIL import Image
 
     Image.new("L", (8, 8), 128).save(tmp_path / "mine.png")  # a user's image, not a citygeo figure
-    for out, needle in (("/", "is a folder"), (tmp_path, "is a folder"), (tmp_path / "mine.png", "not a contact sheet")):
+    for out, needle in (("/", "is a folder"), (tmp_path, "is a folder"),
+                        (tmp_path / "mine.png", "not a contact sheet")):
         unchanged(tmp_path, ["sheet", p.dataset, "-o", out], capsys, needle)
     unchanged(tmp_path, ["map", p.run, "-o", tmp_path / "mine.png"], capsys, "not a distinctiveness map")
     assert cli(["sheet", str(p.dataset), "-o", str(tmp_path / "s.png"), "--n", "2"]) == 0
