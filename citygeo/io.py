@@ -324,9 +324,13 @@ def _check_place(given: Path, target: Path, inputs: Inputs) -> None:
     shown = str(given) if Path(os.path.abspath(given)) == target else f"{given} (-> {target})"
     if target == Path(target.anchor):
         raise CityGeoError(f"{shown}: refusing to write to the root folder; give a new folder")
-    home = Path.home().resolve()
-    if target == home or target in home.parents:
-        raise CityGeoError(f"{shown}: refusing to write to the home folder {home}; give a new folder inside it")
+    try:
+        homes = [Path.home().resolve()]
+    except (RuntimeError, KeyError, OSError):  # no home folder known: nothing to protect there
+        homes = []
+    for home in homes:
+        if target == home or target in home.parents:
+            raise CityGeoError(f"{shown}: refusing to write to the home folder {home}; give a new folder inside it")
     pairs = inputs.items() if isinstance(inputs, Mapping) else ((None, i) for i in inputs)
     for label, inp in pairs:
         if inp is None:

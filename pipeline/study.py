@@ -45,7 +45,7 @@ from learn.train import main as train
 from learn.training_presets import training_preset
 from pipeline import experiments, report
 from pipeline.localization import RESULT_JSON, LocalizationOptions, run_localization
-from pipeline.study_checks import check_latlon, check_values
+from pipeline.study_checks import check_latlon, check_values, fits, render_size
 from render.run import main as render
 
 logger = logging.getLogger("citygeo")
@@ -217,6 +217,8 @@ def parse_config(doc: dict[str, Any], base: Path, *, check_files: bool = True) -
     cfg = StudyConfig(str(doc.get("name") or "study"), sources, aois, grids, inputs, tasks, seeds, train,
                       dict(doc.get("render") or {}), dict(doc.get("aoi_options") or {}),
                       dict(doc.get("extras") or {}), str(doc.get("description", "")), base, grid_for)
+    if "image_size" not in (doc.get("train") or {}) and not fits(cfg.train.get("image_size"), render_size(cfg)):
+        cfg.train["image_size"] = None  # a [train] preset's size that does not fit the renders: the stored size
     check_values(cfg, train_settings(cfg).get("image_size"), resolve_path)  # extras, image-size fit: before any run
     return cfg
 
@@ -346,7 +348,12 @@ def ensure_dataset(cfg: StudyConfig, aoi_dir: Path, root: Path, log: Log, progre
 
 
 def train_settings(cfg: StudyConfig, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The training settings of the study's cells: the device's preset under ``[train]``. A preset's image
+    size that does not fit the render size gives way to the stored size (as the demo does); one the config
+    names itself must fit (:func:`pipeline.study_checks.check_values`)."""
     base = train_preset("cpu" if cfg.train.get("device", "auto") == "cpu" or not _has_cuda() else "gpu")
+    if base.get("image_size") and not fits(base["image_size"], render_size(cfg)):
+        base["image_size"] = None
     return {**base, **cfg.train, **(extra or {})}
 
 

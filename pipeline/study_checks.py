@@ -52,6 +52,15 @@ def render_size(cfg: Any) -> tuple[int, int]:
     return tuple(preset.image_size) if preset is not None else (160, 120)  # type: ignore[return-value]
 
 
+def fits(image_size: Any, rendered: tuple[int, int]) -> bool:
+    """Whether a training image size is ``rendered`` divided by one integer (None, the stored size, fits)."""
+    try:
+        check_fit(image_size, rendered, "image size")
+    except CityGeoError:
+        return False
+    return True
+
+
 def check_fit(image_size: Any, rendered: tuple[int, int], what: str) -> None:
     """The training image size must be ``rendered`` divided by one integer."""
     if image_size in (None, ""):

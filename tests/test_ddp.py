@@ -15,6 +15,7 @@ import pytest
 import torch
 from helpers.datasets import make_dataset
 
+from citygeo.io import MARKER
 from learn import ddp, evaluate, train
 from learn.cli import add_train_arguments, train_config
 from learn.ddp import Dist
@@ -70,7 +71,8 @@ def test_one_writer_and_a_plain_checkpoint(runs):
     cfg = json.loads((two / "config.json").read_text())
     assert cfg["ddp"] == {"world_size": 2, "backend": "gloo", "batch_per_rank": 16.0}
     assert "ddp" not in json.loads((one.run_dir / "config.json").read_text())
-    assert not [p.name for p in two.iterdir() if p.name.startswith(".")]  # no temporary files left by a race
+    hidden = [p.name for p in two.iterdir() if p.name.startswith(".") and p.name != MARKER]
+    assert not hidden  # no temporary files left by a race (the output marker is written once, by rank 0)
     a = torch.load(one.run_dir / "last.pt", weights_only=False)
     b = torch.load(two / "last.pt", weights_only=False)
     assert list(a["model"]) == list(b["model"])  # no DistributedDataParallel "module." prefix
