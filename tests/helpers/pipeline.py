@@ -1,10 +1,11 @@
 """One tiny real pipeline, built once per test session: the reproducers' set-up of issue 21.
 
-``citygeo aoi S -o A --center 52.4999,13.4015 --size 36 --preset demo; citygeo render A -o D --size 40x30
---limit 96; citygeo train D -o R --task A --input edges+faces --epochs 1; citygeo queries A -o q.parquet
---n 8; citygeo render A --poses q.parquet -o Q --size 40x30`` (the run with one thread and no monitoring
-views, so that it takes seconds). Tests never change these folders: one that damages or writes near them
-copies them first (:func:`copy`).
+``citygeo render A -o D --size 40x30 --limit 96; citygeo train D -o R --task A --input edges+faces
+--epochs 1; citygeo queries A -o q.parquet --n 8; citygeo render A --poses q.parquet -o Q --size 40x30``
+on the session's Berlin AOI (:func:`helpers.bundles.berlin_bundle`, shared with the render tests; the issue's
+set-up builds a 36 m one the same way), the run with one thread and no monitoring views, so that it takes
+seconds. Tests never change these folders: one that damages or writes near them copies them first
+(:func:`copy`).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import shutil
 from pathlib import Path
 from types import SimpleNamespace
 
-from citygeo.settings import BERLIN_SAMPLE
+from helpers.bundles import berlin_bundle
 from pipeline.cli import main as cli
 
 _CACHE: dict[str, SimpleNamespace] = {}
@@ -23,10 +24,9 @@ def tiny_pipeline(tmp_path_factory: object) -> SimpleNamespace:
     """``root``, ``aoi``, ``dataset``, ``run``, ``poses`` and ``queries`` of the set-up above."""
     if "p" not in _CACHE:
         root = tmp_path_factory.mktemp("pipeline")  # type: ignore[attr-defined]
-        a, d, r, q, qd = (root / n for n in ("A", "D", "R", "q.parquet", "Q"))
-        for argv in (["aoi", BERLIN_SAMPLE, "-o", a, "--center", "52.4999,13.4015", "--size", "36",
-                      "--preset", "demo", "-q"],
-                     ["render", a, "-o", d, "--size", "40x30", "--limit", "96", "-q"],
+        a = berlin_bundle(tmp_path_factory)
+        d, r, q, qd = (root / n for n in ("D", "R", "q.parquet", "Q"))
+        for argv in (["render", a, "-o", d, "--size", "40x30", "--limit", "96", "-q"],
                      ["train", d, "-o", r, "--task", "A", "--input", "edges+faces", "--epochs", "1",
                       "--threads", "1", "--monitor-views", "0", "--batch-size", "32", "-q"],
                      ["queries", a, "-o", q, "--n", "8", "-q"],
