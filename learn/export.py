@@ -23,8 +23,9 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from citygeo.cliargs import add_output_argument, add_quiet_argument
 from citygeo.errors import CityGeoError
-from citygeo.io import OutputKind, read_json
+from citygeo.io import OutputKind, check_output_dir, output_dir, read_json, sha256, write_json
 from learn.checkpoint import load_checkpoint_file
 from learn.datafiles import require
 from learn.runs import checkpoint_path
@@ -45,8 +46,6 @@ EXPORT_KIND = OutputKind("export", "an exported model", (WEIGHTS, CONFIG), legac
 
 
 def add_export_arguments(p: argparse.ArgumentParser) -> None:
-    from citygeo.cliargs import add_output_argument, add_quiet_argument
-
     p.add_argument("run", type=Path, help="training run folder (or a checkpoint .pt file)")
     add_output_argument(p, "folder to write (default: RUN/export)", default=None)
     p.add_argument("--checkpoint", default=None,
@@ -55,7 +54,7 @@ def add_export_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_export(args: argparse.Namespace) -> int:
-    info = export(args.run, args.output, checkpoint=args.checkpoint)
+    info = export_run(args.run, args.output, checkpoint=args.checkpoint)
     print(f"export: {info['folder']}/{WEIGHTS} ({info['tensors']} tensors, {info['parameters']} parameters, "
           f"{info['arch']}, epoch {info['epoch']}) and {CONFIG}")
     return 0
@@ -72,11 +71,9 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
-def export(run: str | Path, out: str | Path | None = None, *, checkpoint: str | None = None) -> dict[str, Any]:
+def export_run(run: str | Path, out: str | Path | None = None, *, checkpoint: str | None = None) -> dict[str, Any]:
     """Write ``model.safetensors`` and ``config.json`` of a run (see the module doc); returns a summary."""
     from safetensors.torch import save_file
-
-    from citygeo.io import check_output_dir, output_dir, sha256, write_json
 
     run = Path(run)
     if not (run.is_file() or run.is_dir()):

@@ -34,11 +34,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from citygeo.checks import TRAIN_RULES, check_fields
+from citygeo.checks import check_fields
 from citygeo.errors import CityGeoError
 from citygeo.io import atomic_path, check_output_dir, claim_dir, write_json
-from learn import data as D
-from learn import ddp
+from learn import data, ddp
+from learn.augment import AugmentedViews, parse_augment
 from learn.datafiles import load_weights
 from learn.inference import Indexed, batches, subset
 from learn.labels import LabelCodec, check_orientation
@@ -61,6 +61,7 @@ from learn.runs import (
     write_history,
 )
 from learn.runtime import amp_dtype, auto_threads, resolve_device, set_threads, versions
+from learn.settings import TRAIN_RULES
 from render.store import open_dataset
 from render.verify import valid_views, verify_chunks
 
@@ -138,29 +139,6 @@ class RunResult:
         return self.epochs_done >= self.epochs
 
 
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 # -- data preparation -----------------------------------------------------------------------------------
 
 @dataclass
@@ -178,15 +156,15 @@ class Prepared:
 def prepare(cfg: TrainConfig, run_dir: Path) -> Prepared:
     """Open the dataset, check the input type, choose the views, split them, build the labels."""
     ds = open_dataset(cfg.dataset)
-    channels = D.check_channels(ds, cfg.input)
-    stored = D.store_size(ds)
-    factor = D.reduction_factor(stored, D.parse_image_size(cfg.image_size))
+    channels = data.check_channels(ds, cfg.input)
+    stored = data.store_size(ds)
+    factor = data.reduction_factor(stored, data.parse_image_size(cfg.image_size))
     aoi = ds.meta.get("aoi")
     if not aoi or "origin" not in aoi or "grid" not in aoi:
         raise CityGeoError(f"{ds.root}: render.json has no AOI frame ('aoi' with origin, size, grid)")
     codec = LabelCodec.from_aoi(aoi, cfg.orientation)
     grid = Grid.from_aoi(aoi)
-    train = D.select_views(ds, "train")
+    train = data.select_views(ds, "train")
     if len(train) == 0:
         n_train = int((ds.poses["split"].astype(str) == "train").sum())
         raise CityGeoError(f"{ds.root}: no valid training views (0 of {n_train} training poses are valid and "
@@ -201,8 +179,8 @@ def prepare(cfg: TrainConfig, run_dir: Path) -> Prepared:
             raise CityGeoError(f"{run_dir}: the dataset's valid views changed since this run started; "
                                "start a new run")
     else:
-        val = D.validation_mask(len(train), cfg.val_fraction, cfg.split_seed)
-        perm = (D.shuffled_labels(len(train), cfg.label_seed) if cfg.task == "B" else np.arange(len(train)))
+        val = data.validation_mask(len(train), cfg.val_fraction, cfg.split_seed)
+        perm = (data.shuffled_labels(len(train), cfg.label_seed) if cfg.task == "B" else np.arange(len(train)))
         views = pd.DataFrame({"view": train["view"].to_numpy(), "pose": train["pose"].to_numpy(),
                               "role": np.where(val, "val", "fit"),
                               "label_pose": train["pose"].to_numpy()[perm]})
@@ -226,7 +204,7 @@ def resolve(cfg: TrainConfig, device: Any) -> TrainConfig:
         cfg.arch = GPU_ARCH if device.type == "cuda" else CPU_ARCH
     parse_arch(cfg.arch)
     check_orientation(cfg.orientation)
-    check_fields(cfg, TRAIN_RULES)  # finite, in range, whole numbers where counts (citygeo.checks)
+    check_fields(cfg, TRAIN_RULES)  # finite, in range, whole numbers where counts (learn.settings)
     if cfg.epochs < 1 or cfg.batch_size < 2:
         raise CityGeoError("epochs must be at least 1 and the batch size at least 2")
     if cfg.optimizer not in OPTIMIZERS:
@@ -242,7 +220,6 @@ def resolve(cfg: TrainConfig, device: Any) -> TrainConfig:
     if cfg.select not in SELECTIONS:
         raise CityGeoError(f"select {cfg.select!r}: use auto, best or last")
     if cfg.augment:
-        from learn.augment import parse_augment
 
         parse_augment(cfg.augment)
     cfg.split_seed = cfg.seed if cfg.split_seed is None else cfg.split_seed
@@ -252,14 +229,6 @@ def resolve(cfg: TrainConfig, device: Any) -> TrainConfig:
     if cfg.channels_last is None:
         cfg.channels_last = device.type == "cuda"
     return cfg
-
-
-
-
-
-
-
-
 
 
 def _check_init(ckpt: dict[str, Any], arch: str, channels: tuple[str, ...], orientation: str) -> None:
@@ -275,15 +244,13 @@ def _check_init(ckpt: dict[str, Any], arch: str, channels: tuple[str, ...], orie
                            f"{orientation}; pass --orientation {ckpt.get('orientation')}")
 
 
-
-
 COMPARED = ("dataset", "task", "input", "arch", "epochs", "batch_size", "lr", "weight_decay", "optimizer",
             "schedule", "warmup", "loss", "orientation_weight", "orientation", "image_size", "val_fraction", "seed",
             "split_seed",
             "label_seed", "init", "augment")
 
 
-def main(config: TrainConfig | dict[str, Any]) -> RunResult:
+def train_run(config: TrainConfig | dict[str, Any]) -> RunResult:
     """Train (or resume) one run; see the module doc. Returns a :class:`RunResult`."""
     import torch
 
@@ -316,15 +283,14 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     dist.barrier()  # every rank has read the run folder before rank 0 writes to it
     amp = amp_dtype(cfg.amp, device)
 
-    n_bytes = D.LeanViews.estimate_bytes(len(prep.views), prep.channels, prep.hw)
-    cache = D.should_cache(cfg.cache, n_bytes)
+    n_bytes = data.LeanViews.estimate_bytes(len(prep.views), prep.channels, prep.hw)
+    cache = data.should_cache(cfg.cache, n_bytes)
     labels = prep.labels
-    train_all = D.LeanViews(prep.ds, prep.views["view"].to_numpy(), labels, prep.channels, prep.factor,
+    train_all = data.LeanViews(prep.ds, prep.views["view"].to_numpy(), labels, prep.channels, prep.factor,
                             cache=cache, progress=cfg.progress and dist.is_main)
     fit_idx = np.flatnonzero(prep.views["role"].to_numpy() == "fit")
     fit_ds: Any = Indexed(train_all, fit_idx)
     if cfg.augment:
-        from learn.augment import AugmentedViews, parse_augment
 
         spec = parse_augment(cfg.augment)
         if spec is not None:
@@ -332,10 +298,10 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
                 raise CityGeoError("--augment corrupts edges images; this run's input has none")
             fit_ds = AugmentedViews(fit_ds, spec, prep.channels, cfg.seed, prep.ds.depth_far)
     test_ds = test_true = None
-    test_views = D.select_views(prep.ds, "test")
+    test_views = data.select_views(prep.ds, "test")
     if len(test_views) and cfg.task != "B" and cfg.monitor_views > 0:
         sub = test_views.iloc[subset(len(test_views), cfg.monitor_views, cfg.seed)]
-        test_ds = D.LeanViews(prep.ds, sub["view"].to_numpy(), None, prep.channels, prep.factor, cache=cache)
+        test_ds = data.LeanViews(prep.ds, sub["view"].to_numpy(), None, prep.channels, prep.factor, cache=cache)
         test_true = {k: sub[k].to_numpy() for k in ("x", "y", "yaw_deg", "pitch_deg")}
     monitor = Monitor(cfg, prep, train_all, test_ds, test_true)
 
@@ -356,7 +322,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     fwd = dist.wrap(model, device)  # DistributedDataParallel in a DDP job; ``model`` holds the weights
     fwd = torch.compile(fwd) if cfg.compile else fwd
     chunk_of = None if cache else train_all.chunk_of[fit_idx]
-    steps = len(D.batch_plan(len(fit_idx), cfg.batch_size, cfg.seed, 0, chunk_of=chunk_of))
+    steps = len(data.batch_plan(len(fit_idx), cfg.batch_size, cfg.seed, 0, chunk_of=chunk_of))
     opt, sched = build_optimizer(cfg, model, steps)
     scaler = torch.amp.GradScaler("cuda", enabled=amp == torch.float16)
     history: list[dict[str, Any]] = []
@@ -381,7 +347,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     config_doc = {**asdict(cfg), "select_resolved": select, "device_resolved": str(device),
                   "amp_resolved": str(amp).replace("torch.", "") if amp else "off", "cache_resolved": cache,
                   "channels": list(prep.channels), "in_channels": len(prep.channels),
-                  "image_hw": list(prep.hw), "stored_wh": list(D.store_size(prep.ds)), "factor": prep.factor,
+                  "image_hw": list(prep.hw), "stored_wh": list(data.store_size(prep.ds)), "factor": prep.factor,
                   "parameters": n_params, "n_train_views": len(prep.views), "n_fit": int(len(fit_idx)),
                   "n_val": int(len(prep.views) - len(fit_idx)), "n_test_views": int(len(test_views)),
                   "steps_per_epoch": steps, "aoi": prep.ds.meta["aoi"], "aoi_dir": prep.ds.meta.get("aoi_dir"),
@@ -410,7 +376,7 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
     end_epoch = cfg.epochs if cfg.stop_after is None else min(cfg.epochs, start_epoch + cfg.stop_after)
     for epoch in range(start_epoch, end_epoch):
         model.train()
-        plan = D.batch_plan(len(fit_idx), cfg.batch_size, cfg.seed, epoch, chunk_of=chunk_of)
+        plan = data.batch_plan(len(fit_idx), cfg.batch_size, cfg.seed, epoch, chunk_of=chunk_of)
         if hasattr(fit_ds, "epoch"):
             fit_ds.epoch = epoch  # the augmentation's draw
         weights = None
@@ -486,8 +452,6 @@ def main(config: TrainConfig | dict[str, Any]) -> RunResult:
                      time.perf_counter() - t_start, float(np.median(ips_all)) if ips_all else None, history)
 
 
-
-
 class _Log:
     def __init__(self, on: bool) -> None:
         self.on = on
@@ -503,8 +467,6 @@ def _bar(on: bool, total: int, desc: str) -> Any:
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit="batch", leave=False, dynamic_ncols=True, file=sys.stderr, disable=None)
-
-
 
 
 if __name__ == "__main__":  # the older spelling of ``python -m learn`` (torchrun scripts may still use it)

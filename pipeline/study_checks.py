@@ -27,6 +27,7 @@ from citygeo.settings import GRID_PRESETS
 from learn.data import INPUTS, parse_image_size, reduction_factor
 from learn.labels import ORIENTATIONS
 from learn.retrieval import DESCRIPTORS
+from learn.settings import TRAIN_RULES
 from pipeline.localization import LocalizationOptions
 
 Resolve = Callable[[str, Path], Path]
@@ -82,7 +83,7 @@ def _train(opts: dict[str, Any], where: str) -> dict[str, Any]:
     if not isinstance(train, dict):
         raise CityGeoError(f"{where}.train: must be a table")
     train = dict(train)
-    checks.check_fields(train, checks.TRAIN_RULES, f"{where}.train")
+    checks.check_fields(train, TRAIN_RULES, f"{where}.train")
     return train
 
 

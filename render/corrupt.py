@@ -14,7 +14,7 @@ Per view, in this order (all deterministic for a seed; a dataset's view ``v`` dr
 
 :func:`corrupt_batch` is the numpy function on (n, h, w) image batches of any numeric dtype (edges > 0 is
 an edge; the training augmentation of :mod:`learn.augment` uses it on network inputs);
-:func:`main` writes a corrupted copy of a dataset folder (images re-encoded, ``poses.parquet`` copied,
+:func:`corrupt_dataset` writes a corrupted copy of a dataset folder (images re-encoded, ``poses.parquet`` copied,
 ``render.json`` with a ``corruption`` entry), built in a temporary folder and moved into place whole.
 """
 
@@ -29,6 +29,19 @@ from typing import Any
 import numpy as np
 
 from citygeo.errors import CityGeoError
+from citygeo.io import check_output_dir, output_dir, write_json
+from render.store import (
+    CHANNELS,
+    CORRUPT_KIND,
+    DEPTH_MAX,
+    IMAGES,
+    POSES,
+    RENDER_JSON,
+    ChunkWriter,
+    create_arrays,
+    open_dataset,
+)
+from render.verify import read_chunk, verify_chunks
 
 OCCLUDER_DEPTH_M = 3.0
 MAX_OCCLUDERS = 100
@@ -119,28 +132,14 @@ def view_rngs(seed: int, views: np.ndarray) -> list[np.random.Generator]:
     return [np.random.default_rng([int(seed), int(v)]) for v in views]
 
 
-def main(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, progress: bool = False
-         ) -> dict[str, Any]:
+def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, progress: bool = False
+                    ) -> dict[str, Any]:
     """Write the corrupted copy of ``dataset`` to ``out``; returns its render.json.
 
     ``out`` follows the output rule (:mod:`citygeo.io`: new, empty or a corrupted copy of ours, never the
     input or a folder around it); every chunk is read whole (:func:`render.verify.read_chunk`: a missing or
     damaged chunk is an error) before its corrupted copy is written, so damage is never hidden."""
     import zarr
-
-    from citygeo.io import check_output_dir, output_dir, write_json
-    from render.store import (
-        CHANNELS,
-        CORRUPT_KIND,
-        DEPTH_MAX,
-        IMAGES,
-        POSES,
-        RENDER_JSON,
-        ChunkWriter,
-        create_arrays,
-        open_dataset,
-    )
-    from render.verify import read_chunk, verify_chunks
 
     ds = open_dataset(dataset)
     check_output_dir(out, CORRUPT_KIND, {"the input dataset": ds.root})

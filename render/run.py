@@ -1,6 +1,6 @@
 """``citygeo render``: the lean images of an AOI bundle's poses, streamed into a dataset folder.
 
-Stage function :func:`main` (``aoi_dir`` in, ``out_dir`` out; see :mod:`render.store` for the layout):
+Stage function :func:`render_aoi` (``aoi_dir`` in, ``out_dir`` out; see :mod:`render.store` for the layout):
 
 * **Selection**: the bundle's poses of ``split`` (``train``, ``test`` or ``all``), in bundle order. Poses
   the bundle already marks invalid (camera inside a building) are kept in ``poses.parquet`` with
@@ -39,6 +39,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
@@ -49,10 +50,11 @@ from citygeo.checks import check_memory
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.io import atomic_file, atomic_path, check_output_dir, claim_dir, read_json, sha256, write_json
-from citygeo.settings import GRID_PRESETS
-from render import lean as L
-from render.camera import DEFAULT_FOV_DEG, DEFAULT_SIZE, Camera, rotations
-from render.scene import AovTracer, CityScene, WavefrontTracer
+from citygeo.queries import ground_height, read_pose_table
+from citygeo.settings import DEFAULT_FOV_DEG, DEFAULT_IMAGE_SIZE, GRID_PRESETS
+from render import lean
+from render.camera import Camera, CameraPoses
+from render.scene import AovTracer, CityScene, WavefrontTracer, as_views
 from render.store import CHANNELS, CHUNK_VIEWS, DATASET_KIND, IMAGES, RENDER_JSON, STATE_DIR, ChunkWriter, create_arrays
 from render.store import POSES as DS_POSES
 from render.store_attrs import describe_store
@@ -74,16 +76,16 @@ buffers cannot fit in the available memory is refused before anything is written
 class Settings:
     """Everything that decides the rendered images (the resume fingerprint holds all of it)."""
 
-    size: tuple[int, int] = DEFAULT_SIZE
+    size: tuple[int, int] = DEFAULT_IMAGE_SIZE
     fov_deg: float = DEFAULT_FOV_DEG
     depth_far: float = DEFAULT_DEPTH_FAR
     split: str = "all"
     limit: int | None = None
     shard: tuple[int, int] = (0, 1)
     chunk_views: int = CHUNK_VIEWS
-    min_pixels: int = L.MIN_PIXELS
-    min_edges: int = L.MIN_EDGES
-    min_sky_top: float = L.MIN_SKY_TOP
+    min_pixels: int = lean.MIN_PIXELS
+    min_edges: int = lean.MIN_EDGES
+    min_sky_top: float = lean.MIN_SKY_TOP
     horizon_edge: bool = True  # the ground/sky pair counts in the edge rule (see render.lean)
 
     def as_dict(self) -> dict[str, Any]:
@@ -106,14 +108,14 @@ class Selection:
 class _Chunk:
     index: int
     views: np.ndarray  # view numbers
-    parts: list[L.LeanBatch] = field(default_factory=list)
+    parts: list[lean.LeanBatch] = field(default_factory=list)
 
 
 def default_camera(bundle: Bundle) -> tuple[tuple[int, int], float]:
     """Image size and field of view of the bundle's preset (160x120 and 60 deg if it names none)."""
     pre = GRID_PRESETS.get(str(bundle.meta.get("preset")))
     if pre is None:  # an unknown or missing preset: the defaults
-        return DEFAULT_SIZE, DEFAULT_FOV_DEG
+        return DEFAULT_IMAGE_SIZE, DEFAULT_FOV_DEG
     return tuple(pre.image_size), float(pre.fov_deg)  # type: ignore[return-value]
 
 
@@ -227,7 +229,7 @@ def _load_part(out: Path, chunk: int) -> dict[str, np.ndarray] | None:
         return None
 
 
-def _save_part(out: Path, chunk: int, lb: L.LeanBatch, seconds: float) -> None:
+def _save_part(out: Path, chunk: int, lb: lean.LeanBatch, seconds: float) -> None:
     path = _part_path(out, chunk)
     horizon = lb.horizon if lb.horizon is not None else np.zeros(len(lb), bool)
     with atomic_file(path, "wb") as f:
@@ -268,7 +270,7 @@ class _Writer(threading.Thread):
             except BaseException as exc:  # noqa: BLE001 - handed to the main thread
                 self.error = exc
 
-    def put(self, item: tuple[int, L.LeanBatch]) -> None:
+    def put(self, item: tuple[int, lean.LeanBatch]) -> None:
         self.check()
         self.queue.put(item)
 
@@ -284,23 +286,23 @@ class _Writer(threading.Thread):
         self.join()
 
 
-def _concat(parts: list[L.LeanBatch]) -> L.LeanBatch:
+def _concat(parts: list[lean.LeanBatch]) -> lean.LeanBatch:
     if len(parts) == 1:
         return parts[0]
     horizon = (None if any(p.horizon is None for p in parts) else np.concatenate([p.horizon for p in parts]))
-    return L.LeanBatch(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+    return lean.LeanBatch(*(np.concatenate([getattr(p, f) for p in parts]) for f in
                          ("edges", "faces", "depth", "edge_count", "sky_top_fraction")), horizon)
 
 
-def _slice(lb: L.LeanBatch, lo: int, hi: int) -> L.LeanBatch:
-    return L.LeanBatch(lb.edges[lo:hi], lb.faces[lo:hi], lb.depth[lo:hi], lb.edge_count[lo:hi],
+def _slice(lb: lean.LeanBatch, lo: int, hi: int) -> lean.LeanBatch:
+    return lean.LeanBatch(lb.edges[lo:hi], lb.faces[lo:hi], lb.depth[lo:hi], lb.edge_count[lo:hi],
                        lb.sky_top_fraction[lo:hi], None if lb.horizon is None else lb.horizon[lo:hi])
 
 
 class Renderer:
     """Scene, tracer and lean-image computation for one AOI and camera; ``render(o, R) -> LeanBatch``."""
 
-    def __init__(self, mesh: Any, camera: Camera, depth_far: float, min_pixels: int = L.MIN_PIXELS,
+    def __init__(self, mesh: Any, camera: Camera, depth_far: float, min_pixels: int = lean.MIN_PIXELS,
                  variant: str | None = None) -> None:
         self.variant = setup_variant(variant)
         self.camera, self.depth_far, self.min_pixels = camera, float(depth_far), int(min_pixels)
@@ -310,7 +312,7 @@ class Renderer:
         if self.variant.jit:
             self.tracer_name = "wavefront"
             self._wave = WavefrontTracer(self.scene, camera, depth_far)
-            self._lean = L.JitLean(camera, self.scene.sky_id, min_pixels, ground_id=self.ground_id)
+            self._lean = lean.JitLean(camera, self.scene.sky_id, min_pixels, ground_id=self.ground_id)
             import drjit as dr
 
             self._pool = int(dr.thread_count())
@@ -319,16 +321,18 @@ class Renderer:
             self.tracer_name = "aov"
             self._aov = AovTracer(self.scene, camera, batch=SCALAR_BATCH)
 
-    def render(self, origins: np.ndarray, rot: np.ndarray, on_traced: Callable[[], None] | None = None
-               ) -> L.LeanBatch:
-        """Lean images of the views; ``on_traced`` is called once their trace is done (or launched, where
-        the lean kernels share the pool)."""
+    def render(self, views: CameraPoses | np.ndarray, rot: np.ndarray | None = None,
+               on_traced: Callable[[], None] | None = None) -> lean.LeanBatch:
+        """Lean images of the views (:class:`render.camera.CameraPoses`, or origins and rotations);
+        ``on_traced`` is called once their trace is done (or launched, where the lean kernels share the
+        pool)."""
+        views = as_views(views, rot)
         if self.variant.jit:
-            code, q = self._wave.trace(origins, rot)
+            code, q = self._wave.trace(views)
             if not self.serial_lean:
                 if on_traced is not None:
                     on_traced()
-                return self._lean(code, q, len(origins))
+                return self._lean(code, q, len(views))
             import drjit as dr
 
             dr.sync_thread()  # the trace, on the whole pool
@@ -337,28 +341,28 @@ class Renderer:
             dr.set_thread_count(1)
             c0 = time.thread_time()
             try:
-                return self._lean(code, q, len(origins))
+                return self._lean(code, q, len(views))
             finally:
                 self.lean_cpu_seconds += time.thread_time() - c0
                 dr.set_thread_count(self._pool)
         if on_traced is not None:
             on_traced()
         parts = []
-        for lo in range(0, len(origins), SCALAR_BATCH):
-            ids, rng = self._aov.trace_numpy(origins[lo:lo + SCALAR_BATCH], rot[lo:lo + SCALAR_BATCH])
-            parts.append(L.lean_numpy(ids, rng, self.scene.face_of_id, self.scene.sky_id, self.depth_far,
+        for lo in range(0, len(views), SCALAR_BATCH):
+            ids, rng = self._aov.trace_numpy(views.take(slice(lo, lo + SCALAR_BATCH)))
+            parts.append(lean.lean_numpy(ids, rng, self.scene.face_of_id, self.scene.sky_id, self.depth_far,
                                       self.min_pixels, self.ground_id))
         return _concat(parts)
 
 
 def camera_inputs(table: Any, origin: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
-    """Local camera origins (n, 3) and rotations (n, 3, 3) of the pose rows."""
-    o = np.stack([table["x"].to_numpy(np.float64) - origin[0], table["y"].to_numpy(np.float64) - origin[1],
-                  table["z"].to_numpy(np.float64)], axis=1)
-    return o, rotations(table["yaw_deg"].to_numpy(), table["pitch_deg"].to_numpy())
+    """Local camera origins (n, 3) and rotations (n, 3, 3; with ``roll_deg`` where the table has it) of the
+    pose rows (``z`` is the local camera height)."""
+    v = CameraPoses.from_table(table, origin)
+    return v.origins, v.rotations
 
 
-def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None,
+def render_aoi(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None,
          size: tuple[int, int] | None = None, fov_deg: float | None = None,
          depth_far: float = DEFAULT_DEPTH_FAR, batch: int | None = None, split: str = "all",
          limit: int | None = None, shard: tuple[int, int] = (0, 1), resume: bool = True,
@@ -368,8 +372,10 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
     """Render an AOI bundle into a dataset folder; returns the ``render.json`` content.
 
     ``poses``: render this pose table (``citygeo queries``, see :func:`citygeo.queries.read_pose_table`)
-    instead of the bundle's grid; its rows keep their columns, ``z`` is the height above the ground. Rows out
-    of the documented ranges are an error, or with ``skip_invalid`` dropped and counted (``skipped_poses``).
+    instead of the bundle's grid; its rows keep their columns, ``z`` is the height above the ground, and
+    the optional ``roll_deg``, ``fov_deg`` and ``k1`` give a view its own roll, field of view and radial
+    distortion (``fov_deg`` then overrides ``fov_deg`` here, which stays the dataset's default camera). Rows
+    out of the documented ranges are an error, or with ``skip_invalid`` dropped and counted (``skipped_poses``).
 
     ``size`` (w, h) and ``fov_deg`` default to the bundle's preset (160x120, 60 deg for ``paper``).
     ``batch`` is the number of views per launch (default: one chunk, 256 views at 160x120).
@@ -397,8 +403,6 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
     settings = Settings((camera.width, camera.height), camera.fov_deg, float(depth_far), split, limit,
                         (k, n), cv, horizon_edge=bool(horizon_edge))
     if poses is not None:
-        from citygeo.queries import read_pose_table
-
         if split != "all":
             raise CityGeoError("--split applies to the bundle's grid, not to a --poses table")
         table = read_pose_table(poses, bundle, skip_invalid=skip_invalid)
@@ -411,6 +415,15 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
         skipped = {}
         sel = select(read_poses(bundle), settings)
     n_views = len(sel.render_rows)
+    rows = sel.table.iloc[sel.render_rows]
+    ground: float | np.ndarray = 0.0
+    if poses is not None:  # heights above the ground
+        ground = ground_height(bundle, rows["x"].to_numpy(np.float64), rows["y"].to_numpy(np.float64))
+    views = CameraPoses.from_table(rows, bundle.origin, ground)
+    try:
+        views.check_lens(camera)
+    except ValueError as exc:
+        raise CityGeoError(f"{poses}: {exc}") from None
     fingerprint = _fingerprint(bundle, settings, n_views, None if poses is None else Path(poses))
     if skip_invalid and poses is not None:
         fingerprint["skip_invalid"] = True
@@ -424,11 +437,6 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
     n_chunks = -(-n_views // cv)
     parts = {c: _load_part(out, c) for c in range(n_chunks)}
     todo = [c for c in range(n_chunks) if parts[c] is None]
-    origins, rots = camera_inputs(sel.table.iloc[sel.render_rows], bundle.origin)
-    if poses is not None:  # heights above the ground
-        from citygeo.queries import ground_height
-
-        origins[:, 2] += ground_height(bundle, origins[:, 0] + bundle.origin[0], origins[:, 1] + bundle.origin[1])
 
     info: dict[str, Any] = {"variant": None, "tracer": None, "setup_seconds": 0.0}
     session_seconds = 0.0
@@ -441,8 +449,8 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
                 "setup_seconds": round(time.perf_counter() - t0, 3)}
         write_json(out / STATE_DIR / STATE_JSON, {"fingerprint": fingerprint, "info": info})
         c0 = time.process_time()
-        session_seconds, writer_cpu = _render_chunks(renderer, out, todo, cv, n_views, origins, rots, batch,
-                                                     progress, on_chunk)
+        session_seconds, writer_cpu = _render_chunks(renderer, out, todo, cv, n_views, views, batch, progress,
+                                                     on_chunk)
         info["cpu_seconds"] = round(time.process_time() - c0, 3)  # all threads; this session's chunks
         info["lean_cpu_seconds"] = round(renderer.lean_cpu_seconds, 3)  # serial lean kernels (CPU jit)
         info["writer_cpu_seconds"] = round(writer_cpu, 3)  # codecs and file writes
@@ -458,13 +466,14 @@ def main(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None
     if poses is not None:
         info["poses_file"] = str(Path(poses).resolve())
         info["skipped_poses"] = skipped
+        # the table's own camera columns: each view rendered with its roll, field of view, distortion
+        info["camera_columns"] = [c for c in ("roll_deg", "fov_deg", "k1") if c in sel.table.columns]
     return _finish(out, bundle, sel, settings, fingerprint, parts, n_views, info, session_seconds,
                    time.perf_counter() - t_start)
 
 
-def _render_chunks(renderer: Renderer, out: Path, todo: list[int], cv: int, n_views: int,
-                   origins: np.ndarray, rots: np.ndarray, batch: int | None, progress: bool,
-                   on_chunk: Callable[[int], None] | None) -> tuple[float, float]:
+def _render_chunks(renderer: Renderer, out: Path, todo: list[int], cv: int, n_views: int, cameras: CameraPoses,
+                   batch: int | None, progress: bool, on_chunk: Callable[[int], None] | None) -> tuple[float, float]:
     """Trace, compute and write the chunks in ``todo``; returns the wall time and the writer's CPU time."""
     from tqdm import tqdm
 
@@ -476,7 +485,7 @@ def _render_chunks(renderer: Renderer, out: Path, todo: list[int], cv: int, n_vi
     bar = tqdm(total=n_views, initial=done, unit=" views", desc="render", disable=None if progress else True,
                dynamic_ncols=True, file=sys.stderr, smoothing=0.05)
     t0 = time.perf_counter()
-    pending: list[tuple[int, L.LeanBatch]] = []
+    pending: list[tuple[int, lean.LeanBatch]] = []
 
     def hand_over() -> None:
         """Give the finished chunks to the writer: called once the next trace is done, so the writer works
@@ -493,7 +502,7 @@ def _render_chunks(renderer: Renderer, out: Path, todo: list[int], cv: int, n_vi
             chunks = [_Chunk(c, np.arange(c * cv, min((c + 1) * cv, n_views))) for c in todo[g:g + per_launch]]
             if per_launch > 1 or len(chunks[0].views) <= sub:
                 views = np.concatenate([c.views for c in chunks])
-                lb = renderer.render(origins[views], rots[views], on_traced=hand_over)
+                lb = renderer.render(cameras.take(views), on_traced=hand_over)
                 lo = 0
                 for c in chunks:
                     pending.append((c.index, _slice(lb, lo, lo + len(c.views))))
@@ -503,7 +512,7 @@ def _render_chunks(renderer: Renderer, out: Path, todo: list[int], cv: int, n_vi
                 c = chunks[0]
                 for lo in range(0, len(c.views), sub):
                     v = c.views[lo:lo + sub]
-                    c.parts.append(renderer.render(origins[v], rots[v], on_traced=hand_over))
+                    c.parts.append(renderer.render(cameras.take(v), on_traced=hand_over))
                     bar.update(len(v))
                 pending.append((c.index, _concat(c.parts)))
         hand_over()
@@ -526,7 +535,7 @@ def _finish(out: Path, bundle: Bundle, sel: Selection, settings: Settings, finge
     sky = np.concatenate([parts[c]["sky_top_fraction"] for c in sorted(parts)]).astype(np.float32)  # type: ignore[index]
     hz = np.concatenate([parts[c]["horizon"] for c in sorted(parts)]).astype(bool)  # type: ignore[index]
     render_seconds = float(sum(float(parts[c]["seconds"]) for c in parts))  # type: ignore[index]
-    ok, why = L.validity(ec, sky, settings.min_edges, settings.min_sky_top, hz, settings.horizon_edge)
+    ok, why = lean.validity(ec, sky, settings.min_edges, settings.min_sky_top, hz, settings.horizon_edge)
     view = np.full(len(table), -1, np.int64)
     view[sel.render_rows] = np.arange(n_views)
     edge_count = np.full(len(table), -1, np.int32)
@@ -557,9 +566,9 @@ def _finish(out: Path, bundle: Bundle, sel: Selection, settings: Settings, finge
         **info,
         "size": list(settings.size), "width": settings.size[0], "height": settings.size[1],
         "fov_deg": settings.fov_deg, "depth_far": settings.depth_far, "depth_dtype": "uint16",
-        "depth_max": L.DEPTH_MAX, "depth": "range along the ray = value / depth_max * depth_far; sky = depth_max",
+        "depth_max": lean.DEPTH_MAX, "depth": "range along the ray = value / depth_max * depth_far; sky = depth_max",
         "channels": list(CHANNELS),
-        "rules": {"edge": L.EDGE_RULE, "min_pixels": settings.min_pixels, "min_edges": settings.min_edges,
+        "rules": {"edge": lean.EDGE_RULE, "min_pixels": settings.min_pixels, "min_edges": settings.min_edges,
                   "min_sky_top_fraction": settings.min_sky_top, "horizon_edge": settings.horizon_edge},
         "settings": settings.as_dict(),
         "views": int(n_views), "poses": int(len(table)), "valid_views": int(valid.sum()),
@@ -584,7 +593,7 @@ def _finish(out: Path, bundle: Bundle, sel: Selection, settings: Settings, finge
 SHARE_RULES = ("inside_building", "few_edges", "little_sky")
 
 
-def valid_shares(table: Any, min_edges: int = L.MIN_EDGES, min_sky_top: float = L.MIN_SKY_TOP) -> dict[str, Any]:
+def valid_shares(table: Any, min_edges: int = lean.MIN_EDGES, min_sky_top: float = lean.MIN_SKY_TOP) -> dict[str, Any]:
     """The valid share of the poses and the share each rule rejects, for all poses and per split.
 
     Shares are of the split's poses in the table; a view may fail both image rules (few edges, little
@@ -646,8 +655,6 @@ def _scene_counts(bundle: Bundle) -> dict[str, int]:
 
 
 def _versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
     out = {}
     for pkg in ("mitsuba", "drjit", "zarr", "citygeo"):
         try:

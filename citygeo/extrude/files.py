@@ -23,7 +23,6 @@ OSM_SUFFIXES = (".osm", ".pbf", ".o5m", ".opl", ".osc")
 MODEL_SUFFIXES = (".gml", ".xml", ".citygml", ".obj", ".city.json", ".cityjson", ".jsonl")  # not extruded
 
 
-
 # -- command -------------------------------------------------------------------------------------------
 def is_osm_file(path: Path) -> bool:
     """Whether libosmium reads the file (``.osm``, ``.osm.pbf``, ``.osm.bz2`` ...)."""
@@ -63,7 +62,7 @@ def _combine(frames: list[gpd.GeoDataFrame], crs: str | None) -> gpd.GeoDataFram
     return out
 
 
-def main(sources: list[Path], output: Path, crs: str | None = None, glb: Path | None = None,
+def extrude_files(sources: list[Path], output: Path, crs: str | None = None, glb: Path | None = None,
          rules: HeightRules | None = None, lod: str = "1") -> dict[str, Any]:
     """``citygeo extrude``: read OSM / footprint files, extrude, write CityJSON 2.0 (and GLB).
 

@@ -15,11 +15,12 @@ import pandas as pd
 from citygeo.bundle import AOI_JSON, BUILDINGS, MESH_NPZ, POSES, Mesh
 from citygeo.city import SurfaceClass
 from citygeo.io import write_json
-from citygeo.settings import BERLIN_SAMPLE
+from citygeo.settings import BERLIN_SAMPLE, SAMPLE_CENTER_XY
 
 ROOT = Path(__file__).resolve().parents[2]
 SAMPLE = BERLIN_SAMPLE
-BERLIN_CENTER = (391490.0, 5817850.0)
+BERLIN_CENTER = SAMPLE_CENTER_XY
+"""The tests' AOI centre in the Berlin sample (EPSG:25833): the demo's (citygeo.settings)."""
 _CACHE: dict[str, Path] = {}
 
 
@@ -141,10 +142,20 @@ def berlin_bundle(tmp_path_factory: object) -> Path:
     """A small AOI of the real Berlin sample (built once per test session): 40 x 40 m, step 10 m, yaw every
     30 deg, pitch 0/6/12, so ~400 grid poses; the buildings within 300 m are all in the scene."""
     if "berlin" not in _CACHE:
-        from citygeo.aoi import build_aoi
+        from citygeo.aoi import GridOptions, build_aoi
 
         out = tmp_path_factory.mktemp("render_aoi") / "berlin"  # type: ignore[attr-defined]
-        build_aoi([SAMPLE], out, center_xy=BERLIN_CENTER, size=(40.0, 40.0), preset="paper", step=10.0,
-                  yaw_step=30.0, pitch=(0.0, 6.0, 12.0))
+        build_aoi([SAMPLE], out, center_xy=BERLIN_CENTER, size=(40.0, 40.0),
+                  options=GridOptions(preset="paper", step=10.0, yaw_step=30.0, pitch=(0.0, 6.0, 12.0)))
         _CACHE["berlin"] = out
     return _CACHE["berlin"]
+
+
+def city_scene(aoi: Path) -> object:
+    """The Mitsuba scene of an AOI bundle on the default variant (:class:`render.scene.CityScene`)."""
+    from citygeo.bundle import read_bundle
+    from render.scene import CityScene
+    from render.variant import setup_variant
+
+    setup_variant(None)
+    return CityScene(read_bundle(aoi).mesh())
