@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
+import logging
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -30,13 +30,14 @@ from citygeo.checks import arg_int, arg_range
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.crs import parse_crs, to_wgs84
 from citygeo.errors import CityGeoError
+from citygeo.images import read_image
 from learn.runs import read_config
 from locate.localizer import Localizer, run_camera
 from locate.measures import summary_line
 from locate.photo import build_query, parse_fov_range, query_info
 from locate.run import localize_dataset
 from locate.search import REFINE, SCORES, SEARCH_PRESETS, SearchConfig, search_preset
-from render.query_images import FITS, read_picture
+from render.query_images import FITS
 
 
 def add_locate_arguments(p: argparse.ArgumentParser) -> None:
@@ -115,7 +116,7 @@ def run_locate(args: argparse.Namespace) -> int:
                            split=args.split, limit=args.limit, config=cfg, device=args.device,
                            progress=show_progress(args))
     print(summary_line(res["metrics"]))
-    print(f"locate: wrote {Path(args.output) / 'predictions.parquet'} and metrics.json", file=sys.stderr)
+    logging.getLogger("citygeo").info(f"locate: wrote {Path(args.output) / 'predictions.parquet'} and metrics.json")
     return 0
 
 
@@ -129,8 +130,10 @@ def _search(args: argparse.Namespace, fov_range: tuple[float, float] | None = No
 
 
 def read_depth_png(path: Path, size: tuple[int, int]) -> np.ndarray:
-    """A depth image (h, w) uint16 in the store's encoding, of the run's size."""
-    pic = read_picture(path, f"--depth {path}", formats=("png",))
+    """A depth image (h, w) uint16 in the store's encoding, of the run's size (decoded bounded:
+    :func:`citygeo.images.read_image`)."""
+    pic = read_image(Path(path), f"--depth {path}", formats=("png",), expect=tuple(size),
+                     expected_by="the run expects")
     arr = pic.pixels
     if arr.ndim != 2 or pic.mode not in ("I;16", "I;16B", "I;16L", "I"):
         raise CityGeoError(f"--depth {path}: a {pic.mode} image; expected a 16-bit PNG (value / 65535 * depth_far)")

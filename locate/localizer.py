@@ -32,6 +32,7 @@ from learn.runtime import resolve_device
 from locate.search import REFINE, Answer, Refiner, SearchConfig, full_poses, yaw_diff
 from render.camera import Camera
 from render.store import dataset_camera, open_dataset
+from render.verify import verify_chunks
 
 
 def check_same_aoi(meta: dict[str, Any], run_aoi: dict[str, Any], what: str, run_what: str) -> None:
@@ -138,8 +139,10 @@ class Localizer:
     def database(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Thumbnail descriptors, their mean and the poses (x, y, yaw, pitch) of the run's training views."""
         if self._db is None:
-            ds = open_dataset(dataset_path(self.cfg, None))
+            ds = open_dataset(dataset_path(self.cfg, None, "the retrieval seeds need it: restore it, or pass "
+                                                         "--refine none (the network's answer alone)"))
             views = select_views(ds, "train")
+            verify_chunks(ds, self.channels, views["view"].to_numpy())
             factor = reduction_factor(store_size(ds), (self.image_hw[1], self.image_hw[0]))
             lv = LeanViews(ds, views["view"].to_numpy(), None, self.channels, factor)
             describe = Describer("thumb", self.channels)

@@ -20,7 +20,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from citygeo.errors import CityGeoError
-from citygeo.io import atomic_dir, write_json
+from citygeo.io import OutputKind, check_output_dir, output_dir, read_json, write_json
 from learn.data import LeanViews, check_channels, reduction_factor, store_size
 from learn.runtime import auto_threads, set_threads
 from locate.localizer import Localizer, check_same_aoi
@@ -29,6 +29,7 @@ from locate.search import POSE_COLUMNS, Answer, SearchConfig, full_poses
 from render.label_sets import ROLES, LabelSet, roles_of
 from render.query_images import masks_from_roles, plan_fit
 from render.store import DEPTH_MAX, LeanDataset, dataset_camera, open_dataset
+from render.verify import verify_chunks
 
 PRED_COLUMNS = ("view", "x", "y", "yaw_deg", "pitch_deg", "prior_x", "prior_y", "prior_yaw_deg",
                 "prior_pitch_deg", "pred_x", "pred_y", "pred_yaw_deg", "pred_pitch_deg", "score", "ms")
@@ -74,8 +75,9 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
     """Localize every valid view of a query dataset; writes ``out_dir/predictions.parquet`` and
     ``out_dir/metrics.json`` (built in a temporary folder and moved into place) when ``out_dir`` is given.
     Returns ``{"metrics": ..., "predictions": DataFrame, "answers": [Answer]}``."""
+    inputs = [run_dir, queries_dir, aoi_dir]
     if out_dir is not None:
-        _check_out(Path(out_dir))
+        _check_out(Path(out_dir), inputs)
     ds = open_dataset(queries_dir)
     camera = dataset_camera(ds)
     config = replace(config or SearchConfig())
@@ -96,6 +98,7 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
     factor = reduction_factor(store_size(ds), (loc.image_hw[1], loc.image_hw[0]))
     t0 = time.perf_counter()
     views = queries["view"].to_numpy()
+    verify_chunks(ds, sorted(set(loc.channels) | ({"edges", "faces"} if loc.refine == "local" else set())), views)
     images = LeanViews(ds, views, None, loc.channels, factor).images(np.arange(len(views)))
     read_s = time.perf_counter() - t0
     db_s = 0.0
@@ -182,7 +185,7 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
         "corruption": ds.meta.get("corruption"),
     })
     if out_dir is not None:
-        write_outputs(out_dir, predictions, metrics)
+        write_outputs(out_dir, predictions, metrics, inputs)
     return {"metrics": metrics, "predictions": predictions, "answers": answers}
 
 
@@ -241,18 +244,27 @@ def depth_sky(ds: LeanDataset, views: np.ndarray, faces: np.ndarray) -> np.ndarr
     return ((ds.read("depth", views) >= DEPTH_MAX) & (faces == 0)).astype(np.uint8)
 
 
-def _check_out(out: Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise CityGeoError(f"{out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not (out / "metrics.json").is_file():
-        raise CityGeoError(f"{out}: folder exists and is not a locate output; choose a new output folder")
+def is_locate_output(folder: Path) -> bool:
+    """A locate output made before output markers: metrics.json of a localization, and no run config."""
+    m = read_json(Path(folder) / "metrics.json", missing_ok=True)
+    run_config = (Path(folder) / "config.json").exists()
+    return isinstance(m, dict) and {"refine", "queries", "run"} <= set(m) and not run_config
 
 
-def write_outputs(out_dir: str | Path, predictions: pd.DataFrame, metrics: dict[str, Any]) -> Path:
-    """``predictions.parquet`` and ``metrics.json`` into ``out_dir``, the folder replaced whole."""
+LOCATE_KIND = OutputKind("locate", "a locate output", ("predictions.parquet", "metrics.json"), legacy=is_locate_output)
+"""The output rule's kind of a ``citygeo locate`` folder (:mod:`citygeo.io`)."""
+
+
+def _check_out(out: Path, inputs: list[Any] | tuple[Any, ...] = ()) -> Path:
+    return check_output_dir(out, LOCATE_KIND, inputs)
+
+
+def write_outputs(out_dir: str | Path, predictions: pd.DataFrame, metrics: dict[str, Any],
+                  inputs: list[Any] | tuple[Any, ...] = ()) -> Path:
+    """``predictions.parquet`` and ``metrics.json`` into ``out_dir``, the folder replaced whole (the output rule
+    of :mod:`citygeo.io`: never onto or around ``inputs``, never a folder that is not a locate output)."""
     out = Path(out_dir)
-    _check_out(out)
-    with atomic_dir(out) as tmp:
+    with output_dir(out, LOCATE_KIND, inputs) as tmp:
         predictions.to_parquet(tmp / "predictions.parquet", index=False)
         write_json(tmp / "metrics.json", metrics)
     return out

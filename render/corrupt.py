@@ -44,23 +44,28 @@ from typing import Any
 import numpy as np
 
 from citygeo.errors import CityGeoError
-from citygeo.io import atomic_dir, write_json
+from citygeo.geoparquet import write_geoparquet
+from citygeo.io import check_output_dir, output_dir, write_json
 from render import degrade
 from render.label_sets import BUILDING, GROUND, ROLES, SKY, UNKNOWN, WRITE_KINDS, encode_roles, label_set
 from render.store import (
     CHANNELS,
+    CORRUPT_KIND,
     DEPTH_MAX,
     IMAGES,
     POSES,
     RENDER_JSON,
+    ChunkWriter,
     compressors,
     create_arrays,
     dataset_camera,
     open_dataset,
 )
 from render.store_attrs import DIMS
+from render.verify import read_chunk, verify_chunks
 
 OCCLUDER_DEPTH_M = 3.0
+MAX_OCCLUDERS = 100
 OCCLUDER_W = (0.10, 0.35)
 OCCLUDER_H = (0.20, 0.50)
 
@@ -91,10 +96,10 @@ class Corruption:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and 0.0 <= float(v) <= 1.0):
                 raise CityGeoError(f"{name.replace('_', '-')} {v}: must be a probability in [0, 1]")
-        for name in ("occluders", "trees"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | np.integer) and 0 <= int(v) <= 100):
-                raise CityGeoError(f"{name} {v}: must be a whole number in 0..100")
+        if not (isinstance(self.occluders, int | np.integer) and 0 <= int(self.occluders) <= MAX_OCCLUDERS):
+            raise CityGeoError(f"occluders {self.occluders}: must be a whole number in 0..{MAX_OCCLUDERS}")
+        if not (isinstance(self.trees, int | np.integer) and 0 <= int(self.trees) <= 100):
+            raise CityGeoError(f"trees {self.trees}: must be a whole number in 0..100")
         if not (isinstance(self.distortion, int | float) and 0.0 <= float(self.distortion) <= MAX_DISTORTION):
             raise CityGeoError(f"distortion {self.distortion}: the largest |k1|, in [0, {MAX_DISTORTION}]")
 
@@ -276,16 +281,16 @@ def _label_pngs(root: Path, poses: Any, k: int) -> list[dict[str, Any]]:
 def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, progress: bool = False,
                     label_set_name: str | None = None, label_pngs: int = 0) -> dict[str, Any]:
     """Write the corrupted copy of ``dataset`` to ``out`` (with a label map in ``label_set_name``, and the first
-    ``label_pngs`` valid views' as PNG files); returns its render.json."""
+    ``label_pngs`` valid views' as PNG files); returns its render.json.
+
+    ``out`` follows the output rule (:mod:`citygeo.io`: new, empty or a corrupted copy of ours, never the
+    input or a folder around it); every chunk is read whole (:func:`render.verify.read_chunk`: a missing or
+    damaged chunk is an error) before its corrupted copy is written, so damage is never hidden."""
     import pandas as pd
     import zarr
 
     ds = open_dataset(dataset)
-    out = Path(out)
-    if out.resolve() == ds.root.resolve():
-        raise CityGeoError(f"{out}: is the input dataset; write the corrupted copy to another folder")
-    if out.exists() and not (out / RENDER_JSON).is_file() and (not out.is_dir() or any(out.iterdir())):
-        raise CityGeoError(f"{out}: exists and is not a citygeo dataset; choose a new output folder")
+    check_output_dir(out, CORRUPT_KIND, {"the input dataset": ds.root})
     ls = label_set(label_set_name) if label_set_name is not None else None
     if label_pngs and ls is None:
         raise CityGeoError("--label-pngs writes label maps: give --label-set too")
@@ -298,6 +303,7 @@ def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed
     first = src["edges"]
     n, h, w = first.shape
     chunk = int(first.chunks[0])
+    verify_chunks(ds, names, np.arange(n), decode=False)  # every chunk present, before anything is written
     fov = dataset_camera(ds).fov_deg
     depth_value = tree_depth = None
     if "depth" in names:
@@ -307,7 +313,7 @@ def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed
     poses = pd.read_parquet(ds.root / POSES)
     k1_all = np.zeros(n)
     any_unknown = False
-    with atomic_dir(out) as tmp:
+    with output_dir(out, CORRUPT_KIND, {"the input dataset": ds.root}) as tmp:
         group = create_arrays(tmp, n, w, h, chunk_views=chunk, overwrite=True)
         for name in CHANNELS:
             if name not in names:
@@ -320,30 +326,38 @@ def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed
         for name, dtype in extra_arrays.items():
             group.create_array(name, shape=(n, h, w), chunks=(chunk, h, w), dtype=dtype, compressors=compressors(name),
                                fill_value=0, dimension_names=DIMS)
-        for lo in range(0, n, chunk):
+        writer = ChunkWriter(tmp)
+        for c, lo in enumerate(range(0, n, chunk)):
             hi = min(n, lo + chunk)
-            block = {c: np.asarray(src[c][lo:hi]) for c in names}
+            block = {name: read_chunk(ds, name, c) for name in names}
             res = corrupt_views(block["edges"], block.get("faces"), block.get("depth"), spec, seed,
                                 np.arange(lo, hi), fov_deg=fov, depth_value=depth_value, tree_depth=tree_depth)
-            group["edges"][lo:hi] = res.edges
+            writer.write("edges", c, res.edges)
             if res.faces is not None:
-                group["faces"][lo:hi] = res.faces
+                writer.write("faces", c, res.faces)
             if res.depth is not None:
-                group["depth"][lo:hi] = res.depth
+                writer.write("depth", c, res.depth)
             k1_all[lo:hi] = res.k1
             unknown = res.unknown | (res.kinds > 0).astype(np.uint8) if ls is not None else res.unknown
             if "unknown" in extra_arrays:
-                group["unknown"][lo:hi] = res.unknown
+                writer.write("unknown", c, res.unknown)
                 any_unknown |= bool(res.unknown.any())
             if ls is not None:
                 roles = label_roles(res.faces, res.depth, unknown, res.kinds)
-                group["labels"][lo:hi] = encode_roles(roles, ls, res.kinds)
+                writer.write("labels", c, encode_roles(roles, ls, res.kinds))
             if progress:
                 print(f"corrupt: {hi}/{n} views", file=sys.stderr, end="\r")
         if spec.distortion > 0 and "view" in poses.columns:
             v = poses["view"].to_numpy()
             poses["k1"] = np.where(v >= 0, k1_all[np.clip(v, 0, n - 1)], 0.0)
-            poses.to_parquet(tmp / POSES)
+            if "geometry" in poses.columns:  # the table stays GeoParquet (its CRS, points)
+                import geopandas as gpd
+
+                geo = gpd.read_parquet(ds.root / POSES)
+                poses = gpd.GeoDataFrame(poses.drop(columns="geometry"), geometry=geo.geometry, crs=geo.crs)
+                write_geoparquet(poses, tmp / POSES)
+            else:
+                poses.to_parquet(tmp / POSES)
         else:
             shutil.copyfile(ds.root / POSES, tmp / POSES)
         meta = dict(ds.meta)

@@ -26,10 +26,11 @@ import numpy as np
 from citygeo.crs import to_wgs84
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
-from citygeo.io import atomic_dir, write_json
+from citygeo.io import check_output_dir, output_dir, write_json
 from render.run import valid_shares
-from render.store import CHANNELS, POSES, RENDER_JSON, ChunkWriter, create_arrays, open_dataset
+from render.store import CHANNELS, DATASET_KIND, POSES, RENDER_JSON, ChunkWriter, create_arrays, open_dataset
 from render.store_attrs import describe_store
+from render.verify import verify_chunks
 
 
 def merge_shards(shard_dirs: list[str | Path], out_dir: str | Path, progress: bool = True) -> dict[str, Any]:
@@ -41,9 +42,12 @@ def merge_shards(shard_dirs: list[str | Path], out_dir: str | Path, progress: bo
 
     if not shard_dirs:
         raise CityGeoError("no shard folders given")
+    check_output_dir(out_dir, DATASET_KIND, shard_dirs)
     shards = [open_dataset(p) for p in shard_dirs]
     metas = [s.meta for s in shards]
     _check(shard_dirs, metas)
+    for s in shards:  # every chunk whole: the merged chunks are never written from zarr's blank fill value
+        verify_chunks(s, CHANNELS, np.arange(int(s.meta["views"])))
     order = sorted(range(len(shards)), key=lambda i: metas[i]["shard"][0])
     shards = [shards[i] for i in order]
     metas = [metas[i] for i in order]
@@ -55,7 +59,7 @@ def merge_shards(shard_dirs: list[str | Path], out_dir: str | Path, progress: bo
     cv = int(first["settings"]["chunk_views"])
 
     out = Path(out_dir)
-    with atomic_dir(out) as tmp:
+    with output_dir(out, DATASET_KIND, shard_dirs) as tmp:
         create_arrays(tmp, total, w, h, chunk_views=cv)
         writer = ChunkWriter(tmp)
         srcs = [zarr.open_group(s.root / "images.zarr", mode="r") for s in shards]
@@ -241,7 +245,7 @@ def mosaic(index: dict[str, Any], names: list[str], datasets: list[Path], out: P
     for r in table.loc[~table["valid"].astype(bool), "reason"].astype(str):
         for part in r.split("+"):
             invalid[part] = invalid.get(part, 0) + 1
-    with atomic_dir(out) as tmp:
+    with output_dir(out, DATASET_KIND) as tmp:
         create_arrays(tmp, total, w, h, chunk_views=cv)
         writer = ChunkWriter(tmp)
         srcs = [zarr.open_group(d / "images.zarr", mode="r") for d in datasets]

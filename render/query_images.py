@@ -22,9 +22,10 @@ dark (the value times the alpha). A pixel is set when its value is above half of
 (0/1, 0/255, a 16-bit 0/65535 mask and a JPEG's ringing alike); an image without any positive value is
 empty.
 
-**Reading** (:func:`read_picture`): the size is read from the header and an image over
-:data:`MAX_PIXELS` is refused before anything is decoded; the format is the file's real one (its magic
-bytes), PNG or JPEG. A label map must be a PNG (a JPEG changes class ids).
+**Reading** (:func:`read_picture`, :func:`citygeo.images.read_image`'s bounded decoding): the size is read
+from the header and an image over :data:`citygeo.images.MAX_PIXELS` is refused before anything is decoded;
+the format is the file's real one (its magic bytes), PNG or JPEG. A label map must be a PNG (a JPEG changes
+class ids).
 """
 
 from __future__ import annotations
@@ -38,23 +39,11 @@ from typing import Any
 import numpy as np
 
 from citygeo.errors import CityGeoError
+from citygeo.images import MAX_PIXELS, Picture, read_image, sniff
 from render.label_sets import BUILDING, GROUND, ROLES, SKY, UNKNOWN
 
-MAX_PIXELS = 1 << 26
-"""The largest query image decoded (67 M pixels, 8192 x 8192; a phone photo has 12-50 M)."""
 FITS = ("auto", "crop", "pad")
-MAGIC = {"png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff"}
-
-
-@dataclass
-class Picture:
-    """A decoded image: ``pixels`` (h, w) or (h, w, bands), Pillow's ``mode``, the file's ``format``, and a
-    palette image's colours (h, w, 4) RGBA (its ``pixels`` are the palette indices)."""
-
-    pixels: np.ndarray
-    mode: str
-    format: str
-    rgba: np.ndarray | None = None
+QUERY_FORMATS = ("png", "jpeg")
 
 
 def _sniff(path: Path, what: str) -> str:
@@ -65,10 +54,10 @@ def _sniff(path: Path, what: str) -> str:
         raise CityGeoError(f"{what}: no such file") from None
     except OSError as exc:
         raise CityGeoError(f"{what}: cannot read ({exc.strerror or exc})") from None
-    for fmt, magic in MAGIC.items():
-        if head.startswith(magic):
-            return fmt
-    raise CityGeoError(f"{what}: not a PNG or JPEG file")
+    fmt = sniff(head)
+    if fmt not in QUERY_FORMATS:
+        raise CityGeoError(f"{what}: not a PNG or JPEG file")
+    return fmt
 
 
 def image_size(path: str | Path, what: str, max_pixels: int = MAX_PIXELS) -> tuple[int, int, str]:
@@ -92,31 +81,15 @@ def image_size(path: str | Path, what: str, max_pixels: int = MAX_PIXELS) -> tup
     return w, h, fmt
 
 
-def read_picture(path: str | Path, what: str, *, formats: tuple[str, ...] = ("png", "jpeg"),
+def read_picture(path: str | Path, what: str, *, formats: tuple[str, ...] = QUERY_FORMATS,
                  max_pixels: int = MAX_PIXELS) -> Picture:
-    """Decode an image file, its size checked from the header first (see the module doc)."""
-    from PIL import Image, UnidentifiedImageError
-
-    p = Path(path)
-    w, h, fmt = image_size(p, what, max_pixels)
+    """Decode a query image, PNG or JPEG by its magic bytes (see the module doc), through
+    :func:`citygeo.images.read_image` (its size checked from the header before anything is decoded)."""
+    fmt = _sniff(Path(path), what)
     if fmt not in formats:
         raise CityGeoError(f"{what}: a {fmt.upper()} file; expected a {' or '.join(f.upper() for f in formats)}"
                            + (" (lossy compression changes class ids)" if fmt == "jpeg" else ""))
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", Image.DecompressionBombWarning)
-            with Image.open(p, formats=[fmt.upper()]) as im:
-                im.load()
-                rgba = np.asarray(im.convert("RGBA")) if im.mode in ("P", "PA") else None
-                pixels = np.asarray(im)
-                mode = im.mode
-    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
-        raise CityGeoError(f"{what}: refused ({str(exc).split('.')[0]})") from None
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, EOFError, MemoryError) as exc:
-        raise CityGeoError(f"{what}: not a readable {fmt.upper()} ({str(exc)[:120]})") from None
-    if pixels.shape[:2] != (h, w):
-        raise CityGeoError(f"{what}: decoded to {pixels.shape}, its header says {w}x{h}")
-    return Picture(pixels, mode, fmt, rgba)
+    return read_image(path, what, formats=formats, max_pixels=max_pixels)
 
 
 def luminance(pic: Picture) -> np.ndarray:

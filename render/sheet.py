@@ -14,9 +14,12 @@ from pathlib import Path
 import numpy as np
 
 from citygeo.errors import CityGeoError
+from citygeo.io import FileKind
 from render.store import open_dataset
 from render.verify import verify_chunks
 
+SHEET_FILE = FileKind("sheet", "a contact sheet")
+"""The output rule's kind of ``citygeo sheet`` figures (:mod:`citygeo.io`: signed in their metadata)."""
 PANEL_IN = 1.6  # width of one image, inches
 CAPTION_IN = 0.5  # two caption lines
 GAP_IN = 0.25  # between views
@@ -72,7 +75,9 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
     fig = plt.figure(figsize=(cols * (3 * PANEL_IN + GAP_IN), rows * (view_h + GAP_IN) + FOOTER_IN + 0.5),
                      layout="constrained")
     top, bottom = fig.subfigures(2, 1, height_ratios=[rows * (view_h + GAP_IN), FOOTER_IN])
-    cells = top.subfigures(rows, cols, wspace=0.02, hspace=0.02, squeeze=False)
+    # the gap between views is GAP_IN of the figure (wspace and hspace are shares of a view's width and height),
+    # well wider than constrained layout's padding between the three images of one view
+    cells = top.subfigures(rows, cols, wspace=GAP_IN / (3 * PANEL_IN), hspace=GAP_IN / view_h, squeeze=False)
     for i, (_, row) in enumerate(sel.iterrows()):
         cell = cells[divmod(i, cols)]
         cell.set_facecolor("0.93")
@@ -103,4 +108,4 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
     fig.suptitle(f"{Path(ds.root).name}: {k} {'invalid' if invalid else 'valid'} views of {len(ds.poses)} "
                  f"poses ({w}x{h}, fov {ds.meta.get('fov_deg')}\N{DEGREE SIGN}, depth far {far:g} m)",
                  fontsize=TITLE_PT)
-    return save_figure(fig, out, dpi=DPI)
+    return save_figure(fig, out, kind=SHEET_FILE.name, dpi=DPI)
