@@ -28,10 +28,12 @@ from citygeo.cliargs import (
 )
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, figure_path
+from citygeo.io import check_output_file
 from learn import ddp, evaluate, train
 from learn.data import INPUTS
 from learn.labels import ORIENTATIONS
 from learn.optim import LOSSES, OPTIMIZERS, SCHEDULES
+from learn.plots import MAP_FILE
 from learn.runs import SELECTIONS, TASKS
 from learn.settings import resolve_training
 from learn.train import TrainConfig
@@ -218,7 +220,9 @@ def add_map_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
 
 
 def run_map(args: argparse.Namespace) -> int:
-    out = evaluate.make_map(args.run_dir, figure_path(args.output, args.format), split=args.split,
+    path = check_output_file(figure_path(args.output, args.format), MAP_FILE,
+                             [args.run_dir, args.aoi, args.dataset])
+    out = evaluate.make_map(args.run_dir, path, split=args.split,
                             measure=args.measure, aoi_dir=args.aoi,
                             dataset=args.dataset, device=args.device)
     print(out)

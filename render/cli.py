@@ -26,12 +26,13 @@ from citygeo.checks import arg_int, arg_positive, arg_range
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, figure_path
+from citygeo.io import check_output_file
 from render import corrupt
 from render.camera import parse_image_size_px
 from render.distributed import render_distributed
 from render.merge import merge_shards
 from render.run import parse_shard, render_aoi, share_line
-from render.sheet import contact_sheet
+from render.sheet import SHEET_FILE, contact_sheet
 
 logger = logging.getLogger("citygeo")
 
@@ -65,6 +66,10 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--poses", type=Path, default=None, metavar="POSES.parquet",
                         help="render this pose table (from `citygeo queries`: x, y, yaw_deg, pitch_deg, optional z "
                              "above ground) instead of the AOI's grid")
+    parser.add_argument("--skip-invalid", action="store_true",
+                        help="with --poses: drop (and count) the rows outside the documented ranges (x, y outside "
+                             "the AOI, pitch not in (-90, 90), yaw beyond ±360, z not in (0, 1000] m) instead of "
+                             "refusing the table")
     add_quiet_argument(parser)
     dist = parser.add_argument_group("distributed rendering (dask.distributed)")
     dist.add_argument("--dask", default=None, metavar="local:N",
@@ -81,6 +86,8 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_render(args: argparse.Namespace) -> int:
     poses = getattr(args, "poses", None)
+    if args.skip_invalid and not poses:
+        raise CityGeoError("--skip-invalid applies to a --poses table")
     if args.dask or args.scheduler or args.shards is not None or len(args.aoi_dir) > 1 or \
             _is_tiles(args.aoi_dir[0]):
         if poses:
@@ -90,7 +97,7 @@ def run_render(args: argparse.Namespace) -> int:
                       size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov,
                       depth_far=args.depth_far, batch=args.batch, split=args.split, limit=args.limit,
                       shard=parse_shard(args.shard), resume=args.resume, progress=show_progress(args), poses=poses,
-                      horizon_edge=args.horizon_edge)
+                      horizon_edge=args.horizon_edge, skip_invalid=args.skip_invalid)
     _summary(meta, args.output)
     return 0
 
@@ -142,8 +149,8 @@ def add_sheet_arguments(parser: argparse.ArgumentParser) -> None:
 def run_sheet(args: argparse.Namespace) -> int:
     if args.n < 1:
         raise CityGeoError(f"--n {args.n}: must be at least 1")
-    path = contact_sheet(args.dataset_dir, figure_path(args.output, args.format), n=args.n, invalid=args.invalid,
-                         seed=args.seed)
+    out = check_output_file(figure_path(args.output, args.format), SHEET_FILE, [args.dataset_dir])
+    path = contact_sheet(args.dataset_dir, out, n=args.n, invalid=args.invalid, seed=args.seed)
     logger.info(f"sheet: wrote {path}")
     return 0
 
@@ -160,18 +167,38 @@ def _summary(meta: dict, out: Path) -> None:
 def add_corrupt_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset", metavar="DATASET", type=Path, help="dataset folder (from `citygeo render`)")
     add_output_argument(p, "corrupted dataset folder to write", metavar="DATASET2")
-    p.add_argument("--edge-drop", type=arg_range(0, 1), default=0.0, metavar="P",
+    p.add_argument("--recipe", choices=tuple(corrupt.RECIPES), default=None,
+                   help="named settings (photo-like: distortion, trees, windows, missing vertical edges, an "
+                        "occluder, edge noise); the flags below override it")
+    p.add_argument("--edge-drop", type=arg_range(0, 1), default=None, metavar="P",
                    help="drop each edge pixel with probability P")
-    p.add_argument("--edge-add", type=arg_range(0, 1), default=0.0, metavar="P",
+    p.add_argument("--edge-add", type=arg_range(0, 1), default=None, metavar="P",
                    help="turn each non-edge pixel into an edge pixel with probability P")
-    p.add_argument("--occluders", type=arg_int(0), default=0, metavar="K",
+    p.add_argument("--occluders", type=arg_int(0), default=None, metavar="K",
                    help="occluder rectangles per view (lower half)")
+    p.add_argument("--distortion", type=arg_range(0, corrupt.MAX_DISTORTION), default=None, metavar="K",
+                   help="radial distortion: k1 uniform in [-K, K] per view (kept in poses.parquet)")
+    p.add_argument("--trees", type=arg_int(0), default=None, metavar="T",
+                   help="trees per view, in front of everything, marked unknown")
+    p.add_argument("--windows", type=arg_range(0, 1), default=None, metavar="P",
+                   help="window-grid clutter inside the facades of a view, with probability P")
+    p.add_argument("--vertical-drop", type=arg_range(0, 1), default=None, metavar="P",
+                   help="remove each vertical edge run (facade corners) with probability P")
+    p.add_argument("--label-set", default=None, metavar="SET",
+                   help="also write a label map in this label set (cityscapes, cityscapes-train, ade20k, mapillary "
+                        "or MAP.toml)")
+    p.add_argument("--label-pngs", type=arg_int(0), default=0, metavar="N",
+                   help="with --label-set: also save the first N valid views' label maps as DATASET2/labels/<i>.png")
     p.add_argument("--seed", type=arg_int(0), default=0, help="random seed (default 0)")
     add_quiet_argument(p)
 
 
 def run_corrupt(args: argparse.Namespace) -> int:
-    spec = corrupt.Corruption(args.edge_drop, args.edge_add, args.occluders)
-    meta = corrupt.corrupt_dataset(args.dataset, args.output, spec, args.seed, progress=show_progress(args))
-    print(json.dumps({"dataset": str(args.output), "views": meta.get("views"), "corruption": meta["corruption"]}))
+    spec = corrupt.Corruption.recipe(args.recipe, edge_drop=args.edge_drop, edge_add=args.edge_add,
+                                     occluders=args.occluders, distortion=args.distortion, trees=args.trees,
+                                     windows=args.windows, vertical_drop=args.vertical_drop)
+    meta = corrupt.corrupt_dataset(args.dataset, args.output, spec, args.seed, progress=show_progress(args),
+                                   label_set_name=args.label_set, label_pngs=args.label_pngs)
+    print(json.dumps({"dataset": str(args.output), "views": meta.get("views"), "corruption": meta["corruption"],
+                      "labels": meta.get("labels", {}).get("label_set")}))
     return 0
