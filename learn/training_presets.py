@@ -24,7 +24,7 @@ from citygeo.errors import CityGeoError
 from learn.runtime import cuda_available
 
 CPU_TRAIN: dict[str, Any] = {"arch": "resnet18-w0.25", "orientation": "circle", "orientation_weight": 3.0,
-                             "batch_size": 32, "lr": 3e-3, "schedule": "onecycle", "epochs": 16,
+                             "batch_size": 64, "lr": 8e-3, "schedule": "onecycle", "epochs": 15,
                              "image_size": "80x60"}
 GPU_TRAIN: dict[str, Any] = {"arch": "resnet50-c4", "orientation": "quaternion", "orientation_weight": 1.0,
                              "batch_size": 64, "lr": 2e-3, "schedule": "onecycle", "epochs": 40,

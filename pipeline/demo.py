@@ -47,7 +47,7 @@ FIGURES = "figures"
 
 DEMO_PRESETS: dict[str, dict[str, Any]] = {
     "demo": {"size": (60.0, 60.0), "center_xy": SAMPLE_CENTER_XY, "step": 10.0, "yaw_step": 5.0,
-             "pitch": (0.0, 3.0, 6.0, 9.0, 12.0, 15.0), "render_size": (80, 60), "train": "cpu", "epochs": 16,
+             "pitch": (0.0, 3.0, 6.0, 9.0, 12.0, 15.0), "render_size": (80, 60), "train": "cpu", "epochs": 15,
              "localize": 40},
     "paper": {"size": (400.0, 400.0), "center_xy": TILE_CENTER_XY, "step": 20.0, "yaw_step": 5.0,
               "pitch": (0.0, 3.0, 6.0, 9.0, 12.0, 15.0), "render_size": (160, 120), "train": "gpu", "epochs": 40,
