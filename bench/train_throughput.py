@@ -402,6 +402,10 @@ def main(argv: list[str] | None = None) -> int:
     info = {"device": name, "torch": torch.__version__, "amp": args.amp, "input": args.input,
             "load_avg_1min": round(os.getloadavg()[0], 2), "cores": os.cpu_count()}
     print(json.dumps(info), flush=True)
+    if device.type == "cpu" and torch.get_num_threads() > 1 and info["load_avg_1min"] >= (info["cores"] or 1) - 0.5:
+        print(f"# load {info['load_avg_1min']} on {info['cores']} cores: with {torch.get_num_threads()} threads the "
+              "figures measure the contention (OpenMP threads wait for descheduled ones); compare at --threads 1, "
+              "by the img/cpu-s column", flush=True)
     out: dict[str, Any] = {"info": info}
     with tempfile.TemporaryDirectory() as tmp:
         if args.levers and device.type == "cpu":

@@ -47,10 +47,10 @@ FIGURES = "figures"
 
 DEMO_PRESETS: dict[str, dict[str, Any]] = {
     "demo": {"size": (60.0, 60.0), "center_xy": SAMPLE_CENTER_XY, "step": 10.0, "yaw_step": 5.0,
-             "pitch": (0.0, 3.0, 6.0, 9.0, 12.0, 15.0), "render_size": (80, 60), "train": "cpu", "epochs": 15,
+             "pitch": (0.0, 3.0, 6.0, 9.0, 12.0, 15.0), "render_size": (80, 60), "train": "cpu",
              "localize": 40},
     "paper": {"size": (400.0, 400.0), "center_xy": TILE_CENTER_XY, "step": 20.0, "yaw_step": 5.0,
-              "pitch": (0.0, 3.0, 6.0, 9.0, 12.0, 15.0), "render_size": (160, 120), "train": "gpu", "epochs": 40,
+              "pitch": (0.0, 3.0, 6.0, 9.0, 12.0, 15.0), "render_size": (160, 120), "train": "gpu",
               "localize": 200},
 }
 
@@ -83,7 +83,9 @@ def demo_config(preset: str = "demo", *, device: str = "auto", epochs: int | Non
         raise CityGeoError(f"unknown demo preset {preset!r}; use {' or '.join(DEMO_PRESETS)}")
     pre = DEMO_PRESETS[preset]
     size = (aoi_size, aoi_size) if aoi_size else pre["size"]
-    tr: dict[str, Any] = {"preset": pre["train"], "epochs": epochs or pre["epochs"], "device": device}
+    tr: dict[str, Any] = {"preset": pre["train"], "device": device}  # epochs, batch, lr: the training preset's
+    if epochs:
+        tr["epochs"] = epochs
     rs = render_size or pre["render_size"]
     image_size = resolve_training(tr).get("image_size")
     if image_size:  # never train above the rendered size

@@ -101,3 +101,33 @@ def test_one_resolver_in_one_order(no_cuda):
     assert resolve_training(preset="cpu-experiments")["epochs"] == presets.CPU_EXPERIMENTS["epochs"]
     assert resolve_training({"preset": "cpu-small"}, preset="cpu-experiments")["preset"] == "cpu-small"
     assert resolve_training({"preset": "none"}) == {"preset": "none"}
+
+
+def test_the_demo_trains_with_the_cpu_preset_whole(no_cuda):
+    """The demo's training is the ``cpu`` preset as measured (docs/training-presets.md), with no setting of its
+    own laid over it; ``--epochs`` alone changes the epochs."""
+    from pipeline.demo import demo_config
+    from pipeline.study import train_settings
+
+    settings = train_settings(demo_config())
+    assert settings["preset"] == "cpu"
+    for k, v in presets.CPU_TRAIN.items():
+        assert settings[k] == v, k
+    assert (settings["batch_size"], settings["lr"], settings["epochs"]) == (64, 8e-3, 15)
+    short = train_settings(demo_config(epochs=3))
+    assert short["epochs"] == 3 and short["batch_size"] == settings["batch_size"] and short["lr"] == settings["lr"]
+
+
+def test_cpu_table1_keeps_the_settings_it_was_measured_with():
+    """configs/cpu_table1.toml names the ``cpu`` preset but pins the batch and rate its figures were measured with
+    (batch 32, lr 3e-3), so moving the demo's preset does not change that study."""
+    import tomllib
+    from pathlib import Path
+
+    from pipeline.study import parse_config, train_settings
+
+    path = Path(__file__).resolve().parents[1] / "configs" / "cpu_table1.toml"
+    settings = train_settings(parse_config(tomllib.loads(path.read_text()), path.parent, check_files=False))
+    assert settings["preset"] == "cpu"
+    assert (settings["batch_size"], settings["lr"], settings["epochs"]) == (32, 3e-3, 12)
+    assert settings["batch_size"] != presets.CPU_TRAIN["batch_size"]
