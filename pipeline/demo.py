@@ -6,8 +6,9 @@ mid-point views: task C, as the paper does) and one with shuffled poses (task B)
 and the learning curves. It runs on :func:`pipeline.study.run_study`, so a rerun reuses finished stages.
 
 ``--preset demo`` (default, CPU): the paper's dense angular grid (yaw 5°, pitch 0-15° step 3°) on a
-60x60 m AOI at step 10 m, 80x60 images, a 0.7 M-parameter ResNet-18 at quarter width; about 10 minutes
-on 2 cores. ``--preset paper``: 400x400 m at step 20 m, 160x120 images, ResNet-50, for a GPU.
+60x60 m AOI at step 10 m, 80x60 images, a 0.7 M-parameter ResNet-18 at quarter width trained with the ``cpu``
+preset (batch 64, 15 epochs); sized for about 10 minutes on 2 idle cores (measured times:
+``docs/training-presets.md``). ``--preset paper``: 400x400 m at step 20 m, 160x120 images, ResNet-50, for a GPU.
 """
 
 from __future__ import annotations
