@@ -171,12 +171,14 @@ def build_aoi(
 def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], size: tuple[float, float],
                   grid: GridSpec, preset: str = "paper", margin: float = DEFAULT_MARGIN_M, terrain: str = "flat",
                   sources: list[dict[str, Any]] | None = None, plot: bool = False, t0: float | None = None,
-                  extra: dict[str, Any] | None = None, center: tuple[float, float] | None = None
-                  ) -> dict[str, Any]:
+                  extra: dict[str, Any] | None = None, center: tuple[float, float] | None = None,
+                  pose_area: tuple[float, float, float, float] | None = None) -> dict[str, Any]:
     """Build the AOI bundle of the box at ``origin`` (model CRS) with ``size`` from a loaded city.
 
     The second half of :func:`build_aoi`, for callers that have the city already (``citygeo tiles``).
     ``sources`` are the ``aoi.json`` source entries; ``extra`` keys are added to ``aoi.json``.
+    ``pose_area`` (MINX, MINY, MAXX, MAXY): poses outside it are invalid, reason ``outside_area`` (a tile
+    of ``citygeo tiles --clip`` that reaches past the requested area).
     """
     t0 = time.perf_counter() if t0 is None else t0
     check_output(out)
@@ -200,6 +202,11 @@ def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], s
     inside = _inside_buildings(crop, poses["x"].to_numpy(), poses["y"].to_numpy())
     poses["valid"] = ~inside
     poses["reason"] = np.where(inside, "inside_building", "")
+    if pose_area is not None:
+        px, py = poses["x"].to_numpy(), poses["y"].to_numpy()
+        out = (px < pose_area[0]) | (py < pose_area[1]) | (px > pose_area[2]) | (py > pose_area[3])
+        poses.loc[out & ~inside, "reason"] = "outside_area"
+        poses.loc[out, "valid"] = False
     if ground_fn is not None:
         local_x, local_y = poses["x"].to_numpy() - origin[0], poses["y"].to_numpy() - origin[1]
         poses["z"] = ground_fn(local_x, local_y) + grid.camera_height

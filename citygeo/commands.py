@@ -133,16 +133,20 @@ def run_tiles(args: argparse.Namespace) -> int:
 
 
 def add_queries_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("aoi_dir", metavar="AOI", type=Path, help="AOI bundle folder (from `citygeo aoi`)")
+    p.add_argument("aoi_dir", metavar="AOI", type=Path,
+                   help="AOI bundle folder (from `citygeo aoi`) or localization index (from `citygeo index`)")
     add_output_argument(p, "pose table to write", metavar="POSES.parquet")
     p.add_argument("--n", type=int, required=True, help="number of poses")
     p.add_argument("--seed", type=arg_int(0), default=0, help="random seed (default 0)")
     p.add_argument("--z-jitter", type=arg_non_negative, default=0.0, metavar="M",
                    help="jitter the camera height by up to ±M metres (default 0)")
+    p.add_argument("--gps-error", type=arg_positive, default=None, metavar="M",
+                   help="add a simulated GPS fix per pose (gps_x, gps_y uniform in a disc of M metres around it, "
+                        "gps_radius_m = M): the prior `citygeo locate INDEX` reads")
     add_quiet_argument(p)
 
 
 def run_queries(args: argparse.Namespace) -> int:
-    summary = queries.main(args.aoi_dir, args.output, args.n, args.seed, args.z_jitter)
+    summary = queries.main(args.aoi_dir, args.output, args.n, args.seed, args.z_jitter, args.gps_error)
     print(json.dumps(summary))
     return 0

@@ -130,9 +130,10 @@ def _table_crs(path: Path) -> Any:
     return col["crs"]
 
 
-def read_pose_table(path: str | Path, bundle: Bundle) -> pd.DataFrame:
+def read_pose_table(path: str | Path, bundle: Bundle, mark_inside: bool = True) -> pd.DataFrame:
     """A pose table to render (see the module doc): the input columns (geometry dropped), ``z`` added when
-    absent, ``valid`` and ``reason`` (``inside_building``)."""
+    absent, ``valid`` and ``reason`` (``inside_building``; ``mark_inside=False``: every row valid, for a
+    caller that tests the footprints itself, as :mod:`render.index_render` does per tile)."""
     import pandas as pd
     from pyproj import CRS
 
@@ -152,7 +153,7 @@ def read_pose_table(path: str | Path, bundle: Bundle) -> pd.DataFrame:
             theirs = None
         if theirs is None or not theirs.equals(ours):
             name = theirs.name if theirs is not None else str(crs)[:60]
-            raise CityGeoError(f"{path}: its poses are in {name}, the AOI {bundle.root} is in {ours.name}; "
+            raise CityGeoError(f"{path}: its poses are in {name}, {bundle.root} is in {ours.name}; "
                                "write the poses in the AOI's CRS (`citygeo queries` does)")
     table = table.drop(columns=[c for c in ("geometry",) if c in table.columns]).reset_index(drop=True)
     missing = [c for c in REQUIRED if c not in table.columns]
@@ -179,7 +180,8 @@ def read_pose_table(path: str | Path, bundle: Bundle) -> pd.DataFrame:
     for c in ("view", "valid", "reason", "edge_count", "sky_top_fraction"):
         if c in table.columns:  # a rendered dataset's table given back: its render columns are redone
             table = table.drop(columns=c)
-    inside = inside_footprints(footprint_union(bundle), table["x"].to_numpy(), table["y"].to_numpy())
+    inside = (inside_footprints(footprint_union(bundle), table["x"].to_numpy(), table["y"].to_numpy())
+              if mark_inside else np.zeros(len(table), bool))
     table["valid"] = ~inside
     table["reason"] = np.where(inside, "inside_building", "")
     return table
@@ -204,16 +206,29 @@ def ground_height(bundle: Bundle, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out
 
 
-def main(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0) -> dict[str, Any]:
-    """Write ``n`` random free-space poses of the AOI to ``out``; returns a summary."""
-    bundle = read_bundle(aoi_dir)
+def main(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0,
+         gps_error: float | None = None) -> dict[str, Any]:
+    """Write ``n`` random free-space poses of the AOI (or of a localization index, ``citygeo index``) to
+    ``out``; returns a summary. ``gps_error``: add a simulated GPS fix per pose
+    (:func:`citygeo.index_queries.with_gps`)."""
+    from citygeo.index_meta import is_index_dir, read_index
+    from citygeo.index_queries import index_bundle, index_free_space_poses, with_gps
+
     out = Path(out)
     if out.is_dir():
         raise CityGeoError(f"{out}: is a folder; give the pose table's file name (e.g. queries.parquet)")
-    table = free_space_poses(bundle, n, seed, z_jitter)
+    if is_index_dir(aoi_dir):
+        meta = read_index(aoi_dir)
+        bundle = index_bundle(meta)
+        table = index_free_space_poses(meta, n, seed, z_jitter)
+    else:
+        bundle = read_bundle(aoi_dir)
+        table = free_space_poses(bundle, n, seed, z_jitter)
+    if gps_error is not None:
+        table = with_gps(table, gps_error, seed)
     try:
         write_poses(table, bundle, out)
     except OSError as exc:
         raise CityGeoError(f"{out}: cannot write there ({exc.strerror or exc})") from exc
     return {"poses": str(out), "n": int(n), "seed": int(seed), "z_jitter": float(z_jitter),
-            "aoi": str(bundle.root)}
+            "gps_error_m": gps_error, ("index" if is_index_dir(aoi_dir) else "aoi"): str(bundle.root)}

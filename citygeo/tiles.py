@@ -425,9 +425,11 @@ def _build_tile(job: dict[str, Any]) -> dict[str, Any]:
                 "counts": s.counts, "skipped": s.skipped, "repaired": s.repaired} for s in city.sources
                if s.path in by_path]
     grid = GridSpec(**job["grid"])
+    area = job.get("pose_area")
     meta = aoi_from_city(city, job["out"], origin=tuple(job["origin"]), size=(job["tile"], job["tile"]),
                          grid=grid, preset=job["preset"], margin=job["margin"], terrain=job["terrain"],
-                         sources=entries, t0=t0, extra={"tile": job["tile_entry"]})
+                         sources=entries, t0=t0, extra={"tile": job["tile_entry"]},
+                         pose_area=tuple(area) if area else None)
     return {"name": job["tile_entry"]["name"], "counts": meta["counts"], "seconds": meta["seconds"]}
 
 
@@ -472,11 +474,14 @@ def make_tiles(
     jobs: int = 1,
     overwrite: bool = False,
     progress: bool = False,
+    clip: bool = False,
 ) -> dict[str, Any]:
     """Split ``sources`` into AOI bundles ``out/tile_<ix>_<iy>`` and write ``out/tiles.json``; returns it.
 
     Give the area as ``bbox`` (model CRS) or ``bbox_wgs84`` (W, S, E, N). Grid parameters default to the
-    preset's; ``jobs`` builds that many tiles at once (one process each). See the module docstring.
+    preset's; ``jobs`` builds that many tiles at once (one process each). ``clip``: poses outside the area
+    (in tiles that reach past it) are invalid, reason ``outside_area``, so they are not rendered. See the
+    module docstring.
     """
     t0 = time.perf_counter()
     if (bbox is None) == (bbox_wgs84 is None):
@@ -508,7 +513,10 @@ def make_tiles(
         "tile": float(tile), "margin": float(margin), "crs": crs_label(target),
     }
     read_key = _digest(read_params)
-    tile_key = _digest({"read": read_key, "grid": grid.as_dict(), "preset": preset, "terrain": terrain})
+    tile_params = {"read": read_key, "grid": grid.as_dict(), "preset": preset, "terrain": terrain}
+    if clip:
+        tile_params["clip"] = True
+    tile_key = _digest(tile_params)
 
     index_path = out / TILES_JSON
     if index_path.is_file():
@@ -542,6 +550,7 @@ def make_tiles(
             raise
     crs_obj = CRS.from_wkt(plan["crs_wkt"])
     tg = TileGrid(*plan["grid"]["origin"], plan["grid"]["tile"], plan["grid"]["nx"], plan["grid"]["ny"])
+    area = plan.get("area") or (list(bbox) if bbox is not None else list(_wgs84_bbox(bbox_wgs84, crs_obj)))
 
     jobs_todo = []
     for t in plan["tiles"]:
@@ -552,7 +561,8 @@ def make_tiles(
         jobs_todo.append({"spill": str(spill / f"{t['name']}.pkl"), "out": str(out / t["name"]),
                           "sources": plan["sources"], "crs_wkt": plan["crs_wkt"], "origin": t["origin"],
                           "tile": tg.tile, "grid": {k: v for k, v in grid.as_dict().items() if k != "n_yaw"},
-                          "preset": preset, "margin": float(margin), "terrain": terrain, "tile_entry": entry})
+                          "preset": preset, "margin": float(margin), "terrain": terrain, "tile_entry": entry,
+                          "pose_area": area if clip else None})
     _run_jobs(jobs_todo, jobs, progress)
 
     tiles = []
@@ -579,6 +589,8 @@ def make_tiles(
         "ny": tg.ny,
         "tiles_bbox": tg.as_dict()["bbox"],
         "tiles_bbox_wgs84": lon_lat,
+        "area": area,
+        "clip": bool(clip),
         "margin": float(margin),
         "preset": preset,
         "grid": grid.as_dict(),
@@ -630,7 +642,8 @@ def _read_pass(paths: list[Path], spill: Path, key: str, crs: CRS | None, bbox: 
                  if extent else "the sources hold no buildings")
         raise CityGeoError(f"no buildings inside the area [{b[0]:.0f}, {b[1]:.0f}, {b[2]:.0f}, {b[3]:.0f}] "
                            f"({crs_label(router.crs)}); {where}")
-    plan = {"key": key, "crs_wkt": router.crs.to_wkt(), "grid": grid.as_dict(), "sources": infos,
+    area = list(bbox) if bbox is not None else list(_wgs84_bbox(bbox_wgs84, router.crs))  # type: ignore[arg-type]
+    plan = {"key": key, "crs_wkt": router.crs.to_wkt(), "grid": grid.as_dict(), "sources": infos, "area": area,
             "extent": extent, "tiles": tiles, "tiles_margin_only": margin_only,
             "seconds": round(time.perf_counter() - t0, 3)}
     write_json(spill / PLAN_JSON, plan)

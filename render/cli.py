@@ -10,6 +10,8 @@ Mitsuba, Dr.Jit and zarr are imported only when a command runs (by the stage mod
   [--retries N]``: the same on ``dask.distributed`` workers (see :mod:`render.distributed`); a tiles folder
   (``citygeo tiles``) is rendered tile by tile (in this process without a scheduler) into one dataset;
   several AOI folders into one dataset each, ``DATASET_DIR/<folder name>``.
+* ``citygeo render INDEX --poses POSES.parquet -o DATASET_DIR``: a pose table over a localization index
+  (``citygeo index``), each view in its tile's scene (:mod:`render.index_render`).
 * ``citygeo render-merge SHARD_DIR... -o DATASET_DIR``: the finished shards of one AOI (``--shard 1/N``
   ... ``N/N``, same settings) into the dataset one unsharded run would have written.
 * ``citygeo sheet DATASET_DIR -o sheet.png [--n 16] [--invalid] [--seed S]``
@@ -26,6 +28,7 @@ from citygeo.checks import arg_int, arg_positive, arg_range
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, figure_path
+from citygeo.index_meta import is_index_dir
 from render import corrupt
 from render.camera import parse_image_size_px
 from render.distributed import main as render_distributed
@@ -39,8 +42,9 @@ logger = logging.getLogger("citygeo")
 
 def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("aoi_dir", metavar="AOI_DIR", nargs="+", type=Path,
-                        help="AOI bundle folder (from `citygeo aoi`) or tiles folder (from `citygeo tiles`); "
-                             "several AOI folders are rendered in one job into DATASET_DIR/<folder name>")
+                        help="AOI bundle folder (from `citygeo aoi`), tiles folder (from `citygeo tiles`) or, with "
+                             "--poses, a localization index (from `citygeo index`); several AOI folders are "
+                             "rendered in one job into DATASET_DIR/<folder name>")
     add_output_argument(parser, "dataset folder to write", aliases=("--out",), metavar="DATASET_DIR")
     parser.add_argument("--variant", default=None,
                         help="Mitsuba variant (default: cuda_ad_rgb with a GPU, else llvm_ad_rgb, else scalar_rgb)")
@@ -82,6 +86,8 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_render(args: argparse.Namespace) -> int:
     poses = getattr(args, "poses", None)
+    if is_index_dir(args.aoi_dir[0]):
+        return _run_index(args)
     if args.dask or args.scheduler or args.shards is not None or len(args.aoi_dir) > 1 or \
             _is_tiles(args.aoi_dir[0]):
         if poses:
@@ -92,6 +98,26 @@ def run_render(args: argparse.Namespace) -> int:
                       depth_far=args.depth_far, batch=args.batch, split=args.split, limit=args.limit,
                       shard=parse_shard(args.shard), resume=args.resume, progress=show_progress(args), poses=poses,
                       horizon_edge=args.horizon_edge)
+    _summary(meta, args.output)
+    return 0
+
+
+def _run_index(args: argparse.Namespace) -> int:
+    """``citygeo render INDEX --poses P -o Q``: a pose table over a localization index (:mod:`render.index_render`)."""
+    from render.index_render import render_index_poses
+
+    if args.poses is None:
+        raise CityGeoError(f"{args.aoi_dir[0]} is a localization index: its own views are rendered by `citygeo "
+                           "index`; give --poses POSES.parquet (e.g. from `citygeo queries INDEX`) to render queries")
+    if len(args.aoi_dir) > 1 or args.dask or args.scheduler or args.shards is not None or args.shard:
+        raise CityGeoError("--poses over an index renders one pose table in this process; drop the other folders "
+                           "and --dask/--scheduler/--shards/--shard")
+    if args.split != "all" or args.limit is not None:
+        raise CityGeoError("--split and --limit apply to a bundle's grid, not to a --poses table")
+    meta = render_index_poses(args.aoi_dir[0], args.poses, args.output,
+                              size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov,
+                              variant=args.variant, depth_far=args.depth_far, batch=args.batch, resume=args.resume,
+                              progress=show_progress(args), horizon_edge=args.horizon_edge)
     _summary(meta, args.output)
     return 0
 

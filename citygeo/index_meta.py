@@ -1,0 +1,120 @@
+"""The localization index as the lowest layers see it: ``INDEX/index.json`` and its tile bundles.
+
+``citygeo index`` (:mod:`locate.index`) builds the index; ``citygeo queries INDEX`` and ``citygeo render INDEX
+--poses`` only need its frame, so this small reader lives here, below every layer that reads it:
+
+* :func:`read_index` opens a finished index (``index.json``, format ``citygeo-index``) and checks that the
+  tile bundles it names are there (a missing tile is one clear error naming it);
+* :class:`IndexTiles` finds the tile of a position (the square ``bounds`` of its bundle, half-open
+  ``[x0, x1) x [y0, y1)`` but closed on the grid's last column and row, so each position has one tile)
+  and opens the bundles;
+* :func:`index_frame` is the frame of the whole index in the form of a bundle's ``aoi.json`` (CRS,
+  origin, size, grid), for the datasets rendered over it.
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from citygeo.bundle import AOI_JSON, Bundle, read_bundle
+from citygeo.errors import CityGeoError
+from citygeo.io import read_json
+
+INDEX_JSON = "index.json"
+INDEX_FORMAT = "citygeo-index"
+TILES_DIR = "tiles"
+"""The index's ``citygeo tiles`` folder (one AOI bundle per tile)."""
+
+
+def is_index_dir(path: str | Path) -> bool:
+    """Whether ``path`` is a folder with an ``index.json`` (finished or not: :func:`read_index` checks)."""
+    return (Path(path) / INDEX_JSON).is_file()
+
+
+def read_index(path: str | Path, check_tiles: bool = True) -> dict[str, Any]:
+    """A finished index's ``index.json`` (with ``root`` added); a clear error when it is not one, when its
+    build is unfinished, or (``check_tiles``) when a tile bundle it names is missing."""
+    root = Path(path)
+    if not (root / INDEX_JSON).is_file():
+        raise CityGeoError(f"{root}: not a citygeo index (no {INDEX_JSON}; build one with `citygeo index`)")
+    meta = read_json(root / INDEX_JSON)
+    if not isinstance(meta, dict) or meta.get("format") != INDEX_FORMAT:
+        raise CityGeoError(f"{root / INDEX_JSON}: not a citygeo index")
+    if not meta.get("complete"):
+        raise CityGeoError(f"{root}: the index build did not finish; rerun `citygeo index` with the same "
+                           "arguments to resume it")
+    meta["root"] = str(root)
+    if check_tiles:
+        for t in meta.get("tiles", []):
+            if not (root / t["path"] / AOI_JSON).is_file():
+                raise CityGeoError(f"{root}: tile {t['name']} is missing ({root / t['path']}); rebuild the index")
+    return meta
+
+
+def index_crs(meta: dict[str, Any]) -> Any:
+    """The index's CRS (a pyproj CRS)."""
+    from pyproj import CRS
+
+    return CRS.from_user_input(meta.get("crs_wkt") or meta["crs"])
+
+
+class IndexTiles:
+    """The tiles of an index: which tile holds a position, and their bundles (opened once each)."""
+
+    def __init__(self, meta: dict[str, Any]) -> None:
+        self.meta = meta
+        self.root = Path(meta["root"])
+        self.tiles = list(meta["tiles"])
+        self.names = [t["name"] for t in self.tiles]
+        b = np.asarray([t["bounds"] for t in self.tiles], np.float64).reshape(-1, 4)
+        self.bounds = b
+        self._bundles: dict[str, Bundle] = {}
+
+    @cached_property
+    def _closed(self) -> tuple[float, float]:
+        return float(self.bounds[:, 2].max()), float(self.bounds[:, 3].max())
+
+    def tile_of(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The tile number (row of ``tiles``) holding each position, -1 outside every tile."""
+        x, y = np.atleast_1d(np.asarray(x, np.float64)), np.atleast_1d(np.asarray(y, np.float64))
+        out = np.full(len(x), -1, np.int64)
+        xmax, ymax = self._closed
+        for i, (x0, y0, x1, y1) in enumerate(self.bounds):
+            inx = (x >= x0) & ((x < x1) | ((x1 >= xmax) & (x <= x1)))
+            iny = (y >= y0) & ((y < y1) | ((y1 >= ymax) & (y <= y1)))
+            out[(out < 0) & inx & iny] = i
+        return out
+
+    def bundle(self, i: int) -> Bundle:
+        """The AOI bundle of tile ``i``."""
+        name = self.names[i]
+        if name not in self._bundles:
+            path = self.root / self.tiles[i]["path"]
+            if not (path / AOI_JSON).is_file():
+                raise CityGeoError(f"{self.root}: tile {name} is missing ({path}); rebuild the index")
+            self._bundles[name] = read_bundle(path)
+        return self._bundles[name]
+
+
+def index_frame(meta: dict[str, Any]) -> dict[str, Any]:
+    """The index's frame in the form of a bundle's ``aoi.json`` (for datasets rendered over the index):
+    CRS, origin and size of the index's area, its grid and terrain, and ``index`` (its id and folder)."""
+    x0, y0, x1, y1 = (float(v) for v in meta["extent"]["bbox"])
+    grid = dict(meta["grid"])
+    return {"format": "citygeo-aoi", "version": 1, "crs": meta["crs"], "crs_wkt": meta.get("crs_wkt"),
+            "origin": [x0, y0], "size": [x1 - x0, y1 - y0], "center": [(x0 + x1) / 2, (y0 + y1) / 2],
+            "terrain": meta.get("terrain", "flat"), "preset": meta.get("preset"), "grid": grid, "mesh": None,
+            "index": {"id": meta["id"], "root": str(Path(meta["root"]).resolve())}}
+
+
+def same_index(frame: dict[str, Any], meta: dict[str, Any]) -> bool:
+    """Whether a dataset's ``aoi`` frame was rendered over the index ``meta``."""
+    return (frame.get("index") or {}).get("id") == meta.get("id")
+
+
+__all__ = ["INDEX_FORMAT", "INDEX_JSON", "TILES_DIR", "IndexTiles", "index_crs", "index_frame", "is_index_dir",
+           "read_index", "same_index"]

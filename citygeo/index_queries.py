@@ -1,0 +1,92 @@
+"""``citygeo queries INDEX``: random off-grid poses over the free space of a whole localization index.
+
+:func:`index_free_space_poses` draws ``x, y`` uniformly over the index's area (``index.json``'s
+``extent.bbox``), keeps the positions that fall in one of its tiles and lie outside that tile's building
+footprints (each tile's bundle holds every footprint near it, so the test is the AOI form's), and draws
+yaw, pitch and height as :func:`citygeo.queries.free_space_poses` does. The table gets a ``tile`` column
+(the tile whose scene renders the view).
+
+:func:`with_gps` simulates a GPS fix per pose for benchmarks of a prior: ``gps_x, gps_y`` uniform in the
+disc of radius ``error`` around the true position (``sqrt``-distributed radius, uniform angle) and
+``gps_radius_m = error``; ``citygeo locate INDEX`` reads these columns as each query's prior.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from citygeo.bundle import Bundle
+from citygeo.errors import CityGeoError
+from citygeo.index_meta import IndexTiles, index_frame
+from citygeo.queries import MAX_TRIES, footprint_union, inside_footprints
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+
+def index_free_space_poses(meta: dict[str, Any], n: int, seed: int = 0, z_jitter: float = 0.0) -> pd.DataFrame:
+    """``n`` uniform random poses over the index's free space (see the module doc)."""
+    import pandas as pd
+
+    if n < 1:
+        raise CityGeoError(f"--n {n}: must be at least 1")
+    grid = meta["grid"]
+    height = float(grid.get("camera_height", 1.7))
+    if not (z_jitter >= 0 and np.isfinite(z_jitter)) or z_jitter >= height:
+        raise CityGeoError(f"--z-jitter {z_jitter:g}: must be at least 0 and below the camera height ({height:g} m)")
+    pitch = np.asarray(grid["pitch"], float)
+    x0, y0, x1, y1 = (float(v) for v in meta["extent"]["bbox"])
+    tiles = IndexTiles(meta)
+    unions: dict[int, Any] = {}
+    rng = np.random.default_rng(seed)
+    xs, ys, ts = [], [], []
+    got = 0
+    for _ in range(MAX_TRIES):
+        x = rng.uniform(x0, x1, 2 * n)
+        y = rng.uniform(y0, y1, 2 * n)
+        t = tiles.tile_of(x, y)
+        free = t >= 0
+        for i in np.unique(t[free]):
+            if i not in unions:
+                unions[i] = footprint_union(tiles.bundle(int(i)))
+            sel = np.flatnonzero(t == i)
+            free[sel] &= ~inside_footprints(unions[i], x[sel], y[sel])
+        xs.append(x[free])
+        ys.append(y[free])
+        ts.append(t[free])
+        got += int(free.sum())
+        if got >= n:
+            break
+    if got < n:
+        raise CityGeoError(f"{meta['root']}: the index's area has (almost) no free space outside its footprints")
+    x, y, t = np.concatenate(xs)[:n], np.concatenate(ys)[:n], np.concatenate(ts)[:n]
+    return pd.DataFrame({
+        "pose": np.arange(n, dtype=np.int64), "x": x, "y": y,
+        "z": height + rng.uniform(-z_jitter, z_jitter, n) if z_jitter > 0 else np.full(n, height),
+        "yaw_deg": rng.uniform(0.0, 360.0, n), "pitch_deg": rng.uniform(pitch.min(), pitch.max(), n),
+        "tile": np.asarray(tiles.names, object)[t],
+    })
+
+
+def with_gps(table: pd.DataFrame, error: float, seed: int = 0) -> pd.DataFrame:
+    """``table`` with a simulated GPS fix per pose (see the module doc); ``error`` in metres, > 0."""
+    if not (np.isfinite(error) and error > 0):
+        raise CityGeoError(f"--gps-error {error:g}: must be more than 0 m")
+    rng = np.random.default_rng([int(seed), 7919])  # its own stream: the poses do not change with it
+    n = len(table)
+    r = error * np.sqrt(rng.uniform(0.0, 1.0, n))
+    a = rng.uniform(0.0, 2 * np.pi, n)
+    out = table.copy()
+    out["gps_x"] = out["x"].to_numpy(np.float64) + r * np.cos(a)
+    out["gps_y"] = out["y"].to_numpy(np.float64) + r * np.sin(a)
+    out["gps_radius_m"] = float(error)
+    return out
+
+
+def index_bundle(meta: dict[str, Any]) -> Bundle:
+    """The index's frame as a :class:`citygeo.bundle.Bundle` (CRS and grid; no mesh), for writing pose tables."""
+    from pathlib import Path
+
+    return Bundle(Path(meta["root"]), index_frame(meta))

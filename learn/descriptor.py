@@ -1,0 +1,139 @@
+"""A learned global descriptor of lean images: where a view was taken, as one unit vector.
+
+**Input.** A view's ``edges`` and ``faces`` (0/1) at the descriptor's size (the index's view size, e.g.
+40 x 30). A larger query (the index's camera, e.g. 80 x 60) is reduced by an integer factor first
+(:func:`descriptor_input`: edges by max-pooling, so a line survives; faces by the block mean), the reduction
+:mod:`learn.data` uses for network inputs. Depth is left out on purpose: a photo's segmentation has none.
+
+**Network** (:class:`PlaceNet`, about 0.2 M parameters): four convolution + batch-norm + ReLU layers (a 4x4
+stride-2 stem, then 3x3 with strides 2, 1, 2) take 30 x 40 to a 4 x 5 map; ``pool="flat"`` (default)
+flattens it into a linear layer, so *where* in the view a corner or a roof line is stays in the
+descriptor (lean images have no texture: the layout is the signal); ``pool="gem"`` is generalized-mean
+pooling (Radenovic et al. 2018) with a learned exponent, order-less like NetVLAD. The output is
+L2-normalized (``dim`` values, 128 by default): similarity is the dot product.
+
+Training is :mod:`learn.descriptor_train`; the trained weights are a data-only checkpoint
+(:mod:`learn.checkpoint`) holding the :class:`DescriptorSpec` beside them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from citygeo.errors import CityGeoError
+from learn.checkpoint import load_checkpoint_file, save_checkpoint
+from learn.data import reduce_images
+
+POOLS = ("flat", "gem")
+
+
+@dataclass(frozen=True)
+class DescriptorSpec:
+    """The descriptor network's shape: input size (h, w), layer widths, output size and pooling."""
+
+    hw: tuple[int, int] = (30, 40)
+    widths: tuple[int, int, int, int] = (16, 32, 48, 64)
+    dim: int = 128
+    pool: str = "flat"
+
+    def __post_init__(self) -> None:
+        if self.pool not in POOLS:
+            raise CityGeoError(f"descriptor pooling {self.pool!r}: use {' or '.join(POOLS)}")
+        if min(self.hw) < 8:
+            raise CityGeoError(f"descriptor input {self.hw[1]}x{self.hw[0]}: at least 8 pixels a side")
+
+    def as_dict(self) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> DescriptorSpec:
+        return DescriptorSpec(tuple(d["hw"]), tuple(d["widths"]), int(d["dim"]), str(d["pool"]))  # type: ignore
+
+
+def _block(cin: int, cout: int, k: int, stride: int, pad: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, k, stride, pad, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+def _out_size(n: int) -> int:
+    n = (n + 2 - 4) // 2 + 1  # the 4x4 stride-2 stem
+    for stride in (2, 1, 2):
+        n = (n + 2 - 3) // stride + 1
+    return n
+
+
+class PlaceNet(nn.Module):
+    """Lean images (B, 2, h, w) → unit descriptors (B, dim) (see the module doc)."""
+
+    def __init__(self, spec: DescriptorSpec) -> None:
+        super().__init__()
+        c = spec.widths
+        self.spec = spec
+        self.body = nn.Sequential(_block(2, c[0], 4, 2, 1), _block(c[0], c[1], 3, 2, 1), _block(c[1], c[2], 3, 1, 1),
+                                  _block(c[2], c[3], 3, 2, 1))
+        if spec.pool == "flat":
+            self.head = nn.Linear(c[3] * _out_size(spec.hw[0]) * _out_size(spec.hw[1]), spec.dim)
+        else:
+            self.gem_p = nn.Parameter(torch.tensor(3.0))
+            self.head = nn.Linear(c[3], spec.dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        z = self.body(x)
+        if self.spec.pool == "flat":
+            z = z.flatten(1)
+        else:
+            p = self.gem_p.clamp(min=1.0)
+            z = z.clamp(min=1e-6).pow(p).mean(dim=(2, 3)).pow(1.0 / p)
+        return F.normalize(self.head(z), dim=1)
+
+
+def descriptor_input(edges: np.ndarray, faces: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """The network input (n, 2, h, w) float32 of (n, H, W) edges and faces (0/1) at an integer multiple of
+    ``hw`` (see the module doc)."""
+    edges, faces = np.asarray(edges), np.asarray(faces)
+    if edges.ndim == 2:
+        edges, faces = edges[None], faces[None]
+    n, big_h, big_w = edges.shape
+    h, w = hw
+    f = big_h // h
+    if f < 1 or big_h != f * h or big_w != f * w:
+        raise CityGeoError(f"query images {big_w}x{big_h}: the index's descriptor needs {w}x{h} or an integer "
+                           "multiple of it")
+    x = np.empty((n, 2, h, w), np.float32)
+    x[:, 0] = reduce_images(edges.astype(np.uint8, copy=False), "edges", f) > 0
+    faces_r = reduce_images(faces.astype(np.uint8, copy=False), "faces", f)
+    x[:, 1] = faces_r / (255.0 if f > 1 else 1.0)
+    return x
+
+
+def describe(model: PlaceNet, inputs: np.ndarray, batch: int = 4096) -> np.ndarray:
+    """Descriptors (n, dim) float32 of network inputs (n, 2, h, w)."""
+    model.eval()
+    out = []
+    with torch.inference_mode():
+        for s in range(0, len(inputs), batch):
+            out.append(model(torch.from_numpy(np.ascontiguousarray(inputs[s:s + batch]))).numpy())
+    return np.concatenate(out) if out else np.zeros((0, model.spec.dim), np.float32)
+
+
+def save_descriptor(model: PlaceNet, path: str | Path, extra: dict[str, Any] | None = None) -> None:
+    """The trained network as a data-only checkpoint (its spec beside the weights)."""
+    save_checkpoint({"format": "citygeo-descriptor", "spec": model.spec.as_dict(), "state": model.state_dict(),
+                     **(extra or {})}, path)
+
+
+def load_descriptor(path: str | Path) -> tuple[PlaceNet, dict[str, Any]]:
+    """The network of :func:`save_descriptor` (eval mode) and the checkpoint's other keys."""
+    ckpt = load_checkpoint_file(path)
+    if ckpt.get("format") != "citygeo-descriptor":
+        raise CityGeoError(f"{path}: not a citygeo descriptor checkpoint")
+    model = PlaceNet(DescriptorSpec.from_dict(ckpt["spec"]))
+    model.load_state_dict(ckpt["state"])
+    model.eval()
+    return model, {k: v for k, v in ckpt.items() if k not in ("state",)}
