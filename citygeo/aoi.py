@@ -204,9 +204,9 @@ def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], s
     poses["reason"] = np.where(inside, "inside_building", "")
     if pose_area is not None:
         px, py = poses["x"].to_numpy(), poses["y"].to_numpy()
-        out = (px < pose_area[0]) | (py < pose_area[1]) | (px > pose_area[2]) | (py > pose_area[3])
-        poses.loc[out & ~inside, "reason"] = "outside_area"
-        poses.loc[out, "valid"] = False
+        outside = (px < pose_area[0]) | (py < pose_area[1]) | (px > pose_area[2]) | (py > pose_area[3])
+        poses.loc[outside & ~inside, "reason"] = "outside_area"
+        poses.loc[outside, "valid"] = False
     if ground_fn is not None:
         local_x, local_y = poses["x"].to_numpy() - origin[0], poses["y"].to_numpy() - origin[1]
         poses["z"] = ground_fn(local_x, local_y) + grid.camera_height

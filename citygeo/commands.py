@@ -147,6 +147,10 @@ def add_queries_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_queries(args: argparse.Namespace) -> int:
-    summary = queries.main(args.aoi_dir, args.output, args.n, args.seed, args.z_jitter, args.gps_error)
+    from citygeo import index_queries
+    from citygeo.index_meta import is_index_dir
+
+    run = index_queries.main if is_index_dir(args.aoi_dir) else queries.main
+    summary = run(args.aoi_dir, args.output, args.n, args.seed, args.z_jitter, args.gps_error)
     print(json.dumps(summary))
     return 0

@@ -35,16 +35,17 @@ def is_index_dir(path: str | Path) -> bool:
     return (Path(path) / INDEX_JSON).is_file()
 
 
-def read_index(path: str | Path, check_tiles: bool = True) -> dict[str, Any]:
+def read_index(path: str | Path, check_tiles: bool = True, calibrating: bool = False) -> dict[str, Any]:
     """A finished index's ``index.json`` (with ``root`` added); a clear error when it is not one, when its
-    build is unfinished, or (``check_tiles``) when a tile bundle it names is missing."""
+    build is unfinished, or (``check_tiles``) when a tile bundle it names is missing. ``calibrating``: also
+    an index whose build has reached its last stage (the calibration, which locates views over it)."""
     root = Path(path)
     if not (root / INDEX_JSON).is_file():
         raise CityGeoError(f"{root}: not a citygeo index (no {INDEX_JSON}; build one with `citygeo index`)")
     meta = read_json(root / INDEX_JSON)
     if not isinstance(meta, dict) or meta.get("format") != INDEX_FORMAT:
         raise CityGeoError(f"{root / INDEX_JSON}: not a citygeo index")
-    if not meta.get("complete"):
+    if not (meta.get("complete") or (calibrating and meta.get("stage") == "calibration")):
         raise CityGeoError(f"{root}: the index build did not finish; rerun `citygeo index` with the same "
                            "arguments to resume it")
     meta["root"] = str(root)

@@ -6,21 +6,20 @@ footprints (each tile's bundle holds every footprint near it, so the test is the
 yaw, pitch and height as :func:`citygeo.queries.free_space_poses` does. The table gets a ``tile`` column
 (the tile whose scene renders the view).
 
-:func:`with_gps` simulates a GPS fix per pose for benchmarks of a prior: ``gps_x, gps_y`` uniform in the
-disc of radius ``error`` around the true position (``sqrt``-distributed radius, uniform angle) and
-``gps_radius_m = error``; ``citygeo locate INDEX`` reads these columns as each query's prior.
+:func:`main` writes the table (with :func:`citygeo.queries.with_gps`'s simulated GPS fix where asked).
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from citygeo.bundle import Bundle
 from citygeo.errors import CityGeoError
-from citygeo.index_meta import IndexTiles, index_frame
-from citygeo.queries import MAX_TRIES, footprint_union, inside_footprints
+from citygeo.index_meta import IndexTiles, index_frame, read_index
+from citygeo.queries import MAX_TRIES, footprint_union, inside_footprints, with_gps, write_poses
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -70,23 +69,25 @@ def index_free_space_poses(meta: dict[str, Any], n: int, seed: int = 0, z_jitter
     })
 
 
-def with_gps(table: pd.DataFrame, error: float, seed: int = 0) -> pd.DataFrame:
-    """``table`` with a simulated GPS fix per pose (see the module doc); ``error`` in metres, > 0."""
-    if not (np.isfinite(error) and error > 0):
-        raise CityGeoError(f"--gps-error {error:g}: must be more than 0 m")
-    rng = np.random.default_rng([int(seed), 7919])  # its own stream: the poses do not change with it
-    n = len(table)
-    r = error * np.sqrt(rng.uniform(0.0, 1.0, n))
-    a = rng.uniform(0.0, 2 * np.pi, n)
-    out = table.copy()
-    out["gps_x"] = out["x"].to_numpy(np.float64) + r * np.cos(a)
-    out["gps_y"] = out["y"].to_numpy(np.float64) + r * np.sin(a)
-    out["gps_radius_m"] = float(error)
-    return out
-
-
 def index_bundle(meta: dict[str, Any]) -> Bundle:
     """The index's frame as a :class:`citygeo.bundle.Bundle` (CRS and grid; no mesh), for writing pose tables."""
-    from pathlib import Path
-
     return Bundle(Path(meta["root"]), index_frame(meta))
+
+
+def main(index_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0,
+         gps_error: float | None = None, calibrating: bool = False) -> dict[str, Any]:
+    """Write ``n`` random free-space poses of the index to ``out``; returns a summary (``calibrating``: see
+    :func:`citygeo.index_meta.read_index`)."""
+    out = Path(out)
+    if out.is_dir():
+        raise CityGeoError(f"{out}: is a folder; give the pose table's file name (e.g. queries.parquet)")
+    meta = read_index(index_dir, calibrating=calibrating)
+    table = index_free_space_poses(meta, n, seed, z_jitter)
+    if gps_error is not None:
+        table = with_gps(table, gps_error, seed)
+    try:
+        write_poses(table, index_bundle(meta), out)
+    except OSError as exc:
+        raise CityGeoError(f"{out}: cannot write there ({exc.strerror or exc})") from exc
+    return {"poses": str(out), "n": int(n), "seed": int(seed), "z_jitter": float(z_jitter), "gps_error_m": gps_error,
+            "index": str(index_dir)}

@@ -13,6 +13,10 @@ The table is written as GeoParquet like the bundle's poses (points in the bundle
 :func:`read_pose_table` reads any such table for rendering: ``x, y, yaw_deg, pitch_deg`` required and
 finite, ``z`` (height above ground) optional (default the grid's camera height); a GeoParquet table must
 be in the bundle's CRS. Rows on or inside a footprint are kept but marked invalid (``inside_building``).
+
+:func:`with_gps` simulates a GPS fix per pose for benchmarks of a prior: ``gps_x, gps_y`` uniform in the disc
+of radius ``error`` around the true position (``sqrt``-distributed radius, uniform angle) and ``gps_radius_m =
+error``; ``citygeo locate INDEX`` reads these columns as each query's prior.
 """
 
 from __future__ import annotations
@@ -206,29 +210,35 @@ def ground_height(bundle: Bundle, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out
 
 
+def with_gps(table: pd.DataFrame, error: float, seed: int = 0) -> pd.DataFrame:
+    """``table`` with a simulated GPS fix per pose (see the module doc); ``error`` in metres, > 0."""
+    if not (np.isfinite(error) and error > 0):
+        raise CityGeoError(f"--gps-error {error:g}: must be more than 0 m")
+    rng = np.random.default_rng([int(seed), 7919])  # its own stream: the poses do not change with it
+    n = len(table)
+    r = error * np.sqrt(rng.uniform(0.0, 1.0, n))
+    a = rng.uniform(0.0, 2 * np.pi, n)
+    out = table.copy()
+    out["gps_x"] = out["x"].to_numpy(np.float64) + r * np.cos(a)
+    out["gps_y"] = out["y"].to_numpy(np.float64) + r * np.sin(a)
+    out["gps_radius_m"] = float(error)
+    return out
+
+
 def main(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0,
          gps_error: float | None = None) -> dict[str, Any]:
-    """Write ``n`` random free-space poses of the AOI (or of a localization index, ``citygeo index``) to
-    ``out``; returns a summary. ``gps_error``: add a simulated GPS fix per pose
-    (:func:`citygeo.index_queries.with_gps`)."""
-    from citygeo.index_meta import is_index_dir, read_index
-    from citygeo.index_queries import index_bundle, index_free_space_poses, with_gps
-
+    """Write ``n`` random free-space poses of the AOI to ``out``; returns a summary. ``gps_error``: add a
+    simulated GPS fix per pose (:func:`with_gps`). An index's form is :func:`citygeo.index_queries.main`."""
+    bundle = read_bundle(aoi_dir)
     out = Path(out)
     if out.is_dir():
         raise CityGeoError(f"{out}: is a folder; give the pose table's file name (e.g. queries.parquet)")
-    if is_index_dir(aoi_dir):
-        meta = read_index(aoi_dir)
-        bundle = index_bundle(meta)
-        table = index_free_space_poses(meta, n, seed, z_jitter)
-    else:
-        bundle = read_bundle(aoi_dir)
-        table = free_space_poses(bundle, n, seed, z_jitter)
+    table = free_space_poses(bundle, n, seed, z_jitter)
     if gps_error is not None:
         table = with_gps(table, gps_error, seed)
     try:
         write_poses(table, bundle, out)
     except OSError as exc:
         raise CityGeoError(f"{out}: cannot write there ({exc.strerror or exc})") from exc
-    return {"poses": str(out), "n": int(n), "seed": int(seed), "z_jitter": float(z_jitter),
-            "gps_error_m": gps_error, ("index" if is_index_dir(aoi_dir) else "aoi"): str(bundle.root)}
+    return {"poses": str(out), "n": int(n), "seed": int(seed), "z_jitter": float(z_jitter), "gps_error_m": gps_error,
+            "aoi": str(bundle.root)}

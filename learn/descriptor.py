@@ -124,8 +124,8 @@ def describe(model: PlaceNet, inputs: np.ndarray, batch: int = 4096) -> np.ndarr
 
 def save_descriptor(model: PlaceNet, path: str | Path, extra: dict[str, Any] | None = None) -> None:
     """The trained network as a data-only checkpoint (its spec beside the weights)."""
-    save_checkpoint({"format": "citygeo-descriptor", "spec": model.spec.as_dict(), "state": model.state_dict(),
-                     **(extra or {})}, path)
+    save_checkpoint({"format": "citygeo-descriptor", "arch": "placenet", "spec": model.spec.as_dict(),
+                     "model": model.state_dict(), **(extra or {})}, path)
 
 
 def load_descriptor(path: str | Path) -> tuple[PlaceNet, dict[str, Any]]:
@@ -134,6 +134,6 @@ def load_descriptor(path: str | Path) -> tuple[PlaceNet, dict[str, Any]]:
     if ckpt.get("format") != "citygeo-descriptor":
         raise CityGeoError(f"{path}: not a citygeo descriptor checkpoint")
     model = PlaceNet(DescriptorSpec.from_dict(ckpt["spec"]))
-    model.load_state_dict(ckpt["state"])
+    model.load_state_dict(ckpt["model"])
     model.eval()
-    return model, {k: v for k, v in ckpt.items() if k not in ("state",)}
+    return model, {k: v for k, v in ckpt.items() if k != "model"}

@@ -3,6 +3,7 @@
 * ``citygeo locate RUN QUERIES -o OUT [--aoi AOI] [--refine none|local] [--seeds K] [--split S] [--limit N]
   [--height]``: every valid view of the query dataset QUERIES (``citygeo render``, ``render --poses``,
   ``citygeo corrupt``) → ``OUT/predictions.parquet`` and ``OUT/metrics.json`` (see :mod:`locate.run`).
+* ``citygeo locate INDEX ...``: over a localization index, with optional priors (:mod:`locate.index_cli`).
 * ``citygeo locate RUN --edges E.png --faces F.png [--depth D.png] [--aoi AOI] [--fov F]``: one query from
   image files (8-bit single-channel PNGs, non-zero = edge / building face; depth a 16-bit PNG in the
   store's encoding) → JSON with x, y (model CRS), lat, lon, heading_deg (clockwise from north), yaw_deg
@@ -19,21 +20,24 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from PIL import Image, UnidentifiedImageError
 
 from citygeo.checks import arg_int, arg_range
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.crs import parse_crs, to_wgs84
 from citygeo.errors import CityGeoError
+from citygeo.index_meta import is_index_dir
 from learn.runs import read_config
+from locate.index_cli import add_prior_arguments, check_no_index_flags, run_locate_index
 from locate.localizer import Localizer, run_camera
 from locate.measures import summary_line
+from locate.png import read_png
 from locate.run import localize_dataset
 from locate.search import REFINE, SEARCH_PRESETS, SearchConfig, search_preset
 
 
 def add_locate_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("run_dir", metavar="RUN", type=Path, help="training run folder (from `citygeo train`)")
+    p.add_argument("run_dir", metavar="RUN", type=Path,
+                   help="training run folder (from `citygeo train`) or localization index (from `citygeo index`)")
     p.add_argument("queries", metavar="QUERIES", nargs="?", default=None, type=Path,
                    help="query dataset folder (from `citygeo render [--poses]` or `citygeo corrupt`)")
     add_output_argument(p, "folder for predictions.parquet and metrics.json (with QUERIES)", default=None,
@@ -58,9 +62,13 @@ def add_locate_arguments(p: argparse.ArgumentParser) -> None:
                      help="depth image (16-bit, the store's encoding)")
     one.add_argument("--fov", type=arg_range(0, 180, lo_open=True, hi_open=True), default=None, metavar="DEG",
                      help="the query's horizontal field of view (default: the run's dataset's)")
+    add_prior_arguments(p)
 
 
 def run_locate(args: argparse.Namespace) -> int:
+    if is_index_dir(args.run_dir):
+        return run_locate_index(args)
+    check_no_index_flags(args)
     files = [args.edges, args.faces, args.depth]
     if any(f is not None for f in files):
         if args.queries is not None:
@@ -87,32 +95,6 @@ def _search(args: argparse.Namespace) -> SearchConfig:
             raise CityGeoError(f"--seeds {args.seeds}: must be 0 or more")
         extra["seeds"] = args.seeds
     return search_preset(args.search, **extra)
-
-
-def read_png(path: str, kind: str, size: tuple[int, int]) -> np.ndarray:
-    """A query image as (h, w) numpy: edges/faces 0/1 uint8 from an 8-bit single-channel PNG, depth uint16."""
-    p = Path(path)
-    if not p.is_file():
-        raise CityGeoError(f"--{kind} {p}: no such file")
-    try:
-        with Image.open(p) as im:
-            im.load()
-            mode, arr = im.mode, np.asarray(im)
-    except (UnidentifiedImageError, OSError) as exc:
-        raise CityGeoError(f"--{kind} {p}: not a readable image ({exc})") from None
-    if arr.ndim != 2:
-        raise CityGeoError(f"--{kind} {p}: a {mode} image with {arr.shape[-1]} channels; expected a single-channel "
-                           "(grayscale) PNG")
-    w, h = size
-    if arr.shape != (h, w):
-        raise CityGeoError(f"--{kind} {p}: {arr.shape[1]}x{arr.shape[0]} pixels; the run expects {w}x{h}")
-    if kind == "depth":
-        if arr.dtype not in (np.uint16, np.int32) and mode not in ("I;16", "I"):
-            raise CityGeoError(f"--depth {p}: a {mode} image; expected a 16-bit PNG (value / 65535 * depth_far)")
-        return np.clip(arr, 0, 65535).astype(np.uint16)
-    if arr.dtype != np.uint8 and mode not in ("1", "L", "P"):
-        raise CityGeoError(f"--{kind} {p}: a {mode} image; expected an 8-bit single-channel PNG")
-    return (arr > 0).astype(np.uint8)
 
 
 def locate_files(args: argparse.Namespace) -> dict[str, Any]:

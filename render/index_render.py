@@ -51,11 +51,11 @@ def _check_out(out: Path) -> None:
 def render_index_poses(index_dir: str | Path, poses: str | Path, out_dir: str | Path, *,
                        size: tuple[int, int] | None = None, fov_deg: float | None = None, variant: str | None = None,
                        depth_far: float = 500.0, batch: int | None = None, resume: bool = True,
-                       progress: bool = True, horizon_edge: bool = True) -> dict[str, Any]:
+                       progress: bool = True, horizon_edge: bool = True, calibrating: bool = False) -> dict[str, Any]:
     """Render the poses of ``poses`` over the index ``index_dir`` into ``out_dir`` (see the module doc);
     returns ``render.json``. ``size`` and ``fov_deg`` default to the index's query camera."""
     t0 = time.perf_counter()
-    meta = read_index(index_dir)
+    meta = read_index(index_dir, calibrating=calibrating)
     out = Path(out_dir)
     _check_out(out)
     if Path(poses).resolve().is_relative_to(out.resolve()):

@@ -1,0 +1,219 @@
+"""The stages of ``citygeo index`` (:mod:`locate.index`), each a function that skips itself when done."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from citygeo.errors import CityGeoError
+from citygeo.extent import sources_extent
+from citygeo.io import atomic_path
+from citygeo.tiles import make_tiles
+from locate.index_settings import Build, IndexSettings, peak_mb, remove_ours
+
+VIEWS = "views"
+CALIBRATION = "calibration"
+
+
+def area_stage(build: Build, key: str, paths: list[Path], bbox: Any, bbox_wgs84: Any, crs: Any) -> dict[str, Any]:
+    done = build.done("area", key)
+    if done is not None:
+        return done
+    t0 = time.perf_counter()
+    if bbox is not None:
+        src_crs = crs or sources_extent(paths[:1], None)[1]
+        box, source = list(bbox), "bbox"
+    elif bbox_wgs84 is not None:
+        from citygeo.crs import from_wgs84
+
+        src_crs = crs or sources_extent(paths[:1], None)[1]
+        box = [float(v) for v in from_wgs84(src_crs).transform_bounds(*bbox_wgs84, densify_pts=21)]
+        source = "bbox_wgs84"
+    else:
+        ext, src_crs = sources_extent(paths, crs)
+        box, source = [float(v) for v in ext], "sources"
+    build.say("area", f"[{box[0]:.0f}, {box[1]:.0f}, {box[2]:.0f}, {box[3]:.0f}] ({source}), "
+                      f"{(box[2] - box[0]) * (box[3] - box[1]) / 1e6:.3f} km²")
+    return build.record("area", key, t0, bbox=box, source=source, crs_wkt=src_crs.to_wkt())
+
+
+def tiles_stage(build: Build, key: str, paths: list[Path], out: Path, area: dict[str, Any], s: IndexSettings,
+                crs: str | None) -> dict[str, Any]:
+    done = build.done("tiles", key)
+    if done is not None:
+        return done
+    t0 = time.perf_counter()
+    build.say("tiles", f"{s.tile:g} m tiles with {s.margin:g} m margins, grid {s.step:g} m / {s.yaw_step:g}° / "
+                       f"pitch {','.join(f'{p:g}' for p in s.pitch)}")
+    index = make_tiles(paths, out, bbox=tuple(area["bbox"]), tile=s.tile, step=s.step, yaw_step=s.yaw_step,
+                       pitch=tuple(s.pitch), margin=s.margin, crs=crs, camera_height=s.camera_height,
+                       overwrite=True, progress=build.progress, clip=True)
+    return build.record("tiles", key, t0, tiles=len(index["tiles"]), peak_memory_mb=index["peak_rss_mb"],
+                        train_poses_valid=index["counts"]["train_poses_valid"])
+
+
+def views_stage(build: Build, key: str, out: Path, s: IndexSettings, dask: str | None,
+                scheduler: str | None) -> dict[str, Any]:
+    from render.distributed import main as render_distributed
+
+    done = build.done("views", key)
+    if done is not None:
+        return done
+    t0 = time.perf_counter()
+    build.say("views", f"rendering the grid at {s.view_size[0]}x{s.view_size[1]}"
+                       + (f" on Dask ({dask or scheduler})" if dask or scheduler else ""))
+    meta = render_distributed(out / "tiles", out / VIEWS, dask=dask, scheduler=scheduler, progress=build.progress,
+                              size=s.view_size, fov_deg=s.fov_deg, split="train")
+    return build.record("views", key, t0, views=int(meta["views"]), valid_views=int(meta["valid_views"]),
+                        views_per_s=meta.get("views_per_s"), peak_memory_mb=meta.get("peak_memory_mb"),
+                        distributed={k: (meta.get("distributed") or {}).get(k) for k in ("scheduler", "workers")})
+
+
+def train_views(out: Path) -> Any:
+    """The valid views of the index's view dataset as :class:`learn.descriptor_train.TrainViews` (and their
+    pose rows)."""
+    from learn.descriptor_train import TrainViews
+    from render.store import open_dataset
+
+    ds = open_dataset(out / VIEWS)
+    p = ds.poses
+    p = p[p["valid"].astype(bool) & (p["view"] >= 0)].sort_values("view").reset_index(drop=True)
+    v = p["view"].to_numpy()
+    tv = TrainViews(ds.read("edges", v), ds.read("faces", v), p["x"].to_numpy(np.float64),
+                    p["y"].to_numpy(np.float64), p["yaw_deg"].to_numpy(np.float64), p["pitch_deg"].to_numpy(np.float64),
+                    p[["ix", "iy", "iyaw", "ipitch"]].to_numpy(np.int64))
+    return tv, p
+
+
+def descriptor_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dict[str, Any]:
+    from learn.descriptor import DescriptorSpec, save_descriptor
+    from learn.descriptor_train import TrainSpec, train_descriptor
+    from learn.runtime import auto_threads, set_threads
+
+    done = build.done("descriptor", key)
+    if done is not None:
+        return done
+    t0 = time.perf_counter()
+    views, _ = train_views(out)
+    w, h = s.view_size
+    spec = DescriptorSpec(hw=(h, w), dim=s.dim, pool=s.pool)
+    train = TrainSpec(steps=s.steps, batch=s.batch, seed=s.seed)
+    build.say("descriptor", f"training on {len(views)} views ({s.steps} steps of {s.batch} pairs)")
+    set_threads(auto_threads())
+    model, record = train_descriptor(views, out / "descriptor", spec, train, progress=build.progress)
+    save_descriptor(model, out / "descriptor" / "model.pt", {"record": record})
+    return build.record("descriptor", key, t0, descriptor={"arch": "PlaceNet", **spec.as_dict(), **record},
+                        peak_memory_mb=peak_mb())
+
+
+def database_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
+    from learn.descriptor import describe, descriptor_input, load_descriptor
+    from learn.place_index import PlaceIndex
+    from locate.citywide import DATABASE, DESCRIPTORS_NPY, FAISS_INDEX, VIEWS_PARQUET
+
+    done = build.done("database", key)
+    if done is not None:
+        return done
+    t0 = time.perf_counter()
+    views, table = train_views(out)
+    model, _ = load_descriptor(out / "descriptor" / "model.pt")
+    build.say("database", f"describing {len(views)} views")
+    bar = None
+    if build.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(views), desc="database", unit=" views", leave=False, disable=None)
+    parts = []
+    for lo in range(0, len(views), 8192):
+        hi = min(len(views), lo + 8192)
+        parts.append(describe(model, descriptor_input(views.edges[lo:hi], views.faces[lo:hi], model.spec.hw)))
+        if bar is not None:
+            bar.update(hi - lo)
+    if bar is not None:
+        bar.close()
+    desc = np.concatenate(parts).astype(np.float32)
+    folder = out / DATABASE
+    remove_ours(folder)
+    folder.mkdir(parents=True)
+    with atomic_path(folder / DESCRIPTORS_NPY) as tmp, open(tmp, "wb") as f:
+        np.save(f, desc)
+    names = sorted(table["tile"].astype(str).unique())
+    cols = table[["view", "x", "y", "yaw_deg", "pitch_deg", "tile", "ix", "iy", "iyaw", "ipitch"]].copy()
+    import pandas as pd
+
+    from citygeo.io import read_json
+
+    order = [t["name"] for t in read_json(out / "tiles" / "tiles.json")["tiles"]]
+    cols["tile_index"] = pd.Series(cols["tile"].astype(str)).map({n: i for i, n in enumerate(order)}).to_numpy()
+    if cols["tile_index"].isna().any():
+        raise CityGeoError(f"{out}: views of tiles {names} that the tiles index does not list; rebuild the index")
+    cols["tile_index"] = cols["tile_index"].astype(np.int64)
+    with atomic_path(folder / VIEWS_PARQUET) as tmp:
+        cols.to_parquet(tmp, index=False)
+    index = PlaceIndex(desc)
+    index.save(folder / FAISS_INDEX)
+    positions = int(len(cols.drop_duplicates(["x", "y"])))
+    return build.record("database", key, t0, descriptors=len(desc), positions=positions, backend=index.backend,
+                        nlist=index.nlist if index.backend == "faiss-ivf" else None, nprobe=index.nprobe,
+                        bytes=int(desc.nbytes + (folder / VIEWS_PARQUET).stat().st_size),
+                        peak_memory_mb=peak_mb())
+
+
+def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dict[str, Any]:
+    """Held-out views located without a prior fit the confidence (:mod:`locate.confidence`)."""
+    from citygeo import index_queries
+    from locate.citywide import CityLocalizer
+    from locate.confidence import FEATURES, fit
+    from locate.index_run import answers_frame, query_images
+    from render.corrupt import Corruption
+    from render.corrupt import main as corrupt_main
+    from render.index_render import render_index_poses
+    from render.store import open_dataset
+
+    done = build.done("calibration", key)
+    if done is not None:
+        return done
+    t0 = time.perf_counter()
+    folder = out / CALIBRATION
+    from citygeo.io import read_json, write_json
+
+    if (read_json(folder / "key.json", missing_ok=True) or {}).get("key") != key:
+        remove_ours(folder)  # our own renders of other settings
+    folder.mkdir(parents=True, exist_ok=True)
+    write_json(folder / "key.json", {"key": key})
+    build.say("calibration", f"{s.calibration_queries} held-out views, clean and corrupted")
+    poses = folder / "queries.parquet"
+    index_queries.main(out, poses, s.calibration_queries, seed=10_000 + s.seed, calibrating=True)
+    render_index_poses(out, poses, folder / "clean", progress=build.progress, size=s.size, fov_deg=s.fov_deg,
+                       calibrating=True)
+    drop, add, occ = s.calibration_corrupt
+    if not (folder / "corrupt" / "render.json").is_file():
+        corrupt_main(folder / "clean", folder / "corrupt", Corruption(drop, add, int(occ)), seed=s.seed)
+    loc = CityLocalizer(out, calibrating=True)
+    frames = []
+    for name in ("clean", "corrupt"):
+        ds = open_dataset(folder / name)
+        q, edges, faces = query_images(ds, None)
+        answers = loc.localize(edges, faces, None)
+        f = answers_frame(q, answers, loc)
+        f["set"] = name
+        frames.append(f)
+    import pandas as pd
+
+    table = pd.concat(frames, ignore_index=True)
+    with atomic_path(folder / "answers.parquet") as tmp:
+        table.to_parquet(tmp, index=False)
+    x = table[list(FEATURES)].to_numpy(np.float64)
+    correct = table["xy_err_m"].to_numpy() < 5.0
+    cal = fit(x, correct)
+    conf = cal.as_dict()
+    conf.update({"calibration_views": int(len(table)), "queries": int(s.calibration_queries),
+                 "corruption": list(s.calibration_corrupt),
+                 "within_5m": {n: float((g["xy_err_m"] < 5).mean()) for n, g in table.groupby("set")},
+                 "ms_per_query": float(table["ms"].mean())})
+    build.say("calibration", f"threshold {cal.threshold:.3f}: localized {conf['localized_share']:.2f}, "
+                             f"precision within 5 m {conf['precision_5m'] or 0:.3f}")
+    return build.record("calibration", key, t0, confidence=conf, peak_memory_mb=peak_mb())
