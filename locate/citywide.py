@@ -278,7 +278,7 @@ class CityLocalizer:
         others = [a.score for i, (a, _) in enumerate(refined) if i != best
                   and np.hypot(*(a.pose[:2] - answer.pose[:2])) > c.distinct_m]
         places_out = np.column_stack([seeds[:, :4], v2])
-        feats = self._features(answer, others, cand_table, places_out)
+        feats = self._features(answer, others, cand_table, places_out, int(pick[best]))
         out = CityAnswer(answer.pose, float(answer.score), self.tiles.names[tile], feats, hypotheses=n_hyp,
                          seconds=time.perf_counter() - t0, candidates=cand_table, places=places_out, prior=prior)
         out.confidence = float(self.calibration.confidence(feats))
@@ -286,18 +286,18 @@ class CityLocalizer:
         return out
 
     def _features(self, answer: Answer | None, others: list[float] | None, cands: np.ndarray,
-                  places: np.ndarray | None) -> dict[str, float]:
-        """The confidence features of an answer (see :mod:`locate.confidence`)."""
+                  places: np.ndarray | None, own: int = 0) -> dict[str, float]:
+        """The confidence features of an answer refined from ``places[own]`` (see :mod:`locate.confidence`)."""
         if answer is None or places is None:
             return {k: 0.0 for k in FEATURES}
         c = self.config
+        seed = places[own]
+        far = np.hypot(places[:, 0] - seed[0], places[:, 1] - seed[1]) > c.distinct_m
+        verify_margin = float(seed[4] - (places[far, 4].max() if far.any() else 0.0))
         p = answer.pose
-        far = np.hypot(places[:, 0] - p[0], places[:, 1] - p[1]) > c.distinct_m
-        v_best = float(places[~far, 4].max()) if (~far).any() else 0.0
-        v_other = float(places[far, 4].max()) if far.any() else 0.0
-        verify_margin = v_best - v_other
         top = cands[:c.agree_top]
-        agree = float(np.mean(np.hypot(top[:, 0] - p[0], top[:, 1] - p[1]) < c.distinct_m)) if len(top) else 0.0
+        reach = max(c.distinct_m, self.step)
+        agree = float(np.mean(np.hypot(top[:, 0] - p[0], top[:, 1] - p[1]) <= reach)) if len(top) else 0.0
         margin = float(answer.score - max(others)) if others else verify_margin
         return {"score": float(answer.score), "margin": margin, "verify_margin": verify_margin, "agreement": agree}
 

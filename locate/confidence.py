@@ -5,9 +5,9 @@
 * ``score``: the render-and-compare score of the answer (edge F-score and faces IoU, 0-1);
 * ``margin``: the answer's score less the best refined score of a distinct place (more than 5 m away);
   where no second place was refined apart, ``verify_margin``;
-* ``verify_margin``: at the verification stage, the best score near the answer less the best score of a
-  place more than 5 m away (repeated streets give small margins);
-* ``agreement``: the share of the first retrieved views (``agree_top``) within 5 m of the answer.
+* ``verify_margin``: at the verification stage, the score of the place the answer was refined from less the
+  best score of a place more than 5 m from it (repeated streets give small margins);
+* ``agreement``: the share of the first retrieved views (``agree_top``) within 5 m (or one grid step) of it.
 
 **Model.** A logistic regression of "the answer is within 5 m of the truth" on the features (standardized),
 fitted by maximum likelihood with a small L2 penalty (scipy's L-BFGS: four weights do not need a machine

@@ -31,16 +31,16 @@ class IndexSettings:
     margin: float = 150.0
     step: float = 5.0
     yaw_step: float = 30.0
-    pitch: tuple[float, ...] = (0.0, 6.0, 12.0)
+    pitch: tuple[float, ...] = (0.0, 10.0)
     camera_height: float = 1.7
     size: tuple[int, int] = (80, 60)
     fov_deg: float = 60.0
     view_factor: int = 2
-    steps: int = 3000
+    steps: int = 1000
     batch: int = 256
     pool: str = "flat"
     dim: int = 128
-    calibration_queries: int = 240
+    calibration_queries: int = 120
     calibration_corrupt: tuple[float, float, int] = (0.2, 0.01, 1)
     seed: int = 0
 
@@ -59,7 +59,7 @@ INDEX_PRESETS: dict[str, IndexSettings] = {
     "paper": IndexSettings(tile=400.0, step=20.0, yaw_step=5.0, pitch=(0.0, 3.0, 6.0, 9.0, 12.0, 15.0),
                            size=(160, 120), view_factor=2, steps=20000),
 }
-"""``citygeo index --preset``: ``default`` (the city-wide goals' settings: 5 m, 30° and 6° steps, 80x60 queries,
+"""``citygeo index --preset``: ``default`` (the city-wide goals' settings: 5 m, 30° and 10° steps, 80x60 queries,
 40x30 views), ``demo`` (a small area in a few minutes: 10 m, one pitch, a short training) and ``paper``
 (the paper's grid and 160x120 images, for a GPU)."""
 
