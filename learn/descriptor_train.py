@@ -213,9 +213,9 @@ def train_descriptor(views: TrainViews, out_dir: str | Path, desc: DescriptorSpe
                 losses = []
                 seconds += time.perf_counter() - t0
                 t0 = time.perf_counter()
-                save_checkpoint({"arch": "placenet", "spec": spec.as_dict(), "desc": desc.as_dict(), "model": model.state_dict(),
-                                 "opt": opt.state_dict(), "step": step, "history": history, "seconds": seconds},
-                                state_path)
+                save_checkpoint({"arch": "placenet", "spec": spec.as_dict(), "desc": desc.as_dict(),
+                                 "model": model.state_dict(), "opt": opt.state_dict(), "step": step,
+                                 "history": history, "seconds": seconds}, state_path)
             if on_step is not None:
                 on_step(step)
     finally:

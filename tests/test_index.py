@@ -10,10 +10,10 @@ import geopandas as gpd
 import numpy as np
 import pandas as pd
 import pytest
+from helpers.cli import fails
 
 from citygeo.errors import CityGeoError
 from citygeo.index_meta import IndexTiles, read_index
-from helpers.cli import fails
 from locate.confidence import choose_threshold, fit
 from pipeline.cli import main as cli
 
