@@ -181,6 +181,11 @@ def extras_markdown(extras: dict[str, Any]) -> str:
         parts.append("## Localizing unseen views\n\n" + "\n".join(
             f"### {doc.get('label', name)} (input {doc.get('input')})\n\n"
             + localization_markdown(doc, doc.get("figure_rel")) for name, doc in extras["localization"].items()))
+    if extras.get("citywide"):
+        from pipeline.citywide import citywide_markdown
+
+        doc = extras["citywide"]
+        parts.append("## Localization over the whole sample\n\n" + citywide_markdown(doc, doc.get("figure_rel")))
     return "\n".join(parts)
 
 

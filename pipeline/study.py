@@ -464,8 +464,8 @@ def run_study(cfg: StudyConfig, root: str | Path, *, progress: bool = True, quie
 
 def run_extras(cfg: StudyConfig, root: Path, datasets: list[DatasetResult], rows: list[dict[str, Any]],
                settings: dict[str, Any], log: Log, progress: bool, figure_format: str = "png") -> dict[str, Any]:
-    """The optional sections: ``retrieval``, ``orientation``, ``lod_swap``, ``transfer``, ``localization``
-    (see configs)."""
+    """The optional sections: ``retrieval``, ``orientation``, ``lod_swap``, ``transfer``, ``localization``,
+    ``citywide`` (see configs)."""
     ex = cfg.extras
     out: dict[str, Any] = {}
     if _on(ex.get("retrieval")):
@@ -479,6 +479,15 @@ def run_extras(cfg: StudyConfig, root: Path, datasets: list[DatasetResult], rows
     if _on(ex.get("localization")):
         opts = LocalizationOptions.from_dict(_opts(ex["localization"]))
         out["localization"] = _localization(opts, root, datasets, rows, log, progress)
+    if _on(ex.get("citywide")):
+        from pipeline.citywide import CitywideOptions, run_citywide
+
+        t0 = time.perf_counter()
+        cw_root = root / "citywide"
+        doc = run_citywide(cw_root, CitywideOptions.from_dict(_opts(ex["citywide"])), progress=progress)
+        doc["figure_rel"] = str(Path(doc["figure"]).relative_to(root))
+        out["citywide"] = doc
+        log.stage("citywide", time.perf_counter() - t0, False)
     return out
 
 

@@ -53,9 +53,11 @@ def extras_keys() -> dict[str, set[str]]:
     from pipeline import experiments
 
     common = {"enabled", "input", "train"}
+    from pipeline.citywide import CitywideOptions
     from pipeline.localization import LocalizationOptions
 
     return {
+        "citywide": {"enabled"} | {f.name for f in fields(CitywideOptions)},
         "retrieval": set(RETRIEVAL), "orientation": set(ORIENTATION),
         "localization": {"enabled"} | {f.name for f in fields(LocalizationOptions)},
         "lod_swap": common | {"osm", "citygml"} | _params(experiments.lod_swap, (

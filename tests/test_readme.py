@@ -56,3 +56,6 @@ def test_readme_commands_run(tmp_path):
     assert (tmp_path / "out" / "kreuzberg-sheet.png").stat().st_size > 10_000
     assert (tmp_path / "out" / "kreuzberg-map.png").stat().st_size > 10_000
     assert (tmp_path / "out" / "kreuzberg-located" / "predictions.parquet").is_file()
+    assert (tmp_path / "out" / "corner" / "index.json").is_file()
+    for name in ("corner-gps", "corner-anywhere"):
+        assert (tmp_path / "out" / name / "predictions.parquet").is_file()

@@ -1,0 +1,131 @@
+"""Benchmark: a localization index against its area, and retrieval with faiss against numpy.
+
+(a) **Index against area**: ``citygeo index`` of areas of growing size: ``aoi`` (the README's 60 x 60 m AOI
+    around 52.4999 N, 13.4015 E), ``quarter`` (the west quarter of the embedded Kreuzberg strip), ``strip``
+    (the whole strip, 1 km x 0.33 km) and ``mitte`` (the Berlin Mitte OSM extract, extruded; about 0.8 km²),
+    each with the ``default`` preset (``--steps`` and ``--calibration`` as given); then ``--queries`` random
+    views over each index, rendered and located with no prior and with a 30 m GPS prior. Printed per area:
+    km², tiles, views, descriptors, index bytes, build seconds per stage, peak memory, ms per query (no prior
+    / prior), within 5 m. An index already in ``--out`` is reused (the build resumes, a finished one returns).
+(b) **Search**: top-128 inner-product search of 256 queries over synthetic unit descriptors (128-d) of
+    100K, 1M and (without ``--quick``) 4M rows: numpy (one matrix product per block), faiss ``IndexFlatIP``
+    and faiss ``IndexIVFFlat`` (nlist = 4 sqrt(n), nprobe 16; recall@128 of the exact top-128), ms per query
+    on one thread.
+
+The machine may be shared: the load average is printed beside every figure; compare within one run.
+Run: ``.venv/bin/python bench/index_scale.py [--areas aoi,strip] [--quick] [--search-only]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from citygeo.settings import BERLIN_SAMPLE  # noqa: E402 - after the path insert
+
+MITTE = ROOT / "tests" / "data" / "berlin_mitte_leipziger.osm.pbf"
+AREAS = {
+    "aoi": (BERLIN_SAMPLE, ["--bbox", "391380,5817810,391440,5817870"]),
+    "quarter": (BERLIN_SAMPLE, ["--bbox", "390998,5817683,391244,5818017"]),
+    "strip": (BERLIN_SAMPLE, []),
+    "mitte": (MITTE, []),
+}
+
+
+def citygeo(*args: str) -> str:
+    exe = Path(sys.executable).with_name("citygeo")
+    p = subprocess.run([str(exe), *args, "-q"], capture_output=True, text=True)
+    if p.returncode:
+        raise SystemExit(f"citygeo {' '.join(args)} failed:\n{p.stderr[-2000:]}")
+    return p.stdout
+
+
+def area_row(name: str, out: Path, steps: int, calibration: int, queries: int) -> dict:
+    src, flags = AREAS[name]
+    idx = out / name
+    t0 = time.perf_counter()
+    citygeo("index", str(src), "-o", str(idx), *flags, "--steps", str(steps), "--calibration", str(calibration))
+    wall = time.perf_counter() - t0
+    meta = json.loads((idx / "index.json").read_text())
+    q = out / f"{name}-queries.parquet"
+    citygeo("queries", str(idx), "-o", str(q), "--n", str(queries), "--seed", "1", "--gps-error", "30")
+    citygeo("render", str(idx), "--poses", str(q), "-o", str(out / f"{name}-Q"))
+    res = {}
+    for mode, extra in (("no_prior", ["--no-prior"]), ("prior_30m", [])):
+        citygeo("locate", str(idx), str(out / f"{name}-Q"), "-o", str(out / f"{name}-{mode}"), *extra)
+        m = json.loads((out / f"{name}-{mode}" / "metrics.json").read_text())
+        res[mode] = {k: m.get(k) for k in ("n", "within_1m", "within_5m", "localized_share", "precision_5m",
+                                          "ms_per_query", "cpu_ms_per_query", "load_average")}
+    x0, y0, x1, y1 = meta["extent"]["bbox"]
+    return {"area": name, "km2": round((x1 - x0) * (y1 - y0) / 1e6, 4), "tiles": meta["counts"]["tiles"],
+            "views": meta["counts"]["views"], "descriptors": meta["counts"]["descriptors"],
+            "index_bytes": meta["size_bytes"], "build_seconds": meta["build_seconds"],
+            "stage_seconds": {k: v["seconds"] for k, v in meta["stages"].items()},
+            "peak_memory_mb": meta["peak_memory_mb"], "wall_s": round(wall, 1), **res,
+            "load_average": round(os.getloadavg()[0], 2)}
+
+
+def search_rows(sizes: list[int], d: int = 128, nq: int = 256, k: int = 128) -> list[dict]:
+    from learn.place_index import PlaceIndex
+
+    rng = np.random.default_rng(0)
+    out = []
+    for n in sizes:
+        db = rng.standard_normal((n, d)).astype(np.float32)
+        db /= np.linalg.norm(db, axis=1, keepdims=True)
+        q = db[rng.choice(n, nq, replace=False)] + 0.3 * rng.standard_normal((nq, d)).astype(np.float32)
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        row: dict = {"n": n, "load_average": round(os.getloadavg()[0], 2)}
+        exact = None
+        for backend in ("numpy", "faiss-flat", "faiss-ivf"):
+            t0 = time.perf_counter()
+            idx = PlaceIndex(db, backend)
+            build = time.perf_counter() - t0
+            t1 = time.perf_counter()
+            _, rows = idx.search(q, k)
+            ms = 1e3 * (time.perf_counter() - t1) / nq
+            if exact is None:
+                exact = rows
+            rec = float(np.mean([len(set(a) & set(b)) / k for a, b in zip(rows, exact, strict=True)]))
+            row[backend] = {"ms_per_query": round(ms, 3), "build_s": round(build, 2), "recall_vs_exact": round(rec, 3)}
+        out.append(row)
+        print(json.dumps(row), flush=True)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--areas", default="aoi,quarter,strip,mitte")
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "index_scale")
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--calibration", type=int, default=60)
+    ap.add_argument("--queries", type=int, default=40)
+    ap.add_argument("--quick", action="store_true", help="smaller search sizes")
+    ap.add_argument("--search-only", action="store_true")
+    args = ap.parse_args()
+    import faiss
+
+    faiss.omp_set_num_threads(1)
+    result = {"search": search_rows([100_000, 1_000_000] if args.quick else [100_000, 1_000_000, 4_000_000])}
+    if not args.search_only:
+        args.out.mkdir(parents=True, exist_ok=True)
+        result["areas"] = []
+        for name in args.areas.split(","):
+            row = area_row(name, args.out, args.steps, args.calibration, args.queries)
+            print(json.dumps(row), flush=True)
+            result["areas"].append(row)
+    (ROOT / "bench" / "out").mkdir(exist_ok=True)
+    (ROOT / "bench" / "out" / "index_scale.json").write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
