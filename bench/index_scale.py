@@ -9,8 +9,9 @@
     / prior), within 5 m. An index already in ``--out`` is reused (the build resumes, a finished one returns).
 (b) **Search**: top-128 inner-product search of 256 queries over synthetic unit descriptors (128-d) of
     100K, 1M and (without ``--quick``) 4M rows: numpy (one matrix product per block), faiss ``IndexFlatIP``
-    and faiss ``IndexIVFFlat`` (nlist = 4 sqrt(n), nprobe 16; recall@128 of the exact top-128), ms per query
-    on one thread.
+    and faiss ``IndexIVFFlat`` (nlist = 4 sqrt(n), nprobe 32; the share of the exact top-128 it finds, low
+    on structureless random vectors), ms per query on one thread. ``--db INDEX``: the same backends on an
+    index's own database queried with its calibration views (recall@1/5/25 within 5 m).
 
 The machine may be shared: the load average is printed beside every figure; compare within one run.
 Run: ``.venv/bin/python bench/index_scale.py [--areas aoi,strip] [--quick] [--search-only]``.
@@ -102,6 +103,39 @@ def search_rows(sizes: list[int], d: int = 128, nq: int = 256, k: int = 128) -> 
     return out
 
 
+def real_rows(index: Path, nprobes: tuple[int, ...] = (8, 32, 128)) -> dict:
+    """numpy against faiss (flat, IVF at several nprobe) on an index's own database, queried with the
+    descriptors of its calibration views (real off-grid queries): ms per query and recall@25 within 5 m."""
+    import pandas as pd
+
+    from learn.descriptor import describe, descriptor_input, load_descriptor
+    from learn.place_index import PlaceIndex, recall_at_k
+    from locate.index_run import query_images
+    from render.store import open_dataset
+
+    db = np.load(index / "database" / "descriptors.npy")
+    views = pd.read_parquet(index / "database" / "views.parquet")
+    model, _ = load_descriptor(index / "descriptor" / "model.pt")
+    q, e, f = query_images(open_dataset(index / "calibration" / "clean"), None)
+    qd = describe(model, descriptor_input(e, f, model.spec.hw))
+    xy, yaw = views[["x", "y"]].to_numpy(), views["yaw_deg"].to_numpy()
+    qxy, qyaw = q[["x", "y"]].to_numpy(), q["yaw_deg"].to_numpy()
+    out = {"n": len(db), "queries": len(q), "load_average": round(os.getloadavg()[0], 2)}
+    configs = [("numpy", {}), ("faiss-flat", {})] + [("faiss-ivf", {"nprobe": p}) for p in nprobes]
+    for backend, kw in configs:
+        t0 = time.perf_counter()
+        idx = PlaceIndex(db, backend, **kw)
+        build = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        _, rows = idx.search(qd, 25)
+        ms = 1e3 * (time.perf_counter() - t1) / len(q)
+        name = backend + (f"-nprobe{kw['nprobe']}" if kw else "")
+        out[name] = {"ms_per_query": round(ms, 3), "build_s": round(build, 2),
+                     **recall_at_k(rows, xy, yaw, qxy, qyaw)}
+    print(json.dumps(out), flush=True)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--areas", default="aoi,quarter,strip,mitte")
@@ -111,11 +145,14 @@ def main() -> None:
     ap.add_argument("--queries", type=int, default=40)
     ap.add_argument("--quick", action="store_true", help="smaller search sizes")
     ap.add_argument("--search-only", action="store_true")
+    ap.add_argument("--db", type=Path, default=None, help="also search this index's own database (real queries)")
     args = ap.parse_args()
     import faiss
 
     faiss.omp_set_num_threads(1)
     result = {"search": search_rows([100_000, 1_000_000] if args.quick else [100_000, 1_000_000, 4_000_000])}
+    if args.db is not None:
+        result["search_real"] = real_rows(args.db)
     if not args.search_only:
         args.out.mkdir(parents=True, exist_ok=True)
         result["areas"] = []

@@ -4,11 +4,14 @@
 
 * ``numpy``: one matrix product per block of queries and ``argpartition`` (exact);
 * ``faiss-flat``: faiss's ``IndexFlatIP`` (exact, SIMD kernels and its own top-k heap);
-* ``faiss-ivf``: ``IndexIVFFlat`` with ``nlist`` k-means cells, ``nprobe`` of them visited per query
+* ``faiss-ivf``: ``IndexIVFFlat`` with ``nlist`` k-means cells (4 sqrt(n)), ``nprobe`` (32) of them visited per query
   (approximate: a query whose true neighbours fall in unvisited cells misses them).
 
-``auto`` picks ``faiss-flat`` below :data:`IVF_FROM` descriptors and ``faiss-ivf`` from there (the
-measurements behind the rule are in ``docs/scale-out.md`` and ``bench/index_scale.py``). faiss runs on one
+``auto`` picks ``numpy`` below :data:`IVF_FROM` descriptors and ``faiss-ivf`` from there. Measured on 2
+shared cores (``bench/index_scale.py``, 256 queries a call): exact search is a matrix product, and numpy's
+BLAS beat faiss's one-thread flat index (20 against 46 ms a query at 100K, 223 against 338 at 1M); the IVF
+index answered in 1-3 ms, 85x faster at 1M, and its cost grows with ``nprobe * n / nlist`` instead of ``n``,
+so it is what makes a city-sized database searchable (``docs/scale-out.md``). faiss runs on one
 thread (``faiss.omp_set_num_threads(1)``): on a shared machine its OpenMP threads thrash like torch's.
 
 :meth:`PlaceIndex.search_rows` is the exact search within a subset of rows (a GPS prior's disc), a matrix
@@ -29,7 +32,7 @@ from citygeo.errors import CityGeoError
 from citygeo.io import atomic_path
 
 BACKENDS = ("auto", "numpy", "faiss-flat", "faiss-ivf")
-IVF_FROM = 2_000_000
+IVF_FROM = 1_000_000
 """``auto`` uses an IVF index from this many descriptors (exact search below it)."""
 QUERY_BLOCK = 256
 
@@ -45,14 +48,14 @@ class PlaceIndex:
     """Top-k search over unit descriptors (see the module doc)."""
 
     def __init__(self, descriptors: np.ndarray, backend: str = "auto", nlist: int | None = None,
-                 nprobe: int = 16, index: Any = None) -> None:
+                 nprobe: int = 32, index: Any = None) -> None:
         if backend not in BACKENDS:
             raise CityGeoError(f"retrieval backend {backend!r}: use {', '.join(BACKENDS)}")
         self.db = np.ascontiguousarray(descriptors, np.float32)
         if self.db.ndim != 2 or len(self.db) == 0:
             raise CityGeoError("the retrieval database is empty")
         if backend == "auto":
-            backend = "faiss-ivf" if len(self.db) >= IVF_FROM else "faiss-flat"
+            backend = "faiss-ivf" if len(self.db) >= IVF_FROM else "numpy"
         self.backend = backend
         self.nlist = int(nlist or max(16, int(4 * np.sqrt(len(self.db)))))
         self.nprobe = int(nprobe)
@@ -120,7 +123,7 @@ class PlaceIndex:
 
     @staticmethod
     def load(descriptors: np.ndarray, backend: str, path: str | Path | None, nlist: int | None = None,
-             nprobe: int = 16) -> PlaceIndex:
+             nprobe: int = 32) -> PlaceIndex:
         """The index of :meth:`save` (an IVF index read from ``path``, an exact one rebuilt)."""
         index = None
         if backend == "faiss-ivf" and path is not None and Path(path).is_file():
