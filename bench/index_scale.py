@@ -67,7 +67,8 @@ def area_row(name: str, out: Path, steps: int, calibration: int, queries: int) -
         res[mode] = {k: m.get(k) for k in ("n", "within_1m", "within_5m", "localized_share", "precision_5m",
                                           "ms_per_query", "cpu_ms_per_query", "load_average")}
     x0, y0, x1, y1 = meta["extent"]["bbox"]
-    return {"area": name, "km2": round((x1 - x0) * (y1 - y0) / 1e6, 4), "tiles": meta["counts"]["tiles"],
+    return {"area": name, "preset": meta["preset"], "km2": round((x1 - x0) * (y1 - y0) / 1e6, 4),
+            "tiles": meta["counts"]["tiles"],
             "views": meta["counts"]["views"], "descriptors": meta["counts"]["descriptors"],
             "index_bytes": meta["size_bytes"], "build_seconds": meta["build_seconds"],
             "stage_seconds": {k: v["seconds"] for k, v in meta["stages"].items()},
@@ -136,6 +137,40 @@ def real_rows(index: Path, nprobes: tuple[int, ...] = (8, 32, 128)) -> dict:
     return out
 
 
+BERLIN_KM2 = 890.0
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    """Index size, build time, peak memory and ms per query against area (log-log), each measured index a
+    point (labelled with its preset), and the straight-line extrapolation of the largest one to Berlin."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sys.path.insert(0, str(ROOT))
+    from citygeo.io import save_figure
+
+    keys = (("index_bytes", "index size (bytes)"), ("build_seconds", "build time (s, 2 shared cores)"),
+            ("peak_memory_mb", "peak memory (MB)"), ("ms_no_prior", "ms per query, no prior"))
+    fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
+    big = max(rows, key=lambda r: r["km2"])
+    for ax, (k, label) in zip(axes, keys, strict=True):
+        for r in rows:
+            ax.loglog(r["km2"], r[k], "o", color="tab:blue" if r.get("preset") == "default" else "tab:gray")
+            ax.annotate(f"{r['area']} ({r.get('preset', '')})", (r["km2"], r[k]), fontsize=7,
+                        xytext=(4, 4), textcoords="offset points")
+        if k in ("index_bytes", "build_seconds"):
+            ax.loglog([big["km2"], BERLIN_KM2], [big[k], big[k] * BERLIN_KM2 / big["km2"]], "--", color="tab:red",
+                      label="linear in area (Berlin 890 km², one 2-core machine)")
+            ax.legend(fontsize=7)
+        ax.set_xlabel("area (km²)")
+        ax.set_title(label, fontsize=9)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
+    plt.close(fig)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--areas", default="aoi,quarter,strip,mitte")
@@ -146,7 +181,12 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smaller search sizes")
     ap.add_argument("--search-only", action="store_true")
     ap.add_argument("--db", type=Path, default=None, help="also search this index's own database (real queries)")
+    ap.add_argument("--plot-from", type=Path, default=None,
+                    help="only draw docs/figures/index_scale.png from a JSON list of measured rows")
     args = ap.parse_args()
+    if args.plot_from is not None:
+        plot(json.loads(args.plot_from.read_text()), ROOT / "docs" / "figures" / "index_scale.png")
+        return
     import faiss
 
     faiss.omp_set_num_threads(1)
@@ -158,10 +198,13 @@ def main() -> None:
         result["areas"] = []
         for name in args.areas.split(","):
             row = area_row(name, args.out, args.steps, args.calibration, args.queries)
+            row["ms_no_prior"] = row["no_prior"]["ms_per_query"]
             print(json.dumps(row), flush=True)
             result["areas"].append(row)
     (ROOT / "bench" / "out").mkdir(exist_ok=True)
     (ROOT / "bench" / "out" / "index_scale.json").write_text(json.dumps(result, indent=2))
+    if result.get("areas"):
+        plot(result["areas"], ROOT / "bench" / "out" / "index_scale.png")
 
 
 if __name__ == "__main__":

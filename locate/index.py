@@ -121,7 +121,7 @@ def _index_meta(out: Path, keys: dict[str, str], stages: dict[str, Any], s: Inde
         "camera": {"width": s.size[0], "height": s.size[1], "fov_deg": s.fov_deg},
         "views": {"width": s.view_size[0], "height": s.view_size[1], "fov_deg": s.fov_deg, "dataset": "views"},
         "grid": {"step": s.step, "yaw_step": s.yaw_step, "pitch": list(s.pitch), "camera_height": s.camera_height},
-        "counts": {"tiles": len(tiles["tiles"]), "buildings": int(tiles["counts"]["buildings_in_aoi"]),
+        "counts": {"tiles": len(tiles["tiles"]), "buildings": _buildings(out, tiles),
                    "views": views["views"], "valid_views": views["valid_views"], "descriptors": db["descriptors"],
                    "positions": db["positions"]},
         "stages": stage_rec,
@@ -134,6 +134,18 @@ def _index_meta(out: Path, keys: dict[str, str], stages: dict[str, Any], s: Inde
         "size_bytes": _folder_bytes(out),
         "sources": srcs, "settings": s.as_dict(), "preset": preset, "params": keys,
     }
+
+
+def _buildings(out: Path, tiles: dict[str, Any]) -> int:
+    """Distinct buildings inside the tiles (a building across a border counts once)."""
+    import pandas as pd
+
+    ids: set[str] = set()
+    for t in tiles["tiles"]:
+        b = pd.read_parquet(out / TILES_DIR / t["path"] / "buildings.parquet", columns=["source", "source_id",
+                                                                                        "in_aoi"])
+        ids |= set((b["source"].astype(str) + "#" + b["source_id"].astype(str))[b["in_aoi"].astype(bool)])
+    return len(ids)
 
 
 def _folder_bytes(path: Path) -> int:
