@@ -156,14 +156,19 @@ def plot(rows: list[dict], path: Path) -> None:
     fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
     big = max(rows, key=lambda r: r["km2"])
     for ax, (k, label) in zip(axes, keys, strict=True):
+        grows = k in ("index_bytes", "build_seconds")
         for r in rows:
-            ax.loglog(r["km2"], r[k], "o", color="tab:blue" if r.get("preset") == "default" else "tab:gray")
+            ax.plot(r["km2"], r[k], "o", color="tab:blue" if r.get("preset") == "default" else "tab:gray")
             ax.annotate(f"{r['area']} ({r.get('preset', '')})", (r["km2"], r[k]), fontsize=7,
-                        xytext=(4, 4), textcoords="offset points")
-        if k in ("index_bytes", "build_seconds"):
-            ax.loglog([big["km2"], BERLIN_KM2], [big[k], big[k] * BERLIN_KM2 / big["km2"]], "--", color="tab:red",
-                      label="linear in area (Berlin 890 km², one 2-core machine)")
-            ax.legend(fontsize=7)
+                        xytext=(4, -10), textcoords="offset points")
+        ax.set_xscale("log")
+        if grows:
+            ax.set_yscale("log")
+            ax.plot([big["km2"], BERLIN_KM2], [big[k], big[k] * BERLIN_KM2 / big["km2"]], "--", color="tab:red",
+                    label="linear in area to Berlin (890 km²)")
+            ax.legend(fontsize=7, loc="upper left")
+        else:
+            ax.set_ylim(0, 1.3 * max(r[k] for r in rows))
         ax.set_xlabel("area (km²)")
         ax.set_title(label, fontsize=9)
     fig.tight_layout()
