@@ -44,7 +44,7 @@ def retrieval_recall(index: Path, queries: dict[str, Path]) -> dict:
     """recall@k within 5 m of the learned and the thumbnail descriptors (see the module doc)."""
     import pandas as pd
     import torch
-    import torch.nn.functional as F
+    from torch.nn import functional
 
     from learn.descriptor import describe, descriptor_input, load_descriptor
     from learn.place_index import PlaceIndex, recall_at_k
@@ -59,7 +59,7 @@ def retrieval_recall(index: Path, queries: dict[str, Path]) -> dict:
     xy, yaw = views[["x", "y"]].to_numpy(), views["yaw_deg"].to_numpy()
 
     def thumb(x: np.ndarray) -> np.ndarray:
-        return F.adaptive_avg_pool2d(torch.from_numpy(x), (15, 20)).flatten(1).numpy()
+        return functional.adaptive_avg_pool2d(torch.from_numpy(x), (15, 20)).flatten(1).numpy()
 
     db_t = np.concatenate([thumb(descriptor_input(e[i:i + 8192], f[i:i + 8192], hw)) for i in range(0, len(e), 8192)])
     mean = db_t.mean(0, keepdims=True)

@@ -6,7 +6,8 @@ footprints (each tile's bundle holds every footprint near it, so the test is the
 yaw, pitch and height as :func:`citygeo.queries.free_space_poses` does. The table gets a ``tile`` column
 (the tile whose scene renders the view).
 
-:func:`main` writes the table (with :func:`citygeo.queries.with_gps`'s simulated GPS fix where asked).
+:func:`write_index_query_poses` writes the table (with :func:`citygeo.queries.with_gps`'s simulated GPS fix
+where asked).
 """
 
 from __future__ import annotations
@@ -74,7 +75,7 @@ def index_bundle(meta: dict[str, Any]) -> Bundle:
     return Bundle(Path(meta["root"]), index_frame(meta))
 
 
-def main(index_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0,
+def write_index_query_poses(index_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0,
          gps_error: float | None = None, calibrating: bool = False) -> dict[str, Any]:
     """Write ``n`` random free-space poses of the index to ``out``; returns a summary (``calibrating``: see
     :func:`citygeo.index_meta.read_index`)."""

@@ -225,10 +225,11 @@ def with_gps(table: pd.DataFrame, error: float, seed: int = 0) -> pd.DataFrame:
     return out
 
 
-def main(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0,
-         gps_error: float | None = None) -> dict[str, Any]:
+def write_query_poses(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0,
+                      gps_error: float | None = None) -> dict[str, Any]:
     """Write ``n`` random free-space poses of the AOI to ``out``; returns a summary. ``gps_error``: add a
-    simulated GPS fix per pose (:func:`with_gps`). An index's form is :func:`citygeo.index_queries.main`."""
+    simulated GPS fix per pose (:func:`with_gps`). An index's form is
+    :func:`citygeo.index_queries.write_index_query_poses`."""
     bundle = read_bundle(aoi_dir)
     out = Path(out)
     if out.is_dir():

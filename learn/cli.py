@@ -27,12 +27,13 @@ from citygeo.cliargs import (
     show_progress,
 )
 from citygeo.errors import CityGeoError
-from citygeo.figures import add_format_argument
-from learn import ddp, evaluate, train, training_presets
+from citygeo.figures import add_format_argument, figure_path
+from learn import ddp, evaluate, train
 from learn.data import INPUTS
 from learn.labels import ORIENTATIONS
 from learn.optim import LOSSES, OPTIMIZERS, SCHEDULES
 from learn.runs import SELECTIONS, TASKS
+from learn.settings import resolve_training
 from learn.train import TrainConfig
 from learn.training_presets import NO_PRESET, NOT_FROM_PRESET, TRAINING_PRESETS
 
@@ -40,7 +41,7 @@ INPUT_HELP = f"lean image type(s): {', '.join(INPUTS)}"
 DEFAULTS: dict[str, Any] = {f.name: f.default for f in fields(TrainConfig) if f.default is not MISSING}
 PRESET_KEYS = tuple(sorted({k for p in TRAINING_PRESETS.values() for k in p} - set(NOT_FROM_PRESET)))
 """The settings some preset holds: their flags default to None, so one given on the command line always wins
-over the preset (even where it equals a built-in default); :func:`learn.training_presets.apply` merges."""
+over the preset (even where it equals a built-in default); :func:`learn.settings.resolve_training` merges."""
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -128,7 +129,7 @@ def train_config(args: argparse.Namespace) -> dict[str, Any]:
             cfg[key] = str(cfg[key])
     cfg["progress"] = show_progress(args)
     cfg["task"] = str(cfg.get("task", "A")).upper()
-    cfg = training_presets.apply(cfg.get("preset"), cfg.get("device"), cfg)
+    cfg = {**cfg, **resolve_training(flags=cfg)}  # an option not given and held by no preset stays None
     for key in PRESET_KEYS:  # held by other presets, not this one: the built-in default
         if cfg.get(key) is None:
             cfg[key] = DEFAULTS.get(key)
@@ -142,9 +143,9 @@ def run_train(args: argparse.Namespace) -> int:
         if status != 0:
             return status
         if getattr(args, "evaluate", False) and cfg.get("stop_after") is None:
-            _print_metrics(evaluate.main(cfg["run_dir"], device=args.device))
+            _print_metrics(evaluate.evaluate_run(cfg["run_dir"], device=args.device))
         return 0
-    result = train.main(TrainConfig.from_dict(cfg))
+    result = train.train_run(TrainConfig.from_dict(cfg))
     if not ddp.is_rank_zero():
         return 0
     last = result.history[-1] if result.history else {}
@@ -153,7 +154,7 @@ def run_train(args: argparse.Namespace) -> int:
           + (f", best epoch {result.best_epoch} (val loss {result.best_val_loss:.4f})" if result.best_epoch else "")
           + (f", last train loss {last['train_loss']:.4f}" if last else ""))
     if getattr(args, "evaluate", False) and result.finished:
-        _print_metrics(evaluate.main(result.run_dir, device=args.device))
+        _print_metrics(evaluate.evaluate_run(result.run_dir, device=args.device))
     return 0
 
 
@@ -175,7 +176,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    m = evaluate.main(args.run_dir, dataset=args.dataset, split=args.split, checkpoint=args.checkpoint,
+    m = evaluate.evaluate_run(args.run_dir, dataset=args.dataset, split=args.split, checkpoint=args.checkpoint,
                       device=args.device, batch_size=args.batch_size, progress=show_progress(args))
     if args.json:
         print(json.dumps(m, indent=2))
@@ -216,8 +217,6 @@ def add_map_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
 
 
 def run_map(args: argparse.Namespace) -> int:
-    from citygeo.figures import figure_path
-
     out = evaluate.make_map(args.run_dir, figure_path(args.output, args.format), split=args.split,
                             measure=args.measure, aoi_dir=args.aoi,
                             dataset=args.dataset, device=args.device)

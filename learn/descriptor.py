@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
+from torch.nn import functional
 
 from citygeo.errors import CityGeoError
 from learn.checkpoint import load_checkpoint_file, save_checkpoint
@@ -90,7 +90,7 @@ class PlaceNet(nn.Module):
         else:
             p = self.gem_p.clamp(min=1.0)
             z = z.clamp(min=1e-6).pow(p).mean(dim=(2, 3)).pow(1.0 / p)
-        return F.normalize(self.head(z), dim=1)
+        return functional.normalize(self.head(z), dim=1)
 
 
 def descriptor_input(edges: np.ndarray, faces: np.ndarray, hw: tuple[int, int]) -> np.ndarray:

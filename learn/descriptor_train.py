@@ -35,8 +35,8 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from scipy.spatial import cKDTree
+from torch.nn import functional
 
 from citygeo.errors import CityGeoError
 from learn.checkpoint import load_checkpoint_file, save_checkpoint
@@ -147,7 +147,7 @@ def info_nce(za: torch.Tensor, zp: torch.Tensor, neutral: torch.Tensor, temperat
     are left out of the denominators."""
     sim = (za @ zp.T / temperature).masked_fill(neutral, -1e4)
     labels = torch.arange(len(za))
-    return (F.cross_entropy(sim, labels) + F.cross_entropy(sim.T, labels)) / 2
+    return (functional.cross_entropy(sim, labels) + functional.cross_entropy(sim.T, labels)) / 2
 
 
 def _lr(step: int, spec: TrainSpec) -> float:

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from citygeo.aoi import GridOptions
 from citygeo.errors import CityGeoError
 from citygeo.extent import sources_extent
 from citygeo.io import atomic_path
@@ -48,16 +49,17 @@ def tiles_stage(build: Build, key: str, paths: list[Path], out: Path, area: dict
     t0 = time.perf_counter()
     build.say("tiles", f"{s.tile:g} m tiles with {s.margin:g} m margins, grid {s.step:g} m / {s.yaw_step:g}° / "
                        f"pitch {','.join(f'{p:g}' for p in s.pitch)}")
-    index = make_tiles(paths, out, bbox=tuple(area["bbox"]), tile=s.tile, step=s.step, yaw_step=s.yaw_step,
-                       pitch=tuple(s.pitch), margin=s.margin, crs=crs, camera_height=s.camera_height,
-                       overwrite=True, progress=build.progress, clip=True)
+    options = GridOptions(step=s.step, yaw_step=s.yaw_step, pitch=tuple(s.pitch), camera_height=s.camera_height,
+                          margin=s.margin, crs=crs)
+    index = make_tiles(paths, out, bbox=tuple(area["bbox"]), tile=s.tile, options=options, overwrite=True,
+                       progress=build.progress, clip=True)
     return build.record("tiles", key, t0, tiles=len(index["tiles"]), peak_memory_mb=index["peak_rss_mb"],
                         train_poses_valid=index["counts"]["train_poses_valid"])
 
 
 def views_stage(build: Build, key: str, out: Path, s: IndexSettings, dask: str | None,
                 scheduler: str | None) -> dict[str, Any]:
-    from render.distributed import main as render_distributed
+    from render.distributed import render_distributed
 
     done = build.done("views", key)
     if done is not None:
@@ -168,8 +170,7 @@ def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> di
     from locate.citywide import CityLocalizer
     from locate.confidence import FEATURES, fit
     from locate.index_run import answers_frame, query_images
-    from render.corrupt import Corruption
-    from render.corrupt import main as corrupt_main
+    from render.corrupt import Corruption, corrupt_dataset
     from render.index_render import render_index_poses
     from render.store import open_dataset
 
@@ -186,12 +187,12 @@ def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> di
     write_json(folder / "key.json", {"key": key})
     build.say("calibration", f"{s.calibration_queries} held-out views, clean and corrupted")
     poses = folder / "queries.parquet"
-    index_queries.main(out, poses, s.calibration_queries, seed=10_000 + s.seed, calibrating=True)
+    index_queries.write_index_query_poses(out, poses, s.calibration_queries, seed=10_000 + s.seed, calibrating=True)
     render_index_poses(out, poses, folder / "clean", progress=build.progress, size=s.size, fov_deg=s.fov_deg,
                        calibrating=True)
     drop, add, occ = s.calibration_corrupt
     if not (folder / "corrupt" / "render.json").is_file():
-        corrupt_main(folder / "clean", folder / "corrupt", Corruption(drop, add, int(occ)), seed=s.seed)
+        corrupt_dataset(folder / "clean", folder / "corrupt", Corruption(drop, add, int(occ)), seed=s.seed)
     loc = CityLocalizer(out, calibrating=True)
     frames = []
     for name in ("clean", "corrupt"):

@@ -76,10 +76,10 @@ def run_citywide(root: Path, opts: CitywideOptions, progress: bool = False) -> d
     build_index([opts.source], index, bbox=parse_bbox(opts.bbox) if opts.bbox else None, preset=opts.preset,
                 settings=settings, progress=progress)
     poses = root / "queries.parquet"
-    index_queries.main(index, poses, opts.n, seed=opts.seed, gps_error=opts.gps_error)
+    index_queries.write_index_query_poses(index, poses, opts.n, seed=opts.seed, gps_error=opts.gps_error)
     render_index_poses(index, poses, root / "clean", progress=progress)
     if not (root / "corrupted" / "render.json").is_file():
-        corrupt.main(root / "clean", root / "corrupted",
+        corrupt.corrupt_dataset(root / "clean", root / "corrupted",
                      corrupt.Corruption(opts.edge_drop, opts.edge_add, opts.occluders), seed=opts.seed)
     loc = CityLocalizer(index)
     rows: dict[str, Any] = {}

@@ -31,7 +31,7 @@ from citygeo.index_meta import IndexTiles, index_crs, index_frame, read_index
 from citygeo.index_queries import index_bundle
 from citygeo.io import atomic_dir, atomic_path, read_json, sha256, write_json
 from citygeo.queries import footprint_union, inside_footprints, read_pose_table
-from render.run import main as render_tile
+from render.run import render_aoi
 from render.store import CHANNELS, IMAGES, POSES, RENDER_JSON, ChunkWriter, create_arrays, open_dataset
 from render.store_attrs import describe_store
 
@@ -103,7 +103,7 @@ def render_index_poses(index_dir: str | Path, poses: str | Path, out_dir: str | 
                 rows.drop(columns=["valid", "reason"]).to_parquet(tmp, index=False)
         if progress and len(todo) > 1:
             logger.info(f"render: tile {tiles.names[i]} ({n_done + 1}/{len(todo)}), {len(rows)} views")
-        render_tile(tiles.bundle(i).root, part / "views", variant=variant, size=size, fov_deg=fov,
+        render_aoi(tiles.bundle(i).root, part / "views", variant=variant, size=size, fov_deg=fov,
                     depth_far=depth_far, batch=batch, resume=resume, progress=progress, poses=path,
                     horizon_edge=horizon_edge)
         parts[i] = part / "views"

@@ -8,10 +8,10 @@ import shutil
 import numpy as np
 import pandas as pd
 import pytest
+from helpers.bundles import berlin_bundle
 
 from citygeo.bundle import read_bundle
 from pipeline.cli import main as cli
-from tests.helpers.bundles import berlin_bundle
 
 SIZE = (40, 30)
 
@@ -33,12 +33,12 @@ def scene(aoi):
 @pytest.fixture(scope="module")
 def trained(aoi, tmp_path_factory):
     """A grid dataset at 40x30, a network trained 2 epochs on it, and a rendered off-grid query set."""
-    from learn.train import main as train
-    from render.run import main as render
+    from learn.train import train_run
+    from render.run import render_aoi
 
     root = tmp_path_factory.mktemp("locate")
-    render(aoi, root / "grid", size=SIZE, progress=False)
-    train({"dataset": str(root / "grid"), "run_dir": str(root / "run"), "task": "C", "input": "edges+faces",
+    render_aoi(aoi, root / "grid", size=SIZE, progress=False)
+    train_run({"dataset": str(root / "grid"), "run_dir": str(root / "run"), "task": "C", "input": "edges+faces",
            "arch": "resnet18-w0.25", "epochs": 2, "batch_size": 32, "lr": 3e-3, "orientation": "circle",
            "orientation_weight": 3.0, "progress": False, "monitor_views": 0, "threads": 1})
     assert cli(["queries", str(aoi), "-o", str(root / "q.parquet"), "--n", "10", "--seed", "4"]) == 0
@@ -164,7 +164,7 @@ def test_locate_one_query_from_files(trained, tmp_path, capsys):
 
 
 def test_locate_bad_inputs(trained, tmp_path, capsys):
-    from tests.helpers.datasets import make_dataset
+    from helpers.datasets import make_dataset
 
     def fails(args: list[str], what: str, out=None) -> None:
         capsys.readouterr()
@@ -194,3 +194,47 @@ def test_locate_bad_inputs(trained, tmp_path, capsys):
     t.to_parquet(nan / "poses.parquet")
     fails([run, str(nan), "-o", str(tmp_path / "o4")], "non-finite", tmp_path / "o4")
     fails([run, queries], "-o OUT", None)
+
+
+def test_one_camera_reader(trained, tmp_path):
+    """The query camera is a Camera, read from a dataset in one place; the localizer refuses a tuple."""
+    from citygeo.errors import CityGeoError
+    from citygeo.settings import DEFAULT_FOV_DEG
+    from learn.runs import read_config
+    from locate.localizer import Localizer, run_camera
+    from render.camera import Camera
+    from render.store import dataset_camera, open_dataset
+
+    meta = json.loads((trained / "queries" / "render.json").read_text())
+    cam = dataset_camera(open_dataset(trained / "queries"))
+    assert cam == Camera(meta["width"], meta["height"], meta["fov_deg"]) and cam.width == SIZE[0]
+    assert run_camera(read_config(trained / "run")) == dataset_camera(open_dataset(trained / "grid"))
+    old = tmp_path / "old"  # a dataset that names no field of view: the one default
+    shutil.copytree(trained / "queries", old)
+    (old / "render.json").write_text(json.dumps({k: v for k, v in meta.items() if k != "fov_deg"}))
+    assert dataset_camera(open_dataset(old)).fov_deg == DEFAULT_FOV_DEG == Camera().fov_deg
+    (old / "render.json").write_text(json.dumps({**meta, "width": 1}))
+    with pytest.raises(CityGeoError, match="render.json: no valid camera"):
+        dataset_camera(open_dataset(old))
+    with pytest.raises(TypeError, match="Camera"):
+        Localizer(trained / "run", camera=(SIZE[0], SIZE[1], 60.0))
+    loc = Localizer(trained / "run", camera=Camera(SIZE[0], SIZE[1], 50.0), refine="none")
+    assert loc.camera.fov_deg == 50.0 and loc.search.scorer(1).camera == loc.camera
+
+
+def test_locate_seeds_zero_and_search_presets(trained):
+    """``--seeds 0`` refines the network's answer alone; ``--search`` offers the table's presets."""
+    import argparse
+
+    from locate.cli import add_locate_arguments
+    from locate.search import SEARCH_PRESETS
+
+    parser = argparse.ArgumentParser()
+    add_locate_arguments(parser)
+    assert "--search {" + ",".join(SEARCH_PRESETS) + "}" in parser.format_usage().replace("\n", " ").replace("  ", "")
+    out = trained / "seeds0"
+    assert cli(["locate", str(trained / "run"), str(trained / "queries"), "-o", str(out), "--seeds", "0",
+                "--search", "fast", "--limit", "2", "--quiet"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["search"]["seeds"] == 0 and m["search"]["keep"] == SEARCH_PRESETS["fast"]["keep"] and m["n"] == 2
+    assert cli(["locate", str(trained / "run"), str(trained / "queries"), "-o", str(out), "--seeds", "-1"]) == 2
