@@ -10,6 +10,8 @@
   query image's fit and field of view under ``image``, and ``pred_z`` / ``pred_roll_deg`` / ``pred_fov_deg``
   where searched.
 
+* ``citygeo locate INDEX ...``: over a localization index, with optional priors (:mod:`locate.index_cli`).
+
 Camera unknowns, for both forms: ``--height`` (the camera height), ``--roll`` (within ±10°), ``--fov-range
 A:B`` (the horizontal field of view); ``--score lean|silhouette`` (default: silhouette for label maps,
 lean for lean images).
@@ -30,18 +32,21 @@ from citygeo.checks import arg_int, arg_range
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
 from citygeo.crs import parse_crs, to_wgs84
 from citygeo.errors import CityGeoError
-from citygeo.images import read_image
+from citygeo.index_meta import is_index_dir
 from learn.runs import read_config
+from locate.index_cli import add_prior_arguments, check_no_index_flags, run_locate_index
 from locate.localizer import Localizer, run_camera
 from locate.measures import summary_line
 from locate.photo import build_query, parse_fov_range, query_info
+from locate.png import read_png
 from locate.run import localize_dataset
 from locate.search import REFINE, SCORES, SEARCH_PRESETS, SearchConfig, search_preset
 from render.query_images import FITS
 
 
 def add_locate_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("run_dir", metavar="RUN", type=Path, help="training run folder (from `citygeo train`)")
+    p.add_argument("run_dir", metavar="RUN", type=Path,
+                   help="training run folder (from `citygeo train`) or localization index (from `citygeo index`)")
     p.add_argument("queries", metavar="QUERIES", nargs="?", default=None, type=Path,
                    help="query dataset folder (from `citygeo render [--poses]` or `citygeo corrupt`)")
     add_output_argument(p, "folder for predictions.parquet and metrics.json (with QUERIES)", default=None,
@@ -94,9 +99,13 @@ def add_photo_arguments(p: argparse.ArgumentParser) -> None:
                      help="depth image (16-bit, the store's encoding, the run's size)")
     one.add_argument("--fov", type=arg_range(0, 180, lo_open=True, hi_open=True), default=None, metavar="DEG",
                      help="the query image's horizontal field of view (default: --photo's EXIF, else the run's)")
+    add_prior_arguments(p)
 
 
 def run_locate(args: argparse.Namespace) -> int:
+    if is_index_dir(args.run_dir):
+        return run_locate_index(args)
+    check_no_index_flags(args)
     files = [args.edges, args.faces, args.depth, args.labels]
     if any(f is not None for f in files):
         if args.queries is not None:
@@ -129,20 +138,6 @@ def _search(args: argparse.Namespace, fov_range: tuple[float, float] | None = No
     return search_preset(args.search, **extra)
 
 
-def read_depth_png(path: Path, size: tuple[int, int]) -> np.ndarray:
-    """A depth image (h, w) uint16 in the store's encoding, of the run's size (decoded bounded:
-    :func:`citygeo.images.read_image`)."""
-    pic = read_image(Path(path), f"--depth {path}", formats=("png",), expect=tuple(size),
-                     expected_by="the run expects")
-    arr = pic.pixels
-    if arr.ndim != 2 or pic.mode not in ("I;16", "I;16B", "I;16L", "I"):
-        raise CityGeoError(f"--depth {path}: a {pic.mode} image; expected a 16-bit PNG (value / 65535 * depth_far)")
-    w, h = size
-    if arr.shape != (h, w):
-        raise CityGeoError(f"--depth {path}: {arr.shape[1]}x{arr.shape[0]} pixels; the run expects {w}x{h}")
-    return np.clip(arr, 0, 65535).astype(np.uint16)
-
-
 def locate_files(args: argparse.Namespace) -> dict[str, Any]:
     """The single-query form (see the module doc)."""
     if args.output is not None:
@@ -162,7 +157,7 @@ def locate_files(args: argparse.Namespace) -> dict[str, Any]:
     m = query.masks
     imgs: dict[str, np.ndarray] = {"edges": m.edges, "faces": m.faces}
     if args.depth is not None:
-        imgs["depth"] = read_depth_png(args.depth, size)
+        imgs["depth"] = read_png(args.depth, "depth", size)
     if m.unknown is not None:
         imgs["unknown"] = m.unknown
     if m.sky is not None:
