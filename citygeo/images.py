@@ -39,6 +39,10 @@ MAGIC = {"png": (b"\x89PNG\r\n\x1a\n",), "jpeg": (b"\xff\xd8\xff",), "gif": (b"G
          "tiff": (b"II*\x00", b"MM\x00*"), "bmp": (b"BM",), "webp": (b"RIFF",)}
 NAMES = {"png": "PNG", "jpeg": "JPEG", "gif": "GIF", "tiff": "TIFF", "bmp": "BMP", "webp": "WebP"}
 TEXT_CHUNKS = (b"tEXt", b"zTXt", b"iTXt")
+SUFFIXES = {".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg", ".gif": "gif", ".tif": "tiff", ".tiff": "tiff",
+            ".bmp": "bmp", ".webp": "webp"}
+"""What a file's suffix claims; a file whose real format is another is refused (a renamed file is a mistake
+that a careful tool names rather than guesses past)."""
 
 
 @dataclass
@@ -120,6 +124,11 @@ def read_image(path: str | Path, what: str | None = None, *, formats: tuple[str,
         found = f"a {NAMES[fmt]} file" if fmt else "not an image file citygeo reads"
         named = f" (named {p.suffix})" if p.suffix else ""
         raise _fail(what, f"{found}{named}; expected a {want}")
+    claimed = SUFFIXES.get(p.suffix.lower())
+    if claimed is not None and claimed != fmt:
+        real = next(k for k, v in SUFFIXES.items() if v == fmt)
+        raise _fail(what, f"a {NAMES[fmt]} file (named {p.suffix}); expected a {want} named as what it is "
+                          f"(rename it {p.stem}{real})")
     try:
         if fmt == "png":  # its size before Pillow sees it
             _check_size(what, *png_size(p, what), expect, max_pixels, expected_by)

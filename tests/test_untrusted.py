@@ -55,18 +55,21 @@ def images(tmp_path_factory):
 @pytest.mark.parametrize(("name", "needle"), [("bomb.png", "20000x20000 pixels; refused"),
                                               ("bomb65535.png", "65535x65535 pixels; refused"),
                                               ("ztxt.png", "text chunk"),
+                                              ("gray.png", "a JPEG file (named .png)"),
                                               ("truncated.png", "truncated PNG")])
-def test_locate_refuses_image_bombs(p, images, capsys, name, needle):
+def test_locate_refuses_image_bombs_and_a_renamed_jpeg(p, images, capsys, name, needle):
     fails(capsys, ["locate", p.run, "--edges", images / name, "--faces", images / "ok.png", "--refine", "none"],
           f"--edges {images / name}", needle)
 
 
-def test_a_renamed_jpeg_is_read_as_what_it_is(p, images, capsys):
-    """The real format decides, not the name: a JPEG mask named .png is decoded as a JPEG (masks may be JPEG);
-    a JPEG label map is refused, whatever its name (lossy compression changes class ids)."""
-    assert read_image(images / "gray.png", formats=("png", "jpeg")).format == "jpeg"
-    fails(capsys, ["locate", p.run, "--labels", images / "gray.png", "--label-set", "cityscapes", "--refine", "none"],
-          f"--labels {images / 'gray.png'}", "a JPEG file; expected a PNG", "lossy")
+def test_a_jpeg_is_read_as_what_it_is(p, images, capsys):
+    """The real format decides and the name must agree: a JPEG mask named .jpg is read (masks may be JPEG), the
+    same bytes named .png are refused; a JPEG label map is refused (lossy compression changes class ids)."""
+    assert read_image(images / "gray.jpg", formats=("png", "jpeg")).format == "jpeg"
+    with pytest.raises(CityGeoError, match=r"a JPEG file \(named .png\).*rename it gray.jpg"):
+        read_image(images / "gray.png", formats=("png", "jpeg"))
+    fails(capsys, ["locate", p.run, "--labels", images / "gray.jpg", "--label-set", "cityscapes", "--refine", "none"],
+          f"--labels {images / 'gray.jpg'}", "a JPEG file; expected a PNG", "lossy")
 
 
 def test_read_image_checks_before_decoding(images):

@@ -457,7 +457,7 @@ def export_seed() -> Path:
     import tempfile
 
     from learn.checkpoint import save_checkpoint
-    from learn.export import export
+    from learn.export import export_run
     from learn.models import build_model
 
     root = Path(tempfile.mkdtemp(prefix="citygeo-fuzz-export-"))
@@ -465,5 +465,5 @@ def export_seed() -> Path:
     save_checkpoint({"model": model.state_dict(), "arch": "resnet18-w0.0625", "channels": ["edges", "faces"],
                      "orientation": "quaternion", "image_hw": [30, 40], "task": "A", "epoch": 1,
                      "aoi": {"origin": [391470.0, 5817830.0], "size": [40.0, 40.0]}}, root / "last.pt")
-    export(root / "last.pt", root / "export")
+    export_run(root / "last.pt", root / "export")
     return root / "export"
