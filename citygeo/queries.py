@@ -19,6 +19,10 @@ inside the AOI's extent, ``pitch_deg`` strictly between -90 and 90, ``yaw_deg`` 
 above 0 and at most :data:`MAX_CAMERA_HEIGHT_M`; rows outside them are one error naming them and their
 count (``skip_invalid``: dropped and counted instead, in the table's ``attrs["skipped"]``). Rows on or
 inside a footprint are kept but marked invalid (``inside_building``).
+
+:func:`with_gps` simulates a GPS fix per pose for benchmarks of a prior: ``gps_x, gps_y`` uniform in the disc
+of radius ``error`` around the true position (``sqrt``-distributed radius, uniform angle) and ``gps_radius_m =
+error``; ``citygeo locate INDEX`` reads these columns as each query's prior.
 """
 
 from __future__ import annotations
@@ -237,10 +241,12 @@ def _in_range(table: pd.DataFrame, bundle: Bundle, path: Path, skip_invalid: boo
     return out
 
 
-def read_pose_table(path: str | Path, bundle: Bundle, *, skip_invalid: bool = False) -> pd.DataFrame:
+def read_pose_table(path: str | Path, bundle: Bundle, mark_inside: bool = True, *, skip_invalid: bool = False
+                    ) -> pd.DataFrame:
     """A pose table to render (see the module doc): the input columns (geometry dropped), ``z`` added when
-    absent, ``valid`` and ``reason`` (``inside_building``); rows out of range are an error (``skip_invalid``:
-    dropped, counted by rule in ``attrs["skipped"]``)."""
+    absent, ``valid`` and ``reason`` (``inside_building``; ``mark_inside=False``: every row valid, for a
+    caller that tests the footprints itself, as :mod:`render.index_render` does per tile); rows out of range
+    are an error (``skip_invalid``: dropped, counted by rule in ``attrs["skipped"]``)."""
     import pandas as pd
     from pyproj import CRS
 
@@ -260,7 +266,7 @@ def read_pose_table(path: str | Path, bundle: Bundle, *, skip_invalid: bool = Fa
             theirs = None
         if theirs is None or not theirs.equals(ours):
             name = theirs.name if theirs is not None else str(crs)[:60]
-            raise CityGeoError(f"{path}: its poses are in {name}, the AOI {bundle.root} is in {ours.name}; "
+            raise CityGeoError(f"{path}: its poses are in {name}, {bundle.root} is in {ours.name}; "
                                "write the poses in the AOI's CRS (`citygeo queries` does)")
     table = table.drop(columns=[c for c in ("geometry",) if c in table.columns]).reset_index(drop=True)
     missing = [c for c in REQUIRED if c not in table.columns]
@@ -278,7 +284,8 @@ def read_pose_table(path: str | Path, bundle: Bundle, *, skip_invalid: bool = Fa
     for c in ("view", "valid", "reason", "edge_count", "sky_top_fraction"):
         if c in table.columns:  # a rendered dataset's table given back: its render columns are redone
             table = table.drop(columns=c)
-    inside = inside_footprints(footprint_union(bundle), table["x"].to_numpy(), table["y"].to_numpy())
+    inside = (inside_footprints(footprint_union(bundle), table["x"].to_numpy(), table["y"].to_numpy())
+              if mark_inside else np.zeros(len(table), bool))
     table["valid"] = ~inside
     table["reason"] = np.where(inside, "inside_building", "")
     table.attrs["skipped"] = skipped
@@ -318,10 +325,26 @@ def camera_draws(table: pd.DataFrame, recipe: str, seed: int) -> pd.DataFrame:
     return out
 
 
+def with_gps(table: pd.DataFrame, error: float, seed: int = 0) -> pd.DataFrame:
+    """``table`` with a simulated GPS fix per pose (see the module doc); ``error`` in metres, > 0."""
+    if not (np.isfinite(error) and error > 0):
+        raise CityGeoError(f"--gps-error {error:g}: must be more than 0 m")
+    rng = np.random.default_rng([int(seed), 7919])  # its own stream: the poses do not change with it
+    n = len(table)
+    r = error * np.sqrt(rng.uniform(0.0, 1.0, n))
+    a = rng.uniform(0.0, 2 * np.pi, n)
+    out = table.copy()
+    out["gps_x"] = out["x"].to_numpy(np.float64) + r * np.cos(a)
+    out["gps_y"] = out["y"].to_numpy(np.float64) + r * np.sin(a)
+    out["gps_radius_m"] = float(error)
+    return out
+
+
 def write_query_poses(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0,
-                      recipe: str | None = None) -> dict[str, Any]:
+                      recipe: str | None = None, gps_error: float | None = None) -> dict[str, Any]:
     """Write ``n`` random free-space poses of the AOI to ``out`` (with a recipe's camera draws); returns a
-    summary."""
+    summary. ``gps_error``: add a simulated GPS fix per pose (:func:`with_gps`). An index's form is
+    :func:`citygeo.index_queries.write_index_query_poses`."""
     bundle = read_bundle(aoi_dir)
     target = check_output_file(out, POSES_FILE, [aoi_dir])
     if recipe is not None and recipe not in CAMERA_RECIPES:
@@ -331,9 +354,12 @@ def write_query_poses(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 
     table = free_space_poses(bundle, n, seed, z_jitter)
     if recipe is not None:
         table = camera_draws(table, recipe, seed)
+    if gps_error is not None:
+        table = with_gps(table, gps_error, seed)
     try:
         write_poses(table, bundle, target)
     except OSError as exc:
         raise CityGeoError(f"{out}: cannot write there ({exc.strerror or exc})") from exc
     return {"poses": str(out), "n": int(n), "seed": int(seed), "z_jitter": float(z_jitter), "recipe": recipe,
+            "gps_error_m": gps_error,
             "aoi": str(bundle.root)}

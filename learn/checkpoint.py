@@ -97,7 +97,17 @@ def _torch_reason(exc: Exception) -> str:
 
 
 def load_checkpoint_file(path: str | Path) -> dict[str, Any]:
-    """A checkpoint file's dict, read without running code; a clear error for anything else."""
+    """A pose network's checkpoint file's dict, read without running code and checked field by field
+    (:func:`learn.datafiles.check_checkpoint`); a clear error for anything else."""
+    from learn.datafiles import check_checkpoint
+
+    p = Path(path)
+    return check_checkpoint(read_checkpoint_data(p), p)  # every field a reader uses: one error naming the bad ones
+
+
+def read_checkpoint_data(path: str | Path) -> Any:
+    """A checkpoint file's contents, read with torch's restricted unpickler (data only, nothing run); the
+    caller checks its fields (:func:`load_checkpoint_file` for a pose network's)."""
     import pickle
 
     import torch
@@ -116,7 +126,5 @@ def load_checkpoint_file(path: str | Path) -> dict[str, Any]:
     except Exception as exc:  # noqa: BLE001 - torch raises RuntimeError, EOFError, ValueError... on garbage
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise CityGeoError(f"{p}: not a readable checkpoint ({msg[:200]})") from None
-    from learn.datafiles import check_checkpoint
-
-    return check_checkpoint(ckpt, p)  # every field a reader uses: one error naming the bad ones
+    return ckpt
 

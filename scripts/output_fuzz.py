@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 COMMANDS_COVERED = ("aoi", "tiles", "extrude", "queries", "render", "render-merge", "sheet", "corrupt", "train",
-                    "map", "export", "locate", "demo", "study")
+                    "map", "export", "locate", "demo", "study", "index")
 CASES = ("user", "file", "root", "input", "ancestor", "symlink")
 WRITE_EVENTS = {"open", "os.mkdir", "os.rename", "os.remove", "os.rmdir", "shutil.rmtree", "os.chmod", "os.symlink",
                 "os.link", "os.truncate", "os.utime", "shutil.copyfile", "shutil.move", "os.chown"}
@@ -136,6 +136,8 @@ def commands(w: dict[str, Path]) -> dict[str, tuple[list, Path, str | None]]:
         "locate": (["locate", w["R"], w["Q"], "-o", "OUT", "--refine", "none"], w["Q"], None),
         "demo": (["demo", "-o", "OUT", "--epochs", "1"], BERLIN_SAMPLE, None),
         "study": (["study", w["src"] / "study.toml", "-o", "OUT"], w["src"] / "study.toml", None),
+        "index": (["index", sample, "-o", "OUT", "--bbox", "391480,5817840,391500,5817860", "--preset", "demo"],
+                  sample, None),
     }
 
 
