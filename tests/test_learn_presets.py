@@ -118,16 +118,17 @@ def test_the_demo_trains_with_the_cpu_preset_whole(no_cuda):
     assert short["epochs"] == 3 and short["batch_size"] == settings["batch_size"] and short["lr"] == settings["lr"]
 
 
-def test_cpu_table1_keeps_the_settings_it_was_measured_with():
-    """configs/cpu_table1.toml names the ``cpu`` preset but pins the batch and rate its figures were measured with
-    (batch 32, lr 3e-3), so moving the demo's preset does not change that study."""
+@pytest.mark.parametrize("name, epochs", [("cpu_table1", 12), ("citywide", 2)])
+def test_studies_on_the_cpu_preset_keep_the_settings_they_were_measured_with(name, epochs):
+    """configs/cpu_table1.toml and configs/citywide.toml name the ``cpu`` preset but pin the batch and rate their
+    figures were measured with (batch 32, lr 3e-3), so moving the demo's preset does not change those studies."""
     import tomllib
     from pathlib import Path
 
     from pipeline.study import parse_config, train_settings
 
-    path = Path(__file__).resolve().parents[1] / "configs" / "cpu_table1.toml"
+    path = Path(__file__).resolve().parents[1] / "configs" / f"{name}.toml"
     settings = train_settings(parse_config(tomllib.loads(path.read_text()), path.parent, check_files=False))
     assert settings["preset"] == "cpu"
-    assert (settings["batch_size"], settings["lr"], settings["epochs"]) == (32, 3e-3, 12)
+    assert (settings["batch_size"], settings["lr"], settings["epochs"]) == (32, 3e-3, epochs)
     assert settings["batch_size"] != presets.CPU_TRAIN["batch_size"]
