@@ -92,7 +92,7 @@ class Variant:
                  threads: int | None = None, compile: bool = False, in_memory: bool = False) -> None:
         import torch
 
-        from learn import data as D
+        from learn import data
         from learn.loop import Step, compile_model
         from learn.models import build_model
         from learn.optim import build_optimizer
@@ -115,7 +115,7 @@ class Variant:
         self.compile_s: float | None = None
         self.epoch, self.plan = 0, []
         self.fixed = views[np.arange(batch)] if in_memory else None
-        self._plan = lambda e: D.batch_plan(len(views), batch, 0, e)
+        self._plan = lambda e: data.batch_plan(len(views), batch, 0, e)
 
     def next_batch(self) -> Any:
         if self.fixed is not None:
@@ -168,7 +168,7 @@ def legacy_step(v: Variant, x: Any, y: Any) -> int:
 def lever_table(args: argparse.Namespace, store: Path) -> dict[str, Any]:
     import torch
 
-    from learn import data as D
+    from learn import data
     from learn.loop import compiler_available
     from learn.models import training_gflop_per_image
     from learn.runtime import auto_threads, matmul_gflops
@@ -177,7 +177,7 @@ def lever_table(args: argparse.Namespace, store: Path) -> dict[str, Any]:
     ds = open_dataset(store)
     channels = tuple(args.input.split("+"))
     labels = np.random.default_rng(1).random((args.views, 6)).astype(np.float32)
-    views = D.LeanViews(ds, np.arange(args.views), labels, channels, cache=True)
+    views = data.LeanViews(ds, np.arange(args.views), labels, channels, cache=True)
     today_threads = args.threads or auto_threads()
     other = 1 if today_threads > 1 else min(2, os.cpu_count() or 1)
     new = {"batch": args.new_batch, "optimizer": "fused", "host_work": False,
