@@ -35,7 +35,7 @@ from locate.citywide import CityAnswer, CityConfig, CityLocalizer
 from locate.confidence import FEATURES
 from locate.measures import locate_metrics
 from locate.priors import GPS_COLUMNS, Prior, column_priors
-from locate.run import LOCATE_KIND
+from locate.run import LOCATE_KIND, valid_queries
 from render.store import LeanDataset, dataset_camera, open_dataset
 
 PRED_COLUMNS = ("view", "x", "y", "yaw_deg", "pitch_deg", "pred_x", "pred_y", "pred_yaw_deg", "pred_heading_deg",
@@ -45,15 +45,7 @@ PRED_COLUMNS = ("view", "x", "y", "yaw_deg", "pitch_deg", "pred_x", "pred_y", "p
 
 def query_images(ds: LeanDataset, limit: int | None) -> tuple[pd.DataFrame, np.ndarray, np.ndarray]:
     """The valid views of a query dataset (at most ``limit``, spread over it), their edges and faces."""
-    p = ds.poses
-    q = p[p["valid"].astype(bool) & (p["view"] >= 0)].sort_values("view").reset_index(drop=True)
-    if len(q) == 0:
-        raise CityGeoError(f"{ds.root}: no valid query views")
-    if limit is not None:
-        if limit < 1:
-            raise CityGeoError(f"--limit {limit}: must be at least 1")
-        if limit < len(q):
-            q = q.iloc[np.unique(np.linspace(0, len(q) - 1, limit).round().astype(np.int64))].reset_index(drop=True)
+    q = valid_queries(ds.poses, ds.root, limit)
     v = q["view"].to_numpy()
     return q, ds.read("edges", v), ds.read("faces", v)
 

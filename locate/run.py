@@ -38,6 +38,19 @@ SEARCHED_COLUMNS = {"z": "pred_z", "roll_deg": "pred_roll_deg", "fov_deg": "pred
 the truth's column where the query table has one (``z``, ``roll_deg``, ``fov_deg``)."""
 
 
+def valid_queries(poses: pd.DataFrame, root: Path, limit: int | None, where: str = "") -> pd.DataFrame:
+    """The valid rendered rows of a query table in view order, at most ``limit`` of them spread evenly over it
+    (``where``: the part of the dataset meant, for the error when none is valid)."""
+    q = poses[poses["valid"].astype(bool) & (poses["view"] >= 0)].sort_values("view").reset_index(drop=True)
+    if len(q) == 0:
+        raise CityGeoError(f"{root}: no valid query views{where}")
+    if limit is not None:
+        if limit < 1:
+            raise CityGeoError(f"--limit {limit}: must be at least 1")
+        if limit < len(q):
+            q = q.iloc[np.unique(np.linspace(0, len(q) - 1, limit).round().astype(np.int64))].reset_index(drop=True)
+    return q
+
 def select_queries(ds: LeanDataset, split: str | None, limit: int | None) -> tuple[pd.DataFrame, str | None]:
     """The valid rendered query views (and the grid split they come from, if any)."""
     p = ds.poses
@@ -49,14 +62,7 @@ def select_queries(ds: LeanDataset, split: str | None, limit: int | None) -> tup
         p = p[p["split"].astype(str) == split]
     elif split not in (None, "all"):
         raise CityGeoError(f"--split {split}: {ds.root} is not a grid dataset (no train/test split)")
-    q = p[p["valid"].astype(bool) & (p["view"] >= 0)].sort_values("view").reset_index(drop=True)
-    if len(q) == 0:
-        raise CityGeoError(f"{ds.root}: no valid query views{f' in split {split!r}' if is_grid else ''}")
-    if limit is not None:
-        if limit < 1:
-            raise CityGeoError(f"--limit {limit}: must be at least 1")
-        if limit < len(q):
-            q = q.iloc[np.unique(np.linspace(0, len(q) - 1, limit).round().astype(np.int64))].reset_index(drop=True)
+    q = valid_queries(p, ds.root, limit, f" in split {split!r}" if is_grid else "")
     truth = [c for c in ("x", "y", "yaw_deg", "pitch_deg") if c in q.columns]
     if truth and len(truth) < 4:
         raise CityGeoError(f"{ds.root}: the query table has only some pose columns ({', '.join(truth)})")
