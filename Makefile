@@ -29,8 +29,11 @@ test-latest:
 
 # The readers and the config loader under the long fuzz profile (tests/helpers/fuzzing.py: 1500 cases per target,
 # random seeds; failures are kept in .hypothesis/ and replayed first). `make test` runs the short ci profile.
+# Then every CityJSON object written from every tests/data input against the whole 2.0.2 schema (a few
+# minutes; `make test` validates every object by its type's schema and the whole schema on a sample).
 fuzz: $(STAMP)
 	CITYGEO_FUZZ=long $(VENV)/bin/python -m pytest -q tests/test_fuzz.py --hypothesis-show-statistics
+	CITYGEO_SCHEMA=full $(VENV)/bin/python -m pytest -q tests/test_cityjson_schema.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

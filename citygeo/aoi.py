@@ -29,7 +29,17 @@ from pyproj import CRS
 from citygeo.bundle import AOI_JSON, BUILDINGS, BUNDLE_FILES, MESH_NPZ, MESH_PLY, POSES, Mesh
 from citygeo.checks import check_pair, check_size, non_negative
 from citygeo.city import City, SurfaceClass, skipped_note
-from citygeo.crs import CRS_HINT, check_extent, check_metric, crs_label, from_wgs84, parse_crs, to_wgs84
+from citygeo.crs import (
+    CRS_HINT,
+    check_extent,
+    check_metric,
+    crs_label,
+    from_wgs84,
+    parse_crs,
+    swapped_note,
+    to_wgs84,
+    wgs84_point_in,
+)
 from citygeo.errors import CityGeoError, CRSError
 from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.grid import pose_grid
@@ -156,9 +166,11 @@ def build_aoi(
 
     if center is not None:
         lat, lon = center
+        note = _swapped_center_note(city, lat, lon, size)
         if not (-90 <= lat <= 90 and -180 <= lon <= 180):
-            raise CityGeoError(f"--center {lat},{lon} is not a WGS84 latitude,longitude")
+            raise CityGeoError(f"--center {lat},{lon} is not a WGS84 latitude,longitude{note}")
         cx, cy = from_wgs84(city.crs).transform(lon, lat)
+        _check_overlap(city, (cx - size[0] / 2, cy - size[1] / 2), size, note)
     else:
         cx, cy = center_xy  # type: ignore[misc]
     origin = (cx - size[0] / 2, cy - size[1] / 2)
@@ -181,12 +193,7 @@ def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], s
     t0 = time.perf_counter() if t0 is None else t0
     check_output(out)
     cx, cy = center if center is not None else (origin[0] + size[0] / 2, origin[1] + size[1] / 2)
-    box = shapely.box(origin[0], origin[1], origin[0] + size[0], origin[1] + size[1])
-    extent = city.extent()
-    if not box.intersects(shapely.box(*extent)):
-        raise CityGeoError(
-            f"the AOI {_fmt_box(box.bounds)} does not overlap the data {_fmt_box(extent)} "
-            f"({crs_label(city.crs)}); check --center / --center-xy and the CRS")
+    box = _check_overlap(city, origin, size)
     footprints = np.array([b.footprint for b in city.buildings], dtype=object)
     keep = shapely.intersects(footprints, box.buffer(margin, join_style="mitre"))
     in_aoi = shapely.intersects(footprints, box)
@@ -226,7 +233,8 @@ def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], s
         "origin": [float(origin[0]), float(origin[1])],
         "size": [float(size[0]), float(size[1])],
         "center": [float(cx), float(cy)],
-        "center_wgs84": [float(lat), float(lon)],
+        "center_lat_lon": [float(lat), float(lon)],
+        "center_wgs84": [float(lat), float(lon)],  # the older name of center_lat_lon
         "margin": float(margin),
         "terrain": terrain,
         "z_offset": float(z_ref),
@@ -250,6 +258,33 @@ def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], s
         meta["seconds"] = round(time.perf_counter() - t0, 3)
         write_json(tmp / AOI_JSON, meta)
     return meta
+
+
+def _check_overlap(city: City, origin: tuple[float, float], size: tuple[float, float], note: str = ""
+                   ) -> shapely.Polygon:
+    """The AOI box; a :class:`CityGeoError` (with ``note``) when it misses the data's extent."""
+    box = shapely.box(origin[0], origin[1], origin[0] + size[0], origin[1] + size[1])
+    extent = city.extent()
+    if not box.intersects(shapely.box(*extent)):
+        raise CityGeoError(
+            f"the AOI {_fmt_box(box.bounds)} does not overlap the data {_fmt_box(extent)} "
+            f"({crs_label(city.crs)}); check --center / --center-xy and the CRS{note}")
+    return box
+
+
+def _swapped_center_note(city: City, lat: float, lon: float, size: tuple[float, float]) -> str:
+    """:func:`citygeo.crs.swapped_note` where the AOI centred at (lat, lon) read the other way round (latitude
+    ``lon``, longitude ``lat``) would overlap the data, else ``""``."""
+    if city.crs is None or not (-90 <= lon <= 90 and -180 <= lat <= 180):
+        return ""
+    pt = wgs84_point_in(city.crs, lat=lon, lon=lat)
+    if pt is None:
+        return ""
+    cx, cy = pt
+    box = shapely.box(cx - size[0] / 2, cy - size[1] / 2, cx + size[0] / 2, cy + size[1] / 2)
+    if not box.intersects(shapely.box(*city.extent())):
+        return ""
+    return swapped_note("--center", "LAT,LON (latitude first)", f"{lon},{lat}")
 
 
 def _fmt_box(b: tuple[float, ...]) -> str:

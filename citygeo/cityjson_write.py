@@ -18,8 +18,16 @@ CityJSON
   Facets that are not flat within ``PLANAR_TOL`` (a gently curved wall is one facet by the angle rule)
   are written as several flat surfaces; a reader's builder merges them back into one facet.
   ``Solid`` when the building's mesh is one closed shell (triangles joined across edges used once in
-  each direction, every directed edge once), ``MultiSolid`` when it is several (also shells touching
-  along an edge), else ``MultiSurface``.
+  each direction, every directed edge once) enclosing a volume (over ``MIN_SOLID_VOLUME``, outward),
+  else ``MultiSurface``. A building of several closed shells
+  (separate blocks of one OSM multipolygon, CityGML parts, shells touching only along an edge) is a
+  ``Building`` without geometry whose ``children`` are one ``BuildingPart`` per shell, each a ``Solid``
+  (ids ``<building id>-1``, ``-2`` ...; the Building keeps the attributes). CityJSON 2.0 allows no
+  ``MultiSolid`` on a Building; a ``CompositeSolid`` would pass the JSON schema, but its solids must
+  share faces and form one solid (ISO 19107; val3dity's 501-503), which disjoint or edge-touching shells
+  do not, while a Building made of BuildingParts is how CityGML and CityJSON model a building of
+  several volumes (3D BAG does the same). Readers, citygeo's own included, merge the parts back into
+  the building.
 * ``semantics``: ``WallSurface`` / ``RoofSurface`` / ``GroundSurface`` from the facet class (``null``
   for unclassified facets).
 * The file is written to a temporary file next to the target and moved into place (:mod:`citygeo.io`), so
@@ -55,6 +63,7 @@ from citygeo.io import atomic_file
 
 SCALE = 0.001
 PLANAR_TOL = 0.01  # m: surfaces written are flat within this (readers check 0.1 m)
+MIN_SOLID_VOLUME = 1e-3  # m³: a closed shell enclosing less (or facing inwards) is written as surfaces
 
 SEMANTIC_TYPES = {
     SurfaceClass.WALL: "WallSurface",
@@ -114,6 +123,19 @@ def _closed_shells(tris: np.ndarray) -> list[np.ndarray] | None:
     if (counts > 1).any() or not np.isin(rev, uf).all():
         return None
     return [np.flatnonzero(labels == c) for c in range(k)]
+
+
+def _solid_shells(qv: np.ndarray, tris: np.ndarray) -> list[np.ndarray] | None:
+    """:func:`_closed_shells` of the welded mesh (``qv`` its vertices, ``tris`` in their ids), or None where
+    a shell encloses no volume (a polygon doubled back to back) or faces inwards: no Solid then."""
+    shells = _closed_shells(tris)
+    if shells is None:
+        return None
+    p = qv[tris] - qv[tris].reshape(-1, 3).mean(axis=0)
+    vol6 = np.einsum("ij,ij->i", p[:, 0], cross_rows(p[:, 1], p[:, 2]))
+    if any(float(vol6[s].sum()) / 6.0 <= MIN_SOLID_VOLUME for s in shells):
+        return None
+    return shells
 
 
 def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -362,6 +384,22 @@ def _ring_ids(coords: np.ndarray, lookup: dict[tuple[float, float], int], uv: np
     return np.asarray(out, np.int64) if len(set(out)) >= 3 else None
 
 
+def _geometry(gtype: str, lod: str, boundaries: Any, values: Any) -> list[dict[str, Any]]:
+    """A one-geometry ``geometry`` array with the WallSurface / RoofSurface / GroundSurface semantics."""
+    surfaces = [{"type": t} for t in SEMANTIC_TYPES.values()]
+    return [{"type": gtype, "lod": str(lod), "boundaries": boundaries,
+             "semantics": {"surfaces": surfaces, "values": values}}]
+
+
+def _unique_id(oid: str, used: set[str]) -> str:
+    """``oid``, or ``oid#2``, ``oid#3`` ... where it is taken; the id returned is added to ``used``."""
+    out, k = oid, 2
+    while out in used:
+        out, k = f"{oid}#{k}", k + 1
+    used.add(out)
+    return out
+
+
 def _written_ring(w: np.ndarray) -> list[int] | None:
     """A ring in written (millimetre-welded) vertex ids without repeats; None if under 3 vertices."""
     w = w[np.concatenate([[True], w[1:] != w[:-1]])]
@@ -381,7 +419,6 @@ def cityjson_dict(city: City, lod: str = "1") -> dict[str, Any]:
                                                                         np.zeros(0, np.int64))
     vmap = np.asarray(vmap).ravel()
     sem_index = {c: i for i, c in enumerate(SEMANTIC_TYPES)}
-    surfaces_decl = [{"type": t} for t in SEMANTIC_TYPES.values()]
 
     tri_facet = city.tri_facet
     tri_b = city.tri_building if len(tri_facet) else np.zeros(0, np.int64)
@@ -393,13 +430,19 @@ def cityjson_dict(city: City, lod: str = "1") -> dict[str, Any]:
         tri_idx = tri_order[bounds[b.id]:bounds[b.id + 1]]
         tris = city.triangles[tri_idx]
         facets = tri_facet[tri_idx]
-        # surfaces per facet, remembering each surface's facet (for shells and semantics)
+        shells = _solid_shells(uq * SCALE, vmap[tris]) if len(tris) else None
+        tri_shell = np.zeros(len(tris), np.int64)
+        for k, s in enumerate(shells or []):
+            tri_shell[s] = k
+        # surfaces per facet and shell (a facet can span two shells that touch along an edge: a ground
+        # polygon running on under a neighbouring part), remembering each surface's shell and class
         surf_rings: list[list[list[int]]] = []
         surf_value: list[int | None] = []
-        surf_tri: list[int] = []  # a triangle of the surface's facet, to place it in its shell
-        f_order = np.argsort(facets, kind="stable")
-        f_cuts = np.flatnonzero(np.diff(facets[f_order])) + 1
-        for sel in np.split(f_order, f_cuts):
+        surf_shell: list[int] = []
+        group = facets.astype(np.int64) * max(len(shells or []), 1) + tri_shell
+        g_order = np.argsort(group, kind="stable")
+        g_cuts = np.flatnonzero(np.diff(group[g_order])) + 1
+        for sel in np.split(g_order, g_cuts):
             f = int(facets[sel[0]])
             cls = SurfaceClass(int(city.facet_class[f]))
             for piece in planar_pieces(verts, tris[sel]):
@@ -409,51 +452,32 @@ def cityjson_dict(city: City, lod: str = "1") -> dict[str, Any]:
                         continue
                     surf_rings.append(wr)
                     surf_value.append(sem_index.get(cls))
-                    surf_tri.append(int(sel[0]))  # a facet lies in one shell
+                    surf_shell.append(int(tri_shell[sel[0]]))
         if not surf_rings:
             continue
-        shells = _closed_shells(vmap[tris]) if len(tris) else None
-        if shells is not None and len(shells) >= 1:
-            tri_shell = np.empty(len(tris), np.int64)
-            for k, s in enumerate(shells):
-                tri_shell[s] = k
+        solids: list[tuple[Any, Any]] = []  # (boundaries, values) of each Solid
+        if shells:
             per_shell: list[list[int]] = [[] for _ in shells]
-            for s_i, t in enumerate(surf_tri):
-                per_shell[int(tri_shell[t])].append(s_i)
-            if len(shells) == 1:
-                gtype = "Solid"
-                boundaries: Any = [[surf_rings[s] for s in per_shell[0]]]
-                values: Any = [[surf_value[s] for s in per_shell[0]]]
-            else:
-                gtype = "MultiSolid"
-                boundaries = [[[surf_rings[s] for s in sh]] for sh in per_shell if sh]
-                values = [[[surf_value[s] for s in sh]] for sh in per_shell if sh]
-        else:
-            gtype = "MultiSurface"
-            boundaries = surf_rings
-            values = surf_value
-        oid = b.source_id or f"building/{b.id}"
-        if oid in used_ids:
-            k = 2
-            while f"{oid}#{k}" in used_ids:
-                k += 1
-            oid = f"{oid}#{k}"
-        used_ids.add(oid)
+            for s_i, k in enumerate(surf_shell):
+                per_shell[k].append(s_i)
+            solids = [([[surf_rings[s] for s in sh]], [[surf_value[s] for s in sh]]) for sh in per_shell if sh]
+        oid = _unique_id(b.source_id or f"building/{b.id}", used_ids)
         attributes = {"measuredHeight": round(float(b.height), 3), "source_id": b.source_id}
         if b.parts:
             attributes["parts"] = int(b.parts)
         for k, v in b.attributes.items():
             attributes.setdefault(str(k), _json_value(v))
-        objects[oid] = {
-            "type": "Building",
-            "attributes": attributes,
-            "geometry": [{
-                "type": gtype,
-                "lod": str(lod),
-                "boundaries": boundaries,
-                "semantics": {"surfaces": surfaces_decl, "values": values},
-            }],
-        }
+        if len(solids) == 1:
+            objects[oid] = {"type": "Building", "attributes": attributes,
+                            "geometry": _geometry("Solid", lod, *solids[0])}
+        elif solids:  # several closed shells: one BuildingPart (a Solid) each
+            part_ids = [_unique_id(f"{oid}-{k}", used_ids) for k in range(1, len(solids) + 1)]
+            objects[oid] = {"type": "Building", "attributes": attributes, "children": part_ids}
+            for pid, solid in zip(part_ids, solids, strict=True):
+                objects[pid] = {"type": "BuildingPart", "parents": [oid], "geometry": _geometry("Solid", lod, *solid)}
+        else:
+            objects[oid] = {"type": "Building", "attributes": attributes,
+                            "geometry": _geometry("MultiSurface", lod, surf_rings, surf_value)}
 
     metadata: dict[str, Any] = {}
     epsg = city.crs.to_epsg() if city.crs is not None else None

@@ -45,7 +45,8 @@ def file_info(path: str | Path, crs: str | CRS | None = None) -> dict[str, Any]:
         "facets": city.n_facets,
         "triangles": len(city.triangles),
         "extent": extent,
-        "extent_wgs84": extent_wgs84,
+        "extent_wgs84": extent_wgs84,  # W,S,E,N; the older name of extent_wsen
+        "extent_wsen": extent_wgs84,
         "counts": src.counts,
         "skipped": src.skipped,
         "repaired": src.repaired,

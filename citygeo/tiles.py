@@ -46,12 +46,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import shapely
 from pyproj import CRS
 
 from citygeo.aoi import aoi_from_city
 from citygeo.bundle import AOI_JSON
 from citygeo.city import City, CityBuilder, SurfaceClass
-from citygeo.crs import CRS_HINT, crs_label, from_wgs84, parse_crs, to_wgs84
+from citygeo.crs import CRS_HINT, crs_label, from_wgs84, parse_crs, swapped_note, to_wgs84, wgs84_box_in
 from citygeo.errors import CityGeoError, CRSError, SourceError
 from citygeo.extrude import choose_crs, extrude
 from citygeo.io import read_json, sha256, write_json
@@ -138,8 +139,22 @@ def parse_bbox(text: str, what: str = "--bbox") -> tuple[float, float, float, fl
 def _wgs84_bbox(bbox: tuple[float, float, float, float], crs: CRS) -> tuple[float, float, float, float]:
     w, s, e, n = bbox
     if not (-180 <= w < e <= 180 and -90 <= s < n <= 90):
-        raise CityGeoError(f"--bbox-wgs84 {w},{s},{e},{n} is not W,S,E,N in degrees (lon,lat,lon,lat)")
+        hint = ""
+        if wgs84_box_in(crs, s, w, n, e) is not None:
+            hint = f"; if you meant latitude first, give {s},{w},{n},{e}"
+        raise CityGeoError(f"--bbox-wgs84 {w},{s},{e},{n} is not W,S,E,N in degrees (lon,lat,lon,lat){hint}")
     return tuple(float(v) for v in from_wgs84(crs).transform_bounds(w, s, e, n, densify_pts=21))  # type: ignore
+
+
+def _swapped_bbox_note(bbox_wgs84: tuple[float, ...] | None, crs: CRS, extent: list[float] | None) -> str:
+    """:func:`citygeo.crs.swapped_note` where ``--bbox-wgs84`` read latitude first would cover the data."""
+    if bbox_wgs84 is None or extent is None:
+        return ""
+    w, s, e, n = bbox_wgs84
+    box = wgs84_box_in(crs, s, w, n, e)
+    if box is None or not shapely.box(*box).intersects(shapely.box(*extent)):
+        return ""
+    return swapped_note("--bbox-wgs84", "W,S,E,N (longitude first)", f"{s},{w},{n},{e}")
 
 
 # -- spill ------------------------------------------------------------------------------------------------
@@ -572,13 +587,15 @@ def make_tiles(
         "crs": crs_label(crs_obj),
         "crs_wkt": plan["crs_wkt"],
         "bbox": list(bbox) if bbox else None,
-        "bbox_wgs84": list(bbox_wgs84) if bbox_wgs84 else None,
+        "bbox_wgs84": list(bbox_wgs84) if bbox_wgs84 else None,  # W,S,E,N; the older name of bbox_wsen
+        "bbox_wsen": list(bbox_wgs84) if bbox_wgs84 else None,
         "origin": [tg.x0, tg.y0],
         "tile": tg.tile,
         "nx": tg.nx,
         "ny": tg.ny,
         "tiles_bbox": tg.as_dict()["bbox"],
-        "tiles_bbox_wgs84": lon_lat,
+        "tiles_bbox_wgs84": lon_lat,  # W,S,E,N; the older name of tiles_bbox_wsen
+        "tiles_bbox_wsen": lon_lat,
         "margin": float(margin),
         "preset": preset,
         "grid": grid.as_dict(),
@@ -629,7 +646,7 @@ def _read_pass(paths: list[Path], spill: Path, key: str, crs: CRS | None, bbox: 
         where = (f"the data covers [{extent[0]:.0f}, {extent[1]:.0f}, {extent[2]:.0f}, {extent[3]:.0f}]"
                  if extent else "the sources hold no buildings")
         raise CityGeoError(f"no buildings inside the area [{b[0]:.0f}, {b[1]:.0f}, {b[2]:.0f}, {b[3]:.0f}] "
-                           f"({crs_label(router.crs)}); {where}")
+                           f"({crs_label(router.crs)}); {where}{_swapped_bbox_note(bbox_wgs84, router.crs, extent)}")
     plan = {"key": key, "crs_wkt": router.crs.to_wkt(), "grid": grid.as_dict(), "sources": infos,
             "extent": extent, "tiles": tiles, "tiles_margin_only": margin_only,
             "seconds": round(time.perf_counter() - t0, 3)}

@@ -161,11 +161,13 @@ def parse_config(doc: dict[str, Any], base: Path, *, check_files: bool = True) -
         src = str(a.get("source") or next(iter(sources)))
         if src not in sources:
             raise CityGeoError(f"aoi {name!r}: unknown source {src!r} (have {', '.join(sources)})")
-        if ("center_xy" in a) == ("center" in a):
-            raise CityGeoError(f"aoi {name!r}: give either center_xy = [x, y] (model CRS) or center = [lat, lon]")
+        wgs = [k for k in ("center_lat_lon", "center") if k in a]  # center: the older name of center_lat_lon
+        if ("center_xy" in a) + len(wgs) != 1:
+            raise CityGeoError(f"aoi {name!r}: give one of center_xy = [x, y] (model CRS) or center_lat_lon = "
+                               "[lat, lon] (WGS84; also spelt center)")
         aois.append(AOISpec(name, src, _pair(a.get("size", 400), f"aoi {name!r} size"),
                             _pair(a["center_xy"], f"aoi {name!r} center_xy") if "center_xy" in a else None,
-                            _pair(a["center"], f"aoi {name!r} center") if "center" in a else None,
+                            _pair(a[wgs[0]], f"aoi {name!r} {wgs[0]}") if wgs else None,
                             str(a.get("label", "")), str(a.get("group", ""))))
     if not aois:
         raise CityGeoError("the study names no [[aoi]]")

@@ -19,7 +19,7 @@ from citygeo.keys import check_keys
 
 TOP = ("name", "description", "sources", "aoi", "grid", "grid_for", "inputs", "tasks", "seeds", "train", "render",
        "aoi_options", "extras")
-AOI = ("name", "source", "label", "center_xy", "center", "size", "group")
+AOI = ("name", "source", "label", "center_xy", "center_lat_lon", "center", "size", "group")
 GRID = ("name", "step", "yaw_step", "pitch")
 RENDER = ("size", "fov", "depth_far", "variant")
 STUDY_SETS = {"dataset": "the study's datasets", "run_dir": "the study folder", "task": "`tasks`",

@@ -579,7 +579,8 @@ def _mosaic_aoi(first: dict[str, Any], index: dict[str, Any], tiles: list[dict[s
         for k, v in t.get("counts", {}).items():
             counts[k] = counts.get(k, 0) + int(v)
     aoi = {k: v for k, v in first.items() if k not in ("tile", "mesh", "sources", "z_offset", "seconds")}
-    aoi.update(origin=[x0, y0], size=size, center=[cx, cy], center_wgs84=[float(lat), float(lon)], counts=counts,
+    aoi.update(origin=[x0, y0], size=size, center=[cx, cy], center_lat_lon=[float(lat), float(lon)],
+               center_wgs84=[float(lat), float(lon)], counts=counts,
                mesh=None, sources=index.get("sources", []),
                tiles={"index": str(Path(index["root"]).resolve()), "tile": index["tile"], "nx": index["nx"],
                       "ny": index["ny"], "names": [t["tile"]["name"] for t in tiles if "tile" in t]})

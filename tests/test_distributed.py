@@ -67,6 +67,8 @@ def test_in_process_tiles_join_the_plain_tile_renders(tiles, reference, tmp_path
     assert not train.duplicated(["ix", "iy", "iyaw", "ipitch"]).any()  # shared border positions kept once
     assert sum(x["shared_border_poses_dropped"] for x in meta["tiles"]) > 0
     assert meta["aoi"]["size"] == [80.0, 40.0] and meta["aoi"]["origin"] == list(BBOX[:2])
+    lat, lon = meta["aoi"]["center_lat_lon"]  # latitude first (docs/definitions.md), as in aoi.json
+    assert 52.4 < lat < 52.6 and 13.3 < lon < 13.5 and meta["aoi"]["center_wgs84"] == [lat, lon]
     images = _images(reference)
     for name in ("tile_0_0", "tile_1_0"):  # every tile's rows are those of a plain render of its bundle
         plain = tmp_path / name

@@ -328,9 +328,10 @@ def test_bad_footprints(tmp_path):
     # the repaired bow tie is two triangles touching at a point: two prisms sharing one vertical edge
     assert summary["watertight"] == {"yes": 0, "no": 1}
     doc = json.loads(out.read_text())
-    (obj,) = doc["CityObjects"].values()
+    (obj,) = (o for o in doc["CityObjects"].values() if o["type"] == "Building")
     assert obj["attributes"]["measuredHeight"] == 6
-    assert obj["geometry"][0]["type"] == "MultiSolid"
+    assert "geometry" not in obj and len(obj["children"]) == 2  # one BuildingPart (a Solid) per prism
+    assert [doc["CityObjects"][c]["geometry"][0]["type"] for c in obj["children"]] == ["Solid", "Solid"]
     empty = tmp_path / "empty.geojson"
     empty.write_text(json.dumps(_fc([])))
     with pytest.raises(CityGeoError, match="no buildings in"):
