@@ -41,6 +41,7 @@ from citygeo.crs import (
     wgs84_point_in,
 )
 from citygeo.errors import CityGeoError, CRSError
+from citygeo.figures import FORMATS, check_format
 from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.grid import pose_grid
 from citygeo.io import atomic_dir, sha256, write_json
@@ -50,7 +51,8 @@ from citygeo.settings import DEFAULT_MARGIN_M, GridSpec, grid_preset
 from citygeo.sources import is_footprint_source
 
 SAMPLING_MAP = "sampling_map.png"
-OWN_FILES = frozenset((*BUNDLE_FILES, MESH_PLY, SAMPLING_MAP))
+SAMPLING_MAPS = tuple(f"sampling_map.{fmt}" for fmt in FORMATS)  # png (the default), pdf, svg
+OWN_FILES = frozenset((*BUNDLE_FILES, MESH_PLY, *SAMPLING_MAPS))
 """What a bundle folder holds of its own; a rebuild refuses a bundle holding anything else."""
 GROUND_EXTENT_M = 5000.0
 """The ground plane reaches this far beyond the AOI and margin, so level rays meet it below the horizon."""
@@ -133,14 +135,16 @@ def build_aoi(
     terrain: str = "flat",
     camera_height: float | None = None,
     plot: bool = False,
+    plot_format: str = "png",
 ) -> dict[str, Any]:
     """Build the AOI bundle in ``out``; returns the ``aoi.json`` content.
 
     ``center`` is (lat, lon) in WGS84, ``center_xy`` (x, y) in the model CRS; ``size`` (W, H) metres.
-    Grid parameters default to the preset's.
+    Grid parameters default to the preset's. ``plot`` draws ``sampling_map.<plot_format>`` (png, pdf or svg).
     """
     t0 = time.perf_counter()
     check_output(out)
+    plot_format = check_format(plot_format)
     if (center is None) == (center_xy is None):
         raise CityGeoError("give the AOI centre either as --center LAT,LON or as --center-xy X,Y")
     if terrain not in ("flat", "keep"):
@@ -177,14 +181,14 @@ def build_aoi(
     return aoi_from_city(city, out, origin=origin, size=size, grid=grid, preset=preset, margin=margin,
                          terrain=terrain, sources=[_source_entry(p, s) for p, s in
                                                    zip(paths, city.sources, strict=False)],
-                         plot=plot, t0=t0, center=(cx, cy))
+                         plot=plot, plot_format=plot_format, t0=t0, center=(cx, cy))
 
 
 def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], size: tuple[float, float],
                   grid: GridSpec, preset: str = "paper", margin: float = DEFAULT_MARGIN_M, terrain: str = "flat",
                   sources: list[dict[str, Any]] | None = None, plot: bool = False, t0: float | None = None,
-                  extra: dict[str, Any] | None = None, center: tuple[float, float] | None = None
-                  ) -> dict[str, Any]:
+                  extra: dict[str, Any] | None = None, center: tuple[float, float] | None = None,
+                  plot_format: str = "png") -> dict[str, Any]:
     """Build the AOI bundle of the box at ``origin`` (model CRS) with ``size`` from a loaded city.
 
     The second half of :func:`build_aoi`, for callers that have the city already (``citygeo tiles``).
@@ -254,7 +258,7 @@ def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], s
         write_geoparquet(buildings, tmp / BUILDINGS)
         write_geoparquet(with_heading(_poses_frame(poses, city.crs)), tmp / POSES)
         if plot:
-            sampling_map(buildings, poses, meta, tmp / SAMPLING_MAP)
+            sampling_map(buildings, poses, meta, tmp / f"sampling_map.{check_format(plot_format)}")
         meta["seconds"] = round(time.perf_counter() - t0, 3)
         write_json(tmp / AOI_JSON, meta)
     return meta

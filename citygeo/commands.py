@@ -11,6 +11,7 @@ from citygeo import extrude, info, queries
 from citygeo.aoi import build_aoi, parse_aoi_size_m, parse_pair
 from citygeo.checks import arg_int, arg_non_negative, arg_positive
 from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
+from citygeo.figures import add_format_argument
 from citygeo.settings import DEFAULT_MARGIN_M, GRID_PRESETS, parse_range
 from citygeo.tiles import make_tiles, parse_bbox
 
@@ -62,7 +63,8 @@ def add_aoi_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--terrain", choices=("flat", "keep"), default="flat",
                    help="flat: every building on one ground plane (default); keep: absolute heights")
     p.add_argument("--camera-height", type=arg_positive, help="camera height above ground (default 1.7 m)")
-    p.add_argument("--plot", action="store_true", help="write sampling_map.png into the bundle")
+    p.add_argument("--plot", action="store_true", help="write the sampling map (sampling_map.png) into the bundle")
+    add_format_argument(p, "the sampling map; implies --plot", "png")
     add_quiet_argument(p)
 
 
@@ -75,7 +77,7 @@ def run_aoi(args: argparse.Namespace) -> int:
         preset=args.preset, step=args.step, yaw_step=args.yaw_step,
         pitch=parse_range(args.pitch) if args.pitch else None,
         margin=args.margin, crs=args.crs, terrain=args.terrain, camera_height=args.camera_height,
-        plot=args.plot,
+        plot=args.plot or args.format is not None, plot_format=args.format or "png",
     )
     c = meta["counts"]
     print(f"AOI bundle {args.output}: {c['buildings']} buildings ({c['buildings_in_aoi']} in the AOI), "

@@ -6,6 +6,7 @@
   one clear error.
 * :func:`save_figure`: :func:`citygeo.io.save_figure` (a temporary file beside the target, renamed into
   place) for a checked path; the figure is closed. PDF and SVG keep text as text and the images as embedded rasters.
+* :data:`BUILDING_FACE` / :data:`BUILDING_EDGE`: the colour of buildings on every map.
 * :func:`plain_log_ticks`: tick labels on a log axis as plain numbers (0.2, 0.5, 1, 2) instead of
   matplotlib's ``2×10⁰``.
 """
@@ -19,6 +20,8 @@ from typing import Any
 from citygeo.errors import CityGeoError
 
 FORMATS = ("png", "pdf", "svg")
+BUILDING_FACE = "0.8"  # building footprints on every map (sampling, distinctiveness): one light grey
+BUILDING_EDGE = "0.3"
 
 
 def add_format_argument(p: argparse.ArgumentParser, what: str = "the figure",

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from citygeo.figures import save_figure
+from citygeo.figures import BUILDING_EDGE, BUILDING_FACE, save_figure
 
 
 def _axes(meta: dict[str, Any], title: str):  # -> (Figure, Axes)
@@ -28,10 +28,10 @@ def _axes(meta: dict[str, Any], title: str):  # -> (Figure, Axes)
     return fig, ax
 
 
-def draw_footprints(ax: Any, buildings: Any, meta: dict[str, Any], facecolor: str = "0.82") -> None:
+def draw_footprints(ax: Any, buildings: Any, meta: dict[str, Any], facecolor: str = BUILDING_FACE) -> None:
     """Footprints (in the model CRS), zoomed to the AOI plus a little context."""
     if buildings is not None and len(buildings):
-        buildings.plot(ax=ax, facecolor=facecolor, edgecolor="0.45", linewidth=0.5, zorder=1)
+        buildings.plot(ax=ax, facecolor=facecolor, edgecolor=BUILDING_EDGE, linewidth=0.5, zorder=1)
     (x0, y0), (w, h) = meta["origin"], meta["size"]
     pad = 0.08 * max(w, h) + 5
     ax.plot([x0, x0 + w, x0 + w, x0, x0], [y0, y0, y0 + h, y0 + h, y0], color="k", lw=0.8, ls="--", zorder=2)

@@ -3,8 +3,10 @@
 Distinctiveness map: for each grid position, the share of its evaluated views localized correctly (1nn
 for the training views, 2D ``D<1`` for the mid-point views by default), drawn as a cell of the grid's
 step around the position, on a sequential colour map (``SHARE_CMAP``, dark = 0 to light = 1), with the
-building footprints on top in white. Positions of the grid with no valid view are mid grey and hatched;
-outside the sampled grid the map is left blank (a pale background), and a legend names the three.
+building footprints on top in the light grey of every map (:data:`citygeo.figures.BUILDING_FACE`); the
+cell labels (share, number of views) sit above the buildings on opaque boxes, so a building never hides
+one. Positions of the grid with no valid view are mid grey and hatched; outside the sampled grid the map
+is left blank (a pale background), and a legend names the three. Axes: the model CRS in metres.
 Footprints come from the AOI bundle's ``buildings.parquet`` (``aoi_dir`` in render.json, or given);
 without them the map says so.
 """
@@ -18,12 +20,11 @@ import numpy as np
 import pandas as pd
 
 from citygeo.errors import CityGeoError
-from citygeo.figures import save_figure
+from citygeo.figures import BUILDING_EDGE, BUILDING_FACE, save_figure
 
 SHARE_CMAP = "viridis"  # sequential, perceptually uniform, readable in grey and by colour-blind readers
 NO_VIEW = "0.55"  # grid positions without a valid view (hatched)
 OUTSIDE = "0.96"  # beyond the sampled grid
-BUILDING = "white"
 MEASURES = {"1nn": ("nn1", None), "3nn": ("nn3", None), "D<1_2d": ("d2", 1), "D<3_2d": ("d2", 3),
             "D<1_4d": ("d4", 1), "D<3_4d": ("d4", 3)}
 
@@ -62,7 +63,7 @@ def learning_curves(history: list[dict[str, Any]], out: Path, title: str = "") -
         a1.axvline(float(h["best_epoch"].dropna().iloc[-1]), color="0.6", ls=":", lw=1, label="best (validation)")
     a1.set_yscale("log")
     a1.set_xlabel("epoch")
-    a1.set_ylabel("loss: |Δposition| + w |Δorientation|")
+    a1.set_ylabel("loss, no unit (log scale):\nposition error in AOI sides + w × orientation error")
     a1.legend(fontsize=8)
     a1.grid(alpha=0.3, which="both")
     labels = {"fit_1nn": "1nn, training views (A/B)", "fit_3nn": "3nn, training views",
@@ -142,13 +143,14 @@ def distinctiveness_map(pred: pd.DataFrame, aoi: dict[str, Any], out: Path, meas
     im = ax.imshow(img, origin="lower", extent=extent, cmap=SHARE_CMAP, norm=Normalize(0, 1),
                    interpolation="nearest", zorder=1)
     if footprints is not None and len(footprints):
-        footprints.plot(ax=ax, facecolor=BUILDING, edgecolor="0.2", linewidth=0.5, zorder=2)
+        footprints.plot(ax=ax, facecolor=BUILDING_FACE, edgecolor=BUILDING_EDGE, linewidth=0.5, zorder=2)
     if nx * ny <= 400:  # small grids: each position's share and view count written in its cell
         for r in shares.itertuples():
             cx, cy = x0 + off + r.ix * step, y0 + off + r.iy * step
-            ax.text(cx, cy, f"{r.share:.2f}\n{r.n}", ha="center", va="center", zorder=4,
+            ax.text(cx, cy, f"{r.share:.2f}\n{r.n}", ha="center", va="center", zorder=5,
                     fontsize=max(5.0, min(9.0, 90.0 / max(nx, ny))), color="k",
-                    bbox={"boxstyle": "round,pad=0.15", "facecolor": "w", "alpha": 0.6, "lw": 0})
+                    bbox={"boxstyle": "round,pad=0.15", "facecolor": "w", "alpha": 0.9, "edgecolor": "0.4",
+                          "lw": 0.4})  # above the buildings and the AOI line
     aoi_line = {"color": "w", "lw": 1.0, "ls": "--",
                 "path_effects": [pe.Stroke(linewidth=2.4, foreground="k"), pe.Normal()]}  # seen on dark and light
     ax.plot([x0, x0 + w, x0 + w, x0, x0], [y0, y0, y0 + h, y0 + h, y0], zorder=3, **aoi_line)
@@ -164,7 +166,7 @@ def distinctiveness_map(pred: pd.DataFrame, aoi: dict[str, Any], out: Path, meas
     overall = float(np.mean(correct(pred, measure)))
     ax.set_title((title + "\n" if title else "") + f"{measure} over {len(pred)} {split} views: {overall:.3f}"
                  + ("; cells: share, number of views" if nx * ny <= 400 else ""), fontsize=10)
-    handles = [Patch(facecolor=BUILDING, edgecolor="0.2", label="building"),
+    handles = [Patch(facecolor=BUILDING_FACE, edgecolor=BUILDING_EDGE, label="building"),
                Patch(facecolor=NO_VIEW, hatch="///", edgecolor="0.75", label="no valid view"),
                Patch(facecolor=OUTSIDE, edgecolor="0.6", label="outside the sampled grid"),
                plt.Line2D([], [], label="AOI (training positions on and in it)", **aoi_line)]

@@ -2,8 +2,9 @@
 
 Each view is shown as its three lean images side by side - edges (black on white), faces (building
 surfaces dark) and depth (near dark, far and sky white; shown as the square root of the stored value so
-that street-scale ranges are not all black at a 500 m far range) - under a caption with its pose (pose id, local
-x, y in metres, yaw, pitch) and its validity figures (edge count, share of sky in the top row, and the
+that street-scale ranges are not all black at a 500 m far range) - under a caption with its pose (pose id, x, y in
+the model CRS in metres, the frame of the sampling and distinctiveness maps, so a view can be found on them;
+yaw, pitch) and its validity figures (edge count, share of sky in the top row, and the
 reason when it is invalid).
 """
 
@@ -64,7 +65,7 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
     cols = per_row or (1 if k == 1 else 2 if k <= 4 else 3 if k <= 9 else 4)
     rows = -(-k // cols)
     aoi = ds.meta.get("aoi", {})
-    origin = aoi.get("origin", [0.0, 0.0])
+    crs = aoi.get("crs") or "model CRS"
     far = float(ds.meta.get("depth_far") or 1.0)
     dmax = float(np.iinfo(depth.dtype).max)
     norm = FuncNorm((np.sqrt, np.square), vmin=0.0, vmax=far)  # sqrt shading: street-scale ranges visible
@@ -86,7 +87,7 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
             ax.set_xlabel(label, fontsize=LABEL_PT, labelpad=1)
         ok = bool(row["valid"])
         status = "valid" if ok else f"INVALID: {row['reason']}"
-        cell.suptitle(f"pose {int(row['pose'])}   x {row['x'] - origin[0]:.0f} m  y {row['y'] - origin[1]:.0f} m   "
+        cell.suptitle(f"pose {int(row['pose'])}   x {row['x']:.0f}  y {row['y']:.0f}   "
                       f"yaw {row['yaw_deg']:.0f}\N{DEGREE SIGN}  pitch {row['pitch_deg']:.0f}\N{DEGREE SIGN}\n"
                       f"{status}   edges {int(row['edge_count'])}   sky top {row['sky_top_fraction']:.2f}",
                       fontsize=CAPTION_PT, color="black" if ok else "firebrick")
@@ -97,9 +98,9 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
     ticks = [t for t in (0, 5, 10, 20, 50, 100, 200, 500, 1000, 2000) if t < far] + [far]
     cb.set_ticks(ticks, labels=[f"{t:g}" for t in ticks[:-1]] + [f"{far:g} / sky"], fontsize=LABEL_PT)
     cb.set_label("depth: range along the ray [m] (square-root shading)", fontsize=LABEL_PT)
-    bottom.text(0.5, 0.02, "edges: black = an edge pixel;  faces: dark = a building surface;  x, y: metres from "
-                "the AOI's lower-left corner; yaw counter-clockwise from east", ha="center", va="bottom",
-                fontsize=LABEL_PT)
+    bottom.text(0.5, 0.02, "edges: black = an edge pixel;  faces: dark = a building surface;  x, y: metres in "
+                f"{crs}, as on the sampling and distinctiveness maps; yaw counter-clockwise from east",
+                ha="center", va="bottom", fontsize=LABEL_PT)
     fig.suptitle(f"{Path(ds.root).name}: {k} {'invalid' if invalid else 'valid'} views of {len(ds.poses)} "
                  f"poses ({w}x{h}, fov {ds.meta.get('fov_deg')}\N{DEGREE SIGN}, depth far {far:g} m)",
                  fontsize=TITLE_PT)

@@ -163,3 +163,74 @@ def test_demo_figures_in_another_format(study_like, tmp_path, fmt):
     assert len(figs) == 7 and ds.meta["views"] > 0
     for name, path in figs.items():
         assert path.suffix == f".{fmt}" and path.read_bytes()[:5] == MAGIC[fmt], name
+
+
+def _building_colours(ax):
+    """Face colours of the footprint collections on a map axis."""
+    from matplotlib.collections import PatchCollection
+
+    return {tuple(np.round(c, 3)) for coll in ax.collections if isinstance(coll, PatchCollection)
+            for c in coll.get_facecolor()}
+
+
+def test_buildings_one_colour_and_labels_above_them(study_like, captured, tmp_path):
+    """The sampling map and the distinctiveness map draw buildings alike, and the cell labels sit above them on
+    opaque boxes."""
+    import geopandas as gpd
+    import pandas as pd
+    from matplotlib.colors import to_rgba
+
+    from citygeo.bundle import read_bundle
+    from citygeo.plots import sampling_map
+
+    bundle = read_bundle(study_like.aoi)
+    sampling_map(gpd.read_parquet(study_like.aoi / "buildings.parquet"), pd.DataFrame(bundle.poses()), bundle.meta,
+                 tmp_path / "s.png")
+    evaluate.make_map(study_like.runs["true"], tmp_path / "m.png", split="train", aoi_dir=study_like.aoi)
+    sampling_ax, map_ax = captured[0].axes[0], captured[1].axes[0]
+    want = {tuple(np.round(to_rgba(F.BUILDING_FACE), 3))}
+    assert _building_colours(sampling_ax) == want and _building_colours(map_ax) == want
+    labels = [t for t in map_ax.texts if "\n" in t.get_text()]
+    assert labels
+    top_building = max(c.get_zorder() for c in map_ax.collections)
+    assert all(t.get_zorder() > top_building and t.get_bbox_patch().get_alpha() >= 0.85 for t in labels)
+
+
+def test_loss_axis_says_what_it_plots(captured, tmp_path):
+    hist = [{"epoch": e, "train_loss": 2.0 / e, "val_loss": 2.2 / e, "best_epoch": e} for e in (1, 2)]
+    plots.learning_curves(hist, tmp_path / "c.png")
+    label = captured[0].axes[0].get_ylabel()
+    assert "no unit" in label and "AOI sides" in label and "orientation" in label
+
+
+def test_sheet_captions_use_the_maps_frame(study_like, captured, tmp_path):
+    """A view's x, y on the sheet are the model-CRS coordinates of the maps' axes (found on the map as is)."""
+    import re
+
+    from render.sheet import contact_sheet
+    from render.store import open_dataset
+
+    contact_sheet(study_like.ds, tmp_path / "s.png", n=4)
+    fig = captured[0]
+    poses = open_dataset(study_like.ds).poses.set_index("pose")
+    for sf in fig.subfigs[0].subfigs:
+        if sf._suptitle is None:
+            continue
+        m = re.search(r"pose (\d+)\s+x (\d+)\s+y (\d+)", sf._suptitle.get_text())
+        row = poses.loc[int(m.group(1))]
+        assert (int(m.group(2)), int(m.group(3))) == (round(row["x"]), round(row["y"]))
+        assert row["x"] > 300_000 and row["y"] > 5_000_000  # EPSG:25833, not metres from the corner
+    footer = " ".join(t.get_text() for t in fig.subfigs[1].texts)
+    assert "EPSG:25833" in footer and "maps" in footer
+
+
+@pytest.mark.parametrize("fmt", ["pdf", "svg"])
+def test_aoi_plot_format(berlin_sample, tmp_path, fmt):
+    out = tmp_path / "a"
+    argv = ["aoi", str(berlin_sample), "-o", str(out), "--center-xy", "391490,5817850", "--size", "20",
+            "--preset", "demo", "--yaw-step", "90", "--pitch", "0", "--plot", "--format", fmt]
+    assert cli(argv) == 0
+    assert (out / f"sampling_map.{fmt}").read_bytes()[:5].startswith(MAGIC[fmt])
+    assert not (out / "sampling_map.png").exists()
+    # a rebuild into the same bundle with another format is its own file, not a foreign one
+    assert cli([*argv[:-1], "png"]) == 0 and (out / "sampling_map.png").is_file()
