@@ -91,23 +91,34 @@ def crs_label(crs: CRS | None) -> str | None:
 
 
 def utm_crs(lon: float, lat: float) -> CRS:
-    """The WGS84 / UTM zone CRS of a point (EPSG 326xx north, 327xx south)."""
+    """The WGS 84 / UTM zone CRS of a point (EPSG 326xx north of the equator, 327xx south), by the UTM grid's rule.
+
+    The zones come from PROJ's database (pyproj ``query_utm_crs_info``: the UTM systems whose area of use holds
+    the point, which also says where UTM ends: beyond 84°N and 80°S there is none). PROJ's areas of use are the
+    plain 6° bands, so the grid's two exceptions are applied here, as the UTM / MGRS grid defines them and
+    national mapping uses them: zone 32 reaches west to 3°E over south-west Norway (56°-64°N: Bergen is 32V,
+    not 31V), and Svalbard (72°-84°N, 0°-42°E) has zones 31, 33, 35 and 37 only (9°-21°E is 33X).
+    On a zone boundary the eastern zone is taken.
+    """
+    from pyproj.aoi import AreaOfInterest
+    from pyproj.database import query_utm_crs_info
+
+    lon = (float(lon) + 180.0) % 360.0 - 180.0
+    lat = float(lat)
+    base = 32600 if lat >= 0 else 32700
+    infos = query_utm_crs_info(datum_name="WGS 84", area_of_interest=AreaOfInterest(lon, lat, lon, lat))
+    zones = sorted(int(i.code) - base for i in infos if i.auth_name == "EPSG" and 1 <= int(i.code) - base <= 60)
+    if not zones:
+        raise CRSError(f"no UTM zone at latitude {lat:g}, longitude {lon:g} (UTM covers 80°S to 84°N); "
+                       "pass a metric CRS with --crs")
     zone = int((lon + 180.0) // 6.0) % 60 + 1
-    return CRS.from_epsg((32600 if lat >= 0 else 32700) + zone)
-
-
-def wgs84_box_in(crs: CRS, w: float, s: float, e: float, n: float) -> tuple[float, float, float, float] | None:
-    """The box W,S,E,N (degrees) in ``crs`` (densified edges), or None where it is no WGS84 box or does not
-    map there (a swapped latitude beyond 90, a zone far from the data)."""
-    import math
-
-    if not (-180 <= w < e <= 180 and -90 <= s < n <= 90):
-        return None
-    try:
-        box = from_wgs84(crs).transform_bounds(w, s, e, n, densify_pts=21, errcheck=True)
-    except Exception:  # noqa: BLE001 - pyproj raises ProjError or returns inf, depending on the projection
-        return None
-    return tuple(float(v) for v in box) if all(math.isfinite(v) for v in box) else None  # type: ignore
+    if zone not in zones:  # PROJ's bands include both edges; the formula's zone is one of them elsewhere
+        zone = zones[-1]
+    if 56.0 <= lat < 64.0 and 3.0 <= lon < 12.0:
+        zone = 32
+    elif 72.0 <= lat < 84.0 and 0.0 <= lon < 42.0:
+        zone = 31 if lon < 9.0 else 33 if lon < 21.0 else 35 if lon < 33.0 else 37
+    return CRS.from_epsg(base + zone)
 
 
 def wgs84_point_in(crs: CRS, lat: float, lon: float) -> tuple[float, float] | None:

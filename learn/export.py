@@ -5,8 +5,11 @@ Folder written (default ``RUN/export``; built in a temporary sibling and renamed
     model.safetensors   the network's ``state_dict`` (tensors only; safetensors holds no code), with the
                         architecture, input channels and orientation target in its string metadata
     config.json         what a user needs to run it: architecture, input channels (in order), image size,
-                        label encoding (AOI origin and size, orientation target), the checkpoint and epoch
-                        it came from, the SHA-256 of model.safetensors, and the run's training config
+                        label encoding (AOI origin and size, orientation target), the checkpoint (relative
+                        to the export folder) and epoch it came from, the SHA-256 of model.safetensors, and
+                        the run's training config
+
+Files get the mode the umask gives (``0o666`` less it), like every citygeo output.
 
 The checkpoint is read as data only (:func:`learn.checkpoint.load_checkpoint_file`: ``torch.load(...,
 weights_only=True)``, no code runs); anything else is one clear error.
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -58,11 +62,19 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
+def _relative(path: Path, folder: Path) -> str:
+    """``path`` relative to ``folder`` (so a run moved with its export still matches), else absolute."""
+    try:
+        return Path(os.path.relpath(path.resolve(), folder.resolve())).as_posix()
+    except ValueError:  # another drive
+        return str(path.resolve())
+
+
 def export(run: str | Path, out: str | Path | None = None, *, checkpoint: str | None = None) -> dict[str, Any]:
     """Write ``model.safetensors`` and ``config.json`` of a run (see the module doc); returns a summary."""
     from safetensors.torch import save_file
 
-    from citygeo.io import atomic_dir, sha256, write_json
+    from citygeo.io import atomic_dir, atomic_path, sha256, write_json
 
     run = Path(run)
     if not (run.is_file() or run.is_dir()):
@@ -87,12 +99,13 @@ def export(run: str | Path, out: str | Path | None = None, *, checkpoint: str | 
                   "edges and faces 0/1, depth = stored uint16 / 65535 (range / depth_far); images larger than "
                   "image_hw are reduced by an integer factor (edges: max, faces and depth: mean)",
         "task": ckpt.get("task"), "epoch": ckpt.get("epoch"), "best_epoch": ckpt.get("best_epoch"),
-        "checkpoint": str(path.resolve()), "train_config": _plain(ckpt.get("config", {})),
+        "checkpoint": _relative(path, out), "train_config": _plain(ckpt.get("config", {})),
         "tensors": len(tensors), "parameters": int(sum(t.numel() for t in tensors.values() if t.is_floating_point())),
     }
     try:
         with atomic_dir(out) as tmp:
-            save_file(tensors, str(tmp / WEIGHTS), metadata=meta)
+            with atomic_path(tmp / WEIGHTS) as weights:  # the umask's mode (safetensors' own file is 0600)
+                save_file(tensors, str(weights), metadata=meta)
             config["sha256"] = sha256(tmp / WEIGHTS)
             write_json(tmp / CONFIG, config)
     except OSError as exc:

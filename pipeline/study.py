@@ -47,6 +47,7 @@ from learn.training_presets import training_preset
 from pipeline import experiments, report
 from pipeline.localization import RESULT_JSON, LocalizationOptions, run_localization
 from render.run import main as render
+from render.store import read_render_json
 
 logger = logging.getLogger("citygeo")
 
@@ -422,7 +423,7 @@ def run_study(cfg: StudyConfig, root: str | Path, *, progress: bool = True, quie
     for spec, grid in cfg.datasets():
         aoi_dir, meta = ensure_aoi(cfg, spec, grid, root, log)
         ds_dir = ensure_dataset(cfg, aoi_dir, root, log, progress)
-        render_meta = json.loads((ds_dir / "render.json").read_text())
+        render_meta = read_render_json(ds_dir)
         group = spec.group or spec.name
         glabel = dataset_label(spec, grid) if not spec.group else (
             f"{spec.group} ({sum(1 for a, g in cfg.datasets() if a.group == spec.group and g == grid)} AOIs) "

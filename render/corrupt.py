@@ -123,8 +123,17 @@ def main(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, 
     """Write the corrupted copy of ``dataset`` to ``out``; returns its render.json."""
     import zarr
 
-    from citygeo.io import atomic_dir, write_json
-    from render.store import CHANNELS, DEPTH_MAX, IMAGES, POSES, RENDER_JSON, create_arrays, open_dataset
+    from citygeo.io import atomic_dir
+    from render.store import (
+        CHANNELS,
+        DEPTH_MAX,
+        IMAGES,
+        POSES,
+        RENDER_JSON,
+        create_arrays,
+        open_dataset,
+        write_render_json,
+    )
 
     ds = open_dataset(dataset)
     out = Path(out)
@@ -164,7 +173,7 @@ def main(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, 
         meta = dict(ds.meta)
         meta["corruption"] = {**spec.as_dict(), "seed": int(seed), "source": str(ds.root.resolve()),
                               "occluder_depth_m": OCCLUDER_DEPTH_M, "source_corruption": ds.meta.get("corruption")}
-        write_json(tmp / RENDER_JSON, meta)
+        write_render_json(tmp, meta)
     if progress:
         print(file=sys.stderr)
     return meta

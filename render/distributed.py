@@ -53,7 +53,16 @@ from citygeo.io import atomic_dir, read_json, replace, write_json
 from citygeo.tiles import is_tiles_dir, read_tiles
 from render.merge import merge
 from render.run import main as render_main
-from render.store import CHANNELS, POSES, RENDER_JSON, ChunkWriter, create_arrays
+from render.store import (
+    CHANNELS,
+    POSES,
+    RENDER_JSON,
+    ChunkWriter,
+    create_arrays,
+    portable_paths,
+    read_render_json,
+    write_render_json,
+)
 from render.store_attrs import describe_store
 
 logger = logging.getLogger("citygeo")
@@ -421,34 +430,34 @@ def _merge_tile(out: Path, name: str, units: list[dict[str, Any]], progress: boo
 
 def _finish_single(dataset: Path, out: Path, info: dict[str, Any], t0: float) -> dict[str, Any]:
     """Move the one dataset to ``OUT`` (replacing ``OUT`` and its parts) with the job's record."""
-    meta = json.loads((dataset / RENDER_JSON).read_text())
+    meta = read_render_json(dataset)
     meta["distributed"] = {**info, "wall_seconds": round(time.perf_counter() - t0, 3),
                            "views_per_s_wall": _rate(meta["views"], info["render_wall_seconds"])}
     with atomic_dir(out) as tmp:  # a crash here loses this part only (its render.json moves first)
         replace(dataset / RENDER_JSON, tmp / RENDER_JSON)
         for item in dataset.iterdir():
             replace(item, tmp / item.name)
-        write_json(tmp / RENDER_JSON, meta)
+        write_render_json(tmp, meta)
     return meta
 
 
 def _finish_many(names: list[str], datasets: list[Path], out: Path, info: dict[str, Any], t0: float
                  ) -> dict[str, Any]:
     """Move each bundle's dataset to ``OUT/<name>``; ``OUT/datasets.json`` indexes them."""
-    metas = [json.loads((d / RENDER_JSON).read_text()) for d in datasets]
+    metas = [read_render_json(d) for d in datasets]
     total = sum(int(m["views"]) for m in metas)
     info = {**info, "wall_seconds": round(time.perf_counter() - t0, 3),
             "views_per_s_wall": _rate(total, info["render_wall_seconds"])}
     summary = {"format": "citygeo-datasets", "views": total, "valid_views": sum(int(m["valid_views"]) for m in metas),
                "seconds": round(sum(float(m.get("seconds") or 0) for m in metas), 3),
                "variant": metas[0].get("variant"), "peak_memory_mb": max(m.get("peak_memory_mb") or 0 for m in metas),
-               "datasets": {n: {"path": n, "aoi_dir": m.get("aoi_dir"), "views": m["views"],
+               "datasets": {n: {"path": n, "aoi_dir": portable_paths(m, out).get("aoi_dir"), "views": m["views"],
                                 "valid_views": m["valid_views"]} for n, m in zip(names, metas, strict=True)},
                "distributed": info}
     with atomic_dir(out) as tmp:
         for name, d, m in zip(names, datasets, metas, strict=True):
             replace(d, tmp / name)
-            write_json(tmp / name / RENDER_JSON, {**m, "distributed": {**info, "dataset": name}})
+            write_render_json(tmp / name, {**m, "distributed": {**info, "dataset": name}})
         write_json(tmp / DATASETS_JSON, summary)
     return summary
 
@@ -467,7 +476,7 @@ def mosaic(index: dict[str, Any], names: list[str], datasets: list[Path], out: P
     from pyproj import CRS
 
     t0 = time.perf_counter() if t0 is None else t0
-    metas = [json.loads((d / RENDER_JSON).read_text()) for d in datasets]
+    metas = [read_render_json(d) for d in datasets]
     first = metas[0]
     for n, m in zip(names, metas, strict=True):
         for key in ("size", "fov_deg", "depth_far", "channels"):
@@ -562,7 +571,7 @@ def mosaic(index: dict[str, Any], names: list[str], datasets: list[Path], out: P
         meta.pop("merged_from", None)
         meta["fingerprint"] = {"distributed": info["fingerprint"]}
         describe_store(tmp, float(meta["depth_far"]))
-        write_json(tmp / RENDER_JSON, meta)
+        write_render_json(tmp, meta)
     return meta
 
 

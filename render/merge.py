@@ -16,8 +16,8 @@ import numpy as np
 
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
-from citygeo.io import atomic_dir, write_json
-from render.store import CHANNELS, POSES, RENDER_JSON, ChunkWriter, create_arrays, open_dataset
+from citygeo.io import atomic_dir
+from render.store import CHANNELS, POSES, ChunkWriter, create_arrays, open_dataset, write_render_json
 from render.store_attrs import describe_store
 
 
@@ -95,7 +95,7 @@ def merge(shard_dirs: list[str | Path], out_dir: str | Path, progress: bool = Tr
             "variants": sorted({str(m.get("variant")) for m in metas}),
         }
         describe_store(tmp, float(meta["depth_far"]))
-        write_json(tmp / RENDER_JSON, meta)
+        write_render_json(tmp, meta)
     return meta
 
 

@@ -53,7 +53,16 @@ from citygeo.settings import GRID_PRESETS
 from render import lean as L
 from render.camera import DEFAULT_FOV_DEG, DEFAULT_SIZE, Camera, rotations
 from render.scene import AovTracer, CityScene, WavefrontTracer
-from render.store import CHANNELS, CHUNK_VIEWS, IMAGES, RENDER_JSON, ChunkWriter, create_arrays
+from render.store import (
+    CHANNELS,
+    CHUNK_VIEWS,
+    IMAGES,
+    RENDER_JSON,
+    ChunkWriter,
+    create_arrays,
+    read_render_json,
+    write_render_json,
+)
 from render.store import POSES as DS_POSES
 from render.store_attrs import describe_store
 from render.variant import setup_variant
@@ -195,7 +204,7 @@ def _prepare_out(out: Path, fingerprint: dict[str, Any], resume: bool) -> dict[s
         entries = {p.name for p in out.iterdir()}
         if entries and not entries & set(ours):
             raise CityGeoError(f"{out}: folder exists and is not a citygeo dataset; choose a new output folder")
-        done = read_json(out / RENDER_JSON, missing_ok=True)
+        done = read_render_json(out, missing_ok=True)
         state = read_json(out / STATE_DIR / STATE_JSON, missing_ok=True)
         if resume and done is not None:
             if done.get("fingerprint") == fingerprint:
@@ -571,7 +580,7 @@ def _finish(out: Path, bundle: Bundle, sel: Selection, settings: Settings, finge
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
     }
     describe_store(out, settings.depth_far)
-    write_json(out / RENDER_JSON, meta)
+    write_render_json(out, meta)
     shutil.rmtree(out / STATE_DIR, ignore_errors=True)
     return meta
 

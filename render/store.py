@@ -11,6 +11,10 @@ Layout::
                            copy of the bundle's aoi.json under ``aoi``
 
 ``render.json`` is written last; a folder without it is an unfinished render (resumable), not a dataset.
+Its paths (:data:`PATH_KEYS`: ``aoi_dir``, ``poses_file``, ``merged_from``, ``corruption.source``, a tile
+mosaic's ``aoi.tiles.index``) are stored relative to the dataset folder, so a dataset moved together with its
+AOI bundle (a study folder copied elsewhere) still finds it; :func:`read_render_json` (and :func:`open_dataset`) gives them back as absolute
+paths, and older datasets' absolute paths read as they are.
 
 Codec: Blosc-LZ4 compresses the three images of a 160x120 view in about 40 us on one core; Blosc-zstd-3
 with bit-shuffle took about 250 us, half of what the trace of the view costs on two cores, for 20% smaller
@@ -22,6 +26,7 @@ place), so a chunk file is either complete or absent.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from citygeo.errors import CityGeoError
-from citygeo.io import atomic_file, file_mode
+from citygeo.io import atomic_file, file_mode, read_json, write_json
 from render.store_attrs import DIMS
 
 IMAGES = "images.zarr"
@@ -45,6 +50,61 @@ the same speed (0.03 ms of CPU per 160x120 view)."""
 WRITE_PIECE = 256 << 10
 """Bytes per ``write`` of a chunk file. One multi-megabyte write cost 10 ms of CPU here once dirty pages
 piled up (the kernel throttles the writer inside the call), the same bytes in 256 KiB writes 1 ms."""
+
+
+PATH_KEYS = ("aoi_dir", "poses_file", "merged_from", "corruption.source", "aoi.tiles.index")
+"""Keys of render.json holding paths (``a.b``: key ``b`` of table ``a``; a list holds several)."""
+
+
+def _map_paths(meta: dict[str, Any], fn: Any) -> dict[str, Any]:
+    """A copy of ``meta`` with ``fn`` applied to every path of :data:`PATH_KEYS` (None and missing kept)."""
+    out = dict(meta)
+    for key in PATH_KEYS:
+        *tables, last = key.split(".")
+        table = out
+        for t in tables:  # copy the tables on the way, so ``meta`` is left as it was
+            if not isinstance(table.get(t), dict):
+                break
+            table[t] = dict(table[t])
+            table = table[t]
+        else:
+            v = table.get(last)
+            if isinstance(v, str) and v:
+                table[last] = fn(v)
+            elif isinstance(v, list):
+                table[last] = [fn(x) if isinstance(x, str) and x else x for x in v]
+    return out
+
+
+def portable_paths(meta: dict[str, Any], folder: str | Path) -> dict[str, Any]:
+    """``meta`` with its paths relative to ``folder`` (POSIX separators; absolute where no relative path
+    exists, another drive)."""
+    base = Path(folder).resolve()
+
+    def rel(p: str) -> str:
+        try:
+            return Path(os.path.relpath(Path(p).resolve(), base)).as_posix()
+        except ValueError:
+            return p
+    return _map_paths(meta, rel)
+
+
+def resolved_paths(meta: dict[str, Any], folder: str | Path) -> dict[str, Any]:
+    """``meta`` with its relative paths made absolute against ``folder`` (absolute ones kept as they are)."""
+    base = Path(folder).resolve()
+    return _map_paths(meta, lambda p: str(p if Path(p).is_absolute() else os.path.normpath(base / p)))
+
+
+def read_render_json(folder: str | Path, *, missing_ok: bool = False) -> dict[str, Any] | None:
+    """The dataset's render.json with absolute paths (None with ``missing_ok`` when it is absent)."""
+    meta = read_json(Path(folder) / RENDER_JSON, missing_ok=missing_ok)
+    return None if meta is None else resolved_paths(meta, folder)
+
+
+def write_render_json(folder: str | Path, meta: dict[str, Any]) -> None:
+    """Write ``folder/render.json`` (atomically) with its paths relative to ``folder``. A temporary sibling of
+    the final folder gives the same relative paths as the final folder (same parent)."""
+    write_json(Path(folder) / RENDER_JSON, portable_paths(meta, folder))
 
 
 def compressors(name: str | None = None) -> list:
@@ -130,7 +190,7 @@ def open_dataset(path: str | Path) -> LeanDataset:
         raise CityGeoError(f"{root}: unfinished or not a dataset (no {RENDER_JSON}); "
                            "rerun `citygeo render` to finish it")
     try:
-        meta = json.loads(meta_path.read_text())
+        meta = resolved_paths(json.loads(meta_path.read_text()), root)
     except (OSError, json.JSONDecodeError) as exc:
         raise CityGeoError(f"{meta_path}: unreadable ({exc})") from exc
     try:

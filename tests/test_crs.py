@@ -36,3 +36,38 @@ def test_utm_zones():
     assert utm_crs(13.39, 52.51).to_epsg() == 32633
     assert utm_crs(24.94, 60.17).to_epsg() == 32635
     assert utm_crs(151.2, -33.9).to_epsg() == 32756
+
+
+@pytest.mark.parametrize("place, lon, lat, epsg", [
+    ("Bergen (32V, not 31V)", 5.32, 60.39, 32632),
+    ("Stavanger (32V)", 5.73, 58.97, 32632),
+    ("Oslo (32V, the plain band)", 10.75, 59.91, 32632),
+    ("Aberdeen (30U, south of the exception)", -2.1, 57.15, 32630),
+    ("Shetland, Lerwick (30V, west of 3E)", -1.14, 60.15, 32630),
+    ("Ny-Alesund, Svalbard (33X, not 32X)", 11.93, 78.92, 32633),
+    ("Longyearbyen, Svalbard (33X)", 15.63, 78.22, 32633),
+    ("Svalbard at 2E (31X)", 2.0, 79.0, 32631),
+    ("Nordaustlandet, Svalbard (35X, not 34X)", 22.0, 79.5, 32635),
+    ("Kvitoya, Svalbard (35X, not 36X)", 32.0, 80.1, 32635),
+    ("Franz Josef Land (37X)", 40.0, 80.5, 32637),
+    ("Tromso (34W: Svalbard's rule starts at 72N)", 18.96, 69.65, 32634),
+    ("Sydney (56H)", 151.2, -33.9, 32756),
+    ("on the 12E boundary: the eastern zone", 12.0, 50.0, 32633),
+    ("the equator: north", 10.0, 0.0, 32632),
+    ("the antimeridian", 180.0, 10.0, 32601),
+])
+def test_utm_zone_exceptions(place, lon, lat, epsg):
+    """The UTM grid's Norway and Svalbard exceptions, which PROJ's plain 6-degree areas of use do not hold."""
+    from pyproj.aoi import AreaOfInterest
+    from pyproj.database import query_utm_crs_info
+
+    assert utm_crs(lon, lat).to_epsg() == epsg, place
+    if place.startswith("Bergen"):  # what pyproj alone answers there: the exception is ours
+        codes = [i.code for i in query_utm_crs_info(datum_name="WGS 84",
+                                                    area_of_interest=AreaOfInterest(lon, lat, lon, lat))]
+        assert codes == ["32631"]
+
+
+def test_no_utm_zone_near_the_poles():
+    with pytest.raises(CRSError, match="no UTM zone at latitude 85"):
+        utm_crs(10.0, 85.0)

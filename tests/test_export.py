@@ -90,3 +90,31 @@ def test_foreign_files_are_one_clear_error(tmp_path):
         export(other, tmp_path / "o")
     with pytest.raises(CityGeoError, match="no such run folder"):
         export(tmp_path / "missing", tmp_path / "o")
+
+
+def test_exported_files_get_the_umask_mode_and_a_relative_checkpoint(run_dir, tmp_path):
+    """model.safetensors and config.json are 0o666 less the umask (not safetensors' private 0600), and the config
+    names its checkpoint relative to the export folder, so a run moved with its export still points at it."""
+    import shutil
+
+    from citygeo.io import umask
+
+    old = os.umask(0o022)
+    try:
+        assert umask() == 0o022
+        export(run_dir, tmp_path / "exp")
+        for name in ("model.safetensors", "config.json"):
+            assert (tmp_path / "exp" / name).stat().st_mode & 0o777 == 0o644, name
+    finally:
+        os.umask(old)
+    moved = tmp_path / "moved"
+    shutil.copytree(run_dir, moved, ignore=shutil.ignore_patterns("export"))
+    export(moved, moved / "export")
+    cfg = json.loads((moved / "export" / "config.json").read_text())
+    assert not os.path.isabs(cfg["checkpoint"]) and cfg["checkpoint"].startswith("../")
+    assert (moved / "export" / cfg["checkpoint"]).resolve().is_file()
+    shutil.move(moved, tmp_path / "elsewhere")
+    again = tmp_path / "elsewhere" / "export"
+    assert (again / cfg["checkpoint"]).resolve().parent == (tmp_path / "elsewhere").resolve()
+    model, _ = load_exported(again)  # the moved export still loads
+    assert len(model.state_dict()) == cfg["tensors"]

@@ -332,3 +332,28 @@ def test_cli_module_is_import_light():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                          env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert out.stdout.strip() == "[]", out.stderr
+
+
+def test_render_json_paths_are_relative_and_a_moved_study_still_works(aoi, tmp_path):
+    """render.json stores aoi_dir relative to the dataset; open_dataset gives it back absolute, also after the
+    dataset and its bundle moved together; an older absolute aoi_dir reads as it is."""
+    from learn.plots import load_footprints
+    from render.store import RENDER_JSON
+
+    study = tmp_path / "study"
+    shutil.copytree(aoi, study / "aoi")
+    main(study / "aoi", study / "ds", **OPTS)
+    raw = json.loads((study / "ds" / RENDER_JSON).read_text())
+    assert raw["aoi_dir"] == "../aoi"
+    shutil.move(study, tmp_path / "moved")
+    ds = open_dataset(tmp_path / "moved" / "ds")
+    assert ds.meta["aoi_dir"] == str((tmp_path / "moved" / "aoi").resolve())
+    footprints, note = load_footprints(ds.meta["aoi_dir"])
+    assert note is None and len(footprints) > 0
+    # a rerun of the moved dataset is still "done" (its paths do not enter the fingerprint)
+    again = main(tmp_path / "moved" / "aoi", tmp_path / "moved" / "ds", **OPTS)
+    assert again["aoi_dir"] == ds.meta["aoi_dir"]
+    # an older dataset's absolute path
+    raw["aoi_dir"] = str(Path(aoi).resolve())
+    (tmp_path / "moved" / "ds" / RENDER_JSON).write_text(json.dumps(raw))
+    assert open_dataset(tmp_path / "moved" / "ds").meta["aoi_dir"] == str(Path(aoi).resolve())
