@@ -13,8 +13,8 @@ Layout::
 ``render.json`` is written last; a folder without it is an unfinished render (resumable), not a dataset.
 Its paths (:data:`PATH_KEYS`: ``aoi_dir``, ``poses_file``, ``merged_from``, ``corruption.source``, a tile
 mosaic's ``aoi.tiles.index``) are stored relative to the dataset folder, so a dataset moved together with its
-AOI bundle (a study folder copied elsewhere) still finds it; :func:`read_render_json` (and :func:`open_dataset`) gives them back as absolute
-paths, and older datasets' absolute paths read as they are.
+AOI bundle (a study folder copied elsewhere) still finds it; :func:`read_render_json` (and
+:func:`open_dataset`) gives them back as absolute paths, and older datasets' absolute paths read as they are.
 
 Codec: Blosc-LZ4 compresses the three images of a 160x120 view in about 40 us on one core; Blosc-zstd-3
 with bit-shuffle took about 250 us, half of what the trace of the view costs on two cores, for 20% smaller
@@ -35,6 +35,7 @@ import numpy as np
 
 from citygeo.errors import CityGeoError
 from citygeo.io import atomic_file, file_mode, read_json, write_json
+from render.camera import DEFAULT_FOV_DEG, Camera
 from render.store_attrs import DIMS
 
 IMAGES = "images.zarr"
@@ -200,6 +201,15 @@ def open_dataset(path: str | Path) -> LeanDataset:
     if "geometry" in poses.columns:
         poses = poses.drop(columns="geometry")
     return LeanDataset(root, meta, poses)
+
+
+def dataset_camera(ds: LeanDataset) -> Camera:
+    """The camera a dataset was rendered with (``render.json``: width, height, fov_deg), the one reader of it."""
+    meta = ds.meta
+    try:
+        return Camera(int(meta["width"]), int(meta["height"]), float(meta.get("fov_deg", DEFAULT_FOV_DEG)))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CityGeoError(f"{ds.root / RENDER_JSON}: no valid camera ({type(exc).__name__}: {exc})") from None
 
 
 class ChunkWriter:

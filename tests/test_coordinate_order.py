@@ -58,7 +58,7 @@ def test_every_wgs84_flag_and_key_in_the_code_is_listed_here():
     assert {f: {m for _, m in v} for f, v in flags.items()} == {f: {m} for f, m in FLAGS.items()}
     pattern = re.compile(r"""["']([a-z_]*(?:wgs84|lat_lon|wsen)[a-z_]*)["']""")
     found = set()
-    for pkg in ("citygeo", "render", "learn", "pipeline"):
+    for pkg in ("citygeo", "render", "learn", "locate", "pipeline"):
         for path in (ROOT / pkg).rglob("*.py"):
             found |= set(pattern.findall(path.read_text()))
     listed = {k for k in KEYS if re.search("wgs84|lat_lon|wsen", k)}
