@@ -121,6 +121,20 @@ def utm_crs(lon: float, lat: float) -> CRS:
     return CRS.from_epsg(base + zone)
 
 
+def wgs84_box_in(crs: CRS, w: float, s: float, e: float, n: float) -> tuple[float, float, float, float] | None:
+    """The box W,S,E,N (degrees) in ``crs`` (densified edges), or None where it is no WGS84 box or does not
+    map there (a swapped latitude beyond 90, a zone far from the data)."""
+    import math
+
+    if not (-180 <= w < e <= 180 and -90 <= s < n <= 90):
+        return None
+    try:
+        box = from_wgs84(crs).transform_bounds(w, s, e, n, densify_pts=21, errcheck=True)
+    except Exception:  # noqa: BLE001 - pyproj raises ProjError or returns inf, depending on the projection
+        return None
+    return tuple(float(v) for v in box) if all(math.isfinite(v) for v in box) else None  # type: ignore
+
+
 def wgs84_point_in(crs: CRS, lat: float, lon: float) -> tuple[float, float] | None:
     """The point (lat, lon) in ``crs``, or None where it is no WGS84 point or does not map there."""
     import math
