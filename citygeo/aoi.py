@@ -52,7 +52,8 @@ from citygeo.sources import is_footprint_source
 
 SAMPLING_MAP = "sampling_map.png"
 SAMPLING_MAPS = tuple(f"sampling_map.{fmt}" for fmt in FORMATS)  # png (the default), pdf, svg
-OWN_FILES = frozenset((*BUNDLE_FILES, MESH_PLY, *SAMPLING_MAPS))
+GPKG_FILES = ("poses.gpkg", "buildings.gpkg")  # `--format gpkg`: GeoPackage copies of the two tables
+OWN_FILES = frozenset((*BUNDLE_FILES, MESH_PLY, *SAMPLING_MAPS, *GPKG_FILES))
 """What a bundle folder holds of its own; a rebuild refuses a bundle holding anything else."""
 GROUND_EXTENT_M = 5000.0
 """The ground plane reaches this far beyond the AOI and margin, so level rays meet it below the horizon."""

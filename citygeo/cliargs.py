@@ -52,6 +52,14 @@ def check_required(args: argparse.Namespace, parser: argparse.ArgumentParser | N
             raise SystemExit(msg)
 
 
+def add_table_format_argument(p: argparse.ArgumentParser, what: str) -> None:
+    """``--format parquet|gpkg`` of a command that writes pose or prediction tables: ``gpkg`` also writes each as
+    a GeoPackage beside its GeoParquet file (:func:`citygeo.geoparquet.gpkg_beside`)."""
+    p.add_argument("--format", choices=("parquet", "gpkg"), default="parquet",
+                   help=f"gpkg: also write {what} as a GeoPackage beside the GeoParquet file (same name, .gpkg), "
+                        "for GIS tools whose GDAL has no Parquet driver (default: parquet only)")
+
+
 def add_quiet_argument(p: argparse.ArgumentParser) -> None:
     """``-q/--quiet``: no progress bars, warnings only. The older ``--no-progress`` (hidden) keeps its meaning:
     no progress bars, status lines still shown."""

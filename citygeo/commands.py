@@ -9,9 +9,12 @@ from pathlib import Path
 
 from citygeo import extrude, info, queries
 from citygeo.aoi import build_aoi, parse_aoi_size_m, parse_pair
+from citygeo.bundle import BUILDINGS, POSES
 from citygeo.checks import arg_int, arg_non_negative, arg_positive
-from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
-from citygeo.figures import add_format_argument
+from citygeo.cliargs import add_output_argument, add_quiet_argument, add_table_format_argument, show_progress
+from citygeo.errors import CityGeoError
+from citygeo.figures import FORMATS
+from citygeo.geoparquet import gpkg_beside
 from citygeo.settings import DEFAULT_MARGIN_M, GRID_PRESETS, parse_range
 from citygeo.tiles import make_tiles, parse_bbox
 
@@ -64,11 +67,19 @@ def add_aoi_arguments(p: argparse.ArgumentParser) -> None:
                    help="flat: every building on one ground plane (default); keep: absolute heights")
     p.add_argument("--camera-height", type=arg_positive, help="camera height above ground (default 1.7 m)")
     p.add_argument("--plot", action="store_true", help="write the sampling map (sampling_map.png) into the bundle")
-    add_format_argument(p, "the sampling map; implies --plot", "png")
+    p.add_argument("--format", action="append", choices=(*FORMATS, "gpkg"), default=None, metavar="FORMAT",
+                   help="png, pdf or svg: the sampling map's file format (implies --plot; default png); gpkg: also "
+                        "write poses and footprints as GeoPackages beside their GeoParquet files; repeatable "
+                        "(--format pdf --format gpkg)")
     add_quiet_argument(p)
 
 
 def run_aoi(args: argparse.Namespace) -> int:
+    formats = args.format or []
+    figure = [f for f in formats if f in FORMATS]
+    if len(set(figure)) > 1:
+        raise CityGeoError(f"--format {' and '.join(sorted(set(figure)))}: the sampling map is one file; give one "
+                           "of png, pdf, svg (and gpkg, if wanted)")
     meta = build_aoi(
         args.sources, args.output,
         center=parse_pair(args.center, "--center") if args.center else None,
@@ -77,8 +88,11 @@ def run_aoi(args: argparse.Namespace) -> int:
         preset=args.preset, step=args.step, yaw_step=args.yaw_step,
         pitch=parse_range(args.pitch) if args.pitch else None,
         margin=args.margin, crs=args.crs, terrain=args.terrain, camera_height=args.camera_height,
-        plot=args.plot or args.format is not None, plot_format=args.format or "png",
+        plot=args.plot or bool(figure), plot_format=figure[0] if figure else "png",
     )
+    if "gpkg" in formats:
+        for name in (POSES, BUILDINGS):
+            gpkg_beside(Path(args.output) / name)
     c = meta["counts"]
     print(f"AOI bundle {args.output}: {c['buildings']} buildings ({c['buildings_in_aoi']} in the AOI), "
           f"{c['facets']} facets, {c['triangles']} triangles; {c['positions_valid']}/{c['positions']} positions "
@@ -109,6 +123,7 @@ def add_tiles_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera-height", type=arg_positive, help="camera height above ground (default 1.7 m)")
     p.add_argument("--jobs", type=arg_int(1), default=1, help="tiles built at once, one process each (default 1)")
     p.add_argument("--overwrite", action="store_true", help="replace tiles made with other settings")
+    add_table_format_argument(p, "each tile's poses.parquet and buildings.parquet")
     add_quiet_argument(p)
 
 
@@ -122,6 +137,10 @@ def run_tiles(args: argparse.Namespace) -> int:
         terrain=args.terrain, camera_height=args.camera_height, jobs=args.jobs, overwrite=args.overwrite,
         progress=show_progress(args),
     )
+    if args.format == "gpkg":
+        for t in index["tiles"]:
+            for name in (POSES, BUILDINGS):
+                gpkg_beside(Path(args.output) / t["path"] / name)
     c = index["counts"]
     print(f"tiles {args.output}: {len(index['tiles'])} of {index['nx']}x{index['ny']} tiles of {index['tile']:g} m "
           f"built ({index['tiles_margin_only']} with margin buildings only, {index['tiles_empty']} empty); "
@@ -141,10 +160,13 @@ def add_queries_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=arg_int(0), default=0, help="random seed (default 0)")
     p.add_argument("--z-jitter", type=arg_non_negative, default=0.0, metavar="M",
                    help="jitter the camera height by up to ±M metres (default 0)")
+    add_table_format_argument(p, "POSES.parquet")
     add_quiet_argument(p)
 
 
 def run_queries(args: argparse.Namespace) -> int:
     summary = queries.main(args.aoi_dir, args.output, args.n, args.seed, args.z_jitter)
+    if args.format == "gpkg":
+        summary["gpkg"] = str(gpkg_beside(args.output))
     print(json.dumps(summary))
     return 0

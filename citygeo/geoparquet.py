@@ -8,6 +8,13 @@
 * **Heading.** ``yaw_deg`` is the camera's direction counter-clockwise from east (the maths convention the
   renderer uses); ``heading_deg`` is the same direction clockwise from north (the GIS / compass convention):
   ``heading = (90 - yaw) mod 360``. Yaw 0 (east) is heading 90, yaw 90 (north) heading 0.
+* **Prediction tables** (:func:`prediction_frame`: ``citygeo eval``'s and ``citygeo locate``'s
+  ``predictions.parquet``): a point geometry at the answer (``pred_x``, ``pred_y``) in the AOI's CRS, and for
+  every position of a row (the truth ``x, y``, the network's ``prior_x, prior_y``, the answer
+  ``pred_x, pred_y``) its WGS84 ``lat, lon`` (``prior_lat`` ...) and beside every yaw its heading.
+* **GeoPackage** (:func:`write_gpkg`, ``--format gpkg``): the same table through pyogrio, for GIS users whose
+  GDAL has no Parquet driver; written beside the GeoParquet file (same name, ``.gpkg``, one layer named
+  after the file), which stays the file later stages read.
 """
 
 from __future__ import annotations
@@ -18,6 +25,9 @@ from typing import Any
 import numpy as np
 
 ENCODING = "WKB"
+TABLE_FORMATS = ("parquet", "gpkg")
+POSITION_PREFIXES = ("", "prior_", "pred_")
+"""Column prefixes of the positions a pose or prediction row may hold: truth, network prior, answer."""
 
 
 def heading_from_yaw(yaw_deg: Any) -> np.ndarray:
@@ -37,3 +47,74 @@ def with_heading(table: Any, yaw: str = "yaw_deg", heading: str = "heading_deg")
 def write_geoparquet(frame: Any, path: str | Path) -> None:
     """Write a GeoDataFrame as GeoParquet with WKB geometry (the one encoding citygeo uses)."""
     frame.to_parquet(path, geometry_encoding=ENCODING.lower())
+
+
+def with_lat_lon(table: Any, crs: Any, prefixes: tuple[str, ...] = POSITION_PREFIXES) -> Any:
+    """``table`` with ``<p>lat``, ``<p>lon`` (WGS84 degrees) right after ``<p>y`` for every prefix ``p`` whose
+    ``<p>x``, ``<p>y`` columns it has, and ``<p>heading_deg`` beside every ``<p>yaw_deg``."""
+    from citygeo.crs import parse_crs, to_wgs84
+
+    tr = to_wgs84(parse_crs(crs))
+    table = table.copy()
+    for p in prefixes:
+        if f"{p}x" not in table.columns or f"{p}y" not in table.columns:
+            continue
+        lon, lat = tr.transform(table[f"{p}x"].to_numpy(np.float64), table[f"{p}y"].to_numpy(np.float64))
+        table = table.drop(columns=[c for c in (f"{p}lat", f"{p}lon") if c in table.columns])
+        at = table.columns.get_loc(f"{p}y") + 1
+        table.insert(at, f"{p}lat", np.asarray(lat, np.float64))
+        table.insert(at + 1, f"{p}lon", np.asarray(lon, np.float64))
+        table = with_heading(table, f"{p}yaw_deg", f"{p}heading_deg")
+    return table
+
+
+def prediction_frame(table: Any, crs: Any) -> Any:
+    """A prediction table as geodata (see the module doc): a GeoDataFrame in ``crs`` (a pyproj CRS, WKT or
+    ``EPSG:n``) with its point geometry at ``pred_x, pred_y``, lat / lon and headings added."""
+    import geopandas as gpd
+    import shapely
+
+    from citygeo.crs import parse_crs
+
+    crs = parse_crs(crs)
+    table = table.drop(columns=[c for c in ("geometry",) if c in table.columns])
+    if crs is not None:  # a frame without a CRS (a synthetic dataset) has no WGS84 position
+        table = with_lat_lon(table, crs)
+    points = shapely.points(table["pred_x"].to_numpy(np.float64), table["pred_y"].to_numpy(np.float64))
+    return gpd.GeoDataFrame(table, geometry=points, crs=crs)
+
+
+def check_table_format(fmt: str | None) -> str:
+    """``parquet`` (the default) or ``gpkg``; anything else is a :class:`~citygeo.errors.CityGeoError`."""
+    from citygeo.errors import CityGeoError
+
+    fmt = (fmt or "parquet").lower().lstrip(".")
+    if fmt not in TABLE_FORMATS:
+        raise CityGeoError(f"unknown table format {fmt!r}; use {' or '.join(TABLE_FORMATS)}")
+    return fmt
+
+
+def write_gpkg(frame: Any, path: str | Path, layer: str | None = None) -> Path:
+    """Write a GeoDataFrame as a GeoPackage (pyogrio, one layer: ``layer`` or the file's stem), atomically.
+
+    Nullable integer and boolean columns go as GeoPackage integers and booleans with NULLs."""
+    from citygeo.io import atomic_path, replace
+
+    path = Path(path)
+    name = layer or path.name.split(".")[0]
+    with atomic_path(path) as tmp:
+        own = tmp.with_name(tmp.name + ".gpkg")  # GDAL creates the file itself, and wants the suffix
+        try:
+            frame.to_file(own, driver="GPKG", layer=name, engine="pyogrio")
+            replace(own, tmp)
+        finally:
+            own.unlink(missing_ok=True)
+    return path
+
+
+def gpkg_beside(parquet: str | Path) -> Path:
+    """The GeoParquet file ``parquet`` also as ``<name>.gpkg`` beside it (:func:`write_gpkg`); returns its path."""
+    import geopandas as gpd
+
+    parquet = Path(parquet)
+    return write_gpkg(gpd.read_parquet(parquet), parquet.with_suffix(".gpkg"))

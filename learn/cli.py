@@ -22,12 +22,14 @@ from citygeo.cliargs import (
     HelpFormatter,
     add_output_argument,
     add_quiet_argument,
+    add_table_format_argument,
     check_required,
     setup_logging,
     show_progress,
 )
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument
+from citygeo.geoparquet import gpkg_beside
 from learn import ddp, evaluate, train, training_presets
 from learn.data import INPUTS
 from learn.labels import ORIENTATIONS
@@ -170,6 +172,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--batch-size", type=arg_int(1), default=256, help="inference batch size")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    add_table_format_argument(p, "RUN/predictions.parquet")
     add_quiet_argument(p)
     return p
 
@@ -177,6 +180,8 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
 def run_eval(args: argparse.Namespace) -> int:
     m = evaluate.main(args.run_dir, dataset=args.dataset, split=args.split, checkpoint=args.checkpoint,
                       device=args.device, batch_size=args.batch_size, progress=show_progress(args))
+    if args.format == "gpkg":
+        gpkg_beside(Path(args.run_dir) / "predictions.parquet")
     if args.json:
         print(json.dumps(m, indent=2))
     else:

@@ -20,11 +20,12 @@ Writes into the run folder:
     (the figures of a constant prediction, the mean training label, over the same views: what a network that
     learned nothing would answer).
     1nn / 3nn are null on mid-point views.
-``predictions.parquet``  one row per evaluated view and split (a new evaluation of a split replaces that
-    split's rows): view, pose, split, role, ix, iy, iyaw, ipitch (the view's grid cell), the true
-    ``x, y, yaw_deg, pitch_deg`` (for task B the shuffled label; ``heading_deg`` and ``pred_heading_deg`` beside
-    the yaws, clockwise from north), ``pred_x, pred_y, pred_yaw_deg,
-    pred_pitch_deg``, and the per-view outcomes nn1, nn3, d2, d4 (cube distances).
+``predictions.parquet``  GeoParquet, one row per evaluated view and split (a new evaluation of a split
+    replaces that split's rows): view, pose, split, role, ix, iy, iyaw, ipitch (the view's grid cell), the
+    true ``x, y, yaw_deg, pitch_deg`` (for task B the shuffled label; ``heading_deg`` and ``pred_heading_deg``
+    beside the yaws, clockwise from north), ``pred_x, pred_y, pred_yaw_deg, pred_pitch_deg``, ``lat, lon`` and
+    ``pred_lat, pred_lon`` (WGS84), the per-view outcomes nn1, nn3, d2, d4 (cube distances), and a point
+    geometry at the answer in the AOI's CRS (geopandas reads it with its CRS).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ import numpy as np
 import pandas as pd
 
 from citygeo.errors import CityGeoError
-from citygeo.geoparquet import with_heading
+from citygeo.geoparquet import prediction_frame, with_heading, write_geoparquet
 from citygeo.io import atomic_path, write_json
 from learn import data as D
 from learn.inference import predict
@@ -180,7 +181,7 @@ def main(run_dir: str | Path, dataset: str | Path | None = None, split: str | No
     if write:
         write_json(run_dir / f"metrics_{split}.json", metrics)
         write_json(run_dir / "metrics.json", metrics)
-        _merge_predictions(run_dir / "predictions.parquet", rows, split)
+        _merge_predictions(run_dir / "predictions.parquet", rows, split, aoi.get("crs_wkt") or aoi.get("crs"))
     return metrics
 
 
@@ -198,13 +199,16 @@ def _baseline(codec: Any, grid: Any, run_views: pd.DataFrame, by_pose: pd.DataFr
     return out
 
 
-def _merge_predictions(path: Path, rows: pd.DataFrame, split: str) -> None:
+def _merge_predictions(path: Path, rows: pd.DataFrame, split: str, crs: Any) -> None:
+    """Replace ``split``'s rows of the predictions file; written as GeoParquet (points at the answers, in the
+    AOI's CRS, with lat / lon: :func:`citygeo.geoparquet.prediction_frame`)."""
     if path.is_file():
         old = pd.read_parquet(path)
-        old = old[old["split"] != split]
+        old = old[old["split"] != split].drop(columns=[c for c in ("geometry", "lat", "lon", "pred_lat", "pred_lon")
+                                                      if c in old.columns])
         rows = pd.concat([old, rows], ignore_index=True) if len(old) else rows
     with atomic_path(path) as tmp:
-        rows.to_parquet(tmp, index=False)
+        write_geoparquet(prediction_frame(rows.reset_index(drop=True), crs), tmp)
 
 
 def map_task(run_task: str, split: str) -> str:

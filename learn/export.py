@@ -7,7 +7,8 @@ Folder written (default ``RUN/export``; built in a temporary sibling and renamed
     config.json         what a user needs to run it: architecture, input channels (in order), image size,
                         label encoding (AOI origin and size, orientation target), the checkpoint (relative
                         to the export folder) and epoch it came from, the SHA-256 of model.safetensors, and
-                        the run's training config
+                        the run's training config; ``crs`` (``EPSG:25833``) and ``crs_projjson``: the CRS
+                        of the AOI, the frame of the decoded x, y
 
 Files get the mode the umask gives (``0o666`` less it), like every citygeo output.
 
@@ -27,7 +28,7 @@ from typing import Any
 
 from citygeo.errors import CityGeoError
 from learn.checkpoint import load_checkpoint_file
-from learn.runs import checkpoint_path
+from learn.runs import checkpoint_path, read_config
 
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
@@ -62,6 +63,19 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
+def _crs_keys(run_dir: Path) -> dict[str, Any]:
+    """``crs`` (``EPSG:25833``, else the CRS's name) and ``crs_projjson`` of the run's AOI: the frame of the
+    decoded x, y. None where the run folder names no CRS (a checkpoint outside its run)."""
+    from citygeo.crs import crs_label, parse_crs
+    from learn.runs import CONFIG_JSON
+
+    aoi = {}
+    if (run_dir / CONFIG_JSON).is_file():
+        aoi = read_config(run_dir).get("aoi") or {}
+    crs = parse_crs(aoi.get("crs_wkt") or aoi.get("crs")) if isinstance(aoi, dict) else None
+    return {"crs": crs_label(crs), "crs_projjson": crs.to_json_dict() if crs is not None else None}
+
+
 def _relative(path: Path, folder: Path) -> str:
     """``path`` relative to ``folder`` (so a run moved with its export still matches), else absolute."""
     try:
@@ -90,6 +104,7 @@ def export(run: str | Path, out: str | Path | None = None, *, checkpoint: str | 
         "format": FORMAT, "version": 1, "weights": WEIGHTS,
         "arch": ckpt["arch"], "channels": channels, "in_channels": len(channels), "outputs": 6,
         "image_hw": _plain(ckpt.get("image_hw")),
+        **_crs_keys(run if run.is_dir() else run.parent),
         "labels": {"aoi": _plain(ckpt.get("aoi")), "orientation": meta["orientation"],
                    "meaning": "outputs (x', y', o): x' = (x - origin_x) / size_x, y' = (y - origin_y) / size_y in "
                               "the AOI's CRS; o the yaw/pitch quaternion (w >= 0) or, for 'circle', "

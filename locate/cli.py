@@ -6,7 +6,9 @@
 * ``citygeo locate RUN --edges E.png --faces F.png [--depth D.png] [--aoi AOI] [--fov F]``: one query from
   image files (8-bit single-channel PNGs, non-zero = edge / building face; depth a 16-bit PNG in the
   store's encoding) → JSON with x, y (model CRS), lat, lon, heading_deg (clockwise from north), yaw_deg
-  (counter-clockwise from east), pitch_deg and score.
+  (counter-clockwise from east), pitch_deg, ``crs`` (the CRS of x, y: ``EPSG:25833``), score, and the same
+  position keys for the network's answer under ``prior``.
+* ``--format gpkg``: ``OUT/predictions.gpkg`` too (a GeoPackage of the same table).
 """
 
 from __future__ import annotations
@@ -22,9 +24,10 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from citygeo.checks import arg_int, arg_range
-from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
-from citygeo.crs import parse_crs, to_wgs84
+from citygeo.cliargs import add_output_argument, add_quiet_argument, add_table_format_argument, show_progress
+from citygeo.crs import crs_label, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError
+from citygeo.geoparquet import gpkg_beside
 from learn.runs import read_config
 from locate.localizer import Localizer, run_camera
 from locate.measures import summary_line
@@ -49,6 +52,7 @@ def add_locate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--limit", type=arg_int(1), default=None, metavar="N", help="only N queries spread over the set")
     p.add_argument("--height", action="store_true", help="search the camera height too (a fifth dimension)")
     p.add_argument("--device", default="cpu", help="network device (default cpu)")
+    add_table_format_argument(p, "OUT/predictions.parquet")
     add_quiet_argument(p)
     one = p.add_argument_group("one query from image files")
     one.add_argument("--edges", default=None, metavar="E.png", type=Path, help="edges image (8-bit, non-zero = edge)")
@@ -75,6 +79,8 @@ def run_locate(args: argparse.Namespace) -> int:
     res = localize_dataset(args.run_dir, args.queries, args.output, aoi_dir=args.aoi, refine=args.refine,
                            split=args.split, limit=args.limit, config=cfg, device=args.device,
                            progress=show_progress(args))
+    if args.format == "gpkg":
+        gpkg_beside(Path(args.output) / "predictions.parquet")
     print(summary_line(res["metrics"]))
     print(f"locate: wrote {Path(args.output) / 'predictions.parquet'} and metrics.json", file=sys.stderr)
     return 0
@@ -140,10 +146,12 @@ def locate_files(args: argparse.Namespace) -> dict[str, Any]:
     prior, ans = loc.localize_view(imgs)
     pose, score = ans.pose, ans.score
     crs = parse_crs(loc.bundle.meta.get("crs_wkt") or loc.bundle.meta.get("crs"))
-    lon, lat = to_wgs84(crs).transform(float(pose[0]), float(pose[1]))
-    yaw = float(pose[2]) % 360.0
-    return {"x": float(pose[0]), "y": float(pose[1]), "lat": float(lat), "lon": float(lon),
-            "heading_deg": (90.0 - yaw) % 360.0, "yaw_deg": yaw, "pitch_deg": float(pose[3]),
-            "score": None if not np.isfinite(score) else float(score),
-            "prior": {"x": float(prior[0]), "y": float(prior[1]), "yaw_deg": float(prior[2]),
-                      "pitch_deg": float(prior[3])}}
+    tr = to_wgs84(crs)
+
+    def where(p: np.ndarray) -> dict[str, float]:
+        lon, lat = tr.transform(float(p[0]), float(p[1]))
+        yaw = float(p[2]) % 360.0
+        return {"x": float(p[0]), "y": float(p[1]), "lat": float(lat), "lon": float(lon),
+                "heading_deg": (90.0 - yaw) % 360.0, "yaw_deg": yaw, "pitch_deg": float(p[3])}
+    return {**where(pose), "crs": crs_label(crs), "score": None if not np.isfinite(score) else float(score),
+            "prior": where(prior)}

@@ -2,8 +2,10 @@
 
 :func:`localize_dataset` reads a query dataset (``citygeo render [--poses]``, ``citygeo corrupt``; its
 camera by :func:`render.store.dataset_camera`), localizes each valid view with a
-:class:`locate.localizer.Localizer` and writes ``predictions.parquet`` (:data:`PRED_COLUMNS`: the truth
-where known, the network's answer ``prior_*``, the answer ``pred_*``, its score and milliseconds) and
+:class:`locate.localizer.Localizer` and writes ``predictions.parquet`` (GeoParquet, :data:`PRED_COLUMNS`: the
+truth where known, the network's answer ``prior_*``, the answer ``pred_*``, its score and milliseconds; each
+position with its WGS84 ``lat, lon``, each yaw with its ``heading_deg``, clockwise from north; a point geometry
+at the answer in the AOI's CRS: :func:`citygeo.geoparquet.prediction_frame`) and
 ``metrics.json`` (:mod:`locate.measures`, plus the search settings, the camera and the timings).
 """
 
@@ -20,6 +22,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from citygeo.errors import CityGeoError
+from citygeo.geoparquet import prediction_frame, write_geoparquet
 from citygeo.io import atomic_dir, write_json
 from learn.data import LeanViews, check_channels, reduction_factor, store_size
 from learn.runtime import auto_threads, set_threads
@@ -28,8 +31,12 @@ from locate.measures import locate_metrics, paper_metrics
 from locate.search import Answer, SearchConfig
 from render.store import LeanDataset, dataset_camera, open_dataset
 
-PRED_COLUMNS = ("view", "x", "y", "yaw_deg", "pitch_deg", "prior_x", "prior_y", "prior_yaw_deg",
-                "prior_pitch_deg", "pred_x", "pred_y", "pred_yaw_deg", "pred_pitch_deg", "score", "ms")
+PRED_COLUMNS = ("view", "x", "y", "lat", "lon", "yaw_deg", "heading_deg", "pitch_deg",
+                "prior_x", "prior_y", "prior_lat", "prior_lon", "prior_yaw_deg", "prior_heading_deg", "prior_pitch_deg",
+                "pred_x", "pred_y", "pred_lat", "pred_lon", "pred_yaw_deg", "pred_heading_deg", "pred_pitch_deg",
+                "score", "ms", "geometry")
+"""The columns of ``predictions.parquet`` in file order, where the queries' true poses are known (without them
+the first group, ``x`` to ``pitch_deg``, is absent)."""
 
 
 def select_queries(ds: LeanDataset, split: str | None, limit: int | None) -> tuple[pd.DataFrame, str | None]:
@@ -68,7 +75,7 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
                      ) -> dict[str, Any]:
     """Localize every valid view of a query dataset; writes ``out_dir/predictions.parquet`` and
     ``out_dir/metrics.json`` (built in a temporary folder and moved into place) when ``out_dir`` is given.
-    Returns ``{"metrics": ..., "predictions": DataFrame, "answers": [Answer]}``."""
+    Returns ``{"metrics": ..., "predictions": GeoDataFrame, "answers": [Answer]}``."""
     if out_dir is not None:
         _check_out(Path(out_dir))
     ds = open_dataset(queries_dir)
@@ -132,7 +139,8 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
     rows.update({f"prior_{k}": v for k, v in prior_d.items()})
     rows.update({f"pred_{k}": v for k, v in pred.items()})
     rows.update(score=np.array([a.score for a in answers], np.float64), ms=ms)
-    predictions = pd.DataFrame(rows)
+    meta = loc.bundle.meta
+    predictions = prediction_frame(pd.DataFrame(rows), meta.get("crs_wkt") or meta.get("crs"))
     prior_ms = np.full(len(views), 1e3 * shared_s / len(views))
     metrics: dict[str, Any]
     if has_truth:
@@ -166,11 +174,12 @@ def _check_out(out: Path) -> None:
         raise CityGeoError(f"{out}: folder exists and is not a locate output; choose a new output folder")
 
 
-def write_outputs(out_dir: str | Path, predictions: pd.DataFrame, metrics: dict[str, Any]) -> Path:
-    """``predictions.parquet`` and ``metrics.json`` into ``out_dir``, the folder replaced whole."""
+def write_outputs(out_dir: str | Path, predictions: Any, metrics: dict[str, Any]) -> Path:
+    """``predictions.parquet`` (GeoParquet: ``predictions`` is :func:`citygeo.geoparquet.prediction_frame`'s) and
+    ``metrics.json`` into ``out_dir``, the folder replaced whole."""
     out = Path(out_dir)
     _check_out(out)
     with atomic_dir(out) as tmp:
-        predictions.to_parquet(tmp / "predictions.parquet", index=False)
+        write_geoparquet(predictions, tmp / "predictions.parquet")
         write_json(tmp / "metrics.json", metrics)
     return out

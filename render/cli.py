@@ -23,9 +23,11 @@ import logging
 from pathlib import Path
 
 from citygeo.checks import arg_int, arg_positive, arg_range
-from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
+from citygeo.cliargs import add_output_argument, add_quiet_argument, add_table_format_argument, show_progress
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, figure_path
+from citygeo.geoparquet import gpkg_beside
+from citygeo.io import read_json
 from render import corrupt
 from render.camera import parse_image_size_px
 from render.distributed import main as render_distributed
@@ -33,6 +35,7 @@ from render.merge import merge
 from render.run import main as render_aoi
 from render.run import parse_shard
 from render.sheet import contact_sheet
+from render.store import POSES
 
 logger = logging.getLogger("citygeo")
 
@@ -66,6 +69,7 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--poses", type=Path, default=None, metavar="POSES.parquet",
                         help="render this pose table (from `citygeo queries`: x, y, yaw_deg, pitch_deg, optional z "
                              "above ground) instead of the AOI's grid")
+    add_table_format_argument(parser, "the dataset's poses.parquet")
     add_quiet_argument(parser)
     dist = parser.add_argument_group("distributed rendering (dask.distributed)")
     dist.add_argument("--dask", default=None, metavar="local:N",
@@ -80,6 +84,17 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
                            "goes to another worker (up to distributed.scheduler.allowed-failures)")
 
 
+def _gpkg_poses(args: argparse.Namespace) -> None:
+    """``--format gpkg``: the written dataset's ``poses.parquet`` (each dataset's, for a list) also as GeoPackage."""
+    if getattr(args, "format", "parquet") != "gpkg":
+        return
+    out = Path(args.output)
+    index = out / "datasets.json"
+    folders = [out / d["path"] for d in read_json(index)["datasets"].values()] if index.is_file() else [out]
+    for folder in folders:
+        gpkg_beside(folder / POSES)
+
+
 def run_render(args: argparse.Namespace) -> int:
     poses = getattr(args, "poses", None)
     if args.dask or args.scheduler or args.shards is not None or len(args.aoi_dir) > 1 or \
@@ -92,6 +107,7 @@ def run_render(args: argparse.Namespace) -> int:
                       depth_far=args.depth_far, batch=args.batch, split=args.split, limit=args.limit,
                       shard=parse_shard(args.shard), resume=args.resume, progress=show_progress(args), poses=poses,
                       horizon_edge=args.horizon_edge)
+    _gpkg_poses(args)
     _summary(meta, args.output)
     return 0
 
@@ -111,6 +127,7 @@ def _run_distributed(args: argparse.Namespace) -> int:
                 retries=args.retries, progress=show_progress(args), variant=args.variant,
                 size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov, depth_far=args.depth_far,
                 batch=args.batch, split=args.split, limit=args.limit, resume=args.resume)
+    _gpkg_poses(args)
     _summary(meta, args.output)
     d = meta.get("distributed") or {}
     logger.info(json.dumps({k: d.get(k) for k in ("scheduler", "workers", "units", "render_wall_seconds",
@@ -121,11 +138,13 @@ def _run_distributed(args: argparse.Namespace) -> int:
 def add_merge_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("shards", nargs="+", metavar="SHARD_DIR", type=Path, help="finished shard datasets")
     add_output_argument(parser, "merged dataset folder", aliases=("--out",), metavar="DATASET_DIR")
+    add_table_format_argument(parser, "the merged poses.parquet")
     add_quiet_argument(parser)
 
 
 def run_merge(args: argparse.Namespace) -> int:
     meta = merge(args.shards, args.output, progress=show_progress(args))
+    _gpkg_poses(args)
     _summary(meta, args.output)
     return 0
 
@@ -170,11 +189,13 @@ def add_corrupt_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--occluders", type=arg_int(0), default=0, metavar="K",
                    help="occluder rectangles per view (lower half)")
     p.add_argument("--seed", type=arg_int(0), default=0, help="random seed (default 0)")
+    add_table_format_argument(p, "the dataset's poses.parquet")
     add_quiet_argument(p)
 
 
 def run_corrupt(args: argparse.Namespace) -> int:
     spec = corrupt.Corruption(args.edge_drop, args.edge_add, args.occluders)
     meta = corrupt.main(args.dataset, args.output, spec, args.seed, progress=show_progress(args))
+    _gpkg_poses(args)
     print(json.dumps({"dataset": str(args.output), "views": meta.get("views"), "corruption": meta["corruption"]}))
     return 0

@@ -386,7 +386,7 @@ def _check_out(out: Path, resume: bool) -> None:
         raise CityGeoError(f"{out}: exists and is not a folder")
     if out.is_dir():
         entries = {p.name for p in out.iterdir() if not (p / RENDER_JSON).is_file()}  # datasets of a list
-        if entries - {RENDER_JSON, POSES, "images.zarr", PARTS, ".render", DATASETS_JSON}:
+        if entries - {RENDER_JSON, POSES, "poses.gpkg", "images.zarr", PARTS, ".render", DATASETS_JSON}:
             raise CityGeoError(f"{out}: folder exists and is not a citygeo dataset; choose a new output folder")
         if not resume and (out / PARTS).is_dir():
             import shutil

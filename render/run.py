@@ -197,7 +197,7 @@ def _fingerprint(bundle: Bundle, settings: Settings, n_views: int, poses: Path |
 
 def _prepare_out(out: Path, fingerprint: dict[str, Any], resume: bool) -> dict[str, Any] | None:
     """Make ``out`` ready; returns the finished dataset's render.json when there is nothing to do."""
-    ours = (RENDER_JSON, DS_POSES, IMAGES, STATE_DIR)
+    ours = (RENDER_JSON, DS_POSES, IMAGES, STATE_DIR, "poses.gpkg")
     if out.exists() and not out.is_dir():
         raise CityGeoError(f"{out}: exists and is not a folder")
     if out.is_dir():

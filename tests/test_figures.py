@@ -234,3 +234,19 @@ def test_aoi_plot_format(berlin_sample, tmp_path, fmt):
     assert not (out / "sampling_map.png").exists()
     # a rebuild into the same bundle with another format is its own file, not a foreign one
     assert cli([*argv[:-1], "png"]) == 0 and (out / "sampling_map.png").is_file()
+
+
+def test_aoi_format_gpkg_beside_a_figure_format(berlin_sample, tmp_path, capsys):
+    import geopandas as gpd
+
+    from tests.helpers.cli import fails
+
+    out = tmp_path / "a"
+    argv = ["aoi", str(berlin_sample), "-o", str(out), "--center-xy", "391490,5817850", "--size", "20",
+            "--preset", "demo", "--yaw-step", "90", "--pitch", "0"]
+    assert cli([*argv, "--format", "svg", "--format", "gpkg"]) == 0
+    assert (out / "sampling_map.svg").is_file()
+    for name in ("poses", "buildings"):
+        g, ref = gpd.read_file(out / f"{name}.gpkg", engine="pyogrio"), gpd.read_parquet(out / f"{name}.parquet")
+        assert g.crs.to_epsg() == 25833 and len(g) == len(ref) > 0
+    fails(capsys, [*argv, "--format", "pdf", "--format", "svg"], "the sampling map is one file")

@@ -150,6 +150,8 @@ def test_locate_one_query_from_files(trained, tmp_path, capsys):
     assert {"x", "y", "lat", "lon", "heading_deg", "yaw_deg", "pitch_deg", "score"} <= set(ans)
     assert 52.4 < ans["lat"] < 52.6 and 13.3 < ans["lon"] < 13.5
     assert ans["heading_deg"] == pytest.approx((90 - ans["yaw_deg"]) % 360)
+    assert ans["crs"] == "EPSG:25833"  # the CRS of x, y, named
+    assert {"x", "y", "lat", "lon", "heading_deg"} <= set(ans["prior"]) and 52.4 < ans["prior"]["lat"] < 52.6
     # wrong size, wrong kind, a channel the run was not trained on
     Image.fromarray(np.zeros((10, 10), np.uint8)).save(tmp_path / "small.png")
     Image.fromarray(np.zeros((SIZE[1], SIZE[0], 3), np.uint8)).save(tmp_path / "rgb.png")
@@ -194,3 +196,61 @@ def test_locate_bad_inputs(trained, tmp_path, capsys):
     t.to_parquet(nan / "poses.parquet")
     fails([run, str(nan), "-o", str(tmp_path / "o4")], "non-finite", tmp_path / "o4")
     fails([run, queries], "-o OUT", None)
+
+
+def _geo(path, epsg=25833):
+    """A GeoParquet / GeoPackage file read by geopandas, checked to hold points in its CRS."""
+    import geopandas as gpd
+
+    g = gpd.read_parquet(path) if path.suffix == ".parquet" else gpd.read_file(path, engine="pyogrio")
+    assert g.crs is not None and g.crs.to_epsg() == epsg, path
+    assert (g.geometry.geom_type == "Point").all() and len(g) > 0, path
+    return g
+
+
+def test_predictions_are_geodata_and_gpkg_opens(trained, tmp_path):
+    """eval's and locate's predictions.parquet: GeoParquet with points at the answers in the AOI's CRS, lat/lon
+    and headings; --format gpkg writes a GeoPackage beside each that pyogrio opens; the export names its CRS."""
+    import pyogrio
+    from pyproj import CRS, Transformer
+
+    to_ll = Transformer.from_crs("EPSG:25833", "EPSG:4326", always_xy=True)
+    run = trained / "run"
+    assert cli(["eval", str(run), "--format", "gpkg", "--quiet"]) == 0
+    out = tmp_path / "located"
+    assert cli(["locate", str(run), str(trained / "queries"), "-o", str(out), "--refine", "none", "--format", "gpkg",
+                "--quiet"]) == 0
+    for folder in (run, out):
+        g = _geo(folder / "predictions.parquet")
+        assert np.allclose(g.geometry.x, g["pred_x"]) and np.allclose(g.geometry.y, g["pred_y"])
+        for p in ("", "pred_"):
+            lon, lat = to_ll.transform(g[f"{p}x"].to_numpy(), g[f"{p}y"].to_numpy())
+            assert np.allclose(g[f"{p}lat"], lat) and np.allclose(g[f"{p}lon"], lon)
+            assert np.allclose(g[f"{p}heading_deg"], (90 - g[f"{p}yaw_deg"]) % 360)
+        assert 52.4 < g["lat"].mean() < 52.6 and 13.3 < g["lon"].mean() < 13.5
+        gp = _geo(folder / "predictions.gpkg")
+        assert pyogrio.list_layers(folder / "predictions.gpkg")[0][0] == "predictions"
+        assert len(gp) == len(g) and np.allclose(gp["pred_lat"], g["pred_lat"])
+    assert "prior_lat" in _geo(out / "predictions.parquet").columns
+    # the export config holds the CRS of the decoded x, y
+    assert cli(["export", str(run), "-o", str(tmp_path / "exp")]) == 0
+    cfg = json.loads((tmp_path / "exp" / "config.json").read_text())
+    assert cfg["crs"] == "EPSG:25833" and CRS.from_json_dict(cfg["crs_projjson"]).to_epsg() == 25833
+
+
+def test_pose_tables_as_gpkg(aoi, trained, tmp_path):
+    """queries, render (a pose table and a grid) and corrupt write GeoPackages beside their pose tables."""
+    q = tmp_path / "q.parquet"
+    assert cli(["queries", str(aoi), "-o", str(q), "--n", "4", "--seed", "1", "--format", "gpkg"]) == 0
+    assert len(_geo(tmp_path / "q.gpkg")) == 4
+    assert cli(["render", str(aoi), "--poses", str(q), "-o", str(tmp_path / "ds"), "--size", "20x15", "--quiet",
+                "--format", "gpkg"]) == 0
+    g = _geo(tmp_path / "ds" / "poses.gpkg")
+    assert len(g) == 4 and "heading_deg" in g.columns
+    assert cli(["corrupt", str(tmp_path / "ds"), "-o", str(tmp_path / "bad"), "--edge-drop", "0.2",
+                "--format", "gpkg"]) == 0
+    assert len(_geo(tmp_path / "bad" / "poses.gpkg")) == 4
+    # a rerun into the same dataset is still ours (the GeoPackage is one of its files)
+    assert cli(["render", str(aoi), "--poses", str(q), "-o", str(tmp_path / "ds"), "--size", "20x15", "--quiet",
+                "--no-resume"]) == 0
+    assert not (tmp_path / "ds" / "poses.gpkg").exists()  # --no-resume starts over: no stale copy

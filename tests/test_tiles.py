@@ -159,3 +159,16 @@ def test_cli_and_errors(berlin_sample, tmp_path, capsys):
     assert "positive" in capsys.readouterr().err
     assert cli(["tiles", str(tmp_path / "missing.gml"), "-o", str(out), "--bbox", "0,0,1,1"]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_tiles_format_gpkg(berlin_sample, tmp_path):
+    import geopandas as gpd
+
+    out = tmp_path / "t"
+    assert cli(["tiles", str(berlin_sample), "-o", str(out), "--bbox", ",".join(map(str, BBOX)), "--tile", "40",
+                "--preset", "demo", "--yaw-step", "90", "--pitch", "0", "--margin", "80", "--format", "gpkg",
+                "--quiet"]) == 0
+    index = read_tiles(out)
+    for t in index["tiles"]:
+        g = gpd.read_file(out / t["path"] / "poses.gpkg", engine="pyogrio")
+        assert g.crs.to_epsg() == 25833 and len(g) == len(gpd.read_parquet(out / t["path"] / "poses.parquet"))
