@@ -10,8 +10,8 @@ a GeoPackage, then extruded), every CityGML and CityJSON model and the OBJ model
   valid under its own type's branch; checking only that branch is about 25 times faster (jsonschema spends
   about 0.15 s per object on the full ``oneOf``).
 * The whole document is validated against the root schema (``cityjson.schema.json``): in ``make test`` on a
-  fixed sample (inputs of up to 20 buildings whole; else every 20th building, every building of BuildingParts
-  and the first 5 merged-part buildings, with their parts);
+  fixed sample (inputs of up to 20 buildings whole; else every 20th building, or every n-th for at least 10,
+  every building of BuildingParts and the first 5 merged-part buildings, with their parts);
   with ``CITYGEO_SCHEMA=full`` (``make fuzz``) every object of every input, the ``.osm.bz2`` copy of the Mitte
   extract included (about 3 minutes).
 """
@@ -169,9 +169,10 @@ def test_every_object_is_valid_for_its_type(type_validators, written):
 def test_document_is_valid_cityjson_2(validator, written):
     name, doc = written
     assert doc["type"] == "CityJSON" and doc["version"] == "2.0"
-    small = sum(1 for o in doc["CityObjects"].values() if not o.get("parents")) <= 20
-    part = sample(doc, 1 if small else EVERY)  # small inputs whole
-    assert len(part["CityObjects"]) >= min(len(doc["CityObjects"]), 4), name
+    n_top = sum(1 for o in doc["CityObjects"].values() if not o.get("parents"))
+    every = 1 if n_top <= 20 else max(1, min(EVERY, n_top // 10))  # small inputs whole, else 10 or more objects
+    part = sample(doc, every)
+    assert len(part["CityObjects"]) >= min(len(doc["CityObjects"]), 10), name
     assert schema_errors(validator, part) == [], name
 
 
