@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from citygeo import checks
 from citygeo.errors import CityGeoError
 
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -20,17 +21,22 @@ PACKAGE_DIR = Path(__file__).resolve().parent
 SAMPLES_DIR = PACKAGE_DIR / "samples"
 BERLIN_SAMPLE = SAMPLES_DIR / "berlin_lod2_3910_5817.gml.gz"
 """The embedded LoD2 CityGML sample (Berlin Kreuzberg), the demo's and the tests' city."""
+SAMPLE_CENTER_XY = (391490.0, 5817850.0)
+"""A square in Kreuzberg with streets around it (EPSG:25833): the demo's, the walkthrough's and the tests' AOI
+centre in the sample."""
 
 CAMERA_HEIGHT_M = 1.7
+DEFAULT_IMAGE_SIZE = (160, 120)
+"""Lean-image size (width, height) in pixels where a preset names none: the paper's."""
+DEFAULT_FOV_DEG = 60.0
+"""Horizontal field of view in degrees where nothing names one (this is its one owner: :class:`Preset`,
+``render.camera.Camera`` and ``render.store.dataset_camera`` take it from here)."""
 DEFAULT_MARGIN_M = 300.0
 """Buildings this far outside the AOI are kept: they are seen from inside it."""
 
 
 def _check_grid(grid: GridSpec) -> None:
     """Finite, in-range grid numbers (:mod:`citygeo.checks`; ValueError, as the other grid checks)."""
-    from citygeo import checks
-    from citygeo.errors import CityGeoError
-
     try:
         checks.positive(grid.step, "grid step")
         checks.in_range(grid.yaw_step, 0, 360, "yaw step", lo_open=True)
@@ -74,8 +80,8 @@ class Preset:
     name: str
     grid: GridSpec
     size: tuple[float, float] = (400.0, 400.0)
-    image_size: tuple[int, int] = (160, 120)
-    fov_deg: float = 60.0
+    image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE
+    fov_deg: float = DEFAULT_FOV_DEG
     extra: dict[str, Any] = field(default_factory=dict)
 
     def with_grid(self, **changes: Any) -> Preset:

@@ -26,18 +26,22 @@ from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progre
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, check_format
 from citygeo.io import write_json
+from citygeo.keys import check_keys
 from citygeo.plots import sampling_map
-from citygeo.settings import BERLIN_SAMPLE, parse_range
+from citygeo.settings import BERLIN_SAMPLE, SAMPLE_CENTER_XY, parse_range
 from learn.evaluate import make_map
+from learn.plots import learning_curves
+from learn.runtime import cuda_available
+from learn.settings import resolve_training
 from pipeline import report, study
-from pipeline.study import AOISpec, GridSpecEntry, StudyConfig, train_preset
+from pipeline.study import AOISpec, GridSpecEntry, StudyConfig
+from pipeline.study_keys import train_keys
 from render.camera import parse_image_size_px
 from render.sheet import contact_sheet
 
 logger = logging.getLogger("citygeo")
 
 SAMPLE = BERLIN_SAMPLE
-SAMPLE_CENTER_XY = (391490.0, 5817850.0)  # EPSG:25833: a square in Kreuzberg with streets around it
 TILE_CENTER_XY = SAMPLE_CENTER_XY  # the sample is a 985 x 334 m strip: 400x400 m overhangs it
 FIGURES = "figures"
 
@@ -79,17 +83,14 @@ def demo_config(preset: str = "demo", *, device: str = "auto", epochs: int | Non
         raise CityGeoError(f"unknown demo preset {preset!r}; use {' or '.join(DEMO_PRESETS)}")
     pre = DEMO_PRESETS[preset]
     size = (aoi_size, aoi_size) if aoi_size else pre["size"]
-    tr = {**train_preset(pre["train"]), "epochs": epochs or pre["epochs"], "device": device}
+    tr: dict[str, Any] = {"preset": pre["train"], "epochs": epochs or pre["epochs"], "device": device}
     rs = render_size or pre["render_size"]
-    if tr.get("image_size"):  # never train above the rendered size
-
-        w, h = parse_image_size_px(str(tr["image_size"]))
+    image_size = resolve_training(tr).get("image_size")
+    if image_size:  # never train above the rendered size
+        w, h = parse_image_size_px(str(image_size))
         if w > rs[0] or h > rs[1]:
             tr["image_size"] = None
     if train:
-        from citygeo.keys import check_keys
-        from pipeline.study_keys import train_keys
-
         check_keys(train, train_keys(), "--train-option")
     tr.update(train or {})
     n = pre["localize"] if localize is None else localize
@@ -132,7 +133,7 @@ def run(cfg: Any, out: str | Path, *, preset: str = "demo", progress: bool = Tru
     t0 = time.perf_counter()
     load0 = _load()
     out = Path(out)
-    if preset == "paper" and not study._has_cuda() and cfg.train.get("device") != "cpu":
+    if preset == "paper" and not cuda_available() and cfg.train.get("device") != "cpu":
         logger.warning("demo: warning: --preset paper trains a ResNet-50 on 160x120 images; without a GPU this takes "
               "many hours (use the default preset on a CPU)")
     log = study.Log(not progress)
@@ -194,7 +195,6 @@ def _curves(run: Path, out: Path) -> None:
     if out.suffix == ".png" and (run / "curves.png").is_file():
         shutil.copyfile(run / "curves.png", out)
         return
-    from learn.plots import learning_curves
 
     cfg = json.loads((run / "config.json").read_text())
     history = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]

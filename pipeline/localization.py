@@ -5,7 +5,8 @@ For one AOI and one network trained with true poses, four query sets of ``n`` ra
 
 - ``clean``: the training camera (size and field of view), the grid's camera height;
 - ``height``: the same poses with the camera ``height_offset`` (0.4 m) higher;
-- ``fov``: the same poses seen with a ``fov`` of 55° (the network was trained at 60°);
+- ``fov``: the same poses seen with a ``fov`` of 55° (the training camera's field of view is another, 60° by
+  default);
 - ``corrupted``: ``clean`` degraded as a photo's segmentation would be (:mod:`render.corrupt`: 20% of edge
   pixels dropped, 1% spurious, one occluder).
 
@@ -37,7 +38,7 @@ from locate.plots import figure_from_outputs
 from locate.run import localize_dataset, select_queries, write_outputs
 from locate.search import search_preset
 from render import corrupt
-from render.run import main as render_aoi
+from render.run import render_aoi
 from render.store import dataset_camera, open_dataset
 
 log = logging.getLogger("citygeo")
@@ -85,7 +86,7 @@ def query_sets(aoi_dir: Path, dataset_dir: Path, root: Path, opts: LocalizationO
     root.mkdir(parents=True, exist_ok=True)
     poses = root / "queries.parquet"
     if not poses.is_file():
-        queries.main(aoi_dir, poses, opts.n, seed=opts.seed)
+        queries.write_query_poses(aoi_dir, poses, opts.n, seed=opts.seed)
     higher = root / "queries_higher.parquet"
     if not higher.is_file():
         table = queries.read_pose_table(poses, bundle)
@@ -97,7 +98,7 @@ def query_sets(aoi_dir: Path, dataset_dir: Path, root: Path, opts: LocalizationO
             render_aoi(aoi_dir, sets[name], size=size, fov_deg=f, poses=pose_file, progress=False)
     if not (sets["corrupted"] / "render.json").is_file():
         spec = corrupt.Corruption(opts.edge_drop, opts.edge_add, int(opts.occluders))
-        corrupt.main(sets["clean"], sets["corrupted"], spec, seed=opts.seed)
+        corrupt.corrupt_dataset(sets["clean"], sets["corrupted"], spec, seed=opts.seed)
     return sets
 
 

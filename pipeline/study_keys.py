@@ -14,8 +14,12 @@ from collections.abc import Callable
 from dataclasses import fields
 from typing import Any
 
+from citygeo.aoi import GridOptions
 from citygeo.errors import CityGeoError
 from citygeo.keys import check_keys
+from learn.train import TrainConfig
+from pipeline import experiments
+from pipeline.localization import LocalizationOptions
 
 TOP = ("name", "description", "sources", "aoi", "grid", "grid_for", "inputs", "tasks", "seeds", "train", "render",
        "aoi_options", "extras")
@@ -33,8 +37,6 @@ ORIENTATION = ("enabled", "input", "targets", "orientation_weight")
 
 def train_keys() -> set[str]:
     """Valid keys of a ``[train]`` table."""
-    from learn.train import TrainConfig
-
     return {f.name for f in fields(TrainConfig)} - set(STUDY_SETS) | {"preset"}
 
 
@@ -43,17 +45,13 @@ def _params(fn: Callable[..., Any], drop: tuple[str, ...]) -> set[str]:
 
 
 def aoi_option_keys() -> set[str]:
-    from citygeo.aoi import build_aoi
-
-    return _params(build_aoi, AOI_SET)
+    """Valid keys of ``[aoi_options]``: the :class:`citygeo.aoi.GridOptions` the grids do not set."""
+    return {f.name for f in fields(GridOptions)} - set(AOI_SET)
 
 
 def extras_keys() -> dict[str, set[str]]:
     """Valid keys of each ``[extras.NAME]`` table."""
-    from pipeline import experiments
-
     common = {"enabled", "input", "train"}
-    from pipeline.localization import LocalizationOptions
 
     return {
         "retrieval": set(RETRIEVAL), "orientation": set(ORIENTATION),
