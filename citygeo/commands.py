@@ -6,7 +6,6 @@ into a :class:`citygeo.aoi.GridOptions`)."""
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 from pathlib import Path
 
@@ -14,7 +13,7 @@ from citygeo import extrude, info, queries
 from citygeo.aoi import TERRAIN, GridOptions, build_aoi, parse_aoi_size_m, parse_pair
 from citygeo.bundle import BUILDINGS, POSES
 from citygeo.checks import arg_int, arg_non_negative, arg_positive
-from citygeo.cliargs import add_output_argument, add_quiet_argument, add_table_format_argument, show_progress
+from citygeo.cliargs import add_common_arguments, add_output_argument, add_table_format_argument, emit, show_progress
 from citygeo.errors import CityGeoError
 from citygeo.figures import FORMATS
 from citygeo.geoparquet import gpkg_beside
@@ -24,13 +23,18 @@ from citygeo.tiles import make_tiles, parse_bbox
 
 def add_info_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", type=Path, help="CityGML, CityJSON, OBJ, OSM or footprint file")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--json", action="store_true", help="print what the file holds as one JSON object on stdout "
+                   "(without it: a text report on stderr)")
     p.add_argument("--crs", help="the file's CRS where it declares none (e.g. EPSG:28992)")
-    add_quiet_argument(p)
+    add_common_arguments(p)
 
 
 def run_info(args: argparse.Namespace) -> int:
-    print(info.info_report(args.file, as_json=args.json, crs=args.crs))
+    report = info.info_report(args.file, as_json=args.json, crs=args.crs)
+    if args.json:  # the answer is data: the JSON on stdout (the text form would read the file twice)
+        print(report)
+    else:
+        emit(args, {}, report)
     return 0
 
 
@@ -41,14 +45,23 @@ def add_extrude_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--crs", help="metric CRS of the output (default: the local UTM zone)")
     p.add_argument("--glb", type=Path, help="also write a GLB mesh for viewers")
     p.add_argument("--level-height", type=float, default=None, help="metres per building level (default 3)")
-    add_quiet_argument(p)
+    add_common_arguments(p)
 
 
 def run_extrude(args: argparse.Namespace) -> int:
     rules = extrude.HeightRules() if args.level_height is None else extrude.HeightRules(level_height=args.level_height)
     summary = extrude.extrude_files(args.sources, args.output, crs=args.crs, glb=args.glb, rules=rules)
-    print(json.dumps(summary, indent=2, default=str))
+    tight = summary["watertight"]
+    emit(args, summary, f"extrude {summary['output']}: {summary['buildings']} buildings "
+         f"({summary['building_parts']} parts), {summary['facets']} facets, {summary['triangles']} triangles in "
+         f"{summary['crs']}; {tight['yes']} watertight, {tight['no']} not; skipped "
+         f"{_counts(summary['skipped'])}, repaired {_counts(summary['repaired'])} ({summary['seconds']:.1f} s)"
+         + (f"; GLB {summary['glb']}" if summary.get("glb") else ""))
     return 0
+
+
+def _counts(counts: dict[str, int]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in sorted(counts.items())) or "nothing"
 
 
 def add_aoi_arguments(p: argparse.ArgumentParser) -> None:
@@ -65,7 +78,7 @@ def add_aoi_arguments(p: argparse.ArgumentParser) -> None:
                    help="png, pdf or svg: the sampling map's file format (implies --plot; default png); gpkg: also "
                         "write poses and footprints as GeoPackages beside their GeoParquet files; repeatable "
                         "(--format pdf --format gpkg)")
-    add_quiet_argument(p)
+    add_common_arguments(p)
 
 
 def add_grid_arguments(p: argparse.ArgumentParser, area: str, crs_help: str) -> None:
@@ -107,13 +120,14 @@ def run_aoi(args: argparse.Namespace) -> int:
         for name in (POSES, BUILDINGS):
             gpkg_beside(Path(args.output) / name)
     c = meta["counts"]
-    print(f"AOI bundle {args.output}: {c['buildings']} buildings ({c['buildings_in_aoi']} in the AOI), "
-          f"{c['facets']} facets, {c['triangles']} triangles; {c['positions_valid']}/{c['positions']} positions "
-          f"outside buildings; {c['train_poses_valid']} train and {c['test_poses_valid']} test poses valid "
-          f"({meta['seconds']:.1f} s)")
     tp = max(1, c["train_poses"])
-    print(f"valid share by rule (train poses): inside building {1 - c['train_poses_valid'] / tp:.1%} rejected, "
-          f"{c['train_poses_valid'] / tp:.1%} left for the image rules (few edges, little sky) of `citygeo render`")
+    emit(args, {"aoi": str(args.output), **meta},
+         f"AOI bundle {args.output}: {c['buildings']} buildings ({c['buildings_in_aoi']} in the AOI), "
+         f"{c['facets']} facets, {c['triangles']} triangles; {c['positions_valid']}/{c['positions']} positions "
+         f"outside buildings; {c['train_poses_valid']} train and {c['test_poses_valid']} test poses valid "
+         f"({meta['seconds']:.1f} s)\n"
+         f"valid share by rule (train poses): inside building {1 - c['train_poses_valid'] / tp:.1%} rejected, "
+         f"{c['train_poses_valid'] / tp:.1%} left for the image rules (few edges, little sky) of `citygeo render`")
     return 0
 
 
@@ -128,7 +142,7 @@ def add_tiles_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jobs", type=arg_int(1), default=1, help="tiles built at once, one process each (default 1)")
     p.add_argument("--overwrite", action="store_true", help="replace tiles made with other settings")
     add_table_format_argument(p, "each tile's poses.parquet and buildings.parquet")
-    add_quiet_argument(p)
+    add_common_arguments(p)
 
 
 def run_tiles(args: argparse.Namespace) -> int:
@@ -144,10 +158,11 @@ def run_tiles(args: argparse.Namespace) -> int:
             for name in (POSES, BUILDINGS):
                 gpkg_beside(Path(args.output) / t["path"] / name)
     c = index["counts"]
-    print(f"tiles {args.output}: {len(index['tiles'])} of {index['nx']}x{index['ny']} tiles of {index['tile']:g} m "
-          f"built ({index['tiles_margin_only']} with margin buildings only, {index['tiles_empty']} empty); "
-          f"{c['train_poses_valid']} train and {c['test_poses_valid']} test poses valid; "
-          f"{index['seconds']:.1f} s, peak memory {index['peak_rss_mb']:.0f} MB")
+    emit(args, {"tiles_dir": str(args.output), **index},
+         f"tiles {args.output}: {len(index['tiles'])} of {index['nx']}x{index['ny']} tiles of {index['tile']:g} m "
+         f"built ({index['tiles_margin_only']} with margin buildings only, {index['tiles_empty']} empty); "
+         f"{c['train_poses_valid']} train and {c['test_poses_valid']} test poses valid; "
+         f"{index['seconds']:.1f} s, peak memory {index['peak_rss_mb']:.0f} MB")
     if not index["grid_joins"]:
         logging.getLogger("citygeo").warning(
             "note: the step %g m does not divide the tile %g m, so the tiles' pose grids do not join into one grid",
@@ -163,12 +178,13 @@ def add_queries_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--z-jitter", type=arg_non_negative, default=0.0, metavar="M",
                    help="jitter the camera height by up to ±M metres (default 0)")
     add_table_format_argument(p, "POSES.parquet")
-    add_quiet_argument(p)
+    add_common_arguments(p)
 
 
 def run_queries(args: argparse.Namespace) -> int:
     summary = queries.write_query_poses(args.aoi_dir, args.output, args.n, args.seed, args.z_jitter)
     if args.format == "gpkg":
         summary["gpkg"] = str(gpkg_beside(args.output))
-    print(json.dumps(summary))
+    emit(args, summary, f"queries: wrote {summary['n']} poses to {summary['poses']} (seed {summary['seed']})"
+         + (f" and {summary['gpkg']}" if summary.get("gpkg") else ""))
     return 0

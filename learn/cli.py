@@ -10,20 +10,20 @@ their defaults are the dataclass's), and :func:`train_config` reads them back by
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Sequence
-from dataclasses import MISSING, fields
+from dataclasses import MISSING, asdict, fields
 from pathlib import Path
 from typing import Any
 
 from citygeo.checks import arg_int, arg_non_negative, arg_positive, arg_range
 from citygeo.cliargs import (
     HelpFormatter,
+    add_common_arguments,
     add_output_argument,
-    add_quiet_argument,
     add_table_format_argument,
     check_required,
+    emit,
     setup_logging,
     show_progress,
 )
@@ -109,7 +109,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     p.add_argument("--resume", action="store_true", help="continue the run in the folder from its last epoch")
     p.add_argument("--monitor-views", type=arg_int(0), default=d["monitor_views"],
                    help="views scored each epoch for the curves")
-    add_quiet_argument(p)
+    add_common_arguments(p)
     p.add_argument("--stop-after", type=arg_int(1), default=d["stop_after"], help="stop after N epochs (resume later)")
     p.add_argument("--eval", dest="evaluate", action="store_true",
                    help="evaluate after training (the run's own split)")
@@ -144,19 +144,29 @@ def run_train(args: argparse.Namespace) -> int:
         status = ddp.relaunch(args.ddp, ddp.train_argv(cfg))
         if status != 0:
             return status
+        out: dict[str, Any] = {"run_dir": str(cfg["run_dir"]), "ddp": args.ddp}
         if getattr(args, "evaluate", False) and cfg.get("stop_after") is None:
-            _print_metrics(evaluate.evaluate_run(cfg["run_dir"], device=args.device))
+            m = evaluate.evaluate_run(cfg["run_dir"], device=args.device)
+            out["metrics"] = m
+            emit(args, out, lambda: metrics_text(m))
+        else:
+            emit(args, out, f"{cfg['run_dir']}: trained on {args.ddp} processes")
         return 0
     result = train.train_run(TrainConfig.from_dict(cfg))
     if not ddp.is_rank_zero():
         return 0
     last = result.history[-1] if result.history else {}
-    print(f"{result.run_dir}: {result.epochs_done}/{result.epochs} epochs in {result.seconds:.0f} s"
-          + (f", {result.images_per_s:.0f} images/s" if result.images_per_s else "")
-          + (f", best epoch {result.best_epoch} (val loss {result.best_val_loss:.4f})" if result.best_epoch else "")
-          + (f", last train loss {last['train_loss']:.4f}" if last else ""))
+    summary: dict[str, Any] = {**{k: v for k, v in asdict(result).items() if k != "history"},
+                               "finished": result.finished, "last_epoch": last}
+    text = (f"{result.run_dir}: {result.epochs_done}/{result.epochs} epochs in {result.seconds:.0f} s"
+            + (f", {result.images_per_s:.0f} images/s" if result.images_per_s else "")
+            + (f", best epoch {result.best_epoch} (val loss {result.best_val_loss:.4f})" if result.best_epoch else "")
+            + (f", last train loss {last['train_loss']:.4f}" if last else ""))
     if getattr(args, "evaluate", False) and result.finished:
-        _print_metrics(evaluate.evaluate_run(result.run_dir, device=args.device))
+        m = evaluate.evaluate_run(result.run_dir, device=args.device)
+        summary["metrics"] = m
+        text += "\n" + metrics_text(m)
+    emit(args, summary, text)
     return 0
 
 
@@ -172,9 +182,9 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     p.add_argument("--checkpoint", default=None, help="best, last or a path (default: the run's selection)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--batch-size", type=arg_int(1), default=256, help="inference batch size")
-    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.add_argument("--json", action="store_true", help="print the metrics as one JSON object on stdout")
     add_table_format_argument(p, "RUN/predictions.parquet")
-    add_quiet_argument(p)
+    add_common_arguments(p)
     return p
 
 
@@ -183,24 +193,22 @@ def run_eval(args: argparse.Namespace) -> int:
                       device=args.device, batch_size=args.batch_size, progress=show_progress(args))
     if args.format == "gpkg":
         gpkg_beside(Path(args.run_dir) / "predictions.parquet")
-    if args.json:
-        print(json.dumps(m, indent=2))
-    else:
-        _print_metrics(m)
+    emit(args, m, lambda: metrics_text(m))
     return 0
 
 
-def _print_metrics(m: dict) -> None:
+def metrics_text(m: dict[str, Any]) -> str:
+    """The paper's metrics of an evaluation (:func:`learn.evaluate.evaluate_run`) as lines of text."""
     keys = ("1nn", "3nn", "D<1_2d", "D<3_2d", "D<1_4d", "D<3_4d", "xy_err_median_m", "yaw_err_median_deg",
             "pitch_err_median_deg")
     base = m.get("baseline", {})
-    print(f"task {m['task']} ({m['split']} views, n={m['n']}, {m['checkpoint']} epoch {m['checkpoint_epoch']}):")
+    lines = [f"task {m['task']} ({m['split']} views, n={m['n']}, {m['checkpoint']} epoch {m['checkpoint_epoch']}):"]
     for k in keys:
         if m.get(k) is not None:
             b = base.get(k)
-            print(f"  {k:22s} {m[k]:8.3f}" + (f"   (constant prediction {b:.3f})" if b is not None else ""))
-    print(f"  inference              {m['inference_ms_per_image']:.3f} ms/image on {m['device']}")
-    sys.stdout.flush()
+            lines.append(f"  {k:22s} {m[k]:8.3f}" + (f"   (constant prediction {b:.3f})" if b is not None else ""))
+    lines.append(f"  inference              {m['inference_ms_per_image']:.3f} ms/image on {m['device']}")
+    return "\n".join(lines)
 
 
 def add_map_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -217,7 +225,7 @@ def add_map_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     p.add_argument("--dataset", type=Path, default=None,
                    help="dataset folder (default: the one the run was trained on)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
-    add_quiet_argument(p)
+    add_common_arguments(p)
     return p
 
 
@@ -225,7 +233,7 @@ def run_map(args: argparse.Namespace) -> int:
     out = evaluate.make_map(args.run_dir, figure_path(args.output, args.format), split=args.split,
                             measure=args.measure, aoi_dir=args.aoi,
                             dataset=args.dataset, device=args.device)
-    print(out)
+    emit(args, {"map": str(out), "split": args.split, "measure": args.measure}, f"map: wrote {out}")
     return 0
 
 
@@ -236,7 +244,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
     add_train_arguments(parser)
     args = parser.parse_args(argv)
     check_required(args, parser)
-    setup_logging(args.quiet)
+    setup_logging(args.quiet, args.verbose)
     try:
         return run_train(args)
     except CityGeoError as exc:

@@ -26,7 +26,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from citygeo.cliargs import add_output_argument, add_quiet_argument
+from citygeo.cliargs import add_common_arguments, add_output_argument, emit
 from citygeo.errors import CityGeoError
 from citygeo.io import atomic_dir, atomic_path, sha256, write_json
 from learn.checkpoint import load_checkpoint_file
@@ -42,13 +42,14 @@ def add_export_arguments(p: argparse.ArgumentParser) -> None:
     add_output_argument(p, "folder to write (default: RUN/export)", default=None)
     p.add_argument("--checkpoint", default=None,
                    help="best, last or a .pt path (default: the run's selection, as `citygeo eval`)")
-    add_quiet_argument(p)
+    add_common_arguments(p)
 
 
 def run_export(args: argparse.Namespace) -> int:
     info = export_run(args.run, args.output, checkpoint=args.checkpoint)
-    print(f"export: {info['folder']}/{WEIGHTS} ({info['tensors']} tensors, {info['parameters']} parameters, "
-          f"{info['arch']}, epoch {info['epoch']}) and {CONFIG}")
+    emit(args, {**info, "weights": str(Path(info["folder"]) / WEIGHTS), "config": str(Path(info["folder"]) / CONFIG)},
+         f"export: {info['folder']}/{WEIGHTS} ({info['tensors']} tensors, {info['parameters']} parameters, "
+         f"{info['arch']}, epoch {info['epoch']}) and {CONFIG}")
     return 0
 
 

@@ -9,13 +9,19 @@
   (counter-clockwise from east), pitch_deg, ``crs`` (the CRS of x, y: ``EPSG:25833``), score, and the same
   position keys for the network's answer under ``prior``.
 * ``--format gpkg``: ``OUT/predictions.gpkg`` too (a GeoPackage of the same table).
+* ``--plot [FILE]``: the localization figure (:mod:`locate.plots`: the query, the best hypothesis, the score
+  landscape with truth, network and answer): of the query of median error, ``OUT/locate.png`` by default, for a
+  dataset; of the query, ``<edges image>_located.png`` by default, for image files. ``--format png|pdf|svg``
+  sets its file format (and implies ``--plot``); ``--format`` is repeatable (``--format pdf --format gpkg``).
+* ``--json``: the dataset form prints its metrics as one JSON object on stdout (the text summary goes to stderr);
+  the single-query form always prints its answer, one JSON object, on stdout (the answer is data).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
+import logging
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -24,15 +30,20 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from citygeo.checks import arg_int, arg_range
-from citygeo.cliargs import add_output_argument, add_quiet_argument, add_table_format_argument, show_progress
+from citygeo.cliargs import add_common_arguments, add_output_argument, emit, show_progress
 from citygeo.crs import crs_label, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError
+from citygeo.figures import FORMATS, figure_path
 from citygeo.geoparquet import gpkg_beside
 from learn.runs import read_config
 from locate.localizer import Localizer, run_camera
 from locate.measures import summary_line
-from locate.run import localize_dataset
+from locate.plots import figure_from_outputs, locate_figure
+from locate.run import METRICS, localize_dataset
 from locate.search import REFINE, SEARCH_PRESETS, SearchConfig, search_preset
+
+TABLE_FORMATS = ("parquet", "gpkg")
+logger = logging.getLogger("citygeo")
 
 
 def add_locate_arguments(p: argparse.ArgumentParser) -> None:
@@ -54,8 +65,17 @@ def add_locate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--limit", type=arg_int(1), default=None, metavar="N", help="only N queries spread over the set")
     p.add_argument("--height", action="store_true", help="search the camera height too (a fifth dimension)")
     p.add_argument("--device", default="cpu", help="network device (default cpu)")
-    add_table_format_argument(p, "OUT/predictions.parquet")
-    add_quiet_argument(p)
+    p.add_argument("--format", action="append", choices=(*TABLE_FORMATS, *FORMATS), default=None, metavar="FORMAT",
+                   help="gpkg: also write OUT/predictions.parquet as a GeoPackage (OUT/predictions.gpkg); png, pdf or "
+                        "svg: the figure's file format (implies --plot); repeatable (default: parquet, png)")
+    p.add_argument("--plot", nargs="?", const=True, default=None, metavar="FILE", type=Path,
+                   help="draw the localization figure: the query (of median error for a dataset), the best "
+                        "hypothesis and the score landscape (default FILE: OUT/locate.png; for image files "
+                        "<edges>_located.png beside the edges image)")
+    p.add_argument("--json", action="store_true",
+                   help="print the metrics as one JSON object on stdout (the single-query form always prints its "
+                        "answer as JSON)")
+    add_common_arguments(p)
     one = p.add_argument_group("one query from image files")
     one.add_argument("--edges", default=None, metavar="E.png", type=Path, help="edges image (8-bit, non-zero = edge)")
     one.add_argument("--faces", default=None, metavar="F.png", type=Path,
@@ -67,25 +87,53 @@ def add_locate_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_locate(args: argparse.Namespace) -> int:
+    formats = list(args.format or [])
+    figure = sorted({f for f in formats if f in FORMATS})
+    if len(figure) > 1:
+        raise CityGeoError(f"--format {' and '.join(figure)}: the figure is one file; give one of png, pdf, svg "
+                           "(and gpkg, if wanted)")
+    fmt = figure[0] if figure else None
     files = [args.edges, args.faces, args.depth]
     if any(f is not None for f in files):
         if args.queries is not None:
             raise CityGeoError("give either a QUERIES dataset or image files (--edges/--faces), not both")
-        print(json.dumps(locate_files(args)))
+        if "gpkg" in formats:
+            raise CityGeoError("--format gpkg is for a QUERIES dataset's predictions; the single-query form "
+                               "prints JSON")
+        plot = _plot_path(args.plot, fmt, Path(args.edges or args.faces).with_name(
+            f"{Path(args.edges or args.faces).name.split('.')[0]}_located"))
+        answer = locate_files(args, plot)
+        print(json.dumps(answer))  # the answer is data: on stdout, with or without --json
+        if plot is not None:
+            logger.info(f"locate: wrote {answer['figure']}")
         return 0
     if args.queries is None:
         raise CityGeoError("nothing to localize: give a QUERIES dataset folder, or --edges E.png --faces F.png")
     if args.output is None:
         raise CityGeoError("-o OUT is required with a QUERIES dataset")
+    out = Path(args.output)
+    plot = _plot_path(args.plot, fmt, out / "locate")
     cfg = _search(args)
-    res = localize_dataset(args.run_dir, args.queries, args.output, aoi_dir=args.aoi, refine=args.refine,
+    res = localize_dataset(args.run_dir, args.queries, out, aoi_dir=args.aoi, refine=args.refine,
                            split=args.split, limit=args.limit, config=cfg, device=args.device,
                            progress=show_progress(args))
-    if args.format == "gpkg":
-        gpkg_beside(Path(args.output) / "predictions.parquet")
-    print(summary_line(res["metrics"]))
-    print(f"locate: wrote {Path(args.output) / 'predictions.parquet'} and metrics.json", file=sys.stderr)
+    result: dict[str, Any] = {"predictions": str(out / "predictions.parquet"), "metrics_json": str(out / METRICS),
+                              "metrics": res["metrics"]}
+    if "gpkg" in formats:
+        result["gpkg"] = str(gpkg_beside(out / "predictions.parquet"))
+    if plot is not None:
+        aoi_dir = args.aoi or read_config(args.run_dir).get("aoi_dir")
+        result["figure"] = str(figure_from_outputs(aoi_dir, args.queries, out, plot))
+    emit(args, result, summary_line(res["metrics"]) + f"\nlocate: wrote {out / 'predictions.parquet'} and "
+         f"{METRICS}" + (f"\nlocate: wrote {result['figure']}" if plot is not None else ""))
     return 0
+
+
+def _plot_path(plot: Path | bool | None, fmt: str | None, default: Path) -> Path | None:
+    """The figure file of ``--plot [FILE]`` and a figure ``--format`` (which implies ``--plot``), or None."""
+    if plot is None and fmt is None:
+        return None
+    return figure_path(default if plot in (None, True) else plot, fmt)
 
 
 def _search(args: argparse.Namespace) -> SearchConfig:
@@ -121,8 +169,8 @@ def read_png(path: str, kind: str, size: tuple[int, int]) -> np.ndarray:
     return (arr > 0).astype(np.uint8)
 
 
-def locate_files(args: argparse.Namespace) -> dict[str, Any]:
-    """The single-query form (see the module doc)."""
+def locate_files(args: argparse.Namespace, plot: Path | None = None) -> dict[str, Any]:
+    """The single-query form (see the module doc); ``plot``: draw the localization figure there."""
     if args.output is not None:
         raise CityGeoError("-o is for a QUERIES dataset; the single-query form prints JSON")
     camera = None
@@ -153,5 +201,12 @@ def locate_files(args: argparse.Namespace) -> dict[str, Any]:
         yaw = float(p[2]) % 360.0
         return {"x": float(p[0]), "y": float(p[1]), "lat": float(lat), "lon": float(lon),
                 "heading_deg": (90.0 - yaw) % 360.0, "yaw_deg": yaw, "pitch_deg": float(p[3])}
-    return {**where(pose), "crs": crs_label(crs), "score": None if not np.isfinite(score) else float(score),
-            "prior": where(prior)}
+    answer = {**where(pose), "crs": crs_label(crs), "score": None if not np.isfinite(score) else float(score),
+              "prior": where(prior)}
+    if plot is not None:
+        if "edges" not in imgs or "faces" not in imgs:
+            raise CityGeoError("--plot draws the query's edges over its faces: give --edges and --faces")
+        answer["figure"] = str(locate_figure(loc.search, imgs["edges"], imgs["faces"], pose, plot, prior=prior,
+                                             title="query: " + (f"score {score:.3f}" if np.isfinite(score)
+                                                                else "the network's answer")))
+    return answer

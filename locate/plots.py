@@ -3,7 +3,9 @@
 :func:`locate_figure` draws one query (edges over faces), the rendered lean image of the answer, and the
 render-and-compare score over a grid of positions around the true pose (the truth's yaw and pitch, or the
 answer's when the truth is unknown), with the truth, the network's answer (prior) and the final answer
-marked. :func:`figure_from_outputs` does it for one view of a ``citygeo locate`` output folder.
+marked. The landscape grows to show every marker up to :data:`MAX_HALF_M` from its centre; a marker farther away
+is drawn as an arrow at the panel's edge pointing at it, its distance in the legend (never a legend entry
+without a mark). :func:`figure_from_outputs` does it for one view of a ``citygeo locate`` output folder.
 """
 
 from __future__ import annotations
@@ -15,9 +17,15 @@ import pandas as pd
 
 from citygeo.bundle import read_bundle
 from citygeo.errors import CityGeoError
+from citygeo.figures import save_figure
 from locate.search import Refiner
 from render.compare import camera_inputs
 from render.store import dataset_camera, open_dataset
+
+MAX_HALF_M = 20.0
+"""The landscape's largest half-width (m): markers farther from its centre are arrows at the panel's edge."""
+POINTS = 25
+"""Scored positions per side of the landscape (its step is its width / (POINTS - 1))."""
 
 
 def _overlay(edges: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -56,6 +64,12 @@ def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer
 
     answer, truth, prior = full(answer), full(truth), full(prior)
     centre = truth if truth is not None else answer
+    marks = [(p, m, c, label) for p, m, c, label in ((truth, "*", "w", "truth"), (prior, "o", "orange", "network"),
+                                                    (answer, "X", "w", "answer")) if p is not None]
+    dist = [float(np.hypot(*(p[:2] - centre[:2]))) for p, *_ in marks if np.all(np.isfinite(p[:2]))]
+    near = max([d for d in dist if d + 1.0 <= MAX_HALF_M], default=0.0)
+    half = float(max(half, np.ceil(near + 1.0)))  # grown to show the markers up to the cap; farther ones: arrows
+    step = max(step, 2 * half / (POINTS - 1))
     o, r = camera_inputs(answer[None], refiner.bundle.origin, refiner.ground(answer[None, 0], answer[None, 1]))
     be, bf = refiner.scorer(1).render(o, r)
     s, xs, ys = landscape(refiner, edges, faces, centre, half, step)
@@ -68,27 +82,40 @@ def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer
         a.set_xticks([])
         a.set_yticks([])
     ox, oy = centre[0], centre[1]
+    lim = half + step / 2
     im = ax[2].imshow(s, origin="lower", extent=(xs[0] - ox - step / 2, xs[-1] - ox + step / 2,
                                                   ys[0] - oy - step / 2, ys[-1] - oy + step / 2), cmap="viridis")
     fig.colorbar(im, ax=ax[2], fraction=0.046, label="score")
-    for p, mark, label in ((truth, "*", "truth"), (prior, "o", "network"), (answer, "x", "answer")):
-        if p is not None:
-            ax[2].plot(p[0] - ox, p[1] - oy, mark, color="w" if mark != "o" else "orange", ms=11, mec="k",
-                       label=label)
-    ax[2].set_xlim(-half - step / 2, half + step / 2)
-    ax[2].set_ylim(-half - step / 2, half + step / 2)
+    for p, mark, colour, label in marks:
+        dx, dy = float(p[0] - ox), float(p[1] - oy)
+        if not np.isfinite(dx + dy):
+            continue
+        inside = max(abs(dx), abs(dy)) <= lim
+        if inside:
+            ax[2].plot(dx, dy, mark, color=colour, ms=11, mec="k", label=label, zorder=3)
+            continue
+        ex, ey = edge_point(dx, dy, lim * 0.93)  # on the panel, just inside its edge, towards the marker
+        tail = 0.62 / 0.93
+        ax[2].annotate("", xy=(ex, ey), xytext=(ex * tail, ey * tail), zorder=3,
+                       arrowprops={"arrowstyle": "-|>", "color": colour, "lw": 2.2, "mutation_scale": 16})
+        ax[2].plot(ex * tail, ey * tail, mark, color=colour, ms=9, mec="k", zorder=3,
+                   label=f"{label}: {np.hypot(dx, dy):.1f} m away (arrow)")
+    ax[2].set_xlim(-lim, lim)
+    ax[2].set_ylim(-lim, lim)
     ax[2].set_xlabel("x − centre (m)")
     ax[2].set_ylabel("y − centre (m)")
     ax[2].set_title(f"score at yaw {centre[2]:.1f}°, pitch {centre[3]:.1f}°")
-    ax[2].legend(loc="lower left", fontsize=8, framealpha=0.7)
+    ax[2].legend(loc="best", fontsize=8, framealpha=0.7)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=110)
+
+
+def edge_point(dx: float, dy: float, lim: float) -> tuple[float, float]:
+    """Where the ray from the panel's centre towards (dx, dy) meets the square ``[-lim, lim]²``."""
+    scale = lim / max(abs(dx), abs(dy), 1e-12)
+    return dx * scale, dy * scale
 
 
 def figure_from_outputs(aoi_dir: str | Path, queries_dir: str | Path, locate_dir: str | Path, out: str | Path,

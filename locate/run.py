@@ -39,6 +39,10 @@ PRED_COLUMNS = ("view", "x", "y", "lat", "lon", "yaw_deg", "heading_deg", "pitch
 the first group, ``x`` to ``pitch_deg``, is absent)."""
 
 
+METRICS = "metrics.json"
+"""The metrics file of a locate output folder (beside ``predictions.parquet``)."""
+
+
 def select_queries(ds: LeanDataset, split: str | None, limit: int | None) -> tuple[pd.DataFrame, str | None]:
     """The valid rendered query views (and the grid split they come from, if any)."""
     p = ds.poses
@@ -170,7 +174,7 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
 def _check_out(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise CityGeoError(f"{out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not (out / "metrics.json").is_file():
+    if out.is_dir() and any(out.iterdir()) and not (out / METRICS).is_file():
         raise CityGeoError(f"{out}: folder exists and is not a locate output; choose a new output folder")
 
 
@@ -181,5 +185,5 @@ def write_outputs(out_dir: str | Path, predictions: Any, metrics: dict[str, Any]
     _check_out(out)
     with atomic_dir(out) as tmp:
         write_geoparquet(predictions, tmp / "predictions.parquet")
-        write_json(tmp / "metrics.json", metrics)
+        write_json(tmp / METRICS, metrics)
     return out

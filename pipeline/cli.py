@@ -6,10 +6,13 @@ Each command's arguments and runner sit next to each other in its own package's 
 stages keep torch, Mitsuba, Dr.Jit, zarr and matplotlib imports inside the functions that use them, so parsing
 any command stays fast.
 
-Conventions of every command: ``-o/--output`` for what it writes, ``-q/--quiet`` for no progress bars and no
-status lines, paths as :class:`pathlib.Path`, every option with a help text and its default shown. Status and
-progress lines go to the ``citygeo`` logger (stderr; ``-q``: warnings only); results go to stdout. A user's
-mistake ends in one ``citygeo: error: ...`` line and exit status 2, never a traceback.
+Conventions of every command: ``-o/--output`` for what it writes, paths as :class:`pathlib.Path`, every option
+with a help text and its default shown. Human text (status lines, progress bars, the summary of what was done)
+goes to stderr through the ``citygeo`` logger; ``--json`` prints the command's result as one JSON object on stdout;
+a command whose answer is data (``info --json``, the single-query ``locate``) prints it on stdout.
+``-q/--quiet``: warnings only, no bars; ``-v/--verbose``: debug lines (:mod:`citygeo.cliargs`, added to every
+command here). A user's mistake ends in one ``citygeo: error: ...`` line and exit status 2, never a traceback;
+the exit statuses are :data:`citygeo.cliargs.EXIT_CODES`.
 """
 
 from __future__ import annotations
@@ -18,11 +21,12 @@ import argparse
 import importlib
 import os
 import sys
+import textwrap
 from collections.abc import Sequence
 from importlib.metadata import PackageNotFoundError, version
 from typing import NoReturn
 
-from citygeo.cliargs import HelpFormatter, check_required, setup_logging
+from citygeo.cliargs import EXIT_CODES, HelpFormatter, add_common_arguments, check_required, setup_logging
 from citygeo.errors import CityGeoError, os_error_message
 
 # name: (CLI module, add-arguments function, run function, help). A command's module is imported only when
@@ -67,9 +71,10 @@ class Parser(argparse.ArgumentParser):
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The parser; the arguments of ``command`` only (every command's when it is ``"*"``)."""
-    parser = Parser(prog="citygeo", formatter_class=HelpFormatter,
+    parser = Parser(prog="citygeo", formatter_class=TopHelpFormatter,
                     description="Camera geo-localization from city geometry alone: city models "
-                                "-> AOI -> lean images -> pose network -> study.")
+                                "-> AOI -> lean images -> pose network -> study.",
+                    epilog=epilog())
     parser.add_argument("--version", action="version", version=f"citygeo {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, add, run, help_) in COMMANDS.items():
@@ -77,8 +82,24 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         if command in (name, "*"):
             mod = importlib.import_module(module)
             getattr(mod, add)(p)
+            add_common_arguments(p)
             p.set_defaults(_run=getattr(mod, run))
     return parser
+
+
+class TopHelpFormatter(argparse.RawDescriptionHelpFormatter, HelpFormatter):
+    """``citygeo --help``: the epilog's lines as written (:func:`epilog` wraps them)."""
+
+
+def epilog(width: int = 100) -> str:
+    """Where output goes and what the exit status means (the end of ``citygeo --help``)."""
+    lines = textwrap.wrap("Every command: human text (status lines, progress, the summary) on stderr; --json "
+                          "prints the result as one JSON object on stdout; -q: warnings only; -v: debug lines.",
+                          width)
+    lines += ["", "exit status:"]
+    for code, text in EXIT_CODES.items():
+        lines += textwrap.wrap(text, width, initial_indent=f"  {code:<5d}", subsequent_indent=" " * 7)
+    return "\n".join(lines)
 
 
 def _version() -> str:
@@ -100,7 +121,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
-    setup_logging(bool(getattr(args, "quiet", False)))
+    setup_logging(bool(getattr(args, "quiet", False)), int(getattr(args, "verbose", 0) or 0))
     try:
         return int(args._run(args) or 0)
     except CityGeoError as exc:

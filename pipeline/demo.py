@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from citygeo.checks import arg_int, arg_positive
-from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
+from citygeo.cliargs import add_common_arguments, add_output_argument, emit, show_progress
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, check_format
 from citygeo.io import write_json
@@ -62,7 +62,7 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
                         "400x400 m, step 20, 160x120, ResNet-50 (for a GPU)")
     p.add_argument("--device", default="auto", help="training device: auto (CUDA when available), cpu, cuda")
     p.add_argument("--epochs", type=arg_int(1), default=None, help="training epochs (default: the preset's)")
-    add_quiet_argument(p)
+    add_common_arguments(p)
     add_format_argument(p, "the report's figures", "png")
     # hidden overrides (tests, quick looks)
     for flag in ("--aoi-size", "--step", "--yaw-step"):
@@ -124,7 +124,7 @@ def run_demo(args: argparse.Namespace) -> int:
                       yaw_step=args.yaw_step, pitch=parse_range(args.pitch) if args.pitch else None,
                       render_size=rs, train=train, localize=args.localize)
     path = run(cfg, args.output, preset=args.preset, progress=show_progress(args), fmt=args.format or "png")
-    print(f"demo: report {path}")
+    emit(args, {"demo": str(args.output), "report": str(path), "preset": args.preset}, f"demo: report {path}")
     return 0
 
 

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from citygeo.checks import arg_int
-from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
+from citygeo.cliargs import add_common_arguments, add_output_argument, emit, show_progress
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument
 from pipeline import study
@@ -21,7 +21,7 @@ def add_study_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default=None, help="training device: auto, cpu, cuda (default: the config's)")
     p.add_argument("--epochs", type=arg_int(1), default=None, help="override the config's training epochs")
     p.add_argument("--dry-run", action="store_true", help="list the datasets and cells, run nothing")
-    add_quiet_argument(p)
+    add_common_arguments(p)
     add_format_argument(p, "the plots of the extras (transfer, LoD swap)", "png")
 
 
@@ -39,16 +39,26 @@ def run_study(args: argparse.Namespace) -> int:
         if args.epochs < 1:
             raise CityGeoError(f"--epochs {args.epochs}: must be at least 1")
         cfg.train["epochs"] = args.epochs
+    extras = [k for k in cfg.extras if not k.startswith("_")]
     if args.dry_run:
         settings = study.train_settings(cfg)
+        lines, datasets = [], []
         for spec, grid in cfg.datasets():
-            srcs = ", ".join(map(str, cfg.sources[spec.source]))
-            print(f"dataset {study.dataset_label(spec, grid)} (yaw step {grid.yaw_step:g}, pitch "
-                  f"{', '.join(f'{p:g}' for p in grid.pitch)}); sources {srcs}")
-        print(f"{len(cfg.datasets()) * len(cfg.inputs) * len(cfg.seeds)} cells: inputs {', '.join(cfg.inputs)}, "
-              f"seeds {cfg.seeds}, tasks {''.join(cfg.tasks)}; training {settings}")
-        print(f"extras: {', '.join(k for k in cfg.extras if not k.startswith('_')) or 'none'}")
+            srcs = [str(s) for s in cfg.sources[spec.source]]
+            datasets.append({"label": study.dataset_label(spec, grid), "yaw_step": grid.yaw_step,
+                             "pitch": list(grid.pitch), "sources": srcs})
+            lines.append(f"dataset {datasets[-1]['label']} (yaw step {grid.yaw_step:g}, pitch "
+                         f"{', '.join(f'{p:g}' for p in grid.pitch)}); sources {', '.join(srcs)}")
+        cells = len(cfg.datasets()) * len(cfg.inputs) * len(cfg.seeds)
+        lines.append(f"{cells} cells: inputs {', '.join(cfg.inputs)}, seeds {cfg.seeds}, tasks {''.join(cfg.tasks)}; "
+                     f"training {settings}")
+        lines.append(f"extras: {', '.join(extras) or 'none'}")
+        emit(args, {"dry_run": True, "datasets": datasets, "cells": cells, "inputs": list(cfg.inputs),
+                    "seeds": list(cfg.seeds), "tasks": list(cfg.tasks), "training": settings, "extras": extras},
+             "\n".join(lines))
         return 0
-    study.run_study(cfg, args.output, progress=show_progress(args), quiet=args.quiet,
-                    figure_format=args.format or "png")
+    res = study.run_study(cfg, args.output, progress=show_progress(args), quiet=args.quiet,
+                          figure_format=args.format or "png")
+    emit(args, {"study": str(res.root), "results": str(Path(res.root) / "results.md"), "rows": res.rows,
+                "extras": extras, "seconds": res.seconds})  # the study logs its own closing line
     return 0

@@ -18,12 +18,10 @@ Mitsuba, Dr.Jit and zarr are imported only when a command runs (by the stage mod
 from __future__ import annotations
 
 import argparse
-import json
-import logging
 from pathlib import Path
 
 from citygeo.checks import arg_int, arg_positive, arg_range
-from citygeo.cliargs import add_output_argument, add_quiet_argument, add_table_format_argument, show_progress
+from citygeo.cliargs import add_common_arguments, add_output_argument, add_table_format_argument, emit, show_progress
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, figure_path
 from citygeo.geoparquet import gpkg_beside
@@ -35,8 +33,6 @@ from render.merge import merge_shards
 from render.run import parse_shard, render_aoi, share_line
 from render.sheet import contact_sheet
 from render.store import POSES
-
-logger = logging.getLogger("citygeo")
 
 
 def add_render_arguments(parser: argparse.ArgumentParser) -> None:
@@ -69,7 +65,7 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
                         help="render this pose table (from `citygeo queries`: x, y, yaw_deg, pitch_deg, optional z "
                              "above ground) instead of the AOI's grid")
     add_table_format_argument(parser, "the dataset's poses.parquet")
-    add_quiet_argument(parser)
+    add_common_arguments(parser)
     dist = parser.add_argument_group("distributed rendering (dask.distributed)")
     dist.add_argument("--dask", default=None, metavar="local:N",
                       help="render on a LocalCluster of N single-threaded worker processes on this machine")
@@ -107,7 +103,7 @@ def run_render(args: argparse.Namespace) -> int:
                       shard=parse_shard(args.shard), resume=args.resume, progress=show_progress(args), poses=poses,
                       horizon_edge=args.horizon_edge)
     _gpkg_poses(args)
-    _summary(meta, args.output)
+    _summary(args, meta, args.output)
     return 0
 
 
@@ -126,11 +122,10 @@ def _run_distributed(args: argparse.Namespace) -> int:
                 retries=args.retries, progress=show_progress(args), variant=args.variant,
                 size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov, depth_far=args.depth_far,
                 batch=args.batch, split=args.split, limit=args.limit, resume=args.resume)
-    _gpkg_poses(args)
-    _summary(meta, args.output)
     d = meta.get("distributed") or {}
-    logger.info(json.dumps({k: d.get(k) for k in ("scheduler", "workers", "units", "render_wall_seconds",
-                                              "views_per_s_wall")}))
+    _gpkg_poses(args)
+    _summary(args, meta, args.output, {"distributed": {k: d.get(k) for k in (
+        "scheduler", "workers", "units", "render_wall_seconds", "views_per_s_wall")}})
     return 0
 
 
@@ -138,13 +133,13 @@ def add_merge_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("shards", nargs="+", metavar="SHARD_DIR", type=Path, help="finished shard datasets")
     add_output_argument(parser, "merged dataset folder", aliases=("--out",), metavar="DATASET_DIR")
     add_table_format_argument(parser, "the merged poses.parquet")
-    add_quiet_argument(parser)
+    add_common_arguments(parser)
 
 
 def run_merge(args: argparse.Namespace) -> int:
     meta = merge_shards(args.shards, args.output, progress=show_progress(args))
     _gpkg_poses(args)
-    _summary(meta, args.output)
+    _summary(args, meta, args.output)
     return 0
 
 
@@ -155,7 +150,7 @@ def add_sheet_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n", type=arg_int(1), default=16, help="number of views (default 16)")
     parser.add_argument("--invalid", action="store_true", help="show invalid views (with their reasons)")
     parser.add_argument("--seed", type=arg_int(0), default=0, help="which views are drawn (default 0)")
-    add_quiet_argument(parser)
+    add_common_arguments(parser)
 
 
 def run_sheet(args: argparse.Namespace) -> int:
@@ -163,17 +158,31 @@ def run_sheet(args: argparse.Namespace) -> int:
         raise CityGeoError(f"--n {args.n}: must be at least 1")
     path = contact_sheet(args.dataset_dir, figure_path(args.output, args.format), n=args.n, invalid=args.invalid,
                          seed=args.seed)
-    logger.info(f"sheet: wrote {path}")
+    emit(args, {"sheet": str(path), "n": args.n, "invalid": bool(args.invalid)}, f"sheet: wrote {path}")
     return 0
 
 
-def _summary(meta: dict, out: Path) -> None:
+def _summary(args: argparse.Namespace, meta: dict, out: Path, extra: dict | None = None) -> None:
+    """A dataset's summary: a text line on stderr, with ``--json`` the JSON object on stdout."""
     keys = ("variant", "views", "valid_views", "invalid", "valid_share", "seconds", "views_per_s",
             "peak_memory_mb")
-    print(json.dumps({"dataset": str(out), **{k: meta.get(k) for k in keys}}))
-    if meta.get("valid_share"):
-        split = "train" if "train" in meta["valid_share"] else "all"
-        logger.info(f"render: {share_line(meta['valid_share'], split)}")
+    result = {"dataset": str(out), **{k: meta.get(k) for k in keys}, **(extra or {})}
+
+    name = getattr(args, "command", None) or "render"
+
+    def text() -> str:
+        rate = f", {meta['views_per_s']:.0f} views/s" if meta.get("views_per_s") else ""
+        line = (f"{name}: {out}: {meta.get('views')} views, {meta.get('valid_views')} valid"
+                f" ({meta.get('variant')}, {float(meta.get('seconds') or 0):.1f} s{rate})")
+        if meta.get("valid_share"):
+            split = "train" if "train" in meta["valid_share"] else "all"
+            line += f"\n{name}: {share_line(meta['valid_share'], split)}"
+        if result.get("distributed"):
+            d = result["distributed"]
+            line += (f"\n{name}: {d.get('units')} parts on {d.get('workers')} workers, "
+                     f"{d.get('views_per_s_wall')} views/s wall")
+        return line
+    emit(args, result, text)
 
 
 def add_corrupt_arguments(p: argparse.ArgumentParser) -> None:
@@ -187,12 +196,13 @@ def add_corrupt_arguments(p: argparse.ArgumentParser) -> None:
                    help="occluder rectangles per view (lower half)")
     p.add_argument("--seed", type=arg_int(0), default=0, help="random seed (default 0)")
     add_table_format_argument(p, "the dataset's poses.parquet")
-    add_quiet_argument(p)
+    add_common_arguments(p)
 
 
 def run_corrupt(args: argparse.Namespace) -> int:
     spec = corrupt.Corruption(args.edge_drop, args.edge_add, args.occluders)
     meta = corrupt.corrupt_dataset(args.dataset, args.output, spec, args.seed, progress=show_progress(args))
     _gpkg_poses(args)
-    print(json.dumps({"dataset": str(args.output), "views": meta.get("views"), "corruption": meta["corruption"]}))
+    emit(args, {"dataset": str(args.output), "views": meta.get("views"), "corruption": meta["corruption"]},
+         f"corrupt: wrote {args.output} ({meta.get('views')} views; {meta['corruption']})")
     return 0

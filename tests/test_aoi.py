@@ -161,7 +161,8 @@ def test_cli_aoi_and_errors(berlin_sample, tmp_path, capsys):
     assert meta["counts"]["train_poses"] == 4 * 3 * 8 * 3
     c = meta["counts"]
     inside = 1 - c["train_poses_valid"] / c["train_poses"]
-    assert f"valid share by rule (train poses): inside building {inside:.1%} rejected" in capsys.readouterr().out
+    cap = capsys.readouterr()  # human text on stderr, nothing on stdout without --json
+    assert f"valid share by rule (train poses): inside building {inside:.1%} rejected" in cap.err and cap.out == ""
     rc = cli(["aoi", str(berlin_sample), "-o", str(tmp_path / "e"), "--center-xy", "0,0", "--size", "30"])
     err = capsys.readouterr().err
     assert rc == 2 and "does not overlap" in err and "Traceback" not in err

@@ -60,7 +60,7 @@ def test_info_without_and_with_crs(capsys, data_dir):
     assert info["crs"] is None and info["extent_wgs84"] is None and info["buildings"] == 16
     assert info["skipped"] == {"degenerate_polygon": 12}  # real two-point rings in the cjio file
     assert cli(["info", str(data_dir / ROTTERDAM)]) == 0
-    assert "none declared (pass --crs)" in capsys.readouterr().out
+    assert "none declared (pass --crs)" in capsys.readouterr().err
     info = info_json(capsys, data_dir / ROTTERDAM, "--crs", "EPSG:7415")  # RD New + NAP: horizontal kept
     assert info["crs"] == "EPSG:28992"
     lon0, lat0, lon1, lat1 = info["extent_wgs84"]
@@ -69,7 +69,7 @@ def test_info_without_and_with_crs(capsys, data_dir):
 
 def test_info_text_lists_skipped_and_repaired(capsys, data_dir):
     assert cli(["info", str(data_dir / "berlin_lod2_3910_5819.gml.gz")]) == 0
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "citygml 2.0" in out and "WGS84       lon 13.39" in out
     assert "skipped     nothing" in out and "repaired    self_intersecting_polygon: 1" in out
 
@@ -185,7 +185,7 @@ def test_bad_polygons_repaired_or_skipped_and_counted(capsys, tmp_path):
     assert info["repaired"] == {"self_intersecting_polygon": 1}
     assert info["facets"] == 7  # the box's six faces and the repaired bow tie (two triangles, one plane)
     assert cli(["info", str(path)]) == 0
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "degenerate_polygon: 2, non_planar_polygon: 1" in out and "self_intersecting_polygon: 1" in out
     # the aoi reads it the same way and records what it skipped per source
     assert cli(["aoi", str(path), "-o", str(tmp_path / "a"), "--center-xy", "500005,5800005", "--size", "20",

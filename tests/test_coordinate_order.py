@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from pyproj import Transformer
 
-from citygeo.aoi import build_aoi
+from citygeo.aoi import GridOptions, build_aoi
 from citygeo.tiles import make_tiles
 from pipeline import study
 from pipeline.cli import build_parser
@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BERLIN = "berlin_lod2_3900_5819.gml.gz"  # 4 buildings in Mitte, EPSG:25833
 CENTER_XY = (390830.0, 5819000.0)
 LON, LAT = Transformer.from_crs("EPSG:25833", "EPSG:4326", always_xy=True).transform(*CENTER_XY)
-GRID = {"preset": "demo", "yaw_step": 90.0, "pitch": (0.0,), "margin": 50.0}
+GRID = {"options": GridOptions(preset="demo", yaw_step=90.0, pitch=(0.0,), margin=50.0)}
 
 FLAGS = {"--center": "LAT,LON", "--bbox-wgs84": "W,S,E,N"}
 """Every flag taking WGS84 degrees, with its order (the metavar)."""
@@ -79,17 +79,18 @@ def test_aoi_center_lat_lon_and_its_keys(data_dir, tmp_path, capsys):
     meta = json.loads((out / "aoi.json").read_text())
     assert _is_point(meta["center_lat_lon"], tol=1e-6) and meta["center_wgs84"] == meta["center_lat_lon"]
     assert meta["center"] == pytest.approx(list(CENTER_XY), abs=0.01)
+    capsys.readouterr()  # the bundle's summary (stderr)
     # the same pair swapped misses, and the error says the swapped one hits
     fails(capsys, ["aoi", data_dir / BERLIN, "-o", tmp_path / "b", "--center", f"{LON},{LAT}", "--size", "40"],
           "does not overlap the data", "other way round", f"--center {LAT},{LON}", "LAT,LON")
     # a pair that misses both ways gets no such hint
     with pytest.raises(Exception, match="does not overlap") as err:
-        build_aoi([data_dir / BERLIN], tmp_path / "c", center=(52.0, 13.0), size=(40.0, 40.0), preset="demo")
+        build_aoi([data_dir / BERLIN], tmp_path / "c", center=(52.0, 13.0), size=(40.0, 40.0), options=GridOptions(preset="demo"))
     assert "other way round" not in str(err.value)
     # latitude beyond 90 (a longitude first, far from the equator's longitudes): the range error hints too
     far = (-122.42, 37.77)  # San Francisco lon,lat; the data here is Berlin: no hint
     with pytest.raises(Exception, match="not a WGS84 latitude,longitude") as err:
-        build_aoi([data_dir / BERLIN], tmp_path / "d", center=far, size=(40.0, 40.0), preset="demo")
+        build_aoi([data_dir / BERLIN], tmp_path / "d", center=far, size=(40.0, 40.0), options=GridOptions(preset="demo"))
     assert "other way round" not in str(err.value)
     assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
 

@@ -29,7 +29,7 @@ def run_dir(tmp_path_factory):
 
 def test_export_writes_safetensors_and_config(run_dir, capsys):
     assert cli(["export", str(run_dir)]) == 0
-    assert "model.safetensors" in capsys.readouterr().out
+    assert "model.safetensors" in capsys.readouterr().err
     folder = run_dir / "export"
     cfg = json.loads((folder / "config.json").read_text())
     assert cfg["arch"] == "resnet18-w0.25" and cfg["channels"] == ["edges", "faces"] and cfg["in_channels"] == 2

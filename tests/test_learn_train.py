@@ -249,7 +249,7 @@ def test_cli_is_import_light_and_runs(dataset, tmp_path):
                         "--epochs", "1", "--arch", "resnet18-w0.25", "--no-progress", "--monitor-views", "16",
                         "--device", "cpu", "--eval"], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
-    assert "1/1 epochs" in p.stdout and "1nn" in p.stdout
+    assert "1/1 epochs" in p.stderr and "1nn" in p.stderr and p.stdout == ""
     assert json.loads((run_dir / "metrics.json").read_text())["task"] == "A"
     # citygeo eval --split test on a task-A run: task C figures, in metrics.json and metrics_test.json
     p = subprocess.run([sys.executable, "-m", "pipeline", "eval", str(run_dir), "--split", "test", "--json",

@@ -294,3 +294,77 @@ def test_locate_seeds_zero_and_search_presets(trained):
     m = json.loads((out / "metrics.json").read_text())
     assert m["search"]["seeds"] == 0 and m["search"]["keep"] == SEARCH_PRESETS["fast"]["keep"] and m["n"] == 2
     assert cli(["locate", str(trained / "run"), str(trained / "queries"), "-o", str(out), "--seeds", "-1"]) == 2
+
+
+def test_locate_plot_dataset_and_single_query(trained, tmp_path, capsys):
+    """``--plot`` draws the localization figure for a dataset (OUT/locate.png, the query of median error) and for
+    one query from image files; ``--format pdf`` picks its format; ``--json`` prints the metrics on stdout."""
+    from PIL import Image
+
+    from render.store import open_dataset
+
+    run, queries = str(trained / "run"), str(trained / "queries")
+    out = tmp_path / "located"
+    capsys.readouterr()
+    assert cli(["locate", run, queries, "-o", str(out), "--limit", "3", "--seeds", "1", "--search", "fast",
+                "--plot", "--json", "--format", "gpkg", "--quiet"]) == 0
+    cap = capsys.readouterr()
+    res = json.loads(cap.out)
+    assert res["figure"] == str(out / "locate.png") and (out / "locate.png").stat().st_size > 10_000
+    assert res["metrics"]["n"] == 3 and res["gpkg"] == str(out / "predictions.gpkg") and cap.err == ""
+    assert cli(["locate", run, queries, "-o", str(out), "--limit", "2", "--refine", "none", "--format", "pdf"]) == 0
+    cap = capsys.readouterr()
+    assert cap.out == "" and "locate: wrote" in cap.err and str(out / "locate.pdf") in cap.err
+    assert (out / "locate.pdf").read_bytes()[:5] == b"%PDF-" and not (out / "locate.png").exists()
+    ds = open_dataset(trained / "queries")
+    v = int(ds.poses[ds.poses.valid].view.iloc[0])
+    Image.fromarray(ds.read("edges", [v])[0] * 255).save(tmp_path / "e.png")
+    Image.fromarray(ds.read("faces", [v])[0] * 255).save(tmp_path / "f.png")
+    assert cli(["locate", run, "--edges", str(tmp_path / "e.png"), "--faces", str(tmp_path / "f.png"), "--seeds",
+                "1", "--search", "fast", "--plot"]) == 0
+    ans = json.loads(capsys.readouterr().out)
+    assert ans["figure"] == str(tmp_path / "e_located.png") and (tmp_path / "e_located.png").stat().st_size > 10_000
+    assert cli(["locate", run, "--edges", str(tmp_path / "e.png"), "--faces", str(tmp_path / "f.png"),
+                "--refine", "none", "--plot", str(tmp_path / "one.svg")]) == 0
+    assert json.loads(capsys.readouterr().out)["figure"] == str(tmp_path / "one.svg")
+    assert (tmp_path / "one.svg").read_text().lstrip().startswith("<?xml")
+
+
+def test_locate_figure_draws_every_marker_it_lists(trained, tmp_path, monkeypatch):
+    """A marker beyond the landscape is an arrow at the panel's edge with its distance in the legend; the panel
+    grows to show markers nearby; no legend entry without a drawn mark inside the panel."""
+    import matplotlib.text
+
+    from citygeo.figures import save_figure
+    from locate import plots
+    from locate.search import Refiner
+    from render.store import dataset_camera, open_dataset
+
+    figs = []
+
+    def keep(fig, out, **kw):
+        figs.append(fig)
+        return save_figure(fig, out, **kw)
+
+    monkeypatch.setattr(plots, "save_figure", keep)
+    ds = open_dataset(trained / "queries")
+    v = int(ds.poses[ds.poses.valid].view.iloc[0])
+    row = ds.poses.set_index("view").loc[v]
+    truth = np.array([row.x, row.y, row.yaw_deg, row.pitch_deg], float)
+    refiner = Refiner(read_bundle(json.loads((trained / "run" / "config.json").read_text())["aoi_dir"]),
+                      dataset_camera(ds))
+    e, f = ds.read("edges", [v])[0], ds.read("faces", [v])[0]
+    near, far = truth + [8.0, 0.0, 0.0, 0.0], truth + [-40.0, 30.0, 0.0, 0.0]
+    plots.locate_figure(refiner, e, f, near, tmp_path / "a.png", truth=truth, prior=far)
+    ax = figs[-1].axes[2]
+    lim = ax.get_xlim()[1]
+    assert 8.0 < lim < 12.0  # grown to show the answer 8 m away, not towards the prior 50 m away
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels[0] == "truth" and labels[1] == "network: 50.0 m away (arrow)" and labels[2] == "answer"
+    for line in ax.get_lines():  # every listed marker lies inside the panel
+        x, y = line.get_xdata()[0], line.get_ydata()[0]
+        assert abs(x) <= lim and abs(y) <= lim, line.get_label()
+    arrows = [a for a in ax.texts if isinstance(a, matplotlib.text.Annotation)]
+    assert len(arrows) == 1
+    hx, hy = arrows[0].xy  # the arrow's head sits at the edge, on the way to the far prior
+    assert max(abs(hx), abs(hy)) > 0.9 * lim and hx < 0 < hy and np.isclose(hy / hx, 30.0 / -40.0)

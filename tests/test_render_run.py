@@ -303,9 +303,9 @@ def test_scalar_variant_renders_the_same(aoi, tmp_path):
 def test_cli_render_and_sheet(aoi, tmp_path, capsys):
     out = tmp_path / "cli"
     assert cli(["render", str(aoi), "-o", str(out), "--size", "48x36", "--limit", "40", "--split", "train",
-                "--quiet"]) == 0
+                "--quiet", "--json"]) == 0
     cap = capsys.readouterr()
-    summary = json.loads(cap.out.strip().splitlines()[-1])
+    summary = json.loads(cap.out)
     assert summary["views"] == 40 and summary["variant"]
     vs = summary["valid_share"]["train"]  # the valid share by rule, in the summary line
     assert vs["poses"] == 40 and {"inside_building", "few_edges", "little_sky", "valid_share"} <= set(vs)

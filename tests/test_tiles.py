@@ -149,7 +149,7 @@ def test_cli_and_errors(berlin_sample, tmp_path, capsys):
     opts = ["--tile", "40", "--preset", "demo", "--yaw-step", "90", "--pitch", "0", "--margin", "50"]
     args = ["tiles", str(berlin_sample), "-o", str(out), *opts]
     assert cli([*args, "--bbox", ",".join(map(str, BBOX))]) == 0
-    assert "2 of 2x1 tiles of 40 m built" in capsys.readouterr().out
+    assert "2 of 2x1 tiles of 40 m built" in capsys.readouterr().err
     for bad, msg in [("--bbox=1,2,3", "four numbers"), ("--bbox=5,0,1,1", "minimum must be below"),
                      ("--bbox=0,0,100,100", "no buildings inside the area"),
                      ("--bbox-wgs84=200,0,201,1", "not W,S,E,N")]:
