@@ -8,6 +8,7 @@ The stage functions, imported on first use (Mitsuba and zarr load only then)::
     import render
     meta = render.render_aoi("aoi", "dataset", size=(160, 120))   # render.run.render_aoi
     ds = render.open_dataset("dataset")                          # images lazily from images.zarr
+    images = render.open_images("dataset")                       # xarray: depth float32 m, poses as coords
     render.contact_sheet("dataset", "sheet.png", n=16)
 
 Each export keeps its module's own name (``render.merge.merge_shards``, ``render.corrupt.corrupt_dataset``, ...).
@@ -24,6 +25,7 @@ EXPORTS: dict[str, tuple[str, str]] = {
     "render_distributed": ("render.distributed", "render_distributed"),
     "contact_sheet": ("render.sheet", "contact_sheet"),
     "open_dataset": ("render.store", "open_dataset"),
+    "open_images": ("render.store", "open_images"),
     "LeanDataset": ("render.store", "LeanDataset"),
     "describe_store": ("render.store_attrs", "describe_store"),
     "Camera": ("render.camera", "Camera"),

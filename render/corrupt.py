@@ -40,6 +40,7 @@ from render.store import (
     open_dataset,
     write_render_json,
 )
+from render.store_attrs import describe_store
 
 OCCLUDER_DEPTH_M = 3.0
 OCCLUDER_W = (0.10, 0.35)
@@ -169,6 +170,7 @@ def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed
             if progress:
                 print(f"corrupt: {hi}/{n} views", file=sys.stderr, end="\r")
         shutil.copyfile(ds.root / POSES, tmp / POSES)
+        describe_store(tmp, float(ds.meta.get("depth_far", 500.0)))
         meta = dict(ds.meta)
         meta["corruption"] = {**spec.as_dict(), "seed": int(seed), "source": str(ds.root.resolve()),
                               "occluder_depth_m": OCCLUDER_DEPTH_M, "source_corruption": ds.meta.get("corruption")}

@@ -204,6 +204,49 @@ def open_dataset(path: str | Path) -> LeanDataset:
     return LeanDataset(root, meta, poses)
 
 
+def open_images(dataset: str | Path | LeanDataset) -> Any:
+    """A dataset's lean images as an :class:`xarray.Dataset`: depth float32 metres, poses as coordinates.
+
+    Parameters
+    ----------
+    dataset : str, Path or LeanDataset
+        A finished dataset folder (``citygeo render``), or one opened with :func:`open_dataset`.
+
+    Returns
+    -------
+    xarray.Dataset
+        ``edges`` and ``faces`` (uint8 0/1) and ``depth`` (float32 metres, sky = ``depth_far``) on the
+        dimensions ``(view, y, x)``, lazily read (dask); the ``view`` coordinate and each view's camera
+        (:data:`render.store_attrs.POSE_COORDS`: ``camera_x``, ``camera_y``, ``yaw_deg``, ``heading_deg``, ...)
+        as coordinates along ``view``, so ``images.sel(view=3)`` needs no pose-table lookup. A store written
+        before the coordinates existed gets them from ``poses.parquet`` in memory.
+
+    Raises
+    ------
+    CityGeoError
+        ``dataset`` is not a finished dataset (see :func:`open_dataset`).
+    """
+    import xarray as xr
+
+    from render.store_attrs import POSE_COORDS
+
+    ds = dataset if isinstance(dataset, LeanDataset) else open_dataset(dataset)
+    images = xr.open_zarr(ds.root / IMAGES)
+    if "view" not in images.coords:
+        n = images.sizes["view"]
+        rows = ds.poses[ds.poses["view"] >= 0].set_index("view").sort_index()
+        coords: dict[str, Any] = {"view": np.arange(n)}
+        if len(rows) == n:
+            coords.update({name: ("view", rows[col].to_numpy()) for name, (col, *_) in POSE_COORDS.items()
+                           if col in rows.columns})
+        images = images.assign_coords(coords)
+    if "depth" in images:
+        depth = images["depth"]
+        images["depth"] = depth.astype(np.float32).assign_attrs(depth.attrs)
+        images["depth"].encoding = depth.encoding
+    return images
+
+
 def dataset_camera(ds: LeanDataset) -> Camera:
     """The camera a dataset was rendered with (``render.json``: width, height, fov_deg), the one reader of it."""
     meta = ds.meta

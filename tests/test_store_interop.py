@@ -78,6 +78,36 @@ def test_merged_shards_are_xarray_ready_too(aoi, tmp_path):
     merge_shards(parts, tmp_path / "merged", progress=False)
     ds = xr.open_zarr(tmp_path / "merged" / "images.zarr", consolidated=True)  # consolidated: fails if absent
     assert ds["depth"].dims == ("view", "y", "x") and ds["depth"].attrs["units"] == "m"
+    one = xr.open_zarr(tmp_path / "part1" / "images.zarr")
+    assert np.array_equal(ds["camera_x"].values[:one.sizes["view"]], one["camera_x"].values)
+
+
+def test_views_and_poses_are_coordinates_and_open_images_gives_float32(aoi, dataset, tmp_path):
+    """``xr.open_zarr(...).sel(view=i)`` carries view i's camera (no pose-table lookup); render.open_images
+    decodes depth to float32 metres; merged shards and corrupted copies get the same coordinates."""
+    import render
+    from render.store_attrs import POSE_COORDS
+
+    ds = xr.open_zarr(dataset.root / "images.zarr")
+    rows = dataset.poses[dataset.poses["view"] >= 0].set_index("view").sort_index()
+    assert list(ds["view"].values) == list(range(len(rows)))
+    for name, (col, *_) in POSE_COORDS.items():
+        if col in rows.columns:
+            assert name in ds.coords and ds[name].dims == ("view",), name
+            assert np.array_equal(ds[name].values, rows[col].to_numpy()), name
+    view = int(rows.index[5])
+    one = ds.sel(view=view)
+    assert float(one["camera_x"]) == rows.loc[view, "x"] and float(one["heading_deg"]) == rows.loc[view, "heading_deg"]
+    assert one["edges"].shape == (36, 48)
+    images = render.open_images(dataset.root)
+    assert images["depth"].dtype == np.float32 and images["depth"].attrs["units"] == "m"
+    assert np.allclose(images["depth"].values, ds["depth"].values, atol=1e-3)  # the same metres, in float32
+    assert float(images["depth"].max()) == pytest.approx(300.0)  # sky = depth_far
+    from render.corrupt import Corruption, corrupt_dataset
+
+    corrupt_dataset(dataset.root, tmp_path / "bad", Corruption(0.2, 0.0, 0), seed=1)
+    bad = xr.open_zarr(tmp_path / "bad" / "images.zarr")
+    assert np.array_equal(bad["camera_y"].values, ds["camera_y"].values)
 
 
 def test_every_geoparquet_file_is_wkb_with_a_heading(aoi, dataset):
