@@ -39,7 +39,8 @@ def main() -> None:
     x0, y0, x1, y1 = city.extent()
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        meta = build_aoi([SAMPLE], Path(tmp) / "aoi", center_xy=((x0 + x1) / 2, (y0 + y1) / 2), size=(x1 - x0, y1 - y0),
+        meta = build_aoi([SAMPLE], Path(tmp) / "aoi", center_xy=((x0 + x1) / 2, (y0 + y1) / 2),
+                         size_m=(x1 - x0, y1 - y0),
                          options=GridOptions(preset="paper", step=10.0))
         t_aoi = time.perf_counter() - t0
 

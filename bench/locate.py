@@ -49,7 +49,7 @@ def demo_aoi(path: Path) -> Path:
 
     if not (path / "aoi.json").is_file():
         pre = PRESETS["demo"]
-        build_aoi([SAMPLE], path, center_xy=pre["center_xy"], size=pre["size"],
+        build_aoi([SAMPLE], path, center_xy=pre["center_xy"], size_m=pre["size"],
                   options=GridOptions(preset="paper", step=pre["step"], yaw_step=pre["yaw_step"], pitch=pre["pitch"]))
     return path
 

@@ -52,7 +52,7 @@ def build_aoi(path: Path) -> Path:
         return path
     city = load_city(SAMPLE)
     x0, y0, x1, y1 = city.extent()
-    build_aoi([SAMPLE], path, center_xy=((x0 + x1) / 2, (y0 + y1) / 2), size=(x1 - x0, y1 - y0),
+    build_aoi([SAMPLE], path, center_xy=((x0 + x1) / 2, (y0 + y1) / 2), size_m=(x1 - x0, y1 - y0),
               options=GridOptions(preset="paper", step=20.0))
     return path
 
@@ -67,7 +67,7 @@ def run_full(aoi: Path, views: int, batch: int) -> tuple[float, float, dict]:
 
     with tempfile.TemporaryDirectory(dir=OUT) as tmp:
         t0 = time.perf_counter()
-        meta = render_aoi(aoi, Path(tmp) / "ds", size=(160, 120), fov_deg=60.0, split="train", limit=views,
+        meta = render_aoi(aoi, Path(tmp) / "ds", image_size_px=(160, 120), fov_deg=60.0, split="train", limit=views,
                     batch=batch, progress=False, resume=False)
         wall = time.perf_counter() - t0
     return meta["views"] / meta["seconds"], meta["views"] / wall, meta
@@ -84,7 +84,7 @@ def peak_rss_subprocess(aoi: Path, views: int, batch: int) -> dict:
             "        if line.startswith('VmRSS:'):\n"
             "            rss.append(int(line.split()[1]) / 1024)\n"
             f"with tempfile.TemporaryDirectory(dir={str(OUT)!r}) as t:\n"
-            f"    m = render_aoi({str(aoi)!r}, t + '/ds', size=(160, 120), split='train', limit={views}, "
+            f"    m = render_aoi({str(aoi)!r}, t + '/ds', image_size_px=(160, 120), split='train', limit={views}, "
             f"batch={batch}, progress=False, on_chunk=sample)\n"
             "print(json.dumps([m['peak_memory_mb'], m['views_per_s'], rss[0], rss[-1]]))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -107,7 +107,8 @@ import json, sys, time
 from render.distributed import render_distributed
 tiles, out, dask, shards, w, h, limit = sys.argv[1:8]
 t = time.perf_counter()
-m = render_distributed(tiles, out, dask=None if dask == "none" else dask, shards=int(shards), size=(int(w), int(h)),
+m = render_distributed(tiles, out, dask=None if dask == "none" else dask, shards=int(shards),
+                       image_size_px=(int(w), int(h)),
          limit=int(limit) if limit != "0" else None, progress=False)
 d = m["distributed"]
 print(json.dumps({"views": m["views"], "units": d["units"], "workers": d["workers"],

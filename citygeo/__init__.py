@@ -4,7 +4,7 @@ The stage functions of the city-model layer, under their real names (each import
 
     import citygeo
     city = citygeo.load_city(citygeo.SAMPLE)              # CityGML / CityJSON / OBJ / OSM / footprints
-    meta = citygeo.build_aoi([citygeo.SAMPLE], "aoi", center_xy=citygeo.SAMPLE_CENTER_XY, size=(20, 20),
+    meta = citygeo.build_aoi([citygeo.SAMPLE], "aoi", center_xy=citygeo.SAMPLE_CENTER_XY, size_m=(20, 20),
                              options=citygeo.GridOptions(step=10, yaw_step=45))
     bundle = citygeo.read_bundle("aoi")
 

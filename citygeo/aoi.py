@@ -28,7 +28,7 @@ import shapely
 from pyproj import CRS
 
 from citygeo.bundle import AOI_JSON, BUILDINGS, BUNDLE_FILES, MESH_NPZ, MESH_PLY, POSES, Mesh
-from citygeo.checks import check_pair, check_size, non_negative
+from citygeo.checks import check_pair, check_size, non_negative, renamed_argument
 from citygeo.city import City, SurfaceClass, skipped_note
 from citygeo.crs import (
     CRS_HINT,
@@ -165,18 +165,51 @@ def build_aoi(
     *,
     center: tuple[float, float] | None = None,
     center_xy: tuple[float, float] | None = None,
-    size: tuple[float, float] | None = None,
+    size_m: tuple[float, float] | None = None,
     options: GridOptions | None = None,
     plot: bool = False,
     plot_format: str = "png",
+    size: tuple[float, float] | None = None,
 ) -> dict[str, Any]:
-    """Build the AOI bundle in ``out``; returns the ``aoi.json`` content.
+    """Build an AOI bundle: the city cropped to an area, its mesh with facet ids, footprints and the pose grid.
 
-    ``center`` is (lat, lon) in WGS84, ``center_xy`` (x, y) in the model CRS; ``size`` (W, H) metres
-    (default: the preset's); ``options``: the grid preset and its overrides, the CRS, margin and terrain.
-    ``plot`` draws ``sampling_map.<plot_format>`` (png, pdf or svg).
+    Parameters
+    ----------
+    sources : list of str or Path
+        City model files (any format :func:`citygeo.load_city` reads), of one CRS.
+    out : str or Path
+        The bundle folder to write (built aside and moved into place; an existing folder that is not a bundle
+        is refused).
+    center : (float, float), optional
+        The AOI centre as (latitude, longitude) in WGS84; give it or ``center_xy``.
+    center_xy : (float, float), optional
+        The AOI centre as (x, y) in the model CRS.
+    size_m : (float, float), optional
+        The AOI's width and height in metres (default: the grid preset's).
+    options : GridOptions, optional
+        The grid preset and its overrides (step, yaw step, pitch, camera height), the CRS, margin and terrain.
+    plot : bool
+        Also draw the sampling map (``sampling_map.<plot_format>``) into the bundle.
+    plot_format : {"png", "pdf", "svg"}
+        The sampling map's file format.
+    size : (float, float), optional
+        Deprecated name of ``size_m`` (a :class:`DeprecationWarning`).
+
+    Returns
+    -------
+    dict
+        The bundle's ``aoi.json``: ``origin``, ``size``, ``center``, ``center_lat_lon``, ``crs``, ``grid``,
+        ``counts`` (buildings, facets, triangles, positions and poses, valid ones), ``sources`` and ``seconds``.
+
+    Raises
+    ------
+    CityGeoError
+        Both or neither centre given, bad sizes or grid options, unreadable sources, an AOI that misses the
+        data (with a hint where the latitude and longitude look swapped), or an output folder that is not a
+        bundle.
     """
     t0 = time.perf_counter()
+    size = renamed_argument(size_m, size, "size_m", "size", "build_aoi")
     check_output(out)
     plot_format = check_format(plot_format)
     if (center is None) == (center_xy is None):

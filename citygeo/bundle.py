@@ -102,7 +102,24 @@ class Bundle:
 
 
 def read_bundle(path: str | Path) -> Bundle:
-    """Open an AOI bundle; a clear error if the folder is missing, incomplete or not a bundle."""
+    """Open an AOI bundle folder (``citygeo aoi``, :func:`citygeo.build_aoi`).
+
+    Parameters
+    ----------
+    path : str or Path
+        The bundle folder (holding ``aoi.json``, the mesh, ``poses.parquet`` and ``buildings.parquet``).
+
+    Returns
+    -------
+    Bundle
+        The bundle's metadata (``meta``: its ``aoi.json``), origin, size, mesh, poses and footprints, read
+        lazily where large.
+
+    Raises
+    ------
+    CityGeoError
+        The folder is missing, incomplete (an interrupted build) or not a bundle.
+    """
     root = Path(path)
     if not root.is_dir():
         raise CityGeoError(f"{root}: no such AOI bundle (build one with `citygeo aoi`)")

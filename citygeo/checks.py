@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import math
 import re
+import warnings
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -133,6 +134,17 @@ def check_pair(values: Iterable[Any], what: str) -> tuple[float, float]:
     if len(vals) != 2:
         raise CityGeoError(f"{what}: give two numbers, got {len(vals)}")
     return finite(vals[0], what), finite(vals[1], what)
+
+
+def renamed_argument(new_value: Any, old_value: Any, new: str, old: str, func: str) -> Any:
+    """The value of an argument renamed from ``old`` to ``new`` in ``func``: the old keyword still works, with a
+    :class:`DeprecationWarning` (both given: a :class:`TypeError`, as Python's own for a repeated argument)."""
+    if old_value is None:
+        return new_value
+    if new_value is not None:
+        raise TypeError(f"{func}() got {new}= and its older name {old}=; give {new}= only")
+    warnings.warn(f"{func}({old}=...) is deprecated; use {new}= (the same value)", DeprecationWarning, stacklevel=3)
+    return old_value
 
 
 def check_size(values: Iterable[Any], what: str = "size", max_m: float = 1e6) -> tuple[float, float]:

@@ -508,7 +508,29 @@ def _atomic_write(path: Path, data: bytes) -> None:
 
 
 def write_cityjson(city: City, path: Path, lod: str = "1") -> None:
-    """Write ``city`` as CityJSON 2.0 to ``path`` atomically (gzip when it ends in ``.gz``)."""
+    """Write a city as CityJSON 2.0 (valid against the official 2.0.2 schemas), atomically.
+
+    Parameters
+    ----------
+    city : City
+        The buildings to write (:func:`citygeo.load_city`, or the extruded OSM city).
+    path : Path
+        The file to write; gzip-compressed when it ends in ``.gz``.
+    lod : str
+        The level of detail written on every geometry.
+
+    Returns
+    -------
+    None
+        The file is written; a building of several closed shells becomes one Solid BuildingPart per shell.
+
+    Raises
+    ------
+    CityGeoError
+        The file's folder cannot be created.
+    OSError
+        The file cannot be written (a full disk, no permission).
+    """
     data = json.dumps(cityjson_dict(city, lod), separators=(",", ":"), allow_nan=False).encode()
     if str(path).endswith(".gz"):
         data = gzip.compress(data, mtime=0)
@@ -516,7 +538,27 @@ def write_cityjson(city: City, path: Path, lod: str = "1") -> None:
 
 
 def write_glb(city: City, path: Path) -> None:
-    """Write the city mesh as binary glTF with per-face colours by surface class (Y-up, offset)."""
+    """Write the city mesh as binary glTF (GLB) for viewers, faces coloured by surface class.
+
+    Parameters
+    ----------
+    city : City
+        The buildings to write.
+    path : Path
+        The ``.glb`` file to write (atomically); Y is up and the mesh is offset to its centre.
+
+    Returns
+    -------
+    None
+        The file is written.
+
+    Raises
+    ------
+    CityGeoError
+        The file's folder cannot be created.
+    OSError
+        The file cannot be written (a full disk, no permission).
+    """
     import trimesh
 
     verts = np.asarray(city.vertices, np.float64)

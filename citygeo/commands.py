@@ -113,7 +113,7 @@ def run_aoi(args: argparse.Namespace) -> int:
         args.sources, args.output,
         center=parse_pair(args.center, "--center") if args.center else None,
         center_xy=parse_pair(args.center_xy, "--center-xy") if args.center_xy else None,
-        size=parse_aoi_size_m(args.size) if args.size else None,
+        size_m=parse_aoi_size_m(args.size) if args.size else None,
         options=grid_options(args), plot=args.plot or bool(figure), plot_format=figure[0] if figure else "png",
     )
     if "gpkg" in formats:

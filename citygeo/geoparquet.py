@@ -31,7 +31,18 @@ POSITION_PREFIXES = ("", "prior_", "pred_")
 
 
 def heading_from_yaw(yaw_deg: Any) -> np.ndarray:
-    """Clockwise-from-north heading in [0, 360) of a counter-clockwise-from-east yaw (degrees)."""
+    """The GIS heading (clockwise from north, in [0, 360)) of citygeo's yaw (counter-clockwise from east).
+
+    Parameters
+    ----------
+    yaw_deg : float or array-like
+        Yaw angles in degrees.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(90 - yaw_deg) % 360``, of the input's shape.
+    """
     return np.mod(90.0 - np.asarray(yaw_deg, np.float64), 360.0)
 
 

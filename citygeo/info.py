@@ -16,9 +16,26 @@ from citygeo.load import load_city
 
 
 def file_info(path: str | Path, crs: str | CRS | None = None) -> dict[str, Any]:
-    """Format, version, CRS, counts, extent (model CRS and WGS84) and what was skipped and why.
+    """What a city model file holds: format, version, CRS, counts, extent and what was skipped and why.
 
-    A file that yields no building is an error (:class:`SourceError`) that says what was skipped.
+    Parameters
+    ----------
+    path : str or Path
+        Any file :func:`citygeo.load_city` reads.
+    crs : str or pyproj.CRS, optional
+        The file's CRS where it declares none (e.g. ``EPSG:28992``).
+
+    Returns
+    -------
+    dict
+        ``format``, ``version``, ``crs`` (``EPSG:25833``, None when the file declares none), ``buildings``,
+        ``building_parts``, ``polygons``, ``facets``, ``extent`` (model CRS), ``extent_wsen`` (WGS84 W, S, E, N;
+        ``extent_wgs84`` is its older name), ``skipped`` and ``repaired`` (counts per reason).
+
+    Raises
+    ------
+    CityGeoError
+        The file cannot be read, or yields no building (the message says what was skipped).
     """
     t0 = time.perf_counter()
     city = load_city(path, crs=crs)

@@ -21,7 +21,30 @@ from citygeo.sources.obj import load_obj
 
 
 def load_city(path: str | Path, crs: str | CRS | None = None) -> City:
-    """Load any supported file; OSM and footprint files are extruded (to ``crs``, default local UTM)."""
+    """Load a city model file of any supported format into a :class:`citygeo.City`.
+
+    CityGML 1.0/2.0/3.0, CityJSON and OBJ are read as they are; OSM (.osm, .osm.bz2, .osm.pbf) and footprint
+    files (.geojson, .gpkg, .parquet) are extruded to LoD1 blocks (heights by the Simple 3D Buildings rules).
+
+    Parameters
+    ----------
+    path : str or Path
+        The file (gzip-compressed files are read as they are).
+    crs : str or pyproj.CRS, optional
+        The file's CRS where it declares none (overrides a declared one); for OSM and footprints the metric
+        CRS they are extruded to (default: the local UTM zone).
+
+    Returns
+    -------
+    City
+        Buildings with their polygons (facets) in a metric CRS, and what was skipped or repaired and why.
+
+    Raises
+    ------
+    CityGeoError
+        The file is missing, of an unknown format, malformed or truncated, holds no building, or its CRS is
+        missing, geographic or unknown (one line naming the file and the problem).
+    """
     path = Path(path)
     if not path.is_file():
         raise SourceError(path, "no such file")

@@ -68,7 +68,30 @@ def inside_footprints(union: Any, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 def free_space_poses(bundle: Bundle, n: int, seed: int = 0, z_jitter: float = 0.0) -> pd.DataFrame:
-    """``n`` uniform random poses outside the footprints (see the module doc)."""
+    """``n`` uniform random camera poses in the AOI's free space, outside the building footprints.
+
+    Parameters
+    ----------
+    bundle : Bundle
+        The AOI bundle (:func:`citygeo.read_bundle`).
+    n : int
+        How many poses.
+    seed : int
+        The random seed (the same seed gives the same poses).
+    z_jitter : float
+        Jitter the camera height by up to ± this many metres (0: the grid's camera height).
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per pose: ``x``, ``y`` (model CRS), ``z`` (height above the ground), ``yaw_deg``,
+        ``pitch_deg`` and ``pose`` (its id), the columns ``citygeo render --poses`` reads.
+
+    Raises
+    ------
+    CityGeoError
+        ``n`` below 1, a negative jitter, or an AOI with no free space.
+    """
     import pandas as pd
 
     if n < 1:
@@ -106,8 +129,29 @@ def free_space_poses(bundle: Bundle, n: int, seed: int = 0, z_jitter: float = 0.
 
 
 def write_poses(table: pd.DataFrame, bundle: Bundle, path: str | Path) -> Path:
-    """GeoParquet (WKB points in the bundle's CRS, like the bundle's poses, ``heading_deg`` beside the yaw),
-    written atomically."""
+    """Write a pose table as GeoParquet (WKB points in the bundle's CRS, ``heading_deg`` beside the yaw).
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        Poses with ``x``, ``y``, ``yaw_deg`` and ``pitch_deg`` (:func:`free_space_poses`' table).
+    bundle : Bundle
+        The AOI bundle whose CRS the points are in.
+    path : str or Path
+        The ``.parquet`` file to write (atomically).
+
+    Returns
+    -------
+    Path
+        The file written.
+
+    Raises
+    ------
+    KeyError
+        The table lacks ``x``, ``y`` or ``yaw_deg``.
+    OSError
+        The file cannot be written there (the CLI turns it into one ``citygeo: error:`` line).
+    """
     path = Path(path)
     _atomic_geoparquet(with_geometry(with_heading(table), bundle), path)
     return path

@@ -467,13 +467,42 @@ def make_tiles(
     options: GridOptions | None = None,
     jobs: int = 1,
     overwrite: bool = False,
-    progress: bool = False,
+    progress: bool = True,
 ) -> dict[str, Any]:
-    """Split ``sources`` into AOI bundles ``out/tile_<ix>_<iy>`` and write ``out/tiles.json``; returns it.
+    """Split a large city model into AOI bundles on a regular grid (the sources streamed once).
 
-    Give the area as ``bbox`` (model CRS) or ``bbox_wgs84`` (W, S, E, N); ``options``: the grid preset and its
-    overrides, the CRS, margin and terrain of every tile (:class:`citygeo.aoi.GridOptions`); ``jobs`` builds
-    that many tiles at once (one process each). See the module docstring.
+    Parameters
+    ----------
+    sources : list of str or Path
+        City model files (any format :func:`citygeo.load_city` reads).
+    out : str or Path
+        The folder for the tiles (``out/tile_<ix>_<iy>``) and their index ``out/tiles.json``.
+    bbox : (float, float, float, float), optional
+        The area to tile as (min x, min y, max x, max y) in the model CRS; give it or ``bbox_wgs84``.
+    bbox_wgs84 : (float, float, float, float), optional
+        The area in WGS84 degrees as (west, south, east, north).
+    tile : float
+        The tile side in metres.
+    options : GridOptions, optional
+        The grid preset and its overrides, the CRS, margin and terrain of every tile.
+    jobs : int
+        Tiles built at once, one process each.
+    overwrite : bool
+        Replace tiles built with other settings (else they are an error).
+    progress : bool
+        Show a progress bar (it switches itself off where stderr is not a terminal).
+
+    Returns
+    -------
+    dict
+        The ``tiles.json`` content: the grid (``origin``, ``tile``, ``nx``, ``ny``), ``tiles`` (one entry per
+        built tile with its path and counts), ``counts``, ``bbox_wsen``, ``seconds`` and peak memory.
+
+    Raises
+    ------
+    CityGeoError
+        Both or neither area given, a bad area or tile size (with a hint where W,S,E,N look swapped), an area
+        with no buildings, or tiles of other settings without ``overwrite``.
     """
     t0 = time.perf_counter()
     if (bbox is None) == (bbox_wgs84 is None):
@@ -672,7 +701,23 @@ def _divides(step: float, tile: float) -> bool:
 
 
 def read_tiles(path: str | Path) -> dict[str, Any]:
-    """Open a finished ``tiles.json`` (the folder or the file); a clear error if it is missing."""
+    """Open a finished tiles folder's index (``citygeo tiles``, :func:`make_tiles`).
+
+    Parameters
+    ----------
+    path : str or Path
+        The tiles folder, or its ``tiles.json``.
+
+    Returns
+    -------
+    dict
+        The ``tiles.json`` content, with ``root``: the tiles folder.
+
+    Raises
+    ------
+    CityGeoError
+        No ``tiles.json`` there (an unfinished or foreign folder), or an unreadable one.
+    """
     p = Path(path)
     index = p / TILES_JSON if p.is_dir() else p
     if not index.is_file():

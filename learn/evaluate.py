@@ -68,7 +68,27 @@ def default_split(task: str) -> str:
 
 
 def load_model(run_dir: Path, checkpoint: str | None, device: Any) -> tuple[Any, dict[str, Any]]:
-    """The run's model (``checkpoint``: best, last, a path, or None for the run's selection)."""
+    """A run's network, loaded from one of its checkpoints, in eval mode on ``device``.
+
+    Parameters
+    ----------
+    run_dir : Path
+        The run folder.
+    checkpoint : str or None
+        ``best``, ``last``, a checkpoint path, or None for the run's selection (its task's).
+    device : torch.device
+        Where the network goes.
+
+    Returns
+    -------
+    (torch.nn.Module, dict)
+        The network and the checkpoint (``arch``, ``channels``, ``aoi``, ``orientation``, ``epoch``, ...).
+
+    Raises
+    ------
+    CityGeoError
+        Not a run, no such checkpoint, or a checkpoint that is not a plain citygeo one (refused unrun).
+    """
     import torch
 
     from learn.models import build_model  # imports torch: only when a model is loaded
@@ -86,8 +106,44 @@ def load_model(run_dir: Path, checkpoint: str | None, device: Any) -> tuple[Any,
 
 def evaluate_run(run_dir: str | Path, dataset: str | Path | None = None, split: str | None = None,
          checkpoint: str | None = None, device: str = "auto", batch_size: int = 256, write: bool = True,
-         progress: bool = False) -> dict[str, Any]:
-    """Evaluate a run (see the module doc); returns the metrics dict."""
+         progress: bool = True) -> dict[str, Any]:
+    """Evaluate a trained run with the paper's measures (1nn / 3nn on training views, D < 1 / D < 3 on mid-points).
+
+    Parameters
+    ----------
+    run_dir : str or Path
+        The run folder (``citygeo train``, :func:`learn.train_run`).
+    dataset : str or Path, optional
+        The dataset to evaluate on (default: the one the run was trained on).
+    split : {"train", "test"}, optional
+        ``train``: the training-grid views (tasks A and B, geo-matching); ``test``: the mid-point views (task C,
+        geo-interpolation). Default: the run's own task's.
+    checkpoint : str, optional
+        ``best``, ``last`` or a checkpoint path (default: the run's selection).
+    device : str
+        ``auto``, ``cpu``, ``cuda`` or ``cuda:N``.
+    batch_size : int
+        The inference batch size.
+    write : bool
+        Write ``metrics.json``, ``metrics_<split>.json`` and the split's rows of the GeoParquet
+        ``predictions.parquet`` into the run folder (see the module doc).
+    progress : bool
+        Show a progress bar (it switches itself off where stderr is not a terminal).
+
+    Returns
+    -------
+    dict
+        The metrics: ``task``, ``split``, ``n``, ``1nn``, ``3nn`` (None on mid-points), ``D<1_2d``, ``D<3_2d``,
+        ``D<1_4d``, ``D<3_4d``, mean and median position / yaw / pitch errors, ``inference_ms_per_image``,
+        ``by_role`` (fitted and validation views), ``headline_views`` and ``baseline`` (a constant prediction's
+        figures over the same views).
+
+    Raises
+    ------
+    CityGeoError
+        Not a run, a checkpoint that cannot be read or is refused, a dataset that is gone or does not fit the
+        run, an unknown split, or no valid views to evaluate.
+    """
     run_dir = Path(run_dir)
     cfg = read_config(run_dir)
     run_task = cfg["task"]
@@ -221,7 +277,36 @@ def map_task(run_task: str, split: str) -> str:
 
 def make_map(run_dir: str | Path, out: str | Path, split: str | None = None, measure: str | None = None,
              aoi_dir: str | Path | None = None, dataset: str | Path | None = None, device: str = "auto") -> Path:
-    """The distinctiveness map of a run (evaluating the split first when it has no predictions yet)."""
+    """Draw a run's distinctiveness map: how well each grid cell is localized, over the AOI's footprints.
+
+    Parameters
+    ----------
+    run_dir : str or Path
+        The run folder; its split is evaluated first when ``predictions.parquet`` has none of it.
+    out : str or Path
+        The image file (png, pdf or svg by its suffix).
+    split : {"train", "test"}, optional
+        The views to map (default: the run's task's).
+    measure : str, optional
+        ``1nn``, ``3nn``, ``D<1_2d``, ``D<3_2d``, ``D<1_4d`` or ``D<3_4d`` (default: 1nn on training views, D<1_2d
+        on mid-points).
+    aoi_dir : str or Path, optional
+        The AOI bundle for the footprints (default: the dataset's ``render.json``'s).
+    dataset : str or Path, optional
+        The dataset (default: the run's).
+    device : str
+        The device of an evaluation that must run first.
+
+    Returns
+    -------
+    Path
+        The file written.
+
+    Raises
+    ------
+    CityGeoError
+        What :func:`evaluate_run` raises, an unknown measure, or a file format other than png, pdf, svg.
+    """
     run_dir = Path(run_dir)
     cfg = read_config(run_dir)
     split = split or default_split(cfg["task"])

@@ -86,7 +86,27 @@ def _relative(path: Path, folder: Path) -> str:
 
 
 def export_run(run: str | Path, out: str | Path | None = None, *, checkpoint: str | None = None) -> dict[str, Any]:
-    """Write ``model.safetensors`` and ``config.json`` of a run (see the module doc); returns a summary."""
+    """Export a run's network as safetensors weights with a ``config.json`` that says how to use them.
+
+    Parameters
+    ----------
+    run : str or Path
+        The run folder, or a checkpoint ``.pt`` file.
+    out : str or Path, optional
+        The folder to write (default: ``RUN/export``); it is replaced whole.
+    checkpoint : str, optional
+        ``best``, ``last`` or a ``.pt`` path (default: the run's selection, as :func:`learn.evaluate_run`).
+
+    Returns
+    -------
+    dict
+        ``folder``, ``arch``, ``epoch``, ``tensors`` and ``parameters`` of the export.
+
+    Raises
+    ------
+    CityGeoError
+        No such run or checkpoint, a checkpoint that is refused or not citygeo's, or an unwritable folder.
+    """
     from safetensors.torch import save_file
 
     run = Path(run)
@@ -128,7 +148,23 @@ def export_run(run: str | Path, out: str | Path | None = None, *, checkpoint: st
 
 
 def load_exported(folder: str | Path) -> tuple[Any, dict[str, Any]]:
-    """The network of an export folder (in eval mode) and its config."""
+    """The network of an export folder (:func:`export_run`), in eval mode, and its config.
+
+    Parameters
+    ----------
+    folder : str or Path
+        The export folder (``model.safetensors`` and ``config.json``).
+
+    Returns
+    -------
+    (torch.nn.Module, dict)
+        The network (input: ``config["in_channels"]`` x ``config["image_hw"]``; output: 6 values) and the config.
+
+    Raises
+    ------
+    CityGeoError
+        Not a citygeo export, or weights that do not match the config.
+    """
     from safetensors.torch import load_file
 
     from learn.models import build_model

@@ -176,8 +176,41 @@ def _metrics(grid: Any, true: dict[str, np.ndarray], pred: dict[str, np.ndarray]
 
 def retrieval_run(dataset_dir: str | Path, out_dir: str | Path | None = None, *, input: str = "edges+faces",
          descriptor: str = "thumb", k: int = 4, split: str = "train", db_split: str = "train",
-         run_dir: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
-    """Run the retrieval baseline (see the module doc); writes ``out_dir/retrieval_<split>.json``."""
+         run_dir: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
+    """The retrieval baseline ("store all images and search") on a dataset, measured like the regressor.
+
+    Parameters
+    ----------
+    dataset_dir : str or Path
+        The dataset folder (``citygeo render``).
+    out_dir : str or Path, optional
+        Where to write ``retrieval_<split>.json`` (none written without it).
+    input : str
+        The lean image types of the descriptor (``edges``, ``edges+faces``, ...).
+    descriptor : {"thumb", "learned"}
+        ``thumb``: centred 20x15 thumbnails; ``learned``: the network of ``run_dir``'s penultimate features.
+    k : int
+        The neighbours of the interpolated answer.
+    split : {"train", "test"}
+        The queries: training views (task A) or mid-point views (task C).
+    db_split : {"train"}
+        The database: the training grid.
+    run_dir : str or Path, optional
+        The trained run of a ``learned`` descriptor.
+    progress : bool
+        Show a progress bar (it switches itself off where stderr is not a terminal).
+
+    Returns
+    -------
+    dict
+        ``nearest`` and ``interpolated`` (and for task A ``leave_one_out``) metrics, timings (``build_s``,
+        ``query_ms_per_image``, ``read_s``) and sizes (``db_bytes``, ``model_bytes``).
+
+    Raises
+    ------
+    CityGeoError
+        An unknown descriptor, split or ``k``, too few valid views, or a ``learned`` descriptor without a fitting run.
+    """
     if descriptor not in DESCRIPTORS:
         raise CityGeoError(f"unknown descriptor {descriptor!r}; use {' or '.join(DESCRIPTORS)}")
     if split not in ("train", "test"):

@@ -50,8 +50,28 @@ TRAIN_RULES: dict[str, Rule] = {
 
 def resolve_training(config: Mapping[str, Any] | None = None, flags: Mapping[str, Any] | None = None, *,
                      preset: str | None = None) -> dict[str, Any]:
-    """Training settings from a preset, ``config`` and ``flags`` in the module doc's order (``preset``: the
-    caller's default preset, used when neither the flags nor the config name one)."""
+    """Training settings from a preset, a config and flags, in that order of precedence (flags win).
+
+    Parameters
+    ----------
+    config : mapping, optional
+        Settings of a study config or a caller (``TrainConfig`` field names); its ``preset`` names a preset.
+    flags : mapping, optional
+        Command-line settings; None values are the flags not given.
+    preset : str, optional
+        The caller's default preset, used when neither the flags nor the config name one (else ``cpu-demo`` on
+        a CPU, ``paper`` on CUDA; ``none``: the built-in defaults).
+
+    Returns
+    -------
+    dict
+        The merged settings, with ``preset``: the preset used.
+
+    Raises
+    ------
+    CityGeoError
+        An unknown preset name.
+    """
     config = dict(config or {})
     given = {k: v for k, v in (flags or {}).items() if v is not None}
     named = given.pop("preset", None), config.pop("preset", None), preset

@@ -248,14 +248,46 @@ COMPARED = ("dataset", "task", "input", "arch", "epochs", "batch_size", "lr", "w
             "label_seed", "init", "augment")
 
 
-def train_run(config: TrainConfig | dict[str, Any]) -> RunResult:
-    """Train (or resume) one run; see the module doc. Returns a :class:`RunResult`."""
+def train_run(config: TrainConfig | dict[str, Any] | str | Path, run_dir: str | Path | None = None,
+              **options: Any) -> RunResult:
+    """Train (or resume) one pose-regression run on a dataset; checkpoints and metrics go into the run folder.
+
+    Parameters
+    ----------
+    config : TrainConfig, dict, str or Path
+        The training settings (a :class:`TrainConfig` or a dict of its fields), or the dataset folder
+        (``citygeo render``), as the other stages take folders: ``train_run("dataset", "run", task="C")``.
+    run_dir : str or Path, optional
+        The run folder to write (with a dataset folder: required; with settings: overrides their ``run_dir``).
+    **options
+        :class:`TrainConfig` fields (``task``, ``input``, ``arch``, ``epochs``, ``device``, ``progress``, ...),
+        overriding those of ``config``.
+
+    Returns
+    -------
+    RunResult
+        The run folder, epochs done, the best epoch and its validation loss, the checkpoint, the time and
+        throughput, and the per-epoch history.
+
+    Raises
+    ------
+    CityGeoError
+        Unknown or bad settings, a dataset that is missing or unfit, a run folder that holds another run
+        (without ``resume``), or a checkpoint that cannot be written.
+    """
     import torch
 
     from learn.models import build_model, count_parameters  # imports torch (see resolve)
 
     t_start = time.perf_counter()
-    cfg = config if isinstance(config, TrainConfig) else TrainConfig.from_dict(dict(config))
+    if isinstance(config, str | Path):
+        if run_dir is None:
+            raise CityGeoError(f"train_run({str(config)!r}, ...): give the run folder to write (run_dir)")
+        config = {"dataset": str(config)}
+    base = asdict(config) if isinstance(config, TrainConfig) else dict(config)
+    if run_dir is not None:
+        base["run_dir"] = str(run_dir)
+    cfg = TrainConfig.from_dict({**base, **options})
     cfg = TrainConfig(**asdict(cfg))  # never change the caller's object
     dist = ddp.init(cfg.device)  # one process unless launched by torchrun
     device = resolve_device(ddp.device_for(dist, cfg.device))

@@ -31,12 +31,11 @@ from PIL import Image, UnidentifiedImageError
 
 from citygeo.checks import arg_int, arg_range
 from citygeo.cliargs import add_common_arguments, add_output_argument, emit, show_progress
-from citygeo.crs import crs_label, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError
 from citygeo.figures import FORMATS, figure_path
 from citygeo.geoparquet import gpkg_beside
 from learn.runs import read_config
-from locate.localizer import Localizer, run_camera
+from locate.localizer import Localizer, localize_images, run_camera
 from locate.measures import summary_line
 from locate.plots import figure_from_outputs, locate_figure
 from locate.run import METRICS, localize_dataset
@@ -173,6 +172,8 @@ def locate_files(args: argparse.Namespace, plot: Path | None = None) -> dict[str
     """The single-query form (see the module doc); ``plot``: draw the localization figure there."""
     if args.output is not None:
         raise CityGeoError("-o is for a QUERIES dataset; the single-query form prints JSON")
+    if plot is not None and (args.edges is None or args.faces is None):
+        raise CityGeoError("--plot draws the query's edges over its faces: give --edges and --faces")
     camera = None
     if args.fov is not None:
         if not 0 < args.fov < 180:
@@ -191,22 +192,12 @@ def locate_files(args: argparse.Namespace, plot: Path | None = None) -> dict[str
                            f"(it was trained on {'+'.join(loc.channels)}; refinement needs edges and faces)")
     size = (loc.camera.width, loc.camera.height)
     imgs = {c: read_png(p, c, size) for c, p in given.items() if p is not None}
-    prior, ans = loc.localize_view(imgs)
-    pose, score = ans.pose, ans.score
-    crs = parse_crs(loc.bundle.meta.get("crs_wkt") or loc.bundle.meta.get("crs"))
-    tr = to_wgs84(crs)
-
-    def where(p: np.ndarray) -> dict[str, float]:
-        lon, lat = tr.transform(float(p[0]), float(p[1]))
-        yaw = float(p[2]) % 360.0
-        return {"x": float(p[0]), "y": float(p[1]), "lat": float(lat), "lon": float(lon),
-                "heading_deg": (90.0 - yaw) % 360.0, "yaw_deg": yaw, "pitch_deg": float(p[3])}
-    answer = {**where(pose), "crs": crs_label(crs), "score": None if not np.isfinite(score) else float(score),
-              "prior": where(prior)}
+    answer = localize_images(args.run_dir, imgs, localizer=loc)
     if plot is not None:
-        if "edges" not in imgs or "faces" not in imgs:
-            raise CityGeoError("--plot draws the query's edges over its faces: give --edges and --faces")
-        answer["figure"] = str(locate_figure(loc.search, imgs["edges"], imgs["faces"], pose, plot, prior=prior,
-                                             title="query: " + (f"score {score:.3f}" if np.isfinite(score)
-                                                                else "the network's answer")))
+        pose = [answer[k] for k in ("x", "y", "yaw_deg", "pitch_deg")]
+        prior = [answer["prior"][k] for k in ("x", "y", "yaw_deg", "pitch_deg")]
+        score = answer["score"]
+        title = "query: " + (f"score {score:.3f}" if score is not None else "the network's answer")
+        answer["figure"] = str(locate_figure(loc.search, imgs["edges"], imgs["faces"], np.array(pose), plot,
+                                             prior=np.array(prior), title=title))
     return answer

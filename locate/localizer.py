@@ -9,6 +9,10 @@ seeds.
 
 The query camera (size and field of view) is a :class:`render.camera.Camera`: by default the run's
 training dataset's (:func:`run_camera`); a query dataset's is :func:`render.store.dataset_camera`.
+
+:func:`localize_images`: one query view from its lean images (numpy arrays: a photo's segmentation, say), the
+answer with its position in the model CRS and in WGS84 (what ``citygeo locate RUN --edges E.png --faces F.png``
+prints).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import numpy as np
 from pyproj import CRS
 
 from citygeo.bundle import Bundle, read_bundle
+from citygeo.crs import crs_label, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError
 from learn.data import LeanViews, channel_scale, reduce_images, reduction_factor, select_views, store_size
 from learn.evaluate import dataset_path, load_model
@@ -52,8 +57,19 @@ def check_same_aoi(meta: dict[str, Any], run_aoi: dict[str, Any], what: str, run
 
 
 def run_camera(cfg: dict[str, Any]) -> Camera:
-    """The camera of a run's training dataset (``cfg``: its config.json); where that dataset is gone, the
-    stored image size at the default field of view."""
+    """The query camera of a run by default: its training dataset's camera.
+
+    Parameters
+    ----------
+    cfg : dict
+        The run's ``config.json`` (:func:`learn.runs.read_config`).
+
+    Returns
+    -------
+    Camera
+        The training dataset's camera; where that dataset is gone, the stored image size at the default field
+        of view.
+    """
     try:
         return dataset_camera(open_dataset(dataset_path(cfg, None)))
     except CityGeoError:
@@ -186,3 +202,63 @@ class Localizer:
             return prior[0], Answer(np.append(prior[0], self.camera_height), float("nan"), 0, 0.0, prior)
         seeds = np.concatenate([prior, self.retrieve(x, self.config.seeds)[0]])
         return prior[0], self.localize(images["edges"], images["faces"], seeds)
+
+
+def localize_images(run_dir: str | Path, images: Mapping[str, np.ndarray], *, aoi_dir: str | Path | None = None,
+                    camera: Camera | None = None, refine: str = "local", config: SearchConfig | None = None,
+                    device: str = "cpu", localizer: Localizer | None = None) -> dict[str, Any]:
+    """Where one query view was taken, from its lean images: the network's answer refined by render and compare.
+
+    Parameters
+    ----------
+    run_dir : str or Path
+        A training run folder (``citygeo train``); ignored when ``localizer`` is given.
+    images : mapping of str to numpy.ndarray
+        Channel name -> (h, w) image at the query camera's size: ``edges`` and ``faces`` 0/1 (both needed to
+        refine), ``depth`` uint16 in the store's encoding; every channel the run was trained on.
+    aoi_dir : str or Path, optional
+        The AOI bundle to search in (default: the run's own).
+    camera : render.camera.Camera, optional
+        The query camera (default: the run's training camera, :func:`run_camera`).
+    refine : {"local", "none"}
+        ``local``: render-and-compare search around the seeds; ``none``: the network's answer alone.
+    config : locate.search.SearchConfig, optional
+        The search schedule (default :class:`locate.search.SearchConfig`; see :func:`locate.search_preset`).
+    device : str
+        The network's device (``cpu``, ``cuda``, ``auto``).
+    localizer : Localizer, optional
+        A localizer already built (reused across queries: the network and the retrieval database load once).
+
+    Returns
+    -------
+    dict
+        ``x``, ``y`` (model CRS, named by ``crs``, e.g. ``EPSG:25833``), ``lat``, ``lon`` (WGS84),
+        ``heading_deg`` (clockwise from north), ``yaw_deg`` (counter-clockwise from east), ``pitch_deg``,
+        ``score`` (the render-and-compare score, None without refinement) and ``prior``: the same position keys
+        for the network's answer.
+
+    Raises
+    ------
+    CityGeoError
+        The run or the AOI is missing or does not match, or an image has the wrong size or a channel is missing.
+    """
+    loc = localizer or Localizer(run_dir, aoi_dir, camera=camera, refine=refine, config=config, device=device)
+    need = set(loc.channels) | ({"edges", "faces"} if loc.refine == "local" else set())
+    missing = sorted(need - set(images))
+    if missing:
+        raise CityGeoError(f"localize_images: the run needs the {' and '.join(missing)} image(s)")
+    size = (loc.camera.height, loc.camera.width)
+    for name, img in images.items():
+        if np.shape(img) != size:
+            raise CityGeoError(f"localize_images: the {name} image is {np.shape(img)}; the camera's is {size} (h, w)")
+    prior, ans = loc.localize_view(images)
+    crs = parse_crs(loc.bundle.meta.get("crs_wkt") or loc.bundle.meta.get("crs"))
+    to_ll = to_wgs84(crs)
+
+    def where(p: np.ndarray) -> dict[str, float]:
+        lon, lat = to_ll.transform(float(p[0]), float(p[1]))
+        yaw = float(p[2]) % 360.0
+        return {"x": float(p[0]), "y": float(p[1]), "lat": float(lat), "lon": float(lon),
+                "heading_deg": (90.0 - yaw) % 360.0, "yaw_deg": yaw, "pitch_deg": float(p[3])}
+    return {**where(ans.pose), "crs": crs_label(crs), "score": float(ans.score) if np.isfinite(ans.score) else None,
+            "prior": where(prior)}

@@ -26,7 +26,23 @@ SUMMARY_KEYS = ("n", "within_1m", "within_5m", "xy_err_median_m", "yaw_err_media
 
 
 def locate_metrics(true: dict[str, np.ndarray], pred: dict[str, np.ndarray], ms: np.ndarray) -> dict[str, Any]:
-    """The localization measures of answers against the truth (see the module doc)."""
+    """The localization measures of answers against the truth: shares within 1, 2, 5 m, errors, time.
+
+    Parameters
+    ----------
+    true : dict of str to numpy.ndarray
+        The true ``x``, ``y``, ``yaw_deg``, ``pitch_deg`` of each query.
+    pred : dict of str to numpy.ndarray
+        The answers, same keys.
+    ms : numpy.ndarray
+        The wall time per query in milliseconds.
+
+    Returns
+    -------
+    dict
+        ``n``, ``within_1m``, ``within_2m``, ``within_5m``, ``xy_err_median_m``, ``xy_err_mean_m``,
+        ``yaw_err_median_deg``, ``pitch_err_median_deg`` and ``ms_per_query``.
+    """
     n = len(true["x"])
     if n == 0:
         return {k: None for k in METRIC_KEYS} | {"n": 0}

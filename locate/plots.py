@@ -50,7 +50,42 @@ def landscape(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, centre: np
 def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer: np.ndarray, out: str | Path, *,
                   truth: np.ndarray | None = None, prior: np.ndarray | None = None, half: float = 6.0,
                   step: float = 0.5, title: str | None = None) -> Path:
-    """Write the three-panel figure (see the module doc) to ``out``; poses are (x, y, yaw, pitch[, z])."""
+    """Draw one query's localization figure: the query, the best hypothesis and the score landscape.
+
+    Parameters
+    ----------
+    refiner : Refiner
+        The search (its scene and camera render the hypothesis and score the landscape).
+    edges : numpy.ndarray
+        The query's (h, w) edges image, 0/1.
+    faces : numpy.ndarray
+        The query's (h, w) faces image, 0/1.
+    answer : numpy.ndarray
+        The answer's pose (x, y, yaw, pitch[, z]); the landscape's centre when ``truth`` is None.
+    out : str or Path
+        The image file (png, pdf or svg by its suffix; written atomically).
+    truth : numpy.ndarray, optional
+        The true pose: the landscape is centred on it (at its yaw and pitch).
+    prior : numpy.ndarray, optional
+        The network's answer.
+    half : float
+        The landscape's smallest half-width in metres; it grows to show the markers up to :data:`MAX_HALF_M`,
+        and a marker farther away is an arrow at the panel's edge (its distance in the legend).
+    step : float
+        The landscape's smallest grid step in metres (at most :data:`POINTS` positions a side).
+    title : str, optional
+        The figure's title.
+
+    Returns
+    -------
+    Path
+        The file written.
+
+    Raises
+    ------
+    CityGeoError
+        A file format other than png, pdf, svg, or a place that cannot be written.
+    """
     import matplotlib  # loaded, and set to its file backend, only when a figure is drawn
 
     matplotlib.use("Agg")
@@ -120,7 +155,31 @@ def edge_point(dx: float, dy: float, lim: float) -> tuple[float, float]:
 
 def figure_from_outputs(aoi_dir: str | Path, queries_dir: str | Path, locate_dir: str | Path, out: str | Path,
                         view: int | None = None) -> Path:
-    """The figure of one query of a ``citygeo locate`` output (default: the query of median error)."""
+    """The localization figure of one query of a ``citygeo locate`` output folder.
+
+    Parameters
+    ----------
+    aoi_dir : str or Path
+        The AOI bundle the queries were localized in.
+    queries_dir : str or Path
+        The query dataset.
+    locate_dir : str or Path
+        The locate output folder (``predictions.parquet``).
+    out : str or Path
+        The image file (png, pdf or svg by its suffix).
+    view : int, optional
+        The query's view (default: the query of median position error, or the first without truth).
+
+    Returns
+    -------
+    Path
+        The file written.
+
+    Raises
+    ------
+    CityGeoError
+        No predictions, no prediction for ``view``, or a dataset or AOI that cannot be read.
+    """
     pred = pd.read_parquet(Path(locate_dir) / "predictions.parquet")
     if len(pred) == 0:
         raise CityGeoError(f"{locate_dir}: no predictions")

@@ -44,7 +44,27 @@ METRICS = "metrics.json"
 
 
 def select_queries(ds: LeanDataset, split: str | None, limit: int | None) -> tuple[pd.DataFrame, str | None]:
-    """The valid rendered query views (and the grid split they come from, if any)."""
+    """The valid rendered views of a query dataset (and the grid split they come from, if any).
+
+    Parameters
+    ----------
+    ds : LeanDataset
+        The opened query dataset (:func:`render.open_dataset`).
+    split : str or None
+        For a grid dataset: ``train``, ``test`` (the default) or ``all``; must be None or ``all`` otherwise.
+    limit : int or None
+        Only this many queries, spread evenly over the valid ones.
+
+    Returns
+    -------
+    (pandas.DataFrame, str or None)
+        The query rows (sorted by view) and the grid split (None for a pose-table dataset).
+
+    Raises
+    ------
+    CityGeoError
+        A bad split or limit, no valid query views, or some pose columns missing or non-finite.
+    """
     p = ds.poses
     is_grid = "split" in p.columns and set(p["split"].astype(str).unique()) <= {"train", "test"}
     if is_grid:
@@ -75,11 +95,51 @@ def select_queries(ds: LeanDataset, split: str | None, limit: int | None) -> tup
 def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str | Path | None = None, *,
                      aoi_dir: str | Path | None = None, refine: str = "local", seeds: int | None = None,
                      split: str | None = None, limit: int | None = None, config: SearchConfig | None = None,
-                     device: str = "cpu", progress: bool = False, localizer: Localizer | None = None
+                     device: str = "cpu", progress: bool = True, localizer: Localizer | None = None
                      ) -> dict[str, Any]:
-    """Localize every valid view of a query dataset; writes ``out_dir/predictions.parquet`` and
-    ``out_dir/metrics.json`` (built in a temporary folder and moved into place) when ``out_dir`` is given.
-    Returns ``{"metrics": ..., "predictions": GeoDataFrame, "answers": [Answer]}``."""
+    """Localize every valid view of a query dataset: the network's answer and seeds, refined by render and compare.
+
+    Parameters
+    ----------
+    run_dir : str or Path
+        The training run (``citygeo train``).
+    queries_dir : str or Path
+        The query dataset (``citygeo render``, ``render --poses``, ``citygeo corrupt``).
+    out_dir : str or Path, optional
+        Where to write ``predictions.parquet`` (GeoParquet) and ``metrics.json`` (built aside and moved into
+        place); nothing is written without it.
+    aoi_dir : str or Path, optional
+        The AOI bundle to search in (default: the run's own).
+    refine : {"local", "none"}
+        ``local``: render-and-compare search around the seeds; ``none``: the network's answer alone.
+    seeds : int, optional
+        Retrieval seeds besides the network's answer (default: the search config's).
+    split : str, optional
+        For a grid dataset: ``train`` or ``test`` (default ``test``, the mid-points).
+    limit : int, optional
+        Only this many queries, spread over the set.
+    config : SearchConfig, optional
+        The search schedule (see :func:`locate.search_preset`).
+    device : str
+        The network's device.
+    progress : bool
+        Show a progress bar (it switches itself off where stderr is not a terminal).
+    localizer : Localizer, optional
+        A localizer already built (the network and retrieval database load once across calls).
+
+    Returns
+    -------
+    dict
+        ``metrics`` (``n``, within 1 / 2 / 5 m, median errors, ms per query, ``prior``: the same for the network
+        alone, and the paper's measures for a grid split), ``predictions`` (a GeoDataFrame, the table written)
+        and ``answers`` (one :class:`locate.search.Answer` per query).
+
+    Raises
+    ------
+    CityGeoError
+        A missing run, AOI or dataset, an AOI other than the run's, no valid queries, a bad split or limit, a
+        query table with missing or non-finite poses, or an output folder that is not a locate output.
+    """
     if out_dir is not None:
         _check_out(Path(out_dir))
     ds = open_dataset(queries_dir)
@@ -179,8 +239,28 @@ def _check_out(out: Path) -> None:
 
 
 def write_outputs(out_dir: str | Path, predictions: Any, metrics: dict[str, Any]) -> Path:
-    """``predictions.parquet`` (GeoParquet: ``predictions`` is :func:`citygeo.geoparquet.prediction_frame`'s) and
-    ``metrics.json`` into ``out_dir``, the folder replaced whole."""
+    """Write a localization's outputs: ``predictions.parquet`` (GeoParquet) and ``metrics.json``.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        The output folder, replaced whole (built aside and moved into place).
+    predictions : geopandas.GeoDataFrame
+        The prediction table (:func:`citygeo.geoparquet.prediction_frame`'s: points at the answers, lat/lon,
+        headings).
+    metrics : dict
+        The measures (:func:`locate_metrics` and the run's settings).
+
+    Returns
+    -------
+    Path
+        The folder written.
+
+    Raises
+    ------
+    CityGeoError
+        ``out_dir`` is a file, or a folder that is not a locate output.
+    """
     out = Path(out_dir)
     _check_out(out)
     with atomic_dir(out) as tmp:

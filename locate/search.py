@@ -98,8 +98,27 @@ SEARCH_PRESETS: dict[str, dict[str, Any]] = {
 
 
 def search_preset(name: str, **overrides: Any) -> SearchConfig:
-    """The schedule ``name`` of :data:`SEARCH_PRESETS` (``default``: the module doc's; ``fast``: about a third
-    of the hypotheses), with ``overrides`` over it."""
+    """A named search schedule of :data:`SEARCH_PRESETS`, with overrides.
+
+    Parameters
+    ----------
+    name : str
+        ``default`` (the module doc's schedule) or ``fast`` (about a third of the hypotheses).
+    **overrides
+        :class:`SearchConfig` fields to set over the preset (``seeds``, ``height``, ...).
+
+    Returns
+    -------
+    SearchConfig
+        The schedule.
+
+    Raises
+    ------
+    CityGeoError
+        An unknown preset name.
+    TypeError
+        An override that is no :class:`SearchConfig` field.
+    """
     if name not in SEARCH_PRESETS:
         raise CityGeoError(f"unknown search {name!r}; use {' or '.join(SEARCH_PRESETS)}")
     return SearchConfig(**{**SEARCH_PRESETS[name], **overrides})

@@ -211,7 +211,7 @@ def lod_swap(osm_paths: list[str | Path], citygml_paths: list[str | Path], out_d
     settings = _settings(train_settings)
     metas = _build_aois(sources, out, tuple(center_xy), tuple(size), grid, margin, crs, common_buildings,
                         min_overlap, preset)
-    renders = {m: render_aoi(out / f"aoi_{m}", out / f"ds_{m}", size=tuple(image_size), fov_deg=fov_deg,
+    renders = {m: render_aoi(out / f"aoi_{m}", out / f"ds_{m}", image_size_px=tuple(image_size), fov_deg=fov_deg,
                          progress=progress) for m in MODELS}
     datasets = {m: open_dataset(out / f"ds_{m}") for m in MODELS}
     common = _common_views(datasets)

@@ -95,7 +95,7 @@ def query_sets(aoi_dir: Path, dataset_dir: Path, root: Path, opts: LocalizationO
     sets = {"clean": root / "clean", "height": root / "height", "fov": root / "fov", "corrupted": root / "corrupted"}
     for name, pose_file, f in (("clean", poses, fov), ("height", higher, fov), ("fov", poses, opts.fov)):
         if not (sets[name] / "render.json").is_file():
-            render_aoi(aoi_dir, sets[name], size=size, fov_deg=f, poses=pose_file, progress=False)
+            render_aoi(aoi_dir, sets[name], image_size_px=size, fov_deg=f, poses=pose_file, progress=False)
     if not (sets["corrupted"] / "render.json").is_file():
         spec = corrupt.Corruption(opts.edge_drop, opts.edge_add, int(opts.occluders))
         corrupt.corrupt_dataset(sets["clean"], sets["corrupted"], spec, seed=opts.seed)

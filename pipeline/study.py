@@ -300,7 +300,7 @@ def ensure_aoi(cfg: StudyConfig, spec: AOISpec, grid: GridSpecEntry, root: Path,
     log(f"AOI {out.name}: {spec.size[0]:g}x{spec.size[1]:g} m, step {grid.step:g} m, yaw step "
         f"{grid.yaw_step:g}, pitch {', '.join(f'{p:g}' for p in grid.pitch)}")
     options = GridOptions(**{**cfg.aoi_options, "step": grid.step, "yaw_step": grid.yaw_step, "pitch": grid.pitch})
-    meta = build_aoi(sources, out, center=spec.center, center_xy=spec.center_xy, size=spec.size, options=options,
+    meta = build_aoi(sources, out, center=spec.center, center_xy=spec.center_xy, size_m=spec.size, options=options,
                      plot=plot)
     c = meta["counts"]
     log.stage(f"AOI {out.name}", time.perf_counter() - t0, False, train_poses_valid=c["train_poses_valid"],
@@ -318,7 +318,7 @@ def ensure_dataset(cfg: StudyConfig, aoi_dir: Path, root: Path, log: Log, progre
     t0 = time.perf_counter()
     if not done:
         log(f"render {out.name}")
-    meta = render_aoi(aoi_dir, out, size=opts["size"], fov_deg=opts["fov_deg"], depth_far=opts["depth_far"],
+    meta = render_aoi(aoi_dir, out, image_size_px=opts["size"], fov_deg=opts["fov_deg"], depth_far=opts["depth_far"],
                   variant=cfg.render.get("variant"), progress=progress and not done)
     log.stage(f"render {out.name}", time.perf_counter() - t0, done, views=meta.get("views"),
               valid_views=meta.get("valid_views"), views_per_s=meta.get("views_per_s"))

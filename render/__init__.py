@@ -6,7 +6,7 @@ Dr.Jit, whoever imports it first, never loads one it aborts on (see :mod:`render
 The stage functions, imported on first use (Mitsuba and zarr load only then)::
 
     import render
-    meta = render.render_aoi("aoi", "dataset", size=(160, 120))   # render.run.render_aoi
+    meta = render.render_aoi("aoi", "dataset", image_size_px=(160, 120))   # render.run.render_aoi
     ds = render.open_dataset("dataset")                          # images lazily from images.zarr
     images = render.open_images("dataset")                       # xarray: depth float32 m, poses as coords
     render.contact_sheet("dataset", "sheet.png", n=16)

@@ -98,7 +98,7 @@ def run_render(args: argparse.Namespace) -> int:
             raise CityGeoError("--poses renders one AOI in this process; drop --dask/--scheduler/--shards")
         return _run_distributed(args)
     meta = render_aoi(args.aoi_dir[0], args.output, variant=args.variant,
-                      size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov,
+                      image_size_px=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov,
                       depth_far=args.depth_far, batch=args.batch, split=args.split, limit=args.limit,
                       shard=parse_shard(args.shard), resume=args.resume, progress=show_progress(args), poses=poses,
                       horizon_edge=args.horizon_edge)
@@ -120,7 +120,8 @@ def _run_distributed(args: argparse.Namespace) -> int:
                            "use --shards N (parts per tile) instead")
     meta = render_distributed(args.aoi_dir, args.output, scheduler=args.scheduler, dask=args.dask, shards=args.shards,
                 retries=args.retries, progress=show_progress(args), variant=args.variant,
-                size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov, depth_far=args.depth_far,
+                image_size_px=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov,
+                depth_far=args.depth_far,
                 batch=args.batch, split=args.split, limit=args.limit, resume=args.resume)
     d = meta.get("distributed") or {}
     _gpkg_poses(args)

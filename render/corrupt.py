@@ -21,7 +21,6 @@ an edge; the training augmentation of :mod:`learn.augment` uses it on network in
 from __future__ import annotations
 
 import shutil
-import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -130,10 +129,35 @@ def view_rngs(seed: int, views: np.ndarray) -> list[np.random.Generator]:
     return [np.random.default_rng([int(seed), int(v)]) for v in views]
 
 
-def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, progress: bool = False
+def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, progress: bool = True
                     ) -> dict[str, Any]:
-    """Write the corrupted copy of ``dataset`` to ``out``; returns its render.json."""
+    """Write a copy of a dataset with its lean images degraded as a real photo's segmentation would be.
+
+    Parameters
+    ----------
+    dataset : str or Path
+        The dataset folder to read (``citygeo render``).
+    out : str or Path
+        The corrupted copy to write (not the input; built aside and moved into place).
+    spec : Corruption
+        Edge pixels dropped and added (probabilities) and occluder rectangles per view.
+    seed : int
+        The random seed (each view's noise depends on the seed and its view index only).
+    progress : bool
+        Show a progress bar (it switches itself off where stderr is not a terminal).
+
+    Returns
+    -------
+    dict
+        The copy's ``render.json``: the input's, with ``corruption`` (the spec, seed and source).
+
+    Raises
+    ------
+    CityGeoError
+        ``out`` is the input or a folder that is not a dataset, the input has no edges images, or a bad spec.
+    """
     import zarr
+    from tqdm import tqdm
 
     ds = open_dataset(dataset)
     out = Path(out)
@@ -152,6 +176,7 @@ def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed
     if "depth" in names:
         far = float(ds.meta.get("depth_far", 500.0))
         depth_value = np.uint16(min(DEPTH_MAX, round(OCCLUDER_DEPTH_M / far * DEPTH_MAX)))
+    bar = tqdm(total=n, desc="corrupt", unit="view", leave=False, disable=None if progress else True)
     with atomic_dir(out) as tmp:
         group = create_arrays(tmp, n, w, h, chunk_views=chunk, overwrite=True)
         for name in CHANNELS:
@@ -167,14 +192,12 @@ def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed
                 group["faces"][lo:hi] = f
             if d is not None:
                 group["depth"][lo:hi] = d
-            if progress:
-                print(f"corrupt: {hi}/{n} views", file=sys.stderr, end="\r")
+            bar.update(hi - lo)
         shutil.copyfile(ds.root / POSES, tmp / POSES)
         describe_store(tmp, float(ds.meta.get("depth_far", 500.0)))
         meta = dict(ds.meta)
         meta["corruption"] = {**spec.as_dict(), "seed": int(seed), "source": str(ds.root.resolve()),
                               "occluder_depth_m": OCCLUDER_DEPTH_M, "source_corruption": ds.meta.get("corruption")}
         write_render_json(tmp, meta)
-    if progress:
-        print(file=sys.stderr)
+    bar.close()
     return meta

@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from citygeo.bundle import AOI_JSON, read_bundle
+from citygeo.checks import renamed_argument
 from citygeo.errors import CityGeoError
 from citygeo.io import atomic_dir, read_json, replace, write_json
 from citygeo.tiles import is_tiles_dir, read_tiles
@@ -162,9 +163,9 @@ def render_unit(unit: dict[str, Any]) -> dict[str, Any]:
         dr.set_thread_count(int(threads))
     partial = final.with_name(final.name + ".partial")
     partial.parent.mkdir(parents=True, exist_ok=True)
-    opts = dict(unit["options"])
-    if opts.get("size") is not None:
-        opts["size"] = tuple(opts["size"])
+    opts = dict(unit["options"])  # the plan keeps the option's name of its first runs ("size"): resumable
+    size = opts.pop("size", None)
+    opts["image_size_px"] = tuple(size) if size is not None else None
     meta = render_aoi(unit["bundle"], partial, shard=tuple(unit["shard"]), resume=True, progress=False,
                       on_chunk=unit.get("on_chunk"), **opts)
     if final.exists():  # left by an interrupted finish: its render.json is gone, so it is not a part
@@ -272,17 +273,63 @@ def _unit_views(u: dict[str, Any]) -> int:
 # -- the stage ----------------------------------------------------------------------------------------------
 def render_distributed(source: str | Path | list[str | Path], out_dir: str | Path, *, scheduler: str | None = None,
          dask: str | None = None, shards: int | None = None, retries: int = DEFAULT_RETRIES, progress: bool = True,
-         variant: str | None = None, size: tuple[int, int] | None = None, fov_deg: float | None = None,
+         variant: str | None = None, image_size_px: tuple[int, int] | None = None, fov_deg: float | None = None,
          depth_far: float | None = None, batch: int | None = None, split: str = "all",
          limit: int | None = None, chunk_views: int | None = None, resume: bool = True,
-         on_chunk: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Render an AOI bundle or a tiles folder on Dask (or in this process); returns ``render.json``.
+         on_chunk: Callable[[int], None] | None = None, size: tuple[int, int] | None = None) -> dict[str, Any]:
+    """Render an AOI bundle, several bundles or a tiles folder on ``dask.distributed`` workers (or in this process).
 
-    Several AOI bundles (a list) are rendered in one job into one dataset each, ``OUT/<folder name>``, with
-    an index ``OUT/datasets.json`` (written last); the summary it holds is returned.
+    Parameters
+    ----------
+    source : str, Path or list of them
+        An AOI bundle, a tiles folder (``citygeo tiles``: rendered tile by tile into one dataset), or a list of
+        bundles (one dataset each, ``OUT/<folder name>``, indexed by ``OUT/datasets.json``, written last).
+    out_dir : str or Path
+        The dataset folder to write; the parts of an interrupted run in it are reused (see ``resume``).
+    scheduler : str, optional
+        The address of a running Dask scheduler (``tcp://head:8786``); the workers must see the same paths.
+    dask : str, optional
+        ``local:N``: a LocalCluster of N single-threaded worker processes on this machine.
+    shards : int, optional
+        Parts per tile (default: enough to keep every worker busy).
+    retries : int
+        Times a failed part is run again (a part whose worker dies goes to another worker).
+    progress : bool
+        Show a progress bar (it switches itself off where stderr is not a terminal).
+    variant : str, optional
+        The Mitsuba variant of every part (see :func:`render.render_aoi`).
+    image_size_px : (int, int), optional
+        Image width and height in pixels (default: the bundle's preset's).
+    fov_deg : float, optional
+        The horizontal field of view in degrees.
+    depth_far : float, optional
+        The depth normalization range in metres.
+    batch : int, optional
+        Views per launch.
+    split : {"all", "train", "test"}
+        The grid poses to render.
+    limit : int, optional
+        Render only this many poses of each bundle.
+    chunk_views : int, optional
+        Views per zarr chunk.
+    resume : bool
+        Reuse the finished parts of an earlier run (False discards them).
+    on_chunk : callable, optional
+        Called after each chunk in the process that renders a part (on a worker: it must pickle).
+    size : (int, int), optional
+        Deprecated name of ``image_size_px`` (a :class:`DeprecationWarning`).
 
-    ``resume=False`` discards the parts of an earlier run. ``on_chunk(chunk)`` is called after each chunk in the
-    process that renders the unit (a worker: it must pickle; tests use it to kill a worker mid-unit).
+    Returns
+    -------
+    dict
+        The ``render.json`` of the dataset (with ``distributed``: scheduler, workers, parts, wall time and
+        views per second), or for a list the summary held by ``OUT/datasets.json``.
+
+    Raises
+    ------
+    CityGeoError
+        No source, a missing bundle or tiles folder, an output folder that is not a dataset, a scheduler that
+        cannot be reached, or a part that fails after its retries.
     """
     t0 = time.perf_counter()
     if scheduler and dask:
@@ -297,6 +344,7 @@ def render_distributed(source: str | Path | list[str | Path], out_dir: str | Pat
         source = [Path(p) for p in source] if many else Path(source[0])
     else:
         source = Path(source)
+    size = renamed_argument(image_size_px, size, "image_size_px", "size", "render_distributed")
     out = Path(out_dir)
     _check_out(out, resume)
     options: dict[str, Any] = {"variant": variant, "size": list(size) if size else None, "fov_deg": fov_deg,

@@ -32,7 +32,27 @@ from render.store_attrs import describe_store
 
 
 def merge_shards(shard_dirs: list[str | Path], out_dir: str | Path, progress: bool = True) -> dict[str, Any]:
-    """Merge finished shard datasets into ``out_dir``; returns the merged ``render.json``."""
+    """Merge the finished shards of one render (``--shard 1/N`` ... ``N/N``) into the dataset one run would write.
+
+    Parameters
+    ----------
+    shard_dirs : list of str or Path
+        Every shard's dataset folder, each once (any order), from the same AOI and the same settings.
+    out_dir : str or Path
+        The merged dataset folder (built aside and moved into place).
+    progress : bool
+        Show a progress bar (it switches itself off where stderr is not a terminal).
+
+    Returns
+    -------
+    dict
+        The merged ``render.json`` (the render times summed, ``merged_from`` naming the shards).
+
+    Raises
+    ------
+    CityGeoError
+        No shards, an unfinished or foreign folder, shards of other AOIs, settings or splits, or an incomplete set.
+    """
     import geopandas as gpd
     import pandas as pd
     import zarr

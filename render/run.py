@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from citygeo.bundle import MESH_NPZ, POSES, Bundle, read_bundle
-from citygeo.checks import check_memory
+from citygeo.checks import check_memory, renamed_argument
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.io import atomic_file, atomic_path, read_json, sha256, write_json
@@ -377,25 +377,69 @@ def camera_inputs(table: Any, origin: tuple[float, float]) -> tuple[np.ndarray, 
 
 
 def render_aoi(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None = None,
-         size: tuple[int, int] | None = None, fov_deg: float | None = None,
+         image_size_px: tuple[int, int] | None = None, fov_deg: float | None = None,
          depth_far: float = DEFAULT_DEPTH_FAR, batch: int | None = None, split: str = "all",
          limit: int | None = None, shard: tuple[int, int] = (0, 1), resume: bool = True,
          progress: bool = True, chunk_views: int | None = None,
          on_chunk: Callable[[int], None] | None = None, poses: str | Path | None = None,
-         horizon_edge: bool = True) -> dict[str, Any]:
-    """Render an AOI bundle into a dataset folder; returns the ``render.json`` content.
+         horizon_edge: bool = True, size: tuple[int, int] | None = None) -> dict[str, Any]:
+    """Render the lean images (edges, faces, depth) of an AOI bundle's poses into a dataset folder.
 
-    ``poses``: render this pose table (``citygeo queries``, see :func:`citygeo.queries.read_pose_table`)
-    instead of the bundle's grid; its rows keep their columns, ``z`` is the height above the ground, and
-    the optional ``roll_deg``, ``fov_deg`` and ``k1`` give a view its own roll, field of view and radial
-    distortion (``fov_deg`` then overrides ``fov_deg`` here, which stays the dataset's default camera).
+    Parameters
+    ----------
+    aoi_dir : str or Path
+        The AOI bundle (``citygeo aoi``, :func:`citygeo.build_aoi`).
+    out_dir : str or Path
+        The dataset folder to write: ``images.zarr``, ``poses.parquet`` and ``render.json`` (written last);
+        an interrupted render in it is resumed.
+    variant : str, optional
+        The Mitsuba variant (default: ``cuda_ad_rgb`` with a GPU, else ``llvm_ad_rgb``, else ``scalar_rgb``).
+    image_size_px : (int, int), optional
+        Image width and height in pixels (default: the bundle's preset's, 160x120 for ``paper``).
+    fov_deg : float, optional
+        The horizontal field of view in degrees (default: the preset's, 60).
+    depth_far : float
+        The depth normalization range in metres; sky and farther hits store as ``depth_far``.
+    batch : int, optional
+        Views per launch (default: one store chunk, 256 views at 160x120).
+    split : {"all", "train", "test"}
+        The grid poses to render: the training grid, the mid-points or both.
+    limit : int, optional
+        Render only this many poses, spread over the selection (quick looks).
+    shard : (int, int)
+        ``(k, n)``: the k-th (0-based) of n disjoint parts (join them with :func:`render.merge_shards`).
+    resume : bool
+        Continue an interrupted render in ``out_dir`` (else start over).
+    progress : bool
+        Show a progress bar (it switches itself off where stderr is not a terminal).
+    chunk_views : int, optional
+        Views per zarr chunk (default 256 at 160x120 and below, fewer for larger images).
+    on_chunk : callable, optional
+        Called with the chunk index after each chunk is handed to the writer (tests interrupt a run with it).
+    poses : str or Path, optional
+        Render this pose table (``citygeo queries``: ``x``, ``y``, ``yaw_deg``, ``pitch_deg``, optional ``z``
+        above the ground, ``roll_deg``, ``fov_deg``, ``k1``) instead of the bundle's grid; its rows keep their
+        columns, and a per-view ``fov_deg`` overrides ``fov_deg`` (which stays the dataset's default camera).
+    horizon_edge : bool
+        Count the horizon (ground/sky boundary) as one of the edges a valid view needs.
+    size : (int, int), optional
+        Deprecated name of ``image_size_px`` (a :class:`DeprecationWarning`).
 
-    ``size`` (w, h) and ``fov_deg`` default to the bundle's preset (160x120, 60 deg for ``paper``).
-    ``batch`` is the number of views per launch (default: one chunk, 256 views at 160x120).
-    ``on_chunk`` is called after each chunk is handed to the writer (tests use it to interrupt a run).
-    ``horizon_edge=False``: the horizon (ground/sky boundary) does not count in the few-edges rule.
+    Returns
+    -------
+    dict
+        The dataset's ``render.json``: ``views``, ``valid_views``, ``invalid`` (counts per reason),
+        ``valid_share`` (per rule and split), ``seconds``, ``views_per_s``, the camera (``width``, ``height``,
+        ``fov_deg``), ``depth_far``, ``variant``, the AOI's ``aoi.json`` and the settings.
+
+    Raises
+    ------
+    CityGeoError
+        A missing or unfinished bundle or pose table, bad settings, an output folder that is not a dataset,
+        too little memory for a batch, or a Mitsuba variant that cannot run here.
     """
     t_start = time.perf_counter()
+    size = renamed_argument(image_size_px, size, "image_size_px", "size", "render_aoi")
     bundle = read_bundle(aoi_dir)
     out = Path(out_dir)
     d_size, d_fov = default_camera(bundle)

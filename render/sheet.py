@@ -41,10 +41,33 @@ def pick_views(poses: object, n: int, invalid: bool, seed: int) -> object:
 
 def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid: bool = False,
                   seed: int = 0, per_row: int | None = None) -> Path:
-    """Write the contact sheet (png, pdf or svg by the suffix of ``out``) and return its path.
+    """Draw a contact sheet of a dataset's views: each view's edges, faces and depth under its caption.
 
-    Each view is a framed block (a gap and a light background between views) of its three images under a
-    two-line caption; a colour bar at the bottom gives the depth shading in metres."""
+    Parameters
+    ----------
+    dataset_dir : str or Path
+        The dataset folder (``citygeo render``).
+    out : str or Path
+        The image file (png, pdf or svg by its suffix; written atomically).
+    n : int
+        How many views.
+    invalid : bool
+        Show invalid views (with their reasons) instead of valid ones.
+    seed : int
+        Which views are drawn (the same seed, the same views).
+    per_row : int, optional
+        Views per row (default: 1, 2, 3 or 4 as the views fill 1, 4, 9 or more cells).
+
+    Returns
+    -------
+    Path
+        The file written.
+
+    Raises
+    ------
+    CityGeoError
+        Not a finished dataset, no such views to show, or a file format other than png, pdf, svg.
+    """
     import matplotlib
 
     matplotlib.use("Agg")

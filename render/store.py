@@ -181,7 +181,25 @@ class LeanDataset:
 
 
 def open_dataset(path: str | Path) -> LeanDataset:
-    """Open a finished dataset folder, with a clear error if it is missing or unfinished."""
+    """Open a finished dataset folder for reading (images lazily from its zarr store).
+
+    Parameters
+    ----------
+    path : str or Path
+        The dataset folder (``citygeo render``, ``render-merge``, ``corrupt``).
+
+    Returns
+    -------
+    LeanDataset
+        ``root``, ``meta`` (its ``render.json``, paths made absolute), ``poses`` (the pose table without its
+        geometry) and ``read(channel, views)`` / ``array(channel)`` for the images.
+
+    Raises
+    ------
+    CityGeoError
+        The folder is missing, unfinished (no ``render.json``), or its ``render.json`` or ``poses.parquet`` is
+        unreadable.
+    """
     import pandas as pd
 
     root = Path(path)
@@ -248,7 +266,23 @@ def open_images(dataset: str | Path | LeanDataset) -> Any:
 
 
 def dataset_camera(ds: LeanDataset) -> Camera:
-    """The camera a dataset was rendered with (``render.json``: width, height, fov_deg), the one reader of it."""
+    """The camera a dataset was rendered with (``render.json``: ``width``, ``height``, ``fov_deg``).
+
+    Parameters
+    ----------
+    ds : LeanDataset
+        An opened dataset (:func:`open_dataset`).
+
+    Returns
+    -------
+    Camera
+        Its image size and horizontal field of view (the default field of view where an older dataset names none).
+
+    Raises
+    ------
+    CityGeoError
+        ``render.json`` holds no valid camera.
+    """
     meta = ds.meta
     try:
         return Camera(int(meta["width"]), int(meta["height"]), float(meta.get("fov_deg", DEFAULT_FOV_DEG)))

@@ -12,7 +12,7 @@ consolidates the metadata, so that::
 
     import xarray as xr
     ds = xr.open_zarr("DATASET/images.zarr")   # depth decoded to metres (sky = depth_far)
-    ds.sel(view=3).camera_x, ds.where(ds.heading_deg < 90, drop=True)
+    ds.sel(view=3).camera_x, ds.isel(view=ds.heading_deg.values < 90)
 
 opens without warnings and needs no path arithmetic; ``xr.open_zarr(..., mask_and_scale=False)`` keeps the
 raw uint16. xarray decodes depth to float64 there (it takes the decoded type from the Python type of the

@@ -23,7 +23,8 @@ CENTER = BERLIN_CENTER
 @pytest.fixture(scope="module")
 def bundle(berlin_sample, tmp_path_factory):
     out = tmp_path_factory.mktemp("aoi") / "kreuzberg"
-    build_aoi([berlin_sample], out, center_xy=CENTER, size=(100.0, 60.0), options=GridOptions(preset="demo"), plot=True)
+    build_aoi([berlin_sample], out, center_xy=CENTER, size_m=(100.0, 60.0), options=GridOptions(preset="demo"),
+              plot=True)
     return read_bundle(out)
 
 
@@ -98,13 +99,13 @@ def test_center_latlon_equals_center_xy(berlin_sample, tmp_path):
     from pyproj import Transformer
 
     lon, lat = Transformer.from_crs("EPSG:25833", "EPSG:4326", always_xy=True).transform(*CENTER)
-    m = build_aoi([berlin_sample], tmp_path / "a", center=(lat, lon), size=(40.0, 40.0),
+    m = build_aoi([berlin_sample], tmp_path / "a", center=(lat, lon), size_m=(40.0, 40.0),
                   options=GridOptions(preset="demo"))
     assert np.allclose(m["center"], CENTER, atol=1e-3)
 
 
 def test_terrain_keep(berlin_sample, tmp_path):
-    m = build_aoi([berlin_sample], tmp_path / "k", center_xy=CENTER, size=(40.0, 40.0),
+    m = build_aoi([berlin_sample], tmp_path / "k", center_xy=CENTER, size_m=(40.0, 40.0),
                   options=GridOptions(preset="demo", terrain="keep"))
     poses = read_bundle(tmp_path / "k").poses()
     assert m["terrain"] == "keep" and m["z_offset"] > 20  # Berlin ground is ~30-40 m above sea level
@@ -113,14 +114,14 @@ def test_terrain_keep(berlin_sample, tmp_path):
 
 def test_aoi_outside_the_data(berlin_sample, tmp_path):
     with pytest.raises(CityGeoError, match="does not overlap"):
-        build_aoi([berlin_sample], tmp_path / "x", center_xy=(0.0, 0.0), size=(100.0, 100.0))
+        build_aoi([berlin_sample], tmp_path / "x", center_xy=(0.0, 0.0), size_m=(100.0, 100.0))
     assert not (tmp_path / "x").exists()
 
 
 def test_missing_crs_says_how(data_dir, tmp_path):
     with pytest.raises(CRSError, match="--crs"):
         build_aoi([data_dir / "delft_3dfier_testarea.obj.gz"], tmp_path / "d", center_xy=(85000.0, 446000.0),
-                  size=(100.0, 100.0))
+                  size_m=(100.0, 100.0))
 
 
 def test_interrupted_build_leaves_nothing(berlin_sample, tmp_path, monkeypatch):
@@ -129,7 +130,7 @@ def test_interrupted_build_leaves_nothing(berlin_sample, tmp_path, monkeypatch):
 
     monkeypatch.setattr(aoi_mod, "_poses_frame", boom)
     with pytest.raises(KeyboardInterrupt):
-        build_aoi([berlin_sample], tmp_path / "i", center_xy=CENTER, size=(40.0, 40.0),
+        build_aoi([berlin_sample], tmp_path / "i", center_xy=CENTER, size_m=(40.0, 40.0),
                   options=GridOptions(preset="demo"))
     assert not (tmp_path / "i").exists()
     assert not list(tmp_path.iterdir())  # no partial folder left behind either
@@ -137,8 +138,8 @@ def test_interrupted_build_leaves_nothing(berlin_sample, tmp_path, monkeypatch):
 
 def test_rebuild_replaces_atomically(berlin_sample, tmp_path):
     out = tmp_path / "r"
-    build_aoi([berlin_sample], out, center_xy=CENTER, size=(40.0, 40.0), options=GridOptions(preset="demo"))
-    build_aoi([berlin_sample], out, center_xy=CENTER, size=(20.0, 20.0), options=GridOptions(preset="demo"))
+    build_aoi([berlin_sample], out, center_xy=CENTER, size_m=(40.0, 40.0), options=GridOptions(preset="demo"))
+    build_aoi([berlin_sample], out, center_xy=CENTER, size_m=(20.0, 20.0), options=GridOptions(preset="demo"))
     assert read_bundle(out).meta["size"] == [20.0, 20.0]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]
 

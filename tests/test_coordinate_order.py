@@ -85,13 +85,13 @@ def test_aoi_center_lat_lon_and_its_keys(data_dir, tmp_path, capsys):
           "does not overlap the data", "other way round", f"--center {LAT},{LON}", "LAT,LON")
     # a pair that misses both ways gets no such hint
     with pytest.raises(Exception, match="does not overlap") as err:
-        build_aoi([data_dir / BERLIN], tmp_path / "c", center=(52.0, 13.0), size=(40.0, 40.0),
+        build_aoi([data_dir / BERLIN], tmp_path / "c", center=(52.0, 13.0), size_m=(40.0, 40.0),
                   options=GridOptions(preset="demo"))
     assert "other way round" not in str(err.value)
     # latitude beyond 90 (a longitude first, far from the equator's longitudes): the range error hints too
     far = (-122.42, 37.77)  # San Francisco lon,lat; the data here is Berlin: no hint
     with pytest.raises(Exception, match="not a WGS84 latitude,longitude") as err:
-        build_aoi([data_dir / BERLIN], tmp_path / "d", center=far, size=(40.0, 40.0),
+        build_aoi([data_dir / BERLIN], tmp_path / "d", center=far, size_m=(40.0, 40.0),
                   options=GridOptions(preset="demo"))
     assert "other way round" not in str(err.value)
     assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()

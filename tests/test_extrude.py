@@ -411,7 +411,7 @@ def test_round_trip_extrude_cityjson_aoi(mitte, mitte_cityjson, tmp_path):
     from citygeo.settings import grid_preset
 
     centre, size = (391075.0, 5818920.0), (60.0, 60.0)  # Leipziger Str., EPSG:25833
-    a = build_aoi([mitte_cityjson], tmp_path / "a", center_xy=centre, size=size,
+    a = build_aoi([mitte_cityjson], tmp_path / "a", center_xy=centre, size_m=size,
                   options=GridOptions(preset="demo", margin=50))
     b = aoi_from_city(mitte, tmp_path / "b", origin=(centre[0] - 30, centre[1] - 30), size=size,
                       grid=grid_preset("demo").grid, margin=50)

@@ -31,7 +31,7 @@ def study_like(tmp_path_factory):
     root = tmp_path_factory.mktemp("figs")
     aoi = berlin_bundle(tmp_path_factory)
     ds = root / "ds"
-    render_aoi(aoi, ds, size=(48, 36), split="all", progress=False)
+    render_aoi(aoi, ds, image_size_px=(48, 36), split="all", progress=False)
     runs = {}
     for kind, task in (("true", "C"), ("shuffled", "B")):
         runs[kind] = root / kind

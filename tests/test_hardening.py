@@ -46,10 +46,10 @@ def test_center_xy_nan(capsys, berlin_sample, tmp_path):
 
 def test_zero_step_is_not_the_preset_default(berlin_sample, tmp_path):
     with pytest.raises(CityGeoError, match="grid step"):
-        build_aoi([berlin_sample], tmp_path / "a", center_xy=BERLIN_CENTER, size=(20, 20),
+        build_aoi([berlin_sample], tmp_path / "a", center_xy=BERLIN_CENTER, size_m=(20, 20),
                   options=GridOptions(preset="demo", step=0, yaw_step=90, pitch=(0,)))
     with pytest.raises(CityGeoError, match="yaw step"):
-        build_aoi([berlin_sample], tmp_path / "a", center_xy=BERLIN_CENTER, size=(20, 20),
+        build_aoi([berlin_sample], tmp_path / "a", center_xy=BERLIN_CENTER, size_m=(20, 20),
                   options=GridOptions(preset="demo", step=10, yaw_step=0.0, pitch=(0,)))
 
 
@@ -161,7 +161,7 @@ def test_study_config_numbers(tmp_path, berlin_sample, text, needle):
 
 
 def test_nothing_non_finite_reaches_a_pose_grid(berlin_sample, tmp_path):
-    meta = build_aoi([berlin_sample], tmp_path / "a", center_xy=BERLIN_CENTER, size=(20, 20),
+    meta = build_aoi([berlin_sample], tmp_path / "a", center_xy=BERLIN_CENTER, size_m=(20, 20),
                      options=GridOptions(preset="demo", yaw_step=90, pitch=(0, 10), margin=20))
     import pandas as pd
 

@@ -46,7 +46,7 @@ def test_huge_cityjson_vertex_is_skipped_and_counted(rotterdam, data_dir, tmp_pa
     assert np.isfinite(info["extent"]).all() and np.isfinite(info["extent_wgs84"]).all()
     assert info["polygons"] == base["polygons"]
     x0, y0, x1, y1 = info["extent"]
-    build_aoi([path], tmp_path / "aoi", center_xy=((x0 + x1) / 2, (y0 + y1) / 2), size=(60.0, 60.0),
+    build_aoi([path], tmp_path / "aoi", center_xy=((x0 + x1) / 2, (y0 + y1) / 2), size_m=(60.0, 60.0),
               options=GridOptions(preset="demo", yaw_step=90.0, pitch=(0.0,), margin=300.0, crs="EPSG:28992"))
     mesh = Mesh.load(tmp_path / "aoi" / "mesh.npz")
     assert np.isfinite(mesh.vertices).all() and np.abs(mesh.vertices).max() < 1e5

@@ -33,9 +33,9 @@ def berlin(berlin_sample, tmp_path_factory):
     from render.run import render_aoi
 
     root = tmp_path_factory.mktemp("berlin")
-    build_aoi([berlin_sample], root / "aoi", center_xy=CENTER, size=(30.0, 30.0),
+    build_aoi([berlin_sample], root / "aoi", center_xy=CENTER, size_m=(30.0, 30.0),
               options=GridOptions(preset="demo", pitch=(0.0, 3.0, 6.0)))
-    meta = render_aoi(root / "aoi", root / "ds", size=(80, 60), progress=False)
+    meta = render_aoi(root / "aoi", root / "ds", image_size_px=(80, 60), progress=False)
     assert meta["valid_views"] > 2000
     return root
 

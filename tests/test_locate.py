@@ -33,7 +33,7 @@ def trained(aoi, tmp_path_factory):
     from render.run import render_aoi
 
     root = tmp_path_factory.mktemp("locate")
-    render_aoi(aoi, root / "grid", size=SIZE, progress=False)
+    render_aoi(aoi, root / "grid", image_size_px=SIZE, progress=False)
     train_run({"dataset": str(root / "grid"), "run_dir": str(root / "run"), "task": "C", "input": "edges+faces",
            "arch": "resnet18-w0.25", "epochs": 2, "batch_size": 32, "lr": 3e-3, "orientation": "circle",
            "orientation_weight": 3.0, "progress": False, "monitor_views": 0, "threads": 1})

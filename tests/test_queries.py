@@ -62,7 +62,7 @@ def test_queries_cli_and_render_poses(aoi, tmp_path, capsys):
     grid_dir = tmp_path / "grid"
     from render.run import render_aoi
 
-    render_aoi(aoi, grid_dir, size=(40, 30), split="train", progress=False)
+    render_aoi(aoi, grid_dir, image_size_px=(40, 30), split="train", progress=False)
     gds = open_dataset(grid_dir)
     gv = int(gds.poses.set_index("pose").loc[int(g["pose"].iloc[0]), "view"])
     qv = int(ds.poses.set_index("pose").loc[99, "view"])
@@ -114,6 +114,6 @@ def test_inside_building_pose_not_rendered(aoi, tmp_path):
                    pd.DataFrame({"pose": [7], "x": [c.x], "y": [c.y], "z": [1.7], "yaw_deg": [0.0],
                                  "pitch_deg": [0.0]})], ignore_index=True)
     write_poses(p, b, tmp_path / "p.parquet")
-    render_aoi(aoi, tmp_path / "ds", size=(40, 30), poses=tmp_path / "p.parquet", progress=False)
+    render_aoi(aoi, tmp_path / "ds", image_size_px=(40, 30), poses=tmp_path / "p.parquet", progress=False)
     t = open_dataset(tmp_path / "ds").poses.set_index("pose")
     assert t.loc[7, "view"] == -1 and t.loc[7, "reason"] == "inside_building" and not t.loc[7, "valid"]

@@ -123,7 +123,7 @@ def test_killed_render_resumes_to_the_same_dataset(ref, aoi, tmp_path):
         def kill(chunk):
             if chunk == 4:
                 os.kill(os.getpid(), signal.SIGKILL)
-        render_aoi({str(aoi)!r}, {str(out)!r}, size=(64, 48), split="test", chunk_views=32, progress=False,
+        render_aoi({str(aoi)!r}, {str(out)!r}, image_size_px=(64, 48), split="test", chunk_views=32, progress=False,
              on_chunk=kill)
     """)
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
@@ -286,7 +286,7 @@ def test_scalar_variant_renders_the_same(aoi, tmp_path):
         import sys
         sys.path.insert(0, {str(ROOT)!r})
         from render.run import render_aoi
-        m = render_aoi({str(aoi)!r}, {str(tmp_path / "scalar")!r}, variant="scalar_rgb", size=(64, 48),
+        m = render_aoi({str(aoi)!r}, {str(tmp_path / "scalar")!r}, variant="scalar_rgb", image_size_px=(64, 48),
                  split="train", limit=12, chunk_views=32, progress=False)
         print(m["variant"], m["tracer"])
     """)

@@ -20,9 +20,9 @@ def ds(berlin_sample, tmp_path_factory):
     from render.run import render_aoi
 
     root = tmp_path_factory.mktemp("retrieval")
-    build_aoi([berlin_sample], root / "aoi", center_xy=CENTER, size=(30.0, 30.0),
+    build_aoi([berlin_sample], root / "aoi", center_xy=CENTER, size_m=(30.0, 30.0),
               options=GridOptions(preset="demo", yaw_step=15.0, pitch=(0.0, 3.0, 6.0)))
-    meta = render_aoi(root / "aoi", root / "ds", size=(40, 30), progress=False)
+    meta = render_aoi(root / "aoi", root / "ds", image_size_px=(40, 30), progress=False)
     assert meta["valid_views"] > 700
     return root / "ds"
 

@@ -51,7 +51,7 @@ def test_index_and_tiles_equal_aoi_bundles(tiled, berlin_sample, tmp_path):
         assert meta["sources"][0]["sha256"] == index["sources"][0]["sha256"]
         ref = tmp_path / t["name"]
         x, y = t["origin"]
-        build_aoi([berlin_sample], ref, center_xy=(x + 20, y + 20), size=(40.0, 40.0), options=GRID)
+        build_aoi([berlin_sample], ref, center_xy=(x + 20, y + 20), size_m=(40.0, 40.0), options=GRID)
         _same_bundle(out / t["name"], ref)
     assert index["counts"]["train_poses_valid"] == sum(t["train_poses_valid"] for t in index["tiles"])
     assert index["peak_rss_mb"] > 0
@@ -128,7 +128,8 @@ def test_other_formats_equal_aoi_bundles(data_dir, tmp_path, source, bbox, tile,
     assert index["tiles"]
     for t in index["tiles"]:
         x, y = t["origin"]
-        build_aoi([data_dir / source], tmp_path / t["name"], center_xy=(x + tile / 2, y + tile / 2), size=(tile, tile),
+        build_aoi([data_dir / source], tmp_path / t["name"], center_xy=(x + tile / 2, y + tile / 2),
+                  size_m=(tile, tile),
                   options=replace(grid, crs=crs or index["crs"]))
         _same_bundle(tmp_path / "t" / t["name"], tmp_path / t["name"])
 

@@ -145,7 +145,7 @@ def berlin_bundle(tmp_path_factory: object) -> Path:
         from citygeo.aoi import GridOptions, build_aoi
 
         out = tmp_path_factory.mktemp("render_aoi") / "berlin"  # type: ignore[attr-defined]
-        build_aoi([SAMPLE], out, center_xy=BERLIN_CENTER, size=(40.0, 40.0),
+        build_aoi([SAMPLE], out, center_xy=BERLIN_CENTER, size_m=(40.0, 40.0),
                   options=GridOptions(preset="paper", step=10.0, yaw_step=30.0, pitch=(0.0, 6.0, 12.0)))
         _CACHE["berlin"] = out
     return _CACHE["berlin"]
