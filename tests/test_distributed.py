@@ -74,7 +74,7 @@ def test_in_process_tiles_join_the_plain_tile_renders(tiles, reference, tmp_path
     images = _images(reference)
     for name in ("tile_0_0", "tile_1_0"):  # every tile's rows are those of a plain render of its bundle
         plain = tmp_path / name
-        render_aoi(tiles / name, plain, size=(40, 30), progress=False)
+        render_aoi(tiles / name, plain, image_size_px=(40, 30), progress=False)
         pt = _table(plain).set_index("view")
         rows = t[(t["tile"] == name) & (t["view"] >= 0)]
         own = _images(plain)
@@ -87,8 +87,8 @@ def test_in_process_tiles_join_the_plain_tile_renders(tiles, reference, tmp_path
 
 def test_local_cluster_with_a_killed_worker_gives_the_same_views(tiles, reference, tmp_path, caplog, monkeypatch):
     marker, out = tmp_path / "killed", tmp_path / "dask"
-    meta = render_distributed(tiles, out, dask="local:2", shards=2, size=(40, 30), chunk_views=8, progress=False,
-                              on_chunk=KillOnce(marker))  # sent to the cluster's worker processes
+    meta = render_distributed(tiles, out, dask="local:2", shards=2, image_size_px=(40, 30), chunk_views=8,
+                              progress=False, on_chunk=KillOnce(marker))  # sent to the cluster's worker processes
     killed = int(marker.read_text())  # a worker died after rendering its first chunk
     d = meta["distributed"]
     assert d["workers"] == 2 and d["units"] == 4 and d["scheduler"].startswith("tcp://")
@@ -97,7 +97,7 @@ def test_local_cluster_with_a_killed_worker_gives_the_same_views(tiles, referenc
     assert not (out / PARTS).exists()
     # the same job again: nothing to do
     with caplog.at_level(logging.INFO, logger="citygeo"):  # a status line: the citygeo logger's
-        again = render_distributed(tiles, out, size=(40, 30), chunk_views=8, shards=2, progress=True)
+        again = render_distributed(tiles, out, image_size_px=(40, 30), chunk_views=8, shards=2, progress=True)
     assert again["distributed"]["fingerprint"] == d["fingerprint"]
     assert "already rendered by this job" in caplog.text
 
@@ -107,7 +107,7 @@ def test_cli_on_a_running_scheduler_equals_plain_renders(tiles, tmp_path):
 
     bundles = [tiles / "tile_0_0", tiles / "tile_1_0"]
     for b in bundles:
-        render_aoi(b, tmp_path / "plain" / b.name, size=(40, 30), limit=40, progress=False)
+        render_aoi(b, tmp_path / "plain" / b.name, image_size_px=(40, 30), limit=40, progress=False)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         one = ["render", str(bundles[0]), "-o", str(tmp_path / "d"), *SIZE, "--limit", "40", "--quiet"]
         assert cli([*one, "--scheduler", cluster.scheduler_address]) == 0
@@ -137,7 +137,7 @@ def test_errors(tiles, tmp_path, capsys, monkeypatch):
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("keep me")
     with pytest.raises(CityGeoError, match="not a citygeo dataset"):
-        render_distributed(tiles, tmp_path / "mine", size=(40, 30), progress=False)
+        render_distributed(tiles, tmp_path / "mine", image_size_px=(40, 30), progress=False)
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
     monkeypatch.setattr("render.distributed.CONNECT_TIMEOUT_S", 1.0)
     assert cli(["render", str(tiles), "-o", out, "--scheduler", "tcp://127.0.0.1:9", "--quiet"]) == 2

@@ -21,7 +21,7 @@ from render import lean
 from render.run import STATE_DIR, render_aoi
 from render.store import CHANNELS, ChunkWriter, create_arrays, open_dataset
 
-OPTS = {"size": (64, 48), "split": "test", "chunk_views": 32, "progress": False}
+OPTS = {"image_size_px": (64, 48), "split": "test", "chunk_views": 32, "progress": False}
 
 
 @pytest.fixture(scope="module")
@@ -252,7 +252,7 @@ def test_bad_settings(aoi, tmp_path):
         parse_shard("3/2")
     assert parse_shard("2/4") == (1, 4)
     with pytest.raises(CityGeoError, match="at least 2 pixels"):
-        render_aoi(aoi, tmp_path / "ds", **{**OPTS, "size": (1, 48)})
+        render_aoi(aoi, tmp_path / "ds", **{**OPTS, "image_size_px": (1, 48)})
     with pytest.raises(CityGeoError, match="fewer than 500 shards"):
         render_aoi(aoi, tmp_path / "ds", **OPTS, shard=(0, 500))
 

@@ -17,7 +17,7 @@ from render.merge import merge_shards
 from render.run import render_aoi
 from render.store import open_dataset
 
-OPTS = {"size": (48, 36), "split": "test", "limit": 24, "chunk_views": 16, "progress": False}
+OPTS = {"image_size_px": (48, 36), "split": "test", "limit": 24, "chunk_views": 16, "progress": False}
 
 
 @pytest.fixture(scope="module")
