@@ -27,7 +27,7 @@ import pandas as pd
 import shapely
 from pyproj import CRS
 
-from citygeo.bundle import AOI_JSON, BUILDINGS, BUNDLE_FILES, MESH_NPZ, MESH_PLY, POSES, Mesh
+from citygeo.bundle import AOI_JSON, AOI_KIND, BUILDINGS, MESH_NPZ, MESH_PLY, POSES, Mesh
 from citygeo.checks import check_pair, check_size, non_negative, renamed_argument
 from citygeo.city import City, SurfaceClass, skipped_note
 from citygeo.crs import (
@@ -42,19 +42,16 @@ from citygeo.crs import (
     wgs84_point_in,
 )
 from citygeo.errors import CityGeoError, CRSError
-from citygeo.figures import FORMATS, check_format
+from citygeo.figures import check_format
 from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.grid import pose_grid
-from citygeo.io import atomic_dir, sha256, write_json
+from citygeo.io import check_output_dir, output_dir, sha256, write_json
 from citygeo.load import load_city
 from citygeo.plots import sampling_map
 from citygeo.settings import DEFAULT_MARGIN_M, GridSpec, grid_preset
 from citygeo.sources import is_footprint_source
 
-SAMPLING_MAP = "sampling_map.png"
-SAMPLING_MAPS = tuple(f"sampling_map.{fmt}" for fmt in FORMATS)  # png (the default), pdf, svg
-GPKG_FILES = ("poses.gpkg", "buildings.gpkg")  # `--format gpkg`: GeoPackage copies of the two tables
-OWN_FILES = frozenset((*BUNDLE_FILES, MESH_PLY, *SAMPLING_MAPS, *GPKG_FILES))
+OWN_FILES = frozenset(AOI_KIND.holds)
 """What a bundle folder holds of its own; a rebuild refuses a bundle holding anything else."""
 GROUND_EXTENT_M = 5000.0
 """The ground plane reaches this far beyond the AOI and margin, so level rays meet it below the horizon."""
@@ -106,19 +103,10 @@ def parse_pair(text: str, what: str) -> tuple[float, float]:
     return check_pair((a, b), f"bad {what} {text!r}")
 
 
-def check_output(out: str | Path) -> None:
-    """Refuse an output path that holds something other than an AOI bundle (it would be replaced whole)."""
-    out = Path(out)
-    if out.is_dir() and any(out.iterdir()) and not (out / AOI_JSON).is_file():
-        raise CityGeoError(f"{out}: a non-empty folder that is not an AOI bundle; the bundle replaces the whole "
-                           "folder, so choose a new one (or remove it)")
-    if out.exists() and not out.is_dir():
-        raise CityGeoError(f"{out}: exists and is not a folder; choose another output path")
-    foreign = sorted(p.name for p in out.iterdir() if p.name not in OWN_FILES) if out.is_dir() else []
-    if foreign:  # a rebuild replaces the whole folder: never delete what the user put there
-        raise CityGeoError(f"{out}: the AOI bundle also holds {', '.join(foreign[:5])}"
-                           f"{' ...' if len(foreign) > 5 else ''}, which a rebuild would delete; move "
-                           "them out of the bundle (or choose another output folder)")
+def check_output(out: str | Path, inputs: list[str | Path] | tuple[str | Path, ...] = ()) -> Path:
+    """Refuse an output path that is not new, empty or an AOI bundle holding only its own files (the
+    output rule, :func:`citygeo.io.check_output_dir`: a bundle replaces the whole folder)."""
+    return check_output_dir(out, AOI_KIND, inputs)
 
 
 TERRAIN = ("flat", "keep")
@@ -210,7 +198,7 @@ def build_aoi(
     """
     t0 = time.perf_counter()
     size = renamed_argument(size_m, size, "size_m", "size", "build_aoi")
-    check_output(out)
+    check_output(out, list(sources))
     plot_format = check_format(plot_format)
     if (center is None) == (center_xy is None):
         raise CityGeoError("give the AOI centre either as --center LAT,LON or as --center-xy X,Y")
@@ -248,11 +236,14 @@ def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], s
                   grid: GridSpec, preset: str = "paper", margin: float = DEFAULT_MARGIN_M, terrain: str = "flat",
                   sources: list[dict[str, Any]] | None = None, plot: bool = False, t0: float | None = None,
                   extra: dict[str, Any] | None = None, center: tuple[float, float] | None = None,
-                  plot_format: str = "png") -> dict[str, Any]:
+                  plot_format: str = "png", pose_area: tuple[float, float, float, float] | None = None
+                  ) -> dict[str, Any]:
     """Build the AOI bundle of the box at ``origin`` (model CRS) with ``size`` from a loaded city.
 
     The second half of :func:`build_aoi`, for callers that have the city already (``citygeo tiles``).
     ``sources`` are the ``aoi.json`` source entries; ``extra`` keys are added to ``aoi.json``.
+    ``pose_area`` (MINX, MINY, MAXX, MAXY): poses outside it are invalid, reason ``outside_area`` (a tile
+    of ``citygeo tiles --clip`` that reaches past the requested area).
     """
     t0 = time.perf_counter() if t0 is None else t0
     check_output(out)
@@ -271,6 +262,11 @@ def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], s
     inside = inside_buildings(crop, poses["x"].to_numpy(), poses["y"].to_numpy())
     poses["valid"] = ~inside
     poses["reason"] = np.where(inside, "inside_building", "")
+    if pose_area is not None:
+        px, py = poses["x"].to_numpy(), poses["y"].to_numpy()
+        outside = (px < pose_area[0]) | (py < pose_area[1]) | (px > pose_area[2]) | (py > pose_area[3])
+        poses.loc[outside & ~inside, "reason"] = "outside_area"
+        poses.loc[outside, "valid"] = False
     if ground_fn is not None:
         local_x, local_y = poses["x"].to_numpy() - origin[0], poses["y"].to_numpy() - origin[1]
         poses["z"] = ground_fn(local_x, local_y) + grid.camera_height
@@ -311,7 +307,7 @@ def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], s
         "seconds": None,
         **(extra or {}),
     }
-    with atomic_dir(out) as tmp:
+    with output_dir(out, AOI_KIND) as tmp:
         mesh.save(tmp / MESH_NPZ)
         _write_ply(mesh, tmp / MESH_PLY)
         buildings = _buildings_frame(crop, in_aoi)

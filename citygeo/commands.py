@@ -9,7 +9,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from citygeo import extrude, info, queries
+from citygeo import extrude, index_queries, info, queries
 from citygeo.aoi import TERRAIN, GridOptions, build_aoi, parse_aoi_size_m, parse_pair
 from citygeo.bundle import BUILDINGS, POSES
 from citygeo.checks import arg_int, arg_non_negative, arg_positive
@@ -17,6 +17,7 @@ from citygeo.cliargs import add_common_arguments, add_output_argument, add_table
 from citygeo.errors import CityGeoError
 from citygeo.figures import FORMATS
 from citygeo.geoparquet import gpkg_beside
+from citygeo.index_meta import is_index_dir
 from citygeo.settings import DEFAULT_MARGIN_M, GRID_PRESETS, parse_range
 from citygeo.tiles import make_tiles, parse_bbox
 
@@ -171,18 +172,26 @@ def run_tiles(args: argparse.Namespace) -> int:
 
 
 def add_queries_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("aoi_dir", metavar="AOI", type=Path, help="AOI bundle folder (from `citygeo aoi`)")
+    p.add_argument("aoi_dir", metavar="AOI", type=Path,
+                   help="AOI bundle folder (from `citygeo aoi`) or localization index (from `citygeo index`)")
     add_output_argument(p, "pose table to write", metavar="POSES.parquet")
     p.add_argument("--n", type=int, required=True, help="number of poses")
     p.add_argument("--seed", type=arg_int(0), default=0, help="random seed (default 0)")
     p.add_argument("--z-jitter", type=arg_non_negative, default=0.0, metavar="M",
                    help="jitter the camera height by up to ±M metres (default 0)")
+    p.add_argument("--recipe", choices=tuple(queries.CAMERA_RECIPES), default=None,
+                   help="per-pose camera draws: photo-like (roll ±5°, field of view 50-75°, height ±0.5 m)")
+    p.add_argument("--gps-error", type=arg_positive, default=None, metavar="M",
+                   help="add a simulated GPS fix per pose (gps_x, gps_y uniform in a disc of M metres around it, "
+                        "gps_radius_m = M): the prior `citygeo locate INDEX` reads")
     add_table_format_argument(p, "POSES.parquet")
     add_common_arguments(p)
 
 
 def run_queries(args: argparse.Namespace) -> int:
-    summary = queries.write_query_poses(args.aoi_dir, args.output, args.n, args.seed, args.z_jitter)
+    run = index_queries.write_index_query_poses if is_index_dir(args.aoi_dir) else queries.write_query_poses
+    summary = run(args.aoi_dir, args.output, args.n, args.seed, args.z_jitter, recipe=args.recipe,
+                  gps_error=args.gps_error)
     if args.format == "gpkg":
         summary["gpkg"] = str(gpkg_beside(args.output))
     emit(args, summary, f"queries: wrote {summary['n']} poses to {summary['poses']} (seed {summary['seed']})"

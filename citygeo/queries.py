@@ -14,7 +14,15 @@ The table is written as GeoParquet like the bundle's poses (points in the bundle
 finite, ``z`` (height above ground) optional (default the grid's camera height), and the optional camera
 columns ``roll_deg`` in [-90, 90], ``fov_deg`` in (10, 120) and ``k1`` in [-0.5, 0.5] (see
 :mod:`render.camera`; :func:`check_pose_columns` holds every column check). A GeoParquet table must be
-in the bundle's CRS. Rows on or inside a footprint are kept but marked invalid (``inside_building``).
+in the bundle's CRS. Every row must lie in the documented ranges (:func:`out_of_range`): ``x, y``
+inside the AOI's extent, ``pitch_deg`` strictly between -90 and 90, ``yaw_deg`` in [-360, 360], ``z``
+above 0 and at most :data:`MAX_CAMERA_HEIGHT_M`; rows outside them are one error naming them and their
+count (``skip_invalid``: dropped and counted instead, in the table's ``attrs["skipped"]``). Rows on or
+inside a footprint are kept but marked invalid (``inside_building``).
+
+:func:`with_gps` simulates a GPS fix per pose for benchmarks of a prior: ``gps_x, gps_y`` uniform in the disc
+of radius ``error`` around the true position (``sqrt``-distributed radius, uniform angle) and ``gps_radius_m =
+error``; ``citygeo locate INDEX`` reads these columns as each query's prior.
 """
 
 from __future__ import annotations
@@ -28,12 +36,23 @@ import numpy as np
 from citygeo.bundle import Bundle, read_bundle
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
-from citygeo.io import atomic_path
+from citygeo.io import FileKind, atomic_path, check_output_file, signature
 
 if TYPE_CHECKING:
     import pandas as pd
 
 COLUMNS = ("x", "y", "z", "yaw_deg", "pitch_deg")
+CAMERA_RECIPES: dict[str, dict[str, Any]] = {
+    "photo-like": {"roll_deg": 5.0, "fov_deg": (50.0, 75.0), "z_jitter": 0.5},
+}
+"""``citygeo queries --recipe``: per-pose camera draws of a photo-like benchmark (roll uniform in ±5°, horizontal
+field of view uniform in 50-75°, height ±0.5 m), kept as ``roll_deg``, ``fov_deg`` and ``z`` columns for
+``citygeo render --poses``; the image half of the recipe is ``citygeo corrupt --recipe photo-like``."""
+MAX_CAMERA_HEIGHT_M = 1000.0
+"""Highest camera of a pose table, in metres above the ground."""
+MAX_YAW_DEG = 360.0
+EXTENT_SLACK = 1e-9
+"""Share of the AOI side a pose may lie outside its extent (rounding of coordinates written as text)."""
 REQUIRED = ("x", "y", "yaw_deg", "pitch_deg")
 FOV_RANGE_DEG = (10.0, 120.0)
 """Fields of view a pose (or a search) may have, exclusive: from a long telephoto to an ultra-wide phone
@@ -45,6 +64,21 @@ CAMERA_COLUMNS: dict[str, tuple[float, float, bool, str]] = {
 }
 """Optional per-pose camera columns of a table to render: (low, high, closed interval, meaning)."""
 MAX_TRIES = 200
+
+
+def is_pose_table(path: Path) -> bool:
+    """Whether ``path`` is a pose table citygeo wrote (:func:`write_poses` signs its parquet metadata)."""
+    import pyarrow.parquet as pq
+
+    try:
+        attrs = json.loads((pq.read_schema(path).metadata or {}).get(b"PANDAS_ATTRS", b"{}"))
+    except Exception:  # noqa: BLE001 - not parquet, damaged: not ours
+        return False
+    return isinstance(attrs, dict) and attrs.get("citygeo") == signature("poses")
+
+
+POSES_FILE = FileKind("poses", "a pose table", is_pose_table)
+"""The output rule's kind of a ``citygeo queries`` table (:mod:`citygeo.io`)."""
 
 
 def footprint_union(bundle: Bundle) -> Any:
@@ -153,7 +187,9 @@ def write_poses(table: pd.DataFrame, bundle: Bundle, path: str | Path) -> Path:
         The file cannot be written there (the CLI turns it into one ``citygeo: error:`` line).
     """
     path = Path(path)
-    _atomic_geoparquet(with_geometry(with_heading(table), bundle), path)
+    frame = with_geometry(with_heading(table), bundle)
+    frame.attrs["citygeo"] = signature("poses")  # the output rule recognises it (is_pose_table)
+    _atomic_geoparquet(frame, path)
     return path
 
 
@@ -213,9 +249,48 @@ def check_pose_columns(table: pd.DataFrame, path: str | Path) -> None:
                                f"{int(out.sum())} pose(s) out of range")
 
 
-def read_pose_table(path: str | Path, bundle: Bundle) -> pd.DataFrame:
+def out_of_range(table: pd.DataFrame, bundle: Bundle) -> dict[str, np.ndarray]:
+    """Rows of a pose table outside the documented ranges (module doc), by rule (boolean masks)."""
+    (ox, oy), (w, h) = bundle.origin, bundle.size
+    x, y = table["x"].to_numpy(np.float64), table["y"].to_numpy(np.float64)
+    pitch, yaw, z = (table[c].to_numpy(np.float64) for c in ("pitch_deg", "yaw_deg", "z"))
+    sx, sy = EXTENT_SLACK * max(w, 1.0), EXTENT_SLACK * max(h, 1.0)
+    return {
+        f"x outside the AOI's extent [{ox:.1f}, {ox + w:.1f}]": (x < ox - sx) | (x > ox + w + sx),
+        f"y outside the AOI's extent [{oy:.1f}, {oy + h:.1f}]": (y < oy - sy) | (y > oy + h + sy),
+        "pitch_deg outside (-90, 90)": (pitch <= -90.0) | (pitch >= 90.0),
+        f"yaw_deg outside [-{MAX_YAW_DEG:g}, {MAX_YAW_DEG:g}]": np.abs(yaw) > MAX_YAW_DEG,
+        f"z outside (0, {MAX_CAMERA_HEIGHT_M:g}] m above the ground": (z <= 0) | (z > MAX_CAMERA_HEIGHT_M),
+    }
+
+
+def _in_range(table: pd.DataFrame, bundle: Bundle, path: Path, skip_invalid: bool) -> pd.DataFrame:
+    rules = out_of_range(table, bundle)
+    bad = np.zeros(len(table), bool)
+    for m in rules.values():
+        bad |= m
+    if not bad.any():
+        table.attrs["skipped"] = {}
+        return table
+    counts = {rule: int(m.sum()) for rule, m in rules.items() if m.any()}
+    rows = np.flatnonzero(bad)
+    shown = ", ".join(map(str, rows[:8].tolist())) + (f" and {len(rows) - 8} more" if len(rows) > 8 else "")
+    what = "; ".join(f"{rule}: {n}" for rule, n in counts.items())
+    if not skip_invalid or bad.all():
+        hint = "none is left to render" if skip_invalid else "fix them, or pass --skip-invalid to drop them"
+        raise CityGeoError(f"{path}: {int(bad.sum())} of {len(table)} poses are out of range for the AOI "
+                           f"{bundle.root} (rows {shown}; {what}); {hint}")
+    out = table.loc[~bad].reset_index(drop=True)
+    out.attrs["skipped"] = counts
+    return out
+
+
+def read_pose_table(path: str | Path, bundle: Bundle, mark_inside: bool = True, *, skip_invalid: bool = False
+                    ) -> pd.DataFrame:
     """A pose table to render (see the module doc): the input columns (geometry dropped), ``z`` added when
-    absent, ``valid`` and ``reason`` (``inside_building``)."""
+    absent, ``valid`` and ``reason`` (``inside_building``; ``mark_inside=False``: every row valid, for a
+    caller that tests the footprints itself, as :mod:`render.index_render` does per tile); rows out of range
+    are an error (``skip_invalid``: dropped, counted by rule in ``attrs["skipped"]``)."""
     import pandas as pd
     from pyproj import CRS
 
@@ -235,7 +310,7 @@ def read_pose_table(path: str | Path, bundle: Bundle) -> pd.DataFrame:
             theirs = None
         if theirs is None or not theirs.equals(ours):
             name = theirs.name if theirs is not None else str(crs)[:60]
-            raise CityGeoError(f"{path}: its poses are in {name}, the AOI {bundle.root} is in {ours.name}; "
+            raise CityGeoError(f"{path}: its poses are in {name}, {bundle.root} is in {ours.name}; "
                                "write the poses in the AOI's CRS (`citygeo queries` does)")
     table = table.drop(columns=[c for c in ("geometry",) if c in table.columns]).reset_index(drop=True)
     missing = [c for c in REQUIRED if c not in table.columns]
@@ -248,12 +323,16 @@ def read_pose_table(path: str | Path, bundle: Bundle) -> pd.DataFrame:
     if "z" not in table.columns:
         table["z"] = height
     check_pose_columns(table, path)
+    table = _in_range(table, bundle, path, skip_invalid)
+    skipped = dict(table.attrs.get("skipped", {}))
     for c in ("view", "valid", "reason", "edge_count", "sky_top_fraction"):
         if c in table.columns:  # a rendered dataset's table given back: its render columns are redone
             table = table.drop(columns=c)
-    inside = inside_footprints(footprint_union(bundle), table["x"].to_numpy(), table["y"].to_numpy())
+    inside = (inside_footprints(footprint_union(bundle), table["x"].to_numpy(), table["y"].to_numpy())
+              if mark_inside else np.zeros(len(table), bool))
     table["valid"] = ~inside
     table["reason"] = np.where(inside, "inside_building", "")
+    table.attrs["skipped"] = skipped
     return table
 
 
@@ -276,17 +355,55 @@ def ground_height(bundle: Bundle, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out
 
 
-def write_query_poses(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0
-                      ) -> dict[str, Any]:
-    """Write ``n`` random free-space poses of the AOI to ``out``; returns a summary."""
+def camera_draws(table: pd.DataFrame, recipe: str, seed: int) -> pd.DataFrame:
+    """``table`` with the per-pose ``roll_deg`` and ``fov_deg`` of a :data:`CAMERA_RECIPES` recipe (its own
+    generator, ``default_rng([seed, 2])``: the positions are those of the plain draw)."""
+    if recipe not in CAMERA_RECIPES:
+        raise CityGeoError(f"--recipe {recipe!r}: use {', '.join(CAMERA_RECIPES)}")
+    r = CAMERA_RECIPES[recipe]
+    rng = np.random.default_rng([int(seed), 2])
+    n = len(table)
+    out = table.copy()
+    out["roll_deg"] = rng.uniform(-r["roll_deg"], r["roll_deg"], n)
+    out["fov_deg"] = rng.uniform(*r["fov_deg"], n)
+    return out
+
+
+def with_gps(table: pd.DataFrame, error: float, seed: int = 0) -> pd.DataFrame:
+    """``table`` with a simulated GPS fix per pose (see the module doc); ``error`` in metres, > 0."""
+    if not (np.isfinite(error) and error > 0):
+        raise CityGeoError(f"--gps-error {error:g}: must be more than 0 m")
+    rng = np.random.default_rng([int(seed), 7919])  # its own stream: the poses do not change with it
+    n = len(table)
+    r = error * np.sqrt(rng.uniform(0.0, 1.0, n))
+    a = rng.uniform(0.0, 2 * np.pi, n)
+    out = table.copy()
+    out["gps_x"] = out["x"].to_numpy(np.float64) + r * np.cos(a)
+    out["gps_y"] = out["y"].to_numpy(np.float64) + r * np.sin(a)
+    out["gps_radius_m"] = float(error)
+    return out
+
+
+def write_query_poses(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0,
+                      recipe: str | None = None, gps_error: float | None = None) -> dict[str, Any]:
+    """Write ``n`` random free-space poses of the AOI to ``out`` (with a recipe's camera draws); returns a
+    summary. ``gps_error``: add a simulated GPS fix per pose (:func:`with_gps`). An index's form is
+    :func:`citygeo.index_queries.write_index_query_poses`."""
     bundle = read_bundle(aoi_dir)
-    out = Path(out)
-    if out.is_dir():
-        raise CityGeoError(f"{out}: is a folder; give the pose table's file name (e.g. queries.parquet)")
+    target = check_output_file(out, POSES_FILE, [aoi_dir])
+    if recipe is not None and recipe not in CAMERA_RECIPES:
+        raise CityGeoError(f"--recipe {recipe!r}: use {', '.join(CAMERA_RECIPES)}")
+    if recipe is not None and not z_jitter:
+        z_jitter = float(CAMERA_RECIPES[recipe]["z_jitter"])
     table = free_space_poses(bundle, n, seed, z_jitter)
+    if recipe is not None:
+        table = camera_draws(table, recipe, seed)
+    if gps_error is not None:
+        table = with_gps(table, gps_error, seed)
     try:
-        write_poses(table, bundle, out)
+        write_poses(table, bundle, target)
     except OSError as exc:
         raise CityGeoError(f"{out}: cannot write there ({exc.strerror or exc})") from exc
-    return {"poses": str(out), "n": int(n), "seed": int(seed), "z_jitter": float(z_jitter),
+    return {"poses": str(out), "n": int(n), "seed": int(seed), "z_jitter": float(z_jitter), "recipe": recipe,
+            "gps_error_m": gps_error,
             "aoi": str(bundle.root)}

@@ -31,6 +31,7 @@ Size: the spill, the router and the per-tile build are one streaming protocol ov
 
 from __future__ import annotations
 
+import fnmatch
 import hashlib
 import json
 import math
@@ -55,7 +56,7 @@ from citygeo.city import City, CityBuilder, SurfaceClass
 from citygeo.crs import CRS_HINT, crs_label, from_wgs84, parse_crs, swapped_note, to_wgs84, wgs84_box_in
 from citygeo.errors import CityGeoError, CRSError, SourceError
 from citygeo.extrude import choose_crs, extrude
-from citygeo.io import read_json, sha256, write_json
+from citygeo.io import MARKER, OutputKind, check_output_dir, claim_dir, read_json, sha256, write_json
 from citygeo.load import load_city
 from citygeo.settings import GridSpec
 from citygeo.sources import detect_format, is_footprint_source, read_footprint_file
@@ -69,6 +70,15 @@ SPILL_BUFFER_BYTES = 32 << 20
 ROUTE_SLACK_M = 0.01
 """Buildings are routed by their bounds to margin boxes this much larger (a superset of what the AOI keeps)."""
 DEFAULT_TILE_M = 500.0
+
+
+def _is_tiles_output(folder: Path) -> bool:
+    """A tiles folder made before output markers: its index, or the plan of an unfinished read pass."""
+    return is_tiles_dir(folder) or (folder / SPILL_DIR / PLAN_JSON).is_file()
+
+
+TILES_KIND = OutputKind("tiles", "a tiles folder", (TILES_JSON, SPILL_DIR, "tile_*_*"), legacy=_is_tiles_output)
+"""The output rule's kind of a ``citygeo tiles`` folder (:mod:`citygeo.io`)."""
 
 
 # -- grid -------------------------------------------------------------------------------------------------
@@ -440,9 +450,11 @@ def build_tile(job: dict[str, Any]) -> dict[str, Any]:
                 "counts": s.counts, "skipped": s.skipped, "repaired": s.repaired} for s in city.sources
                if s.path in by_path]
     grid = GridSpec(**job["grid"])
+    area = job.get("pose_area")
     meta = aoi_from_city(city, job["out"], origin=tuple(job["origin"]), size=(job["tile"], job["tile"]),
                          grid=grid, preset=job["preset"], margin=job["margin"], terrain=job["terrain"],
-                         sources=entries, t0=t0, extra={"tile": job["tile_entry"]})
+                         sources=entries, t0=t0, extra={"tile": job["tile_entry"]},
+                         pose_area=tuple(area) if area else None)
     return {"name": job["tile_entry"]["name"], "counts": meta["counts"], "seconds": meta["seconds"]}
 
 
@@ -468,6 +480,7 @@ def make_tiles(
     jobs: int = 1,
     overwrite: bool = False,
     progress: bool = True,
+    clip: bool = False,
 ) -> dict[str, Any]:
     """Split a large city model into AOI bundles on a regular grid (the sources streamed once).
 
@@ -491,12 +504,15 @@ def make_tiles(
         Replace tiles built with other settings (else they are an error).
     progress : bool
         Show a progress bar (it switches itself off where stderr is not a terminal).
+    clip : bool
+        Poses outside the area (in tiles that reach past it) are invalid, reason ``outside_area``, so they are
+        not rendered.
 
     Returns
     -------
     dict
         The ``tiles.json`` content: the grid (``origin``, ``tile``, ``nx``, ``ny``), ``tiles`` (one entry per
-        built tile with its path and counts), ``counts``, ``bbox_wsen``, ``seconds`` and peak memory.
+        built tile with its path and counts), ``counts``, ``bbox_wsen``, ``area``, ``seconds`` and peak memory.
 
     Raises
     ------
@@ -523,7 +539,7 @@ def make_tiles(
             raise SourceError(p, "no such file")
         detect_format(p)
     target = parse_crs(crs) if crs is not None else None
-    out = Path(out)
+    out = check_output_dir(out, TILES_KIND, paths, replace=False)
     spill = out / SPILL_DIR
     read_params = {
         "sources": [{"path": str(p.resolve()), "size": p.stat().st_size, "mtime_ns": p.stat().st_mtime_ns}
@@ -532,7 +548,10 @@ def make_tiles(
         "tile": float(tile), "margin": float(margin), "crs": crs_label(target),
     }
     read_key = _digest(read_params)
-    tile_key = _digest({"read": read_key, "grid": grid.as_dict(), "preset": preset, "terrain": terrain})
+    tile_params = {"read": read_key, "grid": grid.as_dict(), "preset": preset, "terrain": terrain}
+    if clip:
+        tile_params["clip"] = True
+    tile_key = _digest(tile_params)
 
     index_path = out / TILES_JSON
     if index_path.is_file():
@@ -543,9 +562,11 @@ def make_tiles(
         if old.get("params", {}).get("tiles") != tile_key and not overwrite:
             raise CityGeoError(f"{out} holds tiles made from other sources or settings; write to a new folder "
                                "or pass --overwrite")
-        if overwrite:
+        if overwrite:  # only tile folders of our own index (a tampered name never points elsewhere)
             for t in old.get("tiles", []):
-                shutil.rmtree(out / t["name"], ignore_errors=True)
+                name = str(t.get("name", "")) if isinstance(t, dict) else ""
+                if fnmatch.fnmatchcase(name, "tile_*_*") and "/" not in name and ".." not in name:
+                    shutil.rmtree(out / name, ignore_errors=True)
         index_path.unlink()
 
     plan_path = spill / PLAN_JSON
@@ -553,6 +574,7 @@ def make_tiles(
     if plan is None or plan.get("key") != read_key:
         shutil.rmtree(spill, ignore_errors=True)
         created = not out.exists()
+        claim_dir(out, TILES_KIND, paths)
         try:
             spill.mkdir(parents=True)
         except OSError as exc:
@@ -561,11 +583,13 @@ def make_tiles(
             plan = _read_pass(paths, spill, read_key, target, bbox, bbox_wgs84, tile, margin)
         except BaseException:  # an unfinished read pass is redone: drop its spill
             shutil.rmtree(spill, ignore_errors=True)
-            if created and not any(out.iterdir()):
+            if created and {p.name for p in out.iterdir()} <= {MARKER}:  # nothing left behind
+                (out / MARKER).unlink(missing_ok=True)
                 out.rmdir()
             raise
     crs_obj = CRS.from_wkt(plan["crs_wkt"])
     tg = TileGrid(*plan["grid"]["origin"], plan["grid"]["tile"], plan["grid"]["nx"], plan["grid"]["ny"])
+    area = plan.get("area") or (list(bbox) if bbox is not None else list(_wgs84_bbox(bbox_wgs84, crs_obj)))
 
     jobs_todo = []
     for t in plan["tiles"]:
@@ -576,7 +600,8 @@ def make_tiles(
         jobs_todo.append({"spill": str(spill / f"{t['name']}.pkl"), "out": str(out / t["name"]),
                           "sources": plan["sources"], "crs_wkt": plan["crs_wkt"], "origin": t["origin"],
                           "tile": tg.tile, "grid": {k: v for k, v in grid.as_dict().items() if k != "n_yaw"},
-                          "preset": preset, "margin": float(margin), "terrain": terrain, "tile_entry": entry})
+                          "preset": preset, "margin": float(margin), "terrain": terrain, "tile_entry": entry,
+                          "pose_area": area if clip else None})
     _run_jobs(jobs_todo, jobs, progress)
 
     tiles = []
@@ -605,6 +630,8 @@ def make_tiles(
         "tiles_bbox": tg.as_dict()["bbox"],
         "tiles_bbox_wgs84": lon_lat,  # W,S,E,N; the older name of tiles_bbox_wsen
         "tiles_bbox_wsen": lon_lat,
+        "area": area,
+        "clip": bool(clip),
         "margin": float(margin),
         "preset": preset,
         "grid": grid.as_dict(),
@@ -656,7 +683,8 @@ def _read_pass(paths: list[Path], spill: Path, key: str, crs: CRS | None, bbox: 
                  if extent else "the sources hold no buildings")
         raise CityGeoError(f"no buildings inside the area [{b[0]:.0f}, {b[1]:.0f}, {b[2]:.0f}, {b[3]:.0f}] "
                            f"({crs_label(router.crs)}); {where}{_swapped_bbox_note(bbox_wgs84, router.crs, extent)}")
-    plan = {"key": key, "crs_wkt": router.crs.to_wkt(), "grid": grid.as_dict(), "sources": infos,
+    area = list(bbox) if bbox is not None else list(_wgs84_bbox(bbox_wgs84, router.crs))  # type: ignore[arg-type]
+    plan = {"key": key, "crs_wkt": router.crs.to_wkt(), "grid": grid.as_dict(), "sources": infos, "area": area,
             "extent": extent, "tiles": tiles, "tiles_margin_only": margin_only,
             "seconds": round(time.perf_counter() - t0, 3)}
     write_json(spill / PLAN_JSON, plan)

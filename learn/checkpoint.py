@@ -11,7 +11,8 @@ is never trusted:
   unpickler, which builds tensors and plain containers and refuses every other global. A file it refuses
   (a malicious pickle, another program's checkpoint, garbage) is one :class:`CityGeoError` naming the file.
   Checkpoints written before this module kept numpy float64 scalars in their history; numpy's scalar
-  reconstructor and dtypes (data, no code) are allowed so that those still load.
+  reconstructor and dtypes (data, no code) are allowed so that those still load. What it read is then
+  checked field by field (:func:`learn.datafiles.check_checkpoint`: weights, architecture, channels, ...).
 """
 
 from __future__ import annotations
@@ -96,7 +97,17 @@ def _torch_reason(exc: Exception) -> str:
 
 
 def load_checkpoint_file(path: str | Path) -> dict[str, Any]:
-    """A checkpoint file's dict, read without running code; a clear error for anything else."""
+    """A pose network's checkpoint file's dict, read without running code and checked field by field
+    (:func:`learn.datafiles.check_checkpoint`); a clear error for anything else."""
+    from learn.datafiles import check_checkpoint
+
+    p = Path(path)
+    return check_checkpoint(read_checkpoint_data(p), p)  # every field a reader uses: one error naming the bad ones
+
+
+def read_checkpoint_data(path: str | Path) -> Any:
+    """A checkpoint file's contents, read with torch's restricted unpickler (data only, nothing run); the
+    caller checks its fields (:func:`load_checkpoint_file` for a pose network's)."""
     import pickle
 
     import torch
@@ -115,10 +126,5 @@ def load_checkpoint_file(path: str | Path) -> dict[str, Any]:
     except Exception as exc:  # noqa: BLE001 - torch raises RuntimeError, EOFError, ValueError... on garbage
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise CityGeoError(f"{p}: not a readable checkpoint ({msg[:200]})") from None
-    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("model"), dict) or not isinstance(ckpt.get("arch"), str):
-        raise CityGeoError(f"{p}: not a citygeo checkpoint (no model weights and architecture)")
-    bad = [k for k, v in ckpt["model"].items() if not isinstance(v, torch.Tensor)]
-    if bad:
-        raise CityGeoError(f"{p}: not a citygeo checkpoint (model entry {bad[0]!r} is not a tensor)")
     return ckpt
 

@@ -34,9 +34,10 @@ from learn.labels import LabelCodec
 from learn.retrieval import Describer, normalize, search
 from learn.runs import read_config
 from learn.runtime import resolve_device
-from locate.search import REFINE, Answer, Refiner, SearchConfig, yaw_diff
+from locate.search import REFINE, Answer, Refiner, SearchConfig, full_poses, yaw_diff
 from render.camera import Camera
 from render.store import dataset_camera, open_dataset
+from render.verify import verify_chunks
 
 
 def check_same_aoi(meta: dict[str, Any], run_aoi: dict[str, Any], what: str, run_what: str) -> None:
@@ -132,9 +133,11 @@ class Localizer:
         other.search = self.search.with_config(config)
         return other
 
-    def localize(self, edges: np.ndarray, faces: np.ndarray, seeds: np.ndarray) -> Answer:
-        """The search from ``seeds`` (m, 4 or 5) for one query's edges and faces (h, w)."""
-        return self.search.localize(edges, faces, seeds)
+    def localize(self, edges: np.ndarray, faces: np.ndarray, seeds: np.ndarray, *, unknown: np.ndarray | None = None,
+                 sky: np.ndarray | None = None) -> Answer:
+        """The search from ``seeds`` (m, 4 to 7) for one query's edges and faces (h, w), its unknown pixels and
+        sky where known (:meth:`locate.search.Refiner.localize`)."""
+        return self.search.localize(edges, faces, seeds, unknown=unknown, sky=sky)
 
     # -- the network and retrieval -------------------------------------------------------------------------
     def predict(self, images: np.ndarray) -> np.ndarray:
@@ -152,8 +155,10 @@ class Localizer:
     def database(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Thumbnail descriptors, their mean and the poses (x, y, yaw, pitch) of the run's training views."""
         if self._db is None:
-            ds = open_dataset(dataset_path(self.cfg, None))
+            ds = open_dataset(dataset_path(self.cfg, None, "the retrieval seeds need it: restore it, or pass "
+                                                         "--refine none (the network's answer alone)"))
             views = select_views(ds, "train")
+            verify_chunks(ds, self.channels, views["view"].to_numpy())
             factor = reduction_factor(store_size(ds), (self.image_hw[1], self.image_hw[0]))
             lv = LeanViews(ds, views["view"].to_numpy(), None, self.channels, factor)
             describe = Describer("thumb", self.channels)
@@ -194,14 +199,17 @@ class Localizer:
 
     def localize_view(self, images: Mapping[str, np.ndarray]) -> tuple[np.ndarray, Answer]:
         """One query from its images (``images``: channel name -> (h, w) array: the run's channels, and
-        edges and faces to refine): the network's answer (x, y, yaw, pitch) and the final :class:`Answer`
-        (the network's answer at the grid's camera height without refinement)."""
+        edges and faces to refine; optionally ``unknown`` and ``sky``): the network's answer (x, y, yaw,
+        pitch) and the final :class:`Answer` (the network's answer at the grid's camera height without
+        refinement)."""
         x = self.network_input(images)
         prior = self.predict(x)
         if self.refine != "local":
-            return prior[0], Answer(np.append(prior[0], self.camera_height), float("nan"), 0, 0.0, prior)
+            return prior[0], Answer(full_poses(prior[0], self.camera_height, self.camera.fov_deg)[0], float("nan"),
+                                    0, 0.0, prior)
         seeds = np.concatenate([prior, self.retrieve(x, self.config.seeds)[0]])
-        return prior[0], self.localize(images["edges"], images["faces"], seeds)
+        return prior[0], self.localize(images["edges"], images["faces"], seeds, unknown=images.get("unknown"),
+                                       sky=images.get("sky"))
 
 
 def localize_images(run_dir: str | Path, images: Mapping[str, np.ndarray], *, aoi_dir: str | Path | None = None,
@@ -215,7 +223,8 @@ def localize_images(run_dir: str | Path, images: Mapping[str, np.ndarray], *, ao
         A training run folder (``citygeo train``); ignored when ``localizer`` is given.
     images : mapping of str to numpy.ndarray
         Channel name -> (h, w) image at the query camera's size: ``edges`` and ``faces`` 0/1 (both needed to
-        refine), ``depth`` uint16 in the store's encoding; every channel the run was trained on.
+        refine), ``depth`` uint16 in the store's encoding; every channel the run was trained on; optionally
+        ``unknown`` (pixels the segmentation could not tell) and ``sky`` 0/1 masks.
     aoi_dir : str or Path, optional
         The AOI bundle to search in (default: the run's own).
     camera : render.camera.Camera, optional
@@ -252,13 +261,20 @@ def localize_images(run_dir: str | Path, images: Mapping[str, np.ndarray], *, ao
         if np.shape(img) != size:
             raise CityGeoError(f"localize_images: the {name} image is {np.shape(img)}; the camera's is {size} (h, w)")
     prior, ans = loc.localize_view(images)
-    crs = parse_crs(loc.bundle.meta.get("crs_wkt") or loc.bundle.meta.get("crs"))
-    to_ll = to_wgs84(crs)
+    return answer_position(loc, prior, ans)
 
-    def where(p: np.ndarray) -> dict[str, float]:
-        lon, lat = to_ll.transform(float(p[0]), float(p[1]))
+
+def answer_position(loc: Localizer, prior: np.ndarray, answer: Answer) -> dict[str, Any]:
+    """A localization's answer as a JSON-ready dict (:func:`localize_images`' keys): x, y in the AOI's CRS
+    (named by ``crs``), lat, lon, heading, yaw, pitch, score, and the same position keys under ``prior``."""
+    crs = parse_crs(loc.bundle.meta.get("crs_wkt") or loc.bundle.meta.get("crs"))
+    to_ll = to_wgs84(crs) if crs is not None else None
+
+    def where(p: np.ndarray) -> dict[str, Any]:
+        lon, lat = to_ll.transform(float(p[0]), float(p[1])) if to_ll is not None else (None, None)
         yaw = float(p[2]) % 360.0
-        return {"x": float(p[0]), "y": float(p[1]), "lat": float(lat), "lon": float(lon),
-                "heading_deg": (90.0 - yaw) % 360.0, "yaw_deg": yaw, "pitch_deg": float(p[3])}
-    return {**where(ans.pose), "crs": crs_label(crs), "score": float(ans.score) if np.isfinite(ans.score) else None,
-            "prior": where(prior)}
+        return {"x": float(p[0]), "y": float(p[1]), "lat": None if lat is None else float(lat),
+                "lon": None if lon is None else float(lon), "heading_deg": (90.0 - yaw) % 360.0, "yaw_deg": yaw,
+                "pitch_deg": float(p[3])}
+    return {**where(answer.pose), "crs": crs_label(crs),
+            "score": float(answer.score) if np.isfinite(answer.score) else None, "prior": where(prior)}

@@ -18,10 +18,13 @@ import pandas as pd
 from citygeo.bundle import read_bundle
 from citygeo.errors import CityGeoError
 from citygeo.figures import save_figure
-from locate.search import Refiner
-from render.compare import camera_inputs
+from citygeo.io import FileKind
+from locate.search import Refiner, full_poses
+from render.camera import CameraPoses
 from render.store import dataset_camera, open_dataset
 
+LOCATE_FILE = FileKind("locate-figure", "a localization figure")
+"""The output rule's kind of the figure (:mod:`citygeo.io`: a rerun replaces it, nothing else)."""
 MAX_HALF_M = 20.0
 """The landscape's largest half-width (m): markers farther from its centre are arrows at the panel's edge."""
 POINTS = 25
@@ -91,11 +94,10 @@ def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    def full(p: np.ndarray | None) -> np.ndarray | None:
+    def full(p: np.ndarray | None) -> np.ndarray | None:  # (x, y, yaw, pitch[, z, roll, fov]) -> POSE_COLUMNS
         if p is None:
             return None
-        p = np.asarray(p, float)
-        return p if len(p) == 5 else np.append(p[:4], refiner.camera_height)
+        return full_poses(np.asarray(p, float), refiner.camera_height, refiner.camera.fov_deg)[0]
 
     answer, truth, prior = full(answer), full(truth), full(prior)
     centre = truth if truth is not None else answer
@@ -105,8 +107,8 @@ def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer
     near = max([d for d in dist if d + 1.0 <= MAX_HALF_M], default=0.0)
     half = float(max(half, np.ceil(near + 1.0)))  # grown to show the markers up to the cap; farther ones: arrows
     step = max(step, 2 * half / (POINTS - 1))
-    o, r = camera_inputs(answer[None], refiner.bundle.origin, refiner.ground(answer[None, 0], answer[None, 1]))
-    be, bf = refiner.scorer(1).render(o, r)
+    be, bf = refiner.scorer(1).render(CameraPoses.from_array(answer[None], refiner.bundle.origin,
+                                                             refiner.ground(answer[None, 0], answer[None, 1])))
     s, xs, ys = landscape(refiner, edges, faces, centre, half, step)
     fig, ax = plt.subplots(1, 3, figsize=(13, 4.2), gridspec_kw={"width_ratios": [1.3, 1.3, 1]})
     ax[0].imshow(_overlay(edges, faces), interpolation="nearest")
@@ -144,7 +146,7 @@ def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    return save_figure(fig, out, dpi=110)
+    return save_figure(fig, out, kind=LOCATE_FILE.name, dpi=110)
 
 
 def edge_point(dx: float, dy: float, lim: float) -> tuple[float, float]:

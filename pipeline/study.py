@@ -24,7 +24,6 @@ a study is debugged; the report and experiments are their own modules.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import time
@@ -36,7 +35,7 @@ from typing import Any
 from citygeo import checks
 from citygeo.aoi import GridOptions, build_aoi
 from citygeo.errors import CityGeoError
-from citygeo.io import sha256, write_json
+from citygeo.io import OutputKind, claim_dir, json_digest, sha256, write_json
 from citygeo.settings import PACKAGE_DIR, parse_range
 from learn import retrieval
 from learn.data import INPUTS
@@ -47,11 +46,25 @@ from learn.train import train_run
 from learn.training_presets import NO_PRESET, training_preset
 from pipeline import experiments, report
 from pipeline.localization import RESULT_JSON, LocalizationOptions, run_localization
+from pipeline.study_checks import check_latlon, check_values, fits, render_size
 from pipeline.study_keys import check_study_keys
 from render.run import render_aoi
 from render.store import read_render_json
 
 logger = logging.getLogger("citygeo")
+
+
+def is_study(folder: Path) -> bool:
+    """A study (or demo) folder made before output markers: an ``aois`` folder holding AOI bundles."""
+    aois = Path(folder) / "aois"
+    return aois.is_dir() and any((b / "aoi.json").is_file() for b in aois.iterdir())
+
+
+STUDY_KIND = OutputKind("study", "a study folder", (
+    "aois", "datasets", "runs", "retrieval", "localization", "lod_swap", "transfer", "results.md", "results.csv",
+    "report.md", "timings.json", "figures"), legacy=is_study)
+"""The output rule's kind of a ``citygeo study`` or ``citygeo demo`` folder (:mod:`citygeo.io`): stages are
+added to it piece by piece, each in its own folder of its own kind."""
 
 
 RENDER_RULES: dict[str, checks.Rule] = {
@@ -115,8 +128,8 @@ def resolve_path(text: str, base: Path) -> Path:
 
 
 def _pair(v: Any, what: str) -> tuple[float, float]:
-    if isinstance(v, int | float):
-        return float(v), float(v)
+    if isinstance(v, int | float) and not isinstance(v, bool):  # one number for both: checked like two
+        return checks.check_pair((v, v), what)
     try:
         a, b = (float(x) for x in v)
     except (TypeError, ValueError):
@@ -160,9 +173,11 @@ def parse_config(doc: dict[str, Any], base: Path, *, check_files: bool = True) -
         if ("center_xy" in a) + len(wgs) != 1:
             raise CityGeoError(f"aoi {name!r}: give one of center_xy = [x, y] (model CRS) or center_lat_lon = "
                                "[lat, lon] (WGS84; also spelt center)")
-        aois.append(AOISpec(name, src, _pair(a.get("size", 400), f"aoi {name!r} size"),
+        aois.append(AOISpec(name, src, checks.check_size(_pair(a.get("size", 400), f"aoi {name!r} size"),
+                                                         f"aoi {name!r} size"),
                             _pair(a["center_xy"], f"aoi {name!r} center_xy") if "center_xy" in a else None,
-                            _pair(a[wgs[0]], f"aoi {name!r} {wgs[0]}") if wgs else None,
+                            check_latlon(_pair(a[wgs[0]], f"aoi {name!r} {wgs[0]}"), f"aoi {name!r} {wgs[0]}")
+                            if wgs else None,
                             str(a.get("label", "")), str(a.get("group", ""))))
     if not aois:
         raise CityGeoError("the study names no [[aoi]]")
@@ -197,9 +212,13 @@ def parse_config(doc: dict[str, Any], base: Path, *, check_files: bool = True) -
     for k, v in grid_for.items():
         if k not in {a.name for a in aois} or not set(v) <= set(names):
             raise CityGeoError(f"grid_for.{k}: names an unknown AOI or grid")
-    return StudyConfig(str(doc.get("name") or "study"), sources, aois, grids, inputs, tasks, seeds, train,
-                       dict(doc.get("render") or {}), dict(doc.get("aoi_options") or {}),
-                       dict(doc.get("extras") or {}), str(doc.get("description", "")), base, grid_for)
+    cfg = StudyConfig(str(doc.get("name") or "study"), sources, aois, grids, inputs, tasks, seeds, train,
+                      dict(doc.get("render") or {}), dict(doc.get("aoi_options") or {}),
+                      dict(doc.get("extras") or {}), str(doc.get("description", "")), base, grid_for)
+    if "image_size" not in (doc.get("train") or {}) and not fits(cfg.train.get("image_size"), render_size(cfg)):
+        cfg.train["image_size"] = None  # a [train] preset's size that does not fit the renders: the stored size
+    check_values(cfg, train_settings(cfg).get("image_size"), resolve_path)  # extras, image-size fit: before any run
+    return cfg
 
 
 def load_config(path: str | Path, sources: dict[str, list[str]] | None = None) -> StudyConfig:
@@ -232,7 +251,7 @@ def load_config(path: str | Path, sources: dict[str, list[str]] | None = None) -
 # -- stages, each skipped when its output is complete ------------------------------------------------------
 
 def short_hash(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:8]
+    return json_digest(obj, 8)
 
 
 class Log:
@@ -327,8 +346,14 @@ def ensure_dataset(cfg: StudyConfig, aoi_dir: Path, root: Path, log: Log, progre
 
 def train_settings(cfg: StudyConfig) -> dict[str, Any]:
     """The study's training settings: its ``[train]`` table over its preset (named, else the device's), by
-    :func:`learn.settings.resolve_training`, as ``citygeo train`` resolves its flags."""
-    return resolve_training(cfg.train)
+    :func:`learn.settings.resolve_training`, as ``citygeo train`` resolves its flags. A preset's image size
+    that does not fit the render size gives way to the stored size (as the demo does); one the config names
+    itself must fit (:func:`pipeline.study_checks.check_values`)."""
+    settings = resolve_training(cfg.train)
+    size = settings.get("image_size")
+    if size and "image_size" not in cfg.train and not fits(size, render_size(cfg)):
+        settings["image_size"] = None
+    return settings
 
 
 def ensure_run(dataset_dir: Path, run_dir: Path, settings: dict[str, Any], task: str, log: Log,
@@ -392,14 +417,15 @@ def run_dir_for(root: Path, ds_dir: Path, inp: str, kind: str, seed: int, settin
 
 
 def run_study(cfg: StudyConfig, root: str | Path, *, progress: bool = True, quiet: bool = False,
-              write: bool = True, log: Log | None = None, figure_format: str = "png") -> StudyResult:
+              write: bool = True, log: Log | None = None, figure_format: str = "png",
+              inputs: list[str | Path] | tuple[str | Path, ...] = ()) -> StudyResult:
     """Run every missing stage of the study in ``root``; write results.md / results.csv; return the results.
 
     ``log`` collects the stage times (also of a call that fails part-way); the extras' plots are drawn as
-    ``figure_format`` (png, pdf or svg)."""
+    ``figure_format`` (png, pdf or svg). ``root`` follows the output rule (:mod:`citygeo.io`) with the
+    config's sources and ``inputs`` (the config file) as the inputs."""
     t_start = time.perf_counter()
-    root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
+    root = claim_dir(root, STUDY_KIND, [*inputs, *(p for ps in cfg.sources.values() for p in ps)])
     log = log or Log(quiet)
     settings = train_settings(cfg)
     datasets: list[DatasetResult] = []
@@ -454,8 +480,8 @@ def run_study(cfg: StudyConfig, root: str | Path, *, progress: bool = True, quie
 
 def run_extras(cfg: StudyConfig, root: Path, datasets: list[DatasetResult], rows: list[dict[str, Any]],
                settings: dict[str, Any], log: Log, progress: bool, figure_format: str = "png") -> dict[str, Any]:
-    """The optional sections: ``retrieval``, ``orientation``, ``lod_swap``, ``transfer``, ``localization``
-    (see configs)."""
+    """The optional sections: ``retrieval``, ``orientation``, ``lod_swap``, ``transfer``, ``localization``,
+    ``citywide`` (see configs)."""
     ex = cfg.extras
     out: dict[str, Any] = {}
     if _on(ex.get("retrieval")):
@@ -469,6 +495,15 @@ def run_extras(cfg: StudyConfig, root: Path, datasets: list[DatasetResult], rows
     if _on(ex.get("localization")):
         opts = LocalizationOptions.from_dict(_opts(ex["localization"]))
         out["localization"] = _localization(opts, root, datasets, rows, log, progress)
+    if _on(ex.get("citywide")):
+        from pipeline.citywide import CitywideOptions, run_citywide
+
+        t0 = time.perf_counter()
+        cw_root = root / "citywide"
+        doc = run_citywide(cw_root, CitywideOptions.from_dict(_opts(ex["citywide"])), progress=progress)
+        doc["figure_rel"] = str(Path(doc["figure"]).relative_to(root))
+        out["citywide"] = doc
+        log.stage("citywide", time.perf_counter() - t0, False)
     return out
 
 

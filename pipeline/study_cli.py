@@ -58,7 +58,7 @@ def run_study(args: argparse.Namespace) -> int:
              "\n".join(lines))
         return 0
     res = study.run_study(cfg, args.output, progress=show_progress(args), quiet=args.quiet,
-                          figure_format=args.format or "png")
+                          figure_format=args.format or "png", inputs=[args.config])
     emit(args, {"study": str(res.root), "results": str(Path(res.root) / "results.md"), "rows": res.rows,
                 "extras": extras, "seconds": res.seconds})  # the study logs its own closing line
     return 0

@@ -19,6 +19,7 @@ from citygeo.errors import CityGeoError
 from citygeo.keys import check_keys
 from learn.train import TrainConfig
 from pipeline import experiments
+from pipeline.citywide import CitywideOptions
 from pipeline.localization import LocalizationOptions
 
 TOP = ("name", "description", "sources", "aoi", "grid", "grid_for", "inputs", "tasks", "seeds", "train", "render",
@@ -54,6 +55,7 @@ def extras_keys() -> dict[str, set[str]]:
     common = {"enabled", "input", "train"}
 
     return {
+        "citywide": {"enabled"} | {f.name for f in fields(CitywideOptions)},
         "retrieval": set(RETRIEVAL), "orientation": set(ORIENTATION),
         "localization": {"enabled"} | {f.name for f in fields(LocalizationOptions)},
         "lod_swap": common | {"osm", "citygml"} | _params(experiments.lod_swap, (

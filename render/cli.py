@@ -10,6 +10,8 @@ Mitsuba, Dr.Jit and zarr are imported only when a command runs (by the stage mod
   [--retries N]``: the same on ``dask.distributed`` workers (see :mod:`render.distributed`); a tiles folder
   (``citygeo tiles``) is rendered tile by tile (in this process without a scheduler) into one dataset;
   several AOI folders into one dataset each, ``DATASET_DIR/<folder name>``.
+* ``citygeo render INDEX --poses POSES.parquet -o DATASET_DIR``: a pose table over a localization index
+  (``citygeo index``), each view in its tile's scene (:mod:`render.index_render`).
 * ``citygeo render-merge SHARD_DIR... -o DATASET_DIR``: the finished shards of one AOI (``--shard 1/N``
   ... ``N/N``, same settings) into the dataset one unsharded run would have written.
 * ``citygeo sheet DATASET_DIR -o sheet.png [--n 16] [--invalid] [--seed S]``
@@ -25,20 +27,22 @@ from citygeo.cliargs import add_common_arguments, add_output_argument, add_table
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, figure_path
 from citygeo.geoparquet import gpkg_beside
-from citygeo.io import read_json
+from citygeo.index_meta import is_index_dir
+from citygeo.io import check_output_file, read_json
 from render import corrupt
 from render.camera import parse_image_size_px
 from render.distributed import render_distributed
 from render.merge import merge_shards
 from render.run import parse_shard, render_aoi, share_line
-from render.sheet import contact_sheet
+from render.sheet import SHEET_FILE, contact_sheet
 from render.store import POSES
 
 
 def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("aoi_dir", metavar="AOI_DIR", nargs="+", type=Path,
-                        help="AOI bundle folder (from `citygeo aoi`) or tiles folder (from `citygeo tiles`); "
-                             "several AOI folders are rendered in one job into DATASET_DIR/<folder name>")
+                        help="AOI bundle folder (from `citygeo aoi`), tiles folder (from `citygeo tiles`) or, with "
+                             "--poses, a localization index (from `citygeo index`); several AOI folders are "
+                             "rendered in one job into DATASET_DIR/<folder name>")
     add_output_argument(parser, "dataset folder to write", aliases=("--out",), metavar="DATASET_DIR")
     parser.add_argument("--variant", default=None,
                         help="Mitsuba variant (default: cuda_ad_rgb with a GPU, else llvm_ad_rgb, else scalar_rgb)")
@@ -64,6 +68,10 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--poses", type=Path, default=None, metavar="POSES.parquet",
                         help="render this pose table (from `citygeo queries`: x, y, yaw_deg, pitch_deg, optional z "
                              "above ground) instead of the AOI's grid")
+    parser.add_argument("--skip-invalid", action="store_true",
+                        help="with --poses: drop (and count) the rows outside the documented ranges (x, y outside "
+                             "the AOI, pitch not in (-90, 90), yaw beyond ±360, z not in (0, 1000] m) instead of "
+                             "refusing the table")
     add_table_format_argument(parser, "the dataset's poses.parquet")
     add_common_arguments(parser)
     dist = parser.add_argument_group("distributed rendering (dask.distributed)")
@@ -92,6 +100,10 @@ def _gpkg_poses(args: argparse.Namespace) -> None:
 
 def run_render(args: argparse.Namespace) -> int:
     poses = getattr(args, "poses", None)
+    if args.skip_invalid and not poses:
+        raise CityGeoError("--skip-invalid applies to a --poses table")
+    if is_index_dir(args.aoi_dir[0]):
+        return _run_index(args)
     if args.dask or args.scheduler or args.shards is not None or len(args.aoi_dir) > 1 or \
             _is_tiles(args.aoi_dir[0]):
         if poses:
@@ -101,7 +113,29 @@ def run_render(args: argparse.Namespace) -> int:
                       image_size_px=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov,
                       depth_far=args.depth_far, batch=args.batch, split=args.split, limit=args.limit,
                       shard=parse_shard(args.shard), resume=args.resume, progress=show_progress(args), poses=poses,
-                      horizon_edge=args.horizon_edge)
+                      horizon_edge=args.horizon_edge, skip_invalid=args.skip_invalid)
+    _gpkg_poses(args)
+    _summary(args, meta, args.output)
+    return 0
+
+
+def _run_index(args: argparse.Namespace) -> int:
+    """``citygeo render INDEX --poses P -o Q``: a pose table over a localization index (:mod:`render.index_render`)."""
+    from render.index_render import render_index_poses
+
+    if args.poses is None:
+        raise CityGeoError(f"{args.aoi_dir[0]} is a localization index: its own views are rendered by `citygeo "
+                           "index`; give --poses POSES.parquet (e.g. from `citygeo queries INDEX`) to render queries")
+    if len(args.aoi_dir) > 1 or args.dask or args.scheduler or args.shards is not None or args.shard:
+        raise CityGeoError("--poses over an index renders one pose table in this process; drop the other folders "
+                           "and --dask/--scheduler/--shards/--shard")
+    if args.split != "all" or args.limit is not None:
+        raise CityGeoError("--split and --limit apply to a bundle's grid, not to a --poses table")
+    meta = render_index_poses(args.aoi_dir[0], args.poses, args.output,
+                              size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov,
+                              variant=args.variant, depth_far=args.depth_far, batch=args.batch, resume=args.resume,
+                              progress=show_progress(args), horizon_edge=args.horizon_edge,
+                              skip_invalid=args.skip_invalid)
     _gpkg_poses(args)
     _summary(args, meta, args.output)
     return 0
@@ -157,8 +191,8 @@ def add_sheet_arguments(parser: argparse.ArgumentParser) -> None:
 def run_sheet(args: argparse.Namespace) -> int:
     if args.n < 1:
         raise CityGeoError(f"--n {args.n}: must be at least 1")
-    path = contact_sheet(args.dataset_dir, figure_path(args.output, args.format), n=args.n, invalid=args.invalid,
-                         seed=args.seed)
+    out = check_output_file(figure_path(args.output, args.format), SHEET_FILE, [args.dataset_dir])
+    path = contact_sheet(args.dataset_dir, out, n=args.n, invalid=args.invalid, seed=args.seed)
     emit(args, {"sheet": str(path), "n": args.n, "invalid": bool(args.invalid)}, f"sheet: wrote {path}")
     return 0
 
@@ -189,21 +223,43 @@ def _summary(args: argparse.Namespace, meta: dict, out: Path, extra: dict | None
 def add_corrupt_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset", metavar="DATASET", type=Path, help="dataset folder (from `citygeo render`)")
     add_output_argument(p, "corrupted dataset folder to write", metavar="DATASET2")
-    p.add_argument("--edge-drop", type=arg_range(0, 1), default=0.0, metavar="P",
+    p.add_argument("--recipe", choices=tuple(corrupt.RECIPES), default=None,
+                   help="named settings (photo-like: distortion, trees, windows, missing vertical edges, an "
+                        "occluder, edge noise); the flags below override it")
+    p.add_argument("--edge-drop", type=arg_range(0, 1), default=None, metavar="P",
                    help="drop each edge pixel with probability P")
-    p.add_argument("--edge-add", type=arg_range(0, 1), default=0.0, metavar="P",
+    p.add_argument("--edge-add", type=arg_range(0, 1), default=None, metavar="P",
                    help="turn each non-edge pixel into an edge pixel with probability P")
-    p.add_argument("--occluders", type=arg_int(0), default=0, metavar="K",
+    p.add_argument("--occluders", type=arg_int(0), default=None, metavar="K",
                    help="occluder rectangles per view (lower half)")
+    p.add_argument("--distortion", type=arg_range(0, corrupt.MAX_DISTORTION), default=None, metavar="K",
+                   help="radial distortion: k1 uniform in [-K, K] per view (kept in poses.parquet)")
+    p.add_argument("--trees", type=arg_int(0), default=None, metavar="T",
+                   help="trees per view, in front of everything, marked unknown")
+    p.add_argument("--windows", type=arg_range(0, 1), default=None, metavar="P",
+                   help="window-grid clutter inside the facades of a view, with probability P")
+    p.add_argument("--vertical-drop", type=arg_range(0, 1), default=None, metavar="P",
+                   help="remove each vertical edge run (facade corners) with probability P")
+    p.add_argument("--label-set", default=None, metavar="SET",
+                   help="also write a label map in this label set (cityscapes, cityscapes-train, ade20k, mapillary "
+                        "or MAP.toml)")
+    p.add_argument("--label-pngs", type=arg_int(0), default=0, metavar="N",
+                   help="with --label-set: also save the first N valid views' label maps as DATASET2/labels/<i>.png")
     p.add_argument("--seed", type=arg_int(0), default=0, help="random seed (default 0)")
     add_table_format_argument(p, "the dataset's poses.parquet")
     add_common_arguments(p)
 
 
 def run_corrupt(args: argparse.Namespace) -> int:
-    spec = corrupt.Corruption(args.edge_drop, args.edge_add, args.occluders)
-    meta = corrupt.corrupt_dataset(args.dataset, args.output, spec, args.seed, progress=show_progress(args))
+    spec = corrupt.Corruption.recipe(args.recipe, edge_drop=args.edge_drop, edge_add=args.edge_add,
+                                     occluders=args.occluders, distortion=args.distortion, trees=args.trees,
+                                     windows=args.windows, vertical_drop=args.vertical_drop)
+    meta = corrupt.corrupt_dataset(args.dataset, args.output, spec, args.seed, progress=show_progress(args),
+                                   label_set_name=args.label_set, label_pngs=args.label_pngs)
     _gpkg_poses(args)
-    emit(args, {"dataset": str(args.output), "views": meta.get("views"), "corruption": meta["corruption"]},
-         f"corrupt: wrote {args.output} ({meta.get('views')} views; {meta['corruption']})")
+    labels = meta.get("labels", {}).get("label_set")
+    emit(args, {"dataset": str(args.output), "views": meta.get("views"), "corruption": meta["corruption"],
+                "labels": labels},
+         f"corrupt: wrote {args.output} ({meta.get('views')} views; {meta['corruption']}"
+         + (f"; label maps in {labels}" if labels else "") + ")")
     return 0

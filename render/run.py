@@ -49,7 +49,7 @@ from citygeo.bundle import MESH_NPZ, POSES, Bundle, read_bundle
 from citygeo.checks import check_memory, renamed_argument
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
-from citygeo.io import atomic_file, atomic_path, read_json, sha256, write_json
+from citygeo.io import atomic_file, atomic_path, check_output_dir, claim_dir, read_json, sha256, write_json
 from citygeo.queries import ground_height, read_pose_table
 from citygeo.settings import DEFAULT_FOV_DEG, DEFAULT_IMAGE_SIZE, GRID_PRESETS
 from render import lean
@@ -58,8 +58,11 @@ from render.scene import AovTracer, CityScene, WavefrontTracer, as_views
 from render.store import (
     CHANNELS,
     CHUNK_VIEWS,
+    DATASET_KIND,
     IMAGES,
+    POSES_GPKG,
     RENDER_JSON,
+    STATE_DIR,
     ChunkWriter,
     create_arrays,
     read_render_json,
@@ -71,7 +74,6 @@ from render.variant import setup_variant
 
 logger = logging.getLogger("citygeo")
 
-STATE_DIR = ".render"
 STATE_JSON = "state.json"
 SPLITS = ("train", "test", "all")
 DEFAULT_DEPTH_FAR = 500.0
@@ -199,13 +201,8 @@ def _fingerprint(bundle: Bundle, settings: Settings, n_views: int, poses: Path |
 
 def _prepare_out(out: Path, fingerprint: dict[str, Any], resume: bool) -> dict[str, Any] | None:
     """Make ``out`` ready; returns the finished dataset's render.json when there is nothing to do."""
-    ours = (RENDER_JSON, DS_POSES, IMAGES, STATE_DIR, "poses.gpkg")
-    if out.exists() and not out.is_dir():
-        raise CityGeoError(f"{out}: exists and is not a folder")
-    if out.is_dir():
-        entries = {p.name for p in out.iterdir()}
-        if entries and not entries & set(ours):
-            raise CityGeoError(f"{out}: folder exists and is not a citygeo dataset; choose a new output folder")
+    ours = (RENDER_JSON, DS_POSES, POSES_GPKG, IMAGES, STATE_DIR)
+    if out.is_dir():  # a dataset of ours or empty (the output rule, checked by main)
         done = read_render_json(out, missing_ok=True)
         state = read_json(out / STATE_DIR / STATE_JSON, missing_ok=True)
         if resume and done is not None:
@@ -223,6 +220,7 @@ def _prepare_out(out: Path, fingerprint: dict[str, Any], resume: bool) -> dict[s
                     shutil.rmtree(p)
                 elif p.exists():
                     p.unlink()
+    claim_dir(out, DATASET_KIND)
     try:
         (out / STATE_DIR).mkdir(parents=True, exist_ok=True)
         write_json(out / STATE_DIR / STATE_JSON, {"fingerprint": fingerprint})
@@ -382,7 +380,8 @@ def render_aoi(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None 
          limit: int | None = None, shard: tuple[int, int] = (0, 1), resume: bool = True,
          progress: bool = True, chunk_views: int | None = None,
          on_chunk: Callable[[int], None] | None = None, poses: str | Path | None = None,
-         horizon_edge: bool = True, size: tuple[int, int] | None = None) -> dict[str, Any]:
+         horizon_edge: bool = True, skip_invalid: bool = False, size: tuple[int, int] | None = None
+         ) -> dict[str, Any]:
     """Render the lean images (edges, faces, depth) of an AOI bundle's poses into a dataset folder.
 
     Parameters
@@ -422,6 +421,9 @@ def render_aoi(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None 
         columns, and a per-view ``fov_deg`` overrides ``fov_deg`` (which stays the dataset's default camera).
     horizon_edge : bool
         Count the horizon (ground/sky boundary) as one of the edges a valid view needs.
+    skip_invalid : bool
+        With ``poses``: drop (and count, ``skipped_poses``) the rows outside the documented ranges instead of
+        refusing the table.
     size : (int, int), optional
         Deprecated name of ``image_size_px`` (a :class:`DeprecationWarning`).
 
@@ -440,8 +442,8 @@ def render_aoi(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None 
     """
     t_start = time.perf_counter()
     size = renamed_argument(image_size_px, size, "image_size_px", "size", "render_aoi")
+    out = check_output_dir(out_dir, DATASET_KIND, [aoi_dir, poses], replace=False)
     bundle = read_bundle(aoi_dir)
-    out = Path(out_dir)
     d_size, d_fov = default_camera(bundle)
     w, h = size or d_size
     try:
@@ -462,8 +464,14 @@ def render_aoi(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None 
     if poses is not None:
         if split != "all":
             raise CityGeoError("--split applies to the bundle's grid, not to a --poses table")
-        sel = select(read_pose_table(poses, bundle), settings, need={"x", "y", "z", "yaw_deg", "pitch_deg", "valid"})
+        table = read_pose_table(poses, bundle, skip_invalid=skip_invalid)
+        skipped = dict(table.attrs.get("skipped", {}))
+        if skipped:
+            logger.warning(f"render: {poses}: skipped {sum(skipped.values())} pose(s) out of range ("
+                           + "; ".join(f"{k}: {v}" for k, v in skipped.items()) + ")")
+        sel = select(table, settings, need={"x", "y", "z", "yaw_deg", "pitch_deg", "valid"})
     else:
+        skipped = {}
         sel = select(read_poses(bundle), settings)
     n_views = len(sel.render_rows)
     rows = sel.table.iloc[sel.render_rows]
@@ -476,6 +484,8 @@ def render_aoi(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None 
     except ValueError as exc:
         raise CityGeoError(f"{poses}: {exc}") from None
     fingerprint = _fingerprint(bundle, settings, n_views, None if poses is None else Path(poses))
+    if skip_invalid and poses is not None:
+        fingerprint["skip_invalid"] = True
     finished = _prepare_out(out, fingerprint, resume)
     if finished is not None:
         if progress:
@@ -514,6 +524,7 @@ def render_aoi(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None 
 
     if poses is not None:
         info["poses_file"] = str(Path(poses).resolve())
+        info["skipped_poses"] = skipped
         # the table's own camera columns: each view rendered with its roll, field of view, distortion
         info["camera_columns"] = [c for c in ("roll_deg", "fov_deg", "k1") if c in sel.table.columns]
     return _finish(out, bundle, sel, settings, fingerprint, parts, n_views, info, session_seconds,

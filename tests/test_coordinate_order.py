@@ -27,7 +27,7 @@ CENTER_XY = (390830.0, 5819000.0)
 LON, LAT = Transformer.from_crs("EPSG:25833", "EPSG:4326", always_xy=True).transform(*CENTER_XY)
 GRID = {"options": GridOptions(preset="demo", yaw_step=90.0, pitch=(0.0,), margin=50.0)}
 
-FLAGS = {"--center": "LAT,LON", "--bbox-wgs84": "W,S,E,N"}
+FLAGS = {"--center": "LAT,LON", "--prior": "LAT,LON", "--bbox-wgs84": "W,S,E,N"}
 """Every flag taking WGS84 degrees, with its order (the metavar)."""
 KEYS = {"center_lat_lon": "lat,lon", "center_wgs84": "lat,lon", "center": "lat,lon (study [[aoi]])",
         "extent_wsen": "W,S,E,N", "extent_wgs84": "W,S,E,N", "bbox_wsen": "W,S,E,N", "bbox_wgs84": "W,S,E,N",
@@ -66,7 +66,7 @@ def test_every_wgs84_flag_and_key_in_the_code_is_listed_here():
 
 
 def test_metavars_name_the_order(capsys):
-    for cmd, flag in (("aoi", "--center"), ("tiles", "--bbox-wgs84")):
+    for cmd, flag in (("aoi", "--center"), ("tiles", "--bbox-wgs84"), ("locate", "--prior")):
         assert cli([cmd, "--help"]) == 0
         out = capsys.readouterr().out
         assert f"{flag} {FLAGS[flag]}" in out
