@@ -127,5 +127,9 @@ def gpkg_beside(parquet: str | Path) -> Path:
     """The GeoParquet file ``parquet`` also as ``<name>.gpkg`` beside it (:func:`write_gpkg`); returns its path."""
     import geopandas as gpd
 
+    from citygeo.io import add_to_marker
+
     parquet = Path(parquet)
-    return write_gpkg(gpd.read_parquet(parquet), parquet.with_suffix(".gpkg"))
+    out = write_gpkg(gpd.read_parquet(parquet), parquet.with_suffix(".gpkg"))
+    add_to_marker(out.parent, [out.name])  # the output folder's own file: a rerun may replace it
+    return out

@@ -282,6 +282,15 @@ def write_marker(folder: str | Path, kind: OutputKind, holds: Iterable[str] | No
         "citygeo": _citygeo_version(), "holds": sorted(set(holds if holds is not None else kind.holds))})
 
 
+def add_to_marker(folder: str | Path, names: Iterable[str]) -> None:
+    """List ``names`` (entries citygeo just wrote into a finished output folder: a GeoPackage copy, a figure)
+    in the folder's marker, so a later run may replace them; a folder without a marker is left as it is."""
+    marker = read_marker(folder)
+    if marker is None:
+        return
+    write_json(Path(folder) / MARKER, {**marker, "holds": sorted({*marker["holds"], *names})})
+
+
 def _listing(names: list[str]) -> str:
     more = f" and {len(names) - SHOWN} more" if len(names) > SHOWN else ""
     return ", ".join(names[:SHOWN]) + more

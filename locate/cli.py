@@ -43,7 +43,7 @@ from citygeo.errors import CityGeoError
 from citygeo.figures import FORMATS, figure_path
 from citygeo.geoparquet import gpkg_beside
 from citygeo.index_meta import is_index_dir
-from citygeo.io import check_output_file
+from citygeo.io import add_to_marker, check_output_file
 from learn.runs import read_config
 from locate.index_cli import add_prior_arguments, check_no_index_flags, run_locate_index
 from locate.localizer import Localizer, answer_position, run_camera
@@ -179,6 +179,8 @@ def run_locate(args: argparse.Namespace) -> int:
     if plot is not None:
         aoi_dir = args.aoi or read_config(args.run_dir).get("aoi_dir")
         result["figure"] = str(figure_from_outputs(aoi_dir, args.queries, out, plot))
+        if plot.parent.resolve() == out.resolve():
+            add_to_marker(out, [plot.name])
     emit(args, result, summary_line(res["metrics"]) + f"\nlocate: wrote {out / 'predictions.parquet'} and "
          f"{METRICS}" + (f"\nlocate: wrote {result['figure']}" if plot is not None else ""))
     return 0
