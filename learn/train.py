@@ -18,6 +18,8 @@ each process takes its share of every global batch, rank 0 alone writes the run 
 
 torch (and :mod:`learn.models`, which needs it) is imported inside the functions that use it, so that importing
 this module (``citygeo --help``, the CLI's argument parsing) stays fast.
+
+Size: the settings, the run's resume checks and the loop belong together, with the stage's numpydoc docstring.
 """
 
 from __future__ import annotations
