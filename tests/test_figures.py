@@ -251,4 +251,5 @@ def test_aoi_format_gpkg_beside_a_figure_format(berlin_sample, tmp_path, capsys)
     for name in ("poses", "buildings"):
         g, ref = gpd.read_file(out / f"{name}.gpkg", engine="pyogrio"), gpd.read_parquet(out / f"{name}.parquet")
         assert g.crs.to_epsg() == 25833 and len(g) == len(ref) > 0
+    capsys.readouterr()  # the bundle's summary (stderr)
     fails(capsys, [*argv, "--format", "pdf", "--format", "svg"], "the sampling map is one file")
