@@ -164,6 +164,8 @@ def setup_logging(quiet: bool = False, verbose: int = 0) -> None:
         logger.addHandler(handler)
     ns = argparse.Namespace(quiet=quiet, verbose=verbose)
     logger.setLevel(log_level(ns))
-    if verbose >= 2 and not quiet:
+    every = verbose >= 2 and not quiet
+    logger.propagate = not every  # -vv: the root logger shows the libraries; citygeo's lines once, by its handler
+    if every:
         logging.basicConfig(level=logging.DEBUG, format="%(name)s: %(message)s", stream=sys.stderr)
         logging.getLogger().setLevel(logging.DEBUG)

@@ -296,6 +296,7 @@ def train_run(config: TrainConfig | dict[str, Any] | str | Path, run_dir: str | 
     dist = ddp.init(cfg.device)  # one process unless launched by torchrun
     device = resolve_device(ddp.device_for(dist, cfg.device))
     cfg = resolve(cfg, device)
+    logger.debug("train: %s on %s", {k: v for k, v in asdict(cfg).items() if v is not None}, device)
     run_dir = check_output_dir(cfg.run_dir, RUN_KIND, [cfg.dataset, cfg.init], replace=False)  # creates nothing
     last_path, best_path = run_dir / LAST, run_dir / BEST
     resume_ckpt = None

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import os
 import sys
 import textwrap
@@ -124,6 +125,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     setup_logging(bool(getattr(args, "quiet", False)), int(getattr(args, "verbose", 0) or 0))
+    logger = logging.getLogger("citygeo")
+    if logger.isEnabledFor(logging.DEBUG):
+        logger.debug("citygeo %s (Python %s): %s %s", _version(), sys.version.split()[0], args.command,
+                     {k: str(v) for k, v in vars(args).items() if not k.startswith("_") and k != "command"})
     try:
         return int(args._run(args) or 0)
     except CityGeoError as exc:

@@ -461,6 +461,7 @@ def render_aoi(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None 
     check_memory(camera.pixels * (TRACE_BYTES_PER_PIXEL * min(batch or cv, cv) + 4 * cv), f"image size {w}x{h}")
     settings = Settings((camera.width, camera.height), camera.fov_deg, float(depth_far), split, limit,
                         (k, n), cv, horizon_edge=bool(horizon_edge))
+    logger.debug("render: %s -> %s: %s", aoi_dir, out, settings.as_dict())
     if poses is not None:
         if split != "all":
             raise CityGeoError("--split applies to the bundle's grid, not to a --poses table")

@@ -84,11 +84,13 @@ def test_city_commands(capsys, data_dir, berlin_sample, tmp_path):
     assert cli(["queries", str(aoi), "-o", str(tmp_path / "q2.parquet"), "--n", "2", "-q", "--json"]) == 0
     cap = capsys.readouterr()
     assert json.loads(cap.out)["n"] == 2 and cap.err == ""
-    # -v: the citygeo logger at DEBUG; -q: WARNING; neither: INFO
+    # -v: the citygeo logger at DEBUG (the resolved arguments show); -q: WARNING; neither: INFO
     for flags, level in ((["-v"], logging.DEBUG), (["-q"], logging.WARNING), ([], logging.INFO)):
+        capsys.readouterr()
         assert cli(["info", str(data_dir / ONE_BUILDING), "--json", *flags]) == 0
         assert logging.getLogger("citygeo").level == level, flags
-    capsys.readouterr()
+        err = capsys.readouterr().err
+        assert ("info {" in err and "'crs': 'None'" in err) == (flags == ["-v"]), (flags, err)
 
 
 def test_render_commands(capsys, berlin_sample, tmp_path):
