@@ -38,6 +38,8 @@ BUILDINGS = "buildings.parquet"
 POSES = "poses.parquet"
 BUNDLE_FILES = (AOI_JSON, MESH_NPZ, BUILDINGS, POSES)
 SAMPLING_MAP = "sampling_map.png"
+SAMPLING_MAPS = tuple(f"sampling_map.{fmt}" for fmt in ("png", "pdf", "svg"))  # aoi --format png|pdf|svg
+GPKG_FILES = ("poses.gpkg", "buildings.gpkg")  # aoi/tiles --format gpkg: GeoPackage copies of the two tables
 
 
 def is_bundle(folder: Path) -> bool:
@@ -46,7 +48,7 @@ def is_bundle(folder: Path) -> bool:
     return isinstance(meta, dict) and meta.get("format") == "citygeo-aoi"
 
 
-AOI_KIND = OutputKind("aoi", "an AOI bundle", (*BUNDLE_FILES, MESH_PLY, SAMPLING_MAP), legacy=is_bundle)
+AOI_KIND = OutputKind("aoi", "an AOI bundle", (*BUNDLE_FILES, MESH_PLY, *SAMPLING_MAPS, *GPKG_FILES), legacy=is_bundle)
 """The output rule's kind of a bundle folder (:mod:`citygeo.io`): a rebuild replaces a bundle only when it
 holds nothing but these."""
 
@@ -115,7 +117,24 @@ class Bundle:
 
 
 def read_bundle(path: str | Path) -> Bundle:
-    """Open an AOI bundle; a clear error if the folder is missing, incomplete or not a bundle."""
+    """Open an AOI bundle folder (``citygeo aoi``, :func:`citygeo.build_aoi`).
+
+    Parameters
+    ----------
+    path : str or Path
+        The bundle folder (holding ``aoi.json``, the mesh, ``poses.parquet`` and ``buildings.parquet``).
+
+    Returns
+    -------
+    Bundle
+        The bundle's metadata (``meta``: its ``aoi.json``), origin, size, mesh, poses and footprints, read
+        lazily where large.
+
+    Raises
+    ------
+    CityGeoError
+        The folder is missing, incomplete (an interrupted build) or not a bundle.
+    """
     root = Path(path)
     if not root.is_dir():
         raise CityGeoError(f"{root}: no such AOI bundle (build one with `citygeo aoi`)")

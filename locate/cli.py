@@ -7,8 +7,17 @@
   --fov-range A:B] [--fit auto|crop|pad] [--lines] [--depth D.png] [--aoi AOI]``: one query from image
   files of any size and PNG/JPEG mode (:mod:`locate.photo`) → JSON with x, y (model CRS), lat, lon,
   heading_deg (clockwise from north), yaw_deg (counter-clockwise from east), pitch_deg, score, the
-  query image's fit and field of view under ``image``, and ``pred_z`` / ``pred_roll_deg`` / ``pred_fov_deg``
+  query image's fit and field of view under ``image``, ``crs`` (the CRS of x, y: ``EPSG:25833``), the same
+  position keys for the network's answer under ``prior``, and ``pred_z`` / ``pred_roll_deg`` / ``pred_fov_deg``
   where searched.
+* ``--format gpkg``: ``OUT/predictions.gpkg`` too (a GeoPackage of the same table).
+* ``--plot [FILE]``: the localization figure (:mod:`locate.plots`: the query, the best hypothesis, the score
+  landscape with truth, network and answer): of the query of median error, ``OUT/locate.png`` by default, for a
+  dataset; of the query, ``<edges or labels image>_located.png`` beside it by default, for image files.
+  ``--format png|pdf|svg`` sets its file format (and implies ``--plot``); ``--format`` is repeatable
+  (``--format pdf --format gpkg``).
+* ``--json``: the dataset form prints its result (paths and metrics) as one JSON object on stdout (the text
+  summary goes to stderr); the single-query form always prints its answer, one JSON object, on stdout.
 
 * ``citygeo locate INDEX ...``: over a localization index, with optional priors (:mod:`locate.index_cli`).
 
@@ -29,19 +38,25 @@ from typing import Any
 import numpy as np
 
 from citygeo.checks import arg_int, arg_range
-from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
-from citygeo.crs import parse_crs, to_wgs84
+from citygeo.cliargs import add_common_arguments, add_output_argument, emit, show_progress
 from citygeo.errors import CityGeoError
+from citygeo.figures import FORMATS, figure_path
+from citygeo.geoparquet import gpkg_beside
 from citygeo.index_meta import is_index_dir
+from citygeo.io import add_to_marker, check_output_file
 from learn.runs import read_config
 from locate.index_cli import add_prior_arguments, check_no_index_flags, run_locate_index
-from locate.localizer import Localizer, run_camera
+from locate.localizer import Localizer, answer_position, run_camera
 from locate.measures import summary_line
 from locate.photo import build_query, parse_fov_range, query_info
+from locate.plots import LOCATE_FILE, figure_from_outputs, locate_figure
 from locate.png import read_png
-from locate.run import localize_dataset
+from locate.run import METRICS, localize_dataset
 from locate.search import REFINE, SCORES, SEARCH_PRESETS, SearchConfig, search_preset
 from render.query_images import FITS
+
+TABLE_FORMATS = ("parquet", "gpkg")
+logger = logging.getLogger("citygeo")
 
 
 def add_locate_arguments(p: argparse.ArgumentParser) -> None:
@@ -64,7 +79,17 @@ def add_locate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--limit", type=arg_int(1), default=None, metavar="N", help="only N queries spread over the set")
     p.add_argument("--height", action="store_true", help="search the camera height too (a fifth dimension)")
     p.add_argument("--device", default="cpu", help="network device (default cpu)")
-    add_quiet_argument(p)
+    p.add_argument("--format", action="append", choices=(*TABLE_FORMATS, *FORMATS), default=None, metavar="FORMAT",
+                   help="gpkg: also write OUT/predictions.parquet as a GeoPackage (OUT/predictions.gpkg); png, pdf or "
+                        "svg: the figure's file format (implies --plot); repeatable (default: parquet, png)")
+    p.add_argument("--plot", nargs="?", const=True, default=None, metavar="FILE", type=Path,
+                   help="draw the localization figure: the query (of median error for a dataset), the best "
+                        "hypothesis and the score landscape (default FILE: OUT/locate.png; for image files "
+                        "<edges>_located.png beside the edges image)")
+    p.add_argument("--json", action="store_true",
+                   help="print the result as one JSON object on stdout (the single-query form always prints its "
+                        "answer as JSON)")
+    add_common_arguments(p)
     add_camera_search_arguments(p)
     add_photo_arguments(p)
 
@@ -103,14 +128,33 @@ def add_photo_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_locate(args: argparse.Namespace) -> int:
+    formats = list(args.format or [])
+    figure = sorted({f for f in formats if f in FORMATS})
+    if len(figure) > 1:
+        raise CityGeoError(f"--format {' and '.join(figure)}: the figure is one file; give one of png, pdf, svg "
+                           "(and gpkg, if wanted)")
+    fmt = figure[0] if figure else None
     if is_index_dir(args.run_dir):
+        if args.plot is not None or fmt is not None or "gpkg" in formats:
+            raise CityGeoError("--plot and --format are for a training run; a localization index writes its own "
+                               "predictions")
         return run_locate_index(args)
     check_no_index_flags(args)
     files = [args.edges, args.faces, args.depth, args.labels]
     if any(f is not None for f in files):
         if args.queries is not None:
             raise CityGeoError("give either a QUERIES dataset or image files (--edges/--faces), not both")
-        print(json.dumps(locate_files(args)))
+        if "gpkg" in formats:
+            raise CityGeoError("--format gpkg is for a QUERIES dataset's predictions; the single-query form "
+                               "prints JSON")
+        image = Path(args.edges or args.labels or args.faces)
+        plot = _plot_path(args.plot, fmt, image.with_name(f"{image.name.split('.')[0]}_located"))
+        if plot is not None:
+            plot = check_output_file(plot, LOCATE_FILE, [p for p in files if p is not None])
+        answer = locate_files(args, plot)
+        print(json.dumps(answer))  # the answer is data: on stdout, with or without --json
+        if plot is not None:
+            logger.info(f"locate: wrote {answer['figure']}")
         return 0
     if args.queries is None:
         raise CityGeoError("nothing to localize: give a QUERIES dataset folder, or --edges E.png --faces F.png, or "
@@ -120,13 +164,33 @@ def run_locate(args: argparse.Namespace) -> int:
             raise CityGeoError(f"--{flag.replace('_', '-')} is for one query from image files, not a QUERIES dataset")
     if args.output is None:
         raise CityGeoError("-o OUT is required with a QUERIES dataset")
+    out = Path(args.output)
+    plot = _plot_path(args.plot, fmt, out / "locate")
+    if plot is not None and args.plot not in (None, True):  # a file of the user's: ours to replace, or new
+        plot = check_output_file(plot, LOCATE_FILE, [args.run_dir, args.queries, out])
     cfg = _search(args)
-    res = localize_dataset(args.run_dir, args.queries, args.output, aoi_dir=args.aoi, refine=args.refine,
+    res = localize_dataset(args.run_dir, args.queries, out, aoi_dir=args.aoi, refine=args.refine,
                            split=args.split, limit=args.limit, config=cfg, device=args.device,
                            progress=show_progress(args))
-    print(summary_line(res["metrics"]))
-    logging.getLogger("citygeo").info(f"locate: wrote {Path(args.output) / 'predictions.parquet'} and metrics.json")
+    result: dict[str, Any] = {"predictions": str(out / "predictions.parquet"), "metrics_json": str(out / METRICS),
+                              "metrics": res["metrics"]}
+    if "gpkg" in formats:
+        result["gpkg"] = str(gpkg_beside(out / "predictions.parquet"))
+    if plot is not None:
+        aoi_dir = args.aoi or read_config(args.run_dir).get("aoi_dir")
+        result["figure"] = str(figure_from_outputs(aoi_dir, args.queries, out, plot))
+        if plot.parent.resolve() == out.resolve():
+            add_to_marker(out, [plot.name])
+    emit(args, result, summary_line(res["metrics"]) + f"\nlocate: wrote {out / 'predictions.parquet'} and "
+         f"{METRICS}" + (f"\nlocate: wrote {result['figure']}" if plot is not None else ""))
     return 0
+
+
+def _plot_path(plot: Path | bool | None, fmt: str | None, default: Path) -> Path | None:
+    """The figure file of ``--plot [FILE]`` and a figure ``--format`` (which implies ``--plot``), or None."""
+    if plot is None and fmt is None:
+        return None
+    return figure_path(default if plot in (None, True) else plot, fmt)
 
 
 def _search(args: argparse.Namespace, fov_range: tuple[float, float] | None = None) -> SearchConfig:
@@ -138,8 +202,8 @@ def _search(args: argparse.Namespace, fov_range: tuple[float, float] | None = No
     return search_preset(args.search, **extra)
 
 
-def locate_files(args: argparse.Namespace) -> dict[str, Any]:
-    """The single-query form (see the module doc)."""
+def locate_files(args: argparse.Namespace, plot: Path | None = None) -> dict[str, Any]:
+    """The single-query form (see the module doc); ``plot``: draw the localization figure there."""
     if args.output is not None:
         raise CityGeoError("-o is for a QUERIES dataset; the single-query form prints JSON")
     base = run_camera(read_config(args.run_dir))
@@ -164,15 +228,7 @@ def locate_files(args: argparse.Namespace) -> dict[str, Any]:
         imgs["sky"] = m.sky
     prior, ans = loc.localize_view(imgs)
     pose, score = ans.pose, ans.score
-    crs = parse_crs(loc.bundle.meta.get("crs_wkt") or loc.bundle.meta.get("crs"))
-    lon, lat = to_wgs84(crs).transform(float(pose[0]), float(pose[1]))
-    yaw = float(pose[2]) % 360.0
-    out: dict[str, Any] = {
-        "x": float(pose[0]), "y": float(pose[1]), "lat": float(lat), "lon": float(lon),
-        "heading_deg": (90.0 - yaw) % 360.0, "yaw_deg": yaw, "pitch_deg": float(pose[3]),
-        "score": None if not np.isfinite(score) else float(score),
-        "prior": {"x": float(prior[0]), "y": float(prior[1]), "yaw_deg": float(prior[2]),
-                  "pitch_deg": float(prior[3])}}
+    out: dict[str, Any] = answer_position(loc, prior, ans)
     cfg = loc.config
     if cfg.height:
         out["pred_z"] = float(pose[4])
@@ -183,4 +239,8 @@ def locate_files(args: argparse.Namespace) -> dict[str, Any]:
         out["pred_fov_fitted_deg"] = float(pose[6])
     out["image"] = query_info(query, base.fov_deg)
     out["score_mode"] = loc.search.score_mode(m.sky) if loc.refine == "local" else None
+    if plot is not None:
+        title = "query: " + (f"score {score:.3f}" if np.isfinite(score) else "the network's answer")
+        out["figure"] = str(locate_figure(loc.search, m.edges, m.faces, np.asarray(pose[:5], float), plot,
+                                          prior=np.asarray(prior[:4], float), title=title))
     return out

@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from citygeo.checks import arg_int, arg_positive, arg_range
-from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
+from citygeo.cliargs import add_common_arguments, add_output_argument, emit, show_progress
 from citygeo.crs import to_wgs84
 from citygeo.errors import CityGeoError
 from citygeo.index_meta import index_crs, read_index
@@ -56,7 +55,7 @@ def add_index_arguments(p: argparse.ArgumentParser) -> None:
     dist = p.add_mutually_exclusive_group()
     dist.add_argument("--dask", default=None, metavar="local:N", help="render the views on N local Dask workers")
     dist.add_argument("--scheduler", default=None, metavar="ADDR", help="render on a running Dask scheduler's workers")
-    add_quiet_argument(p)
+    add_common_arguments(p)
 
 
 def run_index(args: argparse.Namespace) -> int:
@@ -71,10 +70,14 @@ def run_index(args: argparse.Namespace) -> int:
                        crs=args.crs, preset=args.preset, settings=s, dask=args.dask, scheduler=args.scheduler,
                        progress=show_progress(args))
     c, conf = meta["counts"], meta.get("confidence") or {}
-    print(json.dumps({"index": str(args.output), "tiles": c["tiles"], "views": c["valid_views"],
-                      "descriptors": c["descriptors"], "build_seconds": meta["build_seconds"],
-                      "peak_memory_mb": meta["peak_memory_mb"], "threshold": conf.get("threshold"),
-                      "calibration_precision_5m": conf.get("precision_5m")}))
+    summary = {"index": str(args.output), "tiles": c["tiles"], "views": c["valid_views"],
+               "descriptors": c["descriptors"], "build_seconds": meta["build_seconds"],
+               "peak_memory_mb": meta["peak_memory_mb"], "threshold": conf.get("threshold"),
+               "calibration_precision_5m": conf.get("precision_5m")}
+    emit(args, summary, f"index {args.output}: {c['tiles']} tiles, {c['valid_views']} valid views, "
+         f"{c['descriptors']} descriptors in {meta['build_seconds']:.0f} s (peak memory "
+         f"{meta['peak_memory_mb']:.0f} MB); confidence threshold {conf.get('threshold')}, calibration precision "
+         f"within 5 m {conf.get('precision_5m')}")
     return 0
 
 
@@ -120,7 +123,7 @@ def run_locate_index(args: argparse.Namespace) -> int:
     if any(f is not None for f in (args.edges, args.faces, args.depth)):
         if args.queries is not None:
             raise CityGeoError("give either a QUERIES dataset or image files (--edges/--faces), not both")
-        print(json.dumps(locate_files_index(args, meta, prior)))
+        print(json.dumps(locate_files_index(args, meta, prior)))  # the answer is data: on stdout
         return 0
     if args.queries is None:
         raise CityGeoError("nothing to localize: give a QUERIES dataset folder, or --edges E.png --faces F.png")
@@ -130,8 +133,10 @@ def run_locate_index(args: argparse.Namespace) -> int:
                                  no_prior=args.no_prior, limit=args.limit, progress=show_progress(args))
     m = res["metrics"]
     keys = ("n", "within_1m", "within_5m", "xy_err_median_m", "localized_share", "precision_5m", "ms_per_query")
-    print(json.dumps({k: m.get(k) for k in keys}))
-    print(f"locate: wrote {Path(args.output) / 'predictions.parquet'} and metrics.json", file=sys.stderr)
+    out = Path(args.output)
+    emit(args, {"predictions": str(out / "predictions.parquet"), "metrics_json": str(out / "metrics.json"),
+                "metrics": m},
+         json.dumps({k: m.get(k) for k in keys}) + f"\nlocate: wrote {out / 'predictions.parquet'} and metrics.json")
     return 0
 
 

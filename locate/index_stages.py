@@ -68,7 +68,7 @@ def views_stage(build: Build, key: str, out: Path, s: IndexSettings, dask: str |
     build.say("views", f"rendering the grid at {s.view_size[0]}x{s.view_size[1]}"
                        + (f" on Dask ({dask or scheduler})" if dask or scheduler else ""))
     meta = render_distributed(out / "tiles", out / VIEWS, dask=dask, scheduler=scheduler, progress=build.progress,
-                              size=s.view_size, fov_deg=s.fov_deg, split="train")
+                              image_size_px=s.view_size, fov_deg=s.fov_deg, split="train")
     return build.record("views", key, t0, views=int(meta["views"]), valid_views=int(meta["valid_views"]),
                         views_per_s=meta.get("views_per_s"), peak_memory_mb=meta.get("peak_memory_mb"),
                         distributed={k: (meta.get("distributed") or {}).get(k) for k in ("scheduler", "workers")})

@@ -49,6 +49,7 @@ from pipeline.localization import RESULT_JSON, LocalizationOptions, run_localiza
 from pipeline.study_checks import check_latlon, check_values, fits, render_size
 from pipeline.study_keys import check_study_keys
 from render.run import render_aoi
+from render.store import read_render_json
 
 logger = logging.getLogger("citygeo")
 
@@ -168,13 +169,15 @@ def parse_config(doc: dict[str, Any], base: Path, *, check_files: bool = True) -
         src = str(a.get("source") or next(iter(sources)))
         if src not in sources:
             raise CityGeoError(f"aoi {name!r}: unknown source {src!r} (have {', '.join(sources)})")
-        if ("center_xy" in a) == ("center" in a):
-            raise CityGeoError(f"aoi {name!r}: give either center_xy = [x, y] (model CRS) or center = [lat, lon]")
+        wgs = [k for k in ("center_lat_lon", "center") if k in a]  # center: the older name of center_lat_lon
+        if ("center_xy" in a) + len(wgs) != 1:
+            raise CityGeoError(f"aoi {name!r}: give one of center_xy = [x, y] (model CRS) or center_lat_lon = "
+                               "[lat, lon] (WGS84; also spelt center)")
         aois.append(AOISpec(name, src, checks.check_size(_pair(a.get("size", 400), f"aoi {name!r} size"),
                                                          f"aoi {name!r} size"),
                             _pair(a["center_xy"], f"aoi {name!r} center_xy") if "center_xy" in a else None,
-                            check_latlon(_pair(a["center"], f"aoi {name!r} center"), f"aoi {name!r} center")
-                            if "center" in a else None,
+                            check_latlon(_pair(a[wgs[0]], f"aoi {name!r} {wgs[0]}"), f"aoi {name!r} {wgs[0]}")
+                            if wgs else None,
                             str(a.get("label", "")), str(a.get("group", ""))))
     if not aois:
         raise CityGeoError("the study names no [[aoi]]")
@@ -316,7 +319,7 @@ def ensure_aoi(cfg: StudyConfig, spec: AOISpec, grid: GridSpecEntry, root: Path,
     log(f"AOI {out.name}: {spec.size[0]:g}x{spec.size[1]:g} m, step {grid.step:g} m, yaw step "
         f"{grid.yaw_step:g}, pitch {', '.join(f'{p:g}' for p in grid.pitch)}")
     options = GridOptions(**{**cfg.aoi_options, "step": grid.step, "yaw_step": grid.yaw_step, "pitch": grid.pitch})
-    meta = build_aoi(sources, out, center=spec.center, center_xy=spec.center_xy, size=spec.size, options=options,
+    meta = build_aoi(sources, out, center=spec.center, center_xy=spec.center_xy, size_m=spec.size, options=options,
                      plot=plot)
     c = meta["counts"]
     log.stage(f"AOI {out.name}", time.perf_counter() - t0, False, train_poses_valid=c["train_poses_valid"],
@@ -334,7 +337,7 @@ def ensure_dataset(cfg: StudyConfig, aoi_dir: Path, root: Path, log: Log, progre
     t0 = time.perf_counter()
     if not done:
         log(f"render {out.name}")
-    meta = render_aoi(aoi_dir, out, size=opts["size"], fov_deg=opts["fov_deg"], depth_far=opts["depth_far"],
+    meta = render_aoi(aoi_dir, out, image_size_px=opts["size"], fov_deg=opts["fov_deg"], depth_far=opts["depth_far"],
                   variant=cfg.render.get("variant"), progress=progress and not done)
     log.stage(f"render {out.name}", time.perf_counter() - t0, done, views=meta.get("views"),
               valid_views=meta.get("valid_views"), views_per_s=meta.get("views_per_s"))
@@ -433,7 +436,7 @@ def run_study(cfg: StudyConfig, root: str | Path, *, progress: bool = True, quie
     for spec, grid in cfg.datasets():
         aoi_dir, meta = ensure_aoi(cfg, spec, grid, root, log)
         ds_dir = ensure_dataset(cfg, aoi_dir, root, log, progress)
-        render_meta = json.loads((ds_dir / "render.json").read_text())
+        render_meta = read_render_json(ds_dir)
         group = spec.group or spec.name
         glabel = dataset_label(spec, grid) if not spec.group else (
             f"{spec.group} ({sum(1 for a, g in cfg.datasets() if a.group == spec.group and g == grid)} AOIs) "

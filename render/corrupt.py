@@ -36,7 +36,6 @@ an edge; the training augmentation of :mod:`learn.augment` uses it on network in
 from __future__ import annotations
 
 import shutil
-import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -45,7 +44,7 @@ import numpy as np
 
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import write_geoparquet
-from citygeo.io import check_output_dir, output_dir, write_json
+from citygeo.io import check_output_dir, output_dir
 from render import degrade
 from render.label_sets import BUILDING, GROUND, ROLES, SKY, UNKNOWN, WRITE_KINDS, encode_roles, label_set
 from render.store import (
@@ -54,14 +53,14 @@ from render.store import (
     DEPTH_MAX,
     IMAGES,
     POSES,
-    RENDER_JSON,
     ChunkWriter,
     compressors,
     create_arrays,
     dataset_camera,
     open_dataset,
+    write_render_json,
 )
-from render.store_attrs import DIMS
+from render.store_attrs import DIMS, describe_store
 from render.verify import read_chunk, verify_chunks
 
 OCCLUDER_DEPTH_M = 3.0
@@ -278,16 +277,47 @@ def _label_pngs(root: Path, poses: Any, k: int) -> list[dict[str, Any]]:
     return out
 
 
-def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, progress: bool = False,
+def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed: int = 0, progress: bool = True,
                     label_set_name: str | None = None, label_pngs: int = 0) -> dict[str, Any]:
-    """Write the corrupted copy of ``dataset`` to ``out`` (with a label map in ``label_set_name``, and the first
-    ``label_pngs`` valid views' as PNG files); returns its render.json.
+    """Write a copy of a dataset with its lean images degraded as a real photo's segmentation would be.
 
     ``out`` follows the output rule (:mod:`citygeo.io`: new, empty or a corrupted copy of ours, never the
     input or a folder around it); every chunk is read whole (:func:`render.verify.read_chunk`: a missing or
-    damaged chunk is an error) before its corrupted copy is written, so damage is never hidden."""
+    damaged chunk is an error) before its corrupted copy is written, so damage is never hidden.
+
+    Parameters
+    ----------
+    dataset : str or Path
+        The dataset folder to read (``citygeo render``).
+    out : str or Path
+        The corrupted copy to write (built aside and moved into place).
+    spec : Corruption
+        The degradations (:meth:`Corruption.recipe`): edge pixels dropped and added, occluders, lens
+        distortion, trees, window clutter, missing vertical edges.
+    seed : int
+        The random seed (each view's noise depends on the seed and its view index only).
+    progress : bool
+        Show a progress bar (it switches itself off where stderr is not a terminal).
+    label_set_name : str, optional
+        Also write the label map a segmenter would give, in this label set (``cityscapes``, ``ade20k``, ...).
+    label_pngs : int
+        The first this many valid views' label maps also as PNG files (``DATASET2/labels/<i>.png``).
+
+    Returns
+    -------
+    dict
+        The copy's ``render.json``: the input's, with ``corruption`` (the spec, seed and source) and
+        ``labels`` (with a label set).
+
+    Raises
+    ------
+    CityGeoError
+        ``out`` is the input, around it or a folder that is not ours, a damaged input chunk, an unknown label
+        set, or a bad spec.
+    """
     import pandas as pd
     import zarr
+    from tqdm import tqdm
 
     ds = open_dataset(dataset)
     check_output_dir(out, CORRUPT_KIND, {"the input dataset": ds.root})
@@ -313,6 +343,7 @@ def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed
     poses = pd.read_parquet(ds.root / POSES)
     k1_all = np.zeros(n)
     any_unknown = False
+    bar = tqdm(total=n, desc="corrupt", unit="view", leave=False, disable=None if progress else True)
     with output_dir(out, CORRUPT_KIND, {"the input dataset": ds.root}) as tmp:
         group = create_arrays(tmp, n, w, h, chunk_views=chunk, overwrite=True)
         for name in CHANNELS:
@@ -345,8 +376,7 @@ def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed
             if ls is not None:
                 roles = label_roles(res.faces, res.depth, unknown, res.kinds)
                 writer.write("labels", c, encode_roles(roles, ls, res.kinds))
-            if progress:
-                print(f"corrupt: {hi}/{n} views", file=sys.stderr, end="\r")
+            bar.update(hi - lo)
         if spec.distortion > 0 and "view" in poses.columns:
             v = poses["view"].to_numpy()
             poses["k1"] = np.where(v >= 0, k1_all[np.clip(v, 0, n - 1)], 0.0)
@@ -368,7 +398,7 @@ def corrupt_dataset(dataset: str | Path, out: str | Path, spec: Corruption, seed
                               "roles": {role: ls.ids(role) for role in ROLES}}
             if label_pngs:
                 meta["labels"]["pngs"] = _label_pngs(tmp, poses, label_pngs)
-        write_json(tmp / RENDER_JSON, meta)
-    if progress:
-        print(file=sys.stderr)
+        describe_store(tmp, float(ds.meta.get("depth_far", 500.0)))
+        write_render_json(tmp, meta)
+    bar.close()
     return meta

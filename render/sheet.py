@@ -2,8 +2,9 @@
 
 Each view is shown as its three lean images side by side - edges (black on white), faces (building
 surfaces dark) and depth (near dark, far and sky white; shown as the square root of the stored value so
-that street-scale ranges are not all black at a 500 m far range) - under a caption with its pose (pose id, local
-x, y in metres, yaw, pitch) and its validity figures (edge count, share of sky in the top row, and the
+that street-scale ranges are not all black at a 500 m far range) - under a caption with its pose (pose id, x, y in
+the model CRS in metres, the frame of the sampling and distinctiveness maps, so a view can be found on them;
+yaw, pitch) and its validity figures (edge count, share of sky in the top row, and the
 reason when it is invalid).
 """
 
@@ -43,10 +44,33 @@ def pick_views(poses: object, n: int, invalid: bool, seed: int) -> object:
 
 def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid: bool = False,
                   seed: int = 0, per_row: int | None = None) -> Path:
-    """Write the contact sheet (png, pdf or svg by the suffix of ``out``) and return its path.
+    """Draw a contact sheet of a dataset's views: each view's edges, faces and depth under its caption.
 
-    Each view is a framed block (a gap and a light background between views) of its three images under a
-    two-line caption; a colour bar at the bottom gives the depth shading in metres."""
+    Parameters
+    ----------
+    dataset_dir : str or Path
+        The dataset folder (``citygeo render``).
+    out : str or Path
+        The image file (png, pdf or svg by its suffix; written atomically).
+    n : int
+        How many views.
+    invalid : bool
+        Show invalid views (with their reasons) instead of valid ones.
+    seed : int
+        Which views are drawn (the same seed, the same views).
+    per_row : int, optional
+        Views per row (default: 1, 2, 3 or 4 as the views fill 1, 4, 9 or more cells).
+
+    Returns
+    -------
+    Path
+        The file written.
+
+    Raises
+    ------
+    CityGeoError
+        Not a finished dataset, no such views to show, or a file format other than png, pdf, svg.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -67,7 +91,7 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
     cols = per_row or (1 if k == 1 else 2 if k <= 4 else 3 if k <= 9 else 4)
     rows = -(-k // cols)
     aoi = ds.meta.get("aoi", {})
-    origin = aoi.get("origin", [0.0, 0.0])
+    crs = aoi.get("crs") or "model CRS"
     far = float(ds.meta.get("depth_far") or 1.0)
     dmax = float(np.iinfo(depth.dtype).max)
     norm = FuncNorm((np.sqrt, np.square), vmin=0.0, vmax=far)  # sqrt shading: street-scale ranges visible
@@ -91,7 +115,7 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
             ax.set_xlabel(label, fontsize=LABEL_PT, labelpad=1)
         ok = bool(row["valid"])
         status = "valid" if ok else f"INVALID: {row['reason']}"
-        cell.suptitle(f"pose {int(row['pose'])}   x {row['x'] - origin[0]:.0f} m  y {row['y'] - origin[1]:.0f} m   "
+        cell.suptitle(f"pose {int(row['pose'])}   x {row['x']:.0f}  y {row['y']:.0f}   "
                       f"yaw {row['yaw_deg']:.0f}\N{DEGREE SIGN}  pitch {row['pitch_deg']:.0f}\N{DEGREE SIGN}\n"
                       f"{status}   edges {int(row['edge_count'])}   sky top {row['sky_top_fraction']:.2f}",
                       fontsize=CAPTION_PT, color="black" if ok else "firebrick")
@@ -102,9 +126,9 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
     ticks = [t for t in (0, 5, 10, 20, 50, 100, 200, 500, 1000, 2000) if t < far] + [far]
     cb.set_ticks(ticks, labels=[f"{t:g}" for t in ticks[:-1]] + [f"{far:g} / sky"], fontsize=LABEL_PT)
     cb.set_label("depth: range along the ray [m] (square-root shading)", fontsize=LABEL_PT)
-    bottom.text(0.5, 0.02, "edges: black = an edge pixel;  faces: dark = a building surface;  x, y: metres from "
-                "the AOI's lower-left corner; yaw counter-clockwise from east", ha="center", va="bottom",
-                fontsize=LABEL_PT)
+    bottom.text(0.5, 0.02, "edges: black = an edge pixel;  faces: dark = a building surface;  x, y: metres in "
+                f"{crs}, as on the sampling and distinctiveness maps; yaw counter-clockwise from east",
+                ha="center", va="bottom", fontsize=LABEL_PT)
     fig.suptitle(f"{Path(ds.root).name}: {k} {'invalid' if invalid else 'valid'} views of {len(ds.poses)} "
                  f"poses ({w}x{h}, fov {ds.meta.get('fov_deg')}\N{DEGREE SIGN}, depth far {far:g} m)",
                  fontsize=TITLE_PT)

@@ -11,6 +11,10 @@ Layout::
                            copy of the bundle's aoi.json under ``aoi``
 
 ``render.json`` is written last; a folder without it is an unfinished render (resumable), not a dataset.
+Its paths (:data:`PATH_KEYS`: ``aoi_dir``, ``poses_file``, ``merged_from``, ``corruption.source``, a tile
+mosaic's ``aoi.tiles.index``) are stored relative to the dataset folder, so a dataset moved together with its
+AOI bundle (a study folder copied elsewhere) still finds it; :func:`read_render_json` (and
+:func:`open_dataset`) gives them back as absolute paths, and older datasets' absolute paths read as they are.
 
 Codec: Blosc-LZ4 compresses the three images of a 160x120 view in about 40 us on one core; Blosc-zstd-3
 with bit-shuffle took about 250 us, half of what the trace of the view costs on two cores, for 20% smaller
@@ -22,6 +26,7 @@ place), so a chunk file is either complete or absent.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,13 +34,14 @@ from typing import Any
 import numpy as np
 
 from citygeo.errors import CityGeoError
-from citygeo.io import OutputKind, atomic_file, file_mode, read_json
+from citygeo.io import OutputKind, atomic_file, file_mode, read_json, write_json
 from citygeo.settings import DEFAULT_FOV_DEG
 from render.camera import Camera
 from render.store_attrs import DIMS
 
 IMAGES = "images.zarr"
 POSES = "poses.parquet"
+POSES_GPKG = "poses.gpkg"  # --format gpkg: the pose table as a GeoPackage beside it
 RENDER_JSON = "render.json"
 STATE_DIR = ".render"
 """An unfinished render's state (render.run)."""
@@ -56,6 +62,61 @@ the same speed (0.03 ms of CPU per 160x120 view)."""
 WRITE_PIECE = 256 << 10
 """Bytes per ``write`` of a chunk file. One multi-megabyte write cost 10 ms of CPU here once dirty pages
 piled up (the kernel throttles the writer inside the call), the same bytes in 256 KiB writes 1 ms."""
+
+
+PATH_KEYS = ("aoi_dir", "poses_file", "merged_from", "corruption.source", "aoi.tiles.index")
+"""Keys of render.json holding paths (``a.b``: key ``b`` of table ``a``; a list holds several)."""
+
+
+def _map_paths(meta: dict[str, Any], fn: Any) -> dict[str, Any]:
+    """A copy of ``meta`` with ``fn`` applied to every path of :data:`PATH_KEYS` (None and missing kept)."""
+    out = dict(meta)
+    for key in PATH_KEYS:
+        *tables, last = key.split(".")
+        table = out
+        for t in tables:  # copy the tables on the way, so ``meta`` is left as it was
+            if not isinstance(table.get(t), dict):
+                break
+            table[t] = dict(table[t])
+            table = table[t]
+        else:
+            v = table.get(last)
+            if isinstance(v, str) and v:
+                table[last] = fn(v)
+            elif isinstance(v, list):
+                table[last] = [fn(x) if isinstance(x, str) and x else x for x in v]
+    return out
+
+
+def portable_paths(meta: dict[str, Any], folder: str | Path) -> dict[str, Any]:
+    """``meta`` with its paths relative to ``folder`` (POSIX separators; absolute where no relative path
+    exists, another drive)."""
+    base = Path(folder).resolve()
+
+    def rel(p: str) -> str:
+        try:
+            return Path(os.path.relpath(Path(p).resolve(), base)).as_posix()
+        except ValueError:
+            return p
+    return _map_paths(meta, rel)
+
+
+def resolved_paths(meta: dict[str, Any], folder: str | Path) -> dict[str, Any]:
+    """``meta`` with its relative paths made absolute against ``folder`` (absolute ones kept as they are)."""
+    base = Path(folder).resolve()
+    return _map_paths(meta, lambda p: str(p if Path(p).is_absolute() else os.path.normpath(base / p)))
+
+
+def read_render_json(folder: str | Path, *, missing_ok: bool = False) -> dict[str, Any] | None:
+    """The dataset's render.json with absolute paths (None with ``missing_ok`` when it is absent)."""
+    meta = read_json(Path(folder) / RENDER_JSON, missing_ok=missing_ok)
+    return None if meta is None else resolved_paths(meta, folder)
+
+
+def write_render_json(folder: str | Path, meta: dict[str, Any]) -> None:
+    """Write ``folder/render.json`` (atomically) with its paths relative to ``folder``. A temporary sibling of
+    the final folder gives the same relative paths as the final folder (same parent)."""
+    write_json(Path(folder) / RENDER_JSON, portable_paths(meta, folder))
 
 
 def _render_meta(folder: Path) -> dict[str, Any] | None:
@@ -82,8 +143,8 @@ def is_corrupted(folder: Path) -> bool:
 
 
 DATASET_KIND = OutputKind("dataset", "a citygeo dataset",
-                          (RENDER_JSON, POSES, IMAGES, STATE_DIR, PARTS, DATASETS_JSON), legacy=is_render)
-CORRUPT_KIND = OutputKind("corrupt", "a corrupted copy of a dataset", (RENDER_JSON, POSES, IMAGES),
+                          (RENDER_JSON, POSES, POSES_GPKG, IMAGES, STATE_DIR, PARTS, DATASETS_JSON), legacy=is_render)
+CORRUPT_KIND = OutputKind("corrupt", "a corrupted copy of a dataset", (RENDER_JSON, POSES, POSES_GPKG, IMAGES),
                           legacy=is_corrupted)
 """The output rule's kinds of dataset folders (:mod:`citygeo.io`): a render never replaces a corrupted copy,
 nor ``citygeo corrupt`` a render."""
@@ -206,7 +267,25 @@ class LeanDataset:
 
 
 def open_dataset(path: str | Path) -> LeanDataset:
-    """Open a finished dataset folder, with a clear error if it is missing or unfinished."""
+    """Open a finished dataset folder for reading (images lazily from its zarr store).
+
+    Parameters
+    ----------
+    path : str or Path
+        The dataset folder (``citygeo render``, ``render-merge``, ``corrupt``).
+
+    Returns
+    -------
+    LeanDataset
+        ``root``, ``meta`` (its ``render.json``, paths made absolute), ``poses`` (the pose table without its
+        geometry) and ``read(channel, views)`` / ``array(channel)`` for the images.
+
+    Raises
+    ------
+    CityGeoError
+        The folder is missing, unfinished (no ``render.json``), or its ``render.json`` or ``poses.parquet`` is
+        unreadable.
+    """
     import pandas as pd
 
     root = Path(path)
@@ -217,7 +296,7 @@ def open_dataset(path: str | Path) -> LeanDataset:
         raise CityGeoError(f"{root}: unfinished or not a dataset (no {RENDER_JSON}); "
                            "rerun `citygeo render` to finish it")
     try:
-        meta = json.loads(meta_path.read_text())
+        meta = resolved_paths(json.loads(meta_path.read_text()), root)
     except (OSError, json.JSONDecodeError) as exc:
         raise CityGeoError(f"{meta_path}: unreadable ({exc})") from exc
     try:
@@ -229,8 +308,67 @@ def open_dataset(path: str | Path) -> LeanDataset:
     return LeanDataset(root, meta, poses)
 
 
+def open_images(dataset: str | Path | LeanDataset) -> Any:
+    """A dataset's lean images as an :class:`xarray.Dataset`: depth float32 metres, poses as coordinates.
+
+    Parameters
+    ----------
+    dataset : str, Path or LeanDataset
+        A finished dataset folder (``citygeo render``), or one opened with :func:`open_dataset`.
+
+    Returns
+    -------
+    xarray.Dataset
+        ``edges`` and ``faces`` (uint8 0/1) and ``depth`` (float32 metres, sky = ``depth_far``) on the
+        dimensions ``(view, y, x)``, lazily read (dask); the ``view`` coordinate and each view's camera
+        (:data:`render.store_attrs.POSE_COORDS`: ``camera_x``, ``camera_y``, ``yaw_deg``, ``heading_deg``, ...)
+        as coordinates along ``view``, so ``images.sel(view=3)`` needs no pose-table lookup. A store written
+        before the coordinates existed gets them from ``poses.parquet`` in memory.
+
+    Raises
+    ------
+    CityGeoError
+        ``dataset`` is not a finished dataset (see :func:`open_dataset`).
+    """
+    import xarray as xr
+
+    from render.store_attrs import POSE_COORDS
+
+    ds = dataset if isinstance(dataset, LeanDataset) else open_dataset(dataset)
+    images = xr.open_zarr(ds.root / IMAGES)
+    if "view" not in images.coords:
+        n = images.sizes["view"]
+        rows = ds.poses[ds.poses["view"] >= 0].set_index("view").sort_index()
+        coords: dict[str, Any] = {"view": np.arange(n)}
+        if len(rows) == n:
+            coords.update({name: ("view", rows[col].to_numpy()) for name, (col, *_) in POSE_COORDS.items()
+                           if col in rows.columns})
+        images = images.assign_coords(coords)
+    if "depth" in images:
+        depth = images["depth"]
+        images["depth"] = depth.astype(np.float32).assign_attrs(depth.attrs)
+        images["depth"].encoding = depth.encoding
+    return images
+
+
 def dataset_camera(ds: LeanDataset) -> Camera:
-    """The camera a dataset was rendered with (``render.json``: width, height, fov_deg), the one reader of it."""
+    """The camera a dataset was rendered with (``render.json``: ``width``, ``height``, ``fov_deg``).
+
+    Parameters
+    ----------
+    ds : LeanDataset
+        An opened dataset (:func:`open_dataset`).
+
+    Returns
+    -------
+    Camera
+        Its image size and horizontal field of view (the default field of view where an older dataset names none).
+
+    Raises
+    ------
+    CityGeoError
+        ``render.json`` holds no valid camera.
+    """
     meta = ds.meta
     try:
         return Camera(int(meta["width"]), int(meta["height"]), float(meta.get("fov_deg", DEFAULT_FOV_DEG)))

@@ -111,6 +111,6 @@ def test_cross_model_queries_of_one_model_in_a_run_of_the_other(swap, capsys):
     assert md.count("| network + refine |") == 4 and "LoD1 (OSM, extruded)" in md
     capsys.readouterr()
     assert cli(["locate", str(out / f"run_{rm}"), str(out / "cross" / f"queries_{qm}"), "-o", str(out / "cli_cross"),
-                "--aoi", str(out / f"aoi_{rm}"), "--seeds", "1", "--search", "fast", "--quiet"]) == 0
-    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+                "--aoi", str(out / f"aoi_{rm}"), "--seeds", "1", "--search", "fast", "--quiet", "--json"]) == 0
+    line = json.loads(capsys.readouterr().out)["metrics"]
     assert line["n"] == doc["rows"][f"{qm}->{rm}"]["refined"]["n"]

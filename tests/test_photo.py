@@ -349,10 +349,11 @@ def test_queries_recipe_draws_camera_columns(tmp_path, capsys):
 
     aoi = berlin_bundle(Factory())
     out = tmp_path / "q.parquet"
-    assert cli(["queries", str(aoi), "-o", str(out), "--n", "40", "--seed", "3", "--recipe", "photo-like"]) == 0
+    assert cli(["queries", str(aoi), "-o", str(out), "--n", "40", "--seed", "3", "--recipe", "photo-like",
+                "--json"]) == 0
     t = pd.read_parquet(out)
     assert {"roll_deg", "fov_deg", "z"} <= set(t.columns)
     assert (t.roll_deg.abs() <= 5).all() and t.roll_deg.std() > 1
     assert t.fov_deg.between(50, 75).all() and t.z.between(1.2, 2.2).all() and t.z.std() > 0.1
-    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    summary = json.loads(capsys.readouterr().out)
     assert summary["recipe"] == "photo-like"

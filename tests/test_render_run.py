@@ -21,7 +21,7 @@ from render import lean
 from render.run import STATE_DIR, render_aoi
 from render.store import CHANNELS, ChunkWriter, create_arrays, open_dataset
 
-OPTS = {"size": (64, 48), "split": "test", "chunk_views": 32, "progress": False}
+OPTS = {"image_size_px": (64, 48), "split": "test", "chunk_views": 32, "progress": False}
 
 
 @pytest.fixture(scope="module")
@@ -123,7 +123,7 @@ def test_killed_render_resumes_to_the_same_dataset(ref, aoi, tmp_path):
         def kill(chunk):
             if chunk == 4:
                 os.kill(os.getpid(), signal.SIGKILL)
-        render_aoi({str(aoi)!r}, {str(out)!r}, size=(64, 48), split="test", chunk_views=32, progress=False,
+        render_aoi({str(aoi)!r}, {str(out)!r}, image_size_px=(64, 48), split="test", chunk_views=32, progress=False,
              on_chunk=kill)
     """)
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
@@ -252,7 +252,7 @@ def test_bad_settings(aoi, tmp_path):
         parse_shard("3/2")
     assert parse_shard("2/4") == (1, 4)
     with pytest.raises(CityGeoError, match="at least 2 pixels"):
-        render_aoi(aoi, tmp_path / "ds", **{**OPTS, "size": (1, 48)})
+        render_aoi(aoi, tmp_path / "ds", **{**OPTS, "image_size_px": (1, 48)})
     with pytest.raises(CityGeoError, match="fewer than 500 shards"):
         render_aoi(aoi, tmp_path / "ds", **OPTS, shard=(0, 500))
 
@@ -286,7 +286,7 @@ def test_scalar_variant_renders_the_same(aoi, tmp_path):
         import sys
         sys.path.insert(0, {str(ROOT)!r})
         from render.run import render_aoi
-        m = render_aoi({str(aoi)!r}, {str(tmp_path / "scalar")!r}, variant="scalar_rgb", size=(64, 48),
+        m = render_aoi({str(aoi)!r}, {str(tmp_path / "scalar")!r}, variant="scalar_rgb", image_size_px=(64, 48),
                  split="train", limit=12, chunk_views=32, progress=False)
         print(m["variant"], m["tracer"])
     """)
@@ -303,9 +303,9 @@ def test_scalar_variant_renders_the_same(aoi, tmp_path):
 def test_cli_render_and_sheet(aoi, tmp_path, capsys):
     out = tmp_path / "cli"
     assert cli(["render", str(aoi), "-o", str(out), "--size", "48x36", "--limit", "40", "--split", "train",
-                "--quiet"]) == 0
+                "--quiet", "--json"]) == 0
     cap = capsys.readouterr()
-    summary = json.loads(cap.out.strip().splitlines()[-1])
+    summary = json.loads(cap.out)
     assert summary["views"] == 40 and summary["variant"]
     vs = summary["valid_share"]["train"]  # the valid share by rule, in the summary line
     assert vs["poses"] == 40 and {"inside_building", "few_edges", "little_sky", "valid_share"} <= set(vs)
@@ -332,3 +332,28 @@ def test_cli_module_is_import_light():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                          env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert out.stdout.strip() == "[]", out.stderr
+
+
+def test_render_json_paths_are_relative_and_a_moved_study_still_works(aoi, tmp_path):
+    """render.json stores aoi_dir relative to the dataset; open_dataset gives it back absolute, also after the
+    dataset and its bundle moved together; an older absolute aoi_dir reads as it is."""
+    from learn.plots import load_footprints
+    from render.store import RENDER_JSON
+
+    study = tmp_path / "study"
+    shutil.copytree(aoi, study / "aoi")
+    render_aoi(study / "aoi", study / "ds", **OPTS)
+    raw = json.loads((study / "ds" / RENDER_JSON).read_text())
+    assert raw["aoi_dir"] == "../aoi"
+    shutil.move(study, tmp_path / "moved")
+    ds = open_dataset(tmp_path / "moved" / "ds")
+    assert ds.meta["aoi_dir"] == str((tmp_path / "moved" / "aoi").resolve())
+    footprints, note = load_footprints(ds.meta["aoi_dir"])
+    assert note is None and len(footprints) > 0
+    # a rerun of the moved dataset is still "done" (its paths do not enter the fingerprint)
+    again = render_aoi(tmp_path / "moved" / "aoi", tmp_path / "moved" / "ds", **OPTS)
+    assert again["aoi_dir"] == ds.meta["aoi_dir"]
+    # an older dataset's absolute path
+    raw["aoi_dir"] = str(Path(aoi).resolve())
+    (tmp_path / "moved" / "ds" / RENDER_JSON).write_text(json.dumps(raw))
+    assert open_dataset(tmp_path / "moved" / "ds").meta["aoi_dir"] == str(Path(aoi).resolve())

@@ -44,7 +44,7 @@ def config(tmp_path, old: str = "", new: str = "") -> str:
 
 def test_the_base_config_passes_the_dry_run(tmp_path, capsys):
     assert cli(["study", config(tmp_path), "-o", str(tmp_path / "S"), "--dry-run"]) == 0
-    assert "extras: localization" in capsys.readouterr().out and not (tmp_path / "S").exists()
+    assert "extras: localization" in capsys.readouterr().err and not (tmp_path / "S").exists()
 
 
 LOCALIZATION = ['n = "many"', "n = 1.5", "fov = 500", "edge_drop = 5", 'search = "bogus"', "occluders = 1000",
