@@ -27,11 +27,22 @@ import pandas as pd
 import shapely
 from pyproj import CRS
 
-from citygeo.bundle import AOI_JSON, AOI_KIND, BUILDINGS, MESH_NPZ, MESH_PLY, POSES, SAMPLING_MAP, Mesh
-from citygeo.checks import check_pair, check_size, non_negative
+from citygeo.bundle import AOI_JSON, AOI_KIND, BUILDINGS, MESH_NPZ, MESH_PLY, POSES, Mesh
+from citygeo.checks import check_pair, check_size, non_negative, renamed_argument
 from citygeo.city import City, SurfaceClass, skipped_note
-from citygeo.crs import CRS_HINT, check_extent, check_metric, crs_label, from_wgs84, parse_crs, to_wgs84
+from citygeo.crs import (
+    CRS_HINT,
+    check_extent,
+    check_metric,
+    crs_label,
+    from_wgs84,
+    parse_crs,
+    swapped_note,
+    to_wgs84,
+    wgs84_point_in,
+)
 from citygeo.errors import CityGeoError, CRSError
+from citygeo.figures import check_format
 from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.grid import pose_grid
 from citygeo.io import check_output_dir, output_dir, sha256, write_json
@@ -142,17 +153,53 @@ def build_aoi(
     *,
     center: tuple[float, float] | None = None,
     center_xy: tuple[float, float] | None = None,
-    size: tuple[float, float] | None = None,
+    size_m: tuple[float, float] | None = None,
     options: GridOptions | None = None,
     plot: bool = False,
+    plot_format: str = "png",
+    size: tuple[float, float] | None = None,
 ) -> dict[str, Any]:
-    """Build the AOI bundle in ``out``; returns the ``aoi.json`` content.
+    """Build an AOI bundle: the city cropped to an area, its mesh with facet ids, footprints and the pose grid.
 
-    ``center`` is (lat, lon) in WGS84, ``center_xy`` (x, y) in the model CRS; ``size`` (W, H) metres
-    (default: the preset's); ``options``: the grid preset and its overrides, the CRS, margin and terrain.
+    Parameters
+    ----------
+    sources : list of str or Path
+        City model files (any format :func:`citygeo.load_city` reads), of one CRS.
+    out : str or Path
+        The bundle folder to write (built aside and moved into place; an existing folder that is not a bundle
+        is refused).
+    center : (float, float), optional
+        The AOI centre as (latitude, longitude) in WGS84; give it or ``center_xy``.
+    center_xy : (float, float), optional
+        The AOI centre as (x, y) in the model CRS.
+    size_m : (float, float), optional
+        The AOI's width and height in metres (default: the grid preset's).
+    options : GridOptions, optional
+        The grid preset and its overrides (step, yaw step, pitch, camera height), the CRS, margin and terrain.
+    plot : bool
+        Also draw the sampling map (``sampling_map.<plot_format>``) into the bundle.
+    plot_format : {"png", "pdf", "svg"}
+        The sampling map's file format.
+    size : (float, float), optional
+        Deprecated name of ``size_m`` (a :class:`DeprecationWarning`).
+
+    Returns
+    -------
+    dict
+        The bundle's ``aoi.json``: ``origin``, ``size``, ``center``, ``center_lat_lon``, ``crs``, ``grid``,
+        ``counts`` (buildings, facets, triangles, positions and poses, valid ones), ``sources`` and ``seconds``.
+
+    Raises
+    ------
+    CityGeoError
+        Both or neither centre given, bad sizes or grid options, unreadable sources, an AOI that misses the
+        data (with a hint where the latitude and longitude look swapped), or an output folder that is not a
+        bundle.
     """
     t0 = time.perf_counter()
+    size = renamed_argument(size_m, size, "size_m", "size", "build_aoi")
     check_output(out, list(sources))
+    plot_format = check_format(plot_format)
     if (center is None) == (center_xy is None):
         raise CityGeoError("give the AOI centre either as --center LAT,LON or as --center-xy X,Y")
     options = (options or GridOptions()).checked()
@@ -171,23 +218,26 @@ def build_aoi(
 
     if center is not None:
         lat, lon = center
+        note = _swapped_center_note(city, lat, lon, size)
         if not (-90 <= lat <= 90 and -180 <= lon <= 180):
-            raise CityGeoError(f"--center {lat},{lon} is not a WGS84 latitude,longitude")
+            raise CityGeoError(f"--center {lat},{lon} is not a WGS84 latitude,longitude{note}")
         cx, cy = from_wgs84(city.crs).transform(lon, lat)
+        _check_overlap(city, (cx - size[0] / 2, cy - size[1] / 2), size, note)
     else:
         cx, cy = center_xy  # type: ignore[misc]
     origin = (cx - size[0] / 2, cy - size[1] / 2)
     return aoi_from_city(city, out, origin=origin, size=size, grid=grid, preset=preset, margin=margin,
                          terrain=terrain, sources=[_source_entry(p, s) for p, s in
                                                    zip(paths, city.sources, strict=False)],
-                         plot=plot, t0=t0, center=(cx, cy))
+                         plot=plot, plot_format=plot_format, t0=t0, center=(cx, cy))
 
 
 def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], size: tuple[float, float],
                   grid: GridSpec, preset: str = "paper", margin: float = DEFAULT_MARGIN_M, terrain: str = "flat",
                   sources: list[dict[str, Any]] | None = None, plot: bool = False, t0: float | None = None,
                   extra: dict[str, Any] | None = None, center: tuple[float, float] | None = None,
-                  pose_area: tuple[float, float, float, float] | None = None) -> dict[str, Any]:
+                  plot_format: str = "png", pose_area: tuple[float, float, float, float] | None = None
+                  ) -> dict[str, Any]:
     """Build the AOI bundle of the box at ``origin`` (model CRS) with ``size`` from a loaded city.
 
     The second half of :func:`build_aoi`, for callers that have the city already (``citygeo tiles``).
@@ -198,12 +248,7 @@ def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], s
     t0 = time.perf_counter() if t0 is None else t0
     check_output(out)
     cx, cy = center if center is not None else (origin[0] + size[0] / 2, origin[1] + size[1] / 2)
-    box = shapely.box(origin[0], origin[1], origin[0] + size[0], origin[1] + size[1])
-    extent = city.extent()
-    if not box.intersects(shapely.box(*extent)):
-        raise CityGeoError(
-            f"the AOI {_fmt_box(box.bounds)} does not overlap the data {_fmt_box(extent)} "
-            f"({crs_label(city.crs)}); check --center / --center-xy and the CRS")
+    box = _check_overlap(city, origin, size)
     footprints = np.array([b.footprint for b in city.buildings], dtype=object)
     keep = shapely.intersects(footprints, box.buffer(margin, join_style="mitre"))
     in_aoi = shapely.intersects(footprints, box)
@@ -248,7 +293,8 @@ def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], s
         "origin": [float(origin[0]), float(origin[1])],
         "size": [float(size[0]), float(size[1])],
         "center": [float(cx), float(cy)],
-        "center_wgs84": [float(lat), float(lon)],
+        "center_lat_lon": [float(lat), float(lon)],
+        "center_wgs84": [float(lat), float(lon)],  # the older name of center_lat_lon
         "margin": float(margin),
         "terrain": terrain,
         "z_offset": float(z_ref),
@@ -268,10 +314,37 @@ def aoi_from_city(city: City, out: str | Path, *, origin: tuple[float, float], s
         write_geoparquet(buildings, tmp / BUILDINGS)
         write_geoparquet(with_heading(_poses_frame(poses, city.crs)), tmp / POSES)
         if plot:
-            sampling_map(buildings, poses, meta, tmp / SAMPLING_MAP)
+            sampling_map(buildings, poses, meta, tmp / f"sampling_map.{check_format(plot_format)}")
         meta["seconds"] = round(time.perf_counter() - t0, 3)
         write_json(tmp / AOI_JSON, meta)
     return meta
+
+
+def _check_overlap(city: City, origin: tuple[float, float], size: tuple[float, float], note: str = ""
+                   ) -> shapely.Polygon:
+    """The AOI box; a :class:`CityGeoError` (with ``note``) when it misses the data's extent."""
+    box = shapely.box(origin[0], origin[1], origin[0] + size[0], origin[1] + size[1])
+    extent = city.extent()
+    if not box.intersects(shapely.box(*extent)):
+        raise CityGeoError(
+            f"the AOI {_fmt_box(box.bounds)} does not overlap the data {_fmt_box(extent)} "
+            f"({crs_label(city.crs)}); check --center / --center-xy and the CRS{note}")
+    return box
+
+
+def _swapped_center_note(city: City, lat: float, lon: float, size: tuple[float, float]) -> str:
+    """:func:`citygeo.crs.swapped_note` where the AOI centred at (lat, lon) read the other way round (latitude
+    ``lon``, longitude ``lat``) would overlap the data, else ``""``."""
+    if city.crs is None or not (-90 <= lon <= 90 and -180 <= lat <= 180):
+        return ""
+    pt = wgs84_point_in(city.crs, lat=lon, lon=lat)
+    if pt is None:
+        return ""
+    cx, cy = pt
+    box = shapely.box(cx - size[0] / 2, cy - size[1] / 2, cx + size[0] / 2, cy + size[1] / 2)
+    if not box.intersects(shapely.box(*city.extent())):
+        return ""
+    return swapped_note("--center", "LAT,LON (latitude first)", f"{lon},{lat}")
 
 
 def _fmt_box(b: tuple[float, ...]) -> str:

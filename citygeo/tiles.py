@@ -47,12 +47,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import shapely
 from pyproj import CRS
 
 from citygeo.aoi import GridOptions, aoi_from_city
 from citygeo.bundle import AOI_JSON
 from citygeo.city import City, CityBuilder, SurfaceClass
-from citygeo.crs import CRS_HINT, crs_label, from_wgs84, parse_crs, to_wgs84
+from citygeo.crs import CRS_HINT, crs_label, from_wgs84, parse_crs, swapped_note, to_wgs84, wgs84_box_in
 from citygeo.errors import CityGeoError, CRSError, SourceError
 from citygeo.extrude import choose_crs, extrude
 from citygeo.io import MARKER, OutputKind, check_output_dir, claim_dir, read_json, sha256, write_json
@@ -148,8 +149,22 @@ def parse_bbox(text: str, what: str = "--bbox") -> tuple[float, float, float, fl
 def _wgs84_bbox(bbox: tuple[float, float, float, float], crs: CRS) -> tuple[float, float, float, float]:
     w, s, e, n = bbox
     if not (-180 <= w < e <= 180 and -90 <= s < n <= 90):
-        raise CityGeoError(f"--bbox-wgs84 {w},{s},{e},{n} is not W,S,E,N in degrees (lon,lat,lon,lat)")
+        hint = ""
+        if wgs84_box_in(crs, s, w, n, e) is not None:
+            hint = f"; if you meant latitude first, give {s},{w},{n},{e}"
+        raise CityGeoError(f"--bbox-wgs84 {w},{s},{e},{n} is not W,S,E,N in degrees (lon,lat,lon,lat){hint}")
     return tuple(float(v) for v in from_wgs84(crs).transform_bounds(w, s, e, n, densify_pts=21))  # type: ignore
+
+
+def _swapped_bbox_note(bbox_wgs84: tuple[float, ...] | None, crs: CRS, extent: list[float] | None) -> str:
+    """:func:`citygeo.crs.swapped_note` where ``--bbox-wgs84`` read latitude first would cover the data."""
+    if bbox_wgs84 is None or extent is None:
+        return ""
+    w, s, e, n = bbox_wgs84
+    box = wgs84_box_in(crs, s, w, n, e)
+    if box is None or not shapely.box(*box).intersects(shapely.box(*extent)):
+        return ""
+    return swapped_note("--bbox-wgs84", "W,S,E,N (longitude first)", f"{s},{w},{n},{e}")
 
 
 # -- spill ------------------------------------------------------------------------------------------------
@@ -464,15 +479,46 @@ def make_tiles(
     options: GridOptions | None = None,
     jobs: int = 1,
     overwrite: bool = False,
-    progress: bool = False,
+    progress: bool = True,
     clip: bool = False,
 ) -> dict[str, Any]:
-    """Split ``sources`` into AOI bundles ``out/tile_<ix>_<iy>`` and write ``out/tiles.json``; returns it.
+    """Split a large city model into AOI bundles on a regular grid (the sources streamed once).
 
-    Give the area as ``bbox`` (model CRS) or ``bbox_wgs84`` (W, S, E, N); ``options``: the grid preset and its
-    overrides, the CRS, margin and terrain of every tile (:class:`citygeo.aoi.GridOptions`); ``jobs`` builds
-    that many tiles at once (one process each). ``clip``: poses outside the area (in tiles that reach past
-    it) are invalid, reason ``outside_area``, so they are not rendered. See the module docstring.
+    Parameters
+    ----------
+    sources : list of str or Path
+        City model files (any format :func:`citygeo.load_city` reads).
+    out : str or Path
+        The folder for the tiles (``out/tile_<ix>_<iy>``) and their index ``out/tiles.json``.
+    bbox : (float, float, float, float), optional
+        The area to tile as (min x, min y, max x, max y) in the model CRS; give it or ``bbox_wgs84``.
+    bbox_wgs84 : (float, float, float, float), optional
+        The area in WGS84 degrees as (west, south, east, north).
+    tile : float
+        The tile side in metres.
+    options : GridOptions, optional
+        The grid preset and its overrides, the CRS, margin and terrain of every tile.
+    jobs : int
+        Tiles built at once, one process each.
+    overwrite : bool
+        Replace tiles built with other settings (else they are an error).
+    progress : bool
+        Show a progress bar (it switches itself off where stderr is not a terminal).
+    clip : bool
+        Poses outside the area (in tiles that reach past it) are invalid, reason ``outside_area``, so they are
+        not rendered.
+
+    Returns
+    -------
+    dict
+        The ``tiles.json`` content: the grid (``origin``, ``tile``, ``nx``, ``ny``), ``tiles`` (one entry per
+        built tile with its path and counts), ``counts``, ``bbox_wsen``, ``area``, ``seconds`` and peak memory.
+
+    Raises
+    ------
+    CityGeoError
+        Both or neither area given, a bad area or tile size (with a hint where W,S,E,N look swapped), an area
+        with no buildings, or tiles of other settings without ``overwrite``.
     """
     t0 = time.perf_counter()
     if (bbox is None) == (bbox_wgs84 is None):
@@ -575,13 +621,15 @@ def make_tiles(
         "crs": crs_label(crs_obj),
         "crs_wkt": plan["crs_wkt"],
         "bbox": list(bbox) if bbox else None,
-        "bbox_wgs84": list(bbox_wgs84) if bbox_wgs84 else None,
+        "bbox_wgs84": list(bbox_wgs84) if bbox_wgs84 else None,  # W,S,E,N; the older name of bbox_wsen
+        "bbox_wsen": list(bbox_wgs84) if bbox_wgs84 else None,
         "origin": [tg.x0, tg.y0],
         "tile": tg.tile,
         "nx": tg.nx,
         "ny": tg.ny,
         "tiles_bbox": tg.as_dict()["bbox"],
-        "tiles_bbox_wgs84": lon_lat,
+        "tiles_bbox_wgs84": lon_lat,  # W,S,E,N; the older name of tiles_bbox_wsen
+        "tiles_bbox_wsen": lon_lat,
         "area": area,
         "clip": bool(clip),
         "margin": float(margin),
@@ -634,7 +682,7 @@ def _read_pass(paths: list[Path], spill: Path, key: str, crs: CRS | None, bbox: 
         where = (f"the data covers [{extent[0]:.0f}, {extent[1]:.0f}, {extent[2]:.0f}, {extent[3]:.0f}]"
                  if extent else "the sources hold no buildings")
         raise CityGeoError(f"no buildings inside the area [{b[0]:.0f}, {b[1]:.0f}, {b[2]:.0f}, {b[3]:.0f}] "
-                           f"({crs_label(router.crs)}); {where}")
+                           f"({crs_label(router.crs)}); {where}{_swapped_bbox_note(bbox_wgs84, router.crs, extent)}")
     area = list(bbox) if bbox is not None else list(_wgs84_bbox(bbox_wgs84, router.crs))  # type: ignore[arg-type]
     plan = {"key": key, "crs_wkt": router.crs.to_wkt(), "grid": grid.as_dict(), "sources": infos, "area": area,
             "extent": extent, "tiles": tiles, "tiles_margin_only": margin_only,
@@ -681,7 +729,23 @@ def _divides(step: float, tile: float) -> bool:
 
 
 def read_tiles(path: str | Path) -> dict[str, Any]:
-    """Open a finished ``tiles.json`` (the folder or the file); a clear error if it is missing."""
+    """Open a finished tiles folder's index (``citygeo tiles``, :func:`make_tiles`).
+
+    Parameters
+    ----------
+    path : str or Path
+        The tiles folder, or its ``tiles.json``.
+
+    Returns
+    -------
+    dict
+        The ``tiles.json`` content, with ``root``: the tiles folder.
+
+    Raises
+    ------
+    CityGeoError
+        No ``tiles.json`` there (an unfinished or foreign folder), or an unreadable one.
+    """
     p = Path(path)
     index = p / TILES_JSON if p.is_dir() else p
     if not index.is_file():

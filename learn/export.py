@@ -5,8 +5,12 @@ Folder written (default ``RUN/export``; built in a temporary sibling and renamed
     model.safetensors   the network's ``state_dict`` (tensors only; safetensors holds no code), with the
                         architecture, input channels and orientation target in its string metadata
     config.json         what a user needs to run it: architecture, input channels (in order), image size,
-                        label encoding (AOI origin and size, orientation target), the checkpoint and epoch
-                        it came from, the SHA-256 of model.safetensors, and the run's training config
+                        label encoding (AOI origin and size, orientation target), the checkpoint (relative
+                        to the export folder) and epoch it came from, the SHA-256 of model.safetensors, and
+                        the run's training config; ``crs`` (``EPSG:25833``) and ``crs_projjson``: the CRS
+                        of the AOI, the frame of the decoded x, y
+
+Files get the mode the umask gives (``0o666`` less it), like every citygeo output.
 
 The checkpoint is read as data only (:func:`learn.checkpoint.load_checkpoint_file`: ``torch.load(...,
 weights_only=True)``, no code runs) and checked field by field; anything else is one clear error. The
@@ -20,15 +24,16 @@ safetensors header and that they lie inside the folder (:mod:`learn.datafiles`).
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 from typing import Any
 
-from citygeo.cliargs import add_output_argument, add_quiet_argument
+from citygeo.cliargs import add_common_arguments, add_output_argument, emit
 from citygeo.errors import CityGeoError
-from citygeo.io import OutputKind, check_output_dir, output_dir, read_json, sha256, write_json
+from citygeo.io import OutputKind, atomic_path, check_output_dir, output_dir, read_json, sha256, write_json
 from learn.checkpoint import load_checkpoint_file
 from learn.datafiles import require
-from learn.runs import checkpoint_path
+from learn.runs import checkpoint_path, read_config
 
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
@@ -50,13 +55,14 @@ def add_export_arguments(p: argparse.ArgumentParser) -> None:
     add_output_argument(p, "folder to write (default: RUN/export)", default=None)
     p.add_argument("--checkpoint", default=None,
                    help="best, last or a .pt path (default: the run's selection, as `citygeo eval`)")
-    add_quiet_argument(p)
+    add_common_arguments(p)
 
 
 def run_export(args: argparse.Namespace) -> int:
     info = export_run(args.run, args.output, checkpoint=args.checkpoint)
-    print(f"export: {info['folder']}/{WEIGHTS} ({info['tensors']} tensors, {info['parameters']} parameters, "
-          f"{info['arch']}, epoch {info['epoch']}) and {CONFIG}")
+    emit(args, {**info, "weights": str(Path(info["folder"]) / WEIGHTS), "config": str(Path(info["folder"]) / CONFIG)},
+         f"export: {info['folder']}/{WEIGHTS} ({info['tensors']} tensors, {info['parameters']} parameters, "
+         f"{info['arch']}, epoch {info['epoch']}) and {CONFIG}")
     return 0
 
 
@@ -71,8 +77,49 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
+def _crs_keys(run_dir: Path) -> dict[str, Any]:
+    """``crs`` (``EPSG:25833``, else the CRS's name) and ``crs_projjson`` of the run's AOI: the frame of the
+    decoded x, y. None where the run folder names no CRS (a checkpoint outside its run)."""
+    from citygeo.crs import crs_label, parse_crs
+    from learn.runs import CONFIG_JSON
+
+    aoi = {}
+    if (run_dir / CONFIG_JSON).is_file():
+        aoi = read_config(run_dir).get("aoi") or {}
+    crs = parse_crs(aoi.get("crs_wkt") or aoi.get("crs")) if isinstance(aoi, dict) else None
+    return {"crs": crs_label(crs), "crs_projjson": crs.to_json_dict() if crs is not None else None}
+
+
+def _relative(path: Path, folder: Path) -> str:
+    """``path`` relative to ``folder`` (so a run moved with its export still matches), else absolute."""
+    try:
+        return Path(os.path.relpath(path.resolve(), folder.resolve())).as_posix()
+    except ValueError:  # another drive
+        return str(path.resolve())
+
+
 def export_run(run: str | Path, out: str | Path | None = None, *, checkpoint: str | None = None) -> dict[str, Any]:
-    """Write ``model.safetensors`` and ``config.json`` of a run (see the module doc); returns a summary."""
+    """Export a run's network as safetensors weights with a ``config.json`` that says how to use them.
+
+    Parameters
+    ----------
+    run : str or Path
+        The run folder, or a checkpoint ``.pt`` file.
+    out : str or Path, optional
+        The folder to write (default: ``RUN/export``); it is replaced whole.
+    checkpoint : str, optional
+        ``best``, ``last`` or a ``.pt`` path (default: the run's selection, as :func:`learn.evaluate_run`).
+
+    Returns
+    -------
+    dict
+        ``folder``, ``arch``, ``epoch``, ``tensors`` and ``parameters`` of the export.
+
+    Raises
+    ------
+    CityGeoError
+        No such run or checkpoint, a checkpoint that is refused or not citygeo's, or an unwritable folder.
+    """
     from safetensors.torch import save_file
 
     run = Path(run)
@@ -90,6 +137,7 @@ def export_run(run: str | Path, out: str | Path | None = None, *, checkpoint: st
         "format": FORMAT, "version": 1, "weights": WEIGHTS,
         "arch": ckpt["arch"], "channels": channels, "in_channels": len(channels), "outputs": 6,
         "image_hw": _plain(ckpt.get("image_hw")),
+        **_crs_keys(run if run.is_dir() else run.parent),
         "labels": {"aoi": _plain(ckpt.get("aoi")), "orientation": meta["orientation"],
                    "meaning": "outputs (x', y', o): x' = (x - origin_x) / size_x, y' = (y - origin_y) / size_y in "
                               "the AOI's CRS; o the yaw/pitch quaternion (w >= 0) or, for 'circle', "
@@ -99,12 +147,13 @@ def export_run(run: str | Path, out: str | Path | None = None, *, checkpoint: st
                   "edges and faces 0/1, depth = stored uint16 / 65535 (range / depth_far); images larger than "
                   "image_hw are reduced by an integer factor (edges: max, faces and depth: mean)",
         "task": ckpt.get("task"), "epoch": ckpt.get("epoch"), "best_epoch": ckpt.get("best_epoch"),
-        "checkpoint": str(path.resolve()), "train_config": _plain(ckpt.get("config", {})),
+        "checkpoint": _relative(path, out), "train_config": _plain(ckpt.get("config", {})),
         "tensors": len(tensors), "parameters": int(sum(t.numel() for t in tensors.values() if t.is_floating_point())),
     }
     try:
         with output_dir(out, EXPORT_KIND, [path]) as tmp:
-            save_file(tensors, str(tmp / WEIGHTS), metadata=meta)
+            with atomic_path(tmp / WEIGHTS) as weights:  # the umask's mode (safetensors' own file is 0600)
+                save_file(tensors, str(weights), metadata=meta)
             config["sha256"] = sha256(tmp / WEIGHTS)
             write_json(tmp / CONFIG, config)
     except OSError as exc:
@@ -113,8 +162,25 @@ def export_run(run: str | Path, out: str | Path | None = None, *, checkpoint: st
 
 
 def load_exported(folder: str | Path) -> tuple[Any, dict[str, Any]]:
-    """The network of an export folder (in eval mode) and its config; every field, the weights' SHA-256 and
-    their safetensors header checked first (one :class:`CityGeoError` for a damaged or crafted folder)."""
+    """The network of an export folder (:func:`export_run`), in eval mode, and its config.
+
+    Every field, the weights' SHA-256 and their safetensors header are checked first.
+
+    Parameters
+    ----------
+    folder : str or Path
+        The export folder (``model.safetensors`` and ``config.json``).
+
+    Returns
+    -------
+    (torch.nn.Module, dict)
+        The network (input: ``config["in_channels"]`` x ``config["image_hw"]``; output: 6 values) and the config.
+
+    Raises
+    ------
+    CityGeoError
+        Not a citygeo export, a damaged or crafted folder, or weights that do not match the config.
+    """
     from learn.datafiles import load_weights, read_export_config, read_safetensors
     from learn.models import build_model
 

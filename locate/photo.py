@@ -47,7 +47,23 @@ FOV_LIMITS = (10.0, 120.0)
 
 
 def parse_fov_range(text: str | tuple[float, float]) -> tuple[float, float]:
-    """``A:B`` in degrees, ``FOV_LIMITS[0] < A < B < FOV_LIMITS[1]``."""
+    """A field-of-view range ``A:B`` in degrees, checked: ``FOV_LIMITS[0] < A < B < FOV_LIMITS[1]``.
+
+    Parameters
+    ----------
+    text : str or (float, float)
+        ``"A:B"`` (``--fov-range``) or the pair.
+
+    Returns
+    -------
+    (float, float)
+        The range's lower and upper horizontal field of view in degrees.
+
+    Raises
+    ------
+    CityGeoError
+        Not two numbers, or a range outside the limits.
+    """
     lo_ok, hi_ok = FOV_LIMITS
     try:
         a, b = (float(v) for v in (text.split(":") if isinstance(text, str) else text))
@@ -106,7 +122,44 @@ def build_query(*, camera_size: tuple[int, int], run_fov: float, edges: Path | N
                 faces: Path | None = None, labels: Path | None = None, label_set_name: str | None = None,
                 photo: Path | None = None, fov: float | None = None, fov_range: str | None = None,
                 fit: str = "auto", lines: bool = False) -> FileQuery:
-    """The query of the module doc (``camera_size``: the run's (w, h); ``run_fov``: its field of view)."""
+    """One query from image files: its masks at the run's camera size and what is known of the camera.
+
+    Parameters
+    ----------
+    camera_size : (int, int)
+        The run's image size (w, h): the masks are fitted (cropped or padded) to its aspect and resized to it.
+    run_fov : float
+        The run's horizontal field of view in degrees (the default when neither ``fov`` nor the photo gives one).
+    edges : Path, optional
+        An edges mask (any size and mode; bright = edge).
+    faces : Path, optional
+        A faces mask (bright = building).
+    labels : Path, optional
+        A segmenter's label map (class ids, PNG) instead of the masks.
+    label_set_name : str, optional
+        The label map's classes (``cityscapes``, ``cityscapes-train``, ``ade20k``, ``mapillary`` or a MAP.toml).
+    photo : Path, optional
+        The photo: its EXIF gives the field of view (and with ``lines`` its pixels the extra edges).
+    fov : float, optional
+        The query image's horizontal field of view in degrees.
+    fov_range : str, optional
+        ``A:B``: the field of view is searched in this range instead.
+    fit : {"auto", "crop", "pad"}
+        To the run's aspect: auto crops a wider image and pads a taller one (padding is unknown).
+    lines : bool
+        Add the line segments detected in ``photo`` inside the building regions of ``labels`` to the edges.
+
+    Returns
+    -------
+    FileQuery
+        The masks (edges, faces, sky, unknown), the fit, the field of view and where it came from.
+
+    Raises
+    ------
+    CityGeoError
+        Conflicting or missing inputs, unreadable images, images of different aspects, no building pixel in a
+        label map, an unknown label set, or a bad field of view.
+    """
     if labels is not None and (edges is not None or faces is not None):
         raise CityGeoError("give either --labels (a label map) or --edges/--faces (masks), not both")
     if labels is None and label_set_name is not None:

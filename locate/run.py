@@ -2,8 +2,10 @@
 
 :func:`localize_dataset` reads a query dataset (``citygeo render [--poses]``, ``citygeo corrupt``; its
 camera by :func:`render.store.dataset_camera`), localizes each valid view with a
-:class:`locate.localizer.Localizer` and writes ``predictions.parquet`` (:data:`PRED_COLUMNS`: the truth
-where known, the network's answer ``prior_*``, the answer ``pred_*``, its score and milliseconds) and
+:class:`locate.localizer.Localizer` and writes ``predictions.parquet`` (GeoParquet, :data:`PRED_COLUMNS`: the
+truth where known, the network's answer ``prior_*``, the answer ``pred_*``, its score and milliseconds; each
+position with its WGS84 ``lat, lon``, each yaw with its ``heading_deg``, clockwise from north; a point geometry
+at the answer in the AOI's CRS: :func:`citygeo.geoparquet.prediction_frame`) and
 ``metrics.json`` (:mod:`locate.measures`, plus the search settings, the camera and the timings).
 """
 
@@ -20,6 +22,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from citygeo.errors import CityGeoError
+from citygeo.geoparquet import prediction_frame, write_geoparquet
 from citygeo.io import OutputKind, check_output_dir, output_dir, read_json, write_json
 from learn.data import LeanViews, check_channels, reduction_factor, store_size
 from learn.runtime import auto_threads, set_threads
@@ -31,15 +34,56 @@ from render.query_images import masks_from_roles, plan_fit
 from render.store import DEPTH_MAX, LeanDataset, dataset_camera, open_dataset
 from render.verify import verify_chunks
 
-PRED_COLUMNS = ("view", "x", "y", "yaw_deg", "pitch_deg", "prior_x", "prior_y", "prior_yaw_deg",
-                "prior_pitch_deg", "pred_x", "pred_y", "pred_yaw_deg", "pred_pitch_deg", "score", "ms")
+PRED_COLUMNS = ("view", "x", "y", "lat", "lon", "yaw_deg", "heading_deg", "pitch_deg",
+                "prior_x", "prior_y", "prior_lat", "prior_lon", "prior_yaw_deg", "prior_heading_deg", "prior_pitch_deg",
+                "pred_x", "pred_y", "pred_lat", "pred_lon", "pred_yaw_deg", "pred_heading_deg", "pred_pitch_deg",
+                "score", "ms", "geometry")
+"""The columns of ``predictions.parquet`` in file order, where the queries' true poses are known (without them
+the first group, ``x`` to ``pitch_deg``, is absent; the searched camera columns come before ``geometry``)."""
 SEARCHED_COLUMNS = {"z": "pred_z", "roll_deg": "pred_roll_deg", "fov_deg": "pred_fov_deg"}
 """Answer columns added where the search estimated them (``--height``, ``--roll``, ``--fov-range``), each after
 the truth's column where the query table has one (``z``, ``roll_deg``, ``fov_deg``)."""
+METRICS = "metrics.json"
+"""The metrics file of a locate output folder (beside ``predictions.parquet``)."""
+LOCATE_FIGURES = tuple(f"locate.{fmt}" for fmt in ("png", "pdf", "svg"))
+"""``citygeo locate --plot``'s figure in the output folder (its default place)."""
 
+
+def valid_queries(poses: pd.DataFrame, root: Path, limit: int | None, where: str = "") -> pd.DataFrame:
+    """The valid rendered rows of a query table in view order, at most ``limit`` of them spread evenly over it
+    (``where``: the part of the dataset meant, for the error when none is valid)."""
+    q = poses[poses["valid"].astype(bool) & (poses["view"] >= 0)].sort_values("view").reset_index(drop=True)
+    if len(q) == 0:
+        raise CityGeoError(f"{root}: no valid query views{where}")
+    if limit is not None:
+        if limit < 1:
+            raise CityGeoError(f"--limit {limit}: must be at least 1")
+        if limit < len(q):
+            q = q.iloc[np.unique(np.linspace(0, len(q) - 1, limit).round().astype(np.int64))].reset_index(drop=True)
+    return q
 
 def select_queries(ds: LeanDataset, split: str | None, limit: int | None) -> tuple[pd.DataFrame, str | None]:
-    """The valid rendered query views (and the grid split they come from, if any)."""
+    """The valid rendered views of a query dataset (and the grid split they come from, if any).
+
+    Parameters
+    ----------
+    ds : LeanDataset
+        The opened query dataset (:func:`render.open_dataset`).
+    split : str or None
+        For a grid dataset: ``train``, ``test`` (the default) or ``all``; must be None or ``all`` otherwise.
+    limit : int or None
+        Only this many queries, spread evenly over the valid ones.
+
+    Returns
+    -------
+    (pandas.DataFrame, str or None)
+        The query rows (sorted by view) and the grid split (None for a pose-table dataset).
+
+    Raises
+    ------
+    CityGeoError
+        A bad split or limit, no valid query views, or some pose columns missing or non-finite.
+    """
     p = ds.poses
     is_grid = "split" in p.columns and set(p["split"].astype(str).unique()) <= {"train", "test"}
     if is_grid:
@@ -49,14 +93,7 @@ def select_queries(ds: LeanDataset, split: str | None, limit: int | None) -> tup
         p = p[p["split"].astype(str) == split]
     elif split not in (None, "all"):
         raise CityGeoError(f"--split {split}: {ds.root} is not a grid dataset (no train/test split)")
-    q = p[p["valid"].astype(bool) & (p["view"] >= 0)].sort_values("view").reset_index(drop=True)
-    if len(q) == 0:
-        raise CityGeoError(f"{ds.root}: no valid query views{f' in split {split!r}' if is_grid else ''}")
-    if limit is not None:
-        if limit < 1:
-            raise CityGeoError(f"--limit {limit}: must be at least 1")
-        if limit < len(q):
-            q = q.iloc[np.unique(np.linspace(0, len(q) - 1, limit).round().astype(np.int64))].reset_index(drop=True)
+    q = valid_queries(p, ds.root, limit, f" in split {split!r}" if is_grid else "")
     truth = [c for c in ("x", "y", "yaw_deg", "pitch_deg") if c in q.columns]
     if truth and len(truth) < 4:
         raise CityGeoError(f"{ds.root}: the query table has only some pose columns ({', '.join(truth)})")
@@ -70,11 +107,51 @@ def select_queries(ds: LeanDataset, split: str | None, limit: int | None) -> tup
 def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str | Path | None = None, *,
                      aoi_dir: str | Path | None = None, refine: str = "local", seeds: int | None = None,
                      split: str | None = None, limit: int | None = None, config: SearchConfig | None = None,
-                     device: str = "cpu", progress: bool = False, localizer: Localizer | None = None
+                     device: str = "cpu", progress: bool = True, localizer: Localizer | None = None
                      ) -> dict[str, Any]:
-    """Localize every valid view of a query dataset; writes ``out_dir/predictions.parquet`` and
-    ``out_dir/metrics.json`` (built in a temporary folder and moved into place) when ``out_dir`` is given.
-    Returns ``{"metrics": ..., "predictions": DataFrame, "answers": [Answer]}``."""
+    """Localize every valid view of a query dataset: the network's answer and seeds, refined by render and compare.
+
+    Parameters
+    ----------
+    run_dir : str or Path
+        The training run (``citygeo train``).
+    queries_dir : str or Path
+        The query dataset (``citygeo render``, ``render --poses``, ``citygeo corrupt``).
+    out_dir : str or Path, optional
+        Where to write ``predictions.parquet`` (GeoParquet) and ``metrics.json`` (built aside and moved into
+        place); nothing is written without it.
+    aoi_dir : str or Path, optional
+        The AOI bundle to search in (default: the run's own).
+    refine : {"local", "none"}
+        ``local``: render-and-compare search around the seeds; ``none``: the network's answer alone.
+    seeds : int, optional
+        Retrieval seeds besides the network's answer (default: the search config's).
+    split : str, optional
+        For a grid dataset: ``train`` or ``test`` (default ``test``, the mid-points).
+    limit : int, optional
+        Only this many queries, spread over the set.
+    config : SearchConfig, optional
+        The search schedule (see :func:`locate.search_preset`).
+    device : str
+        The network's device.
+    progress : bool
+        Show a progress bar (it switches itself off where stderr is not a terminal).
+    localizer : Localizer, optional
+        A localizer already built (the network and retrieval database load once across calls).
+
+    Returns
+    -------
+    dict
+        ``metrics`` (``n``, within 1 / 2 / 5 m, median errors, ms per query, ``prior``: the same for the network
+        alone, and the paper's measures for a grid split), ``predictions`` (a GeoDataFrame, the table written)
+        and ``answers`` (one :class:`locate.search.Answer` per query).
+
+    Raises
+    ------
+    CityGeoError
+        A missing run, AOI or dataset, an AOI other than the run's, no valid queries, a bad split or limit, a
+        query table with missing or non-finite poses, or an output folder that is not a locate output.
+    """
     inputs = [run_dir, queries_dir, aoi_dir]
     if out_dir is not None:
         _check_out(Path(out_dir), inputs)
@@ -159,7 +236,8 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
         if col in truth_extra:
             rows[col] = truth_extra[col]
         rows[SEARCHED_COLUMNS[col]] = pred_pose[:, POSE_COLUMNS.index(col)]
-    predictions = pd.DataFrame(rows)
+    meta = loc.bundle.meta
+    predictions = prediction_frame(pd.DataFrame(rows), meta.get("crs_wkt") or meta.get("crs"))
     prior_ms = np.full(len(views), 1e3 * shared_s / len(views))
     metrics: dict[str, Any]
     if has_truth:
@@ -251,7 +329,8 @@ def is_locate_output(folder: Path) -> bool:
     return isinstance(m, dict) and {"refine", "queries", "run"} <= set(m) and not run_config
 
 
-LOCATE_KIND = OutputKind("locate", "a locate output", ("predictions.parquet", "metrics.json"), legacy=is_locate_output)
+LOCATE_KIND = OutputKind("locate", "a locate output", ("predictions.parquet", "predictions.gpkg", METRICS,
+                                                      *LOCATE_FIGURES), legacy=is_locate_output)
 """The output rule's kind of a ``citygeo locate`` folder (:mod:`citygeo.io`)."""
 
 
@@ -259,12 +338,35 @@ def _check_out(out: Path, inputs: list[Any] | tuple[Any, ...] = ()) -> Path:
     return check_output_dir(out, LOCATE_KIND, inputs)
 
 
-def write_outputs(out_dir: str | Path, predictions: pd.DataFrame, metrics: dict[str, Any],
+def write_outputs(out_dir: str | Path, predictions: Any, metrics: dict[str, Any],
                   inputs: list[Any] | tuple[Any, ...] = ()) -> Path:
-    """``predictions.parquet`` and ``metrics.json`` into ``out_dir``, the folder replaced whole (the output rule
-    of :mod:`citygeo.io`: never onto or around ``inputs``, never a folder that is not a locate output)."""
+    """Write a localization's outputs: ``predictions.parquet`` (GeoParquet) and ``metrics.json``.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        The output folder, replaced whole (built aside and moved into place; the output rule of
+        :mod:`citygeo.io`: never onto or around ``inputs``, never a folder that is not a locate output).
+    predictions : geopandas.GeoDataFrame
+        The prediction table (:func:`citygeo.geoparquet.prediction_frame`'s: points at the answers, lat/lon,
+        headings).
+    metrics : dict
+        The measures (:func:`locate_metrics` and the run's settings).
+    inputs : list or tuple
+        The paths the outputs must not land on or around (the run, the queries, the AOI).
+
+    Returns
+    -------
+    Path
+        The folder written.
+
+    Raises
+    ------
+    CityGeoError
+        ``out_dir`` is a file, an input, or a folder that is not a locate output.
+    """
     out = Path(out_dir)
     with output_dir(out, LOCATE_KIND, inputs) as tmp:
-        predictions.to_parquet(tmp / "predictions.parquet", index=False)
-        write_json(tmp / "metrics.json", metrics)
+        write_geoparquet(predictions, tmp / "predictions.parquet")
+        write_json(tmp / METRICS, metrics)
     return out

@@ -62,7 +62,7 @@ def cross_model(aoi_dirs: dict[str, Path], datasets: dict[str, Path], runs: dict
         qdir = out / f"queries_{qm}"
         camera = dataset_camera(open_dataset(datasets[qm]))
         if not (qdir / "render.json").is_file():
-            render_aoi(aoi, qdir, size=(camera.width, camera.height), fov_deg=camera.fov_deg, poses=poses,
+            render_aoi(aoi, qdir, image_size_px=(camera.width, camera.height), fov_deg=camera.fov_deg, poses=poses,
                        progress=False)
         valid = int(open_dataset(qdir).poses["valid"].astype(bool).sum())
         for rm, run in runs.items():

@@ -20,24 +20,22 @@ Mitsuba, Dr.Jit and zarr are imported only when a command runs (by the stage mod
 from __future__ import annotations
 
 import argparse
-import json
-import logging
 from pathlib import Path
 
 from citygeo.checks import arg_int, arg_positive, arg_range
-from citygeo.cliargs import add_output_argument, add_quiet_argument, show_progress
+from citygeo.cliargs import add_common_arguments, add_output_argument, add_table_format_argument, emit, show_progress
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument, figure_path
+from citygeo.geoparquet import gpkg_beside
 from citygeo.index_meta import is_index_dir
-from citygeo.io import check_output_file
+from citygeo.io import check_output_file, read_json
 from render import corrupt
 from render.camera import parse_image_size_px
 from render.distributed import render_distributed
 from render.merge import merge_shards
 from render.run import parse_shard, render_aoi, share_line
 from render.sheet import SHEET_FILE, contact_sheet
-
-logger = logging.getLogger("citygeo")
+from render.store import POSES
 
 
 def add_render_arguments(parser: argparse.ArgumentParser) -> None:
@@ -74,7 +72,8 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --poses: drop (and count) the rows outside the documented ranges (x, y outside "
                              "the AOI, pitch not in (-90, 90), yaw beyond ±360, z not in (0, 1000] m) instead of "
                              "refusing the table")
-    add_quiet_argument(parser)
+    add_table_format_argument(parser, "the dataset's poses.parquet")
+    add_common_arguments(parser)
     dist = parser.add_argument_group("distributed rendering (dask.distributed)")
     dist.add_argument("--dask", default=None, metavar="local:N",
                       help="render on a LocalCluster of N single-threaded worker processes on this machine")
@@ -86,6 +85,17 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     dist.add_argument("--retries", type=arg_int(0), default=3, metavar="N",
                       help="times a part that fails is run again (default 3); a part whose worker dies "
                            "goes to another worker (up to distributed.scheduler.allowed-failures)")
+
+
+def _gpkg_poses(args: argparse.Namespace) -> None:
+    """``--format gpkg``: the written dataset's ``poses.parquet`` (each dataset's, for a list) also as GeoPackage."""
+    if getattr(args, "format", "parquet") != "gpkg":
+        return
+    out = Path(args.output)
+    index = out / "datasets.json"
+    folders = [out / d["path"] for d in read_json(index)["datasets"].values()] if index.is_file() else [out]
+    for folder in folders:
+        gpkg_beside(folder / POSES)
 
 
 def run_render(args: argparse.Namespace) -> int:
@@ -100,11 +110,12 @@ def run_render(args: argparse.Namespace) -> int:
             raise CityGeoError("--poses renders one AOI in this process; drop --dask/--scheduler/--shards")
         return _run_distributed(args)
     meta = render_aoi(args.aoi_dir[0], args.output, variant=args.variant,
-                      size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov,
+                      image_size_px=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov,
                       depth_far=args.depth_far, batch=args.batch, split=args.split, limit=args.limit,
                       shard=parse_shard(args.shard), resume=args.resume, progress=show_progress(args), poses=poses,
                       horizon_edge=args.horizon_edge, skip_invalid=args.skip_invalid)
-    _summary(meta, args.output)
+    _gpkg_poses(args)
+    _summary(args, meta, args.output)
     return 0
 
 
@@ -125,7 +136,8 @@ def _run_index(args: argparse.Namespace) -> int:
                               variant=args.variant, depth_far=args.depth_far, batch=args.batch, resume=args.resume,
                               progress=show_progress(args), horizon_edge=args.horizon_edge,
                               skip_invalid=args.skip_invalid)
-    _summary(meta, args.output)
+    _gpkg_poses(args)
+    _summary(args, meta, args.output)
     return 0
 
 
@@ -142,24 +154,27 @@ def _run_distributed(args: argparse.Namespace) -> int:
                            "use --shards N (parts per tile) instead")
     meta = render_distributed(args.aoi_dir, args.output, scheduler=args.scheduler, dask=args.dask, shards=args.shards,
                 retries=args.retries, progress=show_progress(args), variant=args.variant,
-                size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov, depth_far=args.depth_far,
+                image_size_px=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov,
+                depth_far=args.depth_far,
                 batch=args.batch, split=args.split, limit=args.limit, resume=args.resume)
-    _summary(meta, args.output)
     d = meta.get("distributed") or {}
-    logger.info(json.dumps({k: d.get(k) for k in ("scheduler", "workers", "units", "render_wall_seconds",
-                                              "views_per_s_wall")}))
+    _gpkg_poses(args)
+    _summary(args, meta, args.output, {"distributed": {k: d.get(k) for k in (
+        "scheduler", "workers", "units", "render_wall_seconds", "views_per_s_wall")}})
     return 0
 
 
 def add_merge_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("shards", nargs="+", metavar="SHARD_DIR", type=Path, help="finished shard datasets")
     add_output_argument(parser, "merged dataset folder", aliases=("--out",), metavar="DATASET_DIR")
-    add_quiet_argument(parser)
+    add_table_format_argument(parser, "the merged poses.parquet")
+    add_common_arguments(parser)
 
 
 def run_merge(args: argparse.Namespace) -> int:
     meta = merge_shards(args.shards, args.output, progress=show_progress(args))
-    _summary(meta, args.output)
+    _gpkg_poses(args)
+    _summary(args, meta, args.output)
     return 0
 
 
@@ -170,7 +185,7 @@ def add_sheet_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n", type=arg_int(1), default=16, help="number of views (default 16)")
     parser.add_argument("--invalid", action="store_true", help="show invalid views (with their reasons)")
     parser.add_argument("--seed", type=arg_int(0), default=0, help="which views are drawn (default 0)")
-    add_quiet_argument(parser)
+    add_common_arguments(parser)
 
 
 def run_sheet(args: argparse.Namespace) -> int:
@@ -178,17 +193,31 @@ def run_sheet(args: argparse.Namespace) -> int:
         raise CityGeoError(f"--n {args.n}: must be at least 1")
     out = check_output_file(figure_path(args.output, args.format), SHEET_FILE, [args.dataset_dir])
     path = contact_sheet(args.dataset_dir, out, n=args.n, invalid=args.invalid, seed=args.seed)
-    logger.info(f"sheet: wrote {path}")
+    emit(args, {"sheet": str(path), "n": args.n, "invalid": bool(args.invalid)}, f"sheet: wrote {path}")
     return 0
 
 
-def _summary(meta: dict, out: Path) -> None:
+def _summary(args: argparse.Namespace, meta: dict, out: Path, extra: dict | None = None) -> None:
+    """A dataset's summary: a text line on stderr, with ``--json`` the JSON object on stdout."""
     keys = ("variant", "views", "valid_views", "invalid", "valid_share", "seconds", "views_per_s",
             "peak_memory_mb")
-    print(json.dumps({"dataset": str(out), **{k: meta.get(k) for k in keys}}))
-    if meta.get("valid_share"):
-        split = "train" if "train" in meta["valid_share"] else "all"
-        logger.info(f"render: {share_line(meta['valid_share'], split)}")
+    result = {"dataset": str(out), **{k: meta.get(k) for k in keys}, **(extra or {})}
+
+    name = getattr(args, "command", None) or "render"
+
+    def text() -> str:
+        rate = f", {meta['views_per_s']:.0f} views/s" if meta.get("views_per_s") else ""
+        line = (f"{name}: {out}: {meta.get('views')} views, {meta.get('valid_views')} valid"
+                f" ({meta.get('variant')}, {float(meta.get('seconds') or 0):.1f} s{rate})")
+        if meta.get("valid_share"):
+            split = "train" if "train" in meta["valid_share"] else "all"
+            line += f"\n{name}: {share_line(meta['valid_share'], split)}"
+        if result.get("distributed"):
+            d = result["distributed"]
+            line += (f"\n{name}: {d.get('units')} parts on {d.get('workers')} workers, "
+                     f"{d.get('views_per_s_wall')} views/s wall")
+        return line
+    emit(args, result, text)
 
 
 def add_corrupt_arguments(p: argparse.ArgumentParser) -> None:
@@ -217,7 +246,8 @@ def add_corrupt_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--label-pngs", type=arg_int(0), default=0, metavar="N",
                    help="with --label-set: also save the first N valid views' label maps as DATASET2/labels/<i>.png")
     p.add_argument("--seed", type=arg_int(0), default=0, help="random seed (default 0)")
-    add_quiet_argument(p)
+    add_table_format_argument(p, "the dataset's poses.parquet")
+    add_common_arguments(p)
 
 
 def run_corrupt(args: argparse.Namespace) -> int:
@@ -226,6 +256,10 @@ def run_corrupt(args: argparse.Namespace) -> int:
                                      windows=args.windows, vertical_drop=args.vertical_drop)
     meta = corrupt.corrupt_dataset(args.dataset, args.output, spec, args.seed, progress=show_progress(args),
                                    label_set_name=args.label_set, label_pngs=args.label_pngs)
-    print(json.dumps({"dataset": str(args.output), "views": meta.get("views"), "corruption": meta["corruption"],
-                      "labels": meta.get("labels", {}).get("label_set")}))
+    _gpkg_poses(args)
+    labels = meta.get("labels", {}).get("label_set")
+    emit(args, {"dataset": str(args.output), "views": meta.get("views"), "corruption": meta["corruption"],
+                "labels": labels},
+         f"corrupt: wrote {args.output} ({meta.get('views')} views; {meta['corruption']}"
+         + (f"; label maps in {labels}" if labels else "") + ")")
     return 0

@@ -105,7 +105,7 @@ def render_index_poses(index_dir: str | Path, poses: str | Path, out_dir: str | 
                 rows.drop(columns=["valid", "reason"]).to_parquet(tmp, index=False)
         if progress and len(todo) > 1:
             logger.info(f"render: tile {tiles.names[i]} ({n_done + 1}/{len(todo)}), {len(rows)} views")
-        render_aoi(tiles.bundle(i).root, part / "views", variant=variant, size=size, fov_deg=fov,
+        render_aoi(tiles.bundle(i).root, part / "views", variant=variant, image_size_px=size, fov_deg=fov,
                     depth_far=depth_far, batch=batch, resume=resume, progress=progress, poses=path,
                     horizon_edge=horizon_edge)
         parts[i] = part / "views"

@@ -16,7 +16,6 @@ Either result is built aside and moved into place.
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any
@@ -26,15 +25,44 @@ import numpy as np
 from citygeo.crs import to_wgs84
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
-from citygeo.io import check_output_dir, output_dir, write_json
+from citygeo.io import check_output_dir, output_dir
 from render.run import valid_shares
-from render.store import CHANNELS, DATASET_KIND, POSES, RENDER_JSON, ChunkWriter, create_arrays, open_dataset
+from render.store import (
+    CHANNELS,
+    DATASET_KIND,
+    POSES,
+    ChunkWriter,
+    create_arrays,
+    open_dataset,
+    read_render_json,
+    write_render_json,
+)
 from render.store_attrs import describe_store
 from render.verify import verify_chunks
 
 
 def merge_shards(shard_dirs: list[str | Path], out_dir: str | Path, progress: bool = True) -> dict[str, Any]:
-    """Merge finished shard datasets into ``out_dir``; returns the merged ``render.json``."""
+    """Merge the finished shards of one render (``--shard 1/N`` ... ``N/N``) into the dataset one run would write.
+
+    Parameters
+    ----------
+    shard_dirs : list of str or Path
+        Every shard's dataset folder, each once (any order), from the same AOI and the same settings.
+    out_dir : str or Path
+        The merged dataset folder (built aside and moved into place).
+    progress : bool
+        Show a progress bar (it switches itself off where stderr is not a terminal).
+
+    Returns
+    -------
+    dict
+        The merged ``render.json`` (the render times summed, ``merged_from`` naming the shards).
+
+    Raises
+    ------
+    CityGeoError
+        No shards, an unfinished or foreign folder, shards of other AOIs, settings or splits, or an incomplete set.
+    """
     import geopandas as gpd
     import pandas as pd
     import zarr
@@ -110,7 +138,7 @@ def merge_shards(shard_dirs: list[str | Path], out_dir: str | Path, progress: bo
             "variants": sorted({str(m.get("variant")) for m in metas}),
         }
         describe_store(tmp, float(meta["depth_far"]))
-        write_json(tmp / RENDER_JSON, meta)
+        write_render_json(tmp, meta)
     return meta
 
 
@@ -189,7 +217,7 @@ def mosaic(index: dict[str, Any], names: list[str], datasets: list[Path], out: P
     from pyproj import CRS
 
     t0 = time.perf_counter() if t0 is None else t0
-    metas = [json.loads((d / RENDER_JSON).read_text()) for d in datasets]
+    metas = [read_render_json(d) for d in datasets]
     first = metas[0]
     for n, m in zip(names, metas, strict=True):
         for key in ("size", "fov_deg", "depth_far", "channels"):
@@ -284,7 +312,7 @@ def mosaic(index: dict[str, Any], names: list[str], datasets: list[Path], out: P
         meta.pop("merged_from", None)
         meta["fingerprint"] = {"distributed": info["fingerprint"]}
         describe_store(tmp, float(meta["depth_far"]))
-        write_json(tmp / RENDER_JSON, meta)
+        write_render_json(tmp, meta)
     return meta
 
 
@@ -301,7 +329,8 @@ def _mosaic_aoi(first: dict[str, Any], index: dict[str, Any], tiles: list[dict[s
         for k, v in t.get("counts", {}).items():
             counts[k] = counts.get(k, 0) + int(v)
     aoi = {k: v for k, v in first.items() if k not in ("tile", "mesh", "sources", "z_offset", "seconds")}
-    aoi.update(origin=[x0, y0], size=size, center=[cx, cy], center_wgs84=[float(lat), float(lon)], counts=counts,
+    aoi.update(origin=[x0, y0], size=size, center=[cx, cy], center_lat_lon=[float(lat), float(lon)],
+               center_wgs84=[float(lat), float(lon)], counts=counts,
                mesh=None, sources=index.get("sources", []),
                tiles={"index": str(Path(index["root"]).resolve()), "tile": index["tile"], "nx": index["nx"],
                       "ny": index["ny"], "names": [t["tile"]["name"] for t in tiles if "tile" in t]})

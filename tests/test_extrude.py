@@ -328,9 +328,10 @@ def test_bad_footprints(tmp_path):
     # the repaired bow tie is two triangles touching at a point: two prisms sharing one vertical edge
     assert summary["watertight"] == {"yes": 0, "no": 1}
     doc = json.loads(out.read_text())
-    (obj,) = doc["CityObjects"].values()
+    (obj,) = (o for o in doc["CityObjects"].values() if o["type"] == "Building")
     assert obj["attributes"]["measuredHeight"] == 6
-    assert obj["geometry"][0]["type"] == "MultiSolid"
+    assert "geometry" not in obj and len(obj["children"]) == 2  # one BuildingPart (a Solid) per prism
+    assert [doc["CityObjects"][c]["geometry"][0]["type"] for c in obj["children"]] == ["Solid", "Solid"]
     empty = tmp_path / "empty.geojson"
     empty.write_text(json.dumps(_fc([])))
     with pytest.raises(CityGeoError, match="no buildings in"):
@@ -410,7 +411,7 @@ def test_round_trip_extrude_cityjson_aoi(mitte, mitte_cityjson, tmp_path):
     from citygeo.settings import grid_preset
 
     centre, size = (391075.0, 5818920.0), (60.0, 60.0)  # Leipziger Str., EPSG:25833
-    a = build_aoi([mitte_cityjson], tmp_path / "a", center_xy=centre, size=size,
+    a = build_aoi([mitte_cityjson], tmp_path / "a", center_xy=centre, size_m=size,
                   options=GridOptions(preset="demo", margin=50))
     b = aoi_from_city(mitte, tmp_path / "b", origin=(centre[0] - 30, centre[1] - 30), size=size,
                       grid=grid_preset("demo").grid, margin=50)

@@ -33,7 +33,7 @@ def trained(aoi, tmp_path_factory):
     from render.run import render_aoi
 
     root = tmp_path_factory.mktemp("locate")
-    render_aoi(aoi, root / "grid", size=SIZE, progress=False)
+    render_aoi(aoi, root / "grid", image_size_px=SIZE, progress=False)
     train_run({"dataset": str(root / "grid"), "run_dir": str(root / "run"), "task": "C", "input": "edges+faces",
            "arch": "resnet18-w0.25", "epochs": 2, "batch_size": 32, "lr": 3e-3, "orientation": "circle",
            "orientation_weight": 3.0, "progress": False, "monitor_views": 0, "threads": 1})
@@ -146,6 +146,8 @@ def test_locate_one_query_from_files(trained, tmp_path, capsys):
     assert {"x", "y", "lat", "lon", "heading_deg", "yaw_deg", "pitch_deg", "score"} <= set(ans)
     assert 52.4 < ans["lat"] < 52.6 and 13.3 < ans["lon"] < 13.5
     assert ans["heading_deg"] == pytest.approx((90 - ans["yaw_deg"]) % 360)
+    assert ans["crs"] == "EPSG:25833"  # the CRS of x, y, named
+    assert {"x", "y", "lat", "lon", "heading_deg"} <= set(ans["prior"]) and 52.4 < ans["prior"]["lat"] < 52.6
     assert ans["image"]["fit"] == "none" and ans["image"]["fov_deg"] == pytest.approx(60.0)
     # any size and mode: an RGB mask at 4x the size is binarized and brought to the run's size
     big = np.kron(ds.read("faces", [v])[0], np.ones((4, 4), np.uint8)) * 255
@@ -201,6 +203,64 @@ def test_locate_bad_inputs(trained, tmp_path, capsys):
     fails([run, queries], "-o OUT", None)
 
 
+def _geo(path, epsg=25833):
+    """A GeoParquet / GeoPackage file read by geopandas, checked to hold points in its CRS."""
+    import geopandas as gpd
+
+    g = gpd.read_parquet(path) if path.suffix == ".parquet" else gpd.read_file(path, engine="pyogrio")
+    assert g.crs is not None and g.crs.to_epsg() == epsg, path
+    assert (g.geometry.geom_type == "Point").all() and len(g) > 0, path
+    return g
+
+
+def test_predictions_are_geodata_and_gpkg_opens(trained, tmp_path):
+    """eval's and locate's predictions.parquet: GeoParquet with points at the answers in the AOI's CRS, lat/lon
+    and headings; --format gpkg writes a GeoPackage beside each that pyogrio opens; the export names its CRS."""
+    import pyogrio
+    from pyproj import CRS, Transformer
+
+    to_ll = Transformer.from_crs("EPSG:25833", "EPSG:4326", always_xy=True)
+    run = trained / "run"
+    assert cli(["eval", str(run), "--format", "gpkg", "--quiet"]) == 0
+    out = tmp_path / "located"
+    assert cli(["locate", str(run), str(trained / "queries"), "-o", str(out), "--refine", "none", "--format", "gpkg",
+                "--quiet"]) == 0
+    for folder in (run, out):
+        g = _geo(folder / "predictions.parquet")
+        assert np.allclose(g.geometry.x, g["pred_x"]) and np.allclose(g.geometry.y, g["pred_y"])
+        for p in ("", "pred_"):
+            lon, lat = to_ll.transform(g[f"{p}x"].to_numpy(), g[f"{p}y"].to_numpy())
+            assert np.allclose(g[f"{p}lat"], lat) and np.allclose(g[f"{p}lon"], lon)
+            assert np.allclose(g[f"{p}heading_deg"], (90 - g[f"{p}yaw_deg"]) % 360)
+        assert 52.4 < g["lat"].mean() < 52.6 and 13.3 < g["lon"].mean() < 13.5
+        gp = _geo(folder / "predictions.gpkg")
+        assert pyogrio.list_layers(folder / "predictions.gpkg")[0][0] == "predictions"
+        assert len(gp) == len(g) and np.allclose(gp["pred_lat"], g["pred_lat"])
+    assert "prior_lat" in _geo(out / "predictions.parquet").columns
+    # the export config holds the CRS of the decoded x, y
+    assert cli(["export", str(run), "-o", str(tmp_path / "exp")]) == 0
+    cfg = json.loads((tmp_path / "exp" / "config.json").read_text())
+    assert cfg["crs"] == "EPSG:25833" and CRS.from_json_dict(cfg["crs_projjson"]).to_epsg() == 25833
+
+
+def test_pose_tables_as_gpkg(aoi, trained, tmp_path):
+    """queries, render (a pose table and a grid) and corrupt write GeoPackages beside their pose tables."""
+    q = tmp_path / "q.parquet"
+    assert cli(["queries", str(aoi), "-o", str(q), "--n", "4", "--seed", "1", "--format", "gpkg"]) == 0
+    assert len(_geo(tmp_path / "q.gpkg")) == 4
+    assert cli(["render", str(aoi), "--poses", str(q), "-o", str(tmp_path / "ds"), "--size", "20x15", "--quiet",
+                "--format", "gpkg"]) == 0
+    g = _geo(tmp_path / "ds" / "poses.gpkg")
+    assert len(g) == 4 and "heading_deg" in g.columns
+    assert cli(["corrupt", str(tmp_path / "ds"), "-o", str(tmp_path / "bad"), "--edge-drop", "0.2",
+                "--format", "gpkg"]) == 0
+    assert len(_geo(tmp_path / "bad" / "poses.gpkg")) == 4
+    # a rerun into the same dataset is still ours (the GeoPackage is one of its files)
+    assert cli(["render", str(aoi), "--poses", str(q), "-o", str(tmp_path / "ds"), "--size", "20x15", "--quiet",
+                "--no-resume"]) == 0
+    assert not (tmp_path / "ds" / "poses.gpkg").exists()  # --no-resume starts over: no stale copy
+
+
 def test_one_camera_reader(trained, tmp_path):
     """The query camera is a Camera, read from a dataset in one place; the localizer refuses a tuple."""
     from citygeo.errors import CityGeoError
@@ -243,3 +303,77 @@ def test_locate_seeds_zero_and_search_presets(trained):
     m = json.loads((out / "metrics.json").read_text())
     assert m["search"]["seeds"] == 0 and m["search"]["keep"] == SEARCH_PRESETS["fast"]["keep"] and m["n"] == 2
     assert cli(["locate", str(trained / "run"), str(trained / "queries"), "-o", str(out), "--seeds", "-1"]) == 2
+
+
+def test_locate_plot_dataset_and_single_query(trained, tmp_path, capsys):
+    """``--plot`` draws the localization figure for a dataset (OUT/locate.png, the query of median error) and for
+    one query from image files; ``--format pdf`` picks its format; ``--json`` prints the metrics on stdout."""
+    from PIL import Image
+
+    from render.store import open_dataset
+
+    run, queries = str(trained / "run"), str(trained / "queries")
+    out = tmp_path / "located"
+    capsys.readouterr()
+    assert cli(["locate", run, queries, "-o", str(out), "--limit", "3", "--seeds", "1", "--search", "fast",
+                "--plot", "--json", "--format", "gpkg", "--quiet"]) == 0
+    cap = capsys.readouterr()
+    res = json.loads(cap.out)
+    assert res["figure"] == str(out / "locate.png") and (out / "locate.png").stat().st_size > 10_000
+    assert res["metrics"]["n"] == 3 and res["gpkg"] == str(out / "predictions.gpkg") and cap.err == ""
+    assert cli(["locate", run, queries, "-o", str(out), "--limit", "2", "--refine", "none", "--format", "pdf"]) == 0
+    cap = capsys.readouterr()
+    assert cap.out == "" and "locate: wrote" in cap.err and str(out / "locate.pdf") in cap.err
+    assert (out / "locate.pdf").read_bytes()[:5] == b"%PDF-" and not (out / "locate.png").exists()
+    ds = open_dataset(trained / "queries")
+    v = int(ds.poses[ds.poses.valid].view.iloc[0])
+    Image.fromarray(ds.read("edges", [v])[0] * 255).save(tmp_path / "e.png")
+    Image.fromarray(ds.read("faces", [v])[0] * 255).save(tmp_path / "f.png")
+    assert cli(["locate", run, "--edges", str(tmp_path / "e.png"), "--faces", str(tmp_path / "f.png"), "--seeds",
+                "1", "--search", "fast", "--plot"]) == 0
+    ans = json.loads(capsys.readouterr().out)
+    assert ans["figure"] == str(tmp_path / "e_located.png") and (tmp_path / "e_located.png").stat().st_size > 10_000
+    assert cli(["locate", run, "--edges", str(tmp_path / "e.png"), "--faces", str(tmp_path / "f.png"),
+                "--refine", "none", "--plot", str(tmp_path / "one.svg")]) == 0
+    assert json.loads(capsys.readouterr().out)["figure"] == str(tmp_path / "one.svg")
+    assert (tmp_path / "one.svg").read_text().lstrip().startswith("<?xml")
+
+
+def test_locate_figure_draws_every_marker_it_lists(trained, tmp_path, monkeypatch):
+    """A marker beyond the landscape is an arrow at the panel's edge with its distance in the legend; the panel
+    grows to show markers nearby; no legend entry without a drawn mark inside the panel."""
+    import matplotlib.text
+
+    from citygeo.figures import save_figure
+    from locate import plots
+    from locate.search import Refiner
+    from render.store import dataset_camera, open_dataset
+
+    figs = []
+
+    def keep(fig, out, **kw):
+        figs.append(fig)
+        return save_figure(fig, out, **kw)
+
+    monkeypatch.setattr(plots, "save_figure", keep)
+    ds = open_dataset(trained / "queries")
+    v = int(ds.poses[ds.poses.valid].view.iloc[0])
+    row = ds.poses.set_index("view").loc[v]
+    truth = np.array([row.x, row.y, row.yaw_deg, row.pitch_deg], float)
+    refiner = Refiner(read_bundle(json.loads((trained / "run" / "config.json").read_text())["aoi_dir"]),
+                      dataset_camera(ds))
+    e, f = ds.read("edges", [v])[0], ds.read("faces", [v])[0]
+    near, far = truth + [8.0, 0.0, 0.0, 0.0], truth + [-40.0, 30.0, 0.0, 0.0]
+    plots.locate_figure(refiner, e, f, near, tmp_path / "a.png", truth=truth, prior=far)
+    ax = figs[-1].axes[2]
+    lim = ax.get_xlim()[1]
+    assert 8.0 < lim < 12.0  # grown to show the answer 8 m away, not towards the prior 50 m away
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels[0] == "truth" and labels[1] == "network: 50.0 m away (arrow)" and labels[2] == "answer"
+    for line in ax.get_lines():  # every listed marker lies inside the panel
+        x, y = line.get_xdata()[0], line.get_ydata()[0]
+        assert abs(x) <= lim and abs(y) <= lim, line.get_label()
+    arrows = [a for a in ax.texts if isinstance(a, matplotlib.text.Annotation)]
+    assert len(arrows) == 1
+    hx, hy = arrows[0].xy  # the arrow's head sits at the edge, on the way to the far prior
+    assert max(abs(hx), abs(hy)) > 0.9 * lim and hx < 0 < hy and np.isclose(hy / hx, 30.0 / -40.0)

@@ -51,7 +51,7 @@ def test_index_and_tiles_equal_aoi_bundles(tiled, berlin_sample, tmp_path):
         assert meta["sources"][0]["sha256"] == index["sources"][0]["sha256"]
         ref = tmp_path / t["name"]
         x, y = t["origin"]
-        build_aoi([berlin_sample], ref, center_xy=(x + 20, y + 20), size=(40.0, 40.0), options=GRID)
+        build_aoi([berlin_sample], ref, center_xy=(x + 20, y + 20), size_m=(40.0, 40.0), options=GRID)
         _same_bundle(out / t["name"], ref)
     assert index["counts"]["train_poses_valid"] == sum(t["train_poses_valid"] for t in index["tiles"])
     assert index["peak_rss_mb"] > 0
@@ -128,7 +128,8 @@ def test_other_formats_equal_aoi_bundles(data_dir, tmp_path, source, bbox, tile,
     assert index["tiles"]
     for t in index["tiles"]:
         x, y = t["origin"]
-        build_aoi([data_dir / source], tmp_path / t["name"], center_xy=(x + tile / 2, y + tile / 2), size=(tile, tile),
+        build_aoi([data_dir / source], tmp_path / t["name"], center_xy=(x + tile / 2, y + tile / 2),
+                  size_m=(tile, tile),
                   options=replace(grid, crs=crs or index["crs"]))
         _same_bundle(tmp_path / "t" / t["name"], tmp_path / t["name"])
 
@@ -149,7 +150,7 @@ def test_cli_and_errors(berlin_sample, tmp_path, capsys):
     opts = ["--tile", "40", "--preset", "demo", "--yaw-step", "90", "--pitch", "0", "--margin", "50"]
     args = ["tiles", str(berlin_sample), "-o", str(out), *opts]
     assert cli([*args, "--bbox", ",".join(map(str, BBOX))]) == 0
-    assert "2 of 2x1 tiles of 40 m built" in capsys.readouterr().out
+    assert "2 of 2x1 tiles of 40 m built" in capsys.readouterr().err
     for bad, msg in [("--bbox=1,2,3", "four numbers"), ("--bbox=5,0,1,1", "minimum must be below"),
                      ("--bbox=0,0,100,100", "no buildings inside the area"),
                      ("--bbox-wgs84=200,0,201,1", "not W,S,E,N")]:
@@ -160,3 +161,16 @@ def test_cli_and_errors(berlin_sample, tmp_path, capsys):
     assert "positive" in capsys.readouterr().err
     assert cli(["tiles", str(tmp_path / "missing.gml"), "-o", str(out), "--bbox", "0,0,1,1"]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_tiles_format_gpkg(berlin_sample, tmp_path):
+    import geopandas as gpd
+
+    out = tmp_path / "t"
+    assert cli(["tiles", str(berlin_sample), "-o", str(out), "--bbox", ",".join(map(str, BBOX)), "--tile", "40",
+                "--preset", "demo", "--yaw-step", "90", "--pitch", "0", "--margin", "80", "--format", "gpkg",
+                "--quiet"]) == 0
+    index = read_tiles(out)
+    for t in index["tiles"]:
+        g = gpd.read_file(out / t["path"] / "poses.gpkg", engine="pyogrio")
+        assert g.crs.to_epsg() == 25833 and len(g) == len(gpd.read_parquet(out / t["path"] / "poses.parquet"))
