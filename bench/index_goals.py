@@ -48,7 +48,7 @@ def retrieval_recall(index: Path, queries: dict[str, Path]) -> dict:
 
     from learn.descriptor import describe, descriptor_input, load_descriptor
     from learn.place_index import PlaceIndex, recall_at_k
-    from locate.index_run import query_images
+    from locate.index.run import query_images
     from render.store import open_dataset
 
     model, _ = load_descriptor(index / "descriptor" / "model.pt")

@@ -111,7 +111,7 @@ def real_rows(index: Path, nprobes: tuple[int, ...] = (8, 32, 128)) -> dict:
 
     from learn.descriptor import describe, descriptor_input, load_descriptor
     from learn.place_index import PlaceIndex, recall_at_k
-    from locate.index_run import query_images
+    from locate.index.run import query_images
     from render.store import open_dataset
 
     db = np.load(index / "database" / "descriptors.npy")

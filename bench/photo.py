@@ -102,7 +102,7 @@ def labels_640(run: Path, out: Path) -> dict:
     from learn.runs import read_config
     from locate.localizer import Localizer, run_camera
     from locate.measures import locate_metrics
-    from locate.photo import build_query
+    from locate.photo.query import build_query
     from render.corrupt import label_roles
     from render.label_sets import encode_roles, label_set
     from render.store import open_dataset

@@ -1,6 +1,6 @@
 """The localization index as the lowest layers see it: ``INDEX/index.json`` and its tile bundles.
 
-``citygeo index`` (:mod:`locate.index`) builds the index; ``citygeo queries INDEX`` and ``citygeo render INDEX
+``citygeo index`` (:mod:`locate.index.build`) builds the index; ``citygeo queries INDEX`` and ``citygeo render INDEX
 --poses`` only need its frame, so this small reader lives here, below every layer that reads it:
 
 * :func:`read_index` opens a finished index (``index.json``, format ``citygeo-index``) and checks that the

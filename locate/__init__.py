@@ -3,7 +3,7 @@ compare (the layer between :mod:`learn` and :mod:`pipeline`).
 
 The modules, one job each: :mod:`locate.search` (the search schedule and the render-and-compare search, no
 network), :mod:`locate.localizer` (a trained run: network prior and retrieval seeds, holding a search),
-:mod:`locate.measures`, :mod:`locate.run` (a query dataset and its outputs), :mod:`locate.photo` (one query
+:mod:`locate.measures`, :mod:`locate.run` (a query dataset and its outputs), :mod:`locate.photo.query` (one query
 from image files: masks or a label map of any size, EXIF), :mod:`locate.plots` and :mod:`locate.cli`
 (``citygeo locate``). Exported, each imported on first use (torch and Mitsuba load only
 when a network runs or a hypothesis is rendered)::
@@ -32,8 +32,8 @@ EXPORTS: dict[str, tuple[str, str]] = {
     "search_preset": ("locate.search", "search_preset"),
     "Answer": ("locate.search", "Answer"),
     "locate_metrics": ("locate.measures", "locate_metrics"),
-    "build_query": ("locate.photo", "build_query"),
-    "parse_fov_range": ("locate.photo", "parse_fov_range"),
+    "build_query": ("locate.photo.query", "build_query"),
+    "parse_fov_range": ("locate.photo.query", "parse_fov_range"),
     "locate_figure": ("locate.plots", "locate_figure"),
     "figure_from_outputs": ("locate.plots", "figure_from_outputs"),
 }

@@ -5,21 +5,21 @@
   ``citygeo corrupt``) → ``OUT/predictions.parquet`` and ``OUT/metrics.json`` (see :mod:`locate.run`).
 * ``citygeo locate RUN --edges E --faces F | --labels L --label-set S [--photo IMG.jpg] [--fov DEG |
   --fov-range A:B] [--fit auto|crop|pad] [--lines] [--depth D.png] [--aoi AOI]``: one query from image
-  files of any size and PNG/JPEG mode (:mod:`locate.photo`) → JSON with x, y (model CRS), lat, lon,
+  files of any size and PNG/JPEG mode (:mod:`locate.photo.query`) → JSON with x, y (model CRS), lat, lon,
   heading_deg (clockwise from north), yaw_deg (counter-clockwise from east), pitch_deg, score, the
   query image's fit and field of view under ``image``, ``crs`` (the CRS of x, y: ``EPSG:25833``), the same
   position keys for the network's answer under ``prior``, and ``pred_z`` / ``pred_roll_deg`` / ``pred_fov_deg``
   where searched.
 * ``--format gpkg``: ``OUT/predictions.gpkg`` too (a GeoPackage of the same table).
 * ``--plot [FILE]``: the localization figure (:mod:`locate.plots`: the query, the best hypothesis, the score
-  landscape with truth, network and answer): of the query of median error, ``OUT/locate.png`` by default, for a
+  landscape with truth, network and answer): of the query of median error, ``OUT/locate.photo.png`` by default, for a
   dataset; of the query, ``<edges or labels image>_located.png`` beside it by default, for image files.
   ``--format png|pdf|svg`` sets its file format (and implies ``--plot``); ``--format`` is repeatable
   (``--format pdf --format gpkg``).
 * ``--json``: the dataset form prints its result (paths and metrics) as one JSON object on stdout (the text
   summary goes to stderr); the single-query form always prints its answer, one JSON object, on stdout.
 
-* ``citygeo locate INDEX ...``: over a localization index, with optional priors (:mod:`locate.index_cli`).
+* ``citygeo locate INDEX ...``: over a localization index, with optional priors (:mod:`locate.index.cli`).
 
 Camera unknowns, for both forms: ``--height`` (the camera height), ``--roll`` (within ±10°), ``--fov-range
 A:B`` (the horizontal field of view); ``--score lean|silhouette`` (default: silhouette for label maps,
@@ -45,12 +45,12 @@ from citygeo.geoparquet import gpkg_beside
 from citygeo.index_meta import is_index_dir
 from citygeo.io import add_to_marker, check_output_file
 from learn.runs import read_config
-from locate.index_cli import add_prior_arguments, check_no_index_flags, run_locate_index
+from locate.index.cli import add_prior_arguments, check_no_index_flags, run_locate_index
 from locate.localizer import Localizer, answer_position, run_camera
 from locate.measures import summary_line
-from locate.photo import build_query, parse_fov_range, query_info
+from locate.photo.png import read_png
+from locate.photo.query import build_query, parse_fov_range, query_info
 from locate.plots import LOCATE_FILE, figure_from_outputs, locate_figure
-from locate.png import read_png
 from locate.run import METRICS, localize_dataset
 from locate.search import REFINE, SCORES, SEARCH_PRESETS, SearchConfig, search_preset
 from render.query_images import FITS
@@ -84,7 +84,7 @@ def add_locate_arguments(p: argparse.ArgumentParser) -> None:
                         "svg: the figure's file format (implies --plot); repeatable (default: parquet, png)")
     p.add_argument("--plot", nargs="?", const=True, default=None, metavar="FILE", type=Path,
                    help="draw the localization figure: the query (of median error for a dataset), the best "
-                        "hypothesis and the score landscape (default FILE: OUT/locate.png; for image files "
+                        "hypothesis and the score landscape (default FILE: OUT/locate.photo.png; for image files "
                         "<edges>_located.png beside the edges image)")
     p.add_argument("--json", action="store_true",
                    help="print the result as one JSON object on stdout (the single-query form always prints its "
@@ -105,7 +105,7 @@ def add_camera_search_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_photo_arguments(p: argparse.ArgumentParser) -> None:
-    """The single-query form's inputs: masks or a label map, the photo and its camera (:mod:`locate.photo`)."""
+    """The single-query form's inputs: masks or a label map, the photo and its camera (:mod:`locate.photo.query`)."""
     one = p.add_argument_group("one query from image files (any size; PNG or JPEG; 1-bit, grey, RGB(A), palette)")
     one.add_argument("--edges", default=None, metavar="E.png", type=Path,
                      help="edges mask (bright = edge; binarized at half its largest value)")

@@ -1,6 +1,6 @@
 """How sure an answer over an index is: a calibrated confidence in [0, 1] and the ``localized`` verdict.
 
-**Features** of an answer (:data:`FEATURES`, computed by :class:`locate.citywide.CityLocalizer`):
+**Features** of an answer (:data:`FEATURES`, computed by :class:`locate.index.citywide.CityLocalizer`):
 
 * ``score``: the render-and-compare score of the answer (edge F-score and faces IoU, 0-1);
 * ``margin``: the answer's score less the best refined score of a distinct place (more than 5 m away);

@@ -1,12 +1,12 @@
 """The ``citywide`` extra of a study: "Localization over the whole sample" (``[extras.citywide]``).
 
-An index (:mod:`locate.index`) over the study's city model, the embedded Kreuzberg strip by default
+An index (:mod:`locate.index.build`) over the study's city model, the embedded Kreuzberg strip by default
 (``source``; ``bbox`` for a part of it; ``preset``, ``steps``, ``calibration`` for the index), then ``n``
 random views over its free space (:mod:`citygeo.index_queries`, a simulated GPS fix ``gps_error`` metres
 off), rendered over it, corrupted (``edge_drop``, ``edge_add``, ``occluders``) and located three ways: clean
 views with no prior, corrupted views with no prior, clean views with the GPS prior. The section gives, per
 way, within 1 m / 5 m, the localized share, the precision within 5 m of the localized answers, how often a
-wrong answer was confident, and ms per query; and the figure of one query (:func:`locate.index_plots.citywide_figure`:
+wrong answer was confident, and ms per query; and the figure of one query (:func:`locate.index.plots.citywide_figure`:
 the query, the answer on the area's map, the retrieval candidates and the confidence). Everything is kept
 under ``root`` and reused by a rerun. The whole strip takes about an hour on 2 cores; ``make demo`` does not
 run it (``configs/citywide.toml`` does).
@@ -23,11 +23,11 @@ from citygeo.errors import CityGeoError
 from citygeo.io import read_json, write_json
 from citygeo.settings import BERLIN_SAMPLE
 from citygeo.tiles import parse_bbox
-from locate.citywide import CityLocalizer
-from locate.index import build_index
-from locate.index_plots import citywide_figure
-from locate.index_run import localize_index_dataset, query_images
-from locate.index_settings import index_preset
+from locate.index.build import build_index
+from locate.index.citywide import CityLocalizer
+from locate.index.plots import citywide_figure
+from locate.index.run import localize_index_dataset, query_images
+from locate.index.settings import index_preset
 from render import corrupt
 from render.index_render import render_index_poses
 from render.store import open_dataset

@@ -53,7 +53,7 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "map": ("learn.cli", "add_map_arguments", "run_map", "distinctiveness map of a run"),
     "export": ("learn.export", "add_export_arguments", "run_export",
                "export a run's network as safetensors weights with its config beside them"),
-    "index": ("locate.index_cli", "add_index_arguments", "run_index",
+    "index": ("locate.index.cli", "add_index_arguments", "run_index",
               "build a localization index over an area of a city model (tiles, views, learned descriptor)"),
     "locate": ("locate.cli", "add_locate_arguments", "run_locate",
                "localize query views: the network's answer refined by render and compare"),

@@ -135,8 +135,8 @@ def test_locate_over_the_index(index, queries, tmp_path):
 
 
 def test_priors_from_columns_and_the_disc(index, queries):
-    from locate.citywide import CityLocalizer
-    from locate.index_run import localize_index_dataset
+    from locate.index.citywide import CityLocalizer
+    from locate.index.run import localize_index_dataset
 
     loc = CityLocalizer(index)
     res = localize_index_dataset(index, queries / "Q", localizer=loc)

@@ -14,7 +14,7 @@ import pytest
 from PIL import Image
 
 from citygeo.errors import CityGeoError
-from locate.photo import build_query, parse_fov_range
+from locate.photo.query import build_query, parse_fov_range
 from pipeline.cli import main as cli
 from render import label_sets
 from render.query_images import binarize, fit_mask, plan_fit, read_picture, role_edges

@@ -1,4 +1,4 @@
-"""The settings and stage records of ``citygeo index`` (:mod:`locate.index`): presets, the build's records."""
+"""The settings and stage records of ``citygeo index`` (:mod:`locate.index.build`): presets, the build's records."""
 
 from __future__ import annotations
 

@@ -36,8 +36,8 @@ from citygeo.crs import crs_label, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError
 from citygeo.index_meta import INDEX_FORMAT, INDEX_JSON, TILES_DIR
 from citygeo.io import claim_dir, read_json, sha256, write_json
-from locate.index_settings import INDEX_KIND, Build, IndexSettings, check_out, index_preset, peak_mb, stage_key
-from locate.index_stages import (
+from locate.index.settings import INDEX_KIND, Build, IndexSettings, check_out, index_preset, peak_mb, stage_key
+from locate.index.stages import (
     area_stage,
     calibration_stage,
     database_stage,

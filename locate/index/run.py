@@ -1,7 +1,7 @@
 """Localizing a query dataset over an index: ``citygeo locate INDEX QUERIES -o OUT``.
 
 Every valid view of QUERIES (rendered over the same index: ``citygeo render INDEX --poses``, or
-``citygeo corrupt`` of it) is located by :class:`locate.citywide.CityLocalizer`, with the priors of
+``citygeo corrupt`` of it) is located by :class:`locate.index.citywide.CityLocalizer`, with the priors of
 :mod:`locate.priors` (flags for all, else the table's ``gps_*`` columns, unless ``no_prior``). Outputs:
 
 * ``OUT/predictions.parquet``: GeoParquet, one row per query, the point geometry of the answer in the
@@ -31,8 +31,8 @@ from citygeo.geoparquet import heading_from_yaw, write_geoparquet
 from citygeo.index_meta import index_crs, same_index
 from citygeo.io import check_output_dir, output_dir, write_json
 from learn.place_index import recall_at_k
-from locate.citywide import CityAnswer, CityConfig, CityLocalizer
 from locate.confidence import FEATURES
+from locate.index.citywide import CityAnswer, CityConfig, CityLocalizer
 from locate.measures import locate_metrics
 from locate.priors import GPS_COLUMNS, Prior, column_priors
 from locate.run import LOCATE_KIND, valid_queries

@@ -4,7 +4,7 @@
   [--yaw-step D] [--pitch A:B:S] [--size WxH] [--fov DEG] [--dask local:N | --scheduler ADDR] [--preset NAME]
   [-q]``: :func:`locate.index.build_index`;
 * ``citygeo locate INDEX QUERIES -o OUT [--prior-xy X,Y | --prior LAT,LON] [--radius M] [--prior-heading DEG
-  --heading-tol DEG] [--no-prior] [--limit N]``: :func:`locate.index_run.localize_index_dataset`;
+  --heading-tol DEG] [--no-prior] [--limit N]``: :func:`locate.index.run.localize_index_dataset`;
 * ``citygeo locate INDEX --edges E.png --faces F.png [prior flags]``: one query, JSON with its CRS.
 """
 
@@ -24,8 +24,8 @@ from citygeo.errors import CityGeoError
 from citygeo.index_meta import index_crs, read_index
 from citygeo.settings import parse_range
 from citygeo.tiles import parse_bbox
-from locate.index import build_index
-from locate.index_settings import INDEX_PRESETS, index_preset
+from locate.index.build import build_index
+from locate.index.settings import INDEX_PRESETS, index_preset
 from locate.priors import flag_prior
 
 
@@ -112,7 +112,7 @@ def check_no_index_flags(args: argparse.Namespace) -> None:
 
 def run_locate_index(args: argparse.Namespace) -> int:
     """``citygeo locate INDEX ...`` (see the module doc)."""
-    from locate.index_run import localize_index_dataset
+    from locate.index.run import localize_index_dataset
 
     meta = read_index(args.run_dir)
     if args.refine != "local" or args.aoi is not None or args.split is not None or args.height:
@@ -142,8 +142,8 @@ def run_locate_index(args: argparse.Namespace) -> int:
 
 def locate_files_index(args: argparse.Namespace, meta: dict[str, Any], prior: Any) -> dict[str, Any]:
     """One query from PNG files over an index: JSON with the answer, its CRS and its confidence."""
-    from locate.citywide import CityLocalizer
-    from locate.png import read_png
+    from locate.index.citywide import CityLocalizer
+    from locate.photo.png import read_png
     from render.camera import Camera
 
     if args.output is not None:

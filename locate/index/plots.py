@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from citygeo.io import save_figure
-from locate.citywide import CityAnswer, CityLocalizer
+from locate.index.citywide import CityAnswer, CityLocalizer
 from render.compare import camera_inputs
 
 

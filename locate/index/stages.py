@@ -1,4 +1,4 @@
-"""The stages of ``citygeo index`` (:mod:`locate.index`), each a function that skips itself when done."""
+"""The stages of ``citygeo index`` (:mod:`locate.index.build`), each a function that skips itself when done."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from citygeo.errors import CityGeoError
 from citygeo.extent import sources_extent
 from citygeo.io import atomic_path
 from citygeo.tiles import make_tiles
-from locate.index_settings import Build, IndexSettings, peak_mb, remove_ours
+from locate.index.settings import Build, IndexSettings, peak_mb, remove_ours
 
 VIEWS = "views"
 CALIBRATION = "calibration"
@@ -114,7 +114,7 @@ def descriptor_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dic
 def database_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
     from learn.descriptor import describe, descriptor_input, load_descriptor
     from learn.place_index import PlaceIndex
-    from locate.citywide import DATABASE, DESCRIPTORS_NPY, FAISS_INDEX, VIEWS_PARQUET
+    from locate.index.citywide import DATABASE, DESCRIPTORS_NPY, FAISS_INDEX, VIEWS_PARQUET
 
     done = build.done("database", key)
     if done is not None:
@@ -167,9 +167,9 @@ def database_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
 def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dict[str, Any]:
     """Held-out views located without a prior fit the confidence (:mod:`locate.confidence`)."""
     from citygeo import index_queries
-    from locate.citywide import CityLocalizer
     from locate.confidence import FEATURES, fit
-    from locate.index_run import answers_frame, query_images
+    from locate.index.citywide import CityLocalizer
+    from locate.index.run import answers_frame, query_images
     from render.corrupt import Corruption, corrupt_dataset
     from render.index_render import render_index_poses
     from render.store import open_dataset
