@@ -12,7 +12,7 @@
   where searched.
 * ``--format gpkg``: ``OUT/predictions.gpkg`` too (a GeoPackage of the same table).
 * ``--plot [FILE]``: the localization figure (:mod:`locate.plots`: the query, the best hypothesis, the score
-  landscape with truth, network and answer): of the query of median error, ``OUT/locate.photo.png`` by default, for a
+  landscape with truth, network and answer): of the query of median error, ``OUT/locate.png`` by default, for a
   dataset; of the query, ``<edges or labels image>_located.png`` beside it by default, for image files.
   ``--format png|pdf|svg`` sets its file format (and implies ``--plot``); ``--format`` is repeatable
   (``--format pdf --format gpkg``).
@@ -84,7 +84,7 @@ def add_locate_arguments(p: argparse.ArgumentParser) -> None:
                         "svg: the figure's file format (implies --plot); repeatable (default: parquet, png)")
     p.add_argument("--plot", nargs="?", const=True, default=None, metavar="FILE", type=Path,
                    help="draw the localization figure: the query (of median error for a dataset), the best "
-                        "hypothesis and the score landscape (default FILE: OUT/locate.photo.png; for image files "
+                        "hypothesis and the score landscape (default FILE: OUT/locate.png; for image files "
                         "<edges>_located.png beside the edges image)")
     p.add_argument("--json", action="store_true",
                    help="print the result as one JSON object on stdout (the single-query form always prints its "

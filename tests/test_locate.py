@@ -306,7 +306,7 @@ def test_locate_seeds_zero_and_search_presets(trained):
 
 
 def test_locate_plot_dataset_and_single_query(trained, tmp_path, capsys):
-    """``--plot`` draws the localization figure for a dataset (OUT/locate.photo.png, the query of median error) and for
+    """``--plot`` draws the localization figure for a dataset (OUT/locate.png, the query of median error) and for
     one query from image files; ``--format pdf`` picks its format; ``--json`` prints the metrics on stdout."""
     from PIL import Image
 
@@ -319,12 +319,12 @@ def test_locate_plot_dataset_and_single_query(trained, tmp_path, capsys):
                 "--plot", "--json", "--format", "gpkg", "--quiet"]) == 0
     cap = capsys.readouterr()
     res = json.loads(cap.out)
-    assert res["figure"] == str(out / "locate.photo.png") and (out / "locate.photo.png").stat().st_size > 10_000
+    assert res["figure"] == str(out / "locate.png") and (out / "locate.png").stat().st_size > 10_000
     assert res["metrics"]["n"] == 3 and res["gpkg"] == str(out / "predictions.gpkg") and cap.err == ""
     assert cli(["locate", run, queries, "-o", str(out), "--limit", "2", "--refine", "none", "--format", "pdf"]) == 0
     cap = capsys.readouterr()
     assert cap.out == "" and "locate: wrote" in cap.err and str(out / "locate.pdf") in cap.err
-    assert (out / "locate.pdf").read_bytes()[:5] == b"%PDF-" and not (out / "locate.photo.png").exists()
+    assert (out / "locate.pdf").read_bytes()[:5] == b"%PDF-" and not (out / "locate.png").exists()
     ds = open_dataset(trained / "queries")
     v = int(ds.poses[ds.poses.valid].view.iloc[0])
     Image.fromarray(ds.read("edges", [v])[0] * 255).save(tmp_path / "e.png")
