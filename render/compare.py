@@ -58,7 +58,6 @@ MAX_LANES = 1 << 23
 """Pixels per launch (hypotheses x pixels); larger batches are split."""
 KNOWN_BIT, FACE_BIT = 5, 4
 TYPE_SHIFT = 31
-SERIAL_COUNT_MAX_THREADS = 4
 
 
 @dataclass(frozen=True)
@@ -107,14 +106,6 @@ class HypothesisScorer:
         else:
             self.tracer = AovTracer(scene, camera, batch=16)
         self.max_views = max(1, MAX_LANES // camera.pixels)
-        # On a CPU pool of a few threads the counting kernels after the trace run on one: they are short,
-        # and Dr.Jit's idle workers spin between short kernels (as in render.run's lean images).
-        self._pool, self.serial_count = 1, False
-        if self.jit and not mi.variant().startswith("cuda"):
-            import drjit as dr
-
-            self._pool = int(dr.thread_count())
-            self.serial_count = 1 < self._pool <= SERIAL_COUNT_MAX_THREADS
         self.traced = 0  # hypotheses traced so far
         self.launches = 0  # trace launches so far
 
@@ -215,17 +206,7 @@ class HypothesisScorer:
         used, slot = np.unique(which, return_inverse=True)
         qs = [queries[j] for j in used]
         code = self.tracer.trace_code(views)
-        if self.serial_count:  # the short counting kernels on one thread (see __init__)
-            import drjit as dr
-
-            dr.sync_thread()
-            dr.set_thread_count(1)
-            try:
-                counts = self._count(code, qs, slot.astype(np.uint32), len(views))
-            finally:
-                dr.set_thread_count(self._pool)
-        else:
-            counts = self._count(code, qs, slot.astype(np.uint32), len(views))
+        counts = self._count(code, qs, slot.astype(np.uint32), len(views))  # on the whole pool: no resize
         n_q = np.array([q.n_q for q in qs], np.int64)[slot]
         if qs[0].mode == "lean":
             (n_e, tp_p), (inter, union), tp_r = counts

@@ -13,7 +13,8 @@ again) and the scheduler's ``allowed-failures`` (a unit whose worker dies, e.g. 
 is given to another worker). ``dask="local:N"`` starts a ``LocalCluster`` of N single-threaded worker
 processes on this machine (the renderer of each uses ``cores / N`` threads); ``scheduler`` connects to a
 running scheduler, whose workers must see the same paths (a shared file system); their renderers use all
-the cores of their machine, or ``CITYGEO_RENDER_THREADS`` (set in the workers' environment). With
+the cores of their machine, or ``CITYGEO_THREADS`` (set in the workers' environment). Each worker sizes its
+Dr.Jit pool once when it starts (:func:`worker_threads_plugin`), never per unit. With
 neither, the same units run one after another in this process.
 
 **Merge.** The shards of each tile are merged with :func:`render.merge.merge_shards`. A single bundle's merged
@@ -56,6 +57,7 @@ from render.store import (
     read_render_json,
     write_render_json,
 )
+from render.threads import cpu_cores
 
 logger = logging.getLogger("citygeo")
 
@@ -163,11 +165,7 @@ def render_unit(unit: dict[str, Any]) -> dict[str, Any]:
     done = read_json(final / RENDER_JSON, missing_ok=True)
     if done is not None:
         return _unit_result(unit, done, cached=True)
-    threads = unit.get("threads") or os.environ.get("CITYGEO_RENDER_THREADS")
-    if threads:
-        import drjit as dr
-
-        dr.set_thread_count(int(threads))
+    size_pool(unit.get("threads"))  # a no-op after the worker's start-up sizing (WorkerThreads)
     partial = final.with_name(final.name + ".partial")
     partial.parent.mkdir(parents=True, exist_ok=True)
     opts = dict(unit["options"])  # the plan keeps the option's name of its first runs ("size"): resumable
@@ -191,6 +189,34 @@ def _unit_result(unit: dict[str, Any], meta: dict[str, Any], cached: bool) -> di
             "seconds": float(meta.get("seconds") or 0.0), "cached": cached, "pid": os.getpid()}
 
 
+def size_pool(threads: int | str | None = None) -> int:
+    """Size this process's Dr.Jit pool and torch threads once (:func:`render.threads.configure`): ``threads``,
+    else ``CITYGEO_RENDER_THREADS`` (the older name), ``CITYGEO_THREADS``, the cores. Later calls: no-ops."""
+    from render.threads import configure
+    from render.variant import prepare_environment
+
+    threads = threads or os.environ.get("CITYGEO_RENDER_THREADS") or None
+    prepare_environment()  # the libLLVM choice, before Dr.Jit is imported
+    import drjit  # noqa: F401 - imported here so that configure sizes the pool now, before any kernel
+
+    return configure(int(threads) if threads else None)
+
+
+def worker_threads_plugin(threads: int | None) -> Any:
+    """A Dask ``WorkerPlugin``: each worker sizes its pool once when it starts (:func:`size_pool`), never per
+    unit (``threads``: None on a remote cluster's workers, whose machine's cores or environment decide)."""
+    from distributed import WorkerPlugin
+
+    class WorkerThreads(WorkerPlugin):
+        def __init__(self, n: int | None) -> None:
+            self.threads = n
+
+        def setup(self, worker: Any) -> None:
+            size_pool(self.threads)
+
+    return WorkerThreads(threads)
+
+
 # -- running the units --------------------------------------------------------------------------------------
 @contextmanager
 def connect(scheduler: str | None = None, local: int | None = None) -> Iterator[Any]:
@@ -205,6 +231,7 @@ def connect(scheduler: str | None = None, local: int | None = None) -> Iterator[
             cluster = LocalCluster(n_workers=local, threads_per_worker=1, processes=True, dashboard_address=None,
                                    silence_logs=logging.ERROR)
             client = Client(cluster)
+            client.register_plugin(worker_threads_plugin(max(1, cpu_cores() // local)), name="citygeo-threads")
         else:
             try:
                 client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
@@ -212,6 +239,7 @@ def connect(scheduler: str | None = None, local: int | None = None) -> Iterator[
                 raise CityGeoError(f"cannot reach the Dask scheduler at {scheduler} ({exc}); start one with "
                                    "`dask scheduler` and workers with `dask worker ADDRESS`, or use --dask "
                                    "local:N") from None
+            client.register_plugin(worker_threads_plugin(None), name="citygeo-threads")
     except BaseException:
         if cluster is not None:
             cluster.close()
@@ -365,7 +393,7 @@ def render_distributed(source: str | Path | list[str | Path], out_dir: str | Pat
             if progress:
                 logger.info(f"render: {out} is already rendered by this job ({done.get('views')} views)")
             return done
-        threads = max(1, (os.cpu_count() or 1) // local) if local else None
+        threads = max(1, cpu_cores() // local) if local else None
         n_views = {b: _n_views(Path(b), options) for b in {u["bundle"] for u in units}}  # one read per bundle
         for u in units:
             u["fp"], u["threads"] = fp, threads

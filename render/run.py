@@ -16,11 +16,10 @@ Stage function :func:`render_aoi` (``aoi_dir`` in, ``out_dir`` out; see :mod:`re
   :func:`render.store.open_dataset` never accepts an unfinished folder.
 * **Pipeline**: the tracer and the lean-image kernels run in Dr.Jit (the GIL released); a writer thread
   compresses and writes the previous launch's chunk meanwhile, behind a queue of two items, so memory
-  stays flat however many views there are. The trace uses the whole thread pool. On the CPU with a pool
-  of at most ``SERIAL_LEAN_MAX_THREADS`` threads the lean-image kernels run on the calling thread alone:
-  they are short (a few ms per launch), and Dr.Jit's idle workers spin between short kernels, which on
-  2 cores cost as much CPU as the kernels themselves (measured: 0.050 against 0.099 ms of CPU per view)
-  and took the core the writer needs.
+  stays flat however many views there are. The trace and the lean-image kernels use the whole thread
+  pool, which :mod:`render.threads` sizes once per process: the lean kernels used to run on the calling
+  thread alone (a pool resize before and after each launch), and a resize can hang Dr.Jit 1.5 for ever
+  (``docs/threads.md``).
 
 Size: the resumable render loop with its state file, chunk writer thread and fingerprint is one protocol;
 splitting it would scatter the resume rules.
@@ -70,6 +69,7 @@ from render.store import (
 )
 from render.store import POSES as DS_POSES
 from render.store_attrs import describe_store
+from render.threads import pool_size
 from render.variant import setup_variant
 
 logger = logging.getLogger("citygeo")
@@ -78,7 +78,6 @@ STATE_JSON = "state.json"
 SPLITS = ("train", "test", "all")
 DEFAULT_DEPTH_FAR = 500.0
 SCALAR_BATCH = 16
-SERIAL_LEAN_MAX_THREADS = 4
 TRACE_BYTES_PER_PIXEL = 48
 """A lower bound of the bytes one view in flight takes per pixel (rays, hits, lean images): a size whose
 buffers cannot fit in the available memory is refused before anything is written."""
@@ -318,17 +317,12 @@ class Renderer:
                  variant: str | None = None) -> None:
         self.variant = setup_variant(variant)
         self.camera, self.depth_far, self.min_pixels = camera, float(depth_far), int(min_pixels)
-        self.lean_cpu_seconds = 0.0  # CPU time of the lean-image step on the calling thread
         self.scene = CityScene(mesh)
         self.ground_id = getattr(mesh, "ground_facet", None)  # the horizon is the ground/sky boundary
         if self.variant.jit:
             self.tracer_name = "wavefront"
             self._wave = WavefrontTracer(self.scene, camera, depth_far)
             self._lean = lean.JitLean(camera, self.scene.sky_id, min_pixels, ground_id=self.ground_id)
-            import drjit as dr
-
-            self._pool = int(dr.thread_count())
-            self.serial_lean = self._lean.host and 1 < self._pool <= SERIAL_LEAN_MAX_THREADS
         else:
             self.tracer_name = "aov"
             self._aov = AovTracer(self.scene, camera, batch=SCALAR_BATCH)
@@ -341,22 +335,9 @@ class Renderer:
         views = as_views(views, rot)
         if self.variant.jit:
             code, q = self._wave.trace(views)
-            if not self.serial_lean:
-                if on_traced is not None:
-                    on_traced()
-                return self._lean(code, q, len(views))
-            import drjit as dr
-
-            dr.sync_thread()  # the trace, on the whole pool
             if on_traced is not None:
                 on_traced()
-            dr.set_thread_count(1)
-            c0 = time.thread_time()
-            try:
-                return self._lean(code, q, len(views))
-            finally:
-                self.lean_cpu_seconds += time.thread_time() - c0
-                dr.set_thread_count(self._pool)
+            return self._lean(code, q, len(views))
         if on_traced is not None:
             on_traced()
         parts = []
@@ -505,14 +486,13 @@ def render_aoi(aoi_dir: str | Path, out_dir: str | Path, *, variant: str | None 
         renderer = Renderer(bundle.mesh(), camera, depth_far, settings.min_pixels, variant)
         info = {"variant": renderer.variant.name, "variant_info": renderer.variant.as_dict(),
                 "tracer": renderer.tracer_name,
-                "threads": getattr(renderer, "_pool", 1), "serial_lean": getattr(renderer, "serial_lean", False),
+                "threads": pool_size() if renderer.variant.jit else 1,
                 "setup_seconds": round(time.perf_counter() - t0, 3)}
         write_json(out / STATE_DIR / STATE_JSON, {"fingerprint": fingerprint, "info": info})
         c0 = time.process_time()
         session_seconds, writer_cpu = _render_chunks(renderer, out, todo, cv, n_views, views, batch, progress,
                                                      on_chunk)
         info["cpu_seconds"] = round(time.process_time() - c0, 3)  # all threads; this session's chunks
-        info["lean_cpu_seconds"] = round(renderer.lean_cpu_seconds, 3)  # serial lean kernels (CPU jit)
         info["writer_cpu_seconds"] = round(writer_cpu, 3)  # codecs and file writes
         info["cpu_views"] = int(sum(min(cv, n_views - c * cv) for c in todo))
         parts = {c: _load_part(out, c) for c in range(n_chunks)}
