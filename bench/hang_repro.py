@@ -4,7 +4,8 @@ Each child process runs one of these loops for ``--seconds`` and reports its ite
 iterations; the parent counts a **hang** when a child reports nothing for ``--stall`` seconds (its stack is
 then printed with gdb where gdb is installed, and the child is killed):
 
-* ``bare``: ``dr.set_thread_count(P)`` (``--pool``, default 2), a random pause of up to 200 µs (the time a new worker needs to start
+* ``bare``: ``dr.set_thread_count(P)`` (``--pool``, default 2), a random pause of up to 200 µs (the time a new
+  worker needs to start
   and park), ``dr.set_thread_count(1)``: the resize alone;
 * ``pattern``: the scorer's per-launch pattern before the fix (``render.compare.serial_count``): a kernel on
   the pool, ``sync_thread``, ``set_thread_count(1)``, a short reduction, ``set_thread_count(pool)``;

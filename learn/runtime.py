@@ -72,9 +72,13 @@ def auto_threads(samples: int = 5) -> int:
 
 
 def set_threads(threads: int | None) -> None:
+    """torch's CPU threads: the count the user gave the process (``--threads`` / ``CITYGEO_THREADS``,
+    :func:`render.threads.explicit`) where there is one, else ``threads``, else all cores."""
     import torch
 
-    n = threads or cpu_cores()
+    from render.threads import explicit
+
+    n = explicit() or threads or cpu_cores()
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
 

@@ -64,6 +64,10 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
 }
 
 
+THREADED = frozenset({"render", "locate", "index", "serve"})
+"""Commands with ``--threads N``: Dr.Jit's pool and torch's threads, sized once (:mod:`render.threads`)."""
+
+
 class Parser(argparse.ArgumentParser):
     """argparse with one ``citygeo: error: ...`` line (exit 2) for a bad flag or value, like every other error."""
 
@@ -85,6 +89,10 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         if command in (name, "*"):
             mod = importlib.import_module(module)
             getattr(mod, add)(p)
+            if name in THREADED:
+                from render.threads import add_threads_argument
+
+                add_threads_argument(p)
             add_common_arguments(p)
             p.set_defaults(_run=getattr(mod, run))
     return parser
@@ -130,6 +138,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         logger.debug("citygeo %s (Python %s): %s %s", _version(), sys.version.split()[0], args.command,
                      {k: str(v) for k, v in vars(args).items() if not k.startswith("_") and k != "command"})
     try:
+        if args.command in THREADED:
+            from render.threads import configure
+
+            configure(getattr(args, "threads", None))  # once, before the command's first kernel
         return int(args._run(args) or 0)
     except CityGeoError as exc:
         print(f"citygeo: error: {exc}", file=sys.stderr)

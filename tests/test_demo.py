@@ -6,12 +6,15 @@ from __future__ import annotations
 import json
 import re
 
+import pytest
+
 from pipeline.cli import main as cli
 
 TINY = ["--aoi-size", "20", "--step", "10", "--yaw-step", "45", "--pitch", "0,6", "--render-size", "40x30",
         "--epochs", "1", "--device", "cpu", "--train-option", "monitor_views=32", "--localize", "3", "--quiet"]
 
 
+@pytest.mark.timeout(1200)  # the whole study, two trainings
 def test_demo_report_links_every_figure(tmp_path):
     out = tmp_path / "demo"
     assert cli(["demo", "-o", str(out), *TINY]) == 0

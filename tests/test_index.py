@@ -17,6 +17,8 @@ from citygeo.index_meta import IndexTiles, read_index
 from locate.confidence import choose_threshold, fit
 from pipeline.cli import main as cli
 
+pytestmark = pytest.mark.timeout(900)  # the module fixture builds an index (minutes on a loaded machine)
+
 # a 100 x 50 m strip of the sample in two 50 m tiles (x 391400-391500, y 5817800-5817850)
 BBOX = "391400,5817800,391500,5817850"
 FLAGS = ["--bbox", BBOX, "--tile", "50", "--margin", "60", "--preset", "demo", "--step", "10", "--size", "40x30",

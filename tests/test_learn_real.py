@@ -50,6 +50,7 @@ def metrics_a(run_a):
     return evaluate.evaluate_run(run_a.run_dir)
 
 
+@pytest.mark.timeout(1200)  # real trainings (the module fixtures train once)
 @pytest.mark.slow
 def test_task_a_matches_and_c_interpolates(run_a, metrics_a, tmp_path):
     a = metrics_a
@@ -72,6 +73,7 @@ def test_task_a_matches_and_c_interpolates(run_a, metrics_a, tmp_path):
     assert out.stat().st_size > 10_000
 
 
+@pytest.mark.timeout(1200)  # real trainings (the module fixtures train once)
 @pytest.mark.slow
 def test_task_b_stays_far_below_a(berlin, settings, metrics_a):
     b = train.train_run({**settings, "dataset": str(berlin / "ds"), "run_dir": str(berlin / "B"), "task": "B"})
@@ -80,6 +82,7 @@ def test_task_b_stays_far_below_a(berlin, settings, metrics_a):
     assert mb["task"] == "B" and mb["1nn"] <= 0.5 * metrics_a["1nn"]
 
 
+@pytest.mark.timeout(1200)  # real trainings (the module fixtures train once)
 @pytest.mark.slow
 def test_resumed_run_equals_uninterrupted(berlin, settings):
     kw = {**settings, "dataset": str(berlin / "ds"), "task": "C", "epochs": 2, "image_size": "40x30"}

@@ -17,6 +17,7 @@ from tests.test_readme import readme_commands
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.timeout(900)  # the worked example: AOI, render, train, locate
 @pytest.mark.slow
 def test_photos_worked_example_runs(tmp_path):
     commands = readme_commands((ROOT / "docs" / "photos.md").read_text())

@@ -36,6 +36,7 @@ def test_parser_joins_continuations():
     assert readme_commands(text) == ["make demo", "citygeo aoi a      --size 6"]
 
 
+@pytest.mark.timeout(1200)  # every README command, an index included
 @pytest.mark.slow
 def test_readme_commands_run(tmp_path):
     commands = readme_commands((ROOT / "README.md").read_text())
