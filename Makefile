@@ -5,7 +5,7 @@ VENV ?= .venv
 STAMP := $(VENV)/.installed
 DEMO_DIR ?= demo
 
-.PHONY: demo test lint bench setup clean lock test-latest fuzz
+.PHONY: demo test lint bench setup clean lock test-latest fuzz stress
 
 $(STAMP): requirements.lock requirements-venv.lock pyproject.toml scripts/setup.sh scripts/uv_sources.sh
 	VENV=$(VENV) bash scripts/setup.sh
@@ -49,6 +49,13 @@ bench: $(STAMP)
 	$(VENV)/bin/python bench/retrieval.py
 	$(VENV)/bin/python bench/scale_out.py
 	$(VENV)/bin/python bench/locate.py
+
+# The localization and rendering paths run again and again beside busy processes (some in their own
+# sessions); a child whose CPU time stays flat for 90 s is a hang (issue 26, docs/threads.md). STRESS_ROUNDS runs
+# of each path.
+STRESS_ROUNDS ?= 6
+stress: $(STAMP)
+	$(VENV)/bin/python bench/stress_hang.py --rounds $(STRESS_ROUNDS)
 
 clean:
 	rm -rf $(DEMO_DIR) .pytest_cache .ruff_cache .venv-latest
