@@ -26,8 +26,9 @@ import numpy as np
 
 ENCODING = "WKB"
 TABLE_FORMATS = ("parquet", "gpkg")
-POSITION_PREFIXES = ("", "prior_", "pred_")
-"""Column prefixes of the positions a pose or prediction row may hold: truth, network prior, answer."""
+POSITION_PREFIXES = ("", "prior_", "network_", "pred_")
+"""Column prefixes of the positions a pose or prediction row may hold: truth, network prior (``citygeo eval``),
+the network's answer (``citygeo locate``), answer."""
 
 
 def heading_from_yaw(yaw_deg: Any) -> np.ndarray:

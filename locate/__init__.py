@@ -1,5 +1,14 @@
-"""Localizing unseen views in an AOI: a trained network's answer and retrieval seeds, refined by render and
+"""Localizing unseen views over a map, an AOI run or a city index: the map's candidates, refined by render and
 compare (the layer between :mod:`learn` and :mod:`pipeline`).
+
+The front door (:mod:`locate.api`)::
+
+    m = locate.open_map("index-or-run")
+    a = m.locate(m.query_from_files(labels="l.png", label_set="cityscapes-train"))   # a.as_json()
+
+One localizer for every map: a map supplies candidates (:mod:`locate.candidates`; an AOI run's network and
+retrieval, :mod:`locate.localizer`; an index's retrieval, :mod:`locate.index.candidates`) and everything after
+them is :mod:`locate.engine`; :mod:`locate.run` is the one run driver.
 
 The modules, one job each: :mod:`locate.search` (the search schedule and the render-and-compare search, no
 network), :mod:`locate.localizer` (a trained run: network prior and retrieval seeds, holding a search),
@@ -20,6 +29,13 @@ when a network runs or a hypothesis is rendered)::
 from citygeo.lazy import lazy_exports
 
 EXPORTS: dict[str, tuple[str, str]] = {
+    "open_map": ("locate.api", "open_map"),
+    "Map": ("locate.api", "Map"),
+    "Located": ("locate.api", "Located"),
+    "Query": ("locate.engine", "Query"),
+    "Candidates": ("locate.candidates", "Candidates"),
+    "Prior": ("locate.priors", "Prior"),
+    "locate_dataset": ("locate.run", "locate_dataset"),
     "Localizer": ("locate.localizer", "Localizer"),
     "run_camera": ("locate.localizer", "run_camera"),
     "localize_images": ("locate.localizer", "localize_images"),

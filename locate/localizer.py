@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Mapping
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +35,10 @@ from learn.labels import LabelCodec
 from learn.retrieval import Describer, normalize, search
 from learn.runs import read_config
 from learn.runtime import resolve_device
+from locate.candidates import Candidates
+from locate.confidence import Calibration
+from locate.engine import LocateConfig, Query
+from locate.priors import Prior, in_prior
 from locate.search import REFINE, Answer, Refiner, SearchConfig, full_poses, yaw_diff
 from render.camera import Camera
 from render.store import dataset_camera, open_dataset
@@ -105,6 +110,68 @@ class Localizer:
         check_same_aoi(bundle.meta, self.aoi, f"--aoi {aoi_dir}", f"the run {run_dir}")
         self.search = Refiner(bundle, camera or run_camera(self.cfg), refine=refine, config=config, variant=variant)
         self._db: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.step = float(self.grid_meta.get("step", 5.0))
+        self.calibration = Calibration()
+        self._by_camera: dict[tuple[int, int, float], Refiner] = {}
+
+    # -- the map the one localizer needs (locate.engine.MapBackend) -------------------------------------------
+    @property
+    def grid_meta(self) -> dict[str, Any]:
+        return self.search.grid
+
+    @property
+    def locate_config(self) -> LocateConfig:
+        """What follows the candidates: no verification (a few seeds, refined together)."""
+        return LocateConfig(retrieve=1 + self.config.seeds, candidates=1 + self.config.seeds,
+                            prior_candidates=1 + self.config.seeds, verify=False, refine=1)
+
+    def tile_of(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return np.zeros(np.shape(x), np.int64)
+
+    def calibration_for(self, form: str) -> Calibration:
+        return self.calibration
+
+    def refiner(self, tile: int, query: Query) -> Refiner:
+        """The search for a query: the run's, with the query's camera and camera unknowns."""
+        cfg = replace(self.config, height=self.config.height or query.height, roll=self.config.roll or query.roll,
+                      fov_range=query.fov_range or self.config.fov_range, score=query.score or self.config.score)
+        ref = self.search
+        cam = query.camera
+        if (cam.width, cam.height, cam.fov_deg) != (self.camera.width, self.camera.height, self.camera.fov_deg):
+            key = (cam.width, cam.height, float(cam.fov_deg))
+            if key not in self._by_camera:
+                other = Refiner(self.bundle, cam, refine=self.refine, config=cfg, variant=self.search.scorers.variant)
+                other.scorers.scene = self.search.scorers.scene
+                self._by_camera[key] = other
+            ref = self._by_camera[key]
+        return ref if cfg == ref.config else ref.with_config(cfg)
+
+    def candidates(self, query: Query, prior: Prior | None, k: int) -> Candidates:
+        """The network's answer and the retrieval seeds (inside the prior's disc where one is given)."""
+        return self.candidates_many([query], [prior], k)[0]
+
+    def candidates_many(self, queries: list[Query], priors: list[Prior | None], k: int) -> list[Candidates]:
+        """:meth:`candidates` of many queries: one network pass and one retrieval search for all."""
+        if not queries:
+            return []
+        x = np.concatenate([q.extra["network_input"] if "network_input" in q.extra else
+                            self.network_input(q.images()) for q in queries])
+        net = self.predict(x)
+        seeds = self.config.seeds if self.refine == "local" else 0
+        found = self.retrieve(x, seeds) if seeds > 0 else np.zeros((len(queries), 0, 4))
+        out = []
+        for i, p in enumerate(priors):
+            poses = np.concatenate([net[i:i + 1], found[i]])
+            src = np.array(["network"] + ["thumb"] * len(found[i]), object)
+            if p is not None:
+                keep = in_prior(p, poses[:, 0], poses[:, 1], poses[:, 2], self.step, 15.0)
+                centre = np.array([[p.x, p.y, p.yaw_deg if p.yaw_deg is not None else net[i, 2], net[i, 3]]])
+                poses, src = np.concatenate([poses[keep], centre]), np.concatenate([src[keep], ["prior"]])
+            ok = np.isfinite(poses).all(axis=1)
+            c = Candidates(poses[ok], -np.arange(int(ok.sum()), dtype=float), src[ok], np.zeros(int(ok.sum()), int))
+            c.extra["network"] = net[i].copy()
+            out.append(c)
+        return out
 
     # -- the search it holds -------------------------------------------------------------------------------
     @property

@@ -52,6 +52,29 @@ class Prior:
         """The heading as a yaw (counter-clockwise from east, citygeo's convention)."""
         return None if self.heading_deg is None else (90.0 - self.heading_deg) % 360.0
 
+    @staticmethod
+    def from_xy(x: float, y: float, radius_m: float = DEFAULT_RADIUS_M, heading_deg: float | None = None,
+                heading_tol_deg: float | None = None) -> Prior:
+        """A prior in the map's CRS (radius checked; heading clockwise from north)."""
+        if not (math.isfinite(float(x)) and math.isfinite(float(y))):
+            raise CityGeoError(f"the prior ({x}, {y}): not a position")
+        if heading_deg is not None and not math.isfinite(float(heading_deg)):
+            raise CityGeoError(f"the prior's heading {heading_deg}: not a number of degrees")
+        tol = DEFAULT_HEADING_TOL_DEG if heading_tol_deg is None else float(heading_tol_deg)
+        if not (0 < tol <= 180):
+            raise CityGeoError(f"the prior's heading tolerance {tol:g}: must be more than 0 and at most 180 degrees")
+        return Prior(float(x), float(y), check_radius(radius_m), None if heading_deg is None else
+                     float(heading_deg) % 360.0, tol)
+
+    @staticmethod
+    def from_latlon(meta: dict[str, Any], lat: float, lon: float, radius_m: float = DEFAULT_RADIUS_M,
+                    heading_deg: float | None = None, heading_tol_deg: float | None = None) -> Prior:
+        """A prior in WGS84 degrees, in the CRS of the map whose metadata is ``meta``."""
+        if not (-90 <= float(lat) <= 90 and -180 <= float(lon) <= 180):
+            raise CityGeoError(f"the prior {lat},{lon}: not LAT,LON in degrees")
+        xs, ys = to_index_xy(meta, np.array([lat]), np.array([lon]))
+        return Prior.from_xy(float(xs[0]), float(ys[0]), radius_m, heading_deg, heading_tol_deg)
+
     def as_dict(self) -> dict[str, Any]:
         return {"x": self.x, "y": self.y, "radius_m": self.radius_m, "heading_deg": self.heading_deg,
                 "heading_tol_deg": self.heading_tol_deg if self.heading_deg is not None else None}
@@ -77,10 +100,12 @@ def parse_pair(text: str, what: str) -> tuple[float, float]:
 
 def to_index_xy(meta: dict[str, Any], lat: np.ndarray, lon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """WGS84 latitudes and longitudes to the index's CRS."""
-    from citygeo.crs import from_wgs84
-    from citygeo.index_meta import index_crs
+    from citygeo.crs import from_wgs84, parse_crs
 
-    x, y = from_wgs84(index_crs(meta)).transform(np.asarray(lon, float), np.asarray(lat, float))
+    crs = parse_crs(meta.get("crs_wkt") or meta.get("crs"))
+    if crs is None:
+        raise CityGeoError("a prior in WGS84 needs a map with a CRS; give it in the map's coordinates (--prior-xy)")
+    x, y = from_wgs84(crs).transform(np.asarray(lon, float), np.asarray(lat, float))
     return np.asarray(x, float), np.asarray(y, float)
 
 

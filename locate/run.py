@@ -1,18 +1,37 @@
-"""Localizing a query dataset: every valid view, its answer, and the outputs of ``citygeo locate``.
+"""The one run driver of ``citygeo locate MAP QUERIES -o OUT``, for every map (an AOI run, an index).
 
-:func:`localize_dataset` reads a query dataset (``citygeo render [--poses]``, ``citygeo corrupt``; its
-camera by :func:`render.store.dataset_camera`), localizes each valid view with a
-:class:`locate.localizer.Localizer` and writes ``predictions.parquet`` (GeoParquet, :data:`PRED_COLUMNS`: the
-truth where known, the network's answer ``prior_*``, the answer ``pred_*``, its score and milliseconds; each
-position with its WGS84 ``lat, lon``, each yaw with its ``heading_deg``, clockwise from north; a point geometry
-at the answer in the AOI's CRS: :func:`citygeo.geoparquet.prediction_frame`) and
-``metrics.json`` (:mod:`locate.measures`, plus the search settings, the camera and the timings).
+:func:`locate_dataset` reads a query dataset (``citygeo render [--poses]``, ``citygeo corrupt``; its camera
+by :func:`render.store.dataset_camera`), turns each valid view into a :class:`locate.engine.Query` (its lean
+images, or its label map's masks, as a photo's are), takes the priors (a flag's for all, else the table's
+``gps_*`` columns, unless ``no_prior``: :mod:`locate.priors`), and locates them through
+:meth:`locate.api.Map.locate_many`: the map's candidates, then :func:`locate.engine.locate_query`.
+:func:`locate_photos` does the same for a folder or table of the user's own images.
+
+**Outputs** (the output rule of :mod:`citygeo.io`: OUT is claimed with its marker first):
+
+* ``OUT/parts/part-NNNNN.parquet`` while it runs: the answers of each chunk of ``part_size`` queries, written
+  as they are done; ``OUT/progress.json`` says ``in_progress`` and the key of the map, queries and flags. A
+  kill loses only the chunk in flight; a rerun with the same key resumes after the parts, one with another
+  key starts over (citygeo's own files in OUT only);
+* ``OUT/predictions.parquet`` whole at the end (GeoParquet, :data:`PRED_COLUMNS`: the truth where known,
+  the network's answer ``network_*`` (an AOI run's), the answer ``pred_*`` (and ``pred_z``,
+  ``pred_roll_deg``, ``pred_fov_deg`` where searched), each position with its WGS84 ``lat, lon`` and each
+  yaw with its ``heading_deg``; ``score``, ``confidence``, ``localized``, ``reason``, ``tile``, the errors,
+  ``truth_rank`` (the truth's rank among the candidates), ``miss`` (the stage that lost a query more than
+  5 m off: ``not_in_candidates``, ``cut_before_refinement``, ``refined_wrong``), ``ms``, the prior used, the
+  confidence features and the query's ``gps_*`` columns; a point geometry at the answer). A query with no
+  answer has the same columns, NaN;
+* ``OUT/metrics.json``: :func:`locate.measures.locate_metrics`, ``localized_share``, ``precision_5m``,
+  ``wrong_confident_share``, ``recall_at`` (the candidates' recall@1/5/25/100 within 5 m), ``misses`` (counts
+  per stage), ``network`` (the AOI network alone), the paper's measures for a grid split, the settings and
+  timings.
 """
 
 from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -23,23 +42,32 @@ from tqdm import tqdm
 
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import prediction_frame, write_geoparquet
-from citygeo.io import OutputKind, check_output_dir, output_dir, read_json, write_json
+from citygeo.io import OutputKind, check_output_dir, claim_dir, output_dir, read_json, write_json
 from learn.data import LeanViews, check_channels, reduction_factor, store_size
 from learn.runtime import auto_threads, set_threads
+from locate.confidence import FEATURES
+from locate.engine import Query
 from locate.localizer import Localizer, check_same_aoi
 from locate.measures import locate_metrics, paper_metrics
-from locate.search import POSE_COLUMNS, Answer, SearchConfig, full_poses
+from locate.priors import Prior, column_priors
+from locate.search import POSE_COLUMNS, SearchConfig
 from render.label_sets import ROLES, LabelSet, roles_of
 from render.query_images import masks_from_roles, plan_fit
 from render.store import DEPTH_MAX, LeanDataset, dataset_camera, open_dataset
 from render.verify import verify_chunks
 
 PRED_COLUMNS = ("view", "x", "y", "lat", "lon", "yaw_deg", "heading_deg", "pitch_deg",
-                "prior_x", "prior_y", "prior_lat", "prior_lon", "prior_yaw_deg", "prior_heading_deg", "prior_pitch_deg",
-                "pred_x", "pred_y", "pred_lat", "pred_lon", "pred_yaw_deg", "pred_heading_deg", "pred_pitch_deg",
-                "score", "ms", "geometry")
-"""The columns of ``predictions.parquet`` in file order, where the queries' true poses are known (without them
-the first group, ``x`` to ``pitch_deg``, is absent; the searched camera columns come before ``geometry``)."""
+                "network_x", "network_y", "network_lat", "network_lon", "network_yaw_deg", "network_heading_deg",
+                "network_pitch_deg", "pred_x", "pred_y", "pred_lat", "pred_lon", "pred_yaw_deg", "pred_heading_deg",
+                "pred_pitch_deg", "score", "confidence", "localized", "reason", "tile", "xy_err_m", "yaw_err_deg",
+                "truth_rank", "miss", "ms", "hypotheses", "prior_used", "prior_source", "form",
+                *(f for f in FEATURES if f != "score"), "geometry")
+"""The columns of ``predictions.parquet`` in file order, for every map, where the queries' true poses are known
+(without them the truth's group, ``x`` to ``pitch_deg``, and the errors are absent; the searched camera
+columns come after ``pred_pitch_deg``, the query table's ``gps_*`` columns before ``geometry``)."""
+MISS_STAGES = ("not_in_candidates", "cut_before_refinement", "refined_wrong")
+PARTS = "parts"
+PROGRESS = "progress.json"
 SEARCHED_COLUMNS = {"z": "pred_z", "roll_deg": "pred_roll_deg", "fov_deg": "pred_fov_deg"}
 """Answer columns added where the search estimated them (``--height``, ``--roll``, ``--fov-range``), each after
 the truth's column where the query table has one (``z``, ``roll_deg``, ``fov_deg``)."""
@@ -104,167 +132,394 @@ def select_queries(ds: LeanDataset, split: str | None, limit: int | None) -> tup
     return q, (split if is_grid else None)
 
 
+def check_frame(m: Any, ds: LeanDataset) -> None:
+    """The query dataset was rendered over this map (the AOI of the run, or the index)."""
+    frame = ds.meta.get("aoi", {})
+    if m.kind == "aoi":
+        check_same_aoi(frame, m.backend.aoi, f"the query dataset {ds.root}", f"the run {m.path}")
+        return
+    from citygeo.index_meta import index_crs, same_index
+
+    if not same_index(frame, m.meta):
+        from pyproj import CRS
+
+        theirs = frame.get("crs_wkt") or frame.get("crs")
+        if theirs and not CRS.from_user_input(theirs).equals(index_crs(m.meta)):
+            raise CityGeoError(f"{ds.root}: its views are in {CRS.from_user_input(theirs).name}, the index {m.path} "
+                               f"is in {index_crs(m.meta).name}; render the queries over this index")
+        raise CityGeoError(f"{ds.root}: was not rendered over the index {m.path}; render the queries with "
+                           f"`citygeo render {m.path} --poses ...`")
+
+
+def query_form(ds: LeanDataset) -> str:
+    """The form of a dataset's queries: ``labels``, ``corrupted`` or ``lean``."""
+    if ds.has("labels"):
+        return "labels"
+    return "corrupted" if ds.meta.get("corruption") else "lean"
+
+
+def dataset_priors(m: Any, q: pd.DataFrame, prior: Prior | None, radius: float | None, no_prior: bool
+                   ) -> tuple[list[Prior | None], list[str | None]]:
+    """Per query: the prior (a flag's for all, else the table's ``gps_*`` columns unless ``no_prior``) and its
+    source (``flag``, ``gps columns``)."""
+    if prior is not None:
+        return [prior] * len(q), ["flag"] * len(q)
+    if no_prior:
+        return [None] * len(q), [None] * len(q)
+    ps = column_priors(m.meta, q, radius)
+    return ps, ["gps columns" if p is not None else None for p in ps]
+
+
+class DatasetQueries:
+    """The queries of a dataset, chunk by chunk (their images read per chunk)."""
+
+    def __init__(self, m: Any, ds: LeanDataset, q: pd.DataFrame, flags: dict[str, Any]) -> None:
+        self.m, self.ds, self.q, self.flags = m, ds, q, flags
+        self.camera = dataset_camera(ds)
+        self.form = query_form(ds)
+        self.score = flags.get("score")
+        if m.kind == "aoi":
+            loc = m.backend
+            check_channels(ds, "+".join(loc.channels))
+            self.factor = reduction_factor(store_size(ds), (loc.image_hw[1], loc.image_hw[0]))
+        if self.form != "labels":
+            check_channels(ds, "edges+faces")
+
+    def build(self, rows: pd.DataFrame) -> list[Query | str]:
+        ds, views = self.ds, rows["view"].to_numpy()
+        unknown = sky = None
+        if self.form == "labels":
+            edges, faces, sky, unknown = label_queries(ds, views)
+        else:
+            verify_chunks(ds, ["edges", "faces"], views)
+            edges, faces = ds.read("edges", views), ds.read("faces", views)
+            if ds.has("unknown"):
+                unknown = ds.read("unknown", views)
+            if self.score == "silhouette":
+                sky = depth_sky(ds, views, faces)
+        net = None
+        if self.m.kind == "aoi" and self.form != "labels":
+            loc = self.m.backend
+            verify_chunks(ds, list(loc.channels), views)
+            net = LeanViews(ds, views, None, loc.channels, self.factor).images(np.arange(len(views)))
+        f = self.flags
+        out: list[Query | str] = []
+        for i in range(len(views)):
+            qq = Query(edges[i], faces[i], self.camera, form=self.form,
+                       unknown=None if unknown is None else unknown[i], sky=None if sky is None else sky[i],
+                       fov_range=f.get("fov_range"), roll=bool(f.get("roll")), height=bool(f.get("height")),
+                       score=self.score, name=str(views[i]))
+            if net is not None:
+                qq.extra["network_input"] = net[i:i + 1]
+            out.append(qq)
+        return out
+
+
+def run_key(m: Any, queries: Any, flags: dict[str, Any]) -> str:
+    """The key of a run: the map, the queries and the flags (a rerun with the same key resumes)."""
+    from citygeo.io import json_digest
+
+    ident = m.meta.get("id") if m.kind == "index" else (read_json(Path(m.path) / "config.json", missing_ok=True) or {})
+    return json_digest({"map": str(Path(m.path).resolve()), "map_id": ident, "queries": str(Path(queries).resolve()),
+                        "flags": {k: v for k, v in sorted(flags.items()) if k not in ("progress",)}}, 16)
+
+
+def _start(out: Path, key: str, inputs: list[Any]) -> pd.DataFrame | None:
+    """Claim ``out`` (the output rule) and return the rows of a run of the same key to resume (None: none);
+    a run of another key is cleared (citygeo's own entries only) and this one marked in progress."""
+    import shutil
+
+    target = claim_dir(out, LOCATE_KIND, inputs)
+    prog = read_json(target / PROGRESS, missing_ok=True) or {}
+    parts = target / PARTS
+    if prog.get("key") == key and prog.get("state") == "in_progress" and parts.is_dir():
+        files = sorted(parts.glob("part-*.parquet"))
+        return pd.concat([pd.read_parquet(f) for f in files], ignore_index=True) if files else None
+    for name in LOCATE_KIND.holds:
+        for p in target.glob(name):
+            if p.name == ".citygeo.json":
+                continue
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+    parts.mkdir(exist_ok=True)
+    write_json(target / PROGRESS, {"state": "in_progress", "key": key, "started": time.time()})
+    return None
+
+
+def _write_part(out: Path, rows: pd.DataFrame, index: int) -> None:
+    from citygeo.io import atomic_path
+
+    with atomic_path(out / PARTS / f"part-{index:05d}.parquet") as tmp:
+        rows.to_parquet(tmp, index=False)
+
+
+def locate_dataset(m: Any, queries_dir: str | Path, out_dir: str | Path | None = None, *,
+                   split: str | None = None, limit: int | None = None, prior: Prior | None = None,
+                   radius: float | None = None, no_prior: bool = False, fov_range: tuple[float, float] | None = None,
+                   roll: bool = False, height: bool = False, score: str | None = None, progress: bool = False,
+                   part_size: int = 16, on_part: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Locate every valid view of a query dataset over a map (see the module doc).
+
+    Parameters
+    ----------
+    m : locate.api.Map
+        The map (:func:`locate.api.open_map`).
+    queries_dir : str or Path
+        The query dataset (rendered over the map).
+    out_dir : str or Path, optional
+        The output folder (nothing is written without it).
+    split, limit
+        A grid dataset's split (an AOI run's), at most ``limit`` queries spread over the set.
+    prior, radius, no_prior
+        A prior for every query; the radius of the table's priors; ignore the table's ``gps_*`` columns.
+    fov_range, roll, height, score
+        The camera unknowns searched and the score (``lean``, ``silhouette``; default by the query).
+    progress : bool
+        A progress bar.
+    part_size : int
+        Queries per part file (the most a kill loses).
+    on_part : callable, optional
+        Called with each part's number once it is written (a test's kill hook).
+
+    Returns
+    -------
+    dict
+        ``metrics``, ``predictions`` (the GeoDataFrame written) and ``located`` (the answers of this call's
+        queries, :class:`locate.api.Located`; resumed ones are not repeated).
+    """
+    inputs = [m.path, queries_dir, *([m.backend.cfg.get("aoi_dir")] if m.kind == "aoi" else [])]
+    inputs = [i for i in inputs if i]
+    if out_dir is not None:
+        check_output_dir(Path(out_dir), LOCATE_KIND, inputs, replace=False)
+    ds = open_dataset(queries_dir)
+    check_frame(m, ds)
+    if m.kind == "index" and split is not None:
+        raise CityGeoError(f"--split {split}: applies to a grid dataset of a training run, not to the index {m.path}")
+    queries, grid_split = select_queries(ds, split, limit)
+    flags = {"split": split, "limit": limit, "prior": None if prior is None else prior.as_dict(), "radius": radius,
+             "no_prior": no_prior, "fov_range": list(fov_range) if fov_range else None, "roll": roll,
+             "height": height, "score": score, "search": m.backend.locate_config.as_dict(),
+             "refine": getattr(m.backend, "refine", "local"),
+             "seeds": getattr(getattr(m.backend, "config", None), "seeds", None) if m.kind == "aoi" else None}
+    source = DatasetQueries(m, ds, queries, {"fov_range": fov_range, "roll": roll, "height": height, "score": score})
+    priors, sources = dataset_priors(m, queries, prior, radius, no_prior)
+    if m.kind == "aoi" and m.backend.device.type == "cpu":
+        set_threads(auto_threads())
+    res = _run(m, queries, source.build, priors, sources, out_dir, run_key(m, queries_dir, flags), inputs,
+               progress=progress, part_size=part_size, on_part=on_part)
+    pred = res["predictions"]
+    metrics = run_metrics(pred, queries, m, source.camera, fov_range, roll, height)
+    if grid_split is not None and "x" in pred.columns:
+        p = {k: pred[f"pred_{k}"].to_numpy() for k in ("x", "y", "yaw_deg", "pitch_deg")}
+        metrics.update(paper_metrics(ds.meta["aoi"], ds.poses, queries, grid_split, p))
+        if "network" in metrics:
+            nw = {k: pred[f"network_{k}"].to_numpy() for k in ("x", "y", "yaw_deg", "pitch_deg")}
+            metrics["network"].update(paper_metrics(ds.meta["aoi"], ds.poses, queries, grid_split, nw))
+    metrics.update({"split": grid_split, "queries": str(ds.root), "query_kind": source.form,
+                    "score_mode": score or ("silhouette" if source.form == "labels" else "lean"),
+                    "corruption": ds.meta.get("corruption"), "read_s": res["read_s"], "wall_s": res["wall_s"],
+                    "resumed": res["resumed"], "load_average": round(os.getloadavg()[0], 2),
+                    "n_with_prior": int(sum(p is not None for p in priors))})
+    if out_dir is not None:
+        _finish(Path(out_dir), pred, metrics)
+    return {"metrics": metrics, "predictions": pred, "located": res["located"]}
+
+
+def _run(m: Any, items: pd.DataFrame, build: Callable[[pd.DataFrame], list[Query | str]],
+         priors: list[Prior | None], sources: list[str | None], out_dir: str | Path | None, key: str,
+         inputs: list[Any], *, progress: bool, part_size: int, on_part: Callable[[int], None] | None
+         ) -> dict[str, Any]:
+    """The loop of every run: chunks of queries located and written as parts (see the module doc)."""
+    out = Path(out_dir) if out_dir is not None else None
+    done = _start(out, key, inputs) if out is not None else None
+    done_ids = set(done["view"].astype(str)) if done is not None else set()
+    todo = [i for i, v in enumerate(items["view"].astype(str)) if v not in done_ids]
+    part0 = len(list((out / PARTS).glob("part-*.parquet"))) if out is not None else 0
+    bar = tqdm(total=len(todo), desc="locate", unit="query", leave=False, disable=None) if progress else None
+    frames = [done] if done is not None else []
+    located: list[Any] = []
+    t0 = time.perf_counter()
+    read_s = 0.0
+    try:
+        for n, s in enumerate(range(0, len(todo), part_size)):
+            idx = todo[s:s + part_size]
+            rows = items.iloc[idx]
+            tr = time.perf_counter()
+            qs = build(rows)
+            read_s += time.perf_counter() - tr
+            good = [j for j, q in enumerate(qs) if not isinstance(q, str)]
+            answers = m.locate_many([qs[j] for j in good], [priors[idx[j]] for j in good],
+                                    [sources[idx[j]] for j in good]) if good else []
+            by = dict(zip(good, answers, strict=True))
+            recs = [row_of(m, rows.iloc[j], by.get(j), qs[j] if isinstance(qs[j], str) else None)
+                    for j in range(len(idx))]
+            located += answers
+            frame = pd.DataFrame(recs)
+            if out is not None:
+                _write_part(out, frame, part0 + n)
+                if on_part is not None:
+                    on_part(part0 + n)
+            frames.append(frame)
+            if bar is not None:
+                bar.update(len(idx))
+    finally:
+        if bar is not None:
+            bar.close()
+    table = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+    order = {v: i for i, v in enumerate(items["view"].astype(str))}
+    table = table.iloc[np.argsort([order[str(v)] for v in table["view"]], kind="stable")].reset_index(drop=True)
+    table = _ordered(table)
+    pred = prediction_frame(table, m.meta.get("crs_wkt") or m.meta.get("crs"))
+    return {"predictions": pred, "located": located, "read_s": round(read_s, 3),
+            "wall_s": round(time.perf_counter() - t0, 3), "resumed": len(done_ids)}
+
+
+def row_of(m: Any, truth: pd.Series, a: Any, error: str | None) -> dict[str, Any]:
+    """One prediction row (see the module doc): the same columns with or without an answer."""
+    from locate.candidates import truth_rank
+    from locate.engine import miss_stage
+
+    rec: dict[str, Any] = {"view": truth["view"]}
+    has_truth = all(c in truth.index and pd.notna(truth[c]) for c in ("x", "y", "yaw_deg", "pitch_deg"))
+    for c in ("x", "y", "yaw_deg", "pitch_deg", "z", "roll_deg", "fov_deg"):
+        if c in truth.index:
+            rec[c] = float(truth[c]) if pd.notna(truth[c]) else np.nan
+    r = a.result if a is not None else None
+    pose = r.pose if r is not None else np.full(len(POSE_COLUMNS), np.nan)
+    net = r.network if r is not None and r.network is not None else np.full(4, np.nan)
+    rec.update({f"network_{c}": float(net[i]) for i, c in enumerate(("x", "y", "yaw_deg", "pitch_deg"))})
+    rec.update(pred_x=pose[0], pred_y=pose[1], pred_yaw_deg=pose[2] % 360.0 if np.isfinite(pose[2]) else np.nan,
+               pred_pitch_deg=pose[3], pred_z=pose[4], pred_roll_deg=pose[5], pred_fov_deg=pose[6])
+    if a is not None and a.query is not None and a.query.file is not None and np.isfinite(pose[6]):
+        rec["pred_fov_deg"] = float(a.query.file.fit.source_fov(pose[6]))
+    rec.update(score=r.score if r is not None else np.nan,
+               confidence=r.confidence if r is not None else np.nan,
+               localized=bool(r.localized) if r is not None else False,
+               reason=(r.reason if r is not None else error),
+               tile=(a.tile or "") if a is not None else "")
+    if has_truth:
+        x, y = float(truth["x"]), float(truth["y"])
+        rec["xy_err_m"] = float(np.hypot(pose[0] - x, pose[1] - y))
+        rec["yaw_err_deg"] = float(abs((pose[2] - float(truth["yaw_deg"]) + 180.0) % 360.0 - 180.0))
+        rank = truth_rank(r.candidates.poses, x, y) if r is not None else None
+        rec["truth_rank"] = float(rank) if rank is not None else np.nan
+        rec["miss"] = miss_stage(r, x, y) if r is not None else "not_in_candidates"
+    rec.update(ms=1e3 * r.seconds if r is not None else 0.0, hypotheses=int(r.hypotheses) if r is not None else 0,
+               prior_used=bool(r is not None and r.prior is not None),
+               prior_source=(r.prior_source if r is not None and r.prior is not None else None),
+               form=r.form if r is not None else None)
+    feats = r.features if r is not None else {}
+    for k in FEATURES:
+        if k != "score":
+            rec[k] = float(feats.get(k, np.nan))
+    for c in truth.index:
+        if c.startswith("gps_") or c in ("image", "path"):
+            rec[c] = truth[c]
+    return rec
+
+
+def _ordered(table: pd.DataFrame) -> pd.DataFrame:
+    """The columns in :data:`PRED_COLUMNS` order, the searched ones after ``pred_pitch_deg``, the rest last."""
+    if len(table.columns) == 0:
+        return table
+    for c in ("reason", "prior_source", "form", "miss", "tile"):
+        if c in table.columns:
+            table[c] = table[c].astype(object)
+    first = [c for c in PRED_COLUMNS if c in table.columns and c not in ("geometry",)]
+    searched = [c for c in ("z", "roll_deg", "fov_deg", "pred_z", "pred_roll_deg", "pred_fov_deg")
+                if c in table.columns]
+    at = first.index("pred_pitch_deg") + 1 if "pred_pitch_deg" in first else len(first)
+    cols = first[:at] + searched + first[at:]
+    rest = [c for c in table.columns if c not in cols]
+    return table[cols + rest]
+
+
+def run_metrics(pred: pd.DataFrame, queries: pd.DataFrame, m: Any, camera: Any,
+                fov_range: tuple[float, float] | None, roll: bool, height: bool) -> dict[str, Any]:
+    """The measures of ``metrics.json`` (see the module doc)."""
+    from locate.candidates import RECALL_AT
+
+    n = len(pred)
+    loc = pred["localized"].to_numpy(bool) if n else np.zeros(0, bool)
+    ms = pred["ms"].to_numpy(np.float64) if n else np.zeros(0)
+    out: dict[str, Any] = {"n": int(n), "map": m.kind, "ms_per_query": float(ms.mean()) if n else None,
+                           "hypotheses_per_query": float(pred["hypotheses"].mean()) if n else None,
+                           "localized_share": float(loc.mean()) if n else None,
+                           "answered_share": float(np.isfinite(pred["pred_x"]).mean()) if n else None}
+    if "xy_err_m" in pred.columns and n:
+        true = {c: pred[c].to_numpy(np.float64) for c in ("x", "y", "yaw_deg", "pitch_deg")}
+        p = {"x": pred["pred_x"].to_numpy(), "y": pred["pred_y"].to_numpy(), "yaw_deg": pred["pred_yaw_deg"].to_numpy(),
+             "pitch_deg": pred["pred_pitch_deg"].to_numpy()}
+        good = np.isfinite(p["x"])
+        for k in p:
+            p[k] = np.where(good, p[k], 1e9 if k in ("x", "y") else 0.0)
+        out.update(locate_metrics(true, p, ms))
+        near = pred["xy_err_m"].fillna(np.inf).to_numpy() < 5.0
+        out["precision_5m"] = float(near[loc].mean()) if loc.any() else None
+        out["wrong_confident_share"] = float((loc & ~near).mean())
+        out["wrong_high_confidence_share"] = float(((pred["confidence"].fillna(0) >= 0.9) & ~near).mean())
+        ranks = pred["truth_rank"].to_numpy(np.float64)
+        out["recall_at"] = {f"recall@{k}": float(np.mean(np.nan_to_num(ranks, nan=np.inf) <= k)) for k in RECALL_AT}
+        misses = pred["miss"].dropna().astype(str)
+        out["misses"] = {s: int((misses == s).sum()) for s in MISS_STAGES}
+        if m.kind == "aoi":
+            nw = {k: pred[f"network_{k}"].to_numpy(np.float64) for k in ("x", "y", "yaw_deg", "pitch_deg")}
+            out["network"] = locate_metrics(true, nw, np.zeros(n))
+        searched = tuple(c for c, on in (("z", height), ("roll_deg", roll), ("fov_deg", fov_range is not None)) if on)
+        truth_extra = extra_truth(queries, camera, searched)
+        out.update(camera_errors(truth_extra, {c: pred[f"pred_{c}"].to_numpy(np.float64) for c in searched}))
+        if "form" in pred.columns and pred["form"].nunique() > 1:
+            out["by_form"] = {str(f): {"n": int(len(g)), "within_5m": float((g["xy_err_m"] < 5).mean()),
+                                       "localized_share": float(g["localized"].mean())}
+                              for f, g in pred.groupby("form")}
+    b = m.backend
+    out.update({"search": b.locate_config.as_dict(), "camera": [camera.width, camera.height, camera.fov_deg],
+                "searched": [c for c, on in (("z", height), ("roll_deg", roll), ("fov_deg", fov_range is not None))
+                             if on]})
+    if m.kind == "index":
+        cal = b.calibration
+        out.update({"index": str(m.path), "threshold": cal.threshold, "calibrated": cal.fitted})
+    else:
+        out.update({"run": str(b.run_dir), "refine": b.refine, "refine_search": b.config.as_dict()})
+    return out
+
+
+def _finish(out: Path, pred: Any, metrics: dict[str, Any]) -> None:
+    """The whole outputs at the end: ``predictions.parquet``, ``metrics.json``; the parts removed."""
+    import shutil
+
+    from citygeo.io import atomic_path
+
+    with atomic_path(out / "predictions.parquet") as tmp:
+        write_geoparquet(pred, tmp)
+    write_json(out / METRICS, metrics)
+    write_json(out / PROGRESS, {**(read_json(out / PROGRESS, missing_ok=True) or {}), "state": "complete"})
+    shutil.rmtree(out / PARTS, ignore_errors=True)
+
+
 def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str | Path | None = None, *,
                      aoi_dir: str | Path | None = None, refine: str = "local", seeds: int | None = None,
                      split: str | None = None, limit: int | None = None, config: SearchConfig | None = None,
                      device: str = "cpu", progress: bool = True, localizer: Localizer | None = None
                      ) -> dict[str, Any]:
-    """Localize every valid view of a query dataset: the network's answer and seeds, refined by render and compare.
+    """Localize every valid view of a query dataset in an AOI run (:func:`locate_dataset` over
+    :func:`locate.api.open_map` of ``run_dir``); ``config``'s camera unknowns (height, roll, fov_range,
+    score) apply to every query. Returns ``metrics``, ``predictions`` and ``answers`` (the results)."""
+    from locate.api import open_map
 
-    Parameters
-    ----------
-    run_dir : str or Path
-        The training run (``citygeo train``).
-    queries_dir : str or Path
-        The query dataset (``citygeo render``, ``render --poses``, ``citygeo corrupt``).
-    out_dir : str or Path, optional
-        Where to write ``predictions.parquet`` (GeoParquet) and ``metrics.json`` (built aside and moved into
-        place); nothing is written without it.
-    aoi_dir : str or Path, optional
-        The AOI bundle to search in (default: the run's own).
-    refine : {"local", "none"}
-        ``local``: render-and-compare search around the seeds; ``none``: the network's answer alone.
-    seeds : int, optional
-        Retrieval seeds besides the network's answer (default: the search config's).
-    split : str, optional
-        For a grid dataset: ``train`` or ``test`` (default ``test``, the mid-points).
-    limit : int, optional
-        Only this many queries, spread over the set.
-    config : SearchConfig, optional
-        The search schedule (see :func:`locate.search_preset`).
-    device : str
-        The network's device.
-    progress : bool
-        Show a progress bar (it switches itself off where stderr is not a terminal).
-    localizer : Localizer, optional
-        A localizer already built (the network and retrieval database load once across calls).
-
-    Returns
-    -------
-    dict
-        ``metrics`` (``n``, within 1 / 2 / 5 m, median errors, ms per query, ``prior``: the same for the network
-        alone, and the paper's measures for a grid split), ``predictions`` (a GeoDataFrame, the table written)
-        and ``answers`` (one :class:`locate.search.Answer` per query).
-
-    Raises
-    ------
-    CityGeoError
-        A missing run, AOI or dataset, an AOI other than the run's, no valid queries, a bad split or limit, a
-        query table with missing or non-finite poses, or an output folder that is not a locate output.
-    """
-    inputs = [run_dir, queries_dir, aoi_dir]
-    if out_dir is not None:
-        _check_out(Path(out_dir), inputs)
-    ds = open_dataset(queries_dir)
-    camera = dataset_camera(ds)
-    config = replace(config or SearchConfig())
+    if seeds is not None and seeds < 0:
+        raise CityGeoError(f"--seeds {seeds}: must be 0 or more")
+    cfg = replace(config or SearchConfig())
     if seeds is not None:
-        if seeds < 0:
-            raise CityGeoError(f"--seeds {seeds}: must be 0 or more")
-        config.seeds = int(seeds)
+        cfg.seeds = int(seeds)
     if localizer is None:
-        localizer = Localizer(run_dir, aoi_dir, camera=camera, refine=refine, config=config, device=device)
-    loc = localizer
-    check_same_aoi(ds.meta.get("aoi", {}), loc.aoi, f"the query dataset {ds.root}", f"the run {run_dir}")
-    queries, grid_split = select_queries(ds, split, limit)
-    check_channels(ds, "+".join(loc.channels))
-    if loc.refine == "local":
-        check_channels(ds, "edges+faces")
-    if loc.device.type == "cpu":
-        set_threads(auto_threads())
-    factor = reduction_factor(store_size(ds), (loc.image_hw[1], loc.image_hw[0]))
-    t0 = time.perf_counter()
-    views = queries["view"].to_numpy()
-    verify_chunks(ds, sorted(set(loc.channels) | ({"edges", "faces"} if loc.refine == "local" else set())), views)
-    images = LeanViews(ds, views, None, loc.channels, factor).images(np.arange(len(views)))
-    read_s = time.perf_counter() - t0
-    db_s = 0.0
-    if loc.refine == "local" and loc.config.seeds > 0:
-        t = time.perf_counter()
-        loc.database()  # the retrieval index: built once, not a per-query cost
-        db_s = time.perf_counter() - t
-    t1 = time.perf_counter()
-    prior = loc.predict(images)
-    retrieved = loc.retrieve(images, loc.config.seeds) if loc.refine == "local" else np.zeros((len(views), 0, 4))
-    shared_s = time.perf_counter() - t1
-    edges = faces = unknown = sky = None
-    kind = "labels" if ds.has("labels") else "lean"
-    if kind == "labels":  # a label map is the query, as for a photo: its masks, not the stored lean images
-        edges, faces, sky, unknown = label_queries(ds, views)
-        x = np.concatenate([loc.network_input({"edges": edges[i], "faces": faces[i]}) for i in range(len(views))])
-        prior = loc.predict(x)
-        retrieved = loc.retrieve(x, loc.config.seeds) if loc.refine == "local" else retrieved
-    elif loc.refine == "local":
-        edges, faces = ds.read("edges", views), ds.read("faces", views)
-        if ds.has("unknown"):
-            unknown = ds.read("unknown", views)
-        if loc.config.score == "silhouette":
-            sky = depth_sky(ds, views, faces)
-    answers: list[Answer] = []
-    cpu0 = time.process_time()
-    bar = None
-    if progress:
-        bar = tqdm(total=len(views), desc="locate", unit="query", leave=False, disable=None)
-    for i in range(len(views)):
-        seeds_i = np.concatenate([prior[i:i + 1], retrieved[i]], axis=0)
-        if loc.refine == "local":
-            answers.append(loc.localize(edges[i], faces[i], seeds_i, unknown=None if unknown is None else unknown[i],
-                                        sky=None if sky is None else sky[i]))
-        else:
-            answers.append(Answer(full_poses(prior[i], loc.camera_height, loc.camera.fov_deg)[0], float("nan"), 0,
-                                  0.0, seeds_i))
-        if bar is not None:
-            bar.update()
-    if bar is not None:
-        bar.close()
-    cpu_s = time.process_time() - cpu0
-    ms = np.array([1e3 * (a.seconds + shared_s / len(views)) for a in answers])
-    pred_pose = np.stack([a.pose for a in answers])
-    pred = {"x": pred_pose[:, 0], "y": pred_pose[:, 1], "yaw_deg": pred_pose[:, 2] % 360.0,
-            "pitch_deg": pred_pose[:, 3]}
-    prior_d = {"x": prior[:, 0], "y": prior[:, 1], "yaw_deg": prior[:, 2], "pitch_deg": prior[:, 3]}
-    rows: dict[str, Any] = {"view": views}
-    has_truth = all(c in queries.columns for c in ("x", "y", "yaw_deg", "pitch_deg"))
-    if has_truth:
-        rows.update({c: queries[c].to_numpy(np.float64) for c in ("x", "y", "yaw_deg", "pitch_deg")})
-    rows.update({f"prior_{k}": v for k, v in prior_d.items()})
-    rows.update({f"pred_{k}": v for k, v in pred.items()})
-    rows.update(score=np.array([a.score for a in answers], np.float64), ms=ms)
-    searched = searched_columns(loc.config)
-    truth_extra = extra_truth(queries, camera, searched)
-    for col in searched:
-        if col in truth_extra:
-            rows[col] = truth_extra[col]
-        rows[SEARCHED_COLUMNS[col]] = pred_pose[:, POSE_COLUMNS.index(col)]
-    meta = loc.bundle.meta
-    predictions = prediction_frame(pd.DataFrame(rows), meta.get("crs_wkt") or meta.get("crs"))
-    prior_ms = np.full(len(views), 1e3 * shared_s / len(views))
-    metrics: dict[str, Any]
-    if has_truth:
-        true = {c: queries[c].to_numpy(np.float64) for c in ("x", "y", "yaw_deg", "pitch_deg")}
-        metrics = locate_metrics(true, pred, ms)
-        metrics.update(camera_errors(truth_extra, {c: pred_pose[:, POSE_COLUMNS.index(c)] for c in searched}))
-        metrics["prior"] = locate_metrics(true, prior_d, prior_ms)
-        if grid_split is not None:
-            metrics.update(paper_metrics(ds.meta["aoi"], ds.poses, queries, grid_split, pred))
-            metrics["prior"].update(paper_metrics(ds.meta["aoi"], ds.poses, queries, grid_split, prior_d))
-    else:
-        metrics = {"n": len(views), "ms_per_query": float(np.mean(ms)),
-                   "prior": {"n": len(views), "ms_per_query": float(np.mean(prior_ms))}}
-    metrics.update({
-        "refine": loc.refine, "split": grid_split, "queries": str(ds.root), "run": str(loc.run_dir),
-        "hypotheses_per_query": float(np.mean([a.hypotheses for a in answers])),
-        "refine_cpu_ms_per_query": round(1e3 * cpu_s / len(views), 1),  # all threads: robust to a shared machine
-        "load_average": round(os.getloadavg()[0], 2),
-        "read_s": round(read_s, 3), "network_and_retrieval_s": round(shared_s, 3), "database_s": round(db_s, 3),
-        "camera": [camera.width, camera.height, camera.fov_deg], "search": loc.config.as_dict(),
-        "query_kind": kind, "score_mode": loc.config.score or ("silhouette" if kind == "labels" else "lean"),
-        "searched": list(searched),
-        "corruption": ds.meta.get("corruption"),
-    })
-    if out_dir is not None:
-        write_outputs(out_dir, predictions, metrics, inputs)
-    return {"metrics": metrics, "predictions": predictions, "answers": answers}
+        ds = open_dataset(queries_dir)
+        localizer = Localizer(run_dir, aoi_dir, camera=dataset_camera(ds), refine=refine, config=cfg, device=device)
+    m = open_map(run_dir, backend=localizer)
+    c = localizer.config
+    res = locate_dataset(m, queries_dir, out_dir, split=split, limit=limit, fov_range=c.fov_range, roll=c.roll,
+                         height=c.height, score=c.score, progress=progress)
+    res["answers"] = [a.result for a in res["located"]]
+    return res
 
 
 def searched_columns(config: SearchConfig) -> tuple[str, ...]:
@@ -330,7 +585,7 @@ def is_locate_output(folder: Path) -> bool:
 
 
 LOCATE_KIND = OutputKind("locate", "a locate output", ("predictions.parquet", "predictions.gpkg", METRICS,
-                                                      *LOCATE_FIGURES), legacy=is_locate_output)
+                                                      *LOCATE_FIGURES, PARTS, PROGRESS), legacy=is_locate_output)
 """The output rule's kind of a ``citygeo locate`` folder (:mod:`citygeo.io`)."""
 
 
