@@ -22,7 +22,7 @@ when a network runs or a hypothesis is rendered)::
 
     located = locate.localize_dataset("run", "queries", "located")        # predictions.parquet, metrics.json
     loc = locate.Localizer("run", camera=dataset_camera(open_dataset("queries")))
-    prior, answer = loc.localize_view({"edges": edges, "faces": faces})   # one query's (h, w) images
+    network, answer = loc.localize_view({"edges": edges, "faces": faces})   # one query's (h, w) images
     where = locate.localize_images("run", {"edges": edges, "faces": faces})  # x, y, lat, lon, heading_deg
 """
 
@@ -38,7 +38,7 @@ EXPORTS: dict[str, tuple[str, str]] = {
     "locate_dataset": ("locate.run", "locate_dataset"),
     "Localizer": ("locate.localizer", "Localizer"),
     "run_camera": ("locate.localizer", "run_camera"),
-    "localize_images": ("locate.localizer", "localize_images"),
+    "localize_images": ("locate.api", "localize_images"),
     "localize_dataset": ("locate.run", "localize_dataset"),
     "select_queries": ("locate.run", "select_queries"),
     "write_outputs": ("locate.run", "write_outputs"),

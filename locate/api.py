@@ -439,3 +439,25 @@ def _suffix(data: bytes) -> str:
     if data[:3] == b"\xff\xd8\xff":
         return ".jpg"
     return ".img"
+
+
+def localize_images(run_dir: str | Path, images: dict[str, np.ndarray], *, aoi_dir: str | Path | None = None,
+                    camera: Camera | None = None, refine: str = "local", config: Any = None, device: str = "cpu",
+                    localizer: Any = None) -> dict[str, Any]:
+    """Where one query view was taken, from its lean images (numpy arrays at the camera's size: ``edges``,
+    ``faces``; ``depth`` where the run needs it; optionally ``unknown`` and ``sky``): the single-query JSON
+    (:meth:`Located.as_json`) of an AOI run (``localizer``: one already built, reused across queries)."""
+    m = open_map(run_dir, backend=localizer, aoi=aoi_dir, camera=camera, refine=refine, config=config, device=device)
+    loc = m.backend
+    need = set(loc.channels) | ({"edges", "faces"} if loc.refine == "local" else set())
+    missing = sorted(need - set(images))
+    if missing:
+        raise CityGeoError(f"localize_images: the run needs the {' and '.join(missing)} image(s)")
+    size = (loc.camera.height, loc.camera.width)
+    for name, img in images.items():
+        if np.shape(img) != size:
+            raise CityGeoError(f"localize_images: the {name} image is {np.shape(img)}; the camera's is {size} (h, w)")
+    q = Query(np.asarray(images.get("edges", np.zeros(size, np.uint8))), np.asarray(images.get("faces",
+              np.zeros(size, np.uint8))), loc.camera, form="masks", unknown=images.get("unknown"),
+              sky=images.get("sky"), depth=images.get("depth"))
+    return m.locate(q).as_json()

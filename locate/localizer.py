@@ -10,9 +10,9 @@ seeds.
 The query camera (size and field of view) is a :class:`render.camera.Camera`: by default the run's
 training dataset's (:func:`run_camera`); a query dataset's is :func:`render.store.dataset_camera`.
 
-:func:`localize_images`: one query view from its lean images (numpy arrays: a photo's segmentation, say), the
-answer with its position in the model CRS and in WGS84 (what ``citygeo locate RUN --edges E.png --faces F.png``
-prints).
+A :class:`Localizer` is an AOI run as a map of the one localizer (:class:`locate.engine.MapBackend`): its
+candidates are the network's answer and the retrieval seeds (:meth:`Localizer.candidates`); what follows is
+:func:`locate.engine.locate_query`, as over an index (:mod:`locate.api` is the front door).
 """
 
 from __future__ import annotations
@@ -27,7 +27,6 @@ import numpy as np
 from pyproj import CRS
 
 from citygeo.bundle import Bundle, read_bundle
-from citygeo.crs import crs_label, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError
 from learn.data import LeanViews, channel_scale, reduce_images, reduction_factor, select_views, store_size
 from learn.evaluate import dataset_path, load_model
@@ -39,10 +38,15 @@ from locate.candidates import Candidates
 from locate.confidence import Calibration
 from locate.engine import LocateConfig, Query
 from locate.priors import Prior, in_prior
-from locate.search import REFINE, Answer, Refiner, SearchConfig, full_poses, yaw_diff
+from locate.search import REFINE, Answer, Refiner, SearchConfig, yaw_diff
 from render.camera import Camera
 from render.store import dataset_camera, open_dataset
 from render.verify import verify_chunks
+
+
+UNCALIBRATED_THRESHOLD = 0.9
+"""A run has no calibration of its own: ``localized`` needs the plain score rule's confidence at this (a
+render-and-compare score above about 0.86)."""
 
 
 def check_same_aoi(meta: dict[str, Any], run_aoi: dict[str, Any], what: str, run_what: str) -> None:
@@ -111,7 +115,7 @@ class Localizer:
         self.search = Refiner(bundle, camera or run_camera(self.cfg), refine=refine, config=config, variant=variant)
         self._db: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.step = float(self.grid_meta.get("step", 5.0))
-        self.calibration = Calibration()
+        self.calibration = Calibration(threshold=UNCALIBRATED_THRESHOLD)
         self._by_camera: dict[tuple[int, int, float], Refiner] = {}
 
     # -- the map the one localizer needs (locate.engine.MapBackend) -------------------------------------------
@@ -266,82 +270,13 @@ class Localizer:
 
     def localize_view(self, images: Mapping[str, np.ndarray]) -> tuple[np.ndarray, Answer]:
         """One query from its images (``images``: channel name -> (h, w) array: the run's channels, and
-        edges and faces to refine; optionally ``unknown`` and ``sky``): the network's answer (x, y, yaw,
-        pitch) and the final :class:`Answer` (the network's answer at the grid's camera height without
-        refinement)."""
-        x = self.network_input(images)
-        prior = self.predict(x)
-        if self.refine != "local":
-            return prior[0], Answer(full_poses(prior[0], self.camera_height, self.camera.fov_deg)[0], float("nan"),
-                                    0, 0.0, prior)
-        seeds = np.concatenate([prior, self.retrieve(x, self.config.seeds)[0]])
-        return prior[0], self.localize(images["edges"], images["faces"], seeds, unknown=images.get("unknown"),
-                                       sky=images.get("sky"))
+        edges and faces to refine; optionally ``unknown`` and ``sky``), through the one localizer
+        (:func:`locate.engine.locate_query`): the network's answer (x, y, yaw, pitch) and the final
+        :class:`Answer` (the network's answer at the grid's camera height without refinement)."""
+        from locate.engine import locate_query
 
-
-def localize_images(run_dir: str | Path, images: Mapping[str, np.ndarray], *, aoi_dir: str | Path | None = None,
-                    camera: Camera | None = None, refine: str = "local", config: SearchConfig | None = None,
-                    device: str = "cpu", localizer: Localizer | None = None) -> dict[str, Any]:
-    """Where one query view was taken, from its lean images: the network's answer refined by render and compare.
-
-    Parameters
-    ----------
-    run_dir : str or Path
-        A training run folder (``citygeo train``); ignored when ``localizer`` is given.
-    images : mapping of str to numpy.ndarray
-        Channel name -> (h, w) image at the query camera's size: ``edges`` and ``faces`` 0/1 (both needed to
-        refine), ``depth`` uint16 in the store's encoding; every channel the run was trained on; optionally
-        ``unknown`` (pixels the segmentation could not tell) and ``sky`` 0/1 masks.
-    aoi_dir : str or Path, optional
-        The AOI bundle to search in (default: the run's own).
-    camera : render.camera.Camera, optional
-        The query camera (default: the run's training camera, :func:`run_camera`).
-    refine : {"local", "none"}
-        ``local``: render-and-compare search around the seeds; ``none``: the network's answer alone.
-    config : locate.search.SearchConfig, optional
-        The search schedule (default :class:`locate.search.SearchConfig`; see :func:`locate.search_preset`).
-    device : str
-        The network's device (``cpu``, ``cuda``, ``auto``).
-    localizer : Localizer, optional
-        A localizer already built (reused across queries: the network and the retrieval database load once).
-
-    Returns
-    -------
-    dict
-        ``x``, ``y`` (model CRS, named by ``crs``, e.g. ``EPSG:25833``), ``lat``, ``lon`` (WGS84),
-        ``heading_deg`` (clockwise from north), ``yaw_deg`` (counter-clockwise from east), ``pitch_deg``,
-        ``score`` (the render-and-compare score, None without refinement) and ``prior``: the same position keys
-        for the network's answer.
-
-    Raises
-    ------
-    CityGeoError
-        The run or the AOI is missing or does not match, or an image has the wrong size or a channel is missing.
-    """
-    loc = localizer or Localizer(run_dir, aoi_dir, camera=camera, refine=refine, config=config, device=device)
-    need = set(loc.channels) | ({"edges", "faces"} if loc.refine == "local" else set())
-    missing = sorted(need - set(images))
-    if missing:
-        raise CityGeoError(f"localize_images: the run needs the {' and '.join(missing)} image(s)")
-    size = (loc.camera.height, loc.camera.width)
-    for name, img in images.items():
-        if np.shape(img) != size:
-            raise CityGeoError(f"localize_images: the {name} image is {np.shape(img)}; the camera's is {size} (h, w)")
-    prior, ans = loc.localize_view(images)
-    return answer_position(loc, prior, ans)
-
-
-def answer_position(loc: Localizer, prior: np.ndarray, answer: Answer) -> dict[str, Any]:
-    """A localization's answer as a JSON-ready dict (:func:`localize_images`' keys): x, y in the AOI's CRS
-    (named by ``crs``), lat, lon, heading, yaw, pitch, score, and the same position keys under ``prior``."""
-    crs = parse_crs(loc.bundle.meta.get("crs_wkt") or loc.bundle.meta.get("crs"))
-    to_ll = to_wgs84(crs) if crs is not None else None
-
-    def where(p: np.ndarray) -> dict[str, Any]:
-        lon, lat = to_ll.transform(float(p[0]), float(p[1])) if to_ll is not None else (None, None)
-        yaw = float(p[2]) % 360.0
-        return {"x": float(p[0]), "y": float(p[1]), "lat": None if lat is None else float(lat),
-                "lon": None if lon is None else float(lon), "heading_deg": (90.0 - yaw) % 360.0, "yaw_deg": yaw,
-                "pitch_deg": float(p[3])}
-    return {**where(answer.pose), "crs": crs_label(crs),
-            "score": float(answer.score) if np.isfinite(answer.score) else None, "prior": where(prior)}
+        q = Query(images["edges"], images["faces"], self.camera, unknown=images.get("unknown"),
+                  sky=images.get("sky"), depth=images.get("depth"), form="labels" if "sky" in images else "masks")
+        r = locate_query(self, q)
+        net = r.network if r.network is not None else np.full(4, np.nan)
+        return net, Answer(r.pose, r.score, r.hypotheses, r.seconds, r.refined_from)

@@ -3,7 +3,7 @@
 :func:`locate_metrics`: n, within_1m / within_2m / within_5m (share of queries with a position error below
 1, 2, 5 m), xy_err_median_m, xy_err_mean_m, yaw_err_median_deg, pitch_err_median_deg, ms_per_query (wall
 time per query: the network and retrieval of the whole set divided by n, plus the query's own refinement);
-:mod:`locate.run` adds ``prior``, the same for the network alone. For a grid dataset's split
+:mod:`locate.run` adds ``network``, the same for an AOI run's network alone. For a grid dataset's split
 (:func:`paper_metrics`; train: tasks A/B's 1nn and 3nn; test: task C's D<1 / D<3 in 2D and 4D, see
 :mod:`learn.metrics`) those measures too, for both.
 """
@@ -21,7 +21,8 @@ from learn.metrics import Grid, NearestGridPose, per_view, pose_errors, summariz
 METRIC_KEYS = ("n", "within_1m", "within_2m", "within_5m", "xy_err_median_m", "xy_err_mean_m",
                "yaw_err_median_deg", "pitch_err_median_deg", "ms_per_query")
 PAPER_KEYS = ("1nn", "3nn", "D<1_2d", "D<3_2d", "D<1_4d", "D<3_4d")
-SUMMARY_KEYS = ("n", "within_1m", "within_5m", "xy_err_median_m", "yaw_err_median_deg", "ms_per_query")
+SUMMARY_KEYS = ("n", "within_1m", "within_5m", "xy_err_median_m", "yaw_err_median_deg", "localized_share",
+                "precision_5m", "ms_per_query")
 """The measures of the one line ``citygeo locate`` prints (:func:`summary_line`)."""
 
 
@@ -69,6 +70,8 @@ def paper_metrics(aoi: dict[str, Any], poses: pd.DataFrame, queries: pd.DataFram
 
 
 def summary_line(metrics: dict[str, Any]) -> str:
-    """One JSON line of the main measures, the network's alone under ``prior``."""
-    prior = metrics.get("prior", {})
-    return json.dumps({k: metrics.get(k) for k in SUMMARY_KEYS} | {"prior": {k: prior.get(k) for k in SUMMARY_KEYS}})
+    """One JSON line of the main measures, an AOI network's alone under ``network``."""
+    out = {k: metrics.get(k) for k in SUMMARY_KEYS}
+    if "network" in metrics:
+        out["network"] = {k: metrics["network"].get(k) for k in SUMMARY_KEYS if k in metrics["network"]}
+    return json.dumps(out)

@@ -11,6 +11,7 @@ without a mark). :func:`figure_from_outputs` does it for one view of a ``citygeo
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -52,7 +53,7 @@ def landscape(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, centre: np
 
 def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer: np.ndarray, out: str | Path, *,
                   truth: np.ndarray | None = None, prior: np.ndarray | None = None, half: float = 6.0,
-                  step: float = 0.5, title: str | None = None) -> Path:
+                  step: float = 0.5, title: str | None = None, area: Any = None) -> Path:
     """Draw one query's localization figure: the query, the best hypothesis and the score landscape.
 
     Parameters
@@ -78,6 +79,9 @@ def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer
         The landscape's smallest grid step in metres (at most :data:`POINTS` positions a side).
     title : str, optional
         The figure's title.
+    area : (locate.api.Map, locate.api.Located), optional
+        A fourth panel: the map's area (footprints) with the candidates, the verified places, the prior's
+        disc, the truth and the answer (:func:`located_figure`).
 
     Returns
     -------
@@ -100,21 +104,29 @@ def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer
         return full_poses(np.asarray(p, float), refiner.camera_height, refiner.camera.fov_deg)[0]
 
     answer, truth, prior = full(answer), full(truth), full(prior)
+    found = bool(np.all(np.isfinite(answer[:4])))
     centre = truth if truth is not None else answer
+    if not np.all(np.isfinite(centre[:4])):
+        raise CityGeoError("no answer and no truth: nothing to centre the figure on")
     marks = [(p, m, c, label) for p, m, c, label in ((truth, "*", "w", "truth"), (prior, "o", "orange", "network"),
                                                     (answer, "X", "w", "answer")) if p is not None]
     dist = [float(np.hypot(*(p[:2] - centre[:2]))) for p, *_ in marks if np.all(np.isfinite(p[:2]))]
     near = max([d for d in dist if d + 1.0 <= MAX_HALF_M], default=0.0)
     half = float(max(half, np.ceil(near + 1.0)))  # grown to show the markers up to the cap; farther ones: arrows
     step = max(step, 2 * half / (POINTS - 1))
-    be, bf = refiner.scorer(1).render(CameraPoses.from_array(answer[None], refiner.bundle.origin,
-                                                             refiner.ground(answer[None, 0], answer[None, 1])))
     s, xs, ys = landscape(refiner, edges, faces, centre, half, step)
-    fig, ax = plt.subplots(1, 3, figsize=(13, 4.2), gridspec_kw={"width_ratios": [1.3, 1.3, 1]})
+    n = 4 if area is not None else 3
+    fig, ax = plt.subplots(1, n, figsize=(13 + 4.5 * (n - 3), 4.2),
+                           gridspec_kw={"width_ratios": [1.3, 1.3, 1, 1.3][:n]})
     ax[0].imshow(_overlay(edges, faces), interpolation="nearest")
     ax[0].set_title("query (edges over faces)")
-    ax[1].imshow(_overlay(be[0], bf[0]), interpolation="nearest")
-    ax[1].set_title("best hypothesis")
+    if found:
+        be, bf = refiner.scorer(1).render(CameraPoses.from_array(answer[None], refiner.bundle.origin,
+                                                                 refiner.ground(answer[None, 0], answer[None, 1])))
+        ax[1].imshow(_overlay(be[0], bf[0]), interpolation="nearest")
+        ax[1].set_title("best hypothesis")
+    else:
+        ax[1].set_title("no answer")
     for a in ax[:2]:
         a.set_xticks([])
         a.set_yticks([])
@@ -143,6 +155,8 @@ def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer
     ax[2].set_ylabel("y − centre (m)")
     ax[2].set_title(f"score at yaw {centre[2]:.1f}°, pitch {centre[3]:.1f}°")
     ax[2].legend(loc="best", fontsize=8, framealpha=0.7)
+    if area is not None:
+        _area_panel(ax[3], *area, truth)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
@@ -207,7 +221,88 @@ def figure_from_outputs(aoi_dir: str | Path, queries_dir: str | Path, locate_dir
         z = float(ds.poses.set_index("view").loc[v, "z"])
         truth = np.append(truth, z)
     answer = row[[f"pred_{c}" for c in cols]].to_numpy(float)
-    prior = row[[f"prior_{c}" for c in cols]].to_numpy(float)
+    prior = row[[f"network_{c}" for c in cols]].to_numpy(float)
     err = f", error {np.hypot(*(answer[:2] - truth[:2])):.2f} m" if truth is not None else ""
     return locate_figure(refiner, e, f, answer, out, truth=truth, prior=prior,
                          title=f"view {v}: score {row['score']:.3f}{err}")
+
+
+def _arrow(ax: Any, x: float, y: float, yaw: float, color: str, length: float = 12.0) -> None:
+    a = np.deg2rad(yaw)
+    ax.annotate("", (x + length * np.cos(a), y + length * np.sin(a)), (x, y),
+                arrowprops={"arrowstyle": "->", "color": color, "lw": 1.6})
+
+
+def _area_panel(ax: Any, m: Any, located: Any, truth: np.ndarray | None) -> None:
+    """The map's area: footprints, candidates (darker = better ranked), verified places (rings), the prior's
+    disc, the truth and the answer with their viewing directions; the title the confidence and verdict."""
+    import matplotlib.pyplot as plt
+
+    b = m.footprints_wgs84()
+    if m.crs is not None and len(b):
+        b = b.to_crs(m.crs)
+    if len(b):
+        b.plot(ax=ax, color="0.82", edgecolor="0.55", linewidth=0.4)
+    r = located.result
+    c = r.candidates.poses
+    if len(c):
+        ax.scatter(c[:, 0], c[:, 1], c=-np.arange(len(c)), cmap="Greens", s=10, label=f"candidates ({len(c)})",
+                   zorder=3)
+    if len(r.places):
+        ax.scatter(r.places[:, 0], r.places[:, 1], facecolors="none", edgecolors="tab:orange", s=60,
+                   label="verified places", zorder=4)
+    if r.prior is not None:
+        ax.add_patch(plt.Circle((r.prior.x, r.prior.y), r.prior.radius_m, fill=False, ls="--", color="tab:purple",
+                                label="prior disc"))
+    conf = "—" if located.confidence is None else f"{located.confidence:.2f}"
+    title = f"confidence {conf} ({'localized' if located.localized else 'not localized'})"
+    p = r.pose
+    if truth is not None:
+        ax.plot(truth[0], truth[1], "*", color="tab:blue", ms=14, label="truth", zorder=5)
+        _arrow(ax, truth[0], truth[1], truth[2], "tab:blue")
+        if r.found:
+            title = f"error {np.hypot(p[0] - truth[0], p[1] - truth[1]):.2f} m, " + title
+    if r.found:
+        ax.plot(p[0], p[1], "o", color="tab:red", ms=7, label="answer", zorder=6)
+        _arrow(ax, p[0], p[1], p[2], "tab:red")
+    x0, y0, x1, y1 = m.extent_xy
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel(f"x ({m.crs_label})")
+    ax.legend(loc="upper left", fontsize=7, framealpha=0.8)
+
+
+def located_figure(m: Any, located: Any, out: str | Path, truth: np.ndarray | None = None,
+                   title: str | None = None) -> Path:
+    """The localization figure of one located query over any map (:class:`locate.api.Map`): the query, the
+    best hypothesis, the score landscape and the map's area (:func:`locate_figure` with its ``area``)."""
+    r, q = located.result, located.query
+    ref = m.refiner_of(located) if r.found else m.backend.refiner(0 if m.kind == "aoi" else max(
+        int(m.backend.tile_of(np.array([truth[0]]), np.array([truth[1]]))[0]), 0) if truth is not None else 0, q)
+    if title is None:
+        title = "query: " + (f"score {r.score:.3f}" if np.isfinite(r.score) else (located.reason or "no answer"))
+    return locate_figure(ref, q.edges, q.faces, np.asarray(r.pose[:5], float), out,
+                         truth=None if truth is None else np.asarray(truth, float),
+                         prior=None if r.network is None else np.asarray(r.network[:4], float), title=title,
+                         area=(m, located))
+
+
+def citywide_figure(loc: Any, edges: np.ndarray, faces: np.ndarray, answer: Any, path: str | Path,
+                    truth: np.ndarray | None = None, span_m: float | None = None) -> Path:
+    """:func:`located_figure` of one query located by an index's ``CityLocalizer`` (``answer``: its
+    ``CityAnswer``); ``truth`` (x, y, yaw[, pitch]) where known (``span_m``: kept for
+    callers; the area panel shows the index's whole area)."""
+    from locate.api import Located, Map
+    from locate.plots import located_figure
+
+    m = Map(loc.root, "index", loc)
+    q = loc.lean_query(edges, faces)
+    located: Located = m.located(answer.result, q)
+    t = None
+    if truth is not None:
+        t = np.asarray(truth, float)
+        if len(t) < 4:
+            t = np.append(t, answer.pose[3] if np.isfinite(answer.pose[3]) else 0.0)
+    return located_figure(m, located, path, truth=t)

@@ -50,21 +50,23 @@ from locate.engine import Query
 from locate.localizer import Localizer, check_same_aoi
 from locate.measures import locate_metrics, paper_metrics
 from locate.priors import Prior, column_priors
+from locate.queryset import select_queries
 from locate.search import POSE_COLUMNS, SearchConfig
 from render.label_sets import ROLES, LabelSet, roles_of
 from render.query_images import masks_from_roles, plan_fit
 from render.store import DEPTH_MAX, LeanDataset, dataset_camera, open_dataset
 from render.verify import verify_chunks
 
-PRED_COLUMNS = ("view", "x", "y", "lat", "lon", "yaw_deg", "heading_deg", "pitch_deg",
+PRED_COLUMNS = ("view", "x", "y", "lat", "lon", "yaw_deg", "heading_deg", "pitch_deg", "z", "roll_deg", "fov_deg",
                 "network_x", "network_y", "network_lat", "network_lon", "network_yaw_deg", "network_heading_deg",
                 "network_pitch_deg", "pred_x", "pred_y", "pred_lat", "pred_lon", "pred_yaw_deg", "pred_heading_deg",
-                "pred_pitch_deg", "score", "confidence", "localized", "reason", "tile", "xy_err_m", "yaw_err_deg",
-                "truth_rank", "miss", "ms", "hypotheses", "prior_used", "prior_source", "form",
-                *(f for f in FEATURES if f != "score"), "geometry")
-"""The columns of ``predictions.parquet`` in file order, for every map, where the queries' true poses are known
-(without them the truth's group, ``x`` to ``pitch_deg``, and the errors are absent; the searched camera
-columns come after ``pred_pitch_deg``, the query table's ``gps_*`` columns before ``geometry``)."""
+                "pred_pitch_deg", "pred_z", "pred_roll_deg", "pred_fov_deg", "score", "confidence", "localized",
+                "reason", "tile", "xy_err_m", "yaw_err_deg", "truth_rank", "miss", "ms", "hypotheses", "prior_used",
+                "prior_source", "form", *(f for f in FEATURES if f != "score"), "geometry")
+"""The columns of ``predictions.parquet`` in file order, for every map. A table holds them in this order but
+for the truth's (``x`` to ``fov_deg``, ``xy_err_m``, ``yaw_err_deg``, ``truth_rank``, ``miss``: where the
+queries' poses are known; ``z``, ``roll_deg``, ``fov_deg`` where the query table has them), and the query
+table's own ``gps_*`` columns (and a PHOTOS set's ``image``, ``photo``) come before ``geometry``."""
 MISS_STAGES = ("not_in_candidates", "cut_before_refinement", "refined_wrong")
 PARTS = "parts"
 PROGRESS = "progress.json"
@@ -75,61 +77,6 @@ METRICS = "metrics.json"
 """The metrics file of a locate output folder (beside ``predictions.parquet``)."""
 LOCATE_FIGURES = tuple(f"locate.{fmt}" for fmt in ("png", "pdf", "svg"))
 """``citygeo locate --plot``'s figure in the output folder (its default place)."""
-
-
-def valid_queries(poses: pd.DataFrame, root: Path, limit: int | None, where: str = "") -> pd.DataFrame:
-    """The valid rendered rows of a query table in view order, at most ``limit`` of them spread evenly over it
-    (``where``: the part of the dataset meant, for the error when none is valid)."""
-    q = poses[poses["valid"].astype(bool) & (poses["view"] >= 0)].sort_values("view").reset_index(drop=True)
-    if len(q) == 0:
-        raise CityGeoError(f"{root}: no valid query views{where}")
-    if limit is not None:
-        if limit < 1:
-            raise CityGeoError(f"--limit {limit}: must be at least 1")
-        if limit < len(q):
-            q = q.iloc[np.unique(np.linspace(0, len(q) - 1, limit).round().astype(np.int64))].reset_index(drop=True)
-    return q
-
-def select_queries(ds: LeanDataset, split: str | None, limit: int | None) -> tuple[pd.DataFrame, str | None]:
-    """The valid rendered views of a query dataset (and the grid split they come from, if any).
-
-    Parameters
-    ----------
-    ds : LeanDataset
-        The opened query dataset (:func:`render.open_dataset`).
-    split : str or None
-        For a grid dataset: ``train``, ``test`` (the default) or ``all``; must be None or ``all`` otherwise.
-    limit : int or None
-        Only this many queries, spread evenly over the valid ones.
-
-    Returns
-    -------
-    (pandas.DataFrame, str or None)
-        The query rows (sorted by view) and the grid split (None for a pose-table dataset).
-
-    Raises
-    ------
-    CityGeoError
-        A bad split or limit, no valid query views, or some pose columns missing or non-finite.
-    """
-    p = ds.poses
-    is_grid = "split" in p.columns and set(p["split"].astype(str).unique()) <= {"train", "test"}
-    if is_grid:
-        split = split or "test"
-        if split not in ("train", "test"):
-            raise CityGeoError(f"--split {split!r}: use train or test for a grid dataset")
-        p = p[p["split"].astype(str) == split]
-    elif split not in (None, "all"):
-        raise CityGeoError(f"--split {split}: {ds.root} is not a grid dataset (no train/test split)")
-    q = valid_queries(p, ds.root, limit, f" in split {split!r}" if is_grid else "")
-    truth = [c for c in ("x", "y", "yaw_deg", "pitch_deg") if c in q.columns]
-    if truth and len(truth) < 4:
-        raise CityGeoError(f"{ds.root}: the query table has only some pose columns ({', '.join(truth)})")
-    for c in truth:
-        bad = ~np.isfinite(q[c].to_numpy(np.float64))
-        if bad.any():
-            raise CityGeoError(f"{ds.root}: {int(bad.sum())} query pose(s) have a missing or non-finite {c}")
-    return q, (split if is_grid else None)
 
 
 def check_frame(m: Any, ds: LeanDataset) -> None:
@@ -321,7 +268,144 @@ def locate_dataset(m: Any, queries_dir: str | Path, out_dir: str | Path | None =
                     "n_with_prior": int(sum(p is not None for p in priors))})
     if out_dir is not None:
         _finish(Path(out_dir), pred, metrics)
-    return {"metrics": metrics, "predictions": pred, "located": res["located"]}
+    return {"metrics": metrics, "predictions": pred, "located": res["located"], "source": source,
+            "priors": dict(zip(queries["view"].astype(str), priors, strict=True))}
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+PHOTO_TABLES = (".csv", ".parquet")
+
+
+def is_photo_set(path: str | Path) -> bool:
+    """Whether QUERIES is a set of the user's images (a folder of photos or label maps, or a CSV/Parquet table
+    of image paths) rather than a query dataset (told apart by its marker, ``render.json``)."""
+    p = Path(path)
+    if p.is_file():
+        if p.suffix.lower() in PHOTO_TABLES:
+            return True
+        raise CityGeoError(f"{p}: a file; give a query dataset folder, a folder of images, or a CSV/Parquet table "
+                           "of image paths")
+    if not p.exists():
+        raise CityGeoError(f"{p}: no such query dataset, folder or table")
+    return not (p / "render.json").is_file()
+
+
+def photo_table(path: str | Path) -> pd.DataFrame:
+    """The images of a PHOTOS set, one row each: ``view`` (its name), ``image`` (a label map or masks' path),
+    ``photo`` (the photo beside it, for EXIF) and the table's own columns (``gps_lat``, ``gps_lon``,
+    ``gps_radius_m``, ``fov_deg``, ``label_set``, a truth's ``x, y, yaw_deg, pitch_deg``)."""
+    p = Path(path)
+    if p.is_dir():
+        files = sorted(f for f in p.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES
+                       and not f.name.startswith("."))
+        pngs = {f.stem: f for f in files if f.suffix.lower() == ".png"}
+        rows = []
+        for f in files:
+            if f.suffix.lower() == ".png":
+                photo = next((g for g in files if g.stem == f.stem and g.suffix.lower() != ".png"), None)
+                rows.append({"view": f.name, "image": str(f), "photo": str(photo) if photo else None})
+            elif f.stem not in pngs:
+                rows.append({"view": f.name, "image": None, "photo": str(f)})
+        if not rows:
+            raise CityGeoError(f"{p}: no PNG or JPEG images")
+        return pd.DataFrame(rows)
+    t = pd.read_csv(p) if p.suffix.lower() == ".csv" else pd.read_parquet(p)
+    col = "image" if "image" in t.columns else "path" if "path" in t.columns else None
+    if col is None:
+        raise CityGeoError(f"{p}: the table needs an image column (image or path) of label maps' or photos' paths")
+    t = t.rename(columns={col: "image"}).reset_index(drop=True)
+
+    def resolve(v: Any) -> str | None:
+        if v is None or (isinstance(v, float) and not np.isfinite(v)) or str(v) == "":
+            return None
+        q = Path(str(v))
+        return str(q if q.is_absolute() else p.parent / q)
+
+    t["image"] = [resolve(v) for v in t["image"]]
+    t["photo"] = [resolve(v) for v in t["photo"]] if "photo" in t.columns else None
+    if "view" not in t.columns:
+        t.insert(0, "view", [Path(v).name if v else f"row {i}" for i, v in enumerate(t["image"])])
+    return t
+
+
+class PhotoQueries:
+    """The queries of a PHOTOS set (:func:`photo_table`): each image read into a query, or why it cannot be."""
+
+    def __init__(self, m: Any, flags: dict[str, Any]) -> None:
+        self.m, self.flags = m, flags
+
+    def build(self, rows: pd.DataFrame) -> list[Query | str]:
+        f = self.flags
+        out: list[Query | str] = []
+        for _, r in rows.iterrows():
+            img = r.get("image")
+            photo = r.get("photo") if isinstance(r.get("photo"), str) else None
+            if not isinstance(img, str):
+                out.append("a photo needs its segmentation: a label map (PNG) of the same name beside it")
+                continue
+            ls = r.get("label_set") if isinstance(r.get("label_set"), str) else f.get("label_set")
+            fov = r.get("fov_deg") if "fov_deg" in r.index and pd.notna(r.get("fov_deg")) else f.get("fov")
+            try:
+                if ls is None:
+                    raise CityGeoError(f"{img}: which classes are its ids? give --label-set (or a label_set column)")
+                q = self.m.query_from_files(labels=img, label_set=ls, photo=photo,
+                                            fov=None if fov is None else float(fov), fov_range=f.get("fov_range"),
+                                            roll=f.get("roll", False), height=f.get("height", False),
+                                            fit=f.get("fit", "auto"), lines=f.get("lines", False) and photo is not None,
+                                            score=f.get("score"), use_exif_prior=not f.get("no_prior"))
+                q.name = str(r["view"])
+                out.append(q)
+            except CityGeoError as exc:
+                out.append(str(exc))
+        return out
+
+
+def locate_photos(m: Any, photos: str | Path, out_dir: str | Path | None = None, *, label_set: str | None = None,
+                  fov: float | None = None, fit: str = "auto", lines: bool = False, limit: int | None = None,
+                  prior: Prior | None = None, radius: float | None = None, no_prior: bool = False,
+                  fov_range: tuple[float, float] | None = None, roll: bool = False, height: bool = False,
+                  score: str | None = None, progress: bool = False, part_size: int = 16,
+                  on_part: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Locate the user's own images over a map (see the module doc): a folder of label maps (each with its
+    photo of the same name for EXIF) or a table of image paths (:func:`photo_table`); one row per image, an
+    unreadable one with its ``reason``. Same outputs and resumption as :func:`locate_dataset`."""
+    table = photo_table(photos)
+    if limit is not None:
+        if limit < 1:
+            raise CityGeoError(f"--limit {limit}: must be at least 1")
+        table = table.iloc[:limit].reset_index(drop=True)
+    flags = {"label_set": label_set, "fov": fov, "fit": fit, "lines": lines, "limit": limit,
+             "prior": None if prior is None else prior.as_dict(), "radius": radius, "no_prior": no_prior,
+             "fov_range": list(fov_range) if fov_range else None, "roll": roll, "height": height, "score": score,
+             "search": m.backend.locate_config.as_dict()}
+    source = PhotoQueries(m, {**flags, "fov_range": fov_range})
+    priors, sources = dataset_priors(m, table, prior, radius, no_prior)
+    inputs = [m.path, photos]
+    if out_dir is not None:
+        check_output_dir(Path(out_dir), LOCATE_KIND, inputs, replace=False)
+    res = _run(m, table, source.build, priors, sources, out_dir, run_key(m, photos, flags), inputs,
+               progress=progress, part_size=part_size, on_part=on_part)
+    pred = res["predictions"]
+    metrics = run_metrics(pred, table, m, m.camera, fov_range, roll, height)
+    metrics.update({"queries": str(photos), "query_kind": "photos", "wall_s": res["wall_s"], "resumed": res["resumed"],
+                    "unreadable": int((~np.isfinite(pred["pred_x"].to_numpy(np.float64))
+                                       & pred["form"].isna().to_numpy()).sum()),
+                    "load_average": round(os.getloadavg()[0], 2)})
+    if out_dir is not None:
+        _finish(Path(out_dir), pred, metrics)
+    return {"metrics": metrics, "predictions": pred, "located": res["located"], "source": source,
+            "priors": dict(zip(table["view"].astype(str), priors, strict=True))}
+
+
+def relocate(m: Any, queries: Any, row: pd.Series, res: dict[str, Any]) -> Any:
+    """One query of a finished run located again (the figure of a query resumed from parts)."""
+    src = res["source"]
+    rows = src.q[src.q["view"].astype(str) == str(row["view"])] if hasattr(src, "q") else \
+        photo_table(queries).pipe(lambda t: t[t["view"].astype(str) == str(row["view"])])
+    q = src.build(rows)[0]
+    if isinstance(q, str):
+        raise CityGeoError(q)
+    return m.locate(q, res["priors"].get(str(row["view"])))
 
 
 def _run(m: Any, items: pd.DataFrame, build: Callable[[pd.DataFrame], list[Query | str]],
@@ -412,25 +496,20 @@ def row_of(m: Any, truth: pd.Series, a: Any, error: str | None) -> dict[str, Any
         if k != "score":
             rec[k] = float(feats.get(k, np.nan))
     for c in truth.index:
-        if c.startswith("gps_") or c in ("image", "path"):
+        if c.startswith("gps_") or c in ("image", "photo"):
             rec[c] = truth[c]
     return rec
 
 
 def _ordered(table: pd.DataFrame) -> pd.DataFrame:
-    """The columns in :data:`PRED_COLUMNS` order, the searched ones after ``pred_pitch_deg``, the rest last."""
+    """The columns in :data:`PRED_COLUMNS` order, the table's own ones last."""
     if len(table.columns) == 0:
         return table
     for c in ("reason", "prior_source", "form", "miss", "tile"):
         if c in table.columns:
             table[c] = table[c].astype(object)
-    first = [c for c in PRED_COLUMNS if c in table.columns and c not in ("geometry",)]
-    searched = [c for c in ("z", "roll_deg", "fov_deg", "pred_z", "pred_roll_deg", "pred_fov_deg")
-                if c in table.columns]
-    at = first.index("pred_pitch_deg") + 1 if "pred_pitch_deg" in first else len(first)
-    cols = first[:at] + searched + first[at:]
-    rest = [c for c in table.columns if c not in cols]
-    return table[cols + rest]
+    cols = [c for c in PRED_COLUMNS if c in table.columns]
+    return table[cols + [c for c in table.columns if c not in cols]]
 
 
 def run_metrics(pred: pd.DataFrame, queries: pd.DataFrame, m: Any, camera: Any,
@@ -472,14 +551,15 @@ def run_metrics(pred: pd.DataFrame, queries: pd.DataFrame, m: Any, camera: Any,
                                        "localized_share": float(g["localized"].mean())}
                               for f, g in pred.groupby("form")}
     b = m.backend
-    out.update({"search": b.locate_config.as_dict(), "camera": [camera.width, camera.height, camera.fov_deg],
+    out.update({"search": (b.config if m.kind == "aoi" else b.locate_config).as_dict(),
+                "camera": [camera.width, camera.height, camera.fov_deg],
                 "searched": [c for c, on in (("z", height), ("roll_deg", roll), ("fov_deg", fov_range is not None))
                              if on]})
     if m.kind == "index":
         cal = b.calibration
         out.update({"index": str(m.path), "threshold": cal.threshold, "calibrated": cal.fitted})
     else:
-        out.update({"run": str(b.run_dir), "refine": b.refine, "refine_search": b.config.as_dict()})
+        out.update({"run": str(b.run_dir), "refine": b.refine, "after_candidates": b.locate_config.as_dict()})
     return out
 
 
@@ -520,6 +600,23 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
                          height=c.height, score=c.score, progress=progress)
     res["answers"] = [a.result for a in res["located"]]
     return res
+
+
+def localize_index_dataset(index_dir: str | Path, queries_dir: str | Path, out_dir: str | Path | None = None, *,
+                           prior: Prior | None = None, radius: float | None = None, no_prior: bool = False,
+                           limit: int | None = None, config: Any = None, progress: bool = False,
+                           localizer: Any = None, **flags: Any) -> dict[str, Any]:
+    """Locate every valid view of ``queries_dir`` over the index (:func:`locate.run.locate_dataset`); returns
+    ``{"metrics", "predictions", "located"}`` and writes them to ``out_dir`` when given. ``flags``: the camera
+    unknowns (``fov_range``, ``roll``, ``height``, ``score``)."""
+    from locate.api import open_map
+    from locate.index.citywide import CityLocalizer
+
+    if localizer is None:
+        localizer = CityLocalizer(index_dir, camera=dataset_camera(open_dataset(queries_dir)), config=config)
+    m = open_map(index_dir, backend=localizer)
+    return locate_dataset(m, queries_dir, out_dir, prior=prior, radius=radius, no_prior=no_prior, limit=limit,
+                          progress=progress, **flags)
 
 
 def searched_columns(config: SearchConfig) -> tuple[str, ...]:

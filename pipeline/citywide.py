@@ -6,7 +6,7 @@ random views over its free space (:mod:`citygeo.index_queries`, a simulated GPS 
 off), rendered over it, corrupted (``edge_drop``, ``edge_add``, ``occluders``) and located three ways: clean
 views with no prior, corrupted views with no prior, clean views with the GPS prior. The section gives, per
 way, within 1 m / 5 m, the localized share, the precision within 5 m of the localized answers, how often a
-wrong answer was confident, and ms per query; and the figure of one query (:func:`locate.index.plots.citywide_figure`:
+wrong answer was confident, and ms per query; and the figure of one query (:func:`locate.plots.citywide_figure`:
 the query, the answer on the area's map, the retrieval candidates and the confidence). Everything is kept
 under ``root`` and reused by a rerun. The whole strip takes about an hour on 2 cores; ``make demo`` does not
 run it (``configs/citywide.toml`` does).
@@ -25,9 +25,10 @@ from citygeo.settings import BERLIN_SAMPLE
 from citygeo.tiles import parse_bbox
 from locate.index.build import build_index
 from locate.index.citywide import CityLocalizer
-from locate.index.plots import citywide_figure
-from locate.index.run import localize_index_dataset, query_images
+from locate.index.run import query_images
 from locate.index.settings import index_preset
+from locate.plots import citywide_figure
+from locate.run import localize_index_dataset
 from render import corrupt
 from render.index_render import render_index_poses
 from render.store import open_dataset

@@ -100,14 +100,15 @@ def test_locate_dataset_and_outputs(trained, capsys):
     from locate.run import PRED_COLUMNS
 
     pred = pd.read_parquet(out / "predictions.parquet")
-    assert tuple(pred.columns) == PRED_COLUMNS and len(pred) >= 1
+    assert tuple(pred.columns) == tuple(c for c in PRED_COLUMNS if c in pred.columns) and len(pred) >= 1
+    assert set(PRED_COLUMNS) - set(pred.columns) <= {"roll_deg", "fov_deg"}  # the table has no roll, fov columns
     m = json.loads((out / "metrics.json").read_text())
-    assert set(METRIC_KEYS) <= set(m) and set(METRIC_KEYS) <= set(m["prior"])
+    assert set(METRIC_KEYS) <= set(m) and set(METRIC_KEYS) <= set(m["network"])
     assert m["n"] == len(pred) and (pred["ms"] > 0).all() and np.isfinite(pred["score"]).all()
     err = np.hypot(pred.pred_x - pred.x, pred.pred_y - pred.y)
-    prior = np.hypot(pred.prior_x - pred.x, pred.prior_y - pred.y)
+    prior = np.hypot(pred.network_x - pred.x, pred.network_y - pred.y)
     assert err.mean() < prior.mean()  # refinement beats a 2-epoch network
-    assert m["within_5m"] >= m["prior"]["within_5m"]
+    assert m["within_5m"] >= m["network"]["within_5m"]
     # the figure the demo report shows: query, best hypothesis, score landscape
     from locate.plots import figure_from_outputs
 
@@ -118,7 +119,7 @@ def test_locate_dataset_and_outputs(trained, capsys):
     assert cli(["locate", str(trained / "run"), str(trained / "queries"), "-o", str(trained / "none"),
                 "--refine", "none", "--quiet"]) == 0
     p0 = pd.read_parquet(trained / "none" / "predictions.parquet")
-    assert np.allclose(p0.pred_x, p0.prior_x) and np.allclose(p0.prior_x, pred.prior_x)
+    assert np.allclose(p0.pred_x, p0.network_x) and np.allclose(p0.network_x, pred.network_x)
 
 
 def test_locate_grid_split_has_paper_metrics(trained):
@@ -126,7 +127,7 @@ def test_locate_grid_split_has_paper_metrics(trained):
 
     m = localize_dataset(trained / "run", trained / "grid", None, split="test", limit=2, seeds=1)["metrics"]
     for key in ("D<1_2d", "D<3_2d", "D<1_4d", "D<3_4d"):
-        assert key in m and key in m["prior"]
+        assert key in m and key in m["network"]
     assert m["split"] == "test" and m["n"] == 2
 
 
@@ -147,7 +148,8 @@ def test_locate_one_query_from_files(trained, tmp_path, capsys):
     assert 52.4 < ans["lat"] < 52.6 and 13.3 < ans["lon"] < 13.5
     assert ans["heading_deg"] == pytest.approx((90 - ans["yaw_deg"]) % 360)
     assert ans["crs"] == "EPSG:25833"  # the CRS of x, y, named
-    assert {"x", "y", "lat", "lon", "heading_deg"} <= set(ans["prior"]) and 52.4 < ans["prior"]["lat"] < 52.6
+    assert {"x", "y", "lat", "lon", "heading_deg"} <= set(ans["network"]) and 52.4 < ans["network"]["lat"] < 52.6
+    assert ans["prior"] is None  # no prior given: the network's answer is no prior
     assert ans["image"]["fit"] == "none" and ans["image"]["fov_deg"] == pytest.approx(60.0)
     # any size and mode: an RGB mask at 4x the size is binarized and brought to the run's size
     big = np.kron(ds.read("faces", [v])[0], np.ones((4, 4), np.uint8)) * 255
@@ -236,7 +238,7 @@ def test_predictions_are_geodata_and_gpkg_opens(trained, tmp_path):
         gp = _geo(folder / "predictions.gpkg")
         assert pyogrio.list_layers(folder / "predictions.gpkg")[0][0] == "predictions"
         assert len(gp) == len(g) and np.allclose(gp["pred_lat"], g["pred_lat"])
-    assert "prior_lat" in _geo(out / "predictions.parquet").columns
+    assert "network_lat" in _geo(out / "predictions.parquet").columns
     # the export config holds the CRS of the decoded x, y
     assert cli(["export", str(run), "-o", str(tmp_path / "exp")]) == 0
     cfg = json.loads((tmp_path / "exp" / "config.json").read_text())
@@ -306,7 +308,7 @@ def test_locate_seeds_zero_and_search_presets(trained):
 
 
 def test_locate_plot_dataset_and_single_query(trained, tmp_path, capsys):
-    """``--plot`` draws the localization figure for a dataset (OUT/locate.photo.png, the query of median error) and for
+    """``--plot`` draws the localization figure for a dataset (OUT/locate.png, the query of median error) and for
     one query from image files; ``--format pdf`` picks its format; ``--json`` prints the metrics on stdout."""
     from PIL import Image
 
@@ -319,12 +321,12 @@ def test_locate_plot_dataset_and_single_query(trained, tmp_path, capsys):
                 "--plot", "--json", "--format", "gpkg", "--quiet"]) == 0
     cap = capsys.readouterr()
     res = json.loads(cap.out)
-    assert res["figure"] == str(out / "locate.photo.png") and (out / "locate.photo.png").stat().st_size > 10_000
+    assert res["figure"] == str(out / "locate.png") and (out / "locate.png").stat().st_size > 10_000
     assert res["metrics"]["n"] == 3 and res["gpkg"] == str(out / "predictions.gpkg") and cap.err == ""
     assert cli(["locate", run, queries, "-o", str(out), "--limit", "2", "--refine", "none", "--format", "pdf"]) == 0
     cap = capsys.readouterr()
     assert cap.out == "" and "locate: wrote" in cap.err and str(out / "locate.pdf") in cap.err
-    assert (out / "locate.pdf").read_bytes()[:5] == b"%PDF-" and not (out / "locate.photo.png").exists()
+    assert (out / "locate.pdf").read_bytes()[:5] == b"%PDF-" and not (out / "locate.png").exists()
     ds = open_dataset(trained / "queries")
     v = int(ds.poses[ds.poses.valid].view.iloc[0])
     Image.fromarray(ds.read("edges", [v])[0] * 255).save(tmp_path / "e.png")

@@ -1,23 +1,20 @@
-"""A query set over an index: :func:`locate.run.locate_dataset`, the one run driver, over the index's map.
-
-:func:`localize_index_dataset` keeps the index's call (``prior`` / ``radius`` / ``no_prior``, a
-:class:`locate.index.citywide.CityLocalizer` to reuse); :func:`query_images` and :func:`answers_frame` are
-what the index build's calibration stage reads (lean views and a table of their answers and features).
+"""What the index build's calibration stage reads of a query set: its lean views (:func:`query_images`) and a
+table of their answers and features (:func:`answers_frame`). A query set over an index is located by the one
+run driver, :func:`locate.run.locate_dataset` (:func:`locate.run.localize_index_dataset` keeps the index's call).
 """
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from locate.confidence import FEATURES
-from locate.index.citywide import CityAnswer, CityConfig, CityLocalizer
-from locate.priors import GPS_COLUMNS, Prior
-from locate.run import valid_queries
-from render.store import LeanDataset, dataset_camera, open_dataset
+from locate.index.citywide import CityAnswer, CityLocalizer
+from locate.priors import GPS_COLUMNS
+from locate.queryset import valid_queries
+from render.store import LeanDataset
 
 
 def query_images(ds: LeanDataset, limit: int | None) -> tuple[pd.DataFrame, np.ndarray, np.ndarray]:
@@ -52,20 +49,3 @@ def answers_frame(q: pd.DataFrame, answers: list[CityAnswer], loc: CityLocalizer
         if c in q.columns:
             out[c] = q[c].to_numpy()
     return out
-
-
-def localize_index_dataset(index_dir: str | Path, queries_dir: str | Path, out_dir: str | Path | None = None, *,
-                           prior: Prior | None = None, radius: float | None = None, no_prior: bool = False,
-                           limit: int | None = None, config: CityConfig | None = None, progress: bool = False,
-                           localizer: CityLocalizer | None = None, **flags: Any) -> dict[str, Any]:
-    """Locate every valid view of ``queries_dir`` over the index (:func:`locate.run.locate_dataset`); returns
-    ``{"metrics", "predictions", "located"}`` and writes them to ``out_dir`` when given. ``flags``: the camera
-    unknowns (``fov_range``, ``roll``, ``height``, ``score``)."""
-    from locate.api import open_map
-    from locate.run import locate_dataset
-
-    if localizer is None:
-        localizer = CityLocalizer(index_dir, camera=dataset_camera(open_dataset(queries_dir)), config=config)
-    m = open_map(index_dir, backend=localizer)
-    return locate_dataset(m, queries_dir, out_dir, prior=prior, radius=radius, no_prior=no_prior, limit=limit,
-                          progress=progress, **flags)
