@@ -211,6 +211,13 @@ def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> di
     correct = table["xy_err_m"].to_numpy() < 5.0
     cal = fit(x, correct)
     conf = cal.as_dict()
+    forms = {}  # per query form where its held-out views hold both outcomes (locate.engine's form keys)
+    for name, form in (("clean", "lean"), ("corrupt", "corrupted")):
+        sel = (table["set"] == name).to_numpy()
+        if sel.sum() >= 8 and 0 < correct[sel].sum() < sel.sum():
+            forms[form] = fit(x[sel], correct[sel]).as_dict()
+    if forms:
+        conf["forms"] = forms
     conf.update({"calibration_views": int(len(table)), "queries": int(s.calibration_queries),
                  "corruption": list(s.calibration_corrupt),
                  "within_5m": {n: float((g["xy_err_m"] < 5).mean()) for n, g in table.groupby("set")},
