@@ -143,7 +143,7 @@ def per_query(run: Path, queries: Path, limit: int) -> dict:
     res = localize_dataset(run, queries, None, limit=limit)
     m = res["metrics"]
     keys = ("n", "within_1m", "within_5m", "xy_err_median_m", "ms_per_query", "hypotheses_per_query")
-    return {**{k: m.get(k) for k in keys}, "prior": {k: m["prior"].get(k) for k in keys if k in m["prior"]},
+    return {**{k: m.get(k) for k in keys}, "network": {k: m["network"].get(k) for k in keys if k in m["network"]},
             "wall_s": round(time.perf_counter() - t0, 2)}
 
 

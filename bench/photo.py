@@ -57,7 +57,7 @@ def main() -> None:
         m = json.loads((folder / "metrics.json").read_text())
         keep = ("n", "within_1m", "within_5m", "xy_err_median_m", "yaw_err_median_deg", "roll_err_median_deg",
                 "fov_err_median_deg", "z_err_median_m", "ms_per_query")
-        return {"refined": {k: m.get(k) for k in keep}, "network": {k: m["prior"].get(k) for k in keep},
+        return {"refined": {k: m.get(k) for k in keep}, "network": {k: m["network"].get(k) for k in keep},
                 "score_mode": m.get("score_mode"), "query_kind": m.get("query_kind")}
 
     w, h = (int(v) for v in cfg.get("stored_wh") or [cfg["image_hw"][1], cfg["image_hw"][0]])

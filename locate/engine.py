@@ -16,7 +16,8 @@ the render-and-compare search in the scene of each tile. Per query (:func:`locat
    ``--roll``, ``--fov-range``, its unknown pixels and sky); the answer is the best refined pose.
 4. **Confidence** (:mod:`locate.confidence`, the map's calibration for the query's form) and the verdict:
    ``localized`` when the confidence reaches the threshold, never when the answer lies more than
-   :data:`PRIOR_SLACK_M` outside the prior's disc; ``reason`` says why not.
+   :data:`PRIOR_SLACK_M` outside the prior's disc, nor when that disc only grazes the map's area (less than
+   :data:`locate.priors.GRAZE_SHARE` of it inside); ``reason`` says why not.
 
 The result (:class:`Result`) carries what the prediction row, the single-query JSON, the figure and the
 miss accounting need (the candidates and the seeds refined).
@@ -32,7 +33,7 @@ import numpy as np
 
 from locate.candidates import NEAR_M, Candidates
 from locate.confidence import FEATURES, Calibration
-from locate.priors import Prior, yaw_gap
+from locate.priors import GRAZE_SHARE, Prior, disc_share_inside, yaw_gap
 from locate.search import POSE_COLUMNS, Answer, Refiner, full_poses
 from render.camera import Camera
 
@@ -218,9 +219,13 @@ def locate_query(m: MapBackend, query: Query, prior: Prior | None = None, *, pri
         out.confidence, out.reason = float("nan"), "not refined (--refine none): the network's answer alone"
     if prior is not None:
         off = float(np.hypot(answer.pose[0] - prior.x, answer.pose[1] - prior.y)) - prior.radius_m
+        share = disc_share_inside(prior, m.area_bbox) if getattr(m, "area_bbox", None) is not None else 1.0
         if off > PRIOR_SLACK_M:
             out.localized = False
             out.reason = f"the answer lies {off:.1f} m outside the prior's disc"
+        elif share < GRAZE_SHARE:
+            out.localized = False
+            out.reason = f"the prior's disc only grazes the map's area ({100 * share:.0f} % of it inside)"
     out.seconds = time.perf_counter() - t0
     return out
 

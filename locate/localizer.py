@@ -131,6 +131,11 @@ class Localizer:
     def tile_of(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         return np.zeros(np.shape(x), np.int64)
 
+    @property
+    def area_bbox(self) -> tuple[float, float, float, float]:
+        (ox, oy), (w, h) = self.bundle.origin, self.bundle.size
+        return (ox, oy, ox + w, oy + h)
+
     def calibration_for(self, form: str) -> Calibration:
         return self.calibration
 

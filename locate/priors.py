@@ -201,3 +201,17 @@ def in_prior(prior: Prior, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, slack_
     if prior.yaw_deg is not None:
         ok &= yaw_gap(yaw, prior.yaw_deg) <= prior.heading_tol_deg + slack_deg
     return ok
+
+
+GRAZE_SHARE = 0.1
+"""A prior's disc with less of its area inside the map's than this only grazes it: no answer is ``localized``."""
+
+
+def disc_share_inside(prior: Prior, bbox: tuple[float, float, float, float] | list[float], n: int = 41) -> float:
+    """The share of the prior's disc inside ``bbox`` (x0, y0, x1, y1), on an ``n`` x ``n`` grid of the disc."""
+    x0, y0, x1, y1 = (float(v) for v in bbox)
+    t = np.linspace(-1.0, 1.0, n)
+    gx, gy = np.meshgrid(t, t)
+    disc = gx ** 2 + gy ** 2 <= 1.0
+    px, py = prior.x + prior.radius_m * gx[disc], prior.y + prior.radius_m * gy[disc]
+    return float(np.mean((px >= x0) & (px <= x1) & (py >= y0) & (py <= y1)))

@@ -74,7 +74,7 @@ def cross_model(aoi_dirs: dict[str, Path], datasets: dict[str, Path], runs: dict
                                    config=search_preset(search, seeds=seeds))
             m = res["metrics"]
             rows[f"{qm}->{rm}"] = {"queries": qm, "run": rm, "refined": {k: m.get(k) for k in (*COLUMNS, "n")},
-                                   "network": {k: m["prior"].get(k) for k in (*COLUMNS, "n")}}
+                                   "network": {k: m["network"].get(k) for k in (*COLUMNS, "n")}}
     doc = {"settings": settings, "rows": rows}
     write_json(out / RESULT_JSON, doc)
     return doc

@@ -166,7 +166,7 @@ def run_localization(run_dir: str | Path, aoi_dir: str | Path, dataset_dir: str 
         res: dict[str, Any] = {}
         full = localize_dataset(run_dir, qdir, localizer=loc, progress=progress)
         res["network + retrieval + refine"] = full["metrics"]
-        res["network"] = full["metrics"]["prior"]
+        res["network"] = full["metrics"]["network"]
         no_retrieval = loc.with_config(replace(base, seeds=0))
         res["network + refine"] = localize_dataset(run_dir, qdir, localizer=no_retrieval,
                                                    progress=progress)["metrics"]

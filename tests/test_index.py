@@ -129,22 +129,25 @@ def test_locate_over_the_index(index, queries, tmp_path):
     assert 0 <= m["localized_share"] <= 1 and m["n"] == len(pred)
     assert m["precision_5m"] is None or 0 <= m["precision_5m"] <= 1
     assert m["within_5m"] >= 0.5  # a tiny index: most views found
-    assert set(m["recall_at"]) == {"recall@1", "recall@5", "recall@25"}
+    assert set(m["recall_at"]) == {"recall@1", "recall@5", "recall@25", "recall@100"}
+    assert sum(m["misses"].values()) == int((pred["xy_err_m"] >= 5).sum())
     h = np.asarray(pred.pred_heading_deg)
     assert np.allclose(h, (90 - pred.pred_yaw_deg) % 360)
 
 
 def test_priors_from_columns_and_the_disc(index, queries):
     from locate.index.citywide import CityLocalizer
-    from locate.index.run import localize_index_dataset
+    from locate.run import localize_index_dataset
 
     loc = CityLocalizer(index)
     res = localize_index_dataset(index, queries / "Q", localizer=loc)
     pred = res["predictions"]
-    assert pred["prior_used"].all()
-    for a in res["answers"]:  # every candidate came from the disc (radius 20 m, half a grid diagonal of slack)
-        d = np.hypot(a.candidates[:, 0] - a.prior.x, a.candidates[:, 1] - a.prior.y)
+    assert pred["prior_used"].all() and (pred["prior_source"] == "gps columns").all()
+    for a in res["located"]:  # every candidate came from the disc (radius 20 m, half a grid diagonal of slack)
+        r = a.result
+        d = np.hypot(r.candidates.poses[:, 0] - r.prior.x, r.candidates.poses[:, 1] - r.prior.y)
         assert (d <= 20 + 10 / np.sqrt(2) + 1e-6).all()
+        assert r.localized is False or np.hypot(r.pose[0] - r.prior.x, r.pose[1] - r.prior.y) <= 20 + 5
     assert res["metrics"]["within_5m"] >= 0.5
 
 
@@ -163,7 +166,8 @@ def test_single_query_png_over_the_index(index, queries, capsys, tmp_path):
                 "--prior-xy", f"{p.x + 5},{p.y}", "--radius", "15", "-q"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["crs"] == "EPSG:25833" and 0 <= out["confidence"] <= 1 and isinstance(out["localized"], bool)
-    assert out["prior"]["radius_m"] == 15 and np.hypot(out["x"] - p.x, out["y"] - p.y) < 20
+    assert out["prior"]["radius_m"] == 15 and out["prior"]["source"] == "given"
+    assert np.hypot(out["x"] - p.x, out["y"] - p.y) < 20
 
 
 def test_bad_input_is_one_clear_error(index, queries, capsys, tmp_path):

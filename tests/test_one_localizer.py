@@ -315,6 +315,11 @@ def test_a_prior_bounds_the_answer_and_no_candidates_is_a_reason():
     assert not r.localized and "outside the prior's disc" in r.reason  # 10 m outside a 30 m disc
     r = locate_query(m, _query(), Prior(0.0, 0.0, 36.0))
     assert r.localized  # 4 m outside: within the slack
+    m.area_bbox = (30.0, -100.0, 300.0, 100.0)
+    r = locate_query(m, _query(), Prior(0.0, 0.0, 36.0))
+    assert not r.localized and "only grazes" in r.reason  # a sliver of the disc inside the map's area
+    m.area_bbox = (-100.0, -100.0, 300.0, 100.0)
+    assert locate_query(m, _query(), Prior(0.0, 0.0, 36.0)).localized
     m.cands = Candidates.empty("no index view inside the prior's disc")
     r = locate_query(m, _query(), Prior(0.0, 0.0, 5.0))
     assert not r.found and not r.localized and r.reason.startswith("no index view") and len(r.pose) == 7

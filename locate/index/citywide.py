@@ -118,6 +118,11 @@ class CityLocalizer:
     def tile_of(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         return self.tiles.tile_of(np.asarray(x, float), np.asarray(y, float))
 
+    @property
+    def area_bbox(self) -> tuple[float, float, float, float]:
+        x0, y0, x1, y1 = (float(v) for v in self.meta["extent"]["bbox"])
+        return (x0, y0, x1, y1)
+
     def calibration_for(self, form: str) -> Calibration:
         """The calibration of a query form (``index.json``'s ``confidence.forms[form]`` where the index has
         one, else its one calibration)."""
