@@ -36,6 +36,7 @@ EXPORTS: dict[str, tuple[str, str]] = {
     "Candidates": ("locate.candidates", "Candidates"),
     "Prior": ("locate.priors", "Prior"),
     "locate_dataset": ("locate.run", "locate_dataset"),
+    "locate_photos": ("locate.run", "locate_photos"),
     "Localizer": ("locate.localizer", "Localizer"),
     "run_camera": ("locate.localizer", "run_camera"),
     "localize_images": ("locate.api", "localize_images"),

@@ -139,11 +139,22 @@ def open_map(path: str | Path, *, search: str | None = None, device: str = "cpu"
         An AOI network's device (``cpu``, ``cuda``, ``auto``).
     camera : render.camera.Camera, optional
         The default query camera (default: the run's training camera, the index's camera).
-    aoi, refine, seeds, config
-        An AOI run's bundle (default its own), ``local`` or ``none`` (the network alone), its retrieval
-        seeds and a full :class:`locate.search.SearchConfig`; refused over an index (``refine``: ``none``).
+    aoi : str or Path, optional
+        A run's AOI bundle (default its own); refused over an index.
+    refine : {"local", "none"}
+        A run's refinement (``none``: the network's answer alone); ``none`` is refused over an index.
+    seeds : int, optional
+        A run's retrieval seeds besides the network's answer; refused over an index.
+    config : SearchConfig or CityConfig, optional
+        The whole schedule: a run's :class:`locate.search.SearchConfig`, an index's
+        :class:`locate.engine.LocateConfig`.
     backend : Localizer or CityLocalizer, optional
         One already built (the map reuses it).
+
+    Returns
+    -------
+    Map
+        The map, its ``kind`` (``index`` or ``aoi``), CRS, camera and extent.
 
     Raises
     ------
@@ -444,9 +455,39 @@ def _suffix(data: bytes) -> str:
 def localize_images(run_dir: str | Path, images: dict[str, np.ndarray], *, aoi_dir: str | Path | None = None,
                     camera: Camera | None = None, refine: str = "local", config: Any = None, device: str = "cpu",
                     localizer: Any = None) -> dict[str, Any]:
-    """Where one query view was taken, from its lean images (numpy arrays at the camera's size: ``edges``,
-    ``faces``; ``depth`` where the run needs it; optionally ``unknown`` and ``sky``): the single-query JSON
-    (:meth:`Located.as_json`) of an AOI run (``localizer``: one already built, reused across queries)."""
+    """Where one query view was taken in a run's AOI, from its lean images: the single-query JSON.
+
+    Parameters
+    ----------
+    run_dir : str or Path
+        A training run folder (``citygeo train``); ignored when ``localizer`` is given.
+    images : dict of str to numpy.ndarray
+        Channel name -> (h, w) image at the camera's size: ``edges`` and ``faces`` 0/1, ``depth`` where the run
+        needs it; optionally ``unknown`` (pixels left out of the score) and ``sky``.
+    aoi_dir : str or Path, optional
+        The AOI bundle (default: the run's own).
+    camera : render.camera.Camera, optional
+        The query camera (default: the run's training camera).
+    refine : {"local", "none"}
+        ``none``: the network's answer alone.
+    config : locate.search.SearchConfig, optional
+        The search schedule.
+    device : str
+        The network's device.
+    localizer : locate.localizer.Localizer, optional
+        One already built (reused across queries).
+
+    Returns
+    -------
+    dict
+        :meth:`Located.as_json`: x, y, crs, lat, lon, heading_deg, yaw_deg, pitch_deg, fov_deg, roll_deg,
+        confidence, localized, reason, alternatives, ms, and the network's own answer under ``network``.
+
+    Raises
+    ------
+    CityGeoError
+        The run or the AOI is missing or does not match, or an image has the wrong size or a channel is missing.
+    """
     m = open_map(run_dir, backend=localizer, aoi=aoi_dir, camera=camera, refine=refine, config=config, device=device)
     loc = m.backend
     need = set(loc.channels) | ({"edges", "faces"} if loc.refine == "local" else set())

@@ -202,9 +202,9 @@ def _write_part(out: Path, rows: pd.DataFrame, index: int) -> None:
 def locate_dataset(m: Any, queries_dir: str | Path, out_dir: str | Path | None = None, *,
                    split: str | None = None, limit: int | None = None, prior: Prior | None = None,
                    radius: float | None = None, no_prior: bool = False, fov_range: tuple[float, float] | None = None,
-                   roll: bool = False, height: bool = False, score: str | None = None, progress: bool = False,
+                   roll: bool = False, height: bool = False, score: str | None = None, progress: bool = True,
                    part_size: int = 16, on_part: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Locate every valid view of a query dataset over a map (see the module doc).
+    """Locate every valid view of a query dataset over a map (an AOI run or an index), resumably.
 
     Parameters
     ----------
@@ -214,14 +214,26 @@ def locate_dataset(m: Any, queries_dir: str | Path, out_dir: str | Path | None =
         The query dataset (rendered over the map).
     out_dir : str or Path, optional
         The output folder (nothing is written without it).
-    split, limit
-        A grid dataset's split (an AOI run's), at most ``limit`` queries spread over the set.
-    prior, radius, no_prior
-        A prior for every query; the radius of the table's priors; ignore the table's ``gps_*`` columns.
-    fov_range, roll, height, score
-        The camera unknowns searched and the score (``lean``, ``silhouette``; default by the query).
+    split : str, optional
+        A grid dataset's split (a run's: ``train`` or ``test``, default ``test``).
+    limit : int, optional
+        At most this many queries, spread over the set.
+    prior : locate.priors.Prior, optional
+        A prior for every query.
+    radius : float, optional
+        The radius of the table's priors (default their ``gps_radius_m``).
+    no_prior : bool
+        Ignore the table's ``gps_*`` columns.
+    fov_range : (float, float), optional
+        Search the horizontal field of view in this range.
+    roll : bool
+        Search the roll.
+    height : bool
+        Search the camera height.
+    score : str, optional
+        ``lean`` or ``silhouette`` (default by the query: silhouette for label maps).
     progress : bool
-        A progress bar.
+        A progress bar (it switches itself off where stderr is not a terminal).
     part_size : int
         Queries per part file (the most a kill loses).
     on_part : callable, optional
@@ -232,6 +244,12 @@ def locate_dataset(m: Any, queries_dir: str | Path, out_dir: str | Path | None =
     dict
         ``metrics``, ``predictions`` (the GeoDataFrame written) and ``located`` (the answers of this call's
         queries, :class:`locate.api.Located`; resumed ones are not repeated).
+
+    Raises
+    ------
+    CityGeoError
+        A dataset not rendered over the map, no valid queries, a bad split or limit, a prior that misses the map,
+        or an output folder that is not a locate output.
     """
     inputs = [m.path, queries_dir, *([m.backend.cfg.get("aoi_dir")] if m.kind == "aoi" else [])]
     inputs = [i for i in inputs if i]
@@ -364,11 +382,61 @@ def locate_photos(m: Any, photos: str | Path, out_dir: str | Path | None = None,
                   fov: float | None = None, fit: str = "auto", lines: bool = False, limit: int | None = None,
                   prior: Prior | None = None, radius: float | None = None, no_prior: bool = False,
                   fov_range: tuple[float, float] | None = None, roll: bool = False, height: bool = False,
-                  score: str | None = None, progress: bool = False, part_size: int = 16,
+                  score: str | None = None, progress: bool = True, part_size: int = 16,
                   on_part: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Locate the user's own images over a map (see the module doc): a folder of label maps (each with its
-    photo of the same name for EXIF) or a table of image paths (:func:`photo_table`); one row per image, an
-    unreadable one with its ``reason``. Same outputs and resumption as :func:`locate_dataset`."""
+    """Locate the user's own images over a map: one row per image, an unreadable one with its ``reason``.
+
+    Parameters
+    ----------
+    m : locate.api.Map
+        The map (:func:`locate.api.open_map`).
+    photos : str or Path
+        A folder of label maps (PNG; each with its photo of the same name for EXIF) or a CSV/Parquet table of
+        image paths (:func:`photo_table`).
+    out_dir : str or Path, optional
+        The output folder (as :func:`locate_dataset`'s: parts, resumption, predictions, metrics).
+    label_set : str, optional
+        The label maps' classes (a table's ``label_set`` column wins).
+    fov : float, optional
+        The images' horizontal field of view (a table's ``fov_deg`` column, or a photo's EXIF, wins).
+    fit : {"auto", "crop", "pad"}
+        To the map camera's aspect.
+    lines : bool
+        Add line segments detected in each photo to its edges.
+    limit : int, optional
+        Only the first ``limit`` images.
+    prior : locate.priors.Prior, optional
+        A prior for every image.
+    radius : float, optional
+        The radius of the table's priors.
+    no_prior : bool
+        Ignore the table's ``gps_*`` columns and the photos' EXIF GPS.
+    fov_range : (float, float), optional
+        Search the field of view in this range.
+    roll : bool
+        Search the roll.
+    height : bool
+        Search the camera height.
+    score : str, optional
+        ``lean`` or ``silhouette``.
+    progress : bool
+        A progress bar.
+    part_size : int
+        Images per part file.
+    on_part : callable, optional
+        Called with each part's number once it is written.
+
+    Returns
+    -------
+    dict
+        ``metrics``, ``predictions`` and ``located``, as :func:`locate_dataset`'s.
+
+    Raises
+    ------
+    CityGeoError
+        No images, a table without an image column, a prior that misses the map, or an output folder that is
+        not a locate output.
+    """
     table = photo_table(photos)
     if limit is not None:
         if limit < 1:
@@ -581,9 +649,49 @@ def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str 
                      split: str | None = None, limit: int | None = None, config: SearchConfig | None = None,
                      device: str = "cpu", progress: bool = True, localizer: Localizer | None = None
                      ) -> dict[str, Any]:
-    """Localize every valid view of a query dataset in an AOI run (:func:`locate_dataset` over
-    :func:`locate.api.open_map` of ``run_dir``); ``config``'s camera unknowns (height, roll, fov_range,
-    score) apply to every query. Returns ``metrics``, ``predictions`` and ``answers`` (the results)."""
+    """Localize every valid view of a query dataset in a run's AOI: :func:`locate_dataset` over the run's map.
+
+    Parameters
+    ----------
+    run_dir : str or Path
+        The training run (``citygeo train``).
+    queries_dir : str or Path
+        The query dataset (``citygeo render``, ``render --poses``, ``citygeo corrupt``).
+    out_dir : str or Path, optional
+        Where to write ``predictions.parquet`` (GeoParquet) and ``metrics.json`` (built aside and moved into
+        place); nothing is written without it.
+    aoi_dir : str or Path, optional
+        The AOI bundle to search in (default: the run's own).
+    refine : {"local", "none"}
+        ``local``: render-and-compare search around the seeds; ``none``: the network's answer alone.
+    seeds : int, optional
+        Retrieval seeds besides the network's answer (default: the search config's).
+    split : str, optional
+        For a grid dataset: ``train`` or ``test`` (default ``test``, the mid-points).
+    limit : int, optional
+        Only this many queries, spread over the set.
+    config : SearchConfig, optional
+        The search schedule (see :func:`locate.search_preset`).
+    device : str
+        The network's device.
+    progress : bool
+        Show a progress bar (it switches itself off where stderr is not a terminal).
+    localizer : Localizer, optional
+        A localizer already built (the network and retrieval database load once across calls).
+
+    Returns
+    -------
+    dict
+        ``metrics`` (``n``, within 1 / 2 / 5 m, median errors, ms per query, ``network``: the same for the
+        network alone, and the paper's measures for a grid split), ``predictions`` (a GeoDataFrame, the table
+        written), ``located`` (:class:`locate.api.Located` per query) and ``answers`` (their engine results).
+
+    Raises
+    ------
+    CityGeoError
+        A missing run, AOI or dataset, an AOI other than the run's, no valid queries, a bad split or limit, a
+        query table with missing or non-finite poses, or an output folder that is not a locate output.
+    """
     from locate.api import open_map
 
     if seeds is not None and seeds < 0:

@@ -18,7 +18,7 @@ from locate.photo.query import build_query, parse_fov_range
 from pipeline.cli import main as cli
 from render import label_sets
 from render.query_images import binarize, fit_mask, plan_fit, read_picture, role_edges
-from tests.helpers.datasets import make_dataset
+from helpers.datasets import make_dataset
 
 RUN_SIZE = (80, 60)
 
