@@ -11,6 +11,7 @@ import zlib
 import numpy as np
 import pandas as pd
 import pytest
+from helpers.datasets import make_dataset
 from PIL import Image
 
 from citygeo.errors import CityGeoError
@@ -18,7 +19,6 @@ from locate.photo.query import build_query, parse_fov_range
 from pipeline.cli import main as cli
 from render import label_sets
 from render.query_images import binarize, fit_mask, plan_fit, read_picture, role_edges
-from helpers.datasets import make_dataset
 
 RUN_SIZE = (80, 60)
 
