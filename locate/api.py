@@ -20,7 +20,6 @@ single-query JSON (``citygeo locate MAP --edges/--labels/--photo ...`` prints it
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -28,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from citygeo.errors import CityGeoError
-from locate.engine import Query, Result, locate_query
+from locate.engine import Query, Result, locate_many
 from locate.priors import Prior
 from render.camera import Camera
 
@@ -331,16 +330,8 @@ class Map:
         use = [p if p is not None else q.prior for p, q in zip(priors, queries, strict=True)]
         src = [s if s is not None else ("given" if p is not None else q.prior_source if q.prior is not None
                                         else None) for s, p, q in zip(sources, priors, queries, strict=True)]
-        t0 = time.perf_counter()
-        b = self.backend
-        cands = b.candidates_many(queries, use, b.locate_config.retrieve)
-        shared = (time.perf_counter() - t0) / max(1, len(queries))
-        out = []
-        for q, p, s, c in zip(queries, use, src, cands, strict=True):
-            r = locate_query(b, q, p, prior_source=s, candidates=c)
-            r.seconds += shared
-            out.append(self.located(r, q))
-        return out
+        results = locate_many(self.backend, queries, use, src)
+        return [self.located(r, q) for r, q in zip(results, queries, strict=True)]
 
     def located(self, r: Result, q: Query) -> Located:
         """The :class:`Located` of an engine result."""

@@ -171,25 +171,52 @@ def locate_query(m: MapBackend, query: Query, prior: Prior | None = None, *, pri
                  candidates: Candidates | None = None) -> Result:
     """Locate one query over a map (see the module doc); ``candidates``: the map's, where they were fetched
     for many queries at once (:meth:`MapBackend.candidates_many`)."""
+    return locate_many(m, [query], [prior], [prior_source], None if candidates is None else [candidates])[0]
+
+
+def locate_many(m: MapBackend, queries: list[Query], priors: list[Prior | None],
+                sources: list[str | None] | None = None, candidates: list[Candidates] | None = None) -> list[Result]:
+    """Locate queries over a map: :func:`locate_query` for each, their verifications scored together (one
+    :meth:`render.compare.HypothesisScorer.score_many` call per tile and stage for all of them); each query's
+    ``seconds`` holds its own stages and its share of the shared ones."""
+    c = m.locate_config
+    n = len(queries)
+    sources = list(sources) if sources is not None else [None] * n
+    t0 = time.perf_counter()
+    cands = candidates if candidates is not None else m.candidates_many(queries, priors, c.retrieve)
+    shared = time.perf_counter() - t0
+    out: list[Result | None] = [None] * n
+    todo: list[tuple[int, Candidates, np.ndarray]] = []
+    for i, (q, p, cs) in enumerate(zip(queries, priors, cands, strict=True)):
+        if len(cs) == 0:
+            r = no_answer(cs.note or "no candidates", cs, p, time.perf_counter(), q.form, cs.extra.get("network"))
+            r.prior_source = sources[i]
+            out[i] = r
+            continue
+        top = cs.head(c.prior_candidates if p is not None else c.candidates)
+        fov = q.camera.fov_deg if q.fov_range is None else float(np.mean(q.fov_range))
+        seeds = full_poses(top.poses[:, :4] if top.poses.shape[1] < 5 else top.poses, m.camera_height, fov)
+        seeds[:, 6] = np.where(np.isfinite(seeds[:, 6]), seeds[:, 6], fov)
+        todo.append((i, top, seeds))
+    tv = time.perf_counter()
+    if c.verify and todo:
+        verified = _verify_many(m, [(queries[i], seeds, top.tile) for i, top, seeds in todo])
+    else:
+        verified = [([(seeds, int(top.tile[0]))], np.zeros((0, 5)), 0) for _, top, seeds in todo]
+    shared += time.perf_counter() - tv
+    for (i, _, _), (groups, places, n_hyp) in zip(todo, verified, strict=True):
+        out[i] = _refine(m, queries[i], priors[i], sources[i], cands[i], groups, places, n_hyp)
+    for r in out:
+        r.seconds += shared / max(1, n)  # type: ignore[union-attr]
+    return out  # type: ignore[return-value]
+
+
+def _refine(m: MapBackend, query: Query, prior: Prior | None, prior_source: str | None, cands: Candidates,
+            groups: list[tuple[np.ndarray, int]], places: np.ndarray, n_hyp: int) -> Result:
+    """Refinement of the seed groups, the confidence and the verdict (see the module doc)."""
     t0 = time.perf_counter()
     c = m.locate_config
-    cands = candidates if candidates is not None else m.candidates(query, prior, c.retrieve)
     network = cands.extra.get("network")
-    if len(cands) == 0:
-        r = no_answer(cands.note or "no candidates", cands, prior, t0, query.form, network)
-        r.prior_source = prior_source
-        return r
-    k = c.prior_candidates if prior is not None else c.candidates
-    top = cands.head(k)
-    fov = query.camera.fov_deg if query.fov_range is None else float(np.mean(query.fov_range))
-    seeds = full_poses(top.poses[:, :4] if top.poses.shape[1] < 5 else top.poses, m.camera_height, fov)
-    seeds[:, 6] = np.where(np.isfinite(seeds[:, 6]), seeds[:, 6], fov)
-    n_hyp = 0
-    places = np.zeros((0, 5))
-    if c.verify:
-        groups, places, n_hyp = _verify(m, query, seeds, top.tile)
-    else:
-        groups = [(seeds, int(top.tile[0]))]
     refined: list[tuple[Answer, int]] = []
     for g, t in groups:
         ans = m.refiner(t, query).localize(query.edges, query.faces, g, unknown=query.unknown, sky=query.sky)
@@ -198,7 +225,7 @@ def locate_query(m: MapBackend, query: Query, prior: Prior | None = None, *, pri
     scores = np.array([a.score if np.isfinite(a.score) else -np.inf for a, _ in refined])
     best = int(np.argmax(scores))
     answer, tile = refined[best]
-    if answer.pose[:4].size and not np.isfinite(answer.pose[0]):
+    if not np.isfinite(answer.pose[0]):
         r = no_answer("no finite seed", cands, prior, t0, query.form, network)
         r.prior_source = prior_source
         return r
@@ -230,47 +257,74 @@ def locate_query(m: MapBackend, query: Query, prior: Prior | None = None, *, pri
     return out
 
 
-def _verify(m: MapBackend, query: Query, seeds: np.ndarray, tiles: np.ndarray
-            ) -> tuple[list[tuple[np.ndarray, int]], np.ndarray, int]:
-    """Verification (see the module doc): the seed groups to refine (one place each), the verified places
-    (x, y, yaw, pitch, score) and the hypotheses scored."""
+def _score_batch(m: MapBackend, factor: int, jobs: list[tuple[Query, Any, np.ndarray, np.ndarray]]
+                 ) -> list[np.ndarray]:
+    """Scores of each job's hypotheses (``(query, prepared query, hypotheses (n, 7), tiles (n,))``), each in
+    its tile's scene: one ``score_many`` call per tile and camera for all the jobs."""
+    from render.camera import CameraPoses
+
+    out = [np.zeros(len(h), np.float32) for _, _, h, _ in jobs]
+    groups: dict[tuple[int, int, int, float], tuple[Refiner, list[tuple[int, np.ndarray, Any, Any]]]] = {}
+    for j, (q, prepared, hyp, tiles) in enumerate(jobs):
+        for t in np.unique(tiles):
+            sel = np.flatnonzero(tiles == t)
+            ref = m.refiner(int(t), q)
+            h = ref._clip(hyp[sel].copy())
+            k = 7 if ref.config.fov_range is not None else 6 if ref.config.roll else 5  # as Refiner.score
+            views = CameraPoses.from_array(h[:, :k], ref.bundle.origin, ref.ground(h[:, 0], h[:, 1]))
+            key = (int(t), q.camera.width, q.camera.height, float(q.camera.fov_deg))
+            groups.setdefault(key, (ref, []))[1].append((j, sel, prepared, views))
+    for ref, members in groups.values():
+        res = ref.scorer(factor).score_many([(p, v) for _, _, p, v in members])
+        for (j, sel, _, _), r in zip(members, res, strict=True):
+            out[j][sel] = r.score
+    return out
+
+
+def _verify_many(m: MapBackend, items: list[tuple[Query, np.ndarray, np.ndarray]]
+                 ) -> list[tuple[list[tuple[np.ndarray, int]], np.ndarray, int]]:
+    """Verification (see the module doc) of several queries at once, ``(query, seeds (n, 7), tiles (n,))``
+    each: per query the seed groups to refine (one place each), the verified places (x, y, yaw, pitch,
+    score) and the hypotheses scored."""
     c = m.locate_config
     fv = c.verify_factor
-    first = m.refiner(int(tiles[0]), query)
-    mode = first.score_mode(query.sky)
-    prepared = first.prepare(fv, query.edges, query.faces, query.unknown, query.sky, mode)
-
-    def score(hyp: np.ndarray, t: np.ndarray) -> np.ndarray:
-        out = np.zeros(len(hyp), np.float32)
-        for tt in np.unique(t):
-            sel = np.flatnonzero(t == tt)
-            ref = m.refiner(int(tt), query)
-            out[sel] = ref.score(fv, prepared, ref._clip(hyp[sel].copy()))
-        return out
-
+    prepared = []
+    for q, _, tiles in items:
+        first = m.refiner(int(tiles[0]), q)
+        prepared.append(first.prepare(fv, q.edges, q.faces, q.unknown, q.sky, first.score_mode(q.sky)))
     turns = np.array([0.0, -c.verify_yaw, c.verify_yaw])
-    hyp = np.repeat(seeds, len(turns), axis=0)
-    hyp[:, 2] += np.tile(turns, len(seeds))
-    s = score(hyp, np.repeat(tiles, len(turns))).reshape(len(seeds), len(turns))
-    n_hyp = len(hyp)
-    places = seeds.copy()
-    places[:, 2] += turns[s.argmax(axis=1)]
-    short = distinct(places, s.max(axis=1), c.shortlist, c.distinct_m)
+    jobs = []
+    for (q, seeds, tiles), p in zip(items, prepared, strict=True):
+        hyp = np.repeat(seeds, len(turns), axis=0)
+        hyp[:, 2] += np.tile(turns, len(seeds))
+        jobs.append((q, p, hyp, np.repeat(tiles, len(turns))))
+    s1 = _score_batch(m, fv, jobs)
     off = _local_grid(c)
-    hyp = (places[short][:, None, :] + off[None]).reshape(-1, len(POSE_COLUMNS))
-    t2 = np.repeat(tiles[short], len(off))
-    t2 = np.where((tt := m.tile_of(hyp[:, 0], hyp[:, 1])) >= 0, tt, t2)
-    s2 = score(hyp, t2).reshape(len(short), len(off))
-    n_hyp += len(hyp)
-    j = s2.argmax(axis=1)
-    v2 = s2[np.arange(len(short)), j]
-    best = hyp.reshape(len(short), len(off), -1)[np.arange(len(short)), j]
-    bt = t2.reshape(len(short), len(off))[np.arange(len(short)), j]
-    order = np.argsort(-v2, kind="stable")
-    best, v2, bt = best[order], v2[order], bt[order]
-    pick = distinct(best, v2, c.refine, c.distinct_m)
-    verified = np.column_stack([best[:, :4], v2])
-    return [(best[p:p + 1], int(bt[p])) for p in pick], verified, n_hyp
+    jobs2, shorts = [], []
+    for (q, seeds, tiles), p, s in zip(items, prepared, s1, strict=True):
+        s = s.reshape(len(seeds), len(turns))
+        places = seeds.copy()
+        places[:, 2] += turns[s.argmax(axis=1)]
+        short = distinct(places, s.max(axis=1), c.shortlist, c.distinct_m)
+        hyp = (places[short][:, None, :] + off[None]).reshape(-1, len(POSE_COLUMNS))
+        t2 = np.repeat(tiles[short], len(off))
+        t2 = np.where((tt := m.tile_of(hyp[:, 0], hyp[:, 1])) >= 0, tt, t2)
+        jobs2.append((q, p, hyp, t2))
+        shorts.append(short)
+    s2 = _score_batch(m, fv, jobs2)
+    out = []
+    for (_, seeds, _), (_, _, hyp, t2), short, sc in zip(items, jobs2, shorts, s2, strict=True):
+        sc = sc.reshape(len(short), len(off))
+        j = sc.argmax(axis=1)
+        v2 = sc[np.arange(len(short)), j]
+        best = hyp.reshape(len(short), len(off), -1)[np.arange(len(short)), j]
+        bt = t2.reshape(len(short), len(off))[np.arange(len(short)), j]
+        order = np.argsort(-v2, kind="stable")
+        best, v2, bt = best[order], v2[order], bt[order]
+        pick = distinct(best, v2, c.refine, c.distinct_m)
+        n_hyp = len(seeds) * len(turns) + len(hyp)
+        out.append(([(best[p:p + 1], int(bt[p])) for p in pick], np.column_stack([best[:, :4], v2]), n_hyp))
+    return out
 
 
 def _features(m: MapBackend, answer: Answer, others: list[float], cands: Candidates, places: np.ndarray,

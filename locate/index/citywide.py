@@ -11,7 +11,6 @@ calibration uses it).
 
 from __future__ import annotations
 
-import time
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -26,7 +25,7 @@ from learn.descriptor import load_descriptor
 from learn.place_index import PlaceIndex
 from locate.candidates import Candidates
 from locate.confidence import Calibration
-from locate.engine import LocateConfig, Query, Result, locate_query, search_config
+from locate.engine import LocateConfig, Query, Result, locate_many, search_config
 from locate.index.candidates import IndexCandidates
 from locate.priors import Prior
 from locate.search import Refiner, search_preset
@@ -37,6 +36,8 @@ DESCRIPTORS_NPY = "descriptors.npy"
 VIEWS_PARQUET = "views.parquet"
 FAISS_INDEX = "faiss.index"
 DESCRIPTOR_PT = "descriptor/model.pt"
+BATCH = 16
+"""Queries located together by :meth:`CityLocalizer.localize` (their verification in shared launches)."""
 MAX_SCENES = 12
 """Tile scenes kept in memory at once (least recently used ones are dropped)."""
 
@@ -171,16 +172,12 @@ class CityLocalizer:
         if len(priors) != n:
             raise ValueError("one prior (or None) per query")
         queries = [self.lean_query(edges[i], faces[i], form) for i in range(n)]
-        t0 = time.perf_counter()
-        cands = self.candidates_many(queries, priors, self.config.retrieve)
-        shared = (time.perf_counter() - t0) / max(1, n)
         answers = []
-        for i in range(n):
-            r = locate_query(self, queries[i], priors[i], candidates=cands[i])
-            r.seconds += shared
-            answers.append(self.answer_of(r))
-            if progress is not None:
-                progress.update()
+        for s in range(0, n, BATCH):  # verification scored for a batch of queries at once
+            for r in locate_many(self, queries[s:s + BATCH], priors[s:s + BATCH]):
+                answers.append(self.answer_of(r))
+                if progress is not None:
+                    progress.update()
         return answers
 
     def answer_of(self, r: Result) -> CityAnswer:
