@@ -63,6 +63,7 @@ class Located:
     hypotheses: int = 0
     candidates: dict[str, int] = field(default_factory=dict)
     form: str = "lean"
+    score_mode: str | None = None
     result: Result | None = field(default=None, repr=False)
     query: Query | None = field(default=None, repr=False)
 
@@ -80,7 +81,7 @@ class Located:
         if self.image is not None:
             out["image"] = self.image
         out.update(self.searched)
-        out.update(hypotheses=self.hypotheses, candidates=self.candidates, form=self.form)
+        out.update(hypotheses=self.hypotheses, candidates=self.candidates, form=self.form, score_mode=self.score_mode)
         return {k: _clean(v) for k, v in out.items()}
 
     def to_frame(self) -> Any:
@@ -385,7 +386,8 @@ class Map:
                        localized=bool(r.localized), reason=r.reason, alternatives=alts, ms=round(1e3 * r.seconds, 1),
                        score=float(r.score) if np.isfinite(r.score) else None, tile=tile, network=network, prior=prior,
                        image=q.info or None, searched=searched, hypotheses=int(r.hypotheses),
-                       candidates=r.candidates.channels(), form=q.form, result=r, query=q)
+                       candidates=r.candidates.channels(), form=q.form, result=r, query=q,
+                       score_mode=q.score or ("silhouette" if q.sky is not None else "lean"))
 
     def refiner_of(self, located: Located) -> Any:
         """The search (scene and scorers) at an answer: its tile's, with its query's camera."""
