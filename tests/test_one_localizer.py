@@ -343,3 +343,35 @@ def test_channels_fuse_by_reciprocal_rank_and_misses_name_their_stage():
     assert miss_stage(r, 0.5, 0.0) == "cut_before_refinement"
     r.refined_from = np.array([[1.0, 0, 0, 0, 1.7, 0, 60]])
     assert miss_stage(r, 0.5, 0.0) == "refined_wrong"
+
+
+@pytest.mark.parametrize("kind", ["aoi", "index"])
+def test_the_front_door_api(maps, kind, tmp_path):
+    """``locate.open_map``: a map of either kind, queries from paths or bytes, a Located as JSON and as one
+    geodata row, the answer rendered, the footprints in WGS84, a prior from lat/lon checked against the area."""
+    import locate
+    from citygeo.errors import CityGeoError
+
+    m_dir, q = maps[kind]
+    p = _files(q, tmp_path, kind)
+    m = locate.open_map(m_dir)
+    assert m.kind == kind and m.crs.to_epsg() == 25833 and m.camera.width == SIZE[0]
+    x0, y0, x1, y1 = m.extent_xy
+    assert x0 < x1 and y0 < y1
+    fp = m.footprints_wgs84()
+    assert fp.crs.to_epsg() == 4326 and len(fp) > 0
+    query = m.query_from_files(labels=p["l.png"].read_bytes(), label_set="cityscapes-train",
+                               photo=p["p.jpg"].read_bytes())
+    assert query.form == "photo" and query.prior is not None and query.prior_source == "exif"
+    a = m.locate(query)
+    j = a.as_json()
+    assert set(j) >= JSON_KEYS and j["prior"]["source"] == "exif" and json.dumps(j)
+    row = a.to_frame()
+    assert len(row) == 1 and row.crs.to_epsg() == 25833 and row.geometry.iloc[0].x == pytest.approx(j["x"])
+    img = m.render(a)
+    assert img["faces"].shape == (SIZE[1], SIZE[0]) and img["faces"].any()
+    lat, lon = j["lat"], j["lon"]
+    b = m.locate(m.query_from_files(edges=p["e.png"], faces=p["f.png"]), m.prior_from_latlon(lat, lon, 25.0))
+    assert b.prior["source"] == "given" and b.prior["radius_m"] == 25.0
+    with pytest.raises(CityGeoError, match="outside"):
+        m.prior_from_latlon(0.0, 0.0, 10.0)
