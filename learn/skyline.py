@@ -134,13 +134,20 @@ def hypotheses(fovs: Iterable[float], pitches: Iterable[float], rolls: Iterable[
 
 @dataclass
 class QuerySkyline:
-    """A query's skyline for one camera hypothesis: per bin (``BINS``) its elevation, ``known`` mask, and the
-    top elevation its image reaches."""
+    """A query's skyline for one camera hypothesis, per bin (``BINS``): the boundary's elevation where it is
+    in view (``known``), the bins whose columns reach the image's top (``clipped``: the boundary is at least
+    ``top`` there), and ``top``, the lowest elevation its top row reaches."""
 
     values: np.ndarray
     known: np.ndarray
+    clipped: np.ndarray
     top: float
     hypothesis: Hypothesis
+    deg_per_px: float = 1.0
+
+    @property
+    def bins_known(self) -> int:
+        return int(self.known.sum() + self.clipped.sum())
 
 
 def query_skyline(rb: np.ndarray, ru: np.ndarray, height: int, hyp: Hypothesis, bins: int = BINS) -> QuerySkyline:
@@ -151,13 +158,14 @@ def query_skyline(rb: np.ndarray, ru: np.ndarray, height: int, hyp: Hypothesis, 
     a, e, s = column_skylines(np.asarray(rb)[None], np.asarray(ru)[None], az, el)
     a, e, s = splat(a, e, s, bin_deg=360.0 / bins)
     a, e, s = a[0], e[0], s[0]
-    keep = s != MISSING
-    b = np.floor(np.mod(a[keep], 360.0) * bins / 360.0).astype(np.int64) % bins
-    total = np.bincount(b, weights=e[keep], minlength=bins)
-    count = np.bincount(b, minlength=bins)
-    known = count > 0
+    b = np.floor(np.mod(a, 360.0) * bins / 360.0).astype(np.int64) % bins
+    seen = (s == VISIBLE) | (s == OPEN)
+    total = np.bincount(b[seen], weights=e[seen], minlength=bins)
+    count = np.bincount(b[seen], minlength=bins)
+    clipped = np.bincount(b[s == CLIPPED], minlength=bins) > 0
+    known = (count > 0) & ~clipped
     values = np.where(known, total / np.maximum(count, 1), 0.0)
-    return QuerySkyline(values, known, top_deg(el), hyp)
+    return QuerySkyline(values, known, clipped, top_deg(el), hyp, float(hyp.fov_deg) / width)
 
 
 @dataclass
@@ -171,59 +179,94 @@ class SkylineMatches:
     hypothesis: np.ndarray
 
 
+BLUR = (0.25, 0.5, 0.25)
+"""The azimuth blur of both skylines before they are compared (a one-bin misalignment at a building's edge
+then costs less than the full step)."""
+
+
+def blur(values: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Values along the last axis blurred cyclically by :data:`BLUR` over the known bins only (normalized
+    convolution); unknown bins stay 0."""
+    k = np.asarray(BLUR)
+    m = known.astype(np.float64)
+    v = np.where(known, values, 0.0)
+    num = sum(w * np.roll(v * m, i - 1, axis=-1) for i, w in enumerate(k))
+    den = sum(w * np.roll(m, i - 1, axis=-1) for i, w in enumerate(k))
+    return np.where(known, num / np.maximum(den, 1e-9), 0.0)
+
+
+LEVEL_DEG = 1.0
+"""A clipped query bin's lower bound is its top rounded down to this step (panorama transforms are cached
+per level)."""
+MAX_LEVELS = 8
+
+
 class SkylineIndex:
     """The panoramas (n, BINS) of an index's positions, ``xy`` (n, 2), and ``top`` (the lowest elevation every
-    panorama still sees; boundaries above it compare as equal)."""
+    panorama still sees; boundaries above it compare as equal).
+
+    The cost of a query at shift ``s`` sums, over the bins both know, ``(P - q)^2`` where the query's boundary
+    is in view and ``max(0, T - P)^2`` where its column reached the image's top ``T`` (the panorama must be
+    at least that high there), divided by the bins compared. Both sums are cyclic correlations, summed in the
+    frequency domain: two inverse FFTs per hypothesis."""
 
     def __init__(self, panoramas: np.ndarray, xy: np.ndarray, top: float) -> None:
-        self.panoramas = np.asarray(panoramas, np.float32)
+        pano = np.asarray(panoramas, np.float32)
         self.xy = np.asarray(xy, np.float64)
         self.top = float(top)
-        self.bins = self.panoramas.shape[1]
-        self._ffts: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self.bins = pano.shape[1]
+        self.known = np.isfinite(pano)
+        clipped = np.clip(np.nan_to_num(pano, nan=FLOOR_DEG), FLOOR_DEG, self.top) - FLOOR_DEG
+        self.values = blur(clipped, self.known).astype(np.float32)
+        self.panoramas = pano
+        m, p = self.known.astype(np.float32), self.values
+        self._base = (np.fft.rfft(m, axis=1), np.fft.rfft(p, axis=1), np.fft.rfft(p * p, axis=1))
+        self._levels: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
     def __len__(self) -> int:
-        return len(self.panoramas)
+        return len(self.xy)
 
-    def _panorama_ffts(self, top: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        key = round(top, 1)
-        if key not in self._ffts:
-            known = np.isfinite(self.panoramas)
-            p = np.clip(np.where(known, self.panoramas, 0.0), FLOOR_DEG, key) - FLOOR_DEG
-            p = np.where(known, p, 0.0)
-            self._ffts = {key: (np.fft.rfft(known.astype(np.float32), axis=1), np.fft.rfft(p, axis=1),
-                                np.fft.rfft(p * p, axis=1))}
-        return self._ffts[key]
+    def _level(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        if t not in self._levels:
+            if len(self._levels) >= MAX_LEVELS:
+                self._levels.pop(next(iter(self._levels)))
+            pt = np.minimum(self.values, np.float32(t)) * self.known
+            self._levels[t] = (np.fft.rfft(pt, axis=1), np.fft.rfft(pt * pt, axis=1))
+        return self._levels[t]
 
     def costs(self, q: QuerySkyline) -> tuple[np.ndarray, np.ndarray]:
-        """(n, BINS) mean squared elevation difference of ``q`` at every yaw shift, and the overlap share."""
-        top = min(self.top, q.top)
-        fm, fp, fp2 = self._panorama_ffts(top)
-        m = q.known.astype(np.float64)
-        v = (np.clip(q.values, FLOOR_DEG, round(top, 1)) - FLOOR_DEG) * m
-        fq = [np.conj(np.fft.rfft(x)) for x in (m, v, v * v)]
+        """(n, BINS) cost of ``q`` at every yaw shift (inf where the overlap is short) and the overlap share."""
+        fm, fp, fp2 = self._base
+        t = float(np.floor(min(q.top, self.top) / LEVEL_DEG) * LEVEL_DEG) - FLOOR_DEG
+        mv = q.known.astype(np.float64)
+        v = blur(np.clip(q.values, FLOOR_DEG, self.top) - FLOOR_DEG, q.known)
+        mc = q.clipped.astype(np.float64)
 
-        def corr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-            return np.fft.irfft(a[None, :] * b, n=self.bins, axis=1)
+        def conj(x: np.ndarray) -> np.ndarray:
+            return np.conj(np.fft.rfft(x))[None, :]
 
-        count = corr(fq[0], fm)
-        sq = corr(fq[0], fp2) - 2 * corr(fq[1], fp) + corr(fq[2], fm)
-        n_known = max(float(m.sum()), 1.0)
-        overlap = count / n_known
-        cost = np.where(overlap >= MIN_OVERLAP, np.maximum(sq, 0.0) / np.maximum(count, 1e-9), np.inf)
-        return cost, overlap
+        cv, cvv, cvv2, cc = conj(mv), conj(mv * v), conj(mv * v * v), conj(mc)
+        spec = cv * fp2 - 2 * cvv * fp + (cvv2 + t * t * cc) * fm
+        if mc.any():
+            ft, ft2 = self._level(t)
+            spec = spec + cc * ft2 - 2 * t * cc * ft
+        sq = np.fft.irfft(spec, n=self.bins, axis=1)
+        count = np.fft.irfft((cv + cc) * fm, n=self.bins, axis=1)
+        overlap = count / max(float(mv.sum() + mc.sum()), 1.0)
+        mse = np.maximum(sq, 0.0) / np.maximum(count, 1e-9) / q.deg_per_px ** 2  # in the query's pixels
+        return np.where(overlap >= MIN_OVERLAP, mse, np.inf), overlap
 
     def match(self, queries: Sequence[QuerySkyline], k: int | None = None,
               candidates: np.ndarray | None = None) -> SkylineMatches:
         """Rank the positions (or only ``candidates``, indices) for a query read under several camera
         hypotheses: each position's best cost over hypotheses and yaw shifts, best first (``k``: the first k)."""
         idx = np.arange(len(self)) if candidates is None else np.asarray(candidates, np.int64)
+        sub = self if candidates is None else self.subset(idx)
         best = np.full(len(idx), np.inf)
         best_yaw = np.zeros(len(idx))
         best_h = np.zeros(len(idx), np.int64)
-        sub = self if candidates is None else SkylineIndex(self.panoramas[idx], self.xy[idx], self.top)
         for hi, q in enumerate(queries):
-            if not q.known.any():
+            if not q.bins_known:
                 continue
             cost, _ = sub.costs(q)
             s = np.argmin(cost, axis=1)
@@ -237,6 +280,9 @@ class SkylineIndex:
         if k is not None:
             order = order[:k]
         return SkylineMatches(idx[order], best[order], np.mod(best_yaw[order], 360.0), best_h[order])
+
+    def subset(self, idx: np.ndarray) -> SkylineIndex:
+        return SkylineIndex(self.panoramas[idx], self.xy[idx], self.top)
 
 
 def refine_shift(cost: np.ndarray, s: np.ndarray) -> np.ndarray:

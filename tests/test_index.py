@@ -48,7 +48,7 @@ def test_index_json_two_tiles(index):
     assert [t["name"] for t in meta["tiles"]] == ["tile_0_0", "tile_1_0"]
     assert meta["camera"] == {"width": 40, "height": 30, "fov_deg": 60.0}
     assert meta["views"]["width"] == 20 and meta["views"]["height"] == 15
-    assert set(meta["stages"]) == {"area", "tiles", "views", "descriptor", "database", "calibration"}
+    assert set(meta["stages"]) == {"area", "tiles", "views", "skyline", "descriptor", "database", "calibration"}
     assert all(v["seconds"] >= 0 for v in meta["stages"].values())
     assert meta["peak_memory_mb"] > 0 and meta["build_seconds"] > 0
     c = meta["counts"]
@@ -59,6 +59,29 @@ def test_index_json_two_tiles(index):
     assert set(views["tile"]) == {"tile_0_0", "tile_1_0"}  # views in both tiles
     xy = views[["x", "y"]].to_numpy()
     assert (xy[:, 0] >= 391400).all() and (xy[:, 0] <= 391500).all() and (xy[:, 1] <= 5817850).all()  # clipped
+
+
+def test_skyline_panoramas_find_held_out_views(index):
+    from learn import skyline as sk
+    from render.store import open_dataset
+
+    sky, pos = sk.load_skyline(index / "skyline")
+    assert np.load(index / "skyline" / "panoramas.npy").dtype == np.float16
+    views = pd.read_parquet(index / "database" / "views.parquet")
+    assert len(sky) == len(pos) >= len(views[["x", "y"]].drop_duplicates())  # every position with a valid view
+    ds = open_dataset(index / "calibration" / "clean")
+    p = ds.poses[ds.poses["view"] >= 0].sort_values("view")
+    faces = ds.read("faces", p["view"].to_numpy())
+    rb, ru = sk.column_tops(faces)
+    hyps = sk.hypotheses([60.0], [0.0, 3.0, 6.0, 9.0])
+    hits = yaw_ok = 0
+    for i, row in enumerate(p.itertuples()):
+        m = sky.match([sk.query_skyline(rb[i], ru[i], faces.shape[1], h) for h in hyps], k=5)
+        near = np.hypot(*(sky.xy[m.order] - [row.x, row.y]).T) < 7.5  # the 10 m grid's nearest positions
+        hits += bool(near.any())
+        if near.any():
+            yaw_ok += abs((m.yaw_deg[np.argmax(near)] - row.yaw_deg + 180) % 360 - 180) < 10
+    assert hits >= 0.5 * len(p) and yaw_ok >= 0.8 * hits
 
 
 def test_rerun_is_a_no_op(index, capsys):

@@ -6,6 +6,8 @@
                          is an unfinished build
     tiles/               ``citygeo tiles`` output: AOI bundles with margins, poses outside the area clipped
     views/               ``citygeo render`` of every tile's grid at the view size, one mosaicked dataset
+    skyline/             panoramas.npy (positions, 360) float16: the building/sky boundary's elevation per
+                         azimuth at every position (:mod:`learn.skyline`), positions.parquet, skyline.json
     descriptor/          model.pt (the learned descriptor, :mod:`learn.descriptor`), train_state.pt
     database/            descriptors.npy (n, d) float32 of the valid views, views.parquet (their poses and
                          tiles), faiss.index (an IVF index only; an exact one is rebuilt on load)
@@ -16,7 +18,8 @@
 **Stages**, each skipped on a rerun when its record's key matches (so a killed build resumes at the stage it
 was in, and inside ``tiles`` and ``views`` at their own resume points), each with its progress bar:
 ``area`` (the bbox, or the sources' extent), ``tiles``, ``views`` (Dask optional: ``--dask local:N`` or
-``--scheduler``; the dataset equals the in-process one), ``descriptor`` (InfoNCE on the views with the
+``--scheduler``; the dataset equals the in-process one), ``skyline`` (the panoramas, from the views),
+``descriptor`` (InfoNCE on the views with the
 ``--augment`` corruptions, :mod:`learn.descriptor_train`), ``database`` and ``calibration``.
 
 **index.json**: ``format``, ``version``, ``id``, ``complete``, ``crs``/``crs_wkt``, ``extent`` (``bbox`` in the
@@ -43,6 +46,7 @@ from locate.index.stages import (
     database_stage,
     descriptor_stage,
     tiles_stage,
+    skyline_stage,
     views_stage,
 )
 
@@ -72,9 +76,10 @@ def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float
     keys = {"area": key0}
     keys["tiles"] = stage_key([key0, s.tile, s.margin, s.step, s.yaw_step, list(s.pitch), s.camera_height])
     keys["views"] = stage_key([keys["tiles"], s.view_size, s.fov_deg])
+    keys["skyline"] = stage_key([keys["views"], "skyline", 1])
     keys["descriptor"] = stage_key([keys["views"], s.steps, s.batch, s.pool, s.dim, s.seed])
     keys["database"] = stage_key([keys["descriptor"]])
-    keys["calibration"] = stage_key([keys["database"], list(s.size), s.calibration_queries,
+    keys["calibration"] = stage_key([keys["database"], keys["skyline"], list(s.size), s.calibration_queries,
                                 list(s.calibration_corrupt), s.seed])
     if old is not None and old.get("complete") and old.get("params", {}).get("calibration") == keys["calibration"]:
         return old
@@ -84,6 +89,7 @@ def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float
     area = stages["area"]
     stages["tiles"] = tiles_stage(build, keys["tiles"], paths, out / TILES_DIR, area, s, crs)
     stages["views"] = views_stage(build, keys["views"], out, s, dask, scheduler)
+    stages["skyline"] = skyline_stage(build, keys["skyline"], out)
     stages["descriptor"] = descriptor_stage(build, keys["descriptor"], out, s)
     stages["database"] = database_stage(build, keys["database"], out)
     meta = _index_meta(out, keys, stages, s, preset, srcs, t0)

@@ -20,7 +20,7 @@ from citygeo.settings import GridSpec
 logger = logging.getLogger("citygeo")
 
 BUILD_DIR = ".build"
-STAGES = ("area", "tiles", "views", "descriptor", "database", "calibration")
+STAGES = ("area", "tiles", "views", "skyline", "descriptor", "database", "calibration")
 
 
 @dataclass(frozen=True)
@@ -97,7 +97,7 @@ def is_index_build(folder: Path) -> bool:
 
 
 INDEX_KIND = OutputKind("index", "a citygeo index",
-                        (INDEX_JSON, BUILD_DIR, TILES_DIR, "views", "descriptor", "database", "calibration"),
+                        (INDEX_JSON, BUILD_DIR, TILES_DIR, "views", "skyline", "descriptor", "database", "calibration"),
                         legacy=is_index_build)
 """The output rule's kind of a ``citygeo index`` folder (:mod:`citygeo.io`)."""
 

@@ -218,3 +218,30 @@ def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> di
     build.say("calibration", f"threshold {cal.threshold:.3f}: localized {conf['localized_share']:.2f}, "
                              f"precision within 5 m {conf['precision_5m'] or 0:.3f}")
     return build.record("calibration", key, t0, confidence=conf, peak_memory_mb=peak_mb())
+
+
+def skyline_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
+    """The skyline panoramas of every index position (:mod:`learn.skyline`), from the rendered views (all of
+    them, valid or not: a view with little sky still shows where the boundary is not), before the views may
+    be dropped."""
+    from learn.skyline import SKYLINE_DIR, panoramas_from_views, save_skyline
+    from render.store import open_dataset
+
+    done = build.done("skyline", key)
+    if done is not None:
+        return done
+    t0 = time.perf_counter()
+    ds = open_dataset(out / VIEWS)
+    p = ds.poses
+    p = p[p["view"] >= 0].sort_values("view").reset_index(drop=True)
+    build.say("skyline", f"panoramas of {p[['x', 'y']].drop_duplicates().shape[0]} positions from {len(p)} views")
+    v = p["view"].to_numpy()
+    chunks = (ds.read("faces", v[lo:lo + 8192]) for lo in range(0, len(v), 8192))
+    pano, positions, top = panoramas_from_views(chunks, p, int(ds.meta["width"]), int(ds.meta["height"]),
+                                                float(ds.meta["fov_deg"]))
+    cols = [c for c in ("x", "y", "tile", "ix", "iy") if c in positions.columns]
+    folder = out / SKYLINE_DIR
+    remove_ours(folder)
+    save_skyline(folder, pano, positions[cols], top, {"views": int(len(p))})
+    return build.record("skyline", key, t0, positions=int(len(pano)), top_deg=round(top, 3),
+                        bytes=int(pano.nbytes), peak_memory_mb=peak_mb())
