@@ -45,8 +45,8 @@ from locate.index.stages import (
     calibration_stage,
     database_stage,
     descriptor_stage,
-    tiles_stage,
     skyline_stage,
+    tiles_stage,
     views_stage,
 )
 
