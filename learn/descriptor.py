@@ -12,6 +12,12 @@ descriptor (lean images have no texture: the layout is the signal); ``pool="gem"
 pooling (Radenovic et al. 2018) with a learned exponent, order-less like NetVLAD. The output is
 L2-normalized (``dim`` values, 128 by default): similarity is the dot product.
 
+**Silhouette input** (``inputs="silhouette"``, the photo descriptor): three channels a label map gives as well
+as a render: the building mask's boundary (between known pixels: building/sky and building/ground, no facet
+edges between facades, which a segmentation never shows), the building mask, and the known mask (0 where the
+pixel is unknown: a tree, a car, a pole, outside the photo). Trained with camera randomization and segmenter
+damage (:mod:`learn.descriptor_train`'s ``photo``).
+
 Training is :mod:`learn.descriptor_train`; the trained weights are a data-only checkpoint
 (:mod:`learn.checkpoint`) holding the :class:`DescriptorSpec` beside them.
 """
@@ -33,6 +39,8 @@ from learn.data import reduce_images
 from learn.datafiles import load_weights
 
 POOLS = ("flat", "gem")
+INPUTS = {"lean": 2, "silhouette": 3}
+"""The input kinds and their channels: ``lean`` (edges, faces), ``silhouette`` (boundary, building, known)."""
 
 
 @dataclass(frozen=True)
@@ -43,8 +51,11 @@ class DescriptorSpec:
     widths: tuple[int, int, int, int] = (16, 32, 48, 64)
     dim: int = 128
     pool: str = "flat"
+    inputs: str = "lean"
 
     def __post_init__(self) -> None:
+        if self.inputs not in INPUTS:
+            raise CityGeoError(f"descriptor inputs {self.inputs!r}: use {' or '.join(INPUTS)}")
         if self.pool not in POOLS:
             raise CityGeoError(f"descriptor pooling {self.pool!r}: use {' or '.join(POOLS)}")
         if min(self.hw) < 8:
@@ -55,7 +66,8 @@ class DescriptorSpec:
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> DescriptorSpec:
-        return DescriptorSpec(tuple(d["hw"]), tuple(d["widths"]), int(d["dim"]), str(d["pool"]))  # type: ignore
+        return DescriptorSpec(tuple(d["hw"]), tuple(d["widths"]), int(d["dim"]), str(d["pool"]),  # type: ignore
+                              str(d.get("inputs", "lean")))
 
 
 def _block(cin: int, cout: int, k: int, stride: int, pad: int) -> nn.Sequential:
@@ -76,8 +88,8 @@ class PlaceNet(nn.Module):
         super().__init__()
         c = spec.widths
         self.spec = spec
-        self.body = nn.Sequential(_block(2, c[0], 4, 2, 1), _block(c[0], c[1], 3, 2, 1), _block(c[1], c[2], 3, 1, 1),
-                                  _block(c[2], c[3], 3, 2, 1))
+        self.body = nn.Sequential(_block(INPUTS[spec.inputs], c[0], 4, 2, 1), _block(c[0], c[1], 3, 2, 1),
+                                  _block(c[1], c[2], 3, 1, 1), _block(c[2], c[3], 3, 2, 1))
         if spec.pool == "flat":
             self.head = nn.Linear(c[3] * _out_size(spec.hw[0]) * _out_size(spec.hw[1]), spec.dim)
         else:
@@ -113,8 +125,42 @@ def descriptor_input(edges: np.ndarray, faces: np.ndarray, hw: tuple[int, int]) 
     return x
 
 
+def silhouette_edges(building: np.ndarray, known: np.ndarray | None = None) -> np.ndarray:
+    """(n, h, w) bool: pixels whose right or lower neighbour is on the other side of the building mask, both
+    known (drawn on the left/top side, as a render's edges)."""
+    b = np.asarray(building) > 0
+    k = np.ones_like(b) if known is None else np.asarray(known) > 0
+    e = np.zeros_like(b)
+    e[..., :, :-1] |= (b[..., :, :-1] != b[..., :, 1:]) & k[..., :, :-1] & k[..., :, 1:]
+    e[..., :-1, :] |= (b[..., :-1, :] != b[..., 1:, :]) & k[..., :-1, :] & k[..., 1:, :]
+    return e
+
+
+def silhouette_input(building: np.ndarray, unknown: np.ndarray | None, hw: tuple[int, int]) -> np.ndarray:
+    """The silhouette network input (n, 3, h, w) float32 of (n, H, W) building and unknown masks (0/1) at an
+    integer multiple of ``hw``: boundary (max-pooled), building and known (block means)."""
+    b = np.asarray(building)
+    if b.ndim == 2:
+        b = b[None]
+        unknown = None if unknown is None else np.asarray(unknown)[None]
+    n, big_h, big_w = b.shape
+    h, w = hw
+    f = big_h // h
+    if f < 1 or big_h != f * h or big_w != f * w:
+        raise CityGeoError(f"query images {big_w}x{big_h}: the index's descriptor needs {w}x{h} or an integer "
+                           "multiple of it")
+    b = (b > 0) & (True if unknown is None else ~(np.asarray(unknown) > 0))
+    known = np.ones_like(b) if unknown is None else ~(np.asarray(unknown) > 0)
+    x = np.empty((n, 3, h, w), np.float32)
+    x[:, 0] = reduce_images(silhouette_edges(b, known).astype(np.uint8), "edges", f) > 0
+    scale = 255.0 if f > 1 else 1.0
+    x[:, 1] = reduce_images(b.astype(np.uint8), "faces", f) / scale
+    x[:, 2] = reduce_images(known.astype(np.uint8), "faces", f) / scale
+    return x
+
+
 def describe(model: PlaceNet, inputs: np.ndarray, batch: int = 4096) -> np.ndarray:
-    """Descriptors (n, dim) float32 of network inputs (n, 2, h, w)."""
+    """Descriptors (n, dim) float32 of network inputs (n, c, h, w)."""
     model.eval()
     out = []
     with torch.inference_mode():

@@ -14,6 +14,15 @@ independently:
   strength drawn uniformly up to ``corrupt``'s (edge drop, edge add, up to ``occluders`` occluders), as a
   photo's segmentation degrades a view, so that a corrupted query still retrieves its place.
 
+**Photo mode** (``photo``, for the silhouette descriptor, :mod:`learn.descriptor`): instead of the above, each
+view's building mask is seen through a random query camera and damaged as a segmenter would: a horizontal
+field of view uniform in ``fov_range`` (the render's ``view_fov_deg`` resampled by angle: narrower is a crop,
+wider leaves an unknown border), a roll up to ``roll_deg`` and a pitch and yaw change up to ``tilt_deg`` and
+``shift_deg`` (all about the image centre, nearest pixel); then a ragged skyline (each column's top moved up or
+down a pixel), boundary noise (pixels next to the boundary flipped with probability ``boundary_noise``), up to
+``trees`` trees, ``occluders`` cars and ``poles`` poles as unknown pixels. ``clean_share`` of the views keep
+the render's camera and no damage. (The camera height is not randomized: that needs renders, not warps.)
+
 **Loss.** InfoNCE (van den Oord et al. 2018), symmetric: each anchor must pick its positive among the
 batch's positives by cosine similarity at temperature ``temperature``. Pairs that are near each other
 (within ``near_m`` metres and ``near_deg`` of yaw) but not each other's positives are left out of the
@@ -66,6 +75,16 @@ class TrainSpec:
     near_deg: float = 31.0
     save_every: int = 200
     seed: int = 0
+    photo: bool = False
+    view_fov_deg: float = 60.0
+    fov_range: tuple[float, float] = (40.0, 90.0)
+    roll_deg: float = 10.0
+    tilt_deg: float = 5.0
+    shift_deg: float = 10.0
+    boundary_noise: float = 0.05
+    trees: int = 2
+    occluders: int = 2
+    poles: int = 2
 
     def as_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -101,8 +120,86 @@ def _shift(img: np.ndarray, dx: int, dy: int) -> np.ndarray:
     return out
 
 
+def warp_camera(mask: np.ndarray, view_fov: float, fov: float, roll_deg: float, pitch_deg: float,
+                yaw_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """One (h, w) mask as a camera of field of view ``fov`` rolled and turned about the view's centre would
+    see it (nearest pixel); returns it and the known mask (False where the ray leaves the view)."""
+    h, w = mask.shape
+    f_src = (w / 2) / math.tan(math.radians(view_fov) / 2)
+    f_q = (w / 2) / math.tan(math.radians(fov) / 2)
+    v, u = np.mgrid[0:h, 0:w] + 0.5
+    u, v = u - w / 2, v - h / 2
+    cr, sr = math.cos(math.radians(roll_deg)), math.sin(math.radians(roll_deg))
+    us = (cr * u - sr * v) * (f_src / f_q) + f_src * math.tan(math.radians(yaw_deg)) + w / 2
+    vs = (sr * u + cr * v) * (f_src / f_q) - f_src * math.tan(math.radians(pitch_deg)) + h / 2
+    sx, sy = np.floor(us).astype(np.int64), np.floor(vs).astype(np.int64)
+    inside = (sx >= 0) & (sx < w) & (sy >= 0) & (sy < h)
+    out = np.zeros((h, w), bool)
+    out[inside] = mask[sy[inside], sx[inside]] > 0
+    return out, inside
+
+
+def segmenter_damage(b: np.ndarray, known: np.ndarray, spec: TrainSpec, rng: np.random.Generator) -> None:
+    """Damage one view's building and known masks in place as a segmenter would (see the module doc)."""
+    from learn.descriptor import silhouette_edges
+    from render.degrade import tree_mask
+
+    h, w = b.shape
+    cols = np.flatnonzero(b.any(axis=0))
+    if len(cols):  # a ragged skyline
+        top = np.argmax(b[:, cols], axis=0)
+        moved = top + rng.integers(-1, 2, len(cols))
+        for c, t0, t1 in zip(cols.tolist(), top.tolist(), moved.tolist(), strict=True):
+            if t1 < t0 and t1 >= 0:
+                b[t1:t0, c] = True
+            elif t1 > t0:
+                b[t0:t1, c] = False
+    edge = silhouette_edges(b[None], known[None])[0]
+    near = edge.copy()
+    near[1:] |= edge[:-1]
+    near[:, 1:] |= edge[:, :-1]
+    flip = near & (rng.random((h, w)) < spec.boundary_noise)
+    b ^= flip
+    hidden = np.zeros((h, w), bool)
+    for _ in range(int(rng.integers(0, spec.trees + 1))):
+        hidden |= tree_mask((h, w), rng)
+    for _ in range(int(rng.integers(0, spec.occluders + 1))):  # cars: boxes in the lower half
+        rw, rh = int(rng.uniform(0.1, 0.35) * w) + 1, int(rng.uniform(0.1, 0.3) * h) + 1
+        x0, y0 = int(rng.integers(0, max(1, w - rw))), int(rng.integers(h // 2, max(h // 2 + 1, h - rh)))
+        hidden[y0:y0 + rh, x0:x0 + rw] = True
+    for _ in range(int(rng.integers(0, spec.poles + 1))):  # poles: a thin column from the ground up
+        c, top = int(rng.integers(0, w)), int(rng.uniform(0.0, 0.6) * h)
+        hidden[top:, c:c + 1] = True
+    b &= ~hidden
+    known &= ~hidden
+
+
+def photo_views(views: TrainViews, rows: np.ndarray, spec: TrainSpec, rng: np.random.Generator) -> np.ndarray:
+    """Silhouette inputs (n, 3, h, w) of ``rows`` through random cameras, damaged (see the module doc)."""
+    from learn.descriptor import silhouette_input
+
+    faces = views.faces[rows]
+    n, h, w = faces.shape
+    b = np.zeros((n, h, w), bool)
+    known = np.ones((n, h, w), bool)
+    for i in range(n):
+        if rng.random() < spec.clean_share:
+            fov, roll, tilt = spec.view_fov_deg, 0.0, 0.0
+        else:
+            fov = float(rng.uniform(*spec.fov_range))
+            roll, tilt = float(rng.uniform(-spec.roll_deg, spec.roll_deg)), float(rng.uniform(-1, 1) * spec.tilt_deg)
+        yaw = float(rng.uniform(-1, 1) * spec.shift_deg)
+        b[i], known[i] = warp_camera(faces[i], spec.view_fov_deg, fov, roll, tilt, yaw)
+        if fov != spec.view_fov_deg or roll:
+            segmenter_damage(b[i], known[i], spec, rng)
+    return silhouette_input(b, ~known, (h, w))
+
+
 def augment_views(views: TrainViews, rows: np.ndarray, spec: TrainSpec, rng: np.random.Generator) -> np.ndarray:
-    """Network inputs (n, 2, h, w) of ``rows``, shifted and corrupted (see the module doc)."""
+    """Network inputs (n, 2, h, w) of ``rows``, shifted and corrupted (see the module doc; photo mode:
+    :func:`photo_views`)."""
+    if spec.photo:
+        return photo_views(views, rows, spec, rng)
     e = views.edges[rows].astype(np.float32)
     f = views.faces[rows].astype(np.float32)
     sx, sy = spec.shift_px

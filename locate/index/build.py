@@ -8,6 +8,9 @@
     views/               ``citygeo render`` of every tile's grid at the view size, one mosaicked dataset
     skyline/             panoramas.npy (positions, 360) float16: the building/sky boundary's elevation per
                          azimuth at every position (:mod:`learn.skyline`), positions.parquet, skyline.json
+    photo/               the photo descriptor (:mod:`learn.descriptor`'s silhouette input, trained with camera
+                         randomization and segmenter damage): model.pt, descriptors.npy (float16, the rows of
+                         database/views.parquet)
     descriptor/          model.pt (the learned descriptor, :mod:`learn.descriptor`), train_state.pt
     database/            descriptors.npy (n, d) float32 of the valid views, views.parquet (their poses and
                          tiles), faiss.index (an IVF index only; an exact one is rebuilt on load)
@@ -19,7 +22,7 @@
 was in, and inside ``tiles`` and ``views`` at their own resume points), each with its progress bar:
 ``area`` (the bbox, or the sources' extent), ``tiles``, ``views`` (Dask optional: ``--dask local:N`` or
 ``--scheduler``; the dataset equals the in-process one), ``skyline`` (the panoramas, from the views),
-``descriptor`` (InfoNCE on the views with the
+``descriptor``, ``photo`` (the silhouette descriptor; ``--photo-steps 0``: none) (InfoNCE on the views with the
 ``--augment`` corruptions, :mod:`learn.descriptor_train`), ``database`` and ``calibration``.
 
 **index.json**: ``format``, ``version``, ``id``, ``complete``, ``crs``/``crs_wkt``, ``extent`` (``bbox`` in the
@@ -45,6 +48,7 @@ from locate.index.stages import (
     calibration_stage,
     database_stage,
     descriptor_stage,
+    photo_stage,
     skyline_stage,
     tiles_stage,
     views_stage,
@@ -79,8 +83,9 @@ def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float
     keys["skyline"] = stage_key([keys["views"], "skyline", 1])
     keys["descriptor"] = stage_key([keys["views"], s.steps, s.batch, s.pool, s.dim, s.seed])
     keys["database"] = stage_key([keys["descriptor"]])
-    keys["calibration"] = stage_key([keys["database"], keys["skyline"], list(s.size), s.calibration_queries,
-                                list(s.calibration_corrupt), s.seed])
+    keys["photo"] = stage_key([keys["views"], "photo", 1, s.photo_training_steps, s.batch, s.dim, s.seed])
+    keys["calibration"] = stage_key([keys["database"], keys["skyline"], keys["photo"], list(s.size),
+                                     s.calibration_queries, list(s.calibration_corrupt), s.seed])
     if old is not None and old.get("complete") and old.get("params", {}).get("calibration") == keys["calibration"]:
         return old
     write_json(out / INDEX_JSON, {"format": INDEX_FORMAT, "version": 1, "complete": False, "params": keys})
@@ -92,6 +97,7 @@ def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float
     stages["skyline"] = skyline_stage(build, keys["skyline"], out)
     stages["descriptor"] = descriptor_stage(build, keys["descriptor"], out, s)
     stages["database"] = database_stage(build, keys["database"], out)
+    stages["photo"] = photo_stage(build, keys["photo"], out, s)
     meta = _index_meta(out, keys, stages, s, preset, srcs, t0)
     meta["stage"] = "calibration"
     write_json(out / INDEX_JSON, meta)  # not complete: only the calibration reads the index as it stands

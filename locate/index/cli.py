@@ -50,6 +50,8 @@ def add_index_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fov", type=arg_range(0, 180, lo_open=True, hi_open=True), default=None, metavar="DEG",
                    help="horizontal field of view (preset 60)")
     p.add_argument("--steps", type=arg_int(1), default=None, metavar="N", help="descriptor training steps (preset)")
+    p.add_argument("--photo-steps", type=arg_int(0), default=None, metavar="N",
+                   help="training steps of the photo (silhouette) descriptor; 0: none (default: as --steps)")
     p.add_argument("--calibration", type=arg_int(8), default=None, metavar="N",
                    help="held-out queries that calibrate the confidence (preset)")
     dist = p.add_mutually_exclusive_group()
@@ -64,7 +66,7 @@ def run_index(args: argparse.Namespace) -> int:
     s = index_preset(args.preset, tile=args.tile, margin=args.margin, step=args.step, yaw_step=args.yaw_step,
                      pitch=parse_range(args.pitch) if args.pitch else None,
                      size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov, steps=args.steps,
-                     calibration_queries=args.calibration)
+                     photo_steps=args.photo_steps, calibration_queries=args.calibration)
     meta = build_index(args.sources, args.output, bbox=parse_bbox(args.bbox) if args.bbox else None,
                        bbox_wgs84=parse_bbox(args.bbox_wgs84, "--bbox-wgs84") if args.bbox_wgs84 else None,
                        crs=args.crs, preset=args.preset, settings=s, dask=args.dask, scheduler=args.scheduler,

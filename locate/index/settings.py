@@ -20,7 +20,7 @@ from citygeo.settings import GridSpec
 logger = logging.getLogger("citygeo")
 
 BUILD_DIR = ".build"
-STAGES = ("area", "tiles", "views", "skyline", "descriptor", "database", "calibration")
+STAGES = ("area", "tiles", "views", "skyline", "photo", "descriptor", "database", "photo", "calibration")
 
 
 @dataclass(frozen=True)
@@ -37,6 +37,7 @@ class IndexSettings:
     fov_deg: float = 60.0
     view_factor: int = 2
     steps: int = 1000
+    photo_steps: int | None = None
     batch: int = 256
     pool: str = "flat"
     dim: int = 128
@@ -46,6 +47,11 @@ class IndexSettings:
 
     def as_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @property
+    def photo_training_steps(self) -> int:
+        """The photo descriptor's training steps (``photo_steps``, by default ``steps``; 0: none)."""
+        return self.steps if self.photo_steps is None else int(self.photo_steps)
 
     @property
     def view_size(self) -> tuple[int, int]:
@@ -97,7 +103,8 @@ def is_index_build(folder: Path) -> bool:
 
 
 INDEX_KIND = OutputKind("index", "a citygeo index",
-                        (INDEX_JSON, BUILD_DIR, TILES_DIR, "views", "skyline", "descriptor", "database", "calibration"),
+                        (INDEX_JSON, BUILD_DIR, TILES_DIR, "views", "skyline", "photo", "descriptor", "database",
+                         "calibration"),
                         legacy=is_index_build)
 """The output rule's kind of a ``citygeo index`` folder (:mod:`citygeo.io`)."""
 

@@ -245,3 +245,40 @@ def skyline_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
     save_skyline(folder, pano, positions[cols], top, {"views": int(len(p))})
     return build.record("skyline", key, t0, positions=int(len(pano)), top_deg=round(top, 3),
                         bytes=int(pano.nbytes), peak_memory_mb=peak_mb())
+
+
+PHOTO = "photo"
+
+
+def photo_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dict[str, Any]:
+    """The photo descriptor: a silhouette PlaceNet trained on the views through random cameras with segmenter
+    damage (:mod:`learn.descriptor_train`'s photo mode), and its descriptors of the database's views."""
+    from learn.descriptor import DescriptorSpec, describe, save_descriptor, silhouette_input
+    from learn.descriptor_train import TrainSpec, train_descriptor
+    from learn.runtime import auto_threads, set_threads
+
+    done = build.done(PHOTO, key)
+    if done is not None:
+        return done
+    t0 = time.perf_counter()
+    folder = out / PHOTO
+    steps = s.photo_training_steps
+    if steps <= 0:
+        remove_ours(folder)
+        return build.record(PHOTO, key, t0, trained=False)
+    views, _ = train_views(out)  # the database's rows, in its order
+    w, h = s.view_size
+    spec = DescriptorSpec(hw=(h, w), dim=s.dim, pool=s.pool, inputs="silhouette")
+    train = TrainSpec(steps=steps, batch=s.batch, seed=s.seed, photo=True, view_fov_deg=s.fov_deg)
+    build.say(PHOTO, f"training the photo descriptor on {len(views)} views ({steps} steps of {s.batch} pairs)")
+    set_threads(auto_threads())
+    t_train = time.perf_counter()
+    model, record = train_descriptor(views, folder, spec, train, progress=build.progress)
+    save_descriptor(model, folder / "model.pt", {"record": record})
+    t_train = time.perf_counter() - t_train
+    desc = np.concatenate([describe(model, silhouette_input(views.faces[lo:lo + 8192], None, (h, w)))
+                           for lo in range(0, len(views), 8192)]) if len(views) else np.zeros((0, s.dim))
+    with atomic_path(folder / "descriptors.npy") as tmp, open(tmp, "wb") as f:
+        np.save(f, desc.astype(np.float16))
+    return build.record(PHOTO, key, t0, trained=True, train_seconds=round(t_train, 3), descriptors=int(len(desc)),
+                        descriptor={"arch": "PlaceNet", **spec.as_dict(), **record}, peak_memory_mb=peak_mb())
