@@ -48,7 +48,8 @@ def test_index_json_two_tiles(index):
     assert [t["name"] for t in meta["tiles"]] == ["tile_0_0", "tile_1_0"]
     assert meta["camera"] == {"width": 40, "height": 30, "fov_deg": 60.0}
     assert meta["views"]["width"] == 20 and meta["views"]["height"] == 15
-    assert set(meta["stages"]) == {"area", "tiles", "views", "skyline", "descriptor", "database", "calibration"}
+    assert set(meta["stages"]) == {"area", "tiles", "views", "skyline", "descriptor", "database", "photo",
+                                   "calibration"}
     assert all(v["seconds"] >= 0 for v in meta["stages"].values())
     assert meta["peak_memory_mb"] > 0 and meta["build_seconds"] > 0
     c = meta["counts"]
@@ -82,6 +83,26 @@ def test_skyline_panoramas_find_held_out_views(index):
         if near.any():
             yaw_ok += abs((m.yaw_deg[np.argmax(near)] - row.yaw_deg + 180) % 360 - 180) < 10
     assert hits >= 0.5 * len(p) and yaw_ok >= 0.8 * hits
+
+
+def test_index_candidates_fuse_every_channel(index, queries):
+    from locate.index.citywide import CityLocalizer
+    from locate.index.run import query_images
+    from locate.priors import Prior
+    from render.store import open_dataset
+
+    loc = CityLocalizer(index)
+    assert loc.channels.names == ("descriptor", "photo", "skyline")
+    q, e, f = query_images(open_dataset(queries / "Q"), 6)
+    qs = [loc.lean_query(e[i], f[i]) for i in range(len(q))]
+    fused = loc.candidates_many(qs, [None] * len(qs), 32)
+    assert all(len(c) for c in fused)
+    assert {"descriptor", "photo", "skyline"} <= set().union(*[set(c.source) for c in fused])
+    sky = loc.channels.channels[2]
+    p = Prior(float(q["x"].iloc[0]), float(q["y"].iloc[0]), 15.0)
+    c = sky(qs[0], p, 32)
+    assert 0 < len(c) and (np.hypot(c.poses[:, 0] - p.x, c.poses[:, 1] - p.y) <= 15 + 10 / np.sqrt(2) + 1e-6).all()
+    assert (c.tile >= 0).all() and np.all((c.poses[:, 2] >= 0) & (c.poses[:, 2] < 360))
 
 
 def test_rerun_is_a_no_op(index, capsys):
