@@ -101,7 +101,7 @@ def test_index_candidates_fuse_every_channel(index, queries):
     sky = loc.channels.channels[2]
     p = Prior(float(q["x"].iloc[0]), float(q["y"].iloc[0]), 15.0)
     c = sky(qs[0], p, 32)
-    assert 0 < len(c) and (np.hypot(c.poses[:, 0] - p.x, c.poses[:, 1] - p.y) <= 15 + 10 / np.sqrt(2) + 1e-6).all()
+    assert len(c) > 0 and (np.hypot(c.poses[:, 0] - p.x, c.poses[:, 1] - p.y) <= 15 + 10 / np.sqrt(2) + 1e-6).all()
     assert (c.tile >= 0).all() and np.all((c.poses[:, 2] >= 0) & (c.poses[:, 2] < 360))
 
 
