@@ -129,6 +129,10 @@ def main() -> None:
     view_yaw = views["yaw_deg"].to_numpy(np.float64)
     model, _ = load_descriptor(index / "descriptor" / "model.pt")
     db = PlaceIndex(np.load(index / "database" / "descriptors.npy").astype(np.float32), "numpy")
+    photo = None
+    if (index / "photo" / "descriptors.npy").is_file():
+        photo = (load_descriptor(index / "photo" / "model.pt")[0],
+                 PlaceIndex(np.load(index / "photo" / "descriptors.npy").astype(np.float32), "numpy"))
     cam = meta["camera"]
     pitch = (min(meta["grid"]["pitch"]), max(meta["grid"]["pitch"]))
     result: dict = {"index": str(index), "n": args.n, "positions": len(sky), "views": len(views),
@@ -143,6 +147,14 @@ def main() -> None:
         _, rows = db.search(desc, min(args.views, len(views)))
         r_desc = [positions_from_views(r, view_pos, view_yaw) for r in rows]
         ms_desc = (time.perf_counter() - t0) * 1000 / max(len(q), 1)
+        r_photo = None
+        if photo is not None:
+            from learn.descriptor import silhouette_input
+
+            unknown = None if d["roles"] is None else (d["roles"] == 0)
+            pd_ = describe(photo[0], silhouette_input(d["faces"], unknown, tuple(photo[0].spec.hw)))
+            r_photo = [positions_from_views(r, view_pos, view_yaw, "photo")
+                       for r in photo[1].search(pd_, min(args.views, len(views)))[1]]
         t0 = time.perf_counter()
         hyps = skyline_hypotheses(form, float(cam["fov_deg"]), pitch)
         rb, ru = view_tops(d["faces"], roles=d["roles"])
@@ -159,11 +171,18 @@ def main() -> None:
                 yaw_err.append(abs((m.yaw_deg[j] - float(q["yaw_deg"].iloc[i]) + 180) % 360 - 180))
         ms_sky = (time.perf_counter() - t0) * 1000 / max(len(q), 1)
         fused = [fuse([a, b], limit=max(KS)) for a, b in zip(r_desc, r_sky, strict=True)]
+        row = {"queries": int(len(q)), "descriptor": recall_at(r_desc, sky.xy, truth, KS)}
+        if r_photo is not None:
+            row["photo"] = recall_at(r_photo, sky.xy, truth, KS)
+        row["skyline"] = recall_at(r_sky, sky.xy, truth, KS)
+        row["descriptor+skyline"] = recall_at(fused, sky.xy, truth, KS)
+        if r_photo is not None:
+            row["photo+skyline"] = recall_at([fuse([a, b], limit=max(KS)) for a, b in zip(r_photo, r_sky, strict=True)],
+                                             sky.xy, truth, KS)
+            row["all"] = recall_at([fuse([a, b, c], limit=max(KS))
+                                    for a, b, c in zip(r_desc, r_photo, r_sky, strict=True)], sky.xy, truth, KS)
         result["forms"][form] = {
-            "queries": int(len(q)),
-            "descriptor": recall_at(r_desc, sky.xy, truth, KS),
-            "skyline": recall_at(r_sky, sky.xy, truth, KS),
-            "fused": recall_at(fused, sky.xy, truth, KS),
+            **row,
             "ms_per_query": {"descriptor": round(ms_desc, 2), "skyline": round(ms_sky, 1)},
             "skyline_yaw_err_deg_median": float(np.median(yaw_err)) if yaw_err else None,
             "skyline_hypotheses": len(hyps),

@@ -4,7 +4,10 @@ A map (:class:`MapBackend`: :class:`locate.localizer.Localizer` for an AOI run,
 :class:`locate.index.citywide.CityLocalizer` for an index) supplies :class:`locate.candidates.Candidates` and
 the render-and-compare search in the scene of each tile. Per query (:func:`locate_query`):
 
-1. **Candidates** of the map for the query and its prior (``retrieve`` of them, best first).
+1. **Candidates** of the map for the query and its prior (``retrieve`` of them, best first). With ``coarse``
+   (coarse to fine), the first ``coarse`` of them are each scored once at ``1 / coarse_factor`` of the
+   query's size (their yaw and ``verify_yaw`` either side) and the best ``candidates`` go on: a place once
+   retrieved is scored before it can be dropped.
 2. **Verification** (where the map's :class:`LocateConfig` has ``verify``: an index) by render and compare
    at ``1 / verify_factor`` of the query's size, each hypothesis in the scene of its tile: the first
    ``candidates`` (``prior_candidates`` with a prior), each at its yaw and ``verify_yaw`` either side; then
@@ -99,6 +102,8 @@ class LocateConfig:
     agree_top: int = 10
     search: str = "fast"
     alternatives: int = 3
+    coarse: int = 0
+    coarse_factor: int = 4
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -179,14 +184,18 @@ def locate_query(m: MapBackend, query: Query, prior: Prior | None = None, *, pri
         r.prior_source = prior_source
         return r
     k = c.prior_candidates if prior is not None else c.candidates
-    top = cands.head(k)
     fov = query.camera.fov_deg if query.fov_range is None else float(np.mean(query.fov_range))
+    n_hyp = 0
+    if c.coarse > k and c.verify:
+        top, n_hyp = _coarse(m, query, cands.head(c.coarse), k, fov)
+    else:
+        top = cands.head(k)
     seeds = full_poses(top.poses[:, :4] if top.poses.shape[1] < 5 else top.poses, m.camera_height, fov)
     seeds[:, 6] = np.where(np.isfinite(seeds[:, 6]), seeds[:, 6], fov)
-    n_hyp = 0
     places = np.zeros((0, 5))
     if c.verify:
-        groups, places, n_hyp = _verify(m, query, seeds, top.tile)
+        groups, places, n_verify = _verify(m, query, seeds, top.tile)
+        n_hyp += n_verify
     else:
         groups = [(seeds, int(top.tile[0]))]
     refined: list[tuple[Answer, int]] = []
@@ -223,6 +232,32 @@ def locate_query(m: MapBackend, query: Query, prior: Prior | None = None, *, pri
             out.reason = f"the answer lies {off:.1f} m outside the prior's disc"
     out.seconds = time.perf_counter() - t0
     return out
+
+
+def _coarse(m: MapBackend, query: Query, cands: Candidates, k: int, fov: float) -> tuple[Candidates, int]:
+    """Coarse-to-fine: every one of the first ``coarse`` candidates scored once at ``1 / coarse_factor`` of the
+    query's size (its own yaw and ``verify_yaw`` either side); the ``k`` best go on to verification, best first.
+    Nothing retrieved is dropped unscored."""
+    c = m.locate_config
+    fc = c.coarse_factor
+    seeds = full_poses(cands.poses[:, :4] if cands.poses.shape[1] < 5 else cands.poses, m.camera_height, fov)
+    seeds[:, 6] = np.where(np.isfinite(seeds[:, 6]), seeds[:, 6], fov)
+    first = m.refiner(int(cands.tile[0]), query)
+    prepared = first.prepare(fc, query.edges, query.faces, query.unknown, query.sky, first.score_mode(query.sky))
+    turns = np.array([0.0, -c.verify_yaw, c.verify_yaw])
+    hyp = np.repeat(seeds, len(turns), axis=0)
+    hyp[:, 2] += np.tile(turns, len(seeds))
+    tiles = np.repeat(cands.tile, len(turns))
+    s = np.zeros(len(hyp), np.float32)
+    for tt in np.unique(tiles):
+        sel = np.flatnonzero(tiles == tt)
+        ref = m.refiner(int(tt), query)
+        s[sel] = ref.score(fc, prepared, ref._clip(hyp[sel].copy()))
+    s = s.reshape(len(seeds), len(turns))
+    keep = np.argsort(-s.max(axis=1), kind="stable")[:k]
+    poses = hyp.reshape(len(seeds), len(turns), -1)[keep, s[keep].argmax(axis=1)][:, :cands.poses.shape[1]]
+    out = Candidates(poses, s[keep].max(axis=1), cands.source[keep], cands.tile[keep], cands.note, cands.extra)
+    return out, len(hyp)
 
 
 def _verify(m: MapBackend, query: Query, seeds: np.ndarray, tiles: np.ndarray

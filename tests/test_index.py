@@ -105,6 +105,26 @@ def test_index_candidates_fuse_every_channel(index, queries):
     assert (c.tile >= 0).all() and np.all((c.poses[:, 2] >= 0) & (c.poses[:, 2] < 360))
 
 
+def test_coarse_to_fine_scores_every_retrieved_place(index, queries):
+    from locate.engine import locate_query
+    from locate.index.citywide import CityLocalizer, config_with
+    from locate.index.run import query_images
+    from render.store import open_dataset
+
+    loc = CityLocalizer(index)
+    fine = loc.with_config(config_with(loc.config, coarse=64, candidates=12))
+    q, e, f = query_images(open_dataset(queries / "Q"), 6)
+    near = 0
+    for i in range(len(q)):
+        query = fine.lean_query(e[i], f[i])
+        cands = fine.candidates(query, None, 64)
+        r = locate_query(fine, query, None, candidates=cands)
+        base = locate_query(loc.with_config(config_with(loc.config, candidates=12)), query, None, candidates=cands)
+        assert r.hypotheses >= base.hypotheses + 3 * min(64, len(cands)) - 3 * 12  # the coarse pass scored them all
+        near += np.hypot(r.pose[0] - q["x"].iloc[i], r.pose[1] - q["y"].iloc[i]) < 5
+    assert near >= 0.5 * len(q)
+
+
 def test_rerun_is_a_no_op(index, capsys):
     before = (index / "index.json").read_text()
     assert cli(["index", "citygeo/samples/berlin_lod2_3910_5817.gml.gz", "-o", index, *FLAGS]) == 0
