@@ -106,7 +106,7 @@ def test_index_candidates_fuse_every_channel(index, queries):
 
 
 def test_coarse_to_fine_scores_every_retrieved_place(index, queries):
-    from locate.engine import locate_query
+    from locate.engine import _coarse, locate_query
     from locate.index.citywide import CityLocalizer, config_with
     from locate.index.run import query_images
     from render.store import open_dataset
@@ -118,9 +118,12 @@ def test_coarse_to_fine_scores_every_retrieved_place(index, queries):
     for i in range(len(q)):
         query = fine.lean_query(e[i], f[i])
         cands = fine.candidates(query, None, 64)
+        top, n_hyp = _coarse(fine, query, cands, 12, 60.0)
+        assert n_hyp == 3 * len(cands) and len(top) == min(12, len(cands))  # every retrieved place scored
+        assert np.all(np.diff(top.scores) <= 0)
+        d = np.hypot(top.poses[:, None, 0] - cands.poses[None, :, 0], top.poses[:, None, 1] - cands.poses[None, :, 1])
+        assert (d.min(axis=1) < 1e-9).all()  # kept places are retrieved ones (their yaw may turn)
         r = locate_query(fine, query, None, candidates=cands)
-        base = locate_query(loc.with_config(config_with(loc.config, candidates=12)), query, None, candidates=cands)
-        assert r.hypotheses >= base.hypotheses + 3 * min(64, len(cands)) - 3 * 12  # the coarse pass scored them all
         near += np.hypot(r.pose[0] - q["x"].iloc[i], r.pose[1] - q["y"].iloc[i]) < 5
     assert near >= 0.5 * len(q)
 
