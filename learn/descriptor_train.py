@@ -120,56 +120,65 @@ def _shift(img: np.ndarray, dx: int, dy: int) -> np.ndarray:
     return out
 
 
-def warp_camera(mask: np.ndarray, view_fov: float, fov: float, roll_deg: float, pitch_deg: float,
-                yaw_deg: float) -> tuple[np.ndarray, np.ndarray]:
-    """One (h, w) mask as a camera of field of view ``fov`` rolled and turned about the view's centre would
-    see it (nearest pixel); returns it and the known mask (False where the ray leaves the view)."""
-    h, w = mask.shape
+def warp_camera(mask: np.ndarray, view_fov: float, fov: Any, roll_deg: Any, pitch_deg: Any,
+                yaw_deg: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Masks (h, w) or (n, h, w) as cameras of field of view ``fov`` rolled and turned about the view's centre
+    would see them (nearest pixel; the camera values scalars or (n,)); returns them and the known masks
+    (False where the ray leaves the view)."""
+    m = np.asarray(mask) > 0
+    one = m.ndim == 2
+    m = m[None] if one else m
+    n, h, w = m.shape
+
+    def col(x: Any) -> np.ndarray:
+        return np.broadcast_to(np.asarray(x, np.float64), (n,))[:, None, None]
+
     f_src = (w / 2) / math.tan(math.radians(view_fov) / 2)
-    f_q = (w / 2) / math.tan(math.radians(fov) / 2)
+    scale = f_src / ((w / 2) / np.tan(np.radians(col(fov)) / 2))
     v, u = np.mgrid[0:h, 0:w] + 0.5
-    u, v = u - w / 2, v - h / 2
-    cr, sr = math.cos(math.radians(roll_deg)), math.sin(math.radians(roll_deg))
-    us = (cr * u - sr * v) * (f_src / f_q) + f_src * math.tan(math.radians(yaw_deg)) + w / 2
-    vs = (sr * u + cr * v) * (f_src / f_q) - f_src * math.tan(math.radians(pitch_deg)) + h / 2
+    u, v = (u - w / 2)[None], (v - h / 2)[None]
+    r = np.radians(col(roll_deg))
+    cr, sr = np.cos(r), np.sin(r)
+    us = (cr * u - sr * v) * scale + f_src * np.tan(np.radians(col(yaw_deg))) + w / 2
+    vs = (sr * u + cr * v) * scale - f_src * np.tan(np.radians(col(pitch_deg))) + h / 2
     sx, sy = np.floor(us).astype(np.int64), np.floor(vs).astype(np.int64)
     inside = (sx >= 0) & (sx < w) & (sy >= 0) & (sy < h)
-    out = np.zeros((h, w), bool)
-    out[inside] = mask[sy[inside], sx[inside]] > 0
-    return out, inside
+    k = np.broadcast_to(np.arange(n)[:, None, None], inside.shape)
+    out = np.zeros((n, h, w), bool)
+    out[inside] = m[k[inside], sy[inside], sx[inside]]
+    return (out[0], inside[0]) if one else (out, inside)
 
 
 def segmenter_damage(b: np.ndarray, known: np.ndarray, spec: TrainSpec, rng: np.random.Generator) -> None:
-    """Damage one view's building and known masks in place as a segmenter would (see the module doc)."""
+    """Damage views' (n, h, w) building and known masks in place as a segmenter would (see the module doc)."""
     from learn.descriptor import silhouette_edges
     from render.degrade import tree_mask
 
-    h, w = b.shape
-    cols = np.flatnonzero(b.any(axis=0))
-    if len(cols):  # a ragged skyline
-        top = np.argmax(b[:, cols], axis=0)
-        moved = top + rng.integers(-1, 2, len(cols))
-        for c, t0, t1 in zip(cols.tolist(), top.tolist(), moved.tolist(), strict=True):
-            if t1 < t0 and t1 >= 0:
-                b[t1:t0, c] = True
-            elif t1 > t0:
-                b[t0:t1, c] = False
-    edge = silhouette_edges(b[None], known[None])[0]
+    n, h, w = b.shape
+    rows = np.arange(h)[None, :, None]
+    has = b.any(axis=1, keepdims=True)
+    top = np.argmax(b, axis=1)[:, None, :]  # a ragged skyline: each column's top a pixel up or down
+    moved = top + rng.integers(-1, 2, top.shape)
+    grow = has & (rows >= moved) & (rows < top)
+    shrink = has & (rows >= top) & (rows < moved)
+    b |= grow & known
+    b &= ~shrink
+    edge = silhouette_edges(b, known)
     near = edge.copy()
-    near[1:] |= edge[:-1]
     near[:, 1:] |= edge[:, :-1]
-    flip = near & (rng.random((h, w)) < spec.boundary_noise)
-    b ^= flip
-    hidden = np.zeros((h, w), bool)
-    for _ in range(int(rng.integers(0, spec.trees + 1))):
-        hidden |= tree_mask((h, w), rng)
-    for _ in range(int(rng.integers(0, spec.occluders + 1))):  # cars: boxes in the lower half
-        rw, rh = int(rng.uniform(0.1, 0.35) * w) + 1, int(rng.uniform(0.1, 0.3) * h) + 1
-        x0, y0 = int(rng.integers(0, max(1, w - rw))), int(rng.integers(h // 2, max(h // 2 + 1, h - rh)))
-        hidden[y0:y0 + rh, x0:x0 + rw] = True
-    for _ in range(int(rng.integers(0, spec.poles + 1))):  # poles: a thin column from the ground up
-        c, top = int(rng.integers(0, w)), int(rng.uniform(0.0, 0.6) * h)
-        hidden[top:, c:c + 1] = True
+    near[:, :, 1:] |= edge[:, :, :-1]
+    b ^= near & (rng.random(b.shape) < spec.boundary_noise)
+    hidden = np.zeros_like(b)
+    for i in range(n):
+        for _ in range(int(rng.integers(0, spec.trees + 1))):
+            hidden[i] |= tree_mask((h, w), rng)
+        for _ in range(int(rng.integers(0, spec.occluders + 1))):  # cars: boxes in the lower half
+            rw, rh = int(rng.uniform(0.1, 0.35) * w) + 1, int(rng.uniform(0.1, 0.3) * h) + 1
+            x0, y0 = int(rng.integers(0, max(1, w - rw))), int(rng.integers(h // 2, max(h // 2 + 1, h - rh)))
+            hidden[i, y0:y0 + rh, x0:x0 + rw] = True
+        for _ in range(int(rng.integers(0, spec.poles + 1))):  # poles: a thin column from the ground up
+            c, t = int(rng.integers(0, w)), int(rng.uniform(0.0, 0.6) * h)
+            hidden[i, t:, c] = True
     b &= ~hidden
     known &= ~hidden
 
@@ -180,18 +189,16 @@ def photo_views(views: TrainViews, rows: np.ndarray, spec: TrainSpec, rng: np.ra
 
     faces = views.faces[rows]
     n, h, w = faces.shape
-    b = np.zeros((n, h, w), bool)
-    known = np.ones((n, h, w), bool)
-    for i in range(n):
-        if rng.random() < spec.clean_share:
-            fov, roll, tilt = spec.view_fov_deg, 0.0, 0.0
-        else:
-            fov = float(rng.uniform(*spec.fov_range))
-            roll, tilt = float(rng.uniform(-spec.roll_deg, spec.roll_deg)), float(rng.uniform(-1, 1) * spec.tilt_deg)
-        yaw = float(rng.uniform(-1, 1) * spec.shift_deg)
-        b[i], known[i] = warp_camera(faces[i], spec.view_fov_deg, fov, roll, tilt, yaw)
-        if fov != spec.view_fov_deg or roll:
-            segmenter_damage(b[i], known[i], spec, rng)
+    photo = rng.random(n) >= spec.clean_share
+    fov = np.where(photo, rng.uniform(*spec.fov_range, n), spec.view_fov_deg)
+    roll = np.where(photo, rng.uniform(-spec.roll_deg, spec.roll_deg, n), 0.0)
+    tilt = np.where(photo, rng.uniform(-1, 1, n) * spec.tilt_deg, 0.0)
+    yaw = rng.uniform(-1, 1, n) * spec.shift_deg
+    b, known = warp_camera(faces, spec.view_fov_deg, fov, roll, tilt, yaw)
+    if photo.any():
+        bp, kp = b[photo], known[photo]
+        segmenter_damage(bp, kp, spec, rng)
+        b[photo], known[photo] = bp, kp
     return silhouette_input(b, ~known, (h, w))
 
 
