@@ -116,9 +116,10 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     p.add_argument("--stop-after", type=arg_int(1), default=d["stop_after"], help="stop after N epochs (resume later)")
     p.add_argument("--eval", dest="evaluate", action="store_true",
                    help="evaluate after training (the run's own split)")
-    p.add_argument("--augment", default=None, metavar="edge-drop=P,edge-add=P,occluders=K",
+    p.add_argument("--augment", default=None, metavar="edge-drop=P,edge-add=P,occluders=K,photo=P",
                    help="corrupt the training images on the fly (learn.augment), e.g. "
-                        "edge-drop=0.2,edge-add=0.01,occluders=1")
+                        "edge-drop=0.2,edge-add=0.01,occluders=1; photo=P: a share P of the views as label maps "
+                        "through random cameras (fov 40-90, roll ±10°, segmenter damage)")
     p.add_argument("--ddp", type=arg_int(1), default=None, metavar="N",
                    help="train with DistributedDataParallel on N processes of this machine (runs torchrun; "
                         "--batch-size stays the global batch). Across machines start `torchrun ... -m "

@@ -128,7 +128,17 @@ def warp_camera(mask: np.ndarray, view_fov: float, fov: Any, roll_deg: Any, pitc
     m = np.asarray(mask) > 0
     one = m.ndim == 2
     m = m[None] if one else m
-    n, h, w = m.shape
+    k, sy, sx, inside = warp_indices(m.shape, view_fov, fov, roll_deg, pitch_deg, yaw_deg)
+    out = np.zeros(m.shape, bool)
+    out[inside] = m[k[inside], sy[inside], sx[inside]]
+    return (out[0], inside[0]) if one else (out, inside)
+
+
+def warp_indices(shape: tuple[int, int, int], view_fov: float, fov: Any, roll_deg: Any, pitch_deg: Any,
+                 yaw_deg: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The source view, row and column of every pixel of (n, h, w) warped views (:func:`warp_camera`), and
+    whether it lies inside the source."""
+    n, h, w = shape
 
     def col(x: Any) -> np.ndarray:
         return np.broadcast_to(np.asarray(x, np.float64), (n,))[:, None, None]
@@ -144,9 +154,7 @@ def warp_camera(mask: np.ndarray, view_fov: float, fov: Any, roll_deg: Any, pitc
     sx, sy = np.floor(us).astype(np.int64), np.floor(vs).astype(np.int64)
     inside = (sx >= 0) & (sx < w) & (sy >= 0) & (sy < h)
     k = np.broadcast_to(np.arange(n)[:, None, None], inside.shape)
-    out = np.zeros((n, h, w), bool)
-    out[inside] = m[k[inside], sy[inside], sx[inside]]
-    return (out[0], inside[0]) if one else (out, inside)
+    return k, sy, sx, inside
 
 
 def segmenter_damage(b: np.ndarray, known: np.ndarray, spec: TrainSpec, rng: np.random.Generator) -> None:

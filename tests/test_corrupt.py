@@ -119,6 +119,25 @@ def test_augment_parse_and_views():
     assert not torch.equal(x1, Base()[np.arange(4)][0])
 
 
+def test_augment_photo_shows_views_as_label_maps():
+    from learn.augment import PhotoAugment, augment_inputs, parse_augment
+    from learn.descriptor import silhouette_edges
+
+    spec = parse_augment("photo=1")
+    assert spec == PhotoAugment(None, 1.0)
+    assert parse_augment("edge-drop=0.2,photo=0.5") == PhotoAugment(Corruption(0.2), 0.5)
+    with pytest.raises(CityGeoError):
+        parse_augment("photo=2")
+    e, f, _ = _images(6)
+    x = np.stack([e, f], 1).astype(np.float32)
+    out = augment_inputs(x.copy(), ("edges", "faces"), spec, np.random.default_rng(0))
+    assert out.shape == x.shape and not np.array_equal(out, x)
+    # edges are the building mask's own boundary: no edge inside a facade, none beside unknown pixels
+    b = out[:, 1] > 0.5
+    assert ((out[:, 0] > 0) <= silhouette_edges(b, None)).all()
+    assert (out[:, 0] > 0).mean() < 0.5 * (x[:, 0] > 0).mean()  # the random edges inside are gone
+
+
 def test_train_augment_is_wired(tmp_path, capsys):
     import torch
 
