@@ -98,20 +98,22 @@ def fuse(lists: Sequence[Candidates], k: int, *, same_m: float = 1.0, same_deg: 
         return lists[0].head(k)
     rows: list[tuple[np.ndarray, str, int]] = []
     fused: list[float] = []
+    total = sum(len(c) for c in lists)
+    xy = np.zeros((total, 2))
+    yaw = np.zeros(total)
     for c in lists:
         for rank in range(len(c)):
             p = c.poses[rank]
             rr = 1.0 / (RRF_K + rank + 1)
-            hit = -1
-            for j, (q, _, _) in enumerate(rows):
-                if np.hypot(*(p[:2] - q[:2])) <= same_m and abs((p[2] - q[2] + 180.0) % 360.0 - 180.0) <= same_deg:
-                    hit = j
-                    break
-            if hit >= 0:
-                fused[hit] += rr
+            n = len(rows)
+            same = (np.hypot(xy[:n, 0] - p[0], xy[:n, 1] - p[1]) <= same_m) & (
+                np.abs((yaw[:n] - p[2] + 180.0) % 360.0 - 180.0) <= same_deg)
+            if same.any():
+                fused[int(np.argmax(same))] += rr  # the first such row, as before
             else:
                 rows.append((p, str(c.source[rank]), int(c.tile[rank])))
                 fused.append(rr)
+                xy[n], yaw[n] = p[:2], p[2]
     order = np.argsort(-np.asarray(fused), kind="stable")[:k]
     width = max(len(r[0]) for r in rows)
     poses = np.full((len(order), width), np.nan)

@@ -134,6 +134,9 @@ class PhotoChannel(DescriptorChannel):
 SKYLINE_PITCH_STEP = 2.5
 SKYLINE_FOVS = 4
 SKYLINE_ROLLS = (-4.0, 0.0, 4.0)
+SKYLINE_PRE_KEEP = 400
+"""With many camera hypotheses (an unknown field of view or roll), the roll-free ones at two fields of view
+rank every position first, and only the best this many are read under all of them."""
 
 
 class SkylineChannel:
@@ -171,8 +174,14 @@ class SkylineChannel:
             cands = self._near(prior)
             if len(cands) == 0:
                 return Candidates.empty(NO_VIEW_IN_PRIOR)
-        m = self.index.match([query_skyline(rb[0], ru[0], query.faces.shape[0], h) for h in hyps], k=k,
-                             candidates=cands)
+        read = [query_skyline(rb[0], ru[0], query.faces.shape[0], h) for h in hyps]
+        n_pos = len(self.index) if cands is None else len(cands)
+        if len(hyps) > 2 * len(self.pitches) and n_pos > SKYLINE_PRE_KEEP:
+            fovs = sorted({h.fov_deg for h in hyps})
+            mid = set(fovs[len(fovs) // 4: len(fovs) - len(fovs) // 4] or fovs)
+            pre = [q for q, h in zip(read, hyps, strict=True) if h.roll_deg == 0 and h.fov_deg in mid]
+            cands = self.index.match(pre or read, k=SKYLINE_PRE_KEEP, candidates=cands).order
+        m = self.index.match(read, k=k, candidates=cands)
         if len(m.order) == 0:
             return Candidates.empty("no skyline in the query (no building/sky boundary seen)")
         pitch = np.array([hyps[h].pitch_deg for h in m.hypothesis])
