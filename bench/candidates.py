@@ -17,7 +17,12 @@ fov 60 for clean and corrupted views; fov 45-80, pitch and roll searched for pho
 ``fused`` (reciprocal rank, :mod:`learn.fusion`). A hit is a position within 5 m of the truth. Prints one JSON
 object (and writes it to ``--out``): recall per form and channel, ms per query of each channel, the load.
 
-Run: ``.venv/bin/python bench/candidates.py --index /tmp/delft_idx [--n 60] [--data ../shared/data]``.
+With ``--locate N``: also end to end (:func:`locate.run.locate_dataset`, no prior) on the first ``N`` clean
+views and ``N`` label maps (``--fov-range 45:80 --roll``), once with the descriptor's candidates alone (the
+index before this work), once with every channel fused, and once with every channel and the coarse-to-fine
+pass (``coarse`` 160 at 1/4 size): within 5 m / 1 m, recall@K of the fused candidates, the miss stages, ms.
+
+Run: ``.venv/bin/python bench/candidates.py --index /tmp/delft_idx [--n 60] [--locate 30] [--data ../shared/data]``.
 """
 
 from __future__ import annotations
@@ -60,7 +65,10 @@ def query_sets(index: Path, work: Path, n: int, seed: int) -> dict[str, Path]:
         citygeo("render", index, "--poses", work / "photo.parquet", "-o", work / "photo_clean")
         citygeo("corrupt", work / "photo_clean", "-o", work / "photo", "--recipe", "photo-like", "--label-set",
                 "cityscapes", "--seed", str(seed))
-    return {"clean": work / "clean", "corrupted": work / "corrupted", "photo-like": work / "photo",
+    if not (work / "photo_lean" / "render.json").is_file():  # the same damage, read as lean edges and faces
+        citygeo("corrupt", work / "photo_clean", "-o", work / "photo_lean", "--recipe", "photo-like",
+                "--seed", str(seed))
+    return {"clean": work / "clean", "corrupted": work / "corrupted", "photo-like": work / "photo_lean",
             "labels": work / "photo"}
 
 
@@ -103,6 +111,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=None, help="query sets (default INDEX/../candidates_queries)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--views", type=int, default=2000, help="descriptor views retrieved per query")
+    ap.add_argument("--locate", type=int, default=0, metavar="N", help="also end to end on N views of two forms")
     args = ap.parse_args()
 
     from citygeo.io import read_json
@@ -188,11 +197,42 @@ def main() -> None:
             "skyline_hypotheses": len(hyps),
         }
         print(form, json.dumps(result["forms"][form]), file=sys.stderr, flush=True)
+    if args.locate:
+        result["locate"] = end_to_end(index, sets, args.locate)
     result["load_after"] = os.getloadavg()[0]
     text = json.dumps(result, indent=1)
     print(text)
     if args.out:
         args.out.write_text(text + "\n")
+
+
+def end_to_end(index: Path, sets: dict[str, Path], n: int) -> dict:
+    """Within 5 m / 1 m, candidates' recall and misses of the localizer with each channel set (module doc)."""
+    from locate.api import open_map
+    from locate.index.candidates import IndexCandidates, index_channels
+    from locate.index.citywide import config_with
+    from locate.run import locate_dataset
+
+    out: dict = {}
+    every = index_channels(index)
+    for name, channels, coarse in (("descriptor", ("descriptor",), 0), ("fused", every, 0),
+                                   ("fused+coarse", every, 160)):
+        m = open_map(index)
+        b = m.backend
+        if coarse:
+            b = b.with_config(config_with(b.config, coarse=coarse, retrieve=max(coarse, b.config.retrieve)))
+            m.backend = b
+        b.channels = IndexCandidates(b, channels)
+        for form, flags in (("clean", {}), ("labels", {"fov_range": (45.0, 80.0), "roll": True})):
+            t0 = time.perf_counter()
+            res = locate_dataset(m, sets[form], limit=n, no_prior=True, **flags)
+            mt = res["metrics"]
+            out[f"{name}/{form}"] = {k: mt.get(k) for k in ("n", "within_5m", "within_1m", "recall_at", "misses",
+                                                           "ms_per_query", "hypotheses_per_query",
+                                                           "localized_share", "precision_5m")}
+            out[f"{name}/{form}"]["wall_s"] = round(time.perf_counter() - t0, 1)
+            print(name, form, json.dumps(out[f"{name}/{form}"]), file=sys.stderr, flush=True)
+    return out
 
 
 def read_index_meta(index: Path) -> dict:
