@@ -236,10 +236,12 @@ def locate_query(m: MapBackend, query: Query, prior: Prior | None = None, *, pri
 
 def _coarse(m: MapBackend, query: Query, cands: Candidates, k: int, fov: float) -> tuple[Candidates, int]:
     """Coarse-to-fine: every one of the first ``coarse`` candidates scored once at ``1 / coarse_factor`` of the
-    query's size (its own yaw and ``verify_yaw`` either side); the ``k`` best go on to verification, best first.
+    query's size (the largest factor up to it that divides the size and leaves 8 pixels a side), at its own
+    yaw and ``verify_yaw`` either side; the ``k`` best go on to verification, best first.
     Nothing retrieved is dropped unscored."""
     c = m.locate_config
-    fc = c.coarse_factor
+    w, h = query.camera.width, query.camera.height
+    fc = max([f for f in range(1, c.coarse_factor + 1) if w % f == 0 and h % f == 0 and min(w, h) // f >= 8] or [1])
     seeds = full_poses(cands.poses[:, :4] if cands.poses.shape[1] < 5 else cands.poses, m.camera_height, fov)
     seeds[:, 6] = np.where(np.isfinite(seeds[:, 6]), seeds[:, 6], fov)
     first = m.refiner(int(cands.tile[0]), query)
