@@ -220,38 +220,39 @@ class SkylineIndex:
         self.values = blur(clipped, self.known).astype(np.float32)
         self.panoramas = pano
         m, p = self.known.astype(np.float32), self.values
-        self._base = (np.fft.rfft(m, axis=1), np.fft.rfft(p, axis=1), np.fft.rfft(p * p, axis=1))
-        self._levels: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        # (F, n, c) transforms: frequency first, so that a query is one batched matrix product per frequency
+        self._base = np.ascontiguousarray(np.stack([np.fft.rfft(m, axis=1), np.fft.rfft(p, axis=1),
+                                                    np.fft.rfft(p * p, axis=1)], axis=2).astype(np.complex64)
+                                          .transpose(1, 0, 2))
+        self._levels: dict[float, np.ndarray] = {}
 
     def __len__(self) -> int:
         return len(self.xy)
 
-    def _level(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+    def _level(self, t: float) -> np.ndarray:
+        """(F, n, 5) transforms: the known mask, the panorama and its square, and both clipped at ``t``."""
         if t not in self._levels:
             if len(self._levels) >= MAX_LEVELS:
                 self._levels.pop(next(iter(self._levels)))
             pt = np.minimum(self.values, np.float32(t)) * self.known
-            self._levels[t] = (np.fft.rfft(pt, axis=1), np.fft.rfft(pt * pt, axis=1))
+            lv = np.stack([np.fft.rfft(pt, axis=1), np.fft.rfft(pt * pt, axis=1)], axis=2).astype(np.complex64)
+            self._levels[t] = np.concatenate([self._base, lv.transpose(1, 0, 2)], axis=2)
         return self._levels[t]
 
     def costs(self, q: QuerySkyline) -> tuple[np.ndarray, np.ndarray]:
         """(n, BINS) cost of ``q`` at every yaw shift (inf where the overlap is short) and the overlap share."""
-        fm, fp, fp2 = self._base
         t = float(np.floor(min(q.top, self.top) / LEVEL_DEG) * LEVEL_DEG) - FLOOR_DEG
         mv = q.known.astype(np.float64)
         v = blur(np.clip(q.values, FLOOR_DEG, self.top) - FLOOR_DEG, q.known)
         mc = q.clipped.astype(np.float64)
-
-        def conj(x: np.ndarray) -> np.ndarray:
-            return np.conj(np.fft.rfft(x))[None, :]
-
-        cv, cvv, cvv2, cc = conj(mv), conj(mv * v), conj(mv * v * v), conj(mc)
-        spec = cv * fp2 - 2 * cvv * fp + (cvv2 + t * t * cc) * fm
-        if mc.any():
-            ft, ft2 = self._level(t)
-            spec = spec + cc * ft2 - 2 * t * cc * ft
-        sq = np.fft.irfft(spec, n=self.bins, axis=1)
-        count = np.fft.irfft((cv + cc) * fm, n=self.bins, axis=1)
+        cv, cvv, cvv2, cc = (np.conj(np.fft.rfft(x)) for x in (mv, mv * v, mv * v * v, mc))
+        zero = np.zeros_like(cv)
+        # the sum of squares and the count, both linear in the transforms: one product for both
+        coef = np.stack([np.stack([cvv2 + t * t * cc, -2 * cvv, cv, -2 * t * cc, cc], axis=1),
+                         np.stack([cv + cc, zero, zero, zero, zero], axis=1)], axis=2).astype(np.complex64)
+        spec = self._level(t) @ coef if mc.any() else self._base @ coef[:, :3]  # (F, n, 2)
+        out = np.fft.irfft(spec, n=self.bins, axis=0)
+        sq, count = out[..., 0].T, out[..., 1].T
         overlap = count / max(float(mv.sum() + mc.sum()), 1.0)
         mse = np.maximum(sq, 0.0) / np.maximum(count, 1e-9) / q.deg_per_px ** 2  # in the query's pixels
         return np.where(overlap >= MIN_OVERLAP, mse, np.inf), overlap
