@@ -50,7 +50,8 @@ def test_index_json_two_tiles(index):
     assert [t["name"] for t in meta["tiles"]] == ["tile_0_0", "tile_1_0"]
     assert meta["camera"] == {"width": 40, "height": 30, "fov_deg": 60.0}
     assert meta["views"]["width"] == 20 and meta["views"]["height"] == 15
-    assert set(meta["stages"]) == {"area", "tiles", "views", "descriptor", "database", "calibration"}
+    assert set(meta["stages"]) == {"area", "tiles", "views", "skyline", "descriptor", "database", "photo",
+                                   "calibration"}
     assert all(v["seconds"] >= 0 for v in meta["stages"].values())
     assert meta["peak_memory_mb"] > 0 and meta["build_seconds"] > 0
     c = meta["counts"]
@@ -61,6 +62,72 @@ def test_index_json_two_tiles(index):
     assert set(views["tile"]) == {"tile_0_0", "tile_1_0"}  # views in both tiles
     xy = views[["x", "y"]].to_numpy()
     assert (xy[:, 0] >= 391400).all() and (xy[:, 0] <= 391500).all() and (xy[:, 1] <= 5817850).all()  # clipped
+
+
+def test_skyline_panoramas_find_held_out_views(index):
+    from learn import skyline as sk
+    from render.store import open_dataset
+
+    sky, pos = sk.load_skyline(index / "skyline")
+    assert np.load(index / "skyline" / "panoramas.npy").dtype == np.float16
+    views = pd.read_parquet(index / "database" / "views.parquet")
+    assert len(sky) == len(pos) >= len(views[["x", "y"]].drop_duplicates())  # every position with a valid view
+    ds = open_dataset(index / "calibration" / "clean")
+    p = ds.poses[ds.poses["view"] >= 0].sort_values("view")
+    faces = ds.read("faces", p["view"].to_numpy())
+    rb, ru = sk.column_tops(faces)
+    hyps = sk.hypotheses([60.0], [0.0, 3.0, 6.0, 9.0])
+    hits = yaw_ok = 0
+    for i, row in enumerate(p.itertuples()):
+        m = sky.match([sk.query_skyline(rb[i], ru[i], faces.shape[1], h) for h in hyps], k=5)
+        near = np.hypot(*(sky.xy[m.order] - [row.x, row.y]).T) < 7.5  # the 10 m grid's nearest positions
+        hits += bool(near.any())
+        if near.any():
+            yaw_ok += abs((m.yaw_deg[np.argmax(near)] - row.yaw_deg + 180) % 360 - 180) < 10
+    assert hits >= 0.5 * len(p) and yaw_ok >= 0.8 * hits
+
+
+def test_index_candidates_fuse_every_channel(index, queries):
+    from locate.index.citywide import CityLocalizer
+    from locate.index.run import query_images
+    from locate.priors import Prior
+    from render.store import open_dataset
+
+    loc = CityLocalizer(index)
+    assert loc.channels.names == ("descriptor", "photo", "skyline")
+    q, e, f = query_images(open_dataset(queries / "Q"), 6)
+    qs = [loc.lean_query(e[i], f[i]) for i in range(len(q))]
+    fused = loc.candidates_many(qs, [None] * len(qs), 32)
+    assert all(len(c) for c in fused)
+    assert {"descriptor", "photo", "skyline"} <= set().union(*[set(c.source) for c in fused])
+    sky = loc.channels.channels[2]
+    p = Prior(float(q["x"].iloc[0]), float(q["y"].iloc[0]), 15.0)
+    c = sky(qs[0], p, 32)
+    assert len(c) > 0 and (np.hypot(c.poses[:, 0] - p.x, c.poses[:, 1] - p.y) <= 15 + 10 / np.sqrt(2) + 1e-6).all()
+    assert (c.tile >= 0).all() and np.all((c.poses[:, 2] >= 0) & (c.poses[:, 2] < 360))
+
+
+def test_coarse_to_fine_scores_every_retrieved_place(index, queries):
+    from locate.engine import _coarse, locate_query
+    from locate.index.citywide import CityLocalizer, config_with
+    from locate.index.run import query_images
+    from render.store import open_dataset
+
+    loc = CityLocalizer(index)
+    fine = loc.with_config(config_with(loc.config, coarse=64, candidates=12))
+    q, e, f = query_images(open_dataset(queries / "Q"), 6)
+    near = 0
+    for i in range(len(q)):
+        query = fine.lean_query(e[i], f[i])
+        cands = fine.candidates(query, None, 64)
+        top, n_hyp = _coarse(fine, query, cands, 12, 60.0)
+        assert n_hyp == 3 * len(cands) and len(top) == min(12, len(cands))  # every retrieved place scored
+        assert np.all(np.diff(top.scores) <= 0)
+        d = np.hypot(top.poses[:, None, 0] - cands.poses[None, :, 0], top.poses[:, None, 1] - cands.poses[None, :, 1])
+        assert (d.min(axis=1) < 1e-9).all()  # kept places are retrieved ones (their yaw may turn)
+        r = locate_query(fine, query, None, candidates=cands)
+        near += np.hypot(r.pose[0] - q["x"].iloc[i], r.pose[1] - q["y"].iloc[i]) < 5
+    assert near >= 0.5 * len(q)
 
 
 def test_rerun_is_a_no_op(index, capsys):
