@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from citygeo.lazy import lazy_exports
 from citygeo.settings import BERLIN_SAMPLE as SAMPLE
-from citygeo.settings import SAMPLE_CENTER_XY
+from citygeo.settings import SAMPLE_CENTER_LATLON, SAMPLE_CENTER_XY
 
 EXPORTS: dict[str, tuple[str, str]] = {
     "__version__": ("citygeo.lazy", "VERSION"),
@@ -37,5 +37,5 @@ EXPORTS: dict[str, tuple[str, str]] = {
     "Bundle": ("citygeo.bundle", "Bundle"),
     "CityGeoError": ("citygeo.errors", "CityGeoError"),
 }
-__all__ = ["SAMPLE", "SAMPLE_CENTER_XY", *EXPORTS]
+__all__ = ["SAMPLE", "SAMPLE_CENTER_XY", "SAMPLE_CENTER_LATLON", *EXPORTS]
 __getattr__, __dir__ = lazy_exports(__name__, EXPORTS)

@@ -39,6 +39,35 @@ def parse_crs(name: str | int | CRS | None) -> CRS | None:
         raise CRSError(f"unknown coordinate reference system {text!r}; {CRS_HINT}") from exc
 
 
+def declared_crs(name: str | int | CRS | None) -> CRS | None:
+    """The CRS as a file or a user names it, a compound one kept whole (``EPSG:7415``: RD New + NAP height;
+    a compound URN of two codes as ``EPSG:25833+5783``); None where it cannot be parsed."""
+    if name is None or name == "":
+        return None
+    if isinstance(name, CRS):
+        return name
+    text = f"EPSG:{name}" if isinstance(name, int) else str(name).strip()
+    codes = _EPSG_CODE.findall(text)
+    try:
+        if len(codes) > 1:
+            return CRS.from_user_input("EPSG:" + "+".join(codes[:2]))
+        return CRS.from_epsg(int(codes[0])) if codes else CRS.from_user_input(text)
+    except _PyprojCRSError:
+        return None
+
+
+def compound_label(name: str | int | CRS | None, horizontal: CRS | None) -> str | None:
+    """The declared CRS's name where it is a compound one whose horizontal part is ``horizontal``, else None."""
+    full = declared_crs(name)
+    if full is None or horizontal is None or not full.is_compound or _horizontal(full) != horizontal:
+        return None
+    epsg = full.to_epsg()
+    if epsg:
+        return f"EPSG:{epsg}"
+    codes = [sub.to_epsg() for sub in full.sub_crs_list]
+    return "EPSG:" + "+".join(map(str, codes)) if all(codes) else full.name
+
+
 def _horizontal(crs: CRS) -> CRS:
     if crs.is_compound:
         for sub in crs.sub_crs_list:

@@ -10,7 +10,7 @@ from typing import Any
 from pyproj import CRS
 
 from citygeo.city import skipped_note
-from citygeo.crs import check_extent, crs_label, to_wgs84
+from citygeo.crs import check_extent, compound_label, crs_label, to_wgs84
 from citygeo.errors import SourceError
 from citygeo.load import load_city
 
@@ -28,7 +28,9 @@ def file_info(path: str | Path, crs: str | CRS | None = None) -> dict[str, Any]:
     Returns
     -------
     dict
-        ``format``, ``version``, ``crs`` (``EPSG:25833``, None when the file declares none), ``buildings``,
+        ``format``, ``version``, ``crs`` (``EPSG:25833``, None when the file declares none; a compound CRS is
+        named whole, ``EPSG:7415``), ``crs_horizontal`` (the plane citygeo works in: ``EPSG:28992`` for
+        EPSG:7415; equal to ``crs`` otherwise), ``crs_vertical`` (the height system, or None), ``buildings``,
         ``building_parts``, ``polygons``, ``facets``, ``extent`` (model CRS), ``extent_wsen`` (WGS84 W, S, E, N;
         ``extent_wgs84`` is its older name), ``skipped`` and ``repaired`` (counts per reason).
 
@@ -50,11 +52,19 @@ def file_info(path: str | Path, crs: str | CRS | None = None) -> dict[str, Any]:
         lons, lats = tr.transform([extent[0], extent[2], extent[0], extent[2]],
                                   [extent[1], extent[1], extent[3], extent[3]])
         extent_wgs84 = [round(min(lons), 7), round(min(lats), 7), round(max(lons), 7), round(max(lats), 7)]
+    whole = compound_label(crs if crs is not None else src.crs_name, city.crs)
+    vertical = None
+    if whole is not None:
+        from citygeo.crs import declared_crs
+
+        vertical = next((crs_label(c) for c in declared_crs(whole).sub_crs_list if c.is_vertical), None)
     return {
         "path": str(path),
         "format": src.format,
         "version": src.version,
-        "crs": crs_label(city.crs),
+        "crs": whole or crs_label(city.crs),
+        "crs_horizontal": crs_label(city.crs),
+        "crs_vertical": vertical,
         "crs_name": src.crs_name,
         "buildings": len(city.buildings),
         "building_parts": int(src.counts.get("building_parts", 0)),
@@ -75,7 +85,8 @@ def format_info(info: dict[str, Any]) -> str:
     lines = [
         f"{info['path']}",
         f"  format      {info['format']} {info['version'] or ''}".rstrip(),
-        f"  CRS         {info['crs'] or 'none declared (pass --crs)'}",
+        f"  CRS         {info['crs'] or 'none declared (pass --crs)'}"
+        + (f" ({info['crs_horizontal']} + {info['crs_vertical']} heights)" if info.get("crs_vertical") else ""),
         f"  buildings   {info['buildings']} ({info['building_parts']} building parts merged in)",
         f"  polygons    {info['polygons']} -> {info['facets']} facets, {info['triangles']} triangles",
     ]

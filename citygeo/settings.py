@@ -24,6 +24,9 @@ BERLIN_SAMPLE = SAMPLES_DIR / "berlin_lod2_3910_5817.gml.gz"
 SAMPLE_CENTER_XY = (391490.0, 5817850.0)
 """A square in Kreuzberg with streets around it (EPSG:25833): the demo's, the walkthrough's and the tests' AOI
 centre in the sample."""
+SAMPLE_CENTER_LATLON = (52.4999, 13.4015)
+"""The same centre in WGS84, latitude first (``--center 52.4999,13.4015``; within 10 m of
+:data:`SAMPLE_CENTER_XY`)."""
 
 CAMERA_HEIGHT_M = 1.7
 DEFAULT_IMAGE_SIZE = (160, 120)

@@ -33,6 +33,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from citygeo.settings import SAMPLE_CENTER_LATLON  # noqa: E402
+
+CENTER = ",".join(map(str, SAMPLE_CENTER_LATLON))
 
 COMMANDS_COVERED = ("aoi", "tiles", "extrude", "queries", "render", "render-merge", "sheet", "corrupt", "train",
                     "map", "export", "locate", "demo", "study", "index")
@@ -99,7 +102,7 @@ def setup(ws: Path) -> dict[str, Path]:
         'image_size = "40x30"\nepochs = 1\n')
     w = {n: ws / n for n in ("A", "D", "R", "Q", "S1", "S2")}
     w["q"] = ws / "q.parquet"
-    steps = [["aoi", src / "berlin.gml.gz", "-o", w["A"], "--center", "52.4999,13.4015", "--size", "36",
+    steps = [["aoi", src / "berlin.gml.gz", "-o", w["A"], "--center", CENTER, "--size", "36",
               "--preset", "demo", "-q"],
              ["render", w["A"], "-o", w["D"], "--size", "40x30", "--limit", "96", "-q"],
              ["train", w["D"], "-o", w["R"], "--epochs", "1", "--threads", "1", "--monitor-views", "0", "-q"],
@@ -120,7 +123,7 @@ def commands(w: dict[str, Path]) -> dict[str, tuple[list, Path, str | None]]:
 
     sample = w["src"] / "berlin.gml.gz"
     return {
-        "aoi": (["aoi", sample, "-o", "OUT", "--center", "52.4999,13.4015", "--size", "20", "--preset", "demo"],
+        "aoi": (["aoi", sample, "-o", "OUT", "--center", CENTER, "--size", "20", "--preset", "demo"],
                 sample, None),
         "tiles": (["tiles", sample, "-o", "OUT", "--bbox", "391480,5817840,391500,5817860", "--tile", "20"],
                   sample, None),

@@ -35,7 +35,8 @@ def write(path: Path, data: str | bytes) -> Path:
 @pytest.mark.parametrize("name, fmt, version, crs, buildings, parts, polygons, lonlat", [
     ("berlin_lod2_3890_5819_citygml1.gml.gz", "citygml", "1.0", "EPSG:25833", 40, 0, 1803, (13.371, 52.515)),
     ("berlin_lod2_3910_5819.gml.gz", "citygml", "2.0", "EPSG:25833", 35, 0, 1207, (13.401, 52.511)),
-    ("berlin_moabit_1bldg_citygml3.gml.gz", "citygml", "3.0", "EPSG:25833", 1, 0, 6, (13.3597, 52.5080)),
+    ("berlin_moabit_1bldg_citygml3.gml.gz", "citygml", "3.0", "EPSG:5556",  # 25833 + DHHN92, whole
+     1, 0, 6, (13.3597, 52.5080)),
     ("berlin_mitte_leipziger.osm.pbf", "osm", "0.6", "EPSG:32633", 410, 29, 6543, (13.392, 52.509)),
 ])
 def test_info_json_real_files(capsys, data_dir, name, fmt, version, crs, buildings, parts, polygons, lonlat):
@@ -61,8 +62,10 @@ def test_info_without_and_with_crs(capsys, data_dir):
     assert info["skipped"] == {"degenerate_polygon": 12}  # real two-point rings in the cjio file
     assert cli(["info", str(data_dir / ROTTERDAM)]) == 0
     assert "none declared (pass --crs)" in capsys.readouterr().err
-    info = info_json(capsys, data_dir / ROTTERDAM, "--crs", "EPSG:7415")  # RD New + NAP: horizontal kept
-    assert info["crs"] == "EPSG:28992"
+    info = info_json(capsys, data_dir / ROTTERDAM, "--crs", "EPSG:7415")  # RD New + NAP: named whole
+    assert (info["crs"], info["crs_horizontal"], info["crs_vertical"]) == ("EPSG:7415", "EPSG:28992", "EPSG:5709")
+    assert cli(["info", str(data_dir / ROTTERDAM), "--crs", "EPSG:7415"]) == 0
+    assert "EPSG:7415 (EPSG:28992 + EPSG:5709 heights)" in capsys.readouterr().err
     lon0, lat0, lon1, lat1 = info["extent_wgs84"]
     assert 4.44 < lon0 < lon1 < 4.46 and 51.90 < lat0 < lat1 < 51.91  # Rotterdam Delfshaven
 

@@ -71,3 +71,23 @@ def test_utm_zone_exceptions(place, lon, lat, epsg):
 def test_no_utm_zone_near_the_poles():
     with pytest.raises(CRSError, match="no UTM zone at latitude 85"):
         utm_crs(10.0, 85.0)
+
+
+def test_sample_center_latlon_is_the_xy_centre():
+    """The sample's WGS84 centre, as docs and scripts repeat it, is the metric centre to 10 m (4 decimals)."""
+    from pyproj import Transformer
+
+    from citygeo.settings import SAMPLE_CENTER_LATLON, SAMPLE_CENTER_XY
+
+    x, y = Transformer.from_crs(4326, 25833, always_xy=True).transform(SAMPLE_CENTER_LATLON[1], SAMPLE_CENTER_LATLON[0])
+    assert abs(x - SAMPLE_CENTER_XY[0]) < 10 and abs(y - SAMPLE_CENTER_XY[1]) < 10
+
+
+def test_compound_named_whole():
+    from citygeo.crs import compound_label
+
+    rd = parse_crs("EPSG:7415")
+    assert compound_label("https://www.opengis.net/def/crs/EPSG/0/7415", rd) == "EPSG:7415"
+    urn = "urn:ogc:def:crs,crs:EPSG:6.12:25833,crs:EPSG:6.12:5783"
+    assert compound_label(urn, parse_crs(urn)) == "EPSG:5556"  # ETRS89 / UTM 33N + DHHN92, one EPSG code
+    assert compound_label("EPSG:25833", parse_crs("EPSG:25833")) is None  # not compound: the plain label stands
