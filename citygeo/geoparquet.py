@@ -14,7 +14,11 @@
   ``pred_x, pred_y``) its WGS84 ``lat, lon`` (``prior_lat`` ...) and beside every yaw its heading.
 * **GeoPackage** (:func:`write_gpkg`, ``--format gpkg``): the same table through pyogrio, for GIS users whose
   GDAL has no Parquet driver; written beside the GeoParquet file (same name, ``.gpkg``, one layer named
-  after the file), which stays the file later stages read.
+  after the file), which stays the file later stages read. A prediction table's GeoPackage has two layers:
+  ``answers`` (the points) and ``view_cones`` (:func:`view_cones`: each answer's field of view as a polygon
+  to :data:`CONE_RANGE_M`).
+* **Other tables with positions** (an index's ``database/views.parquet``, ``calibration/answers.parquet``):
+  :func:`write_points`, GeoParquet with a point at ``x, y`` (or ``pred_x, pred_y``) and the CRS.
 """
 
 from __future__ import annotations
@@ -26,6 +30,8 @@ import numpy as np
 
 ENCODING = "WKB"
 TABLE_FORMATS = ("parquet", "gpkg")
+CONE_RANGE_M = 50.0
+"""How far a view cone of a prediction's GeoPackage reaches (metres)."""
 POSITION_PREFIXES = ("", "prior_", "pred_")
 """Column prefixes of the positions a pose or prediction row may hold: truth, network prior, answer."""
 
@@ -58,6 +64,55 @@ def with_heading(table: Any, yaw: str = "yaw_deg", heading: str = "heading_deg")
 def write_geoparquet(frame: Any, path: str | Path) -> None:
     """Write a GeoDataFrame as GeoParquet with WKB geometry (the one encoding citygeo uses)."""
     frame.to_parquet(path, geometry_encoding=ENCODING.lower())
+
+
+def points_frame(table: Any, crs: Any, x: str = "x", y: str = "y") -> Any:
+    """``table`` as a GeoDataFrame in ``crs`` with a point geometry at its ``x``, ``y`` columns (NaN: empty)."""
+    import geopandas as gpd
+    import shapely
+
+    from citygeo.crs import parse_crs
+
+    table = table.drop(columns=[c for c in ("geometry",) if c in table.columns])
+    xs, ys = table[x].to_numpy(np.float64), table[y].to_numpy(np.float64)
+    ok = np.isfinite(xs) & np.isfinite(ys)
+    points = np.full(len(table), None, dtype=object)
+    points[ok] = shapely.points(xs[ok], ys[ok])
+    return gpd.GeoDataFrame(table, geometry=gpd.GeoSeries(points, index=table.index), crs=parse_crs(crs))
+
+
+def write_points(table: Any, path: str | Path, crs: Any, x: str = "x", y: str = "y") -> None:
+    """Write ``table`` as GeoParquet with a point at ``x``, ``y`` in ``crs`` (:func:`points_frame`), atomically."""
+    from citygeo.io import atomic_path
+
+    with atomic_path(path) as tmp:
+        write_geoparquet(points_frame(table, crs, x, y), tmp)
+
+
+def view_cones(frame: Any, fov_deg: float | None = None, range_m: float = CONE_RANGE_M, prefix: str = "pred_") -> Any:
+    """Each row's field of view as a polygon (a sector of ``range_m`` metres) from ``<prefix>x, <prefix>y`` along
+    ``<prefix>yaw_deg``, in ``frame``'s CRS; the field of view is the row's ``<prefix>fov_deg`` where it has
+    one, else ``fov_deg``. Rows without a position get no cone."""
+    import geopandas as gpd
+    import shapely
+
+    x, y = frame[f"{prefix}x"].to_numpy(np.float64), frame[f"{prefix}y"].to_numpy(np.float64)
+    yaw = np.radians(frame[f"{prefix}yaw_deg"].to_numpy(np.float64))
+    col = f"{prefix}fov_deg"
+    fov = frame[col].to_numpy(np.float64) if col in frame.columns else np.full(len(frame), np.nan)
+    fov = np.radians(np.where(np.isfinite(fov), fov, np.nan if fov_deg is None else fov_deg))
+    t = np.linspace(-0.5, 0.5, 17)
+    cones = np.full(len(frame), None, dtype=object)
+    for i in np.flatnonzero(np.isfinite(x) & np.isfinite(y) & np.isfinite(yaw) & np.isfinite(fov)):
+        a = yaw[i] + fov[i] * t
+        ring = np.column_stack([np.r_[x[i], x[i] + range_m * np.cos(a), x[i]],
+                                np.r_[y[i], y[i] + range_m * np.sin(a), y[i]]])
+        cones[i] = shapely.polygons(ring)
+    keep = [c for c in frame.columns if c != frame.geometry.name]
+    out = gpd.GeoDataFrame(frame[keep].copy(), geometry=gpd.GeoSeries(cones, index=frame.index), crs=frame.crs)
+    out["fov_deg"] = np.degrees(fov)
+    out["range_m"] = float(range_m)
+    return out
 
 
 def with_lat_lon(table: Any, crs: Any, prefixes: tuple[str, ...] = POSITION_PREFIXES) -> Any:
@@ -123,13 +178,36 @@ def write_gpkg(frame: Any, path: str | Path, layer: str | None = None) -> Path:
     return path
 
 
-def gpkg_beside(parquet: str | Path) -> Path:
-    """The GeoParquet file ``parquet`` also as ``<name>.gpkg`` beside it (:func:`write_gpkg`); returns its path."""
+def write_prediction_gpkg(frame: Any, path: str | Path, fov_deg: float | None = None) -> Path:
+    """A prediction table as a GeoPackage of two layers: ``answers`` (its points) and ``view_cones``
+    (:func:`view_cones`), atomically."""
+    from citygeo.io import atomic_path, replace
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        own = tmp.with_name(tmp.name + ".gpkg")
+        try:
+            frame.to_file(own, driver="GPKG", layer="answers", engine="pyogrio")
+            view_cones(frame, fov_deg).to_file(own, driver="GPKG", layer="view_cones", engine="pyogrio", append=True)
+            replace(own, tmp)
+        finally:
+            own.unlink(missing_ok=True)
+    return path
+
+
+def gpkg_beside(parquet: str | Path, fov_deg: float | None = None) -> Path:
+    """The GeoParquet file ``parquet`` also as ``<name>.gpkg`` beside it (:func:`write_gpkg`); returns its path.
+    A prediction table (with ``pred_yaw_deg``) gets the layers of :func:`write_prediction_gpkg`, its cones of
+    ``fov_deg`` (or each row's ``pred_fov_deg``)."""
     import geopandas as gpd
 
     from citygeo.io import add_to_marker
 
     parquet = Path(parquet)
-    out = write_gpkg(gpd.read_parquet(parquet), parquet.with_suffix(".gpkg"))
+    frame = gpd.read_parquet(parquet)
+    if "pred_yaw_deg" in frame.columns and "pred_x" in frame.columns:
+        out = write_prediction_gpkg(frame, parquet.with_suffix(".gpkg"), fov_deg)
+    else:
+        out = write_gpkg(frame, parquet.with_suffix(".gpkg"))
     add_to_marker(out.parent, [out.name])  # the output folder's own file: a rerun may replace it
     return out

@@ -191,11 +191,22 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     return p
 
 
+def _fov_of(run_dir: Path, dataset: Path | None) -> float | None:
+    """The evaluated dataset's horizontal field of view (the view cones of a GeoPackage), None if unknown."""
+    from learn.runs import read_config
+    from render.store import dataset_camera, open_dataset
+
+    try:
+        return float(dataset_camera(open_dataset(evaluate.dataset_path(read_config(run_dir), dataset))).fov_deg)
+    except Exception:  # noqa: BLE001 - a missing camera leaves the cones out, never the table
+        return None
+
+
 def run_eval(args: argparse.Namespace) -> int:
     m = evaluate.evaluate_run(args.run_dir, dataset=args.dataset, split=args.split, checkpoint=args.checkpoint,
                       device=args.device, batch_size=args.batch_size, progress=show_progress(args))
     if args.format == "gpkg":
-        gpkg_beside(Path(args.run_dir) / "predictions.parquet")
+        gpkg_beside(Path(args.run_dir) / "predictions.parquet", _fov_of(args.run_dir, args.dataset))
     emit(args, m, lambda: metrics_text(m))
     return 0
 

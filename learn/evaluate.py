@@ -320,5 +320,7 @@ def make_map(run_dir: str | Path, out: str | Path, split: str | None = None, mea
     pred = pred[pred["split"] == split]
     measure = measure or ("1nn" if split == "train" else "D<1_2d")
     footprints, note = load_footprints(aoi_dir or cfg.get("aoi_dir"))
-    title = f"{map_task(cfg['task'], split)}: run {run_dir.name}, {cfg['arch']}, {'+'.join(cfg['channels'])}"
+    name = run_dir.resolve().name
+    name = name if "run" in name.lower() else f"run {name}"  # never "run run" (a folder named run)
+    title = f"{map_task(cfg['task'], split)}: {name}, {cfg['arch']}, {'+'.join(cfg['channels'])}"
     return distinctiveness_map(pred, cfg["aoi"], Path(out), measure, split, footprints, note, title)

@@ -169,10 +169,13 @@ def distinctiveness_map(pred: pd.DataFrame, aoi: dict[str, Any], out: Path, meas
     overall = float(np.mean(correct(pred, measure)))
     ax.set_title((title + "\n" if title else "") + f"{measure} over {len(pred)} {split} views: {overall:.3f}"
                  + ("; cells: share, number of views" if nx * ny <= 400 else ""), fontsize=10)
-    handles = [Patch(facecolor=BUILDING_FACE, edgecolor=BUILDING_EDGE, label="building"),
-               Patch(facecolor=NO_VIEW, hatch="///", edgecolor="0.75", label="no valid view"),
+    n_buildings = len(footprints) if footprints is not None else 0
+    n_empty = int(np.isnan(img).sum())
+    handles = [Patch(facecolor=BUILDING_FACE, edgecolor=BUILDING_EDGE, label=f"building ({n_buildings})"),
+               Patch(facecolor=NO_VIEW, hatch="///", edgecolor="0.75",
+                     label=f"no valid view ({n_empty} of {nx * ny} positions)"),
                Patch(facecolor=OUTSIDE, edgecolor="0.6", label="outside the sampled grid"),
-               plt.Line2D([], [], label="AOI (training positions on and in it)", **aoi_line)]
+               plt.Line2D([], [], label=f"AOI ({len(shares)} positions with views on and in it)", **aoi_line)]
     ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=2, fontsize=9, frameon=False)
     if note:
         ax.text(0.01, 0.01, note, transform=ax.transAxes, fontsize=7, color="w", va="bottom",

@@ -135,10 +135,8 @@ def run_locate(args: argparse.Namespace) -> int:
                            "(and gpkg, if wanted)")
     fmt = figure[0] if figure else None
     if is_index_dir(args.run_dir):
-        if args.plot is not None or fmt is not None or "gpkg" in formats:
-            raise CityGeoError("--plot and --format are for a training run; a localization index writes its own "
-                               "predictions")
-        return run_locate_index(args)
+        return run_locate_index(args, gpkg="gpkg" in formats, plot=_plot_path(args.plot, fmt, Path(args.output or
+                                                                              ".") / "locate"))
     check_no_index_flags(args)
     files = [args.edges, args.faces, args.depth, args.labels]
     if any(f is not None for f in files):
@@ -175,7 +173,10 @@ def run_locate(args: argparse.Namespace) -> int:
     result: dict[str, Any] = {"predictions": str(out / "predictions.parquet"), "metrics_json": str(out / METRICS),
                               "metrics": res["metrics"]}
     if "gpkg" in formats:
-        result["gpkg"] = str(gpkg_beside(out / "predictions.parquet"))
+        from render.store import dataset_camera, open_dataset
+
+        fov = float(dataset_camera(open_dataset(args.queries)).fov_deg)
+        result["gpkg"] = str(gpkg_beside(out / "predictions.parquet", fov))
     if plot is not None:
         aoi_dir = args.aoi or read_config(args.run_dir).get("aoi_dir")
         result["figure"] = str(figure_from_outputs(aoi_dir, args.queries, out, plot))
@@ -241,6 +242,7 @@ def locate_files(args: argparse.Namespace, plot: Path | None = None) -> dict[str
     out["score_mode"] = loc.search.score_mode(m.sky) if loc.refine == "local" else None
     if plot is not None:
         title = "query: " + (f"score {score:.3f}" if np.isfinite(score) else "the network's answer")
-        out["figure"] = str(locate_figure(loc.search, m.edges, m.faces, np.asarray(pose[:5], float), plot,
-                                          prior=np.asarray(prior[:4], float), title=title))
+        out["figure"] = str(locate_figure(loc.search, m.edges, m.faces, np.asarray(pose, float), plot,
+                                          prior=np.asarray(prior[:4], float), title=title, unknown=m.unknown,
+                                          sky=m.sky))
     return out

@@ -39,9 +39,11 @@ def _overlay(edges: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def landscape(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, centre: np.ndarray, half: float = 6.0,
-              step: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Scores (ny, nx) over x, y within ``±half`` m of ``centre`` (x, y, yaw, pitch, z) and the axes."""
-    q = refiner.scorer(1).prepare(edges, faces)
+              step: float = 0.5, unknown: np.ndarray | None = None,
+              sky: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scores (ny, nx) over x, y within ``±half`` m of ``centre`` (a full pose: x, y, yaw, pitch, z, roll, fov)
+    and the axes, scored as the search scores its answer (its mode, the query's unknown and sky masks)."""
+    q = refiner.prepare(1, edges, faces, unknown, sky, refiner.score_mode(sky))
     xs = centre[0] + np.arange(-half, half + 1e-9, step)
     ys = centre[1] + np.arange(-half, half + 1e-9, step)
     gx, gy = np.meshgrid(xs, ys)
@@ -52,7 +54,8 @@ def landscape(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, centre: np
 
 def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer: np.ndarray, out: str | Path, *,
                   truth: np.ndarray | None = None, prior: np.ndarray | None = None, half: float = 6.0,
-                  step: float = 0.5, title: str | None = None) -> Path:
+                  step: float = 0.5, title: str | None = None, unknown: np.ndarray | None = None,
+                  sky: np.ndarray | None = None) -> Path:
     """Draw one query's localization figure: the query, the best hypothesis and the score landscape.
 
     Parameters
@@ -78,6 +81,9 @@ def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer
         The landscape's smallest grid step in metres (at most :data:`POINTS` positions a side).
     title : str, optional
         The figure's title.
+    unknown, sky : numpy.ndarray, optional
+        The query's unknown and sky masks (a label map's): the landscape is scored as the search scored the
+        answer, so that its maximum is the answer's place.
 
     Returns
     -------
@@ -109,7 +115,7 @@ def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer
     step = max(step, 2 * half / (POINTS - 1))
     be, bf = refiner.scorer(1).render(CameraPoses.from_array(answer[None], refiner.bundle.origin,
                                                              refiner.ground(answer[None, 0], answer[None, 1])))
-    s, xs, ys = landscape(refiner, edges, faces, centre, half, step)
+    s, xs, ys = landscape(refiner, edges, faces, centre, half, step, unknown, sky)
     fig, ax = plt.subplots(1, 3, figsize=(13, 4.2), gridspec_kw={"width_ratios": [1.3, 1.3, 1]})
     ax[0].imshow(_overlay(edges, faces), interpolation="nearest")
     ax[0].set_title("query (edges over faces)")
@@ -137,11 +143,17 @@ def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer
                        arrowprops={"arrowstyle": "-|>", "color": colour, "lw": 2.2, "mutation_scale": 16})
         ax[2].plot(ex * tail, ey * tail, mark, color=colour, ms=9, mec="k", zorder=3,
                    label=f"{label}: {np.hypot(dx, dy):.1f} m away (arrow)")
+    iy, ix = np.unravel_index(int(np.argmax(s)), s.shape)
+    if np.hypot(xs[ix] - ox, ys[iy] - oy) > step / 2:  # the grid's best place is not the centre: say so
+        ax[2].plot(xs[ix] - ox, ys[iy] - oy, "+", color="r", ms=12, mew=2, zorder=3,
+                   label=f"grid maximum ({float(s.max()):.3f})")
     ax[2].set_xlim(-lim, lim)
     ax[2].set_ylim(-lim, lim)
     ax[2].set_xlabel("x − centre (m)")
     ax[2].set_ylabel("y − centre (m)")
-    ax[2].set_title(f"score at yaw {centre[2]:.1f}°, pitch {centre[3]:.1f}°")
+    extra = "" if abs(centre[5]) < 1e-9 else f", roll {centre[5]:.1f}°"
+    ax[2].set_title(f"score at yaw {centre[2]:.1f}°, pitch {centre[3]:.1f}°{extra}, fov {centre[6]:.0f}°",
+                    fontsize=10)
     ax[2].legend(loc="best", fontsize=8, framealpha=0.7)
     if title:
         fig.suptitle(title)

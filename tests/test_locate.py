@@ -216,7 +216,9 @@ def _geo(path, epsg=25833):
 def test_predictions_are_geodata_and_gpkg_opens(trained, tmp_path):
     """eval's and locate's predictions.parquet: GeoParquet with points at the answers in the AOI's CRS, lat/lon
     and headings; --format gpkg writes a GeoPackage beside each that pyogrio opens; the export names its CRS."""
+    import geopandas as gpd
     import pyogrio
+    import shapely
     from pyproj import CRS, Transformer
 
     to_ll = Transformer.from_crs("EPSG:25833", "EPSG:4326", always_xy=True)
@@ -234,8 +236,13 @@ def test_predictions_are_geodata_and_gpkg_opens(trained, tmp_path):
             assert np.allclose(g[f"{p}heading_deg"], (90 - g[f"{p}yaw_deg"]) % 360)
         assert 52.4 < g["lat"].mean() < 52.6 and 13.3 < g["lon"].mean() < 13.5
         gp = _geo(folder / "predictions.gpkg")
-        assert pyogrio.list_layers(folder / "predictions.gpkg")[0][0] == "predictions"
+        assert [n for n, _ in pyogrio.list_layers(folder / "predictions.gpkg")] == ["answers", "view_cones"]
         assert len(gp) == len(g) and np.allclose(gp["pred_lat"], g["pred_lat"])
+        cones = gpd.read_file(folder / "predictions.gpkg", layer="view_cones", engine="pyogrio")
+        assert cones.crs.to_epsg() == 25833 and len(cones) == len(g) and cones.geom_type.eq("Polygon").all()
+        apex = shapely.points(g["pred_x"], g["pred_y"])
+        assert np.allclose(cones.distance(apex), 0) and np.allclose(cones.hausdorff_distance(apex), 50, atol=0.01)
+        assert np.allclose(cones.area, np.pi * 50**2 * cones["fov_deg"] / 360, rtol=0.02)
     assert "prior_lat" in _geo(out / "predictions.parquet").columns
     # the export config holds the CRS of the decoded x, y
     assert cli(["export", str(run), "-o", str(tmp_path / "exp")]) == 0

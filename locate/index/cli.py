@@ -110,9 +110,12 @@ def check_no_index_flags(args: argparse.Namespace) -> None:
         raise CityGeoError(f"{' '.join(used)}: priors apply to an index (citygeo index), not to a run folder")
 
 
-def run_locate_index(args: argparse.Namespace) -> int:
-    """``citygeo locate INDEX ...`` (see the module doc)."""
+def run_locate_index(args: argparse.Namespace, gpkg: bool = False, plot: Path | None = None) -> int:
+    """``citygeo locate INDEX ...`` (see the module doc); ``gpkg``: ``OUT/predictions.gpkg`` too (answers and
+    view cones); ``plot``: the figure of the query of median error (:mod:`locate.index.plots`)."""
+    from locate.index.citywide import CityLocalizer
     from locate.index.run import localize_index_dataset
+    from render.store import dataset_camera, open_dataset
 
     meta = read_index(args.run_dir)
     if args.refine != "local" or args.aoi is not None or args.split is not None or args.height:
@@ -123,21 +126,61 @@ def run_locate_index(args: argparse.Namespace) -> int:
     if any(f is not None for f in (args.edges, args.faces, args.depth)):
         if args.queries is not None:
             raise CityGeoError("give either a QUERIES dataset or image files (--edges/--faces), not both")
+        if gpkg or plot is not None:
+            raise CityGeoError("--format and --plot are for a QUERIES dataset over an index; the single-query form "
+                               "prints JSON")
         print(json.dumps(locate_files_index(args, meta, prior)))  # the answer is data: on stdout
         return 0
     if args.queries is None:
         raise CityGeoError("nothing to localize: give a QUERIES dataset folder, or --edges E.png --faces F.png")
     if args.output is None:
         raise CityGeoError("-o OUT is required with a QUERIES dataset")
+    out = Path(args.output)
+    if plot is not None and args.plot not in (None, True):
+        from citygeo.io import check_output_file
+        from locate.plots import LOCATE_FILE
+
+        plot = check_output_file(plot, LOCATE_FILE, [args.run_dir, args.queries, out])
+    camera = dataset_camera(open_dataset(args.queries))
+    loc = CityLocalizer(args.run_dir, camera=camera)
     res = localize_index_dataset(args.run_dir, args.queries, args.output, prior=prior, radius=args.radius,
-                                 no_prior=args.no_prior, limit=args.limit, progress=show_progress(args))
+                                 no_prior=args.no_prior, limit=args.limit, progress=show_progress(args),
+                                 localizer=loc)
     m = res["metrics"]
     keys = ("n", "within_1m", "within_5m", "xy_err_median_m", "localized_share", "precision_5m", "ms_per_query")
-    out = Path(args.output)
-    emit(args, {"predictions": str(out / "predictions.parquet"), "metrics_json": str(out / "metrics.json"),
-                "metrics": m},
-         json.dumps({k: m.get(k) for k in keys}) + f"\nlocate: wrote {out / 'predictions.parquet'} and metrics.json")
+    result: dict[str, Any] = {"predictions": str(out / "predictions.parquet"),
+                              "metrics_json": str(out / "metrics.json"), "metrics": m}
+    text = json.dumps({k: m.get(k) for k in keys}) + f"\nlocate: wrote {out / 'predictions.parquet'} and metrics.json"
+    if gpkg:
+        from citygeo.geoparquet import gpkg_beside
+
+        result["gpkg"] = str(gpkg_beside(out / "predictions.parquet", camera.fov_deg))
+        text += f"\nlocate: wrote {result['gpkg']}"
+    if plot is not None and len(res["answers"]):
+        result["figure"] = str(_median_figure(loc, args, res, plot))
+        text += f"\nlocate: wrote {result['figure']}"
+    emit(args, result, text)
     return 0
+
+
+def _median_figure(loc: Any, args: argparse.Namespace, res: dict[str, Any], plot: Path) -> Path:
+    """The figure of the query of median error (or the first, without truth) of a located dataset."""
+    from citygeo.io import add_to_marker
+    from locate.index.plots import citywide_figure
+    from locate.index.run import query_images
+    from render.store import open_dataset
+
+    pred = res["predictions"]
+    err = pred["xy_err_m"].to_numpy(np.float64) if "xy_err_m" in pred.columns else np.zeros(len(pred))
+    err = np.where(np.isfinite(err), err, np.inf)
+    i = int(np.argsort(err, kind="stable")[(len(err) - 1) // 2])
+    q, edges, faces = query_images(open_dataset(args.queries), args.limit)
+    truth = q[["x", "y", "yaw_deg"]].to_numpy(np.float64)[i] if "x" in q.columns else None
+    path = citywide_figure(loc, edges[i], faces[i], res["answers"][i], plot, truth=truth)
+    out = Path(args.output)
+    if path.parent.resolve() == out.resolve():
+        add_to_marker(out, [path.name])
+    return path
 
 
 def locate_files_index(args: argparse.Namespace, meta: dict[str, Any], prior: Any) -> dict[str, Any]:

@@ -61,13 +61,14 @@ def citywide_figure(loc: CityLocalizer, edges: np.ndarray, faces: np.ndarray, an
     frames = [loc.tiles.bundle(i).buildings() for i in range(len(loc.tiles.names))]
     b = gpd.GeoDataFrame(pd.concat(frames, ignore_index=True)).drop_duplicates("building_id")
     b.plot(ax=ax, color="0.82", edgecolor="0.55", linewidth=0.4)
+    ax.fill([], [], color="0.82", ec="0.55", lw=0.4, label=f"buildings ({len(b)})")
     c = answer.candidates
     if len(c):
         ax.scatter(c[:, 0], c[:, 1], c=c[:, 4], cmap="Greens", s=10, vmin=float(c[:, 4].min()),
                    vmax=float(c[:, 4].max()), label=f"retrieved views ({len(c)})", zorder=3)
     if len(answer.places):
         ax.scatter(answer.places[:, 0], answer.places[:, 1], facecolors="none", edgecolors="tab:orange", s=60,
-                   label="verified places", zorder=4)
+                   label=f"verified places ({len(answer.places)})", zorder=4)
     if answer.prior is not None:
         ax.add_patch(plt.Circle((answer.prior.x, answer.prior.y), answer.prior.radius_m, fill=False, ls="--",
                                 color="tab:purple", label="prior disc"))
@@ -86,7 +87,10 @@ def citywide_figure(loc: CityLocalizer, edges: np.ndarray, faces: np.ndarray, an
     ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
     ax.set_title(title)
-    ax.set_xlabel(f"x ({loc.meta['crs']})")
+    ax.ticklabel_format(useOffset=False, style="plain")  # 5817850, never "5.8179 1e6"
+    ax.tick_params(labelsize=7)
+    ax.set_xlabel(f"x ({loc.meta['crs']}, m)")
+    ax.set_ylabel("y (m)")
     ax.legend(loc="upper left", fontsize=7, framealpha=0.8)
     fig.tight_layout()
     out = Path(path)

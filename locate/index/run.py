@@ -5,7 +5,8 @@ Every valid view of QUERIES (rendered over the same index: ``citygeo render INDE
 :mod:`locate.priors` (flags for all, else the table's ``gps_*`` columns, unless ``no_prior``). Outputs:
 
 * ``OUT/predictions.parquet``: GeoParquet, one row per query, the point geometry of the answer in the
-  index's CRS (:data:`PRED_COLUMNS`): the truth where known (``x, y, yaw_deg, pitch_deg``), the answer
+  index's CRS (:data:`PRED_COLUMNS`): the truth where known (``x, y, lat, lon, yaw_deg, heading_deg,
+  pitch_deg``), the answer
   (``pred_x, pred_y, pred_yaw_deg, pred_heading_deg, pred_pitch_deg, pred_lat, pred_lon``), ``tile``,
   ``score``, ``confidence``, ``localized``, the features of the confidence, the errors, ``ms``,
   ``prior_used`` and the query's ``gps_*`` columns as given;
@@ -38,7 +39,8 @@ from locate.priors import GPS_COLUMNS, Prior, column_priors
 from locate.run import LOCATE_KIND, valid_queries
 from render.store import LeanDataset, dataset_camera, open_dataset
 
-PRED_COLUMNS = ("view", "x", "y", "yaw_deg", "pitch_deg", "pred_x", "pred_y", "pred_yaw_deg", "pred_heading_deg",
+PRED_COLUMNS = ("view", "x", "y", "lat", "lon", "yaw_deg", "heading_deg", "pitch_deg", "pred_x", "pred_y",
+                "pred_yaw_deg", "pred_heading_deg",
                 "pred_pitch_deg", "pred_lat", "pred_lon", "tile", "score", "confidence", "localized", "xy_err_m",
                 "yaw_err_deg", "ms", "prior_used", *FEATURES)
 
@@ -62,7 +64,11 @@ def answers_frame(q: pd.DataFrame, answers: list[CityAnswer], loc: CityLocalizer
     rows: dict[str, Any] = {"view": q["view"].to_numpy()}
     truth = all(c in q.columns for c in ("x", "y", "yaw_deg", "pitch_deg"))
     if truth:
-        rows.update({c: q[c].to_numpy(np.float64) for c in ("x", "y", "yaw_deg", "pitch_deg")})
+        tl, tt = to_wgs84(crs).transform(q["x"].to_numpy(np.float64), q["y"].to_numpy(np.float64))
+        rows.update(x=q["x"].to_numpy(np.float64), y=q["y"].to_numpy(np.float64), lat=np.asarray(tt, np.float64),
+                    lon=np.asarray(tl, np.float64), yaw_deg=q["yaw_deg"].to_numpy(np.float64),
+                    heading_deg=heading_from_yaw(q["yaw_deg"].to_numpy(np.float64)),
+                    pitch_deg=q["pitch_deg"].to_numpy(np.float64))
     rows.update(pred_x=pose[:, 0], pred_y=pose[:, 1], pred_yaw_deg=yaw, pred_heading_deg=heading_from_yaw(yaw),
                 pred_pitch_deg=pose[:, 3], pred_lat=lat, pred_lon=lon, tile=[a.tile for a in answers],
                 score=[a.score for a in answers], confidence=np.array([a.confidence for a in answers], np.float64),

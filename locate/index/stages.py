@@ -153,8 +153,10 @@ def database_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
     if cols["tile_index"].isna().any():
         raise CityGeoError(f"{out}: views of tiles {names} that the tiles index does not list; rebuild the index")
     cols["tile_index"] = cols["tile_index"].astype(np.int64)
-    with atomic_path(folder / VIEWS_PARQUET) as tmp:
-        cols.to_parquet(tmp, index=False)
+    from citygeo.geoparquet import write_points
+
+    tiles_json = read_json(out / "tiles" / "tiles.json")
+    write_points(cols, folder / VIEWS_PARQUET, tiles_json.get("crs_wkt") or tiles_json["crs"])  # GeoParquet
     index = PlaceIndex(desc)
     index.save(folder / FAISS_INDEX)
     positions = int(len(cols.drop_duplicates(["x", "y"])))
@@ -205,8 +207,9 @@ def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> di
     import pandas as pd
 
     table = pd.concat(frames, ignore_index=True)
-    with atomic_path(folder / "answers.parquet") as tmp:
-        table.to_parquet(tmp, index=False)
+    from citygeo.geoparquet import write_points
+
+    write_points(table, folder / "answers.parquet", loc.meta.get("crs_wkt") or loc.meta["crs"], "pred_x", "pred_y")
     x = table[list(FEATURES)].to_numpy(np.float64)
     correct = table["xy_err_m"].to_numpy() < 5.0
     cal = fit(x, correct)
