@@ -10,8 +10,9 @@
 * ``agreement``: the share of the first retrieved views (``agree_top``) within 5 m (or one grid step) of it.
 
 **Model.** A logistic regression of "the answer is within 5 m of the truth" on the features (standardized),
-fitted by maximum likelihood with a small L2 penalty (scipy's L-BFGS: four weights do not need a machine
-learning library). It is fitted on the index's own held-out renders (random off-grid views rendered at
+fitted by maximum likelihood with a small L2 penalty on the weights (not the intercept): scikit-learn's
+``LogisticRegression`` (L-BFGS, ``C = 1 / (2 L2)``: the penalty ``L2 * |w|^2`` on the log-likelihood,
+:func:`penalized_nll`). It is fitted on the index's own held-out renders (random off-grid views rendered at
 build time, clean and corrupted, located without a prior), so the confidence is a calibrated probability
 for views like the index's own.
 
@@ -76,26 +77,28 @@ class Calibration:
                                                                               "fitted", "model", "features")})
 
 
+def penalized_nll(w: np.ndarray, z: np.ndarray, y: np.ndarray) -> float:
+    """The fit's objective at weights ``w`` (intercept first) on standardized features ``z``: the negative
+    log-likelihood plus ``L2 * |w[1:]|^2``."""
+    t = w[0] + z @ w[1:]
+    return float(np.sum(np.logaddexp(0.0, t) - y * t) + L2 * np.sum(np.asarray(w[1:]) ** 2))
+
+
 def fit(x: np.ndarray, correct: np.ndarray, target: float = TARGET_PRECISION) -> Calibration:
     """The logistic model and threshold of feature rows ``x`` (n, len(FEATURES)) and outcomes ``correct``."""
-    from scipy.optimize import minimize
-
     x = np.asarray(x, np.float64)
     y = np.asarray(correct, np.float64)
     mean = x.mean(axis=0)
     scale = np.where(x.std(axis=0) > 1e-9, x.std(axis=0), 1.0)
     z = (x - mean) / scale
-    a = np.column_stack([np.ones(len(z)), z])
+    if 0 < y.sum() < len(y):
+        from sklearn.linear_model import LogisticRegression
 
-    def loss(w: np.ndarray) -> tuple[float, np.ndarray]:
-        t = a @ w
-        p = 1.0 / (1.0 + np.exp(-t))
-        nll = np.sum(np.logaddexp(0.0, t) - y * t) + L2 * np.sum(w[1:] ** 2)
-        grad = a.T @ (p - y) + 2 * L2 * np.r_[0.0, w[1:]]
-        return float(nll), grad
-
-    w = minimize(loss, np.zeros(a.shape[1]), jac=True, method="L-BFGS-B").x if 0 < y.sum() < len(y) else \
-        np.r_[10.0 if y.all() else -10.0, np.zeros(a.shape[1] - 1)]
+        model = LogisticRegression(C=1.0 / (2.0 * L2), solver="lbfgs", max_iter=1000, tol=1e-8)
+        model.fit(z, y.astype(np.int64))
+        w = np.r_[model.intercept_[0], model.coef_[0]]
+    else:  # one outcome only: a constant model
+        w = np.r_[10.0 if y.all() else -10.0, np.zeros(z.shape[1])]
     cal = Calibration([float(v) for v in w], [float(v) for v in mean], [float(v) for v in scale], fitted=True)
     conf = cal.predict(x)
     cal.threshold = choose_threshold(conf, y.astype(bool), target)

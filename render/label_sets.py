@@ -11,7 +11,9 @@ so leaves a hole, not a false "no building").
 Built-in tables (:data:`BUILTIN`), checked against the datasets' published class lists:
 
 * ``cityscapes``: the label ids of ``cityscapesscripts/helpers/labels.py`` (mcordts/cityscapesScripts), 0-33,
-  plus the lane-line ids 34-45 of its newest version (ground); the ``*_labelIds.png`` ground truth.
+  plus the lane-line ids 34-45 of its newest version (ground); the ``*_labelIds.png`` ground truth. Kept
+  here rather than imported: the PyPI package (2.3.0) lacks the lane lines and brings ``typing``, ``requests``,
+  ``coloredlogs``, ``appdirs`` and ``pyquaternion`` along; a test compares ids 0-33 with its ``labels``.
 * ``cityscapes-train``: the train ids of the same file (0-18, 19 lane lines; 255 = ignore), what most
   Cityscapes-trained segmenters output.
 * ``ade20k``: the 150 classes of ``objectInfo150`` (CSAILVision/sceneparsing ``objectInfo150.txt``),

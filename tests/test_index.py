@@ -215,6 +215,23 @@ def test_calibration_threshold_reaches_the_precision():
     assert t == 0.8
 
 
+def test_calibration_fit_is_the_penalized_maximum_likelihood():
+    """scikit-learn's fit is the minimum of the documented objective: no step of the weights lowers it."""
+    from locate.confidence import penalized_nll
+
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(200, 4))
+    correct = rng.random(200) < 1 / (1 + np.exp(-(x @ [1.5, -1.0, 0.5, 0.0] + 0.3)))
+    cal = fit(x, correct)
+    z = (x - np.asarray(cal.mean)) / np.asarray(cal.scale)
+    w, y = np.asarray(cal.weights), correct.astype(float)
+    best = penalized_nll(w, z, y)
+    for i in range(len(w)):
+        for d in (-1e-3, 1e-3):
+            assert penalized_nll(w + d * np.eye(len(w))[i], z, y) >= best - 1e-9
+    assert cal.weights[1] > 1.0 and cal.weights[2] < -0.5  # the signs of the true model
+
+
 def test_descriptor_training_resumes_after_a_kill(tmp_path):
     from learn.descriptor import DescriptorSpec
     from learn.descriptor_train import TrainSpec, TrainViews, train_descriptor

@@ -46,6 +46,21 @@ def test_cityscapes_tables_follow_labels_py():
     assert set(tr.ids("ground")) == {0, 1, 9, 19}
 
 
+def test_cityscapes_table_equals_cityscapesscripts():
+    """ids 0-33 are the published package's table: names, train ids and colours (its PyPI release 2.3.0 lacks
+    the lane lines 34-45 of the newest labels.py, which is why the table is kept in render, checked here)."""
+    labels = pytest.importorskip("cityscapesscripts.helpers.labels").labels
+    ours = {i: (n, t, c) for n, i, t, _, c in label_sets._CITYSCAPES}
+    published = {lab.id: (lab.name, lab.trainId, tuple(lab.color)) for lab in labels if lab.id >= 0}
+    assert published and all(ours[i] == v for i, v in published.items())
+    roles = {lab.id: _role(label_sets.label_set("cityscapes"), lab.id) for lab in labels if lab.id >= 0}
+    for lab in labels:  # every flat class is ground, construction is building only for "building", sky is sky
+        if lab.id >= 0 and lab.category in ("flat", "sky"):
+            assert roles[lab.id] == ("sky" if lab.category == "sky" else "ground"), lab.name
+        if lab.id >= 0 and lab.category == "construction":
+            assert roles[lab.id] == ("building" if lab.name == "building" else "unknown"), lab.name
+
+
 def test_ade20k_and_mapillary_tables():
     ade = label_sets.label_set("ade20k")
     assert sorted(ade.roles) == list(range(151)) and ade.names[1] == "wall" and ade.names[150] == "flag"
