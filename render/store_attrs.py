@@ -7,7 +7,9 @@ attributes say where a view's pose is: row ``view == i`` of ``../poses.parquet``
 store carries that link itself: a ``view`` coordinate (0 .. n-1) and the camera of each view as coordinates
 along it (:data:`POSE_COORDS`: ``camera_x``, ``camera_y`` in the model CRS, ``camera_z`` where the table has it,
 ``yaw_deg``, ``pitch_deg``, ``heading_deg``, ``pose``, ``valid``; named ``camera_*`` because ``x`` and ``y`` are
-the image's column and row dimensions). :func:`describe_store` writes them once a dataset is complete and
+the image's column and row dimensions), and their CRS the CF way: a scalar ``spatial_ref`` variable with
+``crs_wkt`` (:func:`write_spatial_ref`; ``ds.spatial_ref.attrs["crs_wkt"]``, and rioxarray's ``ds.rio.crs``).
+:func:`describe_store` writes them once a dataset is complete and
 consolidates the metadata, so that::
 
     import xarray as xr
@@ -31,6 +33,8 @@ DEPTH_MAX = 65535  # render.lean.DEPTH_MAX (uint16), repeated here so the store 
 STORE = "images.zarr"  # render.store.IMAGES and CHANNELS, repeated: render.store imports this module
 ARRAYS = ("edges", "faces", "depth")
 POSES_FILE = "poses.parquet"  # render.store.POSES, repeated for the same reason
+SPATIAL_REF = "spatial_ref"
+"""The CF grid-mapping variable: the CRS of ``camera_x``, ``camera_y`` (``crs_wkt``; xarray and rioxarray)."""
 POSE_COORDS = {  # coordinate name: (poses.parquet column, long_name, units)
     "pose": ("pose", "pose id (row of the AOI's or the query pose table)", "1"),
     "camera_x": ("x", "camera easting in the model CRS", "m"),
@@ -99,6 +103,8 @@ def describe_store(root: str | Path, depth_far: float) -> None:
     store = Path(root) / STORE
     group = zarr.open_group(store, mode="r+")
     coords = write_view_coordinates(group, Path(root) / POSES_FILE)
+    if write_spatial_ref(group, Path(root) / POSES_FILE):
+        coords.append(SPATIAL_REF)
     for name in ARRAYS:
         if name in group:
             group[name].attrs.update({**array_attributes(name, depth_far),
@@ -107,6 +113,53 @@ def describe_store(root: str | Path, depth_far: float) -> None:
     with warnings.catch_warnings():  # consolidated metadata is a zarr-python extension of format 3
         warnings.simplefilter("ignore", ZarrUserWarning)
         zarr.consolidate_metadata(store)
+
+
+def poses_crs(poses: Path) -> Any:
+    """The CRS of a GeoParquet pose table (its ``geo`` metadata's PROJJSON), or None."""
+    import json
+
+    import pyarrow.parquet as pq
+    from pyproj import CRS
+
+    if not poses.is_file():
+        return None
+    geo = (pq.read_schema(poses).metadata or {}).get(b"geo")
+    if not geo:
+        return None
+    meta = json.loads(geo)
+    col = meta.get("columns", {}).get(meta.get("primary_column", "geometry"), {})
+    return CRS.from_json_dict(col["crs"]) if col.get("crs") else None
+
+
+def write_spatial_ref(group: Any, poses: Path) -> bool:
+    """The CF grid mapping of the camera positions: a scalar ``spatial_ref`` variable with ``crs_wkt`` (and
+    ``spatial_ref``, the attribute rioxarray and GDAL read) of the pose table's CRS, named by ``camera_x`` and
+    ``camera_y`` as their ``grid_mapping``. False where the table has no CRS."""
+    import numpy as np
+
+    crs = poses_crs(poses)
+    if crs is None:
+        return False
+    wkt = crs.to_wkt()
+    if SPATIAL_REF in group:
+        del group[SPATIAL_REF]
+    arr = group.create_array(SPATIAL_REF, shape=(), dtype=np.int32, dimension_names=())
+    arr[()] = 0
+    attrs = {"crs_wkt": wkt, "spatial_ref": wkt, "long_name": f"coordinate reference system: {crs.name}"}
+    try:
+        cf = crs.to_cf()
+        attrs.update({k: v for k, v in cf.items() if k not in attrs and isinstance(v, str | int | float)})
+    except Exception:  # noqa: BLE001 - a CRS without a CF form keeps its WKT
+        pass
+    epsg = crs.to_epsg()
+    if epsg:
+        attrs["epsg_code"] = f"EPSG:{epsg}"
+    arr.attrs.update(attrs)
+    for name in ("camera_x", "camera_y"):
+        if name in group:
+            group[name].attrs.update({"grid_mapping": SPATIAL_REF})
+    return True
 
 
 def write_view_coordinates(group: Any, poses: Path) -> list[str]:

@@ -146,3 +146,17 @@ def test_query_poses_are_wkb_with_a_heading(aoi, tmp_path):
 
 def test_heading_convention():
     assert np.allclose(heading_from_yaw([0, 90, 180, 270, 45, 359]), [90, 0, 270, 180, 45, 91])
+
+
+def test_store_carries_its_crs_the_cf_way(dataset, tmp_path):
+    """``spatial_ref`` (CF grid mapping: ``crs_wkt``) is a coordinate that xarray opens and pyproj (and so
+    rioxarray, which reads the same attributes) turns into the pose table's CRS; camera_x/y name it."""
+    from pyproj import CRS
+
+    ds = xr.open_zarr(dataset.root / "images.zarr")
+    assert "spatial_ref" in ds.coords and ds["spatial_ref"].dims == ()
+    crs = CRS.from_cf(ds["spatial_ref"].attrs)
+    assert crs.to_epsg() == 25833 and CRS.from_wkt(ds["spatial_ref"].attrs["spatial_ref"]) == crs
+    assert ds["camera_x"].attrs["grid_mapping"] == "spatial_ref"
+    rio = pytest.importorskip("rioxarray", reason="rioxarray not installed: its reader is checked through pyproj")
+    assert rio and ds.rio.crs.to_epsg() == 25833
