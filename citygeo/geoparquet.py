@@ -32,8 +32,9 @@ ENCODING = "WKB"
 TABLE_FORMATS = ("parquet", "gpkg")
 CONE_RANGE_M = 50.0
 """How far a view cone of a prediction's GeoPackage reaches (metres)."""
-POSITION_PREFIXES = ("", "prior_", "pred_")
-"""Column prefixes of the positions a pose or prediction row may hold: truth, network prior, answer."""
+POSITION_PREFIXES = ("", "prior_", "network_", "pred_")
+"""Column prefixes of the positions a pose or prediction row may hold: truth, network prior (``citygeo eval``),
+the network's answer (``citygeo locate``), answer."""
 
 
 def heading_from_yaw(yaw_deg: Any) -> np.ndarray:

@@ -156,7 +156,7 @@ def run_locate_index(args: argparse.Namespace, gpkg: bool = False, plot: Path | 
 
         result["gpkg"] = str(gpkg_beside(out / "predictions.parquet", camera.fov_deg))
         text += f"\nlocate: wrote {result['gpkg']}"
-    if plot is not None and len(res["answers"]):
+    if plot is not None and len(res["located"]):
         result["figure"] = str(_median_figure(loc, args, res, plot))
         text += f"\nlocate: wrote {result['figure']}"
     emit(args, result, text)
@@ -167,16 +167,17 @@ def _median_figure(loc: Any, args: argparse.Namespace, res: dict[str, Any], plot
     """The figure of the query of median error (or the first, without truth) of a located dataset."""
     from citygeo.io import add_to_marker
     from locate.index.plots import citywide_figure
-    from locate.index.run import query_images
     from render.store import open_dataset
 
-    pred = res["predictions"]
+    pred, located = res["predictions"], res["located"]
     err = pred["xy_err_m"].to_numpy(np.float64) if "xy_err_m" in pred.columns else np.zeros(len(pred))
     err = np.where(np.isfinite(err), err, np.inf)
-    i = int(np.argsort(err, kind="stable")[(len(err) - 1) // 2])
-    q, edges, faces = query_images(open_dataset(args.queries), args.limit)
-    truth = q[["x", "y", "yaw_deg"]].to_numpy(np.float64)[i] if "x" in q.columns else None
-    path = citywide_figure(loc, edges[i], faces[i], res["answers"][i], plot, truth=truth)
+    i = int(np.argsort(err, kind="stable")[(len(err) - 1) // 2]) if len(located) == len(pred) else 0
+    row = pred.iloc[i]
+    ds = open_dataset(args.queries)
+    v = np.array([int(row["view"])])
+    truth = row[["x", "y", "yaw_deg"]].to_numpy(np.float64) if "x" in pred.columns else None
+    path = citywide_figure(loc, ds.read("edges", v)[0], ds.read("faces", v)[0], located[i].result, plot, truth=truth)
     out = Path(args.output)
     if path.parent.resolve() == out.resolve():
         add_to_marker(out, [path.name])

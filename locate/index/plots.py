@@ -50,7 +50,7 @@ def citywide_figure(loc: CityLocalizer, edges: np.ndarray, faces: np.ndarray, an
     if np.isfinite(p[0]):
         t = int(loc.tiles.tile_of(p[:1], p[1:2])[0])
         ref = loc.refiner(max(t, 0))
-        o, r = camera_inputs(p[None], ref.bundle.origin, 0.0)
+        o, r = camera_inputs(p[None, :5], ref.bundle.origin, 0.0)
         e, f = ref.scorer(1).render(o, r)
         axes[1].imshow(_overlay(e[0], f[0]))
     axes[1].set_title(f"rendered at the answer (score {answer.score:.3f})")
@@ -63,6 +63,8 @@ def citywide_figure(loc: CityLocalizer, edges: np.ndarray, faces: np.ndarray, an
     b.plot(ax=ax, color="0.82", edgecolor="0.55", linewidth=0.4)
     ax.fill([], [], color="0.82", ec="0.55", lw=0.4, label=f"buildings ({len(b)})")
     c = answer.candidates
+    if hasattr(c, "poses"):  # an engine result's Candidates: poses and scores
+        c = np.column_stack([c.poses[:, :4], c.scores]) if len(c.poses) else np.zeros((0, 5))
     if len(c):
         ax.scatter(c[:, 0], c[:, 1], c=c[:, 4], cmap="Greens", s=10, vmin=float(c[:, 4].min()),
                    vmax=float(c[:, 4].max()), label=f"retrieved views ({len(c)})", zorder=3)

@@ -207,9 +207,10 @@ def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> di
     import pandas as pd
 
     table = pd.concat(frames, ignore_index=True)
-    from citygeo.geoparquet import write_points
+    from citygeo.geoparquet import prediction_frame, write_geoparquet
 
-    write_points(table, folder / "answers.parquet", loc.meta.get("crs_wkt") or loc.meta["crs"], "pred_x", "pred_y")
+    with atomic_path(folder / "answers.parquet") as tmp:  # GeoParquet: points at the answers, lat/lon beside
+        write_geoparquet(prediction_frame(table, loc.meta.get("crs_wkt") or loc.meta["crs"]), tmp)
     x = table[list(FEATURES)].to_numpy(np.float64)
     correct = table["xy_err_m"].to_numpy() < 5.0
     cal = fit(x, correct)
