@@ -16,6 +16,7 @@ demo: $(STAMP)
 	$(VENV)/bin/citygeo demo -o $(DEMO_DIR)
 
 test: lint
+	bash scripts/browser.sh
 	$(VENV)/bin/python -m pytest -q
 
 # Regenerate requirements.lock from pyproject.toml's ranges (uv pip compile); commit it with the change.

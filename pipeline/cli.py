@@ -57,6 +57,8 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
               "build a localization index over an area of a city model (tiles, views, learned descriptor)"),
     "locate": ("locate.cli", "add_locate_arguments", "run_locate",
                "localize query views: the network's answer refined by render and compare"),
+    "serve": ("pipeline.serve.cli", "add_serve_arguments", "run_serve",
+              "localization as an HTTP service with a map page (POST /locate, GET /map, /health)"),
     "demo": ("pipeline.demo", "add_demo_arguments", "run_demo",
              "the whole study on the embedded Berlin sample: AOI, render, train A/B/C, evaluate, report"),
     "study": ("pipeline.study_cli", "add_study_arguments", "run_study",

@@ -91,3 +91,12 @@ def test_compound_named_whole():
     urn = "urn:ogc:def:crs,crs:EPSG:6.12:25833,crs:EPSG:6.12:5783"
     assert compound_label(urn, parse_crs(urn)) == "EPSG:5556"  # ETRS89 / UTM 33N + DHHN92, one EPSG code
     assert compound_label("EPSG:25833", parse_crs("EPSG:25833")) is None  # not compound: the plain label stands
+
+
+def test_docs_repeat_the_sample_center_constant():
+    from pathlib import Path
+
+    from citygeo.settings import SAMPLE_CENTER_LATLON
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert f"--center {SAMPLE_CENTER_LATLON[0]},{SAMPLE_CENTER_LATLON[1]}" in readme

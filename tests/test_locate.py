@@ -242,7 +242,7 @@ def test_predictions_are_geodata_and_gpkg_opens(trained, tmp_path):
         assert len(gp) == len(g) and np.allclose(gp["pred_lat"], g["pred_lat"])
         cones = gpd.read_file(folder / "predictions.gpkg", layer="view_cones", engine="pyogrio")
         assert cones.crs.to_epsg() == 25833 and len(cones) == len(g) and cones.geom_type.eq("Polygon").all()
-        apex = shapely.points(g["pred_x"], g["pred_y"])
+        apex = gpd.GeoSeries(shapely.points(g["pred_x"], g["pred_y"]), index=cones.index, crs=cones.crs)
         assert np.allclose(cones.distance(apex), 0) and np.allclose(cones.hausdorff_distance(apex), 50, atol=0.01)
         assert np.allclose(cones.area, np.pi * 50**2 * cones["fov_deg"] / 360, rtol=0.02)
     assert "network_lat" in _geo(out / "predictions.parquet").columns
