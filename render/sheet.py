@@ -115,8 +115,11 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
             ax.set_xlabel(label, fontsize=LABEL_PT, labelpad=1)
         ok = bool(row["valid"])
         status = "valid" if ok else f"INVALID: {row['reason']}"
+        camera = "".join(f"  {name} {float(row[col]):.0f}\N{DEGREE SIGN}" for name, col in
+                         (("roll", "roll_deg"), ("fov", "fov_deg")) if col in row.index and np.isfinite(row[col]))
         cell.suptitle(f"pose {int(row['pose'])}   x {row['x']:.0f}  y {row['y']:.0f}   "
-                      f"yaw {row['yaw_deg']:.0f}\N{DEGREE SIGN}  pitch {row['pitch_deg']:.0f}\N{DEGREE SIGN}\n"
+                      f"yaw {row['yaw_deg']:.0f}\N{DEGREE SIGN}  pitch {row['pitch_deg']:.0f}\N{DEGREE SIGN}"
+                      f"{camera}\n"
                       f"{status}   edges {int(row['edge_count'])}   sky top {row['sky_top_fraction']:.2f}",
                       fontsize=CAPTION_PT, color="black" if ok else "firebrick")
     for j in range(k, rows * cols):
@@ -126,9 +129,14 @@ def contact_sheet(dataset_dir: str | Path, out: str | Path, n: int = 16, invalid
     ticks = [t for t in (0, 5, 10, 20, 50, 100, 200, 500, 1000, 2000) if t < far] + [far]
     cb.set_ticks(ticks, labels=[f"{t:g}" for t in ticks[:-1]] + [f"{far:g} / sky"], fontsize=LABEL_PT)
     cb.set_label("depth: range along the ray [m] (square-root shading)", fontsize=LABEL_PT)
-    bottom.text(0.5, 0.02, "edges: black = an edge pixel;  faces: dark = a building surface;  x, y: metres in "
-                f"{crs}, as on the sampling and distinctiveness maps; yaw counter-clockwise from east",
-                ha="center", va="bottom", fontsize=LABEL_PT)
+    legend = ("edges: black = an edge pixel;  faces: dark = a building surface;", f"x, y: metres in {crs}, as on "
+              "the sampling and distinctiveness maps;", "yaw counter-clockwise from east")
+    per_line = max(1, int(cols * (3 * PANEL_IN + GAP_IN) * 72 / (LABEL_PT * 0.55)))  # characters that fit a line
+    lines = [""]
+    for part in legend:  # wrapped to the figure's width, never cut off at its edges
+        lines[-1:] = [lines[-1], part] if lines[-1] and len(lines[-1]) + len(part) + 2 > per_line else \
+            [f"{lines[-1]}  {part}".strip()]
+    bottom.text(0.5, 0.02, "\n".join(lines), ha="center", va="bottom", fontsize=LABEL_PT)
     fig.suptitle(f"{Path(ds.root).name}: {k} {'invalid' if invalid else 'valid'} views of {len(ds.poses)} "
                  f"poses ({w}x{h}, fov {ds.meta.get('fov_deg')}\N{DEGREE SIGN}, depth far {far:g} m)",
                  fontsize=TITLE_PT)

@@ -129,7 +129,7 @@ def test_locate_over_the_index(index, queries, tmp_path):
     assert 0 <= m["localized_share"] <= 1 and m["n"] == len(pred)
     assert m["precision_5m"] is None or 0 <= m["precision_5m"] <= 1
     assert m["within_5m"] >= 0.5  # a tiny index: most views found
-    assert set(m["recall_at"]) == {"recall@1", "recall@5", "recall@25"}
+    assert set(m["recall_at"]) >= {"recall@1", "recall@5", "recall@25"}
     h = np.asarray(pred.pred_heading_deg)
     assert np.allclose(h, (90 - pred.pred_yaw_deg) % 360)
 

@@ -14,6 +14,7 @@ from helpers.serving import serving_files
 from pipeline.cli import main as cli
 
 pytest.importorskip("starlette")
+pytestmark = pytest.mark.filterwarnings("ignore:Using .httpx. with .starlette.testclient.")
 SEARCH = "fast"
 
 

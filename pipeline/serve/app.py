@@ -25,6 +25,7 @@ from typing import Any
 
 from starlette.applications import Starlette
 from starlette.exceptions import HTTPException
+from starlette.middleware import Middleware
 from starlette.requests import Request
 from starlette.responses import FileResponse, JSONResponse, Response
 from starlette.routing import Mount, Route
@@ -99,22 +100,21 @@ def create_app(pool: Pool, *, max_body: int = MAX_BODY) -> Starlette:
             request._body = await _body(request, limit)  # noqa: SLF001 - the form parser reads it from there
         except TooBig:
             return error(413, f"the request is over {limit / (1 << 20):.3g} MiB")
+        fields: dict[str, str] = {}
+        files: dict[str, bytes] = {}
         try:
-            form = await request.form(max_files=len(FILE_FIELDS), max_fields=64, max_part_size=1 << 16)
+            async with request.form(max_files=len(FILE_FIELDS), max_fields=64, max_part_size=1 << 16) as form:
+                for key, value in form.multi_items():
+                    if key in fields or key in files:
+                        return error(400, f"field {key!r} given twice")
+                    if isinstance(value, str):
+                        fields[key] = value
+                    else:
+                        files[key] = await value.read()
         except HTTPException as exc:
             return error(400, f"unreadable form: {exc.detail}")
         except Exception as exc:  # noqa: BLE001 - a malformed multipart body
             return error(400, f"unreadable form: {type(exc).__name__}")
-        fields: dict[str, str] = {}
-        files: dict[str, bytes] = {}
-        async with form:
-            for key, value in form.multi_items():
-                if key in fields or key in files:
-                    return error(400, f"field {key!r} given twice")
-                if isinstance(value, str):
-                    fields[key] = value
-                else:
-                    files[key] = await value.read()
         try:
             status, body = await pool.locate(fields, files)
         except Busy:
@@ -132,15 +132,31 @@ def create_app(pool: Pool, *, max_body: int = MAX_BODY) -> Starlette:
 
     routes = [Route("/", page), Route("/health", health), Route("/map", map_info),
               Route("/locate", locate, methods=["POST"]), Mount("/static", StaticFiles(directory=STATIC))]
-    app = Starlette(routes=routes, lifespan=lifespan,
-                    exception_handlers={HTTPException: not_found, Exception: internal})
+    return Starlette(routes=routes, lifespan=lifespan, middleware=[Middleware(OneLine, pool=pool)],
+                     exception_handlers={HTTPException: not_found, Exception: internal})
 
-    @app.middleware("http")
-    async def one_line(request: Request, call_next: Any) -> Response:
+
+class OneLine:
+    """One log line per request: method, path, status, milliseconds, the requests in (ASGI middleware)."""
+
+    def __init__(self, app: Any, pool: Pool) -> None:
+        self.app = app
+        self.pool = pool
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
         t0 = time.perf_counter()
-        response = await call_next(request)
-        log.info(f"serve: {request.method} {request.url.path} {response.status_code} "
-                 f"{1e3 * (time.perf_counter() - t0):.0f} ms, {pool.pending} of {pool.capacity} in")
-        return response
+        status = [500]
 
-    return app
+        async def sent(message: Any) -> None:
+            if message["type"] == "http.response.start":
+                status[0] = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, sent)
+        finally:
+            log.info(f"serve: {scope['method']} {scope['path']} {status[0]} "
+                     f"{1e3 * (time.perf_counter() - t0):.0f} ms, {self.pool.pending} of {self.pool.capacity} in")
