@@ -101,7 +101,8 @@ def view_cones(frame: Any, fov_deg: float | None = None, range_m: float = CONE_R
     yaw = np.radians(frame[f"{prefix}yaw_deg"].to_numpy(np.float64))
     col = f"{prefix}fov_deg"
     fov = frame[col].to_numpy(np.float64) if col in frame.columns else np.full(len(frame), np.nan)
-    fov = np.radians(np.where(np.isfinite(fov), fov, np.nan if fov_deg is None else fov_deg))
+    fov_d = np.where(np.isfinite(fov), fov, np.nan if fov_deg is None else fov_deg)
+    fov = np.radians(fov_d)
     t = np.linspace(-0.5, 0.5, 17)
     cones = np.full(len(frame), None, dtype=object)
     for i in np.flatnonzero(np.isfinite(x) & np.isfinite(y) & np.isfinite(yaw) & np.isfinite(fov)):
@@ -111,7 +112,7 @@ def view_cones(frame: Any, fov_deg: float | None = None, range_m: float = CONE_R
         cones[i] = shapely.polygons(ring)
     keep = [c for c in frame.columns if c != frame.geometry.name]
     out = gpd.GeoDataFrame(frame[keep].copy(), geometry=gpd.GeoSeries(cones, index=frame.index), crs=frame.crs)
-    out["fov_deg"] = np.degrees(fov)
+    out["fov_deg"] = fov_d
     out["range_m"] = float(range_m)
     return out
 

@@ -50,10 +50,16 @@ def test_cityscapes_table_equals_cityscapesscripts():
     """ids 0-33 are the published package's table: names, train ids and colours (its PyPI release 2.3.0 lacks
     the lane lines 34-45 of the newest labels.py, which is why the table is kept in render, checked here)."""
     labels = pytest.importorskip("cityscapesscripts.helpers.labels").labels
-    ours = {i: (n, t, c) for n, i, t, _, c in label_sets._CITYSCAPES}
-    published = {lab.id: (lab.name, lab.trainId, tuple(lab.color)) for lab in labels if lab.id >= 0}
-    assert published and all(ours[i] == v for i, v in published.items())
-    roles = {lab.id: _role(label_sets.label_set("cityscapes"), lab.id) for lab in labels if lab.id >= 0}
+    cs, tr = label_sets.label_set("cityscapes"), label_sets.label_set("cityscapes-train")
+    published = [lab for lab in labels if lab.id >= 0]
+    assert len(published) == 34
+    for lab in published:
+        assert cs.names[lab.id] == lab.name and tuple(lab.color) in cs.colors, lab
+        if lab.trainId not in (255, -1):  # the train id's role is the label id's
+            assert _role(tr, lab.trainId) == _role(cs, lab.id), lab
+            first = next(x for x in published if x.trainId == lab.trainId)
+            assert tr.names[lab.trainId] == first.name
+    roles = {lab.id: _role(cs, lab.id) for lab in published}
     for lab in labels:  # every flat class is ground, construction is building only for "building", sky is sky
         if lab.id >= 0 and lab.category in ("flat", "sky"):
             assert roles[lab.id] == ("sky" if lab.category == "sky" else "ground"), lab.name

@@ -81,7 +81,7 @@ def test_answers_equal_the_cli(service, files, capsys):
         r = post(service, up, **fields)
         assert r.status_code == 200, r.text
         got, want = r.json(), cli_answer(capsys, files, *argv)
-        assert set(got) == set(want)
+        assert set(got) - {"warnings"} == set(want)
         assert np.hypot(got["x"] - want["x"], got["y"] - want["y"]) <= 0.5, (got, want)
         assert abs((got["heading_deg"] - want["heading_deg"] + 180) % 360 - 180) < 1.0
         assert got["localized"] == want["localized"] and got["crs"] == "EPSG:25833"
@@ -91,11 +91,11 @@ def test_answers_equal_the_cli(service, files, capsys):
 def test_concurrent_answers_equal_sequential_ones(service, files):
     reqs = [({"labels": p}, {"label_set": "cityscapes"}) for p in files.labels[:2]]
     reqs.append(({"edges": files.edges, "faces": files.faces}, {}))
-    seq = [post(service, *r).json() for r in reqs]
+    seq = [post(service, up, **f).json() for up, f in reqs]
     out: dict[int, dict] = {}
 
     def one(i: int) -> None:
-        out[i] = post(service, *reqs[i]).json()
+        out[i] = post(service, reqs[i][0], **reqs[i][1]).json()
 
     threads = [threading.Thread(target=one, args=(i,)) for i in range(len(reqs))]
     for t in threads:
@@ -146,7 +146,7 @@ def test_bad_input_is_a_4xx_with_one_line(service, files):
     one_line_error(service.get("/nowhere"), 404)
     one_line_error(service.get("/locate"), 405)
     one_line_error(service.post("/locate", content=b"{}", headers={"content-type": "application/json"}), 415)
-    service.app_.state.max_body = 1000  # the body limit (413 past it)
+    service.app_.state.max_body = 100  # the body limit (413 past it; the label map is a few hundred bytes)
     try:
         one_line_error(post(service, lab, label_set="cityscapes"), 413)
     finally:
@@ -165,8 +165,9 @@ def test_a_disc_that_grazes_the_map_is_answered(service, files):
 def test_one_log_line_per_request_and_a_render(service, files, caplog):
     with caplog.at_level(logging.INFO, logger="citygeo"):
         r = post(service, {"labels": files.labels[0]}, label_set="cityscapes", render="true")
-    lines = [rec.getMessage() for rec in caplog.records if rec.getMessage().startswith("serve: ")]
-    assert len(lines) == 1 and lines[0].startswith("serve: POST /locate 200 ")
+    lines = [rec.getMessage() for rec in caplog.records]
+    assert len(lines) == 1 and lines[0].startswith("serve: POST /locate 200 "), lines  # nothing else logged
+    assert any("field of view" in w for w in r.json()["warnings"])  # the CLI's warning, in the answer
     import base64
     import io
 

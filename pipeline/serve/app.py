@@ -93,13 +93,15 @@ def create_app(pool: Pool, *, max_body: int = MAX_BODY) -> Starlette:
         return JSONResponse(pool.map_info)
 
     async def locate(request: Request) -> Response:
-        if not request.headers.get("content-type", "").startswith("multipart/form-data"):
+        if not request.headers.get("content-type", "").startswith(("multipart/form-data",
+                                                                     "application/x-www-form-urlencoded")):
             return error(415, "POST /locate takes multipart/form-data (files: labels, or edges and faces; fields)")
         limit = getattr(request.app.state, "max_body", max_body)
         try:
             request._body = await _body(request, limit)  # noqa: SLF001 - the form parser reads it from there
         except TooBig:
-            return error(413, f"the request is over {limit / (1 << 20):.3g} MiB")
+            size = f"{limit >> 20} MiB" if limit >= 1 << 20 else f"{limit} bytes"
+            return error(413, f"the request is over {size} (the service's --max-upload-mb)")
         fields: dict[str, str] = {}
         files: dict[str, bytes] = {}
         try:

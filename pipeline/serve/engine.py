@@ -68,7 +68,8 @@ class Engine:
     def locate(self, fields: dict[str, str], files: dict[str, bytes]) -> dict[str, Any]:
         """The single-query JSON of ``citygeo locate MAP ...`` for one request's ``fields`` and uploaded
         ``files`` (see :data:`FIELDS`); with ``render``, also ``render_png`` (base64: the answer's edges over
-        faces at the query camera)."""
+        faces at the query camera); ``warnings``: what the command line would have warned about (e.g. no field
+        of view given), where anything."""
         from locate.priors import flag_prior
 
         unknown = sorted((set(fields) | set(files)) - set(FIELDS))
@@ -97,17 +98,45 @@ class Engine:
             raise CityGeoError("nothing to locate: upload labels (with label_set), or edges and faces, or a photo "
                                "with its labels")
         try:
-            q = m.query_from_files(**{k: files.get(k) for k in FILE_FIELDS}, label_set=label_set,
-                                   fov=num.get("fov"), fov_range=fields.get("fov_range") or None,
-                                   roll=flag.get("roll", False), height=flag.get("height", False),
-                                   use_exif_prior=not flag.get("no_prior", False))
-            a = m.locate(q, prior)
+            with _Warnings() as said:
+                q = m.query_from_files(**{k: files.get(k) for k in FILE_FIELDS}, label_set=label_set,
+                                       fov=num.get("fov"), fov_range=fields.get("fov_range") or None,
+                                       roll=flag.get("roll", False), height=flag.get("height", False),
+                                       use_exif_prior=not flag.get("no_prior", False))
+                a = m.locate(q, prior)
         except CityGeoError as exc:
             raise CityGeoError(_TMP.sub(r"\1", str(exc))) from None  # the upload's field, not a temporary path
         out = a.as_json()
+        if said.messages:  # what the command line would warn about, in the answer instead of the server's log
+            out["warnings"] = said.messages
         if flag.get("render") and a.result is not None and a.result.found:
             out["render_png"] = _overlay_png(m.render(a))
         return out
+
+
+class _Warnings:
+    """The ``citygeo`` logger's warnings of this thread during a block, kept (``messages``) instead of logged."""
+
+    def __enter__(self) -> _Warnings:
+        import logging
+        import threading
+
+        self.messages: list[str] = []
+        self.thread = threading.get_ident()
+        self.logger = logging.getLogger("citygeo")
+        self.logger.addFilter(self.keep)
+        return self
+
+    def keep(self, record: Any) -> bool:
+        import logging
+
+        if record.thread == self.thread and record.levelno == logging.WARNING:
+            self.messages.append(_TMP.sub(r"\1", record.getMessage()))
+            return False
+        return True
+
+    def __exit__(self, *exc: Any) -> None:
+        self.logger.removeFilter(self.keep)
 
 
 def _number(name: str, text: str) -> float:
