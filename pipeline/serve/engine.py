@@ -44,6 +44,23 @@ class Engine:
         self.search = search
         config = search_preset(search or "default") if map_kind(self.path) == "aoi" else None
         self.map = open_map(self.path, search=search, device=device, config=config)  # as citygeo locate opens it
+        self.warm()
+
+    def warm(self) -> None:
+        """Load what the first query would (the CMA library; the scenes of the AOI, or of an index's first
+        :data:`locate.index.citywide.MAX_SCENES` tiles, and their scorers), so it is paid at start-up."""
+        import cma  # noqa: F401 - imports scipy.stats: seconds, once
+
+        b = self.map.backend
+        if self.map.kind == "aoi":
+            refiners = [b.search]
+        else:
+            from locate.index.citywide import MAX_SCENES
+
+            refiners = [b.refiner(t) for t in range(min(len(b.tiles.names), MAX_SCENES))]
+        for ref in refiners:
+            for factor in (1, 2):
+                ref.scorer(factor)
 
     # -- GET /map -------------------------------------------------------------------------------------------
     def describe(self) -> dict[str, Any]:
