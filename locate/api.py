@@ -20,7 +20,6 @@ single-query JSON (``citygeo locate MAP --edges/--labels/--photo ...`` prints it
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -28,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from citygeo.errors import CityGeoError
-from locate.engine import Query, Result, locate_query
+from locate.engine import Query, Result, locate_many
 from locate.priors import Prior
 from render.camera import Camera
 
@@ -64,6 +63,7 @@ class Located:
     hypotheses: int = 0
     candidates: dict[str, int] = field(default_factory=dict)
     form: str = "lean"
+    score_mode: str | None = None
     result: Result | None = field(default=None, repr=False)
     query: Query | None = field(default=None, repr=False)
 
@@ -81,7 +81,7 @@ class Located:
         if self.image is not None:
             out["image"] = self.image
         out.update(self.searched)
-        out.update(hypotheses=self.hypotheses, candidates=self.candidates, form=self.form)
+        out.update(hypotheses=self.hypotheses, candidates=self.candidates, form=self.form, score_mode=self.score_mode)
         return {k: _clean(v) for k, v in out.items()}
 
     def to_frame(self) -> Any:
@@ -139,11 +139,22 @@ def open_map(path: str | Path, *, search: str | None = None, device: str = "cpu"
         An AOI network's device (``cpu``, ``cuda``, ``auto``).
     camera : render.camera.Camera, optional
         The default query camera (default: the run's training camera, the index's camera).
-    aoi, refine, seeds, config
-        An AOI run's bundle (default its own), ``local`` or ``none`` (the network alone), its retrieval
-        seeds and a full :class:`locate.search.SearchConfig`; refused over an index (``refine``: ``none``).
+    aoi : str or Path, optional
+        A run's AOI bundle (default its own); refused over an index.
+    refine : {"local", "none"}
+        A run's refinement (``none``: the network's answer alone); ``none`` is refused over an index.
+    seeds : int, optional
+        A run's retrieval seeds besides the network's answer; refused over an index.
+    config : SearchConfig or CityConfig, optional
+        The whole schedule: a run's :class:`locate.search.SearchConfig`, an index's
+        :class:`locate.engine.LocateConfig`.
     backend : Localizer or CityLocalizer, optional
         One already built (the map reuses it).
+
+    Returns
+    -------
+    Map
+        The map, its ``kind`` (``index`` or ``aoi``), CRS, camera and extent.
 
     Raises
     ------
@@ -320,16 +331,8 @@ class Map:
         use = [p if p is not None else q.prior for p, q in zip(priors, queries, strict=True)]
         src = [s if s is not None else ("given" if p is not None else q.prior_source if q.prior is not None
                                         else None) for s, p, q in zip(sources, priors, queries, strict=True)]
-        t0 = time.perf_counter()
-        b = self.backend
-        cands = b.candidates_many(queries, use, b.locate_config.retrieve)
-        shared = (time.perf_counter() - t0) / max(1, len(queries))
-        out = []
-        for q, p, s, c in zip(queries, use, src, cands, strict=True):
-            r = locate_query(b, q, p, prior_source=s, candidates=c)
-            r.seconds += shared
-            out.append(self.located(r, q))
-        return out
+        results = locate_many(self.backend, queries, use, src)
+        return [self.located(r, q) for r, q in zip(results, queries, strict=True)]
 
     def located(self, r: Result, q: Query) -> Located:
         """The :class:`Located` of an engine result."""
@@ -383,7 +386,8 @@ class Map:
                        localized=bool(r.localized), reason=r.reason, alternatives=alts, ms=round(1e3 * r.seconds, 1),
                        score=float(r.score) if np.isfinite(r.score) else None, tile=tile, network=network, prior=prior,
                        image=q.info or None, searched=searched, hypotheses=int(r.hypotheses),
-                       candidates=r.candidates.channels(), form=q.form, result=r, query=q)
+                       candidates=r.candidates.channels(), form=q.form, result=r, query=q,
+                       score_mode=q.score or ("silhouette" if q.sky is not None else "lean"))
 
     def refiner_of(self, located: Located) -> Any:
         """The search (scene and scorers) at an answer: its tile's, with its query's camera."""
@@ -444,9 +448,39 @@ def _suffix(data: bytes) -> str:
 def localize_images(run_dir: str | Path, images: dict[str, np.ndarray], *, aoi_dir: str | Path | None = None,
                     camera: Camera | None = None, refine: str = "local", config: Any = None, device: str = "cpu",
                     localizer: Any = None) -> dict[str, Any]:
-    """Where one query view was taken, from its lean images (numpy arrays at the camera's size: ``edges``,
-    ``faces``; ``depth`` where the run needs it; optionally ``unknown`` and ``sky``): the single-query JSON
-    (:meth:`Located.as_json`) of an AOI run (``localizer``: one already built, reused across queries)."""
+    """Where one query view was taken in a run's AOI, from its lean images: the single-query JSON.
+
+    Parameters
+    ----------
+    run_dir : str or Path
+        A training run folder (``citygeo train``); ignored when ``localizer`` is given.
+    images : dict of str to numpy.ndarray
+        Channel name -> (h, w) image at the camera's size: ``edges`` and ``faces`` 0/1, ``depth`` where the run
+        needs it; optionally ``unknown`` (pixels left out of the score) and ``sky``.
+    aoi_dir : str or Path, optional
+        The AOI bundle (default: the run's own).
+    camera : render.camera.Camera, optional
+        The query camera (default: the run's training camera).
+    refine : {"local", "none"}
+        ``none``: the network's answer alone.
+    config : locate.search.SearchConfig, optional
+        The search schedule.
+    device : str
+        The network's device.
+    localizer : locate.localizer.Localizer, optional
+        One already built (reused across queries).
+
+    Returns
+    -------
+    dict
+        :meth:`Located.as_json`: x, y, crs, lat, lon, heading_deg, yaw_deg, pitch_deg, fov_deg, roll_deg,
+        confidence, localized, reason, alternatives, ms, and the network's own answer under ``network``.
+
+    Raises
+    ------
+    CityGeoError
+        The run or the AOI is missing or does not match, or an image has the wrong size or a channel is missing.
+    """
     m = open_map(run_dir, backend=localizer, aoi=aoi_dir, camera=camera, refine=refine, config=config, device=device)
     loc = m.backend
     need = set(loc.channels) | ({"edges", "faces"} if loc.refine == "local" else set())
