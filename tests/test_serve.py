@@ -175,3 +175,15 @@ def test_one_log_line_per_request_and_a_render(service, files, caplog):
 
     img = Image.open(io.BytesIO(base64.b64decode(r.json()["render_png"])))
     assert img.size == (40, 30)  # the query camera: the run's size (the 80x60 label map fitted to it)
+
+
+def test_serve_command_refuses_in_one_line(files, capsys, tmp_path):
+    import socket
+
+    from helpers.cli import fails
+
+    fails(capsys, ["serve", tmp_path / "nowhere"], "no such map")
+    with socket.socket() as s:  # a port in use
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        fails(capsys, ["serve", files.run, "--port", str(s.getsockname()[1])], "cannot listen")

@@ -36,6 +36,19 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
                    help="the largest request body (default 32 MiB)")
 
 
+def _check_port(host: str, port: int) -> None:
+    """One error line where the address cannot be listened on (in use, not this machine's), before the map loads."""
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+        with socket.socket(infos[0][0], socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind(infos[0][4])
+    except OSError as exc:
+        raise CityGeoError(f"serve: cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+
+
 def run_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -44,6 +57,7 @@ def run_serve(args: argparse.Namespace) -> int:
     from pipeline.serve.workers import Pool
 
     kind = map_kind(args.map_dir)  # a wrong MAP is one error line before anything starts
+    _check_port(args.host, args.port)
     if args.host not in ("127.0.0.1", "localhost", "::1"):
         log.warning(f"serve: listening on {args.host}: other machines can reach the service")
     pool = Pool(args.map_dir, workers=args.workers, threads=args.threads, queue=args.queue, search=args.search)
