@@ -140,6 +140,8 @@ def add_tiles_arguments(p: argparse.ArgumentParser) -> None:
     where.add_argument("--bbox-wgs84", metavar="W,S,E,N", help="area to tile, in WGS84 degrees (lon,lat,lon,lat)")
     p.add_argument("--tile", type=arg_positive, default=500.0, help="tile size in metres (default 500)")
     add_grid_arguments(p, "each tile", "CRS of the sources where they declare none; also the CRS for OSM extrusion")
+    p.add_argument("--max-area", type=arg_positive, default=None, metavar="KM2",
+                   help="largest area to tile, in km² (default 25): a larger one is refused before any work")
     p.add_argument("--jobs", type=arg_int(1), default=1, help="tiles built at once, one process each (default 1)")
     p.add_argument("--overwrite", action="store_true", help="replace tiles made with other settings")
     add_table_format_argument(p, "each tile's poses.parquet and buildings.parquet")
@@ -147,10 +149,20 @@ def add_tiles_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_tiles(args: argparse.Namespace) -> int:
+    from citygeo.areas import check_area, check_wgs84_bbox, wgs84_area_km2
+
+    bbox = parse_bbox(args.bbox) if args.bbox else None
+    bbox_wgs84 = parse_bbox(args.bbox_wgs84, "--bbox-wgs84") if args.bbox_wgs84 else None
+    if bbox_wgs84 is not None:  # before any work
+        check_wgs84_bbox(bbox_wgs84)
+        check_area(wgs84_area_km2(bbox_wgs84), args.max_area, f"--bbox-wgs84 {args.bbox_wgs84}")
+    else:
+        assert bbox is not None
+        check_area((bbox[2] - bbox[0]) * (bbox[3] - bbox[1]) / 1e6, args.max_area, f"--bbox {args.bbox}")
     index = make_tiles(
         args.sources, args.output,
-        bbox=parse_bbox(args.bbox) if args.bbox else None,
-        bbox_wgs84=parse_bbox(args.bbox_wgs84, "--bbox-wgs84") if args.bbox_wgs84 else None,
+        bbox=bbox,
+        bbox_wgs84=bbox_wgs84,
         tile=args.tile, options=grid_options(args), jobs=args.jobs, overwrite=args.overwrite,
         progress=show_progress(args),
     )

@@ -7,7 +7,8 @@ decompression bomb), a text chunk may inflate to gigabytes, a JPEG may be rename
 * checks the real format by its magic bytes (:func:`sniff`), never by the suffix, against the formats the
   caller accepts (a lossy JPEG is no edge image);
 * reads the size from the header before anything is decoded, and refuses more than ``max_pixels`` pixels
-  (:data:`MAX_PIXELS`) or a size other than ``expect`` (width, height);
+  (:data:`MAX_PIXELS`), fewer than :data:`MIN_SIZE` (32x24) a side, or a size other than ``expect`` (width,
+  height);
 * for a PNG walks its chunk headers first (no decompression): IHDR first, chunks within the file, text
   chunks (``tEXt``, ``zTXt``, ``iTXt``) at most :data:`MAX_TEXT_BYTES` in all; Pillow's own limits
   (``MAX_TEXT_CHUNK``, the decompression-bomb check) stay on;
@@ -32,6 +33,8 @@ from citygeo.errors import CityGeoError
 
 MAX_PIXELS = 1 << 26
 """Largest image read (67 M pixels, 8192 x 8192), whatever the caller expects."""
+MIN_SIZE = (32, 24)
+"""Smallest image read, (width, height): a query no camera of the project could give (a 1x1 image) is refused."""
 MAX_TEXT_BYTES = 1 << 20
 """Text chunks (metadata) a PNG may hold, in bytes as stored."""
 MAX_CHUNKS = 1 << 16
@@ -104,7 +107,7 @@ def png_size(path: Path, what: str) -> tuple[int, int]:
 
 def read_image(path: str | Path, what: str | None = None, *, formats: tuple[str, ...] = ("png",),
                expect: tuple[int, int] | None = None, max_pixels: int = MAX_PIXELS,
-               expected_by: str = "expected") -> Picture:
+               expected_by: str = "expected", min_size: tuple[int, int] = MIN_SIZE) -> Picture:
     """Decode an image file with the checks of the module doc; ``what`` names it in errors (``--edges x.png``),
     ``expect`` is the (width, height) it must have (``expected_by``: who wants it, for the message)."""
     from PIL import Image
@@ -131,12 +134,12 @@ def read_image(path: str | Path, what: str | None = None, *, formats: tuple[str,
                           f"(rename it {p.stem}{real})")
     try:
         if fmt == "png":  # its size before Pillow sees it
-            _check_size(what, *png_size(p, what), expect, max_pixels, expected_by)
+            _check_size(what, *png_size(p, what), expect, max_pixels, expected_by, min_size)
         with warnings.catch_warnings():
             warnings.simplefilter("error", Image.DecompressionBombWarning)
             with Image.open(p, formats=[NAMES[fmt].upper()]) as im:
                 w, h = im.size  # the header only: nothing decoded yet
-                _check_size(what, w, h, expect, max_pixels, expected_by)
+                _check_size(what, w, h, expect, max_pixels, expected_by, min_size)
                 im.load()
                 mode, pixels = im.mode, np.asarray(im)
                 rgba = np.asarray(im.convert("RGBA")) if mode in ("P", "PA") else None
@@ -155,9 +158,11 @@ def read_image(path: str | Path, what: str | None = None, *, formats: tuple[str,
 
 
 def _check_size(what: str, w: int, h: int, expect: tuple[int, int] | None, max_pixels: int,
-                expected_by: str = "expected") -> None:
+                expected_by: str = "expected", min_size: tuple[int, int] = MIN_SIZE) -> None:
     if w < 1 or h < 1 or w * h > max_pixels:
         raise _fail(what, f"{w}x{h} pixels; refused (at most {max_pixels} pixels are decoded)")
+    if w < min_size[0] or h < min_size[1]:
+        raise _fail(what, f"{w}x{h} pixels; refused: a query image needs at least {min_size[0]}x{min_size[1]} pixels")
     if expect is not None and (w, h) != tuple(expect):
         raise _fail(what, f"{w}x{h} pixels; {expected_by} {expect[0]}x{expect[1]}")
 

@@ -3,8 +3,10 @@
 ``citygeo index`` (:mod:`locate.index.build`) builds the index; ``citygeo queries INDEX`` and ``citygeo render INDEX
 --poses`` only need its frame, so this small reader lives here, below every layer that reads it:
 
-* :func:`read_index` opens a finished index (``index.json``, format ``citygeo-index``) and checks that the
-  tile bundles it names are there (a missing tile is one clear error naming it);
+* :func:`read_index` opens a finished index (``index.json``, format ``citygeo-index``): its fields checked by
+  type and range (:mod:`citygeo.index_schema`), its parts by count, shape, dtype, index id and (under
+  64 MB) digest (:mod:`citygeo.index_parts`), and the tile bundles it names there (a missing or broken part
+  is one clear error naming it and the index);
 * :class:`IndexTiles` finds the tile of a position (the square ``bounds`` of its bundle, half-open
   ``[x0, x1) x [y0, y1)`` but closed on the grid's last column and row, so each position has one tile)
   and opens the bundles;
@@ -22,6 +24,8 @@ import numpy as np
 
 from citygeo.bundle import AOI_JSON, Bundle, read_bundle
 from citygeo.errors import CityGeoError
+from citygeo.index_parts import check_parts, part_files
+from citygeo.index_schema import check_index_meta
 from citygeo.io import read_json
 
 INDEX_JSON = "index.json"
@@ -37,23 +41,82 @@ def is_index_dir(path: str | Path) -> bool:
 
 def read_index(path: str | Path, check_tiles: bool = True, calibrating: bool = False) -> dict[str, Any]:
     """A finished index's ``index.json`` (with ``root`` added); a clear error when it is not one, when its
-    build is unfinished, or (``check_tiles``) when a tile bundle it names is missing. ``calibrating``: also
-    an index whose build has reached its last stage (the calibration, which locates views over it)."""
+    build is unfinished, when a field is missing or wrong, when a part is missing, from another index or
+    changed since the build (:func:`open_problems`), or (``check_tiles``) when a tile bundle it names is
+    missing. ``calibrating``: also an index whose build has reached its last stage (the calibration, which
+    locates views over it)."""
     root = Path(path)
     if not (root / INDEX_JSON).is_file():
         raise CityGeoError(f"{root}: not a citygeo index (no {INDEX_JSON}; build one with `citygeo index`)")
     meta = read_json(root / INDEX_JSON)
     if not isinstance(meta, dict) or meta.get("format") != INDEX_FORMAT:
         raise CityGeoError(f"{root / INDEX_JSON}: not a citygeo index")
-    if not (meta.get("complete") or (calibrating and meta.get("stage") == "calibration")):
+    if not (meta.get("complete") is True or (calibrating and meta.get("stage") == "calibration")):
         raise CityGeoError(f"{root}: the index build did not finish; rerun `citygeo index` with the same "
                            "arguments to resume it")
+    check_index_meta(meta, root / INDEX_JSON, complete=meta.get("complete") is True)
     meta["root"] = str(root)
     if check_tiles:
-        for t in meta.get("tiles", []):
+        for t in meta["tiles"]:
             if not (root / t["path"] / AOI_JSON).is_file():
                 raise CityGeoError(f"{root}: tile {t['name']} is missing ({root / t['path']}); rebuild the index")
+    problems = open_problems(root, meta)
+    if problems:
+        raise CityGeoError(f"{root}: refused, a broken part: {problems[0]}"
+                           + (f" (and {len(problems) - 1} more; `citygeo check {root}` lists them)"
+                              if len(problems) > 1 else "") + "; rebuild the index")
     return meta
+
+
+_OPENED: dict[tuple[str, ...], list[str]] = {}
+"""Parts checked in this process, by the stat of every file they hold (a changed file is checked again)."""
+
+
+def _stat_key(root: Path, meta: dict[str, Any]) -> tuple[str, ...] | None:
+    key = [str(root.resolve()), str(meta.get("id")), repr(meta.get("parts"))]
+    try:
+        for rec in meta.get("parts") or []:
+            base = root / str(rec.get("path"))
+            for f in part_files(base) if base.exists() else []:
+                st = (base / f if f else base).stat()
+                key.append(f"{f}:{st.st_size}:{st.st_mtime_ns}:{st.st_ino}")
+    except (OSError, AttributeError, TypeError, ValueError):
+        return None
+    return tuple(key)
+
+
+def open_problems(root: str | Path, meta: dict[str, Any]) -> list[str]:
+    """The open-level problems of the index's parts (:func:`citygeo.index_parts.check_parts`), and of the
+    shapes that must agree: the descriptors (``counts.descriptors`` rows of ``descriptor.dim``), the views
+    table (one row per descriptor); each checked once per process while its files stay as they are."""
+    root = Path(root)
+    key = _stat_key(root, meta)
+    if key is not None and key in _OPENED:
+        return _OPENED[key]
+    problems = check_parts(root, meta) + agreement_problems(meta)
+    if key is not None:
+        _OPENED[key] = problems
+    return problems
+
+
+def agreement_problems(meta: dict[str, Any]) -> list[str]:
+    """Where the recorded parts disagree with ``index.json``'s counts and descriptor (one line each)."""
+    from citygeo.index_parts import part
+
+    out = []
+    n, dim = meta["counts"]["descriptors"], meta["descriptor"]["dim"]
+    desc = part(meta, "database/descriptors.npy")
+    shape = desc.get("shape")
+    if desc and shape != [n, dim]:
+        out.append(f"database/descriptors.npy: shape {shape}, index.json counts {n} descriptors of {dim} values")
+    if desc and desc.get("finite") is not True:
+        out.append("database/descriptors.npy: holds values that are not finite (NaN or infinite descriptors)")
+    if desc and desc.get("dtype") not in ("float32", "float16"):
+        out.append(f"database/descriptors.npy: dtype {desc.get('dtype')}, must be float32 or float16")
+    views = part(meta, "database/views.parquet")
+    if views and views.get("rows") != n:
+        out.append(f"database/views.parquet: {views.get('rows')} rows, index.json counts {n} descriptors")
+    return out
 
 
 def index_crs(meta: dict[str, Any]) -> Any:
@@ -117,5 +180,5 @@ def same_index(frame: dict[str, Any], meta: dict[str, Any]) -> bool:
     return (frame.get("index") or {}).get("id") == meta.get("id")
 
 
-__all__ = ["INDEX_FORMAT", "INDEX_JSON", "TILES_DIR", "IndexTiles", "index_crs", "index_frame", "is_index_dir",
-           "read_index", "same_index"]
+__all__ = ["INDEX_FORMAT", "INDEX_JSON", "TILES_DIR", "IndexTiles", "agreement_problems", "index_crs", "index_frame",
+           "is_index_dir", "open_problems", "read_index", "same_index"]

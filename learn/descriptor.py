@@ -143,6 +143,10 @@ def load_descriptor(path: str | Path) -> tuple[PlaceNet, dict[str, Any]]:
         model = PlaceNet(spec)
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise CityGeoError(f"{path}: a damaged descriptor checkpoint (spec: {str(exc)[:120]})") from None
+    bad = [k for k, v in weights.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise CityGeoError(f"{path}: a damaged descriptor checkpoint (weights that are not finite: "
+                           f"{', '.join(bad[:3])}{' and more' if len(bad) > 3 else ''})")
     load_weights(model, weights, path)
     model.eval()
     return model, {k: v for k, v in ckpt.items() if k != "model"}

@@ -55,6 +55,8 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
                "export a run's network as safetensors weights with its config beside them"),
     "index": ("locate.index.cli", "add_index_arguments", "run_index",
               "build a localization index over an area of a city model (tiles, views, learned descriptor)"),
+    "check": ("locate.index.check", "add_check_arguments", "run_check",
+              "check that an index is whole: every part digested, every field of index.json checked"),
     "locate": ("locate.cli", "add_locate_arguments", "run_locate",
                "localize query views: the network's answer refined by render and compare"),
     "demo": ("pipeline.demo", "add_demo_arguments", "run_demo",

@@ -261,7 +261,13 @@ class LeanDataset:
         ends = np.r_[starts[1:], len(sv)]
         for s, e in zip(starts, ends, strict=True):
             lo, hi = int(sv[s]), int(sv[e - 1]) + 1
-            block = arr[lo:hi]
+            try:
+                block = np.asarray(arr[lo:hi])
+            except Exception:  # noqa: BLE001 - Blosc's RuntimeError, zarr's ValueError...: a damaged chunk file
+                raise CityGeoError(damaged_message(self.root, [], [f"{name}/{chunk_key(arr, int(lo // chunk))}"])
+                                   ) from None
+            if block.shape != (hi - lo, *arr.shape[1:]):
+                raise CityGeoError(damaged_message(self.root, [], [f"{name}/{chunk_key(arr, int(lo // chunk))}"]))
             out[order[s:e]] = block[sv[s:e] - lo]
         return out
 

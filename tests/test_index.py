@@ -10,6 +10,7 @@ import geopandas as gpd
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import TINY_INDEX_FLAGS
 from helpers.cli import fails
 
 from citygeo.errors import CityGeoError
@@ -17,17 +18,12 @@ from citygeo.index_meta import IndexTiles, read_index
 from locate.confidence import choose_threshold, fit
 from pipeline.cli import main as cli
 
-# a 100 x 50 m strip of the sample in two 50 m tiles (x 391400-391500, y 5817800-5817850)
-BBOX = "391400,5817800,391500,5817850"
-FLAGS = ["--bbox", BBOX, "--tile", "50", "--margin", "60", "--preset", "demo", "--step", "10", "--size", "40x30",
-         "--steps", "12", "--calibration", "10", "-q"]
+FLAGS = TINY_INDEX_FLAGS
 
 
 @pytest.fixture(scope="module")
-def index(tmp_path_factory, berlin_sample) -> Path:
-    out = tmp_path_factory.mktemp("index") / "idx"
-    assert cli(["index", berlin_sample, "-o", out, *FLAGS]) == 0
-    return out
+def index(tiny_index) -> Path:
+    return tiny_index  # the session's (conftest.py): built once for every test file that needs an index
 
 
 @pytest.fixture(scope="module")

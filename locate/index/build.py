@@ -28,15 +28,28 @@ model and threshold, :mod:`locate.confidence`), ``sources``, ``settings``, ``pre
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 from typing import Any
 
+from citygeo.areas import check_area, check_wgs84_bbox, holds_building, wgs84_area_km2
 from citygeo.crs import crs_label, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError
 from citygeo.index_meta import INDEX_FORMAT, INDEX_JSON, TILES_DIR
+from citygeo.index_parts import stamp_parts
 from citygeo.io import claim_dir, read_json, sha256, write_json
-from locate.index.settings import INDEX_KIND, Build, IndexSettings, check_out, index_preset, peak_mb, stage_key
+from locate.index.guard import BuildLock, clean_failed
+from locate.index.settings import (
+    BUILD_DIR,
+    INDEX_KIND,
+    Build,
+    IndexSettings,
+    check_out,
+    index_preset,
+    peak_mb,
+    stage_key,
+)
 from locate.index.stages import (
     area_stage,
     calibration_stage,
@@ -46,12 +59,21 @@ from locate.index.stages import (
     views_stage,
 )
 
+INDEX_VERSION = 2
+"""``index.json``'s version: 2 records the parts (:mod:`citygeo.index_parts`)."""
+
 
 def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float, float, float, float] | None = None,
                 bbox_wgs84: tuple[float, float, float, float] | None = None, crs: str | None = None,
                 preset: str = "default", settings: IndexSettings | None = None, dask: str | None = None,
-                scheduler: str | None = None, progress: bool = False) -> dict[str, Any]:
-    """Build (or resume) the index ``out`` over ``sources`` (see the module doc); returns ``index.json``."""
+                scheduler: str | None = None, progress: bool = False,
+                max_area_km2: float | None = None) -> dict[str, Any]:
+    """Build (or resume) the index ``out`` over ``sources`` (see the module doc); returns ``index.json``.
+
+    The area is checked before anything is written (:mod:`citygeo.areas`: WGS84 bounds, at most
+    ``max_area_km2``, default 25 km², at least one building); one build at a time holds the folder
+    (:class:`locate.index.guard.BuildLock`); a build that created the folder and fails removes it, one
+    interrupted keeps it to resume."""
     t0 = time.perf_counter()
     paths = [Path(p) for p in sources]
     if not paths:
@@ -64,7 +86,45 @@ def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float
     s = settings or index_preset(preset)
     out = check_out(Path(out), paths)  # the output rule (citygeo.io): creates nothing
     target = parse_crs(crs) if crs else None
+    check_index_area(paths, bbox, bbox_wgs84, target, max_area_km2)  # before any write: nothing to leave behind
+    before = sorted(os.listdir(out)) if out.is_dir() else None  # None: this build creates the folder
     claim_dir(out, INDEX_KIND)  # the first write: a refused build leaves nothing
+    with BuildLock(out / BUILD_DIR, out):
+        try:
+            return _build(paths, out, bbox, bbox_wgs84, crs, target, preset, s, dask, scheduler, progress,
+                              max_area_km2, t0)
+        except BaseException as exc:
+            clean_failed(out, before, exc)
+            raise
+
+
+def check_index_area(paths: list[Path], bbox: tuple[float, float, float, float] | None,
+                     bbox_wgs84: tuple[float, float, float, float] | None, crs: Any,
+                     max_area_km2: float | None) -> None:
+    """Refuse an area that is no area, is larger than ``max_area_km2`` or holds no building (before any work)."""
+    if bbox_wgs84 is not None:
+        check_wgs84_bbox(bbox_wgs84)
+        check_area(wgs84_area_km2(bbox_wgs84), max_area_km2, f"--bbox-wgs84 {','.join(f'{v:g}' for v in bbox_wgs84)}")
+    elif bbox is not None:
+        check_area((bbox[2] - bbox[0]) * (bbox[3] - bbox[1]) / 1e6, max_area_km2,
+                   f"--bbox {','.join(f'{v:g}' for v in bbox)}")
+    else:
+        return  # the sources' whole extent: checked by the area stage once it is known
+    if not holds_building(paths, bbox, bbox_wgs84, crs):
+        flag, box = ("--bbox-wgs84", bbox_wgs84) if bbox_wgs84 is not None else ("--bbox", bbox)
+        note = ""
+        if bbox_wgs84 is not None:
+            w, so, e, n = bbox_wgs84
+            if -180 <= so < n <= 180 and -90 <= w < e <= 90 and holds_building(paths, None, (so, w, n, e), crs):
+                note = f"; with latitude and longitude the other way round ({flag} {so:g},{w:g},{n:g},{e:g}) it does"
+        raise CityGeoError(f"{flag} {','.join(f'{v:g}' for v in box)}: holds no building of "  # type: ignore[union-attr]
+                           f"{', '.join(str(p) for p in paths)}; nothing to index{note}")
+
+
+def _build(paths: list[Path], out: Path, bbox: Any, bbox_wgs84: Any, crs: str | None, target: Any, preset: str,
+           s: IndexSettings,
+           dask: str | None, scheduler: str | None, progress: bool, max_area_km2: float | None,
+           t0: float) -> dict[str, Any]:
     srcs = [{"path": str(p.resolve()), "sha256": sha256(p)} for p in paths]
     build = Build(out, progress)
     old = read_json(out / INDEX_JSON, missing_ok=True)
@@ -76,12 +136,16 @@ def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float
     keys["database"] = stage_key([keys["descriptor"]])
     keys["calibration"] = stage_key([keys["database"], list(s.size), s.calibration_queries,
                                 list(s.calibration_corrupt), s.seed])
-    if old is not None and old.get("complete") and old.get("params", {}).get("calibration") == keys["calibration"]:
+    if old is not None and old.get("complete") and old.get("params", {}).get("calibration") == keys["calibration"] \
+            and old.get("version") == INDEX_VERSION:
         return old
-    write_json(out / INDEX_JSON, {"format": INDEX_FORMAT, "version": 1, "complete": False, "params": keys})
+    write_json(out / INDEX_JSON, {"format": INDEX_FORMAT, "version": INDEX_VERSION, "complete": False,
+                                  "params": keys})
     stages: dict[str, Any] = {}
     stages["area"] = area_stage(build, keys["area"], paths, bbox, bbox_wgs84, target)
     area = stages["area"]
+    ab = area["bbox"]
+    check_area((ab[2] - ab[0]) * (ab[3] - ab[1]) / 1e6, max_area_km2, f"{', '.join(map(str, paths))}: the area")
     stages["tiles"] = tiles_stage(build, keys["tiles"], paths, out / TILES_DIR, area, s, crs)
     stages["views"] = views_stage(build, keys["views"], out, s, dask, scheduler)
     stages["descriptor"] = descriptor_stage(build, keys["descriptor"], out, s)
@@ -109,10 +173,10 @@ def _index_meta(out: Path, keys: dict[str, str], stages: dict[str, Any], s: Inde
     wgs = [float(v) for v in to_wgs84(crs).transform_bounds(*bb, densify_pts=21)]
     views = stages["views"]
     db = stages["database"]
-    stage_rec = {k: {kk: vv for kk, vv in v.items() if kk not in ("key", "confidence", "crs_wkt")}
+    stage_rec = {k: {kk: vv for kk, vv in v.items() if kk not in ("key", "confidence", "crs_wkt", "parts")}
                  for k, v in stages.items()}
     return {
-        "format": INDEX_FORMAT, "version": 1, "id": keys["database"], "complete": False,
+        "format": INDEX_FORMAT, "version": INDEX_VERSION, "id": keys["database"], "complete": False,
         "crs": crs_label(crs), "crs_wkt": area["crs_wkt"],
         "extent": {"bbox": bb, "bbox_wgs84": wgs, "source": area["source"]},
         "tiles": [{"name": t["name"], "bounds": t["bounds"], "path": f"{TILES_DIR}/{t['path']}",
@@ -133,6 +197,7 @@ def _index_meta(out: Path, keys: dict[str, str], stages: dict[str, Any], s: Inde
                       "bytes": db["bytes"]},
         "size_bytes": _folder_bytes(out),
         "sources": srcs, "settings": s.as_dict(), "preset": preset, "params": keys,
+        "parts": stamp_parts([p for v in stages.values() for p in v.get("parts", [])], keys["database"]),
     }
 
 

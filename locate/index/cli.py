@@ -52,6 +52,8 @@ def add_index_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=arg_int(1), default=None, metavar="N", help="descriptor training steps (preset)")
     p.add_argument("--calibration", type=arg_int(8), default=None, metavar="N",
                    help="held-out queries that calibrate the confidence (preset)")
+    p.add_argument("--max-area", type=arg_positive, default=None, metavar="KM2",
+                   help="largest area to index, in km² (default 25): a larger one is refused before any work")
     dist = p.add_mutually_exclusive_group()
     dist.add_argument("--dask", default=None, metavar="local:N", help="render the views on N local Dask workers")
     dist.add_argument("--scheduler", default=None, metavar="ADDR", help="render on a running Dask scheduler's workers")
@@ -68,7 +70,7 @@ def run_index(args: argparse.Namespace) -> int:
     meta = build_index(args.sources, args.output, bbox=parse_bbox(args.bbox) if args.bbox else None,
                        bbox_wgs84=parse_bbox(args.bbox_wgs84, "--bbox-wgs84") if args.bbox_wgs84 else None,
                        crs=args.crs, preset=args.preset, settings=s, dask=args.dask, scheduler=args.scheduler,
-                       progress=show_progress(args))
+                       progress=show_progress(args), max_area_km2=args.max_area)
     c, conf = meta["counts"], meta.get("confidence") or {}
     summary = {"index": str(args.output), "tiles": c["tiles"], "views": c["valid_views"],
                "descriptors": c["descriptors"], "build_seconds": meta["build_seconds"],
@@ -150,11 +152,10 @@ def locate_files_index(args: argparse.Namespace, meta: dict[str, Any], prior: An
         raise CityGeoError("-o is for a QUERIES dataset; the single-query form prints JSON")
     if args.edges is None or args.faces is None:
         raise CityGeoError("one query over an index needs --edges E.png and --faces F.png")
-    cam = meta["camera"]
-    from PIL import Image
+    from citygeo.images import read_image
 
-    with Image.open(args.edges) if Path(args.edges).is_file() else _missing(args.edges, "edges") as im:
-        w, h = im.size
+    cam = meta["camera"]
+    h, w = read_image(args.edges, f"--edges {args.edges}").pixels.shape[:2]  # bounded: size and format checked
     fov = float(args.fov) if args.fov is not None else float(cam["fov_deg"])
     loc = CityLocalizer(args.run_dir, camera=Camera(int(w), int(h), fov))
     edges = read_png(args.edges, "edges", (w, h))
@@ -170,6 +171,3 @@ def locate_files_index(args: argparse.Namespace, meta: dict[str, Any], prior: An
             "confidence": a.confidence, "localized": a.localized, "tile": a.tile,
             "prior": None if prior is None else prior.as_dict(), "ms": round(1e3 * a.seconds, 1)}
 
-
-def _missing(path: Path, kind: str) -> Any:
-    raise CityGeoError(f"--{kind} {path}: no such file")

@@ -11,6 +11,7 @@ import numpy as np
 from citygeo.aoi import GridOptions
 from citygeo.errors import CityGeoError
 from citygeo.extent import sources_extent
+from citygeo.index_parts import describe_parts
 from citygeo.io import atomic_path
 from citygeo.tiles import make_tiles
 from locate.index.settings import Build, IndexSettings, peak_mb, remove_ours
@@ -54,7 +55,8 @@ def tiles_stage(build: Build, key: str, paths: list[Path], out: Path, area: dict
     index = make_tiles(paths, out, bbox=tuple(area["bbox"]), tile=s.tile, options=options, overwrite=True,
                        progress=build.progress, clip=True)
     return build.record("tiles", key, t0, tiles=len(index["tiles"]), peak_memory_mb=index["peak_rss_mb"],
-                        train_poses_valid=index["counts"]["train_poses_valid"])
+                        train_poses_valid=index["counts"]["train_poses_valid"],
+                        parts=describe_parts(out.parent, out.name))
 
 
 def views_stage(build: Build, key: str, out: Path, s: IndexSettings, dask: str | None,
@@ -108,7 +110,7 @@ def descriptor_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dic
     model, record = train_descriptor(views, out / "descriptor", spec, train, progress=build.progress)
     save_descriptor(model, out / "descriptor" / "model.pt", {"record": record})
     return build.record("descriptor", key, t0, descriptor={"arch": "PlaceNet", **spec.as_dict(), **record},
-                        peak_memory_mb=peak_mb())
+                        peak_memory_mb=peak_mb(), parts=describe_parts(out, "descriptor/model.pt"))
 
 
 def database_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
@@ -161,7 +163,8 @@ def database_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
     return build.record("database", key, t0, descriptors=len(desc), positions=positions, backend=index.backend,
                         nlist=index.nlist if index.backend == "faiss-ivf" else None, nprobe=index.nprobe,
                         bytes=int(desc.nbytes + (folder / VIEWS_PARQUET).stat().st_size),
-                        peak_memory_mb=peak_mb())
+                        peak_memory_mb=peak_mb(), parts=describe_parts(out, *(f"{DATABASE}/{n}" for n in (
+                            DESCRIPTORS_NPY, VIEWS_PARQUET, FAISS_INDEX))))
 
 
 def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dict[str, Any]:
@@ -217,4 +220,5 @@ def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> di
                  "ms_per_query": float(table["ms"].mean())})
     build.say("calibration", f"threshold {cal.threshold:.3f}: localized {conf['localized_share']:.2f}, "
                              f"precision within 5 m {conf['precision_5m'] or 0:.3f}")
-    return build.record("calibration", key, t0, confidence=conf, peak_memory_mb=peak_mb())
+    return build.record("calibration", key, t0, confidence=conf, peak_memory_mb=peak_mb(),
+                        parts=describe_parts(out, f"{CALIBRATION}/queries.parquet", f"{CALIBRATION}/answers.parquet"))
