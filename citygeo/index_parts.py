@@ -184,6 +184,8 @@ def check_part(root: Path, rec: Any, index_id: str, *, digest: bool | None = Non
         if size != rec.get("bytes"):
             return f"{rel}: {size} bytes, index.json recorded {rec.get('bytes')} (truncated or changed since the build)"
         for key, value in _facts_to_check(path, rec).items():
+            if key == "finite" and not value:
+                return f"{rel}: holds values that are not finite (NaN or infinite), index.json recorded them finite"
             if value != rec.get(key):
                 return f"{rel}: {key} {value}, index.json recorded {rec.get(key)}"
         if (digest or (digest is None and size < OPEN_DIGEST_BYTES)) and part_digest(path, files) != rec.get("sha256"):

@@ -202,6 +202,7 @@ def test_descriptors_recorded_consistently_but_wrong_are_refused(tiny_index, tmp
         next(i for i, p in enumerate(m["parts"]) if p["path"] == "database/descriptors.npy"),
         describe_part(d, "database/descriptors.npy", m["id"])))
     locate_fails(capsys, d, pngs, "database/descriptors.npy", "shape [", "of 128 values")
+    shutil.copy(tiny_index / "database/descriptors.npy", d / "database/descriptors.npy")
     _nan(d)
     edit_meta(d, lambda m: m["parts"].__setitem__(
         next(i for i, p in enumerate(m["parts"]) if p["path"] == "database/descriptors.npy"),
@@ -292,8 +293,8 @@ AREAS = {
     "below --max-area": (["--bbox", TINY_INDEX_BBOX, "--max-area", "0.001"], "km², larger than the 0.001 km² limit"),
     "no building": (["--bbox", "391000,5817000,391020,5817020"], "holds no building"),
     "far from the data": (["--bbox-wgs84", "13.0,52.0,13.01,52.01"], "holds no building"),
-    "Berlin latitude first": (["--bbox-wgs84", "52.499,13.399,52.5,13.401"], "holds no building",
-                              "other way round (--bbox-wgs84 13.399,52.499,13.401,52.5) it does"),
+    "Berlin latitude first": (["--bbox-wgs84", "52.4995,13.3995,52.5,13.4005"], "holds no building",
+                              "other way round (--bbox-wgs84 13.3995,52.4995,13.4005,52.5) it does"),
 }
 
 
