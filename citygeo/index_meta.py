@@ -24,7 +24,7 @@ import numpy as np
 
 from citygeo.bundle import AOI_JSON, Bundle, read_bundle
 from citygeo.errors import CityGeoError
-from citygeo.index_parts import check_parts, part_files
+from citygeo.index_parts import check_parts, part_files, seal_problem
 from citygeo.index_schema import check_index_meta
 from citygeo.io import read_json
 
@@ -93,7 +93,10 @@ def open_problems(root: str | Path, meta: dict[str, Any]) -> list[str]:
     key = _stat_key(root, meta)
     if key is not None and key in _OPENED:
         return _OPENED[key]
-    problems = check_parts(root, meta) + agreement_problems(meta)
+    sealed = seal_problem(meta)
+    problems = check_parts(root, meta) + agreement_problems(meta) + ([sealed] if sealed else [])
+    if not problems:
+        problems = views_problems(root, meta)
     if key is not None:
         _OPENED[key] = problems
     return problems
@@ -116,7 +119,38 @@ def agreement_problems(meta: dict[str, Any]) -> list[str]:
     views = part(meta, "database/views.parquet")
     if views and views.get("rows") != n:
         out.append(f"database/views.parquet: {views.get('rows')} rows, index.json counts {n} descriptors")
+    lacking = sorted(set(VIEW_COLUMNS) - set(views.get("columns") or [])) if views else []
+    if lacking:
+        out.append(f"database/views.parquet: lacks the columns {', '.join(lacking)}")
+    if views and views.get("finite") is not True:
+        out.append("database/views.parquet: holds values that are not finite")
     return out
+
+
+VIEW_COLUMNS = ("x", "y", "yaw_deg", "pitch_deg", "tile_index")
+"""The columns of the views table the localizer reads."""
+
+
+def views_problems(root: Path, meta: dict[str, Any]) -> list[str]:
+    """Where the views table's values cannot be the index's: a view outside every tile, or of a tile that is not
+    the index's (read whole: a few MB for the largest index)."""
+    import pyarrow.parquet as pq
+
+    try:
+        t = pq.read_table(root / "database/views.parquet", columns=list(VIEW_COLUMNS))
+        tile = t.column("tile_index").to_numpy(zero_copy_only=False)
+        xy = np.column_stack([t.column("x").to_numpy(zero_copy_only=False),
+                              t.column("y").to_numpy(zero_copy_only=False)]).astype(np.float64)
+    except Exception as exc:  # noqa: BLE001 - pyarrow's errors on a damaged table
+        return [f"database/views.parquet: unreadable ({type(exc).__name__}: {str(exc)[:100]})"]
+    if tile.dtype.kind not in "iu" or len(tile) and (tile.min() < 0 or tile.max() >= len(meta["tiles"])):
+        return [f"database/views.parquet: tile_index values outside the index's {len(meta['tiles'])} tiles"]
+    x0, y0, x1, y1 = meta["extent"]["bbox"]
+    slack = float(meta.get("margin") or 0) + float(meta["grid"]["step"])
+    if len(xy) and not ((xy[:, 0] >= x0 - slack).all() and (xy[:, 0] <= x1 + slack).all()
+                        and (xy[:, 1] >= y0 - slack).all() and (xy[:, 1] <= y1 + slack).all()):
+        return ["database/views.parquet: views outside the index's extent"]
+    return []
 
 
 def index_crs(meta: dict[str, Any]) -> Any:

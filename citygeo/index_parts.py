@@ -16,6 +16,9 @@ entry per part, :func:`describe_part`)::
   ``columns`` (a ``.parquet`` table, from its footer), ``finite`` (every float in it is finite);
 * anything else a stage adds (``describe_part(..., tiles=2)``).
 
+``index.json`` itself carries ``digest``, the SHA-256 of its other fields as sorted JSON (:func:`seal`): an
+edited or swapped ``index.json`` is refused like a changed part.
+
 Nothing here knows a part by name: a stage that adds a part (skylines, a photo descriptor) records it with
 :func:`describe_part` and the checks follow. :data:`REQUIRED_PARTS` are those the localizer cannot work
 without; ``index.json`` must list them.
@@ -240,10 +243,36 @@ def check_parts(root: str | Path, meta: dict[str, Any], *, full: bool = False,
     return problems
 
 
+SEAL = "digest"
+"""The field of ``index.json`` that holds the SHA-256 of the rest of it (:func:`seal`)."""
+
+
+def meta_digest(meta: dict[str, Any]) -> str:
+    """The SHA-256 of ``index.json``'s fields as sorted JSON, less :data:`SEAL` and the reader's ``root``."""
+    import json
+
+    body = {k: v for k, v in meta.items() if k not in (SEAL, "root")}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, allow_nan=True).encode()).hexdigest()
+
+
+def seal(meta: dict[str, Any]) -> dict[str, Any]:
+    """``meta`` with its :data:`SEAL` set: any later change of ``index.json`` (a threshold edited, another index's
+    file copied over) is refused at open."""
+    return {**meta, SEAL: meta_digest(meta)}
+
+
+def seal_problem(meta: dict[str, Any]) -> str | None:
+    """The problem of an ``index.json`` whose seal does not match its fields (None when it does)."""
+    if meta.get(SEAL) != meta_digest(meta):
+        return "index.json: changed since the build (its digest does not match its fields)"
+    return None
+
+
 def part(meta: dict[str, Any], rel: str) -> dict[str, Any]:
     """The ``parts`` entry of ``rel`` (empty when not recorded)."""
     return next((p for p in meta.get("parts") or [] if isinstance(p, dict) and p.get("path") == rel), {})
 
 
-__all__ = ["OPEN_DIGEST_BYTES", "REQUIRED_PARTS", "check_part", "check_parts", "describe_part", "describe_parts",
-           "part", "part_digest", "part_files", "stamp_parts", "table_facts"]
+__all__ = ["OPEN_DIGEST_BYTES", "REQUIRED_PARTS", "SEAL", "check_part", "check_parts", "describe_part",
+           "describe_parts", "meta_digest", "part", "part_digest", "part_files", "seal", "seal_problem", "stamp_parts",
+           "table_facts"]

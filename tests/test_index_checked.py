@@ -172,6 +172,9 @@ DAMAGE = {
     "a database from another index": (_other_database, "database/descriptors.npy", "changed since the build"),
     "a part recorded for another index": (_recorded_for_another, "belongs to the index", "0123456789abcdef"),
     "index.json of another index": (_other_index_json, "belongs to the index", "fedcba9876543210"),
+    "a threshold edited (0: everything localized)": (
+        lambda d: edit_meta(d, lambda m: m["confidence"].__setitem__("threshold", 0.0)), "index.json",
+        "changed since the build"),
     "a truncated views table": (_truncate("database/views.parquet"), "database/views.parquet", "truncated"),
     "a truncated descriptor network": (_truncate("descriptor/model.pt"), "descriptor/model.pt", "truncated"),
     "no descriptors": (_remove("database/descriptors.npy"), "database/descriptors.npy", "missing"),

@@ -37,7 +37,7 @@ from citygeo.areas import check_area, check_wgs84_bbox, holds_building, wgs84_ar
 from citygeo.crs import crs_label, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError
 from citygeo.index_meta import INDEX_FORMAT, INDEX_JSON, TILES_DIR
-from citygeo.index_parts import stamp_parts
+from citygeo.index_parts import seal, stamp_parts
 from citygeo.io import claim_dir, read_json, sha256, write_json
 from locate.index.guard import BuildLock, clean_failed
 from locate.index.settings import (
@@ -152,12 +152,13 @@ def _build(paths: list[Path], out: Path, bbox: Any, bbox_wgs84: Any, crs: str | 
     stages["database"] = database_stage(build, keys["database"], out)
     meta = _index_meta(out, keys, stages, s, preset, srcs, t0)
     meta["stage"] = "calibration"
-    write_json(out / INDEX_JSON, meta)  # not complete: only the calibration reads the index as it stands
+    write_json(out / INDEX_JSON, seal(meta))  # not complete: only the calibration reads the index as it stands
     stages["calibration"] = calibration_stage(build, keys["calibration"], out, s)
     meta = _index_meta(out, keys, stages, s, preset, srcs, t0)
     meta["confidence"] = stages["calibration"]["confidence"]
     meta["stage"] = "done"
     meta["complete"] = True
+    meta = seal(meta)
     write_json(out / INDEX_JSON, meta)
     return meta
 

@@ -21,8 +21,8 @@ from typing import Any
 
 from citygeo.cliargs import add_common_arguments
 from citygeo.errors import CityGeoError
-from citygeo.index_meta import AOI_JSON, INDEX_FORMAT, INDEX_JSON, agreement_problems
-from citygeo.index_parts import check_parts
+from citygeo.index_meta import AOI_JSON, INDEX_FORMAT, INDEX_JSON, agreement_problems, views_problems
+from citygeo.index_parts import check_parts, seal_problem
 from citygeo.index_schema import index_problems
 from citygeo.io import read_json
 
@@ -51,6 +51,10 @@ def check_index(path: str | Path) -> dict[str, Any]:
                 problems.append(f"tile {t['name']}: missing ({t['path']})")
         broken = check_parts(root, meta, full=True)
         problems += broken + agreement_problems(meta)
+        sealed = seal_problem(meta)
+        problems += [sealed] if sealed else []
+        if not problems:
+            problems += views_problems(root, meta)
         if not any(p.startswith("descriptor/model.pt") for p in broken) and (root / "descriptor/model.pt").is_file():
             problems += _model_problems(root / "descriptor/model.pt")
     size = sum(int(p.get("bytes") or 0) for p in parts if isinstance(p, dict) and isinstance(p.get("bytes"), int))
