@@ -146,7 +146,9 @@ def views_problems(root: Path, meta: dict[str, Any]) -> list[str]:
     if tile.dtype.kind not in "iu" or len(tile) and (tile.min() < 0 or tile.max() >= len(meta["tiles"])):
         return [f"database/views.parquet: tile_index values outside the index's {len(meta['tiles'])} tiles"]
     x0, y0, x1, y1 = meta["extent"]["bbox"]
-    slack = float(meta.get("margin") or 0) + float(meta["grid"]["step"])
+    margin = meta.get("margin")
+    ok = isinstance(margin, int | float) and not isinstance(margin, bool) and np.isfinite(margin) and margin >= 0
+    slack = (float(margin) if ok else 0.0) + float(meta["grid"]["step"])
     if len(xy) and not ((xy[:, 0] >= x0 - slack).all() and (xy[:, 0] <= x1 + slack).all()
                         and (xy[:, 1] >= y0 - slack).all() and (xy[:, 1] <= y1 + slack).all()):
         return ["database/views.parquet: views outside the index's extent"]

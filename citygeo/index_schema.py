@@ -15,6 +15,8 @@ from typing import Any
 
 from citygeo.errors import CityGeoError
 
+RETRIEVAL_BACKENDS = ("auto", "numpy", "faiss-flat", "faiss-ivf")
+"""The retrieval backends (those of :data:`learn.place_index.BACKENDS`, a layer above; a test keeps them equal)."""
 SHOWN = 6
 """Problems named in the error line (the count says how many more)."""
 
@@ -164,7 +166,9 @@ def index_problems(meta: Any, *, complete: bool = True) -> list[str]:
         if not isinstance(ret, dict):
             p.add("retrieval", f"{_show(ret)}, must be an object")
         else:
-            p.get(ret, "backend", "retrieval.backend", str, "a text")
+            backend = p.get(ret, "backend", "retrieval.backend", str, "a text")
+            if backend is not None and backend not in RETRIEVAL_BACKENDS:
+                p.add("retrieval.backend", f"{_show(backend)}, must be one of {', '.join(RETRIEVAL_BACKENDS)}")
             p.number(ret, "nlist", "retrieval.nlist", 1, whole=True, optional=True)
             p.number(ret, "nprobe", "retrieval.nprobe", 1, whole=True, optional=True)
     if complete:

@@ -251,6 +251,13 @@ def test_every_wrong_field_is_named(tiny_index):
         assert any(p.startswith(needle) for p in problems), (needle, problems)
 
 
+def test_the_schema_knows_every_retrieval_backend():
+    from citygeo.index_schema import RETRIEVAL_BACKENDS
+    from learn.place_index import BACKENDS
+
+    assert RETRIEVAL_BACKENDS == BACKENDS
+
+
 def test_damaged_index_json_is_one_line(tiny_index, tmp_path, capsys, pngs):
     d = copy_index(tiny_index, tmp_path / "idx")
     (d / "index.json").write_text((d / "index.json").read_text()[:300])
