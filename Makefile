@@ -27,14 +27,15 @@ lock:
 test-latest:
 	bash scripts/test_latest.sh
 
-# The readers, the config loader, pose tables, PNGs and exports under the long fuzz profile
+# The readers, the config loader, pose tables, PNGs, exports and every file of an index (tests/test_fuzz_index.py)
+# under the long fuzz profile
 # (tests/helpers/fuzzing.py: 1500 cases per target, random seeds; failures are kept in .hypothesis/ and replayed
 # first; `make test` runs the short ci profile), then every command's -o against a user's folder, a file, /, its
 # own input, the folder holding its input and a symlink (scripts/output_fuzz.py: nothing may change). Then every
 # CityJSON object written from every tests/data input against the whole 2.0.2 schema (a few minutes; `make test`
 # validates every object by its type's schema and the whole schema on a sample).
 fuzz: $(STAMP)
-	CITYGEO_FUZZ=long $(VENV)/bin/python -m pytest -q tests/test_fuzz.py --hypothesis-show-statistics
+	CITYGEO_FUZZ=long $(VENV)/bin/python -m pytest -q tests/test_fuzz.py tests/test_fuzz_index.py --hypothesis-show-statistics
 	$(VENV)/bin/python scripts/output_fuzz.py
 	CITYGEO_SCHEMA=full $(VENV)/bin/python -m pytest -q tests/test_cityjson_schema.py
 

@@ -23,7 +23,9 @@ was in, and inside ``tiles`` and ``views`` at their own resume points), each wit
 model CRS, ``bbox_wgs84``), ``tiles`` (name, bounds, path), ``camera`` (the query camera: width, height,
 fov_deg), ``views`` (the database views' size), ``grid``, ``counts``, ``stages`` (seconds and figures of each),
 ``build_seconds``, ``peak_memory_mb``, ``descriptor``, ``retrieval`` (backend), ``confidence`` (the calibrated
-model and threshold, :mod:`locate.confidence`), ``sources``, ``settings``, ``preset``.
+model and threshold, :mod:`locate.confidence`), ``sources``, ``settings``, ``preset``, ``parts`` (each part's
+record, :mod:`citygeo.index_parts`; a stage adds its parts with ``parts=describe_parts(...)`` in its record) and
+``digest`` (the seal over the other fields, :func:`citygeo.index_parts.seal`).
 """
 
 from __future__ import annotations
