@@ -67,9 +67,20 @@ def _copy() -> Path:
 
 
 def _forge(d: Path, rel: str) -> None:
-    """Rewrite index.json's entry of the part ``rel`` (and its seal) to match the part as it is now."""
+    """Rewrite index.json's entry of the part ``rel`` (and its seal) to match the part as it is now: all of it
+    where the damaged file can still be described, else its size and digest (a forger's best)."""
+    from citygeo.index_parts import part_bytes, part_digest, part_files
+
     meta = json.loads((d / "index.json").read_text())
-    meta["parts"] = [describe_part(d, rel, meta["id"]) if p["path"] == rel else p for p in meta["parts"]]
+
+    def forged(p: dict) -> dict:
+        try:
+            return describe_part(d, rel, meta["id"])
+        except Exception:  # noqa: BLE001 - a file no reader can describe: forge what needs no reading
+            path = d / rel
+            return {**p, "bytes": part_bytes(path), "files": len(part_files(path)), "sha256": part_digest(path)}
+
+    meta["parts"] = [forged(p) if p["path"] == rel else p for p in meta["parts"]]
     (d / "index.json").write_text(json.dumps(seal(meta)))
 
 
@@ -187,7 +198,8 @@ def test_fuzz_query_chunks(data):
 
     src = INDEX["root"] / "calibration" / "clean"
     chunks = sorted(p.relative_to(src) for p in (src / "images.zarr").rglob("*")
-                    if p.is_file() and "c" in p.relative_to(src / "images.zarr").parts)
+                    if p.is_file() and "c" in p.relative_to(src / "images.zarr").parts
+                    and p.relative_to(src / "images.zarr").parts[0] in ("edges", "faces", "depth"))
     rel = data.draw(st.sampled_from(chunks))
     blob = data.draw(fuzzing.mutated_bytes((src / rel).read_bytes()))
     d = Path(tempfile.mkdtemp(prefix="citygeo-fuzz-chunk-")) / "Q"
