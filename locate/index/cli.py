@@ -45,6 +45,8 @@ def add_index_arguments(p: argparse.ArgumentParser) -> None:
                    help="training steps of the photo (silhouette) descriptor; 0: none (default: as --steps)")
     p.add_argument("--calibration", type=arg_int(8), default=None, metavar="N",
                    help="held-out queries that calibrate the confidence (preset)")
+    p.add_argument("--max-area", type=arg_positive, default=None, metavar="KM2",
+                   help="largest area to index, in km² (default 25): a larger one is refused before any work")
     dist = p.add_mutually_exclusive_group()
     dist.add_argument("--dask", default=None, metavar="local:N", help="render the views on N local Dask workers")
     dist.add_argument("--scheduler", default=None, metavar="ADDR", help="render on a running Dask scheduler's workers")
@@ -61,7 +63,7 @@ def run_index(args: argparse.Namespace) -> int:
     meta = build_index(args.sources, args.output, bbox=parse_bbox(args.bbox) if args.bbox else None,
                        bbox_wgs84=parse_bbox(args.bbox_wgs84, "--bbox-wgs84") if args.bbox_wgs84 else None,
                        crs=args.crs, preset=args.preset, settings=s, dask=args.dask, scheduler=args.scheduler,
-                       progress=show_progress(args))
+                       progress=show_progress(args), max_area_km2=args.max_area)
     c, conf = meta["counts"], meta.get("confidence") or {}
     summary = {"index": str(args.output), "tiles": c["tiles"], "views": c["valid_views"],
                "descriptors": c["descriptors"], "build_seconds": meta["build_seconds"],
