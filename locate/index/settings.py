@@ -20,7 +20,7 @@ from citygeo.settings import GridSpec
 logger = logging.getLogger("citygeo")
 
 BUILD_DIR = ".build"
-STAGES = ("area", "tiles", "views", "skyline", "photo", "descriptor", "database", "photo", "calibration")
+STAGES = ("area", "tiles", "views", "skyline", "descriptor", "database", "photo", "calibration")
 
 
 @dataclass(frozen=True)
