@@ -23,7 +23,7 @@ from citygeo.tiles import make_tiles, parse_bbox
 
 
 def add_info_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", type=Path, help="CityGML, CityJSON, OBJ, OSM or footprint file")
+    p.add_argument("file", type=Path, help="CityGML, CityJSON, OBJ, OSM or footprint file, or a citygeo index folder")
     p.add_argument("--json", action="store_true", help="print what the file holds as one JSON object on stdout "
                    "(without it: a text report on stderr)")
     p.add_argument("--crs", help="the file's CRS where it declares none (e.g. EPSG:28992)")
@@ -31,7 +31,12 @@ def add_info_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_info(args: argparse.Namespace) -> int:
-    report = info.info_report(args.file, as_json=args.json, crs=args.crs)
+    from citygeo import index_info
+
+    if index_info.is_index(args.file):  # a localization index (citygeo index): its parts, settings, counts
+        report = index_info.index_info_report(args.file, as_json=args.json)
+    else:
+        report = info.info_report(args.file, as_json=args.json, crs=args.crs)
     if args.json:  # the answer is data: the JSON on stdout (the text form would read the file twice)
         print(report)
     else:

@@ -37,7 +37,7 @@ import pandas as pd
 from citygeo.errors import CityGeoError
 from citygeo.index_meta import IndexTiles, read_index
 from learn.descriptor import describe, descriptor_input, load_descriptor
-from learn.place_index import PlaceIndex
+from learn.place_index import PlaceIndex, load_descriptors
 from locate.confidence import FEATURES, Calibration
 from locate.priors import Prior, in_prior, yaw_gap
 from locate.search import Answer, Refiner, search_preset
@@ -99,15 +99,13 @@ class Database:
         folder = root / DATABASE
         if not (folder / DESCRIPTORS_NPY).is_file():
             raise CityGeoError(f"{root}: the index has no descriptor database ({folder / DESCRIPTORS_NPY}); rebuild it")
-        self.desc = np.load(folder / DESCRIPTORS_NPY).astype(np.float32)
+        self.desc = load_descriptors(folder / DESCRIPTORS_NPY)  # float16 on disk (an older index: float32)
         self.views = pd.read_parquet(folder / VIEWS_PARQUET)
         self.xy = self.views[["x", "y"]].to_numpy(np.float64)
         self.yaw = self.views["yaw_deg"].to_numpy(np.float64)
         self.pitch = self.views["pitch_deg"].to_numpy(np.float64)
         self.tile = self.views["tile_index"].to_numpy(np.int64)
-        r = meta.get("retrieval", {})
-        self.search = PlaceIndex.load(self.desc, r.get("backend", "auto"), folder / FAISS_INDEX, r.get("nlist"),
-                                      int(r.get("nprobe", 16)))
+        self.search = PlaceIndex.from_meta(self.desc, meta.get("retrieval", {}), folder / FAISS_INDEX)
 
     def poses(self, rows: np.ndarray) -> np.ndarray:
         """(n, 4) x, y, yaw, pitch of database rows."""

@@ -52,6 +52,10 @@ def add_index_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=arg_int(1), default=None, metavar="N", help="descriptor training steps (preset)")
     p.add_argument("--calibration", type=arg_int(8), default=None, metavar="N",
                    help="held-out queries that calibrate the confidence (preset)")
+    p.add_argument("--keep-views", action="store_true", help="keep the rendered grid views (views/) in the index; "
+                   "by default they are dropped once described (the tiles render any view again)")
+    p.add_argument("--descriptor", type=Path, default=None, metavar="MODEL",
+                   help="use this trained descriptor (another index's descriptor/model.pt) instead of training one")
     dist = p.add_mutually_exclusive_group()
     dist.add_argument("--dask", default=None, metavar="local:N", help="render the views on N local Dask workers")
     dist.add_argument("--scheduler", default=None, metavar="ADDR", help="render on a running Dask scheduler's workers")
@@ -68,17 +72,26 @@ def run_index(args: argparse.Namespace) -> int:
     meta = build_index(args.sources, args.output, bbox=parse_bbox(args.bbox) if args.bbox else None,
                        bbox_wgs84=parse_bbox(args.bbox_wgs84, "--bbox-wgs84") if args.bbox_wgs84 else None,
                        crs=args.crs, preset=args.preset, settings=s, dask=args.dask, scheduler=args.scheduler,
-                       progress=show_progress(args))
+                       progress=show_progress(args), keep_views=args.keep_views, descriptor=args.descriptor)
     c, conf = meta["counts"], meta.get("confidence") or {}
     summary = {"index": str(args.output), "tiles": c["tiles"], "views": c["valid_views"],
                "descriptors": c["descriptors"], "build_seconds": meta["build_seconds"],
                "peak_memory_mb": meta["peak_memory_mb"], "threshold": conf.get("threshold"),
-               "calibration_precision_5m": conf.get("precision_5m")}
+               "calibration_precision_5m": conf.get("precision_5m"), "size_bytes": meta.get("size_bytes"),
+               "update": meta.get("update")}
     emit(args, summary, f"index {args.output}: {c['tiles']} tiles, {c['valid_views']} valid views, "
          f"{c['descriptors']} descriptors in {meta['build_seconds']:.0f} s (peak memory "
          f"{meta['peak_memory_mb']:.0f} MB); confidence threshold {conf.get('threshold')}, calibration precision "
-         f"within 5 m {conf.get('precision_5m')}")
+         f"within 5 m {conf.get('precision_5m')}" + _update_note(meta.get("update")))
     return 0
+
+
+def _update_note(update: dict[str, Any] | None) -> str:
+    """The text of an index that followed its changed city model (``index.json`` ``update``)."""
+    if not update:
+        return ""
+    return (f"; followed the changed model: rebuilt {update['tiles_rebuilt']} of {update['tiles']} tiles "
+            f"({update['rows_removed']} database rows replaced by {update['rows_added']})")
 
 
 def add_prior_arguments(p: argparse.ArgumentParser) -> None:

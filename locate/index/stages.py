@@ -17,6 +17,10 @@ from locate.index.settings import Build, IndexSettings, peak_mb, remove_ours
 
 VIEWS = "views"
 CALIBRATION = "calibration"
+VIEW_STAGES: list[str] = ["descriptor", "database"]
+"""The stages that read the rendered grid views (``views/``). The build renders them again when one of these
+has to run and the views were dropped, and drops them (unless ``--keep-views``) only once every one of these
+has run: a new stage that reads the views adds its name here."""
 
 
 def area_stage(build: Build, key: str, paths: list[Path], bbox: Any, bbox_wgs84: Any, crs: Any) -> dict[str, Any]:
@@ -58,11 +62,13 @@ def tiles_stage(build: Build, key: str, paths: list[Path], out: Path, area: dict
 
 
 def views_stage(build: Build, key: str, out: Path, s: IndexSettings, dask: str | None,
-                scheduler: str | None) -> dict[str, Any]:
+                scheduler: str | None, needed: bool = True) -> dict[str, Any]:
+    """Render every tile's grid into ``views/``; a finished record whose views were dropped is rendered again
+    when ``needed`` (a stage of :data:`VIEW_STAGES` still has to run)."""
     from render.distributed import render_distributed
 
     done = build.done("views", key)
-    if done is not None:
+    if done is not None and (not needed or views_present(out)):
         return done
     t0 = time.perf_counter()
     build.say("views", f"rendering the grid at {s.view_size[0]}x{s.view_size[1]}"
@@ -72,6 +78,22 @@ def views_stage(build: Build, key: str, out: Path, s: IndexSettings, dask: str |
     return build.record("views", key, t0, views=int(meta["views"]), valid_views=int(meta["valid_views"]),
                         views_per_s=meta.get("views_per_s"), peak_memory_mb=meta.get("peak_memory_mb"),
                         distributed={k: (meta.get("distributed") or {}).get(k) for k in ("scheduler", "workers")})
+
+
+def views_present(out: Path) -> bool:
+    """Whether the index holds its rendered grid views (a finished ``views/`` dataset)."""
+    return (out / VIEWS / "render.json").is_file()
+
+
+def drop_views(out: Path) -> int:
+    """Remove the index's own ``views/`` (every stage that reads them has run; the tiles render any view
+    again); returns the bytes freed."""
+    folder = out / VIEWS
+    if not folder.exists():
+        return 0
+    freed = int(sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()))
+    remove_ours(folder)
+    return freed
 
 
 def train_views(out: Path) -> Any:
@@ -90,8 +112,10 @@ def train_views(out: Path) -> Any:
     return tv, p
 
 
-def descriptor_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dict[str, Any]:
-    from learn.descriptor import DescriptorSpec, save_descriptor
+def descriptor_stage(build: Build, key: str, out: Path, s: IndexSettings, given: Path | None = None
+                     ) -> dict[str, Any]:
+    """Train the place descriptor on the views, or (``given``) take a trained one (``--descriptor MODEL``)."""
+    from learn.descriptor import DescriptorSpec, load_descriptor, save_descriptor
     from learn.descriptor_train import TrainSpec, train_descriptor
     from learn.runtime import auto_threads, set_threads
 
@@ -99,6 +123,17 @@ def descriptor_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dic
     if done is not None:
         return done
     t0 = time.perf_counter()
+    if given is not None:
+        model, extra = load_descriptor(given)
+        if tuple(model.spec.hw) != (s.view_size[1], s.view_size[0]):
+            raise CityGeoError(f"--descriptor {given}: made for {model.spec.hw[1]}x{model.spec.hw[0]} views, the "
+                               f"index renders {s.view_size[0]}x{s.view_size[1]}")
+        build.say("descriptor", f"the trained descriptor {given}")
+        remove_ours(out / "descriptor")
+        save_descriptor(model, out / "descriptor" / "model.pt", extra)
+        return build.record("descriptor", key, t0, descriptor={"arch": "PlaceNet", **model.spec.as_dict(),
+                                                               **(extra.get("record") or {}), "given": str(given)},
+                            peak_memory_mb=peak_mb())
     views, _ = train_views(out)
     w, h = s.view_size
     spec = DescriptorSpec(hw=(h, w), dim=s.dim, pool=s.pool)
@@ -113,8 +148,8 @@ def descriptor_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dic
 
 def database_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
     from learn.descriptor import describe, descriptor_input, load_descriptor
-    from learn.place_index import PlaceIndex
-    from locate.index.citywide import DATABASE, DESCRIPTORS_NPY, FAISS_INDEX, VIEWS_PARQUET
+    from learn.place_index import store_descriptors
+    from locate.index.citywide import DATABASE, DESCRIPTORS_NPY, VIEWS_PARQUET
 
     done = build.done("database", key)
     if done is not None:
@@ -140,8 +175,7 @@ def database_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
     folder = out / DATABASE
     remove_ours(folder)
     folder.mkdir(parents=True)
-    with atomic_path(folder / DESCRIPTORS_NPY) as tmp, open(tmp, "wb") as f:
-        np.save(f, desc)
+    store_descriptors(folder / DESCRIPTORS_NPY, desc)
     names = sorted(table["tile"].astype(str).unique())
     cols = table[["view", "x", "y", "yaw_deg", "pitch_deg", "tile", "ix", "iy", "iyaw", "ipitch"]].copy()
     import pandas as pd
@@ -155,13 +189,27 @@ def database_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
     cols["tile_index"] = cols["tile_index"].astype(np.int64)
     with atomic_path(folder / VIEWS_PARQUET) as tmp:
         cols.to_parquet(tmp, index=False)
-    index = PlaceIndex(desc)
+    from locate.index.follow import tile_views
+    from render.store import open_dataset
+
+    return _finish_database(build, key, t0, folder, desc, cols, tile_views=tile_views(open_dataset(out / VIEWS).poses))
+
+
+def _finish_database(build: Build, key: str, t0: float, folder: Path, desc: np.ndarray, cols: Any,
+                     **figures: Any) -> dict[str, Any]:
+    """The search over the stored descriptors (chosen from measurements, :func:`learn.place_index.choose_retrieval`)
+    and the database stage's record."""
+    from learn.place_index import PlaceIndex, load_descriptors
+    from locate.index.citywide import DESCRIPTORS_NPY, FAISS_INDEX, VIEWS_PARQUET
+
+    index = PlaceIndex(load_descriptors(folder / DESCRIPTORS_NPY))  # what a query searches: the stored rows
     index.save(folder / FAISS_INDEX)
     positions = int(len(cols.drop_duplicates(["x", "y"])))
-    return build.record("database", key, t0, descriptors=len(desc), positions=positions, backend=index.backend,
-                        nlist=index.nlist if index.backend == "faiss-ivf" else None, nprobe=index.nprobe,
-                        bytes=int(desc.nbytes + (folder / VIEWS_PARQUET).stat().st_size),
-                        peak_memory_mb=peak_mb())
+    files = [folder / DESCRIPTORS_NPY, folder / VIEWS_PARQUET, folder / FAISS_INDEX]
+    return build.record("database", key, t0, descriptors=len(desc), positions=positions,
+                        dtype=str(np.load(folder / DESCRIPTORS_NPY, mmap_mode="r").dtype), retrieval=index.retrieval(),
+                        bytes=int(sum(f.stat().st_size for f in files if f.is_file())), peak_memory_mb=peak_mb(),
+                        **figures)
 
 
 def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dict[str, Any]:
