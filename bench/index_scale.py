@@ -11,7 +11,9 @@
     100K, 1M and (without ``--quick``) 4M rows: numpy (one matrix product per block), faiss ``IndexFlatIP``
     and faiss ``IndexIVFFlat`` (nlist = 4 sqrt(n), nprobe 32; the share of the exact top-128 it finds, low
     on structureless random vectors), ms per query on one thread. ``--db INDEX``: the same backends on an
-    index's own database queried with its calibration views (recall@1/5/25 within 5 m).
+    index's own database queried with its calibration views (recall@1/5/25 within 5 m, and recall@25 against
+    exact search: the share of numpy's top 25 each backend finds; IVF-PQ is re-ranked, see learn.place_index).
+    Retrieval at 10^5-10^7 rows is ``bench/retrieval_scale.py``.
 
 The machine may be shared: the load average is printed beside every figure; compare within one run.
 Run: ``.venv/bin/python bench/index_scale.py [--areas aoi,strip] [--quick] [--search-only]``.
@@ -114,7 +116,7 @@ def real_rows(index: Path, nprobes: tuple[int, ...] = (8, 32, 128)) -> dict:
     from locate.index.run import query_images
     from render.store import open_dataset
 
-    db = np.load(index / "database" / "descriptors.npy")
+    db = np.load(index / "database" / "descriptors.npy").astype(np.float32)  # float16 in a newer index
     views = pd.read_parquet(index / "database" / "views.parquet")
     model, _ = load_descriptor(index / "descriptor" / "model.pt")
     q, e, f = query_images(open_dataset(index / "calibration" / "clean"), None)
@@ -122,7 +124,9 @@ def real_rows(index: Path, nprobes: tuple[int, ...] = (8, 32, 128)) -> dict:
     xy, yaw = views[["x", "y"]].to_numpy(), views["yaw_deg"].to_numpy()
     qxy, qyaw = q[["x", "y"]].to_numpy(), q["yaw_deg"].to_numpy()
     out = {"n": len(db), "queries": len(q), "load_average": round(os.getloadavg()[0], 2)}
-    configs = [("numpy", {}), ("faiss-flat", {})] + [("faiss-ivf", {"nprobe": p}) for p in nprobes]
+    configs = [("numpy", {}), ("faiss-flat", {})] + [("faiss-ivf", {"nprobe": p}) for p in nprobes] + \
+        [("faiss-ivfpq", {"nprobe": p}) for p in nprobes]
+    exact = None
     for backend, kw in configs:
         t0 = time.perf_counter()
         idx = PlaceIndex(db, backend, **kw)
@@ -130,8 +134,10 @@ def real_rows(index: Path, nprobes: tuple[int, ...] = (8, 32, 128)) -> dict:
         t1 = time.perf_counter()
         _, rows = idx.search(qd, 25)
         ms = 1e3 * (time.perf_counter() - t1) / len(q)
+        exact = rows if exact is None else exact  # numpy: the exact top 25
         name = backend + (f"-nprobe{kw['nprobe']}" if kw else "")
-        out[name] = {"ms_per_query": round(ms, 3), "build_s": round(build, 2),
+        vs_exact = float(np.mean([len(set(a) & set(b)) / 25 for a, b in zip(rows, exact, strict=True)]))
+        out[name] = {"ms_per_query": round(ms, 3), "build_s": round(build, 2), "recall_vs_exact@25": round(vs_exact, 4),
                      **recall_at_k(rows, xy, yaw, qxy, qyaw)}
     print(json.dumps(out), flush=True)
     return out

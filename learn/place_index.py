@@ -114,7 +114,10 @@ def choose_retrieval(n: int, measured: tuple[dict[str, Any], ...] | list[dict[st
     if best["backend"] in ("numpy", "faiss-flat"):
         return RetrievalChoice(best["backend"], why=why)
     pq = int(best.get("pq_m") or PQ_M) if best["backend"] == "faiss-ivfpq" else None
-    return RetrievalChoice(best["backend"], nlist_for(n), int(best.get("nprobe") or NPROBE), pq, why)
+    nlist = nlist_for(n)
+    if best.get("nlist"):  # the measured cells per sqrt(row), scaled to n
+        nlist = int(max(1, min(max(16, int(best["nlist"] * np.sqrt(n / near))), n // 39)))
+    return RetrievalChoice(best["backend"], nlist, int(best.get("nprobe") or NPROBE), pq, why)
 
 
 def store_descriptors(path: str | Path, descriptors: np.ndarray) -> None:

@@ -131,7 +131,7 @@ def update_database_stage(build: Build, key: str, out: Path, s: IndexSettings, c
         model, _ = load_descriptor(out / "descriptor" / "model.pt")
         dropped = _owned(tiles_dir, index, s.step)
         for name in changed:
-            ds = open_dataset(work / paths[name].name)
+            ds = open_dataset(work if len(changed) == 1 else work / paths[name].resolve().name)  # one: OUT itself
             p = ds.poses
             gx, gy = _grid_cells(p["x"].to_numpy(), p["y"].to_numpy(), index["origin"], s.step)
             train = p["split"].astype(str).to_numpy() == "train"
