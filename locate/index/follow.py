@@ -87,13 +87,6 @@ def _owned(tiles_dir: Path, index: dict[str, Any], step: float) -> dict[str, set
     return dropped
 
 
-def tile_views(poses: Any) -> dict[str, int]:
-    """Kept (rendered) views per tile of a mosaicked dataset's pose table: what numbers the mosaic's views."""
-    p = poses[poses["view"].to_numpy() >= 0]
-    counts = p.groupby(p["tile"].astype(str)).size()
-    return {str(k): int(v) for k, v in counts.items()}
-
-
 def update_database_stage(build: Build, key: str, out: Path, s: IndexSettings, changed: list[str],
                           previous: dict[str, Any], dask: str | None, scheduler: str | None) -> dict[str, Any]:
     """Render the ``changed`` tiles' grids, describe their views with the index's descriptor and replace the

@@ -189,10 +189,16 @@ def database_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
     cols["tile_index"] = cols["tile_index"].astype(np.int64)
     with atomic_path(folder / VIEWS_PARQUET) as tmp:
         cols.to_parquet(tmp, index=False)
-    from locate.index.follow import tile_views
     from render.store import open_dataset
 
     return _finish_database(build, key, t0, folder, desc, cols, tile_views=tile_views(open_dataset(out / VIEWS).poses))
+
+
+def tile_views(poses: Any) -> dict[str, int]:
+    """Kept (rendered) views per tile of a mosaicked dataset's pose table: what numbers the mosaic's views."""
+    p = poses[poses["view"].to_numpy() >= 0]
+    counts = p.groupby(p["tile"].astype(str)).size()
+    return {str(k): int(v) for k, v in counts.items()}
 
 
 def _finish_database(build: Build, key: str, t0: float, folder: Path, desc: np.ndarray, cols: Any,
