@@ -5,10 +5,11 @@
     index.json           the index (below), written last: a folder without it (or with ``complete`` false)
                          is an unfinished build
     tiles/               ``citygeo tiles`` output: AOI bundles with margins, poses outside the area clipped
-    views/               ``citygeo render`` of every tile's grid at the view size, one mosaicked dataset
+    views/               ``citygeo render`` of every tile's grid at the view size, one mosaicked dataset; dropped
+                         when every stage of ``VIEW_STAGES`` has run, unless ``keep_views`` (``--keep-views``)
     descriptor/          model.pt (the learned descriptor, :mod:`learn.descriptor`), train_state.pt
-    database/            descriptors.npy (n, d) float32 of the valid views, views.parquet (their poses and
-                         tiles), faiss.index (an IVF index only; an exact one is rebuilt on load)
+    database/            descriptors.npy (n, d) float16 of the valid views, views.parquet (their poses and
+                         tiles), faiss.index (an IVF / IVF-PQ index only; an exact one is rebuilt on load)
     calibration/         held-out queries (queries.parquet), their renders (clean/, corrupt/) and located
                          answers (answers.parquet): the confidence's calibration data
     .build/<stage>.json  each finished stage's record (its settings' key, seconds, figures)
@@ -22,7 +23,9 @@ was in, and inside ``tiles`` and ``views`` at their own resume points), each wit
 **index.json**: ``format``, ``version``, ``id``, ``complete``, ``crs``/``crs_wkt``, ``extent`` (``bbox`` in the
 model CRS, ``bbox_wgs84``), ``tiles`` (name, bounds, path), ``camera`` (the query camera: width, height,
 fov_deg), ``views`` (the database views' size), ``grid``, ``counts``, ``stages`` (seconds and figures of each),
-``build_seconds``, ``peak_memory_mb``, ``descriptor``, ``retrieval`` (backend), ``confidence`` (the calibrated
+``build_seconds``, ``peak_memory_mb``, ``size_bytes``, ``size_by_part``, ``descriptor``, ``database`` (dtype),
+``retrieval`` (backend, nlist, nprobe, pq_m, why: :func:`learn.place_index.choose_retrieval`), ``tile_digests``,
+``tile_views``, ``update`` (:mod:`locate.index.follow`), ``confidence`` (the calibrated
 model and threshold, :mod:`locate.confidence`), ``sources``, ``settings``, ``preset``.
 """
 

@@ -130,6 +130,7 @@ def descriptor_stage(build: Build, key: str, out: Path, s: IndexSettings, given:
                                f"index renders {s.view_size[0]}x{s.view_size[1]}")
         build.say("descriptor", f"the trained descriptor {given}")
         remove_ours(out / "descriptor")
+        (out / "descriptor").mkdir(parents=True)
         save_descriptor(model, out / "descriptor" / "model.pt", extra)
         return build.record("descriptor", key, t0, descriptor={"arch": "PlaceNet", **model.spec.as_dict(),
                                                                **(extra.get("record") or {}), "given": str(given)},
