@@ -5,15 +5,16 @@
     index.json           the index (below), written last: a folder without it (or with ``complete`` false)
                          is an unfinished build
     tiles/               ``citygeo tiles`` output: AOI bundles with margins, poses outside the area clipped
-    views/               ``citygeo render`` of every tile's grid at the view size, one mosaicked dataset
+    views/               ``citygeo render`` of every tile's grid at the view size, one mosaicked dataset; dropped
+                         when every stage of ``VIEW_STAGES`` has run, unless ``keep_views`` (``--keep-views``)
     skyline/             panoramas.npy (positions, 360) float16: the building/sky boundary's elevation per
                          azimuth at every position (:mod:`learn.skyline`), positions.parquet, skyline.json
     photo/               the photo descriptor (:mod:`learn.descriptor`'s silhouette input, trained with camera
                          randomization and segmenter damage): model.pt, descriptors.npy (float16, the rows of
                          database/views.parquet)
     descriptor/          model.pt (the learned descriptor, :mod:`learn.descriptor`), train_state.pt
-    database/            descriptors.npy (n, d) float32 of the valid views, views.parquet (their poses and
-                         tiles), faiss.index (an IVF index only; an exact one is rebuilt on load)
+    database/            descriptors.npy (n, d) float16 of the valid views, views.parquet (their poses and
+                         tiles), faiss.index (an IVF / IVF-PQ index only; an exact one is rebuilt on load)
     calibration/         held-out queries (queries.parquet), their renders (clean/, corrupt/) and located
                          answers (answers.parquet): the confidence's calibration data
     .build/<stage>.json  each finished stage's record (its settings' key, seconds, figures)
@@ -28,10 +29,12 @@ was in, and inside ``tiles`` and ``views`` at their own resume points), each wit
 **index.json**: ``format``, ``version``, ``id``, ``complete``, ``crs``/``crs_wkt``, ``extent`` (``bbox`` in the
 model CRS, ``bbox_wgs84``), ``tiles`` (name, bounds, path), ``camera`` (the query camera: width, height,
 fov_deg), ``views`` (the database views' size), ``grid``, ``counts``, ``stages`` (seconds and figures of each),
-``build_seconds``, ``peak_memory_mb``, ``descriptor``, ``retrieval`` (backend), ``confidence`` (the calibrated
-model and threshold, :mod:`locate.confidence`), ``sources``, ``settings``, ``preset``, ``parts`` (each part's
-record, :mod:`citygeo.index_parts`; a stage adds its parts with ``parts=describe_parts(...)`` in its record) and
-``digest`` (the seal over the other fields, :func:`citygeo.index_parts.seal`).
+``build_seconds``, ``peak_memory_mb``, ``size_bytes``, ``size_by_part``, ``descriptor``, ``database`` (dtype),
+``retrieval`` (backend, nlist, nprobe, pq_m, why: :func:`learn.place_index.choose_retrieval`), ``tile_digests``,
+``tile_views``, ``update`` (:mod:`locate.index.follow`), ``confidence`` (the calibrated model and threshold,
+:mod:`locate.confidence`), ``sources``, ``settings``, ``preset``, ``parts`` (each part's record,
+:mod:`citygeo.index_parts`; a stage adds its parts with ``parts=describe_parts(...)`` in its record) and ``digest``
+(the seal over the other fields, :func:`citygeo.index_parts.seal`).
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ from citygeo.errors import CityGeoError
 from citygeo.index_meta import INDEX_FORMAT, INDEX_JSON, TILES_DIR
 from citygeo.index_parts import seal, stamp_parts
 from citygeo.io import claim_dir, read_json, sha256, write_json
+from locate.index.follow import changed_tiles, tile_digests, update_database_stage
 from locate.index.guard import BuildLock, clean_failed
 from locate.index.settings import (
     BUILD_DIR,
@@ -59,13 +63,17 @@ from locate.index.settings import (
     stage_key,
 )
 from locate.index.stages import (
+    VIEW_STAGES,
+    VIEWS,
     area_stage,
     calibration_stage,
     database_stage,
     descriptor_stage,
+    drop_views,
     photo_stage,
     skyline_stage,
     tiles_stage,
+    views_present,
     views_stage,
 )
 
@@ -76,14 +84,17 @@ INDEX_VERSION = 2
 def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float, float, float, float] | None = None,
                 bbox_wgs84: tuple[float, float, float, float] | None = None, crs: str | None = None,
                 preset: str = "default", settings: IndexSettings | None = None, dask: str | None = None,
-                scheduler: str | None = None, progress: bool = False,
-                max_area_km2: float | None = None) -> dict[str, Any]:
+                scheduler: str | None = None, progress: bool = False, keep_views: bool = False,
+                descriptor: str | Path | None = None, max_area_km2: float | None = None) -> dict[str, Any]:
     """Build (or resume) the index ``out`` over ``sources`` (see the module doc); returns ``index.json``.
 
-    The area is checked before anything is written (:mod:`citygeo.areas`: WGS84 bounds, at most
-    ``max_area_km2``, default 25 km², at least one building); one build at a time holds the folder
-    (:class:`locate.index.guard.BuildLock`); a build that created the folder and fails removes it, one
-    interrupted keeps it to resume."""
+    ``keep_views``: keep ``views/`` (by default dropped once every stage that reads them has run);
+    ``descriptor``: a trained descriptor (``model.pt``) to use instead of training one. Built again into a
+    finished index of the same settings and area, on changed sources, it rebuilds only the tiles whose
+    content changed (:mod:`locate.index.follow`). The area is checked before anything is written
+    (:mod:`citygeo.areas`: WGS84 bounds, at most ``max_area_km2``, default 25 km², at least one building); one
+    build at a time holds the folder (:class:`locate.index.guard.BuildLock`); a build that created the folder
+    and fails removes it, one interrupted keeps it to resume."""
     t0 = time.perf_counter()
     paths = [Path(p) for p in sources]
     if not paths:
@@ -97,12 +108,14 @@ def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float
     out = check_out(Path(out), paths)  # the output rule (citygeo.io): creates nothing
     target = parse_crs(crs) if crs else None
     check_index_area(paths, bbox, bbox_wgs84, target, max_area_km2)  # before any write: nothing to leave behind
+    if descriptor is not None and not Path(descriptor).is_file():
+        raise CityGeoError(f"--descriptor {descriptor}: no such file")
     before = sorted(os.listdir(out)) if out.is_dir() else None  # None: this build creates the folder
     claim_dir(out, INDEX_KIND)  # the first write: a refused build leaves nothing
     with BuildLock(out / BUILD_DIR, out):
         try:
             return _build(paths, out, bbox, bbox_wgs84, crs, target, preset, s, dask, scheduler, progress,
-                              max_area_km2, t0)
+                          max_area_km2, t0, keep_views, descriptor)
         except BaseException as exc:
             clean_failed(out, before, exc)
             raise
@@ -132,43 +145,80 @@ def check_index_area(paths: list[Path], bbox: tuple[float, float, float, float] 
 
 
 def _build(paths: list[Path], out: Path, bbox: Any, bbox_wgs84: Any, crs: str | None, target: Any, preset: str,
-           s: IndexSettings,
-           dask: str | None, scheduler: str | None, progress: bool, max_area_km2: float | None,
-           t0: float) -> dict[str, Any]:
+           s: IndexSettings, dask: str | None, scheduler: str | None, progress: bool, max_area_km2: float | None,
+           t0: float, keep_views: bool, descriptor: str | Path | None) -> dict[str, Any]:
     srcs = [{"path": str(p.resolve()), "sha256": sha256(p)} for p in paths]
     build = Build(out, progress)
     old = read_json(out / INDEX_JSON, missing_ok=True)
     key0 = stage_key({"sources": srcs, "bbox": bbox, "bbox_wgs84": bbox_wgs84, "crs": crs_label(target)})
+    given = {"descriptor": sha256(Path(descriptor)) if descriptor is not None else None}
+    # everything but the sources' content: an index built again with the same shape follows its model
+    shape = stage_key({"bbox": bbox, "bbox_wgs84": bbox_wgs84, "crs": crs_label(target), "settings": s.as_dict(),
+                       **given})
     keys = {"area": key0}
     keys["tiles"] = stage_key([key0, s.tile, s.margin, s.step, s.yaw_step, list(s.pitch), s.camera_height])
     keys["views"] = stage_key([keys["tiles"], s.view_size, s.fov_deg])
     keys["skyline"] = stage_key([keys["views"], "skyline", 1])
-    keys["descriptor"] = stage_key([keys["views"], s.steps, s.batch, s.pool, s.dim, s.seed])
+    keys["descriptor"] = stage_key([keys["views"], s.steps, s.batch, s.pool, s.dim, s.seed]) if descriptor is None \
+        else stage_key(["given", given["descriptor"], s.view_size])
     keys["database"] = stage_key([keys["descriptor"]])
     keys["photo"] = stage_key([keys["views"], "photo", 1, s.photo_training_steps, s.batch, s.dim, s.seed])
     keys["calibration"] = stage_key([keys["database"], keys["skyline"], keys["photo"], list(s.size),
                                      s.calibration_queries, list(s.calibration_corrupt), s.seed])
-    if old is not None and old.get("complete") and old.get("params", {}).get("calibration") == keys["calibration"] \
-            and old.get("version") == INDEX_VERSION:
+    request = stage_key([key0, shape])
+    p_old = (old or {}).get("params", {})
+    same = p_old.get("request") == request if "request" in p_old else p_old.get("calibration") == keys["calibration"]
+    if old is not None and old.get("complete") and same and old.get("version") == INDEX_VERSION \
+            and (not keep_views or views_present(out)):
         return old
+    previous = _previous(old, shape)  # a finished index of the same shape: follow its changed model
+    keys["request"], keys["shape"] = request, shape
     write_json(out / INDEX_JSON, {"format": INDEX_FORMAT, "version": INDEX_VERSION, "complete": False,
-                                  "params": keys})
+                                  "params": keys, **({"previous": previous} if previous else {})})
     stages: dict[str, Any] = {}
     stages["area"] = area_stage(build, keys["area"], paths, bbox, bbox_wgs84, target)
     area = stages["area"]
     ab = area["bbox"]
     check_area((ab[2] - ab[0]) * (ab[3] - ab[1]) / 1e6, max_area_km2, f"{', '.join(map(str, paths))}: the area")
     stages["tiles"] = tiles_stage(build, keys["tiles"], paths, out / TILES_DIR, area, s, crs)
-    stages["views"] = views_stage(build, keys["views"], out, s, dask, scheduler)
-    stages["skyline"] = skyline_stage(build, keys["skyline"], out)
-    stages["descriptor"] = descriptor_stage(build, keys["descriptor"], out, s)
-    stages["database"] = database_stage(build, keys["database"], out)
-    stages["photo"] = photo_stage(build, keys["photo"], out, s)
+    digests = tile_digests(out / TILES_DIR)
+    changed = None
+    # Following a changed model rebuilds the descriptor database's rows of the changed tiles; the skyline
+    # panoramas and the photo descriptor are rebuilt whole (they need every view), so an index with either
+    # is built afresh.
+    follows = not keep_views and s.photo_training_steps == 0 and not (out / "skyline").exists()
+    if previous is not None and previous.get("bbox") == area["bbox"] and follows:
+        changed = changed_tiles(previous.get("tile_digests"), digests)
+    if changed is not None:  # the model changed in some tiles: only theirs are rebuilt
+        keys["descriptor"] = previous["params"]["descriptor"]
+        keys["database"] = stage_key([keys["descriptor"], keys["tiles"], "followed"])
+        keys["calibration"] = stage_key([keys["database"], list(s.size), s.calibration_queries,
+                                         list(s.calibration_corrupt), s.seed])
+        keys["followed"] = keys["calibration"]
+        stages["descriptor"] = build.done("descriptor", keys["descriptor"]) or {}
+        stages["database"] = update_database_stage(build, keys["database"], out, s, changed,
+                                                   previous.get("database") or {}, dask, scheduler)
+        stages["update"] = stages["database"]["update"]
+        stages["views"] = {"seconds": 0.0, "views": int(sum(stages["database"]["tile_views"].values())),
+                           "valid_views": stages["database"]["descriptors"], "followed": True}
+        drop_views(out)  # stale: the views of the model before
+    else:
+        needed = any(build.done(st, keys[st]) is None for st in VIEW_STAGES if st in keys) or keep_views
+        stages["views"] = views_stage(build, keys["views"], out, s, dask, scheduler, needed=needed)
+        stages["skyline"] = skyline_stage(build, keys["skyline"], out)
+        stages["descriptor"] = descriptor_stage(build, keys["descriptor"], out, s, descriptor)
+        stages["database"] = database_stage(build, keys["database"], out)
+        stages["photo"] = photo_stage(build, keys["photo"], out, s)
     meta = _index_meta(out, keys, stages, s, preset, srcs, t0)
     meta["stage"] = "calibration"
     write_json(out / INDEX_JSON, seal(meta))  # not complete: only the calibration reads the index as it stands
     stages["calibration"] = calibration_stage(build, keys["calibration"], out, s)
+    freed = 0 if keep_views else drop_views(out)  # every stage of VIEW_STAGES has run
+    if freed:
+        build.say("calibration", f"dropped the rendered views ({freed / 1e6:.0f} MB; --keep-views keeps them)")
     meta = _index_meta(out, keys, stages, s, preset, srcs, t0)
+    meta["tile_digests"] = digests
+    meta["update"] = stages.get("update")
     meta["confidence"] = stages["calibration"]["confidence"]
     meta["stage"] = "done"
     meta["complete"] = True
@@ -188,8 +238,8 @@ def _index_meta(out: Path, keys: dict[str, str], stages: dict[str, Any], s: Inde
     wgs = [float(v) for v in to_wgs84(crs).transform_bounds(*bb, densify_pts=21)]
     views = stages["views"]
     db = stages["database"]
-    stage_rec = {k: {kk: vv for kk, vv in v.items() if kk not in ("key", "confidence", "crs_wkt", "parts")}
-                 for k, v in stages.items()}
+    left_out = ("key", "confidence", "crs_wkt", "parts", "tile_views")
+    stage_rec = {k: {kk: vv for kk, vv in v.items() if kk not in left_out} for k, v in stages.items() if k != "update"}
     return {
         "format": INDEX_FORMAT, "version": INDEX_VERSION, "id": keys["database"], "complete": False,
         "crs": crs_label(crs), "crs_wkt": area["crs_wkt"],
@@ -198,7 +248,8 @@ def _index_meta(out: Path, keys: dict[str, str], stages: dict[str, Any], s: Inde
                    "buildings": t["buildings"], "buildings_in_tile": t["buildings_in_aoi"]} for t in tiles["tiles"]],
         "tile": s.tile, "margin": s.margin, "terrain": "flat",
         "camera": {"width": s.size[0], "height": s.size[1], "fov_deg": s.fov_deg},
-        "views": {"width": s.view_size[0], "height": s.view_size[1], "fov_deg": s.fov_deg, "dataset": "views"},
+        "views": {"width": s.view_size[0], "height": s.view_size[1], "fov_deg": s.fov_deg,
+                  "dataset": VIEWS if views_present(out) else None, "kept": views_present(out)},
         "grid": {"step": s.step, "yaw_step": s.yaw_step, "pitch": list(s.pitch), "camera_height": s.camera_height},
         "counts": {"tiles": len(tiles["tiles"]), "buildings": _buildings(out, tiles),
                    "views": views["views"], "valid_views": views["valid_views"], "descriptors": db["descriptors"],
@@ -208,12 +259,27 @@ def _index_meta(out: Path, keys: dict[str, str], stages: dict[str, Any], s: Inde
         "session_seconds": round(time.perf_counter() - t0, 3),
         "peak_memory_mb": max([peak_mb()] + [float(v.get("peak_memory_mb") or 0) for v in stages.values()]),
         "descriptor": stages["descriptor"].get("descriptor"),
-        "retrieval": {"backend": db["backend"], "nlist": db.get("nlist"), "nprobe": db.get("nprobe", 16),
-                      "bytes": db["bytes"]},
+        "retrieval": {**db["retrieval"], "bytes": db["bytes"]},
+        "database": {"dtype": db.get("dtype", "float32"), "descriptors": db["descriptors"]},
+        "tile_views": db.get("tile_views"),
         "size_bytes": _folder_bytes(out),
+        "size_by_part": part_bytes(out),
         "sources": srcs, "settings": s.as_dict(), "preset": preset, "params": keys,
         "parts": stamp_parts([p for v in stages.values() for p in v.get("parts", [])], keys["database"]),
     }
+
+
+def _previous(old: dict[str, Any] | None, shape: str) -> dict[str, Any] | None:
+    """What a rebuild on changed sources needs of the finished index before it (its keys, tile digests, area,
+    database record), when it had the same shape; the record survives a killed update (``previous``)."""
+    if old is None:
+        return None
+    if not old.get("complete"):
+        return old.get("previous")
+    if old.get("params", {}).get("shape") != shape or not old.get("tile_digests"):
+        return None
+    return {"params": old["params"], "tile_digests": old["tile_digests"], "bbox": old["extent"]["bbox"],
+            "database": {"tile_views": old.get("tile_views")}}
 
 
 def _buildings(out: Path, tiles: dict[str, Any]) -> int:
@@ -230,3 +296,13 @@ def _buildings(out: Path, tiles: dict[str, Any]) -> int:
 
 def _folder_bytes(path: Path) -> int:
     return int(sum(p.stat().st_size for p in path.rglob("*") if p.is_file()))
+
+
+def part_bytes(out: Path) -> dict[str, int]:
+    """Bytes on disk of each top-level part of the index (``tiles``, ``database``, ...; files at the top:
+    ``files``)."""
+    sizes: dict[str, int] = {}
+    for p in sorted(Path(out).iterdir()):
+        name = p.name if p.is_dir() else "files"
+        sizes[name] = sizes.get(name, 0) + (_folder_bytes(p) if p.is_dir() else p.stat().st_size)
+    return sizes

@@ -95,12 +95,12 @@ class PhotoChannel(DescriptorChannel):
 
     def __init__(self, loc: Any) -> None:
         from learn.descriptor import load_descriptor
-        from learn.place_index import PlaceIndex
+        from learn.place_index import PlaceIndex, load_descriptors
 
         super().__init__(loc)
         self.model, _ = load_descriptor(loc.root / PHOTO_DIR / "model.pt")
         self.hw = tuple(self.model.spec.hw)
-        self.search = PlaceIndex(np.load(loc.root / PHOTO_DIR / "descriptors.npy").astype(np.float32), "numpy")
+        self.search = PlaceIndex(load_descriptors(loc.root / PHOTO_DIR / "descriptors.npy"), "numpy")
 
     def many(self, queries: list[Any], priors: list[Prior | None], k: int) -> list[Candidates]:
         from learn.descriptor import silhouette_input
