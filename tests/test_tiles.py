@@ -8,6 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from citygeo import tile_spill
 from citygeo import tiles as tiles_mod
 from citygeo.aoi import GridOptions, build_aoi
 from citygeo.bundle import read_bundle
@@ -59,7 +60,7 @@ def test_index_and_tiles_equal_aoi_bundles(tiled, berlin_sample, tmp_path):
 
 def test_small_spill_buffer_and_jobs_give_the_same_tiles(tiled, berlin_sample, tmp_path, monkeypatch):
     out, _ = tiled
-    monkeypatch.setattr(tiles_mod, "SPILL_BUFFER_BYTES", 1000)  # flush after about every building
+    monkeypatch.setattr(tile_spill, "SPILL_BUFFER_BYTES", 1000)  # flush after about every building
     index = make_tiles([berlin_sample], tmp_path / "t", bbox=BBOX, tile=40.0, options=GRID, jobs=2)
     for t in index["tiles"]:
         _same_bundle(tmp_path / "t" / t["name"], out / t["name"])
