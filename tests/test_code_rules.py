@@ -116,3 +116,12 @@ def test_localization_is_its_own_layer(package):
                                                                   "run.py", "cli.py", "plots.py"}
     layers = re.search(r'layers = \[(.*?)\]', (ROOT / "pyproject.toml").read_text()).group(1)
     assert [s.strip(' "') for s in layers.split(",")] == ["pipeline", "locate", "learn", "render", "citygeo"]
+
+
+def test_one_helper_import_style():
+    """Helpers are imported as ``helpers.X`` (never ``tests.helpers.X``, which loads them and their caches a second
+    time), and no test module imports another test module (what two share lives in helpers/)."""
+    bad = [f"{_rel(path)}:{node.lineno} imports {module}" for path in SOURCES if _rel(path).startswith("tests/")
+           for node, module, _, _ in _imports(_tree(path))
+           if module.split(".")[0] == "tests" or module.split(".")[0].startswith("test_")]
+    assert not bad, "\n".join(bad)

@@ -12,6 +12,7 @@ import re
 from pathlib import Path
 
 import pytest
+from helpers.cli import fails
 from pyproj import Transformer
 
 from citygeo.aoi import GridOptions, build_aoi
@@ -19,7 +20,6 @@ from citygeo.tiles import make_tiles
 from pipeline import study
 from pipeline.cli import build_parser
 from pipeline.cli import main as cli
-from tests.helpers.cli import fails
 
 ROOT = Path(__file__).resolve().parents[1]
 BERLIN = "berlin_lod2_3900_5819.gml.gz"  # 4 buildings in Mitte, EPSG:25833

@@ -240,8 +240,7 @@ def test_aoi_plot_format(berlin_sample, tmp_path, fmt):
 
 def test_aoi_format_gpkg_beside_a_figure_format(berlin_sample, tmp_path, capsys):
     import geopandas as gpd
-
-    from tests.helpers.cli import fails
+    from helpers.cli import fails
 
     out = tmp_path / "a"
     argv = ["aoi", str(berlin_sample), "-o", str(out), "--center-xy", "391490,5817850", "--size", "20",

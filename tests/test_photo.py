@@ -11,6 +11,7 @@ import zlib
 import numpy as np
 import pandas as pd
 import pytest
+from helpers.datasets import make_dataset
 from PIL import Image
 
 from citygeo.errors import CityGeoError
@@ -18,7 +19,6 @@ from locate.photo.query import build_query, parse_fov_range
 from pipeline.cli import main as cli
 from render import label_sets
 from render.query_images import binarize, fit_mask, plan_fit, read_picture, role_edges
-from tests.helpers.datasets import make_dataset
 
 RUN_SIZE = (80, 60)
 
@@ -339,7 +339,7 @@ def test_degradations_do_what_they_say():
 
 
 def test_queries_recipe_draws_camera_columns(tmp_path, capsys):
-    from tests.helpers.bundles import berlin_bundle
+    from helpers.bundles import berlin_bundle
 
     class Factory:
         def mktemp(self, name):

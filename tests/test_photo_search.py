@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers.bundles import berlin_bundle
 
 from citygeo.bundle import read_bundle
-from tests.helpers.bundles import berlin_bundle
 
 SIZE = (80, 60)
 

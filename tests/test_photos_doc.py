@@ -11,8 +11,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-
-from tests.test_readme import readme_commands
+from helpers.docs import readme_commands
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -8,27 +8,16 @@ example cannot slip by untested.
 
 from __future__ import annotations
 
-import re
 import shlex
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from helpers.docs import readme_commands
 
 ROOT = Path(__file__).resolve().parents[1]
 SETUP_COMMANDS = {"make"}  # the README's two set-up commands; CI runs them
-
-
-def readme_commands(text: str) -> list[str]:
-    """The shell commands of the README's ```bash blocks: continuations joined, comments dropped."""
-    commands = []
-    for block in re.findall(r"^```(?:bash|sh|console)\n(.*?)^```", text, flags=re.S | re.M):
-        for line in block.replace("\\\n", " ").splitlines():
-            line = line.split(" #", 1)[0].strip() if not line.lstrip().startswith("#") else ""
-            if line:
-                commands.append(line)
-    return commands
 
 
 def test_parser_joins_continuations():
