@@ -78,7 +78,7 @@ def parse_bbox(text: str, what: str = "--bbox") -> tuple[float, float, float, fl
     return vals  # type: ignore[return-value]
 
 
-def wgs84_bbox(bbox: tuple[float, float, float, float], crs: CRS) -> tuple[float, float, float, float]:
+def bbox_from_degrees(bbox: tuple[float, float, float, float], crs: CRS) -> tuple[float, float, float, float]:
     w, s, e, n = bbox
     if not (-180 <= w < e <= 180 and -90 <= s < n <= 90):
         hint = ""
@@ -99,4 +99,4 @@ def swapped_bbox_note(bbox_wgs84: tuple[float, ...] | None, crs: CRS, extent: li
     return swapped_note("--bbox-wgs84", "W,S,E,N (longitude first)", f"{s},{w},{n},{e}")
 
 
-__all__ = ["TileGrid", "parse_bbox", "swapped_bbox_note", "wgs84_bbox"]
+__all__ = ["TileGrid", "parse_bbox", "swapped_bbox_note", "bbox_from_degrees"]

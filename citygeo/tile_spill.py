@@ -23,7 +23,7 @@ from citygeo.io import sha256
 from citygeo.load import load_city
 from citygeo.sources import detect_format, is_footprint_source, read_footprint_file
 from citygeo.sources.stream import stream_buildings
-from citygeo.tile_plan import TileGrid, wgs84_bbox
+from citygeo.tile_plan import TileGrid, bbox_from_degrees
 
 SPILL_BUFFER_BYTES = 32 << 20
 """Spill records are buffered in memory up to this many bytes, then appended to their tiles' files."""
@@ -64,7 +64,7 @@ class SpillRouter:
             elif self.crs is None:
                 raise CRSError(f"{path}: no coordinate reference system to place --bbox-wgs84 in; {CRS_HINT}")
             else:
-                self.grid = TileGrid.cover(wgs84_bbox(self._bbox_wgs84, self.crs), self._tile)  # type: ignore
+                self.grid = TileGrid.cover(bbox_from_degrees(self._bbox_wgs84, self.crs), self._tile)  # type: ignore
 
     def route(self, bounds: tuple[float, float, float, float], record: Any) -> None:
         assert self.grid is not None

@@ -53,7 +53,7 @@ from citygeo.errors import CityGeoError, CRSError, SourceError
 from citygeo.io import MARKER, OutputKind, check_output_dir, claim_dir, read_json, write_json
 from citygeo.settings import GridSpec
 from citygeo.sources import detect_format
-from citygeo.tile_plan import TileGrid, parse_bbox, swapped_bbox_note, wgs84_bbox
+from citygeo.tile_plan import TileGrid, bbox_from_degrees, parse_bbox, swapped_bbox_note
 from citygeo.tile_spill import SpillRouter, spill_sources, tile_city
 
 TILES_JSON = "tiles.json"
@@ -220,7 +220,7 @@ def make_tiles(
             raise
     crs_obj = CRS.from_wkt(plan["crs_wkt"])
     tg = TileGrid(*plan["grid"]["origin"], plan["grid"]["tile"], plan["grid"]["nx"], plan["grid"]["ny"])
-    area = plan.get("area") or (list(bbox) if bbox is not None else list(wgs84_bbox(bbox_wgs84, crs_obj)))
+    area = plan.get("area") or (list(bbox) if bbox is not None else list(bbox_from_degrees(bbox_wgs84, crs_obj)))
 
     jobs_todo = []
     for t in plan["tiles"]:
@@ -314,7 +314,7 @@ def _read_pass(paths: list[Path], spill: Path, key: str, crs: CRS | None, bbox: 
                  if extent else "the sources hold no buildings")
         raise CityGeoError(f"no buildings inside the area [{b[0]:.0f}, {b[1]:.0f}, {b[2]:.0f}, {b[3]:.0f}] "
                            f"({crs_label(router.crs)}); {where}{swapped_bbox_note(bbox_wgs84, router.crs, extent)}")
-    area = list(bbox) if bbox is not None else list(wgs84_bbox(bbox_wgs84, router.crs))  # type: ignore[arg-type]
+    area = list(bbox) if bbox is not None else list(bbox_from_degrees(bbox_wgs84, router.crs))  # type: ignore[arg-type]
     plan = {"key": key, "crs_wkt": router.crs.to_wkt(), "grid": grid.as_dict(), "sources": infos, "area": area,
             "extent": extent, "tiles": tiles, "tiles_margin_only": margin_only,
             "seconds": round(time.perf_counter() - t0, 3)}
