@@ -32,7 +32,7 @@ EXPORTS: dict[str, tuple[str, str]] = {
     "read_tiles": ("citygeo.tiles", "read_tiles"),
     "write_cityjson": ("citygeo.cityjson_write", "write_cityjson"),
     "write_glb": ("citygeo.cityjson_write", "write_glb"),
-    "heading_from_yaw": ("citygeo.geoparquet", "heading_from_yaw"),
+    "heading_from_yaw": ("citygeo.angles", "heading_from_yaw"),
     "City": ("citygeo.city", "City"),
     "Bundle": ("citygeo.bundle", "Bundle"),
     "CityGeoError": ("citygeo.errors", "CityGeoError"),

@@ -8,6 +8,7 @@ import re
 from pyproj import CRS, Transformer
 from pyproj.exceptions import CRSError as _PyprojCRSError
 
+from citygeo.angles import wrap_deg
 from citygeo.errors import CRSError
 
 _EPSG_CODE = re.compile(r"EPSG[:/]+(?:[0-9.]*[:/]+)?(\d{4,6})", re.IGNORECASE)
@@ -102,7 +103,7 @@ def utm_crs(lon: float, lat: float) -> CRS:
     from pyproj.aoi import AreaOfInterest
     from pyproj.database import query_utm_crs_info
 
-    lon = (float(lon) + 180.0) % 360.0 - 180.0
+    lon = float(wrap_deg(lon))
     lat = float(lat)
     base = 32600 if lat >= 0 else 32700
     infos = query_utm_crs_info(datum_name="WGS 84", area_of_interest=AreaOfInterest(lon, lat, lon, lat))

@@ -7,7 +7,7 @@
   native encoding; WKB costs 21 bytes a point before compression.
 * **Heading.** ``yaw_deg`` is the camera's direction counter-clockwise from east (the maths convention the
   renderer uses); ``heading_deg`` is the same direction clockwise from north (the GIS / compass convention):
-  ``heading = (90 - yaw) mod 360``. Yaw 0 (east) is heading 90, yaw 90 (north) heading 0.
+  ``heading = (90 - yaw) mod 360`` (:func:`citygeo.angles.heading_from_yaw`).
 * **Prediction tables** (:func:`prediction_frame`: ``citygeo eval``'s and ``citygeo locate``'s
   ``predictions.parquet``): a point geometry at the answer (``pred_x``, ``pred_y``) in the AOI's CRS, and for
   every position of a row (the truth ``x, y``, the network's ``prior_x, prior_y``, the answer
@@ -24,26 +24,12 @@ from typing import Any
 
 import numpy as np
 
+from citygeo.angles import heading_from_yaw
+
 ENCODING = "WKB"
 TABLE_FORMATS = ("parquet", "gpkg")
 POSITION_PREFIXES = ("", "prior_", "pred_")
 """Column prefixes of the positions a pose or prediction row may hold: truth, network prior, answer."""
-
-
-def heading_from_yaw(yaw_deg: Any) -> np.ndarray:
-    """The GIS heading (clockwise from north, in [0, 360)) of citygeo's yaw (counter-clockwise from east).
-
-    Parameters
-    ----------
-    yaw_deg : float or array-like
-        Yaw angles in degrees.
-
-    Returns
-    -------
-    numpy.ndarray
-        ``(90 - yaw_deg) % 360``, of the input's shape.
-    """
-    return np.mod(90.0 - np.asarray(yaw_deg, np.float64), 360.0)
 
 
 def with_heading(table: Any, yaw: str = "yaw_deg", heading: str = "heading_deg") -> Any:

@@ -38,6 +38,7 @@ import torch
 from scipy.spatial import cKDTree
 from torch.nn import functional
 
+from citygeo.angles import angle_diff_deg
 from citygeo.errors import CityGeoError
 from learn.checkpoint import read_checkpoint_data, save_checkpoint
 from learn.datafiles import load_weights
@@ -197,7 +198,7 @@ def train_descriptor(views: TrainViews, out_dir: str | Path, desc: DescriptorSpe
                                                  augment_views(views, p, spec, rng)]))
             za, zp = model(x).chunk(2)
             dxy = np.hypot(views.x[a][:, None] - views.x[p][None], views.y[a][:, None] - views.y[p][None])
-            dyaw = np.abs((views.yaw[a][:, None] - views.yaw[p][None] + 180.0) % 360.0 - 180.0)
+            dyaw = angle_diff_deg(views.yaw[a][:, None], views.yaw[p][None])
             neutral = torch.from_numpy((dxy < spec.near_m) & (dyaw < spec.near_deg))
             neutral.fill_diagonal_(False)
             loss = info_nce(za, zp, neutral, spec.temperature)

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from citygeo.angles import angle_diff_deg
 from citygeo.errors import CityGeoError
 
 EPS = 1e-6  # grid-unit slack, so a pose on a grid line is not put in the cell below by rounding
@@ -137,12 +138,6 @@ def cube_distance(a: np.ndarray, b: np.ndarray, n_yaw: int) -> tuple[np.ndarray,
     d = np.abs(np.asarray(a, np.int64) - np.asarray(b, np.int64))
     d[:, 2] = np.minimum(d[:, 2], n_yaw - d[:, 2])
     return d[:, 0] + d[:, 1], d.sum(axis=1)
-
-
-def angle_diff_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Absolute wrapped difference of angles in degrees, in [0, 180]."""
-    d = np.mod(np.asarray(a, np.float64) - np.asarray(b, np.float64), 360.0)
-    return np.minimum(d, 360.0 - d)
 
 
 def pose_errors(true: dict[str, np.ndarray], pred: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

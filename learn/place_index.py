@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from citygeo.angles import angle_diff_deg
 from citygeo.errors import CityGeoError
 from citygeo.io import atomic_path
 
@@ -143,6 +144,6 @@ def recall_at_k(rows: np.ndarray, db_xy: np.ndarray, db_yaw: np.ndarray, q_xy: n
     safe = np.where(ok, rows, 0)
     hit = ok & (np.hypot(db_xy[safe, 0] - q_xy[:, :1], db_xy[safe, 1] - q_xy[:, 1:2]) < radius_m)
     if yaw_deg is not None:
-        d = np.abs((db_yaw[safe] - q_yaw[:, None] + 180.0) % 360.0 - 180.0)
+        d = angle_diff_deg(db_yaw[safe], q_yaw[:, None])
         hit &= d <= yaw_deg
     return {f"recall@{k}": float(hit[:, :k].any(axis=1).mean()) if len(hit) else float("nan") for k in ks}

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from pyproj import CRS
 
+from citygeo.angles import heading_from_yaw
 from citygeo.bundle import Bundle, read_bundle
 from citygeo.crs import crs_label, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError
@@ -274,7 +275,7 @@ def answer_position(loc: Localizer, prior: np.ndarray, answer: Answer) -> dict[s
         lon, lat = to_ll.transform(float(p[0]), float(p[1])) if to_ll is not None else (None, None)
         yaw = float(p[2]) % 360.0
         return {"x": float(p[0]), "y": float(p[1]), "lat": None if lat is None else float(lat),
-                "lon": None if lon is None else float(lon), "heading_deg": (90.0 - yaw) % 360.0, "yaw_deg": yaw,
+                "lon": None if lon is None else float(lon), "heading_deg": float(heading_from_yaw(yaw)), "yaw_deg": yaw,
                 "pitch_deg": float(p[3])}
     return {**where(answer.pose), "crs": crs_label(crs),
             "score": float(answer.score) if np.isfinite(answer.score) else None, "prior": where(prior)}

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from citygeo.angles import angle_diff_deg, yaw_from_heading
 from citygeo.errors import CityGeoError
 
 DEFAULT_RADIUS_M = 30.0
@@ -50,7 +51,7 @@ class Prior:
     @property
     def yaw_deg(self) -> float | None:
         """The heading as a yaw (counter-clockwise from east, citygeo's convention)."""
-        return None if self.heading_deg is None else (90.0 - self.heading_deg) % 360.0
+        return None if self.heading_deg is None else float(yaw_from_heading(self.heading_deg))
 
     def as_dict(self) -> dict[str, Any]:
         return {"x": self.x, "y": self.y, "radius_m": self.radius_m, "heading_deg": self.heading_deg,
@@ -166,7 +167,7 @@ def column_priors(meta: dict[str, Any], table: Any, radius: float | None = None)
 
 def yaw_gap(a: np.ndarray, b: float) -> np.ndarray:
     """Angles between yaws ``a`` and ``b`` in degrees (0-180)."""
-    return np.abs((np.asarray(a, float) - b + 180.0) % 360.0 - 180.0)
+    return angle_diff_deg(a, b)
 
 
 def in_prior(prior: Prior, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, slack_m: float, slack_deg: float

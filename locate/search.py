@@ -62,6 +62,7 @@ from typing import Any
 
 import numpy as np
 
+from citygeo.angles import angle_diff_deg
 from citygeo.bundle import Bundle
 from citygeo.errors import CityGeoError
 from citygeo.queries import ground_height
@@ -479,8 +480,7 @@ class Refiner:
 
 def yaw_diff(a: float, b: float) -> float:
     """The angle between two yaws in degrees (0-180)."""
-    d = (a - b) % 360.0
-    return min(d, 360.0 - d)
+    return float(angle_diff_deg(a, b))
 
 
 def _free(c: SearchConfig) -> np.ndarray:

@@ -125,3 +125,21 @@ def test_one_helper_import_style():
            for node, module, _, _ in _imports(_tree(path))
            if module.split(".")[0] == "tests" or module.split(".")[0].startswith("test_")]
     assert not bad, "\n".join(bad)
+
+
+ANGLE_ARITHMETIC = re.compile(r"\+ ?180(?:\.0)?\) ?% ?360|% ?360(?:\.0)?\) ?- ?180|\(90(?:\.0)? - [^()]*\) ?% ?360|"
+                              r"np\.mod\(90(?:\.0)? - |360(?:\.0)? - d\b")
+"""The yaw wrap-around, heading from yaw and the short-way difference written out: :mod:`citygeo.angles` owns them."""
+
+
+def test_angles_have_one_owner():
+    bad = [f"{_rel(path)}:{i} {line.strip()}" for path in SOURCES if _rel(path).split("/")[0] in PACKAGES
+           and _rel(path) != "citygeo/angles.py"
+           for i, line in enumerate(path.read_text().splitlines(), 1) if ANGLE_ARITHMETIC.search(line)]
+    assert not bad, "\n".join(bad)
+    from citygeo.angles import angle_diff_deg, heading_from_yaw, wrap_deg, yaw_from_heading
+
+    assert wrap_deg([180.0, -180.0, 190.0, -10.0]).tolist() == [-180.0, -180.0, -170.0, -10.0]
+    assert angle_diff_deg([350.0, 0.0, 90.0], [10.0, 180.0, -270.0]).tolist() == [20.0, 180.0, 0.0]
+    assert heading_from_yaw([0.0, 90.0, 180.0]).tolist() == [90.0, 0.0, 270.0]
+    assert yaw_from_heading(heading_from_yaw([0.0, 45.0, 300.0])).tolist() == [0.0, 45.0, 300.0]

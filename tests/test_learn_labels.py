@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from citygeo.angles import angle_diff_deg
 from citygeo.errors import CityGeoError
 from learn.labels import (
     ORIENTATIONS,
@@ -14,7 +15,6 @@ from learn.labels import (
     quaternion_to_yaw_pitch,
     yaw_pitch_to_quaternion,
 )
-from learn.metrics import angle_diff_deg
 
 
 def grid_orientations(mid: bool = False):

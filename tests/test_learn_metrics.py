@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from citygeo.angles import angle_diff_deg
 from learn.metrics import (
     Grid,
     NearestGridPose,
-    angle_diff_deg,
     cube_distance,
     evaluate_poses,
     per_view,

@@ -12,7 +12,7 @@ import pytest
 import xarray as xr
 from helpers.bundles import berlin_bundle
 
-from citygeo.geoparquet import heading_from_yaw
+from citygeo.angles import heading_from_yaw
 from render.merge import merge_shards
 from render.run import render_aoi
 from render.store import open_dataset

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from citygeo.angles import heading_from_yaw
 from citygeo.checks import arg_int, arg_positive, arg_range
 from citygeo.cliargs import add_common_arguments, add_output_argument, emit, show_progress
 from citygeo.crs import to_wgs84
@@ -166,7 +167,7 @@ def locate_files_index(args: argparse.Namespace, meta: dict[str, Any], prior: An
     lon, lat = to_wgs84(index_crs(meta)).transform(float(pose[0]), float(pose[1]))
     yaw = float(pose[2]) % 360.0
     return {"x": float(pose[0]), "y": float(pose[1]), "crs": meta["crs"], "lat": float(lat), "lon": float(lon),
-            "heading_deg": (90.0 - yaw) % 360.0, "yaw_deg": yaw, "pitch_deg": float(pose[3]), "score": a.score,
+            "heading_deg": float(heading_from_yaw(yaw)), "yaw_deg": yaw, "pitch_deg": float(pose[3]), "score": a.score,
             "confidence": a.confidence, "localized": a.localized, "tile": a.tile,
             "prior": None if prior is None else prior.as_dict(), "ms": round(1e3 * a.seconds, 1)}
 

@@ -25,9 +25,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from citygeo.angles import angle_diff_deg, heading_from_yaw
 from citygeo.crs import to_wgs84
 from citygeo.errors import CityGeoError
-from citygeo.geoparquet import heading_from_yaw, write_geoparquet
+from citygeo.geoparquet import write_geoparquet
 from citygeo.index_meta import index_crs, same_index
 from citygeo.io import check_output_dir, output_dir, write_json
 from learn.place_index import recall_at_k
@@ -69,7 +70,7 @@ def answers_frame(q: pd.DataFrame, answers: list[CityAnswer], loc: CityLocalizer
                 localized=np.array([a.localized for a in answers], bool))
     if truth:
         rows["xy_err_m"] = np.hypot(pose[:, 0] - rows["x"], pose[:, 1] - rows["y"])
-        rows["yaw_err_deg"] = np.abs((yaw - rows["yaw_deg"] + 180.0) % 360.0 - 180.0)
+        rows["yaw_err_deg"] = angle_diff_deg(yaw, rows["yaw_deg"])
     rows.update(ms=[1e3 * a.seconds for a in answers], hypotheses=[a.hypotheses for a in answers],
                 prior_used=[a.prior is not None for a in answers])
     for k in FEATURES:
