@@ -31,6 +31,7 @@ from citygeo.queries import (
     with_gps,
     write_poses,
 )
+from citygeo.settings import camera_height_of
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -43,7 +44,7 @@ def index_free_space_poses(meta: dict[str, Any], n: int, seed: int = 0, z_jitter
     if n < 1:
         raise CityGeoError(f"--n {n}: must be at least 1")
     grid = meta["grid"]
-    height = float(grid.get("camera_height", 1.7))
+    height = camera_height_of(grid)
     if not (z_jitter >= 0 and np.isfinite(z_jitter)) or z_jitter >= height:
         raise CityGeoError(f"--z-jitter {z_jitter:g}: must be at least 0 and below the camera height ({height:g} m)")
     pitch = np.asarray(grid["pitch"], float)

@@ -37,6 +37,7 @@ from citygeo.bundle import Bundle, read_bundle
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.io import FileKind, atomic_path, check_output_file, signature
+from citygeo.settings import camera_height_of
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -133,7 +134,7 @@ def free_space_poses(bundle: Bundle, n: int, seed: int = 0, z_jitter: float = 0.
     if not (z_jitter >= 0 and np.isfinite(z_jitter)):
         raise CityGeoError(f"--z-jitter {z_jitter}: must be a non-negative number of metres")
     grid = bundle.meta["grid"]
-    height = float(grid.get("camera_height", 1.7))
+    height = camera_height_of(grid)
     if z_jitter >= height:
         raise CityGeoError(f"--z-jitter {z_jitter:g}: must be below the camera height ({height:g} m)")
     pitch = np.asarray(grid["pitch"], float)
@@ -319,7 +320,7 @@ def read_pose_table(path: str | Path, bundle: Bundle, mark_inside: bool = True, 
                            "and optionally z)")
     if len(table) == 0:
         raise CityGeoError(f"{path}: the pose table is empty")
-    height = float(bundle.meta["grid"].get("camera_height", 1.7))
+    height = camera_height_of(bundle.meta["grid"])
     if "z" not in table.columns:
         table["z"] = height
     check_pose_columns(table, path)
@@ -347,7 +348,7 @@ def ground_height(bundle: Bundle, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
     poses = pd.read_parquet(bundle.root / "poses.parquet", columns=["x", "y", "z"]).drop_duplicates(["x", "y"])
     pts = poses[["x", "y"]].to_numpy()
-    g = poses["z"].to_numpy() - float(bundle.meta["grid"].get("camera_height", 1.7))
+    g = poses["z"].to_numpy() - camera_height_of(bundle.meta["grid"])
     out = LinearNDInterpolator(pts, g)(x, y)
     near = np.isnan(out)
     if near.any():

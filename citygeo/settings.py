@@ -9,6 +9,7 @@ pitch 0-15 step 3, camera 1.7 m above ground, 160x120 images, 400x400 m AOIs.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,16 @@ DEFAULT_FOV_DEG = 60.0
 ``render.camera.Camera`` and ``render.store.dataset_camera`` take it from here)."""
 DEFAULT_MARGIN_M = 300.0
 """Buildings this far outside the AOI are kept: they are seen from inside it."""
+GRID_STEP_M = 20.0
+YAW_STEP_DEG = 5.0
+PITCH_DEG = (0.0, 3.0, 6.0, 9.0, 12.0, 15.0)
+"""The pose grid's defaults (:class:`GridSpec`): the paper's step, yaw step and pitch values."""
+
+
+def camera_height_of(grid: Mapping[str, Any]) -> float:
+    """The camera height of a stored grid (``aoi.json``'s or ``index.json``'s ``grid``; the default where a
+    folder written before it was stored has none)."""
+    return float(grid.get("camera_height", CAMERA_HEIGHT_M))
 
 
 def _check_grid(grid: GridSpec) -> None:
@@ -50,9 +61,9 @@ def _check_grid(grid: GridSpec) -> None:
 class GridSpec:
     """The 4D pose grid: positions every ``step`` metres, yaw every ``yaw_step`` degrees, pitch values."""
 
-    step: float = 20.0
-    yaw_step: float = 5.0
-    pitch: tuple[float, ...] = (0.0, 3.0, 6.0, 9.0, 12.0, 15.0)
+    step: float = GRID_STEP_M
+    yaw_step: float = YAW_STEP_DEG
+    pitch: tuple[float, ...] = PITCH_DEG
     camera_height: float = CAMERA_HEIGHT_M
 
     def __post_init__(self) -> None:
@@ -89,7 +100,7 @@ class Preset:
 
 
 GRID_PRESETS: dict[str, Preset] = {
-    "paper": Preset("paper", GridSpec(step=20.0), size=(400.0, 400.0)),
+    "paper": Preset("paper", GridSpec(step=20.0), size=(400.0, 400.0)),  # the paper's own step, not a copy
     "demo": Preset("demo", GridSpec(step=10.0), size=(60.0, 60.0), image_size=(80, 60)),
 }
 

@@ -66,6 +66,7 @@ from citygeo.angles import angle_diff_deg
 from citygeo.bundle import Bundle
 from citygeo.errors import CityGeoError
 from citygeo.queries import ground_height
+from citygeo.settings import camera_height_of
 from render.camera import Camera, CameraPoses
 from render.compare import HypothesisScorer, PreparedQuery
 from render.scene import CityScene
@@ -226,7 +227,7 @@ class Refiner:
             raise TypeError(f"camera: give a render.camera.Camera (render.store.dataset_camera(ds)), not {camera!r}")
         self.bundle = bundle
         self.grid = bundle.meta["grid"]
-        self.camera_height = float(self.grid.get("camera_height", 1.7))
+        self.camera_height = camera_height_of(self.grid)
         pitch = np.asarray(self.grid["pitch"], float)
         self.pitch_range = (float(pitch.min()) - 3.0, float(pitch.max()) + 3.0)
         self.refine = refine

@@ -29,7 +29,7 @@ from citygeo.figures import add_format_argument, check_format
 from citygeo.io import claim_dir, write_json
 from citygeo.keys import check_keys
 from citygeo.plots import sampling_map
-from citygeo.settings import BERLIN_SAMPLE, SAMPLE_CENTER_XY, parse_range
+from citygeo.settings import BERLIN_SAMPLE, SAMPLE_CENTER_XY, grid_preset, parse_range
 from learn.evaluate import make_map
 from learn.plots import learning_curves
 from learn.runtime import cuda_available
@@ -46,13 +46,18 @@ SAMPLE = BERLIN_SAMPLE
 TILE_CENTER_XY = SAMPLE_CENTER_XY  # the sample is a 985 x 334 m strip: 400x400 m overhangs it
 FIGURES = "figures"
 
+
+
+def _from_grid_preset(name: str, center_xy: tuple[float, float], **extra: Any) -> dict[str, Any]:
+    """A demo preset on the grid preset of that name (:data:`citygeo.settings.GRID_PRESETS`, its one owner)."""
+    pre = grid_preset(name)
+    return {"size": pre.size, "center_xy": center_xy, "step": pre.grid.step, "yaw_step": pre.grid.yaw_step,
+            "pitch": pre.grid.pitch, "render_size": pre.image_size, **extra}
+
+
 DEMO_PRESETS: dict[str, dict[str, Any]] = {
-    "demo": {"size": (60.0, 60.0), "center_xy": SAMPLE_CENTER_XY, "step": 10.0, "yaw_step": 5.0,
-             "pitch": (0.0, 3.0, 6.0, 9.0, 12.0, 15.0), "render_size": (80, 60), "train": "cpu",
-             "localize": 40},
-    "paper": {"size": (400.0, 400.0), "center_xy": TILE_CENTER_XY, "step": 20.0, "yaw_step": 5.0,
-              "pitch": (0.0, 3.0, 6.0, 9.0, 12.0, 15.0), "render_size": (160, 120), "train": "gpu",
-              "localize": 200},
+    "demo": _from_grid_preset("demo", SAMPLE_CENTER_XY, train="cpu", localize=40),
+    "paper": _from_grid_preset("paper", TILE_CENTER_XY, train="gpu", localize=200),
 }
 
 

@@ -36,7 +36,7 @@ from citygeo import checks
 from citygeo.aoi import GridOptions, build_aoi
 from citygeo.errors import CityGeoError
 from citygeo.io import OutputKind, claim_dir, json_digest, sha256, write_json
-from citygeo.settings import PACKAGE_DIR, parse_range
+from citygeo.settings import GRID_STEP_M, PACKAGE_DIR, PITCH_DEG, YAW_STEP_DEG, parse_range
 from learn import retrieval
 from learn.data import INPUTS
 from learn.evaluate import evaluate_run
@@ -91,8 +91,8 @@ class AOISpec:
 class GridSpecEntry:
     name: str
     step: float
-    yaw_step: float = 5.0
-    pitch: tuple[float, ...] = (0.0, 3.0, 6.0, 9.0, 12.0, 15.0)
+    yaw_step: float = YAW_STEP_DEG
+    pitch: tuple[float, ...] = PITCH_DEG
 
 
 @dataclass
@@ -182,13 +182,13 @@ def parse_config(doc: dict[str, Any], base: Path, *, check_files: bool = True) -
     if not aois:
         raise CityGeoError("the study names no [[aoi]]")
     grids = []
-    for i, g in enumerate(doc.get("grid") or [{"step": 20}]):
+    for i, g in enumerate(doc.get("grid") or [{"step": GRID_STEP_M}]):
         if "step" not in g:
             raise CityGeoError(f"grid {i}: give its step in metres")
         step = checks.positive(g["step"], f"grid {i} step")
         grids.append(GridSpecEntry(checks.check_name(g.get("name") or f"s{step:g}", "grid name"), step,
-                                   checks.positive(g.get("yaw_step", 5.0), f"grid {i} yaw_step"),
-                                   _pitch(g.get("pitch", [0, 3, 6, 9, 12, 15]), f"grid {i} pitch")))
+                                   checks.positive(g.get("yaw_step", YAW_STEP_DEG), f"grid {i} yaw_step"),
+                                   _pitch(g.get("pitch", list(PITCH_DEG)), f"grid {i} pitch")))
     names = [g.name for g in grids]
     if len(set(names)) < len(names) or len({a.name for a in aois}) < len(aois):
         raise CityGeoError("aoi and grid names must be unique")

@@ -98,6 +98,13 @@ class Camera:
         return d.reshape(len(rot), self.height, self.width, 3)
 
 
+def index_camera(meta: Mapping[str, Any]) -> Camera:
+    """The query camera of a localization index (``index.json``'s ``camera``: ``width``, ``height``, ``fov_deg``;
+    :func:`citygeo.index_meta.read_index`), the one reader of it."""
+    cam = meta["camera"]
+    return Camera(int(cam["width"]), int(cam["height"]), float(cam.get("fov_deg", DEFAULT_FOV_DEG)))
+
+
 def focal_px(width: int, fov_deg: float | np.ndarray) -> Any:
     """Focal length in pixels of a horizontal field of view."""
     return (width / 2) / np.tan(np.radians(fov_deg) / 2)

@@ -45,6 +45,7 @@ import numpy as np
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import write_geoparquet
 from citygeo.io import check_output_dir, output_dir
+from citygeo.settings import DEFAULT_FOV_DEG
 from render import degrade
 from render.label_sets import BUILDING, GROUND, ROLES, SKY, UNKNOWN, WRITE_KINDS, encode_roles, label_set
 from render.store import (
@@ -171,7 +172,7 @@ class Corrupted:
 
 
 def corrupt_views(edges: np.ndarray, faces: np.ndarray | None, depth: np.ndarray | None, spec: Corruption,
-                  seed: int, views: np.ndarray, *, fov_deg: float = 60.0, edge_value: Any = 1,
+                  seed: int, views: np.ndarray, *, fov_deg: float = DEFAULT_FOV_DEG, edge_value: Any = 1,
                   depth_value: Any = None, tree_depth: Any = None) -> Corrupted:
     """Every step of the module doc on (n, h, w) images of dataset views ``views`` (the generators of
     :func:`view_rngs` and :func:`photo_rngs`); ``fov_deg``: the views' horizontal field of view (for the

@@ -31,6 +31,7 @@ from citygeo.index_meta import IndexTiles, index_crs, index_frame, read_index
 from citygeo.index_queries import index_bundle
 from citygeo.io import atomic_path, check_output_dir, claim_dir, output_dir, read_json, sha256, write_json
 from citygeo.queries import footprint_union, inside_footprints, read_pose_table
+from render.camera import index_camera
 from render.run import render_aoi
 from render.store import (
     CHANNELS,
@@ -61,9 +62,9 @@ def render_index_poses(index_dir: str | Path, poses: str | Path, out_dir: str | 
     meta = read_index(index_dir, calibrating=calibrating)
     inputs = {"the pose table": poses} if calibrating else {"the index": index_dir, "the pose table": poses}
     out = check_output_dir(out_dir, DATASET_KIND, inputs, replace=False)  # the output rule: creates nothing
-    cam = meta["camera"]
-    size = size or (int(cam["width"]), int(cam["height"]))
-    fov = float(fov_deg if fov_deg is not None else cam["fov_deg"])
+    cam = index_camera(meta)
+    size = size or (cam.width, cam.height)
+    fov = float(fov_deg if fov_deg is not None else cam.fov_deg)
     key = {"index": meta["id"], "poses_sha256": sha256(poses) if Path(poses).is_file() else None,
            "size": list(size), "fov_deg": fov, "depth_far": float(depth_far), "horizon_edge": bool(horizon_edge)}
     done = read_json(out / RENDER_JSON, missing_ok=True)

@@ -1,6 +1,7 @@
 """The house rules a reader relies on, checked over the source: no private name used across modules, no
-one-letter module aliases, stage functions under their own names, the size rule, one owner of the default
-field of view, and localization in its own layer."""
+one-letter module aliases, stage functions under their own names, the size rule, one owner of every shared
+default (field of view, camera height, grid steps) and of angle arithmetic, one helper import style, and
+localization in its own layer."""
 
 from __future__ import annotations
 
@@ -94,19 +95,79 @@ def test_long_modules_say_why():
     assert not bad, "\n".join(bad)
 
 
-def test_the_default_field_of_view_has_one_owner():
+OWNED_VALUES = {
+    # what: (the names that hold it, a regex over lower-cased names; its owner, module and constant)
+    "field of view": (r"fov", "citygeo.settings", "DEFAULT_FOV_DEG"),
+    "camera height": (r"camera_height|cam_height", "citygeo.settings", "CAMERA_HEIGHT_M"),
+    "grid step": (r"^(grid_)?step(_m)?$", "citygeo.settings", "GRID_STEP_M"),
+    "yaw step": (r"^yaw_step(_deg)?$", "citygeo.settings", "YAW_STEP_DEG"),
+    "pitch values": (r"^pitch(es)?(_deg)?$", "citygeo.settings", "PITCH_DEG"),
+}
+"""Values with one owner; adding one (nprobe, ...) is one line. A dataclass field, a keyword default, a
+``.get(name, default)`` fallback or an entry of a module constant (a dict's key, a call's keyword) under one of
+these names may not type the owner's value again: it names the owner's constant (a preset's own different value
+is its own)."""
+
+
+def _literal(node: ast.AST | None) -> object:
+    """The node's value where it is a literal (lists as tuples, so ``[0, 3]`` equals ``(0.0, 3.0)``), else None."""
+    try:
+        value = ast.literal_eval(node) if node is not None else None
+    except ValueError:
+        return None
+    return tuple(value) if isinstance(value, list) else value
+
+
+def _named_values(tree: ast.Module) -> list[tuple[int, str, ast.AST | None]]:
+    """(line, name, value node) of every field, keyword default, ``.get`` fallback and module-constant entry."""
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ClassDef):
+            out += [(n.lineno, n.target.id, n.value) for n in node.body
+                    if isinstance(n, ast.AnnAssign) and isinstance(n.target, ast.Name)]
+        elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+            a = node.args
+            pos = [*a.posonlyargs, *a.args]
+            out += [(d.lineno, arg.arg, d) for arg, d in zip(pos[len(pos) - len(a.defaults):], a.defaults, strict=True)]
+            out += [(d.lineno, arg.arg, d) for arg, d in zip(a.kwonlyargs, a.kw_defaults, strict=True) if d is not None]
+        elif (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "get"
+              and len(node.args) == 2 and isinstance(node.args[0], ast.Constant)
+              and isinstance(node.args[0].value, str)):
+            out.append((node.lineno, node.args[0].value, node.args[1]))
+    for stmt in tree.body:
+        if isinstance(stmt, (ast.Assign, ast.AnnAssign)) and stmt.value is not None:
+            targets = stmt.targets if isinstance(stmt, ast.Assign) else [stmt.target]
+            out += [(stmt.lineno, t.id, stmt.value) for t in targets if isinstance(t, ast.Name)]
+            for node in ast.walk(stmt.value):
+                if isinstance(node, ast.Dict):
+                    out += [(k.lineno, k.value, v) for k, v in zip(node.keys, node.values, strict=True)
+                            if isinstance(k, ast.Constant) and isinstance(k.value, str)]
+                elif isinstance(node, ast.Call):
+                    out += [(k.value.lineno, k.arg, k.value) for k in node.keywords if k.arg]
+    return out
+
+
+def test_owned_values_are_not_typed_again():
+    import importlib
+
     from citygeo.settings import DEFAULT_FOV_DEG
     from render.camera import Camera
 
     assert Camera().fov_deg == DEFAULT_FOV_DEG
-    owners, defaults = [], []
+    owners = {what: (re.compile(names), module, const, getattr(importlib.import_module(module), const))
+              for what, (names, module, const) in OWNED_VALUES.items()}
+    bad = []
     for path in SOURCES:
         if _rel(path).split("/")[0] not in PACKAGES:
             continue
-        text = path.read_text()
-        owners += [_rel(path)] if re.search(r"^DEFAULT_FOV_DEG\s*=", text, flags=re.M) else []
-        defaults += [f"{_rel(path)}: {m.group()}" for m in re.finditer(r"fov_deg[\"']?,\s*[\d.]+\)", text)]
-    assert owners == ["citygeo/settings.py"] and not defaults, (owners, defaults)
+        for line, name, node in _named_values(_tree(path)):
+            value = _literal(node)
+            for what, (names, module, const, owned) in owners.items():
+                if value is None or not names.search(name.lower()) or isinstance(value, bool):
+                    continue
+                if value == owned and _rel(path) != module.replace(".", "/") + ".py":  # the owner's presets are its own
+                    bad.append(f"{_rel(path)}:{line} {name} = {value!r}: the {what} of {module}.{const}")
+    assert not bad, "\n".join(bad)
 
 
 @pytest.mark.parametrize("package", ["learn"])

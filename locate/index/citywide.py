@@ -36,12 +36,13 @@ import pandas as pd
 
 from citygeo.errors import CityGeoError
 from citygeo.index_meta import IndexTiles, read_index
+from citygeo.settings import camera_height_of
 from learn.descriptor import describe, descriptor_input, load_descriptor
 from learn.place_index import PlaceIndex
 from locate.confidence import FEATURES, Calibration
 from locate.priors import Prior, in_prior, yaw_gap
 from locate.search import Answer, Refiner, search_preset
-from render.camera import Camera
+from render.camera import Camera, index_camera
 from render.compare import PreparedQuery, camera_inputs, downsample_query
 
 DATABASE = "database"
@@ -124,14 +125,13 @@ class CityLocalizer:
         self.root = Path(index_dir)
         self.tiles = IndexTiles(self.meta)
         self.config = config or CityConfig()
-        cam = self.meta["camera"]
-        self.camera = camera or Camera(int(cam["width"]), int(cam["height"]), float(cam["fov_deg"]))
+        self.camera = camera or index_camera(self.meta)
         self.model, ckpt = load_descriptor(self.root / DESCRIPTOR_PT)
         self.hw = tuple(self.model.spec.hw)
         self.db = Database(self.root, self.meta)
         grid = self.meta["grid"]
         self.step, self.yaw_step = float(grid["step"]), float(grid["yaw_step"])
-        self.camera_height = float(grid.get("camera_height", 1.7))
+        self.camera_height = camera_height_of(grid)
         self.calibration = confidence if confidence is not None else Calibration.from_meta(self.meta.get("confidence"))
         self.variant = variant
         self._refiners: OrderedDict[int, Refiner] = OrderedDict()

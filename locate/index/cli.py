@@ -145,18 +145,17 @@ def locate_files_index(args: argparse.Namespace, meta: dict[str, Any], prior: An
     """One query from PNG files over an index: JSON with the answer, its CRS and its confidence."""
     from locate.index.citywide import CityLocalizer
     from locate.photo.png import read_png
-    from render.camera import Camera
+    from render.camera import Camera, index_camera
 
     if args.output is not None:
         raise CityGeoError("-o is for a QUERIES dataset; the single-query form prints JSON")
     if args.edges is None or args.faces is None:
         raise CityGeoError("one query over an index needs --edges E.png and --faces F.png")
-    cam = meta["camera"]
     from PIL import Image
 
     with Image.open(args.edges) if Path(args.edges).is_file() else _missing(args.edges, "edges") as im:
         w, h = im.size
-    fov = float(args.fov) if args.fov is not None else float(cam["fov_deg"])
+    fov = float(args.fov) if args.fov is not None else index_camera(meta).fov_deg
     loc = CityLocalizer(args.run_dir, camera=Camera(int(w), int(h), fov))
     edges = read_png(args.edges, "edges", (w, h))
     faces = read_png(args.faces, "faces", (w, h))

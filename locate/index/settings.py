@@ -15,12 +15,13 @@ from typing import Any
 from citygeo.errors import CityGeoError
 from citygeo.index_meta import INDEX_JSON, TILES_DIR
 from citygeo.io import OutputKind, check_output_dir, read_json, write_json
-from citygeo.settings import GridSpec
+from citygeo.settings import CAMERA_HEIGHT_M, DEFAULT_FOV_DEG, GridSpec, grid_preset
 
 logger = logging.getLogger("citygeo")
 
 BUILD_DIR = ".build"
 STAGES = ("area", "tiles", "views", "descriptor", "database", "calibration")
+PAPER = grid_preset("paper")
 
 
 @dataclass(frozen=True)
@@ -32,9 +33,9 @@ class IndexSettings:
     step: float = 5.0
     yaw_step: float = 30.0
     pitch: tuple[float, ...] = (0.0, 10.0)
-    camera_height: float = 1.7
+    camera_height: float = CAMERA_HEIGHT_M
     size: tuple[int, int] = (80, 60)
-    fov_deg: float = 60.0
+    fov_deg: float = DEFAULT_FOV_DEG
     view_factor: int = 2
     steps: int = 1000
     batch: int = 256
@@ -56,8 +57,8 @@ class IndexSettings:
 INDEX_PRESETS: dict[str, IndexSettings] = {
     "default": IndexSettings(),
     "demo": IndexSettings(step=10.0, pitch=(6.0,), steps=150, batch=128, calibration_queries=40),
-    "paper": IndexSettings(tile=400.0, step=20.0, yaw_step=5.0, pitch=(0.0, 3.0, 6.0, 9.0, 12.0, 15.0),
-                           size=(160, 120), view_factor=2, steps=20000),
+    "paper": IndexSettings(tile=400.0, step=PAPER.grid.step, yaw_step=PAPER.grid.yaw_step, pitch=PAPER.grid.pitch,
+                           size=PAPER.image_size, view_factor=2, steps=20000),
 }
 """``citygeo index --preset``: ``default`` (the city-wide goals' settings: 5 m, 30° and 10° steps, 80x60 queries,
 40x30 views), ``demo`` (a small area in a few minutes: 10 m, one pitch, a short training) and ``paper``
