@@ -29,7 +29,7 @@ from torch.nn import functional
 
 from citygeo.errors import CityGeoError
 from learn.checkpoint import read_checkpoint_data, save_checkpoint
-from learn.data import reduce_images
+from learn.data import reduce_images, reduction_factor
 from learn.datafiles import load_weights
 
 POOLS = ("flat", "gem")
@@ -102,10 +102,11 @@ def descriptor_input(edges: np.ndarray, faces: np.ndarray, hw: tuple[int, int]) 
         edges, faces = edges[None], faces[None]
     n, big_h, big_w = edges.shape
     h, w = hw
-    f = big_h // h
-    if f < 1 or big_h != f * h or big_w != f * w:
+    try:
+        f = reduction_factor((big_w, big_h), (w, h))
+    except CityGeoError:
         raise CityGeoError(f"query images {big_w}x{big_h}: the index's descriptor needs {w}x{h} or an integer "
-                           "multiple of it")
+                           "multiple of it") from None
     x = np.empty((n, 2, h, w), np.float32)
     x[:, 0] = reduce_images(edges.astype(np.uint8, copy=False), "edges", f) > 0
     faces_r = reduce_images(faces.astype(np.uint8, copy=False), "faces", f)
