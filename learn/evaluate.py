@@ -46,7 +46,7 @@ from learn.labels import LabelCodec
 from learn.metrics import Grid, NearestGridPose, per_view, summarize
 from learn.plots import distinctiveness_map, load_footprints
 from learn.runs import VIEWS, checkpoint_path, load_checkpoint, read_config
-from learn.runtime import amp_dtype, auto_threads, resolve_device, set_threads
+from learn.runtime import amp_dtype, auto_threads, resolve_device, restores_torch_threads, set_threads
 from render.store import open_dataset
 from render.verify import verify_chunks
 
@@ -106,6 +106,7 @@ def load_model(run_dir: Path, checkpoint: str | None, device: Any) -> tuple[Any,
     return model, ckpt
 
 
+@restores_torch_threads
 def evaluate_run(run_dir: str | Path, dataset: str | Path | None = None, split: str | None = None,
          checkpoint: str | None = None, device: str = "auto", batch_size: int = 256, write: bool = True,
          progress: bool = True) -> dict[str, Any]:

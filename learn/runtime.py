@@ -5,14 +5,19 @@ torch is imported inside the functions: ``citygeo --help`` and the CLI's argumen
 
 from __future__ import annotations
 
+import functools
 import os
 import platform
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import Any, ParamSpec, TypeVar
 
 import numpy as np
 
 from citygeo.errors import CityGeoError
+
+P = ParamSpec("P")
+R = TypeVar("R")
 
 
 def cuda_available() -> bool:
@@ -72,11 +77,30 @@ def auto_threads(samples: int = 5) -> int:
 
 
 def set_threads(threads: int | None) -> None:
+    """Set torch's (process-wide) CPU thread count; a stage that calls it is :func:`restores_torch_threads`."""
     import torch
 
     n = threads or cpu_cores()
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
+
+
+def restores_torch_threads(fn: Callable[P, R]) -> Callable[P, R]:
+    """Decorate a stage function that sets torch's thread count (:func:`set_threads`): the caller's count is back
+    when it returns or raises (a notebook or a test calling several stages keeps its own)."""
+
+    @functools.wraps(fn)
+    def stage(*args: P.args, **kwargs: P.kwargs) -> R:
+        import torch
+
+        old = torch.get_num_threads()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            if torch.get_num_threads() != old:
+                torch.set_num_threads(old)
+
+    return stage
 
 
 def default_channels_last(device: Any) -> bool:

@@ -63,7 +63,15 @@ from learn.runs import (
     save_checkpoint,
     write_history,
 )
-from learn.runtime import amp_dtype, auto_threads, default_channels_last, resolve_device, set_threads, versions
+from learn.runtime import (
+    amp_dtype,
+    auto_threads,
+    default_channels_last,
+    resolve_device,
+    restores_torch_threads,
+    set_threads,
+    versions,
+)
 from learn.settings import TRAIN_RULES
 from render.store import open_dataset
 from render.verify import valid_views, verify_chunks
@@ -253,6 +261,7 @@ COMPARED = ("dataset", "task", "input", "arch", "epochs", "batch_size", "lr", "w
             "label_seed", "init", "augment")
 
 
+@restores_torch_threads
 def train_run(config: TrainConfig | dict[str, Any] | str | Path, run_dir: str | Path | None = None,
               **options: Any) -> RunResult:
     """Train (or resume) one pose-regression run on a dataset; checkpoints and metrics go into the run folder.

@@ -25,7 +25,7 @@ from citygeo.errors import CityGeoError
 from citygeo.geoparquet import prediction_frame, write_geoparquet
 from citygeo.io import OutputKind, check_output_dir, output_dir, read_json, write_json
 from learn.data import LeanViews, check_channels, reduction_factor, store_size
-from learn.runtime import auto_threads, set_threads
+from learn.runtime import auto_threads, restores_torch_threads, set_threads
 from locate.localizer import Localizer, check_same_aoi
 from locate.measures import locate_metrics, paper_metrics
 from locate.search import POSE_COLUMNS, Answer, SearchConfig, full_poses
@@ -104,6 +104,7 @@ def select_queries(ds: LeanDataset, split: str | None, limit: int | None) -> tup
     return q, (split if is_grid else None)
 
 
+@restores_torch_threads
 def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str | Path | None = None, *,
                      aoi_dir: str | Path | None = None, refine: str = "local", seeds: int | None = None,
                      split: str | None = None, limit: int | None = None, config: SearchConfig | None = None,

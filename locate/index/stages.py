@@ -13,6 +13,7 @@ from citygeo.errors import CityGeoError
 from citygeo.extent import sources_extent
 from citygeo.io import atomic_path
 from citygeo.tiles import make_tiles
+from learn.runtime import restores_torch_threads
 from locate.index.settings import Build, IndexSettings, peak_mb, remove_ours
 
 VIEWS = "views"
@@ -90,6 +91,7 @@ def train_views(out: Path) -> Any:
     return tv, p
 
 
+@restores_torch_threads
 def descriptor_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dict[str, Any]:
     from learn.descriptor import DescriptorSpec, save_descriptor
     from learn.descriptor_train import TrainSpec, train_descriptor
