@@ -242,24 +242,28 @@ def test_descriptor_training_resumes_after_a_kill(tmp_path):
     assert fresh["history"][-1]["loss"] == pytest.approx(rec["history"][-1]["loss"], rel=1e-4)  # same batches
 
 
-def test_index_build_resumes_after_a_kill(tmp_path, berlin_sample):
-    """A build killed in its descriptor stage keeps its tiles and views and finishes on the rerun."""
-    import subprocess
-    import sys
-    import time
+def test_index_build_resumes_after_a_kill(tmp_path, berlin_sample, monkeypatch):
+    """A build stopped in its descriptor stage (after the training saved its state, as a kill would find it) keeps
+    its tiles and views and finishes on the rerun. In-process: the training is stopped from its own step hook."""
+    from dataclasses import replace
+
+    from learn import descriptor_train
+
+    real = descriptor_train.train_descriptor
+
+    def stopped(views, out_dir, desc, spec, **kw):
+        def stop(step: int) -> None:
+            if step == 3:
+                assert (Path(out_dir) / "train_state.pt").is_file()  # saved at step 2
+                raise KeyboardInterrupt
+
+        return real(views, out_dir, desc, replace(spec, save_every=2), **{**kw, "on_step": stop})
 
     out = tmp_path / "idx"
-    flags = [a if a != "12" else "400" for a in FLAGS]  # a long training, to be killed in it
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline", "index", str(berlin_sample), "-o", str(out), *flags],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.time() + 600
-        while not (out / "descriptor" / "train_state.pt").is_file() and time.time() < deadline:
-            assert proc.poll() is None, "the build ended before it could be killed"
-            time.sleep(0.5)
-    finally:
-        proc.kill()
-        proc.wait()
+    flags = [a if a != "12" else "400" for a in FLAGS]  # a long training, stopped early in it
+    monkeypatch.setattr(descriptor_train, "train_descriptor", stopped)
+    assert cli(["index", berlin_sample, "-o", out, *flags]) == 130
+    monkeypatch.setattr(descriptor_train, "train_descriptor", real)
     views_rec = json.loads((out / ".build" / "views.json").read_text())
     with pytest.raises(CityGeoError, match="did not finish"):
         read_index(out)
