@@ -1,34 +1,26 @@
-"""docs/photos.md's worked example runs as written: every ``citygeo`` command of its bash block, in order, in a
-fresh folder holding the embedded sample at its documented path; then what the page says they make is there."""
+"""docs/photos.md's worked example runs as written: every ``citygeo`` command of its bash block, in order (in this
+process, :func:`helpers.docs.run_doc_commands`), in a fresh folder holding the embedded sample at its documented
+path; then what the page says they make is there."""
 
 from __future__ import annotations
 
 import json
 import shlex
-import subprocess
-import sys
 from pathlib import Path
 
 import pandas as pd
 import pytest
-from helpers.docs import readme_commands
+from helpers.docs import doc_folder, readme_commands, run_doc_commands
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
-def test_photos_worked_example_runs(tmp_path):
+def test_photos_worked_example_runs(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(doc_folder(tmp_path))
     commands = readme_commands((ROOT / "docs" / "photos.md").read_text())
     assert commands and all(shlex.split(c)[0] == "citygeo" for c in commands), commands
-    (tmp_path / "citygeo").mkdir()
-    (tmp_path / "citygeo" / "samples").symlink_to(ROOT / "citygeo" / "samples")
-    exe = Path(sys.executable).with_name("citygeo")
-    last = None
-    for c in commands:
-        p = subprocess.run([str(exe), *shlex.split(c)[1:]], cwd=tmp_path, capture_output=True, text=True, timeout=900)
-        assert p.returncode == 0, f"{c}\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}"
-        assert "Traceback" not in p.stderr, c
-        last = p.stdout
+    last = run_doc_commands(commands, capsys)[-1]
     pred = pd.read_parquet(tmp_path / "photo" / "located" / "predictions.parquet")
     assert {"pred_z", "pred_roll_deg", "pred_fov_deg", "roll_deg", "fov_deg", "z"} <= set(pred.columns)
     assert pred.pred_fov_deg.between(45, 80).all() and pred.pred_roll_deg.abs().le(10).all()

@@ -1,7 +1,8 @@
 """Every command in the README's code blocks runs, as a user would type it.
 
 The blocks are parsed from README.md (no copy kept here). ``citygeo ...`` lines run in a fresh folder
-that holds the embedded sample at its documented path; ``make ...`` lines are the set-up commands CI
+that holds the embedded sample at its documented path, in this process through the console script's own entry
+point (:func:`helpers.docs.run_doc_commands`); ``make ...`` lines are the set-up commands CI
 itself runs, so they are not repeated here. Any other command in a bash block fails the test, so a new
 example cannot slip by untested.
 """
@@ -9,12 +10,10 @@ example cannot slip by untested.
 from __future__ import annotations
 
 import shlex
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-from helpers.docs import readme_commands
+from helpers.docs import doc_folder, readme_commands, run_doc_commands
 
 ROOT = Path(__file__).resolve().parents[1]
 SETUP_COMMANDS = {"make"}  # the README's two set-up commands; CI runs them
@@ -26,20 +25,14 @@ def test_parser_joins_continuations():
 
 
 @pytest.mark.slow
-def test_readme_commands_run(tmp_path):
+def test_readme_commands_run(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(doc_folder(tmp_path))
     commands = readme_commands((ROOT / "README.md").read_text())
     runnable = [c for c in commands if shlex.split(c)[0] == "citygeo"]
     others = [c for c in commands if shlex.split(c)[0] not in {"citygeo", *SETUP_COMMANDS}]
     assert not others, f"README commands the test does not know how to run: {others}"
     assert len(runnable) >= 5
-    (tmp_path / "citygeo").mkdir()
-    (tmp_path / "citygeo" / "samples").symlink_to(ROOT / "citygeo" / "samples")
-    exe = Path(sys.executable).with_name("citygeo")
-    for c in runnable:
-        argv = [str(exe), *shlex.split(c)[1:]]
-        p = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=600)
-        assert p.returncode == 0, f"{c}\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}"
-        assert "Traceback" not in p.stderr, c
+    run_doc_commands(runnable, capsys)
     # What the tour says it makes is there.
     assert (tmp_path / "out" / "kreuzberg" / "aoi.json").exists()
     assert (tmp_path / "out" / "kreuzberg-sheet.png").stat().st_size > 10_000
