@@ -23,11 +23,12 @@ from citygeo.index_meta import IndexTiles, index_frame, read_index
 from citygeo.io import check_output_file
 from citygeo.queries import (
     CAMERA_RECIPES,
-    MAX_TRIES,
     POSES_FILE,
     camera_draws,
     footprint_union,
     inside_footprints,
+    random_poses,
+    rejection_sample,
     with_gps,
     write_poses,
 )
@@ -39,46 +40,32 @@ if TYPE_CHECKING:
 
 def index_free_space_poses(meta: dict[str, Any], n: int, seed: int = 0, z_jitter: float = 0.0) -> pd.DataFrame:
     """``n`` uniform random poses over the index's free space (see the module doc)."""
-    import pandas as pd
-
     if n < 1:
         raise CityGeoError(f"--n {n}: must be at least 1")
     grid = meta["grid"]
     height = camera_height_of(grid)
     if not (z_jitter >= 0 and np.isfinite(z_jitter)) or z_jitter >= height:
         raise CityGeoError(f"--z-jitter {z_jitter:g}: must be at least 0 and below the camera height ({height:g} m)")
-    pitch = np.asarray(grid["pitch"], float)
     x0, y0, x1, y1 = (float(v) for v in meta["extent"]["bbox"])
     tiles = IndexTiles(meta)
     unions: dict[int, Any] = {}
     rng = np.random.default_rng(seed)
-    xs, ys, ts = [], [], []
-    got = 0
-    for _ in range(MAX_TRIES):
-        x = rng.uniform(x0, x1, 2 * n)
-        y = rng.uniform(y0, y1, 2 * n)
+
+    def free(m: int) -> tuple[np.ndarray, ...]:
+        x = rng.uniform(x0, x1, m)
+        y = rng.uniform(y0, y1, m)
         t = tiles.tile_of(x, y)
-        free = t >= 0
-        for i in np.unique(t[free]):
+        keep = t >= 0
+        for i in np.unique(t[keep]):
             if i not in unions:
                 unions[i] = footprint_union(tiles.bundle(int(i)))
             sel = np.flatnonzero(t == i)
-            free[sel] &= ~inside_footprints(unions[i], x[sel], y[sel])
-        xs.append(x[free])
-        ys.append(y[free])
-        ts.append(t[free])
-        got += int(free.sum())
-        if got >= n:
-            break
-    if got < n:
-        raise CityGeoError(f"{meta['root']}: the index's area has (almost) no free space outside its footprints")
-    x, y, t = np.concatenate(xs)[:n], np.concatenate(ys)[:n], np.concatenate(ts)[:n]
-    return pd.DataFrame({
-        "pose": np.arange(n, dtype=np.int64), "x": x, "y": y,
-        "z": height + rng.uniform(-z_jitter, z_jitter, n) if z_jitter > 0 else np.full(n, height),
-        "yaw_deg": rng.uniform(0.0, 360.0, n), "pitch_deg": rng.uniform(pitch.min(), pitch.max(), n),
-        "tile": np.asarray(tiles.names, object)[t],
-    })
+            keep[sel] &= ~inside_footprints(unions[i], x[sel], y[sel])
+        return x[keep], y[keep], t[keep]
+
+    x, y, t = rejection_sample(n, free, f"{meta['root']}: the index's area has (almost) no free space outside its "
+                                        "footprints")
+    return random_poses(rng, x, y, grid, z_jitter, tile=np.asarray(tiles.names, object)[t])
 
 
 def index_bundle(meta: dict[str, Any]) -> Bundle:

@@ -28,6 +28,7 @@ error``; ``citygeo locate INDEX`` reads these columns as each query's prior.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -127,8 +128,6 @@ def free_space_poses(bundle: Bundle, n: int, seed: int = 0, z_jitter: float = 0.
     CityGeoError
         ``n`` below 1, a negative jitter, or an AOI with no free space.
     """
-    import pandas as pd
-
     if n < 1:
         raise CityGeoError(f"--n {n}: must be at least 1")
     if not (z_jitter >= 0 and np.isfinite(z_jitter)):
@@ -137,29 +136,49 @@ def free_space_poses(bundle: Bundle, n: int, seed: int = 0, z_jitter: float = 0.
     height = camera_height_of(grid)
     if z_jitter >= height:
         raise CityGeoError(f"--z-jitter {z_jitter:g}: must be below the camera height ({height:g} m)")
-    pitch = np.asarray(grid["pitch"], float)
     (ox, oy), (w, h) = bundle.origin, bundle.size
     union = footprint_union(bundle)
     rng = np.random.default_rng(seed)
-    xs: list[np.ndarray] = []
-    ys: list[np.ndarray] = []
+
+    def free(m: int) -> tuple[np.ndarray, ...]:
+        x = ox + rng.uniform(0, w, m)
+        y = oy + rng.uniform(0, h, m)
+        keep = ~inside_footprints(union, x, y)
+        return x[keep], y[keep]
+
+    x, y = rejection_sample(n, free, f"{bundle.root}: the AOI has (almost) no free space outside its building "
+                                     "footprints")
+    return random_poses(rng, x, y, grid, z_jitter)
+
+
+def rejection_sample(n: int, draw_free: Callable[[int], tuple[np.ndarray, ...]], error: str
+                     ) -> tuple[np.ndarray, ...]:
+    """The columns of ``n`` accepted samples: ``draw_free(m)`` draws ``m`` candidates and returns the columns of
+    those it accepts; rounds of ``2 n`` draws, at most :data:`MAX_TRIES`. CityGeoError ``error`` where fewer than
+    ``n`` are accepted by then."""
+    parts: list[tuple[np.ndarray, ...]] = []
     got = 0
     for _ in range(MAX_TRIES):
-        x = ox + rng.uniform(0, w, 2 * n)
-        y = oy + rng.uniform(0, h, 2 * n)
-        free = ~inside_footprints(union, x, y)
-        xs.append(x[free])
-        ys.append(y[free])
-        got += int(free.sum())
+        parts.append(draw_free(2 * n))
+        got += len(parts[-1][0])
         if got >= n:
             break
     if got < n:
-        raise CityGeoError(f"{bundle.root}: the AOI has (almost) no free space outside its building footprints")
-    x, y = np.concatenate(xs)[:n], np.concatenate(ys)[:n]
+        raise CityGeoError(error)
+    return tuple(np.concatenate(col)[:n] for col in zip(*parts, strict=True))
+
+
+def random_poses(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, grid: dict[str, Any], z_jitter: float,
+                 **extra: Any) -> pd.DataFrame:
+    """Poses at positions ``x, y``: the grid's camera height (plus a uniform ``z_jitter``), yaw uniform in
+    [0, 360), pitch uniform over the grid's pitch range, ``pose`` numbered; ``extra`` columns last."""
+    import pandas as pd
+
+    n, height, pitch = len(x), camera_height_of(grid), np.asarray(grid["pitch"], float)
     return pd.DataFrame({
         "pose": np.arange(n, dtype=np.int64), "x": x, "y": y,
         "z": height + rng.uniform(-z_jitter, z_jitter, n) if z_jitter > 0 else np.full(n, height),
-        "yaw_deg": rng.uniform(0.0, 360.0, n), "pitch_deg": rng.uniform(pitch.min(), pitch.max(), n),
+        "yaw_deg": rng.uniform(0.0, 360.0, n), "pitch_deg": rng.uniform(pitch.min(), pitch.max(), n), **extra,
     })
 
 
