@@ -34,10 +34,8 @@ plan, the tiles built from it, resume, and the reader of a finished folder, :fun
 from __future__ import annotations
 
 import fnmatch
-import hashlib
 import json
 import math
-import resource
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -50,7 +48,8 @@ from citygeo.aoi import GridOptions, aoi_from_city
 from citygeo.bundle import AOI_JSON
 from citygeo.crs import CRS_HINT, crs_label, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError, CRSError, SourceError
-from citygeo.io import MARKER, OutputKind, check_output_dir, claim_dir, read_json, write_json
+from citygeo.io import MARKER, OutputKind, check_output_dir, claim_dir, json_digest, read_json, write_json
+from citygeo.memory import peak_memory_mb
 from citygeo.settings import GridSpec
 from citygeo.sources import detect_format
 from citygeo.tile_plan import TileGrid, bbox_from_degrees, parse_bbox, swapped_bbox_note
@@ -90,16 +89,6 @@ def build_tile(job: dict[str, Any]) -> dict[str, Any]:
 
 
 # -- the stage --------------------------------------------------------------------------------------------
-def _digest(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-def _peak_rss_mb() -> float:
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return round(max(own, children) / 1024, 1)
-
-
 def make_tiles(
     sources: list[str | Path],
     out: str | Path,
@@ -178,11 +167,11 @@ def make_tiles(
         "bbox": list(bbox) if bbox else None, "bbox_wgs84": list(bbox_wgs84) if bbox_wgs84 else None,
         "tile": float(tile), "margin": float(margin), "crs": crs_label(target),
     }
-    read_key = _digest(read_params)
+    read_key = json_digest(read_params, 16)
     tile_params = {"read": read_key, "grid": grid.as_dict(), "preset": preset, "terrain": terrain}
     if clip:
         tile_params["clip"] = True
-    tile_key = _digest(tile_params)
+    tile_key = json_digest(tile_params, 16)
 
     index_path = out / TILES_JSON
     if index_path.is_file():
@@ -279,7 +268,7 @@ def make_tiles(
         "params": {"read": read_key, "tiles": tile_key},
         "seconds": round(time.perf_counter() - t0, 3),
         "read_seconds": plan["seconds"],
-        "peak_rss_mb": _peak_rss_mb(),
+        "peak_rss_mb": peak_memory_mb(),
     }
     write_json(index_path, index)
     shutil.rmtree(spill, ignore_errors=True)

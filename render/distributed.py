@@ -29,7 +29,6 @@ give one dataset each, ``OUT/<folder name>``, indexed by ``OUT/datasets.json`` (
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import math
 import os
@@ -43,7 +42,7 @@ from typing import Any
 from citygeo.bundle import AOI_JSON, read_bundle
 from citygeo.checks import renamed_argument
 from citygeo.errors import CityGeoError
-from citygeo.io import check_output_dir, claim_dir, output_dir, read_json, replace, write_json
+from citygeo.io import check_output_dir, claim_dir, json_digest, output_dir, read_json, replace, write_json
 from citygeo.tiles import is_tiles_dir, read_tiles
 from render.merge import merge_shards, mosaic, views_per_second
 from render.run import render_aoi
@@ -109,9 +108,7 @@ def _fingerprint(source: Path | list[Path], index: dict[str, Any] | None, option
         ident: Any = index["params"]
     else:
         ident = [hashlib.sha256((p / AOI_JSON).read_bytes()).hexdigest() for p in paths]
-    blob = json.dumps({"source": [str(p.resolve()) for p in paths], "ident": ident, "options": options},
-                      sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+    return json_digest({"source": [str(p.resolve()) for p in paths], "ident": ident, "options": options}, 16)
 
 
 def _n_views(bundle: Path, options: dict[str, Any]) -> int:

@@ -31,7 +31,6 @@ from __future__ import annotations
 import json
 import logging
 import queue
-import resource
 import shutil
 import sys
 import threading
@@ -50,6 +49,7 @@ from citygeo.checks import check_memory, renamed_argument
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.io import atomic_file, atomic_path, check_output_dir, claim_dir, read_json, sha256, write_json
+from citygeo.memory import peak_memory_mb
 from citygeo.queries import ground_height, read_pose_table
 from citygeo.settings import DEFAULT_FOV_DEG, DEFAULT_IMAGE_SIZE, GRID_PRESETS
 from render import lean
@@ -636,7 +636,7 @@ def _finish(out: Path, bundle: Bundle, sel: Selection, settings: Settings, finge
         "valid_share": valid_shares(table, settings.min_edges, settings.min_sky_top),
         "seconds": round(seconds, 3), "views_per_s": round(n_views / seconds, 1) if seconds > 0 else None,
         "total_seconds": round(total_seconds, 3),
-        "peak_memory_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "peak_memory_mb": peak_memory_mb(),
         "scene": _scene_counts(bundle),
         "shard": list(settings.shard),
         "table_rows": list(sel.table_rows), "table_size": sel.table_size,

@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
-import resource
 import shutil
 import time
 from dataclasses import asdict, dataclass, replace
@@ -14,7 +11,8 @@ from typing import Any
 
 from citygeo.errors import CityGeoError
 from citygeo.index_meta import INDEX_JSON, TILES_DIR
-from citygeo.io import OutputKind, check_output_dir, read_json, write_json
+from citygeo.io import OutputKind, check_output_dir, json_digest, read_json, write_json
+from citygeo.memory import peak_memory_mb
 from citygeo.settings import CAMERA_HEIGHT_M, DEFAULT_FOV_DEG, GridSpec, grid_preset
 
 logger = logging.getLogger("citygeo")
@@ -83,13 +81,10 @@ def index_preset(name: str, **changes: Any) -> IndexSettings:
 
 
 def stage_key(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return json_digest(obj, 16)
 
 
-def peak_mb() -> float:
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return round(max(own, kids) / 1024, 1)
+peak_mb = peak_memory_mb
 
 
 def is_index_build(folder: Path) -> bool:
