@@ -47,11 +47,11 @@ from pyproj import CRS
 from citygeo.aoi import GridOptions, aoi_from_city
 from citygeo.bundle import AOI_JSON
 from citygeo.crs import CRS_HINT, crs_label, parse_crs, to_wgs84
-from citygeo.errors import CityGeoError, CRSError, SourceError
+from citygeo.errors import CityGeoError, CRSError
 from citygeo.io import MARKER, OutputKind, check_output_dir, claim_dir, json_digest, read_json, write_json
 from citygeo.memory import peak_memory_mb
 from citygeo.settings import GridSpec
-from citygeo.sources import detect_format
+from citygeo.sources import check_source_files
 from citygeo.tile_plan import TileGrid, bbox_from_degrees, parse_bbox, swapped_bbox_note
 from citygeo.tile_spill import SpillRouter, spill_sources, tile_city
 
@@ -151,13 +151,7 @@ def make_tiles(
     if jobs < 1:
         raise CityGeoError(f"bad --jobs {jobs}: at least one")
     grid = options.grid()
-    paths = [Path(p) for p in sources]
-    if not paths:
-        raise CityGeoError("no source files given")
-    for p in paths:
-        if not p.is_file():
-            raise SourceError(p, "no such file")
-        detect_format(p)
+    paths = check_source_files(sources)
     target = parse_crs(crs) if crs is not None else None
     out = check_output_dir(out, TILES_KIND, paths, replace=False)
     spill = out / SPILL_DIR

@@ -24,12 +24,13 @@ A new 3D format: a module here with ``load_<format>(path, crs=None) -> City`` (b
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 from pyproj import CRS
 
-from citygeo.errors import SourceError
+from citygeo.errors import CityGeoError, SourceError
 from citygeo.sources.footprints import read_footprints
 from citygeo.sources.osm import read_osm_buildings
 
@@ -55,6 +56,19 @@ def detect_format(path: str | Path) -> str:
     raise SourceError(path, "unknown file type; supported: CityGML (.gml[.gz]), CityJSON (.city.json, "
                             ".city.jsonl), OBJ (.obj), OSM (.osm, .osm.bz2, .osm.pbf), footprints "
                             "(.geojson, .gpkg, .parquet, .shp)")
+
+
+def check_source_files(sources: Iterable[str | Path]) -> list[Path]:
+    """The source files as paths, each an existing file of a format citygeo reads (the check a stage makes before
+    it writes anything); CityGeoError for none given, SourceError naming a missing or unknown file."""
+    paths = [Path(p) for p in sources]
+    if not paths:
+        raise CityGeoError("no source files given")
+    for p in paths:
+        if not p.is_file():
+            raise SourceError(p, "no such file")
+        detect_format(p)
+    return paths
 
 
 def is_footprint_source(path: str | Path) -> bool:

@@ -36,6 +36,7 @@ from citygeo.crs import crs_label, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError
 from citygeo.index_meta import INDEX_FORMAT, INDEX_JSON, TILES_DIR
 from citygeo.io import claim_dir, read_json, sha256, write_json
+from citygeo.sources import check_source_files
 from locate.index.settings import INDEX_KIND, Build, IndexSettings, check_out, index_preset, peak_mb, stage_key
 from locate.index.stages import (
     area_stage,
@@ -53,12 +54,7 @@ def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float
                 scheduler: str | None = None, progress: bool = False) -> dict[str, Any]:
     """Build (or resume) the index ``out`` over ``sources`` (see the module doc); returns ``index.json``."""
     t0 = time.perf_counter()
-    paths = [Path(p) for p in sources]
-    if not paths:
-        raise CityGeoError("no source files given")
-    for p in paths:
-        if not p.is_file():
-            raise CityGeoError(f"{p}: no such file")
+    paths = check_source_files(sources)
     if bbox is not None and bbox_wgs84 is not None:
         raise CityGeoError("give the area either as --bbox or as --bbox-wgs84, not both")
     s = settings or index_preset(preset)
