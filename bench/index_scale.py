@@ -149,7 +149,7 @@ def plot(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     sys.path.insert(0, str(ROOT))
-    from citygeo.io import save_figure
+    from citygeo.io import write_figure
 
     keys = (("index_bytes", "index size (bytes)"), ("build_seconds", "build time (s, 2 shared cores)"),
             ("peak_memory_mb", "peak memory (MB)"), ("ms_no_prior", "ms per query, no prior"))
@@ -172,7 +172,7 @@ def plot(rows: list[dict], path: Path) -> None:
         ax.set_xlabel("area (km²)")
         ax.set_title(label, fontsize=9)
     fig.tight_layout()
-    save_figure(fig, path, dpi=110)
+    write_figure(fig, path, dpi=110)
     plt.close(fig)
 
 

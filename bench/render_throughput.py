@@ -107,14 +107,14 @@ def main() -> None:
 
     from citygeo.bundle import read_bundle
     from render.camera import Camera
-    from render.run import Renderer, Settings, camera_inputs, select
+    from render.run import Renderer, Settings, select, table_camera_inputs
     from render.scene import AovTracer
 
     aoi = build_aoi(OUT / "render_aoi")
     bundle = read_bundle(aoi)
     mesh = bundle.mesh()
     sel = select(bundle.poses(), Settings(split="train", limit=args.views))
-    origins, rots = camera_inputs(sel.table.iloc[sel.render_rows], bundle.origin)
+    origins, rots = table_camera_inputs(sel.table.iloc[sel.render_rows], bundle.origin)
     n = len(origins)
     camera = Camera(160, 120, 60.0)
     r = Renderer(mesh, camera, 500.0)

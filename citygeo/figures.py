@@ -4,7 +4,7 @@
   suffix (``-o sheet --format pdf`` writes ``sheet.pdf``); without ``--format`` the suffix of ``-o`` decides
   (``.png`` when it has none). A suffix that contradicts ``--format``, or one that is not png/pdf/svg, is
   one clear error.
-* :func:`save_figure`: :func:`citygeo.io.save_figure` (a temporary file beside the target, renamed into
+* :func:`save_figure`: :func:`citygeo.io.write_figure` (a temporary file beside the target, renamed into
   place) for a checked path; the figure is closed. PDF and SVG keep text as text and the images as embedded rasters.
 * :data:`BUILDING_FACE` / :data:`BUILDING_EDGE`: the colour of buildings on every map.
 * :func:`plain_log_ticks`: tick labels on a log axis as plain numbers (0.2, 0.5, 1, 2) instead of
@@ -58,14 +58,14 @@ def figure_path(out: str | Path, fmt: str | None = None) -> Path:
 
 
 def save_figure(fig: Any, out: str | Path, **savefig: Any) -> Path:
-    """Save ``fig`` atomically as ``out`` (png, pdf or svg by its suffix; :func:`citygeo.io.save_figure`) and
+    """Save ``fig`` atomically as ``out`` (png, pdf or svg by its suffix; :func:`citygeo.io.write_figure`) and
     close it; an unwritable place is one :class:`CityGeoError`."""
     import matplotlib.pyplot as plt
 
     out = figure_path(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        io.save_figure(fig, out, **savefig)
+        io.write_figure(fig, out, **savefig)
     except OSError as exc:
         raise CityGeoError(f"{out}: cannot write ({exc.strerror or exc})") from exc
     finally:

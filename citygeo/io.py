@@ -7,7 +7,7 @@ Files get the mode ``open`` would give them (``0o666`` less the umask), not ``mk
 folders ``0o777`` less the umask.
 
 ``atomic_file`` (an open file object), ``atomic_path`` (a temporary name, for writers that take a file
-name: ``torch.save``, ``to_parquet``), ``write_json``, ``write_text``, ``save_figure``, ``atomic_dir``
+name: ``torch.save``, ``to_parquet``), ``write_json``, ``write_text``, ``write_figure``, ``atomic_dir``
 (a whole folder), ``replace`` (rename a finished file or folder into place), ``read_json``, ``sha256``.
 
 **The output rule** (every command that writes calls it before it writes anything; docs/reliability.md):
@@ -123,7 +123,7 @@ def write_text(path: str | Path, text: str) -> None:
 
 
 FIGURE_METADATA_KEY = {"png": "Software", "pdf": "Creator", "svg": "Creator"}
-"""Where :func:`save_figure` puts its signature (``citygeo-output:<kind>``) in each format's metadata."""
+"""Where :func:`write_figure` puts its signature (``citygeo-output:<kind>``) in each format's metadata."""
 
 
 def signature(kind: str) -> str:
@@ -131,7 +131,7 @@ def signature(kind: str) -> str:
     return f"citygeo-output:{kind}"
 
 
-def save_figure(fig: Any, path: str | Path, *, kind: str = "figure", **kwargs: Any) -> None:
+def write_figure(fig: Any, path: str | Path, *, kind: str = "figure", **kwargs: Any) -> None:
     """``fig.savefig`` atomically; the format is the file name's suffix unless ``format`` is given. The file's
     metadata carries :func:`signature` of ``kind`` (so a rerun may replace it, and nothing else)."""
     path = Path(path)

@@ -132,7 +132,7 @@ def _run_index(args: argparse.Namespace) -> int:
     if args.split != "all" or args.limit is not None:
         raise CityGeoError("--split and --limit apply to a bundle's grid, not to a --poses table")
     meta = render_index_poses(args.aoi_dir[0], args.poses, args.output,
-                              size=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov,
+                              image_size_px=parse_image_size_px(args.size) if args.size else None, fov_deg=args.fov,
                               variant=args.variant, depth_far=args.depth_far, batch=args.batch, resume=args.resume,
                               progress=show_progress(args), horizon_edge=args.horizon_edge,
                               skip_invalid=args.skip_invalid)

@@ -6,7 +6,7 @@ that distance). Poses outside every tile are kept in the table, invalid with rea
 poses on or inside a footprint are invalid (``inside_building``) as in the AOI form.
 
 **Parts and resume.** The rows of each tile are written to ``OUT/.parts/<tile>/poses.parquet`` and rendered
-by :func:`render.run.main` into ``OUT/.parts/<tile>/views`` (its chunk-level resume: a killed run continues
+by :func:`render.run.render_aoi` into ``OUT/.parts/<tile>/views`` (its chunk-level resume: a killed run continues
 where it stopped). When every tile is done, the parts are joined into ``OUT`` in the order of the input
 table: ``view`` numbers follow the table's row order, every input column is kept (``gps_*`` included), a
 ``tile`` column names the tile. ``render.json``'s ``aoi`` is the index's frame
@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from citygeo.checks import renamed_argument
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.index_meta import IndexTiles, index_crs, index_frame, read_index
@@ -50,19 +51,22 @@ logger = logging.getLogger("citygeo")
 
 
 def render_index_poses(index_dir: str | Path, poses: str | Path, out_dir: str | Path, *,
-                       size: tuple[int, int] | None = None, fov_deg: float | None = None, variant: str | None = None,
+                       image_size_px: tuple[int, int] | None = None, fov_deg: float | None = None,
+                       variant: str | None = None,
                        depth_far: float = 500.0, batch: int | None = None, resume: bool = True,
                        progress: bool = True, horizon_edge: bool = True, calibrating: bool = False,
-                       skip_invalid: bool = False) -> dict[str, Any]:
+                       skip_invalid: bool = False, size: tuple[int, int] | None = None) -> dict[str, Any]:
     """Render the poses of ``poses`` over the index ``index_dir`` into ``out_dir`` (see the module doc);
     returns ``render.json``. ``out_dir`` follows the output rule (:mod:`citygeo.io`); rows out of range are an
-    error (``skip_invalid``: dropped and counted, :func:`citygeo.queries.read_pose_table`). ``size`` and
-    ``fov_deg`` default to the index's query camera (``calibrating``: the index's own build writes inside it)."""
+    error (``skip_invalid``: dropped and counted, :func:`citygeo.queries.read_pose_table`). ``image_size_px``
+    (``size``: its older name, deprecated) and ``fov_deg`` default to the index's query camera (``calibrating``:
+    the index's own build writes inside it)."""
     t0 = time.perf_counter()
     meta = read_index(index_dir, calibrating=calibrating)
     inputs = {"the pose table": poses} if calibrating else {"the index": index_dir, "the pose table": poses}
     out = check_output_dir(out_dir, DATASET_KIND, inputs, replace=False)  # the output rule: creates nothing
     cam = index_camera(meta)
+    size = renamed_argument(image_size_px, size, "image_size_px", "size", "render_index_poses")
     size = size or (cam.width, cam.height)
     fov = float(fov_deg if fov_deg is not None else cam.fov_deg)
     key = {"index": meta["id"], "poses_sha256": sha256(poses) if Path(poses).is_file() else None,

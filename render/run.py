@@ -367,7 +367,7 @@ class Renderer:
         return _concat(parts)
 
 
-def camera_inputs(table: Any, origin: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+def table_camera_inputs(table: Any, origin: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
     """Local camera origins (n, 3) and rotations (n, 3, 3; with ``roll_deg`` where the table has it) of the
     pose rows (``z`` is the local camera height)."""
     v = CameraPoses.from_table(table, origin)

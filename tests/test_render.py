@@ -209,12 +209,12 @@ def test_horizon_edge_rule():
 
 @pytest.fixture(scope="module")
 def berlin(tmp_path_factory, jit):
-    from render.run import Renderer, camera_inputs
+    from render.run import Renderer, table_camera_inputs
 
     b = read_bundle(berlin_bundle(tmp_path_factory))
     poses = b.poses()
     poses = poses[poses["valid"]].sample(24, random_state=3)
-    o, rot = camera_inputs(poses, b.origin)
+    o, rot = table_camera_inputs(poses, b.origin)
     cam = Camera(80, 60, 60.0)
     return Renderer(b.mesh(), cam, 500.0), o, rot
 

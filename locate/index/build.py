@@ -37,7 +37,7 @@ from citygeo.errors import CityGeoError
 from citygeo.index_meta import INDEX_FORMAT, INDEX_JSON, TILES_DIR
 from citygeo.io import claim_dir, read_json, sha256, write_json
 from citygeo.sources import check_source_files
-from locate.index.settings import INDEX_KIND, Build, IndexSettings, check_out, index_preset, peak_mb, stage_key
+from locate.index.settings import INDEX_KIND, Build, IndexSettings, check_index_output, index_preset, peak_mb, stage_key
 from locate.index.stages import (
     area_stage,
     calibration_stage,
@@ -58,7 +58,7 @@ def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float
     if bbox is not None and bbox_wgs84 is not None:
         raise CityGeoError("give the area either as --bbox or as --bbox-wgs84, not both")
     s = settings or index_preset(preset)
-    out = check_out(Path(out), paths)  # the output rule (citygeo.io): creates nothing
+    out = check_index_output(Path(out), paths)  # the output rule (citygeo.io): creates nothing
     target = parse_crs(crs) if crs else None
     claim_dir(out, INDEX_KIND)  # the first write: a refused build leaves nothing
     srcs = [{"path": str(p.resolve()), "sha256": sha256(p)} for p in paths]

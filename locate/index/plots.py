@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from citygeo.io import save_figure
+from citygeo.io import write_figure
 from locate.index.citywide import CityAnswer, CityLocalizer
 from render.compare import camera_inputs
 
@@ -90,6 +90,6 @@ def citywide_figure(loc: CityLocalizer, edges: np.ndarray, faces: np.ndarray, an
     ax.legend(loc="upper left", fontsize=7, framealpha=0.8)
     fig.tight_layout()
     out = Path(path)
-    save_figure(fig, out, dpi=110)
+    write_figure(fig, out, dpi=110)
     plt.close(fig)
     return out

@@ -102,7 +102,7 @@ def localize_index_dataset(index_dir: str | Path, queries_dir: str | Path, out_d
     """Locate every valid view of ``queries_dir`` over the index (see the module doc); returns
     ``{"metrics", "predictions", "answers"}`` and writes them to ``out_dir`` when given."""
     if out_dir is not None:
-        check_out(Path(out_dir), [Path(index_dir), Path(queries_dir)])
+        check_locate_output(Path(out_dir), [Path(index_dir), Path(queries_dir)])
     ds = open_dataset(queries_dir)
     loc = localizer or CityLocalizer(index_dir, camera=dataset_camera(ds), config=config)
     frame = ds.meta.get("aoi", {})
@@ -172,7 +172,7 @@ def index_metrics(q: pd.DataFrame, pred: pd.DataFrame, answers: list[CityAnswer]
     return out
 
 
-def check_out(out: Path, inputs: list[Path]) -> Path:
+def check_locate_output(out: Path, inputs: list[Path]) -> Path:
     """``out`` is new, empty or a locate output (the output rule of :mod:`citygeo.io`: never an input, a folder
     holding one, a file or ``/``). Creates nothing."""
     return check_output_dir(out, LOCATE_KIND, inputs)

@@ -98,7 +98,7 @@ INDEX_KIND = OutputKind("index", "a citygeo index",
 """The output rule's kind of a ``citygeo index`` folder (:mod:`citygeo.io`)."""
 
 
-def check_out(out: Path, sources: list[Path]) -> Path:
+def check_index_output(out: Path, sources: list[Path]) -> Path:
     """``out`` is new, empty, or an index (finished or not) this command made; never an input, a folder holding
     one, the home folder or ``/`` (the output rule of :mod:`citygeo.io`). Creates nothing; returns it resolved."""
     return check_output_dir(out, INDEX_KIND, sources, replace=False)

@@ -190,7 +190,7 @@ def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> di
     build.say("calibration", f"{s.calibration_queries} held-out views, clean and corrupted")
     poses = folder / "queries.parquet"
     index_queries.write_index_query_poses(out, poses, s.calibration_queries, seed=10_000 + s.seed, calibrating=True)
-    render_index_poses(out, poses, folder / "clean", progress=build.progress, size=s.size, fov_deg=s.fov_deg,
+    render_index_poses(out, poses, folder / "clean", progress=build.progress, image_size_px=s.size, fov_deg=s.fov_deg,
                        calibrating=True)
     drop, add, occ = s.calibration_corrupt
     if not (folder / "corrupt" / "render.json").is_file():
