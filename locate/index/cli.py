@@ -39,7 +39,7 @@ def add_index_arguments(p: argparse.ArgumentParser) -> None:
     where.add_argument("--bbox-wgs84", metavar="W,S,E,N", help="area to index, in WGS84 degrees (lon,lat,lon,lat)")
     p.add_argument("--crs", help="CRS of the sources where they declare none; also the CRS for OSM extrusion")
     p.add_argument("--preset", choices=sorted(INDEX_PRESETS), default="default",
-                   help="settings: default (city-wide: 5 m, 30°, pitch 0° and 10°, 80x60), demo (small and quick), paper")
+                   help="settings: default (city-wide: 5 m, 30°, pitch 0°, 10°, 80x60), demo (small and quick), paper")
     p.add_argument("--tile", type=arg_positive, default=None, metavar="M", help="tile size in metres (preset: 250)")
     p.add_argument("--margin", type=arg_positive, default=None, metavar="M",
                    help="buildings kept around each tile, in metres (preset: 150): views are complete up to it")
