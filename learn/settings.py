@@ -1,7 +1,7 @@
 """Training settings: the checks of their numbers and the one resolver every caller uses.
 
 :func:`resolve_training` is how ``citygeo train`` (:func:`learn.cli.train_config`), ``citygeo study``
-(:func:`pipeline.study.train_settings`), the demo (a study) and :mod:`pipeline.experiments` turn what they
+(:func:`pipeline.study.runner.train_settings`), the demo (a study) and :mod:`pipeline.study.experiments` turn what they
 are given into training settings. Each source is laid over the ones before it:
 
 1. **the built-in defaults**: the fields of :class:`learn.train.TrainConfig`, for every setting the others

@@ -40,7 +40,7 @@ CPU_DEMO: dict[str, Any] = {**CPU_SMALL, "epochs": 20}
 
 CPU_EXPERIMENTS: dict[str, Any] = {"arch": "resnet18-w0.25", "epochs": 12, "batch_size": 32, "lr": 3e-3,
                                    "orientation": "circle", "orientation_weight": 3.0}
-"""The CPU settings of :mod:`pipeline.experiments` and its real-data tests (small AOIs: the continuous orientation
+"""The CPU settings of :mod:`pipeline.study.experiments` and its real-data tests (small AOIs: the continuous orientation
 target, weighted up)."""
 
 TRAINING_PRESETS: dict[str, dict[str, Any]] = {"cpu": CPU_TRAIN, "gpu": GPU_TRAIN, "paper": GPU_TRAIN,

@@ -2,7 +2,7 @@
 
 Each command's arguments and runner sit next to each other in its own package's CLI module
 (:mod:`citygeo.commands`, :mod:`render.cli`, :mod:`learn.cli`, :mod:`locate.cli`, :mod:`pipeline.demo`,
-:mod:`pipeline.study_cli`); this module lists them and imports only the module of the command being run. The
+:mod:`pipeline.study.cli`); this module lists them and imports only the module of the command being run. The
 stages keep torch, Mitsuba, Dr.Jit, zarr and matplotlib imports inside the functions that use them, so parsing
 any command stays fast.
 
@@ -59,7 +59,7 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
                "localize query views: the network's answer refined by render and compare"),
     "demo": ("pipeline.demo", "add_demo_arguments", "run_demo",
              "the whole study on the embedded Berlin sample: AOI, render, train A/B/C, evaluate, report"),
-    "study": ("pipeline.study_cli", "add_study_arguments", "run_study",
+    "study": ("pipeline.study.cli", "add_study_arguments", "run_study",
               "run an experiment grid from a TOML config and write the paper's tables"),
 }
 

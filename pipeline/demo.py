@@ -3,7 +3,7 @@
 AOI -> render -> one training with true poses (evaluated on the training views: task A, and on the
 mid-point views: task C, as the paper does) and one with shuffled poses (task B) -> evaluation ->
 ``DIR/report.md`` with Table 1's columns, the contact sheet, the sampling map, the distinctiveness maps
-and the learning curves. It runs on :func:`pipeline.study.run_study`, so a rerun reuses finished stages.
+and the learning curves. It runs on :func:`pipeline.study.runner.run_study`, so a rerun reuses finished stages.
 
 ``--preset demo`` (default, CPU): the paper's dense angular grid (yaw 5°, pitch 0-15° step 3°) on a
 60x60 m AOI at step 10 m, 80x60 images, a 0.7 M-parameter ResNet-18 at quarter width trained with the ``cpu``
@@ -34,9 +34,10 @@ from learn.evaluate import make_map
 from learn.plots import learning_curves
 from learn.runtime import cuda_available
 from learn.settings import resolve_training
-from pipeline import report, study
-from pipeline.study import AOISpec, GridSpecEntry, StudyConfig
-from pipeline.study_keys import train_keys
+from pipeline.study import report
+from pipeline.study import runner as study
+from pipeline.study.keys import train_keys
+from pipeline.study.runner import AOISpec, GridSpecEntry, StudyConfig
 from render.camera import parse_image_size_px
 from render.sheet import contact_sheet
 

@@ -9,8 +9,8 @@ import pytest
 
 from citygeo.errors import CityGeoError
 from citygeo.keys import closest
-from pipeline import study
 from pipeline.cli import main as cli
+from pipeline.study import runner as study
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = """

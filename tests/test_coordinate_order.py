@@ -17,9 +17,9 @@ from pyproj import Transformer
 
 from citygeo.aoi import GridOptions, build_aoi
 from citygeo.tiles import make_tiles
-from pipeline import study
 from pipeline.cli import build_parser
 from pipeline.cli import main as cli
+from pipeline.study import runner as study
 
 ROOT = Path(__file__).resolve().parents[1]
 BERLIN = "berlin_lod2_3900_5819.gml.gz"  # 4 buildings in Mitte, EPSG:25833

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from citygeo.errors import CityGeoError
-from pipeline import experiments
+from pipeline.study import experiments
 
 CENTER = (391225.0, 5819060.0)  # the street north of the Leipziger Strasse row both models have
 TINY = {"epochs": 1, "arch": "resnet18-w0.125", "batch_size": 32, "threads": 1, "monitor_views": 64}
@@ -94,7 +94,7 @@ def test_transfer_curves_and_table(swap, tmp_path):
 def test_cross_model_queries_of_one_model_in_a_run_of_the_other(swap, capsys):
     """LoD2 queries located in the OSM (LoD1) run and back: the 2 x 2 table, and the same on the command line."""
     from pipeline.cli import main as cli
-    from pipeline.cross_model import cross_model, cross_model_markdown
+    from pipeline.study.cross_model import cross_model, cross_model_markdown
 
     out, _, _, _ = swap
     models = ("osm", "lod2")

@@ -26,7 +26,7 @@ MAGIC = {"png": b"\x89PNG", "pdf": b"%PDF", "svg": b"<?xml"}
 @pytest.fixture(scope="module")
 def study_like(tmp_path_factory):
     """A real dataset of the Berlin sample and two 1-epoch runs (true poses for A/C, shuffled for B)."""
-    from pipeline import study
+    from pipeline.study import runner as study
 
     root = tmp_path_factory.mktemp("figs")
     aoi = berlin_bundle(tmp_path_factory)

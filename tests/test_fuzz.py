@@ -151,7 +151,7 @@ def test_fuzz_osm_bytes(data):
 
 # -- the study TOML loader ------------------------------------------------------------------------------------
 def _load_config_checked(text: str | bytes) -> None:
-    from pipeline.study import load_config
+    from pipeline.study.runner import load_config
 
     path = _write(text, "study.toml")
     try:
@@ -302,7 +302,7 @@ def test_seeds_are_real_and_load():
             assert load_city(path, crs=crs).buildings, name
         finally:
             shutil.rmtree(path.parent, ignore_errors=True)
-    from pipeline.study import load_config
+    from pipeline.study.runner import load_config
 
     for name, doc in fuzzing.toml_seeds().items():
         path = _write(fuzzing.toml_text(doc), f"{name}.toml")

@@ -149,7 +149,7 @@ def test_study_aoi_name_cannot_escape(capsys, tmp_path, berlin_sample):
     ("grid = 3|", "malformed study config"),
 ])
 def test_study_config_numbers(tmp_path, berlin_sample, text, needle):
-    from pipeline.study import load_config
+    from pipeline.study.runner import load_config
 
     cfg = tmp_path / "s.toml"
     top, _, tables = text.rpartition("|")

@@ -107,7 +107,7 @@ def test_the_demo_trains_with_the_cpu_preset_whole(no_cuda):
     """The demo's training is the ``cpu`` preset as measured (docs/training-presets.md), with no setting of its
     own laid over it; ``--epochs`` alone changes the epochs."""
     from pipeline.demo import demo_config
-    from pipeline.study import train_settings
+    from pipeline.study.runner import train_settings
 
     settings = train_settings(demo_config())
     assert settings["preset"] == "cpu"
@@ -125,7 +125,7 @@ def test_studies_on_the_cpu_preset_keep_the_settings_they_were_measured_with(nam
     import tomllib
     from pathlib import Path
 
-    from pipeline.study import parse_config, train_settings
+    from pipeline.study.runner import parse_config, train_settings
 
     path = Path(__file__).resolve().parents[1] / "configs" / f"{name}.toml"
     settings = train_settings(parse_config(tomllib.loads(path.read_text()), path.parent, check_files=False))

@@ -11,8 +11,8 @@ import pytest
 
 from citygeo.errors import CityGeoError
 from learn.train import TrainConfig
-from pipeline import study
 from pipeline.cli import main as cli
+from pipeline.study import runner as study
 
 TINY = """
 name = "tiny"
@@ -121,7 +121,7 @@ def test_shipped_configs_parse(name):
 
 
 def test_table1_averages_the_aois_of_a_group():
-    from pipeline import report
+    from pipeline.study import report
 
     def metrics(a1, c1):
         return {"1nn": a1, "3nn": a1, "D<1_2d": c1, "D<3_2d": c1, "D<1_4d": c1, "D<3_4d": c1,

@@ -99,7 +99,7 @@ def p(tmp_path_factory):
 
 def test_localization_inputs_follow_their_settings(p, tmp_path):
     """n=2, then n=5 with edge_drop=0.6: the second call renders 5 queries and corrupts them with 0.6."""
-    from pipeline.localization import LocalizationOptions, query_sets
+    from pipeline.study.localization import LocalizationOptions, query_sets
 
     root = tmp_path / "loc"
     first = query_sets(p.aoi, p.dataset, root, LocalizationOptions.from_dict({"n": 2}))

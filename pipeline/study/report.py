@@ -19,7 +19,7 @@ import numpy as np
 from citygeo.io import read_json, write_text
 from learn import retrieval
 from learn.runs import TASKS
-from pipeline.localization import localization_markdown
+from pipeline.study.localization import localization_markdown
 
 TABLE1 = [("B 1nn", "B", "1nn"), ("A 1nn", "A", "1nn"), ("A 3nn", "A", "3nn"), ("C 2D D<1", "C", "D<1_2d"),
           ("C 2D D<3", "C", "D<3_2d"), ("C 4D D<1", "C", "D<1_4d"), ("C 4D D<3", "C", "D<3_4d")]
@@ -182,7 +182,7 @@ def extras_markdown(extras: dict[str, Any]) -> str:
             f"### {doc.get('label', name)} (input {doc.get('input')})\n\n"
             + localization_markdown(doc, doc.get("figure_rel")) for name, doc in extras["localization"].items()))
     if extras.get("citywide"):
-        from pipeline.citywide import citywide_markdown
+        from pipeline.study.citywide import citywide_markdown
 
         doc = extras["citywide"]
         parts.append("## Localization over the whole sample\n\n" + citywide_markdown(doc, doc.get("figure_rel")))
@@ -192,7 +192,7 @@ def extras_markdown(extras: dict[str, Any]) -> str:
 # -- the study's results.md --------------------------------------------------------------------------------
 
 def write_study(result: Any) -> None:
-    """``results.md`` and ``results.csv`` of a study (``pipeline.study.StudyResult``)."""
+    """``results.md`` and ``results.csv`` of a study (``pipeline.study.runner.StudyResult``)."""
     root = Path(result.root)
     cfg = result.config
     entries = aggregate(result.rows)

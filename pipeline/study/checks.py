@@ -1,6 +1,6 @@
 """The values of a study config beyond its keys: every section checked before anything runs.
 
-:mod:`pipeline.study_keys` refuses keys no stage reads; :func:`pipeline.study.parse_config` checks the AOIs,
+:mod:`pipeline.study.keys` refuses keys no stage reads; :func:`pipeline.study.runner.parse_config` checks the AOIs,
 grids, inputs and the numbers of ``[train]`` and ``[render]``. This module checks the rest, so that
 ``citygeo study --dry-run`` refuses every value the run would fail on (after hours of training) or write
 into its outputs (a NaN height):
@@ -8,11 +8,11 @@ into its outputs (a NaN height):
 * the image-size fit: the training image size (``[train] image_size``, the preset's otherwise) must be the
   render size divided by one integer, for the study's datasets and for the LoD swap's own renders;
 * each ``[extras.NAME]`` table: its types and ranges (the localization's through
-  :meth:`pipeline.localization.LocalizationOptions.from_dict`), its inputs and named datasets, its ``train``
+  :meth:`pipeline.study.localization.LocalizationOptions.from_dict`), its inputs and named datasets, its ``train``
   overrides by the same rules as ``[train]``.
 
 Each bad value is one :class:`CityGeoError` naming the setting (``extras.localization.n: not a number, got
-'many'``); :func:`pipeline.study.load_config` prefixes the file.
+'many'``); :func:`pipeline.study.runner.load_config` prefixes the file.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from learn.data import INPUTS, parse_image_size, reduction_factor
 from learn.labels import ORIENTATIONS
 from learn.retrieval import DESCRIPTORS
 from learn.settings import TRAIN_RULES
-from pipeline.localization import LocalizationOptions
+from pipeline.study.localization import LocalizationOptions
 
 Resolve = Callable[[str, Path], Path]
 MAX_K = 1000
@@ -175,8 +175,8 @@ def _two(v: Any, what: str) -> tuple[Any, Any]:
 
 
 def check_values(cfg: Any, train_image_size: Any, resolve: Resolve) -> None:
-    """Every value :func:`pipeline.study.parse_config` does not check itself (module doc); ``resolve`` turns
-    a config's path into a file (:func:`pipeline.study.resolve_path`)."""
+    """Every value :func:`pipeline.study.runner.parse_config` does not check itself (module doc); ``resolve`` turns
+    a config's path into a file (:func:`pipeline.study.runner.resolve_path`)."""
     check_fit(train_image_size, render_size(cfg), "[train] image_size")
     extras = cfg.extras
     for name, opts in extras.items():

@@ -18,9 +18,9 @@ from citygeo.aoi import GridOptions
 from citygeo.errors import CityGeoError
 from citygeo.keys import check_keys
 from learn.train import TrainConfig
-from pipeline import experiments
-from pipeline.citywide import CitywideOptions
-from pipeline.localization import LocalizationOptions
+from pipeline.study import experiments
+from pipeline.study.citywide import CitywideOptions
+from pipeline.study.localization import LocalizationOptions
 
 TOP = ("name", "description", "sources", "aoi", "grid", "grid_for", "inputs", "tasks", "seeds", "train", "render",
        "aoi_options", "extras")

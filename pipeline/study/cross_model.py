@@ -2,7 +2,7 @@
 
 The world is not the model: where a city has only OSM footprints the database is LoD1 (flat roofs at one
 height) while the photographed city has its roofs. With the LoD swap's two AOI bundles of the same streets
-(:func:`pipeline.experiments.lod_swap`: the same CRS, centre, size and grid) and a network trained on each
+(:func:`pipeline.study.experiments.lod_swap`: the same CRS, centre, size and grid) and a network trained on each
 model's views, :func:`cross_model` draws ``n`` random off-grid poses in the free space of *both* models
 (outside every footprint of either), renders them from each model (``citygeo render --poses``) and locates
 every query set with every run: the 2 x 2 table (query model x run model) of within 1 m / 5 m and the

@@ -1,4 +1,4 @@
-"""``citygeo study CONFIG.toml -o DIR``: run an experiment grid (see :mod:`pipeline.study`)."""
+"""``citygeo study CONFIG.toml -o DIR``: run an experiment grid (see :mod:`pipeline.study.runner`)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from citygeo.checks import arg_int
 from citygeo.cliargs import add_common_arguments, add_output_argument, emit, show_progress
 from citygeo.errors import CityGeoError
 from citygeo.figures import add_format_argument
-from pipeline import study
+from pipeline.study import runner as study
 
 
 def add_study_arguments(p: argparse.ArgumentParser) -> None:

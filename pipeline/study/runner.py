@@ -12,7 +12,7 @@ made it, so a changed setting makes a new folder and an unchanged one is reused:
     aois/<aoi>-<grid>-<hash>/        AOI bundles (citygeo.aoi)
     datasets/<aoi>-<grid>-<hash>/    rendered lean images (render.run)
     runs/<dataset>/<input>/<kind>-s<seed>-<hash>/   training runs (learn.train), with eval_<task>.json
-    results.md, results.csv          the tables (pipeline.report)
+    results.md, results.csv          the tables (pipeline.study.report)
 
 A stage whose output is complete is skipped (AOI: ``aoi.json`` written last and atomically; render:
 ``render.json`` with the same settings; training: all epochs in ``metrics.jsonl``; evaluation:
@@ -44,10 +44,10 @@ from learn.runs import TASKS, run_finished
 from learn.settings import TRAIN_RULES, resolve_training
 from learn.train import train_run
 from learn.training_presets import NO_PRESET, training_preset
-from pipeline import experiments, report
-from pipeline.localization import RESULT_JSON, LocalizationOptions, run_localization
-from pipeline.study_checks import check_latlon, check_values, fits, render_size
-from pipeline.study_keys import check_study_keys
+from pipeline.study import experiments, report
+from pipeline.study.checks import check_latlon, check_values, fits, render_size
+from pipeline.study.keys import check_study_keys
+from pipeline.study.localization import RESULT_JSON, LocalizationOptions, run_localization
 from render.run import render_aoi
 from render.store import read_render_json
 
@@ -348,7 +348,7 @@ def train_settings(cfg: StudyConfig) -> dict[str, Any]:
     """The study's training settings: its ``[train]`` table over its preset (named, else the device's), by
     :func:`learn.settings.resolve_training`, as ``citygeo train`` resolves its flags. A preset's image size
     that does not fit the render size gives way to the stored size (as the demo does); one the config names
-    itself must fit (:func:`pipeline.study_checks.check_values`)."""
+    itself must fit (:func:`pipeline.study.checks.check_values`)."""
     settings = resolve_training(cfg.train)
     size = settings.get("image_size")
     if size and "image_size" not in cfg.train and not fits(size, render_size(cfg)):
@@ -496,7 +496,7 @@ def run_extras(cfg: StudyConfig, root: Path, datasets: list[DatasetResult], rows
         opts = LocalizationOptions.from_dict(_opts(ex["localization"]))
         out["localization"] = _localization(opts, root, datasets, rows, log, progress)
     if _on(ex.get("citywide")):
-        from pipeline.citywide import CitywideOptions, run_citywide
+        from pipeline.study.citywide import CitywideOptions, run_citywide
 
         t0 = time.perf_counter()
         cw_root = root / "citywide"
@@ -509,7 +509,7 @@ def run_extras(cfg: StudyConfig, root: Path, datasets: list[DatasetResult], rows
 
 def _localization(opts: LocalizationOptions, root: Path, datasets: list[DatasetResult], rows: list[dict[str, Any]],
                   log: Log, progress: bool) -> dict[str, Any]:
-    """Localizing unseen views (:mod:`pipeline.localization`) with each dataset's first true-pose run."""
+    """Localizing unseen views (:mod:`pipeline.study.localization`) with each dataset's first true-pose run."""
     out: dict[str, Any] = {}
     for ds in datasets:
         row = next((r for r in rows if r["dataset"] == ds.name and "true" in r["runs"]), None)
@@ -599,7 +599,7 @@ def _find_dataset(datasets: list[DatasetResult], name: str, what: str) -> Datase
 
 def _experiment(name: str, opts: dict[str, Any], cfg: StudyConfig, root: Path, datasets: list[DatasetResult],
                 rows: list[dict[str, Any]], settings: dict[str, Any], log: Log) -> dict[str, Any]:
-    """LoD1-OSM vs LoD2 swap and transfer learning, by :mod:`pipeline.experiments`."""
+    """LoD1-OSM vs LoD2 swap and transfer learning, by :mod:`pipeline.study.experiments`."""
     t0 = time.perf_counter()
     inp = str(opts.pop("input", cfg.inputs[0]))
     st = {**settings, "input": inp, "seed": cfg.seeds[0], **dict(opts.pop("train", {}))}

@@ -241,8 +241,8 @@ def lod_swap(osm_paths: list[str | Path], citygml_paths: list[str | Path], out_d
             table[tm][em] = cell
     baseline = _constant_baseline(common, g, matcher)
     cross = None
-    if localize:  # off-grid queries of one model located in the other model's run (pipeline.cross_model)
-        from pipeline.cross_model import cross_model
+    if localize:  # off-grid queries of one model located in the other model's run (pipeline.study.cross_model)
+        from pipeline.study.cross_model import cross_model
 
         cross = cross_model({m: out / f"aoi_{m}" for m in MODELS}, {m: out / f"ds_{m}" for m in MODELS}, runs,
                             out / "cross_model", n=int(localize))
@@ -348,7 +348,7 @@ def lod_swap_markdown(result: dict[str, Any]) -> str:
             vals.append("—" if v is None else f"{v:.3f}" if "err" not in k else f"{v:.1f}")
         lines.append("| constant prediction (mean pose) | either | " + " | ".join(vals) + " |")
     if result.get("cross_model"):
-        from pipeline.cross_model import cross_model_markdown
+        from pipeline.study.cross_model import cross_model_markdown
 
         lines += ["", cross_model_markdown(result["cross_model"], {m: MODEL_NAMES[m] for m in MODELS})]
     return "\n".join(lines) + "\n"
