@@ -160,9 +160,13 @@ def run_localization(run_dir: str | Path, aoi_dir: str | Path, dataset_dir: str 
     base = search_preset(opts.search)
     train_fov = dataset_camera(open_dataset(dataset_dir)).fov_deg
     rows: dict[str, dict[str, Any]] = {}
+    localizers: dict[Any, Localizer] = {}  # one per query camera: the network, scene and retrieval database once
     for name, qdir in sets.items():
         camera = dataset_camera(open_dataset(qdir))
-        loc = Localizer(run_dir, aoi_dir, camera=camera, refine="local", config=replace(base, seeds=opts.seeds))
+        if camera not in localizers:
+            localizers[camera] = Localizer(run_dir, aoi_dir, camera=camera, refine="local",
+                                           config=replace(base, seeds=opts.seeds))
+        loc = localizers[camera]
         res: dict[str, Any] = {}
         full = localize_dataset(run_dir, qdir, localizer=loc, progress=progress)
         res["network + retrieval + refine"] = full["metrics"]
