@@ -22,15 +22,14 @@ from citygeo.errors import CityGeoError
 from citygeo.index_meta import IndexTiles, index_frame, read_index
 from citygeo.io import check_output_file
 from citygeo.queries import (
-    CAMERA_RECIPES,
     POSES_FILE,
-    camera_draws,
     footprint_union,
     inside_footprints,
     random_poses,
+    recipe_z_jitter,
     rejection_sample,
-    with_gps,
-    write_poses,
+    with_draws,
+    write_query_table,
 )
 from citygeo.settings import camera_height_of
 
@@ -80,19 +79,9 @@ def write_index_query_poses(index_dir: str | Path, out: str | Path, n: int, seed
     :data:`citygeo.queries.CAMERA_RECIPES`); returns a summary (``calibrating``: see
     :func:`citygeo.index_meta.read_index`). ``out`` follows the output rule (:mod:`citygeo.io`)."""
     target = check_output_file(out, POSES_FILE, [] if calibrating else [index_dir])  # calibrating: its own stage
-    if recipe is not None and recipe not in CAMERA_RECIPES:
-        raise CityGeoError(f"--recipe {recipe!r}: use {', '.join(CAMERA_RECIPES)}")
-    if recipe is not None and not z_jitter:
-        z_jitter = float(CAMERA_RECIPES[recipe]["z_jitter"])
+    z_jitter = recipe_z_jitter(recipe, z_jitter)
     meta = read_index(index_dir, calibrating=calibrating)
-    table = index_free_space_poses(meta, n, seed, z_jitter)
-    if recipe is not None:
-        table = camera_draws(table, recipe, seed)
-    if gps_error is not None:
-        table = with_gps(table, gps_error, seed)
-    try:
-        write_poses(table, index_bundle(meta), target)
-    except OSError as exc:
-        raise CityGeoError(f"{out}: cannot write there ({exc.strerror or exc})") from exc
+    table = with_draws(index_free_space_poses(meta, n, seed, z_jitter), recipe, gps_error, seed)
+    write_query_table(table, index_bundle(meta), target, out)
     return {"poses": str(out), "n": int(n), "seed": int(seed), "z_jitter": float(z_jitter), "recipe": recipe,
             "gps_error_m": gps_error, "index": str(index_dir)}

@@ -404,6 +404,33 @@ def with_gps(table: pd.DataFrame, error: float, seed: int = 0) -> pd.DataFrame:
     return out
 
 
+def recipe_z_jitter(recipe: str | None, z_jitter: float) -> float:
+    """The height jitter of a query draw: the one given, else the recipe's (an unknown recipe is an error)."""
+    if recipe is not None and recipe not in CAMERA_RECIPES:
+        raise CityGeoError(f"--recipe {recipe!r}: use {', '.join(CAMERA_RECIPES)}")
+    if recipe is not None and not z_jitter:
+        return float(CAMERA_RECIPES[recipe]["z_jitter"])
+    return z_jitter
+
+
+def with_draws(table: pd.DataFrame, recipe: str | None, gps_error: float | None, seed: int) -> pd.DataFrame:
+    """A drawn pose table with a recipe's camera draws (:func:`camera_draws`) and a simulated GPS fix
+    (:func:`with_gps`) where asked for."""
+    if recipe is not None:
+        table = camera_draws(table, recipe, seed)
+    if gps_error is not None:
+        table = with_gps(table, gps_error, seed)
+    return table
+
+
+def write_query_table(table: pd.DataFrame, bundle: Bundle, target: Path, out: str | Path) -> None:
+    """:func:`write_poses` of a query table; an unwritable place is one CityGeoError naming ``out``."""
+    try:
+        write_poses(table, bundle, target)
+    except OSError as exc:
+        raise CityGeoError(f"{out}: cannot write there ({exc.strerror or exc})") from exc
+
+
 def write_query_poses(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0,
                       recipe: str | None = None, gps_error: float | None = None) -> dict[str, Any]:
     """Write ``n`` random free-space poses of the AOI to ``out`` (with a recipe's camera draws); returns a
@@ -411,19 +438,9 @@ def write_query_poses(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 
     :func:`citygeo.index_queries.write_index_query_poses`."""
     bundle = read_bundle(aoi_dir)
     target = check_output_file(out, POSES_FILE, [aoi_dir])
-    if recipe is not None and recipe not in CAMERA_RECIPES:
-        raise CityGeoError(f"--recipe {recipe!r}: use {', '.join(CAMERA_RECIPES)}")
-    if recipe is not None and not z_jitter:
-        z_jitter = float(CAMERA_RECIPES[recipe]["z_jitter"])
-    table = free_space_poses(bundle, n, seed, z_jitter)
-    if recipe is not None:
-        table = camera_draws(table, recipe, seed)
-    if gps_error is not None:
-        table = with_gps(table, gps_error, seed)
-    try:
-        write_poses(table, bundle, target)
-    except OSError as exc:
-        raise CityGeoError(f"{out}: cannot write there ({exc.strerror or exc})") from exc
+    z_jitter = recipe_z_jitter(recipe, z_jitter)
+    table = with_draws(free_space_poses(bundle, n, seed, z_jitter), recipe, gps_error, seed)
+    write_query_table(table, bundle, target, out)
     return {"poses": str(out), "n": int(n), "seed": int(seed), "z_jitter": float(z_jitter), "recipe": recipe,
             "gps_error_m": gps_error,
             "aoi": str(bundle.root)}
