@@ -9,7 +9,6 @@ source's declared CRS, else (OSM and footprints in degrees) the local metric CRS
 from __future__ import annotations
 
 import math
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -22,19 +21,14 @@ from citygeo.errors import CityGeoError, CRSError
 from citygeo.extrude import choose_crs
 from citygeo.load import load_city
 from citygeo.sources import detect_format, is_footprint_source, read_footprint_file
-from citygeo.sources.stream import stream_buildings
+from citygeo.sources.stream import SourceRecord, stream_buildings
 
 
-class _BoundsSink:
+class _BoundsSink(SourceRecord):
     """A :class:`citygeo.sources.stream.PolygonSink` that keeps the xy bounds of what it is given."""
 
     def __init__(self) -> None:
-        self.version: str | None = None
-        self.crs: CRS | None = None
-        self.crs_name: str | None = None
-        self.counts: Counter[str] = Counter()
-        self.skipped: Counter[str] = Counter()
-        self.repaired: Counter[str] = Counter()
+        super().__init__()
         self.bounds = [math.inf, math.inf, -math.inf, -math.inf]
         self.buildings = 0
 
@@ -45,9 +39,6 @@ class _BoundsSink:
 
     def add_part(self, building: int) -> None:
         pass
-
-    def skip(self, reason: str, n: int = 1) -> None:
-        self.skipped[reason] += n
 
     def add_polygon(self, building: int, exterior: np.ndarray, interiors: list[np.ndarray] | tuple = (),
                     surface: SurfaceClass | int = SurfaceClass.OTHER, key: str | None = None) -> bool:

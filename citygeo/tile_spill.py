@@ -22,7 +22,7 @@ from citygeo.extrude import choose_crs, extrude
 from citygeo.io import sha256
 from citygeo.load import load_city
 from citygeo.sources import detect_format, is_footprint_source, read_footprint_file
-from citygeo.sources.stream import stream_buildings
+from citygeo.sources.stream import SourceRecord, stream_buildings
 from citygeo.tile_plan import TileGrid, bbox_from_degrees
 
 SPILL_BUFFER_BYTES = 32 << 20
@@ -129,7 +129,7 @@ class _Pending:
     polygons: list[tuple[int, str | None, list[np.ndarray]]] = field(default_factory=list)
 
 
-class _PolygonSink:
+class _PolygonSink(SourceRecord):
     """A :class:`citygeo.sources.stream.PolygonSink`: collects buildings and routes each one when it ends.
 
     ``sequential`` loaders (CityGML) finish a building before they start the next, so a building ends at the
@@ -137,14 +137,9 @@ class _PolygonSink:
     """
 
     def __init__(self, path: Path, fmt: str, router: SpillRouter, source: int, sequential: bool) -> None:
+        super().__init__()
         self.path = str(path)
         self.format = fmt
-        self.version: str | None = None
-        self.crs: CRS | None = None
-        self.crs_name: str | None = None
-        self.counts: Counter[str] = Counter()
-        self.skipped: Counter[str] = Counter()
-        self.repaired: Counter[str] = Counter()
         self.router = router
         self.source = source
         self.sequential = sequential
@@ -162,9 +157,6 @@ class _PolygonSink:
 
     def add_part(self, building: int) -> None:
         self._entry(building).parts += 1
-
-    def skip(self, reason: str, n: int = 1) -> None:
-        self.skipped[reason] += n
 
     def add_polygon(self, building: int, exterior: np.ndarray, interiors: list[np.ndarray] | tuple = (),
                     surface: SurfaceClass | int = SurfaceClass.OTHER, key: str | None = None) -> bool:

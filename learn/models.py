@@ -72,6 +72,11 @@ def _conv1(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:
     return nn.Conv2d(cin, cout, 1, stride=stride, bias=False)
 
 
+
+def _shortcut(cin: int, cout: int, stride: int) -> nn.Module | None:
+    """A block's projection shortcut (1x1 convolution and batch norm) where its shape changes, else None."""
+    return nn.Sequential(_conv1(cin, cout, stride), nn.BatchNorm2d(cout)) if stride != 1 or cin != cout else None
+
 class BasicBlock(nn.Module):
     """Two 3x3 convolutions with an identity (or 1x1 projection) shortcut."""
 
@@ -83,8 +88,7 @@ class BasicBlock(nn.Module):
         self.conv1, self.bn1 = _conv3(cin, width, stride), nn.BatchNorm2d(width)
         self.conv2, self.bn2 = _conv3(width, cout), nn.BatchNorm2d(cout)
         self.relu = nn.ReLU(inplace=True)
-        self.downsample = (nn.Sequential(_conv1(cin, cout, stride), nn.BatchNorm2d(cout))
-                           if stride != 1 or cin != cout else None)
+        self.downsample = _shortcut(cin, cout, stride)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         identity = x if self.downsample is None else self.downsample(x)
@@ -108,8 +112,7 @@ class Bottleneck(nn.Module):
         self.conv2, self.bn2 = _conv3(width, width, stride), nn.BatchNorm2d(width)
         self.conv3, self.bn3 = _conv1(width, cout), nn.BatchNorm2d(cout)
         self.relu = nn.ReLU(inplace=True)
-        self.downsample = (nn.Sequential(_conv1(cin, cout, stride), nn.BatchNorm2d(cout))
-                           if stride != 1 or cin != cout else None)
+        self.downsample = _shortcut(cin, cout, stride)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         identity = x if self.downsample is None else self.downsample(x)

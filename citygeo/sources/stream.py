@@ -31,6 +31,22 @@ from citygeo.sources.citygml import stream_citygml
 from citygeo.sources.cityjson import stream_cityjson
 
 
+class SourceRecord:
+    """What a sink records of the source it is fed (the data attributes of :class:`PolygonSink`): its version,
+    CRS, counts, and what was skipped or repaired; a base for sinks other than :class:`citygeo.city.CityBuilder`."""
+
+    def __init__(self) -> None:
+        self.version: str | None = None
+        self.crs: CRS | None = None
+        self.crs_name: str | None = None
+        self.counts: Counter[str] = Counter()
+        self.skipped: Counter[str] = Counter()
+        self.repaired: Counter[str] = Counter()
+
+    def skip(self, reason: str, n: int = 1) -> None:
+        self.skipped[reason] += n
+
+
 class PolygonSink(Protocol):
     """What a streaming reader calls (the loader side of :class:`citygeo.city.CityBuilder`)."""
 
