@@ -44,7 +44,7 @@ from citygeo.errors import CityGeoError
 from citygeo.geoparquet import prediction_frame, write_geoparquet
 from citygeo.io import OutputKind, check_output_dir, claim_dir, output_dir, read_json, write_json
 from learn.data import LeanViews, check_channels, reduction_factor, store_size
-from learn.runtime import auto_threads, set_threads
+from learn.runtime import auto_threads, restores_torch_threads, set_threads
 from locate.confidence import FEATURES
 from locate.engine import Query
 from locate.localizer import Localizer, check_same_aoi
@@ -644,6 +644,7 @@ def _finish(out: Path, pred: Any, metrics: dict[str, Any]) -> None:
     shutil.rmtree(out / PARTS, ignore_errors=True)
 
 
+@restores_torch_threads
 def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str | Path | None = None, *,
                      aoi_dir: str | Path | None = None, refine: str = "local", seeds: int | None = None,
                      split: str | None = None, limit: int | None = None, config: SearchConfig | None = None,

@@ -30,7 +30,6 @@ from __future__ import annotations
 import json
 import logging
 import queue
-import resource
 import shutil
 import sys
 import threading
@@ -49,6 +48,7 @@ from citygeo.checks import check_memory, renamed_argument
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.io import atomic_file, atomic_path, check_output_dir, claim_dir, read_json, sha256, write_json
+from citygeo.memory import peak_memory_mb
 from citygeo.queries import ground_height, read_pose_table
 from citygeo.settings import DEFAULT_FOV_DEG, DEFAULT_IMAGE_SIZE, GRID_PRESETS
 from render import lean
@@ -348,7 +348,7 @@ class Renderer:
         return _concat(parts)
 
 
-def camera_inputs(table: Any, origin: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+def table_camera_inputs(table: Any, origin: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
     """Local camera origins (n, 3) and rotations (n, 3, 3; with ``roll_deg`` where the table has it) of the
     pose rows (``z`` is the local camera height)."""
     v = CameraPoses.from_table(table, origin)
@@ -616,7 +616,7 @@ def _finish(out: Path, bundle: Bundle, sel: Selection, settings: Settings, finge
         "valid_share": valid_shares(table, settings.min_edges, settings.min_sky_top),
         "seconds": round(seconds, 3), "views_per_s": round(n_views / seconds, 1) if seconds > 0 else None,
         "total_seconds": round(total_seconds, 3),
-        "peak_memory_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "peak_memory_mb": peak_memory_mb(),
         "scene": _scene_counts(bundle),
         "shard": list(settings.shard),
         "table_rows": list(sel.table_rows), "table_size": sel.table_size,

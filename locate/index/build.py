@@ -50,6 +50,7 @@ from citygeo.errors import CityGeoError
 from citygeo.index_meta import INDEX_FORMAT, INDEX_JSON, TILES_DIR
 from citygeo.index_parts import seal, stamp_parts
 from citygeo.io import claim_dir, read_json, sha256, write_json
+from citygeo.sources import check_source_files
 from locate.index.follow import changed_tiles, tile_digests, update_database_stage
 from locate.index.guard import BuildLock, clean_failed
 from locate.index.settings import (
@@ -57,7 +58,7 @@ from locate.index.settings import (
     INDEX_KIND,
     Build,
     IndexSettings,
-    check_out,
+    check_index_output,
     index_preset,
     peak_mb,
     stage_key,
@@ -96,16 +97,11 @@ def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float
     build at a time holds the folder (:class:`locate.index.guard.BuildLock`); a build that created the folder
     and fails removes it, one interrupted keeps it to resume."""
     t0 = time.perf_counter()
-    paths = [Path(p) for p in sources]
-    if not paths:
-        raise CityGeoError("no source files given")
-    for p in paths:
-        if not p.is_file():
-            raise CityGeoError(f"{p}: no such file")
+    paths = check_source_files(sources)
     if bbox is not None and bbox_wgs84 is not None:
         raise CityGeoError("give the area either as --bbox or as --bbox-wgs84, not both")
     s = settings or index_preset(preset)
-    out = check_out(Path(out), paths)  # the output rule (citygeo.io): creates nothing
+    out = check_index_output(Path(out), paths)  # the output rule (citygeo.io): creates nothing
     target = parse_crs(crs) if crs else None
     check_index_area(paths, bbox, bbox_wgs84, target, max_area_km2)  # before any write: nothing to leave behind
     if descriptor is not None and not Path(descriptor).is_file():

@@ -21,6 +21,7 @@ import pandas as pd
 
 from citygeo.errors import CityGeoError
 from citygeo.index_meta import IndexTiles, read_index
+from citygeo.settings import camera_height_of
 from learn.descriptor import load_descriptor
 from learn.place_index import PlaceIndex, load_descriptors
 from locate.candidates import Candidates
@@ -29,7 +30,7 @@ from locate.engine import LocateConfig, Query, Result, locate_many, search_confi
 from locate.index.candidates import IndexCandidates
 from locate.priors import Prior
 from locate.search import Refiner, search_preset
-from render.camera import Camera
+from render.camera import Camera, index_camera
 
 DATABASE = "database"
 DESCRIPTORS_NPY = "descriptors.npy"
@@ -94,14 +95,13 @@ class CityLocalizer:
         self.root = Path(index_dir)
         self.tiles = IndexTiles(self.meta)
         self.config = config or CityConfig()
-        cam = self.meta["camera"]
-        self.camera = camera or Camera(int(cam["width"]), int(cam["height"]), float(cam["fov_deg"]))
+        self.camera = camera or index_camera(self.meta)
         self.model, ckpt = load_descriptor(self.root / DESCRIPTOR_PT)
         self.hw = tuple(self.model.spec.hw)
         self.db = Database(self.root, self.meta)
         grid = self.meta["grid"]
         self.step, self.yaw_step = float(grid["step"]), float(grid["yaw_step"])
-        self.camera_height = float(grid.get("camera_height", 1.7))
+        self.camera_height = camera_height_of(grid)
         self.calibration = confidence if confidence is not None else Calibration.from_meta(self.meta.get("confidence"))
         self.variant = variant
         self._refiners: OrderedDict[tuple[int, int, int, float], Refiner] = OrderedDict()

@@ -14,6 +14,7 @@ from citygeo.extent import sources_extent
 from citygeo.index_parts import describe_parts
 from citygeo.io import atomic_path
 from citygeo.tiles import make_tiles
+from learn.runtime import restores_torch_threads
 from locate.index.settings import Build, IndexSettings, peak_mb, remove_ours
 
 VIEWS = "views"
@@ -114,6 +115,7 @@ def train_views(out: Path) -> Any:
     return tv, p
 
 
+@restores_torch_threads
 def descriptor_stage(build: Build, key: str, out: Path, s: IndexSettings, given: Path | None = None
                      ) -> dict[str, Any]:
     """Train the place descriptor on the views, or (``given``) take a trained one (``--descriptor MODEL``)."""
@@ -247,7 +249,7 @@ def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> di
     build.say("calibration", f"{s.calibration_queries} held-out views, clean and corrupted")
     poses = folder / "queries.parquet"
     index_queries.write_index_query_poses(out, poses, s.calibration_queries, seed=10_000 + s.seed, calibrating=True)
-    render_index_poses(out, poses, folder / "clean", progress=build.progress, size=s.size, fov_deg=s.fov_deg,
+    render_index_poses(out, poses, folder / "clean", progress=build.progress, image_size_px=s.size, fov_deg=s.fov_deg,
                        calibrating=True)
     drop, add, occ = s.calibration_corrupt
     if not (folder / "corrupt" / "render.json").is_file():
@@ -319,6 +321,7 @@ def skyline_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
 PHOTO = "photo"
 
 
+@restores_torch_threads
 def photo_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dict[str, Any]:
     """The photo descriptor: a silhouette PlaceNet trained on the views through random cameras with segmenter
     damage (:mod:`learn.descriptor_train`'s photo mode), and its descriptors of the database's views."""
