@@ -112,7 +112,7 @@ def ivf_rows(rows: Rows, q: np.ndarray, truth: np.ndarray, backend: str, nlist: 
     (``db``), else the same faiss index filled chunk by chunk (IVF-PQ re-ranked through the same code)."""
     import faiss
 
-    from learn.place_index import PQ_M, REFINE, PlaceIndex, _rerank
+    from learn.place_index import PQ_M, REFINE, PlaceIndex, rerank
 
     t0 = time.perf_counter()
     if db is not None:
@@ -140,7 +140,7 @@ def ivf_rows(rows: Rows, q: np.ndarray, truth: np.ndarray, backend: str, nlist: 
         elif backend == "faiss-ivfpq":
             _, cand = index.search(q, REFINE * K)
             # the re-ranking reads the candidates' stored rows: made again from their chunks here
-            found = _rerank_streamed(rows, q, cand.astype(np.int64), _rerank)
+            found = _rerank_streamed(rows, q, cand.astype(np.int64), rerank)
         else:
             _, found = index.search(q, K)
         ms = 1e3 * (time.perf_counter() - t1) / len(q)

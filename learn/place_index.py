@@ -200,7 +200,7 @@ class PlaceIndex:
         k = int(min(k, len(self.db)))
         if self.backend == "faiss-ivfpq":
             _, cand = self.index.search(q, min(len(self.db), REFINE * k))
-            return _rerank(self.db, q, cand.astype(np.int64), k)
+            return rerank(self.db, q, cand.astype(np.int64), k)
         if self.backend != "numpy":
             sims, rows = self.index.search(q, k)
             return sims, rows.astype(np.int64)
@@ -258,7 +258,7 @@ class PlaceIndex:
                                r.get("pq_m"))
 
 
-def _rerank(db: np.ndarray, q: np.ndarray, cand: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def rerank(db: np.ndarray, q: np.ndarray, cand: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` best of each query's candidate rows (-1: none) by exact similarity, best first."""
     ok = cand >= 0
     sims = np.einsum("qkd,qd->qk", db[np.where(ok, cand, 0)], q).astype(np.float32)

@@ -310,7 +310,7 @@ class Refiner:
             n_hyp += n
 
         # coarse grid around every seed
-        hyp = _coarse(seeds, c)
+        hyp = coarse_candidates(seeds, c)
         hyp = self._clip(hyp)
         s = self.score(fc, qc, hyp)
         n_hyp += len(hyp)
@@ -489,7 +489,7 @@ def _free(c: SearchConfig) -> np.ndarray:
     return np.array([1, 1, 1, 1, c.height, c.roll, c.fov_range is not None], np.float64)
 
 
-def _coarse(seeds: np.ndarray, c: SearchConfig) -> np.ndarray:
+def coarse_candidates(seeds: np.ndarray, c: SearchConfig) -> np.ndarray:
     """The coarse stage's hypotheses (n, 7) around the seeds: offsets of x, y, yaw and pitch (and roll
     values), and ``coarse_fov`` fields of view across a searched range."""
     xy = np.arange(-c.coarse_xy, c.coarse_xy + 1e-9, c.coarse_xy_step)

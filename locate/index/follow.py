@@ -96,7 +96,7 @@ def update_database_stage(build: Build, key: str, out: Path, s: IndexSettings, c
     from learn.descriptor import describe, descriptor_input, load_descriptor
     from learn.place_index import load_descriptors, store_descriptors
     from locate.index.citywide import DATABASE, DESCRIPTORS_NPY, VIEWS_PARQUET
-    from locate.index.stages import _finish_database
+    from locate.index.stages import finish_database
     from render.distributed import render_distributed
     from render.store import open_dataset
 
@@ -177,4 +177,4 @@ def update_database_stage(build: Build, key: str, out: Path, s: IndexSettings, c
     update = {"tiles": len(order), "tiles_rebuilt": len(changed), "rebuilt": list(changed),
               "rows_removed": removed, "rows_added": added, "seconds": round(time.perf_counter() - t0, 3)}
     build.say("database", f"rebuilt {len(changed)} of {len(order)} tiles: {removed} rows replaced by {added}")
-    return _finish_database(build, key, t0, folder, new_desc, new_rows, tile_views=counts, update=update)
+    return finish_database(build, key, t0, folder, new_desc, new_rows, tile_views=counts, update=update)

@@ -198,7 +198,7 @@ def database_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
     write_points(cols, folder / VIEWS_PARQUET, tiles_json.get("crs_wkt") or tiles_json["crs"])  # GeoParquet
     from render.store import open_dataset
 
-    return _finish_database(build, key, t0, folder, desc, cols, tile_views=tile_views(open_dataset(out / VIEWS).poses))
+    return finish_database(build, key, t0, folder, desc, cols, tile_views=tile_views(open_dataset(out / VIEWS).poses))
 
 
 def tile_views(poses: Any) -> dict[str, int]:
@@ -208,7 +208,7 @@ def tile_views(poses: Any) -> dict[str, int]:
     return {str(k): int(v) for k, v in counts.items()}
 
 
-def _finish_database(build: Build, key: str, t0: float, folder: Path, desc: np.ndarray, cols: Any,
+def finish_database(build: Build, key: str, t0: float, folder: Path, desc: np.ndarray, cols: Any,
                      **figures: Any) -> dict[str, Any]:
     """The search over the stored descriptors (chosen from measurements, :func:`learn.place_index.choose_retrieval`)
     and the database stage's record."""
