@@ -202,7 +202,7 @@ def locate_many(m: MapBackend, queries: list[Query], priors: list[Prior | None],
         fov = q.camera.fov_deg if q.fov_range is None else float(np.mean(q.fov_range))
         n_coarse = 0
         if c.coarse > k and c.verify:
-            top, n_coarse = coarse_candidates(m, q, cs.head(c.coarse), k, fov)
+            top, n_coarse = coarse_verify(m, q, cs.head(c.coarse), k, fov)
         else:
             top = cs.head(k)
         seeds = full_poses(top.poses[:, :4] if top.poses.shape[1] < 5 else top.poses, m.camera_height, fov)
@@ -267,7 +267,7 @@ def _refine(m: MapBackend, query: Query, prior: Prior | None, prior_source: str 
     return out
 
 
-def coarse_candidates(m: MapBackend, query: Query, cands: Candidates, k: int, fov: float) -> tuple[Candidates, int]:
+def coarse_verify(m: MapBackend, query: Query, cands: Candidates, k: int, fov: float) -> tuple[Candidates, int]:
     """Coarse-to-fine: every one of the first ``coarse`` candidates scored once at ``1 / coarse_factor`` of the
     query's size (the largest factor up to it that divides the size and leaves 8 pixels a side), at its own
     yaw and ``verify_yaw`` either side; the ``k`` best go on to verification, best first.

@@ -104,7 +104,7 @@ def test_index_candidates_fuse_every_channel(index, queries):
 
 
 def test_coarse_to_fine_scores_every_retrieved_place(index, queries):
-    from locate.engine import coarse_candidates, locate_query
+    from locate.engine import coarse_verify, locate_query
     from locate.index.citywide import CityLocalizer, config_with
     from locate.index.run import query_images
     from render.store import open_dataset
@@ -116,7 +116,7 @@ def test_coarse_to_fine_scores_every_retrieved_place(index, queries):
     for i in range(len(q)):
         query = fine.lean_query(e[i], f[i])
         cands = fine.candidates(query, None, 64)
-        top, n_hyp = coarse_candidates(fine, query, cands, 12, 60.0)
+        top, n_hyp = coarse_verify(fine, query, cands, 12, 60.0)
         assert n_hyp == 3 * len(cands) and len(top) == min(12, len(cands))  # every retrieved place scored
         assert np.all(np.diff(top.scores) <= 0)
         d = np.hypot(top.poses[:, None, 0] - cands.poses[None, :, 0], top.poses[:, None, 1] - cands.poses[None, :, 1])
