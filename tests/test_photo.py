@@ -339,7 +339,7 @@ def test_degradations_do_what_they_say():
 
 
 def test_queries_recipe_draws_camera_columns(tmp_path, capsys):
-    from tests.helpers.bundles import berlin_bundle
+    from helpers.bundles import berlin_bundle
 
     class Factory:
         def mktemp(self, name):
