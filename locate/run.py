@@ -12,9 +12,10 @@ images, or its label map's masks, as a photo's are), takes the priors (a flag's 
 * ``OUT/parts/part-NNNNN.parquet`` while it runs: the answers of each chunk of ``part_size`` queries, written
   as they are done; ``OUT/progress.json`` says ``in_progress`` and the key of the map, queries and flags. A
   kill loses only the chunk in flight; a rerun with the same key resumes after the parts, one with another
-  key starts over (citygeo's own files in OUT only);
-* ``OUT/predictions.parquet`` whole at the end (GeoParquet, :data:`PRED_COLUMNS`: the truth where known,
-  the network's answer ``network_*`` (an AOI run's), the answer ``pred_*`` (and ``pred_z``,
+  key (or after a complete run) starts over (citygeo's own files in OUT only; a folder holding anything else
+  is refused);
+* ``OUT/predictions.parquet`` whole at the end, the parts and ``progress.json`` then removed (GeoParquet,
+  :data:`PRED_COLUMNS`: the truth where known, the network's answer ``network_*`` (an AOI run's), the answer ``pred_*`` (and ``pred_z``,
   ``pred_roll_deg``, ``pred_fov_deg`` where searched), each position with its WGS84 ``lat, lon`` and each
   yaw with its ``heading_deg``; ``score``, ``confidence``, ``localized``, ``reason``, ``tile``, the errors,
   ``truth_rank`` (the truth's rank among the candidates), ``miss`` (the stage that lost a query more than
@@ -176,6 +177,7 @@ def _start(out: Path, key: str, inputs: list[Any]) -> pd.DataFrame | None:
     a run of another key is cleared (citygeo's own entries only) and this one marked in progress."""
     import shutil
 
+    check_output_dir(out, LOCATE_KIND, inputs, replace=True)  # nothing in it that citygeo did not write
     target = claim_dir(out, LOCATE_KIND, inputs)
     prog = read_json(target / PROGRESS, missing_ok=True) or {}
     parts = target / PARTS
@@ -254,7 +256,7 @@ def locate_dataset(m: Any, queries_dir: str | Path, out_dir: str | Path | None =
     inputs = [m.path, queries_dir, *([m.backend.cfg.get("aoi_dir")] if m.kind == "aoi" else [])]
     inputs = [i for i in inputs if i]
     if out_dir is not None:
-        check_output_dir(Path(out_dir), LOCATE_KIND, inputs, replace=False)
+        check_output_dir(Path(out_dir), LOCATE_KIND, inputs, replace=True)
     ds = open_dataset(queries_dir)
     check_frame(m, ds)
     if m.kind == "index" and split is not None:
@@ -450,7 +452,7 @@ def locate_photos(m: Any, photos: str | Path, out_dir: str | Path | None = None,
     priors, sources = dataset_priors(m, table, prior, radius, no_prior)
     inputs = [m.path, photos]
     if out_dir is not None:
-        check_output_dir(Path(out_dir), LOCATE_KIND, inputs, replace=False)
+        check_output_dir(Path(out_dir), LOCATE_KIND, inputs, replace=True)
     res = _run(m, table, source.build, priors, sources, out_dir, run_key(m, photos, flags), inputs,
                progress=progress, part_size=part_size, on_part=on_part)
     pred = res["predictions"]
@@ -640,8 +642,8 @@ def _finish(out: Path, pred: Any, metrics: dict[str, Any]) -> None:
     with atomic_path(out / "predictions.parquet") as tmp:
         write_geoparquet(pred, tmp)
     write_json(out / METRICS, metrics)
-    write_json(out / PROGRESS, {**(read_json(out / PROGRESS, missing_ok=True) or {}), "state": "complete"})
     shutil.rmtree(out / PARTS, ignore_errors=True)
+    (out / PROGRESS).unlink(missing_ok=True)  # complete: nothing to resume
 
 
 def localize_dataset(run_dir: str | Path, queries_dir: str | Path, out_dir: str | Path | None = None, *,

@@ -243,7 +243,7 @@ def test_answers_are_saved_as_they_go_and_resumed(maps, tmp_path):
     m = open_map(idx)
     res = locate_dataset(m, q, out, limit=6, no_prior=True, part_size=2)
     assert res["metrics"]["resumed"] == 2 and res["metrics"]["n"] == 6 and len(res["located"]) == 4
-    assert json.loads((out / "progress.json").read_text())["state"] == "complete" and not (out / "parts").exists()
+    assert not (out / "progress.json").exists() and not (out / "parts").exists()
     assert len(pd.read_parquet(out / "predictions.parquet")) == 6
     res = locate_dataset(m, q, out, limit=4, no_prior=True, part_size=2)  # other flags: over again
     assert res["metrics"]["resumed"] == 0 and len(pd.read_parquet(out / "predictions.parquet")) == 4
@@ -253,6 +253,10 @@ def test_answers_are_saved_as_they_go_and_resumed(maps, tmp_path):
 
     with pytest.raises(CityGeoError, match="not a locate output"):
         locate_dataset(m, q, tmp_path / "mine", limit=2)
+    (out / "mine.md").write_text("x")  # a file of the user's in a locate output: refused, nothing removed
+    with pytest.raises(CityGeoError, match="mine.md"):
+        locate_dataset(m, q, out, limit=2)
+    assert (out / "predictions.parquet").is_file()
 
 
 # -- the candidate interface and the answer-side rules, without a scene -----------------------------------------
