@@ -15,9 +15,10 @@ images, or its label map's masks, as a photo's are), takes the priors (a flag's 
   key (or after a complete run) starts over (citygeo's own files in OUT only; a folder holding anything else
   is refused);
 * ``OUT/predictions.parquet`` whole at the end, the parts and ``progress.json`` then removed (GeoParquet,
-  :data:`PRED_COLUMNS`: the truth where known, the network's answer ``network_*`` (an AOI run's), the answer ``pred_*`` (and ``pred_z``,
-  ``pred_roll_deg``, ``pred_fov_deg`` where searched), each position with its WGS84 ``lat, lon`` and each
-  yaw with its ``heading_deg``; ``score``, ``confidence``, ``localized``, ``reason``, ``tile``, the errors,
+  :data:`PRED_COLUMNS`: the truth where known, the network's answer ``network_*`` (an AOI run's), the
+  answer ``pred_*`` (with ``pred_z``, ``pred_roll_deg``, ``pred_fov_deg``), each position with its WGS84
+  ``lat, lon`` and each yaw with its ``heading_deg``; ``score``, ``confidence``, ``localized``, ``reason``,
+  ``tile``, the errors,
   ``truth_rank`` (the truth's rank among the candidates), ``miss`` (the stage that lost a query more than
   5 m off: ``not_in_candidates``, ``cut_before_refinement``, ``refined_wrong``), ``ms``, the prior used, the
   confidence features and the query's ``gps_*`` columns; a point geometry at the answer). A query with no
