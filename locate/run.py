@@ -27,6 +27,11 @@ images, or its label map's masks, as a photo's are), takes the priors (a flag's 
   ``wrong_confident_share``, ``recall_at`` (the candidates' recall@1/5/25/100 within 5 m), ``misses`` (counts
   per stage), ``network`` (the AOI network alone), the paper's measures for a grid split, the settings and
   timings.
+
+Size: the one run driver of every map and both sources of queries (datasets and PHOTOS sets), with their
+parts, resumption, the one row and the one set of metrics; split, the loop, the row and the metrics would
+pass the same table back and forth (and the old entry points, :func:`localize_dataset` and
+:func:`localize_index_dataset`, are thin calls of it).
 """
 
 from __future__ import annotations
