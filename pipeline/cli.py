@@ -57,11 +57,17 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
               "build a localization index over an area of a city model (tiles, views, learned descriptor)"),
     "locate": ("locate.cli", "add_locate_arguments", "run_locate",
                "localize query views: the network's answer refined by render and compare"),
+    "serve": ("pipeline.serve.cli", "add_serve_arguments", "run_serve",
+              "localization as an HTTP service with a map page (POST /locate, GET /map, /health)"),
     "demo": ("pipeline.demo", "add_demo_arguments", "run_demo",
              "the whole study on the embedded Berlin sample: AOI, render, train A/B/C, evaluate, report"),
     "study": ("pipeline.study_cli", "add_study_arguments", "run_study",
               "run an experiment grid from a TOML config and write the paper's tables"),
 }
+
+
+THREADED = frozenset({"render", "locate", "index", "serve"})
+"""Commands with ``--threads N``: Dr.Jit's pool and torch's threads, sized once (:mod:`render.threads`)."""
 
 
 class Parser(argparse.ArgumentParser):
@@ -85,6 +91,10 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         if command in (name, "*"):
             mod = importlib.import_module(module)
             getattr(mod, add)(p)
+            if name in THREADED:
+                from render.threads import add_threads_argument
+
+                add_threads_argument(p)
             add_common_arguments(p)
             p.set_defaults(_run=getattr(mod, run))
     return parser
@@ -130,6 +140,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         logger.debug("citygeo %s (Python %s): %s %s", _version(), sys.version.split()[0], args.command,
                      {k: str(v) for k, v in vars(args).items() if not k.startswith("_") and k != "command"})
     try:
+        if args.command in THREADED:
+            from render.threads import configure
+
+            configure(getattr(args, "threads", None))  # once, before the command's first kernel
         return int(args._run(args) or 0)
     except CityGeoError as exc:
         print(f"citygeo: error: {exc}", file=sys.stderr)

@@ -153,8 +153,10 @@ def database_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
     if cols["tile_index"].isna().any():
         raise CityGeoError(f"{out}: views of tiles {names} that the tiles index does not list; rebuild the index")
     cols["tile_index"] = cols["tile_index"].astype(np.int64)
-    with atomic_path(folder / VIEWS_PARQUET) as tmp:
-        cols.to_parquet(tmp, index=False)
+    from citygeo.geoparquet import write_points
+
+    tiles_json = read_json(out / "tiles" / "tiles.json")
+    write_points(cols, folder / VIEWS_PARQUET, tiles_json.get("crs_wkt") or tiles_json["crs"])  # GeoParquet
     index = PlaceIndex(desc)
     index.save(folder / FAISS_INDEX)
     positions = int(len(cols.drop_duplicates(["x", "y"])))
@@ -205,8 +207,10 @@ def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> di
     import pandas as pd
 
     table = pd.concat(frames, ignore_index=True)
-    with atomic_path(folder / "answers.parquet") as tmp:
-        table.to_parquet(tmp, index=False)
+    from citygeo.geoparquet import prediction_frame, write_geoparquet
+
+    with atomic_path(folder / "answers.parquet") as tmp:  # GeoParquet: points at the answers, lat/lon beside
+        write_geoparquet(prediction_frame(table, loc.meta.get("crs_wkt") or loc.meta["crs"]), tmp)
     x = table[list(FEATURES)].to_numpy(np.float64)
     correct = table["xy_err_m"].to_numpy() < 5.0
     cal = fit(x, correct)
@@ -225,3 +229,67 @@ def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> di
     build.say("calibration", f"threshold {cal.threshold:.3f}: localized {conf['localized_share']:.2f}, "
                              f"precision within 5 m {conf['precision_5m'] or 0:.3f}")
     return build.record("calibration", key, t0, confidence=conf, peak_memory_mb=peak_mb())
+
+
+def skyline_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
+    """The skyline panoramas of every index position (:mod:`learn.skyline`), from the rendered views (all of
+    them, valid or not: a view with little sky still shows where the boundary is not), before the views may
+    be dropped."""
+    from learn.skyline import SKYLINE_DIR, panoramas_from_views, save_skyline
+    from render.store import open_dataset
+
+    done = build.done("skyline", key)
+    if done is not None:
+        return done
+    t0 = time.perf_counter()
+    ds = open_dataset(out / VIEWS)
+    p = ds.poses
+    p = p[p["view"] >= 0].sort_values("view").reset_index(drop=True)
+    build.say("skyline", f"panoramas of {p[['x', 'y']].drop_duplicates().shape[0]} positions from {len(p)} views")
+    v = p["view"].to_numpy()
+    chunks = (ds.read("faces", v[lo:lo + 8192]) for lo in range(0, len(v), 8192))
+    pano, positions, top = panoramas_from_views(chunks, p, int(ds.meta["width"]), int(ds.meta["height"]),
+                                                float(ds.meta["fov_deg"]))
+    cols = [c for c in ("x", "y", "tile", "ix", "iy") if c in positions.columns]
+    folder = out / SKYLINE_DIR
+    remove_ours(folder)
+    save_skyline(folder, pano, positions[cols], top, {"views": int(len(p))})
+    return build.record("skyline", key, t0, positions=int(len(pano)), top_deg=round(top, 3),
+                        bytes=int(pano.nbytes), peak_memory_mb=peak_mb())
+
+
+PHOTO = "photo"
+
+
+def photo_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dict[str, Any]:
+    """The photo descriptor: a silhouette PlaceNet trained on the views through random cameras with segmenter
+    damage (:mod:`learn.descriptor_train`'s photo mode), and its descriptors of the database's views."""
+    from learn.descriptor import DescriptorSpec, describe, save_descriptor, silhouette_input
+    from learn.descriptor_train import TrainSpec, train_descriptor
+    from learn.runtime import auto_threads, set_threads
+
+    done = build.done(PHOTO, key)
+    if done is not None:
+        return done
+    t0 = time.perf_counter()
+    folder = out / PHOTO
+    steps = s.photo_training_steps
+    if steps <= 0:
+        remove_ours(folder)
+        return build.record(PHOTO, key, t0, trained=False)
+    views, _ = train_views(out)  # the database's rows, in its order
+    w, h = s.view_size
+    spec = DescriptorSpec(hw=(h, w), dim=s.dim, pool=s.pool, inputs="silhouette")
+    train = TrainSpec(steps=steps, batch=s.batch, seed=s.seed, photo=True, view_fov_deg=s.fov_deg)
+    build.say(PHOTO, f"training the photo descriptor on {len(views)} views ({steps} steps of {s.batch} pairs)")
+    set_threads(auto_threads())
+    t_train = time.perf_counter()
+    model, record = train_descriptor(views, folder, spec, train, progress=build.progress)
+    save_descriptor(model, folder / "model.pt", {"record": record})
+    t_train = time.perf_counter() - t_train
+    desc = np.concatenate([describe(model, silhouette_input(views.faces[lo:lo + 8192], None, (h, w)))
+                           for lo in range(0, len(views), 8192)]) if len(views) else np.zeros((0, s.dim))
+    with atomic_path(folder / "descriptors.npy") as tmp, open(tmp, "wb") as f:
+        np.save(f, desc.astype(np.float16))
+    return build.record(PHOTO, key, t0, trained=True, train_seconds=round(t_train, 3), descriptors=int(len(desc)),
+                        descriptor={"arch": "PlaceNet", **spec.as_dict(), **record}, peak_memory_mb=peak_mb())
