@@ -85,6 +85,11 @@ def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer
     area : (locate.api.Map, locate.api.Located), optional
         A fourth panel: the map's area (footprints) with the candidates, the verified places, the prior's
         disc, the truth and the answer (:func:`located_figure`).
+    unknown : numpy.ndarray, optional
+        The query's unknown pixels (a label map's): left out of the landscape's score, as of the search's.
+    sky : numpy.ndarray, optional
+        The query's sky (a label map's): the landscape is scored in the search's mode (silhouette), so that
+        its maximum is the answer's place.
 
     Returns
     -------
