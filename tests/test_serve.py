@@ -135,6 +135,7 @@ def test_bad_input_is_a_4xx_with_one_line(service, files):
     one_line_error(post(service, lab, label_set="cityscapes", fov="nan"), 400, "fov", "finite")
     one_line_error(post(service, lab, label_set="cityscapes", lat="52.0", lon="inf"), 400, "lon")
     one_line_error(post(service, lab, label_set="cityscapes", lat="48.85", lon="2.35"), 400, "outside")
+    one_line_error(post(service, lab, label_set="cityscapes", heading_deg="90"), 400, "heading_deg", "lat, lon")
     one_line_error(post(service, lab, label_set="cityscapes", colour="blue"), 400, "unknown field")
     one_line_error(post(service, lab, label_set="cityscapes", lat="52.5"), 400, "lon")
     one_line_error(post(service, {}, label_set="cityscapes"), 400, "nothing to locate")

@@ -27,6 +27,10 @@ FLAG_FIELDS = ("roll", "height", "render", "no_prior")
 TEXT_FIELDS = ("label_set", "fov_range")
 FIELDS = (*FILE_FIELDS, *NUMBER_FIELDS, *FLAG_FIELDS, *TEXT_FIELDS)
 TRUE, FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off", "")
+FLAG_NAMES = (("--prior-xy X,Y", "x, y"), ("--prior LAT,LON", "lat, lon"), ("--prior-xy", "x, y"),
+              ("--prior-heading DEG", "heading_deg"), ("--prior-heading", "heading_deg"),
+              ("--heading-tol", "heading_tol_deg"), ("--radius", "radius_m"), ("--no-prior", "no_prior"),
+              ("--prior ", "lat, lon "))
 _TMP = re.compile(r"\S*citygeo-query-[^/\s]+/(\w+)\.\w+")
 
 
@@ -107,10 +111,16 @@ class Engine:
         if "lat" in num and "x" in num:
             raise CityGeoError("give the prior either as lat, lon or as x, y, not both")
         m = self.map
-        prior = flag_prior(m.meta, prior_xy=f"{num['x']!r},{num['y']!r}" if "x" in num else None,
-                           prior_latlon=f"{num['lat']!r},{num['lon']!r}" if "lat" in num else None,
-                           radius=num.get("radius_m"), heading=num.get("heading_deg"),
-                           heading_tol=num.get("heading_tol_deg"), no_prior=flag.get("no_prior", False))
+        try:
+            prior = flag_prior(m.meta, prior_xy=f"{num['x']!r},{num['y']!r}" if "x" in num else None,
+                               prior_latlon=f"{num['lat']!r},{num['lon']!r}" if "lat" in num else None,
+                               radius=num.get("radius_m"), heading=num.get("heading_deg"),
+                               heading_tol=num.get("heading_tol_deg"), no_prior=flag.get("no_prior", False))
+        except CityGeoError as exc:  # the command line's flags named as the request's fields
+            text = str(exc)
+            for flag_name, field_name in FLAG_NAMES:
+                text = text.replace(flag_name, field_name)
+            raise CityGeoError(text) from None
         if not files:
             raise CityGeoError("nothing to locate: upload labels (with label_set), or edges and faces, or a photo "
                                "with its labels")
