@@ -4,7 +4,10 @@ A map (:class:`MapBackend`: :class:`locate.localizer.Localizer` for an AOI run,
 :class:`locate.index.citywide.CityLocalizer` for an index) supplies :class:`locate.candidates.Candidates` and
 the render-and-compare search in the scene of each tile. Per query (:func:`locate_query`):
 
-1. **Candidates** of the map for the query and its prior (``retrieve`` of them, best first).
+1. **Candidates** of the map for the query and its prior (``retrieve`` of them, best first). With ``coarse``
+   (coarse to fine), the first ``coarse`` of them are each scored once at ``1 / coarse_factor`` of the
+   query's size (their yaw and ``verify_yaw`` either side) and the best ``candidates`` go on: a place once
+   retrieved is scored before it can be dropped.
 2. **Verification** (where the map's :class:`LocateConfig` has ``verify``: an index) by render and compare
    at ``1 / verify_factor`` of the query's size, each hypothesis in the scene of its tile: the first
    ``candidates`` (``prior_candidates`` with a prior), each at its yaw and ``verify_yaw`` either side; then
@@ -100,6 +103,8 @@ class LocateConfig:
     agree_top: int = 10
     search: str = "fast"
     alternatives: int = 3
+    coarse: int = 0
+    coarse_factor: int = 4
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -186,26 +191,31 @@ def locate_many(m: MapBackend, queries: list[Query], priors: list[Prior | None],
     cands = candidates if candidates is not None else m.candidates_many(queries, priors, c.retrieve)
     shared = time.perf_counter() - t0
     out: list[Result | None] = [None] * n
-    todo: list[tuple[int, Candidates, np.ndarray]] = []
+    todo: list[tuple[int, Candidates, np.ndarray, int]] = []
     for i, (q, p, cs) in enumerate(zip(queries, priors, cands, strict=True)):
         if len(cs) == 0:
             r = no_answer(cs.note or "no candidates", cs, p, time.perf_counter(), q.form, cs.extra.get("network"))
             r.prior_source = sources[i]
             out[i] = r
             continue
-        top = cs.head(c.prior_candidates if p is not None else c.candidates)
+        k = c.prior_candidates if p is not None else c.candidates
         fov = q.camera.fov_deg if q.fov_range is None else float(np.mean(q.fov_range))
+        n_coarse = 0
+        if c.coarse > k and c.verify:
+            top, n_coarse = _coarse(m, q, cs.head(c.coarse), k, fov)
+        else:
+            top = cs.head(k)
         seeds = full_poses(top.poses[:, :4] if top.poses.shape[1] < 5 else top.poses, m.camera_height, fov)
         seeds[:, 6] = np.where(np.isfinite(seeds[:, 6]), seeds[:, 6], fov)
-        todo.append((i, top, seeds))
+        todo.append((i, top, seeds, n_coarse))
     tv = time.perf_counter()
     if c.verify and todo:
-        verified = _verify_many(m, [(queries[i], seeds, top.tile) for i, top, seeds in todo])
+        verified = _verify_many(m, [(queries[i], seeds, top.tile) for i, top, seeds, _ in todo])
     else:
-        verified = [([(seeds, int(top.tile[0]))], np.zeros((0, 5)), 0) for _, top, seeds in todo]
+        verified = [([(seeds, int(top.tile[0]))], np.zeros((0, 5)), 0) for _, top, seeds, _ in todo]
     shared += time.perf_counter() - tv
-    for (i, _, _), (groups, places, n_hyp) in zip(todo, verified, strict=True):
-        out[i] = _refine(m, queries[i], priors[i], sources[i], cands[i], groups, places, n_hyp)
+    for (i, _, _, n_coarse), (groups, places, n_hyp) in zip(todo, verified, strict=True):
+        out[i] = _refine(m, queries[i], priors[i], sources[i], cands[i], groups, places, n_hyp + n_coarse)
     for r in out:
         r.seconds += shared / max(1, n)  # type: ignore[union-attr]
     return out  # type: ignore[return-value]
@@ -255,6 +265,34 @@ def _refine(m: MapBackend, query: Query, prior: Prior | None, prior_source: str 
             out.reason = f"the prior's disc only grazes the map's area ({100 * share:.0f} % of it inside)"
     out.seconds = time.perf_counter() - t0
     return out
+
+
+def _coarse(m: MapBackend, query: Query, cands: Candidates, k: int, fov: float) -> tuple[Candidates, int]:
+    """Coarse-to-fine: every one of the first ``coarse`` candidates scored once at ``1 / coarse_factor`` of the
+    query's size (the largest factor up to it that divides the size and leaves 8 pixels a side), at its own
+    yaw and ``verify_yaw`` either side; the ``k`` best go on to verification, best first.
+    Nothing retrieved is dropped unscored."""
+    c = m.locate_config
+    w, h = query.camera.width, query.camera.height
+    fc = max([f for f in range(1, c.coarse_factor + 1) if w % f == 0 and h % f == 0 and min(w, h) // f >= 8] or [1])
+    seeds = full_poses(cands.poses[:, :4] if cands.poses.shape[1] < 5 else cands.poses, m.camera_height, fov)
+    seeds[:, 6] = np.where(np.isfinite(seeds[:, 6]), seeds[:, 6], fov)
+    first = m.refiner(int(cands.tile[0]), query)
+    prepared = first.prepare(fc, query.edges, query.faces, query.unknown, query.sky, first.score_mode(query.sky))
+    turns = np.array([0.0, -c.verify_yaw, c.verify_yaw])
+    hyp = np.repeat(seeds, len(turns), axis=0)
+    hyp[:, 2] += np.tile(turns, len(seeds))
+    tiles = np.repeat(cands.tile, len(turns))
+    s = np.zeros(len(hyp), np.float32)
+    for tt in np.unique(tiles):
+        sel = np.flatnonzero(tiles == tt)
+        ref = m.refiner(int(tt), query)
+        s[sel] = ref.score(fc, prepared, ref._clip(hyp[sel].copy()))
+    s = s.reshape(len(seeds), len(turns))
+    keep = np.argsort(-s.max(axis=1), kind="stable")[:k]
+    poses = hyp.reshape(len(seeds), len(turns), -1)[keep, s[keep].argmax(axis=1)][:, :cands.poses.shape[1]]
+    out = Candidates(poses, s[keep].max(axis=1), cands.source[keep], cands.tile[keep], cands.note, cands.extra)
+    return out, len(hyp)
 
 
 def _score_batch(m: MapBackend, factor: int, jobs: list[tuple[Query, Any, np.ndarray, np.ndarray]]
