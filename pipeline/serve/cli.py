@@ -26,8 +26,8 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=arg_int(0, 65535), default=8765, help="port (default 8765; 0: any free one)")
     p.add_argument("--workers", type=arg_int(0, 256), default=1, metavar="N",
                    help="worker processes, each holding the map (default 1; 0: answer in the server process)")
-    p.add_argument("--threads", type=arg_int(1, 1024), default=None, metavar="T",
-                   help="Dr.Jit and torch threads of each worker (default: the cores shared out among them)")
+    # --threads T (render.threads.add_threads_argument, added by the registry): each worker's Dr.Jit and torch
+    # threads, sized once at its start (default: the cores shared out among the workers)
     p.add_argument("--queue", type=arg_int(0, 10000), default=None, metavar="Q",
                    help="requests waiting beyond those being answered before a 503 (default 2 per worker)")
     p.add_argument("--search", choices=SEARCHES, default=None,
