@@ -14,7 +14,8 @@ from helpers.serving import serving_files
 from pipeline.cli import main as cli
 
 pytest.importorskip("starlette")
-pytestmark = pytest.mark.filterwarnings("ignore:Using .httpx. with .starlette.testclient.")
+# the first test builds the session's tiny run (minutes on a loaded machine) and opens it as the service's map
+pytestmark = [pytest.mark.filterwarnings("ignore:Using .httpx. with .starlette.testclient."), pytest.mark.timeout(900)]
 SEARCH = "fast"
 
 

@@ -15,6 +15,7 @@ import pytest
 from helpers.serving import serving_files
 
 ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.timeout(900)  # the tiny run, the service's start and a browser: minutes when loaded
 
 
 def browser() -> tuple[str, str]:
