@@ -175,8 +175,9 @@ def test_one_log_line_per_request_and_a_render(service, files, caplog):
 
     from PIL import Image
 
-    img = Image.open(io.BytesIO(base64.b64decode(r.json()["render_png"])))
-    assert img.size == (40, 30)  # the query camera: the run's size (the 80x60 label map fitted to it)
+    for key in ("render_png", "query_png"):
+        img = Image.open(io.BytesIO(base64.b64decode(r.json()[key])))
+        assert img.size == (40, 30)  # the query camera: the run's size (the 80x60 label map fitted to it)
 
 
 def test_serve_command_refuses_in_one_line(files, capsys, tmp_path):

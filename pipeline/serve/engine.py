@@ -88,9 +88,10 @@ class Engine:
     # -- POST /locate ---------------------------------------------------------------------------------------
     def locate(self, fields: dict[str, str], files: dict[str, bytes]) -> dict[str, Any]:
         """The single-query JSON of ``citygeo locate MAP ...`` for one request's ``fields`` and uploaded
-        ``files`` (see :data:`FIELDS`); with ``render``, also ``render_png`` (base64: the answer's edges over
-        faces at the query camera); ``warnings``: what the command line would have warned about (e.g. no field
-        of view given), where anything."""
+        ``files`` (see :data:`FIELDS`); with ``render``, also ``query_png`` and ``render_png`` (base64 PNGs:
+        edges over faces of the query as the search sees it, and at the answer with the query camera);
+        ``warnings``: what the command line would have warned about (e.g. no field of view given), if
+        anything."""
         from locate.priors import flag_prior
 
         unknown = sorted((set(fields) | set(files)) - set(FIELDS))
@@ -136,8 +137,10 @@ class Engine:
         out = a.as_json()
         if said.messages:  # what the command line would warn about, in the answer instead of the server's log
             out["warnings"] = said.messages
-        if flag.get("render") and a.result is not None and a.result.found:
-            out["render_png"] = _overlay_png(m.render(a))
+        if flag.get("render"):
+            out["query_png"] = _overlay_png({"edges": q.edges, "faces": q.faces})  # as the search sees the query
+            if a.result is not None and a.result.found:
+                out["render_png"] = _overlay_png(m.render(a))
         return out
 
 

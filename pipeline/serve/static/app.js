@@ -117,6 +117,7 @@ async function locate(ev) {
   }
   state.answer = body;
   $("render-img").src = body.render_png ? `data:image/png;base64,${body.render_png}` : "";
+  if (body.query_png) $("query-img").src = `data:image/png;base64,${body.query_png}`;  // as the search sees it
   drawAnswer(body);
   table(body);
   $("status").textContent = `answered in ${((performance.now() - t0) / 1000).toFixed(2)} s: confidence ${body.confidence == null ? "—" : body.confidence.toFixed(2)}`;
