@@ -60,6 +60,9 @@ def test_index_json_two_tiles(index):
     assert conf["fitted"] and 0 <= conf["threshold"] <= 1 and conf["calibration_views"] > 0
     views = pd.read_parquet(index / "database" / "views.parquet")
     assert set(views["tile"]) == {"tile_0_0", "tile_1_0"}  # views in both tiles
+    for table in ("database/views.parquet", "calibration/answers.parquet"):  # GeoParquet with the CRS
+        g = gpd.read_parquet(index / table)
+        assert g.crs.to_epsg() == 25833 and g.geometry.geom_type.dropna().eq("Point").all(), table
     xy = views[["x", "y"]].to_numpy()
     assert (xy[:, 0] >= 391400).all() and (xy[:, 0] <= 391500).all() and (xy[:, 1] <= 5817850).all()  # clipped
 
