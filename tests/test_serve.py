@@ -14,7 +14,8 @@ from helpers.serving import serving_files
 from pipeline.cli import main as cli
 
 pytest.importorskip("starlette")
-pytestmark = pytest.mark.filterwarnings("ignore:Using .httpx. with .starlette.testclient.")
+# the first test builds the session's tiny run (minutes on a loaded machine) and opens it as the service's map
+pytestmark = [pytest.mark.filterwarnings("ignore:Using .httpx. with .starlette.testclient."), pytest.mark.timeout(900)]
 SEARCH = "fast"
 
 
@@ -135,6 +136,7 @@ def test_bad_input_is_a_4xx_with_one_line(service, files):
     one_line_error(post(service, lab, label_set="cityscapes", fov="nan"), 400, "fov", "finite")
     one_line_error(post(service, lab, label_set="cityscapes", lat="52.0", lon="inf"), 400, "lon")
     one_line_error(post(service, lab, label_set="cityscapes", lat="48.85", lon="2.35"), 400, "outside")
+    one_line_error(post(service, lab, label_set="cityscapes", heading_deg="90"), 400, "heading_deg", "lat, lon")
     one_line_error(post(service, lab, label_set="cityscapes", colour="blue"), 400, "unknown field")
     one_line_error(post(service, lab, label_set="cityscapes", lat="52.5"), 400, "lon")
     one_line_error(post(service, {}, label_set="cityscapes"), 400, "nothing to locate")
@@ -173,8 +175,9 @@ def test_one_log_line_per_request_and_a_render(service, files, caplog):
 
     from PIL import Image
 
-    img = Image.open(io.BytesIO(base64.b64decode(r.json()["render_png"])))
-    assert img.size == (40, 30)  # the query camera: the run's size (the 80x60 label map fitted to it)
+    for key in ("render_png", "query_png"):
+        img = Image.open(io.BytesIO(base64.b64decode(r.json()[key])))
+        assert img.size == (40, 30)  # the query camera: the run's size (the 80x60 label map fitted to it)
 
 
 def test_serve_command_refuses_in_one_line(files, capsys, tmp_path):

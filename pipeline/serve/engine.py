@@ -27,6 +27,10 @@ FLAG_FIELDS = ("roll", "height", "render", "no_prior")
 TEXT_FIELDS = ("label_set", "fov_range")
 FIELDS = (*FILE_FIELDS, *NUMBER_FIELDS, *FLAG_FIELDS, *TEXT_FIELDS)
 TRUE, FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off", "")
+FLAG_NAMES = (("--prior-xy X,Y", "x, y"), ("--prior LAT,LON", "lat, lon"), ("--prior-xy", "x, y"),
+              ("--prior-heading DEG", "heading_deg"), ("--prior-heading", "heading_deg"),
+              ("--heading-tol", "heading_tol_deg"), ("--radius", "radius_m"), ("--no-prior", "no_prior"),
+              ("--prior ", "lat, lon "))
 _TMP = re.compile(r"\S*citygeo-query-[^/\s]+/(\w+)\.\w+")
 
 
@@ -84,9 +88,10 @@ class Engine:
     # -- POST /locate ---------------------------------------------------------------------------------------
     def locate(self, fields: dict[str, str], files: dict[str, bytes]) -> dict[str, Any]:
         """The single-query JSON of ``citygeo locate MAP ...`` for one request's ``fields`` and uploaded
-        ``files`` (see :data:`FIELDS`); with ``render``, also ``render_png`` (base64: the answer's edges over
-        faces at the query camera); ``warnings``: what the command line would have warned about (e.g. no field
-        of view given), where anything."""
+        ``files`` (see :data:`FIELDS`); with ``render``, also ``query_png`` and ``render_png`` (base64 PNGs:
+        edges over faces of the query as the search sees it, and at the answer with the query camera);
+        ``warnings``: what the command line would have warned about (e.g. no field of view given), if
+        anything."""
         from locate.priors import flag_prior
 
         unknown = sorted((set(fields) | set(files)) - set(FIELDS))
@@ -107,10 +112,16 @@ class Engine:
         if "lat" in num and "x" in num:
             raise CityGeoError("give the prior either as lat, lon or as x, y, not both")
         m = self.map
-        prior = flag_prior(m.meta, prior_xy=f"{num['x']!r},{num['y']!r}" if "x" in num else None,
-                           prior_latlon=f"{num['lat']!r},{num['lon']!r}" if "lat" in num else None,
-                           radius=num.get("radius_m"), heading=num.get("heading_deg"),
-                           heading_tol=num.get("heading_tol_deg"), no_prior=flag.get("no_prior", False))
+        try:
+            prior = flag_prior(m.meta, prior_xy=f"{num['x']!r},{num['y']!r}" if "x" in num else None,
+                               prior_latlon=f"{num['lat']!r},{num['lon']!r}" if "lat" in num else None,
+                               radius=num.get("radius_m"), heading=num.get("heading_deg"),
+                               heading_tol=num.get("heading_tol_deg"), no_prior=flag.get("no_prior", False))
+        except CityGeoError as exc:  # the command line's flags named as the request's fields
+            text = str(exc)
+            for flag_name, field_name in FLAG_NAMES:
+                text = text.replace(flag_name, field_name)
+            raise CityGeoError(text) from None
         if not files:
             raise CityGeoError("nothing to locate: upload labels (with label_set), or edges and faces, or a photo "
                                "with its labels")
@@ -126,8 +137,10 @@ class Engine:
         out = a.as_json()
         if said.messages:  # what the command line would warn about, in the answer instead of the server's log
             out["warnings"] = said.messages
-        if flag.get("render") and a.result is not None and a.result.found:
-            out["render_png"] = _overlay_png(m.render(a))
+        if flag.get("render"):
+            out["query_png"] = _overlay_png({"edges": q.edges, "faces": q.faces})  # as the search sees the query
+            if a.result is not None and a.result.found:
+                out["render_png"] = _overlay_png(m.render(a))
         return out
 
 
