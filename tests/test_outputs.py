@@ -215,7 +215,7 @@ def test_every_command_that_writes_checks_its_output():
                                                   "output_fuzz.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    writers = {name for name in COMMANDS if name not in ("info", "eval", "check")}  # they only print
+    writers = {name for name in COMMANDS if name not in ("info", "eval", "check", "serve")}  # they only print or serve
     assert writers == set(mod.COMMANDS_COVERED)
 
 
