@@ -10,7 +10,9 @@
     * ``single_small``: :meth:`~render.compare.HypothesisScorer.score`, one query per call, ``--small``
       hypotheses per launch (the size of one pattern-search round of the localizer today),
     * ``single``: one query per call, all its hypotheses (launches of up to ``MAX_LANES`` pixels),
-    * ``batched``: :meth:`~render.compare.HypothesisScorer.score_many` over all queries at once.
+    * ``batched``: :meth:`~render.compare.HypothesisScorer.score_many` over all queries at once,
+    * ``shared``: the same, every query scoring the first query's hypotheses (a stage whose hypotheses the
+      queries share, e.g. a common grid: the scorer traces each distinct view of a launch once).
 
     Each in launches of at most ``MAX_LANES`` pixels. Reported: rays/s (hypotheses x pixels per wall
     second), rays per CPU second of the process (robust to a shared machine), hypotheses per launch, and
@@ -108,8 +110,15 @@ def scoring_rate(aoi: Path, size: tuple[int, int], fov: float, n_queries: int, n
         scorer.score_many(items)
         return scorer.launches - before
 
+    shared_items = [(q, items[0][1]) for q, _ in items]  # every query scores the same hypotheses (a grid stage)
+
+    def shared() -> int:
+        before = scorer.launches
+        scorer.score_many(shared_items)
+        return scorer.launches - before
+
     cases = {"raw_full": raw(full), "raw": raw(scorer.tracer), "single_small": single(small),
-             "single": single(big), "batched": batched}
+             "single": single(big), "batched": batched, "shared": shared}
     rates: dict[str, list[float]] = {k: [] for k in cases}
     cpu: dict[str, list[float]] = {k: [] for k in cases}
     for name, run in cases.items():  # compile the kernels

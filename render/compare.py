@@ -108,6 +108,7 @@ class HypothesisScorer:
         self.max_views = max(1, MAX_LANES // camera.pixels)
         self.traced = 0  # hypotheses traced so far
         self.launches = 0  # trace launches so far
+        self.reused = 0  # hypotheses scored on ids traced for an identical view in the same launch
 
     # -- queries ------------------------------------------------------------------------------------------
     def prepare(self, edges: np.ndarray | None, faces: np.ndarray, exact: bool = False, *,
@@ -205,8 +206,13 @@ class HypothesisScorer:
             return self._launch_numpy(queries, which, views)
         used, slot = np.unique(which, return_inverse=True)
         qs = [queries[j] for j in used]
-        code = self.tracer.trace_code(views)
-        counts = self._count(code, qs, slot.astype(np.uint32), len(views))  # on the whole pool: no resize
+        first, traced_of = unique_views(views)
+        if len(first) < len(views):  # hypotheses that repeat (the same view for several queries) trace once
+            self.reused += len(views) - len(first)
+            code = self.tracer.trace_code(views.take(first))
+        else:
+            code, traced_of = self.tracer.trace_code(views), None
+        counts = self._count(code, qs, slot.astype(np.uint32), len(views), traced_of)  # the whole pool: no resize
         n_q = np.array([q.n_q for q in qs], np.int64)[slot]
         if qs[0].mode == "lean":
             (n_e, tp_p), (inter, union), tp_r = counts
@@ -215,8 +221,10 @@ class HypothesisScorer:
         return combine_silhouette((n_s, tp_s, n_q[:, 0], tp_r[:, 0]), (n_g, tp_g, n_q[:, 1], tp_r[:, 1]),
                                   inter, union)
 
-    def _count(self, code: Any, qs: list[PreparedQuery], slot: np.ndarray, n: int) -> list[Any]:
-        """The per-view counts of a traced launch (see the module doc), as numpy arrays."""
+    def _count(self, code: Any, qs: list[PreparedQuery], slot: np.ndarray, n: int,
+               traced_of: np.ndarray | None = None) -> list[Any]:
+        """The per-view counts of a traced launch (see the module doc), as numpy arrays; ``traced_of``: the
+        traced view of each view where repeated views were traced once (None: view i is traced view i)."""
         import drjit as dr
 
         mi = self.mi
@@ -234,15 +242,16 @@ class HypothesisScorer:
         x, y = pix % w, pix // w
         qbase = dr.gather(mi.UInt32, slots, view) * npix + pix
         qw = dr.gather(mi.UInt32, words, qbase)
-        c = dr.gather(mi.UInt32, code, idx)
+        cidx = idx if traced_of is None else dr.gather(mi.UInt32, mi.UInt32(traced_of), view) * npix + pix
+        c = dr.gather(mi.UInt32, code, cidx)
         has_r, has_b = x < w - 1, y < h - 1
         known = mi.Bool(True)
         if masked:
             known = ((qw >> KNOWN_BIT) & 1) == 1
             has_r &= known & (((dr.gather(mi.UInt32, words, qbase + 1, has_r) >> KNOWN_BIT) & 1) == 1)
             has_b &= known & (((dr.gather(mi.UInt32, words, qbase + w, has_b) >> KNOWN_BIT) & 1) == 1)
-        right = dr.gather(mi.UInt32, code, idx + 1, has_r)
-        below = dr.gather(mi.UInt32, code, idx + w, has_b)
+        right = dr.gather(mi.UInt32, code, cidx + 1, has_r)
+        below = dr.gather(mi.UInt32, code, cidx + w, has_b)
         f = ((c & 1) == 1) & known
         one, zero = mi.UInt64(1), mi.UInt64(0)
 
@@ -273,10 +282,11 @@ class HypothesisScorer:
         blocks = [dr.block_sum(s, npix) for s in sums]
 
         # recall: each query edge (boundary) pixel looks for a rendered one of its kind within 2 px
-        lane_view = np.repeat(np.arange(n, dtype=np.uint32), np.array([len(q.lanes) for q in qs])[slot])
+        per_view = np.array([len(q.lanes) for q in qs], np.int64)[slot]
+        lane_view = np.repeat(np.arange(n, dtype=np.uint32), per_view)
         rec = dr.zeros(mi.UInt32, 2 * n)
         if len(lane_view):
-            lane_word = np.concatenate([qs[s].lanes for s in slot]) if n else np.zeros(0, np.uint32)
+            lane_word = _lane_words(qs, slot, per_view)
             lv, lw = mi.UInt32(lane_view), mi.UInt32(lane_word)
             kind = lw >> TYPE_SHIFT
             p = lw & ((1 << TYPE_SHIFT) - 1)
@@ -360,6 +370,26 @@ class HypothesisScorer:
         ids = self.trace_ids(views, rotations)
         return (edge_image(ids), self.scene.face_of_id[ids].astype(np.uint8),
                 (ids == self.scene.sky_id).astype(np.uint8))
+
+
+def unique_views(views: CameraPoses) -> tuple[np.ndarray, np.ndarray]:
+    """(index of the first of each distinct view, the distinct view of every view): views with the same
+    origin, rotation and intrinsics trace the same rays."""
+    key = [views.origins, views.rotations.reshape(len(views), 9)]
+    if views.per_view_intrinsics:
+        key += [np.c_[views.fov_deg if views.fov_deg is not None else np.zeros(len(views)),
+                      views.k1 if views.k1 is not None else np.zeros(len(views))]]
+    _, first, inverse = np.unique(np.concatenate(key, axis=1), axis=0, return_index=True, return_inverse=True)
+    return first, inverse.reshape(-1).astype(np.uint32)
+
+
+def _lane_words(qs: list[PreparedQuery], slot: np.ndarray, per_view: np.ndarray) -> np.ndarray:
+    """The query edge (boundary) lanes of every view, end to end (vectorized: no list of views)."""
+    lanes = np.concatenate([q.lanes for q in qs]) if len(qs) > 1 else qs[0].lanes
+    starts = np.concatenate([[0], np.cumsum([len(q.lanes) for q in qs])[:-1]]).astype(np.int64)
+    first = np.cumsum(per_view) - per_view  # each view's first lane in the result
+    within = np.arange(int(per_view.sum()), dtype=np.int64) - np.repeat(first, per_view)
+    return lanes[np.repeat(starts[slot], per_view) + within]
 
 
 def _empty(mode: str) -> ScoreParts:

@@ -303,3 +303,36 @@ def test_scalar_variant_scores_the_same(aoi, scorer, tmp_path):
     got = json.loads(proc.stdout.strip().splitlines()[-1])
     for g, w in zip(got, want, strict=True):
         assert np.abs(np.array(g) - np.array(w)).max() < 0.01 and g[0] == pytest.approx(w[0], abs=1e-6)
+
+
+def test_repeated_hypotheses_are_traced_once_and_score_the_same(aoi, scene):
+    """Queries that share hypotheses (a common grid stage) trace each distinct view once per launch; the scores
+    equal those of separate calls, bit for bit."""
+    from render.compare import HypothesisScorer
+
+    b = read_bundle(aoi)
+    truths = street_poses(aoi, 3, seed=5)
+    scorer = HypothesisScorer(scene, Camera(*SIZE, 60.0))
+    qe, qf = scorer.render(CameraPoses.from_array(truths, b.origin))
+    queries = [scorer.prepare(qe[i], qf[i]) for i in range(3)]
+    hyp = around(truths[0], 10, seed=3)
+    views = CameraPoses.from_array(np.concatenate([hyp, hyp[:4]]), b.origin)  # repeats inside one item too
+    got = scorer.score_many([(q, views) for q in queries])
+    assert scorer.reused == 3 * len(views) - len(hyp)
+    for q, g in zip(queries, got, strict=True):
+        alone = HypothesisScorer(scene, Camera(*SIZE, 60.0)).score(q, CameraPoses.from_array(hyp, b.origin))
+        assert np.array_equal(g.score[:len(hyp)], alone.score) and np.array_equal(g.score[len(hyp):], alone.score[:4])
+        ids = scorer.trace_ids(CameraPoses.from_array(hyp, b.origin))
+        ref = score_numpy(lean_edges(ids), scene.face_of_id[ids], q.edges, q.faces)
+        assert np.allclose(alone.score, ref.score, atol=1e-6)
+
+
+def test_lane_words_match_the_per_view_lists():
+    from render.compare import PreparedQuery, _lane_words
+
+    rng = np.random.default_rng(0)
+    qs = [PreparedQuery("lean", False, np.zeros(4, np.uint32), rng.integers(0, 1000, k).astype(np.uint32), (k, 0),
+                        np.zeros((2, 2), bool), np.zeros((2, 2), bool)) for k in (3, 0, 7)]
+    slot = rng.integers(0, 3, 50)
+    per_view = np.array([len(q.lanes) for q in qs], np.int64)[slot]
+    assert np.array_equal(_lane_words(qs, slot, per_view), np.concatenate([qs[s].lanes for s in slot]))
