@@ -15,11 +15,16 @@ together) and cut into launches of up to ``MAX_LANES`` pixels; each view finds i
 word through a per-view slot, so a launch may hold any mix of queries. :meth:`HypothesisScorer.score` is
 the one-query case. Results do not depend on what else shares a launch (the counts are integers).
 
-Kernels per launch of ``B`` views: the trace (ids only); one per-pixel kernel for the rendered edges (or
-boundaries), faces and the precision and faces counts (block sums per view, two 32-bit counts packed per
-64-bit lane); one over the query edge pixels of every view (``B x |Q_e|`` lanes, laid out in numpy and
-scatter-added per view and boundary kind) for the recall. No kernel holds a per-query constant, so
-each compiles once per scorer and mode (a query's edge count used to be a literal: a compile per query).
+**Repeated hypotheses** (several queries scoring the same views, as a shared grid stage does) are laid side
+by side and each distinct view of a launch is traced once; the counts read its ids for every query that
+scores it (:attr:`HypothesisScorer.reused` counts them). The scores are the same, bit for bit.
+
+Kernels per launch of ``B`` views: the trace (ids only, once per distinct view); one per-pixel kernel for
+the rendered edges (or boundaries), faces and the precision and faces counts (block sums per view, two
+32-bit counts packed per 64-bit lane); one over the query edge pixels of every view (``B x |Q_e|`` lanes,
+laid out in numpy and scatter-added per view and boundary kind) for the recall. No kernel holds a per-query
+constant, so each compiles once per scorer and mode (a query's edge count used to be a literal: a compile
+per query).
 
 Per-pixel query word (uint32): bits 0-1 twice the match weight against the query's edges (silhouette:
 its building/sky boundary), bits 2-3 the same against its building/ground boundary, bit 4 the query face,
@@ -187,11 +192,17 @@ class HypothesisScorer:
             views = CameraPoses.concat([items[i][1] for i in members], self.camera)
             slot = np.repeat(np.arange(len(members)), counts)
             queries = [items[i][0] for i in members]
+            # repeated views side by side, so that a launch traces each of them once (see _launch)
+            order = np.argsort(unique_views(views)[1], kind="stable") if len(members) > 1 else None
+            if order is not None:
+                views, slot = views.take(order), slot[order]
             parts = []
             for lo in range(0, len(views), self.max_views):
                 hi = min(lo + self.max_views, len(views))
                 parts.append(self._launch(queries, slot[lo:hi], views.take(slice(lo, hi))))
             res = ScoreParts.concat(parts) if parts else None
+            if res is not None and order is not None:
+                res = res.take(np.argsort(order, kind="stable"))
             start = 0
             for i, c in zip(members, counts, strict=True):
                 out[i] = res.take(slice(start, start + c)) if res is not None else _empty(items[i][0].mode)
