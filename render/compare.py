@@ -297,7 +297,7 @@ class HypothesisScorer:
         lane_view = np.repeat(np.arange(n, dtype=np.uint32), per_view)
         rec = dr.zeros(mi.UInt32, 2 * n)
         if len(lane_view):
-            lane_word = _lane_words(qs, slot, per_view)
+            lane_word = lane_words(qs, slot, per_view)
             lv, lw = mi.UInt32(lane_view), mi.UInt32(lane_word)
             kind = lw >> TYPE_SHIFT
             p = lw & ((1 << TYPE_SHIFT) - 1)
@@ -394,7 +394,7 @@ def unique_views(views: CameraPoses) -> tuple[np.ndarray, np.ndarray]:
     return first, inverse.reshape(-1).astype(np.uint32)
 
 
-def _lane_words(qs: list[PreparedQuery], slot: np.ndarray, per_view: np.ndarray) -> np.ndarray:
+def lane_words(qs: list[PreparedQuery], slot: np.ndarray, per_view: np.ndarray) -> np.ndarray:
     """The query edge (boundary) lanes of every view, end to end (vectorized: no list of views)."""
     lanes = np.concatenate([q.lanes for q in qs]) if len(qs) > 1 else qs[0].lanes
     starts = np.concatenate([[0], np.cumsum([len(q.lanes) for q in qs])[:-1]]).astype(np.int64)

@@ -196,9 +196,8 @@ def size_pool(threads: int | str | None = None) -> int:
     from render.variant import prepare_environment
 
     threads = threads or os.environ.get("CITYGEO_RENDER_THREADS") or None
-    prepare_environment()  # the libLLVM choice, before Dr.Jit is imported
-    import drjit  # noqa: F401 - imported here so that configure sizes the pool now, before any kernel
-
+    prepare_environment()  # the libLLVM choice, then Dr.Jit: configure sizes the pool now, before any kernel
+    import drjit  # noqa: F401
     return configure(int(threads) if threads else None)
 
 
@@ -208,13 +207,10 @@ def worker_threads_plugin(threads: int | None) -> Any:
     from distributed import WorkerPlugin
 
     class WorkerThreads(WorkerPlugin):
-        def __init__(self, n: int | None) -> None:
-            self.threads = n
-
         def setup(self, worker: Any) -> None:
-            size_pool(self.threads)
+            size_pool(threads)
 
-    return WorkerThreads(threads)
+    return WorkerThreads()
 
 
 # -- running the units --------------------------------------------------------------------------------------

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from citygeo.errors import CityGeoError
-from render.threads import configure as configure_threads
+from render import threads
 
 LLVM_MIN = 16
 LLVM_FIX = "apt-get install libllvm19 (Debian/Ubuntu), or point DRJIT_LIBLLVM_PATH at a libLLVM >= 16"
@@ -204,7 +204,7 @@ def setup_variant(requested: str | None = None) -> VariantInfo:
         mi = _import_mitsuba()
     except ImportError as exc:
         raise CityGeoError(f"Mitsuba 3 is not installed ({exc}); pip install mitsuba") from exc
-    configure_threads()  # Dr.Jit's pool, sized once before its first kernel (render.threads)
+    threads.configure()  # Dr.Jit's pool, sized once before its first kernel
     available = set(mi.variants())
     errors: list[str] = []
     for name in candidates:

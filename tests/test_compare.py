@@ -327,12 +327,12 @@ def test_repeated_hypotheses_are_traced_once_and_score_the_same(aoi, scene):
         assert np.allclose(alone.score, ref.score, atol=1e-6)
 
 
-def test_lane_words_match_the_per_view_lists():
-    from render.compare import PreparedQuery, _lane_words
+def testlane_words_match_the_per_view_lists():
+    from render.compare import PreparedQuery, lane_words
 
     rng = np.random.default_rng(0)
     qs = [PreparedQuery("lean", False, np.zeros(4, np.uint32), rng.integers(0, 1000, k).astype(np.uint32), (k, 0),
                         np.zeros((2, 2), bool), np.zeros((2, 2), bool)) for k in (3, 0, 7)]
     slot = rng.integers(0, 3, 50)
     per_view = np.array([len(q.lanes) for q in qs], np.int64)[slot]
-    assert np.array_equal(_lane_words(qs, slot, per_view), np.concatenate([qs[s].lanes for s in slot]))
+    assert np.array_equal(lane_words(qs, slot, per_view), np.concatenate([qs[s].lanes for s in slot]))
