@@ -24,6 +24,7 @@ import argparse
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -165,6 +166,7 @@ def main() -> None:
     args.work.mkdir(parents=True, exist_ok=True)
     w = setup(args.work)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # a timeout's TERM still ends the busy processes
     hogs = busy(args.busy)
     t_end = time.monotonic() + 60 * args.minutes
     per: dict[str, list[dict]] = {p: [] for p in paths}
