@@ -24,6 +24,7 @@ import json
 import os
 import select
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -120,6 +121,7 @@ def main() -> None:
     ap.add_argument("--busy", type=int, default=(os.cpu_count() or 1) + 1)
     ap.add_argument("--stack", action="store_true", help="print the first hung child's stacks (gdb)")
     args = ap.parse_args()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # a timeout's TERM still ends the busy processes
     hogs = busy(args.busy)
     results = []
     try:
