@@ -204,7 +204,7 @@ def setup_variant(requested: str | None = None) -> VariantInfo:
         mi = _import_mitsuba()
     except ImportError as exc:
         raise CityGeoError(f"Mitsuba 3 is not installed ({exc}); pip install mitsuba") from exc
-    threads.configure()  # Dr.Jit's pool, sized once before its first kernel
+    threads.configure()  # Dr.Jit's pool, sized once before its first kernel (render.threads)
     available = set(mi.variants())
     errors: list[str] = []
     for name in candidates:
