@@ -15,11 +15,16 @@ together) and cut into launches of up to ``MAX_LANES`` pixels; each view finds i
 word through a per-view slot, so a launch may hold any mix of queries. :meth:`HypothesisScorer.score` is
 the one-query case. Results do not depend on what else shares a launch (the counts are integers).
 
-Kernels per launch of ``B`` views: the trace (ids only); one per-pixel kernel for the rendered edges (or
-boundaries), faces and the precision and faces counts (block sums per view, two 32-bit counts packed per
-64-bit lane); one over the query edge pixels of every view (``B x |Q_e|`` lanes, laid out in numpy and
-scatter-added per view and boundary kind) for the recall. No kernel holds a per-query constant, so
-each compiles once per scorer and mode (a query's edge count used to be a literal: a compile per query).
+**Repeated hypotheses** (several queries scoring the same views, as a shared grid stage does) are laid side
+by side and each distinct view of a launch is traced once; the counts read its ids for every query that
+scores it (:attr:`HypothesisScorer.reused` counts them). The scores are the same, bit for bit.
+
+Kernels per launch of ``B`` views: the trace (ids only, once per distinct view); one per-pixel kernel for
+the rendered edges (or boundaries), faces and the precision and faces counts (block sums per view, two
+32-bit counts packed per 64-bit lane); one over the query edge pixels of every view (``B x |Q_e|`` lanes,
+laid out in numpy and scatter-added per view and boundary kind) for the recall. No kernel holds a per-query
+constant, so each compiles once per scorer and mode (a query's edge count used to be a literal: a compile
+per query).
 
 Per-pixel query word (uint32): bits 0-1 twice the match weight against the query's edges (silhouette:
 its building/sky boundary), bits 2-3 the same against its building/ground boundary, bit 4 the query face,
@@ -108,6 +113,7 @@ class HypothesisScorer:
         self.max_views = max(1, MAX_LANES // camera.pixels)
         self.traced = 0  # hypotheses traced so far
         self.launches = 0  # trace launches so far
+        self.reused = 0  # hypotheses scored on ids traced for an identical view in the same launch
 
     # -- queries ------------------------------------------------------------------------------------------
     def prepare(self, edges: np.ndarray | None, faces: np.ndarray, exact: bool = False, *,
@@ -186,11 +192,17 @@ class HypothesisScorer:
             views = CameraPoses.concat([items[i][1] for i in members], self.camera)
             slot = np.repeat(np.arange(len(members)), counts)
             queries = [items[i][0] for i in members]
+            # repeated views side by side, so that a launch traces each of them once (see _launch)
+            order = np.argsort(unique_views(views)[1], kind="stable") if len(members) > 1 else None
+            if order is not None:
+                views, slot = views.take(order), slot[order]
             parts = []
             for lo in range(0, len(views), self.max_views):
                 hi = min(lo + self.max_views, len(views))
                 parts.append(self._launch(queries, slot[lo:hi], views.take(slice(lo, hi))))
             res = ScoreParts.concat(parts) if parts else None
+            if res is not None and order is not None:
+                res = res.take(np.argsort(order, kind="stable"))
             start = 0
             for i, c in zip(members, counts, strict=True):
                 out[i] = res.take(slice(start, start + c)) if res is not None else _empty(items[i][0].mode)
@@ -205,8 +217,13 @@ class HypothesisScorer:
             return self._launch_numpy(queries, which, views)
         used, slot = np.unique(which, return_inverse=True)
         qs = [queries[j] for j in used]
-        code = self.tracer.trace_code(views)
-        counts = self._count(code, qs, slot.astype(np.uint32), len(views))  # on the whole pool: no resize
+        first, traced_of = unique_views(views)
+        if len(first) < len(views):  # hypotheses that repeat (the same view for several queries) trace once
+            self.reused += len(views) - len(first)
+            code = self.tracer.trace_code(views.take(first))
+        else:
+            code, traced_of = self.tracer.trace_code(views), None
+        counts = self._count(code, qs, slot.astype(np.uint32), len(views), traced_of)  # the whole pool: no resize
         n_q = np.array([q.n_q for q in qs], np.int64)[slot]
         if qs[0].mode == "lean":
             (n_e, tp_p), (inter, union), tp_r = counts
@@ -215,8 +232,10 @@ class HypothesisScorer:
         return combine_silhouette((n_s, tp_s, n_q[:, 0], tp_r[:, 0]), (n_g, tp_g, n_q[:, 1], tp_r[:, 1]),
                                   inter, union)
 
-    def _count(self, code: Any, qs: list[PreparedQuery], slot: np.ndarray, n: int) -> list[Any]:
-        """The per-view counts of a traced launch (see the module doc), as numpy arrays."""
+    def _count(self, code: Any, qs: list[PreparedQuery], slot: np.ndarray, n: int,
+               traced_of: np.ndarray | None = None) -> list[Any]:
+        """The per-view counts of a traced launch (see the module doc), as numpy arrays; ``traced_of``: the
+        traced view of each view where repeated views were traced once (None: view i is traced view i)."""
         import drjit as dr
 
         mi = self.mi
@@ -234,15 +253,16 @@ class HypothesisScorer:
         x, y = pix % w, pix // w
         qbase = dr.gather(mi.UInt32, slots, view) * npix + pix
         qw = dr.gather(mi.UInt32, words, qbase)
-        c = dr.gather(mi.UInt32, code, idx)
+        cidx = idx if traced_of is None else dr.gather(mi.UInt32, mi.UInt32(traced_of), view) * npix + pix
+        c = dr.gather(mi.UInt32, code, cidx)
         has_r, has_b = x < w - 1, y < h - 1
         known = mi.Bool(True)
         if masked:
             known = ((qw >> KNOWN_BIT) & 1) == 1
             has_r &= known & (((dr.gather(mi.UInt32, words, qbase + 1, has_r) >> KNOWN_BIT) & 1) == 1)
             has_b &= known & (((dr.gather(mi.UInt32, words, qbase + w, has_b) >> KNOWN_BIT) & 1) == 1)
-        right = dr.gather(mi.UInt32, code, idx + 1, has_r)
-        below = dr.gather(mi.UInt32, code, idx + w, has_b)
+        right = dr.gather(mi.UInt32, code, cidx + 1, has_r)
+        below = dr.gather(mi.UInt32, code, cidx + w, has_b)
         f = ((c & 1) == 1) & known
         one, zero = mi.UInt64(1), mi.UInt64(0)
 
@@ -273,10 +293,11 @@ class HypothesisScorer:
         blocks = [dr.block_sum(s, npix) for s in sums]
 
         # recall: each query edge (boundary) pixel looks for a rendered one of its kind within 2 px
-        lane_view = np.repeat(np.arange(n, dtype=np.uint32), np.array([len(q.lanes) for q in qs])[slot])
+        per_view = np.array([len(q.lanes) for q in qs], np.int64)[slot]
+        lane_view = np.repeat(np.arange(n, dtype=np.uint32), per_view)
         rec = dr.zeros(mi.UInt32, 2 * n)
         if len(lane_view):
-            lane_word = np.concatenate([qs[s].lanes for s in slot]) if n else np.zeros(0, np.uint32)
+            lane_word = lane_words(qs, slot, per_view)
             lv, lw = mi.UInt32(lane_view), mi.UInt32(lane_word)
             kind = lw >> TYPE_SHIFT
             p = lw & ((1 << TYPE_SHIFT) - 1)
@@ -360,6 +381,26 @@ class HypothesisScorer:
         ids = self.trace_ids(views, rotations)
         return (edge_image(ids), self.scene.face_of_id[ids].astype(np.uint8),
                 (ids == self.scene.sky_id).astype(np.uint8))
+
+
+def unique_views(views: CameraPoses) -> tuple[np.ndarray, np.ndarray]:
+    """(index of the first of each distinct view, the distinct view of every view): views with the same
+    origin, rotation and intrinsics trace the same rays."""
+    key = [views.origins, views.rotations.reshape(len(views), 9)]
+    if views.per_view_intrinsics:
+        key += [np.c_[views.fov_deg if views.fov_deg is not None else np.zeros(len(views)),
+                      views.k1 if views.k1 is not None else np.zeros(len(views))]]
+    _, first, inverse = np.unique(np.concatenate(key, axis=1), axis=0, return_index=True, return_inverse=True)
+    return first, inverse.reshape(-1).astype(np.uint32)
+
+
+def lane_words(qs: list[PreparedQuery], slot: np.ndarray, per_view: np.ndarray) -> np.ndarray:
+    """The query edge (boundary) lanes of every view, end to end (vectorized: no list of views)."""
+    lanes = np.concatenate([q.lanes for q in qs]) if len(qs) > 1 else qs[0].lanes
+    starts = np.concatenate([[0], np.cumsum([len(q.lanes) for q in qs])[:-1]]).astype(np.int64)
+    first = np.cumsum(per_view) - per_view  # each view's first lane in the result
+    within = np.arange(int(per_view.sum()), dtype=np.int64) - np.repeat(first, per_view)
+    return lanes[np.repeat(starts[slot], per_view) + within]
 
 
 def _empty(mode: str) -> ScoreParts:
