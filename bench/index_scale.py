@@ -148,7 +148,9 @@ BERLIN_KM2 = 890.0
 
 def plot(rows: list[dict], path: Path) -> None:
     """Index size, build time, peak memory and ms per query against area (log-log), each measured index a
-    point (labelled with its preset), and the straight-line extrapolation of the largest one to Berlin."""
+    point (labelled with its preset; a missing figure is left out), the size also with the rendered views
+    (hollow) where a row has ``index_bytes_with_views``, and the straight-line extrapolation of the largest one
+    to Berlin."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -157,24 +159,30 @@ def plot(rows: list[dict], path: Path) -> None:
     sys.path.insert(0, str(ROOT))
     from citygeo.io import save_figure
 
-    keys = (("index_bytes", "index size (bytes)"), ("build_seconds", "build time (s, 2 shared cores)"),
+    keys = (("index_bytes", "index size on disk (bytes)"), ("build_seconds", "build time (s, 2 shared cores)"),
             ("peak_memory_mb", "peak memory (MB)"), ("ms_no_prior", "ms per query, no prior"))
     fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
     big = max(rows, key=lambda r: r["km2"])
     for ax, (k, label) in zip(axes, keys, strict=True):
         grows = k in ("index_bytes", "build_seconds")
-        for r in rows:
+        have = [r for r in rows if r.get(k) is not None]
+        for r in have:
             ax.plot(r["km2"], r[k], "o", color="tab:blue" if r.get("preset") == "default" else "tab:gray")
             ax.annotate(f"{r['area']} ({r.get('preset', '')})", (r["km2"], r[k]), fontsize=7,
                         xytext=(4, -10), textcoords="offset points")
+            if k == "index_bytes" and r.get("index_bytes_with_views"):
+                ax.plot(r["km2"], r["index_bytes_with_views"], "o", mfc="none", color="tab:orange")
+        if k == "index_bytes" and any(r.get("index_bytes_with_views") for r in rows):
+            ax.plot([], [], "o", mfc="none", color="tab:orange", label="with the rendered views (before)")
         ax.set_xscale("log")
         if grows:
             ax.set_yscale("log")
-            ax.plot([big["km2"], BERLIN_KM2], [big[k], big[k] * BERLIN_KM2 / big["km2"]], "--", color="tab:red",
-                    label="linear in area to Berlin (890 km²)")
+            if big.get(k):
+                ax.plot([big["km2"], BERLIN_KM2], [big[k], big[k] * BERLIN_KM2 / big["km2"]], "--",
+                        color="tab:red", label="linear in area to Berlin (890 km²)")
             ax.legend(fontsize=7, loc="upper left")
         else:
-            ax.set_ylim(0, 1.3 * max(r[k] for r in rows))
+            ax.set_ylim(0, 1.3 * max(r[k] for r in have))
         ax.set_xlabel("area (km²)")
         ax.set_title(label, fontsize=9)
     fig.tight_layout()
@@ -193,7 +201,8 @@ def main() -> None:
     ap.add_argument("--search-only", action="store_true")
     ap.add_argument("--db", type=Path, default=None, help="also search this index's own database (real queries)")
     ap.add_argument("--plot-from", type=Path, default=None,
-                    help="only draw docs/figures/index_scale.png from a JSON list of measured rows")
+                    help="only draw docs/figures/index_scale.png from a JSON list of measured rows (area, preset, "
+                         "km2, index_bytes, index_bytes_with_views, build_seconds, peak_memory_mb, ms_no_prior)")
     args = ap.parse_args()
     if args.plot_from is not None:
         plot(json.loads(args.plot_from.read_text()), ROOT / "docs" / "figures" / "index_scale.png")
