@@ -83,7 +83,8 @@ def choose_retrieval(n: int, measured: tuple[dict[str, Any], ...] | list[dict[st
                      recall_min: float = RECALL_MIN, max_bytes: float | None = None) -> RetrievalChoice:
     """The backend for ``n`` rows from measurements (default :data:`MEASURED`).
 
-    At the measured size nearest to ``n`` (in log scale; above the largest, the largest), the fastest of the
+    Below the smallest measured size, exact search. Else at the measured size nearest to ``n`` (in log scale;
+    above the largest, the largest), the fastest of the
     measured backends whose recall@25 against exact search is at least ``recall_min`` and whose
     ``bytes_per_row * n`` fits ``max_bytes`` (exact search always qualifies on recall). So the switch from
     exact to IVF sits where the measurements cross, and IVF-PQ is chosen where it is faster or where the
@@ -93,6 +94,8 @@ def choose_retrieval(n: int, measured: tuple[dict[str, Any], ...] | list[dict[st
     if n <= 0 or not rows:
         return RetrievalChoice("numpy", why="no measurements: exact search")
     sizes = sorted({int(r["n"]) for r in rows})
+    if n < sizes[0]:  # below what was measured: exact search costs at most what it did there
+        return RetrievalChoice("numpy", why=f"below the smallest measured size ({sizes[0]}): exact search")
     near = min(sizes, key=lambda m: abs(np.log(m) - np.log(max(n, 1))))
     cands = []
     for r in rows:
@@ -227,13 +230,18 @@ class PlaceIndex:
         return sims[top], rows[top]
 
     def save(self, path: str | Path) -> None:
-        """The faiss index (IVF: its trained cells) to ``path``; nothing for an exact index, which is rebuilt
+        """The faiss index to ``path``: IVF-Flat its trained cells alone (the rows are added again on load, so the
+        descriptors are not stored twice), IVF-PQ with its codes; nothing for an exact index, which is rebuilt
         from the descriptors in a fraction of a second."""
         if self.backend not in ("faiss-ivf", "faiss-ivfpq"):
             return
         faiss = _faiss()
+        index = self.index
+        if self.backend == "faiss-ivf":  # its cells only: the lists would copy the descriptors (float32)
+            index = faiss.clone_index(self.index)
+            index.reset()
         with atomic_path(path) as tmp:
-            faiss.write_index(self.index, str(tmp))
+            faiss.write_index(index, str(tmp))
 
     @staticmethod
     def load(descriptors: np.ndarray, backend: str, path: str | Path | None, nlist: int | None = None,
@@ -243,6 +251,8 @@ class PlaceIndex:
         index = None
         if backend in ("faiss-ivf", "faiss-ivfpq") and path is not None and Path(path).is_file():
             index = _faiss().read_index(str(path))
+            if backend == "faiss-ivf" and index.ntotal == 0:
+                index.add(np.ascontiguousarray(descriptors, np.float32))
             if index.ntotal != len(descriptors):
                 raise CityGeoError(f"{path}: holds {index.ntotal} descriptors, the index {len(descriptors)}; "
                                    "rebuild the index")

@@ -88,9 +88,13 @@ def test_one_nprobe_and_the_stored_one_wins(tmp_path):
     db = _clustered(5000)
     ivf = PlaceIndex(db, "faiss-ivf")
     assert ivf.nprobe == NPROBE
-    ivf.save(tmp_path / "f.index")
-    assert PlaceIndex.from_meta(db, {"backend": "faiss-ivf", "nlist": ivf.nlist, "nprobe": 7},
-                                tmp_path / "f.index").index.nprobe == 7
+    ivf.save(tmp_path / "f.index")  # the cells alone: the rows are added again on load
+    assert (tmp_path / "f.index").stat().st_size < db.nbytes / 4
+    back = PlaceIndex.from_meta(db, {"backend": "faiss-ivf", "nlist": ivf.nlist, "nprobe": 7}, tmp_path / "f.index")
+    assert back.index.nprobe == 7 and back.index.ntotal == len(db)
+    back.nprobe = ivf.index.nprobe = 16
+    back.index.nprobe = 16
+    np.testing.assert_array_equal(back.search(db[:20], 5)[1], ivf.search(db[:20], 5)[1])
     assert PlaceIndex.from_meta(db, {"backend": "faiss-ivf"}, tmp_path / "f.index").nprobe == NPROBE
 
 
