@@ -25,7 +25,8 @@ CHANGED = "BLDG_000300000024262e"
 
 def taller(src: Path, dst: Path, building: str = CHANGED, factor: float = 1.6) -> None:
     """``src`` (a .gml.gz) with one building's heights above its lowest point scaled by ``factor``."""
-    text = gzip.open(src, "rt", encoding="utf-8").read()
+    with gzip.open(src, "rt", encoding="utf-8") as f:
+        text = f.read()
     start = text.index(f'<bldg:Building gml:id="{building}"')
     end = text.index("</bldg:Building>", start)
     part = text[start:end]

@@ -48,10 +48,14 @@ def test_the_recall_floor_and_the_memory_budget_decide():
 def test_no_measurements_is_exact_search():
     assert choose_retrieval(10**8, []).backend == "numpy"
     assert choose_retrieval(0, ROWS).backend == "numpy"
+    assert choose_retrieval(99_999, [{**r, "ms_per_query": 0.0} for r in ROWS if r["backend"] != "numpy"]
+                            ).backend == "numpy"  # below the smallest measured size
 
 
 def test_auto_follows_the_module_measurements(monkeypatch):
-    monkeypatch.setattr(place_index, "MEASURED", tuple(r for r in ROWS if r["n"] == 1_000_000))
+    # the 1e6 rows as if measured at 4,000 rows
+    monkeypatch.setattr(place_index, "MEASURED", tuple({**r, "n": 4000} for r in ROWS if r["n"] == 1_000_000))
+    assert PlaceIndex(_clustered(3000, d=16)).backend == "numpy"  # below the smallest measured size
     rng = np.random.default_rng(0)
     db = rng.standard_normal((5000, 16)).astype(np.float32)
     db /= np.linalg.norm(db, axis=1, keepdims=True)
