@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from citygeo.lazy import lazy_exports
 from citygeo.settings import BERLIN_SAMPLE as SAMPLE
-from citygeo.settings import SAMPLE_CENTER_XY
+from citygeo.settings import SAMPLE_CENTER_LATLON, SAMPLE_CENTER_XY
 
 EXPORTS: dict[str, tuple[str, str]] = {
     "__version__": ("citygeo.lazy", "VERSION"),
@@ -32,10 +32,10 @@ EXPORTS: dict[str, tuple[str, str]] = {
     "read_tiles": ("citygeo.tiles", "read_tiles"),
     "write_cityjson": ("citygeo.cityjson_write", "write_cityjson"),
     "write_glb": ("citygeo.cityjson_write", "write_glb"),
-    "heading_from_yaw": ("citygeo.geoparquet", "heading_from_yaw"),
+    "heading_from_yaw": ("citygeo.angles", "heading_from_yaw"),
     "City": ("citygeo.city", "City"),
     "Bundle": ("citygeo.bundle", "Bundle"),
     "CityGeoError": ("citygeo.errors", "CityGeoError"),
 }
-__all__ = ["SAMPLE", "SAMPLE_CENTER_XY", *EXPORTS]
+__all__ = ["SAMPLE", "SAMPLE_CENTER_XY", "SAMPLE_CENTER_LATLON", *EXPORTS]
 __getattr__, __dir__ = lazy_exports(__name__, EXPORTS)

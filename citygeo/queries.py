@@ -28,6 +28,7 @@ error``; ``citygeo locate INDEX`` reads these columns as each query's prior.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -37,6 +38,7 @@ from citygeo.bundle import Bundle, read_bundle
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import with_heading, write_geoparquet
 from citygeo.io import FileKind, atomic_path, check_output_file, signature
+from citygeo.settings import camera_height_of
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -126,39 +128,57 @@ def free_space_poses(bundle: Bundle, n: int, seed: int = 0, z_jitter: float = 0.
     CityGeoError
         ``n`` below 1, a negative jitter, or an AOI with no free space.
     """
-    import pandas as pd
-
     if n < 1:
         raise CityGeoError(f"--n {n}: must be at least 1")
     if not (z_jitter >= 0 and np.isfinite(z_jitter)):
         raise CityGeoError(f"--z-jitter {z_jitter}: must be a non-negative number of metres")
     grid = bundle.meta["grid"]
-    height = float(grid.get("camera_height", 1.7))
+    height = camera_height_of(grid)
     if z_jitter >= height:
         raise CityGeoError(f"--z-jitter {z_jitter:g}: must be below the camera height ({height:g} m)")
-    pitch = np.asarray(grid["pitch"], float)
     (ox, oy), (w, h) = bundle.origin, bundle.size
     union = footprint_union(bundle)
     rng = np.random.default_rng(seed)
-    xs: list[np.ndarray] = []
-    ys: list[np.ndarray] = []
+
+    def free(m: int) -> tuple[np.ndarray, ...]:
+        x = ox + rng.uniform(0, w, m)
+        y = oy + rng.uniform(0, h, m)
+        keep = ~inside_footprints(union, x, y)
+        return x[keep], y[keep]
+
+    x, y = rejection_sample(n, free, f"{bundle.root}: the AOI has (almost) no free space outside its building "
+                                     "footprints")
+    return random_poses(rng, x, y, grid, z_jitter)
+
+
+def rejection_sample(n: int, draw_free: Callable[[int], tuple[np.ndarray, ...]], error: str
+                     ) -> tuple[np.ndarray, ...]:
+    """The columns of ``n`` accepted samples: ``draw_free(m)`` draws ``m`` candidates and returns the columns of
+    those it accepts; rounds of ``2 n`` draws, at most :data:`MAX_TRIES`. CityGeoError ``error`` where fewer than
+    ``n`` are accepted by then."""
+    parts: list[tuple[np.ndarray, ...]] = []
     got = 0
     for _ in range(MAX_TRIES):
-        x = ox + rng.uniform(0, w, 2 * n)
-        y = oy + rng.uniform(0, h, 2 * n)
-        free = ~inside_footprints(union, x, y)
-        xs.append(x[free])
-        ys.append(y[free])
-        got += int(free.sum())
+        parts.append(draw_free(2 * n))
+        got += len(parts[-1][0])
         if got >= n:
             break
     if got < n:
-        raise CityGeoError(f"{bundle.root}: the AOI has (almost) no free space outside its building footprints")
-    x, y = np.concatenate(xs)[:n], np.concatenate(ys)[:n]
+        raise CityGeoError(error)
+    return tuple(np.concatenate(col)[:n] for col in zip(*parts, strict=True))
+
+
+def random_poses(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, grid: dict[str, Any], z_jitter: float,
+                 **extra: Any) -> pd.DataFrame:
+    """Poses at positions ``x, y``: the grid's camera height (plus a uniform ``z_jitter``), yaw uniform in
+    [0, 360), pitch uniform over the grid's pitch range, ``pose`` numbered; ``extra`` columns last."""
+    import pandas as pd
+
+    n, height, pitch = len(x), camera_height_of(grid), np.asarray(grid["pitch"], float)
     return pd.DataFrame({
         "pose": np.arange(n, dtype=np.int64), "x": x, "y": y,
         "z": height + rng.uniform(-z_jitter, z_jitter, n) if z_jitter > 0 else np.full(n, height),
-        "yaw_deg": rng.uniform(0.0, 360.0, n), "pitch_deg": rng.uniform(pitch.min(), pitch.max(), n),
+        "yaw_deg": rng.uniform(0.0, 360.0, n), "pitch_deg": rng.uniform(pitch.min(), pitch.max(), n), **extra,
     })
 
 
@@ -319,7 +339,7 @@ def read_pose_table(path: str | Path, bundle: Bundle, mark_inside: bool = True, 
                            "and optionally z)")
     if len(table) == 0:
         raise CityGeoError(f"{path}: the pose table is empty")
-    height = float(bundle.meta["grid"].get("camera_height", 1.7))
+    height = camera_height_of(bundle.meta["grid"])
     if "z" not in table.columns:
         table["z"] = height
     check_pose_columns(table, path)
@@ -347,7 +367,7 @@ def ground_height(bundle: Bundle, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
     poses = pd.read_parquet(bundle.root / "poses.parquet", columns=["x", "y", "z"]).drop_duplicates(["x", "y"])
     pts = poses[["x", "y"]].to_numpy()
-    g = poses["z"].to_numpy() - float(bundle.meta["grid"].get("camera_height", 1.7))
+    g = poses["z"].to_numpy() - camera_height_of(bundle.meta["grid"])
     out = LinearNDInterpolator(pts, g)(x, y)
     near = np.isnan(out)
     if near.any():
@@ -384,6 +404,33 @@ def with_gps(table: pd.DataFrame, error: float, seed: int = 0) -> pd.DataFrame:
     return out
 
 
+def recipe_z_jitter(recipe: str | None, z_jitter: float) -> float:
+    """The height jitter of a query draw: the one given, else the recipe's (an unknown recipe is an error)."""
+    if recipe is not None and recipe not in CAMERA_RECIPES:
+        raise CityGeoError(f"--recipe {recipe!r}: use {', '.join(CAMERA_RECIPES)}")
+    if recipe is not None and not z_jitter:
+        return float(CAMERA_RECIPES[recipe]["z_jitter"])
+    return z_jitter
+
+
+def with_draws(table: pd.DataFrame, recipe: str | None, gps_error: float | None, seed: int) -> pd.DataFrame:
+    """A drawn pose table with a recipe's camera draws (:func:`camera_draws`) and a simulated GPS fix
+    (:func:`with_gps`) where asked for."""
+    if recipe is not None:
+        table = camera_draws(table, recipe, seed)
+    if gps_error is not None:
+        table = with_gps(table, gps_error, seed)
+    return table
+
+
+def write_query_table(table: pd.DataFrame, bundle: Bundle, target: Path, out: str | Path) -> None:
+    """:func:`write_poses` of a query table; an unwritable place is one CityGeoError naming ``out``."""
+    try:
+        write_poses(table, bundle, target)
+    except OSError as exc:
+        raise CityGeoError(f"{out}: cannot write there ({exc.strerror or exc})") from exc
+
+
 def write_query_poses(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 0, z_jitter: float = 0.0,
                       recipe: str | None = None, gps_error: float | None = None) -> dict[str, Any]:
     """Write ``n`` random free-space poses of the AOI to ``out`` (with a recipe's camera draws); returns a
@@ -391,19 +438,9 @@ def write_query_poses(aoi_dir: str | Path, out: str | Path, n: int, seed: int = 
     :func:`citygeo.index_queries.write_index_query_poses`."""
     bundle = read_bundle(aoi_dir)
     target = check_output_file(out, POSES_FILE, [aoi_dir])
-    if recipe is not None and recipe not in CAMERA_RECIPES:
-        raise CityGeoError(f"--recipe {recipe!r}: use {', '.join(CAMERA_RECIPES)}")
-    if recipe is not None and not z_jitter:
-        z_jitter = float(CAMERA_RECIPES[recipe]["z_jitter"])
-    table = free_space_poses(bundle, n, seed, z_jitter)
-    if recipe is not None:
-        table = camera_draws(table, recipe, seed)
-    if gps_error is not None:
-        table = with_gps(table, gps_error, seed)
-    try:
-        write_poses(table, bundle, target)
-    except OSError as exc:
-        raise CityGeoError(f"{out}: cannot write there ({exc.strerror or exc})") from exc
+    z_jitter = recipe_z_jitter(recipe, z_jitter)
+    table = with_draws(free_space_poses(bundle, n, seed, z_jitter), recipe, gps_error, seed)
+    write_query_table(table, bundle, target, out)
     return {"poses": str(out), "n": int(n), "seed": int(seed), "z_jitter": float(z_jitter), "recipe": recipe,
             "gps_error_m": gps_error,
             "aoi": str(bundle.root)}

@@ -116,9 +116,10 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     p.add_argument("--stop-after", type=arg_int(1), default=d["stop_after"], help="stop after N epochs (resume later)")
     p.add_argument("--eval", dest="evaluate", action="store_true",
                    help="evaluate after training (the run's own split)")
-    p.add_argument("--augment", default=None, metavar="edge-drop=P,edge-add=P,occluders=K",
+    p.add_argument("--augment", default=None, metavar="edge-drop=P,edge-add=P,occluders=K,photo=P",
                    help="corrupt the training images on the fly (learn.augment), e.g. "
-                        "edge-drop=0.2,edge-add=0.01,occluders=1")
+                        "edge-drop=0.2,edge-add=0.01,occluders=1; photo=P: a share P of the views as label maps "
+                        "through random cameras (fov 40-90, roll ±10°, segmenter damage)")
     p.add_argument("--ddp", type=arg_int(1), default=None, metavar="N",
                    help="train with DistributedDataParallel on N processes of this machine (runs torchrun; "
                         "--batch-size stays the global batch). Across machines start `torchrun ... -m "
@@ -191,11 +192,22 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     return p
 
 
+def _fov_of(run_dir: Path, dataset: Path | None) -> float | None:
+    """The evaluated dataset's horizontal field of view (the view cones of a GeoPackage), None if unknown."""
+    from learn.runs import read_config
+    from render.store import dataset_camera, open_dataset
+
+    try:
+        return float(dataset_camera(open_dataset(evaluate.dataset_path(read_config(run_dir), dataset))).fov_deg)
+    except Exception:  # noqa: BLE001 - a missing camera leaves the cones out, never the table
+        return None
+
+
 def run_eval(args: argparse.Namespace) -> int:
     m = evaluate.evaluate_run(args.run_dir, dataset=args.dataset, split=args.split, checkpoint=args.checkpoint,
                       device=args.device, batch_size=args.batch_size, progress=show_progress(args))
     if args.format == "gpkg":
-        gpkg_beside(Path(args.run_dir) / "predictions.parquet")
+        gpkg_beside(Path(args.run_dir) / "predictions.parquet", _fov_of(args.run_dir, args.dataset))
     emit(args, m, lambda: metrics_text(m))
     return 0
 

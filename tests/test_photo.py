@@ -11,6 +11,7 @@ import zlib
 import numpy as np
 import pandas as pd
 import pytest
+from helpers.datasets import make_dataset
 from PIL import Image
 
 from citygeo.errors import CityGeoError
@@ -18,7 +19,6 @@ from locate.photo.query import build_query, parse_fov_range
 from pipeline.cli import main as cli
 from render import label_sets
 from render.query_images import binarize, fit_mask, plan_fit, read_picture, role_edges
-from tests.helpers.datasets import make_dataset
 
 RUN_SIZE = (80, 60)
 
@@ -44,6 +44,27 @@ def test_cityscapes_tables_follow_labels_py():
         "terrain", "sky", "person", "rider", "car", "truck", "bus", "train", "motorcycle", "bicycle"]
     assert tr.ids("building") == [2] and tr.ids("sky") == [10] and _role(tr, 255) == "unknown"
     assert set(tr.ids("ground")) == {0, 1, 9, 19}
+
+
+def test_cityscapes_table_equals_cityscapesscripts():
+    """ids 0-33 are the published package's table: names, train ids and colours (its PyPI release 2.3.0 lacks
+    the lane lines 34-45 of the newest labels.py, which is why the table is kept in render, checked here)."""
+    labels = pytest.importorskip("cityscapesscripts.helpers.labels").labels
+    cs, tr = label_sets.label_set("cityscapes"), label_sets.label_set("cityscapes-train")
+    published = [lab for lab in labels if lab.id >= 0]
+    assert len(published) == 34
+    for lab in published:
+        assert cs.names[lab.id] == lab.name and tuple(lab.color) in cs.colors, lab
+        if lab.trainId not in (255, -1):  # the train id's role is the label id's
+            assert _role(tr, lab.trainId) == _role(cs, lab.id), lab
+            first = next(x for x in published if x.trainId == lab.trainId)
+            assert tr.names[lab.trainId] == first.name
+    roles = {lab.id: _role(cs, lab.id) for lab in published}
+    for lab in labels:  # every flat class is ground, construction is building only for "building", sky is sky
+        if lab.id >= 0 and lab.category in ("flat", "sky"):
+            assert roles[lab.id] == ("sky" if lab.category == "sky" else "ground"), lab.name
+        if lab.id >= 0 and lab.category == "construction":
+            assert roles[lab.id] == ("building" if lab.name == "building" else "unknown"), lab.name
 
 
 def test_ade20k_and_mapillary_tables():
@@ -339,7 +360,7 @@ def test_degradations_do_what_they_say():
 
 
 def test_queries_recipe_draws_camera_columns(tmp_path, capsys):
-    from tests.helpers.bundles import berlin_bundle
+    from helpers.bundles import berlin_bundle
 
     class Factory:
         def mktemp(self, name):

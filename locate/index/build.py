@@ -7,6 +7,11 @@
     tiles/               ``citygeo tiles`` output: AOI bundles with margins, poses outside the area clipped
     views/               ``citygeo render`` of every tile's grid at the view size, one mosaicked dataset; dropped
                          when every stage of ``VIEW_STAGES`` has run, unless ``keep_views`` (``--keep-views``)
+    skyline/             panoramas.npy (positions, 360) float16: the building/sky boundary's elevation per
+                         azimuth at every position (:mod:`learn.skyline`), positions.parquet, skyline.json
+    photo/               the photo descriptor (:mod:`learn.descriptor`'s silhouette input, trained with camera
+                         randomization and segmenter damage): model.pt, descriptors.npy (float16, the rows of
+                         database/views.parquet)
     descriptor/          model.pt (the learned descriptor, :mod:`learn.descriptor`), train_state.pt
     database/            descriptors.npy (n, d) float16 of the valid views, views.parquet (their poses and
                          tiles), faiss.index (an IVF / IVF-PQ index only; an exact one is rebuilt on load)
@@ -17,7 +22,8 @@
 **Stages**, each skipped on a rerun when its record's key matches (so a killed build resumes at the stage it
 was in, and inside ``tiles`` and ``views`` at their own resume points), each with its progress bar:
 ``area`` (the bbox, or the sources' extent), ``tiles``, ``views`` (Dask optional: ``--dask local:N`` or
-``--scheduler``; the dataset equals the in-process one), ``descriptor`` (InfoNCE on the views with the
+``--scheduler``; the dataset equals the in-process one), ``skyline`` (the panoramas, from the views),
+``descriptor``, ``photo`` (the silhouette descriptor; ``--photo-steps 0``: none) (InfoNCE on the views with the
 ``--augment`` corruptions, :mod:`learn.descriptor_train`), ``database`` and ``calibration``.
 
 **index.json**: ``format``, ``version``, ``id``, ``complete``, ``crs``/``crs_wkt``, ``extent`` (``bbox`` in the
@@ -25,22 +31,38 @@ model CRS, ``bbox_wgs84``), ``tiles`` (name, bounds, path), ``camera`` (the quer
 fov_deg), ``views`` (the database views' size), ``grid``, ``counts``, ``stages`` (seconds and figures of each),
 ``build_seconds``, ``peak_memory_mb``, ``size_bytes``, ``size_by_part``, ``descriptor``, ``database`` (dtype),
 ``retrieval`` (backend, nlist, nprobe, pq_m, why: :func:`learn.place_index.choose_retrieval`), ``tile_digests``,
-``tile_views``, ``update`` (:mod:`locate.index.follow`), ``confidence`` (the calibrated
-model and threshold, :mod:`locate.confidence`), ``sources``, ``settings``, ``preset``.
+``tile_views``, ``update`` (:mod:`locate.index.follow`), ``confidence`` (the calibrated model and threshold,
+:mod:`locate.confidence`), ``sources``, ``settings``, ``preset``, ``parts`` (each part's record,
+:mod:`citygeo.index_parts`; a stage adds its parts with ``parts=describe_parts(...)`` in its record) and ``digest``
+(the seal over the other fields, :func:`citygeo.index_parts.seal`).
 """
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 from typing import Any
 
+from citygeo.areas import check_area, check_wgs84_bbox, holds_building, wgs84_area_km2
 from citygeo.crs import crs_label, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError
 from citygeo.index_meta import INDEX_FORMAT, INDEX_JSON, TILES_DIR
+from citygeo.index_parts import seal, stamp_parts
 from citygeo.io import claim_dir, read_json, sha256, write_json
+from citygeo.sources import check_source_files
 from locate.index.follow import changed_tiles, tile_digests, update_database_stage
-from locate.index.settings import INDEX_KIND, Build, IndexSettings, check_out, index_preset, peak_mb, stage_key
+from locate.index.guard import BuildLock, clean_failed
+from locate.index.settings import (
+    BUILD_DIR,
+    INDEX_KIND,
+    Build,
+    IndexSettings,
+    check_index_output,
+    index_preset,
+    peak_mb,
+    stage_key,
+)
 from locate.index.stages import (
     VIEW_STAGES,
     VIEWS,
@@ -49,38 +71,79 @@ from locate.index.stages import (
     database_stage,
     descriptor_stage,
     drop_views,
+    photo_stage,
+    skyline_stage,
     tiles_stage,
     views_present,
     views_stage,
 )
+
+INDEX_VERSION = 2
+"""``index.json``'s version: 2 records the parts (:mod:`citygeo.index_parts`)."""
 
 
 def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float, float, float, float] | None = None,
                 bbox_wgs84: tuple[float, float, float, float] | None = None, crs: str | None = None,
                 preset: str = "default", settings: IndexSettings | None = None, dask: str | None = None,
                 scheduler: str | None = None, progress: bool = False, keep_views: bool = False,
-                descriptor: str | Path | None = None) -> dict[str, Any]:
+                descriptor: str | Path | None = None, max_area_km2: float | None = None) -> dict[str, Any]:
     """Build (or resume) the index ``out`` over ``sources`` (see the module doc); returns ``index.json``.
+
     ``keep_views``: keep ``views/`` (by default dropped once every stage that reads them has run);
     ``descriptor``: a trained descriptor (``model.pt``) to use instead of training one. Built again into a
     finished index of the same settings and area, on changed sources, it rebuilds only the tiles whose
-    content changed (:mod:`locate.index.follow`)."""
+    content changed (:mod:`locate.index.follow`). The area is checked before anything is written
+    (:mod:`citygeo.areas`: WGS84 bounds, at most ``max_area_km2``, default 25 km², at least one building); one
+    build at a time holds the folder (:class:`locate.index.guard.BuildLock`); a build that created the folder
+    and fails removes it, one interrupted keeps it to resume."""
     t0 = time.perf_counter()
-    paths = [Path(p) for p in sources]
-    if not paths:
-        raise CityGeoError("no source files given")
-    for p in paths:
-        if not p.is_file():
-            raise CityGeoError(f"{p}: no such file")
+    paths = check_source_files(sources)
     if bbox is not None and bbox_wgs84 is not None:
         raise CityGeoError("give the area either as --bbox or as --bbox-wgs84, not both")
     s = settings or index_preset(preset)
-    out = check_out(Path(out), paths)  # the output rule (citygeo.io): creates nothing
+    out = check_index_output(Path(out), paths)  # the output rule (citygeo.io): creates nothing
     target = parse_crs(crs) if crs else None
-    claim_dir(out, INDEX_KIND)  # the first write: a refused build leaves nothing
-    srcs = [{"path": str(p.resolve()), "sha256": sha256(p)} for p in paths]
+    check_index_area(paths, bbox, bbox_wgs84, target, max_area_km2)  # before any write: nothing to leave behind
     if descriptor is not None and not Path(descriptor).is_file():
         raise CityGeoError(f"--descriptor {descriptor}: no such file")
+    before = sorted(os.listdir(out)) if out.is_dir() else None  # None: this build creates the folder
+    claim_dir(out, INDEX_KIND)  # the first write: a refused build leaves nothing
+    with BuildLock(out / BUILD_DIR, out):
+        try:
+            return _build(paths, out, bbox, bbox_wgs84, crs, target, preset, s, dask, scheduler, progress,
+                          max_area_km2, t0, keep_views, descriptor)
+        except BaseException as exc:
+            clean_failed(out, before, exc)
+            raise
+
+
+def check_index_area(paths: list[Path], bbox: tuple[float, float, float, float] | None,
+                     bbox_wgs84: tuple[float, float, float, float] | None, crs: Any,
+                     max_area_km2: float | None) -> None:
+    """Refuse an area that is no area, is larger than ``max_area_km2`` or holds no building (before any work)."""
+    if bbox_wgs84 is not None:
+        check_wgs84_bbox(bbox_wgs84)
+        check_area(wgs84_area_km2(bbox_wgs84), max_area_km2, f"--bbox-wgs84 {','.join(f'{v:g}' for v in bbox_wgs84)}")
+    elif bbox is not None:
+        check_area((bbox[2] - bbox[0]) * (bbox[3] - bbox[1]) / 1e6, max_area_km2,
+                   f"--bbox {','.join(f'{v:g}' for v in bbox)}")
+    else:
+        return  # the sources' whole extent: checked by the area stage once it is known
+    if not holds_building(paths, bbox, bbox_wgs84, crs):
+        flag, box = ("--bbox-wgs84", bbox_wgs84) if bbox_wgs84 is not None else ("--bbox", bbox)
+        note = ""
+        if bbox_wgs84 is not None:
+            w, so, e, n = bbox_wgs84
+            if -180 <= so < n <= 180 and -90 <= w < e <= 90 and holds_building(paths, None, (so, w, n, e), crs):
+                note = f"; with latitude and longitude the other way round ({flag} {so:g},{w:g},{n:g},{e:g}) it does"
+        raise CityGeoError(f"{flag} {','.join(f'{v:g}' for v in box)}: holds no building of "  # type: ignore[union-attr]
+                           f"{', '.join(str(p) for p in paths)}; nothing to index{note}")
+
+
+def _build(paths: list[Path], out: Path, bbox: Any, bbox_wgs84: Any, crs: str | None, target: Any, preset: str,
+           s: IndexSettings, dask: str | None, scheduler: str | None, progress: bool, max_area_km2: float | None,
+           t0: float, keep_views: bool, descriptor: str | Path | None) -> dict[str, Any]:
+    srcs = [{"path": str(p.resolve()), "sha256": sha256(p)} for p in paths]
     build = Build(out, progress)
     old = read_json(out / INDEX_JSON, missing_ok=True)
     key0 = stage_key({"sources": srcs, "bbox": bbox, "bbox_wgs84": bbox_wgs84, "crs": crs_label(target)})
@@ -91,27 +154,36 @@ def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float
     keys = {"area": key0}
     keys["tiles"] = stage_key([key0, s.tile, s.margin, s.step, s.yaw_step, list(s.pitch), s.camera_height])
     keys["views"] = stage_key([keys["tiles"], s.view_size, s.fov_deg])
+    keys["skyline"] = stage_key([keys["views"], "skyline", 1])
     keys["descriptor"] = stage_key([keys["views"], s.steps, s.batch, s.pool, s.dim, s.seed]) if descriptor is None \
         else stage_key(["given", given["descriptor"], s.view_size])
     keys["database"] = stage_key([keys["descriptor"]])
-    keys["calibration"] = stage_key([keys["database"], list(s.size), s.calibration_queries,
-                                list(s.calibration_corrupt), s.seed])
+    keys["photo"] = stage_key([keys["views"], "photo", 1, s.photo_training_steps, s.batch, s.dim, s.seed])
+    keys["calibration"] = stage_key([keys["database"], keys["skyline"], keys["photo"], list(s.size),
+                                     s.calibration_queries, list(s.calibration_corrupt), s.seed])
     request = stage_key([key0, shape])
     p_old = (old or {}).get("params", {})
     same = p_old.get("request") == request if "request" in p_old else p_old.get("calibration") == keys["calibration"]
-    if old is not None and old.get("complete") and same and (not keep_views or views_present(out)):
+    if old is not None and old.get("complete") and same and old.get("version") == INDEX_VERSION \
+            and (not keep_views or views_present(out)):
         return old
     previous = _previous(old, shape)  # a finished index of the same shape: follow its changed model
     keys["request"], keys["shape"] = request, shape
-    write_json(out / INDEX_JSON, {"format": INDEX_FORMAT, "version": 1, "complete": False, "params": keys,
-                                  **({"previous": previous} if previous else {})})
+    write_json(out / INDEX_JSON, {"format": INDEX_FORMAT, "version": INDEX_VERSION, "complete": False,
+                                  "params": keys, **({"previous": previous} if previous else {})})
     stages: dict[str, Any] = {}
     stages["area"] = area_stage(build, keys["area"], paths, bbox, bbox_wgs84, target)
     area = stages["area"]
+    ab = area["bbox"]
+    check_area((ab[2] - ab[0]) * (ab[3] - ab[1]) / 1e6, max_area_km2, f"{', '.join(map(str, paths))}: the area")
     stages["tiles"] = tiles_stage(build, keys["tiles"], paths, out / TILES_DIR, area, s, crs)
     digests = tile_digests(out / TILES_DIR)
     changed = None
-    if previous is not None and previous.get("bbox") == area["bbox"] and not keep_views:
+    # Following a changed model rebuilds the descriptor database's rows of the changed tiles; the skyline
+    # panoramas and the photo descriptor are rebuilt whole (they need every view), so an index with either
+    # is built afresh.
+    follows = not keep_views and s.photo_training_steps == 0 and not (out / "skyline").exists()
+    if previous is not None and previous.get("bbox") == area["bbox"] and follows:
         changed = changed_tiles(previous.get("tile_digests"), digests)
     if changed is not None:  # the model changed in some tiles: only theirs are rebuilt
         keys["descriptor"] = previous["params"]["descriptor"]
@@ -129,11 +201,13 @@ def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float
     else:
         needed = any(build.done(st, keys[st]) is None for st in VIEW_STAGES if st in keys) or keep_views
         stages["views"] = views_stage(build, keys["views"], out, s, dask, scheduler, needed=needed)
+        stages["skyline"] = skyline_stage(build, keys["skyline"], out)
         stages["descriptor"] = descriptor_stage(build, keys["descriptor"], out, s, descriptor)
         stages["database"] = database_stage(build, keys["database"], out)
+        stages["photo"] = photo_stage(build, keys["photo"], out, s)
     meta = _index_meta(out, keys, stages, s, preset, srcs, t0)
     meta["stage"] = "calibration"
-    write_json(out / INDEX_JSON, meta)  # not complete: only the calibration reads the index as it stands
+    write_json(out / INDEX_JSON, seal(meta))  # not complete: only the calibration reads the index as it stands
     stages["calibration"] = calibration_stage(build, keys["calibration"], out, s)
     freed = 0 if keep_views else drop_views(out)  # every stage of VIEW_STAGES has run
     if freed:
@@ -144,6 +218,7 @@ def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float
     meta["confidence"] = stages["calibration"]["confidence"]
     meta["stage"] = "done"
     meta["complete"] = True
+    meta = seal(meta)
     write_json(out / INDEX_JSON, meta)
     return meta
 
@@ -159,10 +234,10 @@ def _index_meta(out: Path, keys: dict[str, str], stages: dict[str, Any], s: Inde
     wgs = [float(v) for v in to_wgs84(crs).transform_bounds(*bb, densify_pts=21)]
     views = stages["views"]
     db = stages["database"]
-    stage_rec = {k: {kk: vv for kk, vv in v.items() if kk not in ("key", "confidence", "crs_wkt", "tile_views")}
-                 for k, v in stages.items() if k != "update"}
+    left_out = ("key", "confidence", "crs_wkt", "parts", "tile_views")
+    stage_rec = {k: {kk: vv for kk, vv in v.items() if kk not in left_out} for k, v in stages.items() if k != "update"}
     return {
-        "format": INDEX_FORMAT, "version": 1, "id": keys["database"], "complete": False,
+        "format": INDEX_FORMAT, "version": INDEX_VERSION, "id": keys["database"], "complete": False,
         "crs": crs_label(crs), "crs_wkt": area["crs_wkt"],
         "extent": {"bbox": bb, "bbox_wgs84": wgs, "source": area["source"]},
         "tiles": [{"name": t["name"], "bounds": t["bounds"], "path": f"{TILES_DIR}/{t['path']}",
@@ -186,6 +261,7 @@ def _index_meta(out: Path, keys: dict[str, str], stages: dict[str, Any], s: Inde
         "size_bytes": _folder_bytes(out),
         "size_by_part": part_bytes(out),
         "sources": srcs, "settings": s.as_dict(), "preset": preset, "params": keys,
+        "parts": stamp_parts([p for v in stages.values() for p in v.get("parts", [])], keys["database"]),
     }
 
 

@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
-import resource
 import shutil
 import time
 from dataclasses import asdict, dataclass, replace
@@ -14,13 +11,15 @@ from typing import Any
 
 from citygeo.errors import CityGeoError
 from citygeo.index_meta import INDEX_JSON, TILES_DIR
-from citygeo.io import OutputKind, check_output_dir, read_json, write_json
-from citygeo.settings import GridSpec
+from citygeo.io import OutputKind, check_output_dir, json_digest, read_json, write_json
+from citygeo.memory import peak_memory_mb
+from citygeo.settings import CAMERA_HEIGHT_M, DEFAULT_FOV_DEG, GridSpec, grid_preset
 
 logger = logging.getLogger("citygeo")
 
 BUILD_DIR = ".build"
-STAGES = ("area", "tiles", "views", "descriptor", "database", "calibration")
+STAGES = ("area", "tiles", "views", "skyline", "descriptor", "database", "photo", "calibration")
+PAPER = grid_preset("paper")
 
 
 @dataclass(frozen=True)
@@ -32,11 +31,12 @@ class IndexSettings:
     step: float = 5.0
     yaw_step: float = 30.0
     pitch: tuple[float, ...] = (0.0, 10.0)
-    camera_height: float = 1.7
+    camera_height: float = CAMERA_HEIGHT_M
     size: tuple[int, int] = (80, 60)
-    fov_deg: float = 60.0
+    fov_deg: float = DEFAULT_FOV_DEG
     view_factor: int = 2
     steps: int = 1000
+    photo_steps: int | None = None
     batch: int = 256
     pool: str = "flat"
     dim: int = 128
@@ -48,6 +48,11 @@ class IndexSettings:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
     @property
+    def photo_training_steps(self) -> int:
+        """The photo descriptor's training steps (``photo_steps``, by default ``steps``; 0: none)."""
+        return self.steps if self.photo_steps is None else int(self.photo_steps)
+
+    @property
     def view_size(self) -> tuple[int, int]:
         w, h = self.size
         return (w // self.view_factor, h // self.view_factor)
@@ -56,8 +61,8 @@ class IndexSettings:
 INDEX_PRESETS: dict[str, IndexSettings] = {
     "default": IndexSettings(),
     "demo": IndexSettings(step=10.0, pitch=(6.0,), steps=150, batch=128, calibration_queries=40),
-    "paper": IndexSettings(tile=400.0, step=20.0, yaw_step=5.0, pitch=(0.0, 3.0, 6.0, 9.0, 12.0, 15.0),
-                           size=(160, 120), view_factor=2, steps=20000),
+    "paper": IndexSettings(tile=400.0, step=PAPER.grid.step, yaw_step=PAPER.grid.yaw_step, pitch=PAPER.grid.pitch,
+                           size=PAPER.image_size, view_factor=2, steps=20000),
 }
 """``citygeo index --preset``: ``default`` (the city-wide goals' settings: 5 m, 30° and 10° steps, 80x60 queries,
 40x30 views), ``demo`` (a small area in a few minutes: 10 m, one pitch, a short training) and ``paper``
@@ -82,13 +87,10 @@ def index_preset(name: str, **changes: Any) -> IndexSettings:
 
 
 def stage_key(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return json_digest(obj, 16)
 
 
-def peak_mb() -> float:
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return round(max(own, kids) / 1024, 1)
+peak_mb = peak_memory_mb
 
 
 def is_index_build(folder: Path) -> bool:
@@ -97,12 +99,13 @@ def is_index_build(folder: Path) -> bool:
 
 
 INDEX_KIND = OutputKind("index", "a citygeo index",
-                        (INDEX_JSON, BUILD_DIR, TILES_DIR, "views", "descriptor", "database", "calibration"),
+                        (INDEX_JSON, BUILD_DIR, TILES_DIR, "views", "skyline", "photo", "descriptor", "database",
+                         "calibration"),
                         legacy=is_index_build)
 """The output rule's kind of a ``citygeo index`` folder (:mod:`citygeo.io`)."""
 
 
-def check_out(out: Path, sources: list[Path]) -> Path:
+def check_index_output(out: Path, sources: list[Path]) -> Path:
     """``out`` is new, empty, or an index (finished or not) this command made; never an input, a folder holding
     one, the home folder or ``/`` (the output rule of :mod:`citygeo.io`). Creates nothing; returns it resolved."""
     return check_output_dir(out, INDEX_KIND, sources, replace=False)

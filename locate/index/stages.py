@@ -11,13 +11,15 @@ import numpy as np
 from citygeo.aoi import GridOptions
 from citygeo.errors import CityGeoError
 from citygeo.extent import sources_extent
+from citygeo.index_parts import describe_parts
 from citygeo.io import atomic_path
 from citygeo.tiles import make_tiles
+from learn.runtime import restores_torch_threads
 from locate.index.settings import Build, IndexSettings, peak_mb, remove_ours
 
 VIEWS = "views"
 CALIBRATION = "calibration"
-VIEW_STAGES: list[str] = ["descriptor", "database"]
+VIEW_STAGES: list[str] = ["skyline", "descriptor", "database", "photo"]
 """The stages that read the rendered grid views (``views/``). The build renders them again when one of these
 has to run and the views were dropped, and drops them (unless ``--keep-views``) only once every one of these
 has run: a new stage that reads the views adds its name here."""
@@ -58,7 +60,8 @@ def tiles_stage(build: Build, key: str, paths: list[Path], out: Path, area: dict
     index = make_tiles(paths, out, bbox=tuple(area["bbox"]), tile=s.tile, options=options, overwrite=True,
                        progress=build.progress, clip=True)
     return build.record("tiles", key, t0, tiles=len(index["tiles"]), peak_memory_mb=index["peak_rss_mb"],
-                        train_poses_valid=index["counts"]["train_poses_valid"])
+                        train_poses_valid=index["counts"]["train_poses_valid"],
+                        parts=describe_parts(out.parent, out.name))
 
 
 def views_stage(build: Build, key: str, out: Path, s: IndexSettings, dask: str | None,
@@ -112,6 +115,7 @@ def train_views(out: Path) -> Any:
     return tv, p
 
 
+@restores_torch_threads
 def descriptor_stage(build: Build, key: str, out: Path, s: IndexSettings, given: Path | None = None
                      ) -> dict[str, Any]:
     """Train the place descriptor on the views, or (``given``) take a trained one (``--descriptor MODEL``)."""
@@ -144,7 +148,7 @@ def descriptor_stage(build: Build, key: str, out: Path, s: IndexSettings, given:
     model, record = train_descriptor(views, out / "descriptor", spec, train, progress=build.progress)
     save_descriptor(model, out / "descriptor" / "model.pt", {"record": record})
     return build.record("descriptor", key, t0, descriptor={"arch": "PlaceNet", **spec.as_dict(), **record},
-                        peak_memory_mb=peak_mb())
+                        peak_memory_mb=peak_mb(), parts=describe_parts(out, "descriptor/model.pt"))
 
 
 def database_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
@@ -188,8 +192,10 @@ def database_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
     if cols["tile_index"].isna().any():
         raise CityGeoError(f"{out}: views of tiles {names} that the tiles index does not list; rebuild the index")
     cols["tile_index"] = cols["tile_index"].astype(np.int64)
-    with atomic_path(folder / VIEWS_PARQUET) as tmp:
-        cols.to_parquet(tmp, index=False)
+    from citygeo.geoparquet import write_points
+
+    tiles_json = read_json(out / "tiles" / "tiles.json")
+    write_points(cols, folder / VIEWS_PARQUET, tiles_json.get("crs_wkt") or tiles_json["crs"])  # GeoParquet
     from render.store import open_dataset
 
     return _finish_database(build, key, t0, folder, desc, cols, tile_views=tile_views(open_dataset(out / VIEWS).poses))
@@ -216,7 +222,7 @@ def _finish_database(build: Build, key: str, t0: float, folder: Path, desc: np.n
     return build.record("database", key, t0, descriptors=len(desc), positions=positions,
                         dtype=str(np.load(folder / DESCRIPTORS_NPY, mmap_mode="r").dtype), retrieval=index.retrieval(),
                         bytes=int(sum(f.stat().st_size for f in files if f.is_file())), peak_memory_mb=peak_mb(),
-                        **figures)
+                        parts=describe_parts(folder.parent, *(f"{folder.name}/{f.name}" for f in files)), **figures)
 
 
 def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dict[str, Any]:
@@ -243,7 +249,7 @@ def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> di
     build.say("calibration", f"{s.calibration_queries} held-out views, clean and corrupted")
     poses = folder / "queries.parquet"
     index_queries.write_index_query_poses(out, poses, s.calibration_queries, seed=10_000 + s.seed, calibrating=True)
-    render_index_poses(out, poses, folder / "clean", progress=build.progress, size=s.size, fov_deg=s.fov_deg,
+    render_index_poses(out, poses, folder / "clean", progress=build.progress, image_size_px=s.size, fov_deg=s.fov_deg,
                        calibrating=True)
     drop, add, occ = s.calibration_corrupt
     if not (folder / "corrupt" / "render.json").is_file():
@@ -260,16 +266,92 @@ def calibration_stage(build: Build, key: str, out: Path, s: IndexSettings) -> di
     import pandas as pd
 
     table = pd.concat(frames, ignore_index=True)
-    with atomic_path(folder / "answers.parquet") as tmp:
-        table.to_parquet(tmp, index=False)
+    from citygeo.geoparquet import prediction_frame, write_geoparquet
+
+    with atomic_path(folder / "answers.parquet") as tmp:  # GeoParquet: points at the answers, lat/lon beside
+        write_geoparquet(prediction_frame(table, loc.meta.get("crs_wkt") or loc.meta["crs"]), tmp)
     x = table[list(FEATURES)].to_numpy(np.float64)
     correct = table["xy_err_m"].to_numpy() < 5.0
     cal = fit(x, correct)
     conf = cal.as_dict()
+    forms = {}  # per query form where its held-out views hold both outcomes (locate.engine's form keys)
+    for name, form in (("clean", "lean"), ("corrupt", "corrupted")):
+        sel = (table["set"] == name).to_numpy()
+        if sel.sum() >= 8 and 0 < correct[sel].sum() < sel.sum():
+            forms[form] = fit(x[sel], correct[sel]).as_dict()
+    if forms:
+        conf["forms"] = forms
     conf.update({"calibration_views": int(len(table)), "queries": int(s.calibration_queries),
                  "corruption": list(s.calibration_corrupt),
                  "within_5m": {n: float((g["xy_err_m"] < 5).mean()) for n, g in table.groupby("set")},
                  "ms_per_query": float(table["ms"].mean())})
     build.say("calibration", f"threshold {cal.threshold:.3f}: localized {conf['localized_share']:.2f}, "
                              f"precision within 5 m {conf['precision_5m'] or 0:.3f}")
-    return build.record("calibration", key, t0, confidence=conf, peak_memory_mb=peak_mb())
+    return build.record("calibration", key, t0, confidence=conf, peak_memory_mb=peak_mb(),
+                        parts=describe_parts(out, f"{CALIBRATION}/queries.parquet", f"{CALIBRATION}/answers.parquet"))
+
+
+def skyline_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
+    """The skyline panoramas of every index position (:mod:`learn.skyline`), from the rendered views (all of
+    them, valid or not: a view with little sky still shows where the boundary is not), before the views may
+    be dropped."""
+    from learn.skyline import SKYLINE_DIR, panoramas_from_views, save_skyline
+    from render.store import open_dataset
+
+    done = build.done("skyline", key)
+    if done is not None:
+        return done
+    t0 = time.perf_counter()
+    ds = open_dataset(out / VIEWS)
+    p = ds.poses
+    p = p[p["view"] >= 0].sort_values("view").reset_index(drop=True)
+    build.say("skyline", f"panoramas of {p[['x', 'y']].drop_duplicates().shape[0]} positions from {len(p)} views")
+    v = p["view"].to_numpy()
+    chunks = (ds.read("faces", v[lo:lo + 8192]) for lo in range(0, len(v), 8192))
+    pano, positions, top = panoramas_from_views(chunks, p, int(ds.meta["width"]), int(ds.meta["height"]),
+                                                float(ds.meta["fov_deg"]))
+    cols = [c for c in ("x", "y", "tile", "ix", "iy") if c in positions.columns]
+    folder = out / SKYLINE_DIR
+    remove_ours(folder)
+    save_skyline(folder, pano, positions[cols], top, {"views": int(len(p))})
+    return build.record("skyline", key, t0, positions=int(len(pano)), top_deg=round(top, 3),
+                        bytes=int(pano.nbytes), peak_memory_mb=peak_mb(), parts=describe_parts(out, SKYLINE_DIR))
+
+
+PHOTO = "photo"
+
+
+@restores_torch_threads
+def photo_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dict[str, Any]:
+    """The photo descriptor: a silhouette PlaceNet trained on the views through random cameras with segmenter
+    damage (:mod:`learn.descriptor_train`'s photo mode), and its descriptors of the database's views."""
+    from learn.descriptor import DescriptorSpec, describe, save_descriptor, silhouette_input
+    from learn.descriptor_train import TrainSpec, train_descriptor
+    from learn.runtime import auto_threads, set_threads
+
+    done = build.done(PHOTO, key)
+    if done is not None:
+        return done
+    t0 = time.perf_counter()
+    folder = out / PHOTO
+    steps = s.photo_training_steps
+    if steps <= 0:
+        remove_ours(folder)
+        return build.record(PHOTO, key, t0, trained=False)
+    views, _ = train_views(out)  # the database's rows, in its order
+    w, h = s.view_size
+    spec = DescriptorSpec(hw=(h, w), dim=s.dim, pool=s.pool, inputs="silhouette")
+    train = TrainSpec(steps=steps, batch=s.batch, seed=s.seed, photo=True, view_fov_deg=s.fov_deg)
+    build.say(PHOTO, f"training the photo descriptor on {len(views)} views ({steps} steps of {s.batch} pairs)")
+    set_threads(auto_threads())
+    t_train = time.perf_counter()
+    model, record = train_descriptor(views, folder, spec, train, progress=build.progress)
+    save_descriptor(model, folder / "model.pt", {"record": record})
+    t_train = time.perf_counter() - t_train
+    desc = np.concatenate([describe(model, silhouette_input(views.faces[lo:lo + 8192], None, (h, w)))
+                           for lo in range(0, len(views), 8192)]) if len(views) else np.zeros((0, s.dim))
+    with atomic_path(folder / "descriptors.npy") as tmp, open(tmp, "wb") as f:
+        np.save(f, desc.astype(np.float16))
+    return build.record(PHOTO, key, t0, trained=True, train_seconds=round(t_train, 3), descriptors=int(len(desc)),
+                        descriptor={"arch": "PlaceNet", **spec.as_dict(), **record}, peak_memory_mb=peak_mb(),
+                        parts=describe_parts(out, f"{PHOTO}/model.pt", f"{PHOTO}/descriptors.npy"))
