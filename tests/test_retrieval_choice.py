@@ -48,10 +48,14 @@ def test_the_recall_floor_and_the_memory_budget_decide():
 def test_no_measurements_is_exact_search():
     assert choose_retrieval(10**8, []).backend == "numpy"
     assert choose_retrieval(0, ROWS).backend == "numpy"
+    assert choose_retrieval(99_999, [{**r, "ms_per_query": 0.0} for r in ROWS if r["backend"] != "numpy"]
+                            ).backend == "numpy"  # below the smallest measured size
 
 
 def test_auto_follows_the_module_measurements(monkeypatch):
-    monkeypatch.setattr(place_index, "MEASURED", tuple(r for r in ROWS if r["n"] == 1_000_000))
+    # the 1e6 rows as if measured at 4,000 rows
+    monkeypatch.setattr(place_index, "MEASURED", tuple({**r, "n": 4000} for r in ROWS if r["n"] == 1_000_000))
+    assert PlaceIndex(_clustered(3000, d=16)).backend == "numpy"  # below the smallest measured size
     rng = np.random.default_rng(0)
     db = rng.standard_normal((5000, 16)).astype(np.float32)
     db /= np.linalg.norm(db, axis=1, keepdims=True)
@@ -88,9 +92,13 @@ def test_one_nprobe_and_the_stored_one_wins(tmp_path):
     db = _clustered(5000)
     ivf = PlaceIndex(db, "faiss-ivf")
     assert ivf.nprobe == NPROBE
-    ivf.save(tmp_path / "f.index")
-    assert PlaceIndex.from_meta(db, {"backend": "faiss-ivf", "nlist": ivf.nlist, "nprobe": 7},
-                                tmp_path / "f.index").index.nprobe == 7
+    ivf.save(tmp_path / "f.index")  # the cells alone: the rows are added again on load
+    assert (tmp_path / "f.index").stat().st_size < db.nbytes / 4
+    back = PlaceIndex.from_meta(db, {"backend": "faiss-ivf", "nlist": ivf.nlist, "nprobe": 7}, tmp_path / "f.index")
+    assert back.index.nprobe == 7 and back.index.ntotal == len(db)
+    back.nprobe = ivf.index.nprobe = 16
+    back.index.nprobe = 16
+    np.testing.assert_array_equal(back.search(db[:20], 5)[1], ivf.search(db[:20], 5)[1])
     assert PlaceIndex.from_meta(db, {"backend": "faiss-ivf"}, tmp_path / "f.index").nprobe == NPROBE
 
 
