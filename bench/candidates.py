@@ -75,19 +75,15 @@ def query_sets(index: Path, work: Path, n: int, seed: int) -> dict[str, Path]:
 def read_form(path: Path, form: str) -> dict:
     """A query form's truth table and inputs: edges, faces and, for label maps, roles."""
     from locate.index.run import query_images
-    from render.label_sets import BUILDING, label_set, roles_of
-    from render.query_images import role_edges
+    from locate.run import label_queries
     from render.store import open_dataset
 
     ds = open_dataset(path)
     q, edges, faces = query_images(ds, None)
-    roles = None
-    if form == "labels":
-        v = q["view"].to_numpy()
-        roles = roles_of(ds.read("labels", v), label_set("cityscapes"))
-        edges = np.stack([role_edges(r) for r in roles]).astype(np.uint8)
-        faces = (roles == BUILDING).astype(np.uint8)
-    return {"q": q, "edges": edges, "faces": faces, "roles": roles}
+    unknown = None
+    if form == "labels":  # as the localizer reads a label map: role edges, building, unknown
+        edges, faces, _, unknown = label_queries(ds, q["view"].to_numpy())
+    return {"q": q, "edges": edges, "faces": faces, "unknown": unknown}
 
 
 def skyline_hypotheses(form: str, fov: float, pitch: tuple[float, float]) -> list:
@@ -111,6 +107,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=None, help="query sets (default INDEX/../candidates_queries)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--views", type=int, default=2000, help="descriptor views retrieved per query")
+    ap.add_argument("--forms", default="clean,corrupted,photo-like,labels", help="query forms, comma-separated")
     ap.add_argument("--locate", type=int, default=0, metavar="N", help="also end to end on N views of two forms")
     args = ap.parse_args()
 
@@ -148,6 +145,8 @@ def main() -> None:
                     "build_stages": {k: v.get("seconds") for k, v in meta.get("stages", {}).items()},
                     "load_before": os.getloadavg()[0], "forms": {}}
     for form, path in sets.items():
+        if form not in args.forms.split(","):
+            continue
         d = read_form(path, form)
         q = d["q"]
         truth = q[["x", "y"]].to_numpy(np.float64)
@@ -160,13 +159,12 @@ def main() -> None:
         if photo is not None:
             from learn.descriptor import silhouette_input
 
-            unknown = None if d["roles"] is None else (d["roles"] == 0)
-            pd_ = describe(photo[0], silhouette_input(d["faces"], unknown, tuple(photo[0].spec.hw)))
+            pd_ = describe(photo[0], silhouette_input(d["faces"], d["unknown"], tuple(photo[0].spec.hw)))
             r_photo = [positions_from_views(r, view_pos, view_yaw, "photo")
                        for r in photo[1].search(pd_, min(args.views, len(views)))[1]]
         t0 = time.perf_counter()
         hyps = skyline_hypotheses(form, float(cam["fov_deg"]), pitch)
-        rb, ru = view_tops(d["faces"], roles=d["roles"])
+        rb, ru = view_tops(d["faces"], unknown=d["unknown"])
         from learn.fusion import Ranking
 
         r_sky = []
