@@ -115,7 +115,7 @@ def main() -> None:
     from learn.descriptor import describe, descriptor_input, load_descriptor
     from learn.fusion import PositionLookup, fuse, positions_from_views, recall_at
     from learn.place_index import PlaceIndex
-    from learn.skyline import load_skyline, query_skyline, view_tops
+    from learn.skyline import load_skyline, match_staged, query_skyline, view_tops
 
     index = args.index
     if not (index / "index.json").is_file() or not read_json(index / "index.json").get("complete"):
@@ -170,7 +170,7 @@ def main() -> None:
         r_sky = []
         yaw_err = []
         for i in range(len(q)):
-            m = sky.match([query_skyline(rb[i], ru[i], d["faces"].shape[1], h) for h in hyps], k=max(KS))
+            m = match_staged(sky, [query_skyline(rb[i], ru[i], d["faces"].shape[1], h) for h in hyps], max(KS))
             r_sky.append(Ranking(m.order, m.yaw_deg, "skyline"))
             near = np.hypot(*(sky.xy[m.order] - truth[i]).T) < 5.0
             if near.any():

@@ -286,6 +286,25 @@ class SkylineIndex:
         return SkylineIndex(self.panoramas[idx], self.xy[idx], self.top)
 
 
+PRE_KEEP = 400
+"""With many camera hypotheses, :func:`match_staged` ranks every position under a few first and reads only
+the best this many under all."""
+
+
+def match_staged(index: SkylineIndex, reads: Sequence[QuerySkyline], k: int, candidates: np.ndarray | None = None,
+                 pre_keep: int = PRE_KEEP) -> SkylineMatches:
+    """:meth:`SkylineIndex.match` in two stages where the hypotheses vary roll or several fields of view: the
+    roll-free reads at the middle fields of view rank the positions, the best ``pre_keep`` are read under all."""
+    hyps = [q.hypothesis for q in reads]
+    fovs = sorted({h.fov_deg for h in hyps})
+    n_pos = len(index) if candidates is None else len(candidates)
+    if (len(fovs) > 2 or any(h.roll_deg for h in hyps)) and n_pos > pre_keep:
+        mid = set(fovs[len(fovs) // 4: len(fovs) - len(fovs) // 4] or fovs)
+        pre = [q for q in reads if q.hypothesis.roll_deg == 0 and q.hypothesis.fov_deg in mid]
+        candidates = index.match(pre or list(reads), k=pre_keep, candidates=candidates).order
+    return index.match(reads, k=k, candidates=candidates)
+
+
 def refine_shift(cost: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Sub-bin shifts: the vertex of the parabola through each row's best shift and its two neighbours."""
     n = cost.shape[1]

@@ -43,7 +43,6 @@ from render.camera import Camera
 from render.store import dataset_camera, open_dataset
 from render.verify import verify_chunks
 
-
 UNCALIBRATED_THRESHOLD = 0.9
 """A run has no calibration of its own: ``localized`` needs the plain score rule's confidence at this (a
 render-and-compare score above about 0.86)."""

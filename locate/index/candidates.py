@@ -134,9 +134,7 @@ class PhotoChannel(DescriptorChannel):
 SKYLINE_PITCH_STEP = 2.5
 SKYLINE_FOVS = 4
 SKYLINE_ROLLS = (-4.0, 0.0, 4.0)
-SKYLINE_PRE_KEEP = 400
-"""With many camera hypotheses (an unknown field of view or roll), the roll-free ones at two fields of view
-rank every position first, and only the best this many are read under all of them."""
+
 
 
 class SkylineChannel:
@@ -164,7 +162,7 @@ class SkylineChannel:
         return hypotheses(fovs, self.pitches, SKYLINE_ROLLS if query.roll else (0.0,))
 
     def __call__(self, query: Any, prior: Prior | None, k: int) -> Candidates:
-        from learn.skyline import query_skyline, view_tops
+        from learn.skyline import match_staged, query_skyline, view_tops
 
         unknown = query.unknown
         rb, ru = view_tops(query.faces[None], unknown=None if unknown is None else unknown[None])
@@ -175,13 +173,7 @@ class SkylineChannel:
             if len(cands) == 0:
                 return Candidates.empty(NO_VIEW_IN_PRIOR)
         read = [query_skyline(rb[0], ru[0], query.faces.shape[0], h) for h in hyps]
-        n_pos = len(self.index) if cands is None else len(cands)
-        if len(hyps) > 2 * len(self.pitches) and n_pos > SKYLINE_PRE_KEEP:
-            fovs = sorted({h.fov_deg for h in hyps})
-            mid = set(fovs[len(fovs) // 4: len(fovs) - len(fovs) // 4] or fovs)
-            pre = [q for q, h in zip(read, hyps, strict=True) if h.roll_deg == 0 and h.fov_deg in mid]
-            cands = self.index.match(pre or read, k=SKYLINE_PRE_KEEP, candidates=cands).order
-        m = self.index.match(read, k=k, candidates=cands)
+        m = match_staged(self.index, read, k, cands)
         if len(m.order) == 0:
             return Candidates.empty("no skyline in the query (no building/sky boundary seen)")
         pitch = np.array([hyps[h].pitch_deg for h in m.hypothesis])
@@ -218,9 +210,16 @@ def index_channels(root: Any) -> tuple[str, ...]:
     return tuple(names)
 
 
+FORM_SKIPS: dict[str, tuple[str, ...]] = {"labels": ("descriptor",), "photo": ("descriptor",)}
+"""Channels left out of a query form's fusion: the lean descriptor learned facet edges between facades, which a
+label map never has (on held-out label maps it ranks worse than chance at recall@25 and only dilutes the
+others)."""
+
+
 class IndexCandidates:
     """An index's channels, their lists fused by reciprocal rank (see the module doc); ``names`` default: every
-    channel the index has (:func:`index_channels`)."""
+    channel the index has (:func:`index_channels`). A query form leaves out the channels :data:`FORM_SKIPS`
+    names for it where another channel remains."""
 
     def __init__(self, loc: Any, names: tuple[str, ...] | None = None) -> None:
         names = index_channels(loc.root) if names is None else names
@@ -230,6 +229,7 @@ class IndexCandidates:
     def add(self, channel: Any) -> None:
         """Add a channel (a callable ``(query, prior, k) -> Candidates``, optionally with ``many``)."""
         self.channels.append(channel)
+        self.names = (*self.names, str(getattr(channel, "name", f"channel{len(self.names)}")))
 
     def many(self, queries: list[Any], priors: list[Prior | None], k: int) -> list[Candidates]:
         per: list[list[Candidates]] = []
@@ -240,7 +240,9 @@ class IndexCandidates:
                 per.append([ch(q, p, k) for q, p in zip(queries, priors, strict=True)])
         out = []
         for i in range(len(queries)):
-            lists = [p[i] for p in per]
+            skip = FORM_SKIPS.get(getattr(queries[i], "form", ""), ())
+            keep = [j for j, n in enumerate(self.names) if n not in skip] if len(self.names) > 1 else [0]
+            lists = [per[j][i] for j in (keep or range(len(per)))]
             fused = fuse(lists, k)
             if len(fused) == 0:
                 fused.note = next((c.note for c in lists if c.note), None)
