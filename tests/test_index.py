@@ -98,6 +98,8 @@ def test_index_candidates_fuse_every_channel(index, queries):
     fused = loc.candidates_many(qs, [None] * len(qs), 32)
     assert all(len(c) for c in fused)
     assert {"descriptor", "photo", "skyline"} <= set().union(*[set(c.source) for c in fused])
+    labels = loc.candidates_many([loc.lean_query(e[0], f[0], "labels")], [None], 32)[0]
+    assert len(labels) and "descriptor" not in set(labels.source)  # a label map has no facet edges
     sky = loc.channels.channels[2]
     p = Prior(float(q["x"].iloc[0]), float(q["y"].iloc[0]), 15.0)
     c = sky(qs[0], p, 32)
