@@ -253,7 +253,7 @@ def _many(args: argparse.Namespace, fmt: str | None, formats: list[str]) -> int:
     result: dict[str, Any] = {"predictions": str(out / "predictions.parquet"), "metrics_json": str(out / METRICS),
                               "metrics": res["metrics"]}
     if "gpkg" in formats:
-        result["gpkg"] = str(gpkg_beside(out / "predictions.parquet"))
+        result["gpkg"] = str(gpkg_beside(out / "predictions.parquet", (camera or m.camera).fov_deg))
     if plot is not None:
         result["figure"] = str(_dataset_figure(m, args.queries, res, plot, photos))
         if plot.parent.resolve() == out.resolve():

@@ -40,9 +40,11 @@ def _overlay(edges: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def landscape(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, centre: np.ndarray, half: float = 6.0,
-              step: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Scores (ny, nx) over x, y within ``±half`` m of ``centre`` (x, y, yaw, pitch, z) and the axes."""
-    q = refiner.scorer(1).prepare(edges, faces)
+              step: float = 0.5, unknown: np.ndarray | None = None,
+              sky: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scores (ny, nx) over x, y within ``±half`` m of ``centre`` (a full pose: x, y, yaw, pitch, z, roll, fov)
+    and the axes, scored as the search scores its answer (its mode, the query's unknown and sky masks)."""
+    q = refiner.prepare(1, edges, faces, unknown, sky, refiner.score_mode(sky))
     xs = centre[0] + np.arange(-half, half + 1e-9, step)
     ys = centre[1] + np.arange(-half, half + 1e-9, step)
     gx, gy = np.meshgrid(xs, ys)
@@ -53,7 +55,8 @@ def landscape(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, centre: np
 
 def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer: np.ndarray, out: str | Path, *,
                   truth: np.ndarray | None = None, prior: np.ndarray | None = None, half: float = 6.0,
-                  step: float = 0.5, title: str | None = None, area: Any = None) -> Path:
+                  step: float = 0.5, title: str | None = None, area: Any = None, unknown: np.ndarray | None = None,
+                  sky: np.ndarray | None = None) -> Path:
     """Draw one query's localization figure: the query, the best hypothesis and the score landscape.
 
     Parameters
@@ -114,7 +117,7 @@ def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer
     near = max([d for d in dist if d + 1.0 <= MAX_HALF_M], default=0.0)
     half = float(max(half, np.ceil(near + 1.0)))  # grown to show the markers up to the cap; farther ones: arrows
     step = max(step, 2 * half / (POINTS - 1))
-    s, xs, ys = landscape(refiner, edges, faces, centre, half, step)
+    s, xs, ys = landscape(refiner, edges, faces, centre, half, step, unknown, sky)
     n = 4 if area is not None else 3
     fig, ax = plt.subplots(1, n, figsize=(13 + 4.5 * (n - 3), 4.2),
                            gridspec_kw={"width_ratios": [1.3, 1.3, 1, 1.3][:n]})
@@ -149,11 +152,17 @@ def locate_figure(refiner: Refiner, edges: np.ndarray, faces: np.ndarray, answer
                        arrowprops={"arrowstyle": "-|>", "color": colour, "lw": 2.2, "mutation_scale": 16})
         ax[2].plot(ex * tail, ey * tail, mark, color=colour, ms=9, mec="k", zorder=3,
                    label=f"{label}: {np.hypot(dx, dy):.1f} m away (arrow)")
+    iy, ix = np.unravel_index(int(np.argmax(s)), s.shape)
+    if np.hypot(xs[ix] - ox, ys[iy] - oy) > step / 2:  # the grid's best place is not the centre: say so
+        ax[2].plot(xs[ix] - ox, ys[iy] - oy, "+", color="r", ms=12, mew=2, zorder=3,
+                   label=f"grid maximum ({float(s.max()):.3f})")
     ax[2].set_xlim(-lim, lim)
     ax[2].set_ylim(-lim, lim)
     ax[2].set_xlabel("x − centre (m)")
     ax[2].set_ylabel("y − centre (m)")
-    ax[2].set_title(f"score at yaw {centre[2]:.1f}°, pitch {centre[3]:.1f}°")
+    extra = "" if abs(centre[5]) < 1e-9 else f", roll {centre[5]:.1f}°"
+    ax[2].set_title(f"score at yaw {centre[2]:.1f}°, pitch {centre[3]:.1f}°{extra}, fov {centre[6]:.0f}°",
+                    fontsize=10)
     ax[2].legend(loc="best", fontsize=8, framealpha=0.7)
     if area is not None:
         _area_panel(ax[3], *area, truth)
@@ -243,6 +252,7 @@ def _area_panel(ax: Any, m: Any, located: Any, truth: np.ndarray | None) -> None
         b = b.to_crs(m.crs)
     if len(b):
         b.plot(ax=ax, color="0.82", edgecolor="0.55", linewidth=0.4)
+        ax.fill([], [], color="0.82", ec="0.55", lw=0.4, label=f"buildings ({len(b)})")
     r = located.result
     c = r.candidates.poses
     if len(c):
@@ -250,7 +260,7 @@ def _area_panel(ax: Any, m: Any, located: Any, truth: np.ndarray | None) -> None
                    zorder=3)
     if len(r.places):
         ax.scatter(r.places[:, 0], r.places[:, 1], facecolors="none", edgecolors="tab:orange", s=60,
-                   label="verified places", zorder=4)
+                   label=f"verified places ({len(r.places)})", zorder=4)
     if r.prior is not None:
         ax.add_patch(plt.Circle((r.prior.x, r.prior.y), r.prior.radius_m, fill=False, ls="--", color="tab:purple",
                                 label="prior disc"))
@@ -270,7 +280,10 @@ def _area_panel(ax: Any, m: Any, located: Any, truth: np.ndarray | None) -> None
     ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
     ax.set_title(title, fontsize=9)
-    ax.set_xlabel(f"x ({m.crs_label})")
+    ax.ticklabel_format(useOffset=False, style="plain")  # 5817850, never "5.8179 1e6"
+    ax.tick_params(labelsize=7)
+    ax.set_xlabel(f"x ({m.crs_label}, m)")
+    ax.set_ylabel("y (m)")
     ax.legend(loc="upper left", fontsize=7, framealpha=0.8)
 
 
@@ -283,7 +296,7 @@ def located_figure(m: Any, located: Any, out: str | Path, truth: np.ndarray | No
         int(m.backend.tile_of(np.array([truth[0]]), np.array([truth[1]]))[0]), 0) if truth is not None else 0, q)
     if title is None:
         title = "query: " + (f"score {r.score:.3f}" if np.isfinite(r.score) else (located.reason or "no answer"))
-    return locate_figure(ref, q.edges, q.faces, np.asarray(r.pose[:5], float), out,
+    return locate_figure(ref, q.edges, q.faces, np.asarray(r.pose, float), out, unknown=q.unknown, sky=q.sky,
                          truth=None if truth is None else np.asarray(truth, float),
                          prior=None if r.network is None else np.asarray(r.network[:4], float), title=title,
                          area=(m, located))

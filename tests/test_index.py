@@ -10,6 +10,7 @@ import geopandas as gpd
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import TINY_INDEX_FLAGS
 from helpers.cli import fails
 
 from citygeo.errors import CityGeoError
@@ -17,17 +18,14 @@ from citygeo.index_meta import IndexTiles, read_index
 from locate.confidence import choose_threshold, fit
 from pipeline.cli import main as cli
 
-# a 100 x 50 m strip of the sample in two 50 m tiles (x 391400-391500, y 5817800-5817850)
-BBOX = "391400,5817800,391500,5817850"
-FLAGS = ["--bbox", BBOX, "--tile", "50", "--margin", "60", "--preset", "demo", "--step", "10", "--size", "40x30",
-         "--steps", "12", "--calibration", "10", "-q"]
+pytestmark = pytest.mark.timeout(900)  # the module fixture builds an index (minutes on a loaded machine)
+
+FLAGS = TINY_INDEX_FLAGS
 
 
 @pytest.fixture(scope="module")
-def index(tmp_path_factory, berlin_sample) -> Path:
-    out = tmp_path_factory.mktemp("index") / "idx"
-    assert cli(["index", berlin_sample, "-o", out, *FLAGS]) == 0
-    return out
+def index(tiny_index) -> Path:
+    return tiny_index  # the session's (conftest.py): built once for every test file that needs an index
 
 
 @pytest.fixture(scope="module")
@@ -199,21 +197,24 @@ def test_locate_over_the_index(index, queries, tmp_path):
     assert m["precision_5m"] is None or 0 <= m["precision_5m"] <= 1
     assert m["within_5m"] >= 0.5  # a tiny index: most views found
     assert set(m["recall_at"]) == {"recall@1", "recall@5", "recall@25", "recall@100"}
+    assert sum(m["misses"].values()) == int((pred["xy_err_m"] >= 5).sum())
     h = np.asarray(pred.pred_heading_deg)
     assert np.allclose(h, (90 - pred.pred_yaw_deg) % 360)
 
 
 def test_priors_from_columns_and_the_disc(index, queries):
     from locate.index.citywide import CityLocalizer
-    from locate.index.run import localize_index_dataset
+    from locate.run import localize_index_dataset
 
     loc = CityLocalizer(index)
     res = localize_index_dataset(index, queries / "Q", localizer=loc)
     pred = res["predictions"]
-    assert pred["prior_used"].all()
-    for a in res["answers"]:  # every candidate came from the disc (radius 20 m, half a grid diagonal of slack)
-        d = np.hypot(a.candidates[:, 0] - a.prior.x, a.candidates[:, 1] - a.prior.y)
+    assert pred["prior_used"].all() and (pred["prior_source"] == "gps columns").all()
+    for a in res["located"]:  # every candidate came from the disc (radius 20 m, half a grid diagonal of slack)
+        r = a.result
+        d = np.hypot(r.candidates.poses[:, 0] - r.prior.x, r.candidates.poses[:, 1] - r.prior.y)
         assert (d <= 20 + 10 / np.sqrt(2) + 1e-6).all()
+        assert r.localized is False or np.hypot(r.pose[0] - r.prior.x, r.pose[1] - r.prior.y) <= 20 + 5
     assert res["metrics"]["within_5m"] >= 0.5
 
 
@@ -232,7 +233,8 @@ def test_single_query_png_over_the_index(index, queries, capsys, tmp_path):
                 "--prior-xy", f"{p.x + 5},{p.y}", "--radius", "15", "-q"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["crs"] == "EPSG:25833" and 0 <= out["confidence"] <= 1 and isinstance(out["localized"], bool)
-    assert out["prior"]["radius_m"] == 15 and np.hypot(out["x"] - p.x, out["y"] - p.y) < 20
+    assert out["prior"]["radius_m"] == 15 and out["prior"]["source"] == "given"
+    assert np.hypot(out["x"] - p.x, out["y"] - p.y) < 20
 
 
 def test_bad_input_is_one_clear_error(index, queries, capsys, tmp_path):
@@ -282,6 +284,23 @@ def test_calibration_threshold_reaches_the_precision():
     # the threshold rule itself
     t = choose_threshold(np.array([0.9, 0.8, 0.7, 0.6]), np.array([True, True, False, True]), 0.97)
     assert t == 0.8
+
+
+def test_calibration_fit_is_the_penalized_maximum_likelihood():
+    """scikit-learn's fit is the minimum of the documented objective: no step of the weights lowers it."""
+    from locate.confidence import penalized_nll
+
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(200, 4))
+    correct = rng.random(200) < 1 / (1 + np.exp(-(x @ [1.5, -1.0, 0.5, 0.0] + 0.3)))
+    cal = fit(x, correct)
+    z = (x - np.asarray(cal.mean)) / np.asarray(cal.scale)
+    w, y = np.asarray(cal.weights), correct.astype(float)
+    best = penalized_nll(w, z, y)
+    for i in range(len(w)):
+        for d in (-1e-3, 1e-3):
+            assert penalized_nll(w + d * np.eye(len(w))[i], z, y) >= best - 1e-9
+    assert cal.weights[1] > 1.0 and cal.weights[2] < -0.5  # the signs of the true model
 
 
 def test_descriptor_training_resumes_after_a_kill(tmp_path):

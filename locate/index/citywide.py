@@ -11,7 +11,6 @@ calibration uses it).
 
 from __future__ import annotations
 
-import time
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -23,10 +22,10 @@ import pandas as pd
 from citygeo.errors import CityGeoError
 from citygeo.index_meta import IndexTiles, read_index
 from learn.descriptor import load_descriptor
-from learn.place_index import PlaceIndex
+from learn.place_index import PlaceIndex, load_descriptors
 from locate.candidates import Candidates
 from locate.confidence import Calibration
-from locate.engine import LocateConfig, Query, Result, locate_query, search_config
+from locate.engine import LocateConfig, Query, Result, locate_many, search_config
 from locate.index.candidates import IndexCandidates
 from locate.priors import Prior
 from locate.search import Refiner, search_preset
@@ -37,6 +36,8 @@ DESCRIPTORS_NPY = "descriptors.npy"
 VIEWS_PARQUET = "views.parquet"
 FAISS_INDEX = "faiss.index"
 DESCRIPTOR_PT = "descriptor/model.pt"
+BATCH = 16
+"""Queries located together by :meth:`CityLocalizer.localize` (their verification in shared launches)."""
 MAX_SCENES = 12
 """Tile scenes kept in memory at once (least recently used ones are dropped)."""
 
@@ -70,15 +71,13 @@ class Database:
         folder = root / DATABASE
         if not (folder / DESCRIPTORS_NPY).is_file():
             raise CityGeoError(f"{root}: the index has no descriptor database ({folder / DESCRIPTORS_NPY}); rebuild it")
-        self.desc = np.load(folder / DESCRIPTORS_NPY).astype(np.float32)
+        self.desc = load_descriptors(folder / DESCRIPTORS_NPY)  # float16 on disk (an older index: float32)
         self.views = pd.read_parquet(folder / VIEWS_PARQUET)
         self.xy = self.views[["x", "y"]].to_numpy(np.float64)
         self.yaw = self.views["yaw_deg"].to_numpy(np.float64)
         self.pitch = self.views["pitch_deg"].to_numpy(np.float64)
         self.tile = self.views["tile_index"].to_numpy(np.int64)
-        r = meta.get("retrieval", {})
-        self.search = PlaceIndex.load(self.desc, r.get("backend", "auto"), folder / FAISS_INDEX, r.get("nlist"),
-                                      int(r.get("nprobe", 16)))
+        self.search = PlaceIndex.from_meta(self.desc, meta.get("retrieval", {}), folder / FAISS_INDEX)
 
     def poses(self, rows: np.ndarray) -> np.ndarray:
         """(n, 4) x, y, yaw, pitch of database rows."""
@@ -117,6 +116,11 @@ class CityLocalizer:
 
     def tile_of(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         return self.tiles.tile_of(np.asarray(x, float), np.asarray(y, float))
+
+    @property
+    def area_bbox(self) -> tuple[float, float, float, float]:
+        x0, y0, x1, y1 = (float(v) for v in self.meta["extent"]["bbox"])
+        return (x0, y0, x1, y1)
 
     def calibration_for(self, form: str) -> Calibration:
         """The calibration of a query form (``index.json``'s ``confidence.forms[form]`` where the index has
@@ -166,16 +170,12 @@ class CityLocalizer:
         if len(priors) != n:
             raise ValueError("one prior (or None) per query")
         queries = [self.lean_query(edges[i], faces[i], form) for i in range(n)]
-        t0 = time.perf_counter()
-        cands = self.candidates_many(queries, priors, self.config.retrieve)
-        shared = (time.perf_counter() - t0) / max(1, n)
         answers = []
-        for i in range(n):
-            r = locate_query(self, queries[i], priors[i], candidates=cands[i])
-            r.seconds += shared
-            answers.append(self.answer_of(r))
-            if progress is not None:
-                progress.update()
+        for s in range(0, n, BATCH):  # verification scored for a batch of queries at once
+            for r in locate_many(self, queries[s:s + BATCH], priors[s:s + BATCH]):
+                answers.append(self.answer_of(r))
+                if progress is not None:
+                    progress.update()
         return answers
 
     def answer_of(self, r: Result) -> CityAnswer:
