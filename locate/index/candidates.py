@@ -212,8 +212,8 @@ def index_channels(root: Any) -> tuple[str, ...]:
 
 FORM_SKIPS: dict[str, tuple[str, ...]] = {"labels": ("descriptor",), "photo": ("descriptor",)}
 """Channels left out of a query form's fusion: the lean descriptor learned facet edges between facades, which a
-label map never has (on held-out label maps it ranks worse than chance at recall@25 and only dilutes the
-others)."""
+label map never has (on held-out label maps its recall@25 was 0.11-0.24 against the skyline's and the photo
+descriptor's 0.37-0.67, docs/localization-index.md): it only dilutes the others."""
 
 
 class IndexCandidates:
