@@ -255,7 +255,8 @@ def _index_meta(out: Path, keys: dict[str, str], stages: dict[str, Any], s: Inde
         "session_seconds": round(time.perf_counter() - t0, 3),
         "peak_memory_mb": max([peak_mb()] + [float(v.get("peak_memory_mb") or 0) for v in stages.values()]),
         "descriptor": stages["descriptor"].get("descriptor"),
-        "retrieval": {**db["retrieval"], "bytes": db["bytes"]},
+        "retrieval": {**(db.get("retrieval") or {k: db.get(k) for k in ("backend", "nlist", "nprobe")}),  # old record
+                      "bytes": db["bytes"]},
         "database": {"dtype": db.get("dtype", "float32"), "descriptors": db["descriptors"]},
         "tile_views": db.get("tile_views"),
         "size_bytes": _folder_bytes(out),
