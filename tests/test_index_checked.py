@@ -181,6 +181,7 @@ DAMAGE = {
     "no views table": (_remove("database/views.parquet"), "database/views.parquet", "missing"),
     "no descriptor network": (_remove("descriptor/model.pt"), "descriptor/model.pt", "missing"),
     "a tile file truncated": (_truncate("tiles/tile_0_0/aoi.json"), "tiles", "truncated"),
+    "a tile mesh truncated": (_truncate("tiles/tile_0_0/mesh.npz"), "tiles", "truncated"),
     "a file added to a tile": (lambda d: (d / "tiles/tile_1_0/extra.bin").write_bytes(b"x"), "tiles", "files"),
 }
 
