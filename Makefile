@@ -5,7 +5,7 @@ VENV ?= .venv
 STAMP := $(VENV)/.installed
 DEMO_DIR ?= demo
 
-.PHONY: demo test lint bench setup clean lock test-latest fuzz
+.PHONY: demo test lint bench setup clean lock test-latest fuzz stress
 
 $(STAMP): requirements.lock requirements-venv.lock pyproject.toml scripts/setup.sh scripts/uv_sources.sh
 	VENV=$(VENV) bash scripts/setup.sh
@@ -16,6 +16,7 @@ demo: $(STAMP)
 	$(VENV)/bin/citygeo demo -o $(DEMO_DIR)
 
 test: lint
+	bash scripts/browser.sh
 	$(VENV)/bin/python -m pytest -q
 
 # Regenerate requirements.lock from pyproject.toml's ranges (uv pip compile); commit it with the change.
@@ -50,6 +51,13 @@ bench: $(STAMP)
 	$(VENV)/bin/python bench/retrieval.py
 	$(VENV)/bin/python bench/scale_out.py
 	$(VENV)/bin/python bench/locate.py
+
+# The localization and rendering paths run again and again beside busy processes (some in their own
+# sessions); a child whose CPU time stays flat for 90 s is a hang (issue 26, docs/threads.md). STRESS_ROUNDS runs
+# of each path.
+STRESS_ROUNDS ?= 6
+stress: $(STAMP)
+	$(VENV)/bin/python bench/stress_hang.py --rounds $(STRESS_ROUNDS)
 
 clean:
 	rm -rf $(DEMO_DIR) .pytest_cache .ruff_cache .venv-latest

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from citygeo.angles import angle_diff_deg, yaw_from_heading
 from citygeo.errors import CityGeoError
 
 DEFAULT_RADIUS_M = 30.0
@@ -50,7 +51,30 @@ class Prior:
     @property
     def yaw_deg(self) -> float | None:
         """The heading as a yaw (counter-clockwise from east, citygeo's convention)."""
-        return None if self.heading_deg is None else (90.0 - self.heading_deg) % 360.0
+        return None if self.heading_deg is None else float(yaw_from_heading(self.heading_deg))
+
+    @staticmethod
+    def from_xy(x: float, y: float, radius_m: float = DEFAULT_RADIUS_M, heading_deg: float | None = None,
+                heading_tol_deg: float | None = None) -> Prior:
+        """A prior in the map's CRS (radius checked; heading clockwise from north)."""
+        if not (math.isfinite(float(x)) and math.isfinite(float(y))):
+            raise CityGeoError(f"the prior ({x}, {y}): not a position")
+        if heading_deg is not None and not math.isfinite(float(heading_deg)):
+            raise CityGeoError(f"the prior's heading {heading_deg}: not a number of degrees")
+        tol = DEFAULT_HEADING_TOL_DEG if heading_tol_deg is None else float(heading_tol_deg)
+        if not (0 < tol <= 180):
+            raise CityGeoError(f"the prior's heading tolerance {tol:g}: must be more than 0 and at most 180 degrees")
+        return Prior(float(x), float(y), check_radius(radius_m), None if heading_deg is None else
+                     float(heading_deg) % 360.0, tol)
+
+    @staticmethod
+    def from_latlon(meta: dict[str, Any], lat: float, lon: float, radius_m: float = DEFAULT_RADIUS_M,
+                    heading_deg: float | None = None, heading_tol_deg: float | None = None) -> Prior:
+        """A prior in WGS84 degrees, in the CRS of the map whose metadata is ``meta``."""
+        if not (-90 <= float(lat) <= 90 and -180 <= float(lon) <= 180):
+            raise CityGeoError(f"the prior {lat},{lon}: not LAT,LON in degrees")
+        xs, ys = to_index_xy(meta, np.array([lat]), np.array([lon]))
+        return Prior.from_xy(float(xs[0]), float(ys[0]), radius_m, heading_deg, heading_tol_deg)
 
     def as_dict(self) -> dict[str, Any]:
         return {"x": self.x, "y": self.y, "radius_m": self.radius_m, "heading_deg": self.heading_deg,
@@ -77,10 +101,12 @@ def parse_pair(text: str, what: str) -> tuple[float, float]:
 
 def to_index_xy(meta: dict[str, Any], lat: np.ndarray, lon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """WGS84 latitudes and longitudes to the index's CRS."""
-    from citygeo.crs import from_wgs84
-    from citygeo.index_meta import index_crs
+    from citygeo.crs import from_wgs84, parse_crs
 
-    x, y = from_wgs84(index_crs(meta)).transform(np.asarray(lon, float), np.asarray(lat, float))
+    crs = parse_crs(meta.get("crs_wkt") or meta.get("crs"))
+    if crs is None:
+        raise CityGeoError("a prior in WGS84 needs a map with a CRS; give it in the map's coordinates (--prior-xy)")
+    x, y = from_wgs84(crs).transform(np.asarray(lon, float), np.asarray(lat, float))
     return np.asarray(x, float), np.asarray(y, float)
 
 
@@ -166,7 +192,7 @@ def column_priors(meta: dict[str, Any], table: Any, radius: float | None = None)
 
 def yaw_gap(a: np.ndarray, b: float) -> np.ndarray:
     """Angles between yaws ``a`` and ``b`` in degrees (0-180)."""
-    return np.abs((np.asarray(a, float) - b + 180.0) % 360.0 - 180.0)
+    return angle_diff_deg(a, b)
 
 
 def in_prior(prior: Prior, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, slack_m: float, slack_deg: float
@@ -176,3 +202,17 @@ def in_prior(prior: Prior, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, slack_
     if prior.yaw_deg is not None:
         ok &= yaw_gap(yaw, prior.yaw_deg) <= prior.heading_tol_deg + slack_deg
     return ok
+
+
+GRAZE_SHARE = 0.1
+"""A prior's disc with less of its area inside the map's than this only grazes it: no answer is ``localized``."""
+
+
+def disc_share_inside(prior: Prior, bbox: tuple[float, float, float, float] | list[float], n: int = 41) -> float:
+    """The share of the prior's disc inside ``bbox`` (x0, y0, x1, y1), on an ``n`` x ``n`` grid of the disc."""
+    x0, y0, x1, y1 = (float(v) for v in bbox)
+    t = np.linspace(-1.0, 1.0, n)
+    gx, gy = np.meshgrid(t, t)
+    disc = gx ** 2 + gy ** 2 <= 1.0
+    px, py = prior.x + prior.radius_m * gx[disc], prior.y + prior.radius_m * gy[disc]
+    return float(np.mean((px >= x0) & (px <= x1) & (py >= y0) & (py <= y1)))

@@ -2,7 +2,7 @@
 
 Each command's arguments and runner sit next to each other in its own package's CLI module
 (:mod:`citygeo.commands`, :mod:`render.cli`, :mod:`learn.cli`, :mod:`locate.cli`, :mod:`pipeline.demo`,
-:mod:`pipeline.study_cli`); this module lists them and imports only the module of the command being run. The
+:mod:`pipeline.study.cli`); this module lists them and imports only the module of the command being run. The
 stages keep torch, Mitsuba, Dr.Jit, zarr and matplotlib imports inside the functions that use them, so parsing
 any command stays fast.
 
@@ -59,11 +59,17 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
               "check that an index is whole: every part digested, every field of index.json checked"),
     "locate": ("locate.cli", "add_locate_arguments", "run_locate",
                "localize query views: the network's answer refined by render and compare"),
+    "serve": ("pipeline.serve.cli", "add_serve_arguments", "run_serve",
+              "localization as an HTTP service with a map page (POST /locate, GET /map, /health)"),
     "demo": ("pipeline.demo", "add_demo_arguments", "run_demo",
              "the whole study on the embedded Berlin sample: AOI, render, train A/B/C, evaluate, report"),
-    "study": ("pipeline.study_cli", "add_study_arguments", "run_study",
+    "study": ("pipeline.study.cli", "add_study_arguments", "run_study",
               "run an experiment grid from a TOML config and write the paper's tables"),
 }
+
+
+THREADED = frozenset({"render", "locate", "index", "serve"})
+"""Commands with ``--threads N``: Dr.Jit's pool and torch's threads, sized once (:mod:`render.threads`)."""
 
 
 class Parser(argparse.ArgumentParser):
@@ -87,6 +93,10 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         if command in (name, "*"):
             mod = importlib.import_module(module)
             getattr(mod, add)(p)
+            if name in THREADED:
+                from render.threads import add_threads_argument
+
+                add_threads_argument(p)
             add_common_arguments(p)
             p.set_defaults(_run=getattr(mod, run))
     return parser
@@ -132,6 +142,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         logger.debug("citygeo %s (Python %s): %s %s", _version(), sys.version.split()[0], args.command,
                      {k: str(v) for k, v in vars(args).items() if not k.startswith("_") and k != "command"})
     try:
+        if args.command in THREADED:
+            from render.threads import configure
+
+            configure(getattr(args, "threads", None))  # once, before the command's first kernel
         return int(args._run(args) or 0)
     except CityGeoError as exc:
         print(f"citygeo: error: {exc}", file=sys.stderr)

@@ -26,7 +26,7 @@ MAGIC = {"png": b"\x89PNG", "pdf": b"%PDF", "svg": b"<?xml"}
 @pytest.fixture(scope="module")
 def study_like(tmp_path_factory):
     """A real dataset of the Berlin sample and two 1-epoch runs (true poses for A/C, shuffled for B)."""
-    from pipeline import study
+    from pipeline.study import runner as study
 
     root = tmp_path_factory.mktemp("figs")
     aoi = berlin_bundle(tmp_path_factory)
@@ -240,8 +240,7 @@ def test_aoi_plot_format(berlin_sample, tmp_path, fmt):
 
 def test_aoi_format_gpkg_beside_a_figure_format(berlin_sample, tmp_path, capsys):
     import geopandas as gpd
-
-    from tests.helpers.cli import fails
+    from helpers.cli import fails
 
     out = tmp_path / "a"
     argv = ["aoi", str(berlin_sample), "-o", str(out), "--center-xy", "391490,5817850", "--size", "20",

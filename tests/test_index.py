@@ -18,6 +18,8 @@ from citygeo.index_meta import IndexTiles, read_index
 from locate.confidence import choose_threshold, fit
 from pipeline.cli import main as cli
 
+pytestmark = pytest.mark.timeout(900)  # the module fixture builds an index (minutes on a loaded machine)
+
 FLAGS = TINY_INDEX_FLAGS
 
 
@@ -44,7 +46,8 @@ def test_index_json_two_tiles(index):
     assert [t["name"] for t in meta["tiles"]] == ["tile_0_0", "tile_1_0"]
     assert meta["camera"] == {"width": 40, "height": 30, "fov_deg": 60.0}
     assert meta["views"]["width"] == 20 and meta["views"]["height"] == 15
-    assert set(meta["stages"]) == {"area", "tiles", "views", "descriptor", "database", "calibration"}
+    assert set(meta["stages"]) == {"area", "tiles", "views", "skyline", "descriptor", "database", "photo",
+                                   "calibration"}
     assert all(v["seconds"] >= 0 for v in meta["stages"].values())
     assert meta["peak_memory_mb"] > 0 and meta["build_seconds"] > 0
     c = meta["counts"]
@@ -55,6 +58,72 @@ def test_index_json_two_tiles(index):
     assert set(views["tile"]) == {"tile_0_0", "tile_1_0"}  # views in both tiles
     xy = views[["x", "y"]].to_numpy()
     assert (xy[:, 0] >= 391400).all() and (xy[:, 0] <= 391500).all() and (xy[:, 1] <= 5817850).all()  # clipped
+
+
+def test_skyline_panoramas_find_held_out_views(index):
+    from learn import skyline as sk
+    from render.store import open_dataset
+
+    sky, pos = sk.load_skyline(index / "skyline")
+    assert np.load(index / "skyline" / "panoramas.npy").dtype == np.float16
+    views = pd.read_parquet(index / "database" / "views.parquet")
+    assert len(sky) == len(pos) >= len(views[["x", "y"]].drop_duplicates())  # every position with a valid view
+    ds = open_dataset(index / "calibration" / "clean")
+    p = ds.poses[ds.poses["view"] >= 0].sort_values("view")
+    faces = ds.read("faces", p["view"].to_numpy())
+    rb, ru = sk.column_tops(faces)
+    hyps = sk.hypotheses([60.0], [0.0, 3.0, 6.0, 9.0])
+    hits = yaw_ok = 0
+    for i, row in enumerate(p.itertuples()):
+        m = sky.match([sk.query_skyline(rb[i], ru[i], faces.shape[1], h) for h in hyps], k=5)
+        near = np.hypot(*(sky.xy[m.order] - [row.x, row.y]).T) < 7.5  # the 10 m grid's nearest positions
+        hits += bool(near.any())
+        if near.any():
+            yaw_ok += abs((m.yaw_deg[np.argmax(near)] - row.yaw_deg + 180) % 360 - 180) < 10
+    assert hits >= 0.5 * len(p) and yaw_ok >= 0.8 * hits
+
+
+def test_index_candidates_fuse_every_channel(index, queries):
+    from locate.index.citywide import CityLocalizer
+    from locate.index.run import query_images
+    from locate.priors import Prior
+    from render.store import open_dataset
+
+    loc = CityLocalizer(index)
+    assert loc.channels.names == ("descriptor", "photo", "skyline")
+    q, e, f = query_images(open_dataset(queries / "Q"), 6)
+    qs = [loc.lean_query(e[i], f[i]) for i in range(len(q))]
+    fused = loc.candidates_many(qs, [None] * len(qs), 32)
+    assert all(len(c) for c in fused)
+    assert {"descriptor", "photo", "skyline"} <= set().union(*[set(c.source) for c in fused])
+    sky = loc.channels.channels[2]
+    p = Prior(float(q["x"].iloc[0]), float(q["y"].iloc[0]), 15.0)
+    c = sky(qs[0], p, 32)
+    assert len(c) > 0 and (np.hypot(c.poses[:, 0] - p.x, c.poses[:, 1] - p.y) <= 15 + 10 / np.sqrt(2) + 1e-6).all()
+    assert (c.tile >= 0).all() and np.all((c.poses[:, 2] >= 0) & (c.poses[:, 2] < 360))
+
+
+def test_coarse_to_fine_scores_every_retrieved_place(index, queries):
+    from locate.engine import _coarse, locate_query
+    from locate.index.citywide import CityLocalizer, config_with
+    from locate.index.run import query_images
+    from render.store import open_dataset
+
+    loc = CityLocalizer(index)
+    fine = loc.with_config(config_with(loc.config, coarse=64, candidates=12))
+    q, e, f = query_images(open_dataset(queries / "Q"), 6)
+    near = 0
+    for i in range(len(q)):
+        query = fine.lean_query(e[i], f[i])
+        cands = fine.candidates(query, None, 64)
+        top, n_hyp = _coarse(fine, query, cands, 12, 60.0)
+        assert n_hyp == 3 * len(cands) and len(top) == min(12, len(cands))  # every retrieved place scored
+        assert np.all(np.diff(top.scores) <= 0)
+        d = np.hypot(top.poses[:, None, 0] - cands.poses[None, :, 0], top.poses[:, None, 1] - cands.poses[None, :, 1])
+        assert (d.min(axis=1) < 1e-9).all()  # kept places are retrieved ones (their yaw may turn)
+        r = locate_query(fine, query, None, candidates=cands)
+        near += np.hypot(r.pose[0] - q["x"].iloc[i], r.pose[1] - q["y"].iloc[i]) < 5
+    assert near >= 0.5 * len(q)
 
 
 def test_rerun_is_a_no_op(index, capsys):
@@ -125,22 +194,25 @@ def test_locate_over_the_index(index, queries, tmp_path):
     assert 0 <= m["localized_share"] <= 1 and m["n"] == len(pred)
     assert m["precision_5m"] is None or 0 <= m["precision_5m"] <= 1
     assert m["within_5m"] >= 0.5  # a tiny index: most views found
-    assert set(m["recall_at"]) == {"recall@1", "recall@5", "recall@25"}
+    assert set(m["recall_at"]) == {"recall@1", "recall@5", "recall@25", "recall@100"}
+    assert sum(m["misses"].values()) == int((pred["xy_err_m"] >= 5).sum())
     h = np.asarray(pred.pred_heading_deg)
     assert np.allclose(h, (90 - pred.pred_yaw_deg) % 360)
 
 
 def test_priors_from_columns_and_the_disc(index, queries):
     from locate.index.citywide import CityLocalizer
-    from locate.index.run import localize_index_dataset
+    from locate.run import localize_index_dataset
 
     loc = CityLocalizer(index)
     res = localize_index_dataset(index, queries / "Q", localizer=loc)
     pred = res["predictions"]
-    assert pred["prior_used"].all()
-    for a in res["answers"]:  # every candidate came from the disc (radius 20 m, half a grid diagonal of slack)
-        d = np.hypot(a.candidates[:, 0] - a.prior.x, a.candidates[:, 1] - a.prior.y)
+    assert pred["prior_used"].all() and (pred["prior_source"] == "gps columns").all()
+    for a in res["located"]:  # every candidate came from the disc (radius 20 m, half a grid diagonal of slack)
+        r = a.result
+        d = np.hypot(r.candidates.poses[:, 0] - r.prior.x, r.candidates.poses[:, 1] - r.prior.y)
         assert (d <= 20 + 10 / np.sqrt(2) + 1e-6).all()
+        assert r.localized is False or np.hypot(r.pose[0] - r.prior.x, r.pose[1] - r.prior.y) <= 20 + 5
     assert res["metrics"]["within_5m"] >= 0.5
 
 
@@ -159,7 +231,8 @@ def test_single_query_png_over_the_index(index, queries, capsys, tmp_path):
                 "--prior-xy", f"{p.x + 5},{p.y}", "--radius", "15", "-q"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["crs"] == "EPSG:25833" and 0 <= out["confidence"] <= 1 and isinstance(out["localized"], bool)
-    assert out["prior"]["radius_m"] == 15 and np.hypot(out["x"] - p.x, out["y"] - p.y) < 20
+    assert out["prior"]["radius_m"] == 15 and out["prior"]["source"] == "given"
+    assert np.hypot(out["x"] - p.x, out["y"] - p.y) < 20
 
 
 def test_bad_input_is_one_clear_error(index, queries, capsys, tmp_path):
@@ -211,6 +284,23 @@ def test_calibration_threshold_reaches_the_precision():
     assert t == 0.8
 
 
+def test_calibration_fit_is_the_penalized_maximum_likelihood():
+    """scikit-learn's fit is the minimum of the documented objective: no step of the weights lowers it."""
+    from locate.confidence import penalized_nll
+
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(200, 4))
+    correct = rng.random(200) < 1 / (1 + np.exp(-(x @ [1.5, -1.0, 0.5, 0.0] + 0.3)))
+    cal = fit(x, correct)
+    z = (x - np.asarray(cal.mean)) / np.asarray(cal.scale)
+    w, y = np.asarray(cal.weights), correct.astype(float)
+    best = penalized_nll(w, z, y)
+    for i in range(len(w)):
+        for d in (-1e-3, 1e-3):
+            assert penalized_nll(w + d * np.eye(len(w))[i], z, y) >= best - 1e-9
+    assert cal.weights[1] > 1.0 and cal.weights[2] < -0.5  # the signs of the true model
+
+
 def test_descriptor_training_resumes_after_a_kill(tmp_path):
     from learn.descriptor import DescriptorSpec
     from learn.descriptor_train import TrainSpec, TrainViews, train_descriptor
@@ -238,24 +328,28 @@ def test_descriptor_training_resumes_after_a_kill(tmp_path):
     assert fresh["history"][-1]["loss"] == pytest.approx(rec["history"][-1]["loss"], rel=1e-4)  # same batches
 
 
-def test_index_build_resumes_after_a_kill(tmp_path, berlin_sample):
-    """A build killed in its descriptor stage keeps its tiles and views and finishes on the rerun."""
-    import subprocess
-    import sys
-    import time
+def test_index_build_resumes_after_a_kill(tmp_path, berlin_sample, monkeypatch):
+    """A build stopped in its descriptor stage (after the training saved its state, as a kill would find it) keeps
+    its tiles and views and finishes on the rerun. In-process: the training is stopped from its own step hook."""
+    from dataclasses import replace
+
+    from learn import descriptor_train
+
+    real = descriptor_train.train_descriptor
+
+    def stopped(views, out_dir, desc, spec, **kw):
+        def stop(step: int) -> None:
+            if step == 3:
+                assert (Path(out_dir) / "train_state.pt").is_file()  # saved at step 2
+                raise KeyboardInterrupt
+
+        return real(views, out_dir, desc, replace(spec, save_every=2), **{**kw, "on_step": stop})
 
     out = tmp_path / "idx"
-    flags = [a if a != "12" else "400" for a in FLAGS]  # a long training, to be killed in it
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline", "index", str(berlin_sample), "-o", str(out), *flags],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.time() + 600
-        while not (out / "descriptor" / "train_state.pt").is_file() and time.time() < deadline:
-            assert proc.poll() is None, "the build ended before it could be killed"
-            time.sleep(0.5)
-    finally:
-        proc.kill()
-        proc.wait()
+    flags = [a if a != "12" else "400" for a in FLAGS]  # a long training, stopped early in it
+    monkeypatch.setattr(descriptor_train, "train_descriptor", stopped)
+    assert cli(["index", berlin_sample, "-o", out, *flags]) == 130
+    monkeypatch.setattr(descriptor_train, "train_descriptor", real)
     views_rec = json.loads((out / ".build" / "views.json").read_text())
     with pytest.raises(CityGeoError, match="did not finish"):
         read_index(out)
