@@ -26,7 +26,8 @@ from hypothesis import strategies as st
 from citygeo.errors import CityGeoError
 from citygeo.index_parts import describe_part, seal
 
-pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
+pytestmark = [pytest.mark.filterwarnings("ignore::RuntimeWarning"),
+              pytest.mark.timeout(1800)]  # an index built, then each case opened (and located) over a copy
 
 INDEX: dict[str, Path] = {}
 

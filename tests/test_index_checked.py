@@ -23,6 +23,7 @@ from citygeo.index_schema import index_problems
 from pipeline.cli import main as cli
 
 SAMPLE = "citygeo/samples/berlin_lod2_3910_5817.gml.gz"
+pytestmark = pytest.mark.timeout(900)  # the session's tiny index is built by the first test (minutes when loaded)
 
 
 def copy_index(index: Path, dest: Path) -> Path:
@@ -342,6 +343,7 @@ def test_a_failed_build_leaves_nothing_it_created(tmp_path, capsys, monkeypatch)
 
 
 # -- 6. interruption and two builds at once --------------------------------------------------------------------------
+@pytest.mark.timeout(1800)  # a build interrupted six times, then finished: about two builds' work
 def test_ctrl_c_at_each_stage_leaves_a_folder_that_resumes(tmp_path, capsys, monkeypatch, tiny_index):
     """Ctrl-C as each stage finishes its work (the worst moment: done, not yet recorded), then a rerun: the index
     completes, is whole, and equals an uninterrupted build in what it holds."""
