@@ -23,6 +23,7 @@ from citygeo.index_schema import index_problems
 from pipeline.cli import main as cli
 
 SAMPLE = "citygeo/samples/berlin_lod2_3910_5817.gml.gz"
+pytestmark = pytest.mark.timeout(900)  # the session's tiny index is built by the first test (minutes when loaded)
 
 
 def copy_index(index: Path, dest: Path) -> Path:
@@ -69,7 +70,8 @@ def test_index_json_records_every_part(tiny_index):
     for p in meta["parts"]:
         assert p["index"] == meta["id"] and p["kind"] in ("file", "folder") and p["bytes"] > 0
     desc = part(meta, "database/descriptors.npy")
-    assert desc["shape"] == [meta["counts"]["descriptors"], meta["descriptor"]["dim"]] and desc["dtype"] == "float32"
+    assert desc["shape"] == [meta["counts"]["descriptors"], meta["descriptor"]["dim"]]
+    assert desc["dtype"] in ("float32", "float16")  # float16 since district's index
     assert desc["finite"] is True
     assert desc["sha256"] == hashlib.sha256((tiny_index / "database/descriptors.npy").read_bytes()).hexdigest()
     assert part(meta, "database/views.parquet")["rows"] == meta["counts"]["descriptors"]
@@ -181,6 +183,7 @@ DAMAGE = {
     "no views table": (_remove("database/views.parquet"), "database/views.parquet", "missing"),
     "no descriptor network": (_remove("descriptor/model.pt"), "descriptor/model.pt", "missing"),
     "a tile file truncated": (_truncate("tiles/tile_0_0/aoi.json"), "tiles", "truncated"),
+    "a tile mesh truncated": (_truncate("tiles/tile_0_0/mesh.npz"), "tiles", "truncated"),
     "a file added to a tile": (lambda d: (d / "tiles/tile_1_0/extra.bin").write_bytes(b"x"), "tiles", "files"),
 }
 
@@ -341,6 +344,7 @@ def test_a_failed_build_leaves_nothing_it_created(tmp_path, capsys, monkeypatch)
 
 
 # -- 6. interruption and two builds at once --------------------------------------------------------------------------
+@pytest.mark.timeout(1800)  # a build interrupted six times, then finished: about two builds' work
 def test_ctrl_c_at_each_stage_leaves_a_folder_that_resumes(tmp_path, capsys, monkeypatch, tiny_index):
     """Ctrl-C as each stage finishes its work (the worst moment: done, not yet recorded), then a rerun: the index
     completes, is whole, and equals an uninterrupted build in what it holds."""
