@@ -96,7 +96,9 @@ def test_threads_resolved_recorded_and_kept_on_resume(dataset, tmp_path):
     assert 1 <= runtime.auto_threads() <= runtime.cpu_cores()
     kw = {**FAST, "threads": None, "epochs": 2, "input": "edges", "image_size": "32x24", "monitor_views": 0}
     d = tmp_path / "t"
+    torch.set_num_threads(2)
     train.train_run(cfg(dataset, d, **{**kw, "threads": 1}, stop_after=1))
+    assert torch.get_num_threads() == 2  # the stage put the caller's count back
     assert json.loads((d / "config.json").read_text())["threads"] == 1
     train.train_run(cfg(dataset, d, **kw, resume=True))  # no --threads: the run's own count, whatever the load
     assert json.loads((d / "config.json").read_text())["threads"] == 1
