@@ -14,6 +14,15 @@ independently:
   strength drawn uniformly up to ``corrupt``'s (edge drop, edge add, up to ``occluders`` occluders), as a
   photo's segmentation degrades a view, so that a corrupted query still retrieves its place.
 
+**Photo mode** (``photo``, for the silhouette descriptor, :mod:`learn.descriptor`): instead of the above, each
+view's building mask is seen through a random query camera and damaged as a segmenter would: a horizontal
+field of view uniform in ``fov_range`` (the render's ``view_fov_deg`` resampled by angle: narrower is a crop,
+wider leaves an unknown border), a roll up to ``roll_deg`` and a pitch and yaw change up to ``tilt_deg`` and
+``shift_deg`` (all about the image centre, nearest pixel); then a ragged skyline (each column's top moved up or
+down a pixel), boundary noise (pixels next to the boundary flipped with probability ``boundary_noise``), up to
+``trees`` trees, ``occluders`` cars and ``poles`` poles as unknown pixels. ``clean_share`` of the views keep
+the render's camera and no damage. (The camera height is not randomized: that needs renders, not warps.)
+
 **Loss.** InfoNCE (van den Oord et al. 2018), symmetric: each anchor must pick its positive among the
 batch's positives by cosine similarity at temperature ``temperature``. Pairs that are near each other
 (within ``near_m`` metres and ``near_deg`` of yaw) but not each other's positives are left out of the
@@ -67,6 +76,16 @@ class TrainSpec:
     near_deg: float = 31.0
     save_every: int = 200
     seed: int = 0
+    photo: bool = False
+    view_fov_deg: float = 60.0
+    fov_range: tuple[float, float] = (40.0, 90.0)
+    roll_deg: float = 10.0
+    tilt_deg: float = 5.0
+    shift_deg: float = 10.0
+    boundary_noise: float = 0.05
+    trees: int = 2
+    occluders: int = 2
+    poles: int = 2
 
     def as_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -102,8 +121,101 @@ def _shift(img: np.ndarray, dx: int, dy: int) -> np.ndarray:
     return out
 
 
+def warp_camera(mask: np.ndarray, view_fov: float, fov: Any, roll_deg: Any, pitch_deg: Any,
+                yaw_deg: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Masks (h, w) or (n, h, w) as cameras of field of view ``fov`` rolled and turned about the view's centre
+    would see them (nearest pixel; the camera values scalars or (n,)); returns them and the known masks
+    (False where the ray leaves the view)."""
+    m = np.asarray(mask) > 0
+    one = m.ndim == 2
+    m = m[None] if one else m
+    k, sy, sx, inside = warp_indices(m.shape, view_fov, fov, roll_deg, pitch_deg, yaw_deg)
+    out = np.zeros(m.shape, bool)
+    out[inside] = m[k[inside], sy[inside], sx[inside]]
+    return (out[0], inside[0]) if one else (out, inside)
+
+
+def warp_indices(shape: tuple[int, int, int], view_fov: float, fov: Any, roll_deg: Any, pitch_deg: Any,
+                 yaw_deg: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The source view, row and column of every pixel of (n, h, w) warped views (:func:`warp_camera`), and
+    whether it lies inside the source."""
+    n, h, w = shape
+
+    def col(x: Any) -> np.ndarray:
+        return np.broadcast_to(np.asarray(x, np.float64), (n,))[:, None, None]
+
+    f_src = (w / 2) / math.tan(math.radians(view_fov) / 2)
+    scale = f_src / ((w / 2) / np.tan(np.radians(col(fov)) / 2))
+    v, u = np.mgrid[0:h, 0:w] + 0.5
+    u, v = (u - w / 2)[None], (v - h / 2)[None]
+    r = np.radians(col(roll_deg))
+    cr, sr = np.cos(r), np.sin(r)
+    us = (cr * u - sr * v) * scale + f_src * np.tan(np.radians(col(yaw_deg))) + w / 2
+    vs = (sr * u + cr * v) * scale - f_src * np.tan(np.radians(col(pitch_deg))) + h / 2
+    sx, sy = np.floor(us).astype(np.int64), np.floor(vs).astype(np.int64)
+    inside = (sx >= 0) & (sx < w) & (sy >= 0) & (sy < h)
+    k = np.broadcast_to(np.arange(n)[:, None, None], inside.shape)
+    return k, sy, sx, inside
+
+
+def segmenter_damage(b: np.ndarray, known: np.ndarray, spec: TrainSpec, rng: np.random.Generator) -> None:
+    """Damage views' (n, h, w) building and known masks in place as a segmenter would (see the module doc)."""
+    from learn.descriptor import silhouette_edges
+    from render.degrade import tree_mask
+
+    n, h, w = b.shape
+    rows = np.arange(h)[None, :, None]
+    has = b.any(axis=1, keepdims=True)
+    top = np.argmax(b, axis=1)[:, None, :]  # a ragged skyline: each column's top a pixel up or down
+    moved = top + rng.integers(-1, 2, top.shape)
+    grow = has & (rows >= moved) & (rows < top)
+    shrink = has & (rows >= top) & (rows < moved)
+    b |= grow & known
+    b &= ~shrink
+    edge = silhouette_edges(b, known)
+    near = edge.copy()
+    near[:, 1:] |= edge[:, :-1]
+    near[:, :, 1:] |= edge[:, :, :-1]
+    b ^= near & (rng.random(b.shape) < spec.boundary_noise)
+    hidden = np.zeros_like(b)
+    for i in range(n):
+        for _ in range(int(rng.integers(0, spec.trees + 1))):
+            hidden[i] |= tree_mask((h, w), rng)
+        for _ in range(int(rng.integers(0, spec.occluders + 1))):  # cars: boxes in the lower half
+            rw, rh = int(rng.uniform(0.1, 0.35) * w) + 1, int(rng.uniform(0.1, 0.3) * h) + 1
+            x0, y0 = int(rng.integers(0, max(1, w - rw))), int(rng.integers(h // 2, max(h // 2 + 1, h - rh)))
+            hidden[i, y0:y0 + rh, x0:x0 + rw] = True
+        for _ in range(int(rng.integers(0, spec.poles + 1))):  # poles: a thin column from the ground up
+            c, t = int(rng.integers(0, w)), int(rng.uniform(0.0, 0.6) * h)
+            hidden[i, t:, c] = True
+    b &= ~hidden
+    known &= ~hidden
+
+
+def photo_views(views: TrainViews, rows: np.ndarray, spec: TrainSpec, rng: np.random.Generator) -> np.ndarray:
+    """Silhouette inputs (n, 3, h, w) of ``rows`` through random cameras, damaged (see the module doc)."""
+    from learn.descriptor import silhouette_input
+
+    faces = views.faces[rows]
+    n, h, w = faces.shape
+    photo = rng.random(n) >= spec.clean_share
+    fov = np.where(photo, rng.uniform(*spec.fov_range, n), spec.view_fov_deg)
+    roll = np.where(photo, rng.uniform(-spec.roll_deg, spec.roll_deg, n), 0.0)
+    tilt = np.where(photo, rng.uniform(-1, 1, n) * spec.tilt_deg, 0.0)
+    yaw = rng.uniform(-1, 1, n) * spec.shift_deg
+    b, known = warp_camera(faces, spec.view_fov_deg, fov, roll, tilt, yaw)
+    if photo.any():
+        bp, kp = b[photo], known[photo]
+        segmenter_damage(bp, kp, spec, rng)
+        b[photo], known[photo] = bp, kp
+    return silhouette_input(b, ~known, (h, w))
+
+
 def augment_views(views: TrainViews, rows: np.ndarray, spec: TrainSpec, rng: np.random.Generator) -> np.ndarray:
-    """Network inputs (n, 2, h, w) of ``rows``, shifted and corrupted (see the module doc)."""
+    """Network inputs (n, 2, h, w) of ``rows``, shifted and corrupted (see the module doc; photo mode:
+    :func:`photo_views`)."""
+    if spec.photo:
+        return photo_views(views, rows, spec, rng)
     e = views.edges[rows].astype(np.float32)
     f = views.faces[rows].astype(np.float32)
     sx, sy = spec.shift_px

@@ -15,6 +15,7 @@ from helpers.docs import doc_folder, readme_commands, run_doc_commands
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.timeout(900)  # the worked example: AOI, render, train, locate
 @pytest.mark.slow
 def test_photos_worked_example_runs(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(doc_folder(tmp_path))

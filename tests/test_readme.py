@@ -24,6 +24,7 @@ def test_parser_joins_continuations():
     assert readme_commands(text) == ["make demo", "citygeo aoi a      --size 6"]
 
 
+@pytest.mark.timeout(1200)  # every README command, an index included
 @pytest.mark.slow
 def test_readme_commands_run(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(doc_folder(tmp_path))
