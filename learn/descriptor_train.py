@@ -49,6 +49,7 @@ from torch.nn import functional
 
 from citygeo.angles import angle_diff_deg
 from citygeo.errors import CityGeoError
+from citygeo.settings import DEFAULT_FOV_DEG
 from learn.checkpoint import read_checkpoint_data, save_checkpoint
 from learn.datafiles import load_weights
 from learn.descriptor import DescriptorSpec, PlaceNet
@@ -77,7 +78,7 @@ class TrainSpec:
     save_every: int = 200
     seed: int = 0
     photo: bool = False
-    view_fov_deg: float = 60.0
+    view_fov_deg: float = DEFAULT_FOV_DEG
     fov_range: tuple[float, float] = (40.0, 90.0)
     roll_deg: float = 10.0
     tilt_deg: float = 5.0

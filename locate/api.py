@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from citygeo.angles import heading_from_yaw
 from citygeo.errors import CityGeoError
 from locate.engine import Query, Result, locate_many
 from locate.priors import Prior
@@ -349,8 +350,8 @@ class Map:
         def where(p: np.ndarray) -> dict[str, Any]:
             lat, lon = ll(p[0], p[1])
             yaw = float(p[2]) % 360.0
-            return {"x": float(p[0]), "y": float(p[1]), "lat": lat, "lon": lon, "heading_deg": (90.0 - yaw) % 360.0,
-                    "yaw_deg": yaw, "pitch_deg": float(p[3])}
+            return {"x": float(p[0]), "y": float(p[1]), "lat": lat, "lon": lon,
+                    "heading_deg": float(heading_from_yaw(yaw)), "yaw_deg": yaw, "pitch_deg": float(p[3])}
 
         pose = r.pose
         found = r.found

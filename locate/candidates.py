@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from citygeo.angles import angle_diff_deg
+
 RRF_K = 60.0
 """The reciprocal-rank constant (Cormack et al. 2009): ranks beyond a few dozen weigh alike."""
 NEAR_M = 5.0
@@ -107,7 +109,7 @@ def fuse(lists: Sequence[Candidates], k: int, *, same_m: float = 1.0, same_deg: 
             rr = 1.0 / (RRF_K + rank + 1)
             n = len(rows)
             same = (np.hypot(xy[:n, 0] - p[0], xy[:n, 1] - p[1]) <= same_m) & (
-                np.abs((yaw[:n] - p[2] + 180.0) % 360.0 - 180.0) <= same_deg)
+                angle_diff_deg(yaw[:n], p[2]) <= same_deg)
             if same.any():
                 fused[int(np.argmax(same))] += rr  # the first such row, as before
             else:

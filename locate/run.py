@@ -40,6 +40,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
+from citygeo.angles import angle_diff_deg
 from citygeo.errors import CityGeoError
 from citygeo.geoparquet import prediction_frame, write_geoparquet
 from citygeo.io import OutputKind, check_output_dir, claim_dir, output_dir, read_json, write_json
@@ -551,7 +552,7 @@ def row_of(m: Any, truth: pd.Series, a: Any, error: str | None) -> dict[str, Any
     if has_truth:
         x, y = float(truth["x"]), float(truth["y"])
         rec["xy_err_m"] = float(np.hypot(pose[0] - x, pose[1] - y))
-        rec["yaw_err_deg"] = float(abs((pose[2] - float(truth["yaw_deg"]) + 180.0) % 360.0 - 180.0))
+        rec["yaw_err_deg"] = float(angle_diff_deg(pose[2], float(truth["yaw_deg"])))
         rank = truth_rank(r.candidates.poses, x, y) if r is not None else None
         rec["truth_rank"] = float(rank) if rank is not None else np.nan
         rec["miss"] = miss_stage(r, x, y) if r is not None else "not_in_candidates"
