@@ -54,11 +54,16 @@ def built(tmp_path_factory, berlin_sample) -> dict[str, Path]:
     before = {"index": json.loads((out / "index.json").read_text()),
               "views": pd.read_parquet(out / "database" / "views.parquet"),
               "desc": np.load(out / "database" / "descriptors.npy")}
-    model = root / "model.pt"
+    model, photo_model = root / "model.pt", root / "photo_model.pt"
     shutil.copy(out / "descriptor" / "model.pt", model)
+    shutil.copy(out / "photo" / "model.pt", photo_model)
+    before["pano"] = np.load(out / "skyline" / "panoramas.npy")
+    before["positions"] = pd.read_parquet(out / "skyline" / "positions.parquet")
+    before["photo"] = np.load(out / "photo" / "descriptors.npy")
     changed = root / "changed.gml.gz"
     taller(src, changed)
-    return {"root": root, "src": src, "out": out, "changed": changed, "model": model, "before": before}
+    return {"root": root, "src": src, "out": out, "changed": changed, "model": model, "photo_model": photo_model,
+            "before": before}
 
 
 def test_views_dropped_and_descriptors_float16(built):
@@ -123,9 +128,14 @@ def test_follows_a_changed_model_like_a_fresh_build(built, capsys):
     assert meta["tile_digests"]["tile_0_0"] == built["before"]["index"]["tile_digests"]["tile_0_0"]
     assert meta["tile_digests"]["tile_2_0"] != built["before"]["index"]["tile_digests"]["tile_2_0"]
     assert not (out / ".update").exists() and not (out / "views").exists()
-    # a fresh build of the changed model with the same descriptor
+    for part in ("skyline", "photo"):  # updated, not built afresh
+        assert meta["stages"][part]["followed"] and meta["stages"][part]["rebuilt"] == ["tile_2_0"]
+    assert cli(["check", out]) == 0  # every part recorded as it now is
+    capsys.readouterr()
+    # a fresh build of the changed model with the same descriptor and photo descriptor
     fresh = built["root"] / "fresh"
-    assert cli(["index", built["changed"], "-o", fresh, *FLAGS, "--descriptor", built["model"]]) == 0
+    assert cli(["index", built["changed"], "-o", fresh, *FLAGS, "--descriptor", built["model"],
+                "--photo-descriptor", built["photo_model"]]) == 0
     a = pd.read_parquet(out / "database" / "views.parquet")
     b = pd.read_parquet(fresh / "database" / "views.parquet")
     pd.testing.assert_frame_equal(a, b, check_dtype=False)
@@ -135,6 +145,25 @@ def test_follows_a_changed_model_like_a_fresh_build(built, capsys):
     keep = old["views"]["tile"] != "tile_2_0"
     np.testing.assert_array_equal(da[(a["tile"] != "tile_2_0").to_numpy()], old["desc"][keep.to_numpy()])
     assert not np.array_equal(da[(a["tile"] == "tile_2_0").to_numpy()], old["desc"][(~keep).to_numpy()])
+    # the skyline panoramas: the changed tile's positions rebuilt, in a fresh build's order
+    pos_a = pd.read_parquet(out / "skyline" / "positions.parquet")
+    pos_b = pd.read_parquet(fresh / "skyline" / "positions.parquet")
+    pd.testing.assert_frame_equal(pos_a, pos_b)
+    pa, pb = np.load(out / "skyline" / "panoramas.npy"), np.load(fresh / "skyline" / "panoramas.npy")
+    assert pa.dtype == pb.dtype == np.float16
+    np.testing.assert_array_equal(pa, pb)  # NaN where no view saw the bin, in both
+    sky_keep = (old["positions"]["tile"] != "tile_2_0").to_numpy()
+    np.testing.assert_array_equal(pa[(pos_a["tile"] != "tile_2_0").to_numpy()], old["pano"][sky_keep])
+    assert not np.array_equal(pa[(pos_a["tile"] == "tile_2_0").to_numpy()], old["pano"][~sky_keep],
+                              equal_nan=True)  # the taller building rises in the east tile's panoramas
+    sa = json.loads((out / "skyline" / "skyline.json").read_text())
+    assert sa == json.loads((fresh / "skyline" / "skyline.json").read_text())
+    # the photo descriptor's rows: the database's, the changed tile's described with the same photo model
+    fa, fb = np.load(out / "photo" / "descriptors.npy"), np.load(fresh / "photo" / "descriptors.npy")
+    assert fa.dtype == fb.dtype == np.float16 and len(fa) == len(a)
+    np.testing.assert_allclose(fa.astype(np.float32), fb.astype(np.float32), atol=2e-3)
+    np.testing.assert_array_equal(fa[(a["tile"] != "tile_2_0").to_numpy()], old["photo"][keep.to_numpy()])
+    assert (out / "photo" / "model.pt").read_bytes() == built["photo_model"].read_bytes()  # reused
     ma = json.loads((out / "index.json").read_text())
     mb = json.loads((fresh / "index.json").read_text())
     assert ma["counts"] == mb["counts"] and ma["tile_digests"] == mb["tile_digests"]
@@ -148,3 +177,16 @@ def test_follows_a_changed_model_like_a_fresh_build(built, capsys):
     before = (out / "index.json").read_text()
     assert cli(["index", built["changed"], "-o", out, *FLAGS]) == 0
     assert (out / "index.json").read_text() == before
+
+
+@pytest.mark.parametrize("case", ["lean model", "missing", "no photo channel"])
+def test_photo_descriptor_mistakes_are_refused_before_any_write(built, tmp_path, capsys, case):
+    """``--photo-descriptor MODEL``: a lean descriptor, a missing file or ``--photo-steps 0`` beside it is one
+    error line, and nothing is written."""
+    model = {"lean model": built["model"], "missing": tmp_path / "none.pt"}.get(case, built["photo_model"])
+    extra = ["--photo-steps", "0"] if case == "no photo channel" else []
+    out = tmp_path / "idx"
+    assert cli(["index", built["src"], "-o", out, *FLAGS, "--photo-descriptor", model, *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.count("citygeo: error:") == 1 and "--photo-descriptor" in err
+    assert not out.exists()

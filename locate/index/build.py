@@ -23,7 +23,8 @@
 was in, and inside ``tiles`` and ``views`` at their own resume points), each with its progress bar:
 ``area`` (the bbox, or the sources' extent), ``tiles``, ``views`` (Dask optional: ``--dask local:N`` or
 ``--scheduler``; the dataset equals the in-process one), ``skyline`` (the panoramas, from the views),
-``descriptor``, ``photo`` (the silhouette descriptor; ``--photo-steps 0``: none) (InfoNCE on the views with the
+``descriptor``, ``photo`` (the silhouette descriptor; ``--photo-steps 0``: none; ``--photo-descriptor MODEL``: a
+trained one) (InfoNCE on the views with the
 ``--augment`` corruptions, :mod:`learn.descriptor_train`), ``database`` and ``calibration``.
 
 **index.json**: ``format``, ``version``, ``id``, ``complete``, ``crs``/``crs_wkt``, ``extent`` (``bbox`` in the
@@ -50,7 +51,14 @@ from citygeo.errors import CityGeoError
 from citygeo.index_meta import INDEX_FORMAT, INDEX_JSON, TILES_DIR
 from citygeo.index_parts import seal, stamp_parts
 from citygeo.io import claim_dir, read_json, sha256, write_json
-from locate.index.follow import changed_tiles, tile_digests, update_database_stage
+from locate.index.follow import (
+    ChangedViews,
+    changed_tiles,
+    tile_digests,
+    update_database_stage,
+    update_photo_stage,
+    update_skyline_stage,
+)
 from locate.index.guard import BuildLock, clean_failed
 from locate.index.settings import (
     BUILD_DIR,
@@ -70,6 +78,7 @@ from locate.index.stages import (
     database_stage,
     descriptor_stage,
     drop_views,
+    given_photo_model,
     photo_stage,
     skyline_stage,
     tiles_stage,
@@ -85,11 +94,13 @@ def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float
                 bbox_wgs84: tuple[float, float, float, float] | None = None, crs: str | None = None,
                 preset: str = "default", settings: IndexSettings | None = None, dask: str | None = None,
                 scheduler: str | None = None, progress: bool = False, keep_views: bool = False,
-                descriptor: str | Path | None = None, max_area_km2: float | None = None) -> dict[str, Any]:
+                descriptor: str | Path | None = None, photo_descriptor: str | Path | None = None,
+                max_area_km2: float | None = None) -> dict[str, Any]:
     """Build (or resume) the index ``out`` over ``sources`` (see the module doc); returns ``index.json``.
 
     ``keep_views``: keep ``views/`` (by default dropped once every stage that reads them has run);
-    ``descriptor``: a trained descriptor (``model.pt``) to use instead of training one. Built again into a
+    ``descriptor``: a trained descriptor (``model.pt``) to use instead of training one; ``photo_descriptor``:
+    likewise a trained photo descriptor (another index's ``photo/model.pt``). Built again into a
     finished index of the same settings and area, on changed sources, it rebuilds only the tiles whose
     content changed (:mod:`locate.index.follow`). The area is checked before anything is written
     (:mod:`citygeo.areas`: WGS84 bounds, at most ``max_area_km2``, default 25 km², at least one building); one
@@ -110,12 +121,19 @@ def build_index(sources: list[str | Path], out: str | Path, *, bbox: tuple[float
     check_index_area(paths, bbox, bbox_wgs84, target, max_area_km2)  # before any write: nothing to leave behind
     if descriptor is not None and not Path(descriptor).is_file():
         raise CityGeoError(f"--descriptor {descriptor}: no such file")
+    if photo_descriptor is not None and not Path(photo_descriptor).is_file():
+        raise CityGeoError(f"--photo-descriptor {photo_descriptor}: no such file")
+    if photo_descriptor is not None and s.photo_training_steps == 0:
+        raise CityGeoError(f"--photo-descriptor {photo_descriptor} with --photo-steps 0: give one or the other "
+                           "(0 builds no photo descriptor)")
+    if photo_descriptor is not None:
+        given_photo_model(photo_descriptor, s)  # a photo descriptor of the index's views, before any write
     before = sorted(os.listdir(out)) if out.is_dir() else None  # None: this build creates the folder
     claim_dir(out, INDEX_KIND)  # the first write: a refused build leaves nothing
     with BuildLock(out / BUILD_DIR, out):
         try:
             return _build(paths, out, bbox, bbox_wgs84, crs, target, preset, s, dask, scheduler, progress,
-                          max_area_km2, t0, keep_views, descriptor)
+                          max_area_km2, t0, keep_views, descriptor, photo_descriptor)
         except BaseException as exc:
             clean_failed(out, before, exc)
             raise
@@ -146,12 +164,15 @@ def check_index_area(paths: list[Path], bbox: tuple[float, float, float, float] 
 
 def _build(paths: list[Path], out: Path, bbox: Any, bbox_wgs84: Any, crs: str | None, target: Any, preset: str,
            s: IndexSettings, dask: str | None, scheduler: str | None, progress: bool, max_area_km2: float | None,
-           t0: float, keep_views: bool, descriptor: str | Path | None) -> dict[str, Any]:
+           t0: float, keep_views: bool, descriptor: str | Path | None,
+           photo_descriptor: str | Path | None = None) -> dict[str, Any]:
     srcs = [{"path": str(p.resolve()), "sha256": sha256(p)} for p in paths]
     build = Build(out, progress)
     old = read_json(out / INDEX_JSON, missing_ok=True)
     key0 = stage_key({"sources": srcs, "bbox": bbox, "bbox_wgs84": bbox_wgs84, "crs": crs_label(target)})
     given = {"descriptor": sha256(Path(descriptor)) if descriptor is not None else None}
+    if photo_descriptor is not None:  # only then: the keys of an index built without one stay as they were
+        given["photo_descriptor"] = sha256(Path(photo_descriptor))
     # everything but the sources' content: an index built again with the same shape follows its model
     shape = stage_key({"bbox": bbox, "bbox_wgs84": bbox_wgs84, "crs": crs_label(target), "settings": s.as_dict(),
                        **given})
@@ -161,8 +182,11 @@ def _build(paths: list[Path], out: Path, bbox: Any, bbox_wgs84: Any, crs: str | 
     keys["skyline"] = stage_key([keys["views"], "skyline", 1])
     keys["descriptor"] = stage_key([keys["views"], s.steps, s.batch, s.pool, s.dim, s.seed]) if descriptor is None \
         else stage_key(["given", given["descriptor"], s.view_size])
-    keys["database"] = stage_key([keys["descriptor"]])
-    keys["photo"] = stage_key([keys["views"], "photo", 1, s.photo_training_steps, s.batch, s.dim, s.seed])
+    # a given descriptor's key holds no views: the database's then does (it describes the views)
+    keys["database"] = stage_key([keys["descriptor"]]) if descriptor is None \
+        else stage_key([keys["descriptor"], keys["views"]])
+    keys["photo"] = stage_key([keys["views"], "photo", 1, s.photo_training_steps, s.batch, s.dim, s.seed]) \
+        if photo_descriptor is None else stage_key([keys["views"], "photo", "given", given["photo_descriptor"]])
     keys["calibration"] = stage_key([keys["database"], keys["skyline"], keys["photo"], list(s.size),
                                      s.calibration_queries, list(s.calibration_corrupt), s.seed])
     request = stage_key([key0, shape])
@@ -171,7 +195,7 @@ def _build(paths: list[Path], out: Path, bbox: Any, bbox_wgs84: Any, crs: str | 
     if old is not None and old.get("complete") and same and old.get("version") == INDEX_VERSION \
             and (not keep_views or views_present(out)):
         return old
-    previous = _previous(old, shape)  # a finished index of the same shape: follow its changed model
+    previous = _previous(out, old, shape)  # a finished index of the same shape: follow its changed model
     keys["request"], keys["shape"] = request, shape
     write_json(out / INDEX_JSON, {"format": INDEX_FORMAT, "version": INDEX_VERSION, "complete": False,
                                   "params": keys, **({"previous": previous} if previous else {})})
@@ -183,21 +207,28 @@ def _build(paths: list[Path], out: Path, bbox: Any, bbox_wgs84: Any, crs: str | 
     stages["tiles"] = tiles_stage(build, keys["tiles"], paths, out / TILES_DIR, area, s, crs)
     digests = tile_digests(out / TILES_DIR)
     changed = None
-    # Following a changed model rebuilds the descriptor database's rows of the changed tiles; the skyline
-    # panoramas and the photo descriptor are rebuilt whole (they need every view), so an index with either
-    # is built afresh.
-    follows = not keep_views and s.photo_training_steps == 0 and not (out / "skyline").exists()
-    if previous is not None and previous.get("bbox") == area["bbox"] and follows:
+    # Following a changed model renders only the changed tiles and replaces their rows of the database, the
+    # skyline and the photo descriptor. Not with --keep-views: an update renders no views/ of the whole new
+    # model (only the changed tiles', dropped after), so an index that keeps its views is built afresh.
+    if previous is not None and previous.get("bbox") == area["bbox"] and not keep_views:
         changed = changed_tiles(previous.get("tile_digests"), digests)
     if changed is not None:  # the model changed in some tiles: only theirs are rebuilt
-        keys["descriptor"] = previous["params"]["descriptor"]
+        p_prev = previous["params"]
+        keys["descriptor"] = p_prev["descriptor"]
         keys["database"] = stage_key([keys["descriptor"], keys["tiles"], "followed"])
-        keys["calibration"] = stage_key([keys["database"], list(s.size), s.calibration_queries,
-                                         list(s.calibration_corrupt), s.seed])
+        keys["skyline"] = stage_key([p_prev["skyline"], keys["tiles"], "followed"])
+        keys["photo"] = stage_key([p_prev["photo"], keys["tiles"], "followed"])
+        keys["calibration"] = stage_key([keys["database"], keys["skyline"], keys["photo"], list(s.size),
+                                         s.calibration_queries, list(s.calibration_corrupt), s.seed])
         keys["followed"] = keys["calibration"]
         stages["descriptor"] = build.done("descriptor", keys["descriptor"]) or {}
-        stages["database"] = update_database_stage(build, keys["database"], out, s, changed,
-                                                   previous.get("database") or {}, dask, scheduler)
+        was = previous.get("database") or {}
+        renders = ChangedViews(build, out, s, changed, keys["tiles"], dask, scheduler)
+        stages["database"] = update_database_stage(build, keys["database"], out, renders, was)
+        stages["skyline"] = update_skyline_stage(build, keys["skyline"], out, renders,
+                                                 stages["database"]["tile_views"])
+        stages["photo"] = update_photo_stage(build, keys["photo"], out, renders, was)
+        renders.close()
         stages["update"] = stages["database"]["update"]
         stages["views"] = {"seconds": 0.0, "views": int(sum(stages["database"]["tile_views"].values())),
                            "valid_views": stages["database"]["descriptors"], "followed": True}
@@ -208,7 +239,7 @@ def _build(paths: list[Path], out: Path, bbox: Any, bbox_wgs84: Any, crs: str | 
         stages["skyline"] = skyline_stage(build, keys["skyline"], out)
         stages["descriptor"] = descriptor_stage(build, keys["descriptor"], out, s, descriptor)
         stages["database"] = database_stage(build, keys["database"], out)
-        stages["photo"] = photo_stage(build, keys["photo"], out, s)
+        stages["photo"] = photo_stage(build, keys["photo"], out, s, photo_descriptor)
     meta = _index_meta(out, keys, stages, s, preset, srcs, t0)
     meta["stage"] = "calibration"
     write_json(out / INDEX_JSON, seal(meta))  # not complete: only the calibration reads the index as it stands
@@ -269,17 +300,29 @@ def _index_meta(out: Path, keys: dict[str, str], stages: dict[str, Any], s: Inde
     }
 
 
-def _previous(old: dict[str, Any] | None, shape: str) -> dict[str, Any] | None:
+def _previous(out: Path, old: dict[str, Any] | None, shape: str) -> dict[str, Any] | None:
     """What a rebuild on changed sources needs of the finished index before it (its keys, tile digests, area,
-    database record), when it had the same shape; the record survives a killed update (``previous``)."""
+    database record: kept views and database rows per tile), when it had the same shape; the record survives a
+    killed update (``previous``)."""
+    import pandas as pd
+
+    from locate.index.citywide import DATABASE, VIEWS_PARQUET
+
     if old is None:
         return None
     if not old.get("complete"):
         return old.get("previous")
-    if old.get("params", {}).get("shape") != shape or not old.get("tile_digests"):
-        return None
+    params = old.get("params", {})
+    if params.get("shape") != shape or not old.get("tile_digests") or old.get("version") != INDEX_VERSION \
+            or not all(k in params for k in ("descriptor", "skyline", "photo")):
+        return None  # another shape, or an index of an earlier version: built afresh
+    if not (out / DATABASE / VIEWS_PARQUET).is_file():
+        return None  # a damaged index: built afresh
+    tiles = pd.read_parquet(out / DATABASE / VIEWS_PARQUET, columns=["tile"])["tile"].astype(str)
+    rows = tiles.value_counts()
     return {"params": old["params"], "tile_digests": old["tile_digests"], "bbox": old["extent"]["bbox"],
-            "database": {"tile_views": old.get("tile_views")}}
+            "database": {"tile_views": old.get("tile_views"),
+                         "tile_rows": {n: int(rows.get(n, 0)) for n in old["tile_digests"]}}}
 
 
 def _buildings(out: Path, tiles: dict[str, Any]) -> int:

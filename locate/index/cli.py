@@ -52,6 +52,8 @@ def add_index_arguments(p: argparse.ArgumentParser) -> None:
                    "by default they are dropped once described (the tiles render any view again)")
     p.add_argument("--descriptor", type=Path, default=None, metavar="MODEL",
                    help="use this trained descriptor (another index's descriptor/model.pt) instead of training one")
+    p.add_argument("--photo-descriptor", type=Path, default=None, metavar="MODEL",
+                   help="use this trained photo descriptor (another index's photo/model.pt) instead of training one")
     dist = p.add_mutually_exclusive_group()
     dist.add_argument("--dask", default=None, metavar="local:N", help="render the views on N local Dask workers")
     dist.add_argument("--scheduler", default=None, metavar="ADDR", help="render on a running Dask scheduler's workers")
@@ -69,7 +71,7 @@ def run_index(args: argparse.Namespace) -> int:
                        bbox_wgs84=parse_bbox(args.bbox_wgs84, "--bbox-wgs84") if args.bbox_wgs84 else None,
                        crs=args.crs, preset=args.preset, settings=s, dask=args.dask, scheduler=args.scheduler,
                        progress=show_progress(args), keep_views=args.keep_views, descriptor=args.descriptor,
-                       max_area_km2=args.max_area)
+                       photo_descriptor=args.photo_descriptor, max_area_km2=args.max_area)
     c, conf = meta["counts"], meta.get("confidence") or {}
     summary = {"index": str(args.output), "tiles": c["tiles"], "views": c["valid_views"],
                "descriptors": c["descriptors"], "build_seconds": meta["build_seconds"],

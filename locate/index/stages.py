@@ -136,7 +136,7 @@ def descriptor_stage(build: Build, key: str, out: Path, s: IndexSettings, given:
         save_descriptor(model, out / "descriptor" / "model.pt", extra)
         return build.record("descriptor", key, t0, descriptor={"arch": "PlaceNet", **model.spec.as_dict(),
                                                                **(extra.get("record") or {}), "given": str(given)},
-                            peak_memory_mb=peak_mb())
+                            peak_memory_mb=peak_mb(), parts=describe_parts(out, "descriptor/model.pt"))
     views, _ = train_views(out)
     w, h = s.view_size
     spec = DescriptorSpec(hw=(h, w), dim=s.dim, pool=s.pool)
@@ -319,9 +319,11 @@ def skyline_stage(build: Build, key: str, out: Path) -> dict[str, Any]:
 PHOTO = "photo"
 
 
-def photo_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dict[str, Any]:
+def photo_stage(build: Build, key: str, out: Path, s: IndexSettings, given: str | Path | None = None
+                ) -> dict[str, Any]:
     """The photo descriptor: a silhouette PlaceNet trained on the views through random cameras with segmenter
-    damage (:mod:`learn.descriptor_train`'s photo mode), and its descriptors of the database's views."""
+    damage (:mod:`learn.descriptor_train`'s photo mode), or (``given``) a trained one (``--photo-descriptor
+    MODEL``), and its descriptors of the database's views."""
     from learn.descriptor import DescriptorSpec, describe, save_descriptor, silhouette_input
     from learn.descriptor_train import TrainSpec, train_descriptor
     from learn.runtime import auto_threads, set_threads
@@ -335,20 +337,45 @@ def photo_stage(build: Build, key: str, out: Path, s: IndexSettings) -> dict[str
     if steps <= 0:
         remove_ours(folder)
         return build.record(PHOTO, key, t0, trained=False)
-    views, _ = train_views(out)  # the database's rows, in its order
     w, h = s.view_size
-    spec = DescriptorSpec(hw=(h, w), dim=s.dim, pool=s.pool, inputs="silhouette")
-    train = TrainSpec(steps=steps, batch=s.batch, seed=s.seed, photo=True, view_fov_deg=s.fov_deg)
-    build.say(PHOTO, f"training the photo descriptor on {len(views)} views ({steps} steps of {s.batch} pairs)")
-    set_threads(auto_threads())
+    if given is not None:
+        model, extra = given_photo_model(given, s)
+        build.say(PHOTO, f"the trained photo descriptor {given}")
+    views, _ = train_views(out)  # the database's rows, in its order
     t_train = time.perf_counter()
-    model, record = train_descriptor(views, folder, spec, train, progress=build.progress)
-    save_descriptor(model, folder / "model.pt", {"record": record})
+    if given is None:
+        spec = DescriptorSpec(hw=(h, w), dim=s.dim, pool=s.pool, inputs="silhouette")
+        train = TrainSpec(steps=steps, batch=s.batch, seed=s.seed, photo=True, view_fov_deg=s.fov_deg)
+        build.say(PHOTO, f"training the photo descriptor on {len(views)} views ({steps} steps of {s.batch} pairs)")
+        set_threads(auto_threads())
+        model, record = train_descriptor(views, folder, spec, train, progress=build.progress)
+        extra = {"record": record}
+    else:
+        remove_ours(folder)
+        folder.mkdir(parents=True)
+    save_descriptor(model, folder / "model.pt", extra)
     t_train = time.perf_counter() - t_train
     desc = np.concatenate([describe(model, silhouette_input(views.faces[lo:lo + 8192], None, (h, w)))
-                           for lo in range(0, len(views), 8192)]) if len(views) else np.zeros((0, s.dim))
+                           for lo in range(0, len(views), 8192)]) if len(views) else np.zeros((0, model.spec.dim))
     with atomic_path(folder / "descriptors.npy") as tmp, open(tmp, "wb") as f:
         np.save(f, desc.astype(np.float16))
-    return build.record(PHOTO, key, t0, trained=True, train_seconds=round(t_train, 3), descriptors=int(len(desc)),
-                        descriptor={"arch": "PlaceNet", **spec.as_dict(), **record}, peak_memory_mb=peak_mb(),
+    how = {"trained": True, "train_seconds": round(t_train, 3)} if given is None \
+        else {"trained": False, "given": str(given)}
+    return build.record(PHOTO, key, t0, **how, descriptors=int(len(desc)),
+                        descriptor={"arch": "PlaceNet", **model.spec.as_dict(), **(extra.get("record") or {})},
+                        peak_memory_mb=peak_mb(),
                         parts=describe_parts(out, f"{PHOTO}/model.pt", f"{PHOTO}/descriptors.npy"))
+
+
+def given_photo_model(path: str | Path, s: IndexSettings) -> tuple[Any, dict[str, Any]]:
+    """The trained photo descriptor of ``--photo-descriptor`` and its checkpoint's keys: a silhouette descriptor
+    of the index's view size, else one :class:`CityGeoError`."""
+    from learn.descriptor import load_descriptor
+
+    model, extra = load_descriptor(path)
+    w, h = s.view_size
+    if model.spec.inputs != "silhouette" or tuple(model.spec.hw) != (h, w):
+        raise CityGeoError(f"--photo-descriptor {path}: a {model.spec.inputs} descriptor of "
+                           f"{model.spec.hw[1]}x{model.spec.hw[0]} views; the index needs a photo (silhouette) "
+                           f"descriptor of {w}x{h} views (another index's photo/model.pt)")
+    return model, extra
