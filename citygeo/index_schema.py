@@ -15,7 +15,7 @@ from typing import Any
 
 from citygeo.errors import CityGeoError
 
-RETRIEVAL_BACKENDS = ("auto", "numpy", "faiss-flat", "faiss-ivf")
+RETRIEVAL_BACKENDS = ("auto", "numpy", "faiss-flat", "faiss-ivf", "faiss-ivfpq")
 """The retrieval backends (those of :data:`learn.place_index.BACKENDS`, a layer above; a test keeps them equal)."""
 SHOWN = 6
 """Problems named in the error line (the count says how many more)."""

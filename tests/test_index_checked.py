@@ -69,7 +69,8 @@ def test_index_json_records_every_part(tiny_index):
     for p in meta["parts"]:
         assert p["index"] == meta["id"] and p["kind"] in ("file", "folder") and p["bytes"] > 0
     desc = part(meta, "database/descriptors.npy")
-    assert desc["shape"] == [meta["counts"]["descriptors"], meta["descriptor"]["dim"]] and desc["dtype"] == "float32"
+    assert desc["shape"] == [meta["counts"]["descriptors"], meta["descriptor"]["dim"]]
+    assert desc["dtype"] == meta["database"]["dtype"] == "float16"  # stored as float16 since views are dropped
     assert desc["finite"] is True
     assert desc["sha256"] == hashlib.sha256((tiny_index / "database/descriptors.npy").read_bytes()).hexdigest()
     assert part(meta, "database/views.parquet")["rows"] == meta["counts"]["descriptors"]
