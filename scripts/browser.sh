@@ -8,7 +8,8 @@ if command -v chromedriver >/dev/null && { command -v chromium >/dev/null || com
 fi
 if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
   echo "browser: installing Debian's chromium and chromium-driver for the page's browser test"
-  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null
+  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null \
+    || echo "browser: apt-get could not install chromium: the page's browser test will skip" >&2
 else
   echo "browser: no chromium/chromedriver and no root apt-get: the page's browser test will skip" \
        "(apt-get install chromium chromium-driver)" >&2
