@@ -1,6 +1,6 @@
 """An area checked before any work: WGS84 bounds, its size against ``--max-area``, and whether it holds a building.
 
-* :func:`check_wgs84_bbox`: ``W,S,E,N`` degrees, latitude in ±90, longitude in ±180, west below east and south
+* :func:`check_degrees_bbox`: ``W,S,E,N`` degrees, latitude in ±90, longitude in ±180, west below east and south
   below north; where the numbers read latitude first would make a box, the error says so;
 * :func:`check_area`: an area larger than ``--max-area`` km² (default :data:`DEFAULT_MAX_AREA_KM2`) is refused
   (an index of a country would run for days before it failed for want of disk);
@@ -21,7 +21,7 @@ DEFAULT_MAX_AREA_KM2 = 25.0
 EARTH_RADIUS_KM = 6371.0088
 
 
-def check_wgs84_bbox(box: tuple[float, float, float, float], flag: str = "--bbox-wgs84") -> None:
+def check_degrees_bbox(box: tuple[float, float, float, float], flag: str = "--bbox-wgs84") -> None:
     """Refuse a ``W,S,E,N`` box that is not one (one line naming every rule it breaks)."""
     w, s, e, n = box
     shown = ",".join(f"{v:g}" for v in box)
@@ -139,4 +139,4 @@ def holds_building(paths: list[Path], bbox: tuple[float, ...] | None = None,
     return False
 
 
-__all__ = ["DEFAULT_MAX_AREA_KM2", "check_area", "check_wgs84_bbox", "holds_building", "wgs84_area_km2"]
+__all__ = ["DEFAULT_MAX_AREA_KM2", "check_area", "check_degrees_bbox", "holds_building", "wgs84_area_km2"]

@@ -154,12 +154,12 @@ def add_tiles_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_tiles(args: argparse.Namespace) -> int:
-    from citygeo.areas import check_area, check_wgs84_bbox, wgs84_area_km2
+    from citygeo.areas import check_area, check_degrees_bbox, wgs84_area_km2
 
     bbox = parse_bbox(args.bbox) if args.bbox else None
     bbox_wgs84 = parse_bbox(args.bbox_wgs84, "--bbox-wgs84") if args.bbox_wgs84 else None
     if bbox_wgs84 is not None:  # before any work
-        check_wgs84_bbox(bbox_wgs84)
+        check_degrees_bbox(bbox_wgs84)
         check_area(wgs84_area_km2(bbox_wgs84), args.max_area, f"--bbox-wgs84 {args.bbox_wgs84}")
     else:
         assert bbox is not None

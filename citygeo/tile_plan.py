@@ -74,9 +74,9 @@ def parse_bbox(text: str, what: str = "--bbox") -> tuple[float, float, float, fl
         raise CityGeoError(f"bad {what} {text!r}: use four numbers MINX,MINY,MAXX,MAXY separated by commas"
                            ) from None
     if "wgs84" in what:  # degrees: every rule named, a likely latitude-first order too
-        from citygeo.areas import check_wgs84_bbox
+        from citygeo.areas import check_degrees_bbox
 
-        check_wgs84_bbox(vals, what)  # type: ignore[arg-type]
+        check_degrees_bbox(vals, what)  # type: ignore[arg-type]
     if vals[0] >= vals[2] or vals[1] >= vals[3]:
         raise CityGeoError(f"bad {what} {text!r}: the minimum must be below the maximum in x and y")
     return vals  # type: ignore[return-value]

@@ -139,6 +139,8 @@ class DatasetQueries:
             self.factor = reduction_factor(store_size(ds), (loc.image_hw[1], loc.image_hw[0]))
         if self.form != "labels":
             check_channels(ds, "edges+faces")
+            names = {"edges", "faces"} | (set(m.backend.channels) if m.kind == "aoi" else set())
+            verify_chunks(ds, sorted(names), q["view"].to_numpy())  # a damaged store refused before OUT is made
 
     def build(self, rows: pd.DataFrame) -> list[Query | str]:
         ds, views = self.ds, rows["view"].to_numpy()

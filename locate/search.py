@@ -57,7 +57,6 @@ from __future__ import annotations
 
 import copy
 import time
-import warnings
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
@@ -98,7 +97,7 @@ class SearchConfig:
     polish_rounds: int = 0
     cma_generations: int = 12  # a CMA-style search after the pattern search (0: none)
     cma_lambda: int = 24
-    cma_rate: float = 0.5  # the former hand-written stage's covariance rate; the cma library sets its own
+    cma_rate: float = 0.5
     cma_sigma: tuple[float, float, float] = (1.0, 2.0, 1.0)  # x/y (m), yaw, pitch (degrees)
     random_reach: float = 1.0  # random moves reach up to this many steps
     grow: float = 1.5  # step factor after a move that improved the score
@@ -436,36 +435,37 @@ class Refiner:
 
     def _cma(self, factor: int, query: PreparedQuery, start: np.ndarray, score: float, sigma: np.ndarray, gens: int,
              rng: np.random.Generator) -> tuple[np.ndarray, float, int]:
-        """CMA-ES from ``start`` (the ``cma`` library, Hansen's reference implementation): ``cma_lambda`` samples a
-        generation, initial standard deviations ``sigma`` over the searched columns, ``gens`` generations, so it
-        learns the ridges where a sideways step and a turn change the view alike; the best pose seen. The
-        generator ``rng`` seeds it (the same query, the same answer)."""
-        import cma
-
+        """A small CMA-style search from ``start``: ``cma_lambda`` samples a generation from a Gaussian whose
+        mean and covariance follow the best ``cma_lambda // 4`` (rank-mu update around the old mean), so
+        it learns the ridges where a sideways step and a turn change the view alike; the best pose seen."""
         c = self.config
         dims = np.flatnonzero(_free(c))
-        stds = np.asarray(sigma[dims], float)
-        opts = {"popsize": int(c.cma_lambda), "CMA_stds": stds, "seed": int(rng.integers(1, 2**31 - 1)),
-                "maxiter": int(gens), "verbose": -9, "tolfun": 0.0, "tolx": 0.0, "tolfunhist": 0.0,
-                "tolstagnation": 10**9, "tolflatfitness": 10**9, "CMA_diagonal": False}
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # its notes on flat fitness or small populations are not ours to show
-            es = cma.CMAEvolutionStrategy(start[dims].tolist(), 1.0, opts)
+        d = len(dims)
+        lam, mu = c.cma_lambda, max(2, c.cma_lambda // 4)
+        w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
+        w /= w.sum()
+        mean = start[dims].copy()
+        cov = np.diag(np.asarray(sigma[dims], float) ** 2)
         best, best_s = start.copy(), float(score)
         n = 0
         for _ in range(gens):
-            x = np.asarray(es.ask(), float)
-            hyp = np.tile(start, (len(x), 1))
+            try:
+                root = np.linalg.cholesky(cov + 1e-9 * np.eye(d))
+            except np.linalg.LinAlgError:
+                root = np.diag(np.sqrt(np.maximum(np.diag(cov), 1e-9)))
+            x = mean + rng.standard_normal((lam, d)) @ root.T
+            hyp = np.tile(start, (lam, 1))
             hyp[:, dims] = x
             hyp = self._clip(hyp)
             sc = self.score(factor, query, hyp)
-            n += len(x)
-            k = int(np.argmax(sc))
-            if sc[k] > best_s:
-                best, best_s = hyp[k].copy(), float(sc[k])
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                es.tell(list(x), (-np.asarray(sc, float)).tolist())  # cma minimizes
+            n += lam
+            order = np.argsort(-sc)
+            if sc[order[0]] > best_s:
+                best, best_s = hyp[order[0]].copy(), float(sc[order[0]])
+            elite = hyp[order[:mu]][:, dims]
+            dev = elite - mean
+            cov = (1 - c.cma_rate) * cov + c.cma_rate * (w[:, None] * dev).T @ dev
+            mean = w @ elite
         return best, best_s, n
 
     def _clip(self, hyp: np.ndarray) -> np.ndarray:

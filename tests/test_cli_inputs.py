@@ -264,7 +264,7 @@ def test_cli_convention_and_old_spellings(capsys):
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     for name, sp in sub.choices.items():
         flags = {s for a in sp._actions for s in a.option_strings}
-        assert name in ("info", "eval", "check") or {"-o", "--output"} <= flags, name  # info, eval, check only print
+        assert name in ("info", "eval", "check", "serve") or {"-o", "--output"} <= flags, name  # they print or serve
         assert {"-q", "--quiet"} <= flags and all(a.help for a in sp._actions), name
     assert set(sub.choices) == set(COMMANDS)
     old = {"render": ["aoi", "--out", "ds", "--quiet"], "render-merge": ["s1", "--out", "ds"],

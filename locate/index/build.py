@@ -45,7 +45,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from citygeo.areas import check_area, check_wgs84_bbox, holds_building, wgs84_area_km2
+from citygeo.areas import check_area, check_degrees_bbox, holds_building, wgs84_area_km2
 from citygeo.crs import crs_label, parse_crs, to_wgs84
 from citygeo.errors import CityGeoError
 from citygeo.index_meta import INDEX_FORMAT, INDEX_JSON, TILES_DIR
@@ -140,7 +140,7 @@ def check_index_area(paths: list[Path], bbox: tuple[float, float, float, float] 
                      max_area_km2: float | None) -> None:
     """Refuse an area that is no area, is larger than ``max_area_km2`` or holds no building (before any work)."""
     if bbox_wgs84 is not None:
-        check_wgs84_bbox(bbox_wgs84)
+        check_degrees_bbox(bbox_wgs84)
         check_area(wgs84_area_km2(bbox_wgs84), max_area_km2, f"--bbox-wgs84 {','.join(f'{v:g}' for v in bbox_wgs84)}")
     elif bbox is not None:
         check_area((bbox[2] - bbox[0]) * (bbox[3] - bbox[1]) / 1e6, max_area_km2,

@@ -51,10 +51,8 @@ class Engine:
         self.warm()
 
     def warm(self) -> None:
-        """Load what the first query would (the CMA library; the scenes of the AOI, or of an index's first
+        """Load what the first query would (the scenes of the AOI, or of an index's first
         :data:`locate.index.citywide.MAX_SCENES` tiles, and their scorers), so it is paid at start-up."""
-        import cma  # noqa: F401 - imports scipy.stats: seconds, once
-
         b = self.map.backend
         if self.map.kind == "aoi":
             refiners = [b.search]
