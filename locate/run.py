@@ -293,6 +293,7 @@ def locate_dataset(m: Any, queries_dir: str | Path, out_dir: str | Path | None =
     metrics.update({"split": grid_split, "queries": str(ds.root), "query_kind": source.form,
                     "score_mode": score or ("silhouette" if source.form == "labels" else "lean"),
                     "corruption": ds.meta.get("corruption"), "read_s": res["read_s"], "wall_s": res["wall_s"],
+                    "cpu_ms_per_query": cpu_ms(res),
                     "resumed": res["resumed"], "load_average": round(os.getloadavg()[0], 2),
                     "n_with_prior": int(sum(p is not None for p in priors))})
     if out_dir is not None:
@@ -466,7 +467,8 @@ def locate_photos(m: Any, photos: str | Path, out_dir: str | Path | None = None,
                progress=progress, part_size=part_size, on_part=on_part)
     pred = res["predictions"]
     metrics = run_metrics(pred, table, m, m.camera, fov_range, roll, height)
-    metrics.update({"queries": str(photos), "query_kind": "photos", "wall_s": res["wall_s"], "resumed": res["resumed"],
+    metrics.update({"queries": str(photos), "query_kind": "photos", "wall_s": res["wall_s"],
+                    "cpu_ms_per_query": cpu_ms(res), "resumed": res["resumed"],
                     "unreadable": int((~np.isfinite(pred["pred_x"].to_numpy(np.float64))
                                        & pred["form"].isna().to_numpy()).sum()),
                     "load_average": round(os.getloadavg()[0], 2)})
@@ -500,7 +502,7 @@ def _run(m: Any, items: pd.DataFrame, build: Callable[[pd.DataFrame], list[Query
     bar = tqdm(total=len(todo), desc="locate", unit="query", leave=False, disable=None) if progress else None
     frames = [done] if done is not None else []
     located: list[Any] = []
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     read_s = 0.0
     try:
         for n, s in enumerate(range(0, len(todo), part_size)):
@@ -533,7 +535,8 @@ def _run(m: Any, items: pd.DataFrame, build: Callable[[pd.DataFrame], list[Query
     table = _ordered(table)
     pred = prediction_frame(table, m.meta.get("crs_wkt") or m.meta.get("crs"))
     return {"predictions": pred, "located": located, "read_s": round(read_s, 3),
-            "wall_s": round(time.perf_counter() - t0, 3), "resumed": len(done_ids)}
+            "wall_s": round(time.perf_counter() - t0, 3), "cpu_s": round(time.process_time() - c0, 3),
+            "located_here": len(located), "resumed": len(done_ids)}
 
 
 def row_of(m: Any, truth: pd.Series, a: Any, error: str | None) -> dict[str, Any]:
@@ -589,6 +592,12 @@ def _ordered(table: pd.DataFrame) -> pd.DataFrame:
             table[c] = table[c].astype(object)
     cols = [c for c in PRED_COLUMNS if c in table.columns]
     return table[cols + [c for c in table.columns if c not in cols]]
+
+
+def cpu_ms(res: dict[str, Any]) -> float | None:
+    """The process CPU milliseconds per query located in this call (all threads; resumed queries not counted)."""
+    n = res["located_here"]
+    return round(1e3 * res["cpu_s"] / n, 1) if n else None
 
 
 def run_metrics(pred: pd.DataFrame, queries: pd.DataFrame, m: Any, camera: Any,

@@ -200,6 +200,7 @@ def test_locate_over_the_index(index, queries, tmp_path):
     assert m["precision_5m"] is None or 0 <= m["precision_5m"] <= 1
     assert m["within_5m"] >= 0.5  # a tiny index: most views found
     assert set(m["recall_at"]) == {"recall@1", "recall@5", "recall@25", "recall@100"}
+    assert m["cpu_ms_per_query"] > 0 and m["hypotheses_per_query"] > 0 and len(m["camera"]) == 3  # the contract keys
     assert sum(m["misses"].values()) == int((pred["xy_err_m"] >= 5).sum())
     h = np.asarray(pred.pred_heading_deg)
     assert np.allclose(h, (90 - pred.pred_yaw_deg) % 360)
