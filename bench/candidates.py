@@ -22,7 +22,8 @@ views and ``N`` label maps (``--fov-range 45:80 --roll``), once with the descrip
 index before this work), once with every channel fused, and once with every channel and the coarse-to-fine
 pass (``coarse`` 160 at 1/4 size): within 5 m / 1 m, recall@K of the fused candidates, the miss stages, ms.
 
-Run: ``.venv/bin/python bench/candidates.py --index /tmp/delft_idx [--n 60] [--locate 30] [--data DIR (default: the shared data beside the checkout)]``.
+Run: ``.venv/bin/python bench/candidates.py --index /tmp/delft_idx [--n 60] [--locate 30] [--data DIR]`` (DIR: the
+shared data folder beside the checkout by default).
 """
 
 from __future__ import annotations
