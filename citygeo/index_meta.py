@@ -39,6 +39,17 @@ def is_index_dir(path: str | Path) -> bool:
     return (Path(path) / INDEX_JSON).is_file()
 
 
+def read_index_json(root: Path) -> dict[str, Any]:
+    """``root/index.json`` as it is, unchecked beyond being an index's (its ``format``); a clear error when the
+    folder holds no index."""
+    if not (root / INDEX_JSON).is_file():
+        raise CityGeoError(f"{root}: not a citygeo index (no {INDEX_JSON}; build one with `citygeo index`)")
+    meta = read_json(root / INDEX_JSON)
+    if not isinstance(meta, dict) or meta.get("format") != INDEX_FORMAT:
+        raise CityGeoError(f"{root / INDEX_JSON}: not a citygeo index")
+    return meta
+
+
 def read_index(path: str | Path, check_tiles: bool = True, calibrating: bool = False) -> dict[str, Any]:
     """A finished index's ``index.json`` (with ``root`` added); a clear error when it is not one, when its
     build is unfinished, when a field is missing or wrong, when a part is missing, from another index or
@@ -46,11 +57,7 @@ def read_index(path: str | Path, check_tiles: bool = True, calibrating: bool = F
     missing. ``calibrating``: also an index whose build has reached its last stage (the calibration, which
     locates views over it)."""
     root = Path(path)
-    if not (root / INDEX_JSON).is_file():
-        raise CityGeoError(f"{root}: not a citygeo index (no {INDEX_JSON}; build one with `citygeo index`)")
-    meta = read_json(root / INDEX_JSON)
-    if not isinstance(meta, dict) or meta.get("format") != INDEX_FORMAT:
-        raise CityGeoError(f"{root / INDEX_JSON}: not a citygeo index")
+    meta = read_index_json(root)
     if not (meta.get("complete") is True or (calibrating and meta.get("stage") == "calibration")):
         raise CityGeoError(f"{root}: the index build did not finish; rerun `citygeo index` with the same "
                            "arguments to resume it")

@@ -21,10 +21,9 @@ from typing import Any
 
 from citygeo.cliargs import add_common_arguments
 from citygeo.errors import CityGeoError
-from citygeo.index_meta import AOI_JSON, INDEX_FORMAT, INDEX_JSON, agreement_problems, views_problems
+from citygeo.index_meta import AOI_JSON, agreement_problems, read_index_json, views_problems
 from citygeo.index_parts import check_parts, seal_problem
 from citygeo.index_schema import index_problems
-from citygeo.io import read_json
 
 logger = logging.getLogger("citygeo")
 
@@ -34,11 +33,7 @@ def check_index(path: str | Path) -> dict[str, Any]:
     "seconds", "problems"}``; a folder that is no index at all is a :class:`CityGeoError`."""
     t0 = time.perf_counter()
     root = Path(path)
-    if not (root / INDEX_JSON).is_file():
-        raise CityGeoError(f"{root}: not a citygeo index (no {INDEX_JSON}; build one with `citygeo index`)")
-    meta = read_json(root / INDEX_JSON)
-    if not isinstance(meta, dict) or meta.get("format") != INDEX_FORMAT:
-        raise CityGeoError(f"{root / INDEX_JSON}: not a citygeo index")
+    meta = read_index_json(root)
     problems: list[str] = []
     if meta.get("complete") is not True:
         problems.append("the build did not finish; rerun `citygeo index` with the same arguments to resume it")
